@@ -1,0 +1,152 @@
+"""Benchmark: ABA, CABA and CABA-LDU(2) against pycolmap's bundle adjustment on the same observations.
+
+Writes ``reports/benchmarks/bundle.json``: the median wall time of several runs of each
+solver for 4 views x 300 / 3 000 / 30 000 points and 20 views x 3 000 points, and the
+ratio of ours to pycolmap measured in the same run.
+
+Scenes: perspective ETDRS-like views (40-degree cap, 1 px noise, the paper's lens
+distortion), so every solver sees identical image points.
+
+* ours: the bundle adjustment alone (``retinalib.sfm.bundle.adjust``), started from the
+  affine factorization, as in the pipeline.
+* pycolmap: ``create_default_bundle_adjuster(...).solve()`` alone, SIMPLE_RADIAL camera
+  shared by all views (focal length, principal point, one radial coefficient: the peer of
+  LDU(2)), default options, started from the true poses rotated by 0.3 degrees and points
+  moved by 0.05 mm; the reconstruction is rebuilt before each run, outside the timing.
+
+Usage: ``python benchmarks/bundle.py [--repeats 5] [--quick]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from retinalib import __version__
+from retinalib.io import atomic_write_text, to_jsonable
+from retinalib.pipeline import initial_quadric
+from retinalib.sfm.bundle import BundleProblem, adjust
+from retinalib.sfm.distortion import PAPER_DISTORTION_K
+from retinalib.sfm.factorization import factorize
+from retinalib.synthetic.scene import SceneConfig, make_scene
+
+SIZES = [(4, 300), (4, 3000), (4, 30000), (20, 3000)]
+
+
+def scene_for(n_views: int, n_points: int, seed: int = 0):
+    config = SceneConfig(arc_deg=40.0, n_points=n_points, n_fields=n_views // 2, noise_px=1.0,
+                         distortion_k=PAPER_DISTORTION_K)
+    return make_scene(config, seed)
+
+
+def time_ours(scene, method: str, repeats: int) -> dict:
+    obs = scene.observations_px
+    frame = scene.config.distortion_frame
+    rec = factorize(obs)
+    q0, g0 = initial_quadric(rec.points)
+    times, last = [], None
+    for _ in range(repeats):
+        problem = BundleProblem(obs, frame, method, 2 if method == "caba-ldu" else None, 1.0,
+                                quadric_origin=q0.origin, prior_scale=g0)
+        t0 = time.perf_counter()
+        last = adjust(problem, rec.cameras, rec.points, quadric=q0 if problem.use_prior else None)
+        times.append(time.perf_counter() - t0)
+    return {"median_s": statistics.median(times), "times_s": times, "iterations": last.iterations,
+            "converged": last.converged, "reprojection_rms_px": last.reprojection_rms_px}
+
+
+def _pycolmap_reconstruction(pycolmap, scene, rng):
+    cfg = scene.config
+    w, h = cfg.image_size_px
+    rec = pycolmap.Reconstruction()
+    cam = pycolmap.Camera.create_from_model_id(1, 2, cfg.focal_px, w, h)  # id 1, SIMPLE_RADIAL
+    cam.params = [cfg.focal_px, (w - 1) / 2.0 + 0.5, (h - 1) / 2.0 + 0.5, 0.0]  # COLMAP: origin at pixel corner
+    rec.add_camera_with_trivial_rig(cam)
+    point_ids = []
+    for p in scene.points_mm + rng.normal(0.0, 0.05, scene.points_mm.shape):
+        point_ids.append(rec.add_point3D(p, pycolmap.Track()))
+    for i, c in enumerate(scene.cameras):
+        axis = rng.normal(size=3)
+        angle = np.radians(0.3)
+        k = axis / np.linalg.norm(axis)
+        kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+        perturb = np.eye(3) + np.sin(angle) * kx + (1 - np.cos(angle)) * kx @ kx
+        rot = perturb @ c.rotation
+        pose = pycolmap.Rigid3d(pycolmap.Rotation3d(rot), -rot @ c.center_mm)
+        keypoints = scene.observations_px[i] + 0.5
+        image = pycolmap.Image(name=f"view{i}", keypoints=keypoints, camera_id=1, image_id=i + 1)
+        rec.add_image_with_trivial_frame(image, pose)
+        for j, pid in enumerate(point_ids):
+            rec.add_observation(pid, pycolmap.TrackElement(i + 1, j))
+    return rec
+
+
+def time_pycolmap(scene, repeats: int) -> dict:
+    try:
+        import pycolmap
+    except ImportError:  # benchmark-only dependency
+        return {"error": "pycolmap not installed"}
+    rng = np.random.default_rng(1)
+    times, errors = [], []
+    for _ in range(repeats):
+        rec = _pycolmap_reconstruction(pycolmap, scene, rng)
+        options = pycolmap.BundleAdjustmentOptions()
+        options.print_summary = False
+        config = pycolmap.BundleAdjustmentConfig()
+        for image_id in rec.reg_image_ids():
+            config.add_image(image_id)
+        config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+        adjuster = pycolmap.create_default_bundle_adjuster(options, config, rec)
+        t0 = time.perf_counter()
+        adjuster.solve()
+        times.append(time.perf_counter() - t0)
+        rec.update_point_3d_errors()
+        errors.append(rec.compute_mean_reprojection_error())
+    return {"median_s": statistics.median(times), "times_s": times, "mean_reprojection_error_px": errors[-1],
+            "version": pycolmap.__version__}
+
+
+def run(repeats: int, sizes) -> dict:
+    rows = []
+    for n_views, n_points in sizes:
+        scene = scene_for(n_views, n_points)
+        row = {"n_views": n_views, "n_points": n_points}
+        for method in ("aba", "caba", "caba-ldu"):
+            row[method] = time_ours(scene, method, repeats)
+        row["pycolmap"] = time_pycolmap(scene, repeats)
+        if "median_s" in row["pycolmap"]:
+            row["ratio_caba_ldu_to_pycolmap"] = row["caba-ldu"]["median_s"] / row["pycolmap"]["median_s"]
+        rows.append(row)
+        print(f"{n_views:3d} x {n_points:6d}: " + ", ".join(
+            f"{m} {row[m]['median_s'] * 1e3:8.1f} ms" for m in ("aba", "caba", "caba-ldu", "pycolmap")
+            if "median_s" in row[m]) + (f"  ratio LDU/pycolmap {row.get('ratio_caba_ldu_to_pycolmap', float('nan')):.2f}"),
+            flush=True)
+    return {"benchmark": "bundle adjustment", "retinalib_version": __version__, "repeats": repeats,
+            "python": sys.version.split()[0], "machine": platform.machine(), "processor": platform.processor(),
+            "numpy": np.__version__, "rows": rows}
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--quick", action="store_true", help="only the two smallest sizes, 3 repeats")
+    parser.add_argument("--out", default="reports/benchmarks/bundle.json")
+    args = parser.parse_args(argv)
+    sizes = SIZES[:2] if args.quick else SIZES
+    result = run(3 if args.quick else args.repeats, sizes)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out, json.dumps(to_jsonable(result), indent=2) + "\n")
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

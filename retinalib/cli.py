@@ -1,0 +1,124 @@
+"""The ``retinalib`` command.
+
+Errors in the input become one line on stderr and exit code 2, with no traceback and no
+output files: results are computed in full before anything is written, and every file
+is written atomically.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import warnings
+
+import numpy as np
+
+from retinalib import __version__
+from retinalib.errors import RetinalibError
+from retinalib.io import (format_rows, read_correspondences, read_image_size_sidecar, to_jsonable,
+                          validate_image_size, write_outputs)
+from retinalib.pipeline import PIPELINE_METHODS, reconstruct_curvature
+from retinalib.sfm.distortion import PAPER_DISTORTION_K
+
+EXIT_INPUT = 2
+
+
+class _Parser(argparse.ArgumentParser):
+    """ArgumentParser whose usage errors are one line and exit 2."""
+
+    def error(self, message):
+        self.exit(EXIT_INPUT, f"{self.prog}: error: {message}\n")
+
+
+def _positive_float(text):
+    value = float(text)
+    if not np.isfinite(value) or value < 0:
+        raise argparse.ArgumentTypeError(f"expected a finite number >= 0, got {text!r}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="retinalib", description="Retinal curvature by affine structure from motion.")
+    parser.add_argument("--version", action="version", version=f"retinalib {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    c = sub.add_parser("curvature", help="curvature from a correspondence CSV (point_id,image_id,x,y)")
+    c.add_argument("correspondences", help="CSV with header point_id,image_id,x,y")
+    c.add_argument("--image-size", nargs=2, type=int, metavar=("W", "H"),
+                   help="image size in pixels (else read from a JSON sidecar CORR.json: {'image_size': [W, H]})")
+    c.add_argument("--method", choices=PIPELINE_METHODS, default="caba-ldu",
+                   help="bundle adjustment: none (factorization only), aba, caba, caba-ldu (default)")
+    c.add_argument("--distortion-model", type=int, choices=range(1, 6), default=2, metavar="1..5",
+                   help="CABA-LDU model of table I (default 2: kc1 only)")
+    c.add_argument("--rho", type=_positive_float, default=1.0, help="weight of the ellipsoid prior (default 1)")
+    c.add_argument("--sphere-weight", type=_positive_float, default=0.0,
+                   help="weight of the sphere constraint in the Euclidean upgrade (default 0: eq. 16 alone)")
+    c.add_argument("--focal-px", type=float, default=None,
+                   help="distortion normalisation in pixels (default: focal length of a 30-degree field)")
+    c.add_argument("--out", required=True, help="output folder for result.json and points.csv")
+
+    s = sub.add_parser("synth", help="write a synthetic ETDRS set (correspondences + manifest)")
+    s.add_argument("--out", required=True, help="output folder (e.g. data_synthetic/paper_fig5)")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--arc-deg", type=float, default=90.0)
+    s.add_argument("--n-points", type=int, default=300)
+    s.add_argument("--noise-px", type=_positive_float, default=0.0)
+    s.add_argument("--camera-model", choices=("perspective", "affine"), default="perspective")
+    g = s.add_mutually_exclusive_group()
+    g.add_argument("--distortion", nargs=5, type=float, metavar="K", help="kc1..kc5")
+    g.add_argument("--paper-distortion", action="store_true", help=f"use the paper's k = {list(PAPER_DISTORTION_K)}")
+    return parser
+
+
+def _run_curvature(args) -> int:
+    table = read_correspondences(args.correspondences)
+    size = args.image_size
+    if size is None:
+        size = read_image_size_sidecar(args.correspondences)
+        if size is None:
+            raise RetinalibError(f"{args.correspondences}: image size unknown; pass --image-size W H "
+                                 "or put {'image_size': [W, H]} in a JSON sidecar of the same name")
+    size = validate_image_size(tuple(size))
+    if args.focal_px is not None and not (np.isfinite(args.focal_px) and args.focal_px > 0):
+        raise RetinalibError(f"--focal-px must be a positive number, got {args.focal_px}")
+    result = reconstruct_curvature(table.observations_px, size, method=args.method,
+                                   distortion_model=args.distortion_model, rho=args.rho,
+                                   distortion_scale_px=args.focal_px, sphere_weight=args.sphere_weight)
+    payload = to_jsonable({**result.as_dict(), "source": str(args.correspondences),
+                           "image_ids": table.image_ids, "point_ids": table.point_ids})
+    text = json.dumps(payload, indent=2) + "\n"
+    points = format_rows(["X", "Y", "Z"], [tuple(p) for p in result.points])
+    write_outputs(args.out, {"result.json": text, "points.csv": points})
+    sys.stdout.write(text)
+    return 0
+
+
+def _run_synth(args) -> int:
+    from retinalib.synthetic.scene import SceneConfig, make_scene, save_scene
+
+    k = PAPER_DISTORTION_K if args.paper_distortion else (args.distortion or (0.0,) * 5)
+    config = SceneConfig(arc_deg=args.arc_deg, n_points=args.n_points, noise_px=args.noise_px,
+                         distortion_k=tuple(k), camera_model=args.camera_model)
+    out = save_scene(make_scene(config, args.seed), args.out)
+    print(f"wrote {out / 'correspondences.csv'}, {out / 'truth_points.csv'}, {out / 'manifest.json'}")
+    return 0
+
+
+def main(argv=None) -> int:
+    """Run the command line; return the exit code."""
+    args = build_parser().parse_args(argv)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # numerical warnings are reported in result.json instead
+            if args.command == "curvature":
+                return _run_curvature(args)
+            return _run_synth(args)
+    except (RetinalibError, ValueError, OSError) as exc:
+        message = str(exc).splitlines()[0] if str(exc) else exc.__class__.__name__
+        sys.stderr.write(f"retinalib: error: {message}\n")
+        return EXIT_INPUT
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Structure from motion in the affine space: distortion, factorization, bundle adjustment, upgrade."""

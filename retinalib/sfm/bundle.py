@@ -1,0 +1,348 @@
+"""Bundle adjustment in the affine space: ABA (eq. 11), CABA (eq. 12), CABA-LDU (eq. 15).
+
+Unknowns: per view an affine camera ``[A | t]`` (8 parameters: the paper's 6 for centred
+data plus the translation, which lens distortion needs because it does not commute with
+centring), per point ``X_j`` (3), for CABA the ellipsoid ``Q`` (9), for CABA-LDU the free
+distortion coefficients of one model of table I.
+
+Residuals (all in pixels):
+
+* reprojection ``d(A_i X_j + t_i; k) - x_ij`` (eq. 11, with the distortion ``d`` of
+  eq. 13-14 for CABA-LDU, eq. 15);
+* the ellipsoid prior of eq. 12, ``sqrt(rho) * f(X_j) / g0`` with
+  ``f(X) = y^T A y + 2 b^T y - 1``, ``y = X - o``. This is ``M^T Q M`` with the
+  normalisation ``q10 = -1`` in a frame centred at ``o`` (the centre of the initial
+  sphere fit; normalising at the centroid, which nearly lies on the surface, is
+  ill-conditioned). ``g0`` is the median gradient norm of ``f`` at the start, so the
+  prior residual is about the distance to the ellipsoid in affine units of image-0
+  pixels and ``rho = 1`` weighs it like one pixel of reprojection error.
+
+Solver: Levenberg-Marquardt with analytic Jacobians. Each reprojection residual touches
+one camera and one point, so the point blocks (3 x 3) are eliminated by the Schur
+complement and only the small reduced camera system (8 v + |k| + 9) is factorised: the
+cost per iteration is linear in the number of points. The affine gauge (12 dof) is fixed
+explicitly by holding camera 0 (8 parameters) and the first row and x-translation of
+camera 1 (4 parameters) at their initial values.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.linalg
+
+from retinalib.errors import InputError
+from retinalib.sfm.distortion import DistortionFrame, distort_normalised, distortion_jacobians, model_indices
+from retinalib.sfm.factorization import project_affine
+
+METHODS = ("aba", "caba", "caba-ldu")
+N_CAMERA = 8
+N_QUADRIC = 9
+
+
+@dataclass(frozen=True)
+class Quadric:
+    """Ellipsoid ``f(X) = (X-o)^T A (X-o) + 2 b^T (X-o) - 1 = 0`` (the paper's Q, eq. 12)."""
+
+    origin: np.ndarray
+    a: np.ndarray
+    b: np.ndarray
+
+    @classmethod
+    def from_sphere(cls, center, radius) -> "Quadric":
+        """Return the quadric of the sphere |X - center| = radius."""
+        return cls(np.asarray(center, float), np.eye(3) / radius**2, np.zeros(3))
+
+    @classmethod
+    def from_vector(cls, origin, q) -> "Quadric":
+        """Return the quadric of parameters ``q = (a11, a22, a33, a12, a13, a23, b1, b2, b3)``."""
+        a = np.array([[q[0], q[3], q[4]], [q[3], q[1], q[5]], [q[4], q[5], q[2]]])
+        return cls(np.asarray(origin, float), a, np.asarray(q[6:9], float))
+
+    def vector(self) -> np.ndarray:
+        a = self.a
+        return np.array([a[0, 0], a[1, 1], a[2, 2], a[0, 1], a[0, 2], a[1, 2], *self.b])
+
+    def matrix(self) -> np.ndarray:
+        """Return Q (4 x 4) in the frame of ``origin``, with Q[3, 3] = -1."""
+        q = np.zeros((4, 4))
+        q[:3, :3], q[:3, 3], q[3, :3], q[3, 3] = self.a, self.b, self.b, -1.0
+        return q
+
+    def evaluate(self, points: np.ndarray) -> np.ndarray:
+        """Return f at points (n, 3): zero on the surface."""
+        y = points - self.origin
+        return np.einsum("na,ab,nb->n", y, self.a, y) + 2.0 * y @ self.b - 1.0
+
+
+@dataclass
+class BundleResult:
+    """Outcome of one bundle adjustment."""
+
+    method: str
+    cameras: np.ndarray  # (v, 2, 4)
+    points: np.ndarray  # (n, 3)
+    distortion_k: np.ndarray  # kc1..kc5 (zeros unless CABA-LDU)
+    distortion_model: int | None
+    quadric: Quadric | None
+    cost_history: list[float] = field(default_factory=list)
+    iterations: int = 0
+    converged: bool = False
+    status: str = ""
+    reprojection_rms_px: float = float("nan")
+    runtime_s: float = 0.0
+
+
+class BundleProblem:
+    """Residuals and analytic Jacobians of ABA / CABA / CABA-LDU for fixed observations."""
+
+    def __init__(self, observations_px, frame: DistortionFrame, method="aba", distortion_model=None,
+                 rho=1.0, quadric_origin=None, prior_scale=1.0):
+        if method not in METHODS:
+            raise InputError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
+        if method == "caba-ldu" and distortion_model is None:
+            raise InputError("method caba-ldu needs a distortion model 1..5")
+        if rho < 0 or not np.isfinite(rho):
+            raise InputError(f"rho must be a finite number >= 0, got {rho}")
+        self.obs = np.asarray(observations_px, float)
+        self.n_views, self.n_points = self.obs.shape[:2]
+        self.frame = frame
+        self.method = method
+        self.model = distortion_model if method == "caba-ldu" else None
+        self.k_index = list(model_indices(self.model)) if self.model else []
+        self.use_prior = method in ("caba", "caba-ldu")
+        self.prior_weight = np.sqrt(rho) / prior_scale
+        self.origin = np.zeros(3) if quadric_origin is None else np.asarray(quadric_origin, float)
+        self.n_k = len(self.k_index)
+        self.n_global = N_CAMERA * self.n_views + self.n_k + (N_QUADRIC if self.use_prior else 0)
+        free = np.ones(self.n_global, bool)
+        free[:N_CAMERA] = False  # camera 0
+        free[N_CAMERA:N_CAMERA + 4] = False  # camera 1: first row and t_x
+        self.free = free
+
+    # ------------------------------------------------------------ packing
+    def pack(self, cameras, k_free=None, quadric: Quadric | None = None) -> np.ndarray:
+        parts = [np.asarray(cameras, float).reshape(-1)]
+        parts.append(np.zeros(self.n_k) if k_free is None else np.asarray(k_free, float))
+        if self.use_prior:
+            parts.append(quadric.vector())
+        return np.concatenate(parts)
+
+    def unpack(self, g: np.ndarray):
+        nc = N_CAMERA * self.n_views
+        cameras = g[:nc].reshape(self.n_views, 2, 4)
+        k = np.zeros(5)
+        k[self.k_index] = g[nc:nc + self.n_k]
+        q = g[nc + self.n_k:] if self.use_prior else None
+        return cameras, k, q
+
+    def quadric(self, g) -> Quadric | None:
+        q = self.unpack(g)[2]
+        return None if q is None else Quadric.from_vector(self.origin, q)
+
+    # ------------------------------------------------------------ residuals
+    def predict(self, g, points):
+        """Return predicted image points (v, n, 2) and the undistorted ones."""
+        cameras, k, _ = self.unpack(g)
+        p = project_affine(cameras, points)
+        if self.model is None:
+            return p, p
+        return self.frame.to_pixels(distort_normalised(self.frame.normalise(p), k)), p
+
+    def _prior(self, q, points):
+        y = points - self.origin
+        a = np.array([[q[0], q[3], q[4]], [q[3], q[1], q[5]], [q[4], q[5], q[2]]])
+        ay = y @ a
+        f = np.einsum("na,na->n", ay, y) + 2.0 * y @ q[6:9] - 1.0
+        return f, ay, y
+
+    def residuals(self, g, points) -> np.ndarray:
+        """Return the stacked residual vector: reprojection (v*n*2), then prior (n) if CABA."""
+        pred, _ = self.predict(g, points)
+        r = (pred - self.obs).reshape(-1)
+        if not self.use_prior:
+            return r
+        f, _, _ = self._prior(self.unpack(g)[2], points)
+        return np.concatenate([r, self.prior_weight * f])
+
+    def cost(self, g, points) -> float:
+        r = self.residuals(g, points)
+        return 0.5 * float(r @ r)
+
+    def linearise(self, g, points):
+        """Return residual blocks and analytic Jacobians.
+
+        Returns ``(r, jc, jk, jp, e, jq, jx)``: reprojection residuals (v, n, 2) with
+        Jacobians wrt the camera (v, n, 2, 8), distortion (v, n, 2, |k|) and point
+        (v, n, 2, 3); prior residuals (n,) with Jacobians wrt Q (n, 9) and the point (n, 3).
+        """
+        cameras, k, q = self.unpack(g)
+        a = cameras[:, :, :3]
+        p = project_affine(cameras, points)
+        xh = np.concatenate([points, np.ones((self.n_points, 1))], axis=1)  # (n, 4)
+        v, n = self.n_views, self.n_points
+        jc = np.zeros((v, n, 2, N_CAMERA))
+        if self.model is None:
+            r = p - self.obs
+            jc[:, :, 0, :4] = xh
+            jc[:, :, 1, 4:] = xh
+            jp = np.broadcast_to(a[:, None], (v, n, 2, 3))
+            jk = np.zeros((v, n, 2, 0))
+        else:
+            uv = self.frame.normalise(p)
+            r = self.frame.to_pixels(distort_normalised(uv, k)) - self.obs
+            j_uv, j_k = distortion_jacobians(uv, k)  # d/d(uv) is d/d(p) since the scale cancels
+            jc[..., :4] = j_uv[..., :, 0, None] * xh[None, :, None, :]
+            jc[..., 4:] = j_uv[..., :, 1, None] * xh[None, :, None, :]
+            jp = np.einsum("inrs,isc->inrc", j_uv, a)
+            jk = self.frame.scale_px * j_k[..., self.k_index]
+        if not self.use_prior:
+            return r, jc, jk, jp, None, None, None
+        f, ay, y = self._prior(q, points)
+        w = self.prior_weight
+        e = w * f
+        jq = w * np.stack([y[:, 0] ** 2, y[:, 1] ** 2, y[:, 2] ** 2, 2 * y[:, 0] * y[:, 1], 2 * y[:, 0] * y[:, 2],
+                           2 * y[:, 1] * y[:, 2], 2 * y[:, 0], 2 * y[:, 1], 2 * y[:, 2]], axis=1)
+        jx = w * 2.0 * (ay + q[6:9])
+        return r, jc, jk, jp, e, jq, jx
+
+    def dense_jacobian(self, g, points) -> np.ndarray:
+        """Return the full Jacobian (residuals x [global params, points]); for tests on small problems."""
+        r, jc, jk, jp, e, jq, jx = self.linearise(g, points)
+        v, n = self.n_views, self.n_points
+        n_res = v * n * 2 + (n if self.use_prior else 0)
+        jac = np.zeros((n_res, self.n_global + 3 * n))
+        nc = N_CAMERA * v
+        for i in range(v):
+            for j in range(n):
+                rows = slice((i * n + j) * 2, (i * n + j) * 2 + 2)
+                jac[rows, i * N_CAMERA:(i + 1) * N_CAMERA] = jc[i, j]
+                jac[rows, nc:nc + self.n_k] = jk[i, j]
+                jac[rows, self.n_global + 3 * j:self.n_global + 3 * j + 3] = jp[i, j]
+        if self.use_prior:
+            base = v * n * 2
+            for j in range(n):
+                jac[base + j, nc + self.n_k:self.n_global] = jq[j]
+                jac[base + j, self.n_global + 3 * j:self.n_global + 3 * j + 3] = jx[j]
+        return jac
+
+    # ------------------------------------------------------------ normal equations
+    def normal_equations(self, g, points):
+        """Return (U, gc, W, V, gp): global block, its gradient, coupling (n, P, 3), point blocks, gradients."""
+        r, jc, jk, jp, e, jq, jx = self.linearise(g, points)
+        v, n, nk = self.n_views, self.n_points, self.n_k
+        nc = N_CAMERA * v
+        big_p = self.n_global
+        u = np.zeros((big_p, big_p))
+        gc = np.zeros(big_p)
+        ucc = np.einsum("inra,inrb->iab", jc, jc, optimize=True)
+        for i in range(v):
+            u[i * N_CAMERA:(i + 1) * N_CAMERA, i * N_CAMERA:(i + 1) * N_CAMERA] = ucc[i]
+        gc[:nc] = np.einsum("inra,inr->ia", jc, r, optimize=True).reshape(-1)
+        w = np.empty((n, big_p, 3))
+        w[:, :nc] = np.einsum("inra,inrb->niab", jc, jp, optimize=True).reshape(n, nc, 3)
+        vblk = np.einsum("inra,inrb->nab", jp, jp, optimize=True)
+        gp = np.einsum("inra,inr->na", jp, r, optimize=True)
+        if nk:
+            uck = np.einsum("inra,inrb->iab", jc, jk, optimize=True).reshape(nc, nk)
+            u[:nc, nc:nc + nk] = uck
+            u[nc:nc + nk, :nc] = uck.T
+            u[nc:nc + nk, nc:nc + nk] = np.einsum("inra,inrb->ab", jk, jk, optimize=True)
+            gc[nc:nc + nk] = np.einsum("inra,inr->a", jk, r, optimize=True)
+            w[:, nc:nc + nk] = np.einsum("inra,inrb->nab", jk, jp, optimize=True)
+        if self.use_prior:
+            qs = slice(nc + nk, big_p)
+            u[qs, qs] = jq.T @ jq
+            gc[qs] = jq.T @ e
+            w[:, qs] = jq[:, :, None] * jx[:, None, :]
+            vblk = vblk + jx[:, :, None] * jx[:, None, :]
+            gp = gp + jx * e[:, None]
+        return u, gc, w, vblk, gp
+
+
+def _solve_step(problem: BundleProblem, u, gc, w, vblk, gp, lam):
+    """Return the damped Gauss-Newton step (dg, dpoints) by the Schur complement on the points."""
+    free = problem.free
+    du = np.diag(u).copy()
+    du = np.maximum(du, 1e-12 * max(du.max(), 1.0))
+    u_d = u + lam * np.diag(du)
+    dv = np.einsum("naa->na", vblk)
+    dv = np.maximum(dv, 1e-12 * max(dv.max(), 1.0))
+    v_d = vblk + lam * dv[:, :, None] * np.eye(3)
+    v_inv = np.linalg.inv(v_d)
+    y = np.matmul(w, v_inv)  # (n, P, 3)
+    s = u_d - np.tensordot(y, w, axes=([0, 2], [0, 2]))
+    rhs = -gc + np.einsum("npa,na->p", y, gp)
+    dg = np.zeros(problem.n_global)
+    sf = s[np.ix_(free, free)]
+    # Jacobi scaling: parameters differ by orders of magnitude (pixels, unit-free A, 1/R^2 in Q).
+    scale = 1.0 / np.sqrt(np.maximum(np.diag(sf), 1e-300))
+    sf_scaled = sf * scale[:, None] * scale[None, :]
+    try:
+        dg[free] = scale * scipy.linalg.cho_solve(scipy.linalg.cho_factor(sf_scaled, check_finite=False),
+                                                  scale * rhs[free], check_finite=False)
+    except (np.linalg.LinAlgError, scipy.linalg.LinAlgError):
+        dg[free] = scale * np.linalg.lstsq(sf_scaled, scale * rhs[free], rcond=None)[0]
+    dpts = -np.einsum("nab,nb->na", v_inv, gp + np.einsum("npa,p->na", w, dg))
+    return dg, dpts
+
+
+def adjust(problem: BundleProblem, cameras, points, quadric: Quadric | None = None, k_free=None,
+           max_iterations: int = 100, ftol: float = 1e-5, xtol: float = 1e-10) -> BundleResult:
+    """Run Levenberg-Marquardt on ``problem`` from the given start; return a :class:`BundleResult`.
+
+    Stops when the relative cost decrease of an accepted step is below ``ftol``, the
+    step is below ``xtol`` relative to the parameters, or after ``max_iterations``.
+    ``ftol = 1e-5`` because on perspective data CABA's Gauss-Newton steps converge only
+    linearly along the poorly determined ellipsoid (measured: ~4 % less cost per step,
+    i.e. the remaining decrease is ~2e-4 of the cost); exact data converge quadratically.
+    """
+    t0 = time.perf_counter()
+    g = problem.pack(cameras, k_free, quadric)
+    pts = np.array(points, float)
+    cost = problem.cost(g, pts)
+    history = [cost]
+    lam, nu = 1e-3, 2.0
+    converged, status, it = False, "maximum iterations reached", 0
+    floor = 1e-24 * problem.obs.size
+    for it in range(1, max_iterations + 1):
+        if cost <= floor:
+            converged, status, it = True, "cost at zero (exact data)", it - 1
+            break
+        u, gc, w, vblk, gp = problem.normal_equations(g, pts)
+        while True:
+            dg, dpts = _solve_step(problem, u, gc, w, vblk, gp, lam)
+            g_new, pts_new = g + dg, pts + dpts
+            new_cost = problem.cost(g_new, pts_new)
+            if np.isfinite(new_cost) and new_cost < cost:
+                lam = max(lam / 3.0, 1e-12)
+                nu = 2.0
+                break
+            lam *= nu
+            nu *= 2.0
+            if lam > 1e12:
+                break
+        if lam > 1e12:
+            converged, status = True, "no further decrease (damping saturated)"
+            break
+        step = np.sqrt(dg @ dg + np.sum(dpts * dpts))
+        size = np.sqrt(g @ g + np.sum(pts * pts))
+        decrease = cost - new_cost
+        g, pts, cost = g_new, pts_new, new_cost
+        history.append(cost)
+        if decrease <= ftol * history[-2]:
+            converged, status = True, "relative cost decrease below ftol"
+            break
+        if step <= xtol * (size + xtol):
+            converged, status = True, "step below xtol"
+            break
+    cams, k, _ = problem.unpack(g)
+    pred, _ = problem.predict(g, pts)
+    rms = float(np.sqrt(np.mean(np.sum((pred - problem.obs) ** 2, axis=-1))))
+    return BundleResult(
+        method=problem.method, cameras=cams.copy(), points=pts, distortion_k=k, distortion_model=problem.model,
+        quadric=problem.quadric(g), cost_history=history, iterations=it, converged=converged, status=status,
+        reprojection_rms_px=rms, runtime_s=time.perf_counter() - t0,
+    )

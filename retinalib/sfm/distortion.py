@@ -1,0 +1,172 @@
+"""Lens distortion models of the paper (eq. 13-14) and the five LDU subsets (table I).
+
+The full model has five coefficients ``kc = [kc1, kc2, kc3, kc4, kc5]``: radial
+``kc1..kc3`` (r^2, r^4, r^6) and tangential ``kc4, kc5`` (Bouguet's p1, p2). It acts on
+normalised image coordinates ``u = (x - c) / s`` where ``c`` is the image centre and
+``s`` the normalisation scale in pixels (a focal length; see :func:`nominal_focal_px`).
+
+Table I of our copy of the paper is partly unreadable; we use the reading given in
+DESIGN.md, which is consistent with the text:
+
+======  ======================  =================================
+model   free coefficients       meaning
+======  ======================  =================================
+1       kc1, kc2, kc3           full radial
+2       kc1                     low-order radial
+3       kc4, kc5                tangential
+4       kc4                     one tangential coefficient
+5       kc1 .. kc5              radial and tangential
+======  ======================  =================================
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from retinalib.errors import InputError
+
+#: Indices (0-based into kc1..kc5) that each LDU model of table I leaves free.
+DISTORTION_MODELS: dict[int, tuple[int, ...]] = {
+    1: (0, 1, 2),
+    2: (0,),
+    3: (3, 4),
+    4: (3,),
+    5: (0, 1, 2, 3, 4),
+}
+
+#: The paper's synthetic distortion (fig. 7b, 8).
+PAPER_DISTORTION_K = (0.03, -0.08, 0.02, 0.01, -0.02)
+
+
+def model_indices(model: int) -> tuple[int, ...]:
+    """Return the free coefficient indices of LDU model ``model`` (1..5).
+
+    >>> model_indices(2)
+    (0,)
+    """
+    if model not in DISTORTION_MODELS:
+        raise InputError(f"distortion model must be one of 1..5, got {model!r}")
+    return DISTORTION_MODELS[model]
+
+
+def nominal_focal_px(image_size: tuple[int, int], field_of_view_deg: float = 30.0) -> float:
+    """Return the focal length in pixels of a camera whose horizontal field is ``field_of_view_deg``.
+
+    Used as the default distortion normalisation for an image of size ``(W, H)``: an
+    ETDRS field is 30 degrees wide.
+
+    >>> round(nominal_focal_px((1000, 1000)), 1)
+    1866.0
+    """
+    width = max(image_size)
+    return float(0.5 * width / np.tan(np.radians(field_of_view_deg) / 2.0))
+
+
+@dataclass(frozen=True)
+class DistortionFrame:
+    """Image centre ``center_px`` (x, y) and normalisation ``scale_px`` of the distortion model."""
+
+    center_px: tuple[float, float]
+    scale_px: float
+
+    @classmethod
+    def for_image(cls, image_size: tuple[int, int], scale_px: float | None = None) -> "DistortionFrame":
+        """Return the frame centred on an image of ``(W, H)`` pixels (origin at the top-left pixel centre)."""
+        w, h = image_size
+        scale = nominal_focal_px(image_size) if scale_px is None else float(scale_px)
+        return cls(((w - 1) / 2.0, (h - 1) / 2.0), scale)
+
+    def normalise(self, xy_px: np.ndarray) -> np.ndarray:
+        """Return normalised coordinates of pixel coordinates ``xy_px`` (..., 2)."""
+        return (np.asarray(xy_px, float) - np.asarray(self.center_px)) / self.scale_px
+
+    def to_pixels(self, uv: np.ndarray) -> np.ndarray:
+        """Return pixel coordinates of normalised coordinates ``uv`` (..., 2)."""
+        return np.asarray(uv, float) * self.scale_px + np.asarray(self.center_px)
+
+
+def _full_k(k: np.ndarray) -> np.ndarray:
+    k = np.asarray(k, float)
+    if k.shape != (5,):
+        raise InputError(f"distortion coefficients must have 5 entries kc1..kc5, got shape {k.shape}")
+    return k
+
+
+def distort_normalised(uv: np.ndarray, k: np.ndarray) -> np.ndarray:
+    """Apply eq. 13-14 to normalised coordinates ``uv`` (..., 2) with ``k = kc1..kc5``.
+
+    >>> distort_normalised(np.array([0.5, 0.0]), [0.1, 0, 0, 0, 0])
+    array([0.5125, 0.    ])
+    """
+    k1, k2, k3, p1, p2 = _full_k(k)
+    x, y = uv[..., 0], uv[..., 1]
+    r2 = x * x + y * y
+    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+    yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+    return np.stack([xd, yd], axis=-1)
+
+
+def distortion_jacobians(uv: np.ndarray, k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Return d(distorted)/d(uv) (..., 2, 2) and d(distorted)/d(kc1..kc5) (..., 2, 5)."""
+    k1, k2, k3, p1, p2 = _full_k(k)
+    x, y = uv[..., 0], uv[..., 1]
+    r2 = x * x + y * y
+    r4 = r2 * r2
+    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    g = 2.0 * k1 + 4.0 * k2 * r2 + 6.0 * k3 * r4  # d(radial)/d(r2) * 2
+    j_uv = np.empty(uv.shape[:-1] + (2, 2))
+    j_uv[..., 0, 0] = radial + g * x * x + 2.0 * p1 * y + 6.0 * p2 * x
+    j_uv[..., 0, 1] = g * x * y + 2.0 * p1 * x + 2.0 * p2 * y
+    j_uv[..., 1, 0] = g * x * y + 2.0 * p1 * x + 2.0 * p2 * y
+    j_uv[..., 1, 1] = radial + g * y * y + 6.0 * p1 * y + 2.0 * p2 * x
+    j_k = np.empty(uv.shape[:-1] + (2, 5))
+    j_k[..., 0, 0], j_k[..., 1, 0] = x * r2, y * r2
+    j_k[..., 0, 1], j_k[..., 1, 1] = x * r4, y * r4
+    j_k[..., 0, 2], j_k[..., 1, 2] = x * r4 * r2, y * r4 * r2
+    j_k[..., 0, 3], j_k[..., 1, 3] = 2.0 * x * y, r2 + 2.0 * y * y
+    j_k[..., 0, 4], j_k[..., 1, 4] = r2 + 2.0 * x * x, 2.0 * x * y
+    return j_uv, j_k
+
+
+def undistort_normalised(uv_d: np.ndarray, k: np.ndarray, iterations: int = 20) -> np.ndarray:
+    """Invert :func:`distort_normalised` by Newton's method (exact to ~1e-12 for moderate k).
+
+    >>> k = [0.03, -0.08, 0.02, 0.01, -0.02]
+    >>> uv = np.array([[0.2, -0.1], [0.4, 0.3]])
+    >>> bool(np.allclose(undistort_normalised(distort_normalised(uv, k), k), uv))
+    True
+    """
+    uv_d = np.asarray(uv_d, float)
+    uv = uv_d.copy()
+    for _ in range(iterations):
+        resid = distort_normalised(uv, k) - uv_d
+        if np.max(np.abs(resid), initial=0.0) < 1e-14:
+            break
+        j_uv, _ = distortion_jacobians(uv, k)
+        uv = uv - np.linalg.solve(j_uv, resid[..., None])[..., 0]
+    return uv
+
+
+def distort_pixels(xy_px: np.ndarray, k: np.ndarray, frame: DistortionFrame) -> np.ndarray:
+    """Apply the distortion to pixel coordinates ``xy_px`` (..., 2) in ``frame``."""
+    return frame.to_pixels(distort_normalised(frame.normalise(xy_px), k))
+
+
+def undistort_pixels(xy_px: np.ndarray, k: np.ndarray, frame: DistortionFrame) -> np.ndarray:
+    """Remove the distortion from pixel coordinates ``xy_px`` (..., 2) in ``frame``."""
+    return frame.to_pixels(undistort_normalised(frame.normalise(xy_px), k))
+
+
+def expand_coefficients(free: np.ndarray, model: int | None) -> np.ndarray:
+    """Return kc1..kc5 with the ``free`` coefficients of ``model`` in place, zeros elsewhere.
+
+    >>> expand_coefficients(np.array([0.1]), 2)
+    array([0.1, 0. , 0. , 0. , 0. ])
+    """
+    k = np.zeros(5)
+    if model is not None:
+        k[list(model_indices(model))] = free
+    return k

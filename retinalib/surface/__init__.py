@@ -1,0 +1,1 @@
+"""Surface approximation (sphere, ellipsoid) and curvature."""

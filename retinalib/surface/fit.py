@@ -1,0 +1,161 @@
+"""Sphere and ellipsoid fits to reconstructed points, and their approximation errors."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from retinalib.errors import InputError
+
+#: Above this many points only this many evenly spaced reference candidates are tried (eq. 20).
+MAX_REFERENCE_CANDIDATES = 400
+
+
+@dataclass(frozen=True)
+class SphereFit:
+    """Centre, radius, the chosen reference point index and the total squared error (eq. 20)."""
+
+    center: np.ndarray
+    radius: float
+    reference_index: int
+    total_error: float
+
+
+def _check_points(points) -> np.ndarray:
+    pts = np.asarray(points, float)
+    if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) < 4:
+        raise InputError(f"need at least 4 points of shape (n, 3) to fit a surface, got {pts.shape}")
+    if not np.isfinite(pts).all():
+        raise InputError("points contain NaN or inf; cannot fit a surface")
+    return pts
+
+
+def fit_sphere_reference(points, candidates: int = MAX_REFERENCE_CANDIDATES) -> SphereFit:
+    """Fit a sphere by the paper's linear point-based method (eq. 17-20).
+
+    Subtracting the sphere equation of a reference point ``X_k`` from that of every
+    other point gives linear equations ``2 (X_j - X_k) . c = |X_j|^2 - |X_k|^2`` in the
+    centre ``c`` (eq. 18-19); the radius is then the least-squares radius for that centre,
+    the mean distance. The reference minimising the total squared radial error is kept
+    (eq. 20). All references are solved at once from running sums (O(n) each).
+
+    >>> rng = np.random.default_rng(0)
+    >>> d = rng.normal(size=(50, 3)); d /= np.linalg.norm(d, axis=1)[:, None]
+    >>> fit = fit_sphere_reference(np.array([1.0, 2.0, 3.0]) + 5.0 * d)
+    >>> np.round(fit.center, 6).tolist(), round(fit.radius, 6)
+    ([1.0, 2.0, 3.0], 5.0)
+    """
+    pts = _check_points(points)
+    n = len(pts)
+    shift = pts.mean(axis=0)
+    x = pts - shift  # centring keeps the normal equations well conditioned
+    sq = np.einsum("na,na->n", x, x)
+    s1 = x.sum(axis=0)
+    s2 = x.T @ x
+    s_sq = sq.sum()
+    s_xsq = x.T @ sq
+    ref = np.arange(n) if n <= candidates else np.unique(np.linspace(0, n - 1, candidates).astype(int))
+    xk, sqk = x[ref], sq[ref]
+    # sum_j (x_j - x_k)(x_j - x_k)^T and sum_j (x_j - x_k)(|x_j|^2 - |x_k|^2), for every k
+    lhs = s2[None] - s1[None, :, None] * xk[:, None, :] - xk[:, :, None] * s1[None, None, :] \
+        + n * xk[:, :, None] * xk[:, None, :]
+    rhs = s_xsq[None] - xk * s_sq - s1[None] * sqk[:, None] + n * xk * sqk[:, None]
+    # A reference whose system is (numerically) singular cannot define a centre: skip it.
+    cond = np.linalg.cond(lhs)
+    usable = np.isfinite(cond) & (cond < 1e12)
+    if not usable.any():
+        raise InputError("points are degenerate (coplanar or collinear); no unique sphere")
+    ref, xk, lhs, rhs = ref[usable], xk[usable], lhs[usable], rhs[usable]
+    centers = np.linalg.solve(lhs, 0.5 * rhs[..., None])[..., 0]
+    dist = np.linalg.norm(x[None, :, :] - centers[:, None, :], axis=2) if len(ref) * n <= 4e6 else None
+    if dist is None:  # chunk to bound memory on very large clouds
+        dist = np.concatenate([np.linalg.norm(x[None] - c[:, None], axis=2) for c in np.array_split(centers, 16)])
+    radii = dist.mean(axis=1)
+    errors = np.sum((dist - radii[:, None]) ** 2, axis=1)
+    errors[~np.isfinite(errors)] = np.inf
+    best = int(np.argmin(errors))
+    return SphereFit(centers[best] + shift, float(radii[best]), int(ref[best]), float(errors[best]))
+
+
+def fit_sphere_algebraic(points) -> SphereFit:
+    """Fit a sphere by linear least squares on |X|^2 = 2 c.X + (R^2 - |c|^2) (reference for tests)."""
+    pts = _check_points(points)
+    shift = pts.mean(axis=0)
+    x = pts - shift
+    design = np.column_stack([2 * x, np.ones(len(x))])
+    sol = np.linalg.lstsq(design, np.einsum("na,na->n", x, x), rcond=None)[0]
+    c = sol[:3]
+    radius = float(np.sqrt(sol[3] + c @ c))
+    dist = np.linalg.norm(x - c, axis=1)
+    return SphereFit(c + shift, radius, -1, float(np.sum((dist - radius) ** 2)))
+
+
+@dataclass(frozen=True)
+class EllipsoidFit:
+    """Quadric ``(X-o)^T A (X-o) + 2 b^T (X-o) = 1``: origin, A (3x3), b, centre and semi-axes."""
+
+    origin: np.ndarray
+    a: np.ndarray
+    b: np.ndarray
+
+    @property
+    def center(self) -> np.ndarray:
+        return self.origin - np.linalg.solve(self.a, self.b)
+
+    @property
+    def semi_axes(self) -> np.ndarray:
+        """Return the semi-axis lengths (ascending); NaN where the quadric is not an ellipsoid."""
+        k = 1.0 + self.b @ np.linalg.solve(self.a, self.b)
+        eig = np.linalg.eigvalsh(self.a) / k
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return np.sort(np.where(eig > 0, 1.0 / np.sqrt(eig), np.nan))
+
+    def algebraic(self, points) -> np.ndarray:
+        y = np.asarray(points, float) - self.origin
+        return np.einsum("na,ab,nb->n", y, self.a, y) + 2 * y @ self.b - 1.0
+
+    def sampson_distance(self, points) -> np.ndarray:
+        """Return the first-order (Sampson) point-to-surface distance, exact to O(d^2)."""
+        y = np.asarray(points, float) - self.origin
+        grad = 2.0 * (y @ self.a + self.b)
+        return np.abs(self.algebraic(points)) / np.linalg.norm(grad, axis=1)
+
+
+def fit_ellipsoid(points, origin=None) -> EllipsoidFit:
+    """Fit a general quadric (9 dof) by linear least squares with the constant fixed (q10 = -1).
+
+    ``origin`` (default: centre of :func:`fit_sphere_reference`) should lie well inside
+    the surface, so that the normalisation is well conditioned.
+
+    >>> rng = np.random.default_rng(1)
+    >>> d = rng.normal(size=(200, 3)); d /= np.linalg.norm(d, axis=1)[:, None]
+    >>> fit = fit_ellipsoid(d * [3.0, 2.0, 1.0] + [1.0, 0.0, 0.0])
+    >>> np.round(fit.semi_axes, 6).tolist(), np.round(fit.center, 6).tolist()
+    ([1.0, 2.0, 3.0], [1.0, 0.0, 0.0])
+    """
+    pts = _check_points(points)
+    o = fit_sphere_reference(pts).center if origin is None else np.asarray(origin, float)
+    y = pts - o
+    design = np.column_stack([y[:, 0] ** 2, y[:, 1] ** 2, y[:, 2] ** 2, 2 * y[:, 0] * y[:, 1],
+                              2 * y[:, 0] * y[:, 2], 2 * y[:, 1] * y[:, 2], 2 * y])
+    q = np.linalg.lstsq(design, np.ones(len(y)), rcond=None)[0]
+    a = np.array([[q[0], q[3], q[4]], [q[3], q[1], q[5]], [q[4], q[5], q[2]]])
+    return EllipsoidFit(o, a, q[6:9])
+
+
+def sphere_distances(points, center, radius) -> np.ndarray:
+    """Return signed point-to-sphere distances (outside positive)."""
+    return np.linalg.norm(np.asarray(points, float) - center, axis=1) - radius
+
+
+def surface_error(points, center, radius) -> float:
+    """Return e2 (eq. 22): RMS distance to the fitted sphere relative to its radius.
+
+    Dimensionless, because an affine reconstruction has no absolute scale.
+
+    >>> round(surface_error(np.array([[2.0, 0, 0], [0, 2.0, 0], [0, 0, 2.2], [0, 0, -1.8]]), np.zeros(3), 2.0), 12)
+    0.070710678119
+    """
+    d = sphere_distances(points, center, radius)
+    return float(np.sqrt(np.mean(d**2)) / radius)

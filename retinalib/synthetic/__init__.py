@@ -1,0 +1,1 @@
+"""Synthetic ETDRS scenes with ground truth."""

@@ -1,0 +1,280 @@
+"""Synthetic ETDRS scenes: points on a partial sphere seen by four fundus views.
+
+Geometry (millimetres, eye frame): the globe centre is the origin, the posterior pole
+is at ``(0, 0, R)`` and the nominal camera sits at the eye's nodal point
+``(0, 0, -nodal_offset_mm)`` looking along +z (x right, y down). ETDRS fields 1 and 2
+are reached by rotating that camera about the globe centre by ``-/+field_rotation_deg``
+about the vertical axis; each field is a stereo pair made by shifting the projection
+centre laterally by ``-/+pupil_shift_mm`` and turning it back onto the field centre.
+Views are ordered F1A, F1B, F2A, F2B.
+
+The paper's fig. 5 set is a 90-degree cap of n = 300 points; with a 30-degree ETDRS
+field most of such a cap lies outside the frames, which the paper's synthetic study
+ignores. We keep every observation (factorization needs each point in each view) and
+report the fraction inside the frames, so the difference stays visible.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from retinalib import __version__
+from retinalib.errors import InputError
+from retinalib.sfm.distortion import DistortionFrame, distort_pixels, nominal_focal_px
+
+VIEW_NAMES = ("F1A", "F1B", "F2A", "F2B")
+
+
+@dataclass(frozen=True)
+class SceneConfig:
+    """Parameters of a synthetic ETDRS scene (all literal, so a manifest can store them)."""
+
+    arc_deg: float = 90.0
+    n_points: int = 300
+    globe_radius_mm: float = 12.0
+    nodal_offset_mm: float = 5.0
+    field_rotation_deg: float = 8.0
+    n_fields: int = 2  # ETDRS fields 1 and 2; more fields (evenly spaced) make larger benchmark scenes
+    pupil_shift_mm: float = 1.2
+    field_of_view_deg: float = 30.0
+    image_size_px: tuple[int, int] = (1000, 1000)
+    noise_px: float = 0.0
+    distortion_k: tuple[float, float, float, float, float] = (0.0, 0.0, 0.0, 0.0, 0.0)
+    camera_model: str = "perspective"  # or "affine" (weak perspective, exact affine cameras)
+
+    def __post_init__(self):
+        if not 0.0 < self.arc_deg < 180.0:
+            raise InputError(f"arc_deg must be in (0, 180), got {self.arc_deg}")
+        if self.n_points < 6:
+            raise InputError(f"n_points must be at least 6, got {self.n_points}")
+        if self.camera_model not in ("perspective", "affine"):
+            raise InputError(f"camera_model must be 'perspective' or 'affine', got {self.camera_model!r}")
+        if self.n_fields < 1:
+            raise InputError(f"n_fields must be >= 1, got {self.n_fields}")
+        if self.noise_px < 0:
+            raise InputError(f"noise_px must be >= 0, got {self.noise_px}")
+        if len(self.distortion_k) != 5:
+            raise InputError("distortion_k must have five coefficients kc1..kc5")
+        object.__setattr__(self, "image_size_px", tuple(int(v) for v in self.image_size_px))
+        object.__setattr__(self, "distortion_k", tuple(float(v) for v in self.distortion_k))
+
+    @property
+    def focal_px(self) -> float:
+        """Focal length in pixels implied by the field of view and image width."""
+        return nominal_focal_px(self.image_size_px, self.field_of_view_deg)
+
+    @property
+    def distortion_frame(self) -> DistortionFrame:
+        """Distortion centre and normalisation (the camera's focal length)."""
+        return DistortionFrame.for_image(self.image_size_px, self.focal_px)
+
+
+@dataclass
+class Camera:
+    """A pinhole view: world-to-camera rotation, projection centre (mm), focal length and centre (px)."""
+
+    rotation: np.ndarray
+    center_mm: np.ndarray
+    focal_px: float
+    principal_px: tuple[float, float]
+
+    def to_camera(self, points_mm: np.ndarray) -> np.ndarray:
+        """Return the points (n, 3) in this camera's frame."""
+        return (points_mm - self.center_mm) @ self.rotation.T
+
+    def project(self, points_mm: np.ndarray, model: str = "perspective") -> np.ndarray:
+        """Project world points (n, 3) to pixels (n, 2), perspective or weak perspective."""
+        pc = self.to_camera(points_mm)
+        depth = pc[:, 2:3] if model == "perspective" else np.full((len(pc), 1), pc[:, 2].mean())
+        return self.focal_px * pc[:, :2] / depth + np.asarray(self.principal_px)
+
+
+@dataclass
+class Scene:
+    """Ground truth and observations of one synthetic set."""
+
+    config: SceneConfig
+    seed: int
+    points_mm: np.ndarray  # (n, 3) true retina points
+    cameras: list[Camera]
+    observations_px: np.ndarray  # (v, n, 2) observed (distorted, noisy) image points
+    ideal_px: np.ndarray = field(repr=False)  # (v, n, 2) before distortion and noise
+
+    @property
+    def n_views(self) -> int:
+        return len(self.cameras)
+
+    @property
+    def true_center_mm(self) -> np.ndarray:
+        return np.zeros(3)
+
+    @property
+    def true_radius_mm(self) -> float:
+        return self.config.globe_radius_mm
+
+    def fraction_in_frame(self) -> float:
+        """Fraction of observations whose ideal image position lies inside the image."""
+        w, h = self.config.image_size_px
+        x, y = self.ideal_px[..., 0], self.ideal_px[..., 1]
+        inside = (x >= -0.5) & (x <= w - 0.5) & (y >= -0.5) & (y <= h - 0.5)
+        return float(inside.mean())
+
+
+def _rot_y(angle_rad: float) -> np.ndarray:
+    c, s = np.cos(angle_rad), np.sin(angle_rad)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def _look_at(center: np.ndarray, target: np.ndarray, down_hint: np.ndarray) -> np.ndarray:
+    z = target - center
+    z /= np.linalg.norm(z)
+    x = np.cross(down_hint, z)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    return np.stack([x, y, z])
+
+
+def etdrs_cameras(config: SceneConfig) -> list[Camera]:
+    """Return the four ETDRS views F1A, F1B, F2A, F2B of ``config``."""
+    radius, nodal = config.globe_radius_mm, config.nodal_offset_mm
+    w, h = config.image_size_px
+    principal = ((w - 1) / 2.0, (h - 1) / 2.0)
+    cameras = []
+    field_angles = np.linspace(-1.0, 1.0, config.n_fields) if config.n_fields > 1 else np.zeros(1)
+    for field_sign in field_angles:
+        field_rot = _rot_y(np.radians(field_sign * config.field_rotation_deg))
+        nominal_center = field_rot @ np.array([0.0, 0.0, -nodal])
+        field_target = field_rot @ np.array([0.0, 0.0, radius])  # where the field's axis meets the retina
+        lateral = field_rot @ np.array([1.0, 0.0, 0.0])
+        for stereo_sign in (-1.0, 1.0):
+            center = nominal_center + stereo_sign * config.pupil_shift_mm * lateral
+            # y points down in the image and eye frames alike; the hint is the world's "down".
+            rotation = _look_at(center, field_target, down_hint=np.array([0.0, 1.0, 0.0]))
+            cameras.append(Camera(rotation, center, config.focal_px, principal))
+    return cameras
+
+
+def sample_cap(n_points: int, radius_mm: float, arc_deg: float, rng: np.random.Generator) -> np.ndarray:
+    """Return ``n_points`` uniform on the spherical cap of full angle ``arc_deg`` around +z.
+
+    >>> p = sample_cap(50, 12.0, 60.0, np.random.default_rng(0))
+    >>> bool(np.allclose(np.linalg.norm(p, axis=1), 12.0)), bool(p[:, 2].min() >= 12 * np.cos(np.pi / 6) - 1e-9)
+    (True, True)
+    """
+    cos_min = np.cos(np.radians(arc_deg) / 2.0)
+    cos_phi = rng.uniform(cos_min, 1.0, n_points)  # uniform area on a cap
+    azimuth = rng.uniform(0.0, 2.0 * np.pi, n_points)
+    sin_phi = np.sqrt(1.0 - cos_phi**2)
+    return radius_mm * np.stack([sin_phi * np.cos(azimuth), sin_phi * np.sin(azimuth), cos_phi], axis=1)
+
+
+def make_scene(config: SceneConfig, seed: int) -> Scene:
+    """Return a synthetic ETDRS scene drawn with ``np.random.default_rng(seed)``.
+
+    >>> s = make_scene(SceneConfig(n_points=20), seed=1)
+    >>> s.observations_px.shape
+    (4, 20, 2)
+    """
+    rng = np.random.default_rng(seed)
+    points = sample_cap(config.n_points, config.globe_radius_mm, config.arc_deg, rng)
+    cameras = etdrs_cameras(config)
+    ideal = np.stack([cam.project(points, config.camera_model) for cam in cameras])
+    observed = distort_pixels(ideal, np.asarray(config.distortion_k), config.distortion_frame)
+    if config.noise_px > 0:
+        observed = observed + rng.normal(0.0, config.noise_px, observed.shape)
+    return Scene(config, int(seed), points, cameras, observed, ideal)
+
+
+def affine_validity_ratio(points_mm: np.ndarray, camera: Camera) -> float:
+    """Return delta / Dz of eq. 7: the depth range of the points over their mean depth in ``camera``.
+
+    The affine camera is justified when this is small (3-6 % for ETDRS per the paper).
+    """
+    depth = camera.to_camera(points_mm)[:, 2]
+    return float((depth.max() - depth.min()) / depth.mean())
+
+
+# ---------------------------------------------------------------- save / load
+
+
+def observations_to_rows(observations_px: np.ndarray) -> list[tuple[int, int, float, float]]:
+    """Return correspondence rows ``(point_id, image_id, x, y)`` of observations (v, n, 2)."""
+    v, n, _ = observations_px.shape
+    return [
+        (j, i, float(observations_px[i, j, 0]), float(observations_px[i, j, 1]))
+        for j in range(n)
+        for i in range(v)
+    ]
+
+
+def save_scene(scene: Scene, directory: str | os.PathLike) -> Path:
+    """Write ``correspondences.csv``, ``truth_points.csv`` and ``manifest.json`` to ``directory``.
+
+    Files are written atomically; the manifest holds every parameter, the seed and the
+    retinalib version, so :func:`load_scene` can regenerate the set exactly.
+    """
+    from retinalib.io import atomic_write_text, format_rows
+
+    out = Path(directory)
+    out.mkdir(parents=True, exist_ok=True)
+    corr = format_rows(["point_id", "image_id", "x", "y"], observations_to_rows(scene.observations_px))
+    truth = format_rows(["X", "Y", "Z"], [tuple(p) for p in scene.points_mm])
+    manifest = {
+        "kind": "retinalib synthetic ETDRS scene",
+        "retinalib_version": __version__,
+        "seed": scene.seed,
+        "config": asdict(scene.config),
+        "image_size": list(scene.config.image_size_px),
+        "focal_px": scene.config.focal_px,
+        "view_names": list(VIEW_NAMES) if scene.n_views == 4 else [f"V{i}" for i in range(scene.n_views)],
+        "true_radius_mm": scene.true_radius_mm,
+        "true_center_mm": scene.true_center_mm.tolist(),
+        "fraction_in_frame": scene.fraction_in_frame(),
+        "cameras": [
+            {"rotation": c.rotation.tolist(), "center_mm": c.center_mm.tolist(), "focal_px": c.focal_px}
+            for c in scene.cameras
+        ],
+    }
+    atomic_write_text(out / "correspondences.csv", corr)
+    atomic_write_text(out / "truth_points.csv", truth)
+    atomic_write_text(out / "manifest.json", json.dumps(manifest, indent=2) + "\n")
+    return out
+
+
+def load_scene(directory: str | os.PathLike, check: bool = True) -> Scene:
+    """Regenerate the scene described by ``directory/manifest.json``.
+
+    With ``check`` the stored correspondences must equal the regenerated ones (to 1e-9 px),
+    which catches edited files and a change of generator between versions.
+    """
+    path = Path(directory) / "manifest.json"
+    try:
+        manifest = json.loads(path.read_text())
+        config = SceneConfig(**{**manifest["config"], "image_size_px": tuple(manifest["config"]["image_size_px"])})
+        seed = int(manifest["seed"])
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise InputError(f"{path}: not a readable retinalib scene manifest ({exc})") from None
+    scene = make_scene(config, seed)
+    if check:
+        from retinalib.io import read_correspondences
+
+        table = read_correspondences(Path(directory) / "correspondences.csv")
+        if table.observations_px.shape != scene.observations_px.shape or not np.allclose(
+            table.observations_px, scene.observations_px, atol=1e-9, rtol=0
+        ):
+            raise InputError(
+                f"{Path(directory) / 'correspondences.csv'}: does not match the set regenerated from the "
+                f"manifest (seed {seed}, retinalib {manifest.get('retinalib_version')})"
+            )
+    return scene
+
+
+def truth_rows(scene: Scene) -> list[tuple]:
+    """Return rows of the ground-truth points (for tables)."""
+    return [tuple(p) for p in scene.points_mm]

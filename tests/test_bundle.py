@@ -1,0 +1,90 @@
+"""Bundle adjustment: analytic Jacobians, gauge, and recovery of exact affine scenes."""
+
+import numpy as np
+import pytest
+
+from retinalib.pipeline import initial_quadric, reconstruct_curvature
+from retinalib.sfm.bundle import BundleProblem, Quadric, adjust
+from retinalib.sfm.distortion import DistortionFrame
+from retinalib.sfm.factorization import factorize, project_affine
+from retinalib.metrics import registration_error
+from retinalib.surface.curvature import curvature
+from retinalib.synthetic.scene import SceneConfig, make_scene
+
+
+def _numeric_jacobian(problem, g, pts, step=1e-6):
+    x0 = np.concatenate([g, pts.reshape(-1)])
+    ng = len(g)
+
+    def f(x):
+        return problem.residuals(x[:ng], x[ng:].reshape(-1, 3))
+
+    cols = []
+    for k in range(len(x0)):
+        h = step * max(1.0, abs(x0[k]))
+        xp, xm = x0.copy(), x0.copy()
+        xp[k] += h
+        xm[k] -= h
+        cols.append((f(xp) - f(xm)) / (2 * h))
+    return np.array(cols).T
+
+
+@pytest.mark.parametrize("method,model", [("aba", None), ("caba", None), ("caba-ldu", 1), ("caba-ldu", 2),
+                                          ("caba-ldu", 3), ("caba-ldu", 4), ("caba-ldu", 5)])
+def test_analytic_jacobian_matches_finite_differences(method, model, rng):
+    frame = DistortionFrame.for_image((400, 300), 500.0)
+    cams = rng.normal(size=(3, 2, 4))
+    cams[:, :, 3] = [200.0, 150.0]
+    pts = rng.normal(scale=80.0, size=(7, 3))
+    obs = project_affine(cams, pts) + rng.normal(size=(3, 7, 2))
+    problem = BundleProblem(obs, frame, method, model, rho=2.0, quadric_origin=[5.0, -3.0, 200.0], prior_scale=0.01)
+    quad = Quadric.from_vector(problem.origin, [1e-5, 2e-5, 1.5e-5, 1e-6, -2e-6, 3e-6, 1e-4, -2e-4, 1e-3])
+    k_free = np.array([0.03, -0.08, 0.02, 0.01, -0.02])[problem.k_index]
+    g = problem.pack(cams, k_free, quad)
+    analytic = problem.dense_jacobian(g, pts)
+    numeric = _numeric_jacobian(problem, g, pts)
+    scale = np.abs(numeric).max(axis=0) + 1e-9
+    assert np.max(np.abs(analytic - numeric) / scale) < 1e-5
+
+
+def test_gauge_leaves_camera_zero_and_camera_one_row_fixed(affine_scene):
+    noisy = affine_scene.observations_px + np.random.default_rng(0).normal(0, 1.0, affine_scene.observations_px.shape)
+    rec = factorize(noisy)
+    frame = DistortionFrame.for_image((1000, 1000))
+    res = adjust(BundleProblem(noisy, frame, "aba"), rec.cameras, rec.points)
+    assert np.array_equal(res.cameras[0], rec.cameras[0])
+    assert np.array_equal(res.cameras[1, 0], rec.cameras[1, 0])
+    assert res.converged and res.cost_history[-1] <= res.cost_history[0]
+
+
+@pytest.mark.parametrize("seed,arc", [(0, 30.0), (1, 45.0), (2, 60.0), (3, 75.0), (4, 90.0)])
+@pytest.mark.parametrize("method", ["aba", "caba", "caba-ldu"])
+def test_exact_affine_cameras_recover_curvature(seed, arc, method):
+    config = SceneConfig(camera_model="affine", arc_deg=arc)
+    scene = make_scene(config, seed)
+    result = reconstruct_curvature(scene.observations_px, config.image_size_px, method=method,
+                                   distortion_model=2, distortion_scale_px=config.focal_px)
+    truth = curvature(scene.points_mm, np.zeros(3), config.globe_radius_mm,
+                      horizontal_hint=scene.cameras[0].rotation[0])
+    assert registration_error(result.points, scene.points_mm) < 1e-6
+    assert abs(result.curvature.vertical_deg - truth.vertical_deg) < 0.1
+    assert abs(result.curvature.horizontal_deg - truth.horizontal_deg) < 0.1
+    assert abs(result.curvature.largest_deg - truth.largest_deg) < 0.1
+
+
+def test_caba_ldu_recovers_distortion_on_affine_scene():
+    k_true = (0.03, -0.08, 0.02, 0.01, -0.02)
+    config = SceneConfig(camera_model="affine", arc_deg=60.0, distortion_k=k_true)
+    scene = make_scene(config, 5)
+    result = reconstruct_curvature(scene.observations_px, config.image_size_px, method="caba-ldu",
+                                   distortion_model=5, distortion_scale_px=config.focal_px)
+    assert result.bundle.reprojection_rms_px < 1e-6
+    np.testing.assert_allclose(result.distortion_k, k_true, atol=1e-4)
+    assert registration_error(result.points, scene.points_mm) < 1e-5
+
+
+def test_caba_prior_quadric_starts_from_sphere_fit(affine_scene):
+    rec = factorize(affine_scene.observations_px)
+    q, g0 = initial_quadric(rec.points)
+    assert g0 > 0
+    assert np.allclose(q.a, q.a[0, 0] * np.eye(3))

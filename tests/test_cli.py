@@ -1,0 +1,135 @@
+"""The command line: outputs, and one-line errors with exit code 2 and no files for bad input."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from retinalib.cli import main
+from retinalib.synthetic.scene import SceneConfig, make_scene, observations_to_rows
+
+
+def _write_csv(path, rows, header="point_id,image_id,x,y"):
+    lines = [header] + [",".join(str(v) for v in r) for r in rows]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+@pytest.fixture
+def good_rows():
+    scene = make_scene(SceneConfig(camera_model="affine", arc_deg=60.0, n_points=20), seed=0)
+    return observations_to_rows(scene.observations_px)
+
+
+def _planar_rows(collinear=False):
+    rng = np.random.default_rng(0)
+    pts = rng.normal(size=(12, 3)) * [100, 100, 0]  # z = 0: coplanar
+    if collinear:
+        pts[:, 1] = 0.5 * pts[:, 0]
+    cams = rng.normal(size=(4, 2, 3))
+    rows = []
+    for j, p in enumerate(pts):
+        for i, a in enumerate(cams):
+            x, y = a @ p + 500
+            rows.append((j, i, x, y))
+    return rows
+
+
+def _bad_inputs(good):
+    header_ok = "point_id,image_id,x,y"
+    cases = {
+        "missing_point": (good[:-1], header_ok, "missing from image_id"),
+        "nan": ([good[0][:2] + ("nan", good[0][3])] + good[1:], header_ok, "not finite"),
+        "inf": ([good[0][:3] + ("inf",)] + good[1:], header_ok, "not finite"),
+        "duplicate": (good + [good[5]], header_ok, "duplicate observation"),
+        "few_points": ([r for r in good if r[0] < 5], header_ok, "at least 6"),
+        "one_image": ([r for r in good if r[1] == 0], header_ok, "at least 2"),
+        "non_numeric": ([good[0][:2] + ("abc", good[0][3])] + good[1:], header_ok, "'abc' is not a number"),
+        "wrong_column": (good, "point_id,image_id,x,z", "missing column(s) 'y'"),
+        "missing_column": ([r[:3] for r in good], "point_id,image_id,x", "missing column(s) 'y'"),
+        "coplanar": (_planar_rows(), header_ok, "coplanar"),
+        "collinear": (_planar_rows(collinear=True), header_ok, "collinear"),
+    }
+    return cases
+
+
+@pytest.mark.parametrize("case", ["missing_point", "nan", "inf", "duplicate", "few_points", "one_image",
+                                  "non_numeric", "wrong_column", "missing_column", "coplanar", "collinear",
+                                  "empty"])
+def test_bad_input_is_one_line_exit_2_and_no_output(case, good_rows, tmp_path, capsys):
+    path = tmp_path / "corr.csv"
+    if case == "empty":
+        path.write_text("")
+        expect = "file is empty"
+    else:
+        rows, header, expect = _bad_inputs(good_rows)[case]
+        _write_csv(path, rows, header)
+    out = tmp_path / "out"
+    code = main(["curvature", str(path), "--image-size", "1000", "1000", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert err.count("\n") == 1 and err.startswith("retinalib: error: ")
+    assert expect in err
+    assert not out.exists()
+
+
+def test_error_names_line_and_column(good_rows, tmp_path, capsys):
+    rows = list(good_rows)
+    rows[3] = rows[3][:3] + ("1.2.3",)
+    path = _write_csv(tmp_path / "c.csv", rows)
+    assert main(["curvature", str(path), "--image-size", "1000", "1000", "--out", str(tmp_path / "o")]) == 2
+    assert "line 5, column 'y'" in capsys.readouterr().err
+
+
+def test_curvature_writes_result_and_points(good_rows, tmp_path, capsys):
+    path = _write_csv(tmp_path / "c.csv", good_rows)
+    out = tmp_path / "out"
+    assert main(["curvature", str(path), "--image-size", "1000", "1000", "--method", "caba",
+                 "--focal-px", "1866.0", "--out", str(out)]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    stored = json.loads((out / "result.json").read_text())
+    assert printed == stored
+    for key in ("method", "distortion_model", "n_views", "n_points", "radius", "center", "curvature_deg",
+                "surface_error", "reprojection_rms_px", "distortion_k", "converged", "iterations", "runtime_s"):
+        assert key in stored
+    assert stored["n_views"] == 4 and stored["n_points"] == 20
+    assert 55.0 < stored["curvature_deg"]["largest_chord"] < 60.5
+    pts = np.loadtxt(out / "points.csv", delimiter=",", skiprows=1)
+    assert pts.shape == (20, 3)
+    assert not [p for p in os.listdir(out) if p.endswith(".tmp")]
+
+
+def test_image_size_from_sidecar(good_rows, tmp_path, capsys):
+    path = _write_csv(tmp_path / "c.csv", good_rows)
+    (tmp_path / "c.json").write_text(json.dumps({"image_size": [1000, 1000]}))
+    assert main(["curvature", str(path), "--out", str(tmp_path / "o")]) == 0
+
+
+def test_missing_image_size_is_an_error(good_rows, tmp_path, capsys):
+    path = _write_csv(tmp_path / "c.csv", good_rows)
+    assert main(["curvature", str(path), "--out", str(tmp_path / "o")]) == 2
+    assert "image size unknown" in capsys.readouterr().err
+
+
+def test_synth_then_curvature_round_trip(tmp_path, capsys):
+    d = tmp_path / "set"
+    assert main(["synth", "--out", str(d), "--camera-model", "affine", "--arc-deg", "50", "--n-points", "40",
+                 "--seed", "7"]) == 0
+    manifest = json.loads((d / "manifest.json").read_text())
+    assert manifest["seed"] == 7 and manifest["retinalib_version"]
+    (d / "correspondences.json").write_text(json.dumps({"image_size": manifest["image_size"]}))
+    assert main(["curvature", str(d / "correspondences.csv"), "--method", "aba", "--out", str(tmp_path / "r")]) == 0
+
+
+def test_console_command_has_no_traceback(tmp_path):
+    bad = tmp_path / "bad.csv"
+    bad.write_text("point_id,image_id,x\n1,1,2\n")
+    exe = Path(sys.executable).parent / "retinalib"
+    proc = subprocess.run([str(exe), "curvature", str(bad), "--image-size", "10", "10", "--out", str(tmp_path / "o")],
+                          capture_output=True, text=True)
+    assert proc.returncode == 2
+    assert "Traceback" not in proc.stderr and proc.stderr.count("\n") == 1
