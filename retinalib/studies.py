@@ -1,0 +1,85 @@
+"""Monte-Carlo studies over synthetic scenes: the numbers behind figures 7-8 and the ordering tests."""
+
+from __future__ import annotations
+
+import dataclasses
+import warnings
+
+import numpy as np
+
+from retinalib.errors import RetinalibError
+from retinalib.metrics import registration_error
+from retinalib.pipeline import reconstruct_curvature
+from retinalib.surface.curvature import curvature
+from retinalib.synthetic.scene import SceneConfig, make_scene
+
+#: (label, pipeline method, distortion model)
+DEFAULT_METHODS = (("no-BA", "none", None), ("ABA", "aba", None), ("CABA", "caba", None),
+                   ("CABA-LDU(2)", "caba-ldu", 2))
+
+
+def true_curvature(scene):
+    """Return the ground-truth curvature of a scene, measured like the reconstruction (eq. 23)."""
+    return curvature(scene.points_mm, scene.true_center_mm, scene.true_radius_mm,
+                     horizontal_hint=scene.cameras[0].rotation[0])
+
+
+def evaluate(scene, method: str, distortion_model=None, rho: float = 1.0, sphere_weight: float = 0.0) -> dict:
+    """Run the pipeline on ``scene`` and return e1, e2, curvature errors and diagnostics.
+
+    A failed upgrade is not an exception here: it is recorded (``upgrade_failed``) with
+    the metrics of the collapsed result, so sweeps show failures instead of hiding them.
+    """
+    truth = true_curvature(scene)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        try:
+            res = reconstruct_curvature(scene.observations_px, scene.config.image_size_px, method=method,
+                                        distortion_model=distortion_model, rho=rho,
+                                        distortion_scale_px=scene.config.focal_px, sphere_weight=sphere_weight,
+                                        strict=False)
+        except RetinalibError as exc:
+            return {"failed": str(exc), "e1": np.nan, "e2": np.nan, "curvature_error_deg": np.nan}
+    flat = res.upgrade.flatness < 1e-3
+    return {
+        "e1": registration_error(res.points, scene.points_mm),
+        "e2": res.surface_error,
+        "vertical_deg": res.curvature.vertical_deg,
+        "horizontal_deg": res.curvature.horizontal_deg,
+        "largest_deg": res.curvature.largest_deg,
+        "true_vertical_deg": truth.vertical_deg,
+        "true_horizontal_deg": truth.horizontal_deg,
+        "true_largest_deg": truth.largest_deg,
+        "curvature_error_deg": abs(res.curvature.largest_deg - truth.largest_deg),
+        "reprojection_rms_px": np.nan if res.bundle is None else res.bundle.reprojection_rms_px,
+        "iterations": 0 if res.bundle is None else res.bundle.iterations,
+        "runtime_s": res.runtime_s,
+        "upgrade_conditioning": res.upgrade.conditioning,
+        "upgrade_flatness": res.upgrade.flatness,
+        "upgrade_failed": bool(flat),
+        "distortion_k": res.distortion_k.tolist(),
+    }
+
+
+def sweep(base: SceneConfig, noise_levels_px, seeds, methods=DEFAULT_METHODS, sphere_weight: float = 0.0,
+          progress=None) -> list[dict]:
+    """Return one row per (noise level, seed, method): the scene parameters plus :func:`evaluate`'s metrics.
+
+    ``progress`` is an optional callable wrapping an iterable (e.g. ``tqdm.auto.tqdm``).
+    """
+    jobs = [(noise, seed) for noise in noise_levels_px for seed in seeds]
+    rows = []
+    for noise, seed in (progress(jobs) if progress else jobs):
+        scene = make_scene(dataclasses.replace(base, noise_px=float(noise)), int(seed))
+        for label, method, model in methods:
+            rows.append({"noise_px": float(noise), "seed": int(seed), "method": label,
+                         **evaluate(scene, method, model, sphere_weight=sphere_weight)})
+    return rows
+
+
+def summarise(rows, key: str = "e1") -> dict:
+    """Return {(method, noise_px): mean of ``key``} over seeds (NaN-aware)."""
+    out: dict = {}
+    for row in rows:
+        out.setdefault((row["method"], row["noise_px"]), []).append(row.get(key, np.nan))
+    return {k: float(np.nanmean(v)) if np.isfinite(v).any() else float("nan") for k, v in out.items()}

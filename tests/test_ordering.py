@@ -1,0 +1,46 @@
+"""The paper's orderings of e1 (fig. 7) over >= 10 seeds and noise 0.5-2 px, and where they stand.
+
+Measured numbers and the explanation (bas-relief ambiguity, perspective) are in the
+closing note of the core issue and in notebook 02.
+"""
+
+import numpy as np
+import pytest
+
+from retinalib.sfm.distortion import PAPER_DISTORTION_K
+from retinalib.studies import summarise, sweep
+from retinalib.synthetic.scene import SceneConfig
+
+METHODS = (("ABA", "aba", None), ("CABA", "caba", None), ("CABA-LDU(2)", "caba-ldu", 2))
+NOISE = (0.5, 1.0, 2.0)
+SEEDS = range(10)
+
+
+def _pooled(rows, method, key="e1"):
+    return float(np.nanmean([r[key] for r in rows if r["method"] == method]))
+
+
+@pytest.fixture(scope="module")
+def perspective_distorted_rows():
+    base = SceneConfig(arc_deg=40.0, distortion_k=PAPER_DISTORTION_K)
+    return sweep(base, NOISE, SEEDS, METHODS)
+
+
+def test_affine_cameras_caba_beats_aba():
+    """Where the affine model holds, the ellipsoid prior removes noise that ABA cannot."""
+    rows = sweep(SceneConfig(arc_deg=90.0, camera_model="affine"), NOISE, SEEDS, METHODS)
+    means = summarise(rows)
+    for noise in NOISE:
+        assert means[("CABA", noise)] < 0.8 * means[("ABA", noise)]
+
+
+def test_perspective_with_distortion_caba_not_worse_than_aba(perspective_distorted_rows):
+    assert _pooled(perspective_distorted_rows, "CABA") <= _pooled(perspective_distorted_rows, "ABA")
+
+
+def test_perspective_with_distortion_ldu_beats_caba(perspective_distorted_rows):
+    ldu = _pooled(perspective_distorted_rows, "CABA-LDU(2)")
+    assert ldu <= _pooled(perspective_distorted_rows, "CABA")
+    # and its curvature is far closer to the truth, though not within a degree
+    assert _pooled(perspective_distorted_rows, "CABA-LDU(2)", "curvature_error_deg") < 0.5 * _pooled(
+        perspective_distorted_rows, "CABA", "curvature_error_deg")
