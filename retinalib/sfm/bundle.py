@@ -286,7 +286,10 @@ def _solve_step(problem: BundleProblem, u, gc, w, vblk, gp, lam):
     except (np.linalg.LinAlgError, scipy.linalg.LinAlgError):
         dg[free] = scale * np.linalg.lstsq(sf_scaled, scale * rhs[free], rcond=None)[0]
     dpts = -np.einsum("nab,nb->na", v_inv, gp + np.einsum("npa,p->na", w, dg))
-    return dg, dpts
+    # decrease of the Gauss-Newton model: -(g.d) - 1/2 d^T J^T J d = 1/2 (-(g.d) + lam d^T D d)
+    grad_dot = gc @ dg + np.sum(gp * dpts)
+    damp = lam * (du @ (dg * dg) + np.sum(dv * dpts * dpts))
+    return dg, dpts, 0.5 * (-grad_dot + damp)
 
 
 def adjust(problem: BundleProblem, cameras, points, quadric: Quadric | None = None, k_free=None,
@@ -313,11 +316,13 @@ def adjust(problem: BundleProblem, cameras, points, quadric: Quadric | None = No
             break
         u, gc, w, vblk, gp = problem.normal_equations(g, pts)
         while True:
-            dg, dpts = _solve_step(problem, u, gc, w, vblk, gp, lam)
+            dg, dpts, predicted = _solve_step(problem, u, gc, w, vblk, gp, lam)
             g_new, pts_new = g + dg, pts + dpts
             new_cost = problem.cost(g_new, pts_new)
             if np.isfinite(new_cost) and new_cost < cost:
-                lam = max(lam / 3.0, 1e-12)
+                # Nielsen's update from the gain ratio (actual / predicted decrease)
+                gain = (cost - new_cost) / max(predicted, 1e-300)
+                lam = max(lam * max(1.0 / 3.0, 1.0 - (2.0 * gain - 1.0) ** 3), 1e-12)
                 nu = 2.0
                 break
             lam *= nu

@@ -1,0 +1,90 @@
+"""Figure style and the one helper that saves every figure and table under ``reports/``.
+
+Figures go to ``reports/figures/<notebook>/NAME.png`` with the numbers behind them in
+``NAME.csv``; tables to ``reports/tables/<notebook>/NAME.csv`` and ``NAME.json``. Each
+folder keeps ``captions.json`` (file name -> one-line caption) for ``reports/index.md``.
+All files are written atomically.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+from retinalib.io import atomic_write_text, format_rows, to_jsonable
+
+REPORTS_ENV = "RETINALIB_REPORTS"
+
+
+def reports_dir() -> Path:
+    """Return the reports folder: ``$RETINALIB_REPORTS`` or ``<repository>/reports``."""
+    return Path(os.environ.get(REPORTS_ENV, Path(__file__).resolve().parent.parent / "reports"))
+
+
+def _add_caption(folder: Path, name: str, caption: str) -> None:
+    path = folder / "captions.json"
+    captions = json.loads(path.read_text()) if path.exists() else {}
+    captions[name] = caption
+    atomic_write_text(path, json.dumps(dict(sorted(captions.items())), indent=2) + "\n")
+
+
+def _atomic_bytes(path: Path, data: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
+
+
+def save_table(rows: list[dict], notebook: str, name: str, caption: str) -> Path:
+    """Save ``rows`` (list of flat dicts) as ``NAME.csv`` and ``NAME.json`` for ``notebook``; return the CSV path."""
+    folder = reports_dir() / "tables" / notebook
+    folder.mkdir(parents=True, exist_ok=True)
+    header = list(rows[0]) if rows else []
+    for row in rows:
+        header += [k for k in row if k not in header]
+    csv_rows = [tuple(_cell(row.get(k, "")) for k in header) for row in rows]
+    atomic_write_text(folder / f"{name}.csv", format_rows(header, csv_rows))
+    atomic_write_text(folder / f"{name}.json", json.dumps(to_jsonable(rows), indent=2) + "\n")
+    _add_caption(folder, f"{name}.csv", caption)
+    return folder / f"{name}.csv"
+
+
+def _cell(value):
+    if isinstance(value, (list, tuple, np.ndarray)):
+        return json.dumps(to_jsonable(value))
+    if isinstance(value, (bool, np.bool_)):
+        return str(bool(value))
+    if isinstance(value, (np.floating, np.integer)):
+        return value.item()
+    return value
+
+
+def save_figure(fig, notebook: str, name: str, caption: str, data: list[dict] | None = None) -> Path:
+    """Save a matplotlib figure as ``NAME.png`` (and its numbers as ``NAME.csv``); return the PNG path."""
+    folder = reports_dir() / "figures" / notebook
+    folder.mkdir(parents=True, exist_ok=True)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=120, bbox_inches="tight", metadata={"Software": None})
+    _atomic_bytes(folder / f"{name}.png", buf.getvalue())
+    if data:
+        header = list(data[0])
+        atomic_write_text(folder / f"{name}.csv", format_rows(header, [tuple(_cell(r.get(k)) for k in header)
+                                                                        for r in data]))
+    _add_caption(folder, f"{name}.png", caption)
+    return folder / f"{name}.png"
+
+
+def save_image(image: np.ndarray, notebook: str, name: str, caption: str) -> Path:
+    """Save an RGB(A) uint8 image array (e.g. a pyvista screenshot) as ``NAME.png``."""
+    import matplotlib.image
+
+    folder = reports_dir() / "figures" / notebook
+    folder.mkdir(parents=True, exist_ok=True)
+    buf = io.BytesIO()
+    matplotlib.image.imsave(buf, np.asarray(image), format="png")
+    _atomic_bytes(folder / f"{name}.png", buf.getvalue())
+    _add_caption(folder, f"{name}.png", caption)
+    return folder / f"{name}.png"
