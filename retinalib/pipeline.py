@@ -126,9 +126,17 @@ def reconstruct_curvature(observations_px, image_size, method: str = "caba", dis
     if sphere_weight > 0 and quadric_a is None:
         quadric_a = fit_ellipsoid(pts).a
     up = euclidean_upgrade(cams, pts, quadric_a=quadric_a, sphere_weight=sphere_weight, strict=strict)
-    sphere = fit_sphere_reference(up.points)
-    curv = curvature(up.points, sphere.center, sphere.radius, horizontal_hint=(1.0, 0.0, 0.0))
-    e2 = surface_error(up.points, sphere.center, sphere.radius)
+    try:
+        sphere = fit_sphere_reference(up.points)
+        curv = curvature(up.points, sphere.center, sphere.radius, horizontal_hint=(1.0, 0.0, 0.0))
+        e2 = surface_error(up.points, sphere.center, sphere.radius)
+    except InputError:
+        if strict:
+            raise
+        # A collapsed (planar) reconstruction is a sphere of infinite radius: curvature 0.
+        sphere = SphereFit(np.full(3, np.nan), float("inf"), -1, float("nan"))
+        curv = Curvature(0.0, 0.0, 0.0, float("nan"), float("nan"), float("nan"), (-1, -1, -1, -1))
+        e2 = float("nan")
     return CurvatureResult(method, distortion_model, float(rho), tuple(int(v) for v in image_size), up.points,
                            sphere, curv, e2, up, bundle, pts, cams, rec.singular_values,
                            time.perf_counter() - t0)

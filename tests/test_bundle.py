@@ -88,3 +88,30 @@ def test_caba_prior_quadric_starts_from_sphere_fit(affine_scene):
     q, g0 = initial_quadric(rec.points)
     assert g0 > 0
     assert np.allclose(q.a, q.a[0, 0] * np.eye(3))
+
+
+@pytest.mark.parametrize("method,model", [("aba", None), ("caba", None), ("caba-ldu", 2), ("caba-ldu", 5)])
+def test_structured_normal_equations_equal_dense_jtj(method, model, rng):
+    frame = DistortionFrame.for_image((400, 300), 500.0)
+    cams = rng.normal(size=(3, 2, 4))
+    cams[:, :, 3] = [200.0, 150.0]
+    pts = rng.normal(scale=80.0, size=(9, 3))
+    obs = project_affine(cams, pts) + rng.normal(size=(3, 9, 2))
+    problem = BundleProblem(obs, frame, method, model, rho=2.0, quadric_origin=[5.0, -3.0, 200.0], prior_scale=0.01)
+    quad = Quadric.from_vector(problem.origin, [1e-5, 2e-5, 1.5e-5, 1e-6, -2e-6, 3e-6, 1e-4, -2e-4, 1e-3])
+    g = problem.pack(cams, np.array([0.03, -0.08, 0.02, 0.01, -0.02])[problem.k_index], quad)
+    jac = problem.dense_jacobian(g, pts)
+    res = problem.residuals(g, pts)
+    jtj, jtr = jac.T @ jac, jac.T @ res
+    u, gc, w, vblk, gp = problem.normal_equations(g, pts)
+    ng = problem.n_global
+    # parameters differ by many orders of magnitude: compare after Jacobi scaling
+    d = 1.0 / np.sqrt(np.maximum(np.diag(jtj), 1e-300))
+    jtj_s, jtr_s = jtj * d[:, None] * d[None, :], jtr * d
+    full = np.zeros_like(jtj)
+    full[:ng, :ng] = u
+    for j in range(9):
+        cols = slice(ng + 3 * j, ng + 3 * j + 3)
+        full[:ng, cols], full[cols, :ng], full[cols, cols] = w[j], w[j].T, vblk[j]
+    np.testing.assert_allclose(full * d[:, None] * d[None, :], jtj_s, atol=1e-10)
+    np.testing.assert_allclose(np.concatenate([gc, gp.reshape(-1)]) * d, jtr_s, atol=1e-10 * np.abs(jtr_s).max())

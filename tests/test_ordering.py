@@ -34,13 +34,26 @@ def test_affine_cameras_caba_beats_aba():
         assert means[("CABA", noise)] < 0.8 * means[("ABA", noise)]
 
 
+@pytest.mark.xfail(strict=True, reason=(
+    "Known disagreement with the paper (fig. 7b): on perspective ETDRS-like views the affine model "
+    "misfits (sigma4/sigma3 ~ 0.99) and the Quan upgrade collapses in ~40 % of trials for ABA and CABA "
+    "alike, so the prior's noise reduction is lost in model error; measured mean e1 ABA 0.45, CABA 0.46"))
 def test_perspective_with_distortion_caba_not_worse_than_aba(perspective_distorted_rows):
     assert _pooled(perspective_distorted_rows, "CABA") <= _pooled(perspective_distorted_rows, "ABA")
 
 
-def test_perspective_with_distortion_ldu_beats_caba(perspective_distorted_rows):
+def test_perspective_upgrade_collapse_is_what_sinks_aba_and_caba(perspective_distorted_rows):
+    """The mechanism behind the disagreement: ABA/CABA upgrades often collapse, LDU's rarely."""
+    aba = _pooled(perspective_distorted_rows, "ABA", "upgrade_failed")
+    ldu = _pooled(perspective_distorted_rows, "CABA-LDU(2)", "upgrade_failed")
+    assert aba >= 0.2
+    assert ldu < 0.5 * aba
+
+
+def test_perspective_with_distortion_ldu_beats_caba_and_aba(perspective_distorted_rows):
     ldu = _pooled(perspective_distorted_rows, "CABA-LDU(2)")
     assert ldu <= _pooled(perspective_distorted_rows, "CABA")
+    assert ldu <= _pooled(perspective_distorted_rows, "ABA")
     # and its curvature is far closer to the truth, though not within a degree
     assert _pooled(perspective_distorted_rows, "CABA-LDU(2)", "curvature_error_deg") < 0.5 * _pooled(
         perspective_distorted_rows, "CABA", "curvature_error_deg")

@@ -230,36 +230,104 @@ class BundleProblem:
 
     # ------------------------------------------------------------ normal equations
     def normal_equations(self, g, points):
-        """Return (U, gc, W, V, gp): global block, its gradient, coupling (n, P, 3), point blocks, gradients."""
-        r, jc, jk, jp, e, jq, jx = self.linearise(g, points)
+        """Return (U, gc, W, V, gp): global block, its gradient, coupling (n, P, 3), point blocks, gradients.
+
+        Uses the structure of the camera Jacobian instead of forming it: for one observation
+        ``J_cam = [J_d[:, 0] (x) [X, 1], J_d[:, 1] (x) [X, 1]]`` and ``J_point = J_d A`` with
+        ``J_d`` the 2 x 2 distortion Jacobian (identity without distortion), so every block of
+        ``J^T J`` is a weighted sum of outer products of ``[X, 1]`` with ``M = J_d^T J_d``.
+        Equal to ``J^T J`` and ``J^T r`` of :meth:`dense_jacobian` (tested).
+        """
+        cameras, k, q = self.unpack(g)
         v, n, nk = self.n_views, self.n_points, self.n_k
         nc = N_CAMERA * v
+        a = cameras[:, :, :3]
+        p = project_affine(cameras, points)
+        xh = np.concatenate([points, np.ones((n, 1))], axis=1)  # (n, 4)
         big_p = self.n_global
         u = np.zeros((big_p, big_p))
         gc = np.zeros(big_p)
-        ucc = np.einsum("inra,inrb->iab", jc, jc, optimize=True)
-        for i in range(v):
-            u[i * N_CAMERA:(i + 1) * N_CAMERA, i * N_CAMERA:(i + 1) * N_CAMERA] = ucc[i]
-        gc[:nc] = np.einsum("inra,inr->ia", jc, r, optimize=True).reshape(-1)
+        if self.model is None:
+            r = p - self.obs
+            qv = r  # J_d^T r
+            gram = xh.T @ xh
+            for i in range(v):
+                blk = slice(i * N_CAMERA, (i + 1) * N_CAMERA)
+                u[blk, blk][:4, :4] = gram
+                u[blk, blk][4:, 4:] = gram
+            g_mat = np.broadcast_to(a[:, None], (v, n, 2, 3))  # M A with M = I
+            ata = np.einsum("irc,ird->icd", a, a)
+            vblk = np.broadcast_to(ata.sum(axis=0), (n, 3, 3)).copy()
+        else:
+            uv = self.frame.normalise(p)
+            r = self.frame.to_pixels(distort_normalised(uv, k)) - self.obs
+            jd, jk_all = distortion_jacobians(uv, k)
+            jk = self.frame.scale_px * jk_all[..., self.k_index]  # (v, n, 2, nk)
+            qv = np.einsum("inrs,inr->ins", jd, r)
+            m = np.empty_like(jd)  # J_d^T J_d (v, n, 2, 2), written out: einsum is slow for 2 x 2
+            m[..., 0, 0] = jd[..., 0, 0] ** 2 + jd[..., 1, 0] ** 2
+            m[..., 1, 1] = jd[..., 0, 1] ** 2 + jd[..., 1, 1] ** 2
+            m[..., 0, 1] = m[..., 1, 0] = jd[..., 0, 0] * jd[..., 0, 1] + jd[..., 1, 0] * jd[..., 1, 1]
+            xt = xh.T  # (4, n)
+            for s_ in range(2):
+                for t_ in range(s_, 2):
+                    blk = np.matmul(xt[None] * m[:, None, :, s_, t_], xh)  # (v, 4, 4)
+                    for i in range(v):
+                        base = i * N_CAMERA
+                        u[base + 4 * s_:base + 4 * s_ + 4, base + 4 * t_:base + 4 * t_ + 4] = blk[i]
+                        if t_ != s_:
+                            u[base + 4 * t_:base + 4 * t_ + 4, base + 4 * s_:base + 4 * s_ + 4] = blk[i].T
+            g_mat = np.matmul(m, a[:, None])  # (v, n, 2, 3) = M A
+            vblk = np.tensordot(a, g_mat, axes=([0, 1], [0, 2])).transpose(1, 0, 2)  # sum_i A_i^T M A_i
+            h = np.einsum("inrs,inrk->insk", jd, jk)  # J_d^T J_k (v, n, 2, nk)
+            uck = np.einsum("nc,insk->isck", xh, h).reshape(v, N_CAMERA, nk)
+            for i in range(v):
+                u[i * N_CAMERA:(i + 1) * N_CAMERA, nc:nc + nk] = uck[i]
+                u[nc:nc + nk, i * N_CAMERA:(i + 1) * N_CAMERA] = uck[i].T
+            jk2 = jk.reshape(-1, nk)
+            u[nc:nc + nk, nc:nc + nk] = jk2.T @ jk2
+            gc[nc:nc + nk] = jk2.T @ r.reshape(-1)
+        gc[:nc] = np.matmul(qv.transpose(0, 2, 1), xh).reshape(-1)  # (v, 2, 4) -> row-major [A | t]
+        gp = np.tensordot(qv, a, axes=([0, 2], [0, 1]))
         w = np.empty((n, big_p, 3))
-        w[:, :nc] = np.einsum("inra,inrb->niab", jc, jp, optimize=True).reshape(n, nc, 3)
-        vblk = np.einsum("inra,inrb->nab", jp, jp, optimize=True)
-        gp = np.einsum("inra,inr->na", jp, r, optimize=True)
+        w_cam = w[:, :nc].reshape(n, v, 2, 4, 3)  # a view: camera i, image row s, [X, 1] entry c
+        assert np.shares_memory(w_cam, w)
+        np.multiply(xh[:, None, None, :, None], g_mat.transpose(1, 0, 2, 3)[:, :, :, None, :], out=w_cam)
         if nk:
-            uck = np.einsum("inra,inrb->iab", jc, jk, optimize=True).reshape(nc, nk)
-            u[:nc, nc:nc + nk] = uck
-            u[nc:nc + nk, :nc] = uck.T
-            u[nc:nc + nk, nc:nc + nk] = np.einsum("inra,inrb->ab", jk, jk, optimize=True)
-            gc[nc:nc + nk] = np.einsum("inra,inr->a", jk, r, optimize=True)
-            w[:, nc:nc + nk] = np.einsum("inra,inrb->nab", jk, jp, optimize=True)
+            w[:, nc:nc + nk] = np.tensordot(h, a, axes=([0, 2], [0, 1]))
         if self.use_prior:
+            f, ay, y = self._prior(q, points)
+            wgt = self.prior_weight
+            e = wgt * f
+            jq = wgt * np.stack([y[:, 0] ** 2, y[:, 1] ** 2, y[:, 2] ** 2, 2 * y[:, 0] * y[:, 1],
+                                 2 * y[:, 0] * y[:, 2], 2 * y[:, 1] * y[:, 2], 2 * y[:, 0], 2 * y[:, 1],
+                                 2 * y[:, 2]], axis=1)
+            jx = wgt * 2.0 * (ay + q[6:9])
             qs = slice(nc + nk, big_p)
             u[qs, qs] = jq.T @ jq
             gc[qs] = jq.T @ e
             w[:, qs] = jq[:, :, None] * jx[:, None, :]
-            vblk = vblk + jx[:, :, None] * jx[:, None, :]
+            vblk += jx[:, :, None] * jx[:, None, :]
             gp = gp + jx * e[:, None]
         return u, gc, w, vblk, gp
+
+
+def _inverse_3x3(m: np.ndarray) -> np.ndarray:
+    """Return the inverses of a stack of symmetric 3 x 3 matrices (n, 3, 3) by the adjugate."""
+    a, b, c = m[:, 0, 0], m[:, 0, 1], m[:, 0, 2]
+    d, e, f = m[:, 1, 1], m[:, 1, 2], m[:, 2, 2]
+    c00 = d * f - e * e
+    c01 = c * e - b * f
+    c02 = b * e - c * d
+    c11 = a * f - c * c
+    c12 = b * c - a * e
+    c22 = a * d - b * b
+    det = a * c00 + b * c01 + c * c02
+    inv = np.empty_like(m)
+    inv[:, 0, 0], inv[:, 0, 1], inv[:, 0, 2] = c00, c01, c02
+    inv[:, 1, 0], inv[:, 1, 1], inv[:, 1, 2] = c01, c11, c12
+    inv[:, 2, 0], inv[:, 2, 1], inv[:, 2, 2] = c02, c12, c22
+    return inv / det[:, None, None]
 
 
 def _solve_step(problem: BundleProblem, u, gc, w, vblk, gp, lam):
@@ -271,10 +339,12 @@ def _solve_step(problem: BundleProblem, u, gc, w, vblk, gp, lam):
     dv = np.einsum("naa->na", vblk)
     dv = np.maximum(dv, 1e-12 * max(dv.max(), 1.0))
     v_d = vblk + lam * dv[:, :, None] * np.eye(3)
-    v_inv = np.linalg.inv(v_d)
-    y = np.matmul(w, v_inv)  # (n, P, 3)
+    v_inv = _inverse_3x3(v_d)
+    y = w[:, :, 0:1] * v_inv[:, None, 0, :]  # W V^-1, (n, P, 3), by broadcasting (faster than einsum)
+    y += w[:, :, 1:2] * v_inv[:, None, 1, :]
+    y += w[:, :, 2:3] * v_inv[:, None, 2, :]
     s = u_d - np.tensordot(y, w, axes=([0, 2], [0, 2]))
-    rhs = -gc + np.einsum("npa,na->p", y, gp)
+    rhs = -gc + np.tensordot(y, gp, axes=([0, 2], [0, 1]))
     dg = np.zeros(problem.n_global)
     sf = s[np.ix_(free, free)]
     # Jacobi scaling: parameters differ by orders of magnitude (pixels, unit-free A, 1/R^2 in Q).
@@ -285,7 +355,8 @@ def _solve_step(problem: BundleProblem, u, gc, w, vblk, gp, lam):
                                                   scale * rhs[free], check_finite=False)
     except (np.linalg.LinAlgError, scipy.linalg.LinAlgError):
         dg[free] = scale * np.linalg.lstsq(sf_scaled, scale * rhs[free], rcond=None)[0]
-    dpts = -np.einsum("nab,nb->na", v_inv, gp + np.einsum("npa,p->na", w, dg))
+    b = gp + np.tensordot(w, dg, axes=([1], [0]))
+    dpts = -np.sum(v_inv * b[:, None, :], axis=2)
     # decrease of the Gauss-Newton model: -(g.d) - 1/2 d^T J^T J d = 1/2 (-(g.d) + lam d^T D d)
     grad_dot = gc @ dg + np.sum(gp * dpts)
     damp = lam * (du @ (dg * dg) + np.sum(dv * dpts * dpts))
