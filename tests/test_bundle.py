@@ -103,7 +103,8 @@ def test_structured_normal_equations_equal_dense_jtj(method, model, rng):
     jac = problem.dense_jacobian(g, pts)
     res = problem.residuals(g, pts)
     jtj, jtr = jac.T @ jac, jac.T @ res
-    u, gc, w, vblk, gp = problem.normal_equations(g, pts)
+    ne = problem.normal_equations(g, pts)
+    u, gc, w, vblk, gp = ne.u, ne.gc, ne.coupling.dense(), ne.vblk, ne.gp
     ng = problem.n_global
     # parameters differ by many orders of magnitude: compare after Jacobi scaling
     d = 1.0 / np.sqrt(np.maximum(np.diag(jtj), 1e-300))
@@ -115,3 +116,24 @@ def test_structured_normal_equations_equal_dense_jtj(method, model, rng):
         full[:ng, cols], full[cols, :ng], full[cols, cols] = w[j], w[j].T, vblk[j]
     np.testing.assert_allclose(full * d[:, None] * d[None, :], jtj_s, atol=1e-10)
     np.testing.assert_allclose(np.concatenate([gc, gp.reshape(-1)]) * d, jtr_s, atol=1e-10 * np.abs(jtr_s).max())
+
+
+def test_factored_schur_complement_equals_dense(rng):
+    from retinalib.sfm.bundle import _schur
+
+    frame = DistortionFrame.for_image((400, 300), 500.0)
+    cams = rng.normal(size=(4, 2, 4))
+    pts = rng.normal(scale=80.0, size=(11, 3))
+    obs = project_affine(cams, pts) + rng.normal(size=(4, 11, 2))
+    problem = BundleProblem(obs, frame, "caba-ldu", 5, rho=1.0, quadric_origin=[0.0, 0.0, 300.0], prior_scale=0.01)
+    quad = Quadric.from_sphere([0.0, 0.0, 300.0], 300.0)
+    g = problem.pack(cams, np.array([0.03, -0.08, 0.02, 0.01, -0.02]), quad)
+    ne = problem.normal_equations(g, pts)
+    v_inv = np.linalg.inv(ne.vblk)
+    w = ne.coupling.dense()
+    s, rhs = _schur(ne.coupling, v_inv, ne.gp)
+    np.testing.assert_allclose(s, np.einsum("npa,nab,nqb->pq", w, v_inv, w), rtol=1e-9, atol=1e-9 * np.abs(s).max())
+    np.testing.assert_allclose(rhs, np.einsum("npa,nab,nb->p", w, v_inv, ne.gp), rtol=1e-9,
+                               atol=1e-9 * np.abs(rhs).max())
+    dg = rng.normal(size=problem.n_global)
+    np.testing.assert_allclose(ne.coupling.times(dg), np.einsum("npa,p->na", w, dg), rtol=1e-9, atol=1e-9)

@@ -260,9 +260,9 @@ class BundleProblem:
             vblk = np.broadcast_to(ata.sum(axis=0), (n, 3, 3)).copy()
         else:
             uv = self.frame.normalise(p)
-            r = self.frame.to_pixels(distort_normalised(uv, k)) - self.obs
-            jd, jk_all = distortion_jacobians(uv, k)
-            jk = self.frame.scale_px * jk_all[..., self.k_index]  # (v, n, 2, nk)
+            ud, jd, jk = distortion_jacobians(uv, k, self.k_index, with_value=True)
+            r = self.frame.to_pixels(ud) - self.obs
+            jk *= self.frame.scale_px  # (v, n, 2, nk)
             qv = np.einsum("inrs,inr->ins", jd, r)
             m = np.empty_like(jd)  # J_d^T J_d (v, n, 2, 2), written out: einsum is slow for 2 x 2
             m[..., 0, 0] = jd[..., 0, 0] ** 2 + jd[..., 1, 0] ** 2
@@ -280,7 +280,7 @@ class BundleProblem:
             g_mat = np.matmul(m, a[:, None])  # (v, n, 2, 3) = M A
             vblk = np.tensordot(a, g_mat, axes=([0, 1], [0, 2])).transpose(1, 0, 2)  # sum_i A_i^T M A_i
             h = np.einsum("inrs,inrk->insk", jd, jk)  # J_d^T J_k (v, n, 2, nk)
-            uck = np.einsum("nc,insk->isck", xh, h).reshape(v, N_CAMERA, nk)
+            uck = np.tensordot(h, xh, axes=([1], [0])).transpose(0, 1, 3, 2).reshape(v, N_CAMERA, nk)
             for i in range(v):
                 u[i * N_CAMERA:(i + 1) * N_CAMERA, nc:nc + nk] = uck[i]
                 u[nc:nc + nk, i * N_CAMERA:(i + 1) * N_CAMERA] = uck[i].T
@@ -289,12 +289,9 @@ class BundleProblem:
             gc[nc:nc + nk] = jk2.T @ r.reshape(-1)
         gc[:nc] = np.matmul(qv.transpose(0, 2, 1), xh).reshape(-1)  # (v, 2, 4) -> row-major [A | t]
         gp = np.tensordot(qv, a, axes=([0, 2], [0, 1]))
-        w = np.empty((n, big_p, 3))
-        w_cam = w[:, :nc].reshape(n, v, 2, 4, 3)  # a view: camera i, image row s, [X, 1] entry c
-        assert np.shares_memory(w_cam, w)
-        np.multiply(xh[:, None, None, :, None], g_mat.transpose(1, 0, 2, 3)[:, :, :, None, :], out=w_cam)
-        if nk:
-            w[:, nc:nc + nk] = np.tensordot(h, a, axes=([0, 2], [0, 1]))
+        gv = np.ascontiguousarray(g_mat.transpose(1, 0, 2, 3)).reshape(n, 2 * v, 3)  # rows (camera, image row)
+        rk = np.tensordot(h, a, axes=([0, 2], [0, 1])) if nk else np.zeros((n, 0, 3))  # distortion x point
+        jq = jx = None
         if self.use_prior:
             f, ay, y = self._prior(q, points)
             wgt = self.prior_weight
@@ -306,10 +303,50 @@ class BundleProblem:
             qs = slice(nc + nk, big_p)
             u[qs, qs] = jq.T @ jq
             gc[qs] = jq.T @ e
-            w[:, qs] = jq[:, :, None] * jx[:, None, :]
             vblk += jx[:, :, None] * jx[:, None, :]
             gp = gp + jx * e[:, None]
-        return u, gc, w, vblk, gp
+        return NormalEquations(u, gc, Coupling(xh, gv, rk, jq, jx), vblk, gp)
+
+
+class Coupling:
+    """The global-parameter x point blocks W_j (P x 3) of J^T J, kept in factored form.
+
+    Camera rows: ``W_j[(i, s, c), :] = [X_j, 1]_c * G_ij[s, :]`` with ``G_ij = J_d^T J_d A_i``
+    (``gv`` stacks G_ij over (i, s)); distortion rows ``rk`` (n, |k|, 3); the prior's rows
+    are the rank-one ``jq_j jx_j^T`` (9 x 3). Never forming W saves memory and lets the
+    Schur complement use GEMMs of size O(n v^2) instead of O(n P^2).
+    """
+
+    def __init__(self, xh, gv, rk, jq=None, jx=None):
+        self.xh, self.gv, self.rk, self.jq, self.jx = xh, gv, rk, jq, jx
+
+    def dense(self) -> np.ndarray:
+        """Return W as (n, P, 3); for tests."""
+        n, two_v, _ = self.gv.shape
+        cam = self.xh[:, None, :, None] * self.gv[:, :, None, :]  # (n, 2v, 4, 3)
+        parts = [cam.reshape(n, two_v * 4, 3), self.rk]
+        if self.jq is not None:
+            parts.append(self.jq[:, :, None] * self.jx[:, None, :])
+        return np.concatenate(parts, axis=1)
+
+    def times(self, dg) -> np.ndarray:
+        """Return W_j^T dg for every point, (n, 3)."""
+        two_v, nk = self.gv.shape[1], self.rk.shape[1]
+        nc = two_v * 4
+        e = self.xh @ dg[:nc].reshape(two_v, 4).T  # (n, 2v)
+        out = np.einsum("nk,nka->na", e, self.gv)
+        if nk:
+            out += np.tensordot(self.rk, dg[nc:nc + nk], axes=([1], [0]))
+        if self.jq is not None:
+            out += self.jx * (self.jq @ dg[nc + nk:])[:, None]
+        return out
+
+
+class NormalEquations:
+    """``J^T J`` and ``J^T r`` split into global (U, gc), coupling (W) and point (V, gp) parts."""
+
+    def __init__(self, u, gc, coupling: Coupling, vblk, gp):
+        self.u, self.gc, self.coupling, self.vblk, self.gp = u, gc, coupling, vblk, gp
 
 
 def _inverse_3x3(m: np.ndarray) -> np.ndarray:
@@ -330,35 +367,67 @@ def _inverse_3x3(m: np.ndarray) -> np.ndarray:
     return inv / det[:, None, None]
 
 
-def _solve_step(problem: BundleProblem, u, gc, w, vblk, gp, lam):
-    """Return the damped Gauss-Newton step (dg, dpoints) by the Schur complement on the points."""
+def _schur(coupling: Coupling, v_inv: np.ndarray, gp: np.ndarray):
+    """Return sum_j W_j V_j^-1 W_j^T (P x P) and sum_j W_j V_j^-1 gp_j (P) from the factored W."""
+    xh, gv, rk = coupling.xh, coupling.gv, coupling.rk
+    n, two_v, _ = gv.shape
+    nk = rk.shape[1]
+    nc = 4 * two_v
+    nr = nk + (N_QUADRIC if coupling.jq is not None else 0)
+    gb = np.matmul(gv, v_inv)  # (n, 2v, 3): G V^-1
+    t = np.matmul(gb, gv.transpose(0, 2, 1))  # (n, 2v, 2v)
+    outer = (xh[:, :, None] * xh[:, None, :]).reshape(n, 16)
+    cc = (t.reshape(n, -1).T @ outer).reshape(two_v, two_v, 4, 4).transpose(0, 2, 1, 3).reshape(nc, nc)
+    s = np.empty((nc + nr, nc + nr))
+    s[:nc, :nc] = cc
+    z = np.einsum("nka,na->nk", gb, gp)  # G V^-1 gp, (n, 2v)
+    rhs = np.empty(nc + nr)
+    rhs[:nc] = (z.T @ xh).reshape(-1)
+    if nk:
+        rb = np.matmul(rk, v_inv)  # (n, nk, 3)
+        cr = np.matmul(rb, gv.transpose(0, 2, 1))  # (n, nk, 2v)
+        s[nc:nc + nk, :nc] = np.tensordot(cr, xh, axes=([0], [0])).reshape(nk, nc)
+        s[nc:nc + nk, nc:nc + nk] = np.tensordot(rb, rk, axes=([0, 2], [0, 2]))
+        rhs[nc:nc + nk] = np.tensordot(rb, gp, axes=([0, 2], [0, 1]))
+    if coupling.jq is not None:  # rank-one rows jq jx^T: contract V^-1 with jx once
+        jq, jx = coupling.jq, coupling.jx
+        qs = slice(nc + nk, nc + nk + N_QUADRIC)
+        vjx = np.einsum("nab,nb->na", v_inv, jx)
+        y = np.einsum("nka,na->nk", gv, vjx)  # (n, 2v)
+        s[qs, :nc] = jq.T @ (y[:, :, None] * xh[:, None, :]).reshape(n, nc)
+        s[qs, qs] = (jq * np.einsum("na,na->n", jx, vjx)[:, None]).T @ jq
+        rhs[qs] = jq.T @ np.einsum("na,na->n", vjx, gp)
+        if nk:
+            s[qs, nc:nc + nk] = jq.T @ np.einsum("nka,na->nk", rk, vjx)
+            s[nc:nc + nk, qs] = s[qs, nc:nc + nk].T
+    s[:nc, nc:] = s[nc:, :nc].T
+    return s, rhs
+
+
+def _solve_step(problem: BundleProblem, ne: NormalEquations, lam: float):
+    """Return the damped Gauss-Newton step (dg, dpoints, predicted decrease) by the Schur complement."""
     free = problem.free
-    du = np.diag(u).copy()
-    du = np.maximum(du, 1e-12 * max(du.max(), 1.0))
-    u_d = u + lam * np.diag(du)
-    dv = np.einsum("naa->na", vblk)
+    du = np.maximum(np.diag(ne.u), 1e-12 * max(np.diag(ne.u).max(), 1.0))
+    dv = np.einsum("naa->na", ne.vblk)
     dv = np.maximum(dv, 1e-12 * max(dv.max(), 1.0))
-    v_d = vblk + lam * dv[:, :, None] * np.eye(3)
-    v_inv = _inverse_3x3(v_d)
-    y = w[:, :, 0:1] * v_inv[:, None, 0, :]  # W V^-1, (n, P, 3), by broadcasting (faster than einsum)
-    y += w[:, :, 1:2] * v_inv[:, None, 1, :]
-    y += w[:, :, 2:3] * v_inv[:, None, 2, :]
-    s = u_d - np.tensordot(y, w, axes=([0, 2], [0, 2]))
-    rhs = -gc + np.tensordot(y, gp, axes=([0, 2], [0, 1]))
+    v_d = ne.vblk + lam * dv[:, :, None] * np.eye(3)
+    v_inv = np.linalg.inv(v_d) if len(v_d) < 2000 else _inverse_3x3(v_d)  # LAPACK is faster for few points
+    reduced, rhs_w = _schur(ne.coupling, v_inv, ne.gp)
+    s = ne.u + lam * np.diag(du) - reduced
+    rhs = -ne.gc + rhs_w
     dg = np.zeros(problem.n_global)
     sf = s[np.ix_(free, free)]
     # Jacobi scaling: parameters differ by orders of magnitude (pixels, unit-free A, 1/R^2 in Q).
     scale = 1.0 / np.sqrt(np.maximum(np.diag(sf), 1e-300))
     sf_scaled = sf * scale[:, None] * scale[None, :]
-    try:
-        dg[free] = scale * scipy.linalg.cho_solve(scipy.linalg.cho_factor(sf_scaled, check_finite=False),
-                                                  scale * rhs[free], check_finite=False)
-    except (np.linalg.LinAlgError, scipy.linalg.LinAlgError):
+    try:  # LU on the small (< 200) reduced system; numpy's has the least call overhead
+        dg[free] = scale * np.linalg.solve(sf_scaled, scale * rhs[free])
+    except np.linalg.LinAlgError:
         dg[free] = scale * np.linalg.lstsq(sf_scaled, scale * rhs[free], rcond=None)[0]
-    b = gp + np.tensordot(w, dg, axes=([1], [0]))
+    b = ne.gp + ne.coupling.times(dg)
     dpts = -np.sum(v_inv * b[:, None, :], axis=2)
     # decrease of the Gauss-Newton model: -(g.d) - 1/2 d^T J^T J d = 1/2 (-(g.d) + lam d^T D d)
-    grad_dot = gc @ dg + np.sum(gp * dpts)
+    grad_dot = ne.gc @ dg + np.sum(ne.gp * dpts)
     damp = lam * (du @ (dg * dg) + np.sum(dv * dpts * dpts))
     return dg, dpts, 0.5 * (-grad_dot + damp)
 
@@ -385,9 +454,9 @@ def adjust(problem: BundleProblem, cameras, points, quadric: Quadric | None = No
         if cost <= floor:
             converged, status, it = True, "cost at zero (exact data)", it - 1
             break
-        u, gc, w, vblk, gp = problem.normal_equations(g, pts)
+        ne = problem.normal_equations(g, pts)
         while True:
-            dg, dpts, predicted = _solve_step(problem, u, gc, w, vblk, gp, lam)
+            dg, dpts, predicted = _solve_step(problem, ne, lam)
             g_new, pts_new = g + dg, pts + dpts
             new_cost = problem.cost(g_new, pts_new)
             if np.isfinite(new_cost) and new_cost < cost:

@@ -109,8 +109,11 @@ def distort_normalised(uv: np.ndarray, k: np.ndarray) -> np.ndarray:
     return np.stack([xd, yd], axis=-1)
 
 
-def distortion_jacobians(uv: np.ndarray, k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Return d(distorted)/d(uv) (..., 2, 2) and d(distorted)/d(kc1..kc5) (..., 2, 5)."""
+def distortion_jacobians(uv: np.ndarray, k: np.ndarray, which=(0, 1, 2, 3, 4), with_value: bool = False):
+    """Return d(distorted)/d(uv) (..., 2, 2) and d(distorted)/d(kc[which]) (..., 2, len(which)).
+
+    With ``with_value`` the distorted coordinates come first (one pass for the bundle adjustment).
+    """
     k1, k2, k3, p1, p2 = _full_k(k)
     x, y = uv[..., 0], uv[..., 1]
     r2 = x * x + y * y
@@ -118,16 +121,25 @@ def distortion_jacobians(uv: np.ndarray, k: np.ndarray) -> tuple[np.ndarray, np.
     radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
     g = 2.0 * k1 + 4.0 * k2 * r2 + 6.0 * k3 * r4  # d(radial)/d(r2) * 2
     j_uv = np.empty(uv.shape[:-1] + (2, 2))
+    cross = g * x * y + 2.0 * p1 * x + 2.0 * p2 * y
     j_uv[..., 0, 0] = radial + g * x * x + 2.0 * p1 * y + 6.0 * p2 * x
-    j_uv[..., 0, 1] = g * x * y + 2.0 * p1 * x + 2.0 * p2 * y
-    j_uv[..., 1, 0] = g * x * y + 2.0 * p1 * x + 2.0 * p2 * y
+    j_uv[..., 0, 1] = cross
+    j_uv[..., 1, 0] = cross
     j_uv[..., 1, 1] = radial + g * y * y + 6.0 * p1 * y + 2.0 * p2 * x
-    j_k = np.empty(uv.shape[:-1] + (2, 5))
-    j_k[..., 0, 0], j_k[..., 1, 0] = x * r2, y * r2
-    j_k[..., 0, 1], j_k[..., 1, 1] = x * r4, y * r4
-    j_k[..., 0, 2], j_k[..., 1, 2] = x * r4 * r2, y * r4 * r2
-    j_k[..., 0, 3], j_k[..., 1, 3] = 2.0 * x * y, r2 + 2.0 * y * y
-    j_k[..., 0, 4], j_k[..., 1, 4] = r2 + 2.0 * x * x, 2.0 * x * y
+    j_k = np.empty(uv.shape[:-1] + (2, len(which)))
+    for col, idx in enumerate(which):
+        if idx < 3:  # radial: x r^(2(idx+1))
+            power = r2 if idx == 0 else (r4 if idx == 1 else r4 * r2)
+            j_k[..., 0, col], j_k[..., 1, col] = x * power, y * power
+        elif idx == 3:
+            j_k[..., 0, col], j_k[..., 1, col] = 2.0 * x * y, r2 + 2.0 * y * y
+        else:
+            j_k[..., 0, col], j_k[..., 1, col] = r2 + 2.0 * x * x, 2.0 * x * y
+    if with_value:
+        value = np.empty(uv.shape)
+        value[..., 0] = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+        value[..., 1] = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+        return value, j_uv, j_k
     return j_uv, j_k
 
 

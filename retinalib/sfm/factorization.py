@@ -30,7 +30,7 @@ class AffineReconstruction:
 
 def project_affine(cameras: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Return ``A_i X_j + t_i`` for cameras (v, 2, 4) and points (n, 3), shape (v, n, 2)."""
-    return np.einsum("irc,nc->inr", cameras[:, :, :3], points) + cameras[:, None, :, 3]
+    return np.matmul(points, cameras[:, :, :3].transpose(0, 2, 1)) + cameras[:, None, :, 3]
 
 
 def measurement_matrix(observations_px: np.ndarray) -> np.ndarray:
