@@ -88,3 +88,23 @@ def save_image(image: np.ndarray, notebook: str, name: str, caption: str) -> Pat
     _atomic_bytes(folder / f"{name}.png", buf.getvalue())
     _add_caption(folder, f"{name}.png", caption)
     return folder / f"{name}.png"
+
+
+def plot_error_curves(ax, rows, key: str = "e1", x: str = "noise_px", x_transform=None, x_label=None,
+                      methods=None):
+    """Plot the mean of ``key`` over seeds against ``x`` for each method, with the spread (16-84 %)."""
+    methods = methods or list(dict.fromkeys(r["method"] for r in rows))
+    for method in methods:
+        sel = [r for r in rows if r["method"] == method]
+        xs = sorted({r[x] for r in sel})
+        vals = [np.array([r[key] for r in sel if r[x] == xv], float) for xv in xs]
+        mean = np.array([np.nanmean(v) if np.isfinite(v).any() else np.nan for v in vals])
+        lo = np.array([np.nanpercentile(v, 16) if np.isfinite(v).any() else np.nan for v in vals])
+        hi = np.array([np.nanpercentile(v, 84) if np.isfinite(v).any() else np.nan for v in vals])
+        xplot = np.array([x_transform(v) for v in xs]) if x_transform else np.array(xs)
+        line, = ax.plot(xplot, mean, marker="o", ms=3, label=method)
+        ax.fill_between(xplot, lo, hi, color=line.get_color(), alpha=0.12)
+    ax.set_xlabel(x_label or x)
+    ax.set_ylabel(key)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)

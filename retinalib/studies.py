@@ -8,7 +8,7 @@ import warnings
 import numpy as np
 
 from retinalib.errors import RetinalibError
-from retinalib.metrics import registration_error
+from retinalib.metrics import align_to_truth, registration_error
 from retinalib.pipeline import reconstruct_curvature
 from retinalib.surface.curvature import curvature
 from retinalib.synthetic.scene import SceneConfig, make_scene
@@ -24,8 +24,12 @@ def true_curvature(scene):
                      horizontal_hint=scene.cameras[0].rotation[0])
 
 
-def evaluate(scene, method: str, distortion_model=None, rho: float = 1.0, sphere_weight: float = 0.0) -> dict:
+def evaluate(scene, method: str, distortion_model=None, rho: float = 1.0, sphere_weight: float = 0.0,
+             keep_points: bool = False) -> dict:
     """Run the pipeline on ``scene`` and return e1, e2, curvature errors and diagnostics.
+
+    With ``keep_points`` the row also holds ``aligned_points`` (the reconstruction after the
+    Horn alignment onto the truth) and ``per_point_error`` (same units as the truth, mm).
 
     A failed upgrade is not an exception here: it is recorded (``upgrade_failed``) with
     the metrics of the collapsed result, so sweeps show failures instead of hiding them.
@@ -41,6 +45,10 @@ def evaluate(scene, method: str, distortion_model=None, rho: float = 1.0, sphere
         except RetinalibError as exc:
             return {"failed": str(exc), "e1": np.nan, "e2": np.nan, "curvature_error_deg": np.nan}
     flat = res.upgrade.flatness < 1e-3
+    extra = {}
+    if keep_points:
+        aligned = align_to_truth(res.points, scene.points_mm)
+        extra = {"aligned_points": aligned, "per_point_error": np.linalg.norm(aligned - scene.points_mm, axis=1)}
     return {
         "e1": registration_error(res.points, scene.points_mm),
         "e2": res.surface_error,
@@ -54,10 +62,12 @@ def evaluate(scene, method: str, distortion_model=None, rho: float = 1.0, sphere
         "reprojection_rms_px": np.nan if res.bundle is None else res.bundle.reprojection_rms_px,
         "iterations": 0 if res.bundle is None else res.bundle.iterations,
         "runtime_s": res.runtime_s,
+        "bundle_runtime_s": 0.0 if res.bundle is None else res.bundle.runtime_s,
         "upgrade_conditioning": res.upgrade.conditioning,
         "upgrade_flatness": res.upgrade.flatness,
         "upgrade_failed": bool(flat),
         "distortion_k": res.distortion_k.tolist(),
+        **extra,
     }
 
 
@@ -83,3 +93,26 @@ def summarise(rows, key: str = "e1") -> dict:
     for row in rows:
         out.setdefault((row["method"], row["noise_px"]), []).append(row.get(key, np.nan))
     return {k: float(np.nanmean(v)) if np.isfinite(v).any() else float("nan") for k, v in out.items()}
+
+
+#: The paper's four conditions (fig. 7): name -> (distortion on?, noise swept?)
+PAPER_CONDITIONS = {"clean": (False, False), "noise only": (False, True), "distortion only": (True, False),
+                    "noise and distortion": (True, True)}
+
+
+def noise_levels_px(max_variance: float = 10.0, n_levels: int = 11) -> list[float]:
+    """Return noise standard deviations whose variances are evenly spaced in [0, max_variance] (fig. 7's axis).
+
+    >>> [round(s, 3) for s in noise_levels_px(4.0, 3)]
+    [0.0, 1.414, 2.0]
+    """
+    return [float(np.sqrt(v)) for v in np.linspace(0.0, max_variance, n_levels)]
+
+
+def median_runtimes(rows) -> dict:
+    """Return {method: median pipeline runtime in seconds} over rows."""
+    out: dict = {}
+    for row in rows:
+        if np.isfinite(row.get("runtime_s", np.nan)):
+            out.setdefault(row["method"], []).append(row["runtime_s"])
+    return {k: float(np.median(v)) for k, v in out.items()}
