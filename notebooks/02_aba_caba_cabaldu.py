@@ -233,9 +233,11 @@ def mean_e1(family, distorted, method):
 for family in FAMILIES:
     for distorted in (False, True):
         aba, caba, ldu = (mean_e1(family, distorted, m) for m in ("ABA", "CABA", "CABA-LDU(2)"))
+        verdict = "CABA <= ABA, as the paper says" if caba <= aba else "CABA > ABA, against the paper"
+        if min(aba, caba) > 0.1:
+            verdict += "; but both fail (e1 > 0.1), so the ordering carries no information"
         print(f"- {family}, {'with' if distorted else 'without'} distortion: mean e1 ABA {aba:.4f}, CABA {caba:.4f} "
-              f"({'CABA <= ABA: agrees' if caba <= aba else 'CABA > ABA: disagrees'} with the paper), CABA-LDU(2) "
-              f"{ldu:.4f} ({'<= CABA' if ldu <= caba else '> CABA'}).")
+              f"({verdict}); CABA-LDU(2) {ldu:.4f} ({'<=' if ldu <= caba else '>'} CABA).")
 print("- With exact affine cameras ABA equals the factorization: the SVD is already the maximum-likelihood affine "
       "estimate for Gaussian noise, so only the prior (CABA) can remove noise.")
 print(f"- Bundle adjustment of 4 x {N_POINTS} takes {bundle_s['CABA-LDU(2)'] * 1e3:.0f} ms for CABA-LDU(2) here, "

@@ -1,4 +1,4 @@
-"""Notebooks: the text source and the .ipynb agree, and each runs headless in quick mode."""
+"""Notebooks: text source and .ipynb agree, each runs headless in quick mode, key numbers hold."""
 
 import json
 from pathlib import Path
@@ -6,12 +6,13 @@ from pathlib import Path
 import jupytext
 import pytest
 
-from retinalib.reports import notebook_sources
+from retinalib.reports import execute_notebook, notebook_sources, write_index
+from retinalib.reproduction import write_reproduction_table
 
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def _code_and_markdown(nb):
+def _cells(nb):
     return [(c.cell_type, c.source.strip()) for c in nb.cells]
 
 
@@ -20,36 +21,92 @@ def test_ipynb_pair_matches_text_source(source):
     pair = source.with_suffix(".ipynb")
     assert pair.exists(), f"{pair.name} missing: run `jupytext --sync {source.name}`"
     stored = jupytext.read(pair)
-    assert _code_and_markdown(stored) == _code_and_markdown(jupytext.read(source)), \
+    assert _cells(stored) == _cells(jupytext.read(source)), \
         f"{pair.name} drifted from {source.name}: run `jupytext --sync {source.name}`"
     assert all(not c.get("outputs") for c in stored.cells if c.cell_type == "code"), "outputs must not be committed"
 
 
-@pytest.fixture
-def reports_tmp(tmp_path, monkeypatch):
-    monkeypatch.setenv("RETINALIB_REPORTS", str(tmp_path / "reports"))
-    return tmp_path / "reports"
+@pytest.mark.parametrize("source", notebook_sources(), ids=lambda p: p.stem)
+def test_parameters_cell_holds_literals_only(source):
+    import ast
 
-
-def test_notebook_01_quick_run_outputs(reports_tmp, tmp_path):
-    source = ROOT / "notebooks" / "01_synthetic_sphere.py"
     nb = jupytext.read(source)
-    out_dir = tmp_path / "set"
-    # run through the same driver as the main job, with the output folder redirected
-    import papermill
+    cells = [c for c in nb.cells if "parameters" in c.metadata.get("tags", [])]
+    assert len(cells) == 1, "exactly one cell tagged 'parameters'"
+    for node in ast.parse(cells[0].source).body:
+        assert isinstance(node, ast.Assign) and isinstance(node.value, ast.Constant), ast.unparse(node)
+    assert "QUICK" in cells[0].source
 
-    papermill.execute_notebook(nb, str(tmp_path / "01.ipynb"), parameters={"QUICK": True, "OUT_DIR": str(out_dir)},
-                               kernel_name="retinalib", cwd=str(source.parent), progress_bar=False)
-    figs = reports_tmp / "figures" / "01_synthetic_sphere"
-    tables = reports_tmp / "tables" / "01_synthetic_sphere"
+
+@pytest.fixture(scope="module")
+def quick_reports(tmp_path_factory):
+    """Run every notebook in quick mode through the main job's driver, into a temporary reports folder."""
+    reports = tmp_path_factory.mktemp("reports")
+    mp = pytest.MonkeyPatch()
+    mp.setenv("RETINALIB_REPORTS", str(reports))
+    try:
+        for source in notebook_sources():
+            params = {"OUT_DIR": str(reports / "set")} if source.stem.startswith("01") else {}
+            execute_notebook(source, quick=True, reports=reports, parameters=params)
+        write_reproduction_table(reports)
+        write_index(reports)
+    finally:
+        mp.undo()
+    return reports
+
+
+def _table(reports, notebook, name):
+    return json.loads((reports / "tables" / notebook / f"{name}.json").read_text())
+
+
+def test_notebook_01_outputs(quick_reports):
+    figs = quick_reports / "figures" / "01_synthetic_sphere"
     for name in ("scene_3d.png", "synthetic_images.png", "synthetic_images.csv"):
         assert (figs / name).stat().st_size > 1000
-    validity = json.loads((tables / "affine_validity.json").read_text())
+    validity = _table(quick_reports, "01_synthetic_sphere", "affine_validity")
     paper = [r["delta_over_dz"] for r in validity if r["set"].startswith("90")]
     real = [r["delta_over_dz"] for r in validity if r["set"].startswith("40")]
     assert min(paper) > max(real)  # the 90-degree cap is far deeper than an ETDRS field
     assert 0.03 < min(real) < 0.12
-    sv = json.loads((tables / "w_singular_values.json").read_text())
+    sv = _table(quick_reports, "01_synthetic_sphere", "w_singular_values")
     assert sv[2]["sigma4_over_sigma3"] < 1e-9 < sv[1]["sigma4_over_sigma3"]
-    manifest = json.loads((out_dir / "manifest.json").read_text())
+    manifest = json.loads((quick_reports / "set" / "manifest.json").read_text())
     assert manifest["config"]["arc_deg"] == 90.0 and manifest["seed"] == 0
+
+
+def test_notebook_02_quick_sweep_orderings(quick_reports):
+    nb = "02_aba_caba_cabaldu"
+    for name in ("fig6_surfaces", "fig7_affine_90", "fig7_perspective_90", "fig7_perspective_40", "fig8_per_point"):
+        assert (quick_reports / "figures" / nb / f"{name}.png").stat().st_size > 1000
+    summary = _table(quick_reports, nb, "e1_summary")
+
+    def e1(family, distorted, method):
+        return next(r["mean_e1"] for r in summary if r["family"] == family and r["distortion"] == distorted
+                    and r["method"] == method)
+
+    for distorted in (False, True):  # where the affine model holds, the prior helps
+        assert e1("affine_90", distorted, "CABA") < e1("affine_90", distorted, "ABA")
+        assert e1("affine_90", distorted, "CABA") < 0.05
+    # on the ETDRS-sized perspective cap only the distortion update gives a usable shape
+    assert e1("perspective_40", True, "CABA-LDU(2)") < e1("perspective_40", True, "CABA")
+    runtimes = _table(quick_reports, nb, "runtimes")
+    assert {r["method"] for r in runtimes} == {"ABA", "CABA", "CABA-LDU(2)"}
+    assert all(r["bundle_adjustment_s"] < r["paper_matlab_s"] for r in runtimes)
+
+
+def test_notebook_03_model_selection(quick_reports):
+    nb = "03_distortion_model_selection"
+    selection = _table(quick_reports, nb, "selection")
+    assert len(selection) == 5
+    # BIC (our addition) identifies the true model at least as often as e2 (the paper's criterion)
+    assert sum(s["bic_right"] for s in selection) >= max(4, sum(s["e2_right"] for s in selection))
+    e2 = {r["set"]: r for r in _table(quick_reports, nb, "table2_e2")}
+    assert e2["low-order radial"]["LDU(2)"] < 0.1 * e2["low-order radial"]["CABA"]
+
+
+def test_reproduction_table_and_index(quick_reports):
+    text = (quick_reports / "tables" / "reproduction.md").read_text()
+    assert "| claim | paper | ours | verdict | note |" in text
+    assert text.count("\n| ") >= 10 and "disagree" in text and "agree" in text
+    index = (quick_reports / "index.md").read_text()
+    assert "fig7_perspective_40.png" in index and "reproduction.md" in index

@@ -1,0 +1,101 @@
+"""The reproduction table: each quantitative claim of the paper the notebooks test, the paper's value, ours.
+
+Built from the tables the notebooks write (never by hand), as
+``reports/tables/reproduction.md``. Disagreements stay in the table with the reason.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from retinalib.io import atomic_write_text
+
+
+def _load(tables: Path, notebook: str, name: str):
+    path = tables / notebook / f"{name}.json"
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def _e1(summary, family, distorted, method):
+    return next(r["mean_e1"] for r in summary if r["family"] == family and r["distortion"] == distorted
+                and r["method"] == method)
+
+
+def claims(tables: Path) -> list[dict]:
+    """Return the claim rows (claim, paper, ours, verdict, note) from the notebook tables under ``tables``."""
+    rows = []
+    validity = _load(tables, "01_synthetic_sphere", "affine_validity")
+    if validity:
+        for prefix, label in (("90", "paper's 90° synthetic cap"), ("40", "ETDRS-sized 40° cap")):
+            vals = [r["delta_over_dz"] for r in validity if r["set"].startswith(prefix)]
+            if vals:
+                lo, hi = min(vals), max(vals)
+                rows.append({"claim": f"relative depth δ/Dz (eq. 7), {label}", "paper": "3–6 % for ETDRS",
+                             "ours": f"{lo:.1%}–{hi:.1%}", "verdict": "agree" if hi <= 0.065 else "disagree",
+                             "note": "the paper's synthetic cap is far deeper than one ETDRS field" if prefix == "90"
+                             else "a realistic cap is near the top of the paper's range"})
+    summary = _load(tables, "02_aba_caba_cabaldu", "e1_summary")
+    if summary:
+        for family in dict.fromkeys(r["family"] for r in summary):
+            for distorted in (False, True):
+                aba, caba, ldu = (_e1(summary, family, distorted, m) for m in ("ABA", "CABA", "CABA-LDU(2)"))
+                cond = "noise and distortion" if distorted else "noise only"
+                failed = min(aba, caba) > 0.1
+                rows.append({"claim": f"fig. 7: e1 of CABA <= ABA ({family}, {cond})", "paper": "CABA below ABA",
+                             "ours": f"ABA {aba:.4f}, CABA {caba:.4f}",
+                             "verdict": "disagree" if failed or caba > aba else "agree",
+                             "note": "both fail under perspective (affine misfit, upgrade collapse)" if failed else ""})
+                if distorted:
+                    rows.append({"claim": f"fig. 7b: e1 of CABA-LDU <= CABA ({family}, with distortion)",
+                                 "paper": "CABA-LDU below CABA", "ours": f"CABA {caba:.4f}, CABA-LDU(2) {ldu:.4f}",
+                                 "verdict": "agree" if ldu <= caba and ldu < 0.1 else "disagree",
+                                 "note": "" if ldu < 0.1 else "CABA-LDU(2) also fails here"})
+    runtimes = _load(tables, "02_aba_caba_cabaldu", "runtimes")
+    if runtimes:
+        for r in runtimes:
+            rows.append({"claim": f"run time of {r['method']}, 4 views x 300 points", "paper": f"{r['paper_matlab_s']:.0f} s (Matlab)",
+                         "ours": f"{r['bundle_adjustment_s'] * 1e3:.0f} ms", "verdict": "agree (faster)",
+                         "note": "not comparable hardware; ours is numpy with a Schur-complement solver"})
+    e2 = _load(tables, "03_distortion_model_selection", "table2_e2")
+    selection = _load(tables, "03_distortion_model_selection", "selection")
+    if e2 and selection:
+        ldu_models = [k for k in e2[0] if k.startswith("LDU")]
+        n_all = sum(s["all_ldu_beat_caba_e2"] for s in selection)
+        rows.append({"claim": "table II: every LDU model beats CABA by e2", "paper": "all six sets",
+                     "ours": f"{n_all} of {len(selection)} synthetic sets", "verdict": "agree" if n_all == len(selection)
+                     else "disagree", "note": "a model that cannot express the true distortion does not help"})
+        radial = [r for r in e2 if r["set"] in ("low-order radial", "full radial", "paper k")]
+        helps = [float(np.mean([r["CABA"] / r[m] for r in radial])) for m in ("LDU(3)", "LDU(4)")]
+        rows.append({"claim": "table II: tangential models help little", "paper": "LDU(3), LDU(4) close to CABA",
+                     "ours": f"e2 gain CABA/LDU(3) {helps[0]:.2f}x, CABA/LDU(4) {helps[1]:.2f}x on radial sets",
+                     "verdict": "agree" if max(helps) < 2.0 else "disagree", "note": ""})
+        paper_k = next((s for s in selection if s["set"] == "paper k"), None)
+        if paper_k:
+            rows.append({"claim": "table II: LDU(2) (kc1 only) is best", "paper": "LDU(2)",
+                         "ours": f"e2 picks {paper_k['selected_by_e2']}, BIC picks {paper_k['selected_by_bic']} "
+                                 "(synthetic paper k)",
+                         "verdict": "agree" if paper_k["selected_by_e2"] == "LDU(2)" else "disagree",
+                         "note": "on synthetic data with all five coefficients the full model is right; the paper's "
+                                 "real sets may have mostly kc1"})
+        n_bic = sum(s["bic_right"] for s in selection)
+        rows.append({"claim": "(added) BIC picks the smallest model containing the truth", "paper": "not in paper",
+                     "ours": f"{n_bic} of {len(selection)} sets (e2: {sum(s['e2_right'] for s in selection)})",
+                     "verdict": "n/a", "note": f"models compared: CABA, {', '.join(ldu_models)}"})
+    return rows
+
+
+def write_reproduction_table(reports: Path) -> Path:
+    """Write ``reports/tables/reproduction.md`` from the notebook tables; return its path."""
+    tables = reports / "tables"
+    rows = claims(tables)
+    lines = ["# Reproduction of the paper's quantitative claims", "",
+             "Regenerated from the notebook tables by `retinalib.reproduction`; do not edit by hand.", "",
+             "| claim | paper | ours | verdict | note |", "|---|---|---|---|---|"]
+    lines += [f"| {r['claim']} | {r['paper']} | {r['ours']} | {r['verdict']} | {r['note']} |" for r in rows]
+    tables.mkdir(parents=True, exist_ok=True)
+    path = tables / "reproduction.md"
+    atomic_write_text(path, "\n".join(lines) + "\n")
+    return path
