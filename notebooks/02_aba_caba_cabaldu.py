@@ -30,7 +30,8 @@
 # **Figures and tables made here:** `fig6_surfaces.png` (original vs CABA surface),
 # `fig7_<family>.png` (e1 against noise variance, without and with distortion),
 # `fig8_per_point.png` (per-point errors ABA vs CABA, CABA vs CABA-LDU), `e1_summary.csv`,
-# `runtimes.csv` (beside the paper's Matlab 6/15/55 s), `conditioning.csv`.
+# `conditioning.csv`, and `reports/benchmarks/02_aba_caba_cabaldu/runtimes.csv` (beside the
+# paper's Matlab 6/15/55 s; timings live with the benchmarks because they vary between runs).
 
 # %% tags=["parameters"]
 SEED = 0
@@ -169,6 +170,7 @@ for r_idx, family in enumerate(["affine_90", "perspective_40"]):
         below = float(np.mean(err[ym] < err[xm]))
         ax.set(xlabel=f"{xm} error (mm)", ylabel=f"{ym} error (mm)", xlim=(0, lim), ylim=(0, lim),
                title=f"{family}: {below:.0%} of points better with {ym}")
+        ax.title.set_fontsize(9)
     fig8_rows += [{"family": family, "point": j, **{f"{m}_error_mm": float(e[j]) for m, e in err.items()}}
                   for j in range(len(scene.points_mm))]
 save_figure(fig, NOTEBOOK, "fig8_per_point", "Fig. 8: per-point 3-D error, ABA vs CABA and CABA vs CABA-LDU(2), "
@@ -190,7 +192,7 @@ bundle_s = {label: float(np.median([r["bundle_runtime_s"] for r in all_rows
 runtimes = [{"method": m, "paper_matlab_s": paper_s[m], "bundle_adjustment_s": bundle_s[m],
              "pipeline_s": pipeline_s[m], "speed_up_vs_paper": paper_s[m] / bundle_s[m]} for m in paper_s]
 save_table(runtimes, NOTEBOOK, "runtimes", "Median run time (4 views x 300 points, perspective 90° set) beside the "
-           "paper's Matlab times")
+           "paper's Matlab times", section="benchmarks")
 for r in runtimes:
     print(f"{r['method']:12s} paper {r['paper_matlab_s']:5.1f} s   ours {r['bundle_adjustment_s'] * 1e3:7.1f} ms (BA), "
           f"{r['pipeline_s'] * 1e3:7.1f} ms (pipeline)")

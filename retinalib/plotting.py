@@ -1,7 +1,9 @@
 """Figure style and the one helper that saves every figure and table under ``reports/``.
 
 Figures go to ``reports/figures/<notebook>/NAME.png`` with the numbers behind them in
-``NAME.csv``; tables to ``reports/tables/<notebook>/NAME.csv`` and ``NAME.json``. Each
+``NAME.csv``; tables to ``reports/tables/<notebook>/NAME.csv`` and ``NAME.json``; timings to
+``reports/benchmarks/<notebook>/`` (they differ from run to run; everything else is identical
+for the same seeds). Each
 folder keeps ``captions.json`` (file name -> one-line caption) for ``reports/index.md``.
 All files are written atomically.
 """
@@ -38,9 +40,15 @@ def _atomic_bytes(path: Path, data: bytes) -> None:
     os.replace(tmp, path)
 
 
-def save_table(rows: list[dict], notebook: str, name: str, caption: str) -> Path:
-    """Save ``rows`` (list of flat dicts) as ``NAME.csv`` and ``NAME.json`` for ``notebook``; return the CSV path."""
-    folder = reports_dir() / "tables" / notebook
+def save_table(rows: list[dict], notebook: str, name: str, caption: str, section: str = "tables") -> Path:
+    """Save ``rows`` (list of flat dicts) as ``NAME.csv`` and ``NAME.json`` for ``notebook``; return the CSV path.
+
+    ``section="benchmarks"`` files timings under ``reports/benchmarks/<notebook>/`` instead, so
+    that ``reports/tables/`` stays identical between runs with the same seeds.
+    """
+    if section not in ("tables", "benchmarks"):
+        raise ValueError(f"section must be 'tables' or 'benchmarks', got {section!r}")
+    folder = reports_dir() / section / notebook
     folder.mkdir(parents=True, exist_ok=True)
     header = list(rows[0]) if rows else []
     for row in rows:

@@ -36,7 +36,7 @@ def claims(tables: Path) -> list[dict]:
                 rows.append({"claim": f"relative depth δ/Dz (eq. 7), {label}", "paper": "3–6 % for ETDRS",
                              "ours": f"{lo:.1%}–{hi:.1%}", "verdict": "agree" if hi <= 0.065 else "disagree",
                              "note": "the paper's synthetic cap is far deeper than one ETDRS field" if prefix == "90"
-                             else "a realistic cap is near the top of the paper's range"})
+                             else "the cap four 30° views share reaches and passes the top of the paper's range"})
     summary = _load(tables, "02_aba_caba_cabaldu", "e1_summary")
     if summary:
         for family in dict.fromkeys(r["family"] for r in summary):
@@ -52,13 +52,17 @@ def claims(tables: Path) -> list[dict]:
                     rows.append({"claim": f"fig. 7b: e1 of CABA-LDU <= CABA ({family}, with distortion)",
                                  "paper": "CABA-LDU below CABA", "ours": f"CABA {caba:.4f}, CABA-LDU(2) {ldu:.4f}",
                                  "verdict": "agree" if ldu <= caba and ldu < 0.1 else "disagree",
-                                 "note": "" if ldu < 0.1 else "CABA-LDU(2) also fails here"})
-    runtimes = _load(tables, "02_aba_caba_cabaldu", "runtimes")
+                                 "note": "CABA-LDU(2) also fails here" if ldu >= 0.1 else (
+                                     "equal within 5 %: kc1 alone barely models the paper's k" if ldu > 0.95 * caba
+                                     else "")})
+    runtimes = _load(tables.parent / "benchmarks", "02_aba_caba_cabaldu", "runtimes")
     if runtimes:
-        for r in runtimes:
-            rows.append({"claim": f"run time of {r['method']}, 4 views x 300 points", "paper": f"{r['paper_matlab_s']:.0f} s (Matlab)",
-                         "ours": f"{r['bundle_adjustment_s'] * 1e3:.0f} ms", "verdict": "agree (faster)",
-                         "note": "not comparable hardware; ours is numpy with a Schur-complement solver"})
+        for r in runtimes:  # rounded to a bound so that the table is identical between runs
+            bound = next(b for b in (0.01, 0.1, 1.0, 10.0, np.inf) if r["bundle_adjustment_s"] < b)
+            rows.append({"claim": f"run time of {r['method']}, 4 views x 300 points",
+                         "paper": f"{r['paper_matlab_s']:.0f} s (Matlab)", "ours": f"under {bound:g} s",
+                         "verdict": "agree (faster)" if bound <= r["paper_matlab_s"] else "disagree",
+                         "note": "medians in reports/benchmarks/02_aba_caba_cabaldu/runtimes.csv; other hardware"})
     e2 = _load(tables, "03_distortion_model_selection", "table2_e2")
     selection = _load(tables, "03_distortion_model_selection", "selection")
     if e2 and selection:

@@ -89,7 +89,7 @@ def test_notebook_02_quick_sweep_orderings(quick_reports):
         assert e1("affine_90", distorted, "CABA") < 0.05
     # on the ETDRS-sized perspective cap only the distortion update gives a usable shape
     assert e1("perspective_40", True, "CABA-LDU(2)") < e1("perspective_40", True, "CABA")
-    runtimes = _table(quick_reports, nb, "runtimes")
+    runtimes = json.loads((quick_reports / "benchmarks" / nb / "runtimes.json").read_text())
     assert {r["method"] for r in runtimes} == {"ABA", "CABA", "CABA-LDU(2)"}
     assert all(r["bundle_adjustment_s"] < r["paper_matlab_s"] for r in runtimes)
 

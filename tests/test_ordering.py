@@ -4,6 +4,8 @@ Measured numbers and the explanation (bas-relief ambiguity, perspective) are in 
 closing note of the core issue and in notebook 02.
 """
 
+import json
+
 import numpy as np
 import pytest
 
@@ -57,3 +59,11 @@ def test_perspective_with_distortion_ldu_beats_caba_and_aba(perspective_distorte
     # and its curvature is far closer to the truth, though not within a degree
     assert _pooled(perspective_distorted_rows, "CABA-LDU(2)", "curvature_error_deg") < 0.5 * _pooled(
         perspective_distorted_rows, "CABA", "curvature_error_deg")
+
+
+def test_same_seed_gives_identical_rows():
+    base = SceneConfig(arc_deg=40.0, distortion_k=PAPER_DISTORTION_K, n_points=60)
+    timing = {"runtime_s", "bundle_runtime_s"}
+    a, b = (json.dumps([{k: v for k, v in r.items() if k not in timing} for r in sweep(base, (1.0,), (3, 4), METHODS)])
+            for _ in range(2))  # json: NaN compares equal to NaN
+    assert a == b
