@@ -121,6 +121,7 @@ class BundleProblem:
         free[:N_CAMERA] = False  # camera 0
         free[N_CAMERA:N_CAMERA + 4] = False  # camera 1: first row and t_x
         self.free = free
+        self.free_index = np.flatnonzero(free)
 
     # ------------------------------------------------------------ packing
     def pack(self, cameras, k_free=None, quadric: Quadric | None = None) -> np.ndarray:
@@ -244,6 +245,7 @@ class BundleProblem:
         a = cameras[:, :, :3]
         p = project_affine(cameras, points)
         xh = np.concatenate([points, np.ones((n, 1))], axis=1)  # (n, 4)
+        outer = (xh[:, :, None] * xh[:, None, :]).reshape(n, 16)
         big_p = self.n_global
         u = np.zeros((big_p, big_p))
         gc = np.zeros(big_p)
@@ -268,15 +270,11 @@ class BundleProblem:
             m[..., 0, 0] = jd[..., 0, 0] ** 2 + jd[..., 1, 0] ** 2
             m[..., 1, 1] = jd[..., 0, 1] ** 2 + jd[..., 1, 1] ** 2
             m[..., 0, 1] = m[..., 1, 0] = jd[..., 0, 0] * jd[..., 0, 1] + jd[..., 1, 0] * jd[..., 1, 1]
-            xt = xh.T  # (4, n)
-            for s_ in range(2):
-                for t_ in range(s_, 2):
-                    blk = np.matmul(xt[None] * m[:, None, :, s_, t_], xh)  # (v, 4, 4)
-                    for i in range(v):
-                        base = i * N_CAMERA
-                        u[base + 4 * s_:base + 4 * s_ + 4, base + 4 * t_:base + 4 * t_ + 4] = blk[i]
-                        if t_ != s_:
-                            u[base + 4 * t_:base + 4 * t_ + 4, base + 4 * s_:base + 4 * s_ + 4] = blk[i].T
+            # U_cc[i] = sum_n kron(M_in, [X,1][X,1]^T): one GEMM over points for all cameras
+            ucc = np.matmul(m.reshape(v, n, 4).transpose(0, 2, 1), outer).reshape(v, 2, 2, 4, 4)
+            ucc = ucc.transpose(0, 1, 3, 2, 4).reshape(v, N_CAMERA, N_CAMERA)
+            for i in range(v):
+                u[i * N_CAMERA:(i + 1) * N_CAMERA, i * N_CAMERA:(i + 1) * N_CAMERA] = ucc[i]
             g_mat = np.matmul(m, a[:, None])  # (v, n, 2, 3) = M A
             vblk = np.tensordot(a, g_mat, axes=([0, 1], [0, 2])).transpose(1, 0, 2)  # sum_i A_i^T M A_i
             h = np.einsum("inrs,inrk->insk", jd, jk)  # J_d^T J_k (v, n, 2, nk)
@@ -305,7 +303,7 @@ class BundleProblem:
             gc[qs] = jq.T @ e
             vblk += jx[:, :, None] * jx[:, None, :]
             gp = gp + jx * e[:, None]
-        return NormalEquations(u, gc, Coupling(xh, gv, rk, jq, jx), vblk, gp)
+        return NormalEquations(u, gc, Coupling(xh, gv, rk, jq, jx, outer), vblk, gp)
 
 
 class Coupling:
@@ -317,8 +315,9 @@ class Coupling:
     Schur complement use GEMMs of size O(n v^2) instead of O(n P^2).
     """
 
-    def __init__(self, xh, gv, rk, jq=None, jx=None):
+    def __init__(self, xh, gv, rk, jq=None, jx=None, outer=None):
         self.xh, self.gv, self.rk, self.jq, self.jx = xh, gv, rk, jq, jx
+        self.outer = (xh[:, :, None] * xh[:, None, :]).reshape(len(xh), 16) if outer is None else outer
 
     def dense(self) -> np.ndarray:
         """Return W as (n, P, 3); for tests."""
@@ -347,6 +346,11 @@ class NormalEquations:
 
     def __init__(self, u, gc, coupling: Coupling, vblk, gp):
         self.u, self.gc, self.coupling, self.vblk, self.gp = u, gc, coupling, vblk, gp
+        # Marquardt's damping scales, floored so that a zero diagonal still gets damped
+        diag_u = np.diag(u)
+        self.damp_u = np.maximum(diag_u, 1e-12 * max(diag_u.max(), 1.0))
+        diag_v = np.einsum("naa->na", vblk)
+        self.damp_v = np.maximum(diag_v, 1e-12 * max(diag_v.max(), 1.0))
 
 
 def _inverse_3x3(m: np.ndarray) -> np.ndarray:
@@ -376,8 +380,7 @@ def _schur(coupling: Coupling, v_inv: np.ndarray, gp: np.ndarray):
     nr = nk + (N_QUADRIC if coupling.jq is not None else 0)
     gb = np.matmul(gv, v_inv)  # (n, 2v, 3): G V^-1
     t = np.matmul(gb, gv.transpose(0, 2, 1))  # (n, 2v, 2v)
-    outer = (xh[:, :, None] * xh[:, None, :]).reshape(n, 16)
-    cc = (t.reshape(n, -1).T @ outer).reshape(two_v, two_v, 4, 4).transpose(0, 2, 1, 3).reshape(nc, nc)
+    cc = (t.reshape(n, -1).T @ coupling.outer).reshape(two_v, two_v, 4, 4).transpose(0, 2, 1, 3).reshape(nc, nc)
     s = np.empty((nc + nr, nc + nr))
     s[:nc, :nc] = cc
     z = np.einsum("nka,na->nk", gb, gp)  # G V^-1 gp, (n, 2v)
@@ -406,11 +409,10 @@ def _schur(coupling: Coupling, v_inv: np.ndarray, gp: np.ndarray):
 
 def _solve_step(problem: BundleProblem, ne: NormalEquations, lam: float):
     """Return the damped Gauss-Newton step (dg, dpoints, predicted decrease) by the Schur complement."""
-    free = problem.free
-    du = np.maximum(np.diag(ne.u), 1e-12 * max(np.diag(ne.u).max(), 1.0))
-    dv = np.einsum("naa->na", ne.vblk)
-    dv = np.maximum(dv, 1e-12 * max(dv.max(), 1.0))
-    v_d = ne.vblk + lam * dv[:, :, None] * np.eye(3)
+    free = problem.free_index
+    du, dv = ne.damp_u, ne.damp_v
+    v_d = ne.vblk.copy()
+    v_d[:, [0, 1, 2], [0, 1, 2]] += lam * dv
     v_inv = np.linalg.inv(v_d) if len(v_d) < 2000 else _inverse_3x3(v_d)  # LAPACK is faster for few points
     reduced, rhs_w = _schur(ne.coupling, v_inv, ne.gp)
     s = ne.u + lam * np.diag(du) - reduced
