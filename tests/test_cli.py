@@ -133,3 +133,14 @@ def test_console_command_has_no_traceback(tmp_path):
                           capture_output=True, text=True)
     assert proc.returncode == 2
     assert "Traceback" not in proc.stderr and proc.stderr.count("\n") == 1
+
+
+def test_collapsed_upgrade_is_reported_not_returned(tmp_path, capsys):
+    """Perspective ETDRS views, plain ABA: the depth axis collapses; the CLI says so instead of writing a plane."""
+    scene = make_scene(SceneConfig(arc_deg=40.0), seed=0)
+    path = _write_csv(tmp_path / "c.csv", observations_to_rows(scene.observations_px))
+    out = tmp_path / "out"
+    code = main(["curvature", str(path), "--image-size", "1000", "1000", "--method", "aba", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert code == 2 and "collapsed the depth axis" in err and err.count("\n") == 1
+    assert not out.exists()

@@ -172,6 +172,14 @@ class BundleProblem:
         r = self.residuals(g, points)
         return 0.5 * float(r @ r)
 
+    def retract(self, g, dg):
+        """Return the parameters after the step ``dg`` (all of them are additive here)."""
+        return g + dg
+
+    def reprojection_rms_px(self, g, points) -> float:
+        pred, _ = self.predict(g, points)
+        return float(np.sqrt(np.mean(np.sum((pred - self.obs) ** 2, axis=-1))))
+
     def linearise(self, g, points):
         """Return residual blocks and analytic Jacobians.
 
@@ -328,6 +336,10 @@ class Coupling:
             parts.append(self.jq[:, :, None] * self.jx[:, None, :])
         return np.concatenate(parts, axis=1)
 
+    def schur(self, v_inv, gp):
+        """Return sum_j W_j V_j^-1 W_j^T and sum_j W_j V_j^-1 gp_j; see :func:`_schur`."""
+        return _schur(self, v_inv, gp)
+
     def times(self, dg) -> np.ndarray:
         """Return W_j^T dg for every point, (n, 3)."""
         two_v, nk = self.gv.shape[1], self.rk.shape[1]
@@ -414,7 +426,7 @@ def _solve_step(problem: BundleProblem, ne: NormalEquations, lam: float):
     v_d = ne.vblk.copy()
     v_d[:, [0, 1, 2], [0, 1, 2]] += lam * dv
     v_inv = np.linalg.inv(v_d) if len(v_d) < 2000 else _inverse_3x3(v_d)  # LAPACK is faster for few points
-    reduced, rhs_w = _schur(ne.coupling, v_inv, ne.gp)
+    reduced, rhs_w = ne.coupling.schur(v_inv, ne.gp)
     s = ne.u + lam * np.diag(du) - reduced
     rhs = -ne.gc + rhs_w
     dg = np.zeros(problem.n_global)
@@ -434,18 +446,35 @@ def _solve_step(problem: BundleProblem, ne: NormalEquations, lam: float):
     return dg, dpts, 0.5 * (-grad_dot + damp)
 
 
-def adjust(problem: BundleProblem, cameras, points, quadric: Quadric | None = None, k_free=None,
-           max_iterations: int = 100, ftol: float = 1e-5, xtol: float = 1e-10) -> BundleResult:
-    """Run Levenberg-Marquardt on ``problem`` from the given start; return a :class:`BundleResult`.
+@dataclass
+class SolverResult:
+    """Outcome of :func:`levenberg_marquardt`: final global parameters and points, and how it got there."""
 
-    Stops when the relative cost decrease of an accepted step is below ``ftol``, the
-    step is below ``xtol`` relative to the parameters, or after ``max_iterations``.
-    ``ftol = 1e-5`` because on perspective data CABA's Gauss-Newton steps converge only
-    linearly along the poorly determined ellipsoid (measured: ~4 % less cost per step,
-    i.e. the remaining decrease is ~2e-4 of the cost); exact data converge quadratically.
+    g: np.ndarray
+    points: np.ndarray
+    cost_history: list[float]
+    iterations: int
+    converged: bool
+    status: str
+    runtime_s: float
+    normal_equations: object = None  # at the solution, undamped: for covariances
+
+
+def levenberg_marquardt(problem, g0, points, max_iterations: int = 100, ftol: float = 1e-5, xtol: float = 1e-10,
+                        keep_normal_equations: bool = False) -> SolverResult:
+    """Minimise ``problem.cost`` by Levenberg-Marquardt with the Schur complement on the points.
+
+    ``problem`` provides ``cost(g, points)``, ``normal_equations(g, points)`` (whose coupling
+    has ``times`` and ``schur``), ``free_index``, ``n_global`` and ``retract(g, dg)`` (the update,
+    additive except for rotations). Stops when the relative cost decrease of an accepted step
+    is below ``ftol``, the step is below ``xtol`` relative to the parameters, or after
+    ``max_iterations``. ``ftol = 1e-5`` because on perspective data CABA's Gauss-Newton steps
+    converge only linearly along the poorly determined ellipsoid (measured: ~4 % less cost
+    per step, i.e. the remaining decrease is ~2e-4 of the cost); exact data converge
+    quadratically.
     """
     t0 = time.perf_counter()
-    g = problem.pack(cameras, k_free, quadric)
+    g = np.array(g0, float)
     pts = np.array(points, float)
     cost = problem.cost(g, pts)
     history = [cost]
@@ -459,7 +488,7 @@ def adjust(problem: BundleProblem, cameras, points, quadric: Quadric | None = No
         ne = problem.normal_equations(g, pts)
         while True:
             dg, dpts, predicted = _solve_step(problem, ne, lam)
-            g_new, pts_new = g + dg, pts + dpts
+            g_new, pts_new = problem.retract(g, dg), pts + dpts
             new_cost = problem.cost(g_new, pts_new)
             if np.isfinite(new_cost) and new_cost < cost:
                 # Nielsen's update from the gain ratio (actual / predicted decrease)
@@ -485,11 +514,18 @@ def adjust(problem: BundleProblem, cameras, points, quadric: Quadric | None = No
         if step <= xtol * (size + xtol):
             converged, status = True, "step below xtol"
             break
-    cams, k, _ = problem.unpack(g)
-    pred, _ = problem.predict(g, pts)
-    rms = float(np.sqrt(np.mean(np.sum((pred - problem.obs) ** 2, axis=-1))))
+    final_ne = problem.normal_equations(g, pts) if keep_normal_equations else None
+    return SolverResult(g, pts, history, it, converged, status, time.perf_counter() - t0, final_ne)
+
+
+def adjust(problem: BundleProblem, cameras, points, quadric: Quadric | None = None, k_free=None,
+           max_iterations: int = 100, ftol: float = 1e-5, xtol: float = 1e-10) -> BundleResult:
+    """Run ABA / CABA / CABA-LDU from the given start (see :func:`levenberg_marquardt`)."""
+    sol = levenberg_marquardt(problem, problem.pack(cameras, k_free, quadric), points, max_iterations, ftol, xtol)
+    cams, k, _ = problem.unpack(sol.g)
     return BundleResult(
-        method=problem.method, cameras=cams.copy(), points=pts, distortion_k=k, distortion_model=problem.model,
-        quadric=problem.quadric(g), cost_history=history, iterations=it, converged=converged, status=status,
-        reprojection_rms_px=rms, runtime_s=time.perf_counter() - t0,
+        method=problem.method, cameras=cams.copy(), points=sol.points, distortion_k=k, distortion_model=problem.model,
+        quadric=problem.quadric(sol.g), cost_history=sol.cost_history, iterations=sol.iterations,
+        converged=sol.converged, status=sol.status, reprojection_rms_px=problem.reprojection_rms_px(sol.g, sol.points),
+        runtime_s=sol.runtime_s,
     )

@@ -1,0 +1,432 @@
+"""Calibrated perspective bundle adjustment: persp, persp-caba, persp-caba-ldu (beyond the paper).
+
+The paper uses affine cameras; on ETDRS-like views their depth scale is barely
+determined (notebook 02). Here each view is a calibrated pinhole camera (known focal
+length and principal point), and the unknowns are, per view, a rotation (rotation vector,
+updated multiplicatively) and a projection centre (mm), per point ``X_j`` (mm), and for
+the ``-ldu`` method the distortion coefficients of one model of table I, on coordinates
+normalised by the focal length (the same frame as the synthetic scenes and OpenCV).
+
+Prior: a **sphere in Euclidean space**, ``sqrt(rho) * (f / Z0) * (|X_j - c| - R)``, with the
+centre ``c`` and radius ``R`` estimated with everything else. A perspective reconstruction
+is metric up to a similarity, so the retina is a sphere (to first order) in this frame;
+the affine method needs a general ellipsoid because an affine frame distorts the sphere,
+but here the ellipsoid's five extra degrees of freedom would absorb exactly the depth-scale
+error that the prior should correct. ``f / Z0`` (focal length over the mean depth) turns
+millimetres into pixels, so ``rho = 1`` weighs a prior residual like one pixel.
+
+Gauge (7 dof of a similarity): camera 0's pose is held at its start and the x coordinate of
+camera 1's centre too (the stereo baseline sets the scale).
+
+Start (no ground truth): the nominal ETDRS acquisition geometry (``SceneConfig()``:
+fields at -/+8 degrees about the globe centre, -/+1.2 mm pupil shift, nodal point 5 mm in
+front of the centre), every point on the plane through the posterior pole seen by camera 0
+(a flat start), the nominal globe (centre at the origin, radius 12 mm) for the prior.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from retinalib.errors import InputError
+from retinalib.sfm.bundle import NormalEquations, levenberg_marquardt
+from retinalib.sfm.distortion import DistortionFrame, distort_normalised, distortion_jacobians, model_indices
+
+PERSPECTIVE_METHODS = ("persp", "persp-caba", "persp-caba-ldu")
+N_POSE = 6
+N_SPHERE = 4
+
+
+@dataclass(frozen=True)
+class Intrinsics:
+    """Pinhole intrinsics: focal length and principal point in pixels, for images of ``image_size``."""
+
+    focal_px: float
+    principal_px: tuple[float, float]
+    image_size: tuple[int, int]
+
+    def __post_init__(self):
+        w, h = self.image_size
+        if not (np.isfinite(self.focal_px) and self.focal_px > 0):
+            raise InputError(f"calibration: focal length must be a positive number, got {self.focal_px}")
+        cx, cy = self.principal_px
+        if not (-0.5 <= cx <= w - 0.5 and -0.5 <= cy <= h - 0.5):
+            raise InputError(f"calibration: principal point ({cx}, {cy}) lies outside the {w} x {h} image")
+
+    @property
+    def frame(self) -> DistortionFrame:
+        return DistortionFrame(tuple(float(v) for v in self.principal_px), float(self.focal_px))
+
+    @classmethod
+    def centred(cls, focal_px: float, image_size) -> "Intrinsics":
+        """Return intrinsics with the principal point at the image centre."""
+        w, h = image_size
+        return cls(float(focal_px), ((w - 1) / 2.0, (h - 1) / 2.0), (int(w), int(h)))
+
+    @classmethod
+    def from_json(cls, path: str | os.PathLike, image_size=None) -> "Intrinsics":
+        """Read a calibration JSON: ``camera_matrix`` (3 x 3, OpenCV) or ``focal_px`` + ``principal_px``.
+
+        The file's ``image_size`` must match ``image_size`` when both are given; non-square
+        pixels (fx and fy differing by more than 1 %) are refused.
+        """
+        path = Path(path)
+        try:
+            data = json.loads(path.read_text())
+        except (OSError, ValueError) as exc:
+            raise InputError(f"{path}: cannot read calibration JSON ({exc})") from None
+        try:
+            if "camera_matrix" in data:
+                k = np.asarray(data["camera_matrix"], float)
+                if k.shape != (3, 3):
+                    raise InputError(f"{path}: camera_matrix must be 3 x 3, got shape {k.shape}")
+                fx, fy, cx, cy = k[0, 0], k[1, 1], k[0, 2], k[1, 2]
+            else:
+                fx = fy = float(data["focal_px"])
+                cx, cy = (float(v) for v in data["principal_px"])
+            size = tuple(int(v) for v in data.get("image_size", image_size or ()))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise InputError(f"{path}: calibration needs 'camera_matrix' or 'focal_px' and 'principal_px' "
+                             f"({exc.__class__.__name__}: {exc})") from None
+        if len(size) != 2:
+            raise InputError(f"{path}: image size unknown (no 'image_size' in the file and none given)")
+        if image_size is not None and tuple(image_size) != size:
+            raise InputError(f"{path}: calibration is for {size[0]} x {size[1]} images, "
+                             f"the correspondences for {image_size[0]} x {image_size[1]}")
+        if not (fx > 0 and fy > 0) or abs(fx - fy) > 0.01 * max(fx, fy):
+            raise InputError(f"{path}: focal lengths fx = {fx}, fy = {fy}: need positive, square pixels "
+                             "(within 1 %)")
+        return cls(0.5 * (fx + fy), (cx, cy), size)
+
+
+def _skew(p: np.ndarray) -> np.ndarray:
+    """Return [p]_x for vectors p (..., 3), shape (..., 3, 3)."""
+    out = np.zeros(p.shape[:-1] + (3, 3))
+    out[..., 0, 1], out[..., 0, 2] = -p[..., 2], p[..., 1]
+    out[..., 1, 0], out[..., 1, 2] = p[..., 2], -p[..., 0]
+    out[..., 2, 0], out[..., 2, 1] = -p[..., 1], p[..., 0]
+    return out
+
+
+class DenseCoupling:
+    """Global x point blocks W_j (n, P, 3) stored densely, prior rows as rank one ``jq jx^T``."""
+
+    def __init__(self, w, jq=None, jx=None):
+        self.w, self.jq, self.jx = w, jq, jx
+
+    def dense(self) -> np.ndarray:
+        if self.jq is None:
+            return self.w
+        return np.concatenate([self.w, self.jq[:, :, None] * self.jx[:, None, :]], axis=1)
+
+    def times(self, dg) -> np.ndarray:
+        pw = self.w.shape[1]
+        out = np.tensordot(self.w, dg[:pw], axes=([1], [0]))
+        if self.jq is not None:
+            out += self.jx * (self.jq @ dg[pw:])[:, None]
+        return out
+
+    def schur(self, v_inv, gp):
+        n, pw, _ = self.w.shape
+        nq = 0 if self.jq is None else self.jq.shape[1]
+        s = np.empty((pw + nq, pw + nq))
+        rhs = np.empty(pw + nq)
+        y = self.w[:, :, 0:1] * v_inv[:, None, 0, :]
+        y += self.w[:, :, 1:2] * v_inv[:, None, 1, :]
+        y += self.w[:, :, 2:3] * v_inv[:, None, 2, :]
+        s[:pw, :pw] = np.tensordot(y, self.w, axes=([0, 2], [0, 2]))
+        rhs[:pw] = np.tensordot(y, gp, axes=([0, 2], [0, 1]))
+        if nq:
+            vjx = np.einsum("nab,nb->na", v_inv, self.jx)
+            s[pw:, :pw] = self.jq.T @ np.einsum("npa,na->np", self.w, vjx)
+            s[:pw, pw:] = s[pw:, :pw].T
+            s[pw:, pw:] = (self.jq * np.einsum("na,na->n", self.jx, vjx)[:, None]).T @ self.jq
+            rhs[pw:] = self.jq.T @ np.einsum("na,na->n", vjx, gp)
+        return s, rhs
+
+
+class PerspectiveProblem:
+    """Residuals and analytic normal equations of calibrated perspective bundle adjustment."""
+
+    def __init__(self, observations_px, intrinsics: Intrinsics, method: str = "persp", distortion_model=None,
+                 rho: float = 1.0, depth_mm: float = 17.0):
+        if method not in PERSPECTIVE_METHODS:
+            raise InputError(f"method must be one of {', '.join(PERSPECTIVE_METHODS)}, got {method!r}")
+        if rho < 0 or not np.isfinite(rho):
+            raise InputError(f"rho must be a finite number >= 0, got {rho}")
+        self.obs = np.asarray(observations_px, float)
+        self.n_views, self.n_points = self.obs.shape[:2]
+        self.intrinsics = intrinsics
+        self.frame = intrinsics.frame
+        self.method = method
+        self.model = (distortion_model or 2) if method == "persp-caba-ldu" else None
+        self.k_index = list(model_indices(self.model)) if self.model else []
+        self.n_k = len(self.k_index)
+        self.use_prior = method != "persp"
+        self.prior_weight = np.sqrt(rho) * intrinsics.focal_px / depth_mm
+        self.n_global = N_POSE * self.n_views + self.n_k + (N_SPHERE if self.use_prior else 0)
+        free = np.ones(self.n_global, bool)
+        free[:N_POSE] = False  # camera 0
+        free[N_POSE + 3] = False  # camera 1: x of its centre (scale)
+        self.free = free
+        self.free_index = np.flatnonzero(free)
+
+    # ------------------------------------------------------------ packing
+    def pack(self, rotations, centers_mm, k_free=None, sphere=None) -> np.ndarray:
+        rv = Rotation.from_matrix(np.asarray(rotations, float)).as_rotvec()
+        parts = [np.concatenate([rv, np.asarray(centers_mm, float)], axis=1).reshape(-1)]
+        parts.append(np.zeros(self.n_k) if k_free is None else np.asarray(k_free, float))
+        if self.use_prior:
+            parts.append(np.asarray(sphere, float))
+        return np.concatenate(parts)
+
+    def unpack(self, g):
+        nc = N_POSE * self.n_views
+        poses = g[:nc].reshape(self.n_views, N_POSE)
+        rotations = Rotation.from_rotvec(poses[:, :3]).as_matrix()
+        k = np.zeros(5)
+        k[self.k_index] = g[nc:nc + self.n_k]
+        sphere = g[nc + self.n_k:] if self.use_prior else None
+        return rotations, poses[:, 3:], k, sphere
+
+    def retract(self, g, dg):
+        """Return the parameters after ``dg``: rotations R <- exp(d omega) R, everything else additive."""
+        out = g + dg
+        nc = N_POSE * self.n_views
+        rv = g[:nc].reshape(self.n_views, N_POSE)[:, :3]
+        drv = dg[:nc].reshape(self.n_views, N_POSE)[:, :3]
+        new = (Rotation.from_rotvec(drv) * Rotation.from_rotvec(rv)).as_rotvec()
+        out[:nc].reshape(self.n_views, N_POSE)[:, :3] = new
+        return out
+
+    # ------------------------------------------------------------ residuals
+    def _camera_points(self, g, points):
+        rotations, centers, k, sphere = self.unpack(g)
+        pc = np.matmul(points[None] - centers[:, None], rotations.transpose(0, 2, 1))  # (v, n, 3)
+        return rotations, pc, k, sphere
+
+    def predict(self, g, points):
+        _, pc, k, _ = self._camera_points(g, points)
+        uv = pc[..., :2] / pc[..., 2:3]
+        return self.frame.to_pixels(distort_normalised(uv, k)), uv
+
+    def residuals(self, g, points) -> np.ndarray:
+        pred, _ = self.predict(g, points)
+        r = (pred - self.obs).reshape(-1)
+        if not self.use_prior:
+            return r
+        sphere = self.unpack(g)[3]
+        d = np.linalg.norm(points - sphere[:3], axis=1)
+        return np.concatenate([r, self.prior_weight * (d - sphere[3])])
+
+    def cost(self, g, points) -> float:
+        r = self.residuals(g, points)
+        return 0.5 * float(r @ r)
+
+    def reprojection_rms_px(self, g, points) -> float:
+        pred, _ = self.predict(g, points)
+        return float(np.sqrt(np.mean(np.sum((pred - self.obs) ** 2, axis=-1))))
+
+    def normal_equations(self, g, points) -> NormalEquations:
+        """Return J^T J and J^T r split for the Schur complement (analytic Jacobians)."""
+        rotations, pc, k, sphere = self._camera_points(g, points)
+        v, n, nk = self.n_views, self.n_points, self.n_k
+        nc = N_POSE * v
+        z = pc[..., 2]
+        uv = pc[..., :2] / z[..., None]
+        ud, jd, jk = distortion_jacobians(uv, k, self.k_index, with_value=True)
+        r = self.frame.to_pixels(ud) - self.obs
+        f = self.frame.scale_px
+        dudp = np.zeros((v, n, 2, 3))  # d(uv)/d(camera point)
+        dudp[..., 0, 0] = dudp[..., 1, 1] = 1.0 / z
+        dudp[..., 0, 2] = -uv[..., 0] / z
+        dudp[..., 1, 2] = -uv[..., 1] / z
+        a = f * np.matmul(jd, dudp)  # d(pixel)/d(camera point), (v, n, 2, 3)
+        j_x = np.matmul(a, rotations[:, None])  # d/dX
+        j_cam = np.concatenate([-np.matmul(a, _skew(pc)), -j_x], axis=3)  # d/d(omega), d/d(center)
+        jk = f * jk
+        big_p = self.n_global
+        u = np.zeros((big_p, big_p))
+        gc = np.zeros(big_p)
+        ucc = np.einsum("inra,inrb->iab", j_cam, j_cam, optimize=True)
+        for i in range(v):
+            u[i * N_POSE:(i + 1) * N_POSE, i * N_POSE:(i + 1) * N_POSE] = ucc[i]
+        gc[:nc] = np.einsum("inra,inr->ia", j_cam, r, optimize=True).reshape(-1)
+        vblk = np.einsum("inra,inrb->nab", j_x, j_x, optimize=True)
+        gp = np.einsum("inra,inr->na", j_x, r, optimize=True)
+        w = np.empty((n, nc + nk, 3))
+        w[:, :nc] = np.einsum("inra,inrb->niab", j_cam, j_x, optimize=True).reshape(n, nc, 3)
+        if nk:
+            uck = np.einsum("inra,inrb->iab", j_cam, jk, optimize=True).reshape(nc, nk)
+            u[:nc, nc:nc + nk], u[nc:nc + nk, :nc] = uck, uck.T
+            jk2 = jk.reshape(-1, nk)
+            u[nc:nc + nk, nc:nc + nk] = jk2.T @ jk2
+            gc[nc:nc + nk] = jk2.T @ r.reshape(-1)
+            w[:, nc:] = np.einsum("inrk,inrb->nkb", jk, j_x, optimize=True)
+        jq = jx = None
+        if self.use_prior:
+            diff = points - sphere[:3]
+            d = np.linalg.norm(diff, axis=1)
+            unit = diff / d[:, None]
+            e = self.prior_weight * (d - sphere[3])
+            jx = self.prior_weight * unit
+            jq = self.prior_weight * np.concatenate([-unit, -np.ones((n, 1))], axis=1)
+            qs = slice(nc + nk, big_p)
+            u[qs, qs] = jq.T @ jq
+            gc[qs] = jq.T @ e
+            vblk = vblk + jx[:, :, None] * jx[:, None, :]
+            gp = gp + jx * e[:, None]
+        return NormalEquations(u, gc, DenseCoupling(w, jq, jx), vblk, gp)
+
+
+@dataclass
+class PerspectiveResult:
+    """Outcome of one perspective bundle adjustment."""
+
+    method: str
+    rotations: np.ndarray
+    centers_mm: np.ndarray
+    points: np.ndarray
+    distortion_k: np.ndarray
+    distortion_model: int | None
+    sphere: np.ndarray | None  # (cx, cy, cz, R) of the prior, None for persp
+    cost_history: list
+    iterations: int
+    converged: bool
+    status: str
+    reprojection_rms_px: float
+    runtime_s: float
+    residual_sigma_px: float
+    problem: PerspectiveProblem
+    normal_equations: NormalEquations
+
+    def covariance(self, point_indices) -> np.ndarray:
+        """Return the joint covariance of the given points (3 each) and the sphere (c, R) at the solution.
+
+        From the undamped Gauss-Newton matrix with the gauge removed, scaled by the residual
+        variance: Cov(g) = S^-1 (S the Schur complement), Cov(X_a, g) = -V_a^-1 W_a^T S^-1,
+        Cov(X_a, X_b) = delta_ab V_a^-1 + V_a^-1 W_a^T S^-1 W_b V_b^-1.
+        """
+        ne, prob = self.normal_equations, self.problem
+        v_inv = np.linalg.inv(ne.vblk)
+        reduced, _ = ne.coupling.schur(v_inv, ne.gp)
+        free = prob.free_index
+        s_free = (ne.u - reduced)[np.ix_(free, free)]
+        s_inv = np.zeros((prob.n_global, prob.n_global))
+        s_inv[np.ix_(free, free)] = np.linalg.pinv(s_free, rcond=1e-14)
+        w_all = ne.coupling.dense()
+        idx = list(point_indices)
+        blocks = [v_inv[a] @ w_all[a].T for a in idx]  # V_a^-1 W_a^T, (3, P)
+        m = 3 * len(idx) + (N_SPHERE if prob.use_prior else 0)
+        cov = np.zeros((m, m))
+        for p_, a in enumerate(idx):
+            for q_, b in enumerate(idx):
+                c = blocks[p_] @ s_inv @ blocks[q_].T
+                if a == b:
+                    c = c + v_inv[a]
+                cov[3 * p_:3 * p_ + 3, 3 * q_:3 * q_ + 3] = c
+        if prob.use_prior:
+            ss = slice(prob.n_global - N_SPHERE, prob.n_global)
+            base = 3 * len(idx)
+            cov[base:, base:] = s_inv[ss, ss]
+            for p_ in range(len(idx)):
+                cx = -blocks[p_] @ s_inv[:, ss]
+                cov[3 * p_:3 * p_ + 3, base:] = cx
+                cov[base:, 3 * p_:3 * p_ + 3] = cx.T
+        return self.residual_sigma_px ** 2 * cov
+
+
+def nominal_start(observations_px, intrinsics: Intrinsics, nominal=None):
+    """Return (rotations, centres, points, sphere) of the flat start at the nominal ETDRS geometry."""
+    from retinalib.synthetic.scene import SceneConfig, etdrs_cameras
+
+    nominal = nominal or SceneConfig()
+    obs = np.asarray(observations_px, float)
+    if obs.shape[0] != 4:
+        raise InputError(f"the nominal ETDRS start needs the four views F1A, F1B, F2A, F2B, got {obs.shape[0]}")
+    cams = etdrs_cameras(nominal)
+    rotations = np.stack([c.rotation for c in cams])
+    centers = np.stack([c.center_mm for c in cams])
+    depth = nominal.nodal_offset_mm + nominal.globe_radius_mm  # camera 0 to the posterior pole
+    uv = intrinsics.frame.normalise(obs[0])
+    rays = np.concatenate([uv, np.ones((len(uv), 1))], axis=1)
+    points = centers[0] + (depth * rays) @ rotations[0]  # plane z_cam = depth in camera 0
+    sphere = np.array([0.0, 0.0, 0.0, nominal.globe_radius_mm])
+    return rotations, centers, points, sphere, depth
+
+
+def perspective_adjust(observations_px, intrinsics: Intrinsics, method: str = "persp-caba-ldu",
+                       distortion_model: int | None = None, rho: float = 1.0, max_iterations: int = 200,
+                       nominal=None) -> PerspectiveResult:
+    """Run calibrated perspective bundle adjustment from the nominal ETDRS flat start."""
+    rotations, centers, points, sphere, depth = nominal_start(observations_px, intrinsics, nominal)
+    problem = PerspectiveProblem(observations_px, intrinsics, method, distortion_model, rho, depth_mm=depth)
+    g0 = problem.pack(rotations, centers, None, sphere)
+    sol = levenberg_marquardt(problem, g0, points, max_iterations=max_iterations, keep_normal_equations=True)
+    rot, cen, k, sph = problem.unpack(sol.g)
+    n_res = problem.obs.size
+    dof = max(n_res - len(problem.free_index) - 3 * problem.n_points, 1)
+    pred, _ = problem.predict(sol.g, sol.points)
+    sigma = float(np.sqrt(np.sum((pred - problem.obs) ** 2) / dof))
+    return PerspectiveResult(method, rot, cen, sol.points, k, problem.model, None if sph is None else sph.copy(),
+                             sol.cost_history, sol.iterations, sol.converged, sol.status,
+                             problem.reprojection_rms_px(sol.g, sol.points), sol.runtime_s, sigma, problem,
+                             sol.normal_equations)
+
+
+def _chord_gradient(xa, xb, radius):
+    """Return theta = 2 arcsin(r / 2R) and its gradient wrt (X_a, X_b, R) for r = |X_a - X_b|."""
+    diff = xa - xb
+    r = float(np.linalg.norm(diff))
+    s = np.clip(r / (2.0 * radius), 0.0, 1.0 - 1e-12)
+    theta = 2.0 * np.arcsin(s)
+    dtheta_dr = 1.0 / (radius * np.sqrt(1.0 - s * s))
+    dr = diff / r
+    grad = np.concatenate([dtheta_dr * dr, -dtheta_dr * dr, [-dtheta_dr * r / radius]])
+    return theta, grad
+
+
+def curvature_with_uncertainty(result: PerspectiveResult, horizontal_hint=None) -> dict:
+    """Return the curvature of eq. 23 with standard deviations propagated from the solution's covariance.
+
+    For persp-caba(-ldu) the sphere is the bundle adjustment's own (c, R), whose covariance
+    is known; for plain persp a sphere is fitted to the points and no uncertainty is given
+    (it would need the full covariance of every point).
+    """
+    from retinalib.surface.curvature import curvature
+    from retinalib.surface.fit import fit_sphere_reference
+
+    pts = result.points
+    hint = result.rotations[0][0] if horizontal_hint is None else horizontal_hint
+    if result.sphere is None:
+        fit = fit_sphere_reference(pts)
+        center, radius = fit.center, fit.radius
+    else:
+        center, radius = result.sphere[:3], float(result.sphere[3])
+    curv = curvature(pts, center, radius, horizontal_hint=hint)
+    out = {"curvature": curv, "radius": radius, "center": center, "sigma_deg": None, "radius_sigma": None,
+           "chords": {}}
+    top, bottom, left, right = curv.extreme_indices
+    diff = pts[:, None, :] - pts[None, :, :] if len(pts) <= 3000 else None
+    if diff is not None:
+        a, b = np.unravel_index(np.argmax(np.einsum("ija,ija->ij", diff, diff)), (len(pts), len(pts)))
+    else:
+        a, b = top, bottom
+    out["chords"] = {"vertical": (top, bottom), "horizontal": (left, right), "largest_chord": (int(a), int(b))}
+    if result.sphere is None:
+        return out
+    sigmas = {}
+    for name, (i, j) in out["chords"].items():
+        cov = result.covariance([i, j])
+        theta, grad = _chord_gradient(pts[i], pts[j], radius)
+        full = np.concatenate([grad[:6], np.zeros(3), grad[6:]])  # sphere block is (c, R)
+        sigmas[name] = float(np.degrees(np.sqrt(max(full @ cov @ full, 0.0))))
+    out["sigma_deg"] = sigmas
+    out["radius_sigma"] = float(np.sqrt(max(result.covariance([])[3, 3], 0.0)))
+    return out
