@@ -8,7 +8,8 @@ Scenes: perspective ETDRS-like views (40-degree cap, 1 px noise, the paper's len
 distortion), so every solver sees identical image points.
 
 * ours: the bundle adjustment alone (``retinalib.sfm.bundle.adjust``), started from the
-  affine factorization, as in the pipeline.
+  affine factorization, as in the pipeline; and the calibrated perspective persp-caba-ldu
+  with LDU(2) (``retinalib.sfm.perspective``), started from the nominal ETDRS flat start.
 * pycolmap: ``create_default_bundle_adjuster(...).solve()`` alone, SIMPLE_RADIAL camera
   shared by all views (focal length, principal point, one radial coefficient: the peer of
   LDU(2)), default options, started from the true poses rotated by 0.3 degrees and points
@@ -60,6 +61,27 @@ def time_ours(scene, method: str, repeats: int) -> dict:
         times.append(time.perf_counter() - t0)
     return {"median_s": statistics.median(times), "times_s": times, "iterations": last.iterations,
             "converged": last.converged, "reprojection_rms_px": last.reprojection_rms_px}
+
+
+def time_perspective(scene, repeats: int) -> dict:
+    """persp-caba-ldu with LDU(2) (the peer of pycolmap's SIMPLE_RADIAL), from the nominal flat start."""
+    import dataclasses
+
+    from retinalib.sfm.perspective import Intrinsics, PerspectiveProblem, nominal_start
+    from retinalib.sfm.bundle import levenberg_marquardt
+
+    intr = Intrinsics.centred(scene.config.focal_px, scene.config.image_size_px)
+    nominal = dataclasses.replace(scene.config, noise_px=0.0, distortion_k=(0.0,) * 5)
+    rot, cen, pts, sphere, depth = nominal_start(scene.observations_px, intr, nominal)
+    times, last, problem = [], None, None
+    for _ in range(repeats):
+        problem = PerspectiveProblem(scene.observations_px, intr, "persp-caba-ldu", 2, 1.0, depth_mm=depth)
+        g0 = problem.pack(rot, cen, None, sphere)
+        t0 = time.perf_counter()
+        last = levenberg_marquardt(problem, g0, pts, max_iterations=200)
+        times.append(time.perf_counter() - t0)
+    return {"median_s": statistics.median(times), "times_s": times, "iterations": last.iterations,
+            "converged": last.converged, "reprojection_rms_px": problem.reprojection_rms_px(last.g, last.points)}
 
 
 def _pycolmap_reconstruction(pycolmap, scene, rng):
@@ -120,13 +142,16 @@ def run(repeats: int, sizes) -> dict:
         row = {"n_views": n_views, "n_points": n_points}
         for method in ("aba", "caba", "caba-ldu"):
             row[method] = time_ours(scene, method, repeats)
+        row["persp-caba-ldu"] = time_perspective(scene, repeats)
         row["pycolmap"] = time_pycolmap(scene, repeats)
         if "median_s" in row["pycolmap"]:
             row["ratio_caba_ldu_to_pycolmap"] = row["caba-ldu"]["median_s"] / row["pycolmap"]["median_s"]
+            row["ratio_persp_caba_ldu_to_pycolmap"] = row["persp-caba-ldu"]["median_s"] / row["pycolmap"]["median_s"]
         rows.append(row)
         print(f"{n_views:3d} x {n_points:6d}: " + ", ".join(
-            f"{m} {row[m]['median_s'] * 1e3:8.1f} ms" for m in ("aba", "caba", "caba-ldu", "pycolmap")
-            if "median_s" in row[m]) + (f"  ratio LDU/pycolmap {row.get('ratio_caba_ldu_to_pycolmap', float('nan')):.2f}"),
+            f"{m} {row[m]['median_s'] * 1e3:8.1f} ms" for m in ("aba", "caba", "caba-ldu", "persp-caba-ldu", "pycolmap")
+            if "median_s" in row[m]) + (f"  ratio LDU/pycolmap {row.get('ratio_caba_ldu_to_pycolmap', float('nan')):.2f}"
+                                          f", persp LDU/pycolmap {row.get('ratio_persp_caba_ldu_to_pycolmap', float('nan')):.2f}"),
             flush=True)
     return {"benchmark": "bundle adjustment", "retinalib_version": __version__, "repeats": repeats,
             "python": sys.version.split()[0], "machine": platform.machine(), "processor": platform.processor(),

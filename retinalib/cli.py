@@ -18,7 +18,8 @@ from retinalib import __version__
 from retinalib.errors import RetinalibError
 from retinalib.io import (format_rows, read_correspondences, read_image_size_sidecar, to_jsonable,
                           validate_image_size, write_outputs)
-from retinalib.pipeline import PIPELINE_METHODS, reconstruct_curvature
+from retinalib.pipeline import (PERSPECTIVE_PIPELINE_METHODS, PIPELINE_METHODS, reconstruct_curvature,
+                                reconstruct_curvature_perspective)
 from retinalib.sfm.distortion import PAPER_DISTORTION_K
 
 EXIT_INPUT = 2
@@ -38,6 +39,14 @@ def _positive_float(text):
     return value
 
 
+def _distortion_model(text):
+    if text == "auto":
+        return text
+    if text in {"1", "2", "3", "4", "5"}:
+        return int(text)
+    raise argparse.ArgumentTypeError(f"expected 1..5 or auto, got {text!r}")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="retinalib", description="Retinal curvature by affine structure from motion.")
     parser.add_argument("--version", action="version", version=f"retinalib {__version__}")
@@ -47,15 +56,20 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("correspondences", help="CSV with header point_id,image_id,x,y")
     c.add_argument("--image-size", nargs=2, type=int, metavar=("W", "H"),
                    help="image size in pixels (else read from a JSON sidecar CORR.json: {'image_size': [W, H]})")
-    c.add_argument("--method", choices=PIPELINE_METHODS, default="caba-ldu",
-                   help="bundle adjustment: none (factorization only), aba, caba, caba-ldu (default)")
-    c.add_argument("--distortion-model", type=int, choices=range(1, 6), default=2, metavar="1..5",
-                   help="CABA-LDU model of table I (default 2: kc1 only)")
+    c.add_argument("--method", choices=PIPELINE_METHODS + PERSPECTIVE_PIPELINE_METHODS, default="caba-ldu",
+                   help="affine: none (factorization only), aba, caba, caba-ldu (default); calibrated "
+                        "perspective (needs --focal-px or --calibration): persp, persp-caba, persp-caba-ldu")
+    c.add_argument("--distortion-model", type=_distortion_model, default=None, metavar="1..5|auto",
+                   help="LDU model of table I, or auto (lowest BIC); default 2 for caba-ldu (the paper's), "
+                        "auto for persp-caba-ldu")
+    c.add_argument("--calibration", default=None,
+                   help="calibration JSON (camera_matrix, or focal_px + principal_px; image_size) for persp methods")
     c.add_argument("--rho", type=_positive_float, default=1.0, help="weight of the ellipsoid prior (default 1)")
     c.add_argument("--sphere-weight", type=_positive_float, default=0.0,
                    help="weight of the sphere constraint in the Euclidean upgrade (default 0: eq. 16 alone)")
     c.add_argument("--focal-px", type=float, default=None,
-                   help="distortion normalisation in pixels (default: focal length of a 30-degree field)")
+                   help="focal length in pixels: the camera's for persp methods, the distortion normalisation "
+                        "for affine ones (default there: focal length of a 30-degree field)")
     c.add_argument("--out", required=True, help="output folder for result.json and points.csv")
 
     s = sub.add_parser("synth", help="write a synthetic ETDRS set (correspondences + manifest)")
@@ -82,9 +96,16 @@ def _run_curvature(args) -> int:
     size = validate_image_size(tuple(size))
     if args.focal_px is not None and not (np.isfinite(args.focal_px) and args.focal_px > 0):
         raise RetinalibError(f"--focal-px must be a positive number, got {args.focal_px}")
-    result = reconstruct_curvature(table.observations_px, size, method=args.method,
-                                   distortion_model=args.distortion_model, rho=args.rho,
-                                   distortion_scale_px=args.focal_px, sphere_weight=args.sphere_weight)
+    if args.method in PERSPECTIVE_PIPELINE_METHODS:
+        intrinsics = _intrinsics(args, size)
+        result = reconstruct_curvature_perspective(table.observations_px, intrinsics, method=args.method,
+                                                   distortion_model=args.distortion_model or "auto", rho=args.rho)
+    else:
+        if args.calibration:
+            raise RetinalibError("--calibration applies to the persp methods; affine methods take --focal-px")
+        result = reconstruct_curvature(table.observations_px, size, method=args.method,
+                                       distortion_model=args.distortion_model or 2, rho=args.rho,
+                                       distortion_scale_px=args.focal_px, sphere_weight=args.sphere_weight)
     payload = to_jsonable({**result.as_dict(), "source": str(args.correspondences),
                            "image_ids": table.image_ids, "point_ids": table.point_ids})
     text = json.dumps(payload, indent=2) + "\n"
@@ -92,6 +113,19 @@ def _run_curvature(args) -> int:
     write_outputs(args.out, {"result.json": text, "points.csv": points})
     sys.stdout.write(text)
     return 0
+
+
+def _intrinsics(args, size):
+    from retinalib.sfm.perspective import Intrinsics
+
+    if args.calibration and args.focal_px is not None:
+        raise RetinalibError("give either --calibration or --focal-px, not both")
+    if args.calibration:
+        return Intrinsics.from_json(args.calibration, size)
+    if args.focal_px is None:
+        raise RetinalibError(f"method {args.method} needs the camera's focal length: --focal-px F or "
+                             "--calibration calib.json")
+    return Intrinsics.centred(args.focal_px, size)
 
 
 def _run_synth(args) -> int:

@@ -92,7 +92,8 @@ def reconstruct_curvature(observations_px, image_size, method: str = "caba", dis
     method
         ``none`` (factorization only), ``aba``, ``caba`` or ``caba-ldu``.
     distortion_model
-        LDU model 1..5 of table I (CABA-LDU only).
+        LDU model 1..5 of table I (CABA-LDU only), or ``"auto"``: the model with the lowest BIC
+        of the reprojection residuals.
     rho
         Weight of the ellipsoid prior (eq. 12).
     distortion_scale_px
@@ -111,6 +112,14 @@ def reconstruct_curvature(observations_px, image_size, method: str = "caba", dis
     if method != "caba-ldu":
         distortion_model = None
     obs = validate_observations(observations_px)
+    if distortion_model == "auto":
+        fits = {m: reconstruct_curvature(obs, image_size, method, m, rho, distortion_scale_px, sphere_weight,
+                                         max_iterations, strict=False) for m in range(1, 6)}
+        best, selection = _select_by_bic({m: f.bundle.reprojection_rms_px for m, f in fits.items()}, obs)
+        result = reconstruct_curvature(obs, image_size, method, best, rho, distortion_scale_px, sphere_weight,
+                                       max_iterations, strict)
+        result.extra["model_selection"] = selection
+        return result
     frame = DistortionFrame.for_image(tuple(image_size), distortion_scale_px)
     rec = factorize(obs)
     bundle = None
@@ -140,3 +149,121 @@ def reconstruct_curvature(observations_px, image_size, method: str = "caba", dis
     return CurvatureResult(method, distortion_model, float(rho), tuple(int(v) for v in image_size), up.points,
                            sphere, curv, e2, up, bundle, pts, cams, rec.singular_values,
                            time.perf_counter() - t0)
+
+
+# ---------------------------------------------------------------- model selection
+
+
+def bic(rss: float, n_obs: int, n_k: int) -> float:
+    """Return the BIC of a least-squares fit whose models differ only by ``n_k`` coefficients.
+
+    ``N ln(RSS / N) + p ln N`` with the common parameters (cameras, points) dropped, since
+    they are the same for every distortion model.
+
+    >>> bic(100.0, 1000, 1) < bic(100.0, 1000, 3)
+    True
+    """
+    return float(n_obs * np.log(rss / n_obs) + n_k * np.log(n_obs))
+
+
+def _model_size(model) -> int:
+    from retinalib.sfm.distortion import DISTORTION_MODELS
+
+    return 0 if model is None else len(DISTORTION_MODELS[model])
+
+
+def _select_by_bic(rms_by_model: dict, obs: np.ndarray):
+    """Return the model with the lowest BIC given each model's reprojection RMS, and the scores."""
+    n_obs = obs.size  # coordinates
+    scores = {m: bic(rms**2 * (n_obs // 2), n_obs, _model_size(m)) for m, rms in rms_by_model.items()}
+    best = min(scores, key=scores.get)
+    return best, {"criterion": "BIC of the reprojection residuals", "scores": scores, "selected": best}
+
+
+# ---------------------------------------------------------------- perspective pipeline
+
+PERSPECTIVE_PIPELINE_METHODS = ("persp", "persp-caba", "persp-caba-ldu")
+
+
+@dataclass
+class PerspectiveCurvatureResult:
+    """Result of the calibrated perspective pipeline; :meth:`as_dict` follows the ``result.json`` contract."""
+
+    adjustment: object  # retinalib.sfm.perspective.PerspectiveResult
+    curvature_info: dict
+    surface_error: float
+    image_size: tuple[int, int]
+    rho: float
+    runtime_s: float
+    model_selection: dict | None = None
+
+    @property
+    def points(self) -> np.ndarray:
+        return self.adjustment.points
+
+    @property
+    def curvature(self) -> Curvature:
+        return self.curvature_info["curvature"]
+
+    @property
+    def distortion_k(self) -> np.ndarray:
+        return self.adjustment.distortion_k
+
+    def as_dict(self) -> dict:
+        adj, info = self.adjustment, self.curvature_info
+        return {
+            "retinalib_version": __version__,
+            "method": adj.method,
+            "distortion_model": adj.distortion_model,
+            "rho": self.rho,
+            "image_size": list(self.image_size),
+            "n_views": int(adj.rotations.shape[0]),
+            "n_points": int(len(adj.points)),
+            "radius": info["radius"],
+            "radius_units": "mm if the nominal ETDRS baseline is right (scale is fixed by camera 1's centre)",
+            "radius_sigma": info["radius_sigma"],
+            "center": np.asarray(info["center"]).tolist(),
+            "curvature_deg": self.curvature.as_dict(),
+            "curvature_sigma_deg": info["sigma_deg"],
+            "surface_error": self.surface_error,
+            "reprojection_rms_px": adj.reprojection_rms_px,
+            "residual_sigma_px": adj.residual_sigma_px,
+            "distortion_k": adj.distortion_k.tolist(),
+            "converged": adj.converged,
+            "iterations": adj.iterations,
+            "status": adj.status,
+            "cost_history": adj.cost_history,
+            "runtime_s": self.runtime_s,
+            "focal_px": adj.problem.intrinsics.focal_px,
+            "principal_px": list(adj.problem.intrinsics.principal_px),
+            "model_selection": self.model_selection,
+        }
+
+
+def reconstruct_curvature_perspective(observations_px, intrinsics, method: str = "persp-caba-ldu",
+                                      distortion_model="auto", rho: float = 1.0,
+                                      max_iterations: int = 200) -> PerspectiveCurvatureResult:
+    """Run the calibrated perspective pipeline (beyond the paper); see :mod:`retinalib.sfm.perspective`.
+
+    ``distortion_model`` is 1..5 or ``"auto"``: every model of table I is fitted and the one
+    with the lowest BIC of the reprojection residuals kept (notebook 03 shows BIC finds the
+    true model where the paper's e2 does not).
+    """
+    from retinalib.sfm.perspective import curvature_with_uncertainty, perspective_adjust
+
+    t0 = time.perf_counter()
+    if method not in PERSPECTIVE_PIPELINE_METHODS:
+        raise InputError(f"method must be one of {', '.join(PERSPECTIVE_PIPELINE_METHODS)}, got {method!r}")
+    obs = validate_observations(observations_px)
+    selection = None
+    if method == "persp-caba-ldu" and distortion_model == "auto":
+        fits = {m: perspective_adjust(obs, intrinsics, method, m, rho, max_iterations) for m in range(1, 6)}
+        best, selection = _select_by_bic({m: f.reprojection_rms_px for m, f in fits.items()}, obs)
+        adj = fits[best]
+    else:
+        adj = perspective_adjust(obs, intrinsics, method, None if distortion_model == "auto" else distortion_model,
+                                 rho, max_iterations)
+    info = curvature_with_uncertainty(adj)
+    e2 = surface_error(adj.points, info["center"], info["radius"])
+    return PerspectiveCurvatureResult(adj, info, e2, tuple(intrinsics.image_size), float(rho),
+                                      time.perf_counter() - t0, selection)

@@ -348,8 +348,9 @@ def nominal_start(observations_px, intrinsics: Intrinsics, nominal=None):
 
     nominal = nominal or SceneConfig()
     obs = np.asarray(observations_px, float)
-    if obs.shape[0] != 4:
-        raise InputError(f"the nominal ETDRS start needs the four views F1A, F1B, F2A, F2B, got {obs.shape[0]}")
+    if obs.shape[0] != 2 * nominal.n_fields:
+        raise InputError(f"the nominal ETDRS start has {2 * nominal.n_fields} views (F1A, F1B, F2A, F2B for two "
+                         f"fields), the correspondences {obs.shape[0]}")
     cams = etdrs_cameras(nominal)
     rotations = np.stack([c.rotation for c in cams])
     centers = np.stack([c.center_mm for c in cams])

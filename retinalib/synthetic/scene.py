@@ -41,6 +41,8 @@ class SceneConfig:
     nodal_offset_mm: float = 5.0
     field_rotation_deg: float = 8.0
     n_fields: int = 2  # ETDRS fields 1 and 2; more fields (evenly spaced) make larger benchmark scenes
+    pose_jitter_deg: float = 0.0  # random deviation of each view from the nominal geometry (rotation)
+    pose_jitter_mm: float = 0.0  # and of its projection centre, so a nominal start is not the truth
     pupil_shift_mm: float = 1.2
     field_of_view_deg: float = 30.0
     image_size_px: tuple[int, int] = (1000, 1000)
@@ -184,6 +186,13 @@ def make_scene(config: SceneConfig, seed: int) -> Scene:
     rng = np.random.default_rng(seed)
     points = sample_cap(config.n_points, config.globe_radius_mm, config.arc_deg, rng)
     cameras = etdrs_cameras(config)
+    if config.pose_jitter_deg > 0 or config.pose_jitter_mm > 0:
+        from scipy.spatial.transform import Rotation
+
+        for cam in cameras:
+            turn = Rotation.from_rotvec(np.radians(config.pose_jitter_deg) * rng.normal(size=3)).as_matrix()
+            cam.rotation = turn @ cam.rotation
+            cam.center_mm = cam.center_mm + config.pose_jitter_mm * rng.normal(size=3)
     ideal = np.stack([cam.project(points, config.camera_model) for cam in cameras])
     observed = distort_pixels(ideal, np.asarray(config.distortion_k), config.distortion_frame)
     if config.noise_px > 0:

@@ -1,0 +1,158 @@
+"""Calibrated perspective bundle adjustment: Jacobians, calibration input, accuracy, uncertainty."""
+
+import json
+
+import numpy as np
+import pytest
+
+from retinalib.cli import main
+from retinalib.errors import InputError
+from retinalib.pipeline import reconstruct_curvature_perspective
+from retinalib.sfm.distortion import PAPER_DISTORTION_K
+from retinalib.sfm.perspective import (Intrinsics, PerspectiveProblem, _chord_gradient, curvature_with_uncertainty,
+                                       nominal_start, perspective_adjust)
+from retinalib.studies import sweep, true_curvature
+from retinalib.synthetic.scene import SceneConfig, make_scene, observations_to_rows
+
+# Real eyes differ from the nominal start: radius, and each view's pose.
+ETDRS = SceneConfig(arc_deg=40.0, globe_radius_mm=11.5, pose_jitter_deg=0.5, pose_jitter_mm=0.1,
+                    distortion_k=PAPER_DISTORTION_K)
+
+
+def _intrinsics(config):
+    return Intrinsics.centred(config.focal_px, config.image_size_px)
+
+
+@pytest.mark.parametrize("method,model", [("persp", None), ("persp-caba", None), ("persp-caba-ldu", 2),
+                                          ("persp-caba-ldu", 5)])
+def test_normal_equations_match_finite_differences(method, model):
+    scene = make_scene(SceneConfig(arc_deg=40.0, n_points=8, noise_px=1.0, distortion_k=PAPER_DISTORTION_K), 1)
+    intr = _intrinsics(scene.config)
+    rot, cen, pts, sphere, depth = nominal_start(scene.observations_px, intr)
+    prob = PerspectiveProblem(scene.observations_px, intr, method, model, rho=2.0, depth_mm=depth)
+    g = prob.pack(rot, cen, np.array(PAPER_DISTORTION_K)[prob.k_index], sphere + [0.1, -0.2, 0.3, 0.5])
+    pts = pts + np.random.default_rng(0).normal(0, 0.3, pts.shape)
+    r0 = prob.residuals(g, pts)
+    cols = []
+    for k in range(prob.n_global + pts.size):
+        h = 1e-6
+        if k < prob.n_global:
+            e = np.zeros(prob.n_global)
+            e[k] = h
+            cols.append((prob.residuals(prob.retract(g, e), pts) - prob.residuals(prob.retract(g, -e), pts)) / (2 * h))
+        else:
+            d = np.zeros(pts.size)
+            d[k - prob.n_global] = h
+            cols.append((prob.residuals(g, pts + d.reshape(pts.shape)) - prob.residuals(g, pts - d.reshape(pts.shape)))
+                        / (2 * h))
+    jac = np.array(cols).T
+    jtj, jtr = jac.T @ jac, jac.T @ r0
+    ne = prob.normal_equations(g, pts)
+    ng = prob.n_global
+    full = np.zeros_like(jtj)
+    full[:ng, :ng] = ne.u
+    w = ne.coupling.dense()
+    for j in range(len(pts)):
+        c = slice(ng + 3 * j, ng + 3 * j + 3)
+        full[:ng, c], full[c, :ng], full[c, c] = w[j], w[j].T, ne.vblk[j]
+    d = 1.0 / np.sqrt(np.diag(jtj))
+    np.testing.assert_allclose(full * d[:, None] * d[None, :], jtj * d[:, None] * d[None, :], atol=1e-5)
+    np.testing.assert_allclose(np.concatenate([ne.gc, ne.gp.reshape(-1)]) * d, jtr * d,
+                               atol=1e-5 * np.abs(jtr * d).max())
+
+
+def test_calibration_json_variants_and_errors(tmp_path):
+    good = tmp_path / "calib.json"
+    good.write_text(json.dumps({"camera_matrix": [[1800, 0, 500], [0, 1805, 480], [0, 0, 1]], "image_size": [1000, 1000]}))
+    intr = Intrinsics.from_json(good, (1000, 1000))
+    assert intr.focal_px == pytest.approx(1802.5) and intr.principal_px == (500.0, 480.0)
+    cases = {
+        "size": ({"focal_px": 1800, "principal_px": [500, 500], "image_size": [640, 480]}, "calibration is for 640 x 480"),
+        "square": ({"camera_matrix": [[1800, 0, 500], [0, 1500, 500], [0, 0, 1]]}, "square pixels"),
+        "outside": ({"focal_px": 1800, "principal_px": [1500, 500]}, "outside"),
+        "negative": ({"focal_px": -3, "principal_px": [500, 500]}, "positive"),
+        "missing": ({"principal_px": [500, 500]}, "needs 'camera_matrix' or 'focal_px'"),
+    }
+    for name, (data, message) in cases.items():
+        path = tmp_path / f"{name}.json"
+        path.write_text(json.dumps(data))
+        with pytest.raises(InputError, match=message):
+            Intrinsics.from_json(path, (1000, 1000))
+
+
+@pytest.fixture(scope="module")
+def accuracy_rows():
+    noise, seeds = (0.5, 1.0, 2.0), range(10)
+    affine = sweep(ETDRS, noise, seeds, (("ABA", "aba", None), ("CABA", "caba", None),
+                                        ("CABA-LDU(2)", "caba-ldu", 2)))
+    rows = [{"method": r["method"], "noise_px": r["noise_px"], "error": r["curvature_error_deg"]} for r in affine]
+    import dataclasses
+
+    for n in noise:
+        for seed in seeds:
+            scene = make_scene(dataclasses.replace(ETDRS, noise_px=n), seed)
+            truth = true_curvature(scene).largest_deg
+            for label, method in (("persp", "persp"), ("persp-caba-ldu", "persp-caba-ldu")):
+                res = reconstruct_curvature_perspective(scene.observations_px, _intrinsics(ETDRS), method)
+                rows.append({"method": label, "noise_px": n, "error": abs(res.curvature.largest_deg - truth)})
+    return rows
+
+
+def _mean(rows, method, noise=None):
+    return float(np.mean([r["error"] for r in rows if r["method"] == method and (noise is None or r["noise_px"] == noise)]))
+
+
+def test_persp_caba_ldu_beats_affine_methods_and_persp(accuracy_rows):
+    best = _mean(accuracy_rows, "persp-caba-ldu")
+    for other in ("ABA", "CABA", "CABA-LDU(2)", "persp"):
+        assert best < _mean(accuracy_rows, other), other
+
+
+def test_persp_caba_ldu_under_two_degrees_at_one_pixel(accuracy_rows):
+    assert _mean(accuracy_rows, "persp-caba-ldu", 1.0) < 2.0
+
+
+def test_curvature_interval_covers_truth_95_percent():
+    """Delta-method 95 % intervals from the Jacobian at the solution, over 100 noisy scenes."""
+    import dataclasses
+
+    config = dataclasses.replace(ETDRS, noise_px=1.0)
+    hits = []
+    for seed in range(100):
+        scene = make_scene(config, seed)
+        res = perspective_adjust(scene.observations_px, _intrinsics(config), "persp-caba-ldu", 5)
+        info = curvature_with_uncertainty(res)
+        a, b = info["chords"]["largest_chord"]
+        truth, _ = _chord_gradient(scene.points_mm[a], scene.points_mm[b], config.globe_radius_mm)
+        z = (np.radians(info["curvature"].largest_deg) - truth) / np.radians(info["sigma_deg"]["largest_chord"])
+        hits.append(abs(z) < 1.96)
+    assert 0.88 <= np.mean(hits) <= 0.99
+
+
+def _csv(tmp_path, scene):
+    path = tmp_path / "c.csv"
+    rows = observations_to_rows(scene.observations_px)
+    path.write_text("point_id,image_id,x,y\n" + "".join(f"{p},{i},{x!r},{y!r}\n" for p, i, x, y in rows))
+    return path
+
+
+def test_cli_perspective_result_has_uncertainty(tmp_path, capsys):
+    scene = make_scene(ETDRS.__class__(**{**ETDRS.__dict__, "noise_px": 0.5}), 3)
+    out = tmp_path / "o"
+    assert main(["curvature", str(_csv(tmp_path, scene)), "--image-size", "1000", "1000", "--method",
+                 "persp-caba-ldu", "--focal-px", str(ETDRS.focal_px), "--out", str(out)]) == 0
+    res = json.loads((out / "result.json").read_text())
+    assert res["model_selection"]["selected"] in (3, 5) and res["curvature_sigma_deg"]["largest_chord"] > 0
+    assert abs(res["curvature_deg"]["largest_chord"] - true_curvature(scene).largest_deg) < 3.0
+
+
+@pytest.mark.parametrize("extra,message", [([], "needs the camera's focal length"),
+                                           (["--calibration", "missing.json"], "cannot read calibration"),
+                                           (["--focal-px", "-5"], "positive")])
+def test_cli_perspective_bad_calibration(tmp_path, capsys, extra, message):
+    scene = make_scene(SceneConfig(arc_deg=40.0, n_points=20), 0)
+    out = tmp_path / "o"
+    code = main(["curvature", str(_csv(tmp_path, scene)), "--image-size", "1000", "1000", "--method", "persp",
+                 "--out", str(out)] + [e if e != "missing.json" else str(tmp_path / e) for e in extra])
+    err = capsys.readouterr().err
+    assert code == 2 and message in err and err.count("\n") == 1 and not out.exists()
