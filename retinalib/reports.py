@@ -24,7 +24,7 @@ KERNEL = "retinalib"
 
 def notebook_sources(root: Path = ROOT) -> list[Path]:
     """Return the notebook sources in run order."""
-    return sorted((root / "notebooks").glob("[0-9][0-9]_*.py"))
+    return sorted((root / "notebooks").glob("[0-9][0-9]*_*.py"))
 
 
 def execute_notebook(source: Path, quick: bool, reports: Path = REPORTS, parameters: dict | None = None) -> float:

@@ -88,6 +88,20 @@ def claims(tables: Path) -> list[dict]:
         rows.append({"claim": "(added) BIC picks the smallest model containing the truth", "paper": "not in paper",
                      "ours": f"{n_bic} of {len(selection)} sets (e2: {sum(s['e2_right'] for s in selection)})",
                      "verdict": "n/a", "note": f"models compared: CABA, {', '.join(ldu_models)}"})
+    noise_rows = _load(tables, "03b_affine_vs_perspective", "error_vs_noise")
+    coverage = _load(tables, "03b_affine_vs_perspective", "coverage")
+    if noise_rows:
+        methods = list(dict.fromkeys(r["method"] for r in noise_rows))
+        means = {m: float(np.mean([r["curvature_error_deg"] for r in noise_rows if r["method"] == m])) for m in methods}
+        rows.append({"claim": "(added) curvature error, affine vs calibrated perspective (ETDRS eye, paper's k)",
+                     "paper": "not in paper (affine only)",
+                     "ours": ", ".join(f"{m} {v:.2f}°" for m, v in means.items()), "verdict": "n/a",
+                     "note": "mean over noise levels and trials; notebook 03b"})
+    if coverage:
+        hit = float(np.mean([abs(r["z"]) < 1.96 for r in coverage]))
+        rows.append({"claim": "(added) 95 % curvature interval of persp-caba-ldu covers the truth",
+                     "paper": "not in paper", "ours": f"{hit:.0%} of {len(coverage)} trials", "verdict": "n/a",
+                     "note": "delta method from the Jacobian at the solution"})
     return rows
 
 

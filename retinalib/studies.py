@@ -116,3 +116,31 @@ def median_runtimes(rows) -> dict:
         if np.isfinite(row.get("runtime_s", np.nan)):
             out.setdefault(row["method"], []).append(row["runtime_s"])
     return {k: float(np.median(v)) for k, v in out.items()}
+
+
+def depth_scale_profile(result, scales) -> list[dict]:
+    """Return, for each depth scale s, the eq.-16 residual and the curvature of the upgraded result stretched by s.
+
+    ``result`` is a :class:`~retinalib.pipeline.CurvatureResult`. Its Euclidean points are in
+    camera 0's frame (z = depth); stretching z by s and the cameras by 1/s leaves every image
+    unchanged, so only the metric constraints of eq. 16 say which s is right: a flat
+    residual curve is the bas-relief ambiguity made visible.
+    """
+    from retinalib.sfm.upgrade import metric_residual_rms
+    from retinalib.surface.fit import fit_sphere_reference
+    from retinalib.surface.curvature import curvature as curvature_of
+
+    pts, cams = result.upgrade.points, result.upgrade.cameras
+    rows = []
+    for s in scales:
+        stretch = np.array([1.0, 1.0, float(s)])
+        p = pts * stretch
+        c = cams.copy()
+        c[:, :, :3] = cams[:, :, :3] / stretch
+        try:
+            fit = fit_sphere_reference(p)
+            curv = curvature_of(p, fit.center, fit.radius).largest_deg
+        except RetinalibError:
+            curv = 0.0
+        rows.append({"depth_scale": float(s), "metric_residual": metric_residual_rms(c), "largest_deg": curv})
+    return rows

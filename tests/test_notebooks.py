@@ -110,3 +110,19 @@ def test_reproduction_table_and_index(quick_reports):
     assert text.count("\n| ") >= 10 and "disagree" in text and "agree" in text
     index = (quick_reports / "index.md").read_text()
     assert "fig7_perspective_40.png" in index and "reproduction.md" in index
+
+
+def test_notebook_03b_perspective_beats_affine(quick_reports):
+    nb = "03b_affine_vs_perspective"
+    rows = _table(quick_reports, nb, "error_vs_noise")
+
+    def mean(method):
+        return sum(r["curvature_error_deg"] for r in rows if r["method"] == method) / sum(
+            r["method"] == method for r in rows)
+
+    best = mean("persp-caba-ldu(auto)")
+    assert all(best < mean(m) for m in ("ABA", "CABA", "CABA-LDU(2)", "persp"))
+    coverage = _table(quick_reports, nb, "coverage")
+    assert len(coverage) >= 20
+    assert sum(abs(r["z"]) < 1.96 for r in coverage) / len(coverage) >= 0.8
+    assert (quick_reports / "figures" / nb / "conditioning.png").stat().st_size > 1000

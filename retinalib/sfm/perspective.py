@@ -400,7 +400,7 @@ def curvature_with_uncertainty(result: PerspectiveResult, horizontal_hint=None) 
     is known; for plain persp a sphere is fitted to the points and no uncertainty is given
     (it would need the full covariance of every point).
     """
-    from retinalib.surface.curvature import curvature
+    from retinalib.surface.curvature import curvature, largest_chord_pair
     from retinalib.surface.fit import fit_sphere_reference
 
     pts = result.points
@@ -414,11 +414,7 @@ def curvature_with_uncertainty(result: PerspectiveResult, horizontal_hint=None) 
     out = {"curvature": curv, "radius": radius, "center": center, "sigma_deg": None, "radius_sigma": None,
            "chords": {}}
     top, bottom, left, right = curv.extreme_indices
-    diff = pts[:, None, :] - pts[None, :, :] if len(pts) <= 3000 else None
-    if diff is not None:
-        a, b = np.unravel_index(np.argmax(np.einsum("ija,ija->ij", diff, diff)), (len(pts), len(pts)))
-    else:
-        a, b = top, bottom
+    a, b, _ = largest_chord_pair(pts)
     out["chords"] = {"vertical": (top, bottom), "horizontal": (left, right), "largest_chord": (int(a), int(b))}
     if result.sphere is None:
         return out

@@ -84,6 +84,11 @@ def _metric_residuals(cameras, x_mat) -> np.ndarray:
     return np.concatenate([(m[:, 0, 0] - m[:, 1, 1]) / tr, 2 * m[:, 0, 1] / tr])
 
 
+def metric_residual_rms(cameras) -> float:
+    """Return the RMS of the normalised eq.-16 residuals of cameras taken as Euclidean (X = I)."""
+    return float(np.sqrt(np.mean(_metric_residuals(np.asarray(cameras, float), np.eye(3)) ** 2)))
+
+
 def _sphere_residuals(x_mat, quadric_a) -> np.ndarray:
     """Residuals of X A_q = I (up to scale): zero when the affine ellipsoid maps to a sphere."""
     prod = x_mat @ quadric_a
@@ -136,7 +141,7 @@ def euclidean_upgrade(cameras, points, quadric_a=None, sphere_weight: float = 0.
     sol = scipy.optimize.least_squares(residuals, theta0, method="lm", xtol=1e-14, ftol=1e-14, gtol=1e-14)
     t = sol.x
     d = np.array([[1.0, 0, 0], [t[0], t[1], 0], [t[2], t[3], t[4]]])
-    metric_res = float(np.sqrt(np.mean(_metric_residuals(cams, d @ d.T) ** 2)))
+    metric_res = metric_residual_rms(cams[:, :, :3] @ d)
     # Rotate into camera 0's frame: rows of A_0 D are its image axes in the Euclidean frame.
     a0 = cams[0, :, :3] @ d
     ex = a0[0] / np.linalg.norm(a0[0])

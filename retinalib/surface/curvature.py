@@ -47,17 +47,24 @@ def top_down_frame(points, center, horizontal_hint) -> np.ndarray:
     return np.stack([h, np.cross(axis, h), axis])
 
 
-def largest_chord(points) -> float:
-    """Return the largest distance between two points (over the convex hull's vertices)."""
+def largest_chord_pair(points) -> tuple[int, int, float]:
+    """Return the indices of the two points farthest apart and their distance (over the convex hull)."""
     pts = np.asarray(points, float)
     try:
-        cand = pts[ConvexHull(pts).vertices]
+        cand = ConvexHull(pts).vertices
     except (QhullError, ValueError):
-        cand = pts
-    if len(cand) > 3000:  # pdist memory bound; hull vertices of a cap are few in practice
+        cand = np.arange(len(pts))
+    if len(cand) > 3000:  # bound the pairwise table; hull vertices of a cap are few in practice
         cand = cand[np.linspace(0, len(cand) - 1, 3000).astype(int)]
-    diff = cand[:, None, :] - cand[None, :, :]
-    return float(np.sqrt(np.max(np.einsum("ija,ija->ij", diff, diff))))
+    diff = pts[cand][:, None, :] - pts[cand][None, :, :]
+    sq = np.einsum("ija,ija->ij", diff, diff)
+    i, j = np.unravel_index(np.argmax(sq), sq.shape)
+    return int(cand[i]), int(cand[j]), float(np.sqrt(sq[i, j]))
+
+
+def largest_chord(points) -> float:
+    """Return the largest distance between two points."""
+    return largest_chord_pair(points)[2]
 
 
 def curvature(points, center, radius, horizontal_hint=(1.0, 0.0, 0.0)) -> Curvature:
