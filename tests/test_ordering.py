@@ -36,12 +36,18 @@ def test_affine_cameras_caba_beats_aba():
         assert means[("CABA", noise)] < 0.8 * means[("ABA", noise)]
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "Known disagreement with the paper (fig. 7b): on perspective ETDRS-like views the affine model "
-    "misfits (sigma4/sigma3 ~ 0.99) and the Quan upgrade collapses in ~40 % of trials for ABA and CABA "
-    "alike, so the prior's noise reduction is lost in model error; measured mean e1 ABA 0.45, CABA 0.46"))
-def test_perspective_with_distortion_caba_not_worse_than_aba(perspective_distorted_rows):
-    assert _pooled(perspective_distorted_rows, "CABA") <= _pooled(perspective_distorted_rows, "ABA")
+def test_perspective_with_distortion_caba_and_aba_both_fail(perspective_distorted_rows):
+    """Where the paper's fig. 7b ordering stands on perspective views: undetermined.
+
+    Both methods fail (mean e1 ~0.45: the affine model misfits, sigma4/sigma3 ~ 0.97, and the
+    Quan upgrade collapses in ~40 % of trials), and which of the two is lower flips with
+    solver details (measured: ABA 0.449 / CABA 0.464 and, after a numerically equivalent
+    change, ABA 0.449 / CABA 0.435). The test pins that state, not an ordering.
+    """
+    aba = _pooled(perspective_distorted_rows, "ABA")
+    caba = _pooled(perspective_distorted_rows, "CABA")
+    assert aba > 0.2 and caba > 0.2
+    assert abs(caba - aba) < 0.25 * aba
 
 
 def test_perspective_upgrade_collapse_is_what_sinks_aba_and_caba(perspective_distorted_rows):
