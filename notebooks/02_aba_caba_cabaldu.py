@@ -46,6 +46,7 @@ QUICK = False
 
 # %%
 import dataclasses
+from functools import partial
 
 import matplotlib.pyplot as plt
 import numpy as np
@@ -109,7 +110,7 @@ all_rows = []
 for family, base in FAMILIES.items():
     for distorted in (False, True):
         config = dataclasses.replace(base, distortion_k=PAPER_DISTORTION_K if distorted else (0.0,) * 5)
-        rows = sweep(config, noise_px, seeds, progress=lambda jobs: tqdm(jobs, desc=f"{family} dist={distorted}"))
+        rows = sweep(config, noise_px, seeds, progress=partial(tqdm, desc=f"{family} dist={distorted}"))
         for r in rows:
             r.update(family=family, distorted=distorted, variance_px2=r["noise_px"] ** 2)
         all_rows += rows

@@ -80,6 +80,17 @@ def curvature_error(scene, method, model):
                                     distortion_scale_px=eye.focal_px, strict=False)
     return abs(res.curvature.largest_deg - truth)
 
+
+def error_sweep(levels, key, config_for, desc):
+    """One row per (level, trial, method): the curvature error on the scene ``config_for(level)``."""
+    out = []
+    for level in tqdm(levels, desc=desc):
+        for trial in range(n_trials):
+            scene = make_scene(config_for(level), SEED + trial)
+            out += [{key: float(level), "seed": SEED + trial, "method": label,
+                     "curvature_error_deg": curvature_error(scene, method, model)} for label, method, model in METHODS]
+    return out
+
 # %% [markdown]
 # ## Conditioning, shown plainly
 #
@@ -127,13 +138,7 @@ save_figure(fig, NOTEBOOK, "conditioning", "Singular values of W (affine vs pers
 # ## Curvature error against noise (paper's distortion)
 
 # %%
-rows = []
-for noise in tqdm(noise_levels, desc="noise"):
-    for trial in range(n_trials):
-        scene = make_scene(dataclasses.replace(eye, noise_px=float(noise)), SEED + trial)
-        for label, method, model in METHODS:
-            rows.append({"noise_px": float(noise), "seed": SEED + trial, "method": label,
-                         "curvature_error_deg": curvature_error(scene, method, model)})
+rows = error_sweep(noise_levels, "noise_px", lambda noise: dataclasses.replace(eye, noise_px=float(noise)), "noise")
 save_table(rows, NOTEBOOK, "error_vs_noise", "Largest-chord curvature error (degrees) per trial, noise level and method, "
            "with the paper's distortion")
 fig, ax = plt.subplots(figsize=(8, 4.5))
@@ -149,14 +154,8 @@ save_figure(fig, NOTEBOOK, "error_vs_noise", "Mean largest-chord curvature error
 # The paper's k scaled by a factor, at 1 px noise.
 
 # %%
-drows = []
-for factor in tqdm(distortion_scales, desc="distortion"):
-    k = tuple(factor * np.array(PAPER_DISTORTION_K))
-    for trial in range(n_trials):
-        scene = make_scene(dataclasses.replace(eye, noise_px=NOISE_FOR_DISTORTION_PX, distortion_k=k), SEED + trial)
-        for label, method, model in METHODS:
-            drows.append({"distortion_scale": float(factor), "seed": SEED + trial, "method": label,
-                          "curvature_error_deg": curvature_error(scene, method, model)})
+drows = error_sweep(distortion_scales, "distortion_scale", lambda factor: dataclasses.replace(
+    eye, noise_px=NOISE_FOR_DISTORTION_PX, distortion_k=tuple(factor * np.array(PAPER_DISTORTION_K))), "distortion")
 save_table(drows, NOTEBOOK, "error_vs_distortion", "Largest-chord curvature error (degrees) vs a multiple of the "
            "paper's k, 1 px noise")
 fig, ax = plt.subplots(figsize=(8, 4.5))

@@ -31,7 +31,6 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-import scipy.linalg
 
 from retinalib.errors import InputError
 from retinalib.sfm.distortion import DistortionFrame, distort_normalised, distortion_jacobians, model_indices

@@ -16,7 +16,6 @@ report the fraction inside the frames, so the difference stays visible.
 
 from __future__ import annotations
 
-import csv
 import json
 import os
 from dataclasses import asdict, dataclass, field
