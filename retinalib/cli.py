@@ -72,6 +72,21 @@ def build_parser() -> argparse.ArgumentParser:
                         "for affine ones (default there: focal length of a 30-degree field)")
     c.add_argument("--out", required=True, help="output folder for result.json and points.csv")
 
+    st = sub.add_parser("stereo", help="dense disparity of a rectified stereo pair (Koch 1995)")
+    st.add_argument("left", help="rectified left image")
+    st.add_argument("right", help="rectified right image")
+    st.add_argument("--out", required=True, help="disparity of the left image, .pfm (inf where none) or .npy")
+    st.add_argument("--max-disparity", type=int, default=64)
+    st.add_argument("--mode", choices=("faithful", "improved"), default="faithful",
+                    help="faithful: correlation + scan-line DP (the paper); improved: 8-path aggregation + LR check")
+    st.add_argument("--window", type=int, default=7, help="correlation window (odd, 5-7 in the paper)")
+    st.add_argument("--refine-window", type=int, default=9, help="affine matching window (odd, 9-19)")
+
+    ev = sub.add_parser("stereo-eval", help="Middlebury metrics of a disparity map against ground truth")
+    ev.add_argument("disparity", help=".pfm or .npy")
+    ev.add_argument("ground_truth", help=".pfm or .npy (inf or <= 0 where unknown)")
+    ev.add_argument("--scale", type=float, default=1.0, help="multiply the estimate by this factor first")
+
     s = sub.add_parser("synth", help="write a synthetic ETDRS set (correspondences + manifest)")
     s.add_argument("--out", required=True, help="output folder (e.g. data_synthetic/paper_fig5)")
     s.add_argument("--seed", type=int, default=0)
@@ -128,6 +143,59 @@ def _intrinsics(args, size):
     return Intrinsics.centred(args.focal_px, size)
 
 
+def _read_image(path: str):
+    import cv2
+
+    image = cv2.imread(path, cv2.IMREAD_UNCHANGED)
+    if image is None:
+        raise RetinalibError(f"{path}: cannot read image (missing, corrupt or not an image)")
+    if image.ndim == 3:
+        image = cv2.cvtColor(image, cv2.COLOR_BGR2RGB if image.shape[2] == 3 else cv2.COLOR_BGRA2RGB)
+    return image
+
+
+def _run_stereo(args) -> int:
+    from pathlib import Path
+
+    from retinalib.stereo.matching import compute_disparity
+    from retinalib.stereo.pfm import write_pfm
+
+    out = Path(args.out)
+    if out.suffix.lower() not in (".pfm", ".npy"):
+        raise RetinalibError(f"--out {out}: use a .pfm or .npy file name")
+    left, right = _read_image(args.left), _read_image(args.right)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        disp = compute_disparity(left, right, args.max_disparity, args.mode, args.window, args.refine_window)
+    for w in caught:
+        if issubclass(w.category, RuntimeWarning) and "no valid matches" in str(w.message):
+            sys.stderr.write(f"retinalib: warning: {w.message}\n")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if out.suffix.lower() == ".pfm":
+        write_pfm(out, disp)
+    else:
+        import io
+
+        from retinalib.plotting import _atomic_bytes
+
+        buf = io.BytesIO()
+        np.save(buf, disp, allow_pickle=False)
+        _atomic_bytes(out, buf.getvalue())
+    valid = np.isfinite(disp)
+    print(json.dumps({"out": str(out), "shape": list(disp.shape), "density": float(valid.mean()),
+                      "mode": args.mode, "max_disparity": args.max_disparity}))
+    return 0
+
+
+def _run_stereo_eval(args) -> int:
+    from retinalib.metrics import middlebury_metrics
+    from retinalib.stereo.pfm import read_disparity
+
+    metrics = middlebury_metrics(read_disparity(args.disparity), read_disparity(args.ground_truth), scale=args.scale)
+    print(json.dumps(metrics, indent=2))
+    return 0
+
+
 def _run_synth(args) -> int:
     from retinalib.synthetic.scene import SceneConfig, make_scene, save_scene
 
@@ -144,9 +212,13 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
         with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # numerical warnings are reported in result.json instead
+            warnings.simplefilter("ignore", RuntimeWarning)  # numerical warnings are reported in the outputs
             if args.command == "curvature":
                 return _run_curvature(args)
+            if args.command == "stereo":
+                return _run_stereo(args)
+            if args.command == "stereo-eval":
+                return _run_stereo_eval(args)
             return _run_synth(args)
     except (RetinalibError, ValueError, OSError) as exc:
         message = str(exc).splitlines()[0] if str(exc) else exc.__class__.__name__

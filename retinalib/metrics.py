@@ -97,3 +97,54 @@ def registration_error(reconstruction, truth, allow_reflection: bool = True) -> 
     size = np.sqrt(np.mean(np.sum((gt - gt.mean(axis=0)) ** 2, axis=1)))
     aligned = align_to_truth(reconstruction, gt, allow_reflection)
     return float(np.sqrt(np.mean(np.sum((aligned - gt) ** 2, axis=1))) / size)
+
+
+def fill_invalid_disparities(disp) -> np.ndarray:
+    """Fill invalid (non-finite) disparities along each row with the smaller valid neighbour (background fill).
+
+    >>> fill_invalid_disparities(np.array([[np.inf, 5.0, np.inf, 3.0, np.inf]])).tolist()
+    [[5.0, 5.0, 3.0, 3.0, 3.0]]
+    """
+    d = np.asarray(disp, float)
+    out = d.copy()
+    h, w = d.shape
+    cols = np.arange(w)
+    for y in range(h):
+        ok = np.isfinite(d[y])
+        if not ok.any():
+            continue
+        idx = cols[ok]
+        left = np.searchsorted(idx, cols, side="right") - 1
+        right = np.searchsorted(idx, cols, side="left")
+        lv = np.where(left >= 0, d[y, idx[np.clip(left, 0, len(idx) - 1)]], np.inf)
+        rv = np.where(right < len(idx), d[y, idx[np.clip(right, 0, len(idx) - 1)]], np.inf)
+        out[y, ~ok] = np.minimum(lv, rv)[~ok]
+    return out
+
+
+def middlebury_metrics(disp, gt, thresholds=(0.5, 1.0, 2.0, 4.0), scale: float = 1.0) -> dict:
+    """Return Middlebury-style metrics of a disparity map against ground truth.
+
+    Pixels with finite, positive ground truth are evaluated. ``as_bad``: a missing
+    estimate counts as wrong (error infinite for bad-t, excluded from avgerr/rms);
+    ``filled``: missing estimates are first filled by :func:`fill_invalid_disparities`.
+    ``scale`` multiplies the estimate (e.g. when the ground truth is at another resolution).
+    """
+    est = np.asarray(disp, float) * scale
+    ref = np.asarray(gt, float)
+    if est.shape != ref.shape:
+        raise InputError(f"disparity {est.shape} and ground truth {ref.shape} differ in size")
+    valid_gt = np.isfinite(ref) & (ref > 0)
+    if not valid_gt.any():
+        raise InputError("ground truth has no valid pixel")
+    out = {"n_evaluated": int(valid_gt.sum())}
+    have = np.isfinite(est) & valid_gt
+    out["density"] = float(have.sum() / valid_gt.sum())
+    for label, values in (("as_bad", est), ("filled", fill_invalid_disparities(est))):
+        err = np.abs(values[valid_gt] - ref[valid_gt])
+        finite = np.isfinite(err)
+        m = {f"bad_{t:g}": float(100.0 * np.mean(~finite | (err > t))) for t in thresholds}
+        m["avgerr"] = float(err[finite].mean()) if finite.any() else float("nan")
+        m["rms"] = float(np.sqrt(np.mean(err[finite] ** 2))) if finite.any() else float("nan")
+        out[label] = m
+    return out

@@ -1,0 +1,1 @@
+"""Dense stereo after Koch (1995): correlation + dynamic programming, sub-pixel affine matching, evaluation."""

@@ -1,0 +1,140 @@
+"""Dense stereo: DP matching, sub-pixel accuracy on exact planes, Middlebury metrics, CLI and bad input."""
+
+import json
+import warnings
+
+import cv2
+import numpy as np
+import pytest
+
+from retinalib.cli import main
+from retinalib.errors import InputError
+from retinalib.metrics import middlebury_metrics
+from retinalib.stereo.matching import compute_disparity, integer_disparity
+from retinalib.stereo.pfm import read_disparity, read_pfm, write_pfm
+from retinalib.stereo.refine import parabola_subpixel, refine_affine
+from retinalib.stereo.synthetic import slanted_plane_pair
+
+INTERIOR = (slice(20, -20), slice(40, -20))
+
+
+def _rms(est, gt):
+    e = (est - gt)[INTERIOR]
+    return float(np.sqrt(np.nanmean(e**2)))
+
+
+@pytest.mark.parametrize("mode", ["faithful", "improved"])
+def test_integer_disparity_of_a_fronto_parallel_plane(mode):
+    left, right, gt = slanted_plane_pair(np.random.default_rng(1), d0=9.0, slope_x=0.0, slope_y=0.0)
+    disp, _, _ = integer_disparity(left, right, 24, mode)
+    assert np.mean(disp[INTERIOR] == 9) > 0.98
+
+
+@pytest.mark.parametrize("window", [9, 15])
+@pytest.mark.parametrize("noise", [0.0, 1.0])
+def test_affine_refinement_reaches_paper_accuracy(window, noise):
+    """Paper: 0.05-0.1 px. Integer DP gives ~0.28 px RMS, the parabola ~0.09, the affine matching less."""
+    left, right, gt = slanted_plane_pair(np.random.default_rng(2), noise=noise)
+    disp, cost, _ = integer_disparity(left, right, 32, "faithful")
+    start = parabola_subpixel(cost, disp)
+    refined, ok = refine_affine(left, right, start, window=window)
+    # uniqueness: a plane slanted by 0.05 in x shows 5 % more left than right pixels, so the DP
+    # leaves ~5 % of the left pixels unmatched; every matched one gets refined
+    valid = np.isfinite(start)[INTERIOR]
+    assert 0.93 < valid.mean() < 0.97
+    assert ok[INTERIOR][valid].mean() > 0.99
+    assert _rms(refined, gt) <= 0.1
+    assert _rms(refined, gt) < 0.5 * _rms(start, gt)
+
+
+def test_pfm_round_trip_and_bad_files(tmp_path):
+    d = np.array([[1.5, np.inf], [0.0, 7.25]], np.float32)
+    write_pfm(tmp_path / "d.pfm", d)
+    assert np.array_equal(read_pfm(tmp_path / "d.pfm"), d)
+    np.save(tmp_path / "d.npy", d)
+    assert np.array_equal(read_disparity(tmp_path / "d.npy"), d)
+    (tmp_path / "bad.pfm").write_bytes(b"P6\n1 1\n255\n\x00\x00\x00")
+    with pytest.raises(InputError, match="not a PFM"):
+        read_pfm(tmp_path / "bad.pfm")
+
+
+def test_middlebury_metrics_count_missing_as_bad_and_fill():
+    gt = np.full((2, 4), 10.0)
+    est = np.array([[10.2, np.inf, 13.0, 10.0], [10.0, 10.0, 10.0, 10.0]])
+    m = middlebury_metrics(est, gt)
+    assert m["density"] == pytest.approx(7 / 8)
+    assert m["as_bad"]["bad_2"] == pytest.approx(100 * 2 / 8)  # the missing pixel and the 3 px error
+    assert m["filled"]["bad_2"] == pytest.approx(100 * 1 / 8)  # filled with 10.2 from the left
+
+
+@pytest.fixture(scope="module")
+def motorcycle():
+    from skimage.data import stereo_motorcycle
+
+    return stereo_motorcycle()
+
+
+def test_motorcycle_against_ground_truth_and_sgbm(motorcycle):
+    """Real Middlebury 2014 pair: metrics side by side with OpenCV SGBM (3-way, block 5)."""
+    left, right, gt = motorcycle
+    ours = middlebury_metrics(compute_disparity(left, right, 64, "faithful"), gt)
+    integer = middlebury_metrics(compute_disparity(left, right, 64, "faithful", subpixel=False), gt)
+    gl, gr = (cv2.cvtColor(im, cv2.COLOR_RGB2GRAY) for im in (left, right))
+    sgbm = cv2.StereoSGBM_create(0, 64, 5, 8 * 25, 32 * 25, 1, 63, 10, 100, 32, cv2.STEREO_SGBM_MODE_SGBM_3WAY)
+    s = sgbm.compute(gl, gr).astype(float) / 16.0
+    s[s < 0] = np.inf
+    ref = middlebury_metrics(s, gt)
+    # measured: ours filled bad-2 11.2 %, SGBM 10.0 %; density 0.81 vs 0.87
+    assert ours["filled"]["bad_2"] < 1.3 * ref["filled"]["bad_2"]
+    assert ours["density"] > 0.75
+    # the sub-pixel step is what moves bad-0.5 (paper's point): integer 30 % -> 24 % filled
+    assert ours["filled"]["bad_0.5"] < integer["filled"]["bad_0.5"] - 3.0
+
+
+def test_textureless_pair_warns_and_returns_empty():
+    flat = np.full((60, 80), 128, np.uint8)
+    with pytest.warns(RuntimeWarning, match="no valid matches"):
+        disp = compute_disparity(flat, flat, 16)
+    assert np.isinf(disp).all()
+
+
+@pytest.mark.parametrize("left_shape,right_shape,max_d,message", [
+    ((50, 60), (50, 61), 16, "differ in size"),
+    ((50, 60, 3), (50, 60), 16, "differ in size or channels"),
+    ((50, 60), (50, 60), 0, "positive integer"),
+    ((50, 60), (50, 60), 60, "not smaller than the image width"),
+])
+def test_bad_pairs_are_rejected(left_shape, right_shape, max_d, message):
+    rng = np.random.default_rng(0)
+    with pytest.raises(InputError, match=message):
+        compute_disparity(rng.integers(0, 255, left_shape).astype(np.uint8),
+                          rng.integers(0, 255, right_shape).astype(np.uint8), max_d)
+
+
+def test_cli_stereo_and_eval(tmp_path, capsys):
+    left, right, gt = slanted_plane_pair(np.random.default_rng(3), shape=(120, 160))
+    cv2.imwrite(str(tmp_path / "l.png"), np.clip(left, 0, 255).astype(np.uint8))
+    cv2.imwrite(str(tmp_path / "r.png"), np.clip(right, 0, 255).astype(np.uint8))
+    np.save(tmp_path / "gt.npy", gt.astype(np.float32))
+    out = tmp_path / "d.pfm"
+    assert main(["stereo", str(tmp_path / "l.png"), str(tmp_path / "r.png"), "--out", str(out),
+                 "--max-disparity", "32"]) == 0
+    capsys.readouterr()
+    assert main(["stereo-eval", str(out), str(tmp_path / "gt.npy")]) == 0
+    metrics = json.loads(capsys.readouterr().out)
+    assert metrics["filled"]["bad_0.5"] < 10.0 and metrics["density"] > 0.8
+
+
+def test_cli_stereo_bad_input(tmp_path, capsys):
+    (tmp_path / "corrupt.png").write_bytes(b"not an image")
+    rng = np.random.default_rng(0)
+    cv2.imwrite(str(tmp_path / "a.png"), rng.integers(0, 255, (40, 50)).astype(np.uint8))
+    cv2.imwrite(str(tmp_path / "b.png"), rng.integers(0, 255, (40, 60)).astype(np.uint8))
+    cases = [([str(tmp_path / "corrupt.png"), str(tmp_path / "a.png")], "cannot read image"),
+             ([str(tmp_path / "a.png"), str(tmp_path / "b.png")], "differ in size"),
+             ([str(tmp_path / "a.png"), str(tmp_path / "a.png"), "--max-disparity", "-3"], "positive integer")]
+    for args, message in cases:
+        out = tmp_path / "d.pfm"
+        assert main(["stereo", *args, "--out", str(out)]) == 2
+        err = capsys.readouterr().err
+        assert message in err and err.count("\n") == 1 and not out.exists()
