@@ -81,10 +81,11 @@ def main(argv=None) -> int:
 
     print(f"[reports] wrote {write_reproduction_table(REPORTS)}")
     if not args.no_benchmarks:
-        t0 = time.perf_counter()
-        cmd = [sys.executable, str(ROOT / "benchmarks" / "bundle.py")] + (["--quick"] if args.quick else [])
-        subprocess.run(cmd, check=True, cwd=ROOT)
-        timings["benchmarks/bundle.py"] = time.perf_counter() - t0
+        for script, quick_args in (("bundle.py", ["--quick"]), ("stereo.py", ["--repeats", "2"])):
+            t0 = time.perf_counter()
+            cmd = [sys.executable, str(ROOT / "benchmarks" / script)] + (quick_args if args.quick else [])
+            subprocess.run(cmd, check=True, cwd=ROOT)
+            timings[f"benchmarks/{script}"] = time.perf_counter() - t0
     print(f"[reports] wrote {write_index(timings=timings)}")
     return 0
 

@@ -138,3 +138,56 @@ def test_cli_stereo_bad_input(tmp_path, capsys):
         assert main(["stereo", *args, "--out", str(out)]) == 2
         err = capsys.readouterr().err
         assert message in err and err.count("\n") == 1 and not out.exists()
+
+
+from pathlib import Path  # noqa: E402
+
+SHARED = Path(__file__).resolve().parents[2] / "shared" / "data" / "stereo_calibration"
+needs_shared = pytest.mark.skipif(not SHARED.exists(), reason="../shared/data/stereo_calibration not present")
+
+
+@pytest.fixture(scope="module")
+def rig():
+    from retinalib.stereo.calibration import calibrate_rig
+
+    left = sorted(SHARED.glob("left*.jpg"))
+    return calibrate_rig(left, [p.with_name(p.name.replace("left", "right")) for p in left]), left
+
+
+@needs_shared
+def test_rig_calibration_and_rectification(rig, tmp_path):
+    from retinalib.stereo.calibration import RigCalibration, find_corners, rectified_corner_offsets, rectify
+
+    calib, left = rig
+    assert calib.rms_left_px < 0.5 and calib.rms_right_px < 0.5 and calib.rms_stereo_px < 0.5
+    assert np.all(calib.pose_sigma > 0) and calib.pose_sigma[3:].max() < 0.01 * calib.baseline
+    rect = rectify(calib)
+    offsets = np.concatenate([rectified_corner_offsets(calib, rect, find_corners(p), find_corners(
+        p.with_name(p.name.replace("left", "right")))) for p in left])
+    assert np.sqrt(np.mean(offsets ** 2)) < 0.3  # measured 0.15 px
+    (tmp_path / "rig.json").write_text(calib.to_json())
+    again = RigCalibration.from_json(tmp_path / "rig.json")
+    assert np.allclose(again.rotation, calib.rotation) and np.allclose(again.pose_covariance, calib.pose_covariance)
+
+
+@needs_shared
+def test_wrong_pattern_is_a_clear_error():
+    from retinalib.stereo.calibration import find_corners
+
+    with pytest.raises(InputError, match="no 7x5 chessboard found"):
+        find_corners(SHARED / "left01.jpg", (7, 5), "left01.jpg")
+
+
+def test_depth_and_covariance_of_a_plane(tmp_path):
+    from retinalib.stereo.depth import depth_covariance, triangulate_rectified, write_ply
+
+    disp = np.full((4, 5), 20.0)
+    disp[0, 0] = np.inf
+    pts = triangulate_rectified(disp, 600.0, 0.12, (2.0, 1.5))
+    assert np.isnan(pts[0, 0]).all() and np.allclose(pts[1:, :, 2], 600 * 0.12 / 20)
+    cov = depth_covariance(pts, disp, 600.0, 0.12, 0.1, sigma_baseline=0.001)
+    z = 3.6
+    assert cov[2, 2, 2, 2] == pytest.approx((z / 20 * 0.1) ** 2 + (z / 0.12 * 0.001) ** 2)
+    n = write_ply(tmp_path / "p.ply", pts, np.full(pts.shape, 200))
+    text = (tmp_path / "p.ply").read_text().splitlines()
+    assert n == 19 and "element vertex 19" in text and len(text) == 19 + 10

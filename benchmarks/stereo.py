@@ -1,0 +1,88 @@
+"""Benchmark: our dense stereo against OpenCV StereoBM / StereoSGBM on Middlebury Motorcycle.
+
+Writes ``reports/benchmarks/stereo.json``: for each matcher the median wall time of several
+runs on ``skimage.data.stereo_motorcycle()`` (741 x 500, 64 disparities), its ratio to SGBM
+measured in the same run, and the Middlebury metrics (missing disparities as bad, and after
+the usual background fill).
+
+OpenCV parameters (stated): StereoBM block 15; StereoSGBM 3-way, block 5, P1 = 8 * 5^2,
+P2 = 32 * 5^2, disp12MaxDiff 1, preFilterCap 63, uniqueness 10, speckle window 100 / range 32.
+Ours: NCC window 7, occlusion cost 0.4 (faithful) or P1 0.1 / P2 0.4 (improved), affine
+refinement window 9.
+
+Usage: ``python benchmarks/stereo.py [--repeats 5]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from retinalib import __version__
+from retinalib.io import atomic_write_text, to_jsonable
+from retinalib.metrics import middlebury_metrics
+from retinalib.stereo.matching import compute_disparity
+
+
+def _opencv(matcher, gl, gr):
+    d = matcher.compute(gl, gr).astype(np.float32) / 16.0
+    d[d < 0] = np.inf
+    return d
+
+
+def run(repeats: int) -> dict:
+    from skimage.data import stereo_motorcycle
+
+    left, right, gt = stereo_motorcycle()
+    gl, gr = (cv2.cvtColor(im, cv2.COLOR_RGB2GRAY) for im in (left, right))
+    bm = cv2.StereoBM_create(64, 15)
+    sgbm = cv2.StereoSGBM_create(0, 64, 5, 8 * 25, 32 * 25, 1, 63, 10, 100, 32, cv2.STEREO_SGBM_MODE_SGBM_3WAY)
+    matchers = {
+        "opencv_bm": lambda: _opencv(bm, gl, gr),
+        "opencv_sgbm_3way": lambda: _opencv(sgbm, gl, gr),
+        "faithful_integer": lambda: compute_disparity(left, right, 64, "faithful", subpixel=False),
+        "faithful": lambda: compute_disparity(left, right, 64, "faithful"),
+        "improved": lambda: compute_disparity(left, right, 64, "improved"),
+    }
+    rows = {}
+    for name, fn in matchers.items():
+        fn()  # warm-up: numba compilation, caches
+        times, disp = [], None
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            disp = fn()
+            times.append(time.perf_counter() - t0)
+        rows[name] = {"median_s": statistics.median(times), "times_s": times, "metrics": middlebury_metrics(disp, gt)}
+        m = rows[name]["metrics"]
+        print(f"{name:18s} {rows[name]['median_s'] * 1e3:8.1f} ms  density {m['density']:.3f}  filled bad-2 "
+              f"{m['filled']['bad_2']:5.2f} %  bad-0.5 {m['filled']['bad_0.5']:5.2f} %  avgerr {m['filled']['avgerr']:.2f}",
+              flush=True)
+    for name in rows:
+        rows[name]["ratio_to_sgbm"] = rows[name]["median_s"] / rows["opencv_sgbm_3way"]["median_s"]
+    return {"benchmark": "dense stereo, Middlebury Motorcycle (skimage)", "retinalib_version": __version__,
+            "repeats": repeats, "image_size": list(gl.shape[::-1]), "max_disparity": 64,
+            "opencv": cv2.__version__, "opencv_threads": cv2.getNumThreads(), "matchers": rows}
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--out", default="reports/benchmarks/stereo.json")
+    args = parser.parse_args(argv)
+    result = run(args.repeats)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out, json.dumps(to_jsonable(result), indent=2) + "\n")
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
