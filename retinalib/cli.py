@@ -81,6 +81,16 @@ def build_parser() -> argparse.ArgumentParser:
                     help="faithful: correlation + scan-line DP (the paper); improved: 8-path aggregation + LR check")
     st.add_argument("--window", type=int, default=7, help="correlation window (odd, 5-7 in the paper)")
     st.add_argument("--refine-window", type=int, default=9, help="affine matching window (odd, 9-19)")
+    st.add_argument("--calibration", default=None,
+                    help="rig.json from calibrate-rig: rectify LEFT/RIGHT first (else they must be rectified)")
+    st.add_argument("--ply", default=None, help="also write the coloured point cloud (needs --calibration)")
+
+    cr = sub.add_parser("calibrate-rig", help="calibrate a stereo rig from chessboard pairs (OpenCV)")
+    cr.add_argument("--left", nargs="+", required=True, help="left chessboard images")
+    cr.add_argument("--right", nargs="+", required=True, help="right chessboard images, same order")
+    cr.add_argument("--pattern", default="9x6", help="inner corners, COLSxROWS (default 9x6)")
+    cr.add_argument("--square-size", type=float, default=1.0, help="square size (sets the unit of the baseline)")
+    cr.add_argument("--out", required=True, help="rig.json")
 
     ev = sub.add_parser("stereo-eval", help="Middlebury metrics of a disparity map against ground truth")
     ev.add_argument("disparity", help=".pfm or .npy")
@@ -164,6 +174,18 @@ def _run_stereo(args) -> int:
     if out.suffix.lower() not in (".pfm", ".npy"):
         raise RetinalibError(f"--out {out}: use a .pfm or .npy file name")
     left, right = _read_image(args.left), _read_image(args.right)
+    rect = None
+    if args.calibration:
+        from retinalib.stereo.calibration import RigCalibration, rectify, rectify_pair
+
+        rig = RigCalibration.from_json(args.calibration)
+        if tuple(left.shape[1::-1]) != tuple(rig.image_size):
+            raise RetinalibError(f"{args.left}: image is {left.shape[1]} x {left.shape[0]}, the calibration is for "
+                                 f"{rig.image_size[0]} x {rig.image_size[1]}")
+        rect = rectify(rig)
+        left, right = rectify_pair(rect, left, right)
+    elif args.ply:
+        raise RetinalibError("--ply needs --calibration (focal length and baseline)")
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         disp = compute_disparity(left, right, args.max_disparity, args.mode, args.window, args.refine_window)
@@ -181,9 +203,15 @@ def _run_stereo(args) -> int:
         buf = io.BytesIO()
         np.save(buf, disp, allow_pickle=False)
         _atomic_bytes(out, buf.getvalue())
+    if args.ply:
+        from retinalib.stereo.depth import triangulate_rectified, write_ply
+
+        pts = triangulate_rectified(disp, rect.focal_px, rect.baseline, (rect.p_left[0, 2], rect.p_left[1, 2]))
+        colors = left if left.ndim == 3 else np.repeat(left[..., None], 3, axis=2)
+        write_ply(args.ply, pts, colors)
     valid = np.isfinite(disp)
     print(json.dumps({"out": str(out), "shape": list(disp.shape), "density": float(valid.mean()),
-                      "mode": args.mode, "max_disparity": args.max_disparity}))
+                      "mode": args.mode, "max_disparity": args.max_disparity, "rectified": rect is not None}))
     return 0
 
 
@@ -193,6 +221,21 @@ def _run_stereo_eval(args) -> int:
 
     metrics = middlebury_metrics(read_disparity(args.disparity), read_disparity(args.ground_truth), scale=args.scale)
     print(json.dumps(metrics, indent=2))
+    return 0
+
+
+def _run_calibrate_rig(args) -> int:
+    from retinalib.io import atomic_write_text
+    from retinalib.stereo.calibration import calibrate_rig
+
+    try:
+        cols, rows = (int(v) for v in args.pattern.lower().split("x"))
+    except ValueError:
+        raise RetinalibError(f"--pattern {args.pattern!r}: expected COLSxROWS, e.g. 9x6") from None
+    rig = calibrate_rig(args.left, args.right, (cols, rows), args.square_size)
+    atomic_write_text(args.out, rig.to_json())
+    print(json.dumps({"out": args.out, "rms_stereo_px": rig.rms_stereo_px, "baseline": rig.baseline,
+                      "pose_sigma": rig.pose_sigma.tolist(), "n_views": rig.n_views}))
     return 0
 
 
@@ -219,6 +262,8 @@ def main(argv=None) -> int:
                 return _run_stereo(args)
             if args.command == "stereo-eval":
                 return _run_stereo_eval(args)
+            if args.command == "calibrate-rig":
+                return _run_calibrate_rig(args)
             return _run_synth(args)
     except (RetinalibError, ValueError, OSError) as exc:
         message = str(exc).splitlines()[0] if str(exc) else exc.__class__.__name__

@@ -191,3 +191,21 @@ def test_depth_and_covariance_of_a_plane(tmp_path):
     n = write_ply(tmp_path / "p.ply", pts, np.full(pts.shape, 200))
     text = (tmp_path / "p.ply").read_text().splitlines()
     assert n == 19 and "element vertex 19" in text and len(text) == 19 + 10
+
+
+@needs_shared
+def test_cli_calibrate_rig_then_rectified_stereo_with_ply(tmp_path, capsys):
+    left = sorted(SHARED.glob("left*.jpg"))
+    right = [p.with_name(p.name.replace("left", "right")) for p in left]
+    rig = tmp_path / "rig.json"
+    assert main(["calibrate-rig", "--left", *map(str, left), "--right", *map(str, right), "--out", str(rig)]) == 0
+    assert json.loads(capsys.readouterr().out)["rms_stereo_px"] < 0.5
+    out, ply = tmp_path / "d.pfm", tmp_path / "c.ply"
+    assert main(["stereo", str(left[0]), str(right[0]), "--calibration", str(rig), "--max-disparity", "64",
+                 "--out", str(out), "--ply", str(ply)]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["rectified"] and info["density"] > 0.2
+    assert int(ply.read_text().splitlines()[2].split()[-1]) > 1000
+    assert main(["calibrate-rig", "--left", str(left[0]), "--right", str(right[0]), "--pattern", "7x5",
+                 "--out", str(tmp_path / "bad.json")]) == 2
+    assert not (tmp_path / "bad.json").exists()
