@@ -102,6 +102,24 @@ def claims(tables: Path) -> list[dict]:
         rows.append({"claim": "(added) 95 % curvature interval of persp-caba-ldu covers the truth",
                      "paper": "not in paper", "ours": f"{hit:.0%} of {len(coverage)} trials", "verdict": "n/a",
                      "note": "delta method from the Jacobian at the solution"})
+    planes = _load(tables, "05_dense_stereo", "subpixel_accuracy")
+    if planes:
+        med = {w: float(np.median([r[f"rms_affine_{w}_px"] for r in planes])) for w in (9, 15, 19)}
+        rows.append({"claim": "Koch 1995: sub-pixel accuracy of the affine patch matching", "paper": "0.05–0.1 px",
+                     "ours": ", ".join(f"{v:.3f} px ({w}x{w})" for w, v in med.items()),
+                     "verdict": "agree" if max(med.values()) <= 0.1 else "disagree",
+                     "note": "exact synthetic slanted planes, grey noise 0-2 levels; notebook 05"})
+    moto = _load(tables, "05_dense_stereo", "motorcycle_metrics")
+    if moto:
+        by = {r["method"]: r for r in moto}
+        ours, sgbm = by.get("faithful (+ affine matching)"), by.get("OpenCV SGBM")
+        if ours and sgbm:
+            rows.append({"claim": "(added) Motorcycle filled bad-2 / bad-0.5, faithful vs OpenCV SGBM",
+                         "paper": "not in paper", "ours": f"{ours['bad_2_filled']:.1f} / {ours['bad_0.5_filled']:.1f} % "
+                         f"vs {sgbm['bad_2_filled']:.1f} / {sgbm['bad_0.5_filled']:.1f} %", "verdict": "n/a",
+                         "note": "target (bad-2 no worse, bad-0.5 clearly better than SGBM) " + (
+                             "reached" if ours["bad_2_filled"] <= sgbm["bad_2_filled"]
+                             and ours["bad_0.5_filled"] < sgbm["bad_0.5_filled"] - 1.0 else "not reached")})
     return rows
 
 

@@ -126,3 +126,15 @@ def test_notebook_03b_perspective_beats_affine(quick_reports):
     assert len(coverage) >= 20
     assert sum(abs(r["z"]) < 1.96 for r in coverage) / len(coverage) >= 0.8
     assert (quick_reports / "figures" / nb / "conditioning.png").stat().st_size > 1000
+
+
+def test_notebook_05_stereo(quick_reports):
+    nb = "05_dense_stereo"
+    metrics = {r["method"]: r for r in _table(quick_reports, nb, "motorcycle_metrics")}
+    assert {"OpenCV SGBM", "OpenCV BM", "faithful (+ affine matching)"} <= set(metrics)
+    assert metrics["faithful (+ affine matching)"]["bad_0.5_filled"] < metrics["NCC + DP (integer)"]["bad_0.5_filled"]
+    planes = _table(quick_reports, nb, "subpixel_accuracy")
+    assert all(r["rms_affine_9_px"] <= 0.1 for r in planes)
+    rig = quick_reports / "tables" / nb / "rig_calibration.json"
+    if rig.exists():  # only with ../shared present
+        assert json.loads(rig.read_text())[0]["rectified_vertical_disparity_rms_px"] < 0.3

@@ -1,0 +1,225 @@
+# ---
+# jupyter:
+#   jupytext:
+#     formats: ipynb,py:percent
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+#   kernelspec:
+#     display_name: retinalib (.venv)
+#     language: python
+#     name: retinalib
+# ---
+
+# %% [markdown]
+# # 05 · Dense stereo, stage by stage (Koch 1995, fig. 3)
+#
+# **Question.** How far do the paper's correspondence steps go on real pairs: normalised
+# cross-correlation along the scan line, dynamic programming with ordering, uniqueness and
+# an occlusion cost, then robust least-squares affine patch matching for sub-pixel
+# disparity? We measure each step on the Middlebury Motorcycle pair (with ground truth),
+# side by side with OpenCV's block matcher and semi-global matcher, check the sub-pixel
+# claim (0.05–0.1 px) on synthetic slanted planes with exact disparity, and run the whole
+# chain (calibration, rectification, disparity, depth with its uncertainty) on a real
+# chessboard rig.
+#
+# **Figures:** `motorcycle_stages.png`, `subpixel_accuracy.png`, `rig_fig3.png`.
+# **Tables:** `motorcycle_metrics.csv`, `subpixel_accuracy.csv`, `rig_calibration.csv`.
+
+# %% tags=["parameters"]
+SEED = 0
+MAX_DISPARITY = 64
+WINDOW = 7
+REFINE_WINDOW = 9
+N_PLANES = 8
+CALIBRATION_DIR = "../../shared/data/stereo_calibration"
+RIG_MAX_DISPARITY = 64
+QUICK = False
+
+# %%
+from pathlib import Path
+
+import cv2
+import matplotlib.pyplot as plt
+import numpy as np
+from skimage.data import stereo_motorcycle
+
+from retinalib.metrics import middlebury_metrics
+from retinalib.plotting import save_figure, save_table
+from retinalib.stereo.matching import compute_disparity, integer_disparity
+from retinalib.stereo.refine import parabola_subpixel, refine_affine
+from retinalib.stereo.synthetic import slanted_plane_pair
+
+NOTEBOOK = "05_dense_stereo"
+n_planes = 2 if QUICK else N_PLANES
+calibration_dir = Path(CALIBRATION_DIR)
+left, right, gt = stereo_motorcycle()
+print(f"Motorcycle {left.shape[1]} x {left.shape[0]}, ground truth {np.isfinite(gt).mean():.0%} defined")
+
+# %% [markdown]
+# ## Motorcycle: the steps and OpenCV, side by side
+#
+# Metrics (Middlebury): bad-t is the percentage of pixels off by more than t px; a missing
+# disparity counts as bad ("as bad"), or is first filled from its background neighbour
+# ("filled"). OpenCV settings: StereoBM block 15; StereoSGBM 3-way, block 5,
+# P1 = 8·25, P2 = 32·25, uniqueness 10, speckle filter 100/32.
+
+# %%
+gl, gr = (cv2.cvtColor(im, cv2.COLOR_RGB2GRAY) for im in (left, right))
+
+
+def opencv(matcher):
+    d = matcher.compute(gl, gr).astype(np.float32) / 16.0
+    d[d < 0] = np.inf
+    return d
+
+
+maps = {
+    "OpenCV BM": opencv(cv2.StereoBM_create(MAX_DISPARITY, 15)),
+    "OpenCV SGBM": opencv(cv2.StereoSGBM_create(0, MAX_DISPARITY, 5, 8 * 25, 32 * 25, 1, 63, 10, 100, 32,
+                                                cv2.STEREO_SGBM_MODE_SGBM_3WAY)),
+}
+disp_int, cost, _ = integer_disparity(left, right, MAX_DISPARITY, "faithful", WINDOW)
+maps["NCC + DP (integer)"] = np.where(disp_int >= 0, disp_int, np.inf).astype(np.float32)
+maps["NCC + DP + parabola"] = np.where(disp_int >= 0, parabola_subpixel(cost, disp_int), np.inf).astype(np.float32)
+maps["faithful (+ affine matching)"] = compute_disparity(left, right, MAX_DISPARITY, "faithful", WINDOW, REFINE_WINDOW)
+maps["improved (8 paths + LR check)"] = compute_disparity(left, right, MAX_DISPARITY, "improved", WINDOW, REFINE_WINDOW)
+metrics_rows = []
+for name, d in maps.items():
+    m = middlebury_metrics(d, gt)
+    metrics_rows.append({"method": name, "density": m["density"],
+                         **{f"{k}_as_bad": v for k, v in m["as_bad"].items()},
+                         **{f"{k}_filled": v for k, v in m["filled"].items()}})
+save_table(metrics_rows, NOTEBOOK, "motorcycle_metrics", "Middlebury metrics on Motorcycle (741 x 500, 64 disparities): "
+           "our steps and modes beside OpenCV BM and SGBM")
+print(f"{'method':32s} density  bad-0.5  bad-1  bad-2  bad-4  avgerr (filled)")
+for r in metrics_rows:
+    print(f"{r['method']:32s} {r['density']:.3f}   {r['bad_0.5_filled']:6.2f} {r['bad_1_filled']:6.2f} "
+          f"{r['bad_2_filled']:6.2f} {r['bad_4_filled']:6.2f}  {r['avgerr_filled']:.2f}")
+
+# %%
+fig, axes = plt.subplots(2, 3, figsize=(15, 7))
+panels = [("left image", left), ("ground truth", gt)] + [(k, maps[k]) for k in
+                                                           ("NCC + DP (integer)", "faithful (+ affine matching)",
+                                                            "improved (8 paths + LR check)", "OpenCV SGBM")]
+for ax, (title, img) in zip(axes.ravel(), panels[:2] + panels[2:6], strict=False):
+    if img.ndim == 3:
+        ax.imshow(img)
+    else:
+        ax.imshow(np.where(np.isfinite(img), img, np.nan), cmap="viridis", vmin=0, vmax=MAX_DISPARITY)
+    ax.set_title(title, fontsize=10)
+    ax.axis("off")
+save_figure(fig, NOTEBOOK, "motorcycle_stages", "Motorcycle: left image, ground truth, our integer DP, faithful and "
+            "improved modes, and OpenCV SGBM (invalid pixels white)")
+
+# %% [markdown]
+# ## Sub-pixel accuracy on exact slanted planes
+#
+# Textured planes with disparity d0 + s_x (x − cx) + s_y (y − cy) are rendered exactly; the
+# paper claims 0.05–0.1 px for its affine matching.
+
+# %%
+rng = np.random.default_rng(SEED)
+acc_rows = []
+for i in range(n_planes):
+    slope_x, slope_y = rng.uniform(-0.08, 0.08, 2)
+    noise = [0.0, 1.0, 2.0][i % 3]
+    l_img, r_img, truth = slanted_plane_pair(rng, d0=rng.uniform(8, 20), slope_x=slope_x, slope_y=slope_y, noise=noise)
+    d_int, c_vol, _ = integer_disparity(l_img, r_img, 32, "faithful", WINDOW)
+    start = parabola_subpixel(c_vol, d_int)
+    inner = (slice(20, -20), slice(40, -20))
+    row = {"plane": i, "slope_x": slope_x, "slope_y": slope_y, "noise_grey": noise,
+           "rms_integer_px": float(np.sqrt(np.nanmean((np.where(d_int >= 0, d_int, np.nan) - truth)[inner] ** 2))),
+           "rms_parabola_px": float(np.sqrt(np.nanmean((start - truth)[inner] ** 2)))}
+    for win in (9, 15, 19):
+        refined, _ = refine_affine(l_img, r_img, start, window=win)
+        row[f"rms_affine_{win}_px"] = float(np.sqrt(np.nanmean((refined - truth)[inner] ** 2)))
+    acc_rows.append(row)
+save_table(acc_rows, NOTEBOOK, "subpixel_accuracy", "RMS disparity error on exact slanted planes: integer DP, parabola, "
+           "affine matching with 9/15/19 px windows")
+fig, ax = plt.subplots(figsize=(8, 4))
+keys = ["rms_integer_px", "rms_parabola_px", "rms_affine_9_px", "rms_affine_15_px", "rms_affine_19_px"]
+ax.boxplot([[r[k] for r in acc_rows] for k in keys], tick_labels=["integer", "parabola", "affine 9", "affine 15",
+                                                                  "affine 19"])
+ax.axhspan(0.05, 0.1, color="orange", alpha=0.2, label="paper's claim 0.05-0.1 px")
+ax.set_yscale("log")
+ax.set_ylabel("RMS disparity error (px)")
+ax.legend()
+save_figure(fig, NOTEBOOK, "subpixel_accuracy", "Sub-pixel accuracy on synthetic slanted planes (log scale), with the "
+            "paper's claimed band", data=acc_rows)
+
+# %% [markdown]
+# ## A real rig: calibration, rectification, disparity, depth and its uncertainty (fig. 3)
+#
+# Optional input: the chessboard pairs in `CALIBRATION_DIR` (9 x 6 inner corners). The
+# relative orientation's covariance comes from the Jacobian of the calibration problem, the
+# depth's from eq. 6–7 with the matching uncertainty taken as 0.1 px (the sub-pixel step's
+# accuracy above) and the baseline's from the calibration.
+
+# %%
+rig_rows = []
+if calibration_dir.exists():
+    from retinalib.stereo.calibration import (calibrate_rig, find_corners, rectified_corner_offsets, rectify,
+                                              rectify_pair)
+    from retinalib.stereo.depth import depth_covariance, triangulate_rectified
+
+    lefts = sorted(calibration_dir.glob("left*.jpg"))
+    rights = [p.with_name(p.name.replace("left", "right")) for p in lefts]
+    rig = calibrate_rig(lefts, rights)
+    rect = rectify(rig)
+    offsets = np.concatenate([rectified_corner_offsets(rig, rect, find_corners(lp), find_corners(rp))
+                              for lp, rp in zip(lefts, rights, strict=True)])
+    sigma_b = float(np.sqrt(rig.translation @ rig.pose_covariance[3:, 3:] @ rig.translation) / rig.baseline)
+    rig_rows.append({"rms_left_px": rig.rms_left_px, "rms_right_px": rig.rms_right_px,
+                     "rms_stereo_px": rig.rms_stereo_px, "baseline_squares": rig.baseline, "sigma_baseline": sigma_b,
+                     "sigma_rotation_mrad": float(1e3 * np.linalg.norm(rig.pose_sigma[:3])),
+                     "rectified_vertical_disparity_rms_px": float(np.sqrt(np.mean(offsets ** 2))), "n_views": rig.n_views})
+    save_table(rig_rows, NOTEBOOK, "rig_calibration", "Chessboard rig: reprojection RMS, baseline and its sigma, "
+               "rotation sigma, vertical disparity of corners after rectification")
+    la, ra = (cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) for p in (lefts[0], rights[0]))
+    rl, rr = rectify_pair(rect, la, ra)
+    d = compute_disparity(rl, rr, RIG_MAX_DISPARITY, "faithful", WINDOW, REFINE_WINDOW)
+    d[d < 2.0] = np.inf  # below 2 px the depth is unbounded: leave it out of the depth panels
+    pts = triangulate_rectified(d, rect.focal_px, rect.baseline, (rect.p_left[0, 2], rect.p_left[1, 2]))
+    cov = depth_covariance(pts, d, rect.focal_px, rect.baseline, 0.1, sigma_baseline=sigma_b)
+    fig, axes = plt.subplots(1, 4, figsize=(18, 4))
+    axes[0].imshow(np.hstack([rl, rr]), cmap="gray")
+    for y in range(40, rl.shape[0], 60):
+        axes[0].axhline(y, color="yellow", lw=0.5)
+    axes[0].set_title("rectified pair (rows are epipolar lines)")
+    for ax, img, title, cmap in ((axes[1], d, "disparity (px)", "viridis"),
+                                 (axes[2], pts[..., 2], "depth Z (chessboard squares)", "magma"),
+                                 (axes[3], np.sqrt(cov[..., 2, 2]), "sigma Z (squares)", "cividis")):
+        shown = np.where(np.isfinite(img), img, np.nan)
+        lo, hi = np.nanpercentile(shown, [5, 95])  # robust colour range: a few wild matches would hide the rest
+        im = ax.imshow(shown, cmap=cmap, vmin=lo, vmax=hi)
+        fig.colorbar(im, ax=ax, fraction=0.04)
+        ax.set_title(title)
+    for ax in axes:
+        ax.axis("off")
+    save_figure(fig, NOTEBOOK, "rig_fig3", "Fig. 3 panels for the chessboard rig: rectified pair, disparity, depth and "
+                "its standard deviation")
+    print(f"rig: stereo RMS {rig.rms_stereo_px:.3f} px, baseline {rig.baseline:.3f} ± {sigma_b:.4f} squares, "
+          f"vertical disparity after rectification {rig_rows[0]['rectified_vertical_disparity_rms_px']:.3f} px RMS")
+else:
+    print(f"{calibration_dir} not found: skipping the rig section (point CALIBRATION_DIR at your chessboard pairs)")
+
+# %% [markdown]
+# ## Summary
+
+# %%
+by_name = {r["method"]: r for r in metrics_rows}
+ours, sgbm = by_name["faithful (+ affine matching)"], by_name["OpenCV SGBM"]
+integer = by_name["NCC + DP (integer)"]
+print(f"- Motorcycle, filled bad-2: ours (faithful) {ours['bad_2_filled']:.1f} %, SGBM {sgbm['bad_2_filled']:.1f} %; "
+      f"avgerr {ours['avgerr_filled']:.2f} vs {sgbm['avgerr_filled']:.2f} px; density {ours['density']:.2f} vs "
+      f"{sgbm['density']:.2f}.")
+print(f"- The sub-pixel step lowers filled bad-0.5 from {integer['bad_0.5_filled']:.1f} % (integer) to "
+      f"{ours['bad_0.5_filled']:.1f} % (SGBM: {sgbm['bad_0.5_filled']:.1f} %).")
+med = {k: float(np.median([r[k] for r in acc_rows])) for k in keys}
+print(f"- Slanted planes, median RMS: integer {med['rms_integer_px']:.3f}, parabola {med['rms_parabola_px']:.3f}, "
+      f"affine 9/15/19: {med['rms_affine_9_px']:.3f}/{med['rms_affine_15_px']:.3f}/{med['rms_affine_19_px']:.3f} px "
+      "(paper: 0.05-0.1 px).")
+if rig_rows:
+    print(f"- Rig: vertical disparity after rectification {rig_rows[0]['rectified_vertical_disparity_rms_px']:.2f} px "
+          "RMS; depth uncertainty grows with Z^2 as eq. 6-7 predict.")
