@@ -48,7 +48,7 @@ def _distortion_model(text):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="retinalib", description="Retinal curvature by affine structure from motion.")
+    parser = _Parser(prog="retinalib", description="Retinal curvature by structure from motion, and dense stereo.")
     parser.add_argument("--version", action="version", version=f"retinalib {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
@@ -250,6 +250,12 @@ def _run_synth(args) -> int:
     return 0
 
 
+def _opencv_error():
+    import cv2
+
+    return cv2.error
+
+
 def main(argv=None) -> int:
     """Run the command line; return the exit code."""
     args = build_parser().parse_args(argv)
@@ -265,7 +271,7 @@ def main(argv=None) -> int:
             if args.command == "calibrate-rig":
                 return _run_calibrate_rig(args)
             return _run_synth(args)
-    except (RetinalibError, ValueError, OSError) as exc:
+    except (RetinalibError, ValueError, OSError, _opencv_error()) as exc:
         message = str(exc).splitlines()[0] if str(exc) else exc.__class__.__name__
         sys.stderr.write(f"retinalib: error: {message}\n")
         return EXIT_INPUT
