@@ -85,6 +85,12 @@ def build_parser() -> argparse.ArgumentParser:
                     help="rig.json from calibrate-rig: rectify LEFT/RIGHT first (else they must be rectified)")
     st.add_argument("--ply", default=None, help="also write the coloured point cloud (needs --calibration)")
 
+    ca = sub.add_parser("calibrate", help="calibrate one camera from chessboard images (OpenCV)")
+    ca.add_argument("images", nargs="+", help="chessboard images")
+    ca.add_argument("--pattern", default="9x6", help="inner corners, COLSxROWS (default 9x6)")
+    ca.add_argument("--square-size", type=float, default=1.0)
+    ca.add_argument("--out", required=True, help="calib.json (camera_matrix, dist_coeffs, image_size)")
+
     cr = sub.add_parser("calibrate-rig", help="calibrate a stereo rig from chessboard pairs (OpenCV)")
     cr.add_argument("--left", nargs="+", required=True, help="left chessboard images")
     cr.add_argument("--right", nargs="+", required=True, help="right chessboard images, same order")
@@ -224,15 +230,30 @@ def _run_stereo_eval(args) -> int:
     return 0
 
 
+def _pattern(text: str) -> tuple[int, int]:
+    try:
+        cols, rows = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise RetinalibError(f"--pattern {text!r}: expected COLSxROWS, e.g. 9x6") from None
+    return cols, rows
+
+
+def _run_calibrate(args) -> int:
+    from retinalib.io import atomic_write_text
+    from retinalib.stereo.calibration import calibrate_camera
+
+    calib = calibrate_camera(args.images, _pattern(args.pattern), args.square_size)
+    atomic_write_text(args.out, calib.to_json())
+    print(json.dumps({"out": args.out, "rms_px": calib.rms_px, "n_views": calib.n_views,
+                      "camera_matrix": calib.camera_matrix.tolist()}))
+    return 0
+
+
 def _run_calibrate_rig(args) -> int:
     from retinalib.io import atomic_write_text
     from retinalib.stereo.calibration import calibrate_rig
 
-    try:
-        cols, rows = (int(v) for v in args.pattern.lower().split("x"))
-    except ValueError:
-        raise RetinalibError(f"--pattern {args.pattern!r}: expected COLSxROWS, e.g. 9x6") from None
-    rig = calibrate_rig(args.left, args.right, (cols, rows), args.square_size)
+    rig = calibrate_rig(args.left, args.right, _pattern(args.pattern), args.square_size)
     atomic_write_text(args.out, rig.to_json())
     print(json.dumps({"out": args.out, "rms_stereo_px": rig.rms_stereo_px, "baseline": rig.baseline,
                       "pose_sigma": rig.pose_sigma.tolist(), "n_views": rig.n_views}))
@@ -270,6 +291,8 @@ def main(argv=None) -> int:
                 return _run_stereo_eval(args)
             if args.command == "calibrate-rig":
                 return _run_calibrate_rig(args)
+            if args.command == "calibrate":
+                return _run_calibrate(args)
             return _run_synth(args)
     except (RetinalibError, ValueError, OSError, _opencv_error()) as exc:
         message = str(exc).splitlines()[0] if str(exc) else exc.__class__.__name__

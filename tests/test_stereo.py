@@ -209,3 +209,30 @@ def test_cli_calibrate_rig_then_rectified_stereo_with_ply(tmp_path, capsys):
     assert main(["calibrate-rig", "--left", str(left[0]), "--right", str(right[0]), "--pattern", "7x5",
                  "--out", str(tmp_path / "bad.json")]) == 2
     assert not (tmp_path / "bad.json").exists()
+
+
+@needs_shared
+def test_single_camera_calibration_agrees_with_opencv_and_feeds_persp(tmp_path, capsys):
+    from retinalib.sfm.perspective import Intrinsics
+    from retinalib.stereo.calibration import board_points, calibrate_camera, find_corners
+
+    images = sorted(SHARED.glob("left*.jpg"))
+    calib = calibrate_camera(images)
+    # the same problem posed directly to OpenCV
+    corners = [find_corners(p).astype(np.float32) for p in images]
+    obj = board_points().astype(np.float32)
+    rms, k, dist, _, _ = cv2.calibrateCamera([obj] * len(corners), corners, calib.image_size, None, None)
+    assert calib.rms_px == pytest.approx(rms, rel=1e-6) and calib.rms_px < 0.5
+    np.testing.assert_allclose(calib.camera_matrix, k, rtol=1e-6)
+    np.testing.assert_allclose(calib.dist_coeffs, dist.ravel(), rtol=1e-5, atol=1e-8)
+    # undistortion inverts the lens model: re-distorting the undistorted points gives them back
+    pts = np.array([[10.0, 10.0], [600.0, 40.0], [320.0, 256.0]])
+    und = calib.undistort_points(pts)
+    rays = np.linalg.solve(k, np.concatenate([und, np.ones((3, 1))], axis=1).T).T
+    back, _ = cv2.projectPoints(rays, np.zeros(3), np.zeros(3), k, dist)
+    np.testing.assert_allclose(back.reshape(-1, 2), pts, atol=1e-3)
+    out = tmp_path / "calib.json"
+    assert main(["calibrate", *map(str, images), "--out", str(out)]) == 0
+    assert Intrinsics.from_json(out, calib.image_size).focal_px == pytest.approx(k[0, 0], rel=0.01)
+    assert main(["calibrate", *map(str, images[:3]), "--pattern", "8x6", "--out", str(tmp_path / "x.json")]) == 2
+    assert "no 8x6 chessboard found" in capsys.readouterr().err and not (tmp_path / "x.json").exists()

@@ -209,3 +209,43 @@ def rectified_corner_offsets(rig: RigCalibration, rect: Rectification, corners_l
     yr = cv2.undistortPoints(np.asarray(corners_right, np.float64).reshape(-1, 1, 2), rig.k_right, rig.dist_right,
                              R=rect.r_right, P=rect.p_right).reshape(-1, 2)[:, 1]
     return yl - yr
+
+
+@dataclass
+class CameraCalibration:
+    """One camera's intrinsics and distortion (OpenCV's model), from chessboard views."""
+
+    image_size: tuple[int, int]
+    camera_matrix: np.ndarray
+    dist_coeffs: np.ndarray  # k1, k2, p1, p2, k3 (OpenCV order)
+    rms_px: float
+    n_views: int
+    std_intrinsics: np.ndarray  # fx, fy, cx, cy, k1, k2, p1, p2, k3 ... standard deviations (OpenCV)
+
+    def to_json(self) -> str:
+        return json.dumps({"image_size": list(self.image_size), "camera_matrix": self.camera_matrix.tolist(),
+                           "dist_coeffs": self.dist_coeffs.ravel().tolist(), "rms_px": self.rms_px,
+                           "n_views": self.n_views, "std_intrinsics": self.std_intrinsics.ravel().tolist()},
+                          indent=2) + "\n"
+
+    def undistort_points(self, points_px) -> np.ndarray:
+        """Return pixel points (N, 2) with the lens distortion removed (same camera matrix)."""
+        pts = np.asarray(points_px, np.float64).reshape(-1, 1, 2)
+        return cv2.undistortPoints(pts, self.camera_matrix, self.dist_coeffs, P=self.camera_matrix).reshape(-1, 2)
+
+
+def calibrate_camera(images, pattern=(9, 6), square_size: float = 1.0) -> CameraCalibration:
+    """Calibrate one camera from chessboard images (Zhang's method via ``cv2.calibrateCameraExtended``)."""
+    if len(images) < 3:
+        raise InputError(f"need at least 3 chessboard images, got {len(images)}")
+    obj = board_points(pattern, square_size).astype(np.float32)
+    corners, size = [], None
+    for k, image in enumerate(images):
+        name = str(image) if isinstance(image, (str, os.PathLike)) else f"image {k}"
+        grey = _grey(image, name)
+        if size is not None and grey.shape[::-1] != size:
+            raise InputError(f"{name}: image size {grey.shape[::-1]} differs from the first image's {size}")
+        size = grey.shape[::-1]
+        corners.append(find_corners(grey, pattern, name).astype(np.float32))
+    rms, k, dist, _, _, std_in, _, _ = cv2.calibrateCameraExtended([obj] * len(corners), corners, size, None, None)
+    return CameraCalibration(tuple(size), k, dist.ravel(), float(rms), len(corners), std_in.ravel())
