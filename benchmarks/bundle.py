@@ -21,17 +21,15 @@ Usage: ``python benchmarks/bundle.py [--repeats 5] [--quick]``.
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import statistics
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
 from retinalib import __version__
-from retinalib.io import atomic_write_text, to_jsonable
+from retinalib.io import write_json
 from retinalib.pipeline import initial_quadric
 from retinalib.sfm.bundle import BundleProblem, adjust
 from retinalib.sfm.distortion import PAPER_DISTORTION_K
@@ -166,10 +164,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     sizes = SIZES[:2] if args.quick else SIZES
     result = run(3 if args.quick else args.repeats, sizes)
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out, json.dumps(to_jsonable(result), indent=2) + "\n")
-    print(f"wrote {out}")
+    print(f"wrote {write_json(args.out, result)}")
     return 0
 
 

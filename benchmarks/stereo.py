@@ -16,17 +16,15 @@ Usage: ``python benchmarks/stereo.py [--repeats 5]``.
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import sys
 import time
-from pathlib import Path
 
 import cv2
 import numpy as np
 
 from retinalib import __version__
-from retinalib.io import atomic_write_text, to_jsonable
+from retinalib.io import write_json
 from retinalib.metrics import middlebury_metrics
 from retinalib.stereo.matching import compute_disparity
 
@@ -77,10 +75,7 @@ def main(argv=None) -> int:
     parser.add_argument("--out", default="reports/benchmarks/stereo.json")
     args = parser.parse_args(argv)
     result = run(args.repeats)
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out, json.dumps(to_jsonable(result), indent=2) + "\n")
-    print(f"wrote {out}")
+    print(f"wrote {write_json(args.out, result)}")
     return 0
 
 

@@ -199,3 +199,11 @@ def to_jsonable(value):
     if isinstance(value, float) and not math.isfinite(value):
         return None
     return value
+
+
+def write_json(path: str | os.PathLike, value) -> Path:
+    """Write ``value`` as indented JSON (numpy values converted), atomically, creating the folder."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(path, json.dumps(to_jsonable(value), indent=2) + "\n")
+    return path

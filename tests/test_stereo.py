@@ -1,7 +1,6 @@
 """Dense stereo: DP matching, sub-pixel accuracy on exact planes, Middlebury metrics, CLI and bad input."""
 
 import json
-import warnings
 
 import cv2
 import numpy as np
