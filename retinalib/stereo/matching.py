@@ -9,7 +9,8 @@ two modes build the integer disparity from it:
   each left pixel is either matched or left-occluded, each right pixel matched or
   right-occluded; occluded left pixels get no disparity.
 * ``improved`` (beyond the paper): the same cost aggregated along eight directions as in
-  semi-global matching (Hirschmueller), winner-take-all, and a left-right consistency check.
+  semi-global matching (Hirschmueller), winner-take-all, a left-right consistency check and,
+  after the sub-pixel step, a speckle filter.
 
 Both are followed by the sub-pixel least-squares affine patch matching of
 :mod:`retinalib.stereo.refine`. Hot loops are compiled with numba.
@@ -249,14 +250,28 @@ def integer_disparity(left, right, max_disparity: int, mode: str = "faithful", w
     return disp, cost, textured
 
 
+def remove_speckles(disparity: np.ndarray, max_size: int = 100, max_diff_px: float = 2.0) -> np.ndarray:
+    """Return ``disparity`` with connected blobs of fewer than ``max_size`` pixels set to ``inf``.
+
+    Blobs join neighbours differing by at most ``max_diff_px`` (OpenCV ``filterSpeckles``).
+    """
+    d = np.asarray(disparity, np.float32)
+    fixed = np.where(np.isfinite(d), np.round(d * 16.0), -16).astype(np.int16)
+    cv2.filterSpeckles(fixed, -16, int(max_size), int(round(max_diff_px * 16)))
+    return np.where(fixed >= 0, d, np.inf).astype(np.float32)
+
+
 def compute_disparity(left, right, max_disparity: int, mode: str = "faithful", window: int = 7,
                       refine_window: int = 9, occlusion_cost: float = 0.4, p1: float = 0.1, p2: float = 0.4,
-                      subpixel: bool = True) -> np.ndarray:
+                      subpixel: bool = True, speckle_size: int = 100, speckle_range_px: float = 2.0) -> np.ndarray:
     """Return the float disparity of the left image (``inf`` where invalid) for a rectified pair.
 
     Integer disparity by :func:`integer_disparity` (``mode`` ``faithful`` or ``improved``), a
     parabola fit of the cost, then the robust affine patch matching of
-    :func:`retinalib.stereo.refine.refine_affine` with a ``refine_window`` window.
+    :func:`retinalib.stereo.refine.refine_affine` with a ``refine_window`` window. The
+    ``improved`` mode ends with the speckle filter of :func:`remove_speckles`, with the
+    settings of the OpenCV SGBM it is compared with (100 px, 2 px); ``faithful`` has none,
+    as in the paper.
     """
     from retinalib.stereo.refine import parabola_subpixel, refine_affine
 
@@ -268,4 +283,6 @@ def compute_disparity(left, right, max_disparity: int, mode: str = "faithful", w
         out, _ = refine_affine(to_grey(np.asarray(left)), to_grey(np.asarray(right)), start, refine_window)
         out = out.astype(np.float32)
     out[~np.isfinite(out) | (disp < 0)] = np.inf
+    if mode == "improved" and speckle_size > 0:
+        out = remove_speckles(out, speckle_size, speckle_range_px)
     return out
