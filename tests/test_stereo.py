@@ -235,3 +235,14 @@ def test_single_camera_calibration_agrees_with_opencv_and_feeds_persp(tmp_path, 
     assert Intrinsics.from_json(out, calib.image_size).focal_px == pytest.approx(k[0, 0], rel=0.01)
     assert main(["calibrate", *map(str, images[:3]), "--pattern", "8x6", "--out", str(tmp_path / "x.json")]) == 2
     assert "no 8x6 chessboard found" in capsys.readouterr().err and not (tmp_path / "x.json").exists()
+
+
+def test_remove_speckles_drops_small_blobs_only():
+    from retinalib.stereo.matching import remove_speckles
+
+    d = np.full((40, 40), 10.0, np.float32)
+    d[5:7, 5:8] = 30.0  # a 6-pixel speckle
+    d[20:40, 20:40] = 20.0  # a large region at another depth
+    out = remove_speckles(d, max_size=50, max_diff_px=2.0)
+    assert np.isinf(out[5:7, 5:8]).all()
+    assert np.all(out[20:40, 20:40] == 20.0) and np.all(out[10:15, 10:15] == 10.0)
