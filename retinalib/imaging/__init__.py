@@ -1,0 +1,1 @@
+"""Fundus image front end: vessels, bifurcations, registration, correspondences."""
