@@ -11,6 +11,7 @@ import argparse
 import json
 import sys
 import warnings
+from pathlib import Path
 
 import numpy as np
 
@@ -72,6 +73,17 @@ def build_parser() -> argparse.ArgumentParser:
                         "for affine ones (default there: focal length of a 30-degree field)")
     c.add_argument("--out", required=True, help="output folder for result.json and points.csv")
 
+    ci = sub.add_parser("curvature-images", help="curvature from the four ETDRS images (F1A F1B F2A F2B)")
+    ci.add_argument("images", nargs=4, metavar="IMAGE", help="F1A F1B F2A F2B")
+    ci.add_argument("--method", choices=PIPELINE_METHODS + PERSPECTIVE_PIPELINE_METHODS, default="caba-ldu",
+                    help="as for curvature; persp* need --calibration or --focal-px")
+    ci.add_argument("--distortion-model", type=_distortion_model, default=None, metavar="1..5|auto")
+    ci.add_argument("--calibration", default=None, help="camera calibration JSON (from `retinalib calibrate`)")
+    ci.add_argument("--focal-px", type=float, default=None)
+    ci.add_argument("--rho", type=_positive_float, default=1.0)
+    ci.add_argument("--sphere-weight", type=_positive_float, default=0.0)
+    ci.add_argument("--out", required=True, help="folder for correspondences.csv, overlay.png, result.json, points.csv")
+
     st = sub.add_parser("stereo", help="dense disparity of a rectified stereo pair (Koch 1995)")
     st.add_argument("left", help="rectified left image")
     st.add_argument("right", help="rectified right image")
@@ -127,21 +139,52 @@ def _run_curvature(args) -> int:
     size = validate_image_size(tuple(size))
     if args.focal_px is not None and not (np.isfinite(args.focal_px) and args.focal_px > 0):
         raise RetinalibError(f"--focal-px must be a positive number, got {args.focal_px}")
+    result = _reconstruct(args, table.observations_px, size)
+    text = _result_text(result, {"source": str(args.correspondences), "image_ids": table.image_ids,
+                                 "point_ids": table.point_ids})
+    write_outputs(args.out, {"result.json": text, "points.csv": _points_csv(result)})
+    sys.stdout.write(text)
+    return 0
+
+
+def _reconstruct(args, observations_px, size):
+    """Run the affine or perspective pipeline chosen by ``args.method``."""
     if args.method in PERSPECTIVE_PIPELINE_METHODS:
         intrinsics = _intrinsics(args, size)
-        result = reconstruct_curvature_perspective(table.observations_px, intrinsics, method=args.method,
-                                                   distortion_model=args.distortion_model or "auto", rho=args.rho)
-    else:
-        if args.calibration:
-            raise RetinalibError("--calibration applies to the persp methods; affine methods take --focal-px")
-        result = reconstruct_curvature(table.observations_px, size, method=args.method,
-                                       distortion_model=args.distortion_model or 2, rho=args.rho,
-                                       distortion_scale_px=args.focal_px, sphere_weight=args.sphere_weight)
-    payload = to_jsonable({**result.as_dict(), "source": str(args.correspondences),
-                           "image_ids": table.image_ids, "point_ids": table.point_ids})
-    text = json.dumps(payload, indent=2) + "\n"
-    points = format_rows(["X", "Y", "Z"], [tuple(p) for p in result.points])
-    write_outputs(args.out, {"result.json": text, "points.csv": points})
+        return reconstruct_curvature_perspective(observations_px, intrinsics, method=args.method,
+                                                 distortion_model=args.distortion_model or "auto", rho=args.rho)
+    if args.calibration:
+        raise RetinalibError("--calibration applies to the persp methods; affine methods take --focal-px")
+    return reconstruct_curvature(observations_px, size, method=args.method,
+                                 distortion_model=args.distortion_model or 2, rho=args.rho,
+                                 distortion_scale_px=args.focal_px, sphere_weight=args.sphere_weight)
+
+
+def _result_text(result, extra: dict) -> str:
+    return json.dumps(to_jsonable({**result.as_dict(), **extra}), indent=2) + "\n"
+
+
+def _points_csv(result) -> str:
+    return format_rows(["X", "Y", "Z"], [tuple(p) for p in result.points])
+
+
+def _run_curvature_images(args) -> int:
+    from retinalib.imaging.correspondences import correspondence_rows, find_correspondences, overlay_png
+    from retinalib.plotting import _atomic_bytes
+
+    names = [str(p) for p in args.images]
+    images = [_read_image(p) for p in names]
+    corr = find_correspondences(images, names=names)
+    size = (images[0].shape[1], images[0].shape[0])
+    result = _reconstruct(args, corr.points_px, size)
+    ids = ["F1A", "F1B", "F2A", "F2B"]
+    text = _result_text(result, {"source_images": dict(zip(ids, names, strict=True)),
+                                 "n_correspondences": int(corr.points_px.shape[1])})
+    png = overlay_png(images, corr, ids)
+    write_outputs(args.out, {"correspondences.csv": format_rows(["point_id", "image_id", "x", "y"],
+                                                                correspondence_rows(corr, ids)),
+                             "result.json": text, "points.csv": _points_csv(result)})
+    _atomic_bytes(Path(args.out) / "overlay.png", png)
     sys.stdout.write(text)
     return 0
 
@@ -171,8 +214,6 @@ def _read_image(path: str):
 
 
 def _run_stereo(args) -> int:
-    from pathlib import Path
-
     from retinalib.stereo.matching import compute_disparity
     from retinalib.stereo.pfm import write_pfm
 
@@ -287,6 +328,8 @@ def main(argv=None) -> int:
                 return _run_curvature(args)
             if args.command == "stereo":
                 return _run_stereo(args)
+            if args.command == "curvature-images":
+                return _run_curvature_images(args)
             if args.command == "stereo-eval":
                 return _run_stereo_eval(args)
             if args.command == "calibrate-rig":

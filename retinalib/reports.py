@@ -81,7 +81,8 @@ def main(argv=None) -> int:
 
     print(f"[reports] wrote {write_reproduction_table(REPORTS)}")
     if not args.no_benchmarks:
-        for script, quick_args in (("bundle.py", ["--quick"]), ("stereo.py", ["--repeats", "2"])):
+        for script, quick_args in (("bundle.py", ["--quick"]), ("stereo.py", ["--repeats", "2"]),
+                                   ("correspondences.py", ["--repeats", "1"])):
             t0 = time.perf_counter()
             cmd = [sys.executable, str(ROOT / "benchmarks" / script)] + (quick_args if args.quick else [])
             subprocess.run(cmd, check=True, cwd=ROOT)

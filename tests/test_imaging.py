@@ -43,3 +43,65 @@ def test_bad_images_are_named():
         segment_vessels(np.zeros((300, 300, 3), np.uint8), name="F1B")
     with pytest.raises(InputError, match="differ in size"):
         find_correspondences([np.zeros((300, 300, 3), np.uint8), np.zeros((300, 310, 3), np.uint8)])
+
+
+def _write(tmp_path, images):
+    import cv2
+
+    paths = []
+    for name, img in zip(["F1A", "F1B", "F2A", "F2B"], images, strict=True):
+        p = tmp_path / f"{name}.png"
+        cv2.imwrite(str(p), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+        paths.append(str(p))
+    return paths
+
+
+def test_curvature_from_images_matches_exact_correspondences(rendered):
+    """Stated tolerance: 3 degrees between image-derived and exact correspondences (measured <= 2.6 on six eyes)."""
+    from retinalib.pipeline import reconstruct_curvature_perspective
+    from retinalib.sfm.perspective import Intrinsics
+
+    fe, images = rendered
+    corr = find_correspondences(images)
+    exact = np.stack([fe.project(v, fe.surface_points(0, corr.points_px[0])) for v in range(4)])
+    intr = Intrinsics.centred(fe.config.focal_px, fe.config.image_size_px)
+    from_images = reconstruct_curvature_perspective(corr.points_px, intr, "persp-caba-ldu").curvature
+    from_exact = reconstruct_curvature_perspective(exact, intr, "persp-caba-ldu").curvature
+    assert abs(from_images.vertical_deg - from_exact.vertical_deg) < 3.0
+    assert abs(from_images.horizontal_deg - from_exact.horizontal_deg) < 3.0
+
+
+def test_cli_curvature_images(rendered, tmp_path, capsys):
+    import json
+
+    from retinalib.cli import main
+
+    fe, images = rendered
+    paths = _write(tmp_path, images)
+    out = tmp_path / "out"
+    assert main(["curvature-images", *paths, "--method", "persp-caba-ldu", "--focal-px", str(fe.config.focal_px),
+                 "--out", str(out)]) == 0
+    for name in ("correspondences.csv", "overlay.png", "result.json", "points.csv"):
+        assert (out / name).stat().st_size > 100
+    res = json.loads((out / "result.json").read_text())
+    assert res["n_correspondences"] >= 30 and 15 < res["curvature_deg"]["vertical"] < 45
+
+
+def test_cli_curvature_images_bad_input(rendered, tmp_path, capsys):
+    import cv2
+
+    from retinalib.cli import main
+
+    _, images = rendered
+    paths = _write(tmp_path, images)
+    (tmp_path / "junk.png").write_bytes(b"junk")
+    cv2.imwrite(str(tmp_path / "small.png"), images[0][:500, :500])
+    cv2.imwrite(str(tmp_path / "flat.png"), np.full((1000, 1000, 3), 90, np.uint8))
+    cases = [([str(tmp_path / "junk.png")] + paths[1:], "cannot read image"),
+             ([str(tmp_path / "small.png")] + paths[1:], "differ in size"),
+             ([str(tmp_path / "flat.png")] + paths[1:], "no detectable vessels")]
+    for args, message in cases:
+        out = tmp_path / "o"
+        assert main(["curvature-images", *args, "--out", str(out)]) == 2
+        err = capsys.readouterr().err
+        assert message in err and err.count("\n") == 1 and not out.exists()

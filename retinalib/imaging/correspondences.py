@@ -146,3 +146,25 @@ def find_correspondences(images, min_ncc: float = 0.7, bifurcation_gate_px: floa
         raise InputError(f"only {int(keep.sum())} bifurcations found in all {len(images)} images; at least 6 "
                          "are needed for the reconstruction")
     return Correspondences(pts, ref_bif[keep], affines, np.stack([p[keep] for p in peaks]))
+
+
+def correspondence_rows(corr: Correspondences, image_ids) -> list[tuple]:
+    """Return ``(point_id, image_id, x, y)`` rows of the correspondence CSV contract."""
+    v, n, _ = corr.points_px.shape
+    return [(j, image_ids[i], float(corr.points_px[i, j, 0]), float(corr.points_px[i, j, 1]))
+            for j in range(n) for i in range(v)]
+
+
+def overlay_png(images, corr: Correspondences, names) -> bytes:
+    """Return a PNG (bytes) of the four images side by side with the matched bifurcations numbered."""
+    tiles = []
+    for i, img in enumerate(images):
+        tile = cv2.cvtColor(np.asarray(img, np.uint8), cv2.COLOR_RGB2BGR) if np.asarray(img).ndim == 3 else \
+            cv2.cvtColor(np.asarray(img, np.uint8), cv2.COLOR_GRAY2BGR)
+        for j, (x, y) in enumerate(corr.points_px[i]):
+            cv2.circle(tile, (int(round(x)), int(round(y))), 6, (0, 255, 255), 2)
+            cv2.putText(tile, str(j), (int(x) + 7, int(y) - 7), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 0), 1)
+        cv2.putText(tile, names[i], (15, 35), cv2.FONT_HERSHEY_SIMPLEX, 1.0, (255, 255, 255), 2)
+        tiles.append(tile)
+    ok, buf = cv2.imencode(".png", np.hstack(tiles))
+    return buf.tobytes()
