@@ -38,7 +38,7 @@ def green_channel(image: np.ndarray, name: str = "image") -> np.ndarray:
     return img / 255.0 if img.max() > 1.5 else img
 
 
-def segment_vessels(image: np.ndarray, sigmas=(1.0, 1.5, 2.0), min_size_px: int = 30,
+def segment_vessels(image: np.ndarray, sigmas=(0.8, 1.2, 1.6), min_size_px: int = 20,
                     name: str = "image") -> VesselMap:
     """Return the :class:`VesselMap` of a fundus image; raise if no vessels are found."""
     g = green_channel(image, name)

@@ -23,8 +23,8 @@ from retinalib.errors import InputError
 from retinalib.sfm.distortion import DistortionFrame, distort_pixels, undistort_pixels
 from retinalib.synthetic.scene import Camera, SceneConfig, etdrs_cameras
 
-#: Half-angle (from the globe centre) covered by the fundus photograph when wrapped on the eye.
-PHOTO_HALF_ANGLE_DEG = 40.0
+#: Half-angle (from the globe centre) covered by the fundus photograph when wrapped on the eye,
+PHOTO_HALF_ANGLE_DEG = 27.5  # so that the fovea-disc angle of skimage.data.retina() is the anatomical ~17.8 deg
 
 
 @dataclass(frozen=True)
@@ -131,3 +131,24 @@ def six_eyes() -> list[tuple[str, EyeModel, tuple]]:
             ("sphere_13", EyeModel.sphere(13.0), none), ("atchison_11", EyeModel.atchison(11.0), PAPER_DISTORTION_K),
             ("atchison_12", EyeModel.atchison(12.0), none), ("atchison_13", EyeModel.atchison(13.0),
                                                              (-0.2, 0.0, 0.0, 0.0, 0.0))]
+
+
+def texture_to_surface(fundus: FundusEye, texture_px: np.ndarray) -> np.ndarray:
+    """Return the retina points (n, 3) that the photograph pixels (x, y) are wrapped onto (inverse of texture_coords)."""
+    h, w = fundus.texture.shape[:2]
+    xy = np.asarray(texture_px, float) - [(w - 1) / 2.0, (h - 1) / 2.0]
+    polar = np.hypot(xy[..., 0], xy[..., 1]) / (min(h, w) / 2.0) * np.radians(PHOTO_HALF_ANGLE_DEG)
+    azimuth = np.arctan2(xy[..., 1], xy[..., 0])
+    unit = np.stack([np.sin(polar) * np.cos(azimuth), np.sin(polar) * np.sin(azimuth), np.cos(polar)], axis=-1)
+    return unit * np.asarray(fundus.eye.semi_axes_mm)
+
+
+def landmarks(texture: np.ndarray) -> dict:
+    """Return photograph pixels (x, y) of the optic disc (brightest blob) and fovea (darkest central spot)."""
+    grey = cv2.GaussianBlur(np.asarray(texture, np.float32).mean(axis=2), (0, 0), 25)
+    h, w = grey.shape
+    disc = np.unravel_index(np.argmax(grey), grey.shape)
+    yy, xx = np.mgrid[0:h, 0:w]
+    central = np.hypot(xx - w / 2, yy - h / 2) < 0.25 * min(h, w)
+    fovea = np.unravel_index(np.argmin(np.where(central, grey, np.inf)), grey.shape)
+    return {"disc": np.array([disc[1], disc[0]], float), "fovea": np.array([fovea[1], fovea[0]], float)}
