@@ -102,6 +102,19 @@ def claims(tables: Path) -> list[dict]:
         rows.append({"claim": "(added) 95 % curvature interval of persp-caba-ldu covers the truth",
                      "paper": "not in paper", "ours": f"{hit:.0%} of {len(coverage)} trials", "verdict": "n/a",
                      "note": "delta method from the Jacobian at the solution"})
+    table3 = _load(tables, "04_real_set_curvature", "table3")
+    if table3:
+        m = {k: float(np.mean([r[k] for r in table3])) for k in ("true_vertical_deg", "true_horizontal_deg",
+                                                                  "persp_vertical_deg", "persp_horizontal_deg",
+                                                                  "true_fovea_disc_deg", "persp_fovea_disc_deg")}
+        rows.append({"claim": "table III: curvature vertical / horizontal on real sets", "paper": "25.1° / 19.5°",
+                     "ours": f"rendered eyes: truth {m['true_vertical_deg']:.1f}° / {m['true_horizontal_deg']:.1f}°, "
+                             f"persp-caba-ldu from images {m['persp_vertical_deg']:.1f}° / {m['persp_horizontal_deg']:.1f}°",
+                     "verdict": "n/a", "note": "no real ETDRS sets offline; same magnitude because the chords span "
+                                               "the region common to four 30° views"})
+        rows.append({"claim": "table III: fovea-optic disc angle", "paper": "14.1° ± 2.2° (anatomy 17.8°)",
+                     "ours": f"truth {m['true_fovea_disc_deg']:.1f}°, persp-caba-ldu {m['persp_fovea_disc_deg']:.1f}°",
+                     "verdict": "n/a", "note": "renderer scaled to the anatomical angle"})
     planes = _load(tables, "05_dense_stereo", "subpixel_accuracy")
     if planes:
         med = {w: float(np.median([r[f"rms_affine_{w}_px"] for r in planes])) for w in (9, 15, 19)}

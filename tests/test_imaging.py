@@ -105,3 +105,9 @@ def test_cli_curvature_images_bad_input(rendered, tmp_path, capsys):
         assert main(["curvature-images", *args, "--out", str(out)]) == 2
         err = capsys.readouterr().err
         assert message in err and err.count("\n") == 1 and not out.exists()
+
+
+def test_too_few_correspondences_is_a_clear_error(rendered):
+    _, images = rendered
+    with pytest.raises(InputError, match="found in all 4 images; at least 6"):
+        find_correspondences(images, min_ncc=0.9999)

@@ -138,3 +138,17 @@ def test_notebook_05_stereo(quick_reports):
     rig = quick_reports / "tables" / nb / "rig_calibration.json"
     if rig.exists():  # only with ../shared present
         assert json.loads(rig.read_text())[0]["rectified_vertical_disparity_rms_px"] < 0.3
+
+
+def test_notebook_04_real_set_curvature(quick_reports):
+    nb = "04_real_set_curvature"
+    rows = _table(quick_reports, nb, "table3")
+    assert len(rows) >= 2
+    for r in rows:
+        assert r["n_correspondences"] >= 30
+        # measured: persp-caba-ldu 2.4-2.8 deg below the truth from image correspondences
+        assert abs(r["persp_vertical_deg"] - r["true_vertical_deg"]) < 4.0
+        assert abs(r["persp_fovea_disc_deg"] - r["true_fovea_disc_deg"]) < 3.0
+    acc = _table(quick_reports, nb, "correspondence_accuracy")
+    assert all(a["median_error_px"] <= 1.0 for a in acc)
+    assert (quick_reports / "figures" / nb / "fig9_sphere.png").stat().st_size > 1000
