@@ -23,8 +23,8 @@
 # chain (calibration, rectification, disparity, depth with its uncertainty) on a real
 # chessboard rig.
 #
-# **Figures:** `motorcycle_stages.png`, `subpixel_accuracy.png`, `rig_fig3.png`.
-# **Tables:** `motorcycle_metrics.csv`, `subpixel_accuracy.csv`, `rig_calibration.csv`.
+# **Figures:** `motorcycle_stages.png`, `subpixel_accuracy.png`, `rig_fig3.png`, `fundus_stereo.png`.
+# **Tables:** `motorcycle_metrics.csv`, `subpixel_accuracy.csv`, `rig_calibration.csv`, `fundus_stereo.csv`.
 
 # %% tags=["parameters"]
 SEED = 0
@@ -34,6 +34,7 @@ REFINE_WINDOW = 9
 N_PLANES = 8
 CALIBRATION_DIR = "../../shared/data/stereo_calibration"
 RIG_MAX_DISPARITY = 64
+FUNDUS_SIZE_PX = 600
 QUICK = False
 
 # %%
@@ -205,6 +206,46 @@ else:
     print(f"{calibration_dir} not found: skipping the rig section (point CALIBRATION_DIR at your chessboard pairs)")
 
 # %% [markdown]
+# ## The eye: a rendered fundus stereo pair (F1A, F1B)
+#
+# The two systems meet here: an ETDRS field is a stereo pair. The views of
+# `retinalib.synthetic.fundus` are rectified with their exact geometry, matched with the same
+# code, and compared with the renderer's exact disparity. The views converge, so the search
+# starts at a minimum disparity from the nominal eye (focal length x baseline / 18 mm).
+
+# %%
+from retinalib.stereo.calibration import rectify as rectify_rig, rectify_pair as rectify_images
+from retinalib.sfm.distortion import PAPER_DISTORTION_K
+from retinalib.synthetic.fundus import EyeModel, make_fundus_eye, stereo_rig, true_rectified_disparity
+
+fundus = make_fundus_eye(EyeModel.sphere(12.0), PAPER_DISTORTION_K, image_size=(FUNDUS_SIZE_PX, FUNDUS_SIZE_PX))
+f_rect = rectify_rig(stereo_rig(fundus, 0, 1))
+fl, fr = rectify_images(f_rect, fundus.render(0, np.random.default_rng(SEED)), fundus.render(1, np.random.default_rng(SEED + 1)))
+f_truth = true_rectified_disparity(fundus, f_rect)
+f_truth = np.where(np.isfinite(f_truth) & (fl.sum(axis=2) > 30), f_truth, np.inf)  # inside the aperture
+d_min = int(f_rect.focal_px * f_rect.baseline / 18.0)
+fundus_rows = []
+fundus_maps = {}
+for mode in ("faithful", "improved"):
+    fundus_maps[mode] = compute_disparity(fl, fr, MAX_DISPARITY, mode, WINDOW, REFINE_WINDOW, min_disparity=d_min)
+    m = middlebury_metrics(fundus_maps[mode], f_truth)
+    fundus_rows.append({"mode": mode, "density": m["density"], **{f"{k}_as_bad": v for k, v in m["as_bad"].items()}})
+save_table(fundus_rows, NOTEBOOK, "fundus_stereo", "Rendered fundus stereo pair F1A/F1B: density and accuracy against "
+           "the renderer's exact disparity (missing counted as bad)")
+fig, axes = plt.subplots(1, 3, figsize=(15, 4.5))
+axes[0].imshow(fl)
+axes[0].set_title("rectified F1A")
+for ax, (title, img) in zip(axes[1:], (("exact disparity", f_truth), ("faithful", fundus_maps["faithful"])), strict=True):
+    im = ax.imshow(np.where(np.isfinite(img), img, np.nan), cmap="viridis")
+    fig.colorbar(im, ax=ax, fraction=0.04)
+    ax.set_title(title)
+for ax in axes:
+    ax.axis("off")
+save_figure(fig, NOTEBOOK, "fundus_stereo", "Rendered fundus pair: rectified left view, exact disparity, and ours (faithful)")
+for r in fundus_rows:
+    print(f"fundus {r['mode']:9s} density {r['density']:.2f}, bad-1 {r['bad_1_as_bad']:.1f} %, avgerr {r['avgerr_as_bad']:.2f} px")
+
+# %% [markdown]
 # ## Summary
 
 # %%
@@ -220,6 +261,9 @@ med = {k: float(np.median([r[k] for r in acc_rows])) for k in keys}
 print(f"- Slanted planes, median RMS: integer {med['rms_integer_px']:.3f}, parabola {med['rms_parabola_px']:.3f}, "
       f"affine 9/15/19: {med['rms_affine_9_px']:.3f}/{med['rms_affine_15_px']:.3f}/{med['rms_affine_19_px']:.3f} px "
       "(paper: 0.05-0.1 px).")
+fund = {r["mode"]: r for r in fundus_rows}["faithful"]
+print(f"- Rendered fundus pair: only {fund['density']:.0%} of the aperture gets a disparity (the smooth background has "
+      f"little texture in a {WINDOW} px window); where it does, the mean error is {fund['avgerr_as_bad']:.2f} px.")
 if rig_rows:
     print(f"- Rig: vertical disparity after rectification {rig_rows[0]['rectified_vertical_disparity_rms_px']:.2f} px "
           "RMS; depth uncertainty grows with Z^2 as eq. 6-7 predict.")

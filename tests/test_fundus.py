@@ -46,3 +46,19 @@ def test_six_eyes_cover_the_requested_range():
     assert any(any(k) for _, _, k in eyes) and any(not any(k) for _, _, k in eyes)
     with pytest.raises(InputError):
         make_fundus_eye(EyeModel((12.0, 12.0, -1.0)), texture=np.zeros((8, 8, 3)))
+
+
+def test_exact_rig_rectifies_rendered_views():
+    """The renderer's exact rig: rectified rows are epipolar lines (vertical disparity of true points ~0)."""
+    from retinalib.stereo.calibration import rectify
+    from retinalib.synthetic.fundus import stereo_rig
+
+    fe = make_fundus_eye(EyeModel.sphere(12.0), PAPER_DISTORTION_K, image_size=(300, 300), texture=np.zeros((8, 8, 3)))
+    rect = rectify(stereo_rig(fe, 0, 1))
+    pts = fe.surface_points(0, np.random.default_rng(0).uniform(60, 240, (40, 2)))
+    ys = []
+    for view, (r, p) in ((0, (rect.r_left, rect.p_left)), (1, (rect.r_right, rect.p_right))):
+        cam = fe.cameras[view]
+        pc = ((pts - cam.center_mm) @ cam.rotation.T) @ r.T
+        ys.append(p[1, 1] * pc[:, 1] / pc[:, 2] + p[1, 2])
+    assert np.max(np.abs(ys[0] - ys[1])) < 1e-6

@@ -152,3 +152,9 @@ def test_notebook_04_real_set_curvature(quick_reports):
     acc = _table(quick_reports, nb, "correspondence_accuracy")
     assert all(a["median_error_px"] <= 1.0 for a in acc)
     assert (quick_reports / "figures" / nb / "fig9_sphere.png").stat().st_size > 1000
+
+
+def test_notebook_05_fundus_pair(quick_reports):
+    rows = {r["mode"]: r for r in _table(quick_reports, "05_dense_stereo", "fundus_stereo")}
+    # measured: faithful density 0.34, mean error 0.67 px where a disparity is given
+    assert 0.1 < rows["faithful"]["density"] and rows["faithful"]["avgerr_as_bad"] < 2.0

@@ -263,7 +263,8 @@ def remove_speckles(disparity: np.ndarray, max_size: int = 100, max_diff_px: flo
 
 def compute_disparity(left, right, max_disparity: int, mode: str = "faithful", window: int = 7,
                       refine_window: int = 9, occlusion_cost: float = 0.4, p1: float = 0.1, p2: float = 0.4,
-                      subpixel: bool = True, speckle_size: int = 100, speckle_range_px: float = 2.0) -> np.ndarray:
+                      subpixel: bool = True, speckle_size: int = 100, speckle_range_px: float = 2.0,
+                      min_disparity: int = 0) -> np.ndarray:
     """Return the float disparity of the left image (``inf`` where invalid) for a rectified pair.
 
     Integer disparity by :func:`integer_disparity` (``mode`` ``faithful`` or ``improved``), a
@@ -271,9 +272,20 @@ def compute_disparity(left, right, max_disparity: int, mode: str = "faithful", w
     :func:`retinalib.stereo.refine.refine_affine` with a ``refine_window`` window. The
     ``improved`` mode ends with the speckle filter of :func:`remove_speckles`, with the
     settings of the OpenCV SGBM it is compared with (100 px, 2 px); ``faithful`` has none,
-    as in the paper.
+    as in the paper. Disparities are searched in ``[min_disparity, min_disparity + max_disparity)``
+    (the right image is shifted by ``min_disparity`` first), as for converging views.
     """
     from retinalib.stereo.refine import parabola_subpixel, refine_affine
+
+    if min_disparity:
+        right = np.asarray(right)
+        if not 0 < min_disparity < right.shape[1] - max_disparity:
+            raise InputError(f"min disparity {min_disparity} leaves no search range in a {right.shape[1]} px image")
+        shifted = np.zeros_like(right)
+        shifted[:, min_disparity:] = right[:, :right.shape[1] - min_disparity]
+        out = compute_disparity(left, shifted, max_disparity, mode, window, refine_window, occlusion_cost, p1, p2,
+                                subpixel, speckle_size, speckle_range_px)
+        return out + np.float32(min_disparity)
 
     disp, cost, _ = integer_disparity(left, right, max_disparity, mode, window, occlusion_cost, p1, p2)
     if not subpixel:

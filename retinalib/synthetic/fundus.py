@@ -152,3 +152,40 @@ def landmarks(texture: np.ndarray) -> dict:
     central = np.hypot(xx - w / 2, yy - h / 2) < 0.25 * min(h, w)
     fovea = np.unravel_index(np.argmin(np.where(central, grey, np.inf)), grey.shape)
     return {"disc": np.array([disc[1], disc[0]], float), "fovea": np.array([fovea[1], fovea[0]], float)}
+
+
+def stereo_rig(fundus: FundusEye, left: int = 0, right: int = 1):
+    """Return the exact :class:`~retinalib.stereo.calibration.RigCalibration` of two rendered views.
+
+    OpenCV orders distortion as (k1, k2, p1, p2, k3) = (kc1, kc2, kc4, kc5, kc3); the
+    renderer's distortion is on coordinates normalised by the focal length, as OpenCV's.
+    """
+    from retinalib.stereo.calibration import RigCalibration
+
+    c0, c1 = fundus.cameras[left], fundus.cameras[right]
+    k = np.array([[c0.focal_px, 0, c0.principal_px[0]], [0, c0.focal_px, c0.principal_px[1]], [0, 0, 1.0]])
+    kc = np.asarray(fundus.config.distortion_k)
+    dist = np.array([kc[0], kc[1], kc[3], kc[4], kc[2]])
+    rot = c1.rotation @ c0.rotation.T
+    trans = c1.rotation @ (c0.center_mm - c1.center_mm)
+    return RigCalibration(tuple(fundus.config.image_size_px), k, dist, k.copy(), dist.copy(), rot, trans,
+                          0.0, 0.0, 0.0, np.zeros((6, 6)), 0)
+
+
+def true_rectified_disparity(fundus: FundusEye, rect, left: int = 0, right: int = 1) -> np.ndarray:
+    """Return the exact disparity of every rectified left pixel of a rendered pair (NaN off the retina)."""
+    w, h = fundus.config.image_size_px
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+    p1 = rect.p_left
+    # rectified left pixel -> ray in the rectified left frame -> original left camera frame -> eye frame
+    rays_rect = np.stack([(xx - p1[0, 2]) / p1[0, 0], (yy - p1[1, 2]) / p1[1, 1], np.ones_like(xx)], axis=-1)
+    rays_cam = rays_rect.reshape(-1, 3) @ rect.r_left  # R1 maps camera to rectified: inverse is R1^T
+    cam = fundus.cameras[left]
+    rays = rays_cam @ cam.rotation
+    pts = fundus.eye.intersect(np.broadcast_to(cam.center_mm, rays.shape), rays)
+    # the same point in the rectified right frame
+    cr = fundus.cameras[right]
+    pc = ((pts - cr.center_mm) @ cr.rotation.T) @ rect.r_right.T
+    p2 = rect.p_right
+    x_right = p2[0, 0] * pc[:, 0] / pc[:, 2] + p2[0, 2]
+    return (xx.reshape(-1) - x_right).reshape(h, w)
