@@ -246,3 +246,11 @@ def test_remove_speckles_drops_small_blobs_only():
     out = remove_speckles(d, max_size=50, max_diff_px=2.0)
     assert np.isinf(out[5:7, 5:8]).all()
     assert np.all(out[20:40, 20:40] == 20.0) and np.all(out[10:15, 10:15] == 10.0)
+
+
+def test_min_disparity_shifts_the_search_range():
+    left, right, gt = slanted_plane_pair(np.random.default_rng(4), d0=40.0, slope_x=0.0, slope_y=0.0)
+    d = compute_disparity(left, right, 16, "faithful", min_disparity=32)
+    assert np.nanmedian(np.where(np.isfinite(d), d, np.nan)[INTERIOR]) == pytest.approx(40.0, abs=0.05)
+    with pytest.raises(InputError, match="min disparity"):
+        compute_disparity(left, right, 16, min_disparity=left.shape[1])
