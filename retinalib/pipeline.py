@@ -8,11 +8,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from retinalib import __version__
-from retinalib.errors import InputError
+from retinalib.errors import InputError, UpgradeError
 from retinalib.sfm.bundle import BundleProblem, BundleResult, Quadric, adjust
 from retinalib.sfm.distortion import DistortionFrame
 from retinalib.sfm.factorization import factorize, validate_observations
-from retinalib.sfm.upgrade import UpgradeReport, euclidean_upgrade
+from retinalib.sfm.upgrade import FLATNESS_LIMIT, UpgradeReport, euclidean_upgrade
 from retinalib.surface.curvature import Curvature, curvature
 from retinalib.surface.fit import SphereFit, fit_ellipsoid, fit_sphere_reference, surface_error
 
@@ -116,8 +116,10 @@ def reconstruct_curvature(observations_px, image_size, method: str = "caba", dis
         fits = {m: reconstruct_curvature(obs, image_size, method, m, rho, distortion_scale_px, sphere_weight,
                                          max_iterations, strict=False) for m in range(1, 6)}
         best, selection = _select_by_bic({m: f.bundle.reprojection_rms_px for m, f in fits.items()}, obs)
-        result = reconstruct_curvature(obs, image_size, method, best, rho, distortion_scale_px, sphere_weight,
-                                       max_iterations, strict)
+        result = fits[best]  # already fitted: only the strict check is left
+        if strict and result.upgrade.flatness < FLATNESS_LIMIT:
+            raise UpgradeError(f"Euclidean upgrade collapsed the depth axis for the BIC-selected LDU({best}) "
+                               f"(flatness {result.upgrade.flatness:.2e} < {FLATNESS_LIMIT})")
         result.extra["model_selection"] = selection
         return result
     frame = DistortionFrame.for_image(tuple(image_size), distortion_scale_px)
