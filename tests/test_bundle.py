@@ -29,18 +29,25 @@ def _numeric_jacobian(problem, g, pts, step=1e-6):
     return np.array(cols).T
 
 
+PAPER_K = np.array([0.03, -0.08, 0.02, 0.01, -0.02])
+
+
+def _random_problem(rng, method, model, n_points, n_views=3):
+    """Return (problem, g, points): random cameras and points, noisy observations, a generic quadric."""
+    frame = DistortionFrame.for_image((400, 300), 500.0)
+    cams = rng.normal(size=(n_views, 2, 4))
+    cams[:, :, 3] = [200.0, 150.0]
+    pts = rng.normal(scale=80.0, size=(n_points, 3))
+    obs = project_affine(cams, pts) + rng.normal(size=(n_views, n_points, 2))
+    problem = BundleProblem(obs, frame, method, model, rho=2.0, quadric_origin=[5.0, -3.0, 200.0], prior_scale=0.01)
+    quad = Quadric.from_vector(problem.origin, [1e-5, 2e-5, 1.5e-5, 1e-6, -2e-6, 3e-6, 1e-4, -2e-4, 1e-3])
+    return problem, problem.pack(cams, PAPER_K[problem.k_index], quad), pts
+
+
 @pytest.mark.parametrize("method,model", [("aba", None), ("caba", None), ("caba-ldu", 1), ("caba-ldu", 2),
                                           ("caba-ldu", 3), ("caba-ldu", 4), ("caba-ldu", 5)])
 def test_analytic_jacobian_matches_finite_differences(method, model, rng):
-    frame = DistortionFrame.for_image((400, 300), 500.0)
-    cams = rng.normal(size=(3, 2, 4))
-    cams[:, :, 3] = [200.0, 150.0]
-    pts = rng.normal(scale=80.0, size=(7, 3))
-    obs = project_affine(cams, pts) + rng.normal(size=(3, 7, 2))
-    problem = BundleProblem(obs, frame, method, model, rho=2.0, quadric_origin=[5.0, -3.0, 200.0], prior_scale=0.01)
-    quad = Quadric.from_vector(problem.origin, [1e-5, 2e-5, 1.5e-5, 1e-6, -2e-6, 3e-6, 1e-4, -2e-4, 1e-3])
-    k_free = np.array([0.03, -0.08, 0.02, 0.01, -0.02])[problem.k_index]
-    g = problem.pack(cams, k_free, quad)
+    problem, g, pts = _random_problem(rng, method, model, n_points=7)
     analytic = problem.dense_jacobian(g, pts)
     numeric = _numeric_jacobian(problem, g, pts)
     scale = np.abs(numeric).max(axis=0) + 1e-9
@@ -92,14 +99,7 @@ def test_caba_prior_quadric_starts_from_sphere_fit(affine_scene):
 
 @pytest.mark.parametrize("method,model", [("aba", None), ("caba", None), ("caba-ldu", 2), ("caba-ldu", 5)])
 def test_structured_normal_equations_equal_dense_jtj(method, model, rng):
-    frame = DistortionFrame.for_image((400, 300), 500.0)
-    cams = rng.normal(size=(3, 2, 4))
-    cams[:, :, 3] = [200.0, 150.0]
-    pts = rng.normal(scale=80.0, size=(9, 3))
-    obs = project_affine(cams, pts) + rng.normal(size=(3, 9, 2))
-    problem = BundleProblem(obs, frame, method, model, rho=2.0, quadric_origin=[5.0, -3.0, 200.0], prior_scale=0.01)
-    quad = Quadric.from_vector(problem.origin, [1e-5, 2e-5, 1.5e-5, 1e-6, -2e-6, 3e-6, 1e-4, -2e-4, 1e-3])
-    g = problem.pack(cams, np.array([0.03, -0.08, 0.02, 0.01, -0.02])[problem.k_index], quad)
+    problem, g, pts = _random_problem(rng, method, model, n_points=9)
     jac = problem.dense_jacobian(g, pts)
     res = problem.residuals(g, pts)
     jtj, jtr = jac.T @ jac, jac.T @ res
