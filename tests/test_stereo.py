@@ -9,7 +9,7 @@ import pytest
 from retinalib.cli import main
 from retinalib.errors import InputError
 from retinalib.metrics import middlebury_metrics
-from retinalib.stereo.matching import compute_disparity, integer_disparity
+from retinalib.stereo.matching import compute_disparity, integer_disparity, ncc_cost_volume, sgm_aggregate
 from retinalib.stereo.pfm import read_disparity, read_pfm, write_pfm
 from retinalib.stereo.refine import parabola_subpixel, refine_affine
 from retinalib.stereo.synthetic import slanted_plane_pair
@@ -27,6 +27,50 @@ def test_integer_disparity_of_a_fronto_parallel_plane(mode):
     left, right, gt = slanted_plane_pair(np.random.default_rng(1), d0=9.0, slope_x=0.0, slope_y=0.0)
     disp, _, _ = integer_disparity(left, right, 24, mode)
     assert np.mean(disp[INTERIOR] == 9) > 0.98
+
+
+def test_ncc_cost_volume_matches_direct_correlation():
+    """The running-sum kernel against 1 - NCC computed window by window in float64."""
+    rng = np.random.default_rng(4)
+    left = rng.uniform(0, 255, (30, 40)).astype(np.float32) + 1000.0  # a large offset tests the centring
+    right = np.roll(left, -3, axis=1) + rng.normal(0, 5, left.shape).astype(np.float32)
+    cost, textured = ncc_cost_volume(left, right, 8, window=5)
+    assert textured.all()
+    for y, x, d in [(2, 10, 0), (15, 20, 3), (27, 37, 7), (10, 8, 5)]:
+        wl = left[y - 2:y + 3, x - 2:x + 3].astype(float)
+        wr = right[y - 2:y + 3, x - d - 2:x - d + 3].astype(float)
+        ncc = np.mean((wl - wl.mean()) * (wr - wr.mean())) / (wl.std() * wr.std())
+        assert cost[y, x, d] == pytest.approx(1.0 - ncc, abs=1e-4)
+    assert np.all(cost[:, 3, 4:] == 2.0)  # x - d < 0: no match
+    assert np.mean(np.argmin(cost[3:-3, 12:-3], axis=2) == 3) > 0.95
+
+
+def _sgm_reference(cost, p1, p2, directions):
+    """Hirschmueller's recursion path by path, pixel by pixel (slow, obvious)."""
+    h, w, nd = cost.shape
+    out = np.zeros_like(cost, dtype=float)
+    for dy, dx in [(0, 1), (0, -1), (1, 0), (-1, 0), (1, 1), (1, -1), (-1, 1), (-1, -1)][:directions]:
+        path = np.zeros_like(out)
+        ys = range(h) if dy >= 0 else range(h - 1, -1, -1)
+        xs = list(range(w) if dx >= 0 else range(w - 1, -1, -1))
+        for y in ys:
+            for x in xs:
+                py, px = y - dy, x - dx
+                if not (0 <= py < h and 0 <= px < w):
+                    path[y, x] = cost[y, x]
+                    continue
+                prev = path[py, px]
+                shifted = np.minimum(np.r_[np.inf, prev[:-1]], np.r_[prev[1:], np.inf]) + p1
+                path[y, x] = cost[y, x] + np.minimum(np.minimum(prev, shifted), prev.min() + p2) - prev.min()
+        out += path
+    return out
+
+
+@pytest.mark.parametrize("directions", [4, 8])
+def test_sgm_aggregation_matches_the_recursion(directions):
+    cost = np.random.default_rng(5).uniform(0, 2, (9, 11, 6)).astype(np.float32)
+    agg = sgm_aggregate(cost, 0.1, 0.4, directions)
+    np.testing.assert_allclose(agg, _sgm_reference(cost, 0.1, 0.4, directions), rtol=1e-5, atol=1e-5)
 
 
 @pytest.mark.parametrize("window", [9, 15])
@@ -83,17 +127,23 @@ def test_motorcycle_against_ground_truth_and_sgbm(motorcycle):
     s = sgbm.compute(gl, gr).astype(float) / 16.0
     s[s < 0] = np.inf
     ref = middlebury_metrics(s, gt)
-    # measured: ours filled bad-2 11.2 %, SGBM 10.0 %; density 0.81 vs 0.87
+    # measured: faithful filled bad-2 10.8 %, SGBM 10.0 %; density 0.81 vs 0.87
     assert ours["filled"]["bad_2"] < 1.3 * ref["filled"]["bad_2"]
     assert ours["density"] > 0.75
+    # the issue's accuracy target, met by the improved mode (measured 9.0 % / 1.46 px vs 10.0 % / 1.59 px)
+    improved = middlebury_metrics(compute_disparity(left, right, 64, "improved"), gt)
+    assert improved["filled"]["bad_2"] <= ref["filled"]["bad_2"]
+    assert improved["filled"]["avgerr"] <= ref["filled"]["avgerr"]
     # the sub-pixel step is what moves bad-0.5 (paper's point): integer 30 % -> 24 % filled
+    # (not below SGBM's 19 %: see notebook 05)
     assert ours["filled"]["bad_0.5"] < integer["filled"]["bad_0.5"] - 3.0
 
 
-def test_textureless_pair_warns_and_returns_empty():
+@pytest.mark.parametrize("mode", ["faithful", "improved"])
+def test_textureless_pair_warns_and_returns_empty(mode):
     flat = np.full((60, 80), 128, np.uint8)
     with pytest.warns(RuntimeWarning, match="no valid matches"):
-        disp = compute_disparity(flat, flat, 16)
+        disp = compute_disparity(flat, flat, 16, mode)
     assert np.isinf(disp).all()
 
 

@@ -54,48 +54,81 @@ def check_pair(left, right, max_disparity: int):
     return gl, gr
 
 
-@njit(cache=True, parallel=True)
-def _ncc_cost(cross, mu_l, sd_l, mu_r, sd_r, tex_l, tex_r, out):  # pragma: no cover - compiled
-    nd, h, w = cross.shape
-    for y in prange(h):
-        for x in range(w):
+@njit(cache=True, parallel=True, fastmath=True)
+def _ncc_cost(lp, rp, mu_l, isd_l, mu_r, isd_r, radius, nd, out):  # pragma: no cover - compiled
+    """1 - NCC for every (y, x, d) from images padded by ``radius`` (and ``nd`` more on the left of ``rp``).
+
+    Rows are split into blocks, one per task; a block keeps, per disparity, the column sums of
+    L * R(x - d) over the window's rows (float64, updated by one row in and one out), then
+    runs a sum along the row, so each cost is O(1) whatever the window. The images are
+    centred on their mean so the correlation's small differences survive float32.
+    ``isd`` is 1/std, or 0 for a textureless window.
+    """
+    h, w = mu_l.shape
+    wp = w + 2 * radius
+    inv_n = np.float32(1.0 / (2 * radius + 1) ** 2)
+    n_blocks = min(h, 16)
+    for blk in prange(n_blocks):
+        y0 = blk * h // n_blocks
+        y1 = (blk + 1) * h // n_blocks
+        col = np.zeros((nd, wp), np.float64)  # float64: the running update must not drift
+        row = np.empty((nd, w), np.float32)
+        for d in range(nd):  # column sums of the block's first window rows
+            for v in range(2 * radius + 1):
+                for xp in range(wp):
+                    col[d, xp] += lp[y0 + v, xp] * rp[y0 + v, xp + nd - d]
+        for y in range(y0, y1):
             for d in range(nd):
-                xr = x - d
-                if xr < 0 or not tex_l[y, x] or not tex_r[y, xr]:
-                    out[y, x, d] = 2.0
-                    continue
-                ncc = (cross[d, y, x] - mu_l[y, x] * mu_r[y, xr]) / max(sd_l[y, x] * sd_r[y, xr], 1e-6)
-                ncc = min(max(ncc, -1.0), 1.0)
-                out[y, x, d] = 1.0 - ncc
+                if y > y0:  # one row in, one row out
+                    for xp in range(wp):
+                        col[d, xp] += (lp[y + 2 * radius, xp] * rp[y + 2 * radius, xp + nd - d]
+                                       - lp[y - 1, xp] * rp[y - 1, xp + nd - d])
+                acc = 0.0
+                for xp in range(2 * radius):
+                    acc += col[d, xp]
+                for x in range(w):
+                    acc += col[d, x + 2 * radius]
+                    row[d, x] = acc
+                    acc -= col[d, x]
+            for d in range(nd):  # NCC; mu_r, isd_r are padded by nd zeros on the left: x - d < 0 is textureless
+                for x in range(w):
+                    s = isd_l[y, x] * isd_r[y, x + nd - d]
+                    ncc = (row[d, x] * inv_n - mu_l[y, x] * mu_r[y, x + nd - d]) * s
+                    c = np.float32(1.0) - min(max(ncc, np.float32(-1.0)), np.float32(1.0))
+                    row[d, x] = c if s > 0.0 else np.float32(BAD_COST)
+            for x in range(w):
+                for d in range(nd):
+                    out[y, x, d] = row[d, x]
 
 
 def ncc_cost_volume(left, right, max_disparity: int, window: int = 7):
     """Return the cost volume ``1 - NCC`` (H, W, D) as float32, and the mask of textured left pixels.
 
-    Box filters of the products (one per disparity, OpenCV) make the cost O(H W D)
-    whatever the window. Pixels with ``x - d < 0`` or a textureless window get
-    :data:`BAD_COST`.
+    Running sums over the window (numba) make the cost O(H W D) whatever the window.
+    Pixels with ``x - d < 0`` or a textureless window (std below :data:`MIN_TEXTURE_STD`)
+    get :data:`BAD_COST`. Image borders are reflected.
     """
-    gl, gr = left.astype(np.float32), right.astype(np.float32)
-    h, w = gl.shape
-    box = (window, window)
+    offset = 0.5 * (float(np.mean(left)) + float(np.mean(right)))  # NCC ignores a common offset
+    gl = np.ascontiguousarray(left, np.float32) - np.float32(offset)
+    gr = np.ascontiguousarray(right, np.float32) - np.float32(offset)
+    r = window // 2
 
     def mean(img):
-        return cv2.boxFilter(img, cv2.CV_32F, box, borderType=cv2.BORDER_REFLECT)
+        return cv2.boxFilter(img, cv2.CV_32F, (window, window), borderType=cv2.BORDER_REFLECT)
 
     mu_l, mu_r = mean(gl), mean(gr)
     var_l = np.maximum(mean(gl * gl) - mu_l * mu_l, 0.0)
     var_r = np.maximum(mean(gr * gr) - mu_r * mu_r, 0.0)
     textured_l = var_l >= MIN_TEXTURE_STD ** 2
     textured_r = var_r >= MIN_TEXTURE_STD ** 2
-    cross = np.empty((max_disparity, h, w), np.float32)
-    shifted = np.empty_like(gr)
-    for d in range(max_disparity):
-        shifted[:, d:] = gr[:, :w - d]
-        shifted[:, :d] = gr[:, :1]
-        cross[d] = mean(gl * shifted)
-    cost = np.empty((h, w, max_disparity), np.float32)
-    _ncc_cost(cross, mu_l, np.sqrt(var_l), mu_r, np.sqrt(var_r), textured_l, textured_r, cost)
+    isd_l = np.where(textured_l, 1.0 / np.sqrt(np.maximum(var_l, 1e-12)), 0.0).astype(np.float32)
+    isd_r = np.where(textured_r, 1.0 / np.sqrt(np.maximum(var_r, 1e-12)), 0.0).astype(np.float32)
+    lp = cv2.copyMakeBorder(gl, r, r, r, r, cv2.BORDER_REFLECT)
+    # the right image also gets max_disparity replicated columns on the left: R(x - d) never leaves it
+    rp = cv2.copyMakeBorder(gr, r, r, r + max_disparity, r, cv2.BORDER_REFLECT)
+    mu_r, isd_r = (np.pad(a, ((0, 0), (max_disparity, 0))) for a in (mu_r, isd_r))
+    cost = np.empty((gl.shape[0], gl.shape[1], max_disparity), np.float32)
+    _ncc_cost(lp, rp, mu_l, isd_l, mu_r, isd_r, r, max_disparity, cost)
     return cost, textured_l
 
 
@@ -147,58 +180,85 @@ def dp_disparity(cost: np.ndarray, occlusion_cost: float = 0.4) -> np.ndarray:
     return _dp_scanlines(np.ascontiguousarray(cost, np.float32), np.float32(occlusion_cost))
 
 
-@njit(cache=True, parallel=True)
-def _aggregate_path(cost, out, start_y, start_x, dy, dx, p1, p2):  # pragma: no cover - compiled
+@njit(cache=True, inline="always", fastmath=True)
+def _path_step(prev, cost_here, out_here, cur, p1, p2):  # pragma: no cover - compiled
+    """One step of a semi-global path (Hirschmueller eq. 13): ``cur`` from the previous pixel's ``prev``."""
+    nd = prev.shape[0]
+    m = prev[0]
+    for d in range(1, nd):
+        m = min(m, prev[d])
+    cur[0] = cost_here[0] + min(min(prev[0], prev[1] + p1), m + p2) - m
+    for d in range(1, nd - 1):
+        cur[d] = cost_here[d] + min(min(prev[d], min(prev[d - 1], prev[d + 1]) + p1), m + p2) - m
+    cur[nd - 1] = cost_here[nd - 1] + min(min(prev[nd - 1], prev[nd - 2] + p1), m + p2) - m
+    for d in range(nd):
+        out_here[d] += cur[d]
+
+
+@njit(cache=True, parallel=True, fastmath=True)
+def _aggregate_rows(cost, out, p1, p2):  # pragma: no cover - compiled
+    """Add the two horizontal paths (left to right, right to left); rows are independent."""
     h, w, nd = cost.shape
-    # paths of one direction never cross, so they run in parallel
-    for s in prange(start_y.shape[0]):
-        y = start_y[s]
-        x = start_x[s]
-        prev = np.empty(nd, np.float32)
-        cur = np.empty(nd, np.float32)
-        for d in range(nd):
-            prev[d] = cost[y, x, d]
-            out[y, x, d] += prev[d]
-        y += dy
-        x += dx
-        while 0 <= y < h and 0 <= x < w:
-            m = prev[0]
-            for d in range(1, nd):
-                if prev[d] < m:
-                    m = prev[d]
+    for y in prange(h):
+        a = np.empty(nd, np.float32)
+        b = np.empty(nd, np.float32)
+        for step in (1, -1):
+            x = 0 if step == 1 else w - 1
             for d in range(nd):
-                best = prev[d]
-                if d > 0 and prev[d - 1] + p1 < best:
-                    best = prev[d - 1] + p1
-                if d + 1 < nd and prev[d + 1] + p1 < best:
-                    best = prev[d + 1] + p1
-                if m + p2 < best:
-                    best = m + p2
-                cur[d] = cost[y, x, d] + best - m
+                a[d] = cost[y, x, d]
+                out[y, x, d] += a[d]
+            for _ in range(w - 1):
+                x += step
+                _path_step(a, cost[y, x], out[y, x], b, p1, p2)
+                a, b = b, a
+
+
+@njit(cache=True, parallel=True, fastmath=True)
+def _aggregate_columns(cost, out, p1, p2, diagonals, downward):  # pragma: no cover - compiled
+    """Add the vertical path (and the two diagonal ones) running down or up the image.
+
+    Rows follow one another; within a row every column is independent, so the columns of
+    one row run in parallel. Each path keeps its previous row's costs.
+    """
+    h, w, nd = cost.shape
+    slopes = np.array([0, -1, 1])
+    n_dir = 3 if diagonals else 1
+    prev = np.empty((n_dir, w, nd), np.float32)
+    cur = np.empty((n_dir, w, nd), np.float32)
+    y = 0 if downward else h - 1
+    for k in range(n_dir):
+        for x in range(w):
             for d in range(nd):
-                prev[d] = cur[d]
-                out[y, x, d] += cur[d]
-            y += dy
-            x += dx
+                prev[k, x, d] = cost[y, x, d]
+                out[y, x, d] += cost[y, x, d]
+    for _ in range(h - 1):
+        y += 1 if downward else -1
+        for x in prange(w):
+            for k in range(n_dir):
+                xs = x - slopes[k]  # the path arrives from column xs of the previous row
+                if 0 <= xs < w:
+                    _path_step(prev[k, xs], cost[y, x], out[y, x], cur[k, x], p1, p2)
+                else:  # a diagonal path starts on the side border
+                    for d in range(nd):
+                        cur[k, x, d] = cost[y, x, d]
+                        out[y, x, d] += cost[y, x, d]
+        prev, cur = cur, prev
 
 
 def sgm_aggregate(cost: np.ndarray, p1: float = 0.1, p2: float = 0.4, directions: int = 8) -> np.ndarray:
-    """Return the cost summed over ``directions`` (4 or 8) semi-global paths."""
+    """Return the cost summed over ``directions`` (4 or 8) semi-global paths (Hirschmueller 2008).
+
+    Horizontal paths run row by row, the vertical and diagonal ones column-parallel down
+    and up the image; every path starts on the border it enters from.
+    """
     if directions not in (4, 8):
         raise InputError(f"directions must be 4 or 8, got {directions}")
-    paths = [(0, 1), (0, -1), (1, 0), (-1, 0), (1, 1), (1, -1), (-1, 1), (-1, -1)][:directions]
-    out = np.zeros_like(cost, dtype=np.float32)
     c = np.ascontiguousarray(cost, np.float32)
-    h, w, _ = c.shape
-    for dy, dx in paths:
-        y_edge, x_edge = (0 if dy > 0 else h - 1), (0 if dx > 0 else w - 1)
-        starts = []  # every path starts on the border it enters from
-        if dy != 0:
-            starts += [(y_edge, x) for x in range(w)]
-        if dx != 0:
-            starts += [(y, x_edge) for y in range(h) if dy == 0 or y != y_edge]
-        sy, sx = (np.array(v, np.int64) for v in zip(*starts))
-        _aggregate_path(c, out, sy, sx, np.int64(dy), np.int64(dx), np.float32(p1), np.float32(p2))
+    out = np.zeros_like(c)
+    p1_, p2_ = np.float32(p1), np.float32(p2)
+    _aggregate_rows(c, out, p1_, p2_)
+    for downward in (True, False):
+        _aggregate_columns(c, out, p1_, p2_, directions == 8, downward)
     return out
 
 
@@ -229,9 +289,32 @@ def left_right_check(aggregated: np.ndarray, disp_left: np.ndarray, tolerance: i
                        int(tolerance))
 
 
+@njit(cache=True, parallel=True)
+def _winner_take_all(agg):  # pragma: no cover - compiled
+    h, w, nd = agg.shape
+    out = np.empty((h, w), np.int32)
+    for y in prange(h):
+        for x in range(w):
+            best, arg = agg[y, x, 0], 0
+            for d in range(1, nd):
+                if agg[y, x, d] < best:
+                    best, arg = agg[y, x, d], d
+            out[y, x] = arg
+    return out
+
+
 def integer_disparity(left, right, max_disparity: int, mode: str = "faithful", window: int = 7,
-                      occlusion_cost: float = 0.4, p1: float = 0.1, p2: float = 0.4):
-    """Return (integer disparity with -1 invalid, cost volume, textured mask) for a rectified pair."""
+                      occlusion_cost: float = 0.4, p1: float = 0.1, p2: float = 0.4, directions: int = 8,
+                      fill_textureless: bool = True):
+    """Return (integer disparity with -1 invalid, cost volume, textured mask) for a rectified pair.
+
+    The cost volume returned is the one the disparity minimises: ``1 - NCC`` in the
+    ``faithful`` mode, the cost summed over ``directions`` semi-global paths in ``improved``.
+    Textureless windows (std below :data:`MIN_TEXTURE_STD`) get no disparity in the
+    ``faithful`` mode; in ``improved`` with ``fill_textureless`` they keep the winner of the
+    aggregated cost, which the paths bring in from textured neighbours (as in SGM), if it
+    passes the left-right check.
+    """
     if mode not in ("faithful", "improved"):
         raise InputError(f"mode must be 'faithful' or 'improved', got {mode!r}")
     if window < 3 or window % 2 == 0:
@@ -241,9 +324,10 @@ def integer_disparity(left, right, max_disparity: int, mode: str = "faithful", w
     if mode == "faithful":
         disp = dp_disparity(cost, occlusion_cost)
     else:
-        agg = sgm_aggregate(cost, p1, p2)
-        disp = left_right_check(agg, np.argmin(agg, axis=2).astype(np.int32))
-    disp[~textured] = -1
+        cost = sgm_aggregate(cost, p1, p2, directions)
+        disp = left_right_check(cost, _winner_take_all(cost))
+    if mode == "faithful" or not fill_textureless or not textured.any():
+        disp[~textured] = -1  # (improved: the paths carry the neighbours' evidence into flat windows)
     if not np.any(disp >= 0):
         warnings.warn("no valid matches (textureless or unrelated images): the disparity is empty", RuntimeWarning,
                       stacklevel=2)
@@ -264,11 +348,12 @@ def remove_speckles(disparity: np.ndarray, max_size: int = 100, max_diff_px: flo
 def compute_disparity(left, right, max_disparity: int, mode: str = "faithful", window: int = 7,
                       refine_window: int = 9, occlusion_cost: float = 0.4, p1: float = 0.1, p2: float = 0.4,
                       subpixel: bool = True, speckle_size: int = 100, speckle_range_px: float = 2.0,
-                      min_disparity: int = 0) -> np.ndarray:
+                      min_disparity: int = 0, directions: int = 8, refine_iterations: int = 2) -> np.ndarray:
     """Return the float disparity of the left image (``inf`` where invalid) for a rectified pair.
 
     Integer disparity by :func:`integer_disparity` (``mode`` ``faithful`` or ``improved``), a
-    parabola fit of the cost, then the robust affine patch matching of
+    parabola fit of the cost it minimised (the aggregated cost in ``improved``), then
+    ``refine_iterations`` steps of the robust affine patch matching of
     :func:`retinalib.stereo.refine.refine_affine` with a ``refine_window`` window. The
     ``improved`` mode ends with the speckle filter of :func:`remove_speckles`, with the
     settings of the OpenCV SGBM it is compared with (100 px, 2 px); ``faithful`` has none,
@@ -284,15 +369,16 @@ def compute_disparity(left, right, max_disparity: int, mode: str = "faithful", w
         shifted = np.zeros_like(right)
         shifted[:, min_disparity:] = right[:, :right.shape[1] - min_disparity]
         out = compute_disparity(left, shifted, max_disparity, mode, window, refine_window, occlusion_cost, p1, p2,
-                                subpixel, speckle_size, speckle_range_px)
+                                subpixel, speckle_size, speckle_range_px, 0, directions, refine_iterations)
         return out + np.float32(min_disparity)
 
-    disp, cost, _ = integer_disparity(left, right, max_disparity, mode, window, occlusion_cost, p1, p2)
+    disp, cost, _ = integer_disparity(left, right, max_disparity, mode, window, occlusion_cost, p1, p2, directions)
     if not subpixel:
         out = disp.astype(np.float32)
     else:
         start = parabola_subpixel(cost, disp)
-        out, _ = refine_affine(to_grey(np.asarray(left)), to_grey(np.asarray(right)), start, refine_window)
+        out, _ = refine_affine(to_grey(np.asarray(left)), to_grey(np.asarray(right)), start, refine_window,
+                               refine_iterations)
         out = out.astype(np.float32)
     out[~np.isfinite(out) | (disp < 0)] = np.inf
     if mode == "improved" and speckle_size > 0:

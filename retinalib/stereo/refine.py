@@ -59,7 +59,6 @@ def _refine(left, right, grad_r, disp0, radius, iterations, huber_k, max_shift):
     for y in prange(radius, h - radius):
         jtj = np.empty((5, 5))
         jtr = np.empty(5)
-        jac = np.empty(5)
         for x in range(radius, w - radius):
             d0 = disp0[y, x]
             if not np.isfinite(d0):
@@ -72,30 +71,60 @@ def _refine(left, right, grad_r, disp0, radius, iterations, huber_k, max_shift):
                 jtr[:] = 0.0
                 sq = 0.0
                 count = 0
+                # J = [-G, -G u, -G v, R, 1] with G = a * dR/dx: sums over u first, then times v
                 for v in range(-radius, radius + 1):
+                    s_gg = s_ggu = s_ggu2 = s_gr = s_gru = s_g = s_gu = 0.0
+                    s_rr = s_r = s_1 = s_ge = s_geu = s_re = s_e = 0.0
+                    base = x - d - sy * v
                     for u in range(-radius, radius + 1):
-                        xi = x + u - (d + sx * u + sy * v)
+                        xi = base + u * (1.0 - sx)
                         if xi < 0.0 or xi > w - 1.001:
                             continue
                         i0 = int(xi)
                         t = xi - i0
                         r_val = (1.0 - t) * right[y + v, i0] + t * right[y + v, i0 + 1]
-                        g_val = (1.0 - t) * grad_r[y + v, i0] + t * grad_r[y + v, i0 + 1]
+                        g_val = ga * ((1.0 - t) * grad_r[y + v, i0] + t * grad_r[y + v, i0 + 1])
                         e = ga * r_val + gb - left[y + v, x + u]
                         sq += e * e
                         count += 1
                         wgt = 1.0
                         if sigma > 0.0 and abs(e) > huber_k * sigma:
                             wgt = huber_k * sigma / abs(e)
-                        jac[0] = -ga * g_val
-                        jac[1] = -ga * g_val * u
-                        jac[2] = -ga * g_val * v
-                        jac[3] = r_val
-                        jac[4] = 1.0
-                        for p in range(5):
-                            jtr[p] += wgt * jac[p] * e
-                            for q in range(p, 5):
-                                jtj[p, q] += wgt * jac[p] * jac[q]
+                        wg = wgt * g_val
+                        s_gg += wg * g_val
+                        s_ggu += wg * g_val * u
+                        s_ggu2 += wg * g_val * u * u
+                        s_gr += wg * r_val
+                        s_gru += wg * r_val * u
+                        s_g += wg
+                        s_gu += wg * u
+                        s_rr += wgt * r_val * r_val
+                        s_r += wgt * r_val
+                        s_1 += wgt
+                        s_ge += wg * e
+                        s_geu += wg * e * u
+                        s_re += wgt * r_val * e
+                        s_e += wgt * e
+                    jtj[0, 0] += s_gg
+                    jtj[0, 1] += s_ggu
+                    jtj[0, 2] += v * s_gg
+                    jtj[1, 1] += s_ggu2
+                    jtj[1, 2] += v * s_ggu
+                    jtj[2, 2] += v * v * s_gg
+                    jtj[0, 3] -= s_gr
+                    jtj[1, 3] -= s_gru
+                    jtj[2, 3] -= v * s_gr
+                    jtj[0, 4] -= s_g
+                    jtj[1, 4] -= s_gu
+                    jtj[2, 4] -= v * s_g
+                    jtj[3, 3] += s_rr
+                    jtj[3, 4] += s_r
+                    jtj[4, 4] += s_1
+                    jtr[0] -= s_ge
+                    jtr[1] -= s_geu
+                    jtr[2] -= v * s_ge
+                    jtr[3] += s_re
+                    jtr[4] += s_e
                 sigma = np.sqrt(sq / count) if count > 0 else 0.0
                 for p in range(5):
                     for q in range(p):
@@ -136,14 +165,15 @@ def parabola_subpixel(cost: np.ndarray, disp: np.ndarray) -> np.ndarray:
     return out
 
 
-def refine_affine(left, right, disparity, window: int = 9, iterations: int = 3, huber_k: float = 1.5,
+def refine_affine(left, right, disparity, window: int = 9, iterations: int = 2, huber_k: float = 1.5,
                   max_shift_px: float = 1.5):
     """Return (refined disparity, mask of pixels refined by the affine matching) from a start ``disparity``.
 
     ``disparity`` is float with NaN where invalid (e.g. the parabola fit). ``window`` must be odd.
-    Three Gauss-Newton steps by default: from the parabola start, 2 steps already give the
-    same accuracy as 6 (measured: plane RMS 0.026 vs 0.027 px, Motorcycle filled bad-0.5
-    24.3 vs 24.4 %) at a third of the time; the third is for the Huber-weighted step.
+    Two Gauss-Newton steps by default, the second one Huber-weighted: from the parabola start
+    they give the accuracy of 3 or 6 (measured on Motorcycle, faithful mode: filled bad-0.5
+    24.1 % with 2 steps, 24.0 % with 3; planes 0.026 vs 0.027 px RMS for 2 vs 6) at two
+    thirds of the time of 3.
     """
     if window < 3 or window % 2 == 0:
         raise InputError(f"refinement window must be odd and >= 3, got {window}")
