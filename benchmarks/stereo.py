@@ -7,8 +7,9 @@ the usual background fill).
 
 OpenCV parameters (stated): StereoBM block 15; StereoSGBM 3-way, block 5, P1 = 8 * 5^2,
 P2 = 32 * 5^2, disp12MaxDiff 1, preFilterCap 63, uniqueness 10, speckle window 100 / range 32.
-Ours: NCC window 7, occlusion cost 0.4 (faithful) or P1 0.1 / P2 0.4 (improved), affine
-refinement window 9.
+Ours: NCC window 7, occlusion cost 0.4 (faithful) or P1 0.1 / P2 0.4 with 8 (or 4) paths
+(improved), affine refinement window 9 with 2 Gauss-Newton steps. ``stages_s`` gives the
+median time of each stage.
 
 Usage: ``python benchmarks/stereo.py [--repeats 5]``.
 """
@@ -47,7 +48,9 @@ def run(repeats: int) -> dict:
         "opencv_sgbm_3way": lambda: _opencv(sgbm, gl, gr),
         "faithful_integer": lambda: compute_disparity(left, right, 64, "faithful", subpixel=False),
         "faithful": lambda: compute_disparity(left, right, 64, "faithful"),
+        "improved_integer": lambda: compute_disparity(left, right, 64, "improved", subpixel=False),
         "improved": lambda: compute_disparity(left, right, 64, "improved"),
+        "improved_4_paths": lambda: compute_disparity(left, right, 64, "improved", directions=4),
     }
     rows = {}
     for name, fn in matchers.items():
@@ -66,7 +69,39 @@ def run(repeats: int) -> dict:
         rows[name]["ratio_to_sgbm"] = rows[name]["median_s"] / rows["opencv_sgbm_3way"]["median_s"]
     return {"benchmark": "dense stereo, Middlebury Motorcycle (skimage)", "retinalib_version": __version__,
             "repeats": repeats, "image_size": list(gl.shape[::-1]), "max_disparity": 64,
-            "opencv": cv2.__version__, "opencv_threads": cv2.getNumThreads(), "matchers": rows}
+            "opencv": cv2.__version__, "opencv_threads": cv2.getNumThreads(), "matchers": rows,
+            "stages_s": _stage_times(left, right, repeats)}
+
+
+def _stage_times(left, right, repeats: int) -> dict:
+    """Median time of each stage of our matcher (where the time goes)."""
+    from retinalib.stereo import matching, refine
+
+    gl, gr = matching.check_pair(left, right, 64)
+    cost, _ = matching.ncc_cost_volume(gl, gr, 64)
+    agg = matching.sgm_aggregate(cost)
+    disp = matching.left_right_check(agg, np.argmin(agg, axis=2).astype(np.int32))
+    start = refine.parabola_subpixel(agg, disp)
+    stages = {
+        "ncc_cost_volume": lambda: matching.ncc_cost_volume(gl, gr, 64),
+        "dp_scanlines (faithful)": lambda: matching.dp_disparity(cost),
+        "sgm_8_paths (improved)": lambda: matching.sgm_aggregate(cost),
+        "sgm_4_paths": lambda: matching.sgm_aggregate(cost, directions=4),
+        "left_right_check": lambda: matching.left_right_check(agg, disp),
+        "parabola": lambda: refine.parabola_subpixel(agg, disp),
+        "affine_refinement_9px_2_steps": lambda: refine.refine_affine(gl, gr, start, 9),
+    }
+    out = {}
+    for name, fn in stages.items():
+        fn()
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            fn()
+            times.append(time.perf_counter() - t0)
+        out[name] = statistics.median(times)
+        print(f"  stage {name:32s} {out[name] * 1e3:7.1f} ms", flush=True)
+    return out
 
 
 def main(argv=None) -> int:

@@ -5,6 +5,8 @@
 #     text_representation:
 #       extension: .py
 #       format_name: percent
+#       format_version: '1.3'
+#       jupytext_version: 1.19.7
 #   kernelspec:
 #     display_name: retinalib (.venv)
 #     language: python
@@ -246,6 +248,27 @@ for r in fundus_rows:
     print(f"fundus {r['mode']:9s} density {r['density']:.2f}, bad-1 {r['bad_1_as_bad']:.1f} %, avgerr {r['avgerr_as_bad']:.2f} px")
 
 # %% [markdown]
+# ## Why the affine matching does not beat SGBM at bad-0.5 here
+#
+# On exact synthetic planes the affine matching reaches a few hundredths of a pixel, but on
+# Motorcycle our filled bad-0.5 stays above SGBM's. Measured while developing (not
+# recomputed here):
+#
+# * refining **SGBM's own output** with the affine matching makes it worse (bad-0.5 on
+#   the pixels both methods match: 11.6 % for SGBM, 14.3–16.7 % after 5–13 px windows);
+# * far from depth edges in flat regions (floor, walls) the 9 px window is noisier than
+#   SGBM's smoothness-constrained estimate (2–4 % vs 1 % beyond 0.5 px); in strongly
+#   textured ones it follows specular highlights on the chrome and tank and the oblique
+#   edges, where a small vertical misalignment becomes a horizontal error (8.8 % vs 3.6 %);
+# * at depth edges, where a third of all pixels lie, the windows fatten the foreground
+#   (36 % vs 30 % beyond 0.5 px);
+# * smoothing the images first makes it worse, so it is not image noise alone.
+#
+# And about half of the filled bad-0.5 comes from the pixels the matcher leaves empty and
+# the evaluation fills from the background, which is why the improved mode's
+# textureless-window fill (SGM carries neighbours' evidence in) moves it the most.
+
+# %% [markdown]
 # ## Summary
 
 # %%
@@ -255,6 +278,10 @@ integer = by_name["NCC + DP (integer)"]
 print(f"- Motorcycle, filled bad-2: ours (faithful) {ours['bad_2_filled']:.1f} %, SGBM {sgbm['bad_2_filled']:.1f} %; "
       f"avgerr {ours['avgerr_filled']:.2f} vs {sgbm['avgerr_filled']:.2f} px; density {ours['density']:.2f} vs "
       f"{sgbm['density']:.2f}.")
+impr = by_name["improved (8 paths + LR check)"]
+print(f"- Improved mode, filled: bad-2 {impr['bad_2_filled']:.1f} %, avgerr {impr['avgerr_filled']:.2f} px, bad-0.5 "
+      f"{impr['bad_0.5_filled']:.1f} %, density {impr['density']:.2f} (SGBM {sgbm['bad_2_filled']:.1f} %, "
+      f"{sgbm['avgerr_filled']:.2f} px, {sgbm['bad_0.5_filled']:.1f} %, {sgbm['density']:.2f}).")
 print(f"- The sub-pixel step lowers filled bad-0.5 from {integer['bad_0.5_filled']:.1f} % (integer) to "
       f"{ours['bad_0.5_filled']:.1f} % (SGBM: {sgbm['bad_0.5_filled']:.1f} %).")
 med = {k: float(np.median([r[k] for r in acc_rows])) for k in keys}

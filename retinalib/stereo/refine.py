@@ -51,7 +51,7 @@ def _solve5(a, b):  # pragma: no cover - compiled
     return x, True
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, parallel=True, fastmath={"contract", "reassoc", "arcp", "nsz"})  # keeps NaN/inf checks
 def _refine(left, right, grad_r, disp0, radius, iterations, huber_k, max_shift):  # pragma: no cover - compiled
     h, w = left.shape
     out = np.full((h, w), np.nan, np.float64)
@@ -149,20 +149,32 @@ def _refine(left, right, grad_r, disp0, radius, iterations, huber_k, max_shift):
     return out, ok
 
 
-def parabola_subpixel(cost: np.ndarray, disp: np.ndarray) -> np.ndarray:
-    """Return disparities refined by a parabola through the cost at d-1, d, d+1 (NaN where invalid)."""
+@njit(cache=True, parallel=True)
+def _parabola(cost, disp):  # pragma: no cover - compiled
     h, w, nd = cost.shape
-    d = disp.astype(np.int64)
-    valid = (d >= 0)
-    dc = np.clip(d, 1, nd - 2)
-    yy, xx = np.mgrid[0:h, 0:w]
-    c0, cm, cp = cost[yy, xx, dc], cost[yy, xx, dc - 1], cost[yy, xx, dc + 1]
-    denom = cm - 2.0 * c0 + cp
-    offset = np.where(np.abs(denom) > 1e-9, 0.5 * (cm - cp) / np.where(denom == 0, 1, denom), 0.0)
-    inner = (d >= 1) & (d <= nd - 2)
-    out = np.where(inner, dc + np.clip(offset, -0.5, 0.5), d).astype(np.float64)
-    out[~valid] = np.nan
+    out = np.full((h, w), np.nan)
+    for y in prange(h):
+        for x in range(w):
+            d = disp[y, x]
+            if d < 0:
+                continue
+            out[y, x] = d
+            if 1 <= d <= nd - 2:
+                cm, c0, cp = cost[y, x, d - 1], cost[y, x, d], cost[y, x, d + 1]
+                denom = cm - 2.0 * c0 + cp
+                if abs(denom) > 1e-9:
+                    out[y, x] = d + min(max(0.5 * (cm - cp) / denom, -0.5), 0.5)
     return out
+
+
+def parabola_subpixel(cost: np.ndarray, disp: np.ndarray) -> np.ndarray:
+    """Return disparities refined by a parabola through the cost at d-1, d, d+1 (NaN where invalid).
+
+    >>> cost = np.array([[[3.0, 1.0, 2.0, 5.0]]])
+    >>> float(parabola_subpixel(cost, np.array([[1]]))[0, 0])
+    1.1666666666666667
+    """
+    return _parabola(np.ascontiguousarray(cost, np.float32), np.ascontiguousarray(disp, np.int64))
 
 
 def refine_affine(left, right, disparity, window: int = 9, iterations: int = 2, huber_k: float = 1.5,
