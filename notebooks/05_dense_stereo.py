@@ -291,6 +291,10 @@ print(f"- Slanted planes, median RMS: integer {med['rms_integer_px']:.3f}, parab
 fund = {r["mode"]: r for r in fundus_rows}["faithful"]
 print(f"- Rendered fundus pair: only {fund['density']:.0%} of the aperture gets a disparity (the smooth background has "
       f"little texture in a {WINDOW} px window); where it does, the mean error is {fund['avgerr_as_bad']:.2f} px.")
+fund_i = {r["mode"]: r for r in fundus_rows}["improved"]
+print(f"- The improved mode fills {fund_i['density']:.0%} of the aperture, but the paths carry the vessels' "
+      f"disparities across the smooth background poorly: mean error {fund_i['avgerr_as_bad']:.2f} px, bad-1 "
+      f"{fund_i['bad_1_as_bad']:.0f} %.")
 if rig_rows:
     print(f"- Rig: vertical disparity after rectification {rig_rows[0]['rectified_vertical_disparity_rms_px']:.2f} px "
           "RMS; depth uncertainty grows with Z^2 as eq. 6-7 predict.")

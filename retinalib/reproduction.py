@@ -125,14 +125,21 @@ def claims(tables: Path) -> list[dict]:
     moto = _load(tables, "05_dense_stereo", "motorcycle_metrics")
     if moto:
         by = {r["method"]: r for r in moto}
-        ours, sgbm = by.get("faithful (+ affine matching)"), by.get("OpenCV SGBM")
-        if ours and sgbm:
-            rows.append({"claim": "(added) Motorcycle filled bad-2 / bad-0.5, faithful vs OpenCV SGBM",
-                         "paper": "not in paper", "ours": f"{ours['bad_2_filled']:.1f} / {ours['bad_0.5_filled']:.1f} % "
-                         f"vs {sgbm['bad_2_filled']:.1f} / {sgbm['bad_0.5_filled']:.1f} %", "verdict": "n/a",
-                         "note": "target (bad-2 no worse, bad-0.5 clearly better than SGBM) " + (
-                             "reached" if ours["bad_2_filled"] <= sgbm["bad_2_filled"]
-                             and ours["bad_0.5_filled"] < sgbm["bad_0.5_filled"] - 1.0 else "not reached")})
+        sgbm = by.get("OpenCV SGBM")
+        for mode, label in (("faithful", "faithful (+ affine matching)"), ("improved", "improved (8 paths + LR check)")):
+            ours = by.get(label)
+            if not (ours and sgbm):
+                continue
+            met_bad2 = ours["bad_2_filled"] <= sgbm["bad_2_filled"] and ours["avgerr_filled"] <= sgbm["avgerr_filled"]
+            met_bad05 = ours["bad_0.5_filled"] < sgbm["bad_0.5_filled"] - 1.0
+            rows.append({"claim": f"(added) Motorcycle filled bad-2 / avgerr / bad-0.5, {mode} vs OpenCV SGBM",
+                         "paper": "not in paper",
+                         "ours": f"{ours['bad_2_filled']:.1f} % / {ours['avgerr_filled']:.2f} px / "
+                                 f"{ours['bad_0.5_filled']:.1f} % vs {sgbm['bad_2_filled']:.1f} % / "
+                                 f"{sgbm['avgerr_filled']:.2f} px / {sgbm['bad_0.5_filled']:.1f} %",
+                         "verdict": "n/a",
+                         "note": "target: bad-2 and avgerr no worse " + ("(reached)" if met_bad2 else "(not reached)")
+                                 + ", bad-0.5 clearly better " + ("(reached)" if met_bad05 else "(not reached)")})
     return rows
 
 
