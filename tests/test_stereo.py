@@ -67,8 +67,9 @@ def _sgm_reference(cost, p1, p2, directions):
 
 
 @pytest.mark.parametrize("directions", [4, 8])
-def test_sgm_aggregation_matches_the_recursion(directions):
-    cost = np.random.default_rng(5).uniform(0, 2, (9, 11, 6)).astype(np.float32)
+@pytest.mark.parametrize("n_disparities", [1, 2, 6])
+def test_sgm_aggregation_matches_the_recursion(directions, n_disparities):
+    cost = np.random.default_rng(5).uniform(0, 2, (9, 11, n_disparities)).astype(np.float32)
     agg = sgm_aggregate(cost, 0.1, 0.4, directions)
     np.testing.assert_allclose(agg, _sgm_reference(cost, 0.1, 0.4, directions), rtol=1e-5, atol=1e-5)
 

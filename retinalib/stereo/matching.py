@@ -187,6 +187,10 @@ def _path_step(prev, cost_here, out_here, cur, p1, p2):  # pragma: no cover - co
     m = prev[0]
     for d in range(1, nd):
         m = min(m, prev[d])
+    if nd == 1:
+        cur[0] = cost_here[0]
+        out_here[0] += cur[0]
+        return
     cur[0] = cost_here[0] + min(min(prev[0], prev[1] + p1), m + p2) - m
     for d in range(1, nd - 1):
         cur[d] = cost_here[d] + min(min(prev[d], min(prev[d - 1], prev[d + 1]) + p1), m + p2) - m
