@@ -373,7 +373,8 @@ def compute_disparity(left, right, max_disparity: int, mode: str = "faithful", w
         shifted = np.zeros_like(right)
         shifted[:, min_disparity:] = right[:, :right.shape[1] - min_disparity]
         out = compute_disparity(left, shifted, max_disparity, mode, window, refine_window, occlusion_cost, p1, p2,
-                                subpixel, speckle_size, speckle_range_px, 0, directions, refine_iterations)
+                                subpixel=subpixel, speckle_size=speckle_size, speckle_range_px=speckle_range_px,
+                                directions=directions, refine_iterations=refine_iterations)
         return out + np.float32(min_disparity)
 
     disp, cost, _ = integer_disparity(left, right, max_disparity, mode, window, occlusion_cost, p1, p2, directions)
