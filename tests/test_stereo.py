@@ -12,7 +12,7 @@ from retinalib.metrics import middlebury_metrics
 from retinalib.stereo.matching import compute_disparity, integer_disparity, ncc_cost_volume, sgm_aggregate
 from retinalib.stereo.pfm import read_disparity, read_pfm, write_pfm
 from retinalib.stereo.refine import parabola_subpixel, refine_affine
-from retinalib.stereo.synthetic import slanted_plane_pair
+from retinalib.stereo.synthetic import depth_step_pair, slanted_plane_pair
 
 INTERIOR = (slice(20, -20), slice(40, -20))
 
@@ -91,6 +91,37 @@ def test_affine_refinement_reaches_paper_accuracy(window, noise):
     assert _rms(refined, gt) < 0.5 * _rms(start, gt)
 
 
+def test_cubic_interpolation_is_exact_for_quadratics():
+    """Keys' cubic convolution reproduces quadratics, and the refinement uses its exact slope."""
+    from retinalib.stereo.refine import _cubic_sample
+
+    xs = np.arange(12.0)
+    row = 0.3 * xs ** 2 - 2.0 * xs + 5.0
+    for xi in (1.0, 2.25, 5.5, 8.999):
+        value, slope = _cubic_sample(row, xi)
+        assert value == pytest.approx(0.3 * xi ** 2 - 2.0 * xi + 5.0, abs=1e-9)
+        assert slope == pytest.approx(0.6 * xi - 2.0, abs=1e-9)
+
+
+def test_gaussian_window_weights_fatten_less_at_a_depth_step():
+    """Improved mode's Gaussian weights: near a depth edge the centre's neighbours decide."""
+    left, right, gt = depth_step_pair(np.random.default_rng(4))
+    start = gt + 0.3  # a sub-pixel start on both sides of the edge
+    uniform, _ = refine_affine(left, right, start, window=9)
+    gaussian, _ = refine_affine(left, right, start, window=9, weight_sigma_px=9 / 4)
+    band = np.zeros(gt.shape, bool)
+    band[12:-12, 80 - 13:80 + 5] = True  # within 5 px of the edge (column 80) where both cameras see
+    band &= np.isfinite(gt)
+    err_uniform = np.mean(np.abs(uniform - gt)[band])
+    err_gaussian = np.mean(np.abs(gaussian - gt)[band])
+    assert err_gaussian < 0.9 * err_uniform  # measured 0.22 vs 0.28 px
+    far = np.zeros(gt.shape, bool)
+    far[12:-12, 20:60] = True  # away from the edge both are exact
+    assert np.sqrt(np.nanmean((gaussian - gt)[far] ** 2)) < 0.02
+    with pytest.raises(InputError, match="weight sigma"):
+        refine_affine(left, right, start, weight_sigma_px=0.0)
+
+
 def test_pfm_round_trip_and_bad_files(tmp_path):
     d = np.array([[1.5, np.inf], [0.0, 7.25]], np.float32)
     write_pfm(tmp_path / "d.pfm", d)
@@ -135,9 +166,10 @@ def test_motorcycle_against_ground_truth_and_sgbm(motorcycle):
     improved = middlebury_metrics(compute_disparity(left, right, 64, "improved"), gt)
     assert improved["filled"]["bad_2"] <= ref["filled"]["bad_2"]
     assert improved["filled"]["avgerr"] <= ref["filled"]["avgerr"]
-    # the sub-pixel step is what moves bad-0.5 (paper's point): integer 30 % -> 24 % filled
-    # (not below SGBM's 19 %: see notebook 05)
-    assert ours["filled"]["bad_0.5"] < integer["filled"]["bad_0.5"] - 3.0
+    # the sub-pixel step is what moves bad-0.5 (paper's point): integer 30 % -> 22 % filled
+    assert ours["filled"]["bad_0.5"] < integer["filled"]["bad_0.5"] - 5.0
+    # improved: 19.5 %, within a point of SGBM's 19.0 % but not clearly below it (see notebook 05)
+    assert improved["filled"]["bad_0.5"] < ref["filled"]["bad_0.5"] + 1.0
 
 
 @pytest.mark.parametrize("mode", ["faithful", "improved"])

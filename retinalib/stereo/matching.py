@@ -352,20 +352,27 @@ def remove_speckles(disparity: np.ndarray, max_size: int = 100, max_diff_px: flo
 def compute_disparity(left, right, max_disparity: int, mode: str = "faithful", window: int = 7,
                       refine_window: int = 9, occlusion_cost: float = 0.4, p1: float = 0.1, p2: float = 0.4,
                       subpixel: bool = True, speckle_size: int = 100, speckle_range_px: float = 2.0,
-                      min_disparity: int = 0, directions: int = 8, refine_iterations: int = 2) -> np.ndarray:
+                      min_disparity: int = 0, directions: int = 8, refine_iterations: int = 2,
+                      refine_weighting: str | None = None) -> np.ndarray:
     """Return the float disparity of the left image (``inf`` where invalid) for a rectified pair.
 
     Integer disparity by :func:`integer_disparity` (``mode`` ``faithful`` or ``improved``), a
     parabola fit of the cost it minimised (the aggregated cost in ``improved``), then
     ``refine_iterations`` steps of the robust affine patch matching of
-    :func:`retinalib.stereo.refine.refine_affine` with a ``refine_window`` window. The
-    ``improved`` mode ends with the speckle filter of :func:`remove_speckles`, with the
+    :func:`retinalib.stereo.refine.refine_affine` with a ``refine_window`` window, whose pixels
+    count equally (``refine_weighting="uniform"``, the paper's and the ``faithful`` default) or
+    with a Gaussian of standard deviation ``refine_window / 4`` (``"gaussian"``, the ``improved``
+    default). The ``improved`` mode ends with the speckle filter of :func:`remove_speckles`, with the
     settings of the OpenCV SGBM it is compared with (100 px, 2 px); ``faithful`` has none,
     as in the paper. Disparities are searched in ``[min_disparity, min_disparity + max_disparity)``
     (the right image is shifted by ``min_disparity`` first), as for converging views.
     """
     from retinalib.stereo.refine import parabola_subpixel, refine_affine
 
+    if refine_weighting is None:
+        refine_weighting = "gaussian" if mode == "improved" else "uniform"
+    if refine_weighting not in ("uniform", "gaussian"):
+        raise InputError(f"refine weighting must be 'uniform' or 'gaussian', got {refine_weighting!r}")
     if min_disparity:
         right = np.asarray(right)
         if not 0 < min_disparity < right.shape[1] - max_disparity:
@@ -374,7 +381,8 @@ def compute_disparity(left, right, max_disparity: int, mode: str = "faithful", w
         shifted[:, min_disparity:] = right[:, :right.shape[1] - min_disparity]
         out = compute_disparity(left, shifted, max_disparity, mode, window, refine_window, occlusion_cost, p1, p2,
                                 subpixel=subpixel, speckle_size=speckle_size, speckle_range_px=speckle_range_px,
-                                directions=directions, refine_iterations=refine_iterations)
+                                directions=directions, refine_iterations=refine_iterations,
+                                refine_weighting=refine_weighting)
         return out + np.float32(min_disparity)
 
     disp, cost, _ = integer_disparity(left, right, max_disparity, mode, window, occlusion_cost, p1, p2, directions)
@@ -382,8 +390,9 @@ def compute_disparity(left, right, max_disparity: int, mode: str = "faithful", w
         out = disp.astype(np.float32)
     else:
         start = parabola_subpixel(cost, disp)
+        sigma = refine_window / 4.0 if refine_weighting == "gaussian" else None
         out, _ = refine_affine(to_grey(np.asarray(left)), to_grey(np.asarray(right)), start, refine_window,
-                               refine_iterations)
+                               refine_iterations, weight_sigma_px=sigma)
         out = out.astype(np.float32)
     out[~np.isfinite(out) | (disp < 0)] = np.inf
     if mode == "improved" and speckle_size > 0:

@@ -7,8 +7,11 @@ pixels (9 x 9 to 19 x 19 in the paper) is matched to the right image under the m
 
 with five unknowns per pixel: the disparity ``d``, its slopes ``s_x, s_y`` (a slanted
 surface shears the window), and a photometric gain ``a`` and offset ``b``. Gauss-Newton
-with Huber weights (IRLS) from ``d0``; the right image is sampled by linear interpolation
-along the (rectified) row. A pixel whose solution moves more than ``max_shift_px`` from
+with Huber weights (IRLS) from ``d0``. The right image is sampled along the (rectified) row
+by cubic convolution (Keys, a = -1/2), and the Jacobian uses that interpolant's exact
+derivative: with linear interpolation and a central-difference gradient instead, the
+Gauss-Newton fixed point is not the least-squares optimum and sub-pixel estimates lock
+towards whole pixels (Motorcycle, improved mode: filled bad-0.5 21.9 % -> 20.8 %). A pixel whose solution moves more than ``max_shift_px`` from
 ``d0``, or whose normal equations are singular, keeps the parabola fit of its matching cost
 instead (reported in the returned mask).
 """
@@ -51,9 +54,25 @@ def _solve5(a, b):  # pragma: no cover - compiled
     return x, True
 
 
+@njit(cache=True, inline="always")
+def _cubic_sample(row, xi):  # pragma: no cover - compiled
+    """Keys cubic (a = -1/2) interpolation of ``row`` at ``xi`` and its exact derivative d/dxi."""
+    i0 = int(xi)
+    t = xi - i0
+    t2 = t * t
+    t3 = t2 * t
+    p0, p1, p2, p3 = row[i0 - 1], row[i0], row[i0 + 1], row[i0 + 2]
+    value = 0.5 * ((-t3 + 2.0 * t2 - t) * p0 + (3.0 * t3 - 5.0 * t2 + 2.0) * p1
+                   + (-3.0 * t3 + 4.0 * t2 + t) * p2 + (t3 - t2) * p3)
+    slope = 0.5 * ((-3.0 * t2 + 4.0 * t - 1.0) * p0 + (9.0 * t2 - 10.0 * t) * p1
+                   + (-9.0 * t2 + 8.0 * t + 1.0) * p2 + (3.0 * t2 - 2.0 * t) * p3)
+    return value, slope
+
+
 @njit(cache=True, parallel=True, fastmath={"contract", "reassoc", "arcp", "nsz"})  # keeps NaN/inf checks
-def _refine(left, right, grad_r, disp0, radius, iterations, huber_k, max_shift):  # pragma: no cover - compiled
+def _refine(left, right, disp0, weights, iterations, huber_k, max_shift):  # pragma: no cover - compiled
     h, w = left.shape
+    radius = weights.shape[0] // 2
     out = np.full((h, w), np.nan, np.float64)
     ok = np.zeros((h, w), np.bool_)
     for y in prange(radius, h - radius):
@@ -65,31 +84,30 @@ def _refine(left, right, grad_r, disp0, radius, iterations, huber_k, max_shift):
                 continue
             d, sx, sy, ga, gb = d0, 0.0, 0.0, 1.0, 0.0
             good = True
-            sigma = 0.0  # Huber scale: RMS residual of the previous iteration (first one unweighted)
+            sigma = 0.0  # Huber scale: weighted RMS residual of the previous iteration (first one unweighted)
             for it in range(iterations):
                 jtj[:, :] = 0.0
                 jtr[:] = 0.0
                 sq = 0.0
-                count = 0
-                # J = [-G, -G u, -G v, R, 1] with G = a * dR/dx: sums over u first, then times v
+                w_total = 0.0
+                # J = [-G, -G u, -G v, R, 1] with G = a * dR/dx; the window weight is separable,
+                # weights[u] * weights[v]: sums over u first, then times v and weights[v]
                 for v in range(-radius, radius + 1):
                     s_gg = s_ggu = s_ggu2 = s_gr = s_gru = s_g = s_gu = 0.0
-                    s_rr = s_r = s_1 = s_ge = s_geu = s_re = s_e = 0.0
+                    s_rr = s_r = s_1 = s_ge = s_geu = s_re = s_e = s_ee = s_w = 0.0
                     base = x - d - sy * v
                     for u in range(-radius, radius + 1):
                         xi = base + u * (1.0 - sx)
-                        if xi < 0.0 or xi > w - 1.001:
+                        if xi < 1.0 or xi > w - 2.001:  # the cubic needs one sample left, two right
                             continue
-                        i0 = int(xi)
-                        t = xi - i0
-                        r_val = (1.0 - t) * right[y + v, i0] + t * right[y + v, i0 + 1]
-                        g_val = ga * ((1.0 - t) * grad_r[y + v, i0] + t * grad_r[y + v, i0 + 1])
+                        r_val, slope = _cubic_sample(right[y + v], xi)
+                        g_val = ga * slope
                         e = ga * r_val + gb - left[y + v, x + u]
-                        sq += e * e
-                        count += 1
-                        wgt = 1.0
+                        wgt = weights[u + radius]
+                        s_ee += wgt * e * e
+                        s_w += wgt
                         if sigma > 0.0 and abs(e) > huber_k * sigma:
-                            wgt = huber_k * sigma / abs(e)
+                            wgt *= huber_k * sigma / abs(e)
                         wg = wgt * g_val
                         s_gg += wg * g_val
                         s_ggu += wg * g_val * u
@@ -105,27 +123,30 @@ def _refine(left, right, grad_r, disp0, radius, iterations, huber_k, max_shift):
                         s_geu += wg * e * u
                         s_re += wgt * r_val * e
                         s_e += wgt * e
-                    jtj[0, 0] += s_gg
-                    jtj[0, 1] += s_ggu
-                    jtj[0, 2] += v * s_gg
-                    jtj[1, 1] += s_ggu2
-                    jtj[1, 2] += v * s_ggu
-                    jtj[2, 2] += v * v * s_gg
-                    jtj[0, 3] -= s_gr
-                    jtj[1, 3] -= s_gru
-                    jtj[2, 3] -= v * s_gr
-                    jtj[0, 4] -= s_g
-                    jtj[1, 4] -= s_gu
-                    jtj[2, 4] -= v * s_g
-                    jtj[3, 3] += s_rr
-                    jtj[3, 4] += s_r
-                    jtj[4, 4] += s_1
-                    jtr[0] -= s_ge
-                    jtr[1] -= s_geu
-                    jtr[2] -= v * s_ge
-                    jtr[3] += s_re
-                    jtr[4] += s_e
-                sigma = np.sqrt(sq / count) if count > 0 else 0.0
+                    wv = weights[v + radius]
+                    sq += wv * s_ee
+                    w_total += wv * s_w
+                    jtj[0, 0] += wv * s_gg
+                    jtj[0, 1] += wv * s_ggu
+                    jtj[0, 2] += wv * v * s_gg
+                    jtj[1, 1] += wv * s_ggu2
+                    jtj[1, 2] += wv * v * s_ggu
+                    jtj[2, 2] += wv * v * v * s_gg
+                    jtj[0, 3] -= wv * s_gr
+                    jtj[1, 3] -= wv * s_gru
+                    jtj[2, 3] -= wv * v * s_gr
+                    jtj[0, 4] -= wv * s_g
+                    jtj[1, 4] -= wv * s_gu
+                    jtj[2, 4] -= wv * v * s_g
+                    jtj[3, 3] += wv * s_rr
+                    jtj[3, 4] += wv * s_r
+                    jtj[4, 4] += wv * s_1
+                    jtr[0] -= wv * s_ge
+                    jtr[1] -= wv * s_geu
+                    jtr[2] -= wv * v * s_ge
+                    jtr[3] += wv * s_re
+                    jtr[4] += wv * s_e
+                sigma = np.sqrt(sq / w_total) if w_total > 0.0 else 0.0
                 for p in range(5):
                     for q in range(p):
                         jtj[p, q] = jtj[q, p]
@@ -178,22 +199,25 @@ def parabola_subpixel(cost: np.ndarray, disp: np.ndarray) -> np.ndarray:
 
 
 def refine_affine(left, right, disparity, window: int = 9, iterations: int = 2, huber_k: float = 1.5,
-                  max_shift_px: float = 1.5):
+                  max_shift_px: float = 1.5, weight_sigma_px: float | None = None):
     """Return (refined disparity, mask of pixels refined by the affine matching) from a start ``disparity``.
 
     ``disparity`` is float with NaN where invalid (e.g. the parabola fit). ``window`` must be odd.
-    Two Gauss-Newton steps by default, the second one Huber-weighted: from the parabola start
-    they give the accuracy of 3 or 6 (measured on Motorcycle, faithful mode: filled bad-0.5
-    24.1 % with 2 steps, 24.0 % with 3; planes 0.026 vs 0.027 px RMS for 2 vs 6) at two
-    thirds of the time of 3.
+    The window's pixels count equally (the paper), or with a Gaussian weight of standard deviation
+    ``weight_sigma_px`` around the centre (the improved mode: the centre's neighbours decide, so
+    the foreground fattens less at depth edges). Two Gauss-Newton steps by default, the second
+    one Huber-weighted: from the parabola start they reach the accuracy of three (measured on
+    Motorcycle, faithful mode: filled bad-0.5 24.1 % with 2 steps, 24.0 % with 3, before the
+    cubic interpolation) at two thirds of the time.
     """
     if window < 3 or window % 2 == 0:
         raise InputError(f"refinement window must be odd and >= 3, got {window}")
-    gl = np.ascontiguousarray(left, np.float64)
-    gr = np.ascontiguousarray(right, np.float64)
-    grad = np.zeros_like(gr)
-    grad[:, 1:-1] = 0.5 * (gr[:, 2:] - gr[:, :-2])
+    if weight_sigma_px is not None and not weight_sigma_px > 0:
+        raise InputError(f"refinement weight sigma must be positive, got {weight_sigma_px}")
+    offsets = np.arange(window) - window // 2
+    weights = np.ones(window) if weight_sigma_px is None else np.exp(-0.5 * (offsets / weight_sigma_px) ** 2)
     start = np.ascontiguousarray(disparity, np.float64)
-    refined, ok = _refine(gl, gr, grad, start, window // 2, int(iterations), float(huber_k), float(max_shift_px))
+    refined, ok = _refine(np.ascontiguousarray(left, np.float64), np.ascontiguousarray(right, np.float64), start,
+                          weights, int(iterations), float(huber_k), float(max_shift_px))
     out = np.where(ok, refined, start)
     return out, ok
