@@ -135,11 +135,12 @@ for i in range(n_planes):
            "rms_integer_px": float(np.sqrt(np.nanmean((np.where(d_int >= 0, d_int, np.nan) - truth)[inner] ** 2))),
            "rms_parabola_px": float(np.sqrt(np.nanmean((start - truth)[inner] ** 2)))}
     for win in (9, 15, 19):
-        refined, _ = refine_affine(l_img, r_img, start, window=win)
+        refined, _, sigma_px = refine_affine(l_img, r_img, start, window=win, return_sigma=True)
         row[f"rms_affine_{win}_px"] = float(np.sqrt(np.nanmean((refined - truth)[inner] ** 2)))
+        row[f"rms_predicted_sigma_{win}_px"] = float(np.sqrt(np.nanmean(sigma_px[inner] ** 2)))
     acc_rows.append(row)
 save_table(acc_rows, NOTEBOOK, "subpixel_accuracy", "RMS disparity error on exact slanted planes: integer DP, parabola, "
-           "affine matching with 9/15/19 px windows")
+           "affine matching with 9/15/19 px windows, and the RMS of the matching's own predicted sigma")
 fig, ax = plt.subplots(figsize=(8, 4))
 keys = ["rms_integer_px", "rms_parabola_px", "rms_affine_9_px", "rms_affine_15_px", "rms_affine_19_px"]
 ax.boxplot([[r[k] for r in acc_rows] for k in keys], tick_labels=["integer", "parabola", "affine 9", "affine 15",
@@ -150,14 +151,27 @@ ax.set_ylabel("RMS disparity error (px)")
 ax.legend()
 save_figure(fig, NOTEBOOK, "subpixel_accuracy", "Sub-pixel accuracy on synthetic slanted planes (log scale), with the "
             "paper's claimed band", data=acc_rows)
+noisy = [r for r in acc_rows if r["noise_grey"] > 0]
+sigma_ratio = float(np.median([r["rms_affine_9_px"] / r["rms_predicted_sigma_9_px"] for r in noisy]))
+print(f"noisy planes, 9 px window: the RMS error is {sigma_ratio:.2f} times the RMS predicted sigma")
+
+# %% [markdown]
+# The matching also predicts its own uncertainty: the residual variance times the inverse
+# normal matrix gives each pixel's disparity sigma, which the depth covariance below uses.
+# On the noisy planes it is optimistic by the factor printed above (about 1.5 in development):
+# the right image's noise is interpolated, so it is correlated along the window and also
+# enters the Jacobian, which the textbook formula ignores. On the noise-free planes the small
+# remaining error is interpolation error (the renderer's cubic is not ours), which no noise
+# model predicts.
 
 # %% [markdown]
 # ## A real rig: calibration, rectification, disparity, depth and its uncertainty (fig. 3)
 #
 # Optional input: the chessboard pairs in `CALIBRATION_DIR` (9 x 6 inner corners). The
 # relative orientation's covariance comes from the Jacobian of the calibration problem, the
-# depth's from eq. 6–7 with the matching uncertainty taken as 0.1 px (the sub-pixel step's
-# accuracy above) and the baseline's from the calibration.
+# depth's from eq. 6–7 with each pixel's matching uncertainty (the least-squares sigma of its
+# affine matching, `return_sigma=True`) and the baseline's from the calibration. Pixels the
+# affine matching did not refine have no sigma and stay blank in the last panel.
 
 # %%
 rig_rows = []
@@ -181,10 +195,10 @@ if calibration_dir.exists():
                "rotation sigma, vertical disparity of corners after rectification")
     la, ra = (cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) for p in (lefts[0], rights[0]))
     rl, rr = rectify_pair(rect, la, ra)
-    d = compute_disparity(rl, rr, RIG_MAX_DISPARITY, "faithful", WINDOW, REFINE_WINDOW)
+    d, sigma_d = compute_disparity(rl, rr, RIG_MAX_DISPARITY, "faithful", WINDOW, REFINE_WINDOW, return_sigma=True)
     d[d < 2.0] = np.inf  # below 2 px the depth is unbounded: leave it out of the depth panels
     pts = triangulate_rectified(d, rect.focal_px, rect.baseline, (rect.p_left[0, 2], rect.p_left[1, 2]))
-    cov = depth_covariance(pts, d, rect.focal_px, rect.baseline, 0.1, sigma_baseline=sigma_b)
+    cov = depth_covariance(pts, d, rect.focal_px, rect.baseline, sigma_d, sigma_baseline=sigma_b)
     fig, axes = plt.subplots(1, 4, figsize=(18, 4))
     axes[0].imshow(np.hstack([rl, rr]), cmap="gray")
     for y in range(40, rl.shape[0], 60):
@@ -203,7 +217,8 @@ if calibration_dir.exists():
     save_figure(fig, NOTEBOOK, "rig_fig3", "Fig. 3 panels for the chessboard rig: rectified pair, disparity, depth and "
                 "its standard deviation")
     print(f"rig: stereo RMS {rig.rms_stereo_px:.3f} px, baseline {rig.baseline:.3f} ± {sigma_b:.4f} squares, "
-          f"vertical disparity after rectification {rig_rows[0]['rectified_vertical_disparity_rms_px']:.3f} px RMS")
+          f"vertical disparity after rectification {rig_rows[0]['rectified_vertical_disparity_rms_px']:.3f} px RMS, "
+          f"median matching sigma {np.nanmedian(sigma_d):.3f} px")
 else:
     print(f"{calibration_dir} not found: skipping the rig section (point CALIBRATION_DIR at your chessboard pairs)")
 
@@ -250,19 +265,29 @@ for r in fundus_rows:
 # %% [markdown]
 # ## Why the affine matching does not beat SGBM at bad-0.5 here
 #
-# On exact synthetic planes the affine matching reaches a few hundredths of a pixel, but on
-# Motorcycle our filled bad-0.5 stays above SGBM's. Measured while developing (not
+# On exact synthetic planes the affine matching reaches a few hundredths of a pixel; on
+# Motorcycle the improved mode's filled bad-0.5 comes close to SGBM's but not clearly below
+# it. Measured while developing (improved mode, on the pixels both methods match; not
 # recomputed here):
 #
-# * refining **SGBM's own output** with the affine matching makes it worse (bad-0.5 on
-#   the pixels both methods match: 11.6 % for SGBM, 14.3–16.7 % after 5–13 px windows);
-# * far from depth edges in flat regions (floor, walls) the 9 px window is noisier than
-#   SGBM's smoothness-constrained estimate (2–4 % vs 1 % beyond 0.5 px); in strongly
-#   textured ones it follows specular highlights on the chrome and tank and the oblique
-#   edges, where a small vertical misalignment becomes a horizontal error (8.8 % vs 3.6 %);
-# * at depth edges, where a third of all pixels lie, the windows fatten the foreground
-#   (36 % vs 30 % beyond 0.5 px);
-# * smoothing the images first makes it worse, so it is not image noise alone.
+# * two details of the least-squares matching matter: sampling the right image by cubic
+#   convolution and using that interpolant's exact slope in the Jacobian (with linear
+#   interpolation and a central-difference gradient the Gauss-Newton fixed point is not the
+#   least-squares optimum: filled bad-0.5 21.9 % instead of 20.8 %), and, in the improved
+#   mode, weighting the window by a Gaussian (sigma = window / 4), so the centre's
+#   neighbours decide at depth edges (20.8 % -> 19.5 %);
+# * where it converges the affine matching is *more* precise than SGBM: the median error is
+#   0.11 px against SGBM's 0.17 px, and SGBM's parabola locks towards whole pixels;
+# * but it has heavier tails. In flat, weakly textured interiors (floor, walls; 55 % of
+#   these pixels) 5.8 % are off by more than 0.5 px against SGBM's 2.8 %, because the NCC +
+#   SGM start there is already wrong by more than a pixel more often (3.1 % vs 1.2 %) and
+#   the refinement only corrects what lies within 1.5 px. At depth edges (35 %) the windows
+#   still fatten the foreground (30 % vs 28 %). In strongly textured interiors (10 %) we are
+#   better (3.0 % vs 4.4 %);
+# * refining SGBM's own output with the affine matching makes it slightly worse (11.7 % ->
+#   12.3 %): SGBM's lead comes from its integer disparities, not from its sub-pixel step;
+# * weighting the NCC cost by the window's contrast before SGM (so that flat windows lean on
+#   their neighbours, as SGBM's absolute differences do) made every metric worse.
 #
 # And about half of the filled bad-0.5 comes from the pixels the matcher leaves empty and
 # the evaluation fills from the background, which is why the improved mode's

@@ -91,6 +91,22 @@ def test_affine_refinement_reaches_paper_accuracy(window, noise):
     assert _rms(refined, gt) < 0.5 * _rms(start, gt)
 
 
+def test_least_squares_sigma_tracks_the_disparity_error():
+    """The per-pixel sigma (matching term of eq. 6-7) is of the right size and scales as expected."""
+    rms = {}
+    for noise in (3.0, 6.0):
+        left, right, gt = slanted_plane_pair(np.random.default_rng(2), noise=noise)
+        for window in (9, 15):
+            d, ok, sigma = refine_affine(left, right, np.round(gt), window=window, return_sigma=True)
+            assert np.all(np.isnan(sigma[~ok]))
+            err = _rms(d, gt)
+            pred = float(np.sqrt(np.nanmean(sigma[INTERIOR] ** 2)))
+            assert 1.0 < err / pred < 2.0  # optimistic by 1.3-1.6 (measured), never by more than 2
+            rms[noise, window] = pred
+    assert 1.5 < rms[6.0, 9] / rms[3.0, 9] < 2.5  # sigma follows the image noise
+    assert rms[3.0, 15] < 0.7 * rms[3.0, 9]  # and falls with the window
+
+
 def test_cubic_interpolation_is_exact_for_quadratics():
     """Keys' cubic convolution reproduces quadratics, and the refinement uses its exact slope."""
     from retinalib.stereo.refine import _cubic_sample

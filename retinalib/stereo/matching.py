@@ -353,7 +353,7 @@ def compute_disparity(left, right, max_disparity: int, mode: str = "faithful", w
                       refine_window: int = 9, occlusion_cost: float = 0.4, p1: float = 0.1, p2: float = 0.4,
                       subpixel: bool = True, speckle_size: int = 100, speckle_range_px: float = 2.0,
                       min_disparity: int = 0, directions: int = 8, refine_iterations: int = 2,
-                      refine_weighting: str | None = None) -> np.ndarray:
+                      refine_weighting: str | None = None, return_sigma: bool = False):
     """Return the float disparity of the left image (``inf`` where invalid) for a rectified pair.
 
     Integer disparity by :func:`integer_disparity` (``mode`` ``faithful`` or ``improved``), a
@@ -366,6 +366,10 @@ def compute_disparity(left, right, max_disparity: int, mode: str = "faithful", w
     settings of the OpenCV SGBM it is compared with (100 px, 2 px); ``faithful`` has none,
     as in the paper. Disparities are searched in ``[min_disparity, min_disparity + max_disparity)``
     (the right image is shifted by ``min_disparity`` first), as for converging views.
+
+    With ``return_sigma`` it returns ``(disparity, sigma_px)``: the least-squares standard
+    deviation of each refined disparity (NaN where the affine matching did not refine it or
+    the disparity is invalid), the matching term of the depth covariance (eq. 6-7).
     """
     from retinalib.stereo.refine import parabola_subpixel, refine_affine
 
@@ -382,19 +386,24 @@ def compute_disparity(left, right, max_disparity: int, mode: str = "faithful", w
         out = compute_disparity(left, shifted, max_disparity, mode, window, refine_window, occlusion_cost, p1, p2,
                                 subpixel=subpixel, speckle_size=speckle_size, speckle_range_px=speckle_range_px,
                                 directions=directions, refine_iterations=refine_iterations,
-                                refine_weighting=refine_weighting)
+                                refine_weighting=refine_weighting, return_sigma=return_sigma)
+        if return_sigma:
+            return out[0] + np.float32(min_disparity), out[1]
         return out + np.float32(min_disparity)
 
     disp, cost, _ = integer_disparity(left, right, max_disparity, mode, window, occlusion_cost, p1, p2, directions)
+    sigma_px = np.full(disp.shape, np.nan)
     if not subpixel:
         out = disp.astype(np.float32)
     else:
         start = parabola_subpixel(cost, disp)
-        sigma = refine_window / 4.0 if refine_weighting == "gaussian" else None
-        out, _ = refine_affine(to_grey(np.asarray(left)), to_grey(np.asarray(right)), start, refine_window,
-                               refine_iterations, weight_sigma_px=sigma)
+        weight_sigma = refine_window / 4.0 if refine_weighting == "gaussian" else None
+        out, _, sigma_px = refine_affine(to_grey(np.asarray(left)), to_grey(np.asarray(right)), start, refine_window,
+                                         refine_iterations, weight_sigma_px=weight_sigma, return_sigma=True)
         out = out.astype(np.float32)
     out[~np.isfinite(out) | (disp < 0)] = np.inf
     if mode == "improved" and speckle_size > 0:
         out = remove_speckles(out, speckle_size, speckle_range_px)
+    if return_sigma:
+        return out, np.where(np.isfinite(out), sigma_px, np.nan)
     return out

@@ -74,7 +74,10 @@ def _refine(left, right, disp0, weights, iterations, huber_k, max_shift):  # pra
     h, w = left.shape
     radius = weights.shape[0] // 2
     out = np.full((h, w), np.nan, np.float64)
+    sigma_out = np.full((h, w), np.nan, np.float64)
     ok = np.zeros((h, w), np.bool_)
+    unit = np.zeros(5)
+    unit[0] = 1.0
     for y in prange(radius, h - radius):
         jtj = np.empty((5, 5))
         jtr = np.empty(5)
@@ -90,11 +93,12 @@ def _refine(left, right, disp0, weights, iterations, huber_k, max_shift):  # pra
                 jtr[:] = 0.0
                 sq = 0.0
                 w_total = 0.0
+                w2_total = 0.0
                 # J = [-G, -G u, -G v, R, 1] with G = a * dR/dx; the window weight is separable,
                 # weights[u] * weights[v]: sums over u first, then times v and weights[v]
                 for v in range(-radius, radius + 1):
                     s_gg = s_ggu = s_ggu2 = s_gr = s_gru = s_g = s_gu = 0.0
-                    s_rr = s_r = s_1 = s_ge = s_geu = s_re = s_e = s_ee = s_w = 0.0
+                    s_rr = s_r = s_1 = s_ge = s_geu = s_re = s_e = s_ee = s_w = s_w2 = 0.0
                     base = x - d - sy * v
                     for u in range(-radius, radius + 1):
                         xi = base + u * (1.0 - sx)
@@ -106,6 +110,7 @@ def _refine(left, right, disp0, weights, iterations, huber_k, max_shift):  # pra
                         wgt = weights[u + radius]
                         s_ee += wgt * e * e
                         s_w += wgt
+                        s_w2 += wgt * wgt
                         if sigma > 0.0 and abs(e) > huber_k * sigma:
                             wgt *= huber_k * sigma / abs(e)
                         wg = wgt * g_val
@@ -126,6 +131,7 @@ def _refine(left, right, disp0, weights, iterations, huber_k, max_shift):  # pra
                     wv = weights[v + radius]
                     sq += wv * s_ee
                     w_total += wv * s_w
+                    w2_total += wv * wv * s_w2
                     jtj[0, 0] += wv * s_gg
                     jtj[0, 1] += wv * s_ggu
                     jtj[0, 2] += wv * v * s_gg
@@ -167,7 +173,16 @@ def _refine(left, right, disp0, weights, iterations, huber_k, max_shift):  # pra
             if good:
                 out[y, x] = d
                 ok[y, x] = True
-    return out, ok
+                # sigma of d (eq. 6-7's matching term): residual variance times the (0, 0) entry of
+                # the inverse normal matrix; for weights W, (J'WJ)^-1 J'W^2J (J'WJ)^-1 is taken as
+                # (sum w^2 / sum w) (J'WJ)^-1, exact for uniform weights; n_eff - 5 degrees of freedom
+                n_eff = w_total * w_total / w2_total
+                if n_eff > 6.0:
+                    col, solved = _solve5(jtj, unit)
+                    if solved and col[0] > 0.0:
+                        var_e = sq / w_total * n_eff / (n_eff - 5.0)
+                        sigma_out[y, x] = np.sqrt(var_e * w2_total / w_total * col[0])
+    return out, ok, sigma_out
 
 
 @njit(cache=True, parallel=True)
@@ -199,7 +214,7 @@ def parabola_subpixel(cost: np.ndarray, disp: np.ndarray) -> np.ndarray:
 
 
 def refine_affine(left, right, disparity, window: int = 9, iterations: int = 2, huber_k: float = 1.5,
-                  max_shift_px: float = 1.5, weight_sigma_px: float | None = None):
+                  max_shift_px: float = 1.5, weight_sigma_px: float | None = None, return_sigma: bool = False):
     """Return (refined disparity, mask of pixels refined by the affine matching) from a start ``disparity``.
 
     ``disparity`` is float with NaN where invalid (e.g. the parabola fit). ``window`` must be odd.
@@ -209,6 +224,13 @@ def refine_affine(left, right, disparity, window: int = 9, iterations: int = 2, 
     one Huber-weighted: from the parabola start they reach the accuracy of three (measured on
     Motorcycle, faithful mode: filled bad-0.5 24.1 % with 2 steps, 24.0 % with 3, before the
     cubic interpolation) at two thirds of the time.
+
+    With ``return_sigma`` a third array gives each refined pixel's disparity standard deviation
+    in pixels from the least-squares fit (residual variance times the inverse normal matrix),
+    the matching uncertainty that :func:`retinalib.stereo.depth.depth_covariance` propagates;
+    NaN where the pixel kept its start. It is optimistic: on the noisy synthetic planes the
+    RMS error is 1.3-1.6 times the RMS predicted sigma (the interpolated right image's noise
+    is correlated along the window and enters the Jacobian, which the formula ignores).
     """
     if window < 3 or window % 2 == 0:
         raise InputError(f"refinement window must be odd and >= 3, got {window}")
@@ -217,7 +239,7 @@ def refine_affine(left, right, disparity, window: int = 9, iterations: int = 2, 
     offsets = np.arange(window) - window // 2
     weights = np.ones(window) if weight_sigma_px is None else np.exp(-0.5 * (offsets / weight_sigma_px) ** 2)
     start = np.ascontiguousarray(disparity, np.float64)
-    refined, ok = _refine(np.ascontiguousarray(left, np.float64), np.ascontiguousarray(right, np.float64), start,
-                          weights, int(iterations), float(huber_k), float(max_shift_px))
+    refined, ok, sigma = _refine(np.ascontiguousarray(left, np.float64), np.ascontiguousarray(right, np.float64),
+                                 start, weights, int(iterations), float(huber_k), float(max_shift_px))
     out = np.where(ok, refined, start)
-    return out, ok
+    return (out, ok, sigma) if return_sigma else (out, ok)
