@@ -25,6 +25,7 @@ import numpy as np
 from numba import njit, prange
 
 from retinalib.errors import InputError
+from retinalib.stereo.refine import parabola_subpixel, refine_affine
 
 #: Windows whose grey-level standard deviation is below this carry no match.
 MIN_TEXTURE_STD = 2.0
@@ -58,47 +59,47 @@ def check_pair(left, right, max_disparity: int):
 def _ncc_cost(lp, rp, mu_l, isd_l, mu_r, isd_r, radius, nd, out):  # pragma: no cover - compiled
     """1 - NCC for every (y, x, d) from images padded by ``radius`` (and ``nd`` more on the left of ``rp``).
 
-    Rows are split into blocks, one per task; a block keeps, per disparity, the column sums of
-    L * R(x - d) over the window's rows (float64, updated by one row in and one out), then
-    runs a sum along the row, so each cost is O(1) whatever the window. The images are
-    centred on their mean so the correlation's small differences survive float32.
+    Rows are split into blocks, one per task; a block keeps, per column and disparity, the
+    sums of L * R(x - d) over the window's rows (float64, updated by one row in and one out),
+    then runs a sum along the row, so each cost is O(1) whatever the window. The innermost
+    loops run over the disparity, so they vectorise and write ``out`` in its own order. The
+    images are centred on their mean so the correlation's small differences survive float32.
     ``isd`` is 1/std, or 0 for a textureless window.
     """
     h, w = mu_l.shape
     wp = w + 2 * radius
-    inv_n = np.float32(1.0 / (2 * radius + 1) ** 2)
+    inv_n = 1.0 / (2 * radius + 1) ** 2
     n_blocks = min(h, 16)
     for blk in prange(n_blocks):
         y0 = blk * h // n_blocks
         y1 = (blk + 1) * h // n_blocks
-        col = np.zeros((nd, wp), np.float64)  # float64: the running update must not drift
-        row = np.empty((nd, w), np.float32)
-        for d in range(nd):  # column sums of the block's first window rows
-            for v in range(2 * radius + 1):
-                for xp in range(wp):
-                    col[d, xp] += lp[y0 + v, xp] * rp[y0 + v, xp + nd - d]
-        for y in range(y0, y1):
-            for d in range(nd):
-                if y > y0:  # one row in, one row out
-                    for xp in range(wp):
-                        col[d, xp] += (lp[y + 2 * radius, xp] * rp[y + 2 * radius, xp + nd - d]
-                                       - lp[y - 1, xp] * rp[y - 1, xp + nd - d])
-                acc = 0.0
-                for xp in range(2 * radius):
-                    acc += col[d, xp]
-                for x in range(w):
-                    acc += col[d, x + 2 * radius]
-                    row[d, x] = acc
-                    acc -= col[d, x]
-            for d in range(nd):  # NCC; mu_r, isd_r are padded by nd zeros on the left: x - d < 0 is textureless
-                for x in range(w):
-                    s = isd_l[y, x] * isd_r[y, x + nd - d]
-                    ncc = (row[d, x] * inv_n - mu_l[y, x] * mu_r[y, x + nd - d]) * s
-                    c = np.float32(1.0) - min(max(ncc, np.float32(-1.0)), np.float32(1.0))
-                    row[d, x] = c if s > 0.0 else np.float32(BAD_COST)
-            for x in range(w):
+        col = np.zeros((wp, nd), np.float64)  # float64: the running update must not drift
+        acc = np.empty(nd, np.float64)
+        for v in range(2 * radius + 1):  # column sums of the block's first window rows
+            for xp in range(wp):
+                lv = lp[y0 + v, xp]
                 for d in range(nd):
-                    out[y, x, d] = row[d, x]
+                    col[xp, d] += lv * rp[y0 + v, xp + nd - d]
+        for y in range(y0, y1):
+            if y > y0:  # one row in, one row out
+                y_in, y_out = y + 2 * radius, y - 1
+                for xp in range(wp):
+                    l_in, l_out = lp[y_in, xp], lp[y_out, xp]
+                    for d in range(nd):
+                        col[xp, d] += l_in * rp[y_in, xp + nd - d] - l_out * rp[y_out, xp + nd - d]
+            acc[:] = 0.0
+            for xp in range(2 * radius):
+                for d in range(nd):
+                    acc[d] += col[xp, d]
+            for x in range(w):
+                m_l, i_l = mu_l[y, x], isd_l[y, x]
+                for d in range(nd):  # mu_r, isd_r are padded by nd zeros on the left: x - d < 0 is textureless
+                    acc[d] += col[x + 2 * radius, d]
+                    s = i_l * isd_r[y, x + nd - d]
+                    ncc = (acc[d] * inv_n - m_l * mu_r[y, x + nd - d]) * s
+                    c = 1.0 - min(max(ncc, -1.0), 1.0)
+                    out[y, x, d] = np.float32(c) if s > 0.0 else np.float32(BAD_COST)
+                    acc[d] -= col[x, d]
 
 
 def ncc_cost_volume(left, right, max_disparity: int, window: int = 7):
@@ -201,9 +202,10 @@ def _path_step(prev, cost_here, out_here, cur, p1, p2):  # pragma: no cover - co
 
 @njit(cache=True, parallel=True, fastmath=True)
 def _aggregate_rows(cost, out, p1, p2):  # pragma: no cover - compiled
-    """Add the two horizontal paths (left to right, right to left); rows are independent."""
+    """Set ``out`` to the sum of the two horizontal paths (left to right, right to left); rows are independent."""
     h, w, nd = cost.shape
     for y in prange(h):
+        out[y] = 0.0  # here rather than a separate pass: the row is about to be used
         a = np.empty(nd, np.float32)
         b = np.empty(nd, np.float32)
         for step in (1, -1):
@@ -258,7 +260,7 @@ def sgm_aggregate(cost: np.ndarray, p1: float = 0.1, p2: float = 0.4, directions
     if directions not in (4, 8):
         raise InputError(f"directions must be 4 or 8, got {directions}")
     c = np.ascontiguousarray(cost, np.float32)
-    out = np.zeros_like(c)
+    out = np.empty_like(c)  # _aggregate_rows sets it
     p1_, p2_ = np.float32(p1), np.float32(p2)
     _aggregate_rows(c, out, p1_, p2_)
     for downward in (True, False):
@@ -371,8 +373,6 @@ def compute_disparity(left, right, max_disparity: int, mode: str = "faithful", w
     deviation of each refined disparity (NaN where the affine matching did not refine it or
     the disparity is invalid), the matching term of the depth covariance (eq. 6-7).
     """
-    from retinalib.stereo.refine import parabola_subpixel, refine_affine
-
     if refine_weighting is None:
         refine_weighting = "gaussian" if mode == "improved" else "uniform"
     if refine_weighting not in ("uniform", "gaussian"):

@@ -185,21 +185,26 @@ def _refine(left, right, disp0, weights, iterations, huber_k, max_shift):  # pra
     return out, ok, sigma_out
 
 
+@njit(cache=True, inline="always")
+def parabola_at(cost_row, d):  # pragma: no cover - compiled
+    """Return ``d`` moved to the vertex of the parabola through ``cost_row`` at d-1, d, d+1 (within +-1/2)."""
+    nd = cost_row.shape[0]
+    if 1 <= d <= nd - 2:
+        cm, c0, cp = cost_row[d - 1], cost_row[d], cost_row[d + 1]
+        denom = cm - 2.0 * c0 + cp
+        if abs(denom) > 1e-9:
+            return d + min(max(0.5 * (cm - cp) / denom, -0.5), 0.5)
+    return float(d)
+
+
 @njit(cache=True, parallel=True)
 def _parabola(cost, disp):  # pragma: no cover - compiled
     h, w, nd = cost.shape
     out = np.full((h, w), np.nan)
     for y in prange(h):
         for x in range(w):
-            d = disp[y, x]
-            if d < 0:
-                continue
-            out[y, x] = d
-            if 1 <= d <= nd - 2:
-                cm, c0, cp = cost[y, x, d - 1], cost[y, x, d], cost[y, x, d + 1]
-                denom = cm - 2.0 * c0 + cp
-                if abs(denom) > 1e-9:
-                    out[y, x] = d + min(max(0.5 * (cm - cp) / denom, -0.5), 0.5)
+            if disp[y, x] >= 0:
+                out[y, x] = parabola_at(cost[y, x], disp[y, x])
     return out
 
 
