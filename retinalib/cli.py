@@ -96,6 +96,9 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--calibration", default=None,
                     help="rig.json from calibrate-rig: rectify LEFT/RIGHT first (else they must be rectified)")
     st.add_argument("--ply", default=None, help="also write the coloured point cloud (needs --calibration)")
+    st.add_argument("--sigma-out", default=None,
+                    help="also write each disparity's least-squares standard deviation in px, .pfm or .npy "
+                         "(inf where none): the matching term of the depth covariance")
 
     ca = sub.add_parser("calibrate", help="calibrate one camera from chessboard images (OpenCV)")
     ca.add_argument("images", nargs="+", help="chessboard images")
@@ -213,13 +216,31 @@ def _read_image(path: str):
     return image
 
 
-def _run_stereo(args) -> int:
-    from retinalib.stereo.matching import compute_disparity
+def _write_map(path: Path, image) -> None:
+    """Write a float map atomically as PFM or .npy (by the file name)."""
     from retinalib.stereo.pfm import write_pfm
 
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if path.suffix.lower() == ".pfm":
+        write_pfm(path, image)
+    else:
+        import io
+
+        from retinalib.plotting import _atomic_bytes
+
+        buf = io.BytesIO()
+        np.save(buf, image, allow_pickle=False)
+        _atomic_bytes(path, buf.getvalue())
+
+
+def _run_stereo(args) -> int:
+    from retinalib.stereo.matching import compute_disparity
+
     out = Path(args.out)
-    if out.suffix.lower() not in (".pfm", ".npy"):
-        raise RetinalibError(f"--out {out}: use a .pfm or .npy file name")
+    sigma_out = Path(args.sigma_out) if args.sigma_out else None
+    for flag, path in (("--out", out), ("--sigma-out", sigma_out)):
+        if path is not None and path.suffix.lower() not in (".pfm", ".npy"):
+            raise RetinalibError(f"{flag} {path}: use a .pfm or .npy file name")
     left, right = _read_image(args.left), _read_image(args.right)
     rect = None
     if args.calibration:
@@ -235,21 +256,14 @@ def _run_stereo(args) -> int:
         raise RetinalibError("--ply needs --calibration (focal length and baseline)")
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        disp = compute_disparity(left, right, args.max_disparity, args.mode, args.window, args.refine_window)
+        disp, sigma_px = compute_disparity(left, right, args.max_disparity, args.mode, args.window,
+                                           args.refine_window, return_sigma=True)
     for w in caught:
         if issubclass(w.category, RuntimeWarning) and "no valid matches" in str(w.message):
             sys.stderr.write(f"retinalib: warning: {w.message}\n")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    if out.suffix.lower() == ".pfm":
-        write_pfm(out, disp)
-    else:
-        import io
-
-        from retinalib.plotting import _atomic_bytes
-
-        buf = io.BytesIO()
-        np.save(buf, disp, allow_pickle=False)
-        _atomic_bytes(out, buf.getvalue())
+    _write_map(out, disp)
+    if sigma_out is not None:
+        _write_map(sigma_out, np.where(np.isfinite(sigma_px), sigma_px, np.inf).astype(np.float32))
     if args.ply:
         from retinalib.stereo.depth import triangulate_rectified, write_ply
 

@@ -216,11 +216,18 @@ def test_cli_stereo_and_eval(tmp_path, capsys):
     np.save(tmp_path / "gt.npy", gt.astype(np.float32))
     out = tmp_path / "d.pfm"
     assert main(["stereo", str(tmp_path / "l.png"), str(tmp_path / "r.png"), "--out", str(out),
-                 "--max-disparity", "32"]) == 0
+                 "--max-disparity", "32", "--sigma-out", str(tmp_path / "sigma.npy")]) == 0
     capsys.readouterr()
     assert main(["stereo-eval", str(out), str(tmp_path / "gt.npy")]) == 0
     metrics = json.loads(capsys.readouterr().out)
     assert metrics["filled"]["bad_0.5"] < 10.0 and metrics["density"] > 0.8
+    sigma = np.load(tmp_path / "sigma.npy", allow_pickle=False)
+    refined = np.isfinite(sigma)
+    assert refined.mean() > 0.8 and np.all(np.isfinite(read_pfm(out)[refined]))
+    assert 0.0 < np.median(sigma[refined]) < 0.1  # 8-bit quantisation noise on an exact plane
+    assert main(["stereo", str(tmp_path / "l.png"), str(tmp_path / "r.png"), "--out", str(tmp_path / "e.pfm"),
+                 "--sigma-out", str(tmp_path / "sigma.txt")]) == 2
+    assert "--sigma-out" in capsys.readouterr().err and not (tmp_path / "e.pfm").exists()
 
 
 def test_cli_stereo_bad_input(tmp_path, capsys):
