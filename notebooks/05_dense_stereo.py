@@ -158,11 +158,12 @@ print(f"noisy planes, 9 px window: the RMS error is {sigma_ratio:.2f} times the 
 # %% [markdown]
 # The matching also predicts its own uncertainty: the residual variance times the inverse
 # normal matrix gives each pixel's disparity sigma, which the depth covariance below uses.
-# On the noisy planes it is optimistic by the factor printed above (about 1.5 in development):
-# the right image's noise is interpolated, so it is correlated along the window and also
-# enters the Jacobian, which the textbook formula ignores. On the noise-free planes the small
-# remaining error is interpolation error (the renderer's cubic is not ours), which no noise
-# model predicts.
+# It is optimistic, by the factor printed above. Two reasons: the right image's noise is
+# interpolated, so it is correlated along the window and also enters the Jacobian, which the
+# textbook formula ignores (at 3-6 grey levels of noise this alone makes the error 1.3-1.6
+# times the prediction, measured in development); and at the 1-2 grey levels used here the
+# interpolation error seen on the noise-free planes (the renderer's cubic is not ours, about
+# 0.02 px) is as large as the noise's share, and no noise model predicts it.
 
 # %% [markdown]
 # ## A real rig: calibration, rectification, disparity, depth and its uncertainty (fig. 3)
@@ -229,6 +230,9 @@ else:
 # `retinalib.synthetic.fundus` are rectified with their exact geometry, matched with the same
 # code, and compared with the renderer's exact disparity. The views converge, so the search
 # starts at a minimum disparity from the nominal eye (focal length x baseline / 18 mm).
+# At that disparity the nasal side of the left view (about a third of the aperture, with the
+# optic disc) maps left of the right image: no matcher can see it, and both modes leave it
+# empty. The table gives that visible share beside each mode's density.
 
 # %%
 from retinalib.stereo.calibration import rectify as rectify_rig, rectify_pair as rectify_images
@@ -240,27 +244,34 @@ f_rect = rectify_rig(stereo_rig(fundus, 0, 1))
 fl, fr = rectify_images(f_rect, fundus.render(0, np.random.default_rng(SEED)), fundus.render(1, np.random.default_rng(SEED + 1)))
 f_truth = true_rectified_disparity(fundus, f_rect)
 f_truth = np.where(np.isfinite(f_truth) & (fl.sum(axis=2) > 30), f_truth, np.inf)  # inside the aperture
+in_right_view = np.isfinite(f_truth) & (np.arange(f_truth.shape[1])[None, :] - f_truth >= 0)
 d_min = int(f_rect.focal_px * f_rect.baseline / 18.0)
 fundus_rows = []
 fundus_maps = {}
 for mode in ("faithful", "improved"):
     fundus_maps[mode] = compute_disparity(fl, fr, MAX_DISPARITY, mode, WINDOW, REFINE_WINDOW, min_disparity=d_min)
     m = middlebury_metrics(fundus_maps[mode], f_truth)
-    fundus_rows.append({"mode": mode, "density": m["density"], **{f"{k}_as_bad": v for k, v in m["as_bad"].items()}})
-save_table(fundus_rows, NOTEBOOK, "fundus_stereo", "Rendered fundus stereo pair F1A/F1B: density and accuracy against "
-           "the renderer's exact disparity (missing counted as bad)")
-fig, axes = plt.subplots(1, 3, figsize=(15, 4.5))
+    fundus_rows.append({"mode": mode, "visible_in_right_view": float(in_right_view.sum() / np.isfinite(f_truth).sum()),
+                        "density": m["density"], **{f"{k}_as_bad": v for k, v in m["as_bad"].items()}})
+save_table(fundus_rows, NOTEBOOK, "fundus_stereo", "Rendered fundus stereo pair F1A/F1B: share of the aperture the right "
+           "view sees, density and accuracy against the renderer's exact disparity (missing counted as bad)")
+fig, axes = plt.subplots(1, 4, figsize=(20, 4.5))
 axes[0].imshow(fl)
 axes[0].set_title("rectified F1A")
-for ax, (title, img) in zip(axes[1:], (("exact disparity", f_truth), ("faithful", fundus_maps["faithful"])), strict=True):
-    im = ax.imshow(np.where(np.isfinite(img), img, np.nan), cmap="viridis")
+shown = np.where(np.isfinite(f_truth), f_truth, np.nan)
+lo, hi = np.nanmin(shown), np.nanmax(shown)
+for ax, (title, img) in zip(axes[1:], (("exact disparity", f_truth), ("faithful", fundus_maps["faithful"]),
+                                        ("improved", fundus_maps["improved"])), strict=True):
+    im = ax.imshow(np.where(np.isfinite(img), img, np.nan), cmap="viridis", vmin=lo, vmax=hi)
     fig.colorbar(im, ax=ax, fraction=0.04)
     ax.set_title(title)
 for ax in axes:
     ax.axis("off")
-save_figure(fig, NOTEBOOK, "fundus_stereo", "Rendered fundus pair: rectified left view, exact disparity, and ours (faithful)")
+save_figure(fig, NOTEBOOK, "fundus_stereo", "Rendered fundus pair: rectified left view, exact disparity, and our two "
+            "modes (one colour scale; white: no disparity)")
 for r in fundus_rows:
-    print(f"fundus {r['mode']:9s} density {r['density']:.2f}, bad-1 {r['bad_1_as_bad']:.1f} %, avgerr {r['avgerr_as_bad']:.2f} px")
+    print(f"fundus {r['mode']:9s} density {r['density']:.2f} (right view sees {r['visible_in_right_view']:.2f}), "
+          f"bad-1 {r['bad_1_as_bad']:.1f} %, avgerr {r['avgerr_as_bad']:.2f} px")
 
 # %% [markdown]
 # ## Why the affine matching does not beat SGBM at bad-0.5 here
@@ -314,12 +325,12 @@ print(f"- Slanted planes, median RMS: integer {med['rms_integer_px']:.3f}, parab
       f"affine 9/15/19: {med['rms_affine_9_px']:.3f}/{med['rms_affine_15_px']:.3f}/{med['rms_affine_19_px']:.3f} px "
       "(paper: 0.05-0.1 px).")
 fund = {r["mode"]: r for r in fundus_rows}["faithful"]
-print(f"- Rendered fundus pair: only {fund['density']:.0%} of the aperture gets a disparity (the smooth background has "
-      f"little texture in a {WINDOW} px window); where it does, the mean error is {fund['avgerr_as_bad']:.2f} px.")
+print(f"- Rendered fundus pair: the right view sees {fund['visible_in_right_view']:.0%} of the aperture. The faithful "
+      f"matcher gives {fund['density']:.0%} of it a disparity (the smooth background has little texture in a "
+      f"{WINDOW} px window); where it does, the mean error is {fund['avgerr_as_bad']:.2f} px.")
 fund_i = {r["mode"]: r for r in fundus_rows}["improved"]
-print(f"- The improved mode fills {fund_i['density']:.0%} of the aperture, but the paths carry the vessels' "
-      f"disparities across the smooth background poorly: mean error {fund_i['avgerr_as_bad']:.2f} px, bad-1 "
-      f"{fund_i['bad_1_as_bad']:.0f} %.")
+print(f"- The improved mode fills {fund_i['density']:.0%} of the aperture (its paths carry the vessels' evidence "
+      f"into the background), with a mean error of {fund_i['avgerr_as_bad']:.2f} px.")
 if rig_rows:
     print(f"- Rig: vertical disparity after rectification {rig_rows[0]['rectified_vertical_disparity_rms_px']:.2f} px "
           "RMS; depth uncertainty grows with Z^2 as eq. 6-7 predict.")

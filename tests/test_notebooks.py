@@ -156,5 +156,8 @@ def test_notebook_04_real_set_curvature(quick_reports):
 
 def test_notebook_05_fundus_pair(quick_reports):
     rows = {r["mode"]: r for r in _table(quick_reports, "05_dense_stereo", "fundus_stereo")}
-    # measured: faithful density 0.34, mean error 0.67 px where a disparity is given
+    # measured: faithful density 0.33, mean error 0.52 px where a disparity is given; improved 0.63, 0.31 px
     assert 0.1 < rows["faithful"]["density"] and rows["faithful"]["avgerr_as_bad"] < 2.0
+    assert rows["improved"]["avgerr_as_bad"] < 1.0
+    for r in rows.values():  # no disparity where the right view sees nothing (measured: it sees 0.69)
+        assert r["density"] <= r["visible_in_right_view"] + 0.02

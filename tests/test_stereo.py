@@ -356,7 +356,10 @@ def test_remove_speckles_drops_small_blobs_only():
 
 def test_min_disparity_shifts_the_search_range():
     left, right, gt = slanted_plane_pair(np.random.default_rng(4), d0=40.0, slope_x=0.0, slope_y=0.0)
-    d = compute_disparity(left, right, 16, "faithful", min_disparity=32)
-    assert np.nanmedian(np.where(np.isfinite(d), d, np.nan)[INTERIOR]) == pytest.approx(40.0, abs=0.05)
+    for mode in ("faithful", "improved"):
+        d = compute_disparity(left, right, 16, mode, min_disparity=32)
+        assert np.nanmedian(np.where(np.isfinite(d), d, np.nan)[INTERIOR]) == pytest.approx(40.0, abs=0.05)
+        # left columns whose match would lie left of the right image get none, in both modes
+        assert not np.isfinite(d[:, :32]).any()
     with pytest.raises(InputError, match="min disparity"):
         compute_disparity(left, right, 16, min_disparity=left.shape[1])

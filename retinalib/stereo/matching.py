@@ -387,9 +387,16 @@ def compute_disparity(left, right, max_disparity: int, mode: str = "faithful", w
                                 subpixel=subpixel, speckle_size=speckle_size, speckle_range_px=speckle_range_px,
                                 directions=directions, refine_iterations=refine_iterations,
                                 refine_weighting=refine_weighting, return_sigma=return_sigma)
+        disp, sigma_px = (out[0], out[1]) if return_sigma else (out, None)
+        disp = disp + np.float32(min_disparity)
+        # the shifted image's first columns stand for the space left of the right image: a match
+        # there (the improved mode fills such flat costs from its paths) sees nothing
+        outside = np.arange(disp.shape[1])[None, :] - disp < 0
+        disp[outside] = np.inf
         if return_sigma:
-            return out[0] + np.float32(min_disparity), out[1]
-        return out + np.float32(min_disparity)
+            sigma_px[outside] = np.nan
+            return disp, sigma_px
+        return disp
 
     disp, cost, _ = integer_disparity(left, right, max_disparity, mode, window, occlusion_cost, p1, p2, directions)
     sigma_px = np.full(disp.shape, np.nan)
