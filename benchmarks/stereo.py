@@ -8,7 +8,8 @@ the usual background fill).
 OpenCV parameters (stated): StereoBM block 15; StereoSGBM 3-way, block 5, P1 = 8 * 5^2,
 P2 = 32 * 5^2, disp12MaxDiff 1, preFilterCap 63, uniqueness 10, speckle window 100 / range 32.
 Ours: NCC window 7, occlusion cost 0.4 (faithful) or P1 0.1 / P2 0.4 with 8 (or 4) paths
-(improved), affine refinement window 9 with 2 Gauss-Newton steps. ``stages_s`` gives the
+(improved, P2 lowered across intensity edges), affine refinement window 9 with 2 Gauss-Newton
+steps (uniform window in faithful, Gaussian sigma 9/4 in improved). ``stages_s`` gives the
 median time of each stage.
 
 Usage: ``python benchmarks/stereo.py [--repeats 5]``.
@@ -79,17 +80,18 @@ def _stage_times(left, right, repeats: int) -> dict:
 
     gl, gr = matching.check_pair(left, right, 64)
     cost, _ = matching.ncc_cost_volume(gl, gr, 64)
-    agg = matching.sgm_aggregate(cost)
+    guided = {"guide": gl, "edge_scale": matching.P2_EDGE_GREY}  # as the improved mode aggregates
+    agg = matching.sgm_aggregate(cost, **guided)
     disp = matching.left_right_check(agg, np.argmin(agg, axis=2).astype(np.int32))
     start = refine.parabola_subpixel(agg, disp)
     stages = {
         "ncc_cost_volume": lambda: matching.ncc_cost_volume(gl, gr, 64),
         "dp_scanlines (faithful)": lambda: matching.dp_disparity(cost),
-        "sgm_8_paths (improved)": lambda: matching.sgm_aggregate(cost),
-        "sgm_4_paths": lambda: matching.sgm_aggregate(cost, directions=4),
+        "sgm_8_paths (improved)": lambda: matching.sgm_aggregate(cost, **guided),
+        "sgm_4_paths": lambda: matching.sgm_aggregate(cost, directions=4, **guided),
         "left_right_check": lambda: matching.left_right_check(agg, disp),
         "parabola": lambda: refine.parabola_subpixel(agg, disp),
-        "affine_refinement_9px_2_steps": lambda: refine.refine_affine(gl, gr, start, 9),
+        "affine_refinement_9px_2_steps (gaussian)": lambda: refine.refine_affine(gl, gr, start, 9, weight_sigma_px=2.25),
     }
     out = {}
     for name, fn in stages.items():

@@ -286,7 +286,9 @@ for r in fundus_rows:
 #   interpolation and a central-difference gradient the Gauss-Newton fixed point is not the
 #   least-squares optimum: filled bad-0.5 21.9 % instead of 20.8 %), and, in the improved
 #   mode, weighting the window by a Gaussian (sigma = window / 4), so the centre's
-#   neighbours decide at depth edges (20.8 % -> 19.5 %);
+#   neighbours decide at depth edges (20.8 % -> 19.5 %). Lowering SGM's P2 where a path
+#   crosses an intensity edge (Hirschmueller's adaptive P2) then gave 19.2 %, and bad-2
+#   9.0 -> 8.6 %;
 # * where it converges the affine matching is *more* precise than SGBM: the median error is
 #   0.11 px against SGBM's 0.17 px, and SGBM's parabola locks towards whole pixels;
 # * but it has heavier tails. In flat, weakly textured interiors (floor, walls; 55 % of

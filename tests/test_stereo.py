@@ -45,7 +45,7 @@ def test_ncc_cost_volume_matches_direct_correlation():
     assert np.mean(np.argmin(cost[3:-3, 12:-3], axis=2) == 3) > 0.95
 
 
-def _sgm_reference(cost, p1, p2, directions):
+def _sgm_reference(cost, p1, p2, directions, guide=None, edge_scale=0.0):
     """Hirschmueller's recursion path by path, pixel by pixel (slow, obvious)."""
     h, w, nd = cost.shape
     out = np.zeros_like(cost, dtype=float)
@@ -60,18 +60,23 @@ def _sgm_reference(cost, p1, p2, directions):
                     path[y, x] = cost[y, x]
                     continue
                 prev = path[py, px]
+                p2_step = p2 if guide is None else max(p1, p2 / (1 + abs(guide[y, x] - guide[py, px]) / edge_scale))
                 shifted = np.minimum(np.r_[np.inf, prev[:-1]], np.r_[prev[1:], np.inf]) + p1
-                path[y, x] = cost[y, x] + np.minimum(np.minimum(prev, shifted), prev.min() + p2) - prev.min()
+                path[y, x] = cost[y, x] + np.minimum(np.minimum(prev, shifted), prev.min() + p2_step) - prev.min()
         out += path
     return out
 
 
 @pytest.mark.parametrize("directions", [4, 8])
 @pytest.mark.parametrize("n_disparities", [1, 2, 6])
-def test_sgm_aggregation_matches_the_recursion(directions, n_disparities):
-    cost = np.random.default_rng(5).uniform(0, 2, (9, 11, n_disparities)).astype(np.float32)
-    agg = sgm_aggregate(cost, 0.1, 0.4, directions)
-    np.testing.assert_allclose(agg, _sgm_reference(cost, 0.1, 0.4, directions), rtol=1e-5, atol=1e-5)
+@pytest.mark.parametrize("guided", [False, True])
+def test_sgm_aggregation_matches_the_recursion(directions, n_disparities, guided):
+    rng = np.random.default_rng(5)
+    cost = rng.uniform(0, 2, (9, 11, n_disparities)).astype(np.float32)
+    guide = rng.uniform(0, 255, (9, 11)).astype(np.float32) if guided else None
+    agg = sgm_aggregate(cost, 0.1, 0.4, directions, guide=guide, edge_scale=8.0)
+    ref = _sgm_reference(cost, 0.1, 0.4, directions, guide, 8.0)
+    np.testing.assert_allclose(agg, ref, rtol=1e-5, atol=1e-5)
 
 
 @pytest.mark.parametrize("window", [9, 15])
@@ -178,13 +183,13 @@ def test_motorcycle_against_ground_truth_and_sgbm(motorcycle):
     # measured: faithful filled bad-2 10.8 %, SGBM 10.0 %; density 0.81 vs 0.87
     assert ours["filled"]["bad_2"] < 1.3 * ref["filled"]["bad_2"]
     assert ours["density"] > 0.75
-    # the issue's accuracy target, met by the improved mode (measured 9.0 % / 1.46 px vs 10.0 % / 1.59 px)
+    # the issue's accuracy target, met by the improved mode (measured 8.6 % / 1.39 px vs 10.0 % / 1.59 px)
     improved = middlebury_metrics(compute_disparity(left, right, 64, "improved"), gt)
     assert improved["filled"]["bad_2"] <= ref["filled"]["bad_2"]
     assert improved["filled"]["avgerr"] <= ref["filled"]["avgerr"]
     # the sub-pixel step is what moves bad-0.5 (paper's point): integer 30 % -> 22 % filled
     assert ours["filled"]["bad_0.5"] < integer["filled"]["bad_0.5"] - 5.0
-    # improved: 19.5 %, within a point of SGBM's 19.0 % but not clearly below it (see notebook 05)
+    # improved: 19.2 %, within a point of SGBM's 19.0 % but not clearly below it (see notebook 05)
     assert improved["filled"]["bad_0.5"] < ref["filled"]["bad_0.5"] + 1.0
 
 
