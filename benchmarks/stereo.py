@@ -7,8 +7,9 @@ the usual background fill).
 
 OpenCV parameters (stated): StereoBM block 15; StereoSGBM 3-way, block 5, P1 = 8 * 5^2,
 P2 = 32 * 5^2, disp12MaxDiff 1, preFilterCap 63, uniqueness 10, speckle window 100 / range 32.
-Ours: NCC window 7, occlusion cost 0.4 (faithful) or P1 0.1 / P2 0.4 with 8 (or 4) paths
-(improved, P2 lowered across intensity edges), affine refinement window 9 with 2 Gauss-Newton
+Ours: NCC window 7, occlusion cost 0.4 (faithful) or NCC window 5, P1 0.1 / P2 0.4 with 8 (or 4)
+paths (improved, P2 lowered across intensity edges; left-right check within 1 px, or exact in
+``improved_strict_lr``), affine refinement window 9 with 2 Gauss-Newton
 steps (uniform window in faithful, Gaussian sigma 9/4 in improved). ``stages_s`` gives the
 median time of each stage.
 
@@ -52,6 +53,7 @@ def run(repeats: int) -> dict:
         "improved_integer": lambda: compute_disparity(left, right, 64, "improved", subpixel=False),
         "improved": lambda: compute_disparity(left, right, 64, "improved"),
         "improved_4_paths": lambda: compute_disparity(left, right, 64, "improved", directions=4),
+        "improved_strict_lr": lambda: compute_disparity(left, right, 64, "improved", lr_tolerance=0),
     }
     rows = {}
     for name, fn in matchers.items():
@@ -79,13 +81,13 @@ def _stage_times(left, right, repeats: int) -> dict:
     from retinalib.stereo import matching, refine
 
     gl, gr = matching.check_pair(left, right, 64)
-    cost, _ = matching.ncc_cost_volume(gl, gr, 64)
+    cost, _ = matching.ncc_cost_volume(gl, gr, 64, matching.CORRELATION_WINDOW["improved"])
     guided = {"guide": gl, "edge_scale": matching.P2_EDGE_GREY}  # as the improved mode aggregates
     agg = matching.sgm_aggregate(cost, **guided)
     disp = matching.left_right_check(agg, np.argmin(agg, axis=2).astype(np.int32))
     start = refine.parabola_subpixel(agg, disp)
     stages = {
-        "ncc_cost_volume": lambda: matching.ncc_cost_volume(gl, gr, 64),
+        "ncc_cost_volume (window 5)": lambda: matching.ncc_cost_volume(gl, gr, 64, 5),
         "dp_scanlines (faithful)": lambda: matching.dp_disparity(cost),
         "sgm_8_paths (improved)": lambda: matching.sgm_aggregate(cost, **guided),
         "sgm_4_paths": lambda: matching.sgm_aggregate(cost, directions=4, **guided),

@@ -31,7 +31,8 @@
 # %% tags=["parameters"]
 SEED = 0
 MAX_DISPARITY = 64
-WINDOW = 7
+WINDOW = 7  # correlation window of the faithful mode (the paper: 5-7)
+IMPROVED_WINDOW = 5  # the improved mode's: its paths supply the support
 REFINE_WINDOW = 9
 N_PLANES = 8
 CALIBRATION_DIR = "../../shared/data/stereo_calibration"
@@ -86,7 +87,10 @@ disp_int, cost, _ = integer_disparity(left, right, MAX_DISPARITY, "faithful", WI
 maps["NCC + DP (integer)"] = np.where(disp_int >= 0, disp_int, np.inf).astype(np.float32)
 maps["NCC + DP + parabola"] = np.where(disp_int >= 0, parabola_subpixel(cost, disp_int), np.inf).astype(np.float32)
 maps["faithful (+ affine matching)"] = compute_disparity(left, right, MAX_DISPARITY, "faithful", WINDOW, REFINE_WINDOW)
-maps["improved (8 paths + LR check)"] = compute_disparity(left, right, MAX_DISPARITY, "improved", WINDOW, REFINE_WINDOW)
+maps["improved (8 paths + LR check)"] = compute_disparity(left, right, MAX_DISPARITY, "improved", IMPROVED_WINDOW,
+                                                         REFINE_WINDOW)
+maps["improved, strict LR check"] = compute_disparity(left, right, MAX_DISPARITY, "improved", IMPROVED_WINDOW,
+                                                      REFINE_WINDOW, lr_tolerance=0)
 metrics_rows = []
 for name, d in maps.items():
     m = middlebury_metrics(d, gt)
@@ -249,7 +253,8 @@ d_min = int(f_rect.focal_px * f_rect.baseline / 18.0)
 fundus_rows = []
 fundus_maps = {}
 for mode in ("faithful", "improved"):
-    fundus_maps[mode] = compute_disparity(fl, fr, MAX_DISPARITY, mode, WINDOW, REFINE_WINDOW, min_disparity=d_min)
+    window = WINDOW if mode == "faithful" else IMPROVED_WINDOW
+    fundus_maps[mode] = compute_disparity(fl, fr, MAX_DISPARITY, mode, window, REFINE_WINDOW, min_disparity=d_min)
     m = middlebury_metrics(fundus_maps[mode], f_truth)
     fundus_rows.append({"mode": mode, "visible_in_right_view": float(in_right_view.sum() / np.isfinite(f_truth).sum()),
                         "density": m["density"], **{f"{k}_as_bad": v for k, v in m["as_bad"].items()}})
@@ -274,12 +279,11 @@ for r in fundus_rows:
           f"bad-1 {r['bad_1_as_bad']:.1f} %, avgerr {r['avgerr_as_bad']:.2f} px")
 
 # %% [markdown]
-# ## Why the affine matching does not beat SGBM at bad-0.5 here
+# ## Where bad-0.5 stands against SGBM
 #
 # On exact synthetic planes the affine matching reaches a few hundredths of a pixel; on
-# Motorcycle the improved mode's filled bad-0.5 comes close to SGBM's but not clearly below
-# it. Measured while developing (improved mode, on the pixels both methods match; not
-# recomputed here):
+# Motorcycle the improved mode's filled bad-0.5 comes close to SGBM's, and below it only with
+# the strict left-right check. Measured while developing (improved mode; not recomputed here):
 #
 # * two details of the least-squares matching matter: sampling the right image by cubic
 #   convolution and using that interpolant's exact slope in the Jacobian (with linear
@@ -287,8 +291,17 @@ for r in fundus_rows:
 #   least-squares optimum: filled bad-0.5 21.9 % instead of 20.8 %), and, in the improved
 #   mode, weighting the window by a Gaussian (sigma = window / 4), so the centre's
 #   neighbours decide at depth edges (20.8 % -> 19.5 %). Lowering SGM's P2 where a path
-#   crosses an intensity edge (Hirschmueller's adaptive P2) then gave 19.2 %, and bad-2
-#   9.0 -> 8.6 %;
+#   crosses an intensity edge (Hirschmueller's adaptive P2) then gave 19.2 % and bad-2
+#   9.0 -> 8.6 %, and the correlation window 5 instead of 7 (the paper's lower value; the
+#   paths supply the support) 18.6 % and 7.7 %;
+# * the strict left-right check (`lr_tolerance=0`: both views' winners must agree exactly)
+#   keeps fewer, surer matches: the table above shows its density and filled metrics, clearly
+#   below SGBM in bad-0.5. It is an option, not the default: fewer pixels carry a measurement
+#   (the "as bad" columns), and on the synthetic depth step its filled bad-2 and avgerr were
+#   slightly worse.
+#
+# Measured with window 7 before the adaptive P2, on the pixels both methods match:
+#
 # * where it converges the affine matching is *more* precise than SGBM: the median error is
 #   0.11 px against SGBM's 0.17 px, and SGBM's parabola locks towards whole pixels;
 # * but it has heavier tails. In flat, weakly textured interiors (floor, walls; 55 % of
@@ -320,6 +333,9 @@ impr = by_name["improved (8 paths + LR check)"]
 print(f"- Improved mode, filled: bad-2 {impr['bad_2_filled']:.1f} %, avgerr {impr['avgerr_filled']:.2f} px, bad-0.5 "
       f"{impr['bad_0.5_filled']:.1f} %, density {impr['density']:.2f} (SGBM {sgbm['bad_2_filled']:.1f} %, "
       f"{sgbm['avgerr_filled']:.2f} px, {sgbm['bad_0.5_filled']:.1f} %, {sgbm['density']:.2f}).")
+strict = by_name["improved, strict LR check"]
+print(f"- With the strict left-right check: bad-2 {strict['bad_2_filled']:.1f} %, avgerr {strict['avgerr_filled']:.2f} "
+      f"px, bad-0.5 {strict['bad_0.5_filled']:.1f} %, at density {strict['density']:.2f}.")
 print(f"- The sub-pixel step lowers filled bad-0.5 from {integer['bad_0.5_filled']:.1f} % (integer) to "
       f"{ours['bad_0.5_filled']:.1f} % (SGBM: {sgbm['bad_0.5_filled']:.1f} %).")
 med = {k: float(np.median([r[k] for r in acc_rows])) for k in keys}

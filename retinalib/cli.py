@@ -91,7 +91,8 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--max-disparity", type=int, default=64)
     st.add_argument("--mode", choices=("faithful", "improved"), default="faithful",
                     help="faithful: correlation + scan-line DP (the paper); improved: 8-path aggregation + LR check")
-    st.add_argument("--window", type=int, default=7, help="correlation window (odd, 5-7 in the paper)")
+    st.add_argument("--window", type=int, default=None,
+                    help="correlation window (odd, 5-7 in the paper; default 7 faithful, 5 improved)")
     st.add_argument("--refine-window", type=int, default=9, help="affine matching window (odd, 9-19)")
     st.add_argument("--calibration", default=None,
                     help="rig.json from calibrate-rig: rectify LEFT/RIGHT first (else they must be rectified)")

@@ -126,7 +126,8 @@ def claims(tables: Path) -> list[dict]:
     if moto:
         by = {r["method"]: r for r in moto}
         sgbm = by.get("OpenCV SGBM")
-        for mode, label in (("faithful", "faithful (+ affine matching)"), ("improved", "improved (8 paths + LR check)")):
+        for mode, label in (("faithful", "faithful (+ affine matching)"), ("improved", "improved (8 paths + LR check)"),
+                            ("improved, strict LR check", "improved, strict LR check")):
             ours = by.get(label)
             if not (ours and sgbm):
                 continue
@@ -136,7 +137,8 @@ def claims(tables: Path) -> list[dict]:
                          "paper": "not in paper",
                          "ours": f"{ours['bad_2_filled']:.1f} % / {ours['avgerr_filled']:.2f} px / "
                                  f"{ours['bad_0.5_filled']:.1f} % vs {sgbm['bad_2_filled']:.1f} % / "
-                                 f"{sgbm['avgerr_filled']:.2f} px / {sgbm['bad_0.5_filled']:.1f} %",
+                                 f"{sgbm['avgerr_filled']:.2f} px / {sgbm['bad_0.5_filled']:.1f} %; density "
+                                 f"{ours['density']:.2f} vs {sgbm['density']:.2f}",
                          "verdict": "n/a",
                          "note": "target: bad-2 and avgerr no worse " + ("(reached)" if met_bad2 else "(not reached)")
                                  + ", bad-0.5 clearly better " + ("(reached)" if met_bad05 else "(not reached)")})

@@ -183,14 +183,18 @@ def test_motorcycle_against_ground_truth_and_sgbm(motorcycle):
     # measured: faithful filled bad-2 10.8 %, SGBM 10.0 %; density 0.81 vs 0.87
     assert ours["filled"]["bad_2"] < 1.3 * ref["filled"]["bad_2"]
     assert ours["density"] > 0.75
-    # the accuracy target, met by the improved mode (measured 8.6 % / 1.39 px vs 10.0 % / 1.59 px)
+    # the accuracy target, met by the improved mode (measured 7.7 % / 1.28 px vs 10.0 % / 1.59 px)
     improved = middlebury_metrics(compute_disparity(left, right, 64, "improved"), gt)
     assert improved["filled"]["bad_2"] <= ref["filled"]["bad_2"]
     assert improved["filled"]["avgerr"] <= ref["filled"]["avgerr"]
     # the sub-pixel step is what moves bad-0.5 (paper's point): integer 30 % -> 22 % filled
     assert ours["filled"]["bad_0.5"] < integer["filled"]["bad_0.5"] - 5.0
-    # improved: 19.2 %, within a point of SGBM's 19.0 % but not clearly below it (see notebook 05)
-    assert improved["filled"]["bad_0.5"] < ref["filled"]["bad_0.5"] + 1.0
+    # improved: 18.6 %, a little below SGBM's 19.0 % but not clearly (see notebook 05)
+    assert improved["filled"]["bad_0.5"] < ref["filled"]["bad_0.5"] + 0.5
+    # with the strict left-right check clearly below (measured 17.0 % at density 0.75)
+    strict = middlebury_metrics(compute_disparity(left, right, 64, "improved", lr_tolerance=0), gt)
+    assert strict["filled"]["bad_0.5"] < ref["filled"]["bad_0.5"] - 1.0
+    assert strict["density"] < improved["density"] - 0.05  # what it costs
 
 
 @pytest.mark.parametrize("mode", ["faithful", "improved"])

@@ -34,6 +34,10 @@ MIN_TEXTURE_STD = 2.0
 BAD_COST = 2.0  # worst value of 1 - NCC
 #: Improved mode: intensity step (grey levels) that halves SGM's P2 along a path.
 P2_EDGE_GREY = 8.0
+#: Default correlation window per mode: the paper's 7 for the scan-line DP; its lower value 5 when
+#: SGM's paths supply the support (fattens less; on Motorcycle, the rendered fundus pair and the
+#: synthetic step and planes it was as good or better in every filled metric).
+CORRELATION_WINDOW = {"faithful": 7, "improved": 5}
 
 
 def to_grey(image: np.ndarray, name: str = "image") -> np.ndarray:
@@ -331,9 +335,9 @@ def _winner_take_all(agg):  # pragma: no cover - compiled
     return out
 
 
-def integer_disparity(left, right, max_disparity: int, mode: str = "faithful", window: int = 7,
+def integer_disparity(left, right, max_disparity: int, mode: str = "faithful", window: int | None = None,
                       occlusion_cost: float = 0.4, p1: float = 0.1, p2: float = 0.4, directions: int = 8,
-                      fill_textureless: bool = True, p2_edge_grey: float = P2_EDGE_GREY):
+                      fill_textureless: bool = True, p2_edge_grey: float = P2_EDGE_GREY, lr_tolerance: int = 1):
     """Return (integer disparity with -1 invalid, cost volume, textured mask) for a rectified pair.
 
     The cost volume returned is the one the disparity minimises: ``1 - NCC`` in the
@@ -341,11 +345,14 @@ def integer_disparity(left, right, max_disparity: int, mode: str = "faithful", w
     Textureless windows (std below :data:`MIN_TEXTURE_STD`) get no disparity in the
     ``faithful`` mode; in ``improved`` with ``fill_textureless`` they keep the winner of the
     aggregated cost, which the paths bring in from textured neighbours (as in SGM), if it
-    passes the left-right check. ``p2_edge_grey`` adapts P2 to the left image's intensity
-    step along each path (see :func:`sgm_aggregate`); 0 keeps it constant.
+    passes the left-right check (disparities may differ by ``lr_tolerance``; 0 keeps fewer,
+    surer matches). ``p2_edge_grey`` adapts P2 to the left image's intensity step along each
+    path (see :func:`sgm_aggregate`); 0 keeps it constant. ``window`` defaults to
+    :data:`CORRELATION_WINDOW` of the mode.
     """
     if mode not in ("faithful", "improved"):
         raise InputError(f"mode must be 'faithful' or 'improved', got {mode!r}")
+    window = CORRELATION_WINDOW[mode] if window is None else window
     if window < 3 or window % 2 == 0:
         raise InputError(f"correlation window must be odd and >= 3, got {window}")
     gl, gr = check_pair(left, right, max_disparity)
@@ -354,7 +361,7 @@ def integer_disparity(left, right, max_disparity: int, mode: str = "faithful", w
         disp = dp_disparity(cost, occlusion_cost)
     else:
         cost = sgm_aggregate(cost, p1, p2, directions, guide=gl, edge_scale=p2_edge_grey)
-        disp = left_right_check(cost, _winner_take_all(cost))
+        disp = left_right_check(cost, _winner_take_all(cost), lr_tolerance)
     if mode == "faithful" or not fill_textureless or not textured.any():
         disp[~textured] = -1  # (improved: the paths carry the neighbours' evidence into flat windows)
     if not np.any(disp >= 0):
@@ -374,15 +381,16 @@ def remove_speckles(disparity: np.ndarray, max_size: int = 100, max_diff_px: flo
     return np.where(fixed >= 0, d, np.inf).astype(np.float32)
 
 
-def compute_disparity(left, right, max_disparity: int, mode: str = "faithful", window: int = 7,
+def compute_disparity(left, right, max_disparity: int, mode: str = "faithful", window: int | None = None,
                       refine_window: int = 9, occlusion_cost: float = 0.4, p1: float = 0.1, p2: float = 0.4,
                       subpixel: bool = True, speckle_size: int = 100, speckle_range_px: float = 2.0,
                       min_disparity: int = 0, directions: int = 8, refine_iterations: int = 2,
-                      refine_weighting: str | None = None, return_sigma: bool = False, p2_edge_grey: float = P2_EDGE_GREY):
+                      refine_weighting: str | None = None, return_sigma: bool = False, p2_edge_grey: float = P2_EDGE_GREY,
+                      lr_tolerance: int = 1):
     """Return the float disparity of the left image (``inf`` where invalid) for a rectified pair.
 
-    Integer disparity by :func:`integer_disparity` (``mode`` ``faithful`` or ``improved``), a
-    parabola fit of the cost it minimised (the aggregated cost in ``improved``), then
+    Integer disparity by :func:`integer_disparity` (``mode`` ``faithful`` or ``improved``; its
+    ``window``, ``lr_tolerance`` and ``p2_edge_grey``), a parabola fit of the cost it minimised (the aggregated cost in ``improved``), then
     ``refine_iterations`` steps of the robust affine patch matching of
     :func:`retinalib.stereo.refine.refine_affine` with a ``refine_window`` window, whose pixels
     count equally (``refine_weighting="uniform"``, the paper's and the ``faithful`` default) or
@@ -410,7 +418,7 @@ def compute_disparity(left, right, max_disparity: int, mode: str = "faithful", w
                                 subpixel=subpixel, speckle_size=speckle_size, speckle_range_px=speckle_range_px,
                                 directions=directions, refine_iterations=refine_iterations,
                                 refine_weighting=refine_weighting, return_sigma=return_sigma,
-                                p2_edge_grey=p2_edge_grey)
+                                p2_edge_grey=p2_edge_grey, lr_tolerance=lr_tolerance)
         disp, sigma_px = (out[0], out[1]) if return_sigma else (out, None)
         disp = disp + np.float32(min_disparity)
         # the shifted image's first columns stand for the space left of the right image: a match
@@ -423,7 +431,7 @@ def compute_disparity(left, right, max_disparity: int, mode: str = "faithful", w
         return disp
 
     disp, cost, _ = integer_disparity(left, right, max_disparity, mode, window, occlusion_cost, p1, p2, directions,
-                                      p2_edge_grey=p2_edge_grey)
+                                      p2_edge_grey=p2_edge_grey, lr_tolerance=lr_tolerance)
     sigma_px = np.full(disp.shape, np.nan)
     if not subpixel:
         out = disp.astype(np.float32)
