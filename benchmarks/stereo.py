@@ -2,7 +2,7 @@
 
 Writes ``reports/benchmarks/stereo.json``: for each matcher the median wall time of several
 runs on ``skimage.data.stereo_motorcycle()`` (741 x 500, 64 disparities), its ratio to SGBM
-measured in the same run, and the Middlebury metrics (missing disparities as bad, and after
+(SGBM is timed right before each run; the median of the runs' ratios), and the Middlebury metrics (missing disparities as bad, and after
 the usual background fill).
 
 OpenCV parameters (stated): StereoBM block 15; StereoSGBM 3-way, block 5, P1 = 8 * 5^2,
@@ -58,18 +58,22 @@ def run(repeats: int) -> dict:
     rows = {}
     for name, fn in matchers.items():
         fn()  # warm-up: numba compilation, caches
-        times, disp = [], None
+        times, sgbm_times, disp = [], [], None
         for _ in range(repeats):
+            # SGBM is timed right before each run: the ratio of the pair is robust to the machine's drift
             t0 = time.perf_counter()
+            matchers["opencv_sgbm_3way"]()
+            t1 = time.perf_counter()
             disp = fn()
-            times.append(time.perf_counter() - t0)
-        rows[name] = {"median_s": statistics.median(times), "times_s": times, "metrics": middlebury_metrics(disp, gt)}
+            times.append(time.perf_counter() - t1)
+            sgbm_times.append(t1 - t0)
+        rows[name] = {"median_s": statistics.median(times), "times_s": times, "sgbm_times_s": sgbm_times,
+                      "ratio_to_sgbm": statistics.median(t / s for t, s in zip(times, sgbm_times, strict=True)),
+                      "metrics": middlebury_metrics(disp, gt)}
         m = rows[name]["metrics"]
-        print(f"{name:18s} {rows[name]['median_s'] * 1e3:8.1f} ms  density {m['density']:.3f}  filled bad-2 "
-              f"{m['filled']['bad_2']:5.2f} %  bad-0.5 {m['filled']['bad_0.5']:5.2f} %  avgerr {m['filled']['avgerr']:.2f}",
-              flush=True)
-    for name in rows:
-        rows[name]["ratio_to_sgbm"] = rows[name]["median_s"] / rows["opencv_sgbm_3way"]["median_s"]
+        print(f"{name:18s} {rows[name]['median_s'] * 1e3:8.1f} ms  {rows[name]['ratio_to_sgbm']:5.1f} x SGBM  density "
+              f"{m['density']:.3f}  filled bad-2 {m['filled']['bad_2']:5.2f} %  bad-0.5 {m['filled']['bad_0.5']:5.2f} %  "
+              f"avgerr {m['filled']['avgerr']:.2f}", flush=True)
     return {"benchmark": "dense stereo, Middlebury Motorcycle (skimage)", "retinalib_version": __version__,
             "repeats": repeats, "image_size": list(gl.shape[::-1]), "max_disparity": 64,
             "opencv": cv2.__version__, "opencv_threads": cv2.getNumThreads(), "matchers": rows,

@@ -344,7 +344,7 @@ print(f"- Slanted planes, median RMS: integer {med['rms_integer_px']:.3f}, parab
       "(paper: 0.05-0.1 px).")
 fund = {r["mode"]: r for r in fundus_rows}["faithful"]
 print(f"- Rendered fundus pair: the right view sees {fund['visible_in_right_view']:.0%} of the aperture. The faithful "
-      f"matcher gives {fund['density']:.0%} of it a disparity (the smooth background has little texture in a "
+      f"matcher gives {fund['density']:.0%} of the aperture a disparity (the smooth background has little texture in a "
       f"{WINDOW} px window); where it does, the mean error is {fund['avgerr_as_bad']:.2f} px.")
 fund_i = {r["mode"]: r for r in fundus_rows}["improved"]
 print(f"- The improved mode fills {fund_i['density']:.0%} of the aperture (its paths carry the vessels' evidence "
