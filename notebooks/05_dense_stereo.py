@@ -49,7 +49,7 @@ import numpy as np
 from skimage.data import stereo_motorcycle
 
 from retinalib.metrics import middlebury_metrics
-from retinalib.plotting import save_figure, save_table
+from retinalib.plotting import save_figure, save_table, show_map
 from retinalib.stereo.matching import compute_disparity, integer_disparity
 from retinalib.stereo.refine import parabola_subpixel, refine_affine
 from retinalib.stereo.synthetic import slanted_plane_pair
@@ -212,11 +212,7 @@ if calibration_dir.exists():
     for ax, img, title, cmap in ((axes[1], d, "disparity (px)", "viridis"),
                                  (axes[2], pts[..., 2], "depth Z (chessboard squares)", "magma"),
                                  (axes[3], np.sqrt(cov[..., 2, 2]), "sigma Z (squares)", "cividis")):
-        shown = np.where(np.isfinite(img), img, np.nan)
-        lo, hi = np.nanpercentile(shown, [5, 95])  # robust colour range: a few wild matches would hide the rest
-        im = ax.imshow(shown, cmap=cmap, vmin=lo, vmax=hi)
-        fig.colorbar(im, ax=ax, fraction=0.04)
-        ax.set_title(title)
+        show_map(ax, img, title, cmap, robust_percent=5)  # a few wild matches would hide the rest
     for ax in axes:
         ax.axis("off")
     save_figure(fig, NOTEBOOK, "rig_fig3", "Fig. 3 panels for the chessboard rig: rectified pair, disparity, depth and "
@@ -263,13 +259,10 @@ save_table(fundus_rows, NOTEBOOK, "fundus_stereo", "Rendered fundus stereo pair 
 fig, axes = plt.subplots(1, 4, figsize=(20, 4.5))
 axes[0].imshow(fl)
 axes[0].set_title("rectified F1A")
-shown = np.where(np.isfinite(f_truth), f_truth, np.nan)
-lo, hi = np.nanmin(shown), np.nanmax(shown)
+lo, hi = np.min(f_truth[np.isfinite(f_truth)]), np.max(f_truth[np.isfinite(f_truth)])
 for ax, (title, img) in zip(axes[1:], (("exact disparity", f_truth), ("faithful", fundus_maps["faithful"]),
                                         ("improved", fundus_maps["improved"])), strict=True):
-    im = ax.imshow(np.where(np.isfinite(img), img, np.nan), cmap="viridis", vmin=lo, vmax=hi)
-    fig.colorbar(im, ax=ax, fraction=0.04)
-    ax.set_title(title)
+    show_map(ax, img, title, vmin=lo, vmax=hi)
 for ax in axes:
     ax.axis("off")
 save_figure(fig, NOTEBOOK, "fundus_stereo", "Rendered fundus pair: rectified left view, exact disparity, and our two "

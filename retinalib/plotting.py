@@ -116,3 +116,18 @@ def plot_error_curves(ax, rows, key: str = "e1", x: str = "noise_px", x_transfor
     ax.set_ylabel(key)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
+
+
+def show_map(ax, image, title: str, cmap: str = "viridis", vmin=None, vmax=None, robust_percent=None):
+    """Show a float map (disparity, depth, sigma) with ``inf``/NaN blank, its colour bar and ``title``.
+
+    ``robust_percent`` (e.g. 5) sets the colour range to the 5th-95th percentile, so a few wild
+    values do not hide the rest; otherwise ``vmin``/``vmax`` (default: the full range).
+    """
+    shown = np.where(np.isfinite(image), image, np.nan)
+    if robust_percent is not None and np.isfinite(shown).any():
+        vmin, vmax = np.nanpercentile(shown, [robust_percent, 100 - robust_percent])
+    im = ax.imshow(shown, cmap=cmap, vmin=vmin, vmax=vmax)
+    ax.figure.colorbar(im, ax=ax, fraction=0.04)
+    ax.set_title(title)
+    return im
