@@ -141,6 +141,8 @@ def test_gaussian_window_weights_fatten_less_at_a_depth_step():
     assert np.sqrt(np.nanmean((gaussian - gt)[far] ** 2)) < 0.02
     with pytest.raises(InputError, match="weight sigma"):
         refine_affine(left, right, start, weight_sigma_px=0.0)
+    with pytest.raises(InputError, match="left-right tolerance"):
+        compute_disparity(left, right, 16, "improved", lr_tolerance=-1)
 
 
 def test_pfm_round_trip_and_bad_files(tmp_path):

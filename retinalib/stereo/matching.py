@@ -278,8 +278,8 @@ def sgm_aggregate(cost: np.ndarray, p1: float = 0.1, p2: float = 0.4, directions
     image (the left one) and ``edge_scale`` > 0 (grey levels), the penalty for a jump is
     lowered where the path crosses an intensity edge, as Hirschmueller proposes (depth
     edges mostly lie on intensity edges): ``P2 / (1 + |I(p) - I(p - r)| / edge_scale)``,
-    never below P1. On Motorcycle (improved mode, 8 or 16 grey levels alike) this lowered
-    filled bad-2 from 9.0 to 8.6 % and bad-0.5 from 19.5 to 19.2 %.
+    never below P1. On Motorcycle (improved mode with a 7 px window, 8 or 16 grey levels
+    alike) this lowered filled bad-2 from 9.0 to 8.6 % and bad-0.5 from 19.5 to 19.2 %.
     """
     if directions not in (4, 8):
         raise InputError(f"directions must be 4 or 8, got {directions}")
@@ -355,6 +355,8 @@ def integer_disparity(left, right, max_disparity: int, mode: str = "faithful", w
     window = CORRELATION_WINDOW[mode] if window is None else window
     if window < 3 or window % 2 == 0:
         raise InputError(f"correlation window must be odd and >= 3, got {window}")
+    if not isinstance(lr_tolerance, (int, np.integer)) or lr_tolerance < 0:
+        raise InputError(f"left-right tolerance must be a whole number of pixels >= 0, got {lr_tolerance!r}")
     gl, gr = check_pair(left, right, max_disparity)
     cost, textured = ncc_cost_volume(gl, gr, max_disparity, window)
     if mode == "faithful":

@@ -9,11 +9,11 @@ with five unknowns per pixel: the disparity ``d``, its slopes ``s_x, s_y`` (a sl
 surface shears the window), and a photometric gain ``a`` and offset ``b``. Gauss-Newton
 with Huber weights (IRLS) from ``d0``. The right image is sampled along the (rectified) row
 by cubic convolution (Keys, a = -1/2), and the Jacobian uses that interpolant's exact
-derivative: with linear interpolation and a central-difference gradient instead, the
-Gauss-Newton fixed point is not the least-squares optimum and sub-pixel estimates lock
-towards whole pixels (Motorcycle, improved mode: filled bad-0.5 21.9 % -> 20.8 %). A pixel whose solution moves more than ``max_shift_px`` from
-``d0``, or whose normal equations are singular, keeps the parabola fit of its matching cost
-instead (reported in the returned mask).
+derivative (with linear interpolation and a central-difference gradient, as before, the
+Gauss-Newton fixed point is not the least-squares optimum of the sampled model; Motorcycle,
+improved mode: filled bad-0.5 21.9 % -> 20.8 %). A pixel whose solution moves more than
+``max_shift_px`` from ``d0``, or whose normal equations are singular, keeps the parabola fit
+of its matching cost instead (reported in the returned mask).
 """
 
 from __future__ import annotations
@@ -186,7 +186,7 @@ def _refine(left, right, disp0, weights, iterations, huber_k, max_shift):  # pra
 
 
 @njit(cache=True, inline="always")
-def parabola_at(cost_row, d):  # pragma: no cover - compiled
+def _parabola_at(cost_row, d):  # pragma: no cover - compiled
     """Return ``d`` moved to the vertex of the parabola through ``cost_row`` at d-1, d, d+1 (within +-1/2)."""
     nd = cost_row.shape[0]
     if 1 <= d <= nd - 2:
@@ -204,7 +204,7 @@ def _parabola(cost, disp):  # pragma: no cover - compiled
     for y in prange(h):
         for x in range(w):
             if disp[y, x] >= 0:
-                out[y, x] = parabola_at(cost[y, x], disp[y, x])
+                out[y, x] = _parabola_at(cost[y, x], disp[y, x])
     return out
 
 
