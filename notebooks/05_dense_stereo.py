@@ -67,6 +67,16 @@ print(f"Motorcycle {left.shape[1]} x {left.shape[0]}, ground truth {np.isfinite(
 # disparity counts as bad ("as bad"), or is first filled from its background neighbour
 # ("filled"). OpenCV settings: StereoBM block 15; StereoSGBM 3-way, block 5,
 # P1 = 8·25, P2 = 32·25, uniqueness 10, speckle filter 100/32.
+#
+# Our two modes share the cost (1 − NCC) and the sub-pixel step:
+#
+# * **faithful** (the paper): 7 px NCC, one dynamic programme per scan line (ordering,
+#   uniqueness, occlusion cost), a parabola through the cost, then the least-squares affine
+#   patch matching with a uniform 9 px window;
+# * **improved** (beyond the paper): 5 px NCC summed along 8 semi-global paths, whose jump
+#   penalty P2 is lowered where a path crosses an intensity edge; winner-take-all and a
+#   left-right check (both views' winners within 1 px, or equal in the "strict" row); the
+#   same affine matching with a Gaussian-weighted window; SGBM's speckle filter.
 
 # %%
 gl, gr = (cv2.cvtColor(im, cv2.COLOR_RGB2GRAY) for im in (left, right))
