@@ -35,8 +35,9 @@ BAD_COST = 2.0  # worst value of 1 - NCC
 #: Improved mode: intensity step (grey levels) that halves SGM's P2 along a path.
 P2_EDGE_GREY = 8.0
 #: Default correlation window per mode: the paper's 7 for the scan-line DP; its lower value 5 when
-#: SGM's paths supply the support (fattens less; on Motorcycle, the rendered fundus pair and the
-#: synthetic step and planes it was as good or better in every filled metric).
+#: SGM's paths supply the support (fattens less: better in every filled metric on Motorcycle and
+#: the rendered fundus pair, and in bad-0.5 on the synthetic depth step; on the step's bad-2 and
+#: the planes within 0.1 point of window 7).
 CORRELATION_WINDOW = {"faithful": 7, "improved": 5}
 
 
