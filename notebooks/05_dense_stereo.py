@@ -291,9 +291,9 @@ for r in fundus_rows:
 # * two details of the least-squares matching matter: sampling the right image by cubic
 #   convolution and using that interpolant's exact slope in the Jacobian (with linear
 #   interpolation and a central-difference gradient the Gauss-Newton fixed point is not the
-#   least-squares optimum: filled bad-0.5 21.9 % instead of 20.8 %), and, in the improved
+#   least-squares optimum: filled bad-0.5 21.9 % instead of 20.5 %), and, in the improved
 #   mode, weighting the window by a Gaussian (sigma = window / 4), so the centre's
-#   neighbours decide at depth edges (20.8 % -> 19.5 %). Lowering SGM's P2 where a path
+#   neighbours decide at depth edges (20.5 % -> 19.5 %). Lowering SGM's P2 where a path
 #   crosses an intensity edge (Hirschmueller's adaptive P2) then gave 19.2 % and bad-2
 #   9.0 -> 8.6 %, and the correlation window 5 instead of 7 (the paper's lower value; the
 #   paths supply the support) 18.6 % and 7.7 %;

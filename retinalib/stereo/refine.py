@@ -11,7 +11,7 @@ with Huber weights (IRLS) from ``d0``. The right image is sampled along the (rec
 by cubic convolution (Keys, a = -1/2), and the Jacobian uses that interpolant's exact
 derivative (with linear interpolation and a central-difference gradient, as before, the
 Gauss-Newton fixed point is not the least-squares optimum of the sampled model; Motorcycle,
-improved mode: filled bad-0.5 21.9 % -> 20.8 %). A pixel whose solution moves more than
+improved mode: filled bad-0.5 21.9 % -> 20.5 %). A pixel whose solution moves more than
 ``max_shift_px`` from ``d0``, or whose normal equations are singular, keeps the parabola fit
 of its matching cost instead (reported in the returned mask).
 """
