@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import warnings
 from pathlib import Path
@@ -23,7 +24,9 @@ from retinalib.pipeline import (PERSPECTIVE_PIPELINE_METHODS, PIPELINE_METHODS, 
                                 reconstruct_curvature_perspective)
 from retinalib.sfm.distortion import PAPER_DISTORTION_K
 
+EXIT_INTERNAL = 1
 EXIT_INPUT = 2
+EXIT_UNRELIABLE = 3
 
 
 class _Parser(argparse.ArgumentParser):
@@ -48,40 +51,58 @@ def _distortion_model(text):
     raise argparse.ArgumentTypeError(f"expected 1..5 or auto, got {text!r}")
 
 
+EXIT_CODES_HELP = """exit codes:
+  0  result written and reliable
+  2  bad input (one line on stderr, nothing written)
+  3  result written but flagged unreliable ("reliable": false; each warning on stderr)
+  1  internal error (a bug: please report it)"""
+
+
+def _curvature_options(c) -> None:
+    """Add the options shared by ``curvature`` and ``curvature-images``."""
+    c.add_argument("--method", choices=PIPELINE_METHODS + PERSPECTIVE_PIPELINE_METHODS, default=None,
+                   help="calibrated perspective (default persp-caba-ldu): persp, persp-caba, persp-caba-ldu; "
+                        "affine (the paper's; fails on real fundus geometry): none (factorization only), aba, "
+                        "caba, caba-ldu")
+    c.add_argument("--distortion-model", type=_distortion_model, default=None, metavar="1..5|auto",
+                   help="LDU model of table I, or auto (lowest BIC, no distortion included); default auto for "
+                        "persp-caba-ldu (none to estimate with --calibration), 2 for caba-ldu (the paper's)")
+    c.add_argument("--calibration", default=None,
+                   help="calibration JSON from `retinalib calibrate` (camera_matrix, dist_coeffs, image_size; or "
+                        "focal_px + principal_px): its distortion is removed before the adjustment")
+    c.add_argument("--focal-px", type=float, default=None,
+                   help="focal length in pixels, principal point at the image centre (without it or "
+                        "--calibration a 30-degree horizontal field of view is assumed, and said so)")
+    c.add_argument("--baseline-mm", type=float, default=None,
+                   help="metric scale: distance in mm between the projection centres of two images (default the "
+                        "first two; see --baseline-images); without a metric input lengths are relative")
+    c.add_argument("--baseline-images", nargs=2, default=None, metavar=("ID_A", "ID_B"),
+                   help="the two images of --baseline-mm (image ids of the CSV, or F1A..F2B)")
+    c.add_argument("--camera-distance-mm", type=float, default=None,
+                   help="metric scale: distance in mm from the first image's projection centre (nodal point) to "
+                        "the globe centre")
+    c.add_argument("--rho", type=_positive_float, default=1.0, help="weight of the sphere / ellipsoid prior (default 1)")
+    c.add_argument("--sphere-weight", type=_positive_float, default=0.0,
+                   help="affine only: weight of the sphere constraint in the Euclidean upgrade (default 0: eq. 16)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="retinalib", description="Retinal curvature by structure from motion, and dense stereo.")
     parser.add_argument("--version", action="version", version=f"retinalib {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
-    c = sub.add_parser("curvature", help="curvature from a correspondence CSV (point_id,image_id,x,y)")
+    c = sub.add_parser("curvature", help="curvature from a correspondence CSV (point_id,image_id,x,y)",
+                       epilog=EXIT_CODES_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
     c.add_argument("correspondences", help="CSV with header point_id,image_id,x,y")
     c.add_argument("--image-size", nargs=2, type=int, metavar=("W", "H"),
                    help="image size in pixels (else read from a JSON sidecar CORR.json: {'image_size': [W, H]})")
-    c.add_argument("--method", choices=PIPELINE_METHODS + PERSPECTIVE_PIPELINE_METHODS, default="caba-ldu",
-                   help="affine: none (factorization only), aba, caba, caba-ldu (default); calibrated "
-                        "perspective (needs --focal-px or --calibration): persp, persp-caba, persp-caba-ldu")
-    c.add_argument("--distortion-model", type=_distortion_model, default=None, metavar="1..5|auto",
-                   help="LDU model of table I, or auto (lowest BIC); default 2 for caba-ldu (the paper's), "
-                        "auto for persp-caba-ldu")
-    c.add_argument("--calibration", default=None,
-                   help="calibration JSON (camera_matrix, or focal_px + principal_px; image_size) for persp methods")
-    c.add_argument("--rho", type=_positive_float, default=1.0, help="weight of the ellipsoid prior (default 1)")
-    c.add_argument("--sphere-weight", type=_positive_float, default=0.0,
-                   help="weight of the sphere constraint in the Euclidean upgrade (default 0: eq. 16 alone)")
-    c.add_argument("--focal-px", type=float, default=None,
-                   help="focal length in pixels: the camera's for persp methods, the distortion normalisation "
-                        "for affine ones (default there: focal length of a 30-degree field)")
+    _curvature_options(c)
     c.add_argument("--out", required=True, help="output folder for result.json and points.csv")
 
-    ci = sub.add_parser("curvature-images", help="curvature from the four ETDRS images (F1A F1B F2A F2B)")
+    ci = sub.add_parser("curvature-images", help="curvature from the four ETDRS images (F1A F1B F2A F2B)",
+                        epilog=EXIT_CODES_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
     ci.add_argument("images", nargs=4, metavar="IMAGE", help="F1A F1B F2A F2B")
-    ci.add_argument("--method", choices=PIPELINE_METHODS + PERSPECTIVE_PIPELINE_METHODS, default="caba-ldu",
-                    help="as for curvature; persp* need --calibration or --focal-px")
-    ci.add_argument("--distortion-model", type=_distortion_model, default=None, metavar="1..5|auto")
-    ci.add_argument("--calibration", default=None, help="camera calibration JSON (from `retinalib calibrate`)")
-    ci.add_argument("--focal-px", type=float, default=None)
-    ci.add_argument("--rho", type=_positive_float, default=1.0)
-    ci.add_argument("--sphere-weight", type=_positive_float, default=0.0)
+    _curvature_options(ci)
     ci.add_argument("--out", required=True, help="folder for correspondences.csv, overlay.png, result.json, points.csv")
 
     st = sub.add_parser("stereo", help="dense disparity of a rectified stereo pair (Koch 1995)")
@@ -135,37 +156,91 @@ def build_parser() -> argparse.ArgumentParser:
 def _run_curvature(args) -> int:
     table = read_correspondences(args.correspondences)
     size = args.image_size
+    where = "--image-size"
     if size is None:
         size = read_image_size_sidecar(args.correspondences)
+        where = str(Path(args.correspondences).with_suffix(".json"))
         if size is None:
             raise RetinalibError(f"{args.correspondences}: image size unknown; pass --image-size W H "
                                  "or put {'image_size': [W, H]} in a JSON sidecar of the same name")
-    size = validate_image_size(tuple(size))
-    if args.focal_px is not None and not (np.isfinite(args.focal_px) and args.focal_px > 0):
-        raise RetinalibError(f"--focal-px must be a positive number, got {args.focal_px}")
-    result = _reconstruct(args, table.observations_px, size)
+    size = validate_image_size(tuple(size), where)
+    table.require_inside(size)
+    result = _reconstruct(args, table, size)
     text = _result_text(result, {"source": str(args.correspondences), "image_ids": table.image_ids,
                                  "point_ids": table.point_ids})
-    write_outputs(args.out, {"result.json": text, "points.csv": _points_csv(result)})
+    write_outputs(args.out, {"result.json": text, "points.csv": _points_csv(result),
+                             "timing.json": _timing_text(result)})
     sys.stdout.write(text)
+    return _finish(result)
+
+
+def _finish(result) -> int:
+    """Print the result's warnings on stderr; return 3 if it is unreliable, else 0."""
+    for message in result.warnings:
+        sys.stderr.write(f"retinalib: warning: {message}\n")
+    if not result.reliable:
+        sys.stderr.write("retinalib: the result is flagged unreliable (\"reliable\": false); outputs written\n")
+        return EXIT_UNRELIABLE
     return 0
 
 
-def _reconstruct(args, observations_px, size):
-    """Run the affine or perspective pipeline chosen by ``args.method``."""
-    if args.method in PERSPECTIVE_PIPELINE_METHODS:
-        intrinsics = _intrinsics(args, size)
-        return reconstruct_curvature_perspective(observations_px, intrinsics, method=args.method,
-                                                 distortion_model=args.distortion_model or "auto", rho=args.rho)
+def _metric(args, image_ids):
+    """Return the MetricScale of --baseline-mm / --camera-distance-mm, or None."""
+    from retinalib.pipeline import MetricScale
+
+    if args.baseline_mm is not None and args.camera_distance_mm is not None:
+        raise RetinalibError("give one metric scale: --baseline-mm or --camera-distance-mm, not both")
+    for flag, value in (("--baseline-mm", args.baseline_mm), ("--camera-distance-mm", args.camera_distance_mm)):
+        if value is not None and not (np.isfinite(value) and 0 < value < 1000):
+            raise RetinalibError(f"{flag} must be a length in mm between 0 and 1000, got {value!r}")
+    if args.baseline_images is not None and args.baseline_mm is None:
+        raise RetinalibError("--baseline-images needs --baseline-mm")
+    if args.baseline_mm is not None:
+        ids = args.baseline_images or image_ids[:2]
+        views = []
+        for name in ids:
+            if name not in image_ids:
+                raise RetinalibError(f"--baseline-images: no image {name!r} (images: {', '.join(image_ids)})")
+            views.append(image_ids.index(name))
+        if views[0] == views[1]:
+            raise RetinalibError("--baseline-images: give two different images")
+        return MetricScale.baseline(args.baseline_mm, tuple(views))
+    if args.camera_distance_mm is not None:
+        return MetricScale.camera_distance(args.camera_distance_mm, 0)
+    return None
+
+
+def _reconstruct(args, table, size):
+    """Run the perspective (default) or affine pipeline chosen by ``args.method`` on a correspondence table."""
+    method = args.method or "persp-caba-ldu"
+    if method in PERSPECTIVE_PIPELINE_METHODS:
+        intrinsics, source, assumptions = _intrinsics(args, size)
+        if args.sphere_weight:
+            raise RetinalibError("--sphere-weight applies to the affine methods only")
+        model = args.distortion_model if args.distortion_model is not None else "auto"
+        return reconstruct_curvature_perspective(table.observations_px, intrinsics, method=method,
+                                                 distortion_model=model, rho=args.rho,
+                                                 metric=_metric(args, table.image_ids), view_names=table.image_ids,
+                                                 focal_source=source, assumptions=assumptions)
     if args.calibration:
         raise RetinalibError("--calibration applies to the persp methods; affine methods take --focal-px")
-    return reconstruct_curvature(observations_px, size, method=args.method,
+    if args.baseline_mm is not None or args.camera_distance_mm is not None:
+        raise RetinalibError("an affine reconstruction has no metric scale: --baseline-mm and --camera-distance-mm "
+                             "need a persp method")
+    if args.focal_px is not None:
+        _check_focal(args.focal_px, size)
+    table.require_complete()
+    return reconstruct_curvature(table.observations_px, size, method=method,
                                  distortion_model=args.distortion_model or 2, rho=args.rho,
-                                 distortion_scale_px=args.focal_px, sphere_weight=args.sphere_weight)
+                                 distortion_scale_px=args.focal_px, sphere_weight=args.sphere_weight, strict=False)
 
 
 def _result_text(result, extra: dict) -> str:
     return json.dumps(to_jsonable({**result.as_dict(), **extra}), indent=2) + "\n"
+
+
+def _timing_text(result) -> str:
+    return json.dumps({"runtime_s": result.runtime_s}, indent=2) + "\n"
 
 
 def _points_csv(result) -> str:
@@ -174,36 +249,60 @@ def _points_csv(result) -> str:
 
 def _run_curvature_images(args) -> int:
     from retinalib.imaging.correspondences import correspondence_rows, find_correspondences, overlay_png
+    from retinalib.io import CorrespondenceTable
     from retinalib.plotting import _atomic_bytes
 
     names = [str(p) for p in args.images]
     images = [_read_image(p) for p in names]
     corr = find_correspondences(images, names=names)
     size = (images[0].shape[1], images[0].shape[0])
-    result = _reconstruct(args, corr.points_px, size)
     ids = ["F1A", "F1B", "F2A", "F2B"]
+    table = CorrespondenceTable([str(j) for j in range(corr.points_px.shape[1])], ids, corr.points_px, "images")
+    result = _reconstruct(args, table, size)
     text = _result_text(result, {"source_images": dict(zip(ids, names, strict=True)),
                                  "n_correspondences": int(corr.points_px.shape[1])})
     png = overlay_png(images, corr, ids)
     write_outputs(args.out, {"correspondences.csv": format_rows(["point_id", "image_id", "x", "y"],
                                                                 correspondence_rows(corr, ids)),
-                             "result.json": text, "points.csv": _points_csv(result)})
+                             "result.json": text, "points.csv": _points_csv(result),
+                             "timing.json": _timing_text(result)})
     _atomic_bytes(Path(args.out) / "overlay.png", png)
     sys.stdout.write(text)
-    return 0
+    return _finish(result)
+
+
+def _check_focal(focal_px, size) -> None:
+    from retinalib.errors import InputError
+    from retinalib.sfm.perspective import Intrinsics
+
+    if not (np.isfinite(focal_px) and focal_px > 0):
+        raise RetinalibError(f"--focal-px must be a positive finite number of pixels, got {focal_px!r}")
+    try:
+        Intrinsics.centred(focal_px, size)
+    except InputError as exc:
+        raise RetinalibError(f"--focal-px: {exc}") from None
 
 
 def _intrinsics(args, size):
+    """Return (intrinsics, where the focal length came from, assumptions to report)."""
+    from retinalib.sfm.distortion import nominal_focal_px
     from retinalib.sfm.perspective import Intrinsics
 
     if args.calibration and args.focal_px is not None:
         raise RetinalibError("give either --calibration or --focal-px, not both")
     if args.calibration:
-        return Intrinsics.from_json(args.calibration, size)
-    if args.focal_px is None:
-        raise RetinalibError(f"method {args.method} needs the camera's focal length: --focal-px F or "
-                             "--calibration calib.json")
-    return Intrinsics.centred(args.focal_px, size)
+        return Intrinsics.from_json(args.calibration, size), "calibration", ()
+    if args.focal_px is not None:
+        _check_focal(args.focal_px, size)
+        return Intrinsics.centred(args.focal_px, size), "--focal-px", ()
+    focal = nominal_focal_px(size, ASSUMED_FIELD_OF_VIEW_DEG)
+    note = (f"no --focal-px or --calibration: assuming a {ASSUMED_FIELD_OF_VIEW_DEG:g}-degree horizontal field of "
+            f"view (the ETDRS field), focal length {focal:.1f} px, principal point at the image centre")
+    sys.stderr.write(f"retinalib: note: {note}\n")
+    return Intrinsics.centred(focal, size), "assumed", (note,)
+
+
+ASSUMED_FIELD_OF_VIEW_DEG = 30.0
 
 
 def _read_image(path: str):
@@ -352,10 +451,16 @@ def main(argv=None) -> int:
             if args.command == "calibrate":
                 return _run_calibrate(args)
             return _run_synth(args)
-    except (RetinalibError, ValueError, OSError, _opencv_error()) as exc:
+    except (RetinalibError, OSError, _opencv_error()) as exc:
         message = str(exc).splitlines()[0] if str(exc) else exc.__class__.__name__
         sys.stderr.write(f"retinalib: error: {message}\n")
         return EXIT_INPUT
+    except Exception as exc:  # a bug, not bad input: say so (RETINALIB_DEBUG=1 shows the traceback)
+        if os.environ.get("RETINALIB_DEBUG"):
+            raise
+        message = str(exc).splitlines()[0] if str(exc) else ""
+        sys.stderr.write(f"retinalib: internal error (please report it): {exc.__class__.__name__}: {message}\n")
+        return EXIT_INTERNAL
 
 
 if __name__ == "__main__":  # pragma: no cover

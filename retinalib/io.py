@@ -12,6 +12,7 @@ import io
 import json
 import math
 import os
+import re
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,12 +28,40 @@ MIN_IMAGES = 2
 
 @dataclass
 class CorrespondenceTable:
-    """Observations of ``n`` points in ``v`` images, every point in every image."""
+    """Observations of ``n`` points in ``v`` images; NaN where a point is not seen in an image."""
 
     point_ids: list[str]
     image_ids: list[str]
-    observations_px: np.ndarray  # (v, n, 2), images in order of first appearance
+    observations_px: np.ndarray  # (v, n, 2), images and points in order of first appearance
     source: str = "<memory>"
+    line_numbers: np.ndarray | None = None  # (v, n) CSV line of each observation, 0 where missing
+
+    @property
+    def visible(self) -> np.ndarray:
+        return np.isfinite(self.observations_px).all(axis=2)
+
+    def require_complete(self) -> None:
+        """Raise unless every point is seen in every image (the affine methods' factorization needs it)."""
+        missing = ~self.visible
+        if missing.any():
+            i, j = np.argwhere(missing)[0]
+            raise InputError(f"{self.source}: point_id={self.point_ids[j]} is missing from image_id="
+                             f"{self.image_ids[i]} ({int(missing.sum())} missing observations; the affine methods "
+                             "need every point in every image, the persp methods accept incomplete tracks)")
+
+    def require_inside(self, image_size) -> None:
+        """Raise, naming the CSV line, if an observation lies outside a ``(W, H)`` image."""
+        w, h = image_size
+        obs = self.observations_px
+        with np.errstate(invalid="ignore"):
+            outside = self.visible & ((obs[..., 0] < -0.5) | (obs[..., 0] > w - 0.5) | (obs[..., 1] < -0.5)
+                                      | (obs[..., 1] > h - 0.5))
+        if outside.any():
+            i, j = np.argwhere(outside)[0]
+            line = "" if self.line_numbers is None else f", line {int(self.line_numbers[i, j])}"
+            raise InputError(f"{self.source}{line}: point_id={self.point_ids[j]} in image_id={self.image_ids[i]} at "
+                             f"({obs[i, j, 0]:.6g}, {obs[i, j, 1]:.6g}) lies outside the {w} x {h} image "
+                             f"({int(outside.sum())} such observations; is the image size right?)")
 
     @property
     def n_views(self) -> int:
@@ -43,11 +72,17 @@ class CorrespondenceTable:
         return len(self.point_ids)
 
 
+#: A plain decimal number: Python's float() also takes '1_000', ' 1e3 ', 'infinity'; a CSV must not.
+_NUMBER = re.compile(r"[+-]?(\d+(\.\d*)?|\.\d+)([eE][+-]?\d+)?")
+
+
 def _number(cell: str, where: str) -> float:
-    try:
-        value = float(cell)
-    except ValueError:
-        raise InputError(f"{where}: {cell!r} is not a number") from None
+    if not _NUMBER.fullmatch(cell):
+        low = cell.lower()
+        if low in ("nan", "+nan", "-nan", "inf", "+inf", "-inf", "infinity", "+infinity", "-infinity"):
+            raise InputError(f"{where}: value {cell!r} is not finite (NaN or inf are not allowed)")
+        raise InputError(f"{where}: {cell!r} is not a number (expected a plain decimal such as 512.25)")
+    value = float(cell)
     if not math.isfinite(value):
         raise InputError(f"{where}: value {cell!r} is not finite (NaN or inf are not allowed)")
     return value
@@ -108,15 +143,20 @@ def parse_correspondences(text: str, source: str = "<memory>") -> Correspondence
         raise InputError(f"{source}: {len(images)} image(s); at least {MIN_IMAGES} are needed")
     if len(points) < MIN_POINTS:
         raise InputError(f"{source}: {len(points)} point(s); at least {MIN_POINTS} are needed")
-    obs = np.empty((len(images), len(points), 2))
-    for i, iid in enumerate(images):
-        for j, pid in enumerate(points):
-            try:
-                obs[i, j] = values[(pid, iid)]
-            except KeyError:
-                raise InputError(f"{source}: point_id={pid} is missing from image_id={iid} "
-                                 "(factorization needs every point in every image)") from None
-    return CorrespondenceTable(points, images, obs, source)
+    obs = np.full((len(images), len(points), 2), np.nan)
+    lines = np.zeros((len(images), len(points)), int)
+    image_index = {iid: i for i, iid in enumerate(images)}
+    point_index = {pid: j for j, pid in enumerate(points)}
+    for (pid, iid), xy in values.items():
+        i, j = image_index[iid], point_index[pid]
+        obs[i, j] = xy
+        lines[i, j] = seen[(pid, iid)]
+    seen_in = np.isfinite(obs[..., 0]).sum(axis=0)
+    if (seen_in < 2).any():
+        j = int(np.flatnonzero(seen_in < 2)[0])
+        raise InputError(f"{source}, line {int(lines[:, j].max())}: point_id={points[j]} is seen in only one image; "
+                         "every point must be seen in at least 2")
+    return CorrespondenceTable(points, images, obs, source, lines)
 
 
 def read_correspondences(path: str | os.PathLike) -> CorrespondenceTable:
@@ -136,16 +176,28 @@ def read_image_size_sidecar(csv_path: str | os.PathLike) -> tuple[int, int] | No
         return None
     try:
         w, h = json.loads(sidecar.read_text())["image_size"]
-        return validate_image_size((int(w), int(h)), str(sidecar))
     except (OSError, ValueError, KeyError, TypeError) as exc:
         raise InputError(f"{sidecar}: expected JSON with 'image_size': [W, H] ({exc})") from None
+    for value in (w, h):
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise InputError(f"{sidecar}: image_size must be two positive integers [W, H], got {[w, h]!r}")
+    return validate_image_size((w, h), str(sidecar))
+
+
+#: Larger images than this (pixels per side) are not fundus photographs.
+MAX_IMAGE_SIDE_PX = 100_000
 
 
 def validate_image_size(size: tuple[int, int], where: str = "--image-size") -> tuple[int, int]:
-    """Return ``size`` if both sides are positive, else raise."""
+    """Return ``size`` if both sides are positive integers of a plausible size, else raise.
+
+    >>> validate_image_size((1000, 800))
+    (1000, 800)
+    """
     w, h = size
-    if w <= 0 or h <= 0:
-        raise InputError(f"{where}: image size must be positive, got {w} x {h}")
+    if w <= 0 or h <= 0 or w > MAX_IMAGE_SIDE_PX or h > MAX_IMAGE_SIDE_PX:
+        raise InputError(f"{where}: image size must be between 1 and {MAX_IMAGE_SIDE_PX} pixels per side, "
+                         f"got {w} x {h}")
     return int(w), int(h)
 
 

@@ -11,7 +11,7 @@ from retinalib import __version__
 from retinalib.errors import InputError, UpgradeError
 from retinalib.sfm.bundle import BundleProblem, BundleResult, Quadric, adjust
 from retinalib.sfm.distortion import DistortionFrame
-from retinalib.sfm.factorization import factorize, validate_observations
+from retinalib.sfm.factorization import factorize
 from retinalib.sfm.upgrade import FLATNESS_LIMIT, UpgradeReport, euclidean_upgrade
 from retinalib.surface.curvature import Curvature, curvature
 from retinalib.surface.fit import SphereFit, fit_ellipsoid, fit_sphere_reference, surface_error
@@ -20,9 +20,50 @@ from retinalib.surface.fit import SphereFit, fit_ellipsoid, fit_sphere_reference
 PIPELINE_METHODS = ("none", "aba", "caba", "caba-ldu")
 
 
+AFFINE_UNIT = "image-0 pixels (an affine reconstruction has no absolute scale)"
+
+
+class ResultContract:
+    """One ``result.json`` contract for every method: :meth:`as_dict` from the fields of :meth:`contract`.
+
+    Keys (units in the names; a length is in ``length_unit``, and ``radius_mm``,
+    ``radius_sigma_mm`` and ``center_mm`` exist only when a metric scale was given):
+    ``retinalib_version, method, distortion_model, distortion_source, distortion_k, rho,
+    image_size, n_views, n_points, n_observations, length_unit, radius, radius_sigma,
+    center, curvature_deg {vertical, horizontal, largest_chord}, curvature_sigma_deg,
+    curvature_interval95_deg, surface_error, reprojection_rms_px, residual_sigma_px,
+    converged, iterations, status, reliable, warnings, details`` (method-specific
+    diagnostics). Run times are not part of it (``runtime_s`` is an attribute), so the
+    same input gives the same file.
+    """
+
+    def contract(self) -> dict:  # pragma: no cover - implemented by each result
+        raise NotImplementedError
+
+    def as_dict(self) -> dict:
+        c = self.contract()
+        curv = c.pop("curvature")
+        sigma = c.pop("curvature_sigma_deg")
+        metric = c.pop("metric")
+        details = c.pop("details")
+        out = {"retinalib_version": __version__}
+        for key in ("method", "distortion_model", "distortion_source", "distortion_k", "rho", "image_size",
+                    "n_views", "n_points", "n_observations", "length_unit", "radius", "radius_sigma", "center"):
+            out[key] = c.pop(key)
+        if metric:
+            out["radius_mm"], out["radius_sigma_mm"], out["center_mm"] = out["radius"], out["radius_sigma"], out["center"]
+        out["curvature_deg"] = curv.as_dict()
+        out["curvature_sigma_deg"] = sigma
+        out["curvature_interval95_deg"] = None if sigma is None else {
+            k: [max(0.0, val - 1.96 * sigma[k]), min(180.0, val + 1.96 * sigma[k])] for k, val in curv.as_dict().items()}
+        out.update(c)
+        out["details"] = details
+        return out
+
+
 @dataclass
-class CurvatureResult:
-    """Everything the pipeline computed; :meth:`as_dict` gives the ``result.json`` contract."""
+class CurvatureResult(ResultContract):
+    """Everything the affine pipeline computed; :meth:`as_dict` gives the ``result.json`` contract."""
 
     method: str
     distortion_model: int | None
@@ -39,37 +80,54 @@ class CurvatureResult:
     singular_values: np.ndarray
     runtime_s: float
     extra: dict = field(default_factory=dict)
+    reliable: bool = True
+    warnings: list = field(default_factory=list)
+    residual_sigma_px: float = float("nan")
 
     @property
     def distortion_k(self) -> np.ndarray:
         return np.zeros(5) if self.bundle is None else self.bundle.distortion_k
 
-    def as_dict(self) -> dict:
+    @property
+    def radius(self) -> float:
+        return self.sphere.radius
+
+    def contract(self) -> dict:
         b = self.bundle
         sv = self.singular_values
+        v, n = self.affine_cameras.shape[0], len(self.points)
         return {
-            "retinalib_version": __version__,
             "method": self.method,
             "distortion_model": self.distortion_model,
+            "distortion_source": "estimated" if self.distortion_model is not None else "none",
+            "distortion_k": self.distortion_k.tolist(),
             "rho": self.rho,
             "image_size": list(self.image_size),
-            "n_views": int(self.affine_cameras.shape[0]),
-            "n_points": int(len(self.points)),
+            "n_views": int(v),
+            "n_points": int(n),
+            "n_observations": int(v * n),
+            "length_unit": AFFINE_UNIT,
             "radius": self.sphere.radius,
-            "radius_units": "image-0 pixels (affine reconstructions have no absolute scale)",
+            "radius_sigma": None,
             "center": self.sphere.center.tolist(),
-            "curvature_deg": self.curvature.as_dict(),
+            "metric": False,
+            "curvature": self.curvature,
+            "curvature_sigma_deg": None,
             "surface_error": self.surface_error,
-            "reprojection_rms_px": float("nan") if b is None else b.reprojection_rms_px,
-            "distortion_k": self.distortion_k.tolist(),
+            "reprojection_rms_px": self.extra.get("reprojection_rms_px", float("nan")) if b is None
+            else b.reprojection_rms_px,
+            "residual_sigma_px": self.residual_sigma_px,
             "converged": True if b is None else b.converged,
             "iterations": 0 if b is None else b.iterations,
             "status": "factorization only" if b is None else b.status,
-            "cost_history": [] if b is None else b.cost_history,
-            "runtime_s": self.runtime_s,
-            "w_singular_value_ratio_4_to_3": float(sv[3] / sv[2]) if len(sv) > 3 else 0.0,
-            "upgrade": self.upgrade.as_dict(),
-            **self.extra,
+            "reliable": self.reliable,
+            "warnings": list(self.warnings),
+            "details": {
+                "w_singular_value_ratio_4_to_3": float(sv[3] / sv[2]) if len(sv) > 3 else 0.0,
+                "upgrade": self.upgrade.as_dict(),
+                "cost_history": [] if b is None else b.cost_history,
+                **{k: val for k, val in self.extra.items() if k != "reprojection_rms_px"},
+            },
         }
 
 
@@ -111,11 +169,17 @@ def reconstruct_curvature(observations_px, image_size, method: str = "caba", dis
         distortion_model = 2
     if method != "caba-ldu":
         distortion_model = None
-    obs = validate_observations(observations_px)
+    if distortion_model not in (None, "auto", 1, 2, 3, 4, 5):
+        raise InputError(f"distortion_model must be 1..5 or 'auto', got {distortion_model!r}")
+    obs = validate_tracks(observations_px, complete=True)
+    if obs.shape[0] < MIN_AFFINE_VIEWS:
+        raise InputError(f"the affine methods need at least {MIN_AFFINE_VIEWS} views for the Euclidean upgrade "
+                         f"(eq. 16 gives 2 constraints per view on 5 unknowns), got {obs.shape[0]}; a stereo pair "
+                         "needs a persp method")
     if distortion_model == "auto":
         fits = {m: reconstruct_curvature(obs, image_size, method, m, rho, distortion_scale_px, sphere_weight,
                                          max_iterations, strict=False) for m in range(1, 6)}
-        best, selection = _select_by_bic({m: f.bundle.reprojection_rms_px for m, f in fits.items()}, obs)
+        best, selection = _select_by_bic({m: f.bundle.reprojection_rms_px for m, f in fits.items()}, obs.size)
         result = fits[best]  # already fitted: only the strict check is left
         if strict and result.upgrade.flatness < FLATNESS_LIMIT:
             raise UpgradeError(f"Euclidean upgrade collapsed the depth axis for the BIC-selected LDU({best}) "
@@ -127,13 +191,23 @@ def reconstruct_curvature(observations_px, image_size, method: str = "caba", dis
     bundle = None
     cams, pts = rec.cameras, rec.points
     quadric_a = None
+    n_params = 8 * obs.shape[0] - 12 + 3 * obs.shape[1]
     if method != "none":
         q0, g0 = initial_quadric(pts)
         problem = BundleProblem(obs, frame, method, distortion_model, rho, quadric_origin=q0.origin, prior_scale=g0)
         bundle = adjust(problem, cams, pts, quadric=q0 if problem.use_prior else None, max_iterations=max_iterations)
         cams, pts = bundle.cameras, bundle.points
+        predicted = problem.predict(problem.pack(cams, bundle.distortion_k[problem.k_index], bundle.quadric), pts)[0]
+        n_params += problem.n_k
         if bundle.quadric is not None:
             quadric_a = bundle.quadric.a
+    else:
+        from retinalib.sfm.factorization import project_affine
+
+        predicted = project_affine(cams, pts)
+    residuals = predicted - obs
+    rss = float(np.sum(residuals**2))
+    extra = {"reprojection_rms_px": float(np.sqrt(rss / (obs.shape[0] * obs.shape[1])))}
     if sphere_weight > 0 and quadric_a is None:
         quadric_a = fit_ellipsoid(pts).a
     up = euclidean_upgrade(cams, pts, quadric_a=quadric_a, sphere_weight=sphere_weight, strict=strict)
@@ -148,9 +222,25 @@ def reconstruct_curvature(observations_px, image_size, method: str = "caba", dis
         sphere = SphereFit(np.full(3, np.nan), float("inf"), -1, float("nan"))
         curv = Curvature(0.0, 0.0, 0.0, float("nan"), float("nan"), float("nan"), (-1, -1, -1, -1))
         e2 = float("nan")
+    from retinalib import reliability as rl
+
+    structure = rl.residual_structure(obs, residuals, np.ones(obs.shape[:2], bool))
+    extra["residual_structure"] = structure
+    findings = [rl.check_convergence(True if bundle is None else bundle.converged,
+                                     "" if bundle is None else bundle.status, 0 if bundle is None else bundle.iterations),
+                rl.check_affine_validity(rec.singular_values),
+                rl.check_upgrade(up.flatness, up.conditioning, FLATNESS_LIMIT),
+                rl.check_residual_structure(structure),
+                rl.check_curvature_range(curv.largest_deg)]
+    reliable, warnings_ = rl.summarise(findings)
+    sigma = float(np.sqrt(rss / max(obs.size - n_params, 1)))
     return CurvatureResult(method, distortion_model, float(rho), tuple(int(v) for v in image_size), up.points,
                            sphere, curv, e2, up, bundle, pts, cams, rec.singular_values,
-                           time.perf_counter() - t0)
+                           time.perf_counter() - t0, extra, reliable, warnings_, sigma)
+
+
+#: The affine Euclidean upgrade (eq. 16) needs this many views.
+MIN_AFFINE_VIEWS = 3
 
 
 # ---------------------------------------------------------------- model selection
@@ -165,7 +255,8 @@ def bic(rss: float, n_obs: int, n_k: int) -> float:
     >>> bic(100.0, 1000, 1) < bic(100.0, 1000, 3)
     True
     """
-    return float(n_obs * np.log(rss / n_obs) + n_k * np.log(n_obs))
+    # exact data leave no residual: floor the RSS so that the logarithm stays finite
+    return float(n_obs * np.log(max(rss, 1e-30 * n_obs) / n_obs) + n_k * np.log(n_obs))
 
 
 def _model_size(model) -> int:
@@ -174,98 +265,386 @@ def _model_size(model) -> int:
     return 0 if model is None else len(DISTORTION_MODELS[model])
 
 
-def _select_by_bic(rms_by_model: dict, obs: np.ndarray):
-    """Return the model with the lowest BIC given each model's reprojection RMS, and the scores."""
-    n_obs = obs.size  # coordinates
+def _select_by_bic(rms_by_model: dict, n_obs: int):
+    """Return the model with the lowest BIC given each model's reprojection RMS over ``n_obs`` coordinates."""
     scores = {m: bic(rms**2 * (n_obs // 2), n_obs, _model_size(m)) for m, rms in rms_by_model.items()}
     best = min(scores, key=scores.get)
-    return best, {"criterion": "BIC of the reprojection residuals", "scores": scores, "selected": best}
+    named = {("none" if m is None else str(m)): val for m, val in scores.items()}
+    return best, {"criterion": "BIC of the reprojection residuals", "scores": named, "selected": best}
 
 
 # ---------------------------------------------------------------- perspective pipeline
 
 PERSPECTIVE_PIPELINE_METHODS = ("persp", "persp-caba", "persp-caba-ldu")
+#: ``"auto"`` compares these models by BIC: no distortion (None) and the five of table I.
+AUTO_DISTORTION_MODELS = (None, 1, 2, 3, 4, 5)
+#: The relief factors of the alternative starts (see :func:`retinalib.sfm.initialization.relief_hypotheses`).
+RELIEF_FACTORS = (0.5, 2.0, -1.0)
+#: Starts are compared on at most this many points (evenly spaced); the winner is then fitted on all.
+MAX_SELECTION_POINTS = 300
+
+
+@dataclass(frozen=True)
+class MetricScale:
+    """One metric length that fixes the scale of a perspective reconstruction (fundus images have none).
+
+    ``baseline``: the distance in mm between the projection centres of views ``views[0]``
+    and ``views[1]`` (e.g. the pupil shift between the two images of a stereo pair).
+    ``camera_distance``: the distance in mm of view ``views[0]``'s projection centre (the
+    eye's nodal point) from the centre of the globe.
+    """
+
+    kind: str
+    value_mm: float
+    views: tuple[int, ...]
+
+    def __post_init__(self):
+        if self.kind not in ("baseline", "camera_distance"):
+            raise InputError(f"metric scale kind must be 'baseline' or 'camera_distance', got {self.kind!r}")
+        value = self.value_mm
+        if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)) \
+                or not np.isfinite(value) or not 0 < value < 1e3:
+            raise InputError(f"metric scale: {self.kind} must be a length in mm between 0 and 1000, got {value!r}")
+        views = tuple(int(v) for v in self.views)
+        if len(views) != (2 if self.kind == "baseline" else 1) or len(set(views)) != len(views):
+            raise InputError(f"metric scale: {self.kind} needs {2 if self.kind == 'baseline' else 1} distinct "
+                             f"view(s), got {self.views}")
+        object.__setattr__(self, "views", views)
+        object.__setattr__(self, "value_mm", float(value))
+
+    @classmethod
+    def baseline(cls, baseline_mm: float, views=(0, 1)) -> "MetricScale":
+        """Return the scale given by the distance (mm) between two views' projection centres."""
+        return cls("baseline", baseline_mm, tuple(views))
+
+    @classmethod
+    def camera_distance(cls, distance_mm: float, view: int = 0) -> "MetricScale":
+        """Return the scale given by the distance (mm) from one view's projection centre to the globe centre."""
+        return cls("camera_distance", distance_mm, (int(view),))
+
+    def describe(self, names) -> str:
+        if self.kind == "baseline":
+            a, b = (names[v] for v in self.views)
+            return f"baseline {self.value_mm:g} mm between the projection centres of images {a} and {b}"
+        return f"{self.value_mm:g} mm from the projection centre of image {names[self.views[0]]} to the globe centre"
 
 
 @dataclass
-class PerspectiveCurvatureResult:
+class PerspectiveCurvatureResult(ResultContract):
     """Result of the calibrated perspective pipeline; :meth:`as_dict` follows the ``result.json`` contract."""
 
-    adjustment: object  # retinalib.sfm.perspective.PerspectiveResult
-    curvature_info: dict
+    adjustment: object  # retinalib.sfm.perspective.PerspectiveResult (solution in start units)
+    curvature_info: dict  # curvature, sigma_deg, chords; lengths in ``length_unit``
     surface_error: float
     image_size: tuple[int, int]
     rho: float
     runtime_s: float
+    length_unit: str
+    length_scale: float  # solution units -> length_unit
+    metric: bool
+    start: dict
+    distortion_source: str
+    focal_source: str
+    radius_sigma: float | None
     model_selection: dict | None = None
+    reliable: bool = True
+    warnings: list = field(default_factory=list)
 
     @property
     def points(self) -> np.ndarray:
-        return self.adjustment.points
+        """Return the reconstruction (n, 3) in ``length_unit`` (mm with a metric scale)."""
+        return self.adjustment.points * self.length_scale
 
     @property
     def curvature(self) -> Curvature:
         return self.curvature_info["curvature"]
 
     @property
+    def radius(self) -> float:
+        return float(self.curvature_info["radius"]) * self.length_scale
+
+    @property
+    def center(self) -> np.ndarray:
+        return np.asarray(self.curvature_info["center"]) * self.length_scale
+
+    @property
     def distortion_k(self) -> np.ndarray:
         return self.adjustment.distortion_k
 
-    def as_dict(self) -> dict:
+    def contract(self) -> dict:
         adj, info = self.adjustment, self.curvature_info
         return {
-            "retinalib_version": __version__,
             "method": adj.method,
             "distortion_model": adj.distortion_model,
+            "distortion_source": self.distortion_source,
+            "distortion_k": self.distortion_k.tolist(),
             "rho": self.rho,
             "image_size": list(self.image_size),
             "n_views": int(adj.rotations.shape[0]),
             "n_points": int(len(adj.points)),
-            "radius": info["radius"],
-            "radius_units": "mm if the nominal ETDRS baseline is right (scale is fixed by camera 1's centre)",
-            "radius_sigma": info["radius_sigma"],
-            "center": np.asarray(info["center"]).tolist(),
-            "curvature_deg": self.curvature.as_dict(),
+            "n_observations": int(adj.problem.n_observations),
+            "length_unit": self.length_unit,
+            "radius": self.radius,
+            "radius_sigma": self.radius_sigma,
+            "center": self.center.tolist(),
+            "metric": self.metric,
+            "curvature": self.curvature,
             "curvature_sigma_deg": info["sigma_deg"],
             "surface_error": self.surface_error,
             "reprojection_rms_px": adj.reprojection_rms_px,
             "residual_sigma_px": adj.residual_sigma_px,
-            "distortion_k": adj.distortion_k.tolist(),
             "converged": adj.converged,
             "iterations": adj.iterations,
             "status": adj.status,
-            "cost_history": adj.cost_history,
-            "runtime_s": self.runtime_s,
-            "focal_px": adj.problem.intrinsics.focal_px,
-            "principal_px": list(adj.problem.intrinsics.principal_px),
-            "model_selection": self.model_selection,
+            "reliable": self.reliable,
+            "warnings": list(self.warnings),
+            "details": {
+                "focal_px": adj.problem.intrinsics.focal_px,
+                "principal_px": list(adj.problem.intrinsics.principal_px),
+                "focal_source": self.focal_source,
+                "start": self.start,
+                "model_selection": self.model_selection,
+                "cost_history": adj.cost_history,
+            },
         }
 
 
-def reconstruct_curvature_perspective(observations_px, intrinsics, method: str = "persp-caba-ldu",
-                                      distortion_model="auto", rho: float = 1.0,
-                                      max_iterations: int = 200) -> PerspectiveCurvatureResult:
-    """Run the calibrated perspective pipeline (beyond the paper); see :mod:`retinalib.sfm.perspective`.
+def validate_tracks(observations_px, names=None, complete: bool = False, image_size=None) -> np.ndarray:
+    """Return observations (v, n, 2) after checks; NaN marks a point not seen in a view.
 
-    ``distortion_model`` is 1..5 or ``"auto"``: every model of table I is fitted and the one
-    with the lowest BIC of the reprojection residuals kept (notebook 03 shows BIC finds the
-    true model where the paper's e2 does not).
+    Each point must be seen in at least two views and each view must see at least six
+    points; with ``complete`` (the affine methods) every point in every view. Two views
+    with identical coordinates for every common point are refused (the same image twice).
+    With ``image_size`` every observation must lie inside the image.
     """
-    from retinalib.sfm.perspective import curvature_with_uncertainty, perspective_adjust
+    obs = np.asarray(observations_px, float)
+    if obs.ndim != 3 or obs.shape[2] != 2:
+        raise InputError(f"observations: expected an array (views, points, 2), got shape {obs.shape}")
+    v, n, _ = obs.shape
+    names = [str(i) for i in range(v)] if names is None else [str(x) for x in names]
+    if v < 2 or n < 6:
+        raise InputError(f"observations: need at least 2 views and 6 points, got {v} x {n}")
+    finite = np.isfinite(obs)
+    half = finite[..., 0] != finite[..., 1]
+    if half.any() or np.isinf(obs).any():
+        i, j = np.argwhere(half | np.isinf(obs).any(axis=2))[0]
+        raise InputError(f"observations: image {names[i]}, point {j}: coordinates must both be finite numbers "
+                         "(or both NaN for a point not seen)")
+    visible = finite[..., 0]
+    if complete and not visible.all():
+        i, j = np.argwhere(~visible)[0]
+        raise InputError(f"point {j} is missing from image {names[i]} ({int((~visible).sum())} missing "
+                         "observations): the affine methods need every point in every image; the persp methods "
+                         "accept incomplete tracks")
+    seen = visible.sum(axis=0)
+    if (seen < 2).any():
+        j = int(np.flatnonzero(seen < 2)[0])
+        raise InputError(f"point {j} is seen in {int(seen[j])} image(s); every point must be seen in at least 2")
+    per_view = visible.sum(axis=1)
+    if (per_view < MIN_VIEW_POINTS).any():
+        i = int(np.flatnonzero(per_view < MIN_VIEW_POINTS)[0])
+        raise InputError(f"image {names[i]} sees {int(per_view[i])} points; at least {MIN_VIEW_POINTS} are needed")
+    if image_size is not None:
+        w, h = image_size
+        x, y = obs[..., 0], obs[..., 1]
+        with np.errstate(invalid="ignore"):
+            outside = visible & ((x < -0.5) | (x > w - 0.5) | (y < -0.5) | (y > h - 0.5))
+        if outside.any():
+            i, j = np.argwhere(outside)[0]
+            raise InputError(f"image {names[i]}, point {j}: ({obs[i, j, 0]:.6g}, {obs[i, j, 1]:.6g}) lies outside the "
+                             f"{w} x {h} image ({int(outside.sum())} such observations)")
+    for a in range(v):
+        for b in range(a + 1, v):
+            common = visible[a] & visible[b]
+            if common.sum() >= MIN_VIEW_POINTS and np.array_equal(obs[a, common], obs[b, common]):
+                raise InputError(f"images {names[a]} and {names[b]} have identical coordinates for all "
+                                 f"{int(common.sum())} common points: the same image given twice?")
+    return obs
+
+
+MIN_VIEW_POINTS = 6
+
+
+def _subset(visible: np.ndarray, limit: int) -> np.ndarray:
+    """Return evenly spaced point indices (all if few) keeping every view at >= 12 points."""
+    n = visible.shape[1]
+    if n <= limit:
+        return np.arange(n)
+    idx = np.unique(np.linspace(0, n - 1, limit).astype(int))
+    if (visible[:, idx].sum(axis=1) < 12).any():
+        return np.arange(n)
+    return idx
+
+
+def _select_start(obs, intrinsics, method, rho, max_iterations, names):
+    """Return (best start geometry, fitted result on the selection points, hypothesis report)."""
+    from retinalib.sfm.initialization import StartGeometry, data_driven_start, relief_hypotheses, triangulate
+    from retinalib.sfm.perspective import adjust_from, curvature_with_uncertainty
+
+    visible = np.isfinite(obs).all(axis=2)
+    uv = intrinsics.frame.normalise(np.where(visible[..., None], obs, 0.0))
+    start = data_driven_start(uv, visible, intrinsics.focal_px, names)
+    candidates = [start] + relief_hypotheses(start, uv, visible, RELIEF_FACTORS, names)
+    sub = _subset(visible, MAX_SELECTION_POINTS)
+    select_method = "persp" if method == "persp" else "persp-caba"
+    report, fits = [], []
+    for cand in candidates:
+        geom = StartGeometry(cand.rotations, cand.centers, cand.points[sub], cand.reference_pair, {}, [], cand.name)
+        try:
+            fit = adjust_from(obs[:, sub], intrinsics, geom, select_method, None, rho, max_iterations)
+            curv = curvature_with_uncertainty(fit)
+            report.append({"name": cand.name, "cost": float(fit.cost_history[-1]),
+                           "reprojection_rms_px": fit.reprojection_rms_px,
+                           "curvature_deg": float(curv["curvature"].largest_deg),
+                           "sigma_deg": None if curv["sigma_deg"] is None else curv["sigma_deg"]["largest_chord"],
+                           "converged": bool(fit.converged)})
+            fits.append(fit)
+        except (InputError, np.linalg.LinAlgError) as exc:
+            report.append({"name": cand.name, "cost": float("nan"), "error": str(exc)})
+            fits.append(None)
+    costs = [r["cost"] if np.isfinite(r["cost"]) else np.inf for r in report]
+    best = int(np.argmin(costs))
+    if not np.isfinite(costs[best]):
+        raise InputError("no start led to a solution: " + report[0].get("error", "bundle adjustment failed"))
+    fit = fits[best]
+    # all points from the selected cameras (exact for exact data)
+    pts = triangulate(uv, visible, fit.rotations, fit.centers_mm)
+    if not np.isfinite(pts).all():
+        pts = candidates[best].points
+    geometry = StartGeometry(fit.rotations, fit.centers_mm, pts, start.reference_pair, start.pair_parallax_deg,
+                             start.registration_order, candidates[best].name)
+    info = {**start.as_dict(), "reference_pair": [names[i] for i in start.reference_pair],
+            "registration_order": [names[i] for i in start.registration_order],
+            "selection_points": int(len(sub)), "selection_method": select_method,
+            "hypotheses": report, "selected": report[best]["name"]}
+    return geometry, info, report, report[best]
+
+
+def _length_scale(adj, metric: MetricScale | None, names, unit_views):
+    """Return (scale from solution units, unit name, d(scale)/d(global params) or None) of the result's lengths."""
+    prob = adj.problem
+    nv = adj.rotations.shape[0]
+    grad = np.zeros(prob.n_global)
+
+    def centre_slice(i):
+        return slice(6 * i + 3, 6 * i + 6)
+
+    if metric is None:
+        a, b = unit_views
+        d = adj.centers_mm[b] - adj.centers_mm[a]
+        length = float(np.linalg.norm(d))
+        unit = (f"reference baseline (the distance between the projection centres of images {names[a]} and "
+                f"{names[b]}); no metric scale was given")
+        scale = 1.0 / length
+        grad[centre_slice(b)] = -d / length**3
+        grad[centre_slice(a)] = d / length**3
+        return scale, unit, grad
+    for v in metric.views:
+        if v >= nv:
+            raise InputError(f"metric scale refers to view {v}, but there are {nv} views")
+    if metric.kind == "baseline":
+        a, b = metric.views
+        d = adj.centers_mm[b] - adj.centers_mm[a]
+        length = float(np.linalg.norm(d))
+        if length <= 1e-9 * max(np.ptp(adj.centers_mm), 1e-300):
+            raise InputError(f"metric scale: images {names[a]} and {names[b]} share a projection centre, their "
+                             "baseline cannot set the scale")
+        scale = metric.value_mm / length
+        grad[centre_slice(b)] = -metric.value_mm * d / length**3
+        grad[centre_slice(a)] = metric.value_mm * d / length**3
+        return scale, "mm", grad
+    if adj.sphere is None:
+        raise InputError("metric scale camera_distance needs the sphere of persp-caba or persp-caba-ldu")
+    (i,) = metric.views
+    d = adj.centers_mm[i] - adj.sphere[:3]
+    length = float(np.linalg.norm(d))
+    scale = metric.value_mm / length
+    grad[centre_slice(i)] = -metric.value_mm * d / length**3
+    grad[prob.n_global - 4:prob.n_global - 1] = metric.value_mm * d / length**3
+    return scale, "mm", grad
+
+
+def reconstruct_curvature_perspective(observations_px, intrinsics, method: str = "persp-caba-ldu",
+                                      distortion_model="auto", rho: float = 1.0, max_iterations: int = 200,
+                                      metric: MetricScale | None = None, view_names=None,
+                                      focal_source: str = "given", assumptions=()) -> PerspectiveCurvatureResult:
+    """Run the calibrated perspective pipeline (beyond the paper) from the data alone.
+
+    ``observations_px`` (v, n, 2), NaN where a point is not seen (each point in >= 2 views,
+    any number of views >= 2). Steps: remove the calibrated distortion if ``intrinsics``
+    has one (``distortion_source: "calibration"``); a start from the data
+    (:mod:`retinalib.sfm.initialization`) and its relief alternatives, each adjusted on up
+    to ``MAX_SELECTION_POINTS`` points, the lowest cost kept; the full adjustment
+    (:mod:`retinalib.sfm.perspective`) with the sphere prior and, for ``persp-caba-ldu``,
+    the distortion model ``distortion_model`` (1..5, or ``"auto"``: no distortion and the
+    five models of table I compared by BIC of the reprojection residuals; with a
+    calibrated distortion ``"auto"`` estimates none). Lengths are in mm only with a
+    ``metric`` scale; otherwise in units of the distance between the first two views'
+    projection centres. ``reliable`` and ``warnings`` come from :mod:`retinalib.reliability`
+    (``assumptions``: informational warnings to add, such as an assumed focal length).
+    """
+    from retinalib import reliability as rl
+    from retinalib.sfm.perspective import adjust_from, curvature_with_uncertainty
 
     t0 = time.perf_counter()
     if method not in PERSPECTIVE_PIPELINE_METHODS:
         raise InputError(f"method must be one of {', '.join(PERSPECTIVE_PIPELINE_METHODS)}, got {method!r}")
-    obs = validate_observations(observations_px)
+    if distortion_model != "auto" and distortion_model not in (None, 1, 2, 3, 4, 5):
+        raise InputError(f"distortion_model must be 1..5, 'auto' or None, got {distortion_model!r}")
+    obs = validate_tracks(observations_px, view_names)
+    v = obs.shape[0]
+    names = [str(i) for i in range(v)] if view_names is None else [str(x) for x in view_names]
+    distortion_source = "none"
+    if intrinsics.has_distortion:
+        obs = intrinsics.undistort_pixels(obs)
+        distortion_source = "calibration"
+    if method != "persp-caba-ldu":
+        models = [None]
+    elif distortion_model == "auto":
+        models = [None] if distortion_source == "calibration" else list(AUTO_DISTORTION_MODELS)
+    else:
+        models = [distortion_model]
+    if any(m is not None for m in models):
+        distortion_source = "calibration + estimated" if distortion_source == "calibration" else "estimated"
+    geometry, start_info, hypotheses, best_hyp = _select_start(obs, intrinsics, method, rho, max_iterations, names)
+    fits = {}
+    for m in models:
+        fit_method = method if m is not None or method == "persp" else "persp-caba"
+        fits[m] = adjust_from(obs, intrinsics, geometry, fit_method, m, rho, max_iterations)
+        fits[m].method = method
     selection = None
-    if method == "persp-caba-ldu" and distortion_model == "auto":
-        fits = {m: perspective_adjust(obs, intrinsics, method, m, rho, max_iterations) for m in range(1, 6)}
-        best, selection = _select_by_bic({m: f.reprojection_rms_px for m, f in fits.items()}, obs)
+    if len(models) > 1:
+        best, selection = _select_by_bic({m: f.reprojection_rms_px for m, f in fits.items()},
+                                         2 * fits[models[0]].problem.n_observations)
         adj = fits[best]
     else:
-        adj = perspective_adjust(obs, intrinsics, method, None if distortion_model == "auto" else distortion_model,
-                                 rho, max_iterations)
+        adj = fits[models[0]]
+    if adj.distortion_model is None and distortion_source == "estimated":
+        distortion_source = "none (no distortion model fitted better by BIC)"
     info = curvature_with_uncertainty(adj)
     e2 = surface_error(adj.points, info["center"], info["radius"])
+    unit_views = (0, 1)
+    scale, unit, grad = _length_scale(adj, metric, names, unit_views)
+    radius_sigma = None
+    if adj.sphere is not None:
+        cov = adj.global_covariance()
+        g_r = grad * float(adj.sphere[3])
+        g_r[adj.problem.n_global - 1] += scale
+        radius_sigma = float(np.sqrt(max(g_r @ cov @ g_r, 0.0)))
+    # reliability
+    pred, _ = adj.problem.predict(adj.problem.pack(adj.rotations, adj.centers_mm, adj.distortion_k[adj.problem.k_index],
+                                                   adj.sphere), adj.points)
+    structure = rl.residual_structure(obs, pred - adj.problem.obs, adj.problem.visible)
+    sigma_l = None if info["sigma_deg"] is None else info["sigma_deg"]["largest_chord"]
+    best_hyp = {**best_hyp}
+    findings = [rl.check_convergence(adj.converged, adj.status, adj.iterations),
+                rl.check_residual_structure(structure),
+                rl.check_curvature_range(info["curvature"].largest_deg),
+                rl.check_interval(info["curvature"].largest_deg, sigma_l),
+                rl.check_competing_minima(hypotheses, best_hyp, best_hyp.get("sigma_deg"), adj.residual_sigma_px)]
+    findings += [rl.Finding("assumption", a, critical=False) for a in assumptions]
+    reliable, warnings_ = rl.summarise(findings)
+    start_info["residual_structure"] = structure
     return PerspectiveCurvatureResult(adj, info, e2, tuple(intrinsics.image_size), float(rho),
-                                      time.perf_counter() - t0, selection)
+                                      time.perf_counter() - t0, unit, scale, metric is not None, start_info,
+                                      distortion_source, focal_source, radius_sigma, selection, reliable, warnings_)

@@ -50,14 +50,75 @@ class Intrinsics:
     focal_px: float
     principal_px: tuple[float, float]
     image_size: tuple[int, int]
+    #: OpenCV distortion coefficients (k1, k2, p1, p2[, k3[, k4, k5, k6]]) measured by calibration, if any
+    dist_coeffs: tuple[float, ...] | None = None
+    #: the calibration's own camera matrix (fx, fy may differ by up to 1 %), used to undistort
+    camera_matrix: tuple[tuple[float, ...], ...] | None = None
 
     def __post_init__(self):
         w, h = self.image_size
         if not (np.isfinite(self.focal_px) and self.focal_px > 0):
             raise InputError(f"calibration: focal length must be a positive number, got {self.focal_px}")
+        if not 0.05 * max(w, h) <= self.focal_px <= 1000.0 * max(w, h):
+            raise InputError(f"focal length {self.focal_px:g} px is not plausible for a {w} x {h} image "
+                             f"(expected {0.05 * max(w, h):g} to {1000.0 * max(w, h):g} px, a field of view "
+                             "between about 0.06 and 170 degrees)")
         cx, cy = self.principal_px
         if not (-0.5 <= cx <= w - 0.5 and -0.5 <= cy <= h - 0.5):
             raise InputError(f"calibration: principal point ({cx}, {cy}) lies outside the {w} x {h} image")
+        if self.dist_coeffs is not None:
+            k = np.asarray(self.dist_coeffs, float)
+            if k.ndim != 1 or k.size not in (4, 5, 8) or not np.isfinite(k).all():
+                raise InputError(f"calibration: dist_coeffs must be 4, 5 or 8 finite numbers (OpenCV's k1, k2, p1, "
+                                 f"p2[, k3[, k4, k5, k6]]), got {self.dist_coeffs}")
+            object.__setattr__(self, "dist_coeffs", tuple(float(v) for v in k))
+
+    @property
+    def has_distortion(self) -> bool:
+        return self.dist_coeffs is not None and any(v != 0.0 for v in self.dist_coeffs)
+
+    @property
+    def distortion_kc(self) -> np.ndarray:
+        """Return the calibration's distortion as the project's kc1..kc5 (radial k1, k2, k3; tangential p1, p2).
+
+        OpenCV orders its coefficients k1, k2, p1, p2, k3 and normalises by the focal length,
+        as :mod:`retinalib.sfm.distortion` does, so the mapping is a reordering (exact for
+        square pixels; the rational terms k4..k6, if any, have no kc counterpart).
+
+        >>> Intrinsics(1000.0, (499.5, 499.5), (1000, 1000), (0.1, -0.2, 0.01, 0.02, 0.3)).distortion_kc.tolist()
+        [0.1, -0.2, 0.3, 0.01, 0.02]
+        """
+        k = np.zeros(8)
+        if self.dist_coeffs is not None:
+            k[:len(self.dist_coeffs)] = self.dist_coeffs
+        return np.array([k[0], k[1], k[4], k[2], k[3]])
+
+    def undistort_pixels(self, observations_px: np.ndarray) -> np.ndarray:
+        """Return observations (..., 2) with the calibrated distortion removed, on this square-pixel camera.
+
+        Uses OpenCV's own model and iterative inversion (``undistortPointsIter``, to 1e-12)
+        with the calibration's camera matrix, then re-projects with ``focal_px`` and
+        ``principal_px``; NaN (missing) entries stay NaN.
+        """
+        import cv2
+
+        obs = np.asarray(observations_px, float)
+        if not self.has_distortion:
+            return obs.copy()
+        k_cam = np.asarray(self.camera_matrix if self.camera_matrix is not None else self._matrix(), float)
+        flat = obs.reshape(-1, 2)
+        ok = np.isfinite(flat).all(axis=1)
+        out = np.full_like(flat, np.nan)
+        if ok.any():
+            criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-14)
+            und = cv2.undistortPointsIter(flat[ok].reshape(-1, 1, 2), k_cam, np.asarray(self.dist_coeffs), None,
+                                          self._matrix(), criteria)
+            out[ok] = und.reshape(-1, 2)
+        return out.reshape(obs.shape)
+
+    def _matrix(self) -> np.ndarray:
+        (cx, cy), f = self.principal_px, self.focal_px
+        return np.array([[f, 0.0, cx], [0.0, f, cy], [0.0, 0.0, 1.0]])
 
     @property
     def frame(self) -> DistortionFrame:
@@ -81,16 +142,26 @@ class Intrinsics:
             data = json.loads(path.read_text())
         except (OSError, ValueError) as exc:
             raise InputError(f"{path}: cannot read calibration JSON ({exc})") from None
+        if not isinstance(data, dict):
+            raise InputError(f"{path}: calibration JSON must be an object with 'camera_matrix' or 'focal_px'")
+        k = None
         try:
             if "camera_matrix" in data:
                 k = np.asarray(data["camera_matrix"], float)
-                if k.shape != (3, 3):
-                    raise InputError(f"{path}: camera_matrix must be 3 x 3, got shape {k.shape}")
+                if k.shape != (3, 3) or not np.isfinite(k).all():
+                    raise InputError(f"{path}: camera_matrix must be 3 x 3 finite numbers, got {data['camera_matrix']}")
                 fx, fy, cx, cy = k[0, 0], k[1, 1], k[0, 2], k[1, 2]
             else:
                 fx = fy = float(data["focal_px"])
                 cx, cy = (float(v) for v in data["principal_px"])
-            size = tuple(int(v) for v in data.get("image_size", image_size or ()))
+            size = data.get("image_size", image_size)
+            size = () if size is None else tuple(size)
+            if any(isinstance(v, bool) or not float(v).is_integer() or v <= 0 for v in size):
+                raise InputError(f"{path}: image_size must be two positive integers, got {list(size)}")
+            size = tuple(int(v) for v in size)
+            dist = data.get("dist_coeffs")
+            if dist is not None:
+                dist = tuple(float(v) for v in np.asarray(dist, float).ravel())
         except (KeyError, TypeError, ValueError) as exc:
             raise InputError(f"{path}: calibration needs 'camera_matrix' or 'focal_px' and 'principal_px' "
                              f"({exc.__class__.__name__}: {exc})") from None
@@ -102,7 +173,11 @@ class Intrinsics:
         if not (fx > 0 and fy > 0) or abs(fx - fy) > 0.01 * max(fx, fy):
             raise InputError(f"{path}: focal lengths fx = {fx}, fy = {fy}: need positive, square pixels "
                              "(within 1 %)")
-        return cls(0.5 * (fx + fy), (cx, cy), size)
+        try:
+            return cls(0.5 * (fx + fy), (cx, cy), size, dist,
+                       None if k is None else tuple(tuple(float(v) for v in row) for row in k))
+        except InputError as exc:
+            raise InputError(f"{path}: {exc}") from None
 
 
 def _skew(p: np.ndarray) -> np.ndarray:
@@ -155,12 +230,15 @@ class PerspectiveProblem:
     """Residuals and analytic normal equations of calibrated perspective bundle adjustment."""
 
     def __init__(self, observations_px, intrinsics: Intrinsics, method: str = "persp", distortion_model=None,
-                 rho: float = 1.0, depth_mm: float = 17.0):
+                 rho: float = 1.0, depth: float = 17.0, gauge: tuple[int, int, int] = (0, 1, 0)):
         if method not in PERSPECTIVE_METHODS:
             raise InputError(f"method must be one of {', '.join(PERSPECTIVE_METHODS)}, got {method!r}")
         if rho < 0 or not np.isfinite(rho):
             raise InputError(f"rho must be a finite number >= 0, got {rho}")
-        self.obs = np.asarray(observations_px, float)
+        obs = np.asarray(observations_px, float)
+        self.visible = np.isfinite(obs).all(axis=2)  # (v, n): missing observations are NaN
+        self.obs = np.where(self.visible[..., None], obs, 0.0)
+        self.n_observations = int(self.visible.sum())
         self.n_views, self.n_points = self.obs.shape[:2]
         self.intrinsics = intrinsics
         self.frame = intrinsics.frame
@@ -169,11 +247,13 @@ class PerspectiveProblem:
         self.k_index = list(model_indices(self.model)) if self.model else []
         self.n_k = len(self.k_index)
         self.use_prior = method != "persp"
-        self.prior_weight = np.sqrt(rho) * intrinsics.focal_px / depth_mm
+        self.prior_weight = np.sqrt(rho) * intrinsics.focal_px / depth
         self.n_global = N_POSE * self.n_views + self.n_k + (N_SPHERE if self.use_prior else 0)
+        fixed_view, scale_view, scale_axis = gauge
         free = np.ones(self.n_global, bool)
-        free[:N_POSE] = False  # camera 0
-        free[N_POSE + 3] = False  # camera 1: x of its centre (scale)
+        free[N_POSE * fixed_view:N_POSE * (fixed_view + 1)] = False  # the reference view's pose
+        free[N_POSE * scale_view + 3 + scale_axis] = False  # one coordinate of another centre (scale)
+        self.gauge = (int(fixed_view), int(scale_view), int(scale_axis))
         self.free = free
         self.free_index = np.flatnonzero(free)
 
@@ -218,7 +298,7 @@ class PerspectiveProblem:
 
     def residuals(self, g, points) -> np.ndarray:
         pred, _ = self.predict(g, points)
-        r = (pred - self.obs).reshape(-1)
+        r = (pred - self.obs)[self.visible].reshape(-1)
         if not self.use_prior:
             return r
         sphere = self.unpack(g)[3]
@@ -230,8 +310,9 @@ class PerspectiveProblem:
         return 0.5 * float(r @ r)
 
     def reprojection_rms_px(self, g, points) -> float:
+        """Return the RMS over observations of the reprojection error (pixels, x and y together)."""
         pred, _ = self.predict(g, points)
-        return float(np.sqrt(np.mean(np.sum((pred - self.obs) ** 2, axis=-1))))
+        return float(np.sqrt(np.mean(np.sum((pred - self.obs) ** 2, axis=-1)[self.visible])))
 
     def normal_equations(self, g, points) -> NormalEquations:
         """Return J^T J and J^T r split for the Schur complement (analytic Jacobians)."""
@@ -241,7 +322,9 @@ class PerspectiveProblem:
         z = pc[..., 2]
         uv = pc[..., :2] / z[..., None]
         ud, jd, jk = distortion_jacobians(uv, k, self.k_index, with_value=True)
-        r = self.frame.to_pixels(ud) - self.obs
+        vis = self.visible[..., None]
+        r = np.where(vis, self.frame.to_pixels(ud) - self.obs, 0.0)
+        jd = jd * vis[..., None]  # a missing observation has no residual: zero rows
         f = self.frame.scale_px
         dudp = np.zeros((v, n, 2, 3))  # d(uv)/d(camera point)
         dudp[..., 0, 0] = dudp[..., 1, 1] = 1.0 / z
@@ -250,7 +333,7 @@ class PerspectiveProblem:
         a = f * np.matmul(jd, dudp)  # d(pixel)/d(camera point), (v, n, 2, 3)
         j_x = np.matmul(a, rotations[:, None])  # d/dX
         j_cam = np.concatenate([-np.matmul(a, _skew(pc)), -j_x], axis=3)  # d/d(omega), d/d(center)
-        jk = f * jk
+        jk = f * jk * vis[..., None]
         big_p = self.n_global
         u = np.zeros((big_p, big_p))
         gc = np.zeros(big_p)
@@ -306,6 +389,19 @@ class PerspectiveResult:
     problem: PerspectiveProblem
     normal_equations: NormalEquations
 
+    def global_covariance(self) -> np.ndarray:
+        """Return the covariance of the global parameters (poses, distortion, sphere), zero on the gauge.
+
+        ``sigma^2 S^-1`` with S the undamped Schur complement of the points; see :meth:`covariance`.
+        """
+        ne, prob = self.normal_equations, self.problem
+        v_inv = np.linalg.inv(ne.vblk)
+        reduced, _ = ne.coupling.schur(v_inv, ne.gp)
+        free = prob.free_index
+        s_inv = np.zeros((prob.n_global, prob.n_global))
+        s_inv[np.ix_(free, free)] = np.linalg.pinv((ne.u - reduced)[np.ix_(free, free)], rcond=1e-14)
+        return self.residual_sigma_px ** 2 * s_inv
+
     def covariance(self, point_indices) -> np.ndarray:
         """Return the joint covariance of the given points (3 each) and the sphere (c, R) at the solution.
 
@@ -342,39 +438,37 @@ class PerspectiveResult:
         return self.residual_sigma_px ** 2 * cov
 
 
-def nominal_start(observations_px, intrinsics: Intrinsics, nominal=None):
-    """Return (rotations, centres, points, sphere) of the flat start at the nominal ETDRS geometry."""
-    from retinalib.synthetic.scene import SceneConfig, etdrs_cameras
+def _sphere_start(points) -> np.ndarray:
+    """Return (cx, cy, cz, R) of the linear sphere fit (eq. 17-20) as the prior's start."""
+    from retinalib.surface.fit import fit_sphere_reference
 
-    nominal = nominal or SceneConfig()
+    fit = fit_sphere_reference(points)
+    return np.array([*fit.center, fit.radius])
+
+
+def adjust_from(observations_px, intrinsics: Intrinsics, start, method: str = "persp-caba-ldu",
+                distortion_model: int | None = None, rho: float = 1.0, max_iterations: int = 200,
+                k_start=None) -> PerspectiveResult:
+    """Run calibrated perspective bundle adjustment from ``start`` (a :class:`StartGeometry`).
+
+    The gauge holds the reference pair's first view and the largest coordinate of the
+    second view's centre (so the reference baseline stays the unit of length).
+    """
+    a, b = start.reference_pair
+    axis = int(np.argmax(np.abs(start.centers[b] - start.centers[a])))
     obs = np.asarray(observations_px, float)
-    if obs.shape[0] != 2 * nominal.n_fields:
-        raise InputError(f"the nominal ETDRS start has {2 * nominal.n_fields} views (F1A, F1B, F2A, F2B for two "
-                         f"fields), the correspondences {obs.shape[0]}")
-    cams = etdrs_cameras(nominal)
-    rotations = np.stack([c.rotation for c in cams])
-    centers = np.stack([c.center_mm for c in cams])
-    depth = nominal.nodal_offset_mm + nominal.globe_radius_mm  # camera 0 to the posterior pole
-    uv = intrinsics.frame.normalise(obs[0])
-    rays = np.concatenate([uv, np.ones((len(uv), 1))], axis=1)
-    points = centers[0] + (depth * rays) @ rotations[0]  # plane z_cam = depth in camera 0
-    sphere = np.array([0.0, 0.0, 0.0, nominal.globe_radius_mm])
-    return rotations, centers, points, sphere, depth
-
-
-def perspective_adjust(observations_px, intrinsics: Intrinsics, method: str = "persp-caba-ldu",
-                       distortion_model: int | None = None, rho: float = 1.0, max_iterations: int = 200,
-                       nominal=None) -> PerspectiveResult:
-    """Run calibrated perspective bundle adjustment from the nominal ETDRS flat start."""
-    rotations, centers, points, sphere, depth = nominal_start(observations_px, intrinsics, nominal)
-    problem = PerspectiveProblem(observations_px, intrinsics, method, distortion_model, rho, depth_mm=depth)
-    g0 = problem.pack(rotations, centers, None, sphere)
-    sol = levenberg_marquardt(problem, g0, points, max_iterations=max_iterations, keep_normal_equations=True)
+    visible = np.isfinite(obs).all(axis=2)
+    pc = np.matmul(start.points[None] - start.centers[:, None], start.rotations.transpose(0, 2, 1))
+    depth = float(np.mean(pc[..., 2][visible]))
+    problem = PerspectiveProblem(obs, intrinsics, method, distortion_model, rho, depth=depth, gauge=(a, b, axis))
+    sphere = _sphere_start(start.points) if problem.use_prior else None
+    k_free = None if k_start is None else np.asarray(k_start, float)[problem.k_index]
+    g0 = problem.pack(start.rotations, start.centers, k_free, sphere)
+    sol = levenberg_marquardt(problem, g0, start.points, max_iterations=max_iterations, keep_normal_equations=True)
     rot, cen, k, sph = problem.unpack(sol.g)
-    n_res = problem.obs.size
-    dof = max(n_res - len(problem.free_index) - 3 * problem.n_points, 1)
+    dof = max(2 * problem.n_observations - len(problem.free_index) - 3 * problem.n_points, 1)
     pred, _ = problem.predict(sol.g, sol.points)
-    sigma = float(np.sqrt(np.sum((pred - problem.obs) ** 2) / dof))
+    sigma = float(np.sqrt(np.sum(((pred - problem.obs) ** 2)[problem.visible]) / dof))
     return PerspectiveResult(method, rot, cen, sol.points, k, problem.model, None if sph is None else sph.copy(),
                              sol.cost_history, sol.iterations, sol.converged, sol.status,
                              problem.reprojection_rms_px(sol.g, sol.points), sol.runtime_s, sigma, problem,

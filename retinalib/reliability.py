@@ -1,0 +1,200 @@
+"""Checks that decide whether a curvature result can be trusted (``reliable``, ``warnings``).
+
+A curvature that is wrong but looks right is the worst output this project can give, so
+every result runs these checks. Each returns ``None`` (passed) or a :class:`Finding`: a
+short message and whether it is *critical* (the result is flagged ``reliable: false`` and
+the command line exits with code 3) or *informational* (an assumption the user should
+know about). The thresholds are listed here, in one place:
+
+=============================  =====================================================  ========
+check                          fails when                                             critical
+=============================  =====================================================  ========
+convergence                    the solver stopped on its iteration limit              yes
+residual structure             a smooth field per view explains the residuals far     yes
+                               beyond what iid noise can (F test, p < 1e-6) and its
+                               RMS exceeds 0.05 px: model misfit or a wrong minimum
+curvature range                the largest-chord curvature is below 2 or above 170    yes
+                               degrees (a collapsed or inverted reconstruction)
+interval width                 the 95 % interval is wider than the estimate itself    yes
+                               (1.96 sigma > 0.5 x curvature)
+competing minima               another start reaches a cost within the chi-square     yes
+                               noise of the best with a curvature more than 2 sigma
+                               (and 0.5 degrees) away
+upgrade conditioning (affine)  the Euclidean upgrade is flat or its camera            yes
+                               constraints leave the depth scale undetermined
+affine validity (affine)       sigma4 / sigma3 of the centred measurement matrix      yes
+                               above 0.05: the views are not affine
+focal length assumed           no focal length or calibration was given               no
+=============================  =====================================================  ========
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import stats
+
+#: p-value below which residual structure is significant.
+STRUCTURE_P_VALUE = 1e-6
+#: ... and the structured part's RMS (px) above which it matters.
+STRUCTURE_MIN_RMS_PX = 0.05
+#: Curvature (deg) outside this range means a collapsed or inverted reconstruction.
+CURVATURE_RANGE_DEG = (2.0, 170.0)
+#: The 95 % half-width may be at most this fraction of the estimate.
+MAX_RELATIVE_HALF_WIDTH = 0.5
+#: sigma4 / sigma3 of W above which the affine camera model does not hold.
+AFFINE_RATIO_LIMIT = 0.05
+#: Upgrade conditioning (sigma5 / sigma1 of the eq. 16 system) below which the depth scale is free.
+UPGRADE_CONDITIONING_LIMIT = 1e-4
+
+
+@dataclass(frozen=True)
+class Finding:
+    """One failed check: a short name, a message for people and whether it makes the result unreliable."""
+
+    check: str
+    message: str
+    critical: bool = True
+
+
+def summarise(findings) -> tuple[bool, list[str]]:
+    """Return (reliable, warnings) from a list of findings and ``None`` (passed checks).
+
+    >>> summarise([None, Finding("x", "note", critical=False)])
+    (True, ['note'])
+    """
+    found = [f for f in findings if f is not None]
+    return not any(f.critical for f in found), [f.message for f in found]
+
+
+def check_convergence(converged: bool, status: str, iterations: int):
+    if converged:
+        return None
+    return Finding("convergence", f"the solver did not converge ({status} after {iterations} iterations)")
+
+
+def _design(xy: np.ndarray) -> np.ndarray:
+    """Quadratic polynomial basis (m, 6) of image positions scaled to [-1, 1]."""
+    lo, hi = xy.min(axis=0), xy.max(axis=0)
+    u = (xy - 0.5 * (lo + hi)) / np.maximum(0.5 * (hi - lo), 1e-9)
+    x, y = u[:, 0], u[:, 1]
+    return np.stack([np.ones_like(x), x, y, x * x, x * y, y * y], axis=1)
+
+
+def residual_structure(observed_px, residuals_px, visible, n_parameters_per_point: int = 3) -> dict:
+    """Return how much of the residuals a smooth field per view explains, and its significance.
+
+    For each view, the x and y residuals are regressed on a quadratic polynomial of the
+    image position (6 terms each). Under a correct model the residuals are noise and this
+    fit explains about its share of degrees of freedom; a wrong minimum or a model misfit
+    (unmodelled distortion, non-affine views for an affine model) leaves a smooth,
+    image-wide pattern. The F statistic compares the explained and unexplained variance
+    over all views together. The noise level is the unexplained part (the level the fit
+    itself implies), so no noise level has to be given.
+
+    Returns ``{"f_statistic", "p_value", "structured_rms_px", "noise_rms_px"}``.
+    """
+    obs = np.asarray(observed_px, float)
+    res = np.asarray(residuals_px, float)
+    vis = np.asarray(visible, bool)
+    ss_fit = ss_rest = 0.0
+    df_fit = df_rest = 0
+    n_res = 0
+    for i in range(obs.shape[0]):
+        sel = vis[i]
+        m = int(sel.sum())
+        if m < 12:
+            continue
+        a = _design(obs[i, sel])
+        for c in range(2):
+            r = res[i, sel, c]
+            coef, *_ = np.linalg.lstsq(a, r, rcond=None)
+            fitted = a @ coef
+            ss_fit += float(fitted @ fitted)
+            ss_rest += float((r - fitted) @ (r - fitted))
+            df_fit += a.shape[1]
+            df_rest += m - a.shape[1]
+        n_res += 2 * m
+    # The adjustment used some residual degrees of freedom: those of the points are spread
+    # over the views; count them against the unexplained part (conservative).
+    df_rest = max(df_rest - n_parameters_per_point * obs.shape[1], 1)
+    if df_fit == 0 or ss_rest <= 0:
+        structured = float(np.sqrt(ss_fit / max(n_res, 1)))
+        return {"f_statistic": float("inf") if ss_fit > 0 else 0.0, "p_value": 0.0 if ss_fit > 0 else 1.0,
+                "structured_rms_px": structured, "noise_rms_px": 0.0}
+    f_stat = (ss_fit / df_fit) / (ss_rest / df_rest)
+    p = float(stats.f.sf(f_stat, df_fit, df_rest))
+    return {"f_statistic": float(f_stat), "p_value": p, "structured_rms_px": float(np.sqrt(ss_fit / n_res)),
+            "noise_rms_px": float(np.sqrt(ss_rest / df_rest))}
+
+
+def check_residual_structure(structure: dict):
+    if structure["p_value"] < STRUCTURE_P_VALUE and structure["structured_rms_px"] > STRUCTURE_MIN_RMS_PX:
+        return Finding("residual structure",
+                       f"reprojection residuals have an image-wide pattern of {structure['structured_rms_px']:.2f} px "
+                       f"RMS against a noise level of {structure['noise_rms_px']:.2f} px (F = "
+                       f"{structure['f_statistic']:.1f}): the model does not fit (wrong minimum, unmodelled "
+                       "distortion or a camera model that does not hold)")
+    return None
+
+
+def check_curvature_range(largest_deg: float):
+    lo, hi = CURVATURE_RANGE_DEG
+    if not np.isfinite(largest_deg) or largest_deg < lo:
+        return Finding("curvature range", f"curvature {largest_deg:.2f} deg is at or near 0: the reconstruction "
+                                          "collapsed to a plane")
+    if largest_deg > hi:
+        return Finding("curvature range", f"curvature {largest_deg:.2f} deg is at or near 180: the reconstruction "
+                                          "is inverted or degenerate")
+    return None
+
+
+def check_interval(largest_deg: float, sigma_deg):
+    if sigma_deg is None:
+        return None
+    if not np.isfinite(sigma_deg) or 1.96 * sigma_deg > MAX_RELATIVE_HALF_WIDTH * abs(largest_deg):
+        return Finding("interval width", f"the 95 % interval of the curvature (+- {1.96 * sigma_deg:.2f} deg) is "
+                                         f"too wide for the estimate {largest_deg:.2f} deg: the data barely "
+                                         "determine it")
+    return None
+
+
+def check_competing_minima(hypotheses: list[dict], best: dict, sigma_deg, residual_sigma_px: float):
+    """Flag another start that fits about as well as the best one but gives another curvature."""
+    if sigma_deg is None or not np.isfinite(sigma_deg):
+        return None
+    noise = max(residual_sigma_px, 1e-12) ** 2
+    for h in hypotheses:
+        if h["name"] == best["name"] or not np.isfinite(h.get("cost", np.nan)):
+            continue
+        close = (h["cost"] - best["cost"]) / noise < 2.0  # chi-square: 0.5 RSS in units of sigma^2
+        far = abs(h["curvature_deg"] - best["curvature_deg"]) > max(2.0 * sigma_deg, 0.5)
+        if close and far:
+            return Finding("competing minima",
+                           f"two starts fit the data almost equally well but give {best['curvature_deg']:.2f} and "
+                           f"{h['curvature_deg']:.2f} deg ({h['name']}): the curvature is ambiguous")
+    return None
+
+
+def check_upgrade(flatness: float, conditioning: float, flatness_limit: float):
+    if not np.isfinite(flatness) or flatness < flatness_limit:
+        return Finding("upgrade conditioning", f"the Euclidean upgrade collapsed the depth axis (flatness "
+                                               f"{flatness:.1e})")
+    if not np.isfinite(conditioning) or conditioning < UPGRADE_CONDITIONING_LIMIT:
+        return Finding("upgrade conditioning", f"the affine views' metric constraints leave the depth scale "
+                                               f"undetermined (conditioning {conditioning:.1e})")
+    return None
+
+
+def check_affine_validity(singular_values):
+    """Flag data whose centred measurement matrix is far from rank 3 (views not affine)."""
+    sv = np.asarray(singular_values, float)
+    if sv.size < 4 or sv[2] <= 0:
+        return None
+    ratio = float(sv[3] / sv[2])
+    if ratio > AFFINE_RATIO_LIMIT:
+        return Finding("affine validity", f"the views are not affine: sigma4/sigma3 of the measurement matrix is "
+                                          f"{ratio:.3f} (above {AFFINE_RATIO_LIMIT}); use a persp method with the "
+                                          "focal length")
+    return None
