@@ -54,7 +54,7 @@ from retinalib.pipeline import reconstruct_curvature, reconstruct_curvature_pers
 from retinalib.plotting import plot_error_curves, save_figure, save_table
 from retinalib.sfm.distortion import PAPER_DISTORTION_K
 from retinalib.sfm.factorization import measurement_matrix
-from retinalib.sfm.perspective import Intrinsics, _chord_gradient, curvature_with_uncertainty, perspective_adjust
+from retinalib.sfm.perspective import Intrinsics, _chord_gradient
 from retinalib.studies import depth_scale_profile, true_curvature
 from retinalib.synthetic.scene import SceneConfig, make_scene
 
@@ -175,8 +175,7 @@ save_figure(fig, NOTEBOOK, "error_vs_distortion", "Mean curvature error vs disto
 cov_rows = []
 for trial in tqdm(range(n_coverage), desc="coverage"):
     scene = make_scene(dataclasses.replace(eye, noise_px=1.0), SEED + trial)
-    res = perspective_adjust(scene.observations_px, intrinsics, "persp-caba-ldu", 5)
-    info = curvature_with_uncertainty(res)
+    info = reconstruct_curvature_perspective(scene.observations_px, intrinsics, "persp-caba-ldu", 5).curvature_info
     a, b = info["chords"]["largest_chord"]
     truth = np.degrees(_chord_gradient(scene.points_mm[a], scene.points_mm[b], eye.globe_radius_mm)[0])
     sigma = info["sigma_deg"]["largest_chord"]

@@ -46,8 +46,9 @@ import numpy as np
 import pyvista as pv
 
 from retinalib.imaging.correspondences import find_correspondences, overlay_png
-from retinalib.pipeline import reconstruct_curvature, reconstruct_curvature_perspective
+from retinalib.pipeline import MetricScale, reconstruct_curvature, reconstruct_curvature_perspective
 from retinalib.plotting import save_figure, save_image, save_table
+from retinalib.sfm.distortion import nominal_focal_px
 from retinalib.sfm.perspective import Intrinsics
 from retinalib.surface.curvature import curvature
 from retinalib.surface.fit import fit_sphere_reference
@@ -76,9 +77,11 @@ def ray_sphere(origin, direction, center, radius):
 # Each set is reconstructed twice: with the paper's affine CABA-LDU (the distortion model
 # chosen by BIC, as notebook 03 recommends) and with the calibrated perspective
 # persp-caba-ldu of notebook 03b (the renderer's focal length plays the calibration). The
+# perspective start comes from the images alone (essential matrix of the pair with the
+# widest parallax, then PnP); the one metric input is the stereo baseline between F1A and
+# F1B (the camera's pupil shift, known from the acquisition), so radii are in mm. The
 # fovea and disc are located once in the photograph; in a reconstruction, their view-0
-# pixels are traced onto the fitted sphere (camera 0 sits at the nominal ETDRS pose, the
-# frame of the perspective reconstruction).
+# pixels are traced from view 0's *estimated* pose onto the fitted sphere.
 
 # %%
 rows, acc_rows, fig9 = [], [], None
@@ -102,11 +105,13 @@ for name, eye, k in eyes:
     true_angle = angle_deg(lm3d[0], lm3d[1], np.zeros(3))
     lm_px = fe.project(0, lm3d)  # where fovea and disc appear in view 0
     intr = Intrinsics.centred(fe.config.focal_px, fe.config.image_size_px)
-    persp = reconstruct_curvature_perspective(corr.points_px, intr, "persp-caba-ldu")
-    center, radius = persp.curvature_info["center"], persp.curvature_info["radius"]
-    cam = fe.cameras[0]  # the nominal pose: the gauge of the perspective reconstruction
-    rays = np.concatenate([(lm_px - np.asarray(cam.principal_px)) / cam.focal_px, np.ones((2, 1))], axis=1) @ cam.rotation
-    est_lm = [ray_sphere(cam.center_mm, r, center, radius) for r in rays]
+    baseline_mm = float(np.linalg.norm(fe.cameras[1].center_mm - fe.cameras[0].center_mm))
+    persp = reconstruct_curvature_perspective(corr.points_px, intr, "persp-caba-ldu",
+                                              metric=MetricScale.baseline(baseline_mm, (0, 1)))
+    center, radius = persp.center, persp.radius  # mm, in the reconstruction's own frame
+    rot0, c0 = persp.adjustment.rotations[0], persp.length_scale * persp.adjustment.centers_mm[0]
+    rays = np.concatenate([(lm_px - np.asarray(intr.principal_px)) / intr.focal_px, np.ones((2, 1))], axis=1) @ rot0
+    est_lm = [ray_sphere(c0, r, center, radius) for r in rays]
     affine = reconstruct_curvature(corr.points_px, fe.config.image_size_px, "caba-ldu", "auto",
                                    distortion_scale_px=fe.config.focal_px, strict=False)
     rows.append({"eye": name, "semi_axes_mm": list(eye.semi_axes_mm), "distortion": bool(any(k)),
@@ -136,13 +141,13 @@ for r in rows:
 
 # %%
 persp, image0, fe0 = fig9
-center, radius = persp.curvature_info["center"], persp.curvature_info["radius"]
+center, radius = persp.center, persp.radius
 axis = persp.points.mean(axis=0) - center
 axis /= np.linalg.norm(axis)
 cap = pv.Sphere(radius=radius, center=center, direction=axis, theta_resolution=120, phi_resolution=120,
                 end_phi=35.0)
 adj = persp.adjustment
-ideal = np.matmul(cap.points - adj.centers_mm[0], adj.rotations[0].T)
+ideal = np.matmul(cap.points - persp.length_scale * adj.centers_mm[0], adj.rotations[0].T)
 uv_img = fe0.config.focal_px * ideal[:, :2] / ideal[:, 2:3] + (IMAGE_SIZE_PX - 1) / 2.0
 tcoords = np.stack([uv_img[:, 0] / (IMAGE_SIZE_PX - 1), 1.0 - uv_img[:, 1] / (IMAGE_SIZE_PX - 1)], axis=1)
 cap.active_texture_coordinates = tcoords
@@ -175,11 +180,17 @@ if user and user.exists():
     corr = find_correspondences(own, names=[str(p) for p in names])
     size = (own[0].shape[1], own[0].shape[0])
     if (user / "calib.json").exists():
-        res = reconstruct_curvature_perspective(corr.points_px, Intrinsics.from_json(user / "calib.json", size))
-    else:
-        res = reconstruct_curvature(corr.points_px, size, "caba-ldu", "auto", strict=False)
+        own_intr, assumed = Intrinsics.from_json(user / "calib.json", size), ()
+    else:  # the command line's rule: say which focal length is assumed
+        own_intr = Intrinsics.centred(nominal_focal_px(size, 30.0), size)
+        assumed = (f"no calib.json: assuming a 30-degree horizontal field of view (focal length "
+                   f"{own_intr.focal_px:.0f} px)",)
+    res = reconstruct_curvature_perspective(corr.points_px, own_intr, "persp-caba-ldu", assumptions=assumed,
+                                            view_names=["F1A", "F1B", "F2A", "F2B"])
     print(f"{user}: {corr.points_px.shape[1]} correspondences, curvature {res.curvature.vertical_deg:.1f}° / "
-          f"{res.curvature.horizontal_deg:.1f}°")
+          f"{res.curvature.horizontal_deg:.1f}°, reliable: {res.reliable}")
+    for message in res.warnings:
+        print("  warning:", message)
 else:
     print("USER_IMAGE_DIR not set: only the rendered eyes were used")
 

@@ -147,6 +147,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--n-points", type=int, default=300)
     s.add_argument("--noise-px", type=_positive_float, default=0.0)
     s.add_argument("--camera-model", choices=("perspective", "affine"), default="perspective")
+    s.add_argument("--field-of-view-deg", type=_positive_float, default=30.0,
+                   help="horizontal field of view of every view (default 30, the ETDRS field)")
     g = s.add_mutually_exclusive_group()
     g.add_argument("--distortion", nargs=5, type=float, metavar="K", help="kc1..kc5")
     g.add_argument("--paper-distortion", action="store_true", help=f"use the paper's k = {list(PAPER_DISTORTION_K)}")
@@ -420,9 +422,12 @@ def _run_synth(args) -> int:
 
     k = PAPER_DISTORTION_K if args.paper_distortion else (args.distortion or (0.0,) * 5)
     config = SceneConfig(arc_deg=args.arc_deg, n_points=args.n_points, noise_px=args.noise_px,
-                         distortion_k=tuple(k), camera_model=args.camera_model)
-    out = save_scene(make_scene(config, args.seed), args.out)
-    print(f"wrote {out / 'correspondences.csv'}, {out / 'truth_points.csv'}, {out / 'manifest.json'}")
+                         distortion_k=tuple(k), camera_model=args.camera_model,
+                         field_of_view_deg=args.field_of_view_deg)
+    scene = make_scene(config, args.seed)
+    out = save_scene(scene, args.out)
+    print(f"wrote {out / 'correspondences.csv'} (+ .json sidecar), {out / 'truth_points.csv'}, {out / 'manifest.json'};"
+          f" {scene.fraction_in_frame():.0%} of the observations lie inside the images (curvature refuses the rest)")
     return 0
 
 

@@ -279,7 +279,9 @@ PERSPECTIVE_PIPELINE_METHODS = ("persp", "persp-caba", "persp-caba-ldu")
 #: ``"auto"`` compares these models by BIC: no distortion (None) and the five of table I.
 AUTO_DISTORTION_MODELS = (None, 1, 2, 3, 4, 5)
 #: The relief factors of the alternative starts (see :func:`retinalib.sfm.initialization.relief_hypotheses`).
-RELIEF_FACTORS = (0.5, 2.0, -1.0)
+RELIEF_FACTORS = (0.5, 2.0, 4.0, -1.0)
+#: With ``"auto"`` the starts are compared under the most general model (all five coefficients).
+SELECTION_MODEL = 5
 #: Starts are compared on at most this many points (evenly spaced); the winner is then fitted on all.
 MAX_SELECTION_POINTS = 300
 
@@ -476,7 +478,7 @@ def _subset(visible: np.ndarray, limit: int) -> np.ndarray:
     return idx
 
 
-def _select_start(obs, intrinsics, method, rho, max_iterations, names):
+def _select_start(obs, intrinsics, method, rho, max_iterations, names, select_model=None):
     """Return (best start geometry, fitted result on the selection points, hypothesis report)."""
     from retinalib.sfm.initialization import StartGeometry, data_driven_start, relief_hypotheses, triangulate
     from retinalib.sfm.perspective import adjust_from, curvature_with_uncertainty
@@ -487,11 +489,13 @@ def _select_start(obs, intrinsics, method, rho, max_iterations, names):
     candidates = [start] + relief_hypotheses(start, uv, visible, RELIEF_FACTORS, names)
     sub = _subset(visible, MAX_SELECTION_POINTS)
     select_method = "persp" if method == "persp" else "persp-caba"
+    if select_model is not None:
+        select_method = "persp-caba-ldu"
     report, fits = [], []
     for cand in candidates:
         geom = StartGeometry(cand.rotations, cand.centers, cand.points[sub], cand.reference_pair, {}, [], cand.name)
         try:
-            fit = adjust_from(obs[:, sub], intrinsics, geom, select_method, None, rho, max_iterations)
+            fit = adjust_from(obs[:, sub], intrinsics, geom, select_method, select_model, rho, max_iterations)
             curv = curvature_with_uncertainty(fit)
             report.append({"name": cand.name, "cost": float(fit.cost_history[-1]),
                            "reprojection_rms_px": fit.reprojection_rms_px,
@@ -515,7 +519,7 @@ def _select_start(obs, intrinsics, method, rho, max_iterations, names):
                              start.registration_order, candidates[best].name)
     info = {**start.as_dict(), "reference_pair": [names[i] for i in start.reference_pair],
             "registration_order": [names[i] for i in start.registration_order],
-            "selection_points": int(len(sub)), "selection_method": select_method,
+            "selection_points": int(len(sub)), "selection_method": select_method, "selection_model": select_model,
             "hypotheses": report, "selected": report[best]["name"]}
     return geometry, info, report, report[best]
 
@@ -606,7 +610,12 @@ def reconstruct_curvature_perspective(observations_px, intrinsics, method: str =
         models = [distortion_model]
     if any(m is not None for m in models):
         distortion_source = "calibration + estimated" if distortion_source == "calibration" else "estimated"
-    geometry, start_info, hypotheses, best_hyp = _select_start(obs, intrinsics, method, rho, max_iterations, names)
+    # Starts are compared with distortion when it is estimated: radial distortion can mimic a flatter
+    # or deeper retina, so a comparison without it may prefer the wrong relief.
+    estimated = [m for m in models if m is not None]
+    select_model = None if not estimated else (SELECTION_MODEL if len(estimated) > 1 else estimated[0])
+    geometry, start_info, hypotheses, best_hyp = _select_start(obs, intrinsics, method, rho, max_iterations, names,
+                                                               select_model)
     fits = {}
     for m in models:
         fit_method = method if m is not None or method == "persp" else "persp-caba"

@@ -340,7 +340,13 @@ def inside_frame(uv: np.ndarray, image_size: tuple[int, int]) -> np.ndarray:
 def back_project_to_sphere(cam: Camera, uv: np.ndarray, geometry: EyeGeometry, dist: Sequence[float]) -> np.ndarray:
     """Points of the globe seen at pixels ``uv`` (forward ray-sphere hit)."""
     uv = np.asarray(uv, float).reshape(-1, 1, 2)
-    xn = cv2.undistortPoints(uv, geometry.camera_matrix, np.asarray(dist, float).reshape(5, 1)).reshape(-1, 2)
+    K, D = geometry.camera_matrix, np.asarray(dist, float).reshape(5, 1)
+    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-10)
+    try:  # OpenCV 5: undistortPoints takes the criteria (4.x: undistortPointsIter)
+        xn = cv2.undistortPoints(uv, K, D, criteria=criteria)
+    except (TypeError, cv2.error):
+        xn = cv2.undistortPointsIter(uv, K, D, None, None, criteria)
+    xn = xn.reshape(-1, 2)
     rays_cv = np.column_stack([xn, np.ones(len(xn))])
     rays = rays_cv @ cam.R_cv  # world directions (R_cv^T r)
     rays /= np.linalg.norm(rays, axis=1, keepdims=True)

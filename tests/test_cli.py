@@ -21,7 +21,7 @@ def _write_csv(path, rows, header="point_id,image_id,x,y"):
 
 @pytest.fixture
 def good_rows():
-    scene = make_scene(SceneConfig(camera_model="affine", arc_deg=60.0, n_points=20), seed=0)
+    scene = make_scene(SceneConfig(camera_model="affine", arc_deg=60.0, n_points=20, field_of_view_deg=60.0), seed=0)
     return observations_to_rows(scene.observations_px)
 
 
@@ -30,7 +30,7 @@ def _planar_rows(collinear=False):
     pts = rng.normal(size=(12, 3)) * [100, 100, 0]  # z = 0: coplanar
     if collinear:
         pts[:, 1] = 0.5 * pts[:, 0]
-    cams = rng.normal(size=(4, 2, 3))
+    cams = 0.5 * rng.normal(size=(4, 2, 3))  # keeps every point inside a 1000 x 1000 image
     rows = []
     for j, p in enumerate(pts):
         for i, a in enumerate(cams):
@@ -48,6 +48,10 @@ def _bad_inputs(good):
         "duplicate": (good + [good[5]], header_ok, "duplicate observation"),
         "few_points": ([r for r in good if r[0] < 5], header_ok, "at least 6"),
         "one_image": ([r for r in good if r[1] == 0], header_ok, "at least 2"),
+        "separator": ([good[0][:2] + ("1_000", good[0][3])] + good[1:], header_ok, "'1_000' is not a number"),
+        "huge": ([good[0][:2] + ("1e300", good[0][3])] + good[1:], header_ok, "line 2: point_id=0 in image_id=0"),
+        "same_image": ([(p, i, *next(r[2:] for r in good if r[0] == p and r[1] == 0)) for p, i, *_ in good],
+                       header_ok, "identical coordinates"),
         "non_numeric": ([good[0][:2] + ("abc", good[0][3])] + good[1:], header_ok, "'abc' is not a number"),
         "wrong_column": (good, "point_id,image_id,x,z", "missing column(s) 'y'"),
         "missing_column": ([r[:3] for r in good], "point_id,image_id,x", "missing column(s) 'y'"),
@@ -59,7 +63,7 @@ def _bad_inputs(good):
 
 @pytest.mark.parametrize("case", ["missing_point", "nan", "inf", "duplicate", "few_points", "one_image",
                                   "non_numeric", "wrong_column", "missing_column", "coplanar", "collinear",
-                                  "empty"])
+                                  "empty", "separator", "huge", "same_image"])
 def test_bad_input_is_one_line_exit_2_and_no_output(case, good_rows, tmp_path, capsys):
     path = tmp_path / "corr.csv"
     if case == "empty":
@@ -69,7 +73,7 @@ def test_bad_input_is_one_line_exit_2_and_no_output(case, good_rows, tmp_path, c
         rows, header, expect = _bad_inputs(good_rows)[case]
         _write_csv(path, rows, header)
     out = tmp_path / "out"
-    code = main(["curvature", str(path), "--image-size", "1000", "1000", "--out", str(out)])
+    code = main(["curvature", str(path), "--image-size", "1000", "1000", "--method", "caba", "--out", str(out)])
     err = capsys.readouterr().err
     assert code == 2
     assert err.count("\n") == 1 and err.startswith("retinalib: error: ")
@@ -81,7 +85,8 @@ def test_error_names_line_and_column(good_rows, tmp_path, capsys):
     rows = list(good_rows)
     rows[3] = rows[3][:3] + ("1.2.3",)
     path = _write_csv(tmp_path / "c.csv", rows)
-    assert main(["curvature", str(path), "--image-size", "1000", "1000", "--out", str(tmp_path / "o")]) == 2
+    assert main(["curvature", str(path), "--image-size", "1000", "1000", "--method", "caba",
+                 "--out", str(tmp_path / "o")]) == 2
     assert "line 5, column 'y'" in capsys.readouterr().err
 
 
@@ -94,8 +99,11 @@ def test_curvature_writes_result_and_points(good_rows, tmp_path, capsys):
     stored = json.loads((out / "result.json").read_text())
     assert printed == stored
     for key in ("method", "distortion_model", "n_views", "n_points", "radius", "center", "curvature_deg",
-                "surface_error", "reprojection_rms_px", "distortion_k", "converged", "iterations", "runtime_s"):
+                "surface_error", "reprojection_rms_px", "distortion_k", "converged", "iterations", "reliable",
+                "warnings", "length_unit"):
         assert key in stored
+    assert "runtime_s" not in stored and json.loads((out / "timing.json").read_text())["runtime_s"] > 0
+    assert stored["reliable"] is True and stored["warnings"] == [] and "mm" not in json.dumps(stored)
     assert stored["n_views"] == 4 and stored["n_points"] == 20
     assert 55.0 < stored["curvature_deg"]["largest_chord"] < 60.5
     pts = np.loadtxt(out / "points.csv", delimiter=",", skiprows=1)
@@ -106,7 +114,17 @@ def test_curvature_writes_result_and_points(good_rows, tmp_path, capsys):
 def test_image_size_from_sidecar(good_rows, tmp_path, capsys):
     path = _write_csv(tmp_path / "c.csv", good_rows)
     (tmp_path / "c.json").write_text(json.dumps({"image_size": [1000, 1000]}))
-    assert main(["curvature", str(path), "--out", str(tmp_path / "o")]) == 0
+    assert main(["curvature", str(path), "--method", "caba", "--out", str(tmp_path / "o")]) == 0
+
+
+@pytest.mark.parametrize("size,message", [([1000.5, 1000], "two positive integers"), ([True, 1000], "two positive"),
+                                          (["1000", 1000], "two positive"), ([0, 1000], "between 1 and")])
+def test_bad_sidecar_image_size(good_rows, tmp_path, capsys, size, message):
+    path = _write_csv(tmp_path / "c.csv", good_rows)
+    (tmp_path / "c.json").write_text(json.dumps({"image_size": size}))
+    assert main(["curvature", str(path), "--method", "caba", "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert message in err and "c.json" in err and err.count("\n") == 1 and not (tmp_path / "o").exists()
 
 
 def test_missing_image_size_is_an_error(good_rows, tmp_path, capsys):
@@ -118,10 +136,10 @@ def test_missing_image_size_is_an_error(good_rows, tmp_path, capsys):
 def test_synth_then_curvature_round_trip(tmp_path, capsys):
     d = tmp_path / "set"
     assert main(["synth", "--out", str(d), "--camera-model", "affine", "--arc-deg", "50", "--n-points", "40",
-                 "--seed", "7"]) == 0
+                 "--seed", "7", "--field-of-view-deg", "60"]) == 0
     manifest = json.loads((d / "manifest.json").read_text())
     assert manifest["seed"] == 7 and manifest["retinalib_version"]
-    (d / "correspondences.json").write_text(json.dumps({"image_size": manifest["image_size"]}))
+    assert json.loads((d / "correspondences.json").read_text()) == {"image_size": manifest["image_size"]}
     assert main(["curvature", str(d / "correspondences.csv"), "--method", "aba", "--out", str(tmp_path / "r")]) == 0
 
 
@@ -135,12 +153,15 @@ def test_console_command_has_no_traceback(tmp_path):
     assert "Traceback" not in proc.stderr and proc.stderr.count("\n") == 1
 
 
-def test_collapsed_upgrade_is_reported_not_returned(tmp_path, capsys):
-    """Perspective ETDRS views, plain ABA: the depth axis collapses; the CLI says so instead of writing a plane."""
+def test_collapsed_upgrade_is_flagged_not_silent(tmp_path, capsys):
+    """Perspective ETDRS views, plain ABA: the depth axis collapses; the result says so and the exit code is 3."""
     scene = make_scene(SceneConfig(arc_deg=40.0), seed=0)
-    path = _write_csv(tmp_path / "c.csv", observations_to_rows(scene.observations_px))
+    inside = np.isfinite(scene.observations_px).all(axis=2) & (np.abs(scene.observations_px - 499.5) < 500).all(axis=2)
+    keep = inside.all(axis=0)
+    path = _write_csv(tmp_path / "c.csv", observations_to_rows(scene.observations_px[:, keep]))
     out = tmp_path / "out"
     code = main(["curvature", str(path), "--image-size", "1000", "1000", "--method", "aba", "--out", str(out)])
     err = capsys.readouterr().err
-    assert code == 2 and "collapsed the depth axis" in err and err.count("\n") == 1
-    assert not out.exists()
+    result = json.loads((out / "result.json").read_text())
+    assert code == 3 and result["reliable"] is False
+    assert "not affine" in err and any("not affine" in w for w in result["warnings"])

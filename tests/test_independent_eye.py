@@ -378,7 +378,7 @@ def test_C_noise_one_pixel_accuracy_and_coverage():
 @pytest.mark.parametrize("layout", ["2 views", "7 views"])
 @pytest.mark.parametrize("seed", SEEDS_D)
 def test_D_two_and_seven_views(seed, layout):
-    scene = scene_clean(seed, layout, N_POINTS if layout == "2 views" else 300)
+    scene = scene_clean(seed, layout, N_POINTS)
     d = _solve(scene.observations_px, _centred(scene), method="persp-caba-ldu", distortion_model="auto")
     err = _chord(d) - scene.true_largest_chord_deg
     assert abs(err) <= 0.05, (

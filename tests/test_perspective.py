@@ -9,8 +9,7 @@ from retinalib.cli import main
 from retinalib.errors import InputError
 from retinalib.pipeline import reconstruct_curvature_perspective
 from retinalib.sfm.distortion import PAPER_DISTORTION_K
-from retinalib.sfm.perspective import (Intrinsics, PerspectiveProblem, _chord_gradient, curvature_with_uncertainty,
-                                       nominal_start, perspective_adjust)
+from retinalib.sfm.perspective import Intrinsics, PerspectiveProblem, _chord_gradient
 from retinalib.studies import sweep, true_curvature
 from retinalib.synthetic.scene import SceneConfig, make_scene, observations_to_rows
 
@@ -28,10 +27,13 @@ def _intrinsics(config):
 def test_normal_equations_match_finite_differences(method, model):
     scene = make_scene(SceneConfig(arc_deg=40.0, n_points=8, noise_px=1.0, distortion_k=PAPER_DISTORTION_K), 1)
     intr = _intrinsics(scene.config)
-    rot, cen, pts, sphere, depth = nominal_start(scene.observations_px, intr)
-    prob = PerspectiveProblem(scene.observations_px, intr, method, model, rho=2.0, depth_mm=depth)
-    g = prob.pack(rot, cen, np.array(PAPER_DISTORTION_K)[prob.k_index], sphere + [0.1, -0.2, 0.3, 0.5])
-    pts = pts + np.random.default_rng(0).normal(0, 0.3, pts.shape)
+    obs = scene.observations_px.copy()
+    obs[2, 3] = obs[0, 5] = np.nan  # missing observations contribute no residual
+    rot = np.stack([c.rotation for c in scene.cameras])
+    cen = np.stack([c.center_mm for c in scene.cameras])
+    prob = PerspectiveProblem(obs, intr, method, model, rho=2.0, depth=17.0, gauge=(1, 3, 2))
+    g = prob.pack(rot, cen, np.array(PAPER_DISTORTION_K)[prob.k_index], np.array([0.1, -0.2, 0.3, 12.5]))
+    pts = scene.points_mm + np.random.default_rng(0).normal(0, 0.3, scene.points_mm.shape)
     r0 = prob.residuals(g, pts)
     cols = []
     for k in range(prob.n_global + pts.size):
@@ -120,8 +122,8 @@ def test_curvature_interval_covers_truth_95_percent():
     hits = []
     for seed in range(100):
         scene = make_scene(config, seed)
-        res = perspective_adjust(scene.observations_px, _intrinsics(config), "persp-caba-ldu", 5)
-        info = curvature_with_uncertainty(res)
+        res = reconstruct_curvature_perspective(scene.observations_px, _intrinsics(config), "persp-caba-ldu", 5)
+        info = res.curvature_info
         a, b = info["chords"]["largest_chord"]
         truth, _ = _chord_gradient(scene.points_mm[a], scene.points_mm[b], config.globe_radius_mm)
         z = (np.radians(info["curvature"].largest_deg) - truth) / np.radians(info["sigma_deg"]["largest_chord"])
@@ -130,8 +132,13 @@ def test_curvature_interval_covers_truth_95_percent():
 
 
 def _csv(tmp_path, scene):
+    """Write the scene's observations that fall inside the images (incomplete tracks)."""
     path = tmp_path / "c.csv"
-    rows = observations_to_rows(scene.observations_px)
+    w, h = scene.config.image_size_px
+    obs = scene.observations_px.copy()
+    outside = (obs[..., 0] < -0.5) | (obs[..., 0] > w - 0.5) | (obs[..., 1] < -0.5) | (obs[..., 1] > h - 0.5)
+    obs[outside] = np.nan
+    rows = [r for r in observations_to_rows(obs) if np.isfinite(r[2])]
     path.write_text("point_id,image_id,x,y\n" + "".join(f"{p},{i},{x!r},{y!r}\n" for p, i, x, y in rows))
     return path
 
@@ -142,13 +149,16 @@ def test_cli_perspective_result_has_uncertainty(tmp_path, capsys):
     assert main(["curvature", str(_csv(tmp_path, scene)), "--image-size", "1000", "1000", "--method",
                  "persp-caba-ldu", "--focal-px", str(ETDRS.focal_px), "--out", str(out)]) == 0
     res = json.loads((out / "result.json").read_text())
-    assert res["model_selection"]["selected"] in (3, 5) and res["curvature_sigma_deg"]["largest_chord"] > 0
+    assert res["details"]["model_selection"]["selected"] in (3, 5) and res["curvature_sigma_deg"]["largest_chord"] > 0
+    assert res["distortion_source"] == "estimated" and res["reliable"] is True and res["length_unit"] != "mm"
     assert abs(res["curvature_deg"]["largest_chord"] - true_curvature(scene).largest_deg) < 3.0
 
 
-@pytest.mark.parametrize("extra,message", [([], "needs the camera's focal length"),
-                                           (["--calibration", "missing.json"], "cannot read calibration"),
-                                           (["--focal-px", "-5"], "positive")])
+@pytest.mark.parametrize("extra,message", [(["--calibration", "missing.json"], "cannot read calibration"),
+                                           (["--focal-px", "-5"], "--focal-px"), (["--focal-px", "0"], "--focal-px"),
+                                           (["--focal-px", "inf"], "--focal-px"),
+                                           (["--focal-px", "1e300"], "--focal-px: focal length 1e+300 px is not "
+                                                                     "plausible")])
 def test_cli_perspective_bad_calibration(tmp_path, capsys, extra, message):
     scene = make_scene(SceneConfig(arc_deg=40.0, n_points=20), 0)
     out = tmp_path / "o"
@@ -156,3 +166,15 @@ def test_cli_perspective_bad_calibration(tmp_path, capsys, extra, message):
                  "--out", str(out)] + [e if e != "missing.json" else str(tmp_path / e) for e in extra])
     err = capsys.readouterr().err
     assert code == 2 and message in err and err.count("\n") == 1 and not out.exists()
+
+
+def test_cli_without_focal_length_says_what_it_assumes(tmp_path, capsys):
+    scene = make_scene(SceneConfig(arc_deg=40.0, n_points=60), 0)
+    out = tmp_path / "o"
+    code = main(["curvature", str(_csv(tmp_path, scene)), "--image-size", "1000", "1000", "--out", str(out)])
+    err = capsys.readouterr().err
+    res = json.loads((out / "result.json").read_text())
+    assert code == 0 and "assuming a 30-degree horizontal field of view" in err
+    assert res["method"] == "persp-caba-ldu" and res["details"]["focal_source"] == "assumed"
+    assert any("assuming" in w for w in res["warnings"]) and res["reliable"] is True
+    assert abs(res["curvature_deg"]["largest_chord"] - true_curvature(scene).largest_deg) < 0.05

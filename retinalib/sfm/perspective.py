@@ -110,10 +110,18 @@ class Intrinsics:
         ok = np.isfinite(flat).all(axis=1)
         out = np.full_like(flat, np.nan)
         if ok.any():
-            criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-14)
-            und = cv2.undistortPointsIter(flat[ok].reshape(-1, 1, 2), k_cam, np.asarray(self.dist_coeffs), None,
-                                          self._matrix(), criteria)
-            out[ok] = und.reshape(-1, 2)
+            criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 500, 1e-15)
+            dist = np.asarray(self.dist_coeffs, float)
+            src = np.ascontiguousarray(flat[ok]).reshape(-1, 1, 2)
+            ideal = cv2.undistortPoints(src, k_cam, dist, None, None, None, criteria).reshape(-1, 2)
+            # check the inversion: distort again with OpenCV's forward model
+            rays = np.concatenate([ideal, np.ones((len(ideal), 1))], axis=1)
+            back, _ = cv2.projectPoints(rays, np.zeros(3), np.zeros(3), k_cam, dist)
+            worst = float(np.max(np.linalg.norm(back.reshape(-1, 2) - flat[ok], axis=1)))
+            if not np.isfinite(worst) or worst > 1e-3:
+                raise InputError(f"calibration: its distortion cannot be inverted to 1e-3 px at every observation "
+                                 f"(worst {worst:.3g} px): coefficients too strong for these image positions")
+            out[ok] = ideal * self.focal_px + np.asarray(self.principal_px)
         return out.reshape(obs.shape)
 
     def _matrix(self) -> np.ndarray:

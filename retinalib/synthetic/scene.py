@@ -250,6 +250,7 @@ def save_scene(scene: Scene, directory: str | os.PathLike) -> Path:
         ],
     }
     atomic_write_text(out / "correspondences.csv", corr)
+    atomic_write_text(out / "correspondences.json", json.dumps({"image_size": list(scene.config.image_size_px)}) + "\n")
     atomic_write_text(out / "truth_points.csv", truth)
     atomic_write_text(out / "manifest.json", json.dumps(manifest, indent=2) + "\n")
     return out
