@@ -283,7 +283,7 @@ RELIEF_FACTORS = (0.5, 2.0, 4.0, -1.0)
 #: With ``"auto"`` the starts are compared under the most general model (all five coefficients).
 SELECTION_MODEL = 5
 #: Starts are compared on at most this many points (evenly spaced); the winner is then fitted on all.
-MAX_SELECTION_POINTS = 300
+MAX_SELECTION_POINTS = 120
 
 
 @dataclass(frozen=True)

@@ -23,7 +23,8 @@ competing minima               another start reaches a cost within the chi-squar
 upgrade conditioning (affine)  the Euclidean upgrade is flat or its camera            yes
                                constraints leave the depth scale undetermined
 affine validity (affine)       sigma4 / sigma3 of the centred measurement matrix      yes
-                               above 0.05: the views are not affine
+                               above 0.5: the views are not affine (a note, not
+                               critical, above 0.05)
 focal length assumed           no focal length or calibration was given               no
 =============================  =====================================================  ========
 """
@@ -43,8 +44,13 @@ STRUCTURE_MIN_RMS_PX = 0.05
 CURVATURE_RANGE_DEG = (2.0, 170.0)
 #: The 95 % half-width may be at most this fraction of the estimate.
 MAX_RELATIVE_HALF_WIDTH = 0.5
-#: sigma4 / sigma3 of W above which the affine camera model does not hold.
-AFFINE_RATIO_LIMIT = 0.05
+#: sigma4 / sigma3 of W above which the affine camera model does not hold (measured on our
+#: synthetic scenes: 0.03 for exact affine cameras at 1 px noise; 0.11-0.27 for the paper's
+#: regime, a camera 65-160 mm away with a 6-15 degree field, relative depth 3-6 %; 0.97-0.99
+#: for a camera at the eye's nodal point, the real fundus geometry).
+AFFINE_RATIO_LIMIT = 0.5
+#: ... and above which the result carries an informational note.
+AFFINE_RATIO_NOTE = 0.05
 #: Upgrade conditioning (sigma5 / sigma1 of the eq. 16 system) below which the depth scale is free.
 UPGRADE_CONDITIONING_LIMIT = 1e-4
 
@@ -195,6 +201,10 @@ def check_affine_validity(singular_values):
     ratio = float(sv[3] / sv[2])
     if ratio > AFFINE_RATIO_LIMIT:
         return Finding("affine validity", f"the views are not affine: sigma4/sigma3 of the measurement matrix is "
-                                          f"{ratio:.3f} (above {AFFINE_RATIO_LIMIT}); use a persp method with the "
-                                          "focal length")
+                                          f"{ratio:.3f} (above {AFFINE_RATIO_LIMIT}), perspective effects are as "
+                                          "large as the parallax; use a persp method with the focal length")
+    if ratio > AFFINE_RATIO_NOTE:
+        return Finding("affine validity", f"the views are only approximately affine (sigma4/sigma3 = {ratio:.3f}); "
+                                          "perspective effects bias an affine result, a persp method avoids that",
+                       critical=False)
     return None

@@ -49,7 +49,7 @@ def test_normal_equations_match_finite_differences(method, model):
                         / (2 * h))
     jac = np.array(cols).T
     jtj, jtr = jac.T @ jac, jac.T @ r0
-    ne = prob.normal_equations(g, pts)
+    ne = prob.normal_equations_reference(g, pts)
     ng = prob.n_global
     full = np.zeros_like(jtj)
     full[:ng, :ng] = ne.u
@@ -61,6 +61,28 @@ def test_normal_equations_match_finite_differences(method, model):
     np.testing.assert_allclose(full * d[:, None] * d[None, :], jtj * d[:, None] * d[None, :], atol=1e-5)
     np.testing.assert_allclose(np.concatenate([ne.gc, ne.gp.reshape(-1)]) * d, jtr * d,
                                atol=1e-5 * np.abs(jtr * d).max())
+
+
+@pytest.mark.parametrize("method,model", [("persp", None), ("persp-caba", None), ("persp-caba-ldu", 1),
+                                          ("persp-caba-ldu", 5)])
+def test_compiled_normal_equations_equal_the_reference(method, model):
+    scene = make_scene(SceneConfig(arc_deg=40.0, n_points=30, noise_px=1.0, distortion_k=PAPER_DISTORTION_K), 2)
+    obs = scene.observations_px.copy()
+    obs[1, ::4] = np.nan
+    rot = np.stack([c.rotation for c in scene.cameras])
+    cen = np.stack([c.center_mm for c in scene.cameras])
+    prob = PerspectiveProblem(obs, _intrinsics(scene.config), method, model, rho=1.5, depth=17.0)
+    g = prob.pack(rot, cen, np.array(PAPER_DISTORTION_K)[prob.k_index] * 0.7, np.array([0.2, 0.1, -0.3, 11.0]))
+    pts = scene.points_mm + np.random.default_rng(1).normal(0, 0.2, scene.points_mm.shape)
+    fast, ref = prob.normal_equations(g, pts), prob.normal_equations_reference(g, pts)
+    scale = np.abs(ref.u).max()
+    np.testing.assert_allclose(fast.u, ref.u, atol=1e-9 * scale)
+    np.testing.assert_allclose(fast.gc, ref.gc, atol=1e-9 * np.abs(ref.gc).max())
+    np.testing.assert_allclose(fast.coupling.dense(), ref.coupling.dense(), atol=1e-9 * scale)
+    np.testing.assert_allclose(fast.vblk, ref.vblk, rtol=1e-10)
+    np.testing.assert_allclose(fast.gp, ref.gp, atol=1e-9 * np.abs(ref.gp).max())
+    r = prob.residuals(g, pts)
+    assert prob.cost(g, pts) == pytest.approx(0.5 * r @ r, rel=1e-12)
 
 
 def test_calibration_json_variants_and_errors(tmp_path):

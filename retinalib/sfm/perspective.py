@@ -35,6 +35,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from retinalib.errors import InputError
+from retinalib.sfm import _perspective_kernels as kernels
 from retinalib.sfm.bundle import NormalEquations, levenberg_marquardt
 from retinalib.sfm.distortion import DistortionFrame, distort_normalised, distortion_jacobians, model_indices
 
@@ -188,6 +189,42 @@ class Intrinsics:
             raise InputError(f"{path}: {exc}") from None
 
 
+def rotation_matrices(rotvecs: np.ndarray) -> np.ndarray:
+    """Return the rotation matrices (m, 3, 3) of rotation vectors (m, 3) (Rodrigues' formula).
+
+    >>> bool(np.allclose(rotation_matrices(np.array([[0.0, 0.0, np.pi / 2]]))[0] @ [1, 0, 0], [0, 1, 0]))
+    True
+    """
+    rv = np.asarray(rotvecs, float).reshape(-1, 3)
+    theta = np.linalg.norm(rv, axis=1)
+    small = theta < 1e-8
+    safe = np.where(small, 1.0, theta)
+    a = np.where(small, 1.0 - theta**2 / 6.0, np.sin(theta) / safe)
+    b = np.where(small, 0.5 - theta**2 / 24.0, (1.0 - np.cos(theta)) / safe**2)
+    k = _skew(rv)
+    return np.eye(3) + a[:, None, None] * k + b[:, None, None] * np.matmul(k, k)
+
+
+def rotation_vectors(matrices: np.ndarray) -> np.ndarray:
+    """Return the rotation vectors (m, 3) of rotation matrices (m, 3, 3) (the inverse of :func:`rotation_matrices`).
+
+    >>> rv = np.array([[0.1, -0.2, 0.3], [0.0, 0.0, 0.0]])
+    >>> bool(np.allclose(rotation_vectors(rotation_matrices(rv)), rv))
+    True
+    """
+    r = np.asarray(matrices, float).reshape(-1, 3, 3)
+    cos = np.clip((np.trace(r, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
+    theta = np.arccos(cos)
+    axis = np.stack([r[:, 2, 1] - r[:, 1, 2], r[:, 0, 2] - r[:, 2, 0], r[:, 1, 0] - r[:, 0, 1]], axis=1)
+    small = theta < 1e-6
+    factor = np.where(small, 0.5 + theta**2 / 12.0, theta / (2.0 * np.sin(np.where(small, 1.0, theta))))
+    out = factor[:, None] * axis
+    near_pi = theta > np.pi - 1e-4  # sin(theta) vanishes: let scipy take the symmetric part
+    if near_pi.any():
+        out[near_pi] = Rotation.from_matrix(r[near_pi]).as_rotvec()
+    return out
+
+
 def _skew(p: np.ndarray) -> np.ndarray:
     """Return [p]_x for vectors p (..., 3), shape (..., 3, 3)."""
     out = np.zeros(p.shape[:-1] + (3, 3))
@@ -216,6 +253,8 @@ class DenseCoupling:
         return out
 
     def schur(self, v_inv, gp):
+        if self.jq is None:
+            return kernels.schur(self.w, v_inv, np.ascontiguousarray(gp))
         n, pw, _ = self.w.shape
         nq = 0 if self.jq is None else self.jq.shape[1]
         s = np.empty((pw + nq, pw + nq))
@@ -277,7 +316,7 @@ class PerspectiveProblem:
     def unpack(self, g):
         nc = N_POSE * self.n_views
         poses = g[:nc].reshape(self.n_views, N_POSE)
-        rotations = Rotation.from_rotvec(poses[:, :3]).as_matrix()
+        rotations = rotation_matrices(poses[:, :3])
         k = np.zeros(5)
         k[self.k_index] = g[nc:nc + self.n_k]
         sphere = g[nc + self.n_k:] if self.use_prior else None
@@ -289,7 +328,7 @@ class PerspectiveProblem:
         nc = N_POSE * self.n_views
         rv = g[:nc].reshape(self.n_views, N_POSE)[:, :3]
         drv = dg[:nc].reshape(self.n_views, N_POSE)[:, :3]
-        new = (Rotation.from_rotvec(drv) * Rotation.from_rotvec(rv)).as_rotvec()
+        new = rotation_vectors(np.matmul(rotation_matrices(drv), rotation_matrices(rv)))
         out[:nc].reshape(self.n_views, N_POSE)[:, :3] = new
         return out
 
@@ -314,8 +353,12 @@ class PerspectiveProblem:
         return np.concatenate([r, self.prior_weight * (d - sphere[3])])
 
     def cost(self, g, points) -> float:
-        r = self.residuals(g, points)
-        return 0.5 * float(r @ r)
+        rotations, centers, k, sphere = self.unpack(g)
+        cx, cy = self.frame.center_px
+        return float(kernels.residual_sum(rotations, centers, np.ascontiguousarray(points, float), k, self.obs,
+                                          self.visible, self.frame.scale_px, cx, cy,
+                                          np.zeros(4) if sphere is None else np.asarray(sphere, float),
+                                          self.prior_weight, self.use_prior))
 
     def reprojection_rms_px(self, g, points) -> float:
         """Return the RMS over observations of the reprojection error (pixels, x and y together)."""
@@ -323,7 +366,17 @@ class PerspectiveProblem:
         return float(np.sqrt(np.mean(np.sum((pred - self.obs) ** 2, axis=-1)[self.visible])))
 
     def normal_equations(self, g, points) -> NormalEquations:
-        """Return J^T J and J^T r split for the Schur complement (analytic Jacobians)."""
+        """Return J^T J and J^T r split for the Schur complement (compiled; equal to the reference, tested)."""
+        rotations, centers, k, sphere = self.unpack(g)
+        cx, cy = self.frame.center_px
+        u, gc, w, vblk, gp = kernels.normal_equations(
+            rotations, centers, np.ascontiguousarray(points, float), k, np.asarray(self.k_index, np.int64), self.obs,
+            self.visible, self.frame.scale_px, cx, cy, np.zeros(4) if sphere is None else np.asarray(sphere, float),
+            self.prior_weight, self.use_prior)
+        return NormalEquations(u, gc, DenseCoupling(w), vblk, gp)
+
+    def normal_equations_reference(self, g, points) -> NormalEquations:
+        """Return J^T J and J^T r split for the Schur complement (analytic Jacobians, vectorised numpy)."""
         rotations, pc, k, sphere = self._camera_points(g, points)
         v, n, nk = self.n_views, self.n_points, self.n_k
         nc = N_POSE * v
@@ -450,7 +503,7 @@ def _sphere_start(points) -> np.ndarray:
     """Return (cx, cy, cz, R) of the linear sphere fit (eq. 17-20) as the prior's start."""
     from retinalib.surface.fit import fit_sphere_reference
 
-    fit = fit_sphere_reference(points)
+    fit = fit_sphere_reference(points, candidates=20)  # a start: a few reference points suffice
     return np.array([*fit.center, fit.radius])
 
 

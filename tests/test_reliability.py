@@ -1,0 +1,152 @@
+"""No confident wrong answer: every failure mode found by trying the tools as a new user would is flagged.
+
+Each case of issue #11's list has a test here: the result carries ``reliable: false`` with a
+warning (and the command line exits 3), or the input is refused with one line and exit 2.
+"""
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from retinalib import InputError, Intrinsics, reconstruct_curvature, reconstruct_curvature_perspective
+from retinalib.cli import main
+from retinalib.reliability import Finding, check_competing_minima, residual_structure, summarise
+from retinalib.synthetic.scene import SceneConfig, make_scene, observations_to_rows
+
+NODAL = SceneConfig(arc_deg=25.0, n_points=120)  # camera at the eye's nodal point: the real geometry
+
+
+def _inside(scene):
+    """Observations with those outside the image set missing (NaN)."""
+    w, h = scene.config.image_size_px
+    obs = scene.observations_px.copy()
+    out = (obs[..., 0] < -0.5) | (obs[..., 0] > w - 0.5) | (obs[..., 1] < -0.5) | (obs[..., 1] > h - 0.5)
+    obs[out] = np.nan
+    return obs
+
+
+def _complete(obs):
+    return obs[:, np.isfinite(obs).all(axis=(0, 2))]
+
+
+def _write(tmp_path, obs, name="c.csv"):
+    rows = [r for r in observations_to_rows(obs) if np.isfinite(r[2])]
+    path = tmp_path / name
+    path.write_text("point_id,image_id,x,y\n" + "".join(f"{p},{i},{x!r},{y!r}\n" for p, i, x, y in rows))
+    return path
+
+
+@pytest.mark.parametrize("method", ["none", "aba", "caba", "caba-ldu"])
+def test_affine_methods_on_nodal_point_views_are_flagged(method):
+    scene = make_scene(dataclasses.replace(NODAL, noise_px=0.5), 1)
+    res = reconstruct_curvature(_complete(_inside(scene)), scene.config.image_size_px, method, strict=False)
+    assert res.reliable is False
+    assert any("not affine" in w for w in res.warnings)
+
+
+def test_affine_methods_on_exact_affine_views_are_reliable():
+    scene = make_scene(SceneConfig(camera_model="affine", arc_deg=60.0, n_points=60, field_of_view_deg=60.0,
+                                   noise_px=0.3), 2)
+    res = reconstruct_curvature(scene.observations_px, scene.config.image_size_px, "caba")
+    assert res.reliable is True and res.warnings == []
+
+
+def test_ten_perspective_views_affine_flagged_perspective_right():
+    scene = make_scene(SceneConfig(arc_deg=40.0, n_points=150, n_fields=5), 0)
+    obs = _inside(scene)
+    for method in ("aba", "caba", "caba-ldu"):
+        res = reconstruct_curvature(_complete(obs), scene.config.image_size_px, method, strict=False)
+        assert res.reliable is False, method
+    res = reconstruct_curvature_perspective(obs, Intrinsics.centred(scene.config.focal_px, scene.config.image_size_px))
+    from retinalib.studies import true_curvature
+
+    seen = np.isfinite(obs).all(axis=2).sum(axis=0) >= 2
+    assert seen.all()
+    assert res.reliable is True
+    assert abs(res.curvature.largest_deg - true_curvature(scene).largest_deg) < 0.05
+
+
+def test_not_converged_is_unreliable_and_exits_3(tmp_path, capsys):
+    scene = make_scene(dataclasses.replace(NODAL, noise_px=1.0), 3)
+    intr = Intrinsics.centred(scene.config.focal_px, scene.config.image_size_px)
+    res = reconstruct_curvature_perspective(_inside(scene), intr, "persp-caba-ldu", 2, max_iterations=1)
+    assert res.converged is False if hasattr(res, "converged") else not res.adjustment.converged
+    assert res.reliable is False and any("did not converge" in w for w in res.warnings)
+
+
+def test_four_copies_of_one_image_are_refused(tmp_path, capsys):
+    scene = make_scene(NODAL, 0)
+    obs = np.repeat(_complete(_inside(scene))[:1], 4, axis=0)
+    with pytest.raises(InputError, match="identical coordinates"):
+        reconstruct_curvature_perspective(obs, Intrinsics.centred(scene.config.focal_px, scene.config.image_size_px))
+    out = tmp_path / "o"
+    assert main(["curvature", str(_write(tmp_path, obs)), "--image-size", "1000", "1000", "--out", str(out)]) == 2
+    assert "identical coordinates" in capsys.readouterr().err and not out.exists()
+
+
+def test_two_views_affine_is_a_clear_error_before_any_solver(tmp_path, capsys):
+    scene = make_scene(NODAL, 0)
+    obs = _complete(_inside(scene))[:2]
+    with pytest.raises(InputError, match="at least 3 views"):
+        reconstruct_curvature(obs, scene.config.image_size_px, "caba")
+    code = main(["curvature", str(_write(tmp_path, obs)), "--image-size", "1000", "1000", "--method", "caba",
+                 "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err
+    assert code == 2 and "at least 3 views" in err and err.count("\n") == 1
+
+
+def test_a_bug_is_an_internal_error_not_an_input_error(tmp_path, capsys, monkeypatch):
+    scene = make_scene(NODAL, 0)
+    path = _write(tmp_path, _inside(scene))
+
+    def broken(*args, **kwargs):
+        raise ValueError("operands could not be broadcast together")
+
+    monkeypatch.setattr("retinalib.cli.reconstruct_curvature_perspective", broken)
+    code = main(["curvature", str(path), "--image-size", "1000", "1000", "--focal-px", "1866", "--out",
+                 str(tmp_path / "o")])
+    err = capsys.readouterr().err
+    assert code == 1 and err.startswith("retinalib: internal error") and err.count("\n") == 1
+
+
+def test_unreliable_result_is_written_with_warnings_on_stderr_and_exit_3(tmp_path, capsys):
+    scene = make_scene(dataclasses.replace(NODAL, noise_px=0.5), 1)
+    path = _write(tmp_path, _complete(_inside(scene)))
+    out = tmp_path / "o"
+    code = main(["curvature", str(path), "--image-size", "1000", "1000", "--method", "caba-ldu", "--out", str(out)])
+    err = capsys.readouterr().err
+    res = json.loads((out / "result.json").read_text())
+    assert code == 3 and res["reliable"] is False
+    assert all(f"retinalib: warning: {w}" in err for w in res["warnings"]) and "flagged unreliable" in err
+    assert (out / "points.csv").exists()
+
+
+def test_wrong_focal_length_is_caught_by_the_residual_structure():
+    """A focal length 40 % off: the images cannot be explained, and the residuals say so."""
+    scene = make_scene(dataclasses.replace(NODAL, noise_px=0.3), 4)
+    intr = Intrinsics.centred(0.6 * scene.config.focal_px, scene.config.image_size_px)
+    res = reconstruct_curvature_perspective(_inside(scene), intr, "persp-caba")
+    assert res.reliable is False and any("image-wide pattern" in w for w in res.warnings)
+
+
+def test_residual_structure_is_quiet_on_noise_and_loud_on_a_pattern():
+    rng = np.random.default_rng(0)
+    obs = rng.uniform(0, 1000, (4, 200, 2))
+    vis = np.ones((4, 200), bool)
+    noise = rng.normal(0, 1.0, obs.shape)
+    quiet = residual_structure(obs, noise, vis)
+    assert quiet["p_value"] > 1e-3 and 0.9 < quiet["noise_rms_px"] < 1.15
+    pattern = noise + 0.5 * ((obs - 500) / 500) ** 2
+    loud = residual_structure(obs, pattern, vis)
+    assert loud["p_value"] < 1e-6 and loud["structured_rms_px"] > 0.05
+
+
+def test_competing_minima_and_summary():
+    best = {"name": "data", "cost": 100.0, "curvature_deg": 30.0}
+    other = {"name": "relief x-1", "cost": 100.5, "curvature_deg": 36.0}
+    found = check_competing_minima([best, other], best, 0.5, 1.0)
+    assert isinstance(found, Finding) and "ambiguous" in found.message
+    assert check_competing_minima([best, {**other, "cost": 150.0}], best, 0.5, 1.0) is None
+    assert summarise([found, None]) == (False, [found.message])
