@@ -7,9 +7,10 @@ ratio of ours to pycolmap measured in the same run.
 Scenes: perspective ETDRS-like views (40-degree cap, 1 px noise, the paper's lens
 distortion), so every solver sees identical image points.
 
-* ours: the bundle adjustment alone (``retinalib.sfm.bundle.adjust``), started from the
-  affine factorization, as in the pipeline; and the calibrated perspective persp-caba-ldu
-  with LDU(2) (``retinalib.sfm.perspective``), started from the nominal ETDRS flat start.
+* ours: the affine bundle adjustment alone (``retinalib.sfm.bundle.adjust``), started from
+  the affine factorization, as in the pipeline; and the calibrated perspective
+  persp-caba-ldu with LDU(2), the whole pipeline including its start from the data alone
+  (``retinalib.pipeline.reconstruct_curvature_perspective``).
 * pycolmap: ``create_default_bundle_adjuster(...).solve()`` alone, SIMPLE_RADIAL camera
   shared by all views (focal length, principal point, one radial coefficient: the peer of
   LDU(2)), default options, started from the true poses rotated by 0.3 degrees and points
@@ -62,24 +63,25 @@ def time_ours(scene, method: str, repeats: int) -> dict:
 
 
 def time_perspective(scene, repeats: int) -> dict:
-    """persp-caba-ldu with LDU(2) (the peer of pycolmap's SIMPLE_RADIAL), from the nominal flat start."""
-    import dataclasses
+    """persp-caba-ldu with LDU(2) (the peer of pycolmap's SIMPLE_RADIAL), start from the data included.
 
-    from retinalib.sfm.perspective import Intrinsics, PerspectiveProblem, nominal_start
-    from retinalib.sfm.bundle import levenberg_marquardt
+    The timed call is the whole perspective pipeline of the command line: essential matrices of
+    every pair, PnP, the relief starts compared on a subset, the full adjustment, the curvature
+    with its interval and the reliability checks.
+    """
+    from retinalib.pipeline import reconstruct_curvature_perspective
+    from retinalib.sfm.perspective import Intrinsics
 
     intr = Intrinsics.centred(scene.config.focal_px, scene.config.image_size_px)
-    nominal = dataclasses.replace(scene.config, noise_px=0.0, distortion_k=(0.0,) * 5)
-    rot, cen, pts, sphere, depth = nominal_start(scene.observations_px, intr, nominal)
-    times, last, problem = [], None, None
+    times, last = [], None
     for _ in range(repeats):
-        problem = PerspectiveProblem(scene.observations_px, intr, "persp-caba-ldu", 2, 1.0, depth_mm=depth)
-        g0 = problem.pack(rot, cen, None, sphere)
         t0 = time.perf_counter()
-        last = levenberg_marquardt(problem, g0, pts, max_iterations=200)
+        last = reconstruct_curvature_perspective(scene.observations_px, intr, "persp-caba-ldu", 2)
         times.append(time.perf_counter() - t0)
-    return {"median_s": statistics.median(times), "times_s": times, "iterations": last.iterations,
-            "converged": last.converged, "reprojection_rms_px": problem.reprojection_rms_px(last.g, last.points)}
+    adj = last.adjustment
+    return {"median_s": statistics.median(times), "times_s": times, "iterations": adj.iterations,
+            "converged": adj.converged, "reprojection_rms_px": adj.reprojection_rms_px, "reliable": last.reliable,
+            "start": last.start["selected"], "start_included": True}
 
 
 def _pycolmap_reconstruction(pycolmap, scene, rng):

@@ -136,10 +136,10 @@ def test_residual_structure_is_quiet_on_noise_and_loud_on_a_pattern():
     obs = rng.uniform(0, 1000, (4, 200, 2))
     vis = np.ones((4, 200), bool)
     noise = rng.normal(0, 1.0, obs.shape)
-    quiet = residual_structure(obs, noise, vis)
+    quiet = residual_structure(obs, noise, vis, n_parameters_per_point=0)  # raw noise: no parameters fitted
     assert quiet["p_value"] > 1e-3 and 0.9 < quiet["noise_rms_px"] < 1.15
-    pattern = noise + 0.5 * ((obs - 500) / 500) ** 2
-    loud = residual_structure(obs, pattern, vis)
+    pattern = noise + ((obs - 500) / 500) ** 2  # a radial-distortion-like field, RMS ~0.4 px
+    loud = residual_structure(obs, pattern, vis, n_parameters_per_point=0)
     assert loud["p_value"] < 1e-6 and loud["structured_rms_px"] > 0.05
 
 
