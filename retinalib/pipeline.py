@@ -284,6 +284,10 @@ RELIEF_FACTORS = (0.5, 2.0, 4.0, -1.0)
 SELECTION_MODEL = 5
 #: Starts are compared on at most this many points (evenly spaced); the winner is then fitted on all.
 MAX_SELECTION_POINTS = 120
+#: Every start gets this many iterations on the selection points ...
+SCREEN_ITERATIONS = 200
+#: ... and this many of the lowest then continue to convergence.
+FINALISTS = 5
 
 
 @dataclass(frozen=True)
@@ -479,37 +483,58 @@ def _subset(visible: np.ndarray, limit: int) -> np.ndarray:
 
 
 def _select_start(obs, intrinsics, method, rho, max_iterations, names, select_model=None):
-    """Return (best start geometry, fitted result on the selection points, hypothesis report)."""
+    """Return (start geometry for the full fit, start report, hypotheses, the selected one, its distortion).
+
+    Every start (the data's and its relief alternatives) is adjusted on up to
+    ``MAX_SELECTION_POINTS`` points for ``SCREEN_ITERATIONS`` iterations; the
+    ``FINALISTS`` lowest continue to convergence and the lowest cost wins.
+    """
     from retinalib.sfm.initialization import StartGeometry, data_driven_start, relief_hypotheses, triangulate
-    from retinalib.sfm.perspective import adjust_from, curvature_with_uncertainty
+    from retinalib.sfm.perspective import curvature_with_uncertainty, prepare, result_of
 
     visible = np.isfinite(obs).all(axis=2)
     uv = intrinsics.frame.normalise(np.where(visible[..., None], obs, 0.0))
-    start = data_driven_start(uv, visible, intrinsics.focal_px, names)
-    candidates = [start] + relief_hypotheses(start, uv, visible, RELIEF_FACTORS, names)
     sub = _subset(visible, MAX_SELECTION_POINTS)
+    try:  # the start and its alternatives need only the selection points
+        start = data_driven_start(uv[:, sub], visible[:, sub], intrinsics.focal_px, names)
+    except InputError:
+        sub = np.arange(obs.shape[1])
+        start = data_driven_start(uv, visible, intrinsics.focal_px, names)
+    candidates = [start] + relief_hypotheses(start, uv[:, sub], visible[:, sub], RELIEF_FACTORS, names)
     select_method = "persp" if method == "persp" else "persp-caba"
     if select_model is not None:
         select_method = "persp-caba-ldu"
-    report, fits = [], []
+    report, runs = [], []
     for cand in candidates:
-        geom = StartGeometry(cand.rotations, cand.centers, cand.points[sub], cand.reference_pair, {}, [], cand.name)
         try:
-            fit = adjust_from(obs[:, sub], intrinsics, geom, select_method, select_model, rho, max_iterations)
-            curv = curvature_with_uncertainty(fit)
-            report.append({"name": cand.name, "cost": float(fit.cost_history[-1]),
-                           "reprojection_rms_px": fit.reprojection_rms_px,
-                           "curvature_deg": float(curv["curvature"].largest_deg),
-                           "sigma_deg": None if curv["sigma_deg"] is None else curv["sigma_deg"]["largest_chord"],
-                           "converged": bool(fit.converged)})
-            fits.append(fit)
+            problem, g0, pts0 = prepare(obs[:, sub], intrinsics, cand, select_method, select_model, rho)
+            sol = problem.solve(g0, pts0, SCREEN_ITERATIONS)
+            runs.append((problem, sol))
+            report.append({"name": cand.name, "screen_cost": float(sol.cost_history[-1])})
         except (InputError, np.linalg.LinAlgError) as exc:
-            report.append({"name": cand.name, "cost": float("nan"), "error": str(exc)})
-            fits.append(None)
-    costs = [r["cost"] if np.isfinite(r["cost"]) else np.inf for r in report]
-    best = int(np.argmin(costs))
-    if not np.isfinite(costs[best]):
+            runs.append(None)
+            report.append({"name": cand.name, "screen_cost": float("nan"), "error": str(exc)})
+    screen = [r["screen_cost"] if np.isfinite(r["screen_cost"]) else np.inf for r in report]
+    order = [i for i in np.argsort(screen, kind="stable") if np.isfinite(screen[i])][:FINALISTS]
+    if not order:
         raise InputError("no start led to a solution: " + report[0].get("error", "bundle adjustment failed"))
+    fits = {}
+    for i in order:
+        problem, sol = runs[i]
+        if sol.iterations >= SCREEN_ITERATIONS:  # still descending after the screen: continue to convergence
+            sol = problem.solve(sol.g, sol.points, max_iterations, keep_normal_equations=True)
+        else:
+            sol.normal_equations = problem.normal_equations(sol.g, sol.points)
+        fit = result_of(problem, sol)
+        curv = curvature_with_uncertainty(fit)
+        fits[i] = fit
+        report[i].update({"cost": float(sol.cost_history[-1]), "reprojection_rms_px": fit.reprojection_rms_px,
+                          "curvature_deg": float(curv["curvature"].largest_deg),
+                          "sigma_deg": None if curv["sigma_deg"] is None else curv["sigma_deg"]["largest_chord"],
+                          "converged": bool(fit.converged)})
+    for r in report:
+        r.setdefault("cost", float("nan"))
+    best = min(fits, key=lambda i: report[i]["cost"])
     fit = fits[best]
     # all points from the selected cameras (exact for exact data)
     pts = triangulate(uv, visible, fit.rotations, fit.centers_mm)
@@ -520,8 +545,8 @@ def _select_start(obs, intrinsics, method, rho, max_iterations, names, select_mo
     info = {**start.as_dict(), "reference_pair": [names[i] for i in start.reference_pair],
             "registration_order": [names[i] for i in start.registration_order],
             "selection_points": int(len(sub)), "selection_method": select_method, "selection_model": select_model,
-            "hypotheses": report, "selected": report[best]["name"]}
-    return geometry, info, report, report[best]
+            "screen_iterations": SCREEN_ITERATIONS, "hypotheses": report, "selected": report[best]["name"]}
+    return geometry, info, [report[i] for i in fits], report[best], fit.distortion_k
 
 
 def _length_scale(adj, metric: MetricScale | None, names, unit_views):
@@ -614,12 +639,12 @@ def reconstruct_curvature_perspective(observations_px, intrinsics, method: str =
     # or deeper retina, so a comparison without it may prefer the wrong relief.
     estimated = [m for m in models if m is not None]
     select_model = None if not estimated else (SELECTION_MODEL if len(estimated) > 1 else estimated[0])
-    geometry, start_info, hypotheses, best_hyp = _select_start(obs, intrinsics, method, rho, max_iterations, names,
-                                                               select_model)
+    geometry, start_info, hypotheses, best_hyp, k_start = _select_start(obs, intrinsics, method, rho, max_iterations,
+                                                                        names, select_model)
     fits = {}
     for m in models:
         fit_method = method if m is not None or method == "persp" else "persp-caba"
-        fits[m] = adjust_from(obs, intrinsics, geometry, fit_method, m, rho, max_iterations)
+        fits[m] = adjust_from(obs, intrinsics, geometry, fit_method, m, rho, max_iterations, k_start=k_start)
         fits[m].method = method
     selection = None
     if len(models) > 1:

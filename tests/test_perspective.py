@@ -85,6 +85,23 @@ def test_compiled_normal_equations_equal_the_reference(method, model):
     assert prob.cost(g, pts) == pytest.approx(0.5 * r @ r, rel=1e-12)
 
 
+def test_compiled_solver_reaches_the_python_solver_solution():
+    from retinalib.sfm.bundle import levenberg_marquardt
+
+    scene = make_scene(SceneConfig(arc_deg=40.0, n_points=40, noise_px=1.0, distortion_k=PAPER_DISTORTION_K), 5)
+    rot = np.stack([c.rotation for c in scene.cameras])
+    cen = np.stack([c.center_mm for c in scene.cameras])
+    prob = PerspectiveProblem(scene.observations_px, _intrinsics(scene.config), "persp-caba-ldu", 5, depth=17.0,
+                              gauge=(0, 1, 0))
+    g0 = prob.pack(rot, cen, None, np.array([0.0, 0.0, 0.0, 12.0]))
+    pts0 = scene.points_mm + np.random.default_rng(3).normal(0, 0.1, scene.points_mm.shape)
+    slow = levenberg_marquardt(prob, g0, pts0, max_iterations=200, ftol=1e-12)
+    fast = prob.solve(g0, pts0, 200, ftol=1e-12)
+    assert fast.cost_history[-1] == pytest.approx(slow.cost_history[-1], rel=1e-9)
+    np.testing.assert_allclose(fast.points, slow.points, atol=1e-6)
+    assert fast.converged and fast.status == slow.status
+
+
 def test_calibration_json_variants_and_errors(tmp_path):
     good = tmp_path / "calib.json"
     good.write_text(json.dumps({"camera_matrix": [[1800, 0, 500], [0, 1805, 480], [0, 0, 1]], "image_size": [1000, 1000]}))

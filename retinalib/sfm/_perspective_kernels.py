@@ -163,31 +163,230 @@ def normal_equations(rot, cen, pts, k, k_index, obs, vis, f, cx, cy, sphere, pri
 
 @njit(cache=True)
 def schur(w, v_inv, gp):
-    """Return sum_j W_j V_j^-1 W_j^T (P x P) and sum_j W_j V_j^-1 gp_j, skipping the zero rows of each W_j."""
+    """Return sum_j W_j V_j^-1 W_j^T (P x P) and sum_j W_j V_j^-1 gp_j as one matrix product (BLAS).
+
+    With Y = [W_1 V_1^-1, ..., W_n V_n^-1] (P x 3n) and A = [W_1, ..., W_n]^T (3n x P) the sum
+    is Y A; most rows of W_j are nonzero for fundus sets (every view sees most points), so
+    the dense product beats a sparse accumulation.
+    """
     n, ng, _ = w.shape
-    s = np.zeros((ng, ng))
-    rhs = np.zeros(ng)
-    y = np.empty((ng, 3))
-    active = np.empty(ng, np.int64)
+    y = np.empty((ng, 3 * n))
+    a = np.empty((3 * n, ng))
     for j in range(n):
-        m = 0
-        for p in range(ng):
-            if w[j, p, 0] != 0.0 or w[j, p, 1] != 0.0 or w[j, p, 2] != 0.0:
-                active[m] = p
-                m += 1
         vi = v_inv[j]
-        for a in range(m):
-            p = active[a]
+        for p in range(ng):
+            w0, w1, w2 = w[j, p, 0], w[j, p, 1], w[j, p, 2]
+            a[3 * j, p], a[3 * j + 1, p], a[3 * j + 2, p] = w0, w1, w2
+            y[p, 3 * j] = w0 * vi[0, 0] + w1 * vi[1, 0] + w2 * vi[2, 0]
+            y[p, 3 * j + 1] = w0 * vi[0, 1] + w1 * vi[1, 1] + w2 * vi[2, 1]
+            y[p, 3 * j + 2] = w0 * vi[0, 2] + w1 * vi[1, 2] + w2 * vi[2, 2]
+    s = y @ a
+    rhs = y @ gp.reshape(3 * n)
+    return 0.5 * (s + s.T), rhs
+
+
+# ---------------------------------------------------------------- the whole Levenberg-Marquardt loop
+
+#: Solver outcomes, in the words of :func:`retinalib.sfm.bundle.levenberg_marquardt`.
+STATUS = ("cost at zero (exact data)", "no further decrease (damping saturated)",
+          "relative cost decrease below ftol", "step below xtol", "maximum iterations reached")
+
+
+@njit(cache=True)
+def rodrigues(rv):
+    """Return the rotation matrix of a rotation vector."""
+    theta = np.sqrt(rv[0] * rv[0] + rv[1] * rv[1] + rv[2] * rv[2])
+    if theta < 1e-8:
+        a, b = 1.0 - theta * theta / 6.0, 0.5 - theta * theta / 24.0
+    else:
+        a, b = np.sin(theta) / theta, (1.0 - np.cos(theta)) / (theta * theta)
+    k = np.array([[0.0, -rv[2], rv[1]], [rv[2], 0.0, -rv[0]], [-rv[1], rv[0], 0.0]])
+    return np.eye(3) + a * k + b * (k @ k)
+
+
+@njit(cache=True)
+def log_rotation(r):
+    """Return the rotation vector of a rotation matrix (the inverse of :func:`rodrigues`)."""
+    cos = min(1.0, max(-1.0, (r[0, 0] + r[1, 1] + r[2, 2] - 1.0) / 2.0))
+    theta = np.arccos(cos)
+    axis = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
+    if theta < 1e-6:
+        return (0.5 + theta * theta / 12.0) * axis
+    if theta < np.pi - 1e-4:
+        return theta / (2.0 * np.sin(theta)) * axis
+    # near pi: the axis is the column of (R + I) / 2 with the largest diagonal entry
+    m = 0.5 * (r + np.eye(3))
+    c = 0
+    for i in range(1, 3):
+        if m[i, i] > m[c, c]:
+            c = i
+    u = m[:, c] / np.sqrt(max(m[c, c], 1e-300))
+    if u @ axis < 0.0:
+        u = -u
+    return theta * u / np.sqrt(u @ u)
+
+
+@njit(cache=True)
+def unpack(g, v, k_index, use_prior):
+    """Return (rotations, centres, kc1..kc5, sphere) of the global parameter vector."""
+    rot = np.empty((v, 3, 3))
+    cen = np.empty((v, 3))
+    for i in range(v):
+        rot[i] = rodrigues(g[6 * i:6 * i + 3])
+        cen[i] = g[6 * i + 3:6 * i + 6]
+    k = np.zeros(5)
+    nk = k_index.shape[0]
+    for t in range(nk):
+        k[k_index[t]] = g[6 * v + t]
+    sphere = np.zeros(4)
+    if use_prior:
+        sphere[:] = g[6 * v + nk:6 * v + nk + 4]
+    return rot, cen, k, sphere
+
+
+@njit(cache=True)
+def _inverse_3x3(m):
+    a, b, c = m[0, 0], m[0, 1], m[0, 2]
+    d, e, f = m[1, 1], m[1, 2], m[2, 2]
+    c00, c01, c02 = d * f - e * e, c * e - b * f, b * e - c * d
+    c11, c12, c22 = a * f - c * c, b * c - a * e, a * d - b * b
+    det = a * c00 + b * c01 + c * c02
+    out = np.empty((3, 3))
+    out[0, 0], out[0, 1], out[0, 2] = c00 / det, c01 / det, c02 / det
+    out[1, 0], out[1, 1], out[1, 2] = c01 / det, c11 / det, c12 / det
+    out[2, 0], out[2, 1], out[2, 2] = c02 / det, c12 / det, c22 / det
+    return out
+
+
+@njit(cache=True)
+def _solve_scaled(a, b):
+    """Solve a x = b for a symmetric positive semi-definite a, least squares if singular."""
+    try:
+        return np.linalg.solve(a, b)
+    except Exception:  # noqa: BLE001 - numba catches LAPACK's singular-matrix error only this way
+        return np.linalg.lstsq(a, b)[0]
+
+
+@njit(cache=True)
+def levenberg_marquardt(g0, pts0, k_index, obs, vis, f, cx, cy, prior_w, use_prior, free, max_iterations, ftol,
+                        xtol):
+    """Minimise the perspective bundle adjustment cost; the same algorithm as the Python solver.
+
+    Levenberg-Marquardt with Marquardt's diagonal damping and Nielsen's update, the points
+    eliminated by the Schur complement, Jacobi scaling of the reduced system; rotations are
+    updated multiplicatively. Returns (g, points, cost history, number of costs, iterations,
+    status index into :data:`STATUS`).
+    """
+    v, n = vis.shape
+    g = g0.copy()
+    pts = pts0.copy()
+    ng = g.shape[0]
+    nk = k_index.shape[0]
+    rot, cen, k, sph = unpack(g, v, k_index, use_prior)
+    cost = residual_sum(rot, cen, pts, k, obs, vis, f, cx, cy, sph, prior_w, use_prior)
+    history = np.empty(max_iterations + 1)
+    history[0] = cost
+    nh = 1
+    lam, nu = 1e-3, 2.0
+    status, it = 4, 0
+    floor = 1e-24 * (v * n * 2)
+    free_idx = np.flatnonzero(free)
+    nf = free_idx.shape[0]
+    for it in range(1, max_iterations + 1):
+        if cost <= floor:
+            status, it = 0, it - 1
+            break
+        u, gc, w, vb, gp = normal_equations(rot, cen, pts, k, k_index, obs, vis, f, cx, cy, sph, prior_w, use_prior)
+        du = np.empty(ng)
+        umax = 1.0
+        for p in range(ng):
+            umax = max(umax, u[p, p])
+        for p in range(ng):
+            du[p] = max(u[p, p], 1e-12 * umax)
+        dv = np.empty((n, 3))
+        vmax = 1.0
+        for j in range(n):
             for c in range(3):
-                y[p, c] = w[j, p, 0] * vi[0, c] + w[j, p, 1] * vi[1, c] + w[j, p, 2] * vi[2, c]
-            rhs[p] += y[p, 0] * gp[j, 0] + y[p, 1] * gp[j, 1] + y[p, 2] * gp[j, 2]
-            for b in range(a, m):
-                q = active[b]
-                s[p, q] += y[p, 0] * w[j, q, 0] + y[p, 1] * w[j, q, 1] + y[p, 2] * w[j, q, 2]
-    for p in range(ng):
-        for q in range(p + 1, ng):
-            if s[p, q] != 0.0 or s[q, p] != 0.0:
-                total = s[p, q] + s[q, p]  # only one of the two was accumulated (active rows are sorted)
-                s[p, q] = total
-                s[q, p] = total
-    return s, rhs
+                vmax = max(vmax, vb[j, c, c])
+        for j in range(n):
+            for c in range(3):
+                dv[j, c] = max(vb[j, c, c], 1e-12 * vmax)
+        saturated = False
+        while True:
+            v_inv = np.empty((n, 3, 3))
+            for j in range(n):
+                m = vb[j].copy()
+                for c in range(3):
+                    m[c, c] += lam * dv[j, c]
+                v_inv[j] = _inverse_3x3(m)
+            reduced, rhs_w = schur(w, v_inv, gp)
+            sf = np.empty((nf, nf))
+            rf = np.empty(nf)
+            scale = np.empty(nf)
+            for a in range(nf):
+                p = free_idx[a]
+                scale[a] = 1.0 / np.sqrt(max(u[p, p] + lam * du[p] - reduced[p, p], 1e-300))
+            for a in range(nf):
+                p = free_idx[a]
+                rf[a] = scale[a] * (-gc[p] + rhs_w[p])
+                for b in range(nf):
+                    q = free_idx[b]
+                    val = u[p, q] - reduced[p, q]
+                    if p == q:
+                        val += lam * du[p]
+                    sf[a, b] = val * scale[a] * scale[b]
+            x = _solve_scaled(sf, rf)
+            dg = np.zeros(ng)
+            for a in range(nf):
+                dg[free_idx[a]] = scale[a] * x[a]
+            dpts = np.empty((n, 3))
+            grad_dot = 0.0
+            damp = 0.0
+            for p in range(ng):
+                grad_dot += gc[p] * dg[p]
+                damp += du[p] * dg[p] * dg[p]
+            for j in range(n):
+                bj = gp[j].copy()
+                for p in range(ng):
+                    if dg[p] != 0.0:
+                        for c in range(3):
+                            bj[c] += w[j, p, c] * dg[p]
+                for c in range(3):
+                    dpts[j, c] = -(v_inv[j, c, 0] * bj[0] + v_inv[j, c, 1] * bj[1] + v_inv[j, c, 2] * bj[2])
+                    grad_dot += gp[j, c] * dpts[j, c]
+                    damp += dv[j, c] * dpts[j, c] * dpts[j, c]
+            predicted = 0.5 * (-grad_dot + lam * damp)
+            g_new = g + dg
+            for i in range(v):
+                r_new = rodrigues(dg[6 * i:6 * i + 3]) @ rodrigues(g[6 * i:6 * i + 3])
+                g_new[6 * i:6 * i + 3] = log_rotation(r_new)
+            pts_new = pts + dpts
+            rot_n, cen_n, k_n, sph_n = unpack(g_new, v, k_index, use_prior)
+            new_cost = residual_sum(rot_n, cen_n, pts_new, k_n, obs, vis, f, cx, cy, sph_n, prior_w, use_prior)
+            if np.isfinite(new_cost) and new_cost < cost:
+                gain = (cost - new_cost) / max(predicted, 1e-300)
+                lam = max(lam * max(1.0 / 3.0, 1.0 - (2.0 * gain - 1.0) ** 3), 1e-12)
+                nu = 2.0
+                break
+            lam *= nu
+            nu *= 2.0
+            if lam > 1e12:
+                saturated = True
+                break
+        if saturated:
+            status = 1
+            break
+        step = np.sqrt(np.sum(dg * dg) + np.sum(dpts * dpts))
+        size = np.sqrt(np.sum(g * g) + np.sum(pts * pts))
+        decrease = cost - new_cost
+        g, pts, cost = g_new, pts_new, new_cost
+        rot, cen, k, sph = rot_n, cen_n, k_n, sph_n
+        history[nh] = cost
+        nh += 1
+        if decrease <= ftol * history[nh - 2]:
+            status = 2
+            break
+        if step <= xtol * (size + xtol):
+            status = 3
+            break
+    return g, pts, history[:nh], nh, it, status

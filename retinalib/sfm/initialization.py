@@ -37,7 +37,7 @@ MIN_PAIR_POINTS = 8
 #: solvePnP needs this many triangulated points seen by the view to register it.
 MIN_PNP_POINTS = 6
 #: Pairs scored for parallax use at most this many common points (evenly spaced), for speed.
-MAX_SCORING_POINTS = 400
+MAX_SCORING_POINTS = 150
 #: RANSAC inlier threshold in pixels for the essential matrix (distortion is not yet known).
 RANSAC_THRESHOLD_PX = 3.0
 

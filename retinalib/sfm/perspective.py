@@ -365,6 +365,28 @@ class PerspectiveProblem:
         pred, _ = self.predict(g, points)
         return float(np.sqrt(np.mean(np.sum((pred - self.obs) ** 2, axis=-1)[self.visible])))
 
+    def solve(self, g0, points, max_iterations: int = 200, ftol: float = 1e-5, xtol: float = 1e-10,
+              keep_normal_equations: bool = False):
+        """Minimise the cost from ``g0``, ``points`` by the compiled Levenberg-Marquardt loop.
+
+        The same algorithm, damping and stopping rules as
+        :func:`retinalib.sfm.bundle.levenberg_marquardt` (tested to give the same solution),
+        without Python in the loop. Returns a :class:`~retinalib.sfm.bundle.SolverResult`.
+        """
+        import time
+
+        from retinalib.sfm.bundle import SolverResult
+
+        t0 = time.perf_counter()
+        cx, cy = self.frame.center_px
+        g, pts, history, _, iterations, status = kernels.levenberg_marquardt(
+            np.asarray(g0, float).copy(), np.ascontiguousarray(points, float), np.asarray(self.k_index, np.int64),
+            self.obs, self.visible, self.frame.scale_px, cx, cy, self.prior_weight, self.use_prior, self.free,
+            int(max_iterations), float(ftol), float(xtol))
+        ne = self.normal_equations(g, pts) if keep_normal_equations else None
+        return SolverResult(g, pts, history.tolist(), int(iterations), status != 4, kernels.STATUS[status],
+                            time.perf_counter() - t0, ne)
+
     def normal_equations(self, g, points) -> NormalEquations:
         """Return J^T J and J^T r split for the Schur complement (compiled; equal to the reference, tested)."""
         rotations, centers, k, sphere = self.unpack(g)
@@ -450,18 +472,25 @@ class PerspectiveResult:
     problem: PerspectiveProblem
     normal_equations: NormalEquations
 
+    def _inverses(self):
+        """Return (V^-1 per point, S^-1 with the gauge removed), computed once per result."""
+        cached = getattr(self, "_inverse_cache", None)
+        if cached is None:
+            ne, prob = self.normal_equations, self.problem
+            v_inv = np.linalg.inv(ne.vblk)
+            reduced, _ = ne.coupling.schur(v_inv, ne.gp)
+            free = prob.free_index
+            s_inv = np.zeros((prob.n_global, prob.n_global))
+            s_inv[np.ix_(free, free)] = np.linalg.pinv((ne.u - reduced)[np.ix_(free, free)], rcond=1e-14)
+            cached = self._inverse_cache = (v_inv, s_inv)
+        return cached
+
     def global_covariance(self) -> np.ndarray:
         """Return the covariance of the global parameters (poses, distortion, sphere), zero on the gauge.
 
         ``sigma^2 S^-1`` with S the undamped Schur complement of the points; see :meth:`covariance`.
         """
-        ne, prob = self.normal_equations, self.problem
-        v_inv = np.linalg.inv(ne.vblk)
-        reduced, _ = ne.coupling.schur(v_inv, ne.gp)
-        free = prob.free_index
-        s_inv = np.zeros((prob.n_global, prob.n_global))
-        s_inv[np.ix_(free, free)] = np.linalg.pinv((ne.u - reduced)[np.ix_(free, free)], rcond=1e-14)
-        return self.residual_sigma_px ** 2 * s_inv
+        return self.residual_sigma_px ** 2 * self._inverses()[1]
 
     def covariance(self, point_indices) -> np.ndarray:
         """Return the joint covariance of the given points (3 each) and the sphere (c, R) at the solution.
@@ -471,12 +500,7 @@ class PerspectiveResult:
         Cov(X_a, X_b) = delta_ab V_a^-1 + V_a^-1 W_a^T S^-1 W_b V_b^-1.
         """
         ne, prob = self.normal_equations, self.problem
-        v_inv = np.linalg.inv(ne.vblk)
-        reduced, _ = ne.coupling.schur(v_inv, ne.gp)
-        free = prob.free_index
-        s_free = (ne.u - reduced)[np.ix_(free, free)]
-        s_inv = np.zeros((prob.n_global, prob.n_global))
-        s_inv[np.ix_(free, free)] = np.linalg.pinv(s_free, rcond=1e-14)
+        v_inv, s_inv = self._inverses()
         w_all = ne.coupling.dense()
         idx = list(point_indices)
         blocks = [v_inv[a] @ w_all[a].T for a in idx]  # V_a^-1 W_a^T, (3, P)
@@ -507,13 +531,13 @@ def _sphere_start(points) -> np.ndarray:
     return np.array([*fit.center, fit.radius])
 
 
-def adjust_from(observations_px, intrinsics: Intrinsics, start, method: str = "persp-caba-ldu",
-                distortion_model: int | None = None, rho: float = 1.0, max_iterations: int = 200,
-                k_start=None) -> PerspectiveResult:
-    """Run calibrated perspective bundle adjustment from ``start`` (a :class:`StartGeometry`).
+def prepare(observations_px, intrinsics: Intrinsics, start, method: str = "persp-caba-ldu",
+            distortion_model: int | None = None, rho: float = 1.0, k_start=None):
+    """Return (problem, g0, points0): the adjustment problem of ``start`` (a :class:`StartGeometry`).
 
     The gauge holds the reference pair's first view and the largest coordinate of the
-    second view's centre (so the reference baseline stays the unit of length).
+    second view's centre (so the reference baseline stays the unit of length); the prior's
+    sphere starts at the linear fit to the start's points.
     """
     a, b = start.reference_pair
     axis = int(np.argmax(np.abs(start.centers[b] - start.centers[a])))
@@ -524,16 +548,27 @@ def adjust_from(observations_px, intrinsics: Intrinsics, start, method: str = "p
     problem = PerspectiveProblem(obs, intrinsics, method, distortion_model, rho, depth=depth, gauge=(a, b, axis))
     sphere = _sphere_start(start.points) if problem.use_prior else None
     k_free = None if k_start is None else np.asarray(k_start, float)[problem.k_index]
-    g0 = problem.pack(start.rotations, start.centers, k_free, sphere)
-    sol = levenberg_marquardt(problem, g0, start.points, max_iterations=max_iterations, keep_normal_equations=True)
+    return problem, problem.pack(start.rotations, start.centers, k_free, sphere), np.array(start.points, float)
+
+
+def result_of(problem: PerspectiveProblem, sol) -> PerspectiveResult:
+    """Return the :class:`PerspectiveResult` of a solver outcome (``sol.normal_equations`` must be kept)."""
     rot, cen, k, sph = problem.unpack(sol.g)
     dof = max(2 * problem.n_observations - len(problem.free_index) - 3 * problem.n_points, 1)
     pred, _ = problem.predict(sol.g, sol.points)
     sigma = float(np.sqrt(np.sum(((pred - problem.obs) ** 2)[problem.visible]) / dof))
-    return PerspectiveResult(method, rot, cen, sol.points, k, problem.model, None if sph is None else sph.copy(),
-                             sol.cost_history, sol.iterations, sol.converged, sol.status,
-                             problem.reprojection_rms_px(sol.g, sol.points), sol.runtime_s, sigma, problem,
+    return PerspectiveResult(problem.method, rot, cen, sol.points, k, problem.model,
+                             None if sph is None else sph.copy(), sol.cost_history, sol.iterations, sol.converged,
+                             sol.status, problem.reprojection_rms_px(sol.g, sol.points), sol.runtime_s, sigma, problem,
                              sol.normal_equations)
+
+
+def adjust_from(observations_px, intrinsics: Intrinsics, start, method: str = "persp-caba-ldu",
+                distortion_model: int | None = None, rho: float = 1.0, max_iterations: int = 200,
+                k_start=None) -> PerspectiveResult:
+    """Run calibrated perspective bundle adjustment from ``start`` (a :class:`StartGeometry`); see :func:`prepare`."""
+    problem, g0, pts0 = prepare(observations_px, intrinsics, start, method, distortion_model, rho, k_start)
+    return result_of(problem, problem.solve(g0, pts0, max_iterations, keep_normal_equations=True))
 
 
 def _chord_gradient(xa, xb, radius):
@@ -555,7 +590,7 @@ def curvature_with_uncertainty(result: PerspectiveResult, horizontal_hint=None) 
     is known; for plain persp a sphere is fitted to the points and no uncertainty is given
     (it would need the full covariance of every point).
     """
-    from retinalib.surface.curvature import curvature, largest_chord_pair
+    from retinalib.surface.curvature import curvature
     from retinalib.surface.fit import fit_sphere_reference
 
     pts = result.points
@@ -569,7 +604,7 @@ def curvature_with_uncertainty(result: PerspectiveResult, horizontal_hint=None) 
     out = {"curvature": curv, "radius": radius, "center": center, "sigma_deg": None, "radius_sigma": None,
            "chords": {}}
     top, bottom, left, right = curv.extreme_indices
-    a, b, _ = largest_chord_pair(pts)
+    a, b = curv.largest_indices
     out["chords"] = {"vertical": (top, bottom), "horizontal": (left, right), "largest_chord": (int(a), int(b))}
     if result.sphere is None:
         return out

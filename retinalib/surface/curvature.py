@@ -5,7 +5,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import ConvexHull, QhullError
 
 
 def chord_angle_deg(chord, radius) -> float:
@@ -28,6 +27,7 @@ class Curvature:
     horizontal_chord: float
     largest_chord: float
     extreme_indices: tuple[int, int, int, int]  # top, bottom, left, right
+    largest_indices: tuple[int, int] = (-1, -1)  # the two points of the largest chord
 
     def as_dict(self) -> dict:
         return {"vertical": self.vertical_deg, "horizontal": self.horizontal_deg, "largest_chord": self.largest_deg}
@@ -48,18 +48,38 @@ def top_down_frame(points, center, horizontal_hint) -> np.ndarray:
 
 
 def largest_chord_pair(points) -> tuple[int, int, float]:
-    """Return the indices of the two points farthest apart and their distance (over the convex hull)."""
+    """Return the indices of the two points farthest apart and their distance (exact).
+
+    A lower bound D on the diameter comes from a few farthest-point sweeps; a point at
+    distance r_i from the centroid can only end a chord of length >= D if
+    r_i + max(r) >= D, which leaves the outer rim of a cap. Those candidates are then
+    compared pairwise (in blocks, so memory stays bounded).
+
+    >>> pts = np.array([[0.0, 0, 0], [1, 0, 0], [0, 3, 0], [0.5, 0.5, 0.1]])
+    >>> largest_chord_pair(pts)
+    (1, 2, 3.1622776601683795)
+    """
     pts = np.asarray(points, float)
-    try:
-        cand = ConvexHull(pts).vertices
-    except (QhullError, ValueError):
-        cand = np.arange(len(pts))
-    if len(cand) > 3000:  # bound the pairwise table; hull vertices of a cap are few in practice
-        cand = cand[np.linspace(0, len(cand) - 1, 3000).astype(int)]
-    diff = pts[cand][:, None, :] - pts[cand][None, :, :]
-    sq = np.einsum("ija,ija->ij", diff, diff)
-    i, j = np.unravel_index(np.argmax(sq), sq.shape)
-    return int(cand[i]), int(cand[j]), float(np.sqrt(sq[i, j]))
+    r = np.linalg.norm(pts - pts.mean(axis=0), axis=1)
+    best_d, best = -1.0, (0, 0)
+    i = int(np.argmax(r))
+    for _ in range(4):  # farthest-point sweeps: a near-exact lower bound
+        d = np.linalg.norm(pts - pts[i], axis=1)
+        j = int(np.argmax(d))
+        if d[j] > best_d:
+            best_d, best = float(d[j]), (min(i, j), max(i, j))
+        i = j
+    cand = np.flatnonzero(r + r.max() >= best_d * (1.0 - 1e-12))
+    block = max(1, int(4e6 // max(len(cand), 1)))
+    for start in range(0, len(cand), block):
+        rows = cand[start:start + block]
+        diff = pts[rows][:, None, :] - pts[cand][None, :, :]
+        sq = np.einsum("ija,ija->ij", diff, diff)
+        k, m = np.unravel_index(np.argmax(sq), sq.shape)
+        if np.sqrt(sq[k, m]) > best_d:
+            a, b = int(rows[k]), int(cand[m])
+            best_d, best = float(np.sqrt(sq[k, m])), (min(a, b), max(a, b))
+    return best[0], best[1], best_d
 
 
 def largest_chord(points) -> float:
@@ -86,6 +106,6 @@ def curvature(points, center, radius, horizontal_hint=(1.0, 0.0, 0.0)) -> Curvat
     top, bottom = int(np.argmin(local[:, 1])), int(np.argmax(local[:, 1]))
     r1 = float(np.linalg.norm(pts[top] - pts[bottom]))
     r2 = float(np.linalg.norm(pts[left] - pts[right]))
-    r_max = largest_chord(pts)
+    a, b, r_max = largest_chord_pair(pts)
     return Curvature(chord_angle_deg(r1, radius), chord_angle_deg(r2, radius), chord_angle_deg(r_max, radius),
-                     r1, r2, r_max, (top, bottom, left, right))
+                     r1, r2, r_max, (top, bottom, left, right), (a, b))
