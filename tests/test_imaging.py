@@ -111,3 +111,18 @@ def test_too_few_correspondences_is_a_clear_error(rendered):
     _, images = rendered
     with pytest.raises(InputError, match="found in all 4 images; at least 6"):
         find_correspondences(images, min_ncc=0.9999)
+
+
+def test_affine_methods_on_rendered_fundus_views_are_flagged(rendered):
+    """The case that used to print 3.0 (caba-ldu) or 180 degrees (aba, caba) with exit 0 on a rendered eye."""
+    from retinalib.pipeline import reconstruct_curvature, reconstruct_curvature_perspective
+    from retinalib.sfm.perspective import Intrinsics
+
+    fe, images = rendered
+    corr = find_correspondences(images)
+    for method in ("aba", "caba", "caba-ldu"):
+        res = reconstruct_curvature(corr.points_px, fe.config.image_size_px, method, strict=False)
+        assert res.reliable is False and any("not affine" in w for w in res.warnings), method
+    persp = reconstruct_curvature_perspective(corr.points_px, Intrinsics.centred(fe.config.focal_px,
+                                                                                 fe.config.image_size_px))
+    assert persp.reliable is True, persp.warnings
