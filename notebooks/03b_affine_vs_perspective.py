@@ -20,11 +20,20 @@
 # lose the depth scale. Is that the data or the model? We compare the paper's affine
 # methods (ABA, CABA, CABA-LDU) with calibrated perspective bundle adjustment (persp,
 # persp-caba, persp-caba-ldu: known focal length, the same sphere prior and distortion
-# models, started from the nominal ETDRS geometry with a flat retina), and ask whether the
-# perspective model's stated uncertainty can be trusted.
+# models), and ask whether the perspective model's stated uncertainty can be trusted.
 #
-# The test eye differs from the nominal start: radius 11.5 mm instead of 12, and every view
-# turned by ~0.5° and moved by ~0.1 mm at random. Distortion is the paper's k.
+# **How the perspective adjustment starts.** It knows nothing about ETDRS photography: the
+# pair of views with the widest parallax gives an essential matrix (the five-point algorithm)
+# and a relative pose, their common points are triangulated, the other views are placed by
+# PnP. Because small rotations make depth relief and rotation nearly interchangeable (the
+# bas-relief ambiguity) and a concave surface can be mistaken for its mirror image, it also
+# tries starts with the relief halved, doubled, quadrupled and mirrored, and keeps the one
+# that ends at the lowest cost; `details.start.hypotheses` in every result lists them.
+# *Exercise:* print `res.start["hypotheses"]` for a noisy scene and compare their costs and
+# curvatures.
+#
+# The test eye: radius 11.5 mm, every view turned by ~0.5° and moved by ~0.1 mm at random.
+# Distortion is the paper's k.
 #
 # **Figures:** `conditioning.png` (singular values of W; the eq.-16 residual and the
 # curvature against the depth scale), `error_vs_noise.png`, `error_vs_distortion.png`,
