@@ -560,6 +560,8 @@ def _length_scale(adj, metric: MetricScale | None, names, unit_views):
 
     if metric is None:
         a, b = unit_views
+        if np.linalg.norm(adj.centers_mm[b] - adj.centers_mm[a]) < 1e-3 * np.ptp(adj.centers_mm, axis=0).max():
+            a, b = adj.problem.gauge[:2]  # the first two views share a centre: use the reference pair
         d = adj.centers_mm[b] - adj.centers_mm[a]
         length = float(np.linalg.norm(d))
         unit = (f"reference baseline (the distance between the projection centres of images {names[a]} and "
@@ -622,6 +624,11 @@ def reconstruct_curvature_perspective(observations_px, intrinsics, method: str =
         raise InputError(f"distortion_model must be 1..5, 'auto' or None, got {distortion_model!r}")
     obs = validate_tracks(observations_px, view_names)
     v = obs.shape[0]
+    if metric is not None:
+        if max(metric.views) >= v:
+            raise InputError(f"metric scale refers to view {max(metric.views)}, but there are {v} views")
+        if metric.kind == "camera_distance" and method == "persp":
+            raise InputError("metric scale camera_distance needs the globe's sphere: use persp-caba or persp-caba-ldu")
     names = [str(i) for i in range(v)] if view_names is None else [str(x) for x in view_names]
     distortion_source = "none"
     if intrinsics.has_distortion:

@@ -217,3 +217,23 @@ def test_cli_without_focal_length_says_what_it_assumes(tmp_path, capsys):
     assert res["method"] == "persp-caba-ldu" and res["details"]["focal_source"] == "assumed"
     assert any("assuming" in w for w in res["warnings"]) and res["reliable"] is True
     assert abs(res["curvature_deg"]["largest_chord"] - true_curvature(scene).largest_deg) < 0.05
+
+
+def test_scale_is_relative_without_a_metric_input_and_mm_with_one():
+    scene = make_scene(SceneConfig(arc_deg=40.0, n_points=80, globe_radius_mm=11.0, nodal_offset_mm=6.0), 4)
+    intr = _intrinsics(scene.config)
+    baseline = np.linalg.norm(scene.cameras[1].center_mm - scene.cameras[0].center_mm)
+    rel = reconstruct_curvature_perspective(scene.observations_px, intr, "persp-caba-ldu")
+    d = rel.as_dict()
+    assert "mm" not in json.dumps(d) and d["radius"] == pytest.approx(11.0 / baseline, rel=1e-6)
+    from retinalib import MetricScale
+
+    distance = np.linalg.norm(scene.cameras[2].center_mm)  # the globe centre is the origin
+    by_distance = reconstruct_curvature_perspective(scene.observations_px, intr, "persp-caba",
+                                                    metric=MetricScale.camera_distance(distance, 2)).as_dict()
+    assert by_distance["length_unit"] == "mm" and by_distance["radius_mm"] == pytest.approx(11.0, rel=1e-6)
+    with pytest.raises(InputError, match="needs the globe's sphere"):
+        reconstruct_curvature_perspective(scene.observations_px, intr, "persp",
+                                          metric=MetricScale.camera_distance(distance, 2))
+    with pytest.raises(InputError, match="between 0 and 1000"):
+        MetricScale.baseline(float("inf"))
