@@ -67,7 +67,10 @@ def time_perspective(scene, repeats: int) -> dict:
 
     The timed call is the whole perspective pipeline of the command line: essential matrices of
     every pair, PnP, the relief starts compared on a subset, the full adjustment, the curvature
-    with its interval and the reliability checks.
+    with its interval and the reliability checks. Its result is flagged unreliable
+    (``"reliable": false`` in the row), rightly: LDU(2) cannot express the tangential part of
+    the paper's k, and the residual-structure check sees the pattern it leaves (``auto``
+    selects LDU(5) on these scenes and is reliable).
     """
     from retinalib.pipeline import reconstruct_curvature_perspective
     from retinalib.sfm.perspective import Intrinsics
