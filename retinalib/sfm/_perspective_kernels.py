@@ -36,6 +36,14 @@ def _distort(x, y, k, jd, jkf):
     return xd, yd
 
 
+@njit(cache=True, inline="always")
+def _to_camera(r, c, x):
+    """Return R (X - C), the point in the camera's frame."""
+    d0, d1, d2 = x[0] - c[0], x[1] - c[1], x[2] - c[2]
+    return (r[0, 0] * d0 + r[0, 1] * d1 + r[0, 2] * d2, r[1, 0] * d0 + r[1, 1] * d1 + r[1, 2] * d2,
+            r[2, 0] * d0 + r[2, 1] * d1 + r[2, 2] * d2)
+
+
 @njit(cache=True)
 def residual_sum(rot, cen, pts, k, obs, vis, f, cx, cy, sphere, prior_w, use_prior):
     """Return 0.5 * (sum of squared reprojection residuals + sum of squared prior residuals)."""
@@ -48,10 +56,7 @@ def residual_sum(rot, cen, pts, k, obs, vis, f, cx, cy, sphere, prior_w, use_pri
         for j in range(n):
             if not vis[i, j]:
                 continue
-            d0, d1, d2 = pts[j, 0] - cen[i, 0], pts[j, 1] - cen[i, 1], pts[j, 2] - cen[i, 2]
-            p0 = r[0, 0] * d0 + r[0, 1] * d1 + r[0, 2] * d2
-            p1 = r[1, 0] * d0 + r[1, 1] * d1 + r[1, 2] * d2
-            p2 = r[2, 0] * d0 + r[2, 1] * d1 + r[2, 2] * d2
+            p0, p1, p2 = _to_camera(r, cen[i], pts[j])
             xd, yd = _distort(p0 / p2, p1 / p2, k, jd, jkf)
             ex = f * xd + cx - obs[i, j, 0]
             ey = f * yd + cy - obs[i, j, 1]
@@ -93,10 +98,7 @@ def normal_equations(rot, cen, pts, k, k_index, obs, vis, f, cx, cy, sphere, pri
         for j in range(n):
             if not vis[i, j]:
                 continue
-            d0, d1, d2 = pts[j, 0] - cen[i, 0], pts[j, 1] - cen[i, 1], pts[j, 2] - cen[i, 2]
-            q0 = r[0, 0] * d0 + r[0, 1] * d1 + r[0, 2] * d2
-            q1 = r[1, 0] * d0 + r[1, 1] * d1 + r[1, 2] * d2
-            q2 = r[2, 0] * d0 + r[2, 1] * d1 + r[2, 2] * d2
+            q0, q1, q2 = _to_camera(r, cen[i], pts[j])
             iz = 1.0 / q2
             x, y = q0 * iz, q1 * iz
             xd, yd = _distort(x, y, k, jd, jkf)
