@@ -8,8 +8,10 @@ is written atomically.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
+import re
 import sys
 import warnings
 from pathlib import Path
@@ -33,11 +35,26 @@ class _Parser(argparse.ArgumentParser):
     """ArgumentParser whose usage errors are one line and exit 2."""
 
     def error(self, message):
-        self.exit(EXIT_INPUT, f"{self.prog}: error: {message}\n")
+        self.exit(EXIT_INPUT, f"retinalib: error: {message} (see {self.prog} --help)\n")
+
+
+def _plain_float(text):
+    """A plain decimal number (no '1_000', ' 1e3', '0x10', 'nan'); finiteness is checked by each option."""
+    from retinalib.io import NUMBER_PATTERN
+
+    if not NUMBER_PATTERN.fullmatch(text) and text.lower() not in ("inf", "+inf", "-inf", "nan"):
+        raise argparse.ArgumentTypeError(f"expected a plain decimal number, got {text!r}")
+    return float(text)
+
+
+def _plain_int(text):
+    if not re.fullmatch(r"[+-]?[0-9]+", text):
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}")
+    return int(text)
 
 
 def _positive_float(text):
-    value = float(text)
+    value = _plain_float(text)
     if not np.isfinite(value) or value < 0:
         raise argparse.ArgumentTypeError(f"expected a finite number >= 0, got {text!r}")
     return value
@@ -70,18 +87,20 @@ def _curvature_options(c) -> None:
     c.add_argument("--calibration", default=None,
                    help="calibration JSON from `retinalib calibrate` (camera_matrix, dist_coeffs, image_size; or "
                         "focal_px + principal_px): its distortion is removed before the adjustment")
-    c.add_argument("--focal-px", type=float, default=None,
+    c.add_argument("--focal-px", type=_plain_float, default=None,
                    help="focal length in pixels, principal point at the image centre (without it or "
                         "--calibration a 30-degree horizontal field of view is assumed, and said so)")
-    c.add_argument("--baseline-mm", type=float, default=None,
+    c.add_argument("--baseline-mm", type=_plain_float, default=None,
                    help="metric scale: distance in mm between the projection centres of two images (default the "
                         "first two; see --baseline-images); without a metric input lengths are relative")
     c.add_argument("--baseline-images", nargs=2, default=None, metavar=("ID_A", "ID_B"),
                    help="the two images of --baseline-mm (image ids of the CSV, or F1A..F2B)")
-    c.add_argument("--camera-distance-mm", type=float, default=None,
+    c.add_argument("--camera-distance-mm", type=_plain_float, default=None,
                    help="metric scale: distance in mm from the first image's projection centre (nodal point) to "
                         "the globe centre")
-    c.add_argument("--rho", type=_positive_float, default=1.0, help="weight of the sphere / ellipsoid prior (default 1)")
+    c.add_argument("--rho", type=_positive_float, default=1.0,
+                   help="weight of the sphere / ellipsoid prior, 0 to 1e6 (default 1: a prior residual weighs like "
+                        "one pixel)")
     c.add_argument("--sphere-weight", type=_positive_float, default=0.0,
                    help="affine only: weight of the sphere constraint in the Euclidean upgrade (default 0: eq. 16)")
 
@@ -94,7 +113,7 @@ def build_parser() -> argparse.ArgumentParser:
     c = sub.add_parser("curvature", help="curvature from a correspondence CSV (point_id,image_id,x,y)",
                        epilog=EXIT_CODES_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
     c.add_argument("correspondences", help="CSV with header point_id,image_id,x,y")
-    c.add_argument("--image-size", nargs=2, type=int, metavar=("W", "H"),
+    c.add_argument("--image-size", nargs=2, type=_plain_int, metavar=("W", "H"),
                    help="image size in pixels (else read from a JSON sidecar CORR.json: {'image_size': [W, H]})")
     _curvature_options(c)
     c.add_argument("--out", required=True, help="output folder for result.json and points.csv")
@@ -155,12 +174,23 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+CURVATURE_OUTPUTS = ("result.json", "points.csv", "timing.json")
+IMAGE_OUTPUTS = ("correspondences.csv", "overlay.png") + CURVATURE_OUTPUTS
+
+
 def _run_curvature(args) -> int:
+    from retinalib.io import check_output_folder
+
+    check_output_folder(args.out, CURVATURE_OUTPUTS)
     table = read_correspondences(args.correspondences)
     size = args.image_size
     where = "--image-size"
+    sidecar = read_image_size_sidecar(args.correspondences)
+    if size is not None and sidecar is not None and tuple(size) != tuple(sidecar):
+        raise RetinalibError(f"--image-size {size[0]} {size[1]} contradicts "
+                             f"{Path(args.correspondences).with_suffix('.json')} ({sidecar[0]} x {sidecar[1]})")
     if size is None:
-        size = read_image_size_sidecar(args.correspondences)
+        size = sidecar
         where = str(Path(args.correspondences).with_suffix(".json"))
         if size is None:
             raise RetinalibError(f"{args.correspondences}: image size unknown; pass --image-size W H "
@@ -177,7 +207,7 @@ def _run_curvature(args) -> int:
 
 
 def _finish(result) -> int:
-    """Print the result's warnings on stderr; return 3 if it is unreliable, else 0."""
+    """Print the result's warnings (assumptions included) on stderr; return 3 if it is unreliable, else 0."""
     for message in result.warnings:
         sys.stderr.write(f"retinalib: warning: {message}\n")
     if not result.reliable:
@@ -193,8 +223,8 @@ def _metric(args, image_ids):
     if args.baseline_mm is not None and args.camera_distance_mm is not None:
         raise RetinalibError("give one metric scale: --baseline-mm or --camera-distance-mm, not both")
     for flag, value in (("--baseline-mm", args.baseline_mm), ("--camera-distance-mm", args.camera_distance_mm)):
-        if value is not None and not (np.isfinite(value) and 0 < value < 1000):
-            raise RetinalibError(f"{flag} must be a length in mm between 0 and 1000, got {value!r}")
+        if value is not None and not (np.isfinite(value) and 0.01 <= value <= 1000):
+            raise RetinalibError(f"{flag} must be a length in mm between 0.01 and 1000, got {value!r}")
     if args.baseline_images is not None and args.baseline_mm is None:
         raise RetinalibError("--baseline-images needs --baseline-mm")
     if args.baseline_mm is not None:
@@ -251,11 +281,15 @@ def _points_csv(result) -> str:
 
 def _run_curvature_images(args) -> int:
     from retinalib.imaging.correspondences import correspondence_rows, find_correspondences, overlay_png
-    from retinalib.io import CorrespondenceTable
-    from retinalib.plotting import _atomic_bytes
+    from retinalib.io import CorrespondenceTable, check_output_folder
 
+    check_output_folder(args.out, IMAGE_OUTPUTS)
     names = [str(p) for p in args.images]
     images = [_read_image(p) for p in names]
+    for a in range(len(images)):
+        for b in range(a + 1, len(images)):
+            if images[a].shape == images[b].shape and np.array_equal(images[a], images[b]):
+                raise RetinalibError(f"{names[a]} and {names[b]} are the same image: four different views are needed")
     corr = find_correspondences(images, names=names)
     size = (images[0].shape[1], images[0].shape[0])
     ids = ["F1A", "F1B", "F2A", "F2B"]
@@ -267,8 +301,7 @@ def _run_curvature_images(args) -> int:
     write_outputs(args.out, {"correspondences.csv": format_rows(["point_id", "image_id", "x", "y"],
                                                                 correspondence_rows(corr, ids)),
                              "result.json": text, "points.csv": _points_csv(result),
-                             "timing.json": _timing_text(result)})
-    _atomic_bytes(Path(args.out) / "overlay.png", png)
+                             "timing.json": _timing_text(result), "overlay.png": png})
     sys.stdout.write(text)
     return _finish(result)
 
@@ -300,20 +333,41 @@ def _intrinsics(args, size):
     focal = nominal_focal_px(size, ASSUMED_FIELD_OF_VIEW_DEG)
     note = (f"no --focal-px or --calibration: assuming a {ASSUMED_FIELD_OF_VIEW_DEG:g}-degree horizontal field of "
             f"view (the ETDRS field), focal length {focal:.1f} px, principal point at the image centre")
-    sys.stderr.write(f"retinalib: note: {note}\n")
     return Intrinsics.centred(focal, size), "assumed", (note,)
 
 
 ASSUMED_FIELD_OF_VIEW_DEG = 30.0
 
 
+@contextlib.contextmanager
+def _quiet_stderr():
+    """Silence what C libraries (libpng, OpenCV's loader) print on stderr, so our one line is the only one."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    try:
+        with open(os.devnull, "w") as devnull:
+            os.dup2(devnull.fileno(), 2)
+            yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+
+
 def _read_image(path: str):
+    """Return an image as RGB (or grey) uint8 or float, refusing what cannot be a photograph."""
     import cv2
 
-    image = cv2.imread(path, cv2.IMREAD_UNCHANGED)
+    if not Path(path).is_file():
+        raise RetinalibError(f"{path}: cannot read image (no such file)")
+    with _quiet_stderr():
+        image = cv2.imread(path, cv2.IMREAD_UNCHANGED)
     if image is None:
-        raise RetinalibError(f"{path}: cannot read image (missing, corrupt or not an image)")
-    if image.ndim == 3:
+        raise RetinalibError(f"{path}: cannot read image (corrupt or not an image)")
+    if image.dtype == np.uint16:  # 16-bit photographs: keep the top 8 bits, as the matcher expects
+        image = (image // 257).astype(np.uint8)
+    if np.issubdtype(image.dtype, np.floating) and not np.isfinite(image).all():
+        raise RetinalibError(f"{path}: image has NaN or infinite pixels")
+    if image.ndim == 3 and image.shape[2] in (3, 4):
         image = cv2.cvtColor(image, cv2.COLOR_BGR2RGB if image.shape[2] == 3 else cv2.COLOR_BGRA2RGB)
     return image
 
@@ -328,11 +382,11 @@ def _write_map(path: Path, image) -> None:
     else:
         import io
 
-        from retinalib.plotting import _atomic_bytes
+        from retinalib.io import atomic_write_bytes
 
         buf = io.BytesIO()
         np.save(buf, image, allow_pickle=False)
-        _atomic_bytes(path, buf.getvalue())
+        atomic_write_bytes(path, buf.getvalue())
 
 
 def _run_stereo(args) -> int:
@@ -439,7 +493,10 @@ def _opencv_error():
 
 def main(argv=None) -> int:
     """Run the command line; return the exit code."""
-    args = build_parser().parse_args(argv)
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as exc:  # usage errors (one line, exit 2), --help and --version
+        return int(exc.code or 0)
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)  # numerical warnings are reported in the outputs

@@ -73,11 +73,11 @@ class CorrespondenceTable:
 
 
 #: A plain decimal number: Python's float() also takes '1_000', ' 1e3 ', 'infinity'; a CSV must not.
-_NUMBER = re.compile(r"[+-]?(\d+(\.\d*)?|\.\d+)([eE][+-]?\d+)?")
+NUMBER_PATTERN = re.compile(r"[+-]?([0-9]+(\.[0-9]*)?|\.[0-9]+)([eE][+-]?[0-9]+)?")
 
 
 def _number(cell: str, where: str) -> float:
-    if not _NUMBER.fullmatch(cell):
+    if not NUMBER_PATTERN.fullmatch(cell):
         low = cell.lower()
         if low in ("nan", "+nan", "-nan", "inf", "+inf", "-inf", "infinity", "+infinity", "-infinity"):
             raise InputError(f"{where}: value {cell!r} is not finite (NaN or inf are not allowed)")
@@ -89,6 +89,14 @@ def _number(cell: str, where: str) -> float:
 
 
 def parse_correspondences(text: str, source: str = "<memory>") -> CorrespondenceTable:
+    """Parse and validate correspondence CSV text; see :func:`_parse_correspondences`."""
+    try:
+        return _parse_correspondences(text, source)
+    except csv.Error as exc:  # e.g. a cell longer than the csv module's field limit
+        raise InputError(f"{source}: not a readable CSV ({exc})") from None
+
+
+def _parse_correspondences(text: str, source: str = "<memory>") -> CorrespondenceTable:
     """Parse and validate correspondence CSV text (header ``point_id,image_id,x,y``).
 
     >>> t = parse_correspondences("point_id,image_id,x,y\\n" + "".join(
@@ -126,8 +134,8 @@ def parse_correspondences(text: str, source: str = "<memory>") -> Correspondence
         for name, value in (("point_id", pid), ("image_id", iid)):
             if not value:
                 raise InputError(f"{source}, line {line_no}, column {name!r}: empty identifier")
-        x = _number(row[col["x"]].strip(), f"{source}, line {line_no}, column 'x'")
-        y = _number(row[col["y"]].strip(), f"{source}, line {line_no}, column 'y'")
+        x = _number(row[col["x"]].strip(" \t"), f"{source}, line {line_no}, column 'x'")
+        y = _number(row[col["y"]].strip(" \t"), f"{source}, line {line_no}, column 'y'")
         key = (pid, iid)
         if key in seen:
             raise InputError(f"{source}, line {line_no}: duplicate observation of point_id={pid} in "
@@ -176,7 +184,7 @@ def read_image_size_sidecar(csv_path: str | os.PathLike) -> tuple[int, int] | No
         return None
     try:
         w, h = json.loads(sidecar.read_text())["image_size"]
-    except (OSError, ValueError, KeyError, TypeError) as exc:
+    except (OSError, ValueError, KeyError, TypeError, RecursionError) as exc:
         raise InputError(f"{sidecar}: expected JSON with 'image_size': [W, H] ({exc})") from None
     for value in (w, h):
         if isinstance(value, bool) or not isinstance(value, int):
@@ -214,28 +222,78 @@ def format_rows(header: list[str], rows: list[tuple]) -> str:
     return buf.getvalue()
 
 
-def atomic_write_text(path: str | os.PathLike, text: str) -> None:
-    """Write ``text`` to ``path`` atomically (temporary file in the same folder + rename)."""
-    path = Path(path)
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def _temporary(path: Path, data: str | bytes) -> str:
+    """Write ``data`` to a new unique temporary file beside ``path`` (the umask's mode); return its name."""
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="") as fh:
-            fh.write(text)
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data.encode("utf-8") if isinstance(data, str) else data)
             fh.flush()
             os.fsync(fh.fileno())
-        os.replace(tmp, path)
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp creates 0600; outputs get the user's usual mode
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+    return tmp
 
 
-def write_outputs(directory: str | os.PathLike, files: dict[str, str]) -> None:
-    """Write several text files into ``directory``; each one atomically, all after the work is done."""
+def atomic_write_text(path: str | os.PathLike, text: str) -> None:
+    """Write ``text`` to ``path`` atomically (unique temporary file in the same folder + rename)."""
+    write_files({Path(path): text})
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
+    """Write ``data`` to ``path`` atomically (unique temporary file in the same folder + rename)."""
+    write_files({Path(path): data})
+
+
+def write_files(files: dict) -> None:
+    """Write several files as one set: every temporary file first, then every rename.
+
+    A failure before the renames leaves nothing behind; targets that are folders are refused
+    before anything is written.
+    """
+    for path in files:
+        if Path(path).is_dir():
+            raise InputError(f"{path}: is a folder, cannot write a file there")
+    written = []
+    try:
+        for path, data in files.items():
+            written.append((_temporary(Path(path), data), Path(path)))
+        for tmp, path in written:
+            os.replace(tmp, path)
+    except BaseException:
+        for tmp, _ in written:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+        raise
+
+
+def check_output_folder(directory: str | os.PathLike, names=()) -> Path:
+    """Return the output folder after checking it can hold ``names`` (before any work is done)."""
+    if not str(directory).strip():
+        raise InputError("--out: give a folder name (an empty name would write into the current folder)")
     out = Path(directory)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out {out}: exists and is not a folder")
+    for name in names:
+        if (out / name).is_dir():
+            raise InputError(f"--out {out}: {name} there is a folder, cannot write the {name} output")
+    return out
+
+
+def write_outputs(directory: str | os.PathLike, files: dict) -> None:
+    """Write several text or bytes files into ``directory`` as one set, after all the work is done."""
+    out = check_output_folder(directory, files)
     out.mkdir(parents=True, exist_ok=True)
-    for name, text in files.items():
-        atomic_write_text(out / name, text)
+    write_files({out / name: data for name, data in files.items()})
 
 
 def to_jsonable(value):

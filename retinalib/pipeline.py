@@ -309,8 +309,8 @@ class MetricScale:
             raise InputError(f"metric scale kind must be 'baseline' or 'camera_distance', got {self.kind!r}")
         value = self.value_mm
         if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)) \
-                or not np.isfinite(value) or not 0 < value < 1e3:
-            raise InputError(f"metric scale: {self.kind} must be a length in mm between 0 and 1000, got {value!r}")
+                or not np.isfinite(value) or not 0.01 <= value <= 1e3:
+            raise InputError(f"metric scale: {self.kind} must be a length in mm between 0.01 and 1000, got {value!r}")
         views = tuple(int(v) for v in self.views)
         if len(views) != (2 if self.kind == "baseline" else 1) or len(set(views)) != len(views):
             raise InputError(f"metric scale: {self.kind} needs {2 if self.kind == 'baseline' else 1} distinct "

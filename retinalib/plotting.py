@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from retinalib.io import atomic_write_text, format_rows, to_jsonable
+from retinalib.io import atomic_write_bytes, atomic_write_text, format_rows, to_jsonable
 
 REPORTS_ENV = "RETINALIB_REPORTS"
 
@@ -32,12 +32,6 @@ def _add_caption(folder: Path, name: str, caption: str) -> None:
     captions = json.loads(path.read_text()) if path.exists() else {}
     captions[name] = caption
     atomic_write_text(path, json.dumps(dict(sorted(captions.items())), indent=2) + "\n")
-
-
-def _atomic_bytes(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
 
 
 def save_table(rows: list[dict], notebook: str, name: str, caption: str, section: str = "tables") -> Path:
@@ -76,7 +70,7 @@ def save_figure(fig, notebook: str, name: str, caption: str, data: list[dict] | 
     folder.mkdir(parents=True, exist_ok=True)
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=120, bbox_inches="tight", metadata={"Software": None})
-    _atomic_bytes(folder / f"{name}.png", buf.getvalue())
+    atomic_write_bytes(folder / f"{name}.png", buf.getvalue())
     if data:
         header = list(data[0])
         atomic_write_text(folder / f"{name}.csv", format_rows(header, [tuple(_cell(r.get(k)) for k in header)
@@ -93,7 +87,7 @@ def save_image(image: np.ndarray, notebook: str, name: str, caption: str) -> Pat
     folder.mkdir(parents=True, exist_ok=True)
     buf = io.BytesIO()
     matplotlib.image.imsave(buf, np.asarray(image), format="png")
-    _atomic_bytes(folder / f"{name}.png", buf.getvalue())
+    atomic_write_bytes(folder / f"{name}.png", buf.getvalue())
     _add_caption(folder, f"{name}.png", caption)
     return folder / f"{name}.png"
 

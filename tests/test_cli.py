@@ -165,3 +165,100 @@ def test_collapsed_upgrade_is_flagged_not_silent(tmp_path, capsys):
     result = json.loads((out / "result.json").read_text())
     assert code == 3 and result["reliable"] is False
     assert "not affine" in err and any("not affine" in w for w in result["warnings"])
+
+
+def _persp_set(tmp_path):
+    """A perspective set whose observations all lie inside 1000 x 1000 images (focal length 1373.7 px)."""
+    scene = make_scene(SceneConfig(arc_deg=30.0, n_points=40, field_of_view_deg=40.0, noise_px=0.3), 0)
+    path = _write_csv(tmp_path / "c.csv", observations_to_rows(scene.observations_px))
+    return path, scene
+
+
+def _calibration(tmp_path, **changes):
+    data = {"camera_matrix": [[1373.7, 0, 499.5], [0, 1373.7, 499.5], [0, 0, 1]], "dist_coeffs": [0, 0, 0, 0, 0],
+            "image_size": [1000, 1000], **changes}
+    path = tmp_path / "calib.json"
+    path.write_text(json.dumps(data))
+    return str(path)
+
+
+HOSTILE = {
+    "long cell": (lambda t, p: (_write_csv(t / "c.csv", [("0", "0", "1" * 200_000, "1")]), []), "not a readable CSV"),
+    "full-width digits": (lambda t, p: (_write_csv(t / "c.csv", [("0", "0", "５１２", "1")]), []), "is not a number"),
+    "nbsp": (lambda t, p: (_write_csv(t / "c.csv", [("0", "0", "512\u00a0", "1")]), []), "is not a number"),
+    "image size 1_000": (lambda t, p: (p, ["--image-size", "1_000", "1000"]), "expected a whole number"),
+    "focal 1_373.7": (lambda t, p: (p, ["--focal-px", "1_373.7"]), "plain decimal"),
+    "focal 1e6": (lambda t, p: (p, ["--focal-px", "1e6"]), "not plausible"),
+    "rho 1e9": (lambda t, p: (p, ["--focal-px", "1373.7", "--rho", "1e9"]), "rho must be"),
+    "baseline 1e-300": (lambda t, p: (p, ["--focal-px", "1373.7", "--baseline-mm", "1e-300"]), "--baseline-mm"),
+    "baseline images unknown": (lambda t, p: (p, ["--baseline-mm", "2", "--baseline-images", "0", "9"]), "no image '9'"),
+    "sphere weight with persp": (lambda t, p: (p, ["--sphere-weight", "1"]), "affine methods only"),
+    "skewed calibration": (lambda t, p: (p, ["--calibration", _calibration(t, camera_matrix=[[1373.7, 0, 499.5],
+                                                                                          [0, 1373.7, 499.5],
+                                                                                          [0, 0, 0]])]),
+                           "no skew"),
+    "absurd distortion": (lambda t, p: (p, ["--calibration", _calibration(t, dist_coeffs=[100, 0, 0, 0, 0])]),
+                          "not a plausible fundus-camera lens"),
+    "nested calibration": (lambda t, p: (p, ["--calibration", str(_nested(t / "deep.json"))]), "deep.json"),
+    "nested sidecar": (lambda t, p: (_sidecar(p, _nested(p.with_suffix(".json"))), []), "c.json"),
+    "size contradicts sidecar": (lambda t, p: (_sidecar(p, None), ["--image-size", "900", "900"]), "contradicts"),
+    "empty out": (lambda t, p: (p, ["--focal-px", "1373.7", "--out", ""]), "--out"),
+    "collinear": (lambda t, p: (_write_csv(t / "c.csv", [(j, i, 100.0 + 20 * j + 7 * i, 500.0) for j in range(20)
+                                                         for i in range(4)]), ["--focal-px", "1373.7"]),
+                  "collinear"),
+}
+
+
+def _nested(path):
+    path.write_text("[" * 100_000 + "]" * 100_000)
+    return path
+
+
+def _sidecar(csv_path, written):
+    if written is None:
+        csv_path.with_suffix(".json").write_text(json.dumps({"image_size": [1000, 1000]}))
+    return csv_path
+
+
+@pytest.mark.parametrize("case", sorted(HOSTILE))
+def test_hostile_curvature_input_is_one_line_exit_2_and_nothing_written(case, tmp_path, capsys):
+    good, _ = _persp_set(tmp_path)
+    make, expect = HOSTILE[case]
+    path, extra = make(tmp_path, good)
+    out = tmp_path / "out"
+    args = ["curvature", str(path), "--out", str(out)]
+    if "--image-size" not in extra and not path.with_suffix(".json").exists():
+        args += ["--image-size", "1000", "1000"]
+    code = main(args + extra)
+    err = capsys.readouterr().err
+    assert code == 2, err
+    assert err.count("\n") == 1 and err.startswith("retinalib: error: ") and "Traceback" not in err
+    assert expect in err
+    assert not out.exists()
+
+
+def test_no_output_is_left_when_one_output_cannot_be_written(tmp_path, capsys):
+    path, _ = _persp_set(tmp_path)
+    out = tmp_path / "out"
+    (out / "points.csv").mkdir(parents=True)
+    code = main(["curvature", str(path), "--image-size", "1000", "1000", "--focal-px", "1373.7", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert code == 2 and "points.csv" in err and err.count("\n") == 1
+    assert sorted(p.name for p in out.iterdir()) == ["points.csv"]
+
+
+def test_outputs_get_the_umask_mode_and_reruns_are_identical(tmp_path, capsys):
+    path, scene = _persp_set(tmp_path)
+    old = os.umask(0o022)
+    try:
+        for name in ("a", "b"):
+            assert main(["curvature", str(path), "--image-size", "1000", "1000", "--focal-px", "1373.7",
+                         "--out", str(tmp_path / name)]) == 0
+    finally:
+        os.umask(old)
+    assert (tmp_path / "a" / "result.json").stat().st_mode & 0o777 == 0o644
+    assert (tmp_path / "a" / "result.json").read_bytes() == (tmp_path / "b" / "result.json").read_bytes()
+    from retinalib.studies import true_curvature
+
+    res = json.loads((tmp_path / "a" / "result.json").read_text())
+    assert abs(res["curvature_deg"]["largest_chord"] - true_curvature(scene).largest_deg) < 1.0

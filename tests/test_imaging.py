@@ -1,5 +1,7 @@
 """Vessel bifurcation correspondences on rendered fundus views, measured against the renderer's truth."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -97,14 +99,22 @@ def test_cli_curvature_images_bad_input(rendered, tmp_path, capsys):
     (tmp_path / "junk.png").write_bytes(b"junk")
     cv2.imwrite(str(tmp_path / "small.png"), images[0][:500, :500])
     cv2.imwrite(str(tmp_path / "flat.png"), np.full((1000, 1000, 3), 90, np.uint8))
+    (tmp_path / "truncated.png").write_bytes(Path(paths[0]).read_bytes()[:5000])
     cases = [([str(tmp_path / "junk.png")] + paths[1:], "cannot read image"),
+             ([str(tmp_path / "missing.png")] + paths[1:], "no such file"),
+             ([str(tmp_path / "truncated.png")] + paths[1:], "cannot read image"),
              ([str(tmp_path / "small.png")] + paths[1:], "differ in size"),
-             ([str(tmp_path / "flat.png")] + paths[1:], "no detectable vessels")]
+             ([str(tmp_path / "flat.png")] + paths[1:], "no detectable vessels"),
+             ([paths[0], paths[0]] + paths[2:], "are the same image")]
     for args, message in cases:
         out = tmp_path / "o"
         assert main(["curvature-images", *args, "--out", str(out)]) == 2
         err = capsys.readouterr().err
-        assert message in err and err.count("\n") == 1 and not out.exists()
+        assert message in err and err.count("\n") == 1 and not out.exists(), err
+    out = tmp_path / "with_folder"
+    (out / "overlay.png").mkdir(parents=True)
+    assert main(["curvature-images", *paths, "--out", str(out)]) == 2
+    assert "overlay.png" in capsys.readouterr().err and [p.name for p in out.iterdir()] == ["overlay.png"]
 
 
 def test_too_few_correspondences_is_a_clear_error(rendered):

@@ -235,5 +235,5 @@ def test_scale_is_relative_without_a_metric_input_and_mm_with_one():
     with pytest.raises(InputError, match="needs the globe's sphere"):
         reconstruct_curvature_perspective(scene.observations_px, intr, "persp",
                                           metric=MetricScale.camera_distance(distance, 2))
-    with pytest.raises(InputError, match="between 0 and 1000"):
+    with pytest.raises(InputError, match="between 0.01 and 1000"):
         MetricScale.baseline(float("inf"))

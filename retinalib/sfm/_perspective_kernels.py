@@ -262,11 +262,45 @@ def _inverse_3x3(m):
 
 @njit(cache=True)
 def _solve_scaled(a, b):
-    """Solve a x = b for a symmetric positive semi-definite a, least squares if singular."""
-    try:
-        return np.linalg.solve(a, b)
-    except Exception:  # noqa: BLE001 - numba catches LAPACK's singular-matrix error only this way
-        return np.linalg.lstsq(a, b)[0]
+    """Solve a x = b (a Jacobi-scaled, damped normal matrix) by Gaussian elimination with partial pivoting.
+
+    Written out so that a singular or non-finite system never raises inside the compiled loop:
+    a pivot below 1e-13 of the largest leaves its unknown at zero (a minimum-change step), and
+    a non-finite system gives a zero step, which the damping loop then rejects.
+    """
+    n = b.shape[0]
+    m = a.copy()
+    x = b.copy()
+    if not (np.isfinite(m).all() and np.isfinite(x).all()):
+        return np.zeros(n)
+    tol = 1e-13 * max(np.abs(m).max(), 1e-300)
+    perm = np.arange(n)
+    usable = np.ones(n, np.bool_)
+    for col in range(n):
+        piv = col + np.argmax(np.abs(m[col:, col]))
+        if piv != col:
+            for c in range(n):
+                m[col, c], m[piv, c] = m[piv, c], m[col, c]
+            x[col], x[piv] = x[piv], x[col]
+            perm[col], perm[piv] = perm[piv], perm[col]
+        if abs(m[col, col]) < tol:
+            usable[col] = False
+            continue
+        for r in range(col + 1, n):
+            factor = m[r, col] / m[col, col]
+            if factor != 0.0:
+                for c in range(col, n):
+                    m[r, c] -= factor * m[col, c]
+                x[r] -= factor * x[col]
+    out = np.zeros(n)
+    for col in range(n - 1, -1, -1):
+        if not usable[col]:
+            continue
+        total = x[col]
+        for c in range(col + 1, n):
+            total -= m[col, c] * out[c]
+        out[col] = total / m[col, col]
+    return out
 
 
 @njit(cache=True)

@@ -103,8 +103,9 @@ class BundleProblem:
             raise InputError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
         if method == "caba-ldu" and distortion_model is None:
             raise InputError("method caba-ldu needs a distortion model 1..5")
-        if rho < 0 or not np.isfinite(rho):
-            raise InputError(f"rho must be a finite number >= 0, got {rho}")
+        if not 0 <= rho <= 1e6:  # also refuses NaN
+            raise InputError(f"rho must be a number between 0 and 1e6 (1 weighs a prior residual like one pixel), "
+                             f"got {rho}")
         self.obs = np.asarray(observations_px, float)
         self.n_views, self.n_points = self.obs.shape[:2]
         self.frame = frame

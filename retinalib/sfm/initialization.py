@@ -117,19 +117,22 @@ def relative_pose(uv_a: np.ndarray, uv_b: np.ndarray, focal_px: float):
     ``x_b ~ R x_a + t`` with ``|t| = 1``; ``None`` when OpenCV finds no essential matrix.
     """
     eye = np.eye(3)
-    e, mask = cv2.findEssentialMat(uv_a, uv_b, eye, method=cv2.RANSAC, prob=0.999,
-                                   threshold=RANSAC_THRESHOLD_PX / focal_px)
+    try:
+        e, mask = cv2.findEssentialMat(uv_a, uv_b, eye, method=cv2.RANSAC, prob=0.999,
+                                       threshold=RANSAC_THRESHOLD_PX / focal_px)
+    except cv2.error:  # degenerate configurations (collinear points) trip OpenCV's assertions
+        return None
     if e is None or e.shape[0] < 3:
         return None
-    if e.shape[0] > 3:  # several solutions: keep the one with most inliers after cheirality
-        best = None
-        for k in range(e.shape[0] // 3):
+    best = None
+    try:
+        for k in range(e.shape[0] // 3):  # several solutions: keep the one with most inliers after cheirality
             n_good, r, t, m = cv2.recoverPose(e[3 * k:3 * k + 3], uv_a, uv_b, eye, mask=mask.copy())
             if best is None or n_good > best[0]:
                 best = (n_good, r, t, m)
-        _, r, t, m = best
-    else:
-        _, r, t, m = cv2.recoverPose(e, uv_a, uv_b, eye, mask=mask)
+    except cv2.error:
+        return None
+    _, r, t, m = best
     return r, t[:, 0], m[:, 0].astype(bool)
 
 
@@ -165,12 +168,20 @@ def register_view(uv_i: np.ndarray, points: np.ndarray):
     obj = np.ascontiguousarray(points, np.float64).reshape(-1, 1, 3)
     img = np.ascontiguousarray(uv_i, np.float64).reshape(-1, 1, 2)
     eye = np.eye(3)
-    ok, rvec, tvec = cv2.solvePnP(obj, img, eye, None, flags=cv2.SOLVEPNP_SQPNP)
-    if not ok:
-        ok, rvec, tvec = cv2.solvePnP(obj, img, eye, None, flags=cv2.SOLVEPNP_EPNP)
+    ok = False
+    for flags in (cv2.SOLVEPNP_SQPNP, cv2.SOLVEPNP_EPNP):
+        try:  # degenerate point sets trip OpenCV's assertions: try the next solver
+            ok, rvec, tvec = cv2.solvePnP(obj, img, eye, None, flags=flags)
+        except cv2.error:
+            ok = False
+        if ok:
+            break
     if not ok:
         return None
-    rvec, tvec = cv2.solvePnPRefineLM(obj, img, eye, None, rvec, tvec)
+    try:
+        rvec, tvec = cv2.solvePnPRefineLM(obj, img, eye, None, rvec, tvec)
+    except cv2.error:
+        return None
     r = cv2.Rodrigues(rvec)[0]
     return r, -r.T @ tvec[:, 0]
 

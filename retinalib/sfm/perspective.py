@@ -40,6 +40,9 @@ from retinalib.sfm.bundle import NormalEquations, levenberg_marquardt
 from retinalib.sfm.distortion import DistortionFrame, distort_normalised, distortion_jacobians, model_indices
 
 PERSPECTIVE_METHODS = ("persp", "persp-caba", "persp-caba-ldu")
+#: A calibrated distortion may move an observation by at most this fraction of its distance from
+#: the principal point (fundus-camera lenses: a few per cent).
+MAX_CALIBRATED_DISTORTION = 0.3
 N_POSE = 6
 N_SPHERE = 4
 
@@ -55,15 +58,17 @@ class Intrinsics:
     dist_coeffs: tuple[float, ...] | None = None
     #: the calibration's own camera matrix (fx, fy may differ by up to 1 %), used to undistort
     camera_matrix: tuple[tuple[float, ...], ...] | None = None
+    #: where the calibration came from (named in errors)
+    source: str = "calibration"
 
     def __post_init__(self):
         w, h = self.image_size
         if not (np.isfinite(self.focal_px) and self.focal_px > 0):
             raise InputError(f"calibration: focal length must be a positive number, got {self.focal_px}")
-        if not 0.05 * max(w, h) <= self.focal_px <= 1000.0 * max(w, h):
+        if not 0.05 * max(w, h) <= self.focal_px <= 50.0 * max(w, h):
             raise InputError(f"focal length {self.focal_px:g} px is not plausible for a {w} x {h} image "
-                             f"(expected {0.05 * max(w, h):g} to {1000.0 * max(w, h):g} px, a field of view "
-                             "between about 0.06 and 170 degrees)")
+                             f"(expected {0.05 * max(w, h):g} to {50.0 * max(w, h):g} px, a field of view "
+                             "between about 1 and 170 degrees)")
         cx, cy = self.principal_px
         if not (-0.5 <= cx <= w - 0.5 and -0.5 <= cy <= h - 0.5):
             raise InputError(f"calibration: principal point ({cx}, {cy}) lies outside the {w} x {h} image")
@@ -120,9 +125,19 @@ class Intrinsics:
             back, _ = cv2.projectPoints(rays, np.zeros(3), np.zeros(3), k_cam, dist)
             worst = float(np.max(np.linalg.norm(back.reshape(-1, 2) - flat[ok], axis=1)))
             if not np.isfinite(worst) or worst > 1e-3:
-                raise InputError(f"calibration: its distortion cannot be inverted to 1e-3 px at every observation "
-                                 f"(worst {worst:.3g} px): coefficients too strong for these image positions")
-            out[ok] = ideal * self.focal_px + np.asarray(self.principal_px)
+                raise InputError(f"{self.source}: the calibration's distortion cannot be inverted to 1e-3 px at "
+                                 f"every observation (worst {worst:.3g} px): coefficients too strong for these "
+                                 "image positions")
+            undistorted = ideal * self.focal_px + np.asarray(self.principal_px)
+            radius = np.linalg.norm(flat[ok] - np.asarray(self.principal_px), axis=1)
+            moved = np.linalg.norm(undistorted - flat[ok], axis=1)
+            far = radius > 0.1 * max(self.image_size)
+            if far.any() and np.max(moved[far] / radius[far]) > MAX_CALIBRATED_DISTORTION:
+                raise InputError(f"{self.source}: the calibration's distortion moves observations by up to "
+                                 f"{100 * np.max(moved[far] / radius[far]):.0f} % of their distance from the "
+                                 f"principal point (more than {100 * MAX_CALIBRATED_DISTORTION:.0f} %): not a "
+                                 "plausible fundus-camera lens; check dist_coeffs")
+            out[ok] = undistorted
         return out.reshape(obs.shape)
 
     def _matrix(self) -> np.ndarray:
@@ -149,7 +164,7 @@ class Intrinsics:
         path = Path(path)
         try:
             data = json.loads(path.read_text())
-        except (OSError, ValueError) as exc:
+        except (OSError, ValueError, RecursionError) as exc:
             raise InputError(f"{path}: cannot read calibration JSON ({exc})") from None
         if not isinstance(data, dict):
             raise InputError(f"{path}: calibration JSON must be an object with 'camera_matrix' or 'focal_px'")
@@ -159,6 +174,9 @@ class Intrinsics:
                 k = np.asarray(data["camera_matrix"], float)
                 if k.shape != (3, 3) or not np.isfinite(k).all():
                     raise InputError(f"{path}: camera_matrix must be 3 x 3 finite numbers, got {data['camera_matrix']}")
+                if not (np.allclose(k[2], [0.0, 0.0, 1.0]) and k[1, 0] == 0.0 and abs(k[0, 1]) <= 1e-3 * abs(k[0, 0])):
+                    raise InputError(f"{path}: camera_matrix must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] (no skew), "
+                                     f"got {k.tolist()}")
                 fx, fy, cx, cy = k[0, 0], k[1, 1], k[0, 2], k[1, 2]
             else:
                 fx = fy = float(data["focal_px"])
@@ -171,7 +189,9 @@ class Intrinsics:
             dist = data.get("dist_coeffs")
             if dist is not None:
                 dist = tuple(float(v) for v in np.asarray(dist, float).ravel())
-        except (KeyError, TypeError, ValueError) as exc:
+        except InputError:
+            raise
+        except (KeyError, TypeError, ValueError, RecursionError) as exc:
             raise InputError(f"{path}: calibration needs 'camera_matrix' or 'focal_px' and 'principal_px' "
                              f"({exc.__class__.__name__}: {exc})") from None
         if len(size) != 2:
@@ -184,7 +204,7 @@ class Intrinsics:
                              "(within 1 %)")
         try:
             return cls(0.5 * (fx + fy), (cx, cy), size, dist,
-                       None if k is None else tuple(tuple(float(v) for v in row) for row in k))
+                       None if k is None else tuple(tuple(float(v) for v in row) for row in k), str(path))
         except InputError as exc:
             raise InputError(f"{path}: {exc}") from None
 
@@ -280,8 +300,9 @@ class PerspectiveProblem:
                  rho: float = 1.0, depth: float = 17.0, gauge: tuple[int, int, int] = (0, 1, 0)):
         if method not in PERSPECTIVE_METHODS:
             raise InputError(f"method must be one of {', '.join(PERSPECTIVE_METHODS)}, got {method!r}")
-        if rho < 0 or not np.isfinite(rho):
-            raise InputError(f"rho must be a finite number >= 0, got {rho}")
+        if not 0 <= rho <= 1e6:  # also refuses NaN
+            raise InputError(f"rho must be a number between 0 and 1e6 (1 weighs a prior residual like one pixel), "
+                             f"got {rho}")
         obs = np.asarray(observations_px, float)
         self.visible = np.isfinite(obs).all(axis=2)  # (v, n): missing observations are NaN
         self.obs = np.where(self.visible[..., None], obs, 0.0)

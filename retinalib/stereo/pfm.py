@@ -14,7 +14,7 @@ from retinalib.errors import InputError
 
 def write_pfm(path: str | os.PathLike, image: np.ndarray) -> None:
     """Write a single-channel float image as little-endian PFM, atomically (rows stored bottom-up)."""
-    from retinalib.plotting import _atomic_bytes
+    from retinalib.io import atomic_write_bytes
 
     data = np.asarray(image, dtype="<f4")
     if data.ndim != 2:
@@ -23,7 +23,7 @@ def write_pfm(path: str | os.PathLike, image: np.ndarray) -> None:
     buf = io.BytesIO()
     buf.write(f"Pf\n{w} {h}\n-1.0\n".encode("ascii"))
     buf.write(np.ascontiguousarray(data[::-1]).tobytes())
-    _atomic_bytes(Path(path), buf.getvalue())
+    atomic_write_bytes(Path(path), buf.getvalue())
 
 
 def read_pfm(path: str | os.PathLike) -> np.ndarray:
