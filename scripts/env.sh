@@ -1,22 +1,29 @@
 #!/usr/bin/env bash
 # Create or reuse the project virtual environment (.venv) from environment.txt (pinned).
-# Sourced by scripts/test.sh and scripts/reports.sh; re-installs only when environment.txt changes.
-set -euo pipefail
-ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
-VENV="${RETINALIB_VENV:-$ROOT/.venv}"
-PY="${PYTHON:-python3}"
-STAMP="$VENV/.environment.sha256"
-WANT="$(cat "$ROOT/environment.txt" "$ROOT/pyproject.toml" | sha256sum | cut -d' ' -f1)"
-if [[ ! -x "$VENV/bin/python" || ! -f "$STAMP" || "$(cat "$STAMP")" != "$WANT" ]]; then
-  echo "[env] setting up $VENV from environment.txt" >&2
-  "$PY" -m venv "$VENV"
-  "$VENV/bin/python" -m pip install --quiet --upgrade pip
-  "$VENV/bin/python" -m pip install --quiet -r "$ROOT/environment.txt"
-  "$VENV/bin/python" -m pip install --quiet --no-deps -e "$ROOT"
-  "$VENV/bin/python" -m ipykernel install --sys-prefix --name retinalib --display-name "retinalib (.venv)" >/dev/null
-  echo "$WANT" > "$STAMP"
-fi
-export PATH="$VENV/bin:$PATH"
-# Headless rendering: matplotlib files, pyvista through EGL without a display.
-export MPLBACKEND="${MPLBACKEND:-Agg}"
-export VTK_DEFAULT_OPENGL_WINDOW=vtkEGLRenderWindow PYVISTA_OFF_SCREEN=true PYVISTA_JUPYTER_BACKEND=static
+# Sourced by scripts/test.sh and scripts/reports.sh, or by hand (`source scripts/env.sh`) to work in
+# the environment: it changes no shell options of the caller and returns non-zero if a step fails.
+# Re-installs only when environment.txt or pyproject.toml changes.
+_retinalib_env() {
+  local root venv py stamp want
+  root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)" || return 1
+  venv="${RETINALIB_VENV:-$root/.venv}"
+  py="${PYTHON:-python3}"
+  stamp="$venv/.environment.sha256"
+  want="$(cat "$root/environment.txt" "$root/pyproject.toml" | sha256sum | cut -d' ' -f1)" || return 1
+  if [[ ! -x "$venv/bin/python" || ! -f "$stamp" || "$(cat "$stamp")" != "$want" ]]; then
+    echo "[env] setting up $venv from environment.txt" >&2
+    "$py" -m venv "$venv" || return 1
+    "$venv/bin/python" -m pip install --quiet --upgrade pip || return 1
+    "$venv/bin/python" -m pip install --quiet -r "$root/environment.txt" || return 1
+    "$venv/bin/python" -m pip install --quiet --no-deps -e "$root" || return 1
+    "$venv/bin/python" -m ipykernel install --sys-prefix --name retinalib --display-name "retinalib (.venv)" \
+      >/dev/null || return 1
+    echo "$want" > "$stamp"
+  fi
+  ROOT="$root"
+  export PATH="$venv/bin:$PATH"
+  # Headless rendering: matplotlib files, pyvista through EGL without a display.
+  export MPLBACKEND="${MPLBACKEND:-Agg}"
+  export VTK_DEFAULT_OPENGL_WINDOW=vtkEGLRenderWindow PYVISTA_OFF_SCREEN=true PYVISTA_JUPYTER_BACKEND=static
+}
+_retinalib_env
