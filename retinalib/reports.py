@@ -1,7 +1,8 @@
 """Regenerate every report headless: notebooks (papermill), benchmarks, and ``reports/index.md``.
 
-Run as ``python -m retinalib.reports [--quick] [--no-benchmarks]`` (the README's main
-command does this inside the project environment). Notebooks are the jupytext
+Run as ``python -m retinalib.reports [--quick] [--out DIR] [--only NN ...] [--no-benchmarks]``
+(the README's main command does this inside the project environment; ``--quick`` writes
+to the ignored ``reports/quick/`` so the committed full run is never overwritten). Notebooks are the jupytext
 ``py:percent`` sources ``notebooks/NN_*.py``, executed in order; executed copies go to
 ``reports/executed/`` (untracked), figures and tables to ``reports/figures/<notebook>/``
 and ``reports/tables/<notebook>/`` through :func:`retinalib.plotting.save_figure` and
@@ -12,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import time
@@ -20,6 +22,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 REPORTS = ROOT / "reports"
 KERNEL = "retinalib"
+REPORTS_ENV = "RETINALIB_REPORTS"
 
 
 def notebook_sources(root: Path = ROOT) -> list[Path]:
@@ -68,26 +71,50 @@ def write_index(reports: Path = REPORTS, timings: dict | None = None) -> Path:
     return path
 
 
+#: Where ``--quick`` writes unless told otherwise (ignored by git): never over the committed full run.
+QUICK_REPORTS = ROOT / "reports" / "quick"
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description="Regenerate notebooks, figures, tables and benchmarks.")
-    parser.add_argument("--quick", action="store_true", help="QUICK = True in every notebook (fewer trials)")
+    parser.add_argument("--quick", action="store_true",
+                        help="QUICK = True in every notebook (fewer trials); writes to reports/quick/ unless --out")
+    parser.add_argument("--out", default=None,
+                        help="reports folder (default reports/, or reports/quick/ with --quick); the notebooks get it "
+                             f"through ${REPORTS_ENV}")
+    parser.add_argument("--only", nargs="+", default=None, metavar="NN",
+                        help="run only the notebooks whose name starts with these prefixes (e.g. --only 02 03b); "
+                             "the reproduction table and benchmarks are then skipped")
     parser.add_argument("--no-benchmarks", action="store_true")
     args = parser.parse_args(argv)
+    out = Path(args.out) if args.out else (QUICK_REPORTS if args.quick else REPORTS)
+    out = out.resolve()
+    os.environ[REPORTS_ENV] = str(out)  # the notebooks' kernels inherit it (retinalib.plotting.reports_dir)
+    sources = notebook_sources()
+    if args.only:
+        sources = [s for s in sources if any(s.stem.startswith(p) for p in args.only)]
+        if not sources:
+            parser.error(f"--only {' '.join(args.only)}: no notebook matches "
+                         f"({', '.join(s.stem for s in notebook_sources())})")
     timings = {}
-    for source in notebook_sources():
+    for source in sources:
         print(f"[reports] {source.name}", flush=True)
-        timings[source.stem] = execute_notebook(source, args.quick)
+        params = {"OUT_DIR": str(out / "set")} if source.stem.startswith("01") and out != REPORTS else {}
+        timings[source.stem] = execute_notebook(source, args.quick, reports=out, parameters=params)
+    if args.only:
+        return 0
     from retinalib.reproduction import write_reproduction_table
 
-    print(f"[reports] wrote {write_reproduction_table(REPORTS)}")
+    print(f"[reports] wrote {write_reproduction_table(out)}")
     if not args.no_benchmarks:
         for script, quick_args in (("bundle.py", ["--quick"]), ("stereo.py", ["--repeats", "2"]),
                                    ("correspondences.py", ["--repeats", "1"])):
             t0 = time.perf_counter()
-            cmd = [sys.executable, str(ROOT / "benchmarks" / script)] + (quick_args if args.quick else [])
-            subprocess.run(cmd, check=True, cwd=ROOT)
+            name = script.replace(".py", ".json")
+            cmd = [sys.executable, str(ROOT / "benchmarks" / script), "--out", str(out / "benchmarks" / name)]
+            subprocess.run(cmd + (quick_args if args.quick else []), check=True, cwd=ROOT)
             timings[f"benchmarks/{script}"] = time.perf_counter() - t0
-    print(f"[reports] wrote {write_index(timings=timings)}")
+    print(f"[reports] wrote {write_index(out, timings=timings)}")
     return 0
 
 

@@ -5,8 +5,8 @@ The full model has five coefficients ``kc = [kc1, kc2, kc3, kc4, kc5]``: radial
 normalised image coordinates ``u = (x - c) / s`` where ``c`` is the image centre and
 ``s`` the normalisation scale in pixels (a focal length; see :func:`nominal_focal_px`).
 
-Table I of our copy of the paper is partly unreadable; we use the reading given in
-DESIGN.md, which is consistent with the text:
+Table I of our copy of the paper is partly unreadable; we use this reading, which is
+consistent with the text (``docs/design.md``):
 
 ======  ======================  =================================
 model   free coefficients       meaning
