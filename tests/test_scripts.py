@@ -13,3 +13,13 @@ def test_sourcing_env_sh_changes_no_shell_options():
     rc, flags = first.split()
     assert rc == "0" and "e" not in flags and "u" not in flags
     assert second == "alive"  # a failing command after sourcing does not end the shell
+
+
+def test_reports_only_names_the_notebooks_when_nothing_matches(capsys):
+    import pytest
+
+    from retinalib.reports import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(["--only", "99", "--out", "unused"])
+    assert exc.value.code == 2 and "01_synthetic_sphere" in capsys.readouterr().err
