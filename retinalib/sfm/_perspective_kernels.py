@@ -317,7 +317,6 @@ def levenberg_marquardt(g0, pts0, k_index, obs, vis, f, cx, cy, prior_w, use_pri
     g = g0.copy()
     pts = pts0.copy()
     ng = g.shape[0]
-    nk = k_index.shape[0]
     rot, cen, k, sph = unpack(g, v, k_index, use_prior)
     cost = residual_sum(rot, cen, pts, k, obs, vis, f, cx, cy, sph, prior_w, use_prior)
     history = np.empty(max_iterations + 1)

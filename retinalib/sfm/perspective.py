@@ -36,7 +36,7 @@ from scipy.spatial.transform import Rotation
 
 from retinalib.errors import InputError
 from retinalib.sfm import _perspective_kernels as kernels
-from retinalib.sfm.bundle import NormalEquations, levenberg_marquardt
+from retinalib.sfm.bundle import NormalEquations
 from retinalib.sfm.distortion import DistortionFrame, distort_normalised, distortion_jacobians, model_indices
 
 PERSPECTIVE_METHODS = ("persp", "persp-caba", "persp-caba-ldu")
