@@ -311,6 +311,8 @@ class MetricScale:
         if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)) \
                 or not np.isfinite(value) or not 0.01 <= value <= 1e3:
             raise InputError(f"metric scale: {self.kind} must be a length in mm between 0.01 and 1000, got {value!r}")
+        if any(isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0 for v in self.views):
+            raise InputError(f"metric scale: views must be view indices (whole numbers >= 0), got {self.views}")
         views = tuple(int(v) for v in self.views)
         if len(views) != (2 if self.kind == "baseline" else 1) or len(set(views)) != len(views):
             raise InputError(f"metric scale: {self.kind} needs {2 if self.kind == 'baseline' else 1} distinct "
@@ -490,7 +492,7 @@ def _select_start(obs, intrinsics, method, rho, max_iterations, names, select_mo
     ``FINALISTS`` lowest continue to convergence and the lowest cost wins.
     """
     from retinalib.sfm.initialization import StartGeometry, data_driven_start, relief_hypotheses, triangulate
-    from retinalib.sfm.perspective import curvature_with_uncertainty, prepare, result_of
+    from retinalib.sfm.perspective import curvature_with_uncertainty, mean_depth, prepare, result_of
 
     visible = np.isfinite(obs).all(axis=2)
     uv = intrinsics.frame.normalise(np.where(visible[..., None], obs, 0.0))
@@ -501,14 +503,15 @@ def _select_start(obs, intrinsics, method, rho, max_iterations, names, select_mo
         sub = np.arange(obs.shape[1])
         start = data_driven_start(uv, visible, intrinsics.focal_px, names)
     candidates = [start] + relief_hypotheses(start, uv[:, sub], visible[:, sub], RELIEF_FACTORS, names)
+    depth = mean_depth(start, visible[:, sub])  # one prior weight f / Z0 for every start: comparable costs
     select_method = "persp" if method == "persp" else "persp-caba"
     if select_model is not None:
         select_method = "persp-caba-ldu"
     report, runs = [], []
     for cand in candidates:
         try:
-            problem, g0, pts0 = prepare(obs[:, sub], intrinsics, cand, select_method, select_model, rho)
-            sol = problem.solve(g0, pts0, SCREEN_ITERATIONS)
+            problem, g0, pts0 = prepare(obs[:, sub], intrinsics, cand, select_method, select_model, rho, depth=depth)
+            sol = problem.solve(g0, pts0, min(SCREEN_ITERATIONS, max_iterations))
             runs.append((problem, sol))
             report.append({"name": cand.name, "screen_cost": float(sol.cost_history[-1])})
         except (InputError, np.linalg.LinAlgError) as exc:
@@ -521,7 +524,7 @@ def _select_start(obs, intrinsics, method, rho, max_iterations, names, select_mo
     fits = {}
     for i in order:
         problem, sol = runs[i]
-        if sol.iterations >= SCREEN_ITERATIONS:  # still descending after the screen: continue to convergence
+        if sol.iterations >= min(SCREEN_ITERATIONS, max_iterations):  # still descending: continue
             sol = problem.solve(sol.g, sol.points, max_iterations, keep_normal_equations=True)
         else:
             sol.normal_equations = problem.normal_equations(sol.g, sol.points)
@@ -536,12 +539,15 @@ def _select_start(obs, intrinsics, method, rho, max_iterations, names, select_mo
         r.setdefault("cost", float("nan"))
     best = min(fits, key=lambda i: report[i]["cost"])
     fit = fits[best]
-    # all points from the selected cameras (exact for exact data)
+    # the full fit continues from the selected solution: its points, and the others triangulated
     pts = triangulate(uv, visible, fit.rotations, fit.centers_mm)
+    pts[sub] = fit.points
     if not np.isfinite(pts).all():
-        pts = candidates[best].points
+        j = int(np.flatnonzero(~np.isfinite(pts).all(axis=1))[0])
+        raise InputError(f"point {j} cannot be triangulated from the selected cameras (its rays are parallel)")
     geometry = StartGeometry(fit.rotations, fit.centers_mm, pts, start.reference_pair, start.pair_parallax_deg,
                              start.registration_order, candidates[best].name)
+    geometry.depth, geometry.sphere = depth, fit.sphere
     info = {**start.as_dict(), "reference_pair": [names[i] for i in start.reference_pair],
             "registration_order": [names[i] for i in start.registration_order],
             "selection_points": int(len(sub)), "selection_method": select_method, "selection_model": select_model,
@@ -651,7 +657,8 @@ def reconstruct_curvature_perspective(observations_px, intrinsics, method: str =
     fits = {}
     for m in models:
         fit_method = method if m is not None or method == "persp" else "persp-caba"
-        fits[m] = adjust_from(obs, intrinsics, geometry, fit_method, m, rho, max_iterations, k_start=k_start)
+        fits[m] = adjust_from(obs, intrinsics, geometry, fit_method, m, rho, max_iterations, k_start=k_start,
+                              depth=geometry.depth, sphere_start=geometry.sphere)
         fits[m].method = method
     selection = None
     if len(models) > 1:
@@ -681,7 +688,7 @@ def reconstruct_curvature_perspective(observations_px, intrinsics, method: str =
     findings = [rl.check_convergence(adj.converged, adj.status, adj.iterations),
                 rl.check_residual_structure(structure),
                 rl.check_curvature_range(info["curvature"].largest_deg),
-                rl.check_interval(info["curvature"].largest_deg, sigma_l),
+                rl.check_interval(info["curvature"].largest_deg, sigma_l, adj.residual_sigma_px),
                 rl.check_competing_minima(hypotheses, best_hyp, best_hyp.get("sigma_deg"), adj.residual_sigma_px)]
     findings += [rl.Finding("assumption", a, critical=False) for a in assumptions]
     reliable, warnings_ = rl.summarise(findings)

@@ -16,7 +16,8 @@ residual structure             a smooth field per view explains the residuals fa
 curvature range                the largest-chord curvature is below 2 or above 170    yes
                                degrees (a collapsed or inverted reconstruction)
 interval width                 the 95 % interval is wider than the estimate itself    yes
-                               (1.96 sigma > 0.5 x curvature)
+                               (1.96 sigma > 0.5 x curvature), or no interval can be
+                               stated (plain persp) and the residuals exceed 0.05 px
 competing minima               another start reaches a cost within the chi-square     yes
                                noise of the best with a curvature more than 2 sigma
                                (and 0.5 degrees) away
@@ -44,6 +45,8 @@ STRUCTURE_MIN_RMS_PX = 0.05
 CURVATURE_RANGE_DEG = (2.0, 170.0)
 #: The 95 % half-width may be at most this fraction of the estimate.
 MAX_RELATIVE_HALF_WIDTH = 0.5
+#: Without a stated interval (plain persp) a result is trusted only below this residual noise (px).
+NO_INTERVAL_NOISE_PX = 0.05
 #: sigma4 / sigma3 of W above which the affine camera model does not hold (measured on our
 #: synthetic scenes: 0.03 for exact affine cameras at 1 px noise; 0.11-0.27 for the paper's
 #: regime, a camera 65-160 mm away with a 6-15 degree field, relative depth 3-6 %; 0.97-0.99
@@ -156,8 +159,12 @@ def check_curvature_range(largest_deg: float):
     return None
 
 
-def check_interval(largest_deg: float, sigma_deg):
-    if sigma_deg is None:
+def check_interval(largest_deg: float, sigma_deg, residual_sigma_px: float = 0.0):
+    if sigma_deg is None:  # no prior, no stated uncertainty: only exact data determine the relief
+        if residual_sigma_px > NO_INTERVAL_NOISE_PX:
+            return Finding("interval width", f"no uncertainty can be stated for this method (no sphere prior) and "
+                                             f"the images are noisy ({residual_sigma_px:.2f} px): the relief, and so "
+                                             "the curvature, may be far off; use persp-caba or persp-caba-ldu")
         return None
     if not np.isfinite(sigma_deg) or 1.96 * sigma_deg > MAX_RELATIVE_HALF_WIDTH * abs(largest_deg):
         return Finding("interval width", f"the 95 % interval of the curvature (+- {1.96 * sigma_deg:.2f} deg) is "

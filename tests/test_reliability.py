@@ -150,3 +150,26 @@ def test_competing_minima_and_summary():
     assert isinstance(found, Finding) and "ambiguous" in found.message
     assert check_competing_minima([best, {**other, "cost": 150.0}], best, 0.5, 1.0) is None
     assert summarise([found, None]) == (False, [found.message])
+
+
+def test_plain_persp_on_noisy_views_is_flagged_because_it_states_no_interval():
+    """persp (no prior) can be 2-3x off at 2 px on a 20-degree cap; without an interval it must not look trusted."""
+    scene = make_scene(SceneConfig(arc_deg=20.0, n_points=100, noise_px=2.0), 0)
+    intr = Intrinsics.centred(scene.config.focal_px, scene.config.image_size_px)
+    res = reconstruct_curvature_perspective(scene.observations_px, intr, "persp")
+    assert res.reliable is False and any("no uncertainty can be stated" in w for w in res.warnings)
+    exact = reconstruct_curvature_perspective(make_scene(SceneConfig(arc_deg=20.0, n_points=100), 0).observations_px,
+                                              intr, "persp")
+    assert exact.reliable is True
+
+
+def test_starts_are_compared_under_one_objective():
+    """Every start shares the prior's depth scale, and the reported start is the one with the lowest cost."""
+    scene = make_scene(SceneConfig(arc_deg=30.0, n_points=100, noise_px=1.5), 0)
+    intr = Intrinsics.centred(scene.config.focal_px, scene.config.image_size_px)
+    res = reconstruct_curvature_perspective(scene.observations_px, intr, "persp-caba")
+    hyps = [h for h in res.start["hypotheses"] if np.isfinite(h["cost"])]
+    assert res.start["selected"] == min(hyps, key=lambda h: h["cost"])["name"]
+    # the full fit continues from the selected solution (all points were selection points): same cost
+    best = min(h["cost"] for h in hyps)
+    assert res.adjustment.cost_history[-1] == pytest.approx(best, rel=1e-3)

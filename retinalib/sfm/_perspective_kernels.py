@@ -210,14 +210,15 @@ def rodrigues(rv):
 def log_rotation(r):
     """Return the rotation vector of a rotation matrix (the inverse of :func:`rodrigues`)."""
     cos = min(1.0, max(-1.0, (r[0, 0] + r[1, 1] + r[2, 2] - 1.0) / 2.0))
-    theta = np.arccos(cos)
     axis = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
+    sin = 0.5 * np.sqrt(axis @ axis)
+    theta = np.arctan2(sin, cos)  # accurate at every angle, unlike arccos near 0 and pi
     if theta < 1e-6:
         return (0.5 + theta * theta / 12.0) * axis
-    if theta < np.pi - 1e-4:
-        return theta / (2.0 * np.sin(theta)) * axis
-    # near pi: the axis is the column of (R + I) / 2 with the largest diagonal entry
-    m = 0.5 * (r + np.eye(3))
+    if theta < np.pi - 1e-2:
+        return theta / (2.0 * sin) * axis
+    # near pi: u u^T = ((R + R^T) / 2 - cos(theta) I) / (1 - cos(theta)); take its largest column
+    m = (0.5 * (r + r.T) - cos * np.eye(3)) / (1.0 - cos)
     c = 0
     for i in range(1, 3):
         if m[i, i] > m[c, c]:

@@ -53,6 +53,8 @@ class StartGeometry:
     pair_parallax_deg: dict = field(default_factory=dict)  # (i, j) -> median parallax of the pair
     registration_order: list = field(default_factory=list)
     name: str = "data"
+    depth: float | None = None  # the prior's depth scale Z0 shared by the fits of one reconstruction
+    sphere: np.ndarray | None = None  # (c, R) of a fitted prior, to continue from
 
     def as_dict(self) -> dict:
         return {"reference_pair": list(self.reference_pair),
@@ -248,7 +250,7 @@ def relief_hypotheses(start: StartGeometry, uv, visible, factors=(0.5, 2.0, -1.0
     Each point slides along its ray from the reference view ``a`` to the depth
     ``d_mean + f (d - d_mean)``, so view ``a`` sees exactly what it saw; the other views are
     placed again by PnP (factor -1 is the mirror image in depth). Starts whose PnP fails
-    or puts points behind a camera are dropped.
+    are dropped.
     """
     a = start.reference_pair[0]
     names = list(names) if names is not None else [str(i) for i in range(uv.shape[0])]

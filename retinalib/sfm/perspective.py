@@ -15,13 +15,11 @@ but here the ellipsoid's five extra degrees of freedom would absorb exactly the 
 error that the prior should correct. ``f / Z0`` (focal length over the mean depth) turns
 millimetres into pixels, so ``rho = 1`` weighs a prior residual like one pixel.
 
-Gauge (7 dof of a similarity): camera 0's pose is held at its start and the x coordinate of
-camera 1's centre too (the stereo baseline sets the scale).
+Gauge (7 dof of a similarity): the pose of the reference pair's first view is held, and the
+largest coordinate of the second view's centre (the reference baseline sets the scale).
 
-Start (no ground truth): the nominal ETDRS acquisition geometry (``SceneConfig()``:
-fields at -/+8 degrees about the globe centre, -/+1.2 mm pupil shift, nodal point 5 mm in
-front of the centre), every point on the plane through the posterior pole seen by camera 0
-(a flat start), the nominal globe (centre at the origin, radius 12 mm) for the prior.
+Start: from the data alone (:mod:`retinalib.sfm.initialization`); the prior's weight f / Z0
+uses one mean depth for every start of a reconstruction, so their costs are comparable.
 """
 
 from __future__ import annotations
@@ -552,22 +550,33 @@ def _sphere_start(points) -> np.ndarray:
     return np.array([*fit.center, fit.radius])
 
 
+def mean_depth(start, visible) -> float:
+    """Return the mean depth of the observed points in their views (the prior's f / Z0 scale)."""
+    pc = np.matmul(start.points[None] - start.centers[:, None], start.rotations.transpose(0, 2, 1))
+    return float(np.mean(pc[..., 2][visible]))
+
+
 def prepare(observations_px, intrinsics: Intrinsics, start, method: str = "persp-caba-ldu",
-            distortion_model: int | None = None, rho: float = 1.0, k_start=None):
+            distortion_model: int | None = None, rho: float = 1.0, k_start=None, depth: float | None = None,
+            sphere_start=None):
     """Return (problem, g0, points0): the adjustment problem of ``start`` (a :class:`StartGeometry`).
 
     The gauge holds the reference pair's first view and the largest coordinate of the
-    second view's centre (so the reference baseline stays the unit of length); the prior's
-    sphere starts at the linear fit to the start's points.
+    second view's centre (so the reference baseline stays the unit of length). ``depth``
+    sets the prior's weight f / Z0 (default: the start's mean depth); starts whose costs are
+    compared must share it, or their objectives differ. The prior's sphere starts at
+    ``sphere_start`` or the linear fit to the start's points.
     """
     a, b = start.reference_pair
     axis = int(np.argmax(np.abs(start.centers[b] - start.centers[a])))
     obs = np.asarray(observations_px, float)
     visible = np.isfinite(obs).all(axis=2)
-    pc = np.matmul(start.points[None] - start.centers[:, None], start.rotations.transpose(0, 2, 1))
-    depth = float(np.mean(pc[..., 2][visible]))
+    if depth is None:
+        depth = mean_depth(start, visible)
     problem = PerspectiveProblem(obs, intrinsics, method, distortion_model, rho, depth=depth, gauge=(a, b, axis))
-    sphere = _sphere_start(start.points) if problem.use_prior else None
+    sphere = None
+    if problem.use_prior:
+        sphere = _sphere_start(start.points) if sphere_start is None else np.asarray(sphere_start, float)
     k_free = None if k_start is None else np.asarray(k_start, float)[problem.k_index]
     return problem, problem.pack(start.rotations, start.centers, k_free, sphere), np.array(start.points, float)
 
@@ -586,9 +595,10 @@ def result_of(problem: PerspectiveProblem, sol) -> PerspectiveResult:
 
 def adjust_from(observations_px, intrinsics: Intrinsics, start, method: str = "persp-caba-ldu",
                 distortion_model: int | None = None, rho: float = 1.0, max_iterations: int = 200,
-                k_start=None) -> PerspectiveResult:
+                k_start=None, depth: float | None = None, sphere_start=None) -> PerspectiveResult:
     """Run calibrated perspective bundle adjustment from ``start`` (a :class:`StartGeometry`); see :func:`prepare`."""
-    problem, g0, pts0 = prepare(observations_px, intrinsics, start, method, distortion_model, rho, k_start)
+    problem, g0, pts0 = prepare(observations_px, intrinsics, start, method, distortion_model, rho, k_start, depth,
+                                sphere_start)
     return result_of(problem, problem.solve(g0, pts0, max_iterations, keep_normal_equations=True))
 
 
