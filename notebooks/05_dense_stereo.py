@@ -35,7 +35,7 @@ WINDOW = 7  # correlation window of the faithful mode (the paper: 5-7)
 IMPROVED_WINDOW = 5  # the improved mode's: its paths supply the support
 REFINE_WINDOW = 9
 N_PLANES = 8
-CALIBRATION_DIR = "../../shared/data/stereo_calibration"
+CALIBRATION_DIR = ""  # optional: a folder of leftNN.jpg / rightNN.jpg chessboard pairs
 RIG_MAX_DISPARITY = 64
 FUNDUS_SIZE_PX = 600
 QUICK = False
@@ -56,7 +56,7 @@ from retinalib.stereo.synthetic import slanted_plane_pair
 
 NOTEBOOK = "05_dense_stereo"
 n_planes = 2 if QUICK else N_PLANES
-calibration_dir = Path(CALIBRATION_DIR)
+calibration_dir = Path(CALIBRATION_DIR) if CALIBRATION_DIR else None
 left, right, gt = stereo_motorcycle()
 print(f"Motorcycle {left.shape[1]} x {left.shape[0]}, ground truth {np.isfinite(gt).mean():.0%} defined")
 
@@ -182,7 +182,8 @@ print(f"noisy planes, 9 px window: the RMS error is {sigma_ratio:.2f} times the 
 # %% [markdown]
 # ## A real rig: calibration, rectification, disparity, depth and its uncertainty (fig. 3)
 #
-# Optional input: the chessboard pairs in `CALIBRATION_DIR` (9 x 6 inner corners). The
+# Optional input: the chessboard pairs in `CALIBRATION_DIR` (9 x 6 inner corners; empty by
+# default, so the section is skipped unless you point it at your own pairs). The
 # relative orientation's covariance comes from the Jacobian of the calibration problem, the
 # depth's from eq. 6–7 with each pixel's matching uncertainty (the least-squares sigma of its
 # affine matching, `return_sigma=True`) and the baseline's from the calibration. Pixels the
@@ -190,7 +191,7 @@ print(f"noisy planes, 9 px window: the RMS error is {sigma_ratio:.2f} times the 
 
 # %%
 rig_rows = []
-if calibration_dir.exists():
+if calibration_dir is not None and calibration_dir.exists():
     from retinalib.stereo.calibration import (calibrate_rig, find_corners, rectified_corner_offsets, rectify,
                                               rectify_pair)
     from retinalib.stereo.depth import depth_covariance, triangulate_rectified
@@ -231,7 +232,8 @@ if calibration_dir.exists():
           f"vertical disparity after rectification {rig_rows[0]['rectified_vertical_disparity_rms_px']:.3f} px RMS, "
           f"median matching sigma {np.nanmedian(sigma_d):.3f} px")
 else:
-    print(f"{calibration_dir} not found: skipping the rig section (point CALIBRATION_DIR at your chessboard pairs)")
+    print(f"{calibration_dir or 'CALIBRATION_DIR not set'}: skipping the rig section (point CALIBRATION_DIR at a "
+          "folder of chessboard pairs)")
 
 # %% [markdown]
 # ## The eye: a rendered fundus stereo pair (F1A, F1B)
