@@ -30,6 +30,7 @@ from retinalib import __version__
 from retinalib.io import write_json
 from retinalib.metrics import middlebury_metrics
 from retinalib.stereo.matching import compute_disparity
+from retinalib.stereo.options import StereoOptions
 
 
 def _opencv(matcher, gl, gr):
@@ -45,15 +46,16 @@ def run(repeats: int) -> dict:
     gl, gr = (cv2.cvtColor(im, cv2.COLOR_RGB2GRAY) for im in (left, right))
     bm = cv2.StereoBM_create(64, 15)
     sgbm = cv2.StereoSGBM_create(0, 64, 5, 8 * 25, 32 * 25, 1, 63, 10, 100, 32, cv2.STEREO_SGBM_MODE_SGBM_3WAY)
+    faithful, improved = StereoOptions.faithful(max_disparity=64), StereoOptions.improved(max_disparity=64)
     matchers = {
         "opencv_bm": lambda: _opencv(bm, gl, gr),
         "opencv_sgbm_3way": lambda: _opencv(sgbm, gl, gr),
-        "faithful_integer": lambda: compute_disparity(left, right, 64, "faithful", subpixel=False),
-        "faithful": lambda: compute_disparity(left, right, 64, "faithful"),
-        "improved_integer": lambda: compute_disparity(left, right, 64, "improved", subpixel=False),
-        "improved": lambda: compute_disparity(left, right, 64, "improved"),
-        "improved_4_paths": lambda: compute_disparity(left, right, 64, "improved", directions=4),
-        "improved_strict_lr": lambda: compute_disparity(left, right, 64, "improved", lr_tolerance=0),
+        "faithful_integer": lambda: compute_disparity(left, right, faithful.replace(subpixel=False)),
+        "faithful": lambda: compute_disparity(left, right, faithful),
+        "improved_integer": lambda: compute_disparity(left, right, improved.replace(subpixel=False)),
+        "improved": lambda: compute_disparity(left, right, improved),
+        "improved_4_paths": lambda: compute_disparity(left, right, improved.replace(directions=4)),
+        "improved_strict_lr": lambda: compute_disparity(left, right, improved.replace(lr_tolerance=0)),
     }
     rows = {}
     for name, fn in matchers.items():
@@ -86,7 +88,7 @@ def _stage_times(left, right, repeats: int) -> dict:
 
     gl, gr = matching.check_pair(left, right, 64)
     cost, _ = matching.ncc_cost_volume(gl, gr, 64, matching.CORRELATION_WINDOW["improved"])
-    guided = {"guide": gl, "edge_scale": matching.P2_EDGE_GREY}  # as the improved mode aggregates
+    guided = {"guide": gl, "edge_scale": StereoOptions.improved().p2_edge_grey}  # as the improved mode aggregates
     agg = matching.sgm_aggregate(cost, **guided)
     disp = matching.left_right_check(agg, np.argmin(agg, axis=2).astype(np.int32))
     start = refine.parabola_subpixel(agg, disp)

@@ -149,6 +149,7 @@ from skimage.data import stereo_motorcycle
 from retinalib.plotting import save_figure, save_table, show_map
 from retinalib.stereo import evaluation as ev
 from retinalib.stereo.matching import compute_disparity, integer_disparity, to_grey
+from retinalib.stereo.options import StereoOptions
 from retinalib.stereo.refine import parabola_subpixel, refine_affine
 
 NOTEBOOK = "05_dense_stereo"
@@ -193,14 +194,15 @@ with_bad = lambda cmap: plt.get_cmap(cmap).with_extremes(bad="0.8")  # noqa: E73
 
 # %%
 maps = {name: ev.opencv_disparity(matcher, left, right) for name, matcher in ev.opencv_matchers(MAX_DISPARITY).items()}
-disp_int, cost, _ = integer_disparity(left, right, MAX_DISPARITY, "faithful", WINDOW)
+# one options object per mode: the preset, with this notebook's parameters
+faithful = StereoOptions.faithful(max_disparity=MAX_DISPARITY, window=WINDOW, refine_window=REFINE_WINDOW)
+improved = StereoOptions.improved(max_disparity=MAX_DISPARITY, window=IMPROVED_WINDOW, refine_window=REFINE_WINDOW)
+disp_int, cost, _ = integer_disparity(left, right, faithful)
 maps["NCC + DP (integer)"] = np.where(disp_int >= 0, disp_int, np.inf).astype(np.float32)
 maps["NCC + DP + parabola"] = np.where(disp_int >= 0, parabola_subpixel(cost, disp_int), np.inf).astype(np.float32)
-maps["faithful (+ affine matching)"] = compute_disparity(left, right, MAX_DISPARITY, "faithful", WINDOW, REFINE_WINDOW)
-maps["improved (8 paths + LR check)"] = compute_disparity(left, right, MAX_DISPARITY, "improved", IMPROVED_WINDOW,
-                                                         REFINE_WINDOW)
-maps["improved, strict LR check"] = compute_disparity(left, right, MAX_DISPARITY, "improved", IMPROVED_WINDOW,
-                                                      REFINE_WINDOW, lr_tolerance=0)
+maps["faithful (+ affine matching)"] = compute_disparity(left, right, faithful)
+maps["improved (8 paths + LR check)"] = compute_disparity(left, right, improved)
+maps["improved, strict LR check"] = compute_disparity(left, right, improved.replace(lr_tolerance=0))
 metrics_rows = [ev.metrics_row(name, d, gt) for name, d in maps.items()]
 save_table(metrics_rows, NOTEBOOK, "motorcycle_metrics", f"Middlebury metrics on Motorcycle ({left.shape[1]} x "
            f"{left.shape[0]}, {MAX_DISPARITY} disparities): our steps and modes beside OpenCV BM and SGBM; bad-t in "
@@ -250,7 +252,7 @@ for r in paired:
           f"{r['improved_p90_px']:6.3f} | {r['sgbm_p90_px']:6.3f}   {r['improved_bad_0.5']:5.1f} | "
           f"{r['sgbm_bad_0.5']:5.1f}    {r['improved_bad_2']:5.1f} | {r['sgbm_bad_2']:5.1f}")
 sgbm_refined, _ = refine_affine(to_grey(left), to_grey(right), np.where(np.isfinite(sgbm), sgbm, np.nan),
-                                REFINE_WINDOW, weight_sigma_px=REFINE_WINDOW / 4)
+                                REFINE_WINDOW, weight_sigma_px=improved.weight_sigma_px)
 sgbm_refined = np.where(np.isfinite(sgbm), sgbm_refined, np.inf)
 sgbm_plus = ev.metrics_row("OpenCV SGBM + our affine matching", sgbm_refined, gt)
 by_name = {r["method"]: r for r in metrics_rows}

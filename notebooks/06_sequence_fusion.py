@@ -92,7 +92,8 @@ import pyvista as pv
 
 from retinalib.plotting import save_figure, save_image, save_table
 from retinalib.sequence.motion import rotation_angle_deg
-from retinalib.sequence.pipeline import RectifiedRig, StereoSettings, fuse_sequence, stereo_depth
+from retinalib.sequence.pipeline import RectifiedRig, fuse_sequence, stereo_depth
+from retinalib.stereo.options import StereoOptions
 from retinalib.synthetic.house import HouseConfig, make_house_sequence
 
 NOTEBOOK = "06_sequence_fusion"
@@ -108,7 +109,7 @@ lefts, rights = [to_grey(im) for im in seq.left], [to_grey(im) for im in seq.rig
 rig = RectifiedRig(config.focal_px, config.principal_px, config.baseline_mm)
 d_min = int(np.floor(config.focal_px * config.baseline_mm / FARTHEST_MM))
 d_num = int(np.ceil((config.focal_px * config.baseline_mm / NEAREST_MM - d_min) / 16.0)) * 16
-settings = StereoSettings(d_min, d_num)
+settings = StereoOptions.improved(min_disparity=d_min, max_disparity=d_num)
 print(f"{n_frames} frames of {config.image_size_px[0]} x {config.image_size_px[1]} px, f = {config.focal_px:.0f} px, "
       f"baseline {config.baseline_mm:.0f} mm; disparity search {d_min}..{d_min + d_num} px "
       f"(depths {NEAREST_MM:.0f}-{FARTHEST_MM:.0f} mm)")

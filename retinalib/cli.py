@@ -207,8 +207,10 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--min-disparity", type=_plain_non_negative_int, default=0,
                     help="smallest disparity searched, px (default 0; converging views such as a fundus camera's "
                          "need a large one, e.g. what synth-fundus prints)")
-    st.add_argument("--mode", choices=("faithful", "improved"), default="faithful",
-                    help="faithful: correlation + scan-line DP (the paper); improved: 8-path aggregation + LR check")
+    st.add_argument("--mode", choices=("faithful", "improved"), default="improved",
+                    help="improved (default, what to run): 8-path semi-global aggregation + left-right check + "
+                         "Gaussian-weighted affine refinement + speckle filter; faithful: correlation + scan-line DP "
+                         "+ affine refinement, the paper's method, for reproduction")
     st.add_argument("--window", type=_plain_positive_int, default=None,
                     help="correlation window side in px (odd, 5-7 in the paper; default 7 faithful, 5 improved)")
     st.add_argument("--refine-window", type=_plain_positive_int, default=9,
@@ -649,6 +651,7 @@ def _run_stereo(args) -> int:
     from retinalib.stereo.pfm import disparity_bytes
 
     progress = _Progress(args.quiet)
+    options = _stereo_options(args)
     out = check_output_file(args.out, "--out", (".pfm", ".npy"))
     sigma_out = check_output_file(args.sigma_out, "--sigma-out", (".pfm", ".npy")) if args.sigma_out else None
     ply_out = check_output_file(args.ply, "--ply", (".ply",)) if args.ply else None
@@ -673,24 +676,22 @@ def _run_stereo(args) -> int:
         raise RetinalibError(f"{args.left} and {args.right}: the images differ in size ({left.shape[1]} x "
                              f"{left.shape[0]} and {right.shape[1]} x {right.shape[0]}); a stereo pair has one size")
     if rig is not None:
-        from retinalib.stereo.calibration import rectify, rectify_pair
+        from retinalib.stereo.calibration import rectify, rectify_pair, row_matching_problem
 
         if tuple(left.shape[1::-1]) != tuple(rig.image_size):
             raise RetinalibError(f"{args.left}: image is {left.shape[1]} x {left.shape[0]}, the calibration is for "
                                  f"{rig.image_size[0]} x {rig.image_size[1]}")
-        t = np.asarray(rig.translation, float)
-        if abs(t[0]) < abs(t[1]):
-            raise RetinalibError(f"--calibration {args.calibration}: the baseline {t.round(4).tolist()} is mostly "
-                                 "vertical; the matcher searches along rows, so give a side-by-side rig")
+        problem = row_matching_problem(rig, f"--calibration {args.calibration}")
+        if problem:
+            raise RetinalibError(problem)
         rect = rectify(rig)
         left, right = rectify_pair(rect, left, right)
-    _check_stereo_windows(args, left.shape[:2])
+    _check_stereo_windows(args, options, left.shape[:2])
     span = f"{args.min_disparity}-{args.min_disparity + args.max_disparity - 1}"
     with warnings.catch_warnings(record=True) as caught, progress.stage(
             f"matching {left.shape[1]} x {left.shape[0]} px ({args.mode} mode, disparities {span} px)"):
         warnings.simplefilter("always")
-        disp, sigma_px = compute_disparity(left, right, args.max_disparity, args.mode, args.window,
-                                           args.refine_window, min_disparity=args.min_disparity, return_sigma=True)
+        disp, sigma_px = compute_disparity(left, right, options, return_sigma=True)
     notes = [str(w.message) for w in caught
              if issubclass(w.category, RuntimeWarning) and "no valid matches" in str(w.message)]
     files = {out: disparity_bytes(out, disp)}
@@ -714,7 +715,7 @@ def _run_stereo(args) -> int:
               "shape": list(disp.shape), "density": float(valid.mean()),
               "median_sigma_px": float(np.median(finite_sigma)) if finite_sigma.size else None,
               "mode": args.mode, "min_disparity": args.min_disparity, "max_disparity": args.max_disparity,
-              "rectified": rect is not None}
+              "rectified": rect is not None, "options": options.as_dict()}
     sigma_text = "" if report["median_sigma_px"] is None else f", median sigma {report['median_sigma_px']:.2g} px"
     written = ", ".join(str(p) for p in files)
     _say(args, f"disparity for {valid.mean():.1%} of the {disp.shape[1]} x {disp.shape[0]} px left image{sigma_text} "
@@ -723,13 +724,21 @@ def _run_stereo(args) -> int:
     return 0
 
 
-def _check_stereo_windows(args, shape) -> None:
+def _stereo_options(args):
+    """The ``stereo`` flags as one :class:`StereoOptions` (the mode's preset where a flag is not given)."""
+    from retinalib.stereo.options import StereoOptions
+
+    for flag, value in (("--window", args.window), ("--refine-window", args.refine_window)):
+        if value is not None and (value < 3 or value % 2 == 0):
+            raise RetinalibError(f"{flag} {value}: a window side must be odd and at least 3 px")
+    return StereoOptions.preset(args.mode, max_disparity=args.max_disparity, min_disparity=args.min_disparity,
+                                window=args.window, refine_window=args.refine_window)
+
+
+def _check_stereo_windows(args, options, shape) -> None:
     """Name the option when a window or the disparity range does not fit the (rectified) images."""
     h, w = shape
-    window = args.window if args.window is not None else (7 if args.mode == "faithful" else 5)
-    for flag, value in (("--window", window), ("--refine-window", args.refine_window)):
-        if value < 3 or value % 2 == 0:
-            raise RetinalibError(f"{flag} {value}: a window side must be odd and at least 3 px")
+    for flag, value in (("--window", options.window), ("--refine-window", options.refine_window)):
         if value > min(h, w):
             raise RetinalibError(f"{flag} {value} is larger than the {w} x {h} px images {args.left}, {args.right}: "
                                  "the images are too small for their windows")

@@ -150,9 +150,10 @@ def run_fuse(args, progress, say, json_text, read_image, write_outputs, check_ou
 
     from retinalib.io import format_rows
     from retinalib.sequence.mesh import obj_files, ply_bytes
-    from retinalib.sequence.pipeline import (RectifiedRig, StereoSettings, disparity_search_from_depths,
+    from retinalib.sequence.pipeline import (RectifiedRig, disparity_search_from_depths,
                                              disparity_search_from_pair, fuse_sequence, reference_mesh)
-    from retinalib.stereo.calibration import RigCalibration, rectify, rectify_pair
+    from retinalib.stereo.calibration import RigCalibration, rectify, rectify_pair, row_matching_problem
+    from retinalib.stereo.options import StereoOptions
 
     out = check_output_folder(args.out, FUSE_OUTPUTS, overwrite=args.overwrite, earlier=FUSE_OUTPUTS)
     frames = _frames(Path(args.sequence))
@@ -164,6 +165,9 @@ def run_fuse(args, progress, say, json_text, read_image, write_outputs, check_ou
             raise RetinalibError(f"--out: writing into {out} would replace the input {flag} {given}; choose another "
                                  "output folder")
     rig = RigCalibration.from_json(args.calibration)
+    problem = row_matching_problem(rig, f"--calibration {args.calibration}")
+    if problem:
+        raise RetinalibError(problem)
     poses = _read_poses(args.poses, len(frames)) if args.poses else None
     with progress.stage(f"reading and rectifying {len(frames)} stereo pairs"):
         rect = rectify(rig)
@@ -184,11 +188,12 @@ def run_fuse(args, progress, say, json_text, read_image, write_outputs, check_ou
             rights.append(rb)
     srig = RectifiedRig(rect.focal_px, (float(rect.p_left[0, 2]), float(rect.p_left[1, 2])), rect.baseline)
     if args.depth_range is not None:
-        settings = StereoSettings(*disparity_search_from_depths(srig, *args.depth_range))
+        d_min, d_num = disparity_search_from_depths(srig, *args.depth_range)
     else:
-        settings = StereoSettings(*disparity_search_from_pair(lefts[0], rights[0]))
+        d_min, d_num = disparity_search_from_pair(lefts[0], rights[0])
+    settings = StereoOptions.improved(min_disparity=d_min, max_disparity=d_num)
     with progress.stage(f"stereo, tracking and fusion of {len(frames)} frames "
-                        f"(disparities {settings.min_disparity}..{settings.min_disparity + settings.num_disparities})"):
+                        f"(disparities {d_min}..{d_min + d_num})"):
         result = fuse_sequence(lefts, rights, srig, settings, poses=poses)
         mesh = reference_mesh(result, srig, lefts[0].shape)
     model = result.model

@@ -51,6 +51,9 @@ OVERWRITE = "@OVERWRITE"
 def _env() -> dict:
     env = dict(os.environ)
     env.pop("RETINALIB_DEBUG", None)
+    # stage messages appear after 2 s of work: on a loaded machine a slow failure would print one before its
+    # error line, so the contract "one line" is checked without them
+    env["RETINALIB_PROGRESS_DELAY_S"] = "1e6"
     return env
 
 

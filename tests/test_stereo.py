@@ -9,7 +9,9 @@ import pytest
 from retinalib.cli import main
 from retinalib.errors import InputError
 from retinalib.metrics import middlebury_metrics
+from retinalib.stereo.calibration import RigCalibration, find_corners, rectify
 from retinalib.stereo.matching import compute_disparity, integer_disparity, ncc_cost_volume, sgm_aggregate
+from retinalib.stereo.options import StereoOptions
 from retinalib.stereo.pfm import read_disparity, read_pfm, write_pfm
 from retinalib.stereo.refine import parabola_subpixel, refine_affine
 from retinalib.stereo.synthetic import depth_step_pair, slanted_plane_pair
@@ -25,7 +27,7 @@ def _rms(est, gt):
 @pytest.mark.parametrize("mode", ["faithful", "improved"])
 def test_integer_disparity_of_a_fronto_parallel_plane(mode):
     left, right, gt = slanted_plane_pair(np.random.default_rng(1), d0=9.0, slope_x=0.0, slope_y=0.0)
-    disp, _, _ = integer_disparity(left, right, 24, mode)
+    disp, _, _ = integer_disparity(left, right, StereoOptions(mode=mode, max_disparity=24))
     assert np.mean(disp[INTERIOR] == 9) > 0.98
 
 
@@ -84,7 +86,7 @@ def test_sgm_aggregation_matches_the_recursion(directions, n_disparities, guided
 def test_affine_refinement_reaches_paper_accuracy(window, noise):
     """Paper: 0.05-0.1 px. Integer DP gives ~0.28 px RMS, the parabola ~0.09, the affine matching less."""
     left, right, gt = slanted_plane_pair(np.random.default_rng(2), noise=noise)
-    disp, cost, _ = integer_disparity(left, right, 32, "faithful")
+    disp, cost, _ = integer_disparity(left, right, StereoOptions.faithful(max_disparity=32))
     start = parabola_subpixel(cost, disp)
     refined, ok = refine_affine(left, right, start, window=window)
     # uniqueness: a plane slanted by 0.05 in x shows 5 % more left than right pixels, so the DP
@@ -141,8 +143,8 @@ def test_gaussian_window_weights_fatten_less_at_a_depth_step():
     assert np.sqrt(np.nanmean((gaussian - gt)[far] ** 2)) < 0.02
     with pytest.raises(InputError, match="weight sigma"):
         refine_affine(left, right, start, weight_sigma_px=0.0)
-    with pytest.raises(InputError, match="left-right tolerance"):
-        compute_disparity(left, right, 16, "improved", lr_tolerance=-1)
+    with pytest.raises(InputError, match="lr_tolerance"):
+        StereoOptions.improved(max_disparity=16, lr_tolerance=-1)
 
 
 def test_pfm_round_trip_and_bad_files(tmp_path):
@@ -175,8 +177,9 @@ def motorcycle():
 def test_motorcycle_against_ground_truth_and_sgbm(motorcycle):
     """Real Middlebury 2014 pair: metrics side by side with OpenCV SGBM (3-way, block 5)."""
     left, right, gt = motorcycle
-    ours = middlebury_metrics(compute_disparity(left, right, 64, "faithful"), gt)
-    integer = middlebury_metrics(compute_disparity(left, right, 64, "faithful", subpixel=False), gt)
+    faithful = StereoOptions.faithful(max_disparity=64)
+    ours = middlebury_metrics(compute_disparity(left, right, faithful), gt)
+    integer = middlebury_metrics(compute_disparity(left, right, faithful.replace(subpixel=False)), gt)
     gl, gr = (cv2.cvtColor(im, cv2.COLOR_RGB2GRAY) for im in (left, right))
     sgbm = cv2.StereoSGBM_create(0, 64, 5, 8 * 25, 32 * 25, 1, 63, 10, 100, 32, cv2.STEREO_SGBM_MODE_SGBM_3WAY)
     s = sgbm.compute(gl, gr).astype(float) / 16.0
@@ -186,7 +189,7 @@ def test_motorcycle_against_ground_truth_and_sgbm(motorcycle):
     assert ours["filled"]["bad_2"] < 1.3 * ref["filled"]["bad_2"]
     assert ours["density"] > 0.75
     # the issue's accuracy target, met by the improved mode (measured 7.7 % / 1.28 px vs 10.0 % / 1.59 px)
-    improved = middlebury_metrics(compute_disparity(left, right, 64, "improved"), gt)
+    improved = middlebury_metrics(compute_disparity(left, right, StereoOptions.improved(max_disparity=64)), gt)
     assert improved["filled"]["bad_2"] <= ref["filled"]["bad_2"]
     assert improved["filled"]["avgerr"] <= ref["filled"]["avgerr"]
     # the sub-pixel step is what moves bad-0.5 (paper's point): integer 30 % -> 22 % filled
@@ -194,7 +197,7 @@ def test_motorcycle_against_ground_truth_and_sgbm(motorcycle):
     # improved: 18.6 %, a little below SGBM's 19.0 % but not clearly (see notebook 05)
     assert improved["filled"]["bad_0.5"] < ref["filled"]["bad_0.5"] + 0.5
     # with the strict left-right check clearly below (measured 17.0 % at density 0.75)
-    strict = middlebury_metrics(compute_disparity(left, right, 64, "improved", lr_tolerance=0), gt)
+    strict = middlebury_metrics(compute_disparity(left, right, StereoOptions.improved(lr_tolerance=0)), gt)
     assert strict["filled"]["bad_0.5"] < ref["filled"]["bad_0.5"] - 1.0
     assert strict["density"] < improved["density"] - 0.05  # what it costs
 
@@ -203,21 +206,21 @@ def test_motorcycle_against_ground_truth_and_sgbm(motorcycle):
 def test_textureless_pair_warns_and_returns_empty(mode):
     flat = np.full((60, 80), 128, np.uint8)
     with pytest.warns(RuntimeWarning, match="no valid matches"):
-        disp = compute_disparity(flat, flat, 16, mode)
+        disp = compute_disparity(flat, flat, StereoOptions(mode=mode, max_disparity=16))
     assert np.isinf(disp).all()
 
 
 @pytest.mark.parametrize("left_shape,right_shape,max_d,message", [
     ((50, 60), (50, 61), 16, "differ in size"),
     ((50, 60, 3), (50, 60), 16, "differ in size or channels"),
-    ((50, 60), (50, 60), 0, "positive integer"),
+    ((50, 60), (50, 60), 0, "max_disparity must be a whole number >= 1"),
     ((50, 60), (50, 60), 60, "not smaller than the image width"),
 ])
 def test_bad_pairs_are_rejected(left_shape, right_shape, max_d, message):
     rng = np.random.default_rng(0)
     with pytest.raises(InputError, match=message):
         compute_disparity(rng.integers(0, 255, left_shape).astype(np.uint8),
-                          rng.integers(0, 255, right_shape).astype(np.uint8), max_d)
+                          rng.integers(0, 255, right_shape).astype(np.uint8), StereoOptions(max_disparity=max_d))
 
 
 def test_cli_stereo_and_eval(tmp_path, capsys):
@@ -312,18 +315,43 @@ def test_depth_and_covariance_of_a_plane(tmp_path):
 
 @needs_shared
 def test_cli_calibrate_rig_then_rectified_stereo_with_ply(tmp_path, capsys):
-    left = sorted(SHARED.glob("left*.jpg"))
-    right = [p.with_name(p.name.replace("left", "right")) for p in left]
-    rig = tmp_path / "rig.json"
-    assert main(["calibrate-rig", "--left", *map(str, left), "--right", *map(str, right), "--out", str(rig),
-                 "--json"]) == 0
+    # OpenCV's sample pairs: the camera of the "right*.jpg" files is the one on the left (T_x > 0 when
+    # calibrated as named), so matched as named every disparity would be negative
+    named_left = sorted(SHARED.glob("left*.jpg"))
+    named_right = [p.with_name(p.name.replace("left", "right")) for p in named_left]
+    as_named = tmp_path / "as_named.json"
+    assert main(["calibrate-rig", "--left", *map(str, named_left), "--right", *map(str, named_right), "--out",
+                 str(as_named), "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["rms_stereo_px"] < 0.5
     out, ply = tmp_path / "d.pfm", tmp_path / "c.ply"
-    assert main(["stereo", str(left[0]), str(right[0]), "--calibration", str(rig), "--max-disparity", "64",
+    assert main(["stereo", str(named_left[0]), str(named_right[0]), "--calibration", str(as_named),
+                 "--max-disparity", "64", "--out", str(out)]) == 2
+    assert "swap the left and right images" in capsys.readouterr().err and not out.exists()
+    left, right = named_right, named_left
+    rig = tmp_path / "rig.json"
+    assert main(["calibrate-rig", "--left", *map(str, left), "--right", *map(str, right), "--out", str(rig)]) == 0
+    capsys.readouterr()
+    assert main(["stereo", str(left[0]), str(right[0]), "--calibration", str(rig), "--max-disparity", "128",
                  "--out", str(out), "--ply", str(ply), "--json"]) == 0
     info = json.loads(capsys.readouterr().out)
-    assert info["rectified"] and info["density"] > 0.2
+    # the board covers about a third of the view; the dark, noisy background is mostly left unmatched by the
+    # improved mode (measured density 0.09; 0.40 before its speckle filter, 0.61 in the faithful mode)
+    assert info["rectified"] and info["density"] > 0.05 and info["mode"] == "improved"
     assert int(ply.read_text().splitlines()[2].split()[-1]) > 1000
+    # the board's corners, rectified, give the true disparity of the board: the map agrees there
+    calib = RigCalibration.from_json(rig)
+    rect = rectify(calib)
+    rows = []
+    for path, k, dist, r, p in ((left[0], calib.k_left, calib.dist_left, rect.r_left, rect.p_left),
+                                (right[0], calib.k_right, calib.dist_right, rect.r_right, rect.p_right)):
+        corners = find_corners(cv2.imread(str(path), cv2.IMREAD_GRAYSCALE), (9, 6)).reshape(-1, 1, 2)
+        rows.append(cv2.undistortPoints(corners.astype(float), k, dist, R=r, P=p).reshape(-1, 2))
+    truth = rows[0][:, 0] - rows[1][:, 0]
+    assert truth.min() > 0
+    x, y = np.round(rows[0]).astype(int).T
+    estimate = read_disparity(out)[y, x]
+    found = np.isfinite(estimate)
+    assert found.mean() > 0.9 and np.median(np.abs(estimate[found] - truth[found])) < 0.3  # measured 1.0, 0.075 px
     assert main(["calibrate-rig", "--left", str(left[0]), "--right", str(right[0]), "--pattern", "7x5",
                  "--out", str(tmp_path / "bad.json")]) == 2
     assert not (tmp_path / "bad.json").exists()
@@ -370,9 +398,9 @@ def test_remove_speckles_drops_small_blobs_only():
 def test_min_disparity_shifts_the_search_range():
     left, right, gt = slanted_plane_pair(np.random.default_rng(4), d0=40.0, slope_x=0.0, slope_y=0.0)
     for mode in ("faithful", "improved"):
-        d = compute_disparity(left, right, 16, mode, min_disparity=32)
+        d = compute_disparity(left, right, StereoOptions(mode=mode, max_disparity=16, min_disparity=32))
         assert np.nanmedian(np.where(np.isfinite(d), d, np.nan)[INTERIOR]) == pytest.approx(40.0, abs=0.05)
         # left columns whose match would lie left of the right image get none, in both modes
         assert not np.isfinite(d[:, :32]).any()
     with pytest.raises(InputError, match="min disparity"):
-        compute_disparity(left, right, 16, min_disparity=left.shape[1])
+        compute_disparity(left, right, StereoOptions(max_disparity=16, min_disparity=left.shape[1]))

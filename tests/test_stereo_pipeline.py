@@ -232,7 +232,9 @@ def test_improved_ablation_rows_apply_each_option(plane):
     left, right, truth = plane
     rows = ev.improved_ablation_rows(left, right, truth, 32, ablations={"base": {}, "window 7": {"window": 7}})
     from retinalib.stereo.matching import compute_disparity
+    from retinalib.stereo.options import StereoOptions
 
-    direct = ev.metrics_row("window 7", compute_disparity(left, right, 32, "improved", 7, 9), truth, key="variant")
+    options = StereoOptions.improved(max_disparity=32, window=7, refine_window=9)
+    direct = ev.metrics_row("window 7", compute_disparity(left, right, options), truth, key="variant")
     assert [r["variant"] for r in rows] == ["base", "window 7"] and rows[1] == pytest.approx(direct)
     assert rows[0]["avgerr_filled"] != rows[1]["avgerr_filled"]

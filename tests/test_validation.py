@@ -12,6 +12,7 @@ from retinalib.sfm.distortion import DistortionFrame, distort_pixels, expand_coe
 from retinalib.sfm.factorization import factorize, project_affine
 from retinalib.sfm.upgrade import euclidean_upgrade
 from retinalib.stereo.matching import compute_disparity, integer_disparity
+from retinalib.stereo.options import StereoOptions
 from retinalib.stereo.pfm import read_disparity, read_pfm, write_pfm
 from retinalib.stereo.refine import parabola_subpixel, refine_affine
 from retinalib.surface.curvature import chord_angle_deg, curvature, largest_chord_pair
@@ -27,6 +28,15 @@ CAP = 5.0 * D / np.linalg.norm(D, axis=1)[:, None]  # points on a sphere of radi
 _BASE = RNG.uniform(0, 255, (40, 72))
 LEFT, RIGHT = _BASE[:, 8:].copy(), _BASE[:, :64].copy()  # disparity 8 everywhere, 40 x 64 px
 GT = np.full((4, 5), 10.0)
+
+
+def _disparity(left, right, max_disparity, mode="faithful", **settings):
+    """compute_disparity with the options built from keywords (the checks of both are exercised)."""
+    return compute_disparity(left, right, StereoOptions(mode=mode, max_disparity=max_disparity, **settings))
+
+
+def _integer(left, right, max_disparity, mode="faithful", **settings):
+    return integer_disparity(left, right, StereoOptions(mode=mode, max_disparity=max_disparity, **settings))
 
 
 def _with(array, index, value):
@@ -175,39 +185,42 @@ BAD_CALLS = [
     ("pfm-huge-size", lambda t: read_pfm(_pfm(t, b"Pf\n1000000 1000000\n-1.0\n" + bytes(16))),
      r"bad\.pfm: PFM truncated .*4000000000000 needed"),
     # ---------------------------------------------------------------- dense matching
-    ("stereo-window-even", lambda t: compute_disparity(LEFT, RIGHT, 16, window=6), "window"),
-    ("stereo-window-small", lambda t: compute_disparity(LEFT, RIGHT, 16, window=1), "window"),
-    ("stereo-window-float", lambda t: compute_disparity(LEFT, RIGHT, 16, window=5.0), "window"),
-    ("stereo-window-too-large", lambda t: compute_disparity(LEFT, RIGHT, 16, window=41), r"window 41 .* 64 x 40"),
-    ("stereo-refine-window-even", lambda t: compute_disparity(LEFT, RIGHT, 16, refine_window=8), "refine_window"),
-    ("stereo-refine-window-small", lambda t: compute_disparity(LEFT, RIGHT, 16, refine_window=1), "refine_window"),
-    ("stereo-refine-window-too-large", lambda t: compute_disparity(LEFT, RIGHT, 16, refine_window=41),
+    ("stereo-window-even", lambda t: _disparity(LEFT, RIGHT, 16, window=6), "window"),
+    ("stereo-window-small", lambda t: _disparity(LEFT, RIGHT, 16, window=1), "window"),
+    ("stereo-window-float", lambda t: _disparity(LEFT, RIGHT, 16, window=5.0), "window"),
+    ("stereo-window-too-large", lambda t: _disparity(LEFT, RIGHT, 16, window=41), r"window 41 .* 64 x 40"),
+    ("stereo-refine-window-even", lambda t: _disparity(LEFT, RIGHT, 16, refine_window=8), "refine_window"),
+    ("stereo-refine-window-small", lambda t: _disparity(LEFT, RIGHT, 16, refine_window=1), "refine_window"),
+    ("stereo-refine-window-too-large", lambda t: _disparity(LEFT, RIGHT, 16, refine_window=41),
      r"refine_window 41 .* 64 x 40"),
-    ("stereo-shapes-differ", lambda t: compute_disparity(LEFT, RIGHT[:, :60], 16), "differ in size"),
-    ("stereo-too-narrow", lambda t: compute_disparity(LEFT, RIGHT, 60, window=7),
+    ("stereo-shapes-differ", lambda t: _disparity(LEFT, RIGHT[:, :60], 16), "differ in size"),
+    ("stereo-too-narrow", lambda t: _disparity(LEFT, RIGHT, 60, window=7),
      r"64 px wide .* max_disparity 60 and window 7.* 67"),
-    ("stereo-speckles-eat-all", lambda t: compute_disparity(LEFT[:8, :12], RIGHT[:8, :12], 4, "improved", window=3,
+    ("stereo-speckles-eat-all", lambda t: _disparity(LEFT[:8, :12], RIGHT[:8, :12], 4, "improved", window=3,
                                                             refine_window=3), r"speckle_size 100"),
-    ("stereo-max-disparity-zero", lambda t: compute_disparity(LEFT, RIGHT, 0), "max_disparity"),
-    ("stereo-max-disparity-float", lambda t: compute_disparity(LEFT, RIGHT, 16.0), "max_disparity"),
-    ("stereo-max-disparity-width", lambda t: compute_disparity(LEFT, RIGHT, 64), "max_disparity 64 .* width 64"),
-    ("stereo-nan-pixel", lambda t: compute_disparity(_with(LEFT, (5, 7), np.nan), RIGHT, 16),
+    ("stereo-max-disparity-zero", lambda t: _disparity(LEFT, RIGHT, 0), "max_disparity"),
+    ("stereo-max-disparity-float", lambda t: _disparity(LEFT, RIGHT, 16.0), "max_disparity"),
+    ("stereo-max-disparity-width", lambda t: _disparity(LEFT, RIGHT, 64), "max_disparity 64 .* width 64"),
+    ("stereo-nan-pixel", lambda t: _disparity(_with(LEFT, (5, 7), np.nan), RIGHT, 16),
      "left: non-finite pixel nan at row 5, column 7"),
-    ("stereo-inf-pixel", lambda t: compute_disparity(LEFT, _with(RIGHT, (0, 0), np.inf), 16), "right: non-finite"),
-    ("stereo-empty", lambda t: compute_disparity(np.zeros((0, 0)), np.zeros((0, 0)), 16), "left: the image is empty"),
-    ("stereo-complex", lambda t: compute_disparity(LEFT + 0j, RIGHT + 0j, 16), "left"),
-    ("stereo-min-disparity-float", lambda t: compute_disparity(LEFT, RIGHT, 16, min_disparity=2.5), "min_disparity"),
-    ("stereo-min-disparity-no-range", lambda t: compute_disparity(LEFT, RIGHT, 16, min_disparity=48),
+    ("stereo-inf-pixel", lambda t: _disparity(LEFT, _with(RIGHT, (0, 0), np.inf), 16), "right: non-finite"),
+    ("stereo-empty", lambda t: _disparity(np.zeros((0, 0)), np.zeros((0, 0)), 16), "left: the image is empty"),
+    ("stereo-complex", lambda t: _disparity(LEFT + 0j, RIGHT + 0j, 16), "left"),
+    ("stereo-min-disparity-float", lambda t: _disparity(LEFT, RIGHT, 16, min_disparity=2.5), "min_disparity"),
+    ("stereo-min-disparity-no-range", lambda t: _disparity(LEFT, RIGHT, 16, min_disparity=48),
      "min_disparity"),
-    ("stereo-speckle-size-negative", lambda t: compute_disparity(LEFT, RIGHT, 16, speckle_size=-1), "speckle_size"),
-    ("stereo-refine-iterations", lambda t: compute_disparity(LEFT, RIGHT, 16, refine_iterations=0),
+    ("stereo-speckle-size-negative", lambda t: _disparity(LEFT, RIGHT, 16, speckle_size=-1), "speckle_size"),
+    ("stereo-refine-iterations", lambda t: _disparity(LEFT, RIGHT, 16, refine_iterations=0),
      "refine_iterations"),
-    ("stereo-mode", lambda t: compute_disparity(LEFT, RIGHT, 16, "fast"), "mode"),
-    ("stereo-occlusion-nan", lambda t: integer_disparity(LEFT, RIGHT, 16, occlusion_cost=float("nan")),
+    ("stereo-mode", lambda t: _disparity(LEFT, RIGHT, 16, "fast"), "mode"),
+    ("stereo-options-not-an-object", lambda t: compute_disparity(LEFT, RIGHT, 16), "options must be a StereoOptions"),
+    ("stereo-subpixel-not-bool", lambda t: _disparity(LEFT, RIGHT, 16, subpixel="yes"), "subpixel"),
+    ("stereo-weighting", lambda t: _disparity(LEFT, RIGHT, 16, refine_weighting="box"), "refine weighting"),
+    ("stereo-occlusion-nan", lambda t: _integer(LEFT, RIGHT, 16, occlusion_cost=float("nan")),
      "occlusion_cost"),
-    ("stereo-p2-negative", lambda t: integer_disparity(LEFT, RIGHT, 16, "improved", p2=-1.0), "p2"),
-    ("stereo-directions", lambda t: integer_disparity(LEFT, RIGHT, 16, "improved", directions=6), "directions"),
-    ("integer-window-too-large", lambda t: integer_disparity(LEFT, RIGHT, 8, window=45), "window 45"),
+    ("stereo-p2-negative", lambda t: _integer(LEFT, RIGHT, 16, "improved", p2=-1.0), "p2"),
+    ("stereo-directions", lambda t: _integer(LEFT, RIGHT, 16, "improved", directions=6), "directions"),
+    ("integer-window-too-large", lambda t: _integer(LEFT, RIGHT, 8, window=45), "window 45"),
     ("refine-window-even", lambda t: refine_affine(LEFT, RIGHT, np.full(LEFT.shape, 8.0), window=4), "window"),
     ("refine-window-too-large", lambda t: refine_affine(LEFT, RIGHT, np.full(LEFT.shape, 8.0), window=41),
      "window 41"),
@@ -281,12 +294,12 @@ def test_smallest_stereo_pair_that_fits_its_windows():
     # width = max_disparity + window exactly, height = refine window: still a result
     left, right = LEFT[:9, :24], RIGHT[:9, :24]
     for mode in ("faithful", "improved"):
-        disp = compute_disparity(left, right, 16, mode, window=7, refine_window=9, speckle_size=0)
+        disp = _disparity(left, right, 16, mode, window=7, refine_window=9, speckle_size=0)
         assert disp.shape == (9, 24) and np.isfinite(disp).any()
     # uint8 and colour images are accepted as before
     rgb = np.repeat(np.clip(LEFT, 0, 255).astype(np.uint8)[..., None], 3, axis=2)
     rgb_r = np.repeat(np.clip(RIGHT, 0, 255).astype(np.uint8)[..., None], 3, axis=2)
-    assert compute_disparity(rgb, rgb_r, 16).shape == LEFT.shape
+    assert _disparity(rgb, rgb_r, 16).shape == LEFT.shape
 
 
 def test_affine_pipeline_accepts_numpy_integer_sizes_and_zero_weights():

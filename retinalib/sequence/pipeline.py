@@ -20,6 +20,7 @@ from retinalib.errors import InputError
 from retinalib.sequence.fusion import FusedModel, back_project, compose, extend_model, fuse_frame, init_model
 from retinalib.sequence.motion import estimate_motion
 from retinalib.stereo.matching import compute_disparity
+from retinalib.stereo.options import StereoOptions
 
 
 @dataclass(frozen=True)
@@ -37,17 +38,6 @@ class RectifiedRig:
         z = np.where(ok, self.focal_px * self.baseline_mm / np.where(ok, d, 1.0), np.inf)
         s = np.where(ok & np.isfinite(sigma_px), z * np.asarray(sigma_px, float) / np.where(ok, d, 1.0), np.nan)
         return z, s
-
-
-@dataclass(frozen=True)
-class StereoSettings:
-    """Disparity search of the sequence's pairs (px): ``[min_disparity, min_disparity + num_disparities)``."""
-
-    min_disparity: int = 0
-    num_disparities: int = 64
-    mode: str = "improved"
-    window: int = 5
-    refine_window: int = 9
 
 
 @dataclass
@@ -98,10 +88,9 @@ def disparity_search_from_pair(left, right, multiple: int = 16) -> tuple[int, in
     return d_min, span
 
 
-def stereo_depth(left, right, rig: RectifiedRig, settings: StereoSettings):
-    """Return (depth mm, sigma mm, disparity px) of one rectified pair."""
-    d, sigma_d = compute_disparity(left, right, settings.num_disparities, settings.mode, settings.window,
-                                   settings.refine_window, min_disparity=settings.min_disparity, return_sigma=True)
+def stereo_depth(left, right, rig: RectifiedRig, settings: StereoOptions):
+    """Return (depth mm, sigma mm, disparity px) of one rectified pair matched with ``settings``."""
+    d, sigma_d = compute_disparity(left, right, settings, return_sigma=True)
     z, s = rig.depth_from_disparity(d, sigma_d)
     return z, s, d
 
@@ -127,7 +116,7 @@ def _grey(image):
     return img.mean(axis=2) if img.ndim == 3 else img
 
 
-def fuse_sequence(lefts, rights, rig: RectifiedRig, settings: StereoSettings, poses=None, step_px: int = 2,
+def fuse_sequence(lefts, rights, rig: RectifiedRig, settings: StereoOptions, poses=None, step_px: int = 2,
                   extend: bool = True, depths=None, progress=None) -> SequenceResult:
     """Fuse a rectified stereo sequence into one model (reference = frame 0's left camera).
 

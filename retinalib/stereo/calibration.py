@@ -587,3 +587,22 @@ def rig_warnings(rig: RigCalibration) -> list[str]:
         out.append(f"rig: baseline {rig.baseline:.4g} ± {rig.sigma_baseline:.2g} is poorly determined (sigma above "
                    f"{100 * MAX_RELATIVE_BASELINE_SIGMA:g} %)")
     return out
+
+
+def row_matching_problem(rig: RigCalibration, where: str) -> str | None:
+    """Why the rig's pairs cannot be matched along rows as (left, right), or None if they can.
+
+    The matchers take the left pixel ``x`` to the right pixel ``x - d`` with ``d > 0``: the
+    camera given as right must sit to the right of the left one. A mostly vertical baseline is
+    refused (rows are not epipolar lines), and so is a right camera to the left of the left one
+    (``T_x > 0`` in OpenCV's ``X_right = R X_left + T``): every disparity would be negative,
+    and a matcher searching positive ones returns confident nonsense.
+    """
+    t = np.asarray(rig.translation, float)
+    if abs(t[0]) < abs(t[1]):
+        return (f"{where}: the baseline {t.round(4).tolist()} is mostly vertical; the matcher searches along rows, "
+                "so give a side-by-side rig")
+    if t[0] > 0:
+        return (f"{where}: the camera given as right lies to the left of the left one (translation x = "
+                f"{t[0]:.4g} > 0): swap the left and right images, in the calibration and in the pair")
+    return None

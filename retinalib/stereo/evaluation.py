@@ -198,6 +198,7 @@ def subpixel_plane_rows(rng: np.random.Generator, n_planes: int, window: int = 7
         pixels (20 px margin; 40 px on the left, where ``x - d`` leaves the right image).
     """
     from retinalib.stereo.matching import integer_disparity
+    from retinalib.stereo.options import StereoOptions
     from retinalib.stereo.refine import parabola_subpixel, refine_affine
     from retinalib.stereo.synthetic import slanted_plane_pair
 
@@ -209,7 +210,8 @@ def subpixel_plane_rows(rng: np.random.Generator, n_planes: int, window: int = 7
         noise = float(noise_grey[i % len(noise_grey)])
         left, right, truth = slanted_plane_pair(rng, d0=rng.uniform(8, 20), slope_x=slope_x, slope_y=slope_y,
                                                 noise=noise)
-        d_int, cost, _ = integer_disparity(left, right, max_disparity, "faithful", window)
+        d_int, cost, _ = integer_disparity(left, right, StereoOptions.faithful(max_disparity=max_disparity,
+                                                                               window=window))
         start = parabola_subpixel(cost, d_int)
         row = {"plane": i, "slope_x": float(slope_x), "slope_y": float(slope_y), "noise_grey": noise,
                "rms_integer_px": rms(np.where(d_int >= 0, d_int, np.nan), truth),
@@ -371,9 +373,11 @@ def rig_depth(rig, rect, left_image, right_image, max_disparity: int, window: in
     from retinalib.stereo.calibration import rectify_pair
     from retinalib.stereo.depth import depth_covariance, triangulate_rectified
     from retinalib.stereo.matching import compute_disparity
+    from retinalib.stereo.options import StereoOptions
 
     rl, rr = rectify_pair(rect, left_image, right_image)
-    d, sigma_d = compute_disparity(rl, rr, max_disparity, "faithful", window, refine_window, return_sigma=True)
+    options = StereoOptions.faithful(max_disparity=max_disparity, window=window, refine_window=refine_window)
+    d, sigma_d = compute_disparity(rl, rr, options, return_sigma=True)
     d[d < min_disparity_px] = np.inf
     sigma_d = np.where(np.isfinite(d), sigma_d, np.nan)
     pts = triangulate_rectified(d, rect.focal_px, rect.baseline, (rect.p_left[0, 2], rect.p_left[1, 2]))
@@ -445,6 +449,7 @@ def fundus_pair_evaluation(fundus, seed: int, max_disparity: int, windows: dict,
     """
     from retinalib.stereo.calibration import rectify, rectify_pair
     from retinalib.stereo.matching import compute_disparity
+    from retinalib.stereo.options import StereoOptions
     from retinalib.synthetic.fundus import stereo_rig, true_rectified_disparity
 
     rect = rectify(stereo_rig(fundus, *views))
@@ -457,7 +462,9 @@ def fundus_pair_evaluation(fundus, seed: int, max_disparity: int, windows: dict,
     d_min = nominal_min_disparity(rect, distance_mm)
     maps, rows = {}, []
     for mode, window in windows.items():
-        maps[mode] = compute_disparity(left, right, max_disparity, mode, window, refine_window, min_disparity=d_min)
+        options = StereoOptions.preset(mode, max_disparity=max_disparity, window=window, refine_window=refine_window,
+                                       min_disparity=d_min)
+        maps[mode] = compute_disparity(left, right, options)
         row = metrics_row(mode, maps[mode], truth, key="mode", conventions=("as_bad",))
         rows.append({"mode": mode, "visible_in_right_view": share, **{k: v for k, v in row.items() if k != "mode"}})
     return FundusPairEvaluation(left, right, truth, visible, d_min, maps, rows)
@@ -480,7 +487,7 @@ def missing_share_of_bad(disparity, truth, threshold_px: float = 0.5) -> float:
     return float((bad & ~np.isfinite(d)).sum() / bad.sum())
 
 
-#: The improved mode's design choices, each undone on its own: label -> compute_disparity options.
+#: The improved mode's design choices, each undone on its own: label -> StereoOptions changes.
 IMPROVED_ABLATIONS = {"uniform affine window (not Gaussian)": {"refine_weighting": "uniform"},
                       "constant P2 (not lowered at edges)": {"p2_edge_grey": 0.0},
                       "correlation window 7 (not 5)": {"window": 7}}
@@ -498,7 +505,7 @@ def improved_ablation_rows(left, right, truth, max_disparity: int, window: int =
         As for :func:`retinalib.stereo.matching.compute_disparity` in the improved mode; a
         variant's options override them.
     ablations : dict of str -> dict, optional
-        Label -> ``compute_disparity`` keyword arguments.
+        Label -> :class:`~retinalib.stereo.options.StereoOptions` fields that differ from the improved preset.
 
     Returns
     -------
@@ -506,10 +513,11 @@ def improved_ablation_rows(left, right, truth, max_disparity: int, window: int =
         Rows keyed ``variant``, with both the "as bad" and the "filled" metrics.
     """
     from retinalib.stereo.matching import compute_disparity
+    from retinalib.stereo.options import StereoOptions
 
     rows = []
-    for label, options in (IMPROVED_ABLATIONS if ablations is None else ablations).items():
-        opts = {"window": window, **options}
-        d = compute_disparity(left, right, max_disparity, "improved", refine_window=refine_window, **opts)
+    base = StereoOptions.improved(max_disparity=max_disparity, window=window, refine_window=refine_window)
+    for label, changes in (IMPROVED_ABLATIONS if ablations is None else ablations).items():
+        d = compute_disparity(left, right, base.replace(**changes))
         rows.append(metrics_row(label, d, truth, key="variant"))
     return rows

@@ -28,18 +28,14 @@ from numba import njit, prange
 
 from retinalib import validation as check
 from retinalib.errors import InputError
+from retinalib.stereo.options import PRESETS, StereoOptions
 from retinalib.stereo.refine import parabola_subpixel, refine_affine
 
 #: Windows whose grey-level standard deviation is below this carry no match.
 MIN_TEXTURE_STD = 2.0
 BAD_COST = 2.0  # worst value of 1 - NCC
-#: Improved mode: intensity step (grey levels) that halves SGM's P2 along a path.
-P2_EDGE_GREY = 8.0
-#: Default correlation window per mode: the paper's 7 for the scan-line DP; its lower value 5 when
-#: SGM's paths supply the support (fattens less: better in every filled metric on Motorcycle and
-#: the rendered fundus pair, and in bad-0.5 on the synthetic depth step; on the step's bad-2 and
-#: the planes within 0.1 point of window 7).
-CORRELATION_WINDOW = {"faithful": 7, "improved": 5}
+#: Default correlation window of each mode (from the presets).
+CORRELATION_WINDOW = {mode: preset["window"] for mode, preset in PRESETS.items()}
 
 
 def _check_image(image, name: str) -> np.ndarray:
@@ -393,49 +389,42 @@ def _winner_take_all(agg):  # pragma: no cover - compiled
     return out
 
 
-def integer_disparity(left, right, max_disparity: int, mode: str = "faithful", window: int | None = None,
-                      occlusion_cost: float = 0.4, p1: float = 0.1, p2: float = 0.4, directions: int = 8,
-                      fill_textureless: bool = True, p2_edge_grey: float = P2_EDGE_GREY, lr_tolerance: int = 1):
+def integer_disparity(left, right, options: StereoOptions | None = None):
     """Return (integer disparity with -1 invalid, cost volume, textured mask) for a rectified pair.
 
-    The cost volume returned is the one the disparity minimises: ``1 - NCC`` in the
-    ``faithful`` mode, the cost summed over ``directions`` semi-global paths in ``improved``.
-    Textureless windows (std below :data:`MIN_TEXTURE_STD`) get no disparity in the
-    ``faithful`` mode; in ``improved`` with ``fill_textureless`` they keep the winner of the
-    aggregated cost, which the paths bring in from textured neighbours (as in SGM), if it
-    passes the left-right check (disparities may differ by ``lr_tolerance``; 0 keeps fewer,
-    surer matches). ``p2_edge_grey`` adapts P2 to the left image's intensity step along each
-    path (see :func:`sgm_aggregate`); 0 keeps it constant. ``window`` defaults to
-    :data:`CORRELATION_WINDOW` of the mode.
+    ``options`` (:class:`~retinalib.stereo.options.StereoOptions`, default the improved preset)
+    gives the mode and its settings; ``min_disparity`` and the sub-pixel fields are not used
+    here (see :func:`compute_disparity`). The cost volume returned is the one the disparity
+    minimises: ``1 - NCC`` in the ``faithful`` mode, the cost summed over the semi-global paths
+    in ``improved``. Textureless windows (std below :data:`MIN_TEXTURE_STD`) get no disparity in
+    the ``faithful`` mode; in ``improved`` with ``fill_textureless`` they keep the winner of the
+    aggregated cost, which the paths bring in from textured neighbours (as in SGM), if it passes
+    the left-right check (disparities may differ by ``lr_tolerance``; 0 keeps fewer, surer
+    matches). ``p2_edge_grey`` adapts P2 to the left image's intensity step along each path (see
+    :func:`sgm_aggregate`); 0 keeps it constant.
     """
-    if mode not in ("faithful", "improved"):
-        raise InputError(f"mode must be 'faithful' or 'improved', got {mode!r}")
-    window = CORRELATION_WINDOW[mode] if window is None else window
-    if not check.is_int(window) or window < 3 or window % 2 == 0:
-        raise InputError(f"correlation window must be odd and >= 3, got window={window!r}")
-    if not check.is_int(lr_tolerance) or lr_tolerance < 0:
-        raise InputError(f"left-right tolerance must be a whole number of pixels >= 0, got lr_tolerance="
-                         f"{lr_tolerance!r}")
-    occlusion_cost = check.non_negative_float(occlusion_cost, "occlusion_cost")
-    p1 = check.non_negative_float(p1, "p1")
-    p2 = check.non_negative_float(p2, "p2")
-    p2_edge_grey = check.non_negative_float(p2_edge_grey, "p2_edge_grey")
-    if not check.is_int(directions) or directions not in (4, 8):
-        raise InputError(f"directions must be 4 or 8, got {directions!r}")
-    gl, gr = check_pair(left, right, max_disparity)
-    _check_fits(gl.shape, max_disparity, window)
-    cost, textured = ncc_cost_volume(gl, gr, max_disparity, window)
-    if mode == "faithful":
-        disp = dp_disparity(cost, occlusion_cost)
+    opt = StereoOptions() if options is None else _check_options(options)
+    gl, gr = check_pair(left, right, opt.max_disparity)
+    _check_fits(gl.shape, opt.max_disparity, opt.window)
+    cost, textured = ncc_cost_volume(gl, gr, opt.max_disparity, opt.window)
+    if opt.mode == "faithful":
+        disp = dp_disparity(cost, opt.occlusion_cost)
     else:
-        cost = sgm_aggregate(cost, p1, p2, directions, guide=gl, edge_scale=p2_edge_grey)
-        disp = left_right_check(cost, _winner_take_all(cost), lr_tolerance)
-    if mode == "faithful" or not fill_textureless or not textured.any():
+        cost = sgm_aggregate(cost, opt.p1, opt.p2, opt.directions, guide=gl, edge_scale=opt.p2_edge_grey)
+        disp = left_right_check(cost, _winner_take_all(cost), opt.lr_tolerance)
+    if opt.mode == "faithful" or not opt.fill_textureless or not textured.any():
         disp[~textured] = -1  # (improved: the paths carry the neighbours' evidence into flat windows)
     if not np.any(disp >= 0):
         warnings.warn("no valid matches (textureless or unrelated images): the disparity is empty", RuntimeWarning,
                       stacklevel=2)
     return disp, cost, textured
+
+
+def _check_options(options) -> StereoOptions:
+    if not isinstance(options, StereoOptions):
+        raise InputError(f"options must be a StereoOptions (e.g. StereoOptions.improved()), got "
+                         f"{type(options).__name__}")
+    return options
 
 
 def remove_speckles(disparity: np.ndarray, max_size: int = 100, max_diff_px: float = 2.0) -> np.ndarray:
@@ -453,86 +442,64 @@ def remove_speckles(disparity: np.ndarray, max_size: int = 100, max_diff_px: flo
     return np.where(fixed >= 0, d, np.inf).astype(np.float32)
 
 
-def compute_disparity(left, right, max_disparity: int, mode: str = "faithful", window: int | None = None,
-                      refine_window: int = 9, occlusion_cost: float = 0.4, p1: float = 0.1, p2: float = 0.4,
-                      subpixel: bool = True, speckle_size: int = 100, speckle_range_px: float = 2.0,
-                      min_disparity: int = 0, directions: int = 8, refine_iterations: int = 2,
-                      refine_weighting: str | None = None, return_sigma: bool = False, p2_edge_grey: float = P2_EDGE_GREY,
-                      lr_tolerance: int = 1):
+def compute_disparity(left, right, options: StereoOptions | None = None, *, return_sigma: bool = False):
     """Return the float disparity of the left image (``inf`` where invalid) for a rectified pair.
 
-    Integer disparity by :func:`integer_disparity` (``mode`` ``faithful`` or ``improved``; its
-    ``window``, ``lr_tolerance`` and ``p2_edge_grey``), a parabola fit of the cost it minimised (the aggregated cost in ``improved``), then
-    ``refine_iterations`` steps of the robust affine patch matching of
-    :func:`retinalib.stereo.refine.refine_affine` with a ``refine_window`` window, whose pixels
-    count equally (``refine_weighting="uniform"``, the paper's and the ``faithful`` default) or
-    with a Gaussian of standard deviation ``refine_window / 4`` (``"gaussian"``, the ``improved``
-    default). The ``improved`` mode ends with the speckle filter of :func:`remove_speckles`, with the
-    settings of the OpenCV SGBM it is compared with (100 px, 2 px); ``faithful`` has none,
-    as in the paper. Disparities are searched in ``[min_disparity, min_disparity + max_disparity)``
-    (the right image is shifted by ``min_disparity`` first), as for converging views.
+    ``options`` (:class:`~retinalib.stereo.options.StereoOptions`) holds every setting; the
+    default is the improved preset, ``StereoOptions.faithful()`` is Koch's method. Integer
+    disparity by :func:`integer_disparity`, then (with ``subpixel``) a parabola fit of the cost
+    it minimised (the aggregated cost in ``improved``) and ``refine_iterations`` steps of the
+    robust affine patch matching of :func:`retinalib.stereo.refine.refine_affine` over a
+    ``refine_window`` window, whose pixels count equally (``"uniform"``, the paper's) or with a
+    Gaussian of standard deviation ``refine_window / 4`` (``"gaussian"``). A positive
+    ``speckle_size`` ends with :func:`remove_speckles`. Disparities are searched in
+    ``[min_disparity, min_disparity + max_disparity)`` (the right image is shifted by
+    ``min_disparity`` first), as for converging views.
 
     With ``return_sigma`` it returns ``(disparity, sigma_px)``: the least-squares standard
     deviation of each refined disparity (NaN where the affine matching did not refine it or
     the disparity is invalid), the matching term of the depth covariance (eq. 6-7).
     """
-    if mode not in ("faithful", "improved"):
-        raise InputError(f"mode must be 'faithful' or 'improved', got {mode!r}")
-    if refine_weighting is None:
-        refine_weighting = "gaussian" if mode == "improved" else "uniform"
-    if refine_weighting not in ("uniform", "gaussian"):
-        raise InputError(f"refine weighting must be 'uniform' or 'gaussian', got {refine_weighting!r}")
-    refine_window = check.odd_window(refine_window, "refine_window")
-    refine_iterations = check.positive_int(refine_iterations, "refine_iterations")
-    speckle_size = check.non_negative_int(speckle_size, "speckle_size")
-    speckle_range_px = check.non_negative_float(speckle_range_px, "speckle_range_px")
-    if not check.is_int(min_disparity) or min_disparity < 0:
-        raise InputError(f"min_disparity must be a whole number >= 0, got {min_disparity!r}")
+    opt = StereoOptions() if options is None else _check_options(options)
     left, right = _check_pair_shapes(left, right)
     h, w = left.shape[:2]
-    if subpixel and (refine_window > h or refine_window > w):
-        raise InputError(f"refine_window {refine_window} is larger than the {w} x {h} image")
-    if mode == "improved" and 0 < h * w <= speckle_size:
-        raise InputError(f"the {w} x {h} image has {h * w} pixels, no more than speckle_size {speckle_size}: the "
-                         "improved mode's speckle filter would remove every match (use speckle_size=0 or a larger "
-                         "image)")
-    if min_disparity:
-        if check.is_int(max_disparity) and not 0 < min_disparity < right.shape[1] - max_disparity:
-            raise InputError(f"min disparity {min_disparity} leaves no search range in a {right.shape[1]} px image "
-                             f"(min_disparity + max_disparity = {min_disparity + max_disparity} must be below the "
-                             "width)")
-        shifted = np.zeros_like(right)
-        shifted[:, min_disparity:] = right[:, :right.shape[1] - min_disparity]
-        out = compute_disparity(left, shifted, max_disparity, mode, window, refine_window, occlusion_cost, p1, p2,
-                                subpixel=subpixel, speckle_size=speckle_size, speckle_range_px=speckle_range_px,
-                                directions=directions, refine_iterations=refine_iterations,
-                                refine_weighting=refine_weighting, return_sigma=return_sigma,
-                                p2_edge_grey=p2_edge_grey, lr_tolerance=lr_tolerance)
-        disp, sigma_px = (out[0], out[1]) if return_sigma else (out, None)
-        disp = disp + np.float32(min_disparity)
-        # the shifted image's first columns stand for the space left of the right image: a match
-        # there (the improved mode fills such flat costs from its paths) sees nothing
-        outside = np.arange(disp.shape[1])[None, :] - disp < 0
-        disp[outside] = np.inf
-        if return_sigma:
-            sigma_px[outside] = np.nan
-            return disp, sigma_px
-        return disp
-
-    disp, cost, _ = integer_disparity(left, right, max_disparity, mode, window, occlusion_cost, p1, p2, directions,
-                                      p2_edge_grey=p2_edge_grey, lr_tolerance=lr_tolerance)
+    if opt.subpixel and (opt.refine_window > h or opt.refine_window > w):
+        raise InputError(f"refine_window {opt.refine_window} is larger than the {w} x {h} image")
+    if 0 < h * w <= opt.speckle_size:
+        raise InputError(f"the {w} x {h} image has {h * w} pixels, no more than speckle_size {opt.speckle_size}: the "
+                         "speckle filter would remove every match (use speckle_size=0 or a larger image)")
+    if opt.min_disparity:
+        return _compute_shifted(left, right, opt, return_sigma)
+    disp, cost, _ = integer_disparity(left, right, opt)
     sigma_px = np.full(disp.shape, np.nan)
-    if not subpixel:
+    if not opt.subpixel:
         out = disp.astype(np.float32)
     else:
         start = parabola_subpixel(cost, disp)
-        weight_sigma = refine_window / 4.0 if refine_weighting == "gaussian" else None
-        out, _, sigma_px = refine_affine(to_grey(np.asarray(left)), to_grey(np.asarray(right)), start, refine_window,
-                                         refine_iterations, weight_sigma_px=weight_sigma, return_sigma=True)
+        out, _, sigma_px = refine_affine(to_grey(left), to_grey(right), start, opt.refine_window,
+                                         opt.refine_iterations, weight_sigma_px=opt.weight_sigma_px, return_sigma=True)
         out = out.astype(np.float32)
     out[~np.isfinite(out) | (disp < 0)] = np.inf
-    if mode == "improved" and speckle_size > 0:
-        out = remove_speckles(out, speckle_size, speckle_range_px)
+    if opt.speckle_size > 0:
+        out = remove_speckles(out, opt.speckle_size, opt.speckle_range_px)
     if return_sigma:
         return out, np.where(np.isfinite(out), sigma_px, np.nan)
     return out
+
+
+def _compute_shifted(left, right, opt: StereoOptions, return_sigma: bool):
+    """:func:`compute_disparity` over ``[min_disparity, min_disparity + max_disparity)`` by shifting the right image."""
+    d_min = opt.min_disparity
+    if not d_min < right.shape[1] - opt.max_disparity:
+        raise InputError(f"min disparity {d_min} leaves no search range in a {right.shape[1]} px image "
+                         f"(min_disparity + max_disparity = {d_min + opt.max_disparity} must be below the width)")
+    shifted = np.zeros_like(right)
+    shifted[:, d_min:] = right[:, :right.shape[1] - d_min]
+    disp, sigma_px = compute_disparity(left, shifted, opt.replace(min_disparity=0), return_sigma=True)
+    disp = disp + np.float32(d_min)
+    # the shifted image's first columns stand for the space left of the right image: a match
+    # there (the improved mode fills such flat costs from its paths) sees nothing
+    outside = np.arange(disp.shape[1])[None, :] - disp < 0
+    disp[outside] = np.inf
+    sigma_px[outside] = np.nan
+    return (disp, sigma_px) if return_sigma else disp
