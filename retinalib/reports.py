@@ -56,6 +56,55 @@ def execute_notebook(source: Path, quick: bool, reports: Path = REPORTS, paramet
     return time.perf_counter() - t0
 
 
+#: Issue #15's speed targets: the matcher's median time over OpenCV SGBM's, measured in the same run.
+STEREO_SPEED_TARGETS = {"improved": 6.0, "improved_integer": 2.0, "faithful": 8.0}
+#: The stereo benchmark's rows shown in the README, in order, with their labels.
+STEREO_ROWS = {"opencv_sgbm_3way": "OpenCV SGBM (3-way)", "opencv_bm": "OpenCV BM",
+               "improved": "improved (default)", "improved_integer": "improved, integer stage",
+               "improved_4_paths": "improved, 4 paths", "improved_strict_lr": "improved, strict LR check",
+               "faithful": "faithful (the paper)", "faithful_integer": "faithful, integer stage"}
+#: Markers of the README block that :func:`update_readme_block` rewrites from the benchmark.
+README_BLOCK = ("<!-- stereo-benchmark:start (written by the main job from reports/benchmarks/stereo.json) -->",
+                "<!-- stereo-benchmark:end -->")
+
+
+def stereo_benchmark_markdown(result: dict) -> str:
+    """Return the README's table of the stereo benchmark (``reports/benchmarks/stereo.json``).
+
+    Per matcher: median time, ratio to SGBM (the median of per-run ratios), the slowest run
+    over the median (timing stability), the issue's target where there is one, and the
+    Motorcycle metrics with missing disparities filled.
+    """
+    rows = result["matchers"]
+    lines = [f"Motorcycle {result['image_size'][0]} x {result['image_size'][1]}, {result['max_disparity']} "
+             f"disparities, OpenCV {result['opencv']} with {result['opencv_threads']} threads, median of "
+             f"{result['repeats']} runs; the ratio is to SGBM timed right before each run.", "",
+             "| matcher | median ms | x SGBM | target | slowest / median | filled bad-2 % | bad-0.5 % | avgerr px "
+             "| density |", "|---|---|---|---|---|---|---|---|---|"]
+    for key, label in STEREO_ROWS.items():
+        if key not in rows:
+            continue
+        r, m = rows[key], rows[key]["metrics"]
+        target = STEREO_SPEED_TARGETS.get(key)
+        verdict = "" if target is None else f"<= {target:g}x: {'met' if r['ratio_to_sgbm'] <= target else 'not met'}"
+        lines.append(f"| {label} | {1e3 * r['median_s']:.0f} | {r['ratio_to_sgbm']:.1f} | {verdict} | "
+                     f"{max(r['times_s']) / r['median_s']:.2f} | {m['filled']['bad_2']:.2f} | "
+                     f"{m['filled']['bad_0.5']:.2f} | {m['filled']['avgerr']:.2f} | {m['density']:.3f} |")
+    return "\n".join(lines)
+
+
+def update_readme_block(readme: Path, text: str, markers=README_BLOCK) -> bool:
+    """Replace the text between ``markers`` in ``readme`` (atomically); return whether it changed."""
+    from retinalib.io import atomic_write_text
+
+    old = readme.read_text()
+    start, end = old.index(markers[0]) + len(markers[0]), old.index(markers[1])
+    new = old[:start] + "\n" + text + "\n" + old[end:]
+    if new != old:
+        atomic_write_text(readme, new)
+    return new != old
+
+
 #: Terms the figures and tables use, defined once for a reader of ``reports/index.md``.
 GLOSSARY = {
     "e1": "3-D registration error (eq. 21): RMS distance between the reconstruction and the true points after the "
@@ -157,6 +206,10 @@ def main(argv=None) -> int:
             cmd = [sys.executable, str(ROOT / "benchmarks" / script), "--out", str(out / "benchmarks" / name)]
             subprocess.run(cmd + (quick_args if args.quick else full_args), check=True, cwd=ROOT)
             timings[f"benchmarks/{script}"] = time.perf_counter() - t0
+    if not (args.no_benchmarks or args.quick) and out == REPORTS:  # the README quotes the committed full run only
+        stereo = json.loads((out / "benchmarks" / "stereo.json").read_text())
+        if update_readme_block(ROOT / "README.md", stereo_benchmark_markdown(stereo)):
+            print("[reports] README.md: stereo benchmark table updated")
     print(f"[reports] wrote {write_index(out, timings=timings)}")
     return 0
 
