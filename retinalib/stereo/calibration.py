@@ -9,9 +9,12 @@ uncertainty of the relative orientation, so it is computed here from the Jacobia
 same least-squares problem at its solution: unknowns are the relative pose (rotation vector,
 translation), both cameras' intrinsics (fx, fy, cx, cy, k1, k2) and every board pose seen by
 the left camera; residuals are the corner reprojections in both cameras;
-``Cov = s^2 (J^T J)^-1`` with ``s^2`` the residual variance, marginalised on the six relative-pose parameters (Koch 1995, sensor calibration); the same
-covariance gives each camera's intrinsic standard deviations (``RigCalibration.std_left`` /
-``std_right``). On a rendered set with known truth (``retinalib.synthetic.chessboard``) the
+``Cov = s^2 (J^T J)^-1`` with ``s^2`` the residual variance (Koch 1995, sensor calibration),
+linearised at stereoCalibrateExtended's joint solution (its board poses included). Marginalised
+over the board poses it is kept whole as ``RigCalibration.rig_covariance`` (18 x 18, the order of
+:data:`RIG_PARAMETERS`: the relative pose and both cameras' intrinsics, whose errors are one
+systematic error shared by every depth map of the rig); its pose block is ``pose_covariance`` and
+its diagonal gives each camera's intrinsic standard deviations (``std_left`` / ``std_right``). On a rendered set with known truth (``retinalib.synthetic.chessboard``) the
 errors stay within 3 of these sigmas; holding the intrinsics fixed at their single-camera
 values instead left the rotation 15 sigma (of the fixed-intrinsics covariance) off.
 """
@@ -35,6 +38,11 @@ PATTERN_SIDE_RANGE = (3, 50)
 DUPLICATE_VIEW_PX = 0.5
 #: Distortion coefficients named in the order of OpenCV's ``stdDeviationsIntrinsics`` after fx, fy, cx, cy.
 INTRINSIC_NAMES = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3")
+#: Order of ``RigCalibration.rig_covariance`` (and of :meth:`RigCalibration.parameters`): the right camera's
+#: rotation vector (rad; ``R = Rodrigues(r)``) and translation (square_size units) from the left camera, then
+#: fx, fy, cx, cy (px), k1, k2 of the left and of the right camera.
+RIG_PARAMETERS = ("rx", "ry", "rz", "tx", "ty", "tz",
+                  *(f"{name}_{side}" for side in ("left", "right") for name in INTRINSIC_NAMES[:6]))
 
 
 def check_pattern(pattern, name: str = "pattern") -> tuple[int, int]:
@@ -204,6 +212,9 @@ class RigCalibration:
     deviations of each camera's intrinsics in OpenCV's order (fx, fy, cx, cy in px, then k1, k2,
     p1, p2, k3; 0 for coefficients held fixed) from the covariance of the joint calibration
     problem, or None for a rig not calibrated from images (or read from an older file).
+    ``rig_covariance`` is the joint covariance (18 x 18, order :data:`RIG_PARAMETERS`) of the
+    relative pose and both cameras' intrinsics, marginalised over the board poses; None for a rig
+    read from a file written before it was kept (only the pose block is known then).
     """
 
     image_size: tuple[int, int]
@@ -220,6 +231,51 @@ class RigCalibration:
     n_views: int
     std_left: np.ndarray | None = None  # fx, fy, cx, cy (px), k1, k2, p1, p2, k3 standard deviations (OpenCV)
     std_right: np.ndarray | None = None
+    rig_covariance: np.ndarray | None = None  # 18 x 18 in the order of RIG_PARAMETERS
+
+    @property
+    def parameters(self) -> np.ndarray:
+        """The rig's parameters (18,) in the order of :data:`RIG_PARAMETERS` (those ``rig_covariance`` describes)."""
+        rvec = cv2.Rodrigues(np.asarray(self.rotation, np.float64))[0].ravel()
+        cams = [np.array([k[0, 0], k[1, 1], k[0, 2], k[1, 2], *np.asarray(d, np.float64).ravel()[:2]])
+                for k, d in ((self.k_left, self.dist_left), (self.k_right, self.dist_right))]
+        return np.concatenate([rvec, np.asarray(self.translation, np.float64).ravel(), *cams])
+
+    def with_parameters(self, parameters) -> "RigCalibration":
+        """Return a copy with the rig's parameters (order :data:`RIG_PARAMETERS`) replaced (p1, p2, k3 kept)."""
+        from dataclasses import replace
+
+        theta = np.asarray(parameters, np.float64)
+        if theta.shape != (len(RIG_PARAMETERS),) or not np.isfinite(theta).all():
+            raise InputError(f"parameters must be {len(RIG_PARAMETERS)} finite numbers (RIG_PARAMETERS), "
+                             f"got shape {theta.shape}")
+        out = []
+        for k, d, p in ((self.k_left, self.dist_left, theta[6:12]), (self.k_right, self.dist_right, theta[12:18])):
+            k = np.array(k, np.float64)
+            k[0, 0], k[1, 1], k[0, 2], k[1, 2] = p[:4]
+            d = np.array(d, np.float64)
+            d.ravel()[:2] = p[4:6]
+            out += [k, d]
+        return replace(self, k_left=out[0], dist_left=out[1], k_right=out[2], dist_right=out[3],
+                       rotation=cv2.Rodrigues(theta[:3])[0], translation=theta[3:6].copy())
+
+    @property
+    def parameter_covariance(self) -> np.ndarray:
+        """Covariance (18 x 18, order :data:`RIG_PARAMETERS`) of :meth:`parameters`.
+
+        ``rig_covariance`` when the rig has it. For a rig read from an older file, the pose block
+        with each intrinsic's variance (``std_left`` / ``std_right``; 0 where unknown) on the
+        diagonal: the correlations between the intrinsics and the pose are lost there, so this
+        is an approximation (recalibrate to get the joint covariance).
+        """
+        if self.rig_covariance is not None:
+            return np.asarray(self.rig_covariance, np.float64)
+        cov = np.zeros((len(RIG_PARAMETERS),) * 2)
+        cov[:6, :6] = self.pose_covariance
+        for start, std in ((6, self.std_left), (12, self.std_right)):
+            if std is not None:
+                cov[start:start + 6, start:start + 6] = np.diag(np.asarray(std, np.float64).ravel()[:6] ** 2)
+        return cov
 
     @property
     def pose_sigma(self) -> np.ndarray:
@@ -246,16 +302,20 @@ class RigCalibration:
             "rms_right_px": self.rms_right_px, "rms_stereo_px": self.rms_stereo_px,
             "pose_covariance": self.pose_covariance.tolist(), "pose_sigma": self.pose_sigma.tolist(),
             "n_views": self.n_views, "std_intrinsics_left": _std_dict(self.std_left),
-            "std_intrinsics_right": _std_dict(self.std_right)}, indent=2) + "\n"
+            "std_intrinsics_right": _std_dict(self.std_right), "rig_parameters": list(RIG_PARAMETERS),
+            "rig_covariance": None if self.rig_covariance is None else np.asarray(self.rig_covariance).tolist()},
+            indent=2) + "\n"
 
     @classmethod
     def from_json(cls, path) -> "RigCalibration":
-        """Read a rig JSON written by :meth:`to_json` (older files without the intrinsic sigmas too).
+        """Read a rig JSON written by :meth:`to_json` (older files without the intrinsic sigmas or ``rig_covariance`` too).
 
         Refused with ``InputError`` naming the file and the key: missing keys, wrong shapes,
         NaN or infinite numbers, a camera matrix that is not ``[[fx, 0, cx], [0, fy, cy], [0, 0, 1]]``
         with fx, fy > 0, a rotation that is not one (``R^T R = I`` and ``det R = 1`` to 1e-6),
-        a zero translation, a covariance that is not symmetric with a non-negative diagonal.
+        a zero translation, a covariance that is not symmetric with a non-negative diagonal, a
+        ``rig_covariance`` that is not 18 x 18 symmetric positive semi-definite in the order of
+        :data:`RIG_PARAMETERS` or whose pose block differs from ``pose_covariance``.
         """
         try:
             d = json.loads(Path(path).read_text())
@@ -300,20 +360,42 @@ class RigCalibration:
         if isinstance(n_views, bool) or not isinstance(n_views, int) or n_views < 0:
             raise InputError(f"{path}: key 'n_views' must be a whole number >= 0, got {n_views!r:.80}")
         return cls(tuple(size), k_left, dist_left, k_right, dist_right, rot, trans, *rms, cov, n_views,
-                   _json_std(d, "std_intrinsics_left", path), _json_std(d, "std_intrinsics_right", path))
+                   _json_std(d, "std_intrinsics_left", path), _json_std(d, "std_intrinsics_right", path),
+                   _json_rig_covariance(d, cov, path))
+
+
+def _json_rig_covariance(d: dict, pose_cov: np.ndarray, where) -> np.ndarray | None:
+    """Read the optional ``rig_covariance`` (None if absent: an older file), checked against ``pose_covariance``."""
+    if d.get("rig_covariance") is None:
+        return None
+    names = d.get("rig_parameters", list(RIG_PARAMETERS))
+    if names != list(RIG_PARAMETERS):
+        raise InputError(f"{where}: key 'rig_parameters' must be {list(RIG_PARAMETERS)}, got {names!r:.200}")
+    n = len(RIG_PARAMETERS)
+    cov = _json_array(d, "rig_covariance", where, (n, n))
+    scale = max(float(np.abs(cov).max()), 1e-300)
+    if np.abs(cov - cov.T).max() > 1e-9 * scale:
+        raise InputError(f"{where}: key 'rig_covariance' must be symmetric")
+    # eigenvalues are scaled per parameter first: the diagonal spans many orders of magnitude
+    sd = np.sqrt(np.maximum(np.diag(cov), 1e-300))
+    if np.any(np.diag(cov) < 0) or np.linalg.eigvalsh(cov / np.outer(sd, sd)).min() < -1e-9:
+        raise InputError(f"{where}: key 'rig_covariance' must be positive semi-definite")
+    if np.abs(cov[:6, :6] - pose_cov).max() > 1e-9 * max(float(np.abs(pose_cov).max()), 1e-300):
+        raise InputError(f"{where}: key 'rig_covariance': its pose block (the first 6 rows and columns) differs "
+                         "from 'pose_covariance'")
+    return cov
 
 
 _INTRINSIC_COLUMNS = [6, 7, 8, 9, 10, 11]  # fx, fy, cx, cy, k1, k2 in the Jacobian of cv2.projectPoints
 
 
-def _joint_covariance(obj, corners_l, corners_r, rig_r, rig_t, poses, k1, d1, k2, d2):
-    """Covariance (6 x 6) of the relative pose from the Jacobian of the joint reprojection problem.
+def _joint_problem(obj, corners_l, corners_r, rig_r, rig_t, poses, k1, d1, k2, d2):
+    """Return the Jacobian (2 N, 18 + 6 n_views) and residuals (2 N,) of the joint reprojection problem.
 
-    Unknowns: the relative pose (rotation vector, translation), each camera's intrinsics
-    (fx, fy, cx, cy, k1, k2: estimated from the same views, so their uncertainty is part of the
-    relative orientation's; holding them fixed would understate it several times) and every board
-    pose seen by the left camera. Residuals: the corner reprojections in both cameras.
-    ``Cov = s^2 (J^T J)^-1`` with ``s^2`` the residual variance, marginalised on the pose.
+    Unknowns in the order of :data:`RIG_PARAMETERS`, then each board pose seen by the left camera
+    (rotation vector, translation); residuals: the corner reprojections (px), left then right
+    camera of each view. The rotation's columns are derivatives in the rotation vector ``r`` of
+    ``R = Rodrigues(r)`` (``cv2.composeRT``), as :meth:`RigCalibration.with_parameters` perturbs it.
     """
     n_views = len(poses)
     n_obs = 2 * len(obj)
@@ -342,12 +424,69 @@ def _joint_covariance(obj, corners_l, corners_r, rig_r, rig_t, poses, k1, d1, k2
         j[:, b + 3:b + 6] = jr @ dr3dt1 + jt @ dt3dt1
         rows.append(j)
         resid.append((proj.reshape(-1, 2) - corners_r[i]).reshape(-1))
-    jac_all = np.concatenate(rows)
-    r = np.concatenate(resid)
-    dof = max(len(r) - n_par, 1)
+    return np.concatenate(rows), np.concatenate(resid)
+
+
+def _joint_covariance(obj, corners_l, corners_r, rig_r, rig_t, poses, k1, d1, k2, d2):
+    """Covariance (18 + 6 n_views square) of the joint reprojection problem's unknowns (:func:`_joint_problem`).
+
+    Unknowns: the relative pose (rotation vector, translation), each camera's intrinsics
+    (fx, fy, cx, cy, k1, k2: estimated from the same views, so their uncertainty is part of the
+    relative orientation's; holding them fixed would understate it several times) and every board
+    pose seen by the left camera. Residuals: the corner reprojections in both cameras.
+    ``Cov = s^2 (J^T J)^-1`` with ``s^2`` the residual variance; its leading 18 x 18 block is the
+    covariance of the rig marginalised over the board poses.
+    """
+    jac_all, r = _joint_problem(obj, corners_l, corners_r, rig_r, rig_t, poses, k1, d1, k2, d2)
+    dof = max(len(r) - jac_all.shape[1], 1)
     s2 = float(r @ r / dof)
     cov = s2 * np.linalg.inv(jac_all.T @ jac_all)
     return (cov + cov.T) / 2
+
+
+def _joint_solution(obj, corners_l, corners_r, size) -> dict:
+    """Solve the rig from matched corners (lists of (N, 2) px per view) of the board points ``obj`` (N, 3).
+
+    Per-camera ``calibrateCamera``, ``stereoCalibrate`` with those intrinsics fixed, then
+    ``stereoCalibrateExtended`` refining everything together. Returns that joint solution (its
+    intrinsics, relative pose and board poses), the corners as solved (float32 rounded, as
+    float64) and the RMS values: what :func:`_joint_problem` is linearised at.
+    """
+    objs = [np.asarray(obj, np.float32)] * len(corners_l)
+    cl = [np.asarray(c, np.float32).reshape(-1, 2) for c in corners_l]
+    cr = [np.asarray(c, np.float32).reshape(-1, 2) for c in corners_r]
+    size = tuple(int(v) for v in size)
+    flags = cv2.CALIB_FIX_K3 | cv2.CALIB_ZERO_TANGENT_DIST  # radial k1, k2 (Koch's model)
+    rms_l, k1, d1, _, _ = cv2.calibrateCamera(objs, cl, size, None, None, flags=flags)
+    rms_r, k2, d2, _, _ = cv2.calibrateCamera(objs, cr, size, None, None, flags=flags)
+    criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 100, 1e-10)
+    _, k1, d1, k2, d2, rot, trans, _, _ = cv2.stereoCalibrate(objs, cl, cr, k1, d1, k2, d2, size,
+                                                              flags=cv2.CALIB_FIX_INTRINSIC, criteria=criteria)
+    # refine both cameras' intrinsics with the relative pose: the rigid rig ties the two calibrations
+    # together, and this joint least-squares solution is the one whose covariance is computed below
+    rms_s, k1, d1, k2, d2, rot, trans, _, _, rv_l, tv_l, _ = cv2.stereoCalibrateExtended(
+        objs, cl, cr, k1, d1, k2, d2, size, rot, trans,
+        flags=flags | cv2.CALIB_USE_INTRINSIC_GUESS | cv2.CALIB_USE_EXTRINSIC_GUESS, criteria=criteria)
+    return {"obj": np.asarray(obj, np.float64), "corners_l": [np.asarray(c, np.float64) for c in cl],
+            "corners_r": [np.asarray(c, np.float64) for c in cr], "rig_r": rot, "rig_t": trans,
+            "poses": list(zip(rv_l, tv_l, strict=True)), "k1": k1, "d1": d1, "k2": k2, "d2": d2,
+            "size": size, "rms": (float(rms_l), float(rms_r), float(rms_s))}
+
+
+#: The entries of :func:`_joint_solution` that :func:`_joint_problem` and :func:`_joint_covariance` take.
+_PROBLEM_KEYS = ("obj", "corners_l", "corners_r", "rig_r", "rig_t", "poses", "k1", "d1", "k2", "d2")
+
+
+def _calibrate_from_corners(obj, corners_l, corners_r, size) -> RigCalibration:
+    """Calibrate the rig from matched corners (:func:`_joint_solution`) with the covariance at its solution."""
+    sol = _joint_solution(obj, corners_l, corners_r, size)
+    cov = _joint_covariance(**{k: sol[k] for k in _PROBLEM_KEYS})
+    rig_cov = cov[:18, :18].copy()  # marginal of a Gaussian: the block of the rig's parameters
+    sd = np.sqrt(np.diag(rig_cov))
+    fixed = np.zeros(len(INTRINSIC_NAMES) - 6)  # p1, p2, k3 are held at 0
+    return RigCalibration(sol["size"], sol["k1"], sol["d1"], sol["k2"], sol["d2"], sol["rig_r"], sol["rig_t"].ravel(),
+                          *sol["rms"], rig_cov[:6, :6].copy(), len(corners_l), np.concatenate([sd[6:12], fixed]),
+                          np.concatenate([sd[12:18], fixed]), rig_cov)
 
 
 def calibrate_rig(left_images, right_images, pattern=(9, 6), square_size: float = 1.0) -> RigCalibration:
@@ -400,27 +539,7 @@ def calibrate_rig(left_images, right_images, pattern=(9, 6), square_size: float 
         corners_r.append(find_corners(gr, pattern, name_r))
     _refuse_duplicate_views(corners_l, left_images, "left_images")
     _refuse_duplicate_views(corners_r, right_images, "right_images")
-    objs = [obj.astype(np.float32)] * len(corners_l)
-    cl = [c.astype(np.float32) for c in corners_l]
-    cr = [c.astype(np.float32) for c in corners_r]
-    flags = cv2.CALIB_FIX_K3 | cv2.CALIB_ZERO_TANGENT_DIST  # radial k1, k2 (Koch's model)
-    rms_l, k1, d1, _, _ = cv2.calibrateCamera(objs, cl, size, None, None, flags=flags)
-    rms_r, k2, d2, _, _ = cv2.calibrateCamera(objs, cr, size, None, None, flags=flags)
-    criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 100, 1e-10)
-    _, k1, d1, k2, d2, rot, trans, _, _ = cv2.stereoCalibrate(objs, cl, cr, k1, d1, k2, d2, size,
-                                                              flags=cv2.CALIB_FIX_INTRINSIC, criteria=criteria)
-    # refine both cameras' intrinsics with the relative pose: the rigid rig ties the two calibrations
-    # together, and this joint least-squares solution is the one whose covariance is computed below
-    rms_s, k1, d1, k2, d2, rot, trans, _, _, rv_l, tv_l, _ = cv2.stereoCalibrateExtended(
-        objs, cl, cr, k1, d1, k2, d2, size, rot, trans,
-        flags=flags | cv2.CALIB_USE_INTRINSIC_GUESS | cv2.CALIB_USE_EXTRINSIC_GUESS, criteria=criteria)
-    cov = _joint_covariance(obj, corners_l, corners_r, rot, trans, list(zip(rv_l, tv_l, strict=True)),
-                            k1, d1, k2, d2)
-    sd = np.sqrt(np.diag(cov))
-    fixed = np.zeros(len(INTRINSIC_NAMES) - 6)  # p1, p2, k3 are held at 0
-    return RigCalibration(tuple(size), k1, d1, k2, d2, rot, trans.ravel(), float(rms_l), float(rms_r), float(rms_s),
-                          cov[:6, :6], len(corners_l), np.concatenate([sd[6:12], fixed]),
-                          np.concatenate([sd[12:18], fixed]))
+    return _calibrate_from_corners(obj, corners_l, corners_r, size)
 
 
 @dataclass

@@ -554,6 +554,25 @@ def _render_view(config, rays: _CameraRays, rot_cam, t_cam, rb, tb, tex) -> np.n
     return out.reshape(h, w)
 
 
+def chessboard_rig_truth(config: ChessboardRigConfig = ChessboardRigConfig()) -> ChessboardRigTruth:
+    """Return what :func:`render_chessboard_rig` renders for ``config``, without rendering: poses and exact corners.
+
+    The board poses come from the same random stream, so the truth is the rendered set's (a test
+    that perturbs the exact corners needs no images).
+    """
+    pose_rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence(config.seed).spawn(3)[0]))
+    rvecs, tvecs = _draw_poses(config, pose_rng)
+    obj = _board_points(config)
+    corners = []
+    for k, dist, rot, t in _camera_models(config):
+        corners.append([cv2.projectPoints(obj, cv2.Rodrigues(rot @ cv2.Rodrigues(rvec)[0])[0], rot @ tvec + t, k,
+                                          dist)[0].reshape(-1, 2) for rvec, tvec in zip(rvecs, tvecs, strict=True)])
+    return ChessboardRigTruth(config.image_size, config.k_left, np.array(config.dist_left), config.k_right,
+                              np.array(config.dist_right), config.rotation_matrix,
+                              np.array(config.translation_right_mm), rvecs, tvecs, np.array(corners[0]),
+                              np.array(corners[1]), config.square_size_mm)
+
+
 def render_chessboard_rig(config: ChessboardRigConfig = ChessboardRigConfig()):
     """Render the binocular chessboard set described by ``config``.
 
@@ -571,20 +590,14 @@ def render_chessboard_rig(config: ChessboardRigConfig = ChessboardRigConfig()):
         corner positions (pixels).
     """
     seeds = np.random.SeedSequence(config.seed).spawn(3)
-    pose_rng, texture_rng, noise_rng = (np.random.Generator(np.random.PCG64(s)) for s in seeds)
-    rvecs, tvecs = _draw_poses(config, pose_rng)
+    texture_rng, noise_rng = (np.random.Generator(np.random.PCG64(s)) for s in seeds[1:])
+    truth = chessboard_rig_truth(config)  # the poses use the first stream
     tex = _wall_texture(texture_rng)
-    cams = _camera_models(config)
-    obj = _board_points(config)
     images = {0: [], 1: []}
-    corners = {0: [], 1: []}
-    for c, (k, dist, rot, t) in enumerate(cams):
+    for c, (k, dist, rot, t) in enumerate(_camera_models(config)):
         rays = _camera_rays(config, k, dist)
-        for rvec, tvec in zip(rvecs, tvecs, strict=True):
-            rb = cv2.Rodrigues(rvec)[0]
-            images[c].append(_render_view(config, rays, rot, t, rb, tvec, tex))
-            proj, _ = cv2.projectPoints(obj, cv2.Rodrigues(rot @ rb)[0], rot @ tvec + t, k, dist)
-            corners[c].append(proj.reshape(-1, 2))
+        for rvec, tvec in zip(truth.board_rvecs, truth.board_tvecs, strict=True):
+            images[c].append(_render_view(config, rays, rot, t, cv2.Rodrigues(rvec)[0], tvec, tex))
         del rays
     lefts, rights = [], []
     for left, right in zip(images[0], images[1], strict=True):  # noise in a fixed order: left01, right01, ...
@@ -593,10 +606,6 @@ def render_chessboard_rig(config: ChessboardRigConfig = ChessboardRigConfig()):
                 img = cv2.GaussianBlur(img, (0, 0), config.blur_sigma_px, borderType=cv2.BORDER_REFLECT)
             noisy = img + noise_rng.normal(0.0, config.noise_sigma, img.shape) if config.noise_sigma > 0 else img
             dest.append(np.clip(np.rint(noisy), 0, 255).astype(np.uint8))
-    truth = ChessboardRigTruth(config.image_size, config.k_left, np.array(config.dist_left), config.k_right,
-                               np.array(config.dist_right), config.rotation_matrix,
-                               np.array(config.translation_right_mm), rvecs, tvecs, np.array(corners[0]),
-                               np.array(corners[1]), config.square_size_mm)
     return lefts, rights, truth
 
 
