@@ -16,6 +16,7 @@ import numpy as np
 
 from retinalib.errors import InputError
 from retinalib.metrics import middlebury_metrics
+from retinalib.stereo.depth import DepthCovariance
 
 #: Image suffixes of a folder of chessboard pairs.
 PAIR_SUFFIXES = (".jpg", ".jpeg", ".png")
@@ -335,11 +336,12 @@ class RigDepth:
     disparity: np.ndarray  #: px, ``inf`` where invalid or below ``min_disparity_px``
     sigma_disparity_px: np.ndarray  #: the affine matching's least-squares sigma, NaN where not refined
     points: np.ndarray  #: (H, W, 3) in the baseline's unit, NaN where invalid
-    covariance: np.ndarray  #: (H, W, 3, 3), eq. 6-7
+    covariance: np.ndarray  #: (H, W, 3, 3), eq. 6-7: each pixel's total, matching plus the rig's systematic term
+    uncertainty: DepthCovariance  #: the two terms apart (the rig's is shared by every pixel)
 
     @property
     def sigma_z(self) -> np.ndarray:
-        """Standard deviation of the depth Z per pixel (the baseline's unit)."""
+        """Standard deviation of the depth Z per pixel (the baseline's unit), both terms."""
         return np.sqrt(self.covariance[..., 2, 2])
 
 
@@ -350,7 +352,7 @@ def rig_depth(rig, rect, left_image, right_image, max_disparity: int, window: in
     Parameters
     ----------
     rig : RigCalibration
-        Supplies the baseline sigma and the left camera's fx sigma.
+        Supplies the rig's parameters and their joint covariance.
     rect : Rectification
         ``rectify(rig)``.
     left_image, right_image : ndarray
@@ -365,11 +367,12 @@ def rig_depth(rig, rect, left_image, right_image, max_disparity: int, window: in
     Returns
     -------
     RigDepth
-        The covariance propagates each pixel's matching sigma, the calibration's baseline sigma
-        and the rectified focal length's (:func:`rectified_focal_sigma_px`) to first order.
+        The covariance propagates each pixel's matching sigma and the rig's joint covariance
+        (relative pose and both cameras' intrinsics: one error shared by the whole map) to first
+        order (:func:`retinalib.stereo.depth.rig_depth_covariance`).
     """
     from retinalib.stereo.calibration import rectify_pair
-    from retinalib.stereo.depth import depth_covariance, triangulate_rectified
+    from retinalib.stereo.depth import rig_depth_covariance, triangulate_rectified
     from retinalib.stereo.matching import compute_disparity
 
     rl, rr = rectify_pair(rect, left_image, right_image)
@@ -377,9 +380,8 @@ def rig_depth(rig, rect, left_image, right_image, max_disparity: int, window: in
     d[d < min_disparity_px] = np.inf
     sigma_d = np.where(np.isfinite(d), sigma_d, np.nan)
     pts = triangulate_rectified(d, rect.focal_px, rect.baseline, (rect.p_left[0, 2], rect.p_left[1, 2]))
-    cov = depth_covariance(pts, d, rect.focal_px, rect.baseline, sigma_d, sigma_baseline=rig.sigma_baseline,
-                           sigma_focal_px=rectified_focal_sigma_px(rig, rect))
-    return RigDepth(rl, rr, d, sigma_d, pts, cov)
+    uncertainty = rig_depth_covariance(rig, rect, d, sigma_d)
+    return RigDepth(rl, rr, d, sigma_d, pts, uncertainty.total(), uncertainty)
 
 
 def depth_sigma_exponent(depth, sigma_z, sigma_disparity_px) -> float:
