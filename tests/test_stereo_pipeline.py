@@ -186,8 +186,9 @@ def test_rig_depth_recovers_the_board_and_sigma_grows_with_z_squared(rendered_ri
     ok = np.isfinite(z_est)
     assert ok.mean() > 0.8 and np.median(np.abs(z_est[ok] / z_true[ok] - 1)) < 0.01
     assert np.isfinite(depth.disparity).mean() > 0.5 and np.nanmin(depth.disparity) >= 2.0
-    exponent = ev.depth_sigma_exponent(depth.points[..., 2], depth.sigma_z, depth.sigma_disparity_px)
-    assert 1.8 < exponent < 2.0  # eq. 6: the matching term (Z^2) dominates; the calibration's grow like Z
+    # the rig's systematic term adds to each pixel's matching term (its growth with Z: test_stereo_covariance)
+    ok = np.isfinite(depth.sigma_z)
+    assert ok.mean() > 0.5 and np.all(depth.sigma_z[ok] > depth.uncertainty.sigma_z("matching")[ok])
     from retinalib.stereo.depth import depth_covariance
 
     matching_only = depth_covariance(depth.points, depth.disparity, rect.focal_px, rect.baseline,
