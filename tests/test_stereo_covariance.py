@@ -99,6 +99,9 @@ def test_parameters_round_trip_and_json(rig, tmp_path):
     np.testing.assert_allclose(again.parameters, rig.parameters, rtol=1e-12)
     moved = rig.with_parameters(rig.parameters + np.eye(18)[6])
     assert moved.k_left[0, 0] == pytest.approx(rig.k_left[0, 0] + 1) and rig.k_left[0, 0] != moved.k_left[0, 0]
+    moved = rig.with_parameters(rig.parameters + 1e-3 * np.eye(18)[17])  # k2 of the right camera
+    assert moved.dist_right.ravel()[1] == pytest.approx(rig.dist_right.ravel()[1] + 1e-3)
+    assert moved.dist_right.shape == rig.dist_right.shape and moved.dist_left is not rig.dist_left
     with pytest.raises(InputError, match="18 finite numbers"):
         rig.with_parameters(np.zeros(6))
     path = tmp_path / "rig.json"
