@@ -14,9 +14,12 @@ linearised at stereoCalibrateExtended's joint solution (its board poses included
 over the board poses it is kept whole as ``RigCalibration.rig_covariance`` (18 x 18, the order of
 :data:`RIG_PARAMETERS`: the relative pose and both cameras' intrinsics, whose errors are one
 systematic error shared by every depth map of the rig); its pose block is ``pose_covariance`` and
-its diagonal gives each camera's intrinsic standard deviations (``std_left`` / ``std_right``). On a rendered set with known truth (``retinalib.synthetic.chessboard``) the
-errors stay within 3 of these sigmas; holding the intrinsics fixed at their single-camera
-values instead left the rotation 15 sigma (of the fixed-intrinsics covariance) off.
+its diagonal gives each camera's intrinsic standard deviations (``std_left`` / ``std_right``).
+On a rendered set with known truth (``retinalib.synthetic.chessboard``) the errors stay within
+3 of these sigmas, and 40 recalibrations from corners with 0.1 px noise scatter by 0.85-1.18
+times the predicted sigmas (``tests/test_stereo_covariance.py``); holding the intrinsics fixed
+at their single-camera values instead left the rotation 15 sigma (of the fixed-intrinsics
+covariance) off.
 """
 
 from __future__ import annotations
