@@ -97,23 +97,25 @@
 #
 # $$Z = \frac{f\,B}{d}, \qquad X = \frac{(x - c_x)\, Z}{f}, \qquad Y = \frac{(y - c_y)\, Z}{f}$$
 #
-# **Its covariance, to first order** (eq. 6–7). We propagate the matching's $\sigma_d$ (per
-# pixel), the calibration's baseline sigma $\sigma_B$ and the rectified focal length's
-# $\sigma_f$, taken as independent:
+# **Its covariance, to first order** (eq. 6–7). It has two parts. The matching error of each
+# pixel's disparity ($\sigma_d$, from the affine matching) is independent from pixel to pixel;
+# the calibration error is *one* error of the rig, shared by every pixel of every map: the
+# relative rotation and translation and both cameras' focal lengths, principal points and
+# distortion, $\boldsymbol\theta$ (18 numbers), with the covariance $\Sigma_\theta$ of the
+# joint chessboard solution:
 #
-# $$\Sigma_{\mathbf X} = J\, \mathrm{diag}\big(\sigma_d^2, \sigma_B^2, \sigma_f^2\big)\, J^\top, \qquad
-#   J = \Big[\tfrac{\partial \mathbf X}{\partial d},\, \tfrac{\partial \mathbf X}{\partial B},\,
-#     \tfrac{\partial \mathbf X}{\partial f}\Big]
-#     = \Big[-\tfrac{\mathbf X}{d},\; \tfrac{\mathbf X}{B},\; \big(0, 0, \tfrac{Z}{f}\big)^{\!\top}\Big]$$
+# $$\Sigma_{\mathbf X} = \underbrace{\sigma_d^2\, \frac{\mathbf X}{d} \frac{\mathbf X^\top}{d}}_{\text{matching, per pixel}}
+#   + \underbrace{J_\theta\, \Sigma_\theta\, J_\theta^\top}_{\text{rig, shared}}, \qquad
+#   J_\theta = \frac{\partial \mathbf X}{\partial \boldsymbol\theta}$$
 #
-# $$\text{so}\qquad \sigma_Z^2 = \Big(\frac{Z^2}{f B}\Big)^{\!2} \sigma_d^2 + \Big(\frac{Z}{B}\Big)^{\!2} \sigma_B^2
-#   + \Big(\frac{Z}{f}\Big)^{\!2} \sigma_f^2$$
+# $$\text{matching term alone:}\qquad \sigma_Z = \frac{Z^2}{f B}\, \sigma_d$$
 #
-# $\mathbf X = (X, Y, Z)$ is in the baseline's unit (mm for the rendered rig). Where we deviate
-# from the paper: it propagates the whole calibration covariance; we keep the three terms above
-# and leave out the rotation's and the principal point's. $\sigma_f$ is the left camera's
-# relative $\sigma_{f_x}$ carried over to the rectified focal length (OpenCV chooses that one
-# from the calibrated intrinsics).
+# $\mathbf X = (X, Y, Z)$ is in the baseline's unit (mm for the rendered rig). $J_\theta$ holds the
+# rectification fixed at the estimated rig (the matcher measured the right column $x - d$
+# through it) and moves the true rig: the point is where the left pixel's ray meets the plane
+# the right column back-projects to (`retinalib.stereo.depth.rig_depth_covariance`). For two
+# pixels $a, b$ the rig term gives a covariance $J_a \Sigma_\theta J_b^\top$ too, so it does not
+# average out when a surface is fitted to many points.
 #
 # **Middlebury metrics** (the benchmark's, not the paper's): over the $N$ pixels with ground
 # truth $d^*$,
@@ -372,17 +374,21 @@ print(f"planes with 4 grey levels of noise, 9 px window: the RMS error is {loud_
 # The calibration refines both cameras and the relative pose together; its covariance comes
 # from the Jacobian of that least-squares problem. The figure's pair is the first whose corner
 # disparities fit the search range (near boards exceed it). The depth's uncertainty follows
-# eq. 6–7 with each pixel's $\sigma_d$ from the affine matching, the baseline's $\sigma_B$ and
-# the focal length's $\sigma_f$ from the calibration. Pixels the affine matching did not
-# refine have no $\sigma_d$ and stay grey in the σZ panel.
+# eq. 6–7 with each pixel's $\sigma_d$ from the affine matching and the rig's systematic term
+# from the calibration's 18 x 18 covariance. Pixels the affine matching did not refine have no
+# $\sigma_d$ and stay grey in the σZ panel.
 #
 # **Intuition (depth uncertainty grows with $Z^2$).** Depth comes from disparity, and disparity
 # shrinks like $1/Z$: a board twice as far shifts half as much between the views. A fixed
 # matching error of, say, 0.05 px is therefore a larger *fraction* of a small disparity, and
 # $\sigma_Z = Z^2 \sigma_d / (f B)$: twice the distance, four times the depth error. A longer
-# baseline $B$ or focal length $f$ buys it back. The calibration's own terms grow only like
-# $Z$ (a 0.1 % error of $B$ is a 0.1 % error of every depth), so far away the matching term
-# always wins. The last panel fits the power of $Z$ in $\sigma_Z / \sigma_d$ over the pixels.
+# baseline $B$ or focal length $f$ buys it back. The calibration's terms differ: an error of
+# $B$ or $f$ scales every depth (it grows like $Z$: a 0.1 % error of $B$ is a 0.1 % error of every
+# depth); an error of the rotation or of a principal point acts like a constant disparity
+# offset, which grows like $Z^2$ as the matching term does; an error of the distortion grows
+# towards the image corners, where the boards gave little evidence. The last panel fits the
+# power of $Z$ in $\sigma_Z / \sigma_d$ over the pixels: above 2 where the rig's term adds to
+# the matching one.
 
 # %%
 from retinalib.stereo.calibration import calibrate_rig, find_corners, rectify
@@ -451,6 +457,11 @@ print(f"rig ({rig_source}): stereo RMS {rig.rms_stereo_px:.3f} px, baseline {rig
       f"{rig.sigma_baseline:.4f} {rig_unit}, vertical disparity after rectification "
       f"{rig_rows[0]['rectified_vertical_disparity_rms_px']:.3f} px RMS, median matching sigma "
       f"{np.nanmedian(depth.sigma_disparity_px):.3f} px; sigma_Z / sigma_d grows like Z^{z_exponent:.2f}")
+h_img, w_img = depth.disparity.shape
+for name, (yy, xx) in (("centre", (h_img // 2, w_img // 2)), ("corner", (20, 20))):
+    terms = {t: depth.uncertainty.sigma_z(t)[yy, xx] for t in ("matching", "systematic", "total")}
+    print(f"sigma_Z at the {name} (row {yy}, column {xx}), {rig_unit}: " + ", ".join(
+        f"{t} {v:.3g}" for t, v in terms.items()))
 if rig_tmp is not None:
     rig_tmp.cleanup()
 
@@ -578,9 +589,10 @@ if rig_error_rows:
 #    the filled bad-0.5 of both the faithful and the improved mode gets *worse*: real surfaces
 #    are neither planar nor unbroken over 19 x 19 px, and a window that straddles a depth edge
 #    cannot be explained by one affine patch. On the smooth rendered fundus the mean error of
-#    both modes falls instead, and on the rig the median matching sigma drops; the printed
-#    power of Z in the rig's σZ / σd falls further below 2, because the calibration's terms,
-#    which grow only like Z, now weigh more beside the smaller matching term.
+#    both modes falls instead, and on the rig the median matching sigma drops. Does the
+#    printed power of Z in the rig's σZ / σd move towards the matching term's 2 or away from
+#    it, and the printed centre and corner sigmas? (The rig's shared term does not shrink
+#    with the window.)
 # 3. Set `MAX_DISPARITY = 48`. The first printed line now says what share of Motorcycle's
 #    known pixels lies beyond the search range: the near parts of the motorcycle and the
 #    floor, where no method (ours or OpenCV's) can look. Every row of `motorcycle_metrics`
