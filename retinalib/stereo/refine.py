@@ -18,6 +18,7 @@ of its matching cost instead (reported in the returned mask).
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 from numba import njit, prange
 
@@ -70,130 +71,304 @@ def _cubic_sample(row, xi):  # pragma: no cover - compiled
     return value, slope
 
 
-@njit(cache=True, parallel=True, fastmath={"contract", "reassoc", "arcp", "nsz"})  # keeps NaN/inf checks
-def _refine(left, right, disp0, weights, iterations, huber_k, max_shift):  # pragma: no cover - compiled
+_FASTMATH = {"contract", "reassoc", "arcp", "nsz"}  # keeps NaN/inf checks
+
+
+@njit(cache=True, parallel=True)
+def _cubic_table(img):  # pragma: no cover - compiled
+    """Per-row Keys cubic (a = -1/2) coefficients: on [i, i+1) the row is c0 + t (c1 + t (c2 + t c3))."""
+    h, w = img.shape
+    tab = np.zeros((h, w, 4), np.float32)
+    for y in prange(h):
+        for i in range(1, w - 2):
+            p0, p1, p2, p3 = img[y, i - 1], img[y, i], img[y, i + 1], img[y, i + 2]
+            tab[y, i, 0] = p1
+            tab[y, i, 1] = 0.5 * (p2 - p0)
+            tab[y, i, 2] = p0 - 2.5 * p1 + 2.0 * p2 - 0.5 * p3
+            tab[y, i, 3] = 0.5 * (p3 - p0) + 1.5 * (p1 - p2)
+    return tab
+
+
+@njit(cache=True, inline="always")
+def _forward_sums(left, tab, y, x, d, sx, sy, ga, gb, m, hk, weights, acc):  # pragma: no cover - compiled
+    """Normal equations of one Gauss-Newton step at (d, s_x, s_y, a, b), exact Jacobian, Huber threshold ``hk``.
+
+    J = [-G, -G u, -G v, R - m, 1] with G = a dR/dx (the cubic's slope) and the offset column
+    centred on ``m`` (the same model, b re-expressed, but no cancellation in float32). The
+    window weight is separable, weights[u] * weights[v]: sums over u first, then times v.
+    ``acc`` gets the 15 upper entries of J'WJ, J'We (5), sum w e^2, sum w, sum w^2 (Huber-free).
+    """
+    radius = weights.shape[0] // 2
+    w = left.shape[1]
+    acc[:] = 0.0
+    zero = np.float32(0.0)
+    for v in range(-radius, radius + 1):
+        s_gg = s_ggu = s_ggu2 = s_gr = s_gru = s_g = s_gu = zero
+        s_rr = s_r = s_1 = s_ge = s_geu = s_re = s_e = s_ee = s_w = s_w2 = zero
+        base = x - d - sy * v
+        yv = y + v
+        lo = base - radius * (1.0 - sx)
+        hi = base + radius * (1.0 - sx)
+        inside = min(lo, hi) >= 1.0 and max(lo, hi) <= w - 2.001
+        for u in range(-radius, radius + 1):
+            xi = base + u * (1.0 - sx)
+            if not inside and (xi < 1.0 or xi > w - 2.001):  # the cubic needs one sample left, two right
+                continue
+            i0 = int(xi)
+            t = np.float32(xi - i0)
+            c0, c1, c2, c3 = tab[yv, i0, 0], tab[yv, i0, 1], tab[yv, i0, 2], tab[yv, i0, 3]
+            r_val = c0 + t * (c1 + t * (c2 + t * c3))
+            slope = c1 + t * (np.float32(2.0) * c2 + np.float32(3.0) * t * c3)
+            uf = np.float32(u)
+            g_val = ga * slope
+            e = ga * r_val + gb - left[yv, x + u]
+            rc = r_val - m
+            wgt = weights[u + radius]
+            s_ee += wgt * e * e
+            s_w += wgt
+            s_w2 += wgt * wgt
+            ae = abs(e)
+            if ae > hk:
+                wgt *= hk / ae
+            wg = wgt * g_val
+            s_gg += wg * g_val
+            s_ggu += wg * g_val * uf
+            s_ggu2 += wg * g_val * uf * uf
+            s_gr += wg * rc
+            s_gru += wg * rc * uf
+            s_g += wg
+            s_gu += wg * uf
+            s_rr += wgt * rc * rc
+            s_r += wgt * rc
+            s_1 += wgt
+            s_ge += wg * e
+            s_geu += wg * e * uf
+            s_re += wgt * rc * e
+            s_e += wgt * e
+        wv = np.float64(weights[v + radius])
+        vf = np.float64(v)
+        acc[0] += wv * s_gg
+        acc[1] += wv * s_ggu
+        acc[2] += wv * vf * s_gg
+        acc[3] -= wv * s_gr
+        acc[4] -= wv * s_g
+        acc[5] += wv * s_ggu2
+        acc[6] += wv * vf * s_ggu
+        acc[7] -= wv * s_gru
+        acc[8] -= wv * s_gu
+        acc[9] += wv * vf * vf * s_gg
+        acc[10] -= wv * vf * s_gr
+        acc[11] -= wv * vf * s_g
+        acc[12] += wv * s_rr
+        acc[13] += wv * s_r
+        acc[14] += wv * s_1
+        acc[15] -= wv * s_ge
+        acc[16] -= wv * s_geu
+        acc[17] -= wv * vf * s_ge
+        acc[18] += wv * s_re
+        acc[19] += wv * s_e
+        acc[20] += wv * s_ee
+        acc[21] += wv * s_w
+        acc[22] += wv * wv * s_w2
+
+
+@njit(cache=True, inline="always")
+def _first_sums(left, right, lx, y, x, d, m, weights, acc):  # pragma: no cover - compiled
+    """J'We of the first step from (d, 0, 0, 1, 0) with the left image's gradient in the Jacobian.
+
+    At the start the right window at x - d resembles the left one, so dR/dx ~ dL/dx and R ~ L:
+    J'WJ is then a set of separable filters of the left image (computed once for all pixels),
+    and only J'We needs the right image, sampled at one fractional shift for the whole window
+    (s_x = s_y = 0): four cubic weights per pixel, not per sample.
+    """
+    radius = weights.shape[0] // 2
+    xi0 = x - d
+    i0 = int(xi0)
+    t = xi0 - i0
+    t2 = t * t
+    t3 = t2 * t
+    k0 = np.float32(0.5 * (-t3 + 2.0 * t2 - t))
+    k1 = np.float32(0.5 * (3.0 * t3 - 5.0 * t2 + 2.0))
+    k2 = np.float32(0.5 * (-3.0 * t3 + 4.0 * t2 + t))
+    k3 = np.float32(0.5 * (t3 - t2))
+    zero = np.float32(0.0)
+    s_ge = s_geu = s_gev = s_le = s_e = s_ee = 0.0
+    for v in range(-radius, radius + 1):
+        yv = y + v
+        a_ge = a_geu = a_le = a_e = a_ee = zero
+        for u in range(-radius, radius + 1):
+            j = i0 + u
+            r_val = k0 * right[yv, j - 1] + k1 * right[yv, j] + k2 * right[yv, j + 1] + k3 * right[yv, j + 2]
+            lv = left[yv, x + u]
+            e = r_val - lv
+            we = weights[u + radius] * e
+            wge = we * lx[yv, x + u]
+            a_ge += wge
+            a_geu += wge * np.float32(u)
+            a_le += we * lv
+            a_e += we
+            a_ee += we * e
+        wv = np.float64(weights[v + radius])
+        s_ge += wv * a_ge
+        s_geu += wv * a_geu
+        s_gev += wv * v * a_ge
+        s_le += wv * a_le
+        s_e += wv * a_e
+        s_ee += wv * a_ee
+    # J = [-Lx, -Lx u, -Lx v, L - m, 1]
+    acc[15] = -s_ge
+    acc[16] = -s_geu
+    acc[17] = -s_gev
+    acc[18] = s_le - m * s_e
+    acc[19] = s_e
+    acc[20] = s_ee
+
+
+@njit(cache=True, inline="always")
+def _normal(acc, jtj, jtr):  # pragma: no cover - compiled
+    k = 0
+    for p in range(5):
+        for q in range(p, 5):
+            jtj[p, q] = acc[k]
+            jtj[q, p] = acc[k]
+            k += 1
+    for p in range(5):
+        jtr[p] = -acc[15 + p]
+
+
+@njit(cache=True, parallel=True, fastmath=_FASTMATH)
+def _refine(left, right, disp0, weights, lx, pre, iterations, huber_k, max_shift):  # pragma: no cover - compiled
     h, w = left.shape
     radius = weights.shape[0] // 2
     out = np.full((h, w), np.nan, np.float64)
     sigma_out = np.full((h, w), np.nan, np.float64)
     ok = np.zeros((h, w), np.bool_)
-    unit = np.zeros(5)
-    unit[0] = 1.0
-    for y in prange(radius, h - radius):
+    tab = _cubic_table(right)
+    n_strips = min(h - 2 * radius, 64)
+    w_sum = 0.0
+    w2_sum = 0.0
+    for u in range(weights.shape[0]):
+        for v in range(weights.shape[0]):
+            w_sum += weights[u] * weights[v]
+            w2_sum += (weights[u] * weights[v]) ** 2
+    for strip in prange(n_strips):
+        y_lo = radius + strip * (h - 2 * radius) // n_strips
+        y_hi = radius + (strip + 1) * (h - 2 * radius) // n_strips
         jtj = np.empty((5, 5))
-        jtr = np.empty(5)
-        for x in range(radius, w - radius):
-            d0 = disp0[y, x]
-            if not np.isfinite(d0):
-                continue
-            d, sx, sy, ga, gb = d0, 0.0, 0.0, 1.0, 0.0
-            good = True
-            sigma = 0.0  # Huber scale: weighted RMS residual of the previous iteration (first one unweighted)
-            for it in range(iterations):
-                jtj[:, :] = 0.0
-                jtr[:] = 0.0
-                sq = 0.0
-                w_total = 0.0
-                w2_total = 0.0
-                # J = [-G, -G u, -G v, R, 1] with G = a * dR/dx; the window weight is separable,
-                # weights[u] * weights[v]: sums over u first, then times v and weights[v]
-                for v in range(-radius, radius + 1):
-                    s_gg = s_ggu = s_ggu2 = s_gr = s_gru = s_g = s_gu = 0.0
-                    s_rr = s_r = s_1 = s_ge = s_geu = s_re = s_e = s_ee = s_w = s_w2 = 0.0
-                    base = x - d - sy * v
-                    for u in range(-radius, radius + 1):
-                        xi = base + u * (1.0 - sx)
-                        if xi < 1.0 or xi > w - 2.001:  # the cubic needs one sample left, two right
-                            continue
-                        r_val, slope = _cubic_sample(right[y + v], xi)
-                        g_val = ga * slope
-                        e = ga * r_val + gb - left[y + v, x + u]
-                        wgt = weights[u + radius]
-                        s_ee += wgt * e * e
-                        s_w += wgt
-                        s_w2 += wgt * wgt
-                        if sigma > 0.0 and abs(e) > huber_k * sigma:
-                            wgt *= huber_k * sigma / abs(e)
-                        wg = wgt * g_val
-                        s_gg += wg * g_val
-                        s_ggu += wg * g_val * u
-                        s_ggu2 += wg * g_val * u * u
-                        s_gr += wg * r_val
-                        s_gru += wg * r_val * u
-                        s_g += wg
-                        s_gu += wg * u
-                        s_rr += wgt * r_val * r_val
-                        s_r += wgt * r_val
-                        s_1 += wgt
-                        s_ge += wg * e
-                        s_geu += wg * e * u
-                        s_re += wgt * r_val * e
-                        s_e += wgt * e
-                    wv = weights[v + radius]
-                    sq += wv * s_ee
-                    w_total += wv * s_w
-                    w2_total += wv * wv * s_w2
-                    jtj[0, 0] += wv * s_gg
-                    jtj[0, 1] += wv * s_ggu
-                    jtj[0, 2] += wv * v * s_gg
-                    jtj[1, 1] += wv * s_ggu2
-                    jtj[1, 2] += wv * v * s_ggu
-                    jtj[2, 2] += wv * v * v * s_gg
-                    jtj[0, 3] -= wv * s_gr
-                    jtj[1, 3] -= wv * s_gru
-                    jtj[2, 3] -= wv * v * s_gr
-                    jtj[0, 4] -= wv * s_g
-                    jtj[1, 4] -= wv * s_gu
-                    jtj[2, 4] -= wv * v * s_g
-                    jtj[3, 3] += wv * s_rr
-                    jtj[3, 4] += wv * s_r
-                    jtj[4, 4] += wv * s_1
-                    jtr[0] -= wv * s_ge
-                    jtr[1] -= wv * s_geu
-                    jtr[2] -= wv * v * s_ge
-                    jtr[3] += wv * s_re
-                    jtr[4] += wv * s_e
-                sigma = np.sqrt(sq / w_total) if w_total > 0.0 else 0.0
-                for p in range(5):
-                    for q in range(p):
-                        jtj[p, q] = jtj[q, p]
-                step, solved = _solve5(jtj, -jtr)
-                if not solved:
-                    good = False
-                    break
-                d += step[0]
-                sx += step[1]
-                sy += step[2]
-                ga += step[3]
-                gb += step[4]
-                if abs(d - d0) > max_shift or ga <= 0.1:
-                    good = False
-                    break
-                if abs(step[0]) < 1e-4:
-                    break
-            if good:
-                out[y, x] = d
-                ok[y, x] = True
-                # sigma of d (eq. 6-7's matching term): residual variance times the (0, 0) entry of
-                # the inverse normal matrix; for weights W, (J'WJ)^-1 J'W^2J (J'WJ)^-1 is taken as
-                # (sum w^2 / sum w) (J'WJ)^-1, exact for uniform weights; n_eff - 5 degrees of freedom
-                n_eff = w_total * w_total / w2_total
-                if n_eff > 6.0:
-                    col, solved = _solve5(jtj, unit)
-                    if solved and col[0] > 0.0:
-                        var_e = sq / w_total * n_eff / (n_eff - 5.0)
-                        sigma_out[y, x] = np.sqrt(var_e * w2_total / w_total * col[0])
+        rhs = np.empty(5)
+        acc = np.empty(23, np.float64)
+        unit = np.zeros(5)
+        unit[0] = 1.0
+        for y in range(y_lo, y_hi):
+            for x in range(radius, w - radius):
+                d0 = disp0[y, x]
+                if not np.isfinite(d0):
+                    continue
+                d, sx, sy, ga, gb = d0, 0.0, 0.0, 1.0, 0.0
+                good = True
+                sigma = 0.0  # Huber scale: weighted RMS residual of the previous iteration (first one unweighted)
+                for it in range(iterations):
+                    xi0 = x - d0
+                    if it == 0 and xi0 - radius >= 1.0 and xi0 + radius <= w - 2.001:
+                        m = pre[y, x, 15]  # the left window's weighted mean
+                        for k in range(15):
+                            acc[k] = pre[y, x, k]
+                        _first_sums(left, right, lx, y, x, d0, m, weights, acc)
+                        acc[21] = w_sum
+                        acc[22] = w2_sum
+                    else:
+                        m = np.float64(left[y, x])
+                        hk = huber_k * sigma if sigma > 0.0 else np.inf
+                        _forward_sums(left, tab, y, x, d, sx, sy, np.float32(ga), np.float32(gb), np.float32(m),
+                                      np.float32(hk), weights, acc)
+                    _normal(acc, jtj, rhs)
+                    sq, w_total, w2_total = acc[20], acc[21], acc[22]
+                    sigma = np.sqrt(sq / w_total) if w_total > 0.0 else 0.0
+                    step, solved = _solve5(jtj, rhs)
+                    if not solved:
+                        good = False
+                        break
+                    d += step[0]
+                    sx += step[1]
+                    sy += step[2]
+                    ga += step[3]
+                    gb += step[4] - m * step[3]  # the offset column was centred on m
+                    if abs(d - d0) > max_shift or ga <= 0.1:
+                        good = False
+                        break
+                    if abs(step[0]) < 1e-4:
+                        break
+                if good:
+                    out[y, x] = d
+                    ok[y, x] = True
+                    # sigma of d (eq. 6-7's matching term): residual variance times the (0, 0) entry of
+                    # the inverse normal matrix; for weights W, (J'WJ)^-1 J'W^2J (J'WJ)^-1 is taken as
+                    # (sum w^2 / sum w) (J'WJ)^-1, exact for uniform weights; n_eff - 5 degrees of freedom
+                    n_eff = w_total * w_total / w2_total
+                    if n_eff > 6.0:
+                        col, solved = _solve5(jtj, unit)
+                        if solved and col[0] > 0.0:
+                            var_e = sq / w_total * n_eff / (n_eff - 5.0)
+                            sigma_out[y, x] = np.sqrt(var_e * w2_total / w_total * col[0])
     return out, ok, sigma_out
+
+
+def _first_step_filters(left: np.ndarray, weights: np.ndarray):
+    """Separable window sums of the left image for the first step's J'WJ (see :func:`_first_sums`).
+
+    Returns dL/dx (the cubic's slope at the samples: a central difference) and per pixel the
+    15 upper entries of J'WJ for J = [-Lx, -Lx u, -Lx v, L - m, 1] and, last, the weighted window
+    mean m. float64: the centred entries are differences of large sums.
+    """
+    h, w = left.shape
+    lf = left.astype(np.float64)
+    lx = np.zeros_like(lf)
+    lx[:, 1:-1] = 0.5 * (lf[:, 2:] - lf[:, :-2])
+    offsets = np.arange(weights.shape[0]) - weights.shape[0] // 2
+    k = [weights, weights * offsets, weights * offsets ** 2]
+
+    def box(img, pu, pv):  # sum over the window of w(u) w(v) u^pu v^pv img(x + u, y + v)
+        return cv2.sepFilter2D(img, cv2.CV_64F, k[pu], k[pv], borderType=cv2.BORDER_REFLECT)
+
+    w_sum = float(weights.sum()) ** 2
+    lx2, lxl = lx * lx, lx * lf
+    s_l = box(lf, 0, 0)
+    m = s_l / w_sum
+    s_lx, s_lxu, s_lxv = box(lx, 0, 0), box(lx, 1, 0), box(lx, 0, 1)
+    pre = np.empty((h, w, 16), np.float64)
+    # upper triangle of J'WJ, row by row
+    pre[..., 0] = box(lx2, 0, 0)
+    pre[..., 1] = box(lx2, 1, 0)
+    pre[..., 2] = box(lx2, 0, 1)
+    pre[..., 3] = -(box(lxl, 0, 0) - m * s_lx)
+    pre[..., 4] = -s_lx
+    pre[..., 5] = box(lx2, 2, 0)
+    pre[..., 6] = box(lx2, 1, 1)
+    pre[..., 7] = -(box(lxl, 1, 0) - m * s_lxu)
+    pre[..., 8] = -s_lxu
+    pre[..., 9] = box(lx2, 0, 2)
+    pre[..., 10] = -(box(lxl, 0, 1) - m * s_lxv)
+    pre[..., 11] = -s_lxv
+    pre[..., 12] = box(lf * lf, 0, 0) - m * s_l
+    pre[..., 13] = 0.0  # sum w (L - m) = 0 by the choice of m
+    pre[..., 14] = w_sum
+    pre[..., 15] = m
+    return lx.astype(np.float32), pre
 
 
 @njit(cache=True, inline="always")
 def _parabola_at(cost_row, d):  # pragma: no cover - compiled
-    """Return ``d`` moved to the vertex of the parabola through ``cost_row`` at d-1, d, d+1 (within +-1/2)."""
+    """Return ``d`` moved to the vertex of the parabola through ``cost_row`` at d-1, d, d+1 (within +-1/2).
+
+    Only a convex fit (a minimum) moves ``d``: through a concave triple (possible where the
+    path's minimum is not the local cost minimum, e.g. after the DP's occlusion moves) the
+    vertex is a maximum and would move away from the better neighbour.
+    """
     nd = cost_row.shape[0]
     if 1 <= d <= nd - 2:
         cm, c0, cp = cost_row[d - 1], cost_row[d], cost_row[d + 1]
         denom = cm - 2.0 * c0 + cp
-        if abs(denom) > 1e-9:
+        if denom > 1e-9:
             return d + min(max(0.5 * (cm - cp) / denom, -0.5), 0.5)
     return float(d)
 
@@ -212,9 +387,13 @@ def _parabola(cost, disp):  # pragma: no cover - compiled
 def parabola_subpixel(cost: np.ndarray, disp: np.ndarray) -> np.ndarray:
     """Return disparities refined by a parabola through the cost at d-1, d, d+1 (NaN where invalid).
 
+    Only convex fits move a disparity (a concave triple keeps its integer ``d``):
+
     >>> cost = np.array([[[3.0, 1.0, 2.0, 5.0]]])
     >>> float(parabola_subpixel(cost, np.array([[1]]))[0, 0])
     1.1666666666666667
+    >>> float(parabola_subpixel(np.array([[[1.0, 2.0, 1.5, 5.0]]]), np.array([[1]]))[0, 0])
+    1.0
     """
     cost = check.as_real_array(cost, "cost", dtype=None)
     if cost.ndim != 3 or 0 in cost.shape:
@@ -267,7 +446,9 @@ def refine_affine(left, right, disparity, window: int = 9, iterations: int = 2, 
     offsets = np.arange(window) - window // 2
     weights = np.ones(window) if weight_sigma_px is None else np.exp(-0.5 * (offsets / weight_sigma_px) ** 2)
     start = np.ascontiguousarray(disparity, np.float64)
-    refined, ok, sigma = _refine(np.ascontiguousarray(left, np.float64), np.ascontiguousarray(right, np.float64),
-                                 start, weights, int(iterations), float(huber_k), float(max_shift_px))
+    left32 = np.ascontiguousarray(left, np.float32)
+    lx, pre = _first_step_filters(left32, weights)
+    refined, ok, sigma = _refine(left32, np.ascontiguousarray(right, np.float32), start, weights.astype(np.float32),
+                                 lx, pre, int(iterations), float(huber_k), float(max_shift_px))
     out = np.where(ok, refined, start)
     return (out, ok, sigma) if return_sigma else (out, ok)

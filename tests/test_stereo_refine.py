@@ -1,0 +1,74 @@
+"""Sub-pixel steps after the integer disparity: the parabola fit and the affine refinement's kernels."""
+
+import numpy as np
+import pytest
+
+from retinalib.stereo.refine import _first_step_filters, parabola_subpixel, refine_affine
+from retinalib.stereo.synthetic import slanted_plane_pair
+
+
+def test_parabola_moves_only_towards_a_minimum():
+    """A convex triple moves d to its vertex (within 1/2), a concave or flat one keeps d."""
+    cost = np.array([[[3.0, 1.0, 2.0, 5.0],     # convex: vertex right of 1, towards the lower neighbour
+                      [1.0, 2.0, 1.5, 5.0],     # concave (d is a local maximum): keeps 1
+                      [1.0, 1.0, 1.0, 1.0],     # flat: keeps 1
+                      [2.0, 1.0, 1.0, 3.0]]])   # convex, equal neighbours: vertex half-way (+1/2)
+    disp = np.array([[1, 1, 1, 1]])
+    out = parabola_subpixel(cost, disp)[0]
+    assert out[0] == pytest.approx(1 + 0.5 * (3.0 - 2.0) / (3.0 - 2.0 + 2.0))
+    assert out[1] == 1.0 and out[2] == 1.0
+    assert out[3] == pytest.approx(1.5)
+    # at the ends of the range there is no triple: d stays; invalid pixels are NaN
+    ends = parabola_subpixel(cost[:, :2], np.array([[0, -1]]))[0]
+    assert ends[0] == 0.0 and np.isnan(ends[1])
+
+
+def test_concave_triples_in_a_noisy_cost_keep_their_integer():
+    rng = np.random.default_rng(3)
+    cost = rng.uniform(0, 1, (20, 30, 8))
+    disp = rng.integers(1, 7, (20, 30))
+    out = parabola_subpixel(cost, disp)
+    y, x = np.mgrid[0:20, 0:30]
+    cm, c0, cp = cost[y, x, disp - 1], cost[y, x, disp], cost[y, x, disp + 1]
+    concave = cm - 2 * c0 + cp < 0
+    assert 0.2 < concave.mean() < 0.8  # both kinds occur
+    assert np.all(out[concave] == disp[concave])
+    moved = out[~concave] - disp[~concave]
+    lower = np.where(cp < cm, 1.0, -1.0)[~concave]  # the vertex lies towards the lower neighbour
+    assert np.all(moved * lower >= 0) and np.all(np.abs(moved) <= 0.5)
+
+
+def test_first_step_filters_are_the_window_sums():
+    """The precomputed J'WJ of the first Gauss-Newton step against sums over one window."""
+    rng = np.random.default_rng(0)
+    left = rng.uniform(0, 255, (20, 24)).astype(np.float32)
+    weights = np.exp(-0.5 * ((np.arange(5) - 2) / 1.3) ** 2)
+    lx, pre = _first_step_filters(left, weights)
+    y, x = 9, 11
+    u, v = np.meshgrid(np.arange(-2, 3), np.arange(-2, 3))
+    win = left[y - 2:y + 3, x - 2:x + 3].astype(float)
+    g = 0.5 * (left[y - 2:y + 3, x - 1:x + 4].astype(float) - left[y - 2:y + 3, x - 3:x + 2])
+    wt = np.outer(weights, weights)
+    m = np.sum(wt * win) / wt.sum()
+    jac = np.stack([-g, -g * u, -g * v, win - m, np.ones_like(win)]).reshape(5, -1)
+    jtj = (jac * wt.ravel()) @ jac.T
+    assert pre[y, x, 15] == pytest.approx(m)
+    np.testing.assert_allclose(pre[y, x, :15], jtj[np.triu_indices(5)], rtol=1e-9, atol=1e-6)
+    np.testing.assert_allclose(lx[y, x - 2:x + 3], g[2], rtol=1e-6)
+
+
+@pytest.mark.parametrize("weight_sigma_px", [None, 9 / 4])
+def test_one_and_two_steps_from_the_parabola(weight_sigma_px):
+    """The first step (left-image Jacobian) gets within 0.05 px RMS, the second (exact, Huber) lower.
+
+    Measured: 0.036 / 0.039 px after one step (uniform / Gaussian), 0.023 / 0.028 after two.
+    """
+    left, right, gt = slanted_plane_pair(np.random.default_rng(2), shape=(100, 120), noise=1.0)
+    start = np.round(gt) + 0.3 * np.sign(gt - np.round(gt))  # within 0.2 px, no parabola needed here
+    inner = (slice(15, -15), slice(30, -15))
+    rms = {}
+    for it in (1, 2):
+        d, ok = refine_affine(left, right, start, 9, it, weight_sigma_px=weight_sigma_px)
+        assert ok[inner].mean() > 0.99
+        rms[it] = float(np.sqrt(np.mean((d - gt)[inner] ** 2)))
+    assert rms[1] < 0.05 and rms[2] < 0.035 and rms[2] < rms[1]
