@@ -106,7 +106,7 @@ def test_least_squares_sigma_tracks_the_disparity_error():
             assert np.all(np.isnan(sigma[~ok]))
             err = _rms(d, gt)
             pred = float(np.sqrt(np.nanmean(sigma[INTERIOR] ** 2)))
-            assert 1.0 < err / pred < 2.0  # optimistic by 1.3-1.6 (measured), never by more than 2
+            assert 0.8 < pred / err < 1.25  # calibrated (measured 0.83-1.02; optimistic by 1.3-1.6 before)
             rms[noise, window] = pred
     assert 1.5 < rms[6.0, 9] / rms[3.0, 9] < 2.5  # sigma follows the image noise
     assert rms[3.0, 15] < 0.7 * rms[3.0, 9]  # and falls with the window

@@ -52,8 +52,8 @@ def test_first_step_filters_are_the_window_sums():
     m = np.sum(wt * win) / wt.sum()
     jac = np.stack([-g, -g * u, -g * v, win - m, np.ones_like(win)]).reshape(5, -1)
     jtj = (jac * wt.ravel()) @ jac.T
-    assert pre[y, x, 15] == pytest.approx(m)
-    np.testing.assert_allclose(pre[y, x, :15], jtj[np.triu_indices(5)], rtol=1e-9, atol=1e-6)
+    assert pre[15, y, x] == pytest.approx(m, rel=1e-6)
+    np.testing.assert_allclose(pre[:15, y, x], jtj[np.triu_indices(5)], rtol=2e-5, atol=1e-2)
     np.testing.assert_allclose(lx[y, x - 2:x + 3], g[2], rtol=1e-6)
 
 

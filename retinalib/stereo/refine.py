@@ -11,7 +11,9 @@ with Huber weights (IRLS) from ``d0``. The right image is sampled along the (rec
 by cubic convolution (Keys, a = -1/2), and the Jacobian uses that interpolant's exact
 derivative (with linear interpolation and a central-difference gradient, as before, the
 Gauss-Newton fixed point is not the least-squares optimum of the sampled model; Motorcycle,
-improved mode: filled bad-0.5 21.9 % -> 20.5 %). A pixel whose solution moves more than
+improved mode: filled bad-0.5 21.9 % -> 20.5 %). The first step, from the parabola start, uses
+the left image's gradient instead, whose normal equations are filters computed once for the
+whole image (see :func:`refine_affine`). A pixel whose solution moves more than
 ``max_shift_px`` from ``d0``, or whose normal equations are singular, keeps the parabola fit
 of its matching cost instead (reported in the returned mask).
 """
@@ -26,19 +28,22 @@ from retinalib import validation as check
 from retinalib.errors import InputError
 
 
-@njit(cache=True)
-def _solve5(a, b):  # pragma: no cover - compiled
-    """Solve the 5 x 5 system a x = b by Gaussian elimination with partial pivoting; None if singular."""
+@njit(cache=True, inline="always")
+def _solve5(a, b, m, x):  # pragma: no cover - compiled
+    """Solve the 5 x 5 system a x = b by Gaussian elimination with partial pivoting into ``x``; False if singular.
+
+    ``m`` and ``x`` are the caller's work arrays (no allocation per pixel).
+    """
     n = 5
-    m = a.copy()
-    x = b.copy()
+    m[:, :] = a
+    x[:] = b
     for col in range(n):
         piv = col
         for r in range(col + 1, n):
             if abs(m[r, col]) > abs(m[piv, col]):
                 piv = r
         if abs(m[piv, col]) < 1e-12:
-            return x, False
+            return False
         if piv != col:
             for c in range(n):
                 m[col, c], m[piv, c] = m[piv, c], m[col, c]
@@ -49,11 +54,11 @@ def _solve5(a, b):  # pragma: no cover - compiled
                 m[r, c] -= f * m[col, c]
             x[r] -= f * x[col]
     for col in range(n - 1, -1, -1):
-        s = x[col]
+        v = x[col]
         for c in range(col + 1, n):
-            s -= m[col, c] * x[c]
-        x[col] = s / m[col, col]
-    return x, True
+            v -= m[col, c] * x[c]
+        x[col] = v / m[col, col]
+    return True
 
 
 @njit(cache=True, inline="always")
@@ -71,6 +76,8 @@ def _cubic_sample(row, xi):  # pragma: no cover - compiled
     return value, slope
 
 
+#: Coefficient of the noise-in-the-Jacobian term of the matching sigma (fitted; see :func:`refine_affine`).
+_EIV = 19.5
 _FASTMATH = {"contract", "reassoc", "arcp", "nsz"}  # keeps NaN/inf checks
 
 
@@ -107,6 +114,7 @@ def _forward_sums(left, tab, y, x, d, sx, sy, ga, gb, m, hk, weights, acc):  # p
         s_rr = s_r = s_1 = s_ge = s_geu = s_re = s_e = s_ee = s_w = s_w2 = zero
         base = x - d - sy * v
         yv = y + v
+        trow = tab[yv].reshape(-1)
         lo = base - radius * (1.0 - sx)
         hi = base + radius * (1.0 - sx)
         inside = min(lo, hi) >= 1.0 and max(lo, hi) <= w - 2.001
@@ -116,7 +124,8 @@ def _forward_sums(left, tab, y, x, d, sx, sy, ga, gb, m, hk, weights, acc):  # p
                 continue
             i0 = int(xi)
             t = np.float32(xi - i0)
-            c0, c1, c2, c3 = tab[yv, i0, 0], tab[yv, i0, 1], tab[yv, i0, 2], tab[yv, i0, 3]
+            k4 = np.uint64(4 * i0)
+            c0, c1, c2, c3 = trow[k4], trow[k4 + np.uint64(1)], trow[k4 + np.uint64(2)], trow[k4 + np.uint64(3)]
             r_val = c0 + t * (c1 + t * (c2 + t * c3))
             slope = c1 + t * (np.float32(2.0) * c2 + np.float32(3.0) * t * c3)
             uf = np.float32(u)
@@ -196,13 +205,16 @@ def _first_sums(left, right, lx, y, x, d, m, weights, acc):  # pragma: no cover 
     for v in range(-radius, radius + 1):
         yv = y + v
         a_ge = a_geu = a_le = a_e = a_ee = zero
-        for u in range(-radius, radius + 1):
-            j = i0 + u
-            r_val = k0 * right[yv, j - 1] + k1 * right[yv, j] + k2 * right[yv, j + 1] + k3 * right[yv, j + 2]
-            lv = left[yv, x + u]
+        rrow = right[yv, i0 - radius - 1:i0 + radius + 3]
+        lrow = left[yv, x - radius:x + radius + 1]
+        xrow = lx[yv, x - radius:x + radius + 1]
+        for iu in range(2 * radius + 1):
+            u = iu - radius
+            r_val = k0 * rrow[iu] + k1 * rrow[iu + 1] + k2 * rrow[iu + 2] + k3 * rrow[iu + 3]
+            lv = lrow[iu]
             e = r_val - lv
-            we = weights[u + radius] * e
-            wge = we * lx[yv, x + u]
+            we = weights[iu] * e
+            wge = we * xrow[iu]
             a_ge += wge
             a_geu += wge * np.float32(u)
             a_le += we * lv
@@ -225,6 +237,22 @@ def _first_sums(left, right, lx, y, x, d, m, weights, acc):  # pragma: no cover 
 
 
 @njit(cache=True, inline="always")
+def _matching_sigma(var_e, a, xi, lsq_factor, eiv_factor, eiv):  # pragma: no cover - compiled
+    """Standard deviation of the refined disparity from the residual variance ``var_e`` (see refine_affine)."""
+    t = xi - np.floor(xi)
+    t2 = t * t
+    t3 = t2 * t
+    c0 = 0.5 * (-t3 + 2.0 * t2 - t)
+    c1 = 0.5 * (3.0 * t3 - 5.0 * t2 + 2.0)
+    c2 = 0.5 * (-3.0 * t3 + 4.0 * t2 + t)
+    c3 = 0.5 * (t3 - t2)
+    s2 = c0 * c0 + c1 * c1 + c2 * c2 + c3 * c3
+    a2 = a * a
+    var_n = var_e / (1.0 + a2 * s2)
+    return np.sqrt(var_n * (1.0 + a2) * lsq_factor + eiv * var_n * var_n * eiv_factor)
+
+
+@njit(cache=True, inline="always")
 def _normal(acc, jtj, jtr):  # pragma: no cover - compiled
     k = 0
     for p in range(5):
@@ -237,7 +265,7 @@ def _normal(acc, jtj, jtr):  # pragma: no cover - compiled
 
 
 @njit(cache=True, parallel=True, fastmath=_FASTMATH)
-def _refine(left, right, disp0, weights, lx, pre, iterations, huber_k, max_shift):  # pragma: no cover - compiled
+def _refine(left, right, disp0, weights, lx, pre, iterations, huber_k, max_shift, eiv):  # pragma: no cover - compiled
     h, w = left.shape
     radius = weights.shape[0] // 2
     out = np.full((h, w), np.nan, np.float64)
@@ -259,6 +287,9 @@ def _refine(left, right, disp0, weights, lx, pre, iterations, huber_k, max_shift
         acc = np.empty(23, np.float64)
         unit = np.zeros(5)
         unit[0] = 1.0
+        work = np.empty((5, 5))
+        step = np.empty(5)
+        col = np.empty(5)
         for y in range(y_lo, y_hi):
             for x in range(radius, w - radius):
                 d0 = disp0[y, x]
@@ -267,12 +298,13 @@ def _refine(left, right, disp0, weights, lx, pre, iterations, huber_k, max_shift
                 d, sx, sy, ga, gb = d0, 0.0, 0.0, 1.0, 0.0
                 good = True
                 sigma = 0.0  # Huber scale: weighted RMS residual of the previous iteration (first one unweighted)
+                sq = w_total = w2_total = 0.0
                 for it in range(iterations):
                     xi0 = x - d0
                     if it == 0 and xi0 - radius >= 1.0 and xi0 + radius <= w - 2.001:
-                        m = pre[y, x, 15]  # the left window's weighted mean
+                        m = np.float64(pre[15, y, x])  # the left window's weighted mean
                         for k in range(15):
-                            acc[k] = pre[y, x, k]
+                            acc[k] = pre[k, y, x]
                         _first_sums(left, right, lx, y, x, d0, m, weights, acc)
                         acc[21] = w_sum
                         acc[22] = w2_sum
@@ -284,8 +316,7 @@ def _refine(left, right, disp0, weights, lx, pre, iterations, huber_k, max_shift
                     _normal(acc, jtj, rhs)
                     sq, w_total, w2_total = acc[20], acc[21], acc[22]
                     sigma = np.sqrt(sq / w_total) if w_total > 0.0 else 0.0
-                    step, solved = _solve5(jtj, rhs)
-                    if not solved:
+                    if not _solve5(jtj, rhs, work, step):
                         good = False
                         break
                     d += step[0]
@@ -301,59 +332,57 @@ def _refine(left, right, disp0, weights, lx, pre, iterations, huber_k, max_shift
                 if good:
                     out[y, x] = d
                     ok[y, x] = True
-                    # sigma of d (eq. 6-7's matching term): residual variance times the (0, 0) entry of
-                    # the inverse normal matrix; for weights W, (J'WJ)^-1 J'W^2J (J'WJ)^-1 is taken as
-                    # (sum w^2 / sum w) (J'WJ)^-1, exact for uniform weights; n_eff - 5 degrees of freedom
                     n_eff = w_total * w_total / w2_total
                     if n_eff > 6.0:
-                        col, solved = _solve5(jtj, unit)
-                        if solved and col[0] > 0.0:
-                            var_e = sq / w_total * n_eff / (n_eff - 5.0)
-                            sigma_out[y, x] = np.sqrt(var_e * w2_total / w_total * col[0])
+                        if _solve5(jtj, unit, work, col) and col[0] > 0.0:
+                            sigma_out[y, x] = _matching_sigma(sq / w_total * n_eff / (n_eff - 5.0), ga, x - d,
+                                                              w2_total / w_total * col[0], w2_total / jtj[0, 0] ** 2,
+                                                              eiv)
     return out, ok, sigma_out
 
 
 def _first_step_filters(left: np.ndarray, weights: np.ndarray):
     """Separable window sums of the left image for the first step's J'WJ (see :func:`_first_sums`).
 
-    Returns dL/dx (the cubic's slope at the samples: a central difference) and per pixel the
-    15 upper entries of J'WJ for J = [-Lx, -Lx u, -Lx v, L - m, 1] and, last, the weighted window
-    mean m. float64: the centred entries are differences of large sums.
+    Returns dL/dx (the cubic's slope at the samples: a central difference) and 16 planes: the
+    15 upper entries of J'WJ for J = [-Lx, -Lx u, -Lx v, L - m, 1], row by row, and the weighted
+    window mean m. float32 on the image centred on its mean (the centred entries are
+    differences of sums of squares; centring keeps them well above float32's rounding).
     """
     h, w = left.shape
-    lf = left.astype(np.float64)
+    offset = np.float32(np.mean(left))
+    lf = np.ascontiguousarray(left, np.float32) - offset
     lx = np.zeros_like(lf)
     lx[:, 1:-1] = 0.5 * (lf[:, 2:] - lf[:, :-2])
     offsets = np.arange(weights.shape[0]) - weights.shape[0] // 2
-    k = [weights, weights * offsets, weights * offsets ** 2]
+    k = [np.asarray(weights * offsets ** p, np.float32) for p in range(3)]
 
     def box(img, pu, pv):  # sum over the window of w(u) w(v) u^pu v^pv img(x + u, y + v)
-        return cv2.sepFilter2D(img, cv2.CV_64F, k[pu], k[pv], borderType=cv2.BORDER_REFLECT)
+        return cv2.sepFilter2D(img, cv2.CV_32F, k[pu], k[pv], borderType=cv2.BORDER_REFLECT)
 
     w_sum = float(weights.sum()) ** 2
     lx2, lxl = lx * lx, lx * lf
     s_l = box(lf, 0, 0)
-    m = s_l / w_sum
+    m = s_l / np.float32(w_sum)
     s_lx, s_lxu, s_lxv = box(lx, 0, 0), box(lx, 1, 0), box(lx, 0, 1)
-    pre = np.empty((h, w, 16), np.float64)
-    # upper triangle of J'WJ, row by row
-    pre[..., 0] = box(lx2, 0, 0)
-    pre[..., 1] = box(lx2, 1, 0)
-    pre[..., 2] = box(lx2, 0, 1)
-    pre[..., 3] = -(box(lxl, 0, 0) - m * s_lx)
-    pre[..., 4] = -s_lx
-    pre[..., 5] = box(lx2, 2, 0)
-    pre[..., 6] = box(lx2, 1, 1)
-    pre[..., 7] = -(box(lxl, 1, 0) - m * s_lxu)
-    pre[..., 8] = -s_lxu
-    pre[..., 9] = box(lx2, 0, 2)
-    pre[..., 10] = -(box(lxl, 0, 1) - m * s_lxv)
-    pre[..., 11] = -s_lxv
-    pre[..., 12] = box(lf * lf, 0, 0) - m * s_l
-    pre[..., 13] = 0.0  # sum w (L - m) = 0 by the choice of m
-    pre[..., 14] = w_sum
-    pre[..., 15] = m
-    return lx.astype(np.float32), pre
+    pre = np.empty((16, h, w), np.float32)
+    pre[0] = box(lx2, 0, 0)
+    pre[1] = box(lx2, 1, 0)
+    pre[2] = box(lx2, 0, 1)
+    pre[3] = m * s_lx - box(lxl, 0, 0)
+    pre[4] = -s_lx
+    pre[5] = box(lx2, 2, 0)
+    pre[6] = box(lx2, 1, 1)
+    pre[7] = m * s_lxu - box(lxl, 1, 0)
+    pre[8] = -s_lxu
+    pre[9] = box(lx2, 0, 2)
+    pre[10] = m * s_lxv - box(lxl, 0, 1)
+    pre[11] = -s_lxv
+    pre[12] = np.maximum(box(lf * lf, 0, 0) - m * s_l, 0.0)
+    pre[13] = 0.0  # sum w (L - m) = 0 by the choice of m
+    pre[14] = w_sum
+    pre[15] = m + offset
+    return lx, pre
 
 
 @njit(cache=True, inline="always")
@@ -418,12 +447,31 @@ def refine_affine(left, right, disparity, window: int = 9, iterations: int = 2, 
     Motorcycle, faithful mode: filled bad-0.5 24.1 % with 2 steps, 24.0 % with 3, before the
     cubic interpolation) at two thirds of the time.
 
+    The first step starts from ``(d, 0, 0, 1, 0)`` and takes the left image's gradient for the
+    right one's (they agree at the solution): its normal matrix is then a set of separable
+    filters of the left image, computed once. Later steps use the exact Jacobian of the
+    cubic interpolant (per-row coefficient tables) with Huber weights, so the fixed point is
+    the same least-squares optimum as before.
+
     With ``return_sigma`` a third array gives each refined pixel's disparity standard deviation
-    in pixels from the least-squares fit (residual variance times the inverse normal matrix),
-    the matching uncertainty that :func:`retinalib.stereo.depth.depth_covariance` propagates;
-    NaN where the pixel kept its start. It is optimistic: on the noisy synthetic planes the
-    RMS error is 1.3-1.6 times the RMS predicted sigma (the interpolated right image's noise
-    is correlated along the window and enters the Jacobian, which the formula ignores).
+    in pixels (the matching uncertainty that :func:`retinalib.stereo.depth.depth_covariance`
+    propagates; NaN where the pixel kept its start), from the residual variance of the last
+    step, ``var_e``, and its normal matrix N (eq. 6-7's matching term), with two terms:
+
+    * white noise of variance ``var_n`` in both images: ``var_n (1 + a^2) [N^-1]_00 sum w^2 / sum w``.
+      The right image enters interpolated, with its noise scaled by ``s2 = sum_j c_j(t)^2`` (the
+      cubic weights at the fractional position t), so the residual has ``var_e = var_n (1 + a^2 s2)``;
+      the disparity, which averages along the smooth gradient, sees that noise at the kernel's
+      DC gain, 1: hence ``1 + a^2`` where the residual shows ``1 + a^2 s2``.
+    * noise in the Jacobian (the interpolated right image's gradient is noisy and correlated
+      with the residual): ``kappa var_n^2 sum w^2 / (sum w G^2)^2``, second order in the noise
+      over the texture gradient G. Its coefficient ``kappa`` (:data:`_EIV` = 19.5) is fitted, not
+      derived: on exactly rendered planes (texture blur 1.5 px, slant 0.05 / -0.03, uniform
+      window, noise 2 and 8 grey levels). On other planes (blur 2.2 px, slants 0 to 0.15 / 0.1,
+      both weightings, noise 4 and 8, window 9; and the cubic-remapped planes of
+      :mod:`retinalib.stereo.synthetic` with windows 9 and 15, noise 3 and 6) RMS predicted /
+      RMS actual lies in 0.82-1.15 (without it 0.54-0.81). At low noise (2 grey levels) the
+      model error of the interpolation, not the noise, dominates, and the ratio ranges 0.78-1.27.
     """
     if not check.is_int(window) or window < 3 or window % 2 == 0:
         raise InputError(f"refinement window must be odd and >= 3, got window={window!r}")
@@ -449,6 +497,6 @@ def refine_affine(left, right, disparity, window: int = 9, iterations: int = 2, 
     left32 = np.ascontiguousarray(left, np.float32)
     lx, pre = _first_step_filters(left32, weights)
     refined, ok, sigma = _refine(left32, np.ascontiguousarray(right, np.float32), start, weights.astype(np.float32),
-                                 lx, pre, int(iterations), float(huber_k), float(max_shift_px))
+                                 lx, pre, int(iterations), float(huber_k), float(max_shift_px), _EIV)
     out = np.where(ok, refined, start)
     return (out, ok, sigma) if return_sigma else (out, ok)
