@@ -479,7 +479,10 @@ def compute_disparity(left, right, options: StereoOptions | None = None, *, retu
         out, _, sigma_px = refine_affine(to_grey(left), to_grey(right), start, opt.refine_window,
                                          opt.refine_iterations, weight_sigma_px=opt.weight_sigma_px, return_sigma=True)
         out = out.astype(np.float32)
-    out[~np.isfinite(out) | (disp < 0)] = np.inf
+    # a refined match may move up to the refinement's shift limit: beyond half a pixel outside the
+    # searched range it is a value the integer stage never tested
+    outside = (out < -0.5) | (out > opt.max_disparity - 0.5)
+    out[~np.isfinite(out) | (disp < 0) | outside] = np.inf
     if opt.speckle_size > 0:
         out = remove_speckles(out, opt.speckle_size, opt.speckle_range_px)
     if return_sigma:
