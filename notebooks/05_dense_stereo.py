@@ -346,12 +346,20 @@ print(f"planes with 4 grey levels of noise, 9 px window: the RMS error is {loud_
       "sigma")
 
 # %% [markdown]
-# The matching also predicts its own uncertainty: the residual variance times the inverse
-# normal matrix gives each pixel's $\sigma_d$, which the depth covariance below uses. It is
-# optimistic, by the factors printed above. Two reasons: the right image's noise is
-# interpolated, so it is correlated along the window and also enters the Jacobian, which the
-# textbook formula ignores (the ratio at 4 grey levels, where the noise dominates); and at the
-# 1-2 grey levels of the table the interpolation error seen on the noise-free planes (the
+# The matching also predicts its own uncertainty, each pixel's $\sigma_d$, which the depth
+# covariance below uses. The textbook formula (the residual variance times the inverse normal
+# matrix) is optimistic here, for two reasons, and `refine_affine` corrects both:
+#
+# 1. The right image is *interpolated*: the cubic averages its noise, so the residuals see
+#    less of it than the disparity does. The noise variance is re-estimated with the
+#    interpolation's own weights and both images' noise is propagated.
+# 2. The noise also enters the Jacobian (the right image's gradient), an errors-in-variables
+#    term that grows like the noise variance squared over the texture's gradient energy. Its
+#    form is derived; its one coefficient was fitted on planes other than these and is tested
+#    on others again (`tests/test_stereo_sigma.py`, band 0.8-1.25).
+#
+# The printed ratios (error over predicted sigma) should therefore lie near 1. Where they do
+# not, at 1-2 grey levels, the interpolation error seen on the noise-free planes (the
 # renderer's cubic is not ours) is as large as the noise's share, and no noise model predicts it.
 
 # %% [markdown]
