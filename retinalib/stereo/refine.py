@@ -29,36 +29,44 @@ from retinalib.errors import InputError
 
 
 @njit(cache=True, inline="always")
-def _solve5(a, b, m, x):  # pragma: no cover - compiled
-    """Solve the 5 x 5 system a x = b by Gaussian elimination with partial pivoting into ``x``; False if singular.
+def _cholesky_solve5(a, b, lw, x):  # pragma: no cover - compiled
+    """Solve the symmetric positive definite 5 x 5 system a x = b (Cholesky) into ``x``; return [a^-1]_00.
 
-    ``m`` and ``x`` are the caller's work arrays (no allocation per pixel).
+    ``lw`` and ``x`` are the caller's work arrays (no allocation per pixel). Returns 0 where
+    ``a`` is not numerically positive definite (a pivot below 1e-10 of its diagonal entry);
+    [a^-1]_00 = |l^-1 e_0|^2 for a = l l' (the matching sigma's least-squares factor).
     """
     n = 5
-    m[:, :] = a
-    x[:] = b
-    for col in range(n):
-        piv = col
-        for r in range(col + 1, n):
-            if abs(m[r, col]) > abs(m[piv, col]):
-                piv = r
-        if abs(m[piv, col]) < 1e-12:
-            return False
-        if piv != col:
-            for c in range(n):
-                m[col, c], m[piv, c] = m[piv, c], m[col, c]
-            x[col], x[piv] = x[piv], x[col]
-        for r in range(col + 1, n):
-            f = m[r, col] / m[col, col]
-            for c in range(col, n):
-                m[r, c] -= f * m[col, c]
-            x[r] -= f * x[col]
-    for col in range(n - 1, -1, -1):
-        v = x[col]
-        for c in range(col + 1, n):
-            v -= m[col, c] * x[c]
-        x[col] = v / m[col, col]
-    return True
+    for i in range(n):
+        for j in range(i + 1):
+            s = a[i, j]
+            for k in range(j):
+                s -= lw[i, k] * lw[j, k]
+            if i == j:
+                if not s > 1e-10 * a[i, i]:
+                    return 0.0
+                lw[i, i] = np.sqrt(s)
+            else:
+                lw[i, j] = s / lw[j, j]
+    for i in range(n):  # forward: l z = b
+        s = b[i]
+        for k in range(i):
+            s -= lw[i, k] * x[k]
+        x[i] = s / lw[i, i]
+    for i in range(n - 1, -1, -1):  # back: l' x = z
+        s = x[i]
+        for k in range(i + 1, n):
+            s -= lw[k, i] * x[k]
+        x[i] = s / lw[i, i]
+    z0 = 1.0 / lw[0, 0]  # l z = e_0, z_1.. kept in the unused upper triangle lw[0, 1:]
+    inv00 = z0 * z0
+    for i in range(1, n):
+        s = -lw[i, 0] * z0
+        for k in range(1, i):
+            s -= lw[i, k] * lw[0, k]
+        lw[0, i] = s / lw[i, i]
+        inv00 += lw[0, i] * lw[0, i]
+    return inv00
 
 
 @njit(cache=True, inline="always")
@@ -182,56 +190,123 @@ def _forward_sums(left, tab, y, x, d, sx, sy, ga, gb, m, hk, weights, acc):  # p
 
 
 @njit(cache=True, inline="always")
-def _first_sums(left, right, lx, y, x, d, m, weights, acc):  # pragma: no cover - compiled
+def _exact_sums_inside(lflat, tflat, lbase, tbase, frac, sx, sy, ga, gb, m, hk, uo, vo, wo, roff, loff, acc):  # pragma: no cover - compiled
+    """:func:`_forward_sums` for a window whose every sample lies inside the image, in one flat loop.
+
+    The window's samples are listed in ``uo, vo`` (offsets), ``wo`` (weights w(u) w(v), 0 for the
+    padding to a multiple of the vector width), ``roff`` / ``loff`` (their row / pixel offsets
+    in the flattened images): no branch, no row structure, so the compiler vectorises it
+    (gathers of the cubic table). The sample sits at x - d + u (1 - s_x) - s_y v =
+    ``tbase`` (an integer, as a flat index) + ``frac`` + u (1 - s_x) - s_y v; the Huber weight
+    is min(1, hk / |e|) (1 for hk = inf). Fills ``acc`` as :func:`_forward_sums` does, except
+    the window sums acc[21], acc[22] (the caller's).
+    """
+    one = np.float32(1.0)
+    osx = one - sx
+    zero = np.float32(0.0)
+    s_gg = s_ggu = s_ggv = s_ggu2 = s_gguv = s_ggv2 = s_gr = s_gru = s_grv = s_g = s_gu = s_gv = zero
+    s_rr = s_r = s_1 = s_ge = s_geu = s_gev = s_re = s_e = s_ee = zero
+    for k in range(uo.shape[0]):
+        u = uo[k]
+        v = vo[k]
+        wk = wo[k]
+        xr = frac - sy * v + u * osx
+        j = np.floor(xr)
+        t = xr - j
+        q = np.uint64(4 * (tbase + roff[k] + np.int64(j)))
+        c0, c1, c2, c3 = tflat[q], tflat[q + np.uint64(1)], tflat[q + np.uint64(2)], tflat[q + np.uint64(3)]
+        r_val = c0 + t * (c1 + t * (c2 + t * c3))
+        slope = c1 + t * (np.float32(2.0) * c2 + np.float32(3.0) * t * c3)
+        e = ga * r_val + gb - lflat[np.uint64(lbase + loff[k])]
+        rc = r_val - m
+        g_val = ga * slope
+        s_ee += wk * e * e
+        hw = wk * min(one, hk / abs(e))
+        wg = hw * g_val
+        wgg = wg * g_val
+        s_gg += wgg
+        s_ggu += wgg * u
+        s_ggv += wgg * v
+        s_ggu2 += wgg * u * u
+        s_gguv += wgg * u * v
+        s_ggv2 += wgg * v * v
+        s_gr += wg * rc
+        s_gru += wg * rc * u
+        s_grv += wg * rc * v
+        s_g += wg
+        s_gu += wg * u
+        s_gv += wg * v
+        s_rr += hw * rc * rc
+        s_r += hw * rc
+        s_1 += hw
+        s_ge += wg * e
+        s_geu += wg * e * u
+        s_gev += wg * e * v
+        s_re += hw * rc * e
+        s_e += hw * e
+    # J = [-G, -G u, -G v, R - m, 1]
+    acc[0] = s_gg
+    acc[1] = s_ggu
+    acc[2] = s_ggv
+    acc[3] = -s_gr
+    acc[4] = -s_g
+    acc[5] = s_ggu2
+    acc[6] = s_gguv
+    acc[7] = -s_gru
+    acc[8] = -s_gu
+    acc[9] = s_ggv2
+    acc[10] = -s_grv
+    acc[11] = -s_gv
+    acc[12] = s_rr
+    acc[13] = s_r
+    acc[14] = s_1
+    acc[15] = -s_ge
+    acc[16] = -s_geu
+    acc[17] = -s_gev
+    acc[18] = s_re
+    acc[19] = s_e
+    acc[20] = s_ee
+
+
+@njit(cache=True, inline="always")
+def _first_sums(rflat, lflat, lxflat, rbase, lbase, t, m, uo, vo, wo, loff, acc):  # pragma: no cover - compiled
     """J'We of the first step from (d, 0, 0, 1, 0) with the left image's gradient in the Jacobian.
 
     At the start the right window at x - d resembles the left one, so dR/dx ~ dL/dx and R ~ L:
     J'WJ is then a set of separable filters of the left image (computed once for all pixels),
-    and only J'We needs the right image, sampled at one fractional shift for the whole window
-    (s_x = s_y = 0): four cubic weights per pixel, not per sample.
+    and only J'We needs the right image, sampled at one fractional shift ``t`` for the whole
+    window (s_x = s_y = 0): four cubic weights per pixel, not per sample. The right sample
+    for offset (u, v) starts at flat index ``rbase + loff``, the left one is at ``lbase + loff``
+    (one flat loop over the window's samples, as in :func:`_exact_sums_inside`).
     """
-    radius = weights.shape[0] // 2
-    xi0 = x - d
-    i0 = int(xi0)
-    t = xi0 - i0
     t2 = t * t
     t3 = t2 * t
     k0 = np.float32(0.5 * (-t3 + 2.0 * t2 - t))
     k1 = np.float32(0.5 * (3.0 * t3 - 5.0 * t2 + 2.0))
     k2 = np.float32(0.5 * (-3.0 * t3 + 4.0 * t2 + t))
     k3 = np.float32(0.5 * (t3 - t2))
+    m32 = np.float32(m)
     zero = np.float32(0.0)
-    s_ge = s_geu = s_gev = s_le = s_e = s_ee = 0.0
-    for v in range(-radius, radius + 1):
-        yv = y + v
-        a_ge = a_geu = a_le = a_e = a_ee = zero
-        rrow = right[yv, i0 - radius - 1:i0 + radius + 3]
-        lrow = left[yv, x - radius:x + radius + 1]
-        xrow = lx[yv, x - radius:x + radius + 1]
-        for iu in range(2 * radius + 1):
-            u = iu - radius
-            r_val = k0 * rrow[iu] + k1 * rrow[iu + 1] + k2 * rrow[iu + 2] + k3 * rrow[iu + 3]
-            lv = lrow[iu]
-            e = r_val - lv
-            we = weights[iu] * e
-            wge = we * xrow[iu]
-            a_ge += wge
-            a_geu += wge * np.float32(u)
-            a_le += we * lv
-            a_e += we
-            a_ee += we * e
-        wv = np.float64(weights[v + radius])
-        s_ge += wv * a_ge
-        s_geu += wv * a_geu
-        s_gev += wv * v * a_ge
-        s_le += wv * a_le
-        s_e += wv * a_e
-        s_ee += wv * a_ee
+    s_ge = s_geu = s_gev = s_le = s_e = s_ee = zero
+    for k in range(uo.shape[0]):
+        q = np.uint64(rbase + loff[k])
+        p = np.uint64(lbase + loff[k])
+        r_val = k0 * rflat[q] + k1 * rflat[q + np.uint64(1)] + k2 * rflat[q + np.uint64(2)] + k3 * rflat[q + np.uint64(3)]
+        lv = lflat[p]
+        e = r_val - lv
+        we = wo[k] * e
+        wge = we * lxflat[p]
+        s_ge += wge
+        s_geu += wge * uo[k]
+        s_gev += wge * vo[k]
+        s_le += we * (lv - m32)
+        s_e += we
+        s_ee += we * e
     # J = [-Lx, -Lx u, -Lx v, L - m, 1]
     acc[15] = -s_ge
     acc[16] = -s_geu
     acc[17] = -s_gev
-    acc[18] = s_le - m * s_e
+    acc[18] = s_le
     acc[19] = s_e
     acc[20] = s_ee
 
@@ -264,7 +339,7 @@ def _normal(acc, jtj, jtr):  # pragma: no cover - compiled
         jtr[p] = -acc[15 + p]
 
 
-@njit(cache=True, parallel=True, fastmath=_FASTMATH)
+@njit(cache=True, parallel=True, fastmath=_FASTMATH, error_model="numpy")
 def _refine(left, right, disp0, weights, lx, pre, iterations, huber_k, max_shift, eiv):  # pragma: no cover - compiled
     h, w = left.shape
     radius = weights.shape[0] // 2
@@ -272,24 +347,39 @@ def _refine(left, right, disp0, weights, lx, pre, iterations, huber_k, max_shift
     sigma_out = np.full((h, w), np.nan, np.float64)
     ok = np.zeros((h, w), np.bool_)
     tab = _cubic_table(right)
+    tflat = tab.reshape(-1)
+    lflat = left.reshape(-1)
+    rflat = right.reshape(-1)
+    lxflat = lx.reshape(-1)
     n_strips = min(h - 2 * radius, 64)
+    # the window's samples as one flat list, padded with zero weights to a multiple of 16 (vector width)
+    n_win = weights.shape[0] ** 2
+    n_pad = (n_win + 15) // 16 * 16
+    uo = np.zeros(n_pad, np.float32)
+    vo = np.zeros(n_pad, np.float32)
+    wo = np.zeros(n_pad, np.float32)
+    roff = np.zeros(n_pad, np.int64)
+    loff = np.zeros(n_pad, np.int64)
     w_sum = 0.0
     w2_sum = 0.0
-    for u in range(weights.shape[0]):
-        for v in range(weights.shape[0]):
-            w_sum += weights[u] * weights[v]
-            w2_sum += (weights[u] * weights[v]) ** 2
+    for k in range(n_win):
+        v = k // weights.shape[0] - radius
+        u = k % weights.shape[0] - radius
+        uo[k], vo[k] = u, v
+        wo[k] = weights[u + radius] * weights[v + radius]
+        roff[k] = v * w
+        loff[k] = v * w + u
+        w_sum += np.float64(wo[k])
+        w2_sum += np.float64(wo[k]) ** 2
     for strip in prange(n_strips):
         y_lo = radius + strip * (h - 2 * radius) // n_strips
         y_hi = radius + (strip + 1) * (h - 2 * radius) // n_strips
         jtj = np.empty((5, 5))
         rhs = np.empty(5)
         acc = np.empty(23, np.float64)
-        unit = np.zeros(5)
-        unit[0] = 1.0
+        acc32 = np.empty(23, np.float32)
         work = np.empty((5, 5))
         step = np.empty(5)
-        col = np.empty(5)
         for y in range(y_lo, y_hi):
             for x in range(radius, w - radius):
                 d0 = disp0[y, x]
@@ -299,24 +389,42 @@ def _refine(left, right, disp0, weights, lx, pre, iterations, huber_k, max_shift
                 good = True
                 sigma = 0.0  # Huber scale: weighted RMS residual of the previous iteration (first one unweighted)
                 sq = w_total = w2_total = 0.0
+                inv00 = 0.0
                 for it in range(iterations):
                     xi0 = x - d0
                     if it == 0 and xi0 - radius >= 1.0 and xi0 + radius <= w - 2.001:
                         m = np.float64(pre[15, y, x])  # the left window's weighted mean
                         for k in range(15):
                             acc[k] = pre[k, y, x]
-                        _first_sums(left, right, lx, y, x, d0, m, weights, acc)
+                        i0 = int(xi0)
+                        _first_sums(rflat, lflat, lxflat, y * w + i0 - 1, y * w + x, xi0 - i0, m, uo, vo, wo, loff,
+                                    acc32)
+                        for k in range(15, 21):
+                            acc[k] = acc32[k]
                         acc[21] = w_sum
                         acc[22] = w2_sum
                     else:
                         m = np.float64(left[y, x])
                         hk = huber_k * sigma if sigma > 0.0 else np.inf
-                        _forward_sums(left, tab, y, x, d, sx, sy, np.float32(ga), np.float32(gb), np.float32(m),
-                                      np.float32(hk), weights, acc)
+                        c = x - d
+                        reach = radius * (abs(1.0 - sx) + abs(sy))
+                        if c - reach >= 1.0 and c + reach <= w - 2.001:
+                            i_ref = np.floor(c)
+                            _exact_sums_inside(lflat, tflat, y * w + x, y * w + np.int64(i_ref), np.float32(c - i_ref),
+                                               np.float32(sx), np.float32(sy), np.float32(ga), np.float32(gb),
+                                               np.float32(m), np.float32(hk), uo, vo, wo, roff, loff, acc32)
+                            for k in range(21):
+                                acc[k] = acc32[k]
+                            acc[21] = w_sum
+                            acc[22] = w2_sum
+                        else:
+                            _forward_sums(left, tab, y, x, d, sx, sy, np.float32(ga), np.float32(gb), np.float32(m),
+                                          np.float32(hk), weights, acc)
                     _normal(acc, jtj, rhs)
                     sq, w_total, w2_total = acc[20], acc[21], acc[22]
                     sigma = np.sqrt(sq / w_total) if w_total > 0.0 else 0.0
-                    if not _solve5(jtj, rhs, work, step):
+                    inv00 = _cholesky_solve5(jtj, rhs, work, step)
+                    if not inv00 > 0.0:
                         good = False
                         break
                     d += step[0]
@@ -334,10 +442,8 @@ def _refine(left, right, disp0, weights, lx, pre, iterations, huber_k, max_shift
                     ok[y, x] = True
                     n_eff = w_total * w_total / w2_total
                     if n_eff > 6.0:
-                        if _solve5(jtj, unit, work, col) and col[0] > 0.0:
-                            sigma_out[y, x] = _matching_sigma(sq / w_total * n_eff / (n_eff - 5.0), ga, x - d,
-                                                              w2_total / w_total * col[0], w2_total / jtj[0, 0] ** 2,
-                                                              eiv)
+                        sigma_out[y, x] = _matching_sigma(sq / w_total * n_eff / (n_eff - 5.0), ga, x - d,
+                                                          w2_total / w_total * inv00, w2_total / jtj[0, 0] ** 2, eiv)
     return out, ok, sigma_out
 
 
