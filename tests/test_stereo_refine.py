@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from retinalib.stereo.refine import _first_step_filters, parabola_subpixel, refine_affine
+from retinalib.stereo.refine import (_cholesky_solve5, _cubic_table, _exact_sums_inside, _first_step_filters,
+                                     _forward_sums, _window_samples, parabola_subpixel, refine_affine)
 from retinalib.stereo.synthetic import slanted_plane_pair
 
 
@@ -72,3 +73,44 @@ def test_one_and_two_steps_from_the_parabola(weight_sigma_px):
         assert ok[inner].mean() > 0.99
         rms[it] = float(np.sqrt(np.mean((d - gt)[inner] ** 2)))
     assert rms[1] < 0.05 and rms[2] < 0.035 and rms[2] < rms[1]
+
+
+@pytest.mark.parametrize("hk", [np.inf, 12.0])
+def test_flat_second_step_sums_match_the_row_kernel(hk):
+    """The vectorised exact-Jacobian sums (window inside the image) against the per-row kernel.
+
+    Sheared, scaled and offset window with and without Huber weights: all 21 sums agree to float32 rounding.
+    """
+    rng = np.random.default_rng(4)
+    h, w = 30, 60
+    left = rng.uniform(0, 255, (h, w)).astype(np.float32)
+    right = rng.uniform(0, 255, (h, w)).astype(np.float32)
+    weights = np.exp(-0.5 * ((np.arange(9) - 4) / 2.25) ** 2).astype(np.float32)
+    tab = _cubic_table(right)
+    y, x, d, sx, sy, ga, gb = 15, 40, 17.37, 0.08, -0.05, 1.1, -3.0
+    m = left[y, x]
+    ref = np.empty(23)
+    _forward_sums(left, tab, y, x, d, sx, sy, np.float32(ga), np.float32(gb), m, np.float32(hk), weights, ref)
+    uo, vo, wo, roff, loff, w_sum, w2_sum = _window_samples(weights, w)
+    acc = np.empty(23, np.float32)
+    i_ref = np.floor(x - d)
+    _exact_sums_inside(left.reshape(-1), tab.reshape(-1), y * w + x, y * w + int(i_ref), np.float32(x - d - i_ref),
+                       np.float32(sx), np.float32(sy), np.float32(ga), np.float32(gb), m, np.float32(hk),
+                       uo, vo, wo, roff, loff, acc)
+    scale = np.abs(ref[:21]).max()
+    np.testing.assert_allclose(acc[:21], ref[:21], rtol=1e-4, atol=1e-6 * scale)
+    assert w_sum == pytest.approx(ref[21]) and w2_sum == pytest.approx(ref[22])
+    if np.isfinite(hk):  # the Huber weights act: fewer effective samples than the plain weight sum
+        assert ref[14] < 0.9 * w_sum
+
+
+def test_cholesky_solve_and_the_inverse_entry():
+    rng = np.random.default_rng(6)
+    j = rng.normal(size=(40, 5)) * [30.0, 100.0, 100.0, 20.0, 1.0]
+    a, b = j.T @ j, rng.normal(size=5)
+    lw, x = np.empty((5, 5)), np.empty(5)
+    inv00 = _cholesky_solve5(a, b, lw, x)
+    np.testing.assert_allclose(x, np.linalg.solve(a, b), rtol=1e-9)
+    assert inv00 == pytest.approx(np.linalg.inv(a)[0, 0], rel=1e-9)
+    j[:, 4] = j[:, 3] * 0.5  # rank 4: not positive definite
+    assert _cholesky_solve5(j.T @ j, b, lw, x) == 0.0
