@@ -283,9 +283,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help=f"render through the paper's lens distortion k = {list(PAPER_DISTORTION_K)}")
     sf.add_argument("--seed", type=_plain_non_negative_int, default=0, help="random seed of the sensor noise")
     _output_options(sf)
-    from retinalib import cli_sequence
+    from retinalib import cli_batch, cli_sequence
 
     cli_sequence.add_parsers(sub, _output_options, _plain_positive_int, _finite_float)
+    cli_batch.add_parsers(sub, COMMANDS)
     return parser
 
 
@@ -361,11 +362,29 @@ def _run_curvature(args) -> int:
     check_output_folder(args.out, CURVATURE_OUTPUTS, overwrite=args.overwrite, earlier=EARLIER_CURVATURE_OUTPUTS)
     _refuse_inputs_as_outputs([Path(args.out) / n for n in EARLIER_CURVATURE_OUTPUTS],
                               [args.correspondences, Path(args.correspondences).with_suffix(".json"), args.calibration])
+    result, table = curvature_from_csv(args, progress)
+    text = _result_text(result, {"source": str(args.correspondences), "image_ids": table.image_ids,
+                                 "point_ids": table.point_ids})
+    write_outputs(args.out, {"result.json": text, "points.csv": _points_csv(result),
+                             "timings.json": _timing_text(result)}, earlier=EARLIER_CURVATURE_OUTPUTS)
+    _say(args, _curvature_summary(json.loads(text), args.out, CURVATURE_OUTPUTS), text)
+    return _finish(result)
+
+
+def curvature_from_csv(args, progress=None):
+    """Read, check and reconstruct ``args.correspondences`` as ``retinalib curvature`` does; return (result, table).
+
+    ``args`` is the ``curvature`` subcommand's namespace (``retinalib.batch`` parses one per set, so a
+    set in a batch gives the same answer as the command). A metric scale not given by the options may
+    come from the sidecar's ``baseline_mm`` (+ ``baseline_images``) or ``camera_distance_mm``.
+    """
+    progress = progress or _Progress(True)
     table = read_correspondences(args.correspondences)
     size = args.image_size
     where = "--image-size"
     sidecar_path = Path(args.correspondences).with_suffix(".json")
     sidecar = read_sidecar(args.correspondences)
+    _sidecar_metric(args, sidecar_path)
     if size is not None and sidecar.get("image_size") is not None and tuple(size) != tuple(sidecar["image_size"]):
         raise RetinalibError(f"--image-size {size[0]} {size[1]} contradicts {sidecar_path} "
                              f"({sidecar['image_size'][0]} x {sidecar['image_size'][1]})")
@@ -386,12 +405,27 @@ def _run_curvature(args) -> int:
             if str(args.correspondences) in str(exc):
                 raise
             raise RetinalibError(f"{args.correspondences}: {exc}") from None
-    text = _result_text(result, {"source": str(args.correspondences), "image_ids": table.image_ids,
-                                 "point_ids": table.point_ids})
-    write_outputs(args.out, {"result.json": text, "points.csv": _points_csv(result),
-                             "timings.json": _timing_text(result)}, earlier=EARLIER_CURVATURE_OUTPUTS)
-    _say(args, _curvature_summary(json.loads(text), args.out, CURVATURE_OUTPUTS), text)
-    return _finish(result)
+    return result, table
+
+
+def _sidecar_metric(args, sidecar_path: Path) -> None:
+    """Take a persp method's metric scale from the sidecar (``baseline_mm``, ``baseline_images``, ``camera_distance_mm``)
+    when no option gives one."""
+    if (args.method or "persp-caba-ldu") not in PERSPECTIVE_PIPELINE_METHODS or not sidecar_path.exists() \
+            or args.baseline_mm is not None or args.camera_distance_mm is not None:
+        return
+    data = json.loads(sidecar_path.read_text(encoding="utf-8"))  # valid JSON: read_sidecar read it first
+    for key in ("baseline_mm", "camera_distance_mm"):
+        value = data.get(key)
+        if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float))):
+            raise RetinalibError(f"{sidecar_path}: {key} must be a length in mm, got {value!r}")
+    images = data.get("baseline_images")
+    if images is not None and not (isinstance(images, list) and len(images) == 2
+                                   and all(isinstance(v, str) for v in images) and "baseline_mm" in data):
+        raise RetinalibError(f"{sidecar_path}: baseline_images must be two image ids and needs baseline_mm, "
+                             f"got {images!r}")
+    args.baseline_mm, args.camera_distance_mm = data.get("baseline_mm"), data.get("camera_distance_mm")
+    args.baseline_images = args.baseline_images or images
 
 
 def _number_with_sigma(value, sigma, digits: int = 3) -> str:
@@ -518,12 +552,33 @@ MIN_FUNDUS_SIDE_PX = 64
 
 
 def _run_curvature_images(args) -> int:
-    from retinalib.imaging.correspondences import correspondence_rows, find_correspondences, overlay_png
-    from retinalib.io import CorrespondenceTable
+    from retinalib.imaging.correspondences import correspondence_rows, overlay_png
 
     progress = _Progress(args.quiet)
     check_output_folder(args.out, IMAGE_OUTPUTS, overwrite=args.overwrite, earlier=EARLIER_IMAGE_OUTPUTS)
     _refuse_inputs_as_outputs([Path(args.out) / n for n in EARLIER_IMAGE_OUTPUTS], [*args.images, args.calibration])
+    result, corr, images, ids, names = curvature_from_images(args, progress)
+    text = _result_text(result, {"source_images": dict(zip(ids, names, strict=True)),
+                                 "n_correspondences": int(corr.points_px.shape[1])})
+    png = overlay_png(images, corr, ids)
+    write_outputs(args.out, {"correspondences.csv": format_rows(["point_id", "image_id", "x", "y"],
+                                                                correspondence_rows(corr, ids)),
+                             "result.json": text, "points.csv": _points_csv(result),
+                             "timings.json": _timing_text(result), "overlay.png": png},
+                  earlier=EARLIER_IMAGE_OUTPUTS)
+    _say(args, _curvature_summary(json.loads(text), args.out, IMAGE_OUTPUTS), text)
+    return _finish(result)
+
+
+def curvature_from_images(args, progress=None):
+    """Match and reconstruct the four ``args.images`` as ``retinalib curvature-images`` does.
+
+    Returns (result, correspondences, images, image ids, file names); ``args`` is the subcommand's namespace.
+    """
+    from retinalib.imaging.correspondences import find_correspondences
+    from retinalib.io import CorrespondenceTable
+
+    progress = progress or _Progress(True)
     names = [str(p) for p in args.images]
     images = [_read_image(p) for p in names]
     for name, image in zip(names, images, strict=True):
@@ -548,16 +603,7 @@ def _run_curvature_images(args) -> int:
     table = CorrespondenceTable([str(j) for j in range(corr.points_px.shape[1])], ids, corr.points_px, "images")
     with progress.stage(f"reconstructing with {args.method or 'persp-caba-ldu'} ({table.n_points} points)"):
         result = _reconstruct(args, table, size)
-    text = _result_text(result, {"source_images": dict(zip(ids, names, strict=True)),
-                                 "n_correspondences": int(corr.points_px.shape[1])})
-    png = overlay_png(images, corr, ids)
-    write_outputs(args.out, {"correspondences.csv": format_rows(["point_id", "image_id", "x", "y"],
-                                                                correspondence_rows(corr, ids)),
-                             "result.json": text, "points.csv": _points_csv(result),
-                             "timings.json": _timing_text(result), "overlay.png": png},
-                  earlier=EARLIER_IMAGE_OUTPUTS)
-    _say(args, _curvature_summary(json.loads(text), args.out, IMAGE_OUTPUTS), text)
-    return _finish(result)
+    return result, corr, images, ids, names
 
 
 def _check_focal(focal_px, size, where: str = "--focal-px") -> None:
