@@ -276,7 +276,7 @@ class Journal:
         self._file = open(self.path, "a", encoding="utf-8")
 
     def append(self, row: dict) -> None:
-        self._file.write(json.dumps(row, allow_nan=False, sort_keys=True) + "\n")
+        self._file.write(json.dumps(row, allow_nan=False, sort_keys=True) + "\n")  # one write: torn at worst
         self._file.flush()
         os.fsync(self._file.fileno())
 
@@ -311,6 +311,20 @@ def table_files(rows) -> dict:
     csv_rows = [tuple(json.dumps(r[c]) if c == "warnings" else ("" if r[c] is None else r[c]) for c in COLUMN_NAMES)
                 for r in rows]
     return {TABLE_PARQUET: buf.getvalue(), TABLE_CSV: format_rows(list(COLUMN_NAMES), csv_rows).encode()}
+
+
+def write_table(out_dir) -> list[dict]:
+    """Write ``results.parquet``, ``results.csv`` and the compacted journal (one row per set and method, sorted)
+    from the journal, as one set of files; return the rows.
+
+    The journal is the record: a row that reached it is in the table, whatever interrupted the batch.
+    """
+    from retinalib.io import write_outputs
+
+    rows = sort_rows(read_journal(out_dir).values())
+    journal = "".join(json.dumps(r, allow_nan=False, sort_keys=True) + "\n" for r in rows)
+    write_outputs(out_dir, {**table_files(rows), JOURNAL: journal})
+    return rows
 
 
 def read_table(out_dir) -> list[dict]:
@@ -452,35 +466,32 @@ def run_batch(sets_dir, out_dir, method: str | None = None, scheduler: str | Non
     out = check_results_folder(out_dir)
     done = read_journal(out)
     todo = plan(sets, done, method, retry_failed)
-    out.mkdir(parents=True, exist_ok=True)
-    journal = Journal(out)
+    local = [(s, h) for s, h in todo if s.kind == "missing"]
+    remote = [(s, h) for s, h in todo if s.kind != "missing"]
     progress = Progress(len(todo), quiet)
     link, interrupted = None, False
-    try:
-        local = [(s, h) for s, h in todo if s.kind == "missing"]
-        remote = [(s, h) for s, h in todo if s.kind != "missing"]
-        for inputs, sha256 in local:  # nothing to compute: the row says what is missing
-            _commit(error_row(inputs.set_id, sha256, method, inputs.problem), done, journal, progress)
-        if remote:
-            with contextlib.ExitStack() as stack:
-                if client is None:
-                    client = stack.enter_context(dask_client(scheduler, n_workers, dashboard))
+    with contextlib.ExitStack() as stack:
+        if remote and client is None:  # connect (or start the cluster) before anything is written
+            client = stack.enter_context(dask_client(scheduler, n_workers, dashboard))
+        out.mkdir(parents=True, exist_ok=True)
+        journal = Journal(out)
+        try:
+            for inputs, sha256 in local:  # nothing to compute: the row says what is missing
+                _commit(error_row(inputs.set_id, sha256, method, inputs.problem), done, journal, progress)
+            if remote:
                 link = getattr(client, "dashboard_link", None) if dashboard else None
                 if link and on_dashboard:
                     on_dashboard(link)
                 futures = {client.submit(process_set, str(s.folder), method, h, pure=False,
                                          key=f"retinalib-set-{s.set_id}-{h[:12]}-{time.time_ns()}"): (s, h)
                            for s, h in remote}
-                for future in as_completed(futures):
+                for future in as_completed(futures, loop=client.loop):
                     _commit(_future_row(future, futures[future], method), done, journal, progress)
-    except KeyboardInterrupt:
-        interrupted = True
-    finally:
-        journal.close()
-        rows = sort_rows(done.values())
-        from retinalib.io import write_outputs
-
-        write_outputs(out, table_files(rows))
+        except KeyboardInterrupt:
+            interrupted = True
+        finally:
+            journal.close()
+            rows = write_table(out)
     if interrupted:
         raise KeyboardInterrupt
     current = {(s.set_id, method) for s in sets}

@@ -16,6 +16,8 @@ from retinalib.errors import RetinalibError
 
 EXIT_UNRELIABLE = 3
 EXIT_INTERRUPTED = 130
+#: Failed sets named on stderr at the end (the rest are in the table).
+MAX_FAILURES_SHOWN = 20
 
 
 def add_parsers(sub, commands: dict) -> None:
@@ -86,7 +88,10 @@ def run_batch_command(args) -> int:
         sys.stdout.write(f"{summary.n_sets} sets: {summary.n_computed} computed, {summary.n_skipped} already done; "
                          f"{summary.n_failed} failed, {summary.n_unreliable} unreliable; {summary.wall_s:.1f} s\n"
                          f"wrote {args.out}/results.parquet, {args.out}/results.csv\n")
-    for row in summary.rows:
-        if row["status"] != "ok" and not args.quiet:
-            sys.stderr.write(f"retinalib: set {row['set_id']} failed: {row['error']}\n")
+    failed = [row for row in summary.rows if row["status"] != "ok"]
+    for row in failed[:MAX_FAILURES_SHOWN]:  # errors are shown even with --quiet
+        sys.stderr.write(f"retinalib: set {row['set_id']} failed: {row['error']}\n")
+    if len(failed) > MAX_FAILURES_SHOWN:
+        sys.stderr.write(f"retinalib: ... and {len(failed) - MAX_FAILURES_SHOWN} more failed sets (see the error "
+                         f"column of {args.out}/results.csv)\n")
     return EXIT_UNRELIABLE if summary.n_failed or summary.n_unreliable else 0

@@ -1,0 +1,200 @@
+"""The cohort batch (issue #16) on a real Dask LocalCluster of 2 worker processes.
+
+One cluster serves the module. Acceptance: rows equal to the serial loop, row for row; a corrupt
+set is an error row; a rerun does no work; an interrupted batch resumes with every row once;
+bad input (empty SETS_DIR, a set with missing files, an unreachable scheduler, an --out that is
+a file) is a clear one-line error.
+"""
+
+import json
+import os
+import shutil
+import signal
+import socket
+import threading
+import time
+
+import pytest
+
+from retinalib import batch
+from retinalib.cli import main
+from retinalib.synthetic.cohort import write_cohort
+
+N_EYES = 6
+
+
+@pytest.fixture(scope="module")
+def client():
+    with batch.dask_client(n_workers=2, dashboard=False) as c:
+        yield c
+
+
+@pytest.fixture(scope="module")
+def cohort(tmp_path_factory):
+    """Six synthetic eyes, a corrupt set (bad number in the CSV) and a set without its sidecar."""
+    root = tmp_path_factory.mktemp("cohort")
+    write_cohort(root, N_EYES, seed=7)
+    bad = root / "eye_corrupt"
+    shutil.copytree(root / "eye_0000", bad)
+    text = (bad / "correspondences.csv").read_text().splitlines()
+    text[3] = text[3].rsplit(",", 1)[0] + ",12.5.3"
+    (bad / "correspondences.csv").write_text("\n".join(text) + "\n")
+    lonely = root / "eye_nosidecar"
+    lonely.mkdir()
+    shutil.copy(root / "eye_0001" / "correspondences.csv", lonely)
+    return root
+
+
+def _same(a: dict, b: dict) -> bool:
+    return {k: v for k, v in a.items() if k != "runtime_s"} == {k: v for k, v in b.items() if k != "runtime_s"}
+
+
+@pytest.fixture(scope="module")
+def first_run(cohort, client, tmp_path_factory):
+    out = tmp_path_factory.mktemp("results")
+    return out, batch.run_batch(cohort, out, client=client)
+
+
+def test_batch_equals_serial_loop_row_for_row(cohort, first_run):
+    out, summary = first_run
+    serial = batch.serial_rows(cohort)
+    table = batch.read_table(out)
+    assert [r["set_id"] for r in table] == sorted(p.name for p in cohort.iterdir() if p.is_dir())
+    assert len(table) == len(serial) == N_EYES + 2
+    for got, want in zip(table, serial, strict=True):
+        assert _same(got, want), (got, want)
+    assert summary.n_computed == N_EYES + 2 and summary.n_failed == 2
+    ok = [r for r in table if r["status"] == "ok"]
+    assert len(ok) >= N_EYES - 1  # the cohort's own geometry may defeat one eye; what fails is reported
+    assert all(r["length_unit"] == "mm" and 8 < r["radius"] < 16 for r in ok)  # the sidecar's metric scale
+
+
+def test_corrupt_and_incomplete_sets_are_error_rows(first_run):
+    out, _ = first_run
+    rows = {r["set_id"]: r for r in batch.read_table(out)}
+    corrupt, lonely = rows["eye_corrupt"], rows["eye_nosidecar"]
+    assert corrupt["status"] == "error" and "eye_corrupt" in corrupt["error"] and "12.5.3" in corrupt["error"]
+    assert lonely["status"] == "error" and "no sidecar correspondences.json" in lonely["error"]
+    assert corrupt["curvature_deg"] is None and corrupt["reliable"] is None
+    csv_lines = (out / batch.TABLE_CSV).read_text().splitlines()
+    assert csv_lines[0].split(",") == list(batch.COLUMN_NAMES) and len(csv_lines) == N_EYES + 3
+
+
+def test_command_and_batch_give_the_same_answer(cohort, first_run, tmp_path):
+    out, _ = first_run
+    row = next(r for r in batch.read_table(out) if r["set_id"] == "eye_0002")
+    assert main(["curvature", str(cohort / "eye_0002" / "correspondences.csv"), "--out", str(tmp_path / "r"),
+                 "--quiet"]) in (0, 3)
+    result = json.loads((tmp_path / "r" / "result.json").read_text())
+    assert result["curvature_deg"]["largest_chord"] == row["curvature_deg"]
+    assert result["radius_mm"] == row["radius"] and result["reliable"] == row["reliable"]
+
+
+def test_rerun_does_no_work(cohort, first_run):
+    out, _ = first_run
+    journal = (out / batch.JOURNAL).read_text()
+    # an unreachable scheduler: a rerun that tried to compute anything would fail
+    summary = batch.run_batch(cohort, out, scheduler=f"tcp://127.0.0.1:{_free_port()}")
+    assert summary.n_computed == 0 and summary.n_skipped == N_EYES + 2
+    assert (out / batch.JOURNAL).read_text() == journal
+
+
+def test_retry_failed_recomputes_only_the_failed(cohort, first_run, client):
+    out, _ = first_run
+    summary = batch.run_batch(cohort, out, client=client, retry_failed=True)
+    assert summary.n_computed == 2 + sum(r["status"] != "ok" for r in summary.rows
+                                         if r["set_id"] not in ("eye_corrupt", "eye_nosidecar"))
+    assert len(batch.read_table(out)) == N_EYES + 2
+
+
+def test_changed_inputs_and_torn_journal_line_are_recomputed(cohort, first_run, client, tmp_path):
+    out = tmp_path / "results"
+    shutil.copytree(first_run[0], out)
+    with open(out / batch.JOURNAL, "a") as f:
+        f.write('{"set_id": "eye_00')  # a crash while appending
+    sets = tmp_path / "sets"
+    shutil.copytree(cohort, sets)
+    sidecar = json.loads((sets / "eye_0003" / "correspondences.json").read_text())
+    sidecar["baseline_mm"] *= 2
+    (sets / "eye_0003" / "correspondences.json").write_text(json.dumps(sidecar))
+    summary = batch.run_batch(sets, out, client=client)
+    assert summary.n_computed == 1
+    rows = {r["set_id"]: r for r in batch.read_table(out)}
+    before = {r["set_id"]: r for r in batch.read_table(first_run[0])}
+    if rows["eye_0003"]["status"] == "ok":
+        assert rows["eye_0003"]["radius"] == pytest.approx(2 * before["eye_0003"]["radius"], rel=1e-6)
+    assert len(rows) == N_EYES + 2 and batch.read_journal(out).keys() == {(k, batch.DEFAULT_METHOD) for k in rows}
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_interrupted_batch_resumes_with_every_row_once(tmp_path, client, capsys):
+    """Ctrl-C (a real SIGINT) during ``retinalib batch --scheduler`` on the module's cluster, then a rerun."""
+    sets, out = tmp_path / "sets", tmp_path / "out"
+    write_cohort(sets, 30, seed=11)
+
+    def interrupt_after_two_rows():
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            journal = out / batch.JOURNAL
+            if journal.exists() and 2 <= journal.read_text().count("\n") < 20:
+                os.kill(os.getpid(), signal.SIGINT)
+                return
+            time.sleep(0.01)
+
+    watcher = threading.Thread(target=interrupt_after_two_rows, daemon=True)
+    watcher.start()
+    code, err = _command(["batch", str(sets), "--out", str(out), "--scheduler", client.scheduler.address], capsys)
+    watcher.join()
+    assert code == 130 and "interrupted" in err[-1] and "every finished row is kept" in err[-1]
+    kept = batch.read_journal(out)
+    assert 2 <= len(kept) < 30
+    assert {r["set_id"] for r in batch.read_table(out)} == {k for k, _ in kept}  # the table holds every finished row
+    summary = batch.run_batch(sets, out, client=client)
+    assert summary.n_computed == 30 - len(kept)
+    table = batch.read_table(out)
+    assert [r["set_id"] for r in table] == [f"eye_{i:04d}" for i in range(30)]
+    assert (out / batch.JOURNAL).read_text().count("\n") == 30
+
+
+def _command(argv, capsys):
+    code = main(argv)
+    captured = capsys.readouterr()
+    return code, captured.err.strip().splitlines()
+
+
+def test_bad_input_is_a_one_line_error(tmp_path, capsys, cohort):
+    (tmp_path / "empty").mkdir()
+    code, err = _command(["batch", str(tmp_path / "empty"), "--out", str(tmp_path / "o")], capsys)
+    assert code == 2 and len(err) == 1 and "no set folders" in err[0]
+    (tmp_path / "afile").write_text("x")
+    code, err = _command(["batch", str(cohort), "--out", str(tmp_path / "afile")], capsys)
+    assert code == 2 and len(err) == 1 and "not a folder" in err[0]
+    t0 = time.perf_counter()
+    code, err = _command(["batch", str(cohort), "--out", str(tmp_path / "o"), "--scheduler",
+                          f"tcp://127.0.0.1:{_free_port()}"], capsys)
+    assert code == 2 and len(err) == 1 and "--scheduler" in err[0] and "cannot connect" in err[0]
+    assert time.perf_counter() - t0 < batch.CONNECT_TIMEOUT_S + 5
+    assert not (tmp_path / "o").exists()
+    code, err = _command(["batch", str(cohort), "--out", str(tmp_path / "o"), "--scheduler", "tcp://x:1",
+                          "--workers", "2"], capsys)
+    assert code == 2 and "--workers" in err[0]
+
+
+def test_a_set_with_missing_files_is_named(tmp_path, capsys):
+    sets = tmp_path / "sets"
+    (sets / "eye_a").mkdir(parents=True)
+    for name in ("F1A.png", "F1B.png", "F2A.png"):
+        (sets / "eye_a" / name).write_bytes(b"not really")
+    (sets / "eye_b").mkdir()
+    (sets / "eye_b" / "notes.txt").write_text("nothing here")
+    code, err = _command(["batch", str(sets), "--out", str(tmp_path / "o"), "--quiet"], capsys)
+    assert code == 3
+    assert any("eye_a" in line and "missing F2B, calib.json" in line for line in err)
+    assert any("eye_b" in line and "no correspondences.csv" in line for line in err)
+    rows = batch.read_table(tmp_path / "o")
+    assert [r["status"] for r in rows] == ["error", "error"]
