@@ -231,6 +231,21 @@ def sort_rows(rows) -> list[dict]:
     return sorted(rows, key=lambda r: (r["set_id"], r["method"]))
 
 
+#: Why a set failed or was flagged: (words of its error or warning, short reason); the first match wins.
+REASONS = (("shares only", "too few points shared with the other images"),
+           ("did not converge", "no convergence"), ("near 180", "curvature near 0 or 180 deg"),
+           ("near 0", "curvature near 0 or 180 deg"), ("two starts", "competing minima"),
+           ("residuals", "structure left in the residuals"), ("interval", "interval too wide"),
+           ("centre lies beyond", "sphere centre on the wrong side"))
+
+
+def reasons(row: dict) -> list[str]:
+    """Short reasons of a failed or unreliable row (:data:`REASONS`; ``other`` when none matches), else []."""
+    texts = [row["error"]] if row["status"] != "ok" else (row["warnings"] if row["reliable"] is False else [])
+    found = [next((why for words, why in REASONS if words in text), "other") for text in texts if text]
+    return list(dict.fromkeys(found))
+
+
 # ---------------------------------------------------------------- the journal and the table
 
 

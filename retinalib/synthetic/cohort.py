@@ -262,3 +262,29 @@ def write_cohort(out_dir, n_eyes: int, seed: int = 0, config: CohortConfig | Non
 def read_truth(set_dir) -> dict:
     """Return a written set's ``truth.json``."""
     return json.loads((Path(set_dir) / "truth.json").read_text(encoding="utf-8"))
+
+
+def with_truth(sets_dir, rows) -> list[dict]:
+    """Join results-table rows with their sets' truth: one flat dict per row (``true_*`` and the eye's shape)."""
+    out = []
+    for row in rows:
+        t = read_truth(Path(sets_dir) / row["set_id"])
+        out.append({**row, "true_curvature_deg": t.get("true_curvature_deg"), "true_radius_mm": t.get("true_radius_mm"),
+                    "axial_length_mm": t["axial_length_mm"], "shape": t["shape"], "noise_px": t["noise_px"],
+                    "distorted": any(t["distortion_brown_k1_k2_p1_p2"])})
+    return out
+
+
+def agreement(estimated, true) -> dict:
+    """Bland-Altman agreement of ``estimated`` with ``true``: bias, SD of the differences, 95 % limits.
+
+    >>> agreement([1.0, 2.0, 3.0], [1.0, 1.0, 1.0])["bias"]
+    1.0
+    """
+    d = np.asarray(estimated, float) - np.asarray(true, float)
+    if d.size < 2:
+        raise InputError(f"agreement needs at least 2 pairs, got {d.size}")
+    sd = float(np.std(d, ddof=1))
+    bias = float(np.mean(d))
+    return {"n": int(d.size), "bias": bias, "sd": sd, "lower_limit": bias - 1.96 * sd, "upper_limit": bias + 1.96 * sd,
+            "median_abs": float(np.median(np.abs(d)))}

@@ -1,0 +1,127 @@
+"""Benchmark: the cohort batch on a 2-worker Dask LocalCluster against the serial loop over the same sets (#16).
+
+Writes ``reports/benchmarks/batch.json``. The sets are ``--sets`` (default 200) eyes of the
+synthetic cohort (``retinalib.synthetic.cohort``, seed 0, its default ranges: 40-120 points,
+persp-caba-ldu, the default method), written once to a temporary folder.
+
+Threads: this process and every worker run with one numba / BLAS / OpenMP thread
+(``NUMBA_NUM_THREADS`` etc. set to 1 here before numpy is imported, and by
+``retinalib.batch.WORKER_ENVIRONMENT`` in the workers), and each worker has one task thread;
+2 workers on 2 cores therefore never oversubscribe, and the serial loop is one core's work.
+
+Timed, median of ``--repeats`` runs of each, run alternately (serial, then batch) so that
+a change of the machine's load hits both:
+
+* serial: :func:`retinalib.batch.process_set` over the sets in this process (warmed up by one
+  untimed set: numba's cached kernels loaded);
+* batch: :func:`retinalib.batch.run_batch` into a fresh results folder on a LocalCluster started
+  once (its start and the workers' warm-up are timed apart and reported): discovery, hashing,
+  the tasks, the journal (an fsync per row) and the Parquet / CSV table.
+
+Reported: sets per second of each, their ratio (target >= 1.7 on 2 cores) and the engine's
+overhead per set, ``(workers x batch wall time - sum of the sets' own run times) / sets``
+(target < 50 ms): the worker time the batch spends on anything but computing sets (scheduling,
+transfers, idle workers at the tail, the main process's bookkeeping). Also the round trip of
+no-op tasks on the same cluster, and the end-to-end rate counting the cluster's start.
+
+Usage: ``python benchmarks/batch.py [--sets 200] [--repeats 3] [--workers 2]``.
+"""
+
+from __future__ import annotations
+
+import os
+
+for _name in ("NUMBA_NUM_THREADS", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ[_name] = "1"  # before numpy and numba load: one thread, like each worker
+
+import argparse  # noqa: E402
+import statistics  # noqa: E402
+import sys  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+from retinalib import __version__  # noqa: E402
+from retinalib import batch  # noqa: E402
+from retinalib.io import write_json  # noqa: E402
+from retinalib.synthetic.cohort import write_cohort  # noqa: E402
+
+SEED = 0
+TARGET_RATIO = 1.7
+TARGET_OVERHEAD_S = 0.05
+
+
+def _noop(i):
+    return i
+
+
+def _warm(folder):
+    return batch.process_set(folder)["runtime_s"]
+
+
+def run(n_sets: int, repeats: int, n_workers: int) -> dict:
+    with tempfile.TemporaryDirectory(prefix="retinalib-batch-bench-") as tmp:
+        sets = Path(tmp) / "sets"
+        write_cohort(sets, n_sets, seed=SEED)
+        folders = [s.folder for s in batch.discover_sets(sets)]
+        batch.process_set(folders[0])  # numba's cached kernels loaded in this process
+        t0 = time.perf_counter()
+        with batch.dask_client(n_workers=n_workers, dashboard=False) as client:
+            start_s = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            client.run(_warm, str(folders[0]))  # the same warm-up in every worker
+            warm_s = time.perf_counter() - t0
+            serial_s, batch_s, overhead_s, compute_s, n_failed = [], [], [], [], 0
+            for r in range(repeats):
+                t0 = time.perf_counter()
+                for folder in folders:
+                    batch.process_set(folder)
+                serial_s.append(time.perf_counter() - t0)
+                t0 = time.perf_counter()
+                summary = batch.run_batch(sets, Path(tmp) / f"out{r}", client=client)
+                batch_s.append(time.perf_counter() - t0)
+                busy = sum(row["runtime_s"] for row in summary.rows)
+                compute_s.append(busy)
+                overhead_s.append((n_workers * batch_s[-1] - busy) / n_sets)
+                n_failed = summary.n_failed
+            t0 = time.perf_counter()
+            client.gather(client.map(_noop, range(n_sets), pure=False))
+            noop_s = time.perf_counter() - t0
+    serial, parallel = statistics.median(serial_s), statistics.median(batch_s)
+    return {
+        "benchmark": f"cohort batch: {n_sets} synthetic sets, serial loop vs {n_workers}-worker Dask LocalCluster",
+        "retinalib_version": __version__,
+        "sets": n_sets, "repeats": repeats, "workers": n_workers, "cores": batch.default_workers(),
+        "method": batch.DEFAULT_METHOD, "cohort": {"seed": SEED, "points_per_set": "40-120 (cohort default)"},
+        "threads": "1 numba / BLAS / OpenMP thread in this process and in each worker; 1 task thread per worker",
+        "serial": {"median_s": serial, "runs_s": serial_s, "sets_per_s": n_sets / serial},
+        "batch": {"median_s": parallel, "runs_s": batch_s, "sets_per_s": n_sets / parallel,
+                  "sum_of_set_runtimes_s": compute_s, "failed_sets": n_failed},
+        "ratio_batch_to_serial": serial / parallel,
+        "overhead_per_set_s": statistics.median(overhead_s),
+        "overhead_per_set_runs_s": overhead_s,
+        "cluster_start_s": start_s, "worker_warmup_s": warm_s,
+        "end_to_end_sets_per_s": n_sets / (start_s + warm_s + parallel),
+        "noop_task_round_trip_s": noop_s / n_sets,
+        "targets": {"ratio_at_least": TARGET_RATIO, "overhead_per_set_below_s": TARGET_OVERHEAD_S},
+        "targets_met": {"ratio": serial / parallel >= TARGET_RATIO,
+                        "overhead": statistics.median(overhead_s) < TARGET_OVERHEAD_S},
+    }
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sets", type=int, default=200)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--out", default="reports/benchmarks/batch.json")
+    args = parser.parse_args(argv)
+    result = run(args.sets, args.repeats, args.workers)
+    print(f"serial {result['serial']['sets_per_s']:.2f} sets/s, batch {result['batch']['sets_per_s']:.2f} sets/s: "
+          f"x{result['ratio_batch_to_serial']:.2f}; overhead {1000 * result['overhead_per_set_s']:.1f} ms per set")
+    print(f"wrote {write_json(args.out, result)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
