@@ -24,7 +24,16 @@ overhead per set, ``(workers x batch wall time - sum of the sets' own run times)
 transfers, idle workers at the tail, the main process's bookkeeping). Also the round trip of
 no-op tasks on the same cluster, and the end-to-end rate counting the cluster's start.
 
-Usage: ``python benchmarks/batch.py [--sets 200] [--repeats 3] [--workers 2]``.
+The 2 cores may be shared (a busy machine makes wall-clock ratios noisy), so CPU seconds are
+recorded too (``time.process_time`` here, ``getrusage`` in each worker): the batch's extra CPU
+per set over the serial loop (``cpu_overhead_per_set_s``) and the ratio two idle cores would
+allow (``ratio_bound_on_idle_cores``: twice the serial CPU over all the batch's CPU), with the
+1-minute load average before and after.
+
+A repeat is not started when it would end past ``--budget-s`` (default 70 s: the main job
+gives the benchmark 75 s); the JSON says how many ran (``repeats``) of those asked.
+
+Usage: ``python benchmarks/batch.py [--sets 200] [--repeats 3] [--workers 2] [--budget-s 70]``.
 """
 
 from __future__ import annotations
@@ -35,6 +44,7 @@ for _name in ("NUMBA_NUM_THREADS", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "M
     os.environ[_name] = "1"  # before numpy and numba load: one thread, like each worker
 
 import argparse  # noqa: E402
+import resource  # noqa: E402
 import statistics  # noqa: E402
 import sys  # noqa: E402
 import tempfile  # noqa: E402
@@ -59,7 +69,37 @@ def _warm(folder):
     return batch.process_set(folder)["runtime_s"]
 
 
-def run(n_sets: int, repeats: int, n_workers: int) -> dict:
+def _cpu_s() -> float:
+    """CPU seconds (user + system, all threads) of the calling process."""
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    return usage.ru_utime + usage.ru_stime
+
+
+def _workers_cpu_s(client) -> float:
+    return sum(client.run(_cpu_s).values())
+
+
+def _one_pair(client, sets: Path, folders, out: Path, n_workers: int) -> dict:
+    """One serial loop, then one batch: wall and CPU seconds of each, and the batch's overhead per set."""
+    wall0, cpu0 = time.perf_counter(), time.process_time()
+    for folder in folders:
+        batch.process_set(folder)
+    serial_wall, serial_cpu = time.perf_counter() - wall0, time.process_time() - cpu0
+    workers0 = _workers_cpu_s(client)
+    wall0, cpu0 = time.perf_counter(), time.process_time()
+    summary = batch.run_batch(sets, out, client=client)
+    batch_wall, main_cpu = time.perf_counter() - wall0, time.process_time() - cpu0
+    workers_cpu = _workers_cpu_s(client) - workers0
+    busy = sum(row["runtime_s"] for row in summary.rows)
+    n = len(folders)
+    return {"serial_s": serial_wall, "batch_s": batch_wall, "serial_cpu_s": serial_cpu,
+            "batch_cpu_s": workers_cpu + main_cpu, "batch_main_process_cpu_s": main_cpu,
+            "sum_of_set_runtimes_s": busy, "overhead_per_set_s": (n_workers * batch_wall - busy) / n,
+            "cpu_overhead_per_set_s": (workers_cpu + main_cpu - serial_cpu) / n, "failed_sets": summary.n_failed}
+
+
+def run(n_sets: int, repeats: int, n_workers: int, budget_s: float) -> dict:
+    started, load_before = time.perf_counter(), os.getloadavg()
     with tempfile.TemporaryDirectory(prefix="retinalib-batch-bench-") as tmp:
         sets = Path(tmp) / "sets"
         write_cohort(sets, n_sets, seed=SEED)
@@ -71,41 +111,38 @@ def run(n_sets: int, repeats: int, n_workers: int) -> dict:
             t0 = time.perf_counter()
             client.run(_warm, str(folders[0]))  # the same warm-up in every worker
             warm_s = time.perf_counter() - t0
-            serial_s, batch_s, overhead_s, compute_s, n_failed = [], [], [], [], 0
+            pairs = []
             for r in range(repeats):
-                t0 = time.perf_counter()
-                for folder in folders:
-                    batch.process_set(folder)
-                serial_s.append(time.perf_counter() - t0)
-                t0 = time.perf_counter()
-                summary = batch.run_batch(sets, Path(tmp) / f"out{r}", client=client)
-                batch_s.append(time.perf_counter() - t0)
-                busy = sum(row["runtime_s"] for row in summary.rows)
-                compute_s.append(busy)
-                overhead_s.append((n_workers * batch_s[-1] - busy) / n_sets)
-                n_failed = summary.n_failed
+                if pairs and time.perf_counter() - started + pairs[-1]["serial_s"] + pairs[-1]["batch_s"] > budget_s:
+                    break  # another pair would overrun the main job's budget: fewer repeats, said in the JSON
+                pairs.append(_one_pair(client, sets, folders, Path(tmp) / f"out{r}", n_workers))
             t0 = time.perf_counter()
             client.gather(client.map(_noop, range(n_sets), pure=False))
             noop_s = time.perf_counter() - t0
-    serial, parallel = statistics.median(serial_s), statistics.median(batch_s)
+    med = {k: statistics.median(p[k] for p in pairs) for k in pairs[0]}
+    ratio, overhead = med["serial_s"] / med["batch_s"], med["overhead_per_set_s"]
     return {
         "benchmark": f"cohort batch: {n_sets} synthetic sets, serial loop vs {n_workers}-worker Dask LocalCluster",
         "retinalib_version": __version__,
-        "sets": n_sets, "repeats": repeats, "workers": n_workers, "cores": batch.default_workers(),
-        "method": batch.DEFAULT_METHOD, "cohort": {"seed": SEED, "points_per_set": "40-120 (cohort default)"},
+        "sets": n_sets, "repeats": len(pairs), "repeats_asked": repeats, "budget_s": budget_s,
+        "workers": n_workers, "cores": batch.default_workers(), "method": batch.DEFAULT_METHOD,
+        "cohort": {"seed": SEED, "points_per_set": "40-120 (cohort default)", "failed_sets": pairs[0]["failed_sets"]},
         "threads": "1 numba / BLAS / OpenMP thread in this process and in each worker; 1 task thread per worker",
-        "serial": {"median_s": serial, "runs_s": serial_s, "sets_per_s": n_sets / serial},
-        "batch": {"median_s": parallel, "runs_s": batch_s, "sets_per_s": n_sets / parallel,
-                  "sum_of_set_runtimes_s": compute_s, "failed_sets": n_failed},
-        "ratio_batch_to_serial": serial / parallel,
-        "overhead_per_set_s": statistics.median(overhead_s),
-        "overhead_per_set_runs_s": overhead_s,
+        "load_average_1min": {"before": load_before[0], "after": os.getloadavg()[0]},
+        "serial": {"median_s": med["serial_s"], "sets_per_s": n_sets / med["serial_s"]},
+        "batch": {"median_s": med["batch_s"], "sets_per_s": n_sets / med["batch_s"]},
+        "ratio_batch_to_serial": ratio,
+        "overhead_per_set_s": overhead,
+        # CPU seconds do not depend on what else the machine runs: the batch's extra CPU per set, and the ratio
+        # two otherwise idle cores would allow (all its CPU work spread over them)
+        "cpu_overhead_per_set_s": med["cpu_overhead_per_set_s"],
+        "ratio_bound_on_idle_cores": n_workers * med["serial_cpu_s"] / med["batch_cpu_s"],
+        "runs": pairs,
         "cluster_start_s": start_s, "worker_warmup_s": warm_s,
-        "end_to_end_sets_per_s": n_sets / (start_s + warm_s + parallel),
+        "end_to_end_sets_per_s": n_sets / (start_s + warm_s + med["batch_s"]),
         "noop_task_round_trip_s": noop_s / n_sets,
         "targets": {"ratio_at_least": TARGET_RATIO, "overhead_per_set_below_s": TARGET_OVERHEAD_S},
-        "targets_met": {"ratio": serial / parallel >= TARGET_RATIO,
-                        "overhead": statistics.median(overhead_s) < TARGET_OVERHEAD_S},
+        "targets_met": {"ratio": ratio >= TARGET_RATIO, "overhead": overhead < TARGET_OVERHEAD_S},
     }
 
 
@@ -114,9 +151,11 @@ def main(argv=None) -> int:
     parser.add_argument("--sets", type=int, default=200)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--budget-s", type=float, default=70.0,
+                        help="no further repeat is started once it would end past this many seconds")
     parser.add_argument("--out", default="reports/benchmarks/batch.json")
     args = parser.parse_args(argv)
-    result = run(args.sets, args.repeats, args.workers)
+    result = run(args.sets, args.repeats, args.workers, args.budget_s)
     print(f"serial {result['serial']['sets_per_s']:.2f} sets/s, batch {result['batch']['sets_per_s']:.2f} sets/s: "
           f"x{result['ratio_batch_to_serial']:.2f}; overhead {1000 * result['overhead_per_set_s']:.1f} ms per set")
     print(f"wrote {write_json(args.out, result)}")

@@ -454,7 +454,11 @@ def plan(sets: list[SetInputs], done: dict, method: str, retry_failed: bool) -> 
     failed row with ``retry_failed``."""
     todo = []
     for inputs in sets:
-        sha256 = inputs.sha256()
+        try:
+            sha256 = inputs.sha256()
+        except OSError as exc:  # an unreadable set is an error row, not the end of the batch
+            inputs, sha256 = SetInputs(inputs.set_id, inputs.folder, "missing", (),
+                                       f"{inputs.folder}: cannot read the inputs ({exc})"), ""
         row = done.get((inputs.set_id, method))
         if row is None or row["inputs_sha256"] != sha256 or row["retinalib_version"] != __version__ \
                 or (row["status"] != "ok" and retry_failed):

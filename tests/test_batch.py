@@ -69,6 +69,12 @@ def test_batch_equals_serial_loop_row_for_row(cohort, first_run):
     assert all(r["length_unit"] == "mm" and 8 < r["radius"] < 16 for r in ok)  # the sidecar's metric scale
 
 
+def test_workers_run_one_thread_each(client):
+    env = client.run(lambda: {k: os.environ.get(k) for k in batch.WORKER_ENVIRONMENT})
+    assert len(env) == 2 and all(e == batch.WORKER_ENVIRONMENT for e in env.values())
+    assert all(n == 1 for n in client.nthreads().values())
+
+
 def test_corrupt_and_incomplete_sets_are_error_rows(first_run):
     out, _ = first_run
     rows = {r["set_id"]: r for r in batch.read_table(out)}
