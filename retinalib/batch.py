@@ -122,12 +122,14 @@ def classify_set(folder: Path) -> SetInputs:
                      f"{'/'.join(IMAGE_IDS)} images (+ {CALIBRATION_NAME})")
 
 
-def discover_sets(sets_dir) -> list[SetInputs]:
-    """Return the sets of ``sets_dir`` (every non-hidden subfolder), sorted by id; refuse an empty folder."""
+def discover_sets(sets_dir, exclude=()) -> list[SetInputs]:
+    """Return the sets of ``sets_dir`` (every non-hidden subfolder but ``exclude``), sorted by id; refuse none."""
     root = Path(sets_dir)
     if not root.is_dir():
         raise InputError(f"{root}: no such folder (SETS_DIR is a folder with one subfolder per set)")
-    folders = sorted(p for p in root.iterdir() if p.is_dir() and not p.name.startswith("."))
+    skip = {Path(os.path.abspath(p)) for p in exclude}
+    folders = sorted(p for p in root.iterdir() if p.is_dir() and not p.name.startswith(".")
+                     and Path(os.path.abspath(p)) not in skip)
     if not folders:
         raise InputError(f"{root}: no set folders in it (each set is a subfolder holding {CSV_NAME} + "
                          f"{SIDECAR_NAME}, or the four images + {CALIBRATION_NAME})")
@@ -481,8 +483,8 @@ def run_batch(sets_dir, out_dir, method: str | None = None, scheduler: str | Non
 
     t0 = time.perf_counter()
     method = method or DEFAULT_METHOD
-    sets = discover_sets(sets_dir)
     out = check_results_folder(out_dir)
+    sets = discover_sets(sets_dir, exclude=(out,))  # a results folder inside SETS_DIR is not a set
     done = read_journal(out)
     todo = plan(sets, done, method, retry_failed)
     local = [(s, h) for s, h in todo if s.kind == "missing"]

@@ -9,6 +9,7 @@ row is kept, and the table holds them). Registered into :mod:`retinalib.cli` by 
 
 from __future__ import annotations
 
+import argparse
 import signal
 import sys
 
@@ -20,6 +21,13 @@ EXIT_INTERRUPTED = 130
 MAX_FAILURES_SHOWN = 20
 
 
+EXIT_CODES_HELP = """exit codes:
+  0  every set has a reliable result
+  3  the table is written, but some sets failed (each named on stderr) or are flagged unreliable
+  2  bad input (an empty SETS_DIR, an --out that is a file, an unreachable scheduler): nothing written
+  130  interrupted (Ctrl-C): every finished row is kept and in the table; rerun to resume"""
+
+
 def add_parsers(sub, commands: dict) -> None:
     """Add ``batch`` to the command line's subparsers and its runner to ``commands``."""
     from retinalib.pipeline import PERSPECTIVE_PIPELINE_METHODS, PIPELINE_METHODS
@@ -29,9 +37,10 @@ def add_parsers(sub, commands: dict) -> None:
                                    "(the sidecar: image_size, focal_px, optionally baseline_mm + baseline_images), "
                                    "or F1A F1B F2A F2B images + calib.json. One row per set goes to "
                                    "RESULTS_DIR/results.parquet and results.csv; a rerun computes only new or changed "
-                                   "sets.")
+                                   "sets.",
+                       epilog=EXIT_CODES_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
     b.add_argument("sets", metavar="SETS_DIR", help="folder with one subfolder per set")
-    b.add_argument("--out", required=True, help="results folder (rows.jsonl journal, results.parquet, results.csv); "
+    b.add_argument("--out", required=True, metavar="RESULTS_DIR", help="results folder (rows.jsonl journal, results.parquet, results.csv); "
                                                 "an earlier run's rows there are kept and reused")
     b.add_argument("--scheduler", default=None, metavar="ADDRESS",
                    help="address of a running Dask scheduler (e.g. tcp://10.0.0.5:8786); default: start a "
@@ -48,8 +57,6 @@ def add_parsers(sub, commands: dict) -> None:
 
 
 def _workers(text: str) -> int:
-    import argparse
-
     if not text.isdigit() or not 1 <= int(text) <= 1024:
         raise argparse.ArgumentTypeError(f"expected a whole number of workers from 1 to 1024, got {text!r}")
     return int(text)

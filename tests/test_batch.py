@@ -96,6 +96,13 @@ def test_command_and_batch_give_the_same_answer(cohort, first_run, tmp_path):
     assert result["radius_mm"] == row["radius"] and result["reliable"] == row["reliable"]
 
 
+def test_results_folder_inside_the_sets_folder_is_not_a_set(tmp_path, client):
+    write_cohort(tmp_path, 2, seed=5)
+    summary = batch.run_batch(tmp_path, tmp_path / "results", client=client)
+    assert summary.n_sets == 2 and [r["set_id"] for r in summary.rows] == ["eye_0000", "eye_0001"]
+    assert batch.run_batch(tmp_path, tmp_path / "results", client=client).n_computed == 0
+
+
 def test_rerun_does_no_work(cohort, first_run):
     out, _ = first_run
     journal = (out / batch.JOURNAL).read_text()
