@@ -211,3 +211,16 @@ def test_a_set_with_missing_files_is_named(tmp_path, capsys):
     assert any("eye_b" in line and "no correspondences.csv" in line for line in err)
     rows = batch.read_table(tmp_path / "o")
     assert [r["status"] for r in rows] == ["error", "error"]
+
+
+def test_sidecar_metric_scale_is_checked(cohort, tmp_path, capsys):
+    set_dir = tmp_path / "eye"
+    shutil.copytree(cohort / "eye_0000", set_dir)
+    sidecar = json.loads((set_dir / "correspondences.json").read_text())
+    (set_dir / "correspondences.json").write_text(json.dumps({**sidecar, "baseline_mm": "2.4"}))
+    code, err = _command(["curvature", str(set_dir / "correspondences.csv"), "--out", str(tmp_path / "r")], capsys)
+    assert code == 2 and "correspondences.json: baseline_mm must be a length in mm" in err[-1]
+    row = batch.process_set(set_dir)
+    assert row["status"] == "error" and "baseline_mm must be a length in mm" in row["error"]
+    (set_dir / "correspondences.json").write_text(json.dumps({**sidecar, "baseline_images": ["F1A", "nope"]}))
+    assert "no image 'nope'" in batch.process_set(set_dir)["error"]
