@@ -224,3 +224,17 @@ def test_sidecar_metric_scale_is_checked(cohort, tmp_path, capsys):
     assert row["status"] == "error" and "baseline_mm must be a length in mm" in row["error"]
     (set_dir / "correspondences.json").write_text(json.dumps({**sidecar, "baseline_images": ["F1A", "nope"]}))
     assert "no image 'nope'" in batch.process_set(set_dir)["error"]
+
+
+def test_progress_counts_done_failed_unreliable_and_rate():
+    import io
+
+    stream = io.StringIO()
+    progress = batch.Progress(3, stream=stream)
+    for status, reliable in (("ok", True), ("error", None), ("ok", False)):
+        progress.update({"status": status, "reliable": reliable})
+    last = stream.getvalue().strip().splitlines()[-1]
+    assert "3/3 sets, 1 failed, 1 unreliable" in last and last.endswith("sets/s") and "[" + "#" * 20 + "]" in last
+    quiet = io.StringIO()
+    batch.Progress(1, quiet=True, stream=quiet).update({"status": "ok", "reliable": True})
+    assert quiet.getvalue() == ""
