@@ -419,6 +419,8 @@ def _sidecar_metric(args, sidecar_path: Path) -> None:
         value = data.get(key)
         if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float))):
             raise RetinalibError(f"{sidecar_path}: {key} must be a length in mm, got {value!r}")
+    if data.get("baseline_mm") is not None and data.get("camera_distance_mm") is not None:
+        raise RetinalibError(f"{sidecar_path}: give one metric scale, baseline_mm or camera_distance_mm, not both")
     images = data.get("baseline_images")
     if images is not None and not (isinstance(images, list) and len(images) == 2
                                    and all(isinstance(v, str) for v in images) and "baseline_mm" in data):

@@ -224,6 +224,8 @@ def test_sidecar_metric_scale_is_checked(cohort, tmp_path, capsys):
     assert row["status"] == "error" and "baseline_mm must be a length in mm" in row["error"]
     (set_dir / "correspondences.json").write_text(json.dumps({**sidecar, "baseline_images": ["F1A", "nope"]}))
     assert "no image 'nope'" in batch.process_set(set_dir)["error"]
+    (set_dir / "correspondences.json").write_text(json.dumps({**sidecar, "camera_distance_mm": 4.5}))
+    assert "not both" in batch.process_set(set_dir)["error"]
 
 
 def test_progress_counts_done_failed_unreliable_and_rate():
