@@ -198,12 +198,12 @@ def process_set(set_dir, method: str | None = None, sha256: str | None = None) -
     from retinalib import cli
 
     t0 = time.perf_counter()
-    inputs = classify_set(Path(set_dir))
     method = method or DEFAULT_METHOD
     try:
+        inputs = classify_set(Path(set_dir))
         sha256 = sha256 or inputs.sha256()
-    except OSError as exc:
-        return error_row(inputs.set_id, "", method, f"{inputs.folder}: cannot read the inputs ({exc})")
+    except OSError as exc:  # the folder vanished or cannot be read
+        return error_row(Path(set_dir).name, sha256 or "", method, f"{set_dir}: cannot read the inputs ({exc})")
     if inputs.kind == "missing":
         return error_row(inputs.set_id, sha256, method, inputs.problem, time.perf_counter() - t0)
     try:
@@ -213,7 +213,7 @@ def process_set(set_dir, method: str | None = None, sha256: str | None = None) -
             run = cli.curvature_from_csv if inputs.kind == "csv" else cli.curvature_from_images
             result = run(args)[0]
     except Exception as exc:  # noqa: BLE001 - a failed set is a row, never a crash of the batch
-        known = isinstance(exc, (ValueError, OSError))
+        known = isinstance(exc, (ValueError, OSError)) or type(exc).__module__.startswith("cv2")  # as the CLI
         text = str(exc).splitlines()[0] if str(exc) else ""
         message = text if known else f"internal error: {exc.__class__.__name__}: {text} " \
                                       f"({traceback.extract_tb(exc.__traceback__)[-1].name})"
