@@ -237,3 +237,18 @@ def test_notebook_06_sequence_fusion(quick_reports):
     assert all(r["filled_share"] >= r["measured_share"] for r in surfaces.values())  # the fill only adds depth
     for name in ("fig5_depth_error", "tracking_error", "fused_model", "house_frames", "surfaces", "novel_view"):
         assert (quick_reports / "figures" / nb / f"{name}.png").stat().st_size > 1000
+
+
+def test_notebook_07_cohort(quick_reports):
+    nb = "07_cohort"
+    agreement = {r["eyes"]: r for r in _table(quick_reports, nb, "agreement")}
+    reliable = agreement["reliable"]
+    # measured (quick: 8 eyes): bias -0.2 deg, median |error| 1.1 deg, every 95 % interval holds the truth
+    assert reliable["n"] >= 5
+    assert abs(reliable["bias"]) < 2.0 and reliable["median_abs"] < 2.5 and reliable["interval_coverage"] >= 0.75
+    assert agreement["all results"]["n"] >= reliable["n"]
+    assert _table(quick_reports, nb, "reasons")  # the table exists even when nothing failed
+    slopes = {r["quantity"]: r["slope_deg_per_mm"] for r in _table(quick_reports, nb, "size_trend")}
+    assert set(slopes) == {"true curvature", "estimated curvature"}
+    for name in ("agreement", "curvature_vs_axial_length"):
+        assert (quick_reports / "figures" / nb / f"{name}.png").stat().st_size > 1000
