@@ -109,3 +109,22 @@ def test_the_estimator_against_the_cohort_truth(written):
     assert sum(r["curvature_lo95_deg"] <= t["true_curvature_deg"] <= r["curvature_hi95_deg"] for r, t in good) \
         >= 0.8 * len(good)
     assert all(r["radius"] == pytest.approx(t["true_radius_mm"], rel=0.1) for r, t in good)  # mm: the sidecar's scale
+
+
+def test_a_second_field_linked_by_few_points_is_placed_by_its_pair(tmp_path, monkeypatch):
+    """Eye 94 of seed 2026: each stereo pair shares 26-33 points, but too few points seen three times link the
+    fields for PnP; the view is placed from its essential matrix with a placed view and the scale from the
+    points it shares (measured: 68.0 deg against the true 66.9 deg)."""
+    from retinalib.io import format_rows
+    from retinalib.sfm import initialization
+
+    eye = make_eye(94, seed=2026)
+    (tmp_path / "correspondences.csv").write_text(format_rows(["point_id", "image_id", "x", "y"], eye.rows))
+    (tmp_path / "correspondences.json").write_text(json.dumps(
+        {"image_size": list(eye.image_size), "focal_px": eye.focal_px, "baseline_mm": eye.baseline_mm,
+         "baseline_images": list(eye.baseline_images)}))
+    row = process_set(tmp_path)
+    assert row["status"] == "ok" and row["reliable"]
+    assert abs(row["curvature_deg"] - eye.truth["true_curvature_deg"]) < 3.0
+    monkeypatch.setattr(initialization, "register_by_pair", lambda *args: None)  # PnP alone
+    assert "shares only" in process_set(tmp_path)["error"]

@@ -8,11 +8,13 @@ textbook calibrated pipeline (Hartley and Zisserman, ch. 9-12 and 18):
    algorithm in RANSAC, OpenCV ``findEssentialMat``) and a relative pose (``recoverPose``,
    the cheirality test picks one of the four decompositions);
 2. the pair with the widest parallax (median angle between the two rays of its
-   triangulated points) is the reference: its first view is the world frame, its
-   baseline the unit of length;
+   triangulated points) from which every other view can be placed is the reference: its
+   first view is the world frame, its baseline the unit of length;
 3. the remaining views are added one at a time, the one seeing most triangulated points
-   first, by ``solvePnP`` (SQPnP, then Levenberg-Marquardt on the reprojection error),
-   and every point seen by two registered views is triangulated (linear, all views).
+   first, by ``solvePnP`` (SQPnP, then Levenberg-Marquardt on the reprojection error), or,
+   when it sees too few of them, by its essential matrix with a placed view and the scale
+   from the known points it sees; every point seen by two registered views is triangulated
+   (linear, all views).
 
 On ETDRS-like views the relative pose is close to the bas-relief ambiguity: depth
 relief and rotation trade off against each other, and under noise the reprojection error
@@ -188,8 +190,40 @@ def register_view(uv_i: np.ndarray, points: np.ndarray):
     return r, -r.T @ tvec[:, 0]
 
 
-def _register_remaining(uv, visible, rotations, centers, registered, names):
-    """Register every other view by PnP, most-seen first, triangulating as views are added."""
+def register_by_pair(uv, visible, rotations, centers, known_points, placed, i, focal_px):
+    """Place view ``i`` from its essential matrix with a placed view and the scale from a few known points.
+
+    For views that see too few triangulated points for PnP (a second field linked to the
+    first by only a handful of points seen three times): the placed view ``r`` sharing most
+    points with ``i`` gives the rotation and the baseline's direction (``x_i ~ R x_r + s t``),
+    and each known point ``X`` seen by ``i`` the scale, from ``u x (R R_r (X - C_r) + s t) = 0``
+    (least squares over the points). Returns ``(R_i, C_i)`` or ``None``.
+    """
+    shared = [(int((visible[r] & visible[i]).sum()), r) for r in placed]
+    count, r = max(shared)
+    sel = visible[i] & np.isfinite(known_points).all(axis=1)
+    if count < MIN_PAIR_POINTS or sel.sum() < 2:
+        return None
+    common = np.flatnonzero(visible[r] & visible[i])
+    pose = relative_pose(uv[r, common], uv[i, common], focal_px)
+    if pose is None:
+        return None
+    rot, t, _ = pose
+    rot_i = rot @ rotations[r]
+    p = (known_points[sel] - centers[r]) @ rot_i.T
+    u = np.column_stack([uv[i, sel], np.ones(int(sel.sum()))])
+    c_p, c_t = np.cross(u, p), np.cross(u, t)
+    scale = -float(np.sum(c_p * c_t) / np.sum(c_t * c_t))
+    if not np.isfinite(scale) or scale <= 0:
+        return None
+    return rot_i, centers[r] - scale * rot_i.T @ t
+
+
+def _register_remaining(uv, visible, rotations, centers, registered, names, focal_px):
+    """Register every other view by PnP, most-seen first, triangulating as views are added.
+
+    A view seeing too few triangulated points for PnP is placed by :func:`register_by_pair`.
+    """
     v = uv.shape[0]
     order = list(registered)
     pts = triangulate(uv, visible, rotations, centers, views=order)
@@ -197,13 +231,17 @@ def _register_remaining(uv, visible, rotations, centers, registered, names):
         known = np.isfinite(pts).all(axis=1)
         counts = [(int((visible[i] & known).sum()), i) for i in range(v) if i not in order]
         count, i = max(counts)
-        if count < MIN_PNP_POINTS:
-            raise InputError(f"image {names[i]} shares only {count} points with the images registered so far "
-                             f"(at least {MIN_PNP_POINTS} needed to place it)")
-        sel = visible[i] & known
-        pose = register_view(uv[i, sel], pts[sel])
-        if pose is None:
-            raise InputError(f"image {names[i]}: its pose cannot be found from its {count} points (PnP failed)")
+        if count >= MIN_PNP_POINTS:
+            sel = visible[i] & known
+            pose = register_view(uv[i, sel], pts[sel])
+            if pose is None:
+                raise InputError(f"image {names[i]}: its pose cannot be found from its {count} points (PnP failed)")
+        else:
+            pose = register_by_pair(uv, visible, rotations, centers, pts, order, i, focal_px)
+            if pose is None:
+                raise InputError(f"image {names[i]} shares only {count} points with the images registered so far "
+                                 f"(at least {MIN_PNP_POINTS} needed to place it, or {MIN_PAIR_POINTS} common points "
+                                 "with one of them and 2 known points for its scale)")
         rotations[i], centers[i] = pose
         order.append(i)
         pts = triangulate(uv, visible, rotations, centers, views=order)
@@ -234,14 +272,22 @@ def data_driven_start(uv: np.ndarray, visible: np.ndarray, focal_px: float, name
     if not scores:
         raise InputError("no pair of images shares enough points in a consistent two-view geometry "
                          f"(at least {MIN_PAIR_POINTS} common points and an essential matrix are needed)")
-    ref = max(scores, key=scores.get)
-    rotations, centers, _ = starts[ref]
-    pts, order = _register_remaining(uv, visible, rotations, centers, list(ref), names)
-    bad = ~np.isfinite(pts).all(axis=1)
-    if bad.any():
-        j = int(np.flatnonzero(bad)[0])
-        raise InputError(f"point {j} cannot be triangulated (seen in fewer than two placed images)")
-    return StartGeometry(rotations, centers, pts, ref, scores, order)
+    # widest parallax first; a pair whose few common points cannot place the other views (two
+    # views of different fields, say) gives way to the next one
+    first_error = None
+    for ref in sorted(scores, key=scores.get, reverse=True):
+        rotations, centers, _ = starts[ref]
+        try:
+            pts, order = _register_remaining(uv, visible, rotations, centers, list(ref), names, focal_px)
+            bad = ~np.isfinite(pts).all(axis=1)
+            if bad.any():
+                j = int(np.flatnonzero(bad)[0])
+                raise InputError(f"point {j} cannot be triangulated (seen in fewer than two placed images)")
+        except InputError as error:
+            first_error = first_error or error
+            continue
+        return StartGeometry(rotations, centers, pts, ref, scores, order)
+    raise first_error
 
 
 def relief_hypotheses(start: StartGeometry, uv, visible, factors=(0.5, 2.0, -1.0), names=None) -> list[StartGeometry]:
