@@ -163,6 +163,7 @@ N_POINTS = 300
 DISTANT_CAMERA_MM = 100.0
 DISTANT_FIELD_OF_VIEW_DEG = 12.0
 FIG8_VARIANCE_PX2 = 0.0
+WORKERS = 2  # processes running the sweep's scenes (the rows do not depend on it)
 QUICK = False
 
 # %%
@@ -180,7 +181,7 @@ from retinalib.sfm.distortion import PAPER_DISTORTION_K, distort_pixels
 from retinalib.sfm.factorization import affine_singular_value_ratio
 from retinalib.sfm.upgrade import FLATNESS_LIMIT
 from retinalib.studies import (COLLAPSED, PAPER_METHODS, collapse_summary, describe_curvature, evaluate,
-                               median_runtimes, noise_levels_px, prior_weight_sweep, sweep)
+                               median_runtimes, noise_levels_px, prior_weight_sweep, process_pool, sweep)
 from retinalib.synthetic.scene import (SceneConfig, affine_validity_ratio, distant_camera_config, field_relative_depth,
                                        make_scene)
 
@@ -281,14 +282,15 @@ save_figure(fig, NOTEBOOK, "fig6_surfaces", "Fig. 6: original points (grey) and 
 
 # %%
 all_rows = []
-for family, base in FAMILIES.items():
-    for distorted in (False, True):
-        config = dataclasses.replace(base, distortion_k=PAPER_DISTORTION_K if distorted else (0.0,) * 5)
-        rows = sweep(config, noise_px, seeds, methods=METHODS,
-                     progress=partial(tqdm, desc=f"{family} dist={distorted}"))
-        for r in rows:
-            r.update(family=family, distorted=distorted, variance_px2=r["noise_px"] ** 2)
-        all_rows += rows
+with process_pool(WORKERS) as pool:
+    for family, base in FAMILIES.items():
+        for distorted in (False, True):
+            config = dataclasses.replace(base, distortion_k=PAPER_DISTORTION_K if distorted else (0.0,) * 5)
+            rows = sweep(config, noise_px, seeds, methods=METHODS, pool=pool,
+                         progress=partial(tqdm, desc=f"{family} dist={distorted}"))
+            for r in rows:
+                r.update(family=family, distorted=distorted, variance_px2=r["noise_px"] ** 2)
+            all_rows += rows
 
 E1_FLOOR = 1e-6
 for family in FAMILIES:
@@ -481,7 +483,8 @@ bundle_s = {label: float(np.median([r["bundle_runtime_s"] for r in all_rows
 runtimes = [{"method": m, "paper_matlab_s": paper_s[m], "bundle_adjustment_s": bundle_s[m],
              "pipeline_s": pipeline_s[m], "speed_up_vs_paper": paper_s[m] / bundle_s[m]} for m in paper_s]
 save_table(runtimes, NOTEBOOK, "runtimes", f"Median run time (4 views x {N_POINTS} points, perspective {ARC_DEG:g}° "
-           "set) beside the paper's Matlab times", section="benchmarks")
+           f"set) beside the paper's Matlab times; timed in the sweep, {WORKERS} scenes at a time on this machine's "
+           "cores", section="benchmarks")
 for r in runtimes:
     print(f"{r['method']:12s} paper {r['paper_matlab_s']:5.1f} s   ours {r['bundle_adjustment_s'] * 1e3:7.1f} ms (BA), "
           f"{r['pipeline_s'] * 1e3:7.1f} ms (pipeline)")

@@ -76,20 +76,47 @@ def evaluate(scene, method: str, distortion_model=None, rho: float = DEFAULT_RHO
     }
 
 
+def _sweep_job(base: SceneConfig, noise: float, seed: int, methods, sphere_weight: float) -> list[dict]:
+    """One scene of :func:`sweep` (module level: it runs in worker processes too)."""
+    scene = make_scene(dataclasses.replace(base, noise_px=float(noise)), int(seed))
+    return [{"noise_px": float(noise), "seed": int(seed), "method": label,
+             **evaluate(scene, method, model, sphere_weight=sphere_weight)} for label, method, model in methods]
+
+
+def process_pool(workers: int):
+    """Return a context manager giving a pool of ``workers`` processes for :func:`sweep`, or ``None`` for 1.
+
+    The processes are spawned (a forked child of a process running numba's or BLAS's threads
+    can deadlock) and start in about a second each, so one pool should serve several sweeps.
+    """
+    import contextlib
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    from retinalib import validation as check
+
+    if check.positive_int(workers, "workers") == 1:
+        return contextlib.nullcontext(None)
+    return ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
+
+
 def sweep(base: SceneConfig, noise_levels_px, seeds, methods=DEFAULT_METHODS, sphere_weight: float = 0.0,
-          progress=None) -> list[dict]:
+          progress=None, pool=None) -> list[dict]:
     """Return one row per (noise level, seed, method): the scene parameters plus :func:`evaluate`'s metrics.
 
-    ``progress`` is an optional callable wrapping an iterable (e.g. ``tqdm.auto.tqdm``).
+    ``progress`` is an optional callable wrapping an iterable (e.g. ``tqdm.auto.tqdm``). With a
+    ``pool`` (:func:`process_pool`) the scenes run in its processes: every scene is made from
+    its own seed, so the rows are the same in the same order (their ``runtime`` fields are then
+    timed with the workers running side by side).
     """
     jobs = [(noise, seed) for noise in noise_levels_px for seed in seeds]
-    rows = []
-    for noise, seed in (progress(jobs) if progress else jobs):
-        scene = make_scene(dataclasses.replace(base, noise_px=float(noise)), int(seed))
-        for label, method, model in methods:
-            rows.append({"noise_px": float(noise), "seed": int(seed), "method": label,
-                         **evaluate(scene, method, model, sphere_weight=sphere_weight)})
-    return rows
+    wrap = progress or (lambda items: items)
+    if pool is None:
+        results = [_sweep_job(base, noise, seed, methods, sphere_weight) for noise, seed in wrap(jobs)]
+    else:
+        args = [(base, noise, seed, methods, sphere_weight) for noise, seed in jobs]
+        results = list(wrap(pool.map(_sweep_job, *zip(*args, strict=True))))
+    return [row for rows in results for row in rows]
 
 
 def summarise(rows, key: str = "e1") -> dict:

@@ -66,3 +66,17 @@ def test_prior_weight_sweep_uses_the_same_scenes_for_every_rho():
 def test_noise_levels_have_evenly_spaced_variances():
     levels = noise_levels_px(10.0, 11)
     assert np.allclose(np.square(levels), np.arange(11.0))
+
+
+def test_sweep_in_two_processes_gives_the_serial_rows():
+    from retinalib.studies import process_pool, sweep
+
+    base = SceneConfig(n_points=60)
+    serial = sweep(base, [0.5, 1.0], [0, 1])
+    with process_pool(2) as pool:
+        pooled = sweep(base, [0.5, 1.0], [0, 1], pool=pool)
+    assert len(pooled) == len(serial)
+    for a, b in zip(serial, pooled, strict=True):
+        for key, value in a.items():
+            if "runtime" not in key:  # timings differ; everything else is the same, NaN included
+                assert value == b[key] or (value != value and b[key] != b[key]), key
