@@ -102,19 +102,22 @@ def _check_cost(cost, name: str = "cost") -> np.ndarray:
 
 
 @njit(cache=True, parallel=True, fastmath=True)
-def _ncc_cost(lp, rp, mu_l, isd_l, mu_r, isd_r, radius, nd, out):  # pragma: no cover - compiled
-    """1 - NCC for every (y, x, d) from images padded by ``radius`` (and ``nd`` more on the left of ``rp``).
+def _ncc_cost(lp, rp, mu_l, isd_l, mu_r, isd_r, radius, nd, scale, half, out):  # pragma: no cover - compiled
+    """``(1 - NCC) * scale + half`` for every (y, x, d) from images padded by ``radius`` (``rp`` by ``nd`` more on the left).
 
-    Rows are split into blocks, one per task; a block keeps, per column and disparity, the
-    sums of L * R(x - d) over the window's rows (float64, updated by one row in and one out),
-    then runs a sum along the row, so each cost is O(1) whatever the window. The innermost
-    loops run over the disparity, so they vectorise and write ``out`` in its own order. The
-    images are centred on their mean so the correlation's small differences survive float32.
-    ``isd`` is 1/std, or 0 for a textureless window.
+    Rows are split into blocks, one per task (a single fork and join); a block keeps, per
+    column and disparity, the sums of L * R(x - d) over the window's rows (float64, updated
+    by one row in and one out), then runs a sum along the row, so each cost is O(1) whatever
+    the window. The innermost loops run over the disparity, so they vectorise and write
+    ``out`` in its own order. The images are centred on their mean so the correlation's small
+    differences survive float32. ``isd`` is 1/std, or 0 for a textureless window. ``out`` is
+    float32 (scale 1, half 0) or int16 (quantised: the store truncates ``+ half``); measured
+    with float32 running sums (refreshed every 16 rows against drift) it was no faster.
     """
     h, w = mu_l.shape
     wp = w + 2 * radius
     inv_n = 1.0 / (2 * radius + 1) ** 2
+    bad = np.float32(BAD_COST * scale + half)
     n_blocks = min(h, 16)
     for blk in prange(n_blocks):
         y0 = blk * h // n_blocks
@@ -138,23 +141,34 @@ def _ncc_cost(lp, rp, mu_l, isd_l, mu_r, isd_r, radius, nd, out):  # pragma: no 
                 for d in range(nd):
                     acc[d] += col[xp, d]
             for x in range(w):
-                m_l, i_l = mu_l[y, x], isd_l[y, x]
-                for d in range(nd):  # mu_r, isd_r are padded by nd zeros on the left: x - d < 0 is textureless
+                for d in range(nd):
                     acc[d] += col[x + 2 * radius, d]
-                    s = i_l * isd_r[y, x + nd - d]
-                    ncc = (acc[d] * inv_n - m_l * mu_r[y, x + nd - d]) * s
-                    c = 1.0 - min(max(ncc, -1.0), 1.0)
-                    out[y, x, d] = np.float32(c) if s > 0.0 else np.float32(BAD_COST)
+                m_l, i_l = mu_l[y, x], isd_l[y, x]
+                o = out[y, x]
+                if i_l > 0.0:
+                    for d in range(nd):  # mu_r, isd_r are padded by nd zeros on the left: x - d < 0 is textureless
+                        s = i_l * isd_r[y, x + nd - d]
+                        ncc = np.float32((acc[d] * inv_n - m_l * mu_r[y, x + nd - d]) * s)
+                        c = (np.float32(1.0) - min(max(ncc, np.float32(-1.0)), np.float32(1.0))) * scale + half
+                        o[d] = c if s > 0.0 else bad
+                else:
+                    o[:] = bad
+                for d in range(nd):
                     acc[d] -= col[x, d]
 
 
 def ncc_cost_volume(left, right, max_disparity: int, window: int = 7):
     """Return the cost volume ``1 - NCC`` (H, W, D) as float32, and the mask of textured left pixels.
 
-    Running sums over the window (numba) make the cost O(H W D) whatever the window.
-    Pixels with ``x - d < 0`` or a textureless window (std below :data:`MIN_TEXTURE_STD`)
-    get :data:`BAD_COST`. Image borders are reflected.
+    Direct window sums in float32 (numba, vectorised over the disparity) give each cost in
+    ``2 * window`` multiply-adds. Pixels with ``x - d < 0`` or a textureless window (std below
+    :data:`MIN_TEXTURE_STD`) get :data:`BAD_COST`. Image borders are reflected.
     """
+    return _ncc_volume(left, right, max_disparity, window, None)
+
+
+def _ncc_volume(left, right, max_disparity: int, window: int, scale):
+    """:func:`ncc_cost_volume` as float32 (``scale`` None) or as int16 ``round((1 - NCC) * scale)``."""
     left, right = _check_pair_shapes(left, right)
     if left.ndim != 2:
         raise InputError(f"left and right must be grey images (H, W), got shape {left.shape}")
@@ -183,8 +197,9 @@ def ncc_cost_volume(left, right, max_disparity: int, window: int = 7):
     # the right image also gets max_disparity replicated columns on the left: R(x - d) never leaves it
     rp = cv2.copyMakeBorder(gr, r, r, r + max_disparity, r, cv2.BORDER_REFLECT)
     mu_r, isd_r = (np.pad(a, ((0, 0), (max_disparity, 0))) for a in (mu_r, isd_r))
-    cost = np.empty((gl.shape[0], gl.shape[1], max_disparity), np.float32)
-    _ncc_cost(lp, rp, mu_l, isd_l, mu_r, isd_r, r, max_disparity, cost)
+    cost = np.empty((gl.shape[0], gl.shape[1], max_disparity), np.float32 if scale is None else np.int16)
+    _ncc_cost(lp, rp, mu_l, isd_l, mu_r, isd_r, r, max_disparity, np.float32(1.0 if scale is None else scale),
+              np.float32(0.0 if scale is None else 0.5), cost)
     return cost, textured_l
 
 
@@ -238,84 +253,193 @@ def dp_disparity(cost: np.ndarray, occlusion_cost: float = 0.4) -> np.ndarray:
     return _dp_scanlines(np.ascontiguousarray(cost, np.float32), np.float32(occlusion_cost))
 
 
-@njit(cache=True, inline="always", fastmath=True)
-def _path_step(prev, cost_here, out_here, cur, p1, p2):  # pragma: no cover - compiled
-    """One step of a semi-global path (Hirschmueller eq. 13): ``cur`` from the previous pixel's ``prev``."""
-    nd = prev.shape[0]
-    m = prev[0]
-    for d in range(1, nd):
-        m = min(m, prev[d])
-    if nd == 1:
-        cur[0] = cost_here[0]
-        out_here[0] += cur[0]
-        return
-    cur[0] = cost_here[0] + min(min(prev[0], prev[1] + p1), m + p2) - m
-    for d in range(1, nd - 1):
-        cur[d] = cost_here[d] + min(min(prev[d], min(prev[d - 1], prev[d + 1]) + p1), m + p2) - m
-    cur[nd - 1] = cost_here[nd - 1] + min(min(prev[nd - 1], prev[nd - 2] + p1), m + p2) - m
-    for d in range(nd):
-        out_here[d] += cur[d]
+#: Improved mode: int16 cost units per unit of ``1 - NCC`` (its range [0, 2] becomes 0..1023). The
+#: sum of eight paths stays below 8 * (1023 + P2) < 2**15.
+COST_SCALE = 511.5
 
 
-@njit(cache=True, inline="always")
-def _p2_along(guide, tau, p1, p2, y, x, y_prev, x_prev):  # pragma: no cover - compiled
-    """P2 for the step from (y_prev, x_prev) to (y, x): lowered across an intensity edge of ``guide``."""
-    if tau <= 0.0:
-        return p2
-    return max(p1, p2 / (np.float32(1.0) + abs(guide[y, x] - guide[y_prev, x_prev]) / tau))
+@njit(cache=True, parallel=True)
+def _p2_maps(guide, p1, p2, tau, half, out):  # pragma: no cover - compiled
+    """P2 for each step between neighbours (Hirschmueller's lowering across intensity edges), padded by 1.
 
-
-@njit(cache=True, parallel=True, fastmath=True)
-def _aggregate_rows(cost, out, p1, p2, guide, tau):  # pragma: no cover - compiled
-    """Set ``out`` to the sum of the two horizontal paths (left to right, right to left); rows are independent."""
-    h, w, nd = cost.shape
-    for y in prange(h):
-        out[y] = 0.0  # here rather than a separate pass: the row is about to be used
-        a = np.empty(nd, np.float32)
-        b = np.empty(nd, np.float32)
-        for step in (1, -1):
-            x = 0 if step == 1 else w - 1
-            for d in range(nd):
-                a[d] = cost[y, x, d]
-                out[y, x, d] += a[d]
-            for _ in range(w - 1):
-                x += step
-                _path_step(a, cost[y, x], out[y, x], b, p1, _p2_along(guide, tau, p1, p2, y, x, y, x - step))
-                a, b = b, a
+    ``out[k, y + 1, x + 1]`` belongs to the step between (y, x) and its neighbour above-left
+    (k = 2), above (1), above-right (3) or left (0): ``max(P1, P2 / (1 + |dI| / tau))``, or P2
+    where ``tau`` is 0 or the neighbour lies outside; ``+ half`` before an integer store rounds.
+    """
+    h, w = guide.shape
+    dys = (0, -1, -1, -1)
+    dxs = (-1, 0, -1, 1)
+    for k in prange(4):
+        out[k] = p2 + half
+        if tau <= 0.0:
+            continue
+        for y in range(h):
+            yq = y + dys[k]
+            if yq < 0:
+                continue
+            for x in range(w):
+                xq = x + dxs[k]
+                if 0 <= xq < w:
+                    g = np.float32(abs(guide[y, x] - guide[yq, xq]))
+                    out[k, y + 1, x + 1] = max(p1, p2 / (np.float32(1.0) + g / tau)) + half
 
 
 @njit(cache=True, parallel=True, fastmath=True)
-def _aggregate_columns(cost, out, p1, p2, diagonals, downward, guide, tau):  # pragma: no cover - compiled
-    """Add the vertical path (and the two diagonal ones) running down or up the image.
+def _sgm_sweeps(cost, p1, p2map, diagonals, bufs, mins, out):  # pragma: no cover - compiled
+    """Semi-global paths (Hirschmueller eq. 13) in two sweeps that run at once, one per thread.
 
-    Rows follow one another; within a row every column is independent, so the columns of
-    one row run in parallel. Each path keeps its previous row's costs.
+    ``out[0]`` gets the sum of the paths arriving from the left, above-left, above and
+    above-right (a sweep down the image, left to right), ``out[1]`` those from the right,
+    below-right, below and below-left (up, right to left); with ``diagonals`` False only the
+    horizontal and vertical ones. Each sweep visits every pixel once and computes all its
+    paths from the same cost vector, keeping only the previous row per path (``bufs``, padded
+    by one column on each side that stays 0: a path entering there starts from the pixel's
+    own cost, and by one disparity on each side holding a large value that no minimum takes).
+    ``mins`` keeps each buffered vector's minimum. Works alike on float32 and int16 volumes.
     """
     h, w, nd = cost.shape
-    slopes = np.array([0, -1, 1])
-    n_dir = 3 if diagonals else 1
-    prev = np.empty((n_dir, w, nd), np.float32)
-    cur = np.empty((n_dir, w, nd), np.float32)
-    y = 0 if downward else h - 1
-    for k in range(n_dir):
-        for x in range(w):
-            for d in range(nd):
-                prev[k, x, d] = cost[y, x, d]
-                out[y, x, d] += cost[y, x, d]
-    for _ in range(h - 1):
-        y += 1 if downward else -1
-        for x in prange(w):
-            for k in range(n_dir):
-                xs = x - slopes[k]  # the path arrives from column xs of the previous row
-                if 0 <= xs < w:
-                    y_prev = y - 1 if downward else y + 1
-                    _path_step(prev[k, xs], cost[y, x], out[y, x], cur[k, x], p1,
-                               _p2_along(guide, tau, p1, p2, y, x, y_prev, xs))
-                else:  # a diagonal path starts on the side border
+    for job in prange(2):
+        s = 1 if job == 0 else -1
+        k = 0 if job == 0 else 1  # the P2 map is indexed at the later pixel of each step in raster order
+        buf = bufs[job]
+        mn = mins[job]
+        o = out[job]
+        for i in range(h):
+            y = i if s == 1 else h - 1 - i
+            pr = i % 2  # rows 0-1: vertical, 2-3: diagonal from x - s, 4-5: diagonal from x + s
+            cu = 1 - pr
+            hp, hc = 6, 7  # rows 6-7: horizontal; row 8 stays 0 (a path's start)
+            mn[hp, 1] = 0
+            for j in range(w):
+                x = j if s == 1 else w - 1 - j
+                xi = x + 1
+                ph_row = buf[8, 1] if j == 0 else buf[hp, 1]
+                mh = mn[hp, 1] if j > 0 else mn[8, 1]
+                th = mh + p2map[0, y + 1, xi + k]
+                pv, mv, tv = buf[pr, xi], mn[pr, xi], mn[pr, xi] + p2map[1, y + 1 + k, xi]
+                cv, ch = buf[cu, xi], buf[hc, 1]
+                c = cost[y, x]
+                oo = o[y, x]
+                bh, bv = ph_row[0], pv[0]  # the large padding value: the start of each running minimum
+                if diagonals:
+                    pa, ma = buf[2 + pr, xi - s], mn[2 + pr, xi - s]
+                    pb, mb = buf[4 + pr, xi + s], mn[4 + pr, xi + s]
+                    ta = ma + p2map[2, y + 1 + k, xi + k]
+                    tb = mb + p2map[3, y + 1 + k, xi - k]
+                    ca, cb = buf[2 + cu, xi], buf[4 + cu, xi]
+                    ba, bb = bh, bh
+                    for d in range(1, nd + 1):
+                        cd = c[d - 1]
+                        lh = cd + min(min(ph_row[d], min(ph_row[d - 1], ph_row[d + 1]) + p1), th) - mh
+                        lv = cd + min(min(pv[d], min(pv[d - 1], pv[d + 1]) + p1), tv) - mv
+                        la = cd + min(min(pa[d], min(pa[d - 1], pa[d + 1]) + p1), ta) - ma
+                        lb = cd + min(min(pb[d], min(pb[d - 1], pb[d + 1]) + p1), tb) - mb
+                        ch[d] = lh
+                        cv[d] = lv
+                        ca[d] = la
+                        cb[d] = lb
+                        bh = min(bh, lh)
+                        bv = min(bv, lv)
+                        ba = min(ba, la)
+                        bb = min(bb, lb)
+                        oo[d - 1] = lh + lv + la + lb
+                    mn[2 + cu, xi] = ba
+                    mn[4 + cu, xi] = bb
+                else:
+                    for d in range(1, nd + 1):
+                        cd = c[d - 1]
+                        lh = cd + min(min(ph_row[d], min(ph_row[d - 1], ph_row[d + 1]) + p1), th) - mh
+                        lv = cd + min(min(pv[d], min(pv[d - 1], pv[d + 1]) + p1), tv) - mv
+                        ch[d] = lh
+                        cv[d] = lv
+                        bh = min(bh, lh)
+                        bv = min(bv, lv)
+                        oo[d - 1] = lh + lv
+                mn[cu, xi] = bv
+                mn[hc, 1] = bh
+                hp, hc = hc, hp
+
+
+@njit(cache=True, parallel=True)
+def _sum_wta_lr(parts, tolerance, wta, best_r, arg_r, disp):  # pragma: no cover - compiled
+    """Add ``parts[1]`` into ``parts[0]``; with ``wta`` also the winner-take-all and left-right check.
+
+    Per row: the left image's winner (first minimum over d), the right image's winner for
+    right pixel x - d (first minimum along that diagonal, kept while the left pixels pass),
+    and ``disp`` = the left winner, or -1 where the right winner differs by more than
+    ``tolerance`` (as :func:`left_right_check`). One task per block of rows.
+    """
+    _, h, w, nd = parts.shape
+    n_blocks = best_r.shape[0]
+    for blk in prange(n_blocks):
+        y0 = blk * h // n_blocks
+        y1 = (blk + 1) * h // n_blocks
+        br = best_r[blk]
+        ar = arg_r[blk]
+        for y in range(y0, y1):
+            if not wta:
+                for x in range(w):
+                    a, b = parts[0, y, x], parts[1, y, x]
                     for d in range(nd):
-                        cur[k, x, d] = cost[y, x, d]
-                        out[y, x, d] += cost[y, x, d]
-        prev, cur = cur, prev
+                        a[d] += b[d]
+                continue
+            big = br[0]
+            for x in range(w):
+                a, b = parts[0, y, x], parts[1, y, x]
+                m = a[0] + b[0]
+                for d in range(min(nd, x + 1)):  # left pixel x is right pixel x - d's candidate d
+                    v = a[d] + b[d]
+                    a[d] = v
+                    m = min(m, v)
+                    old = br[x - d + nd]
+                    better = v < old
+                    br[x - d + nd] = v if better else old
+                    ar[x - d + nd] = d if better else ar[x - d + nd]
+                for d in range(x + 1, nd):
+                    v = a[d] + b[d]
+                    a[d] = v
+                    m = min(m, v)
+                arg = 0
+                for d in range(nd):
+                    if a[d] == m:
+                        arg = d
+                        break
+                disp[y, x] = arg
+            for x in range(w):
+                d = disp[y, x]
+                if x - d < 0 or abs(ar[x - d + nd] - d) > tolerance:
+                    disp[y, x] = -1
+            for x in range(w + nd):
+                br[x] = big
+                ar[x] = 0
+
+
+def _sgm(cost: np.ndarray, p1, p2, directions: int, guide, edge_scale: float, lr_tolerance):
+    """Aggregated volume (the cost's dtype: float32 or int16) and, with ``lr_tolerance``, the checked disparity.
+
+    For int16 costs ``p1`` and ``p2`` must already be in cost units; the edge-lowered P2 is rounded.
+    """
+    h, w, nd = cost.shape
+    dtype = cost.dtype
+    half = 0.5 if dtype.kind == "i" else 0.0
+    big = np.iinfo(dtype).max // 2 if dtype.kind == "i" else 1e30  # finite: the kernels use fastmath
+    p2map = np.empty((4, h + 2, w + 2), dtype)
+    g = np.zeros((1, 1), np.float32) if guide is None else np.ascontiguousarray(guide, np.float32)
+    _p2_maps(g, np.float32(p1), np.float32(p2), np.float32(edge_scale if guide is not None else 0.0),
+             np.float32(half), p2map)
+    bufs = np.zeros((2, 9, w + 2, nd + 2), dtype)
+    bufs[..., 0] = bufs[..., -1] = big
+    mins = np.zeros((2, 9, w + 2), dtype)
+    parts = np.empty((2, h, w, nd), dtype)
+    p1_ = dtype.type(round(p1) if dtype.kind == "i" else p1)
+    _sgm_sweeps(cost, p1_, p2map, directions == 8, bufs, mins, parts)
+    n_blocks = min(h, 16)
+    best_r = np.full((n_blocks, w + nd), big, dtype)
+    arg_r = np.zeros((n_blocks, w + nd), np.int32)
+    disp = np.empty((h, w), np.int32)
+    _sum_wta_lr(parts, 0 if lr_tolerance is None else int(lr_tolerance), lr_tolerance is not None, best_r, arg_r,
+                disp)
+    return parts[0], (None if lr_tolerance is None else disp)
 
 
 def sgm_aggregate(cost: np.ndarray, p1: float = 0.1, p2: float = 0.4, directions: int = 8, guide=None,
@@ -338,15 +462,8 @@ def sgm_aggregate(cost: np.ndarray, p1: float = 0.1, p2: float = 0.4, directions
     edge_scale = check.non_negative_float(edge_scale, "edge_scale")
     if guide is not None:
         guide = check.finite_array(guide, "guide", shape=cost.shape[:2])
-    c = np.ascontiguousarray(cost, np.float32)
-    out = np.empty_like(c)  # _aggregate_rows sets it
-    p1_, p2_ = np.float32(p1), np.float32(p2)
-    g = np.zeros((1, 1), np.float32) if guide is None else np.ascontiguousarray(guide, np.float32)
-    tau = np.float32(edge_scale if guide is not None else 0.0)
-    _aggregate_rows(c, out, p1_, p2_, g, tau)
-    for downward in (True, False):
-        _aggregate_columns(c, out, p1_, p2_, directions == 8, downward, g, tau)
-    return out
+    agg, _ = _sgm(np.ascontiguousarray(cost, np.float32), p1, p2, directions, guide, edge_scale, None)
+    return agg
 
 
 @njit(cache=True, parallel=True)
@@ -393,6 +510,25 @@ def _winner_take_all(agg):  # pragma: no cover - compiled
     return out
 
 
+def _sgm_disparity(gl, gr, max_disparity: int, window: int, p1: float, p2: float, directions: int,
+                   edge_scale: float, lr_tolerance: int):
+    """Improved mode's integer stage: (aggregated volume, textured mask, left-right checked disparity).
+
+    The same as :func:`ncc_cost_volume`, :func:`sgm_aggregate` (guided by ``gl``),
+    :func:`_winner_take_all` and :func:`left_right_check`, on costs quantised to int16
+    (:data:`COST_SCALE`, P1 and P2 alike; the aggregated volume is in these units) where the
+    sum of the paths fits, float32 otherwise.
+    """
+    p1_q, p2_q = p1 * COST_SCALE, p2 * COST_SCALE
+    if directions * (BAD_COST * COST_SCALE + p2_q) + 1 < np.iinfo(np.int16).max // 2:
+        cost, textured = _ncc_volume(gl, gr, max_disparity, window, COST_SCALE)
+        agg, disp = _sgm(cost, p1_q, p2_q, directions, gl, edge_scale, lr_tolerance)
+    else:
+        cost, textured = ncc_cost_volume(gl, gr, max_disparity, window)
+        agg, disp = _sgm(cost, p1, p2, directions, gl, edge_scale, lr_tolerance)
+    return agg, textured, disp
+
+
 def integer_disparity(left, right, max_disparity: int, mode: str = "faithful", window: int | None = None,
                       occlusion_cost: float = 0.4, p1: float = 0.1, p2: float = 0.4, directions: int = 8,
                       fill_textureless: bool = True, p2_edge_grey: float = P2_EDGE_GREY, lr_tolerance: int = 1):
@@ -424,12 +560,12 @@ def integer_disparity(left, right, max_disparity: int, mode: str = "faithful", w
         raise InputError(f"directions must be 4 or 8, got {directions!r}")
     gl, gr = check_pair(left, right, max_disparity)
     _check_fits(gl.shape, max_disparity, window)
-    cost, textured = ncc_cost_volume(gl, gr, max_disparity, window)
     if mode == "faithful":
+        cost, textured = ncc_cost_volume(gl, gr, max_disparity, window)
         disp = dp_disparity(cost, occlusion_cost)
     else:
-        cost = sgm_aggregate(cost, p1, p2, directions, guide=gl, edge_scale=p2_edge_grey)
-        disp = left_right_check(cost, _winner_take_all(cost), lr_tolerance)
+        cost, textured, disp = _sgm_disparity(gl, gr, max_disparity, window, p1, p2, directions, p2_edge_grey,
+                                              lr_tolerance)
     if mode == "faithful" or not fill_textureless or not textured.any():
         disp[~textured] = -1  # (improved: the paths carry the neighbours' evidence into flat windows)
     if not np.any(disp >= 0):
