@@ -25,6 +25,7 @@ import warnings
 import cv2
 import numpy as np
 from numba import njit, prange
+from numba.extending import overload
 
 from retinalib import validation as check
 from retinalib.errors import InputError
@@ -284,6 +285,42 @@ def _p2_maps(guide, p1, p2, tau, half, out):  # pragma: no cover - compiled
                     out[k, y + 1, x + 1] = max(p1, p2 / (np.float32(1.0) + g / tau)) + half
 
 
+def _like(x, ref):
+    """``x`` as the type of ``ref``; compiled, it truncates to int16 so that 16-bit lanes stay 16-bit."""
+    return type(ref)(x)
+
+
+@overload(_like, inline="always")
+def _like_compiled(x, ref):
+    cast = ref
+    return lambda x, ref: cast(x)
+
+
+@njit(cache=True, inline="always", fastmath=True)
+def _path(prev, cost_here, cur, p1, t, m):  # pragma: no cover - compiled
+    """One step of a semi-global path (Hirschmueller eq. 13); returns the minimum of ``cur``.
+
+    ``prev`` and ``cur`` are padded by one large value on each side of the disparity axis,
+    ``m`` is the minimum of ``prev`` and ``t`` = ``m`` + P2. Minima as comparisons and sums
+    truncated by :func:`_like` keep int16 volumes in 16-bit vector lanes (numba would widen
+    them to int64: measured 3.5x slower).
+    """
+    nd = cost_here.shape[0]
+    b = prev[0]
+    for d in range(1, nd + 1):
+        lo = prev[d - 1]
+        hi = prev[d + 1]
+        a = lo if lo < hi else hi
+        a = _like(a + p1, a)
+        e = prev[d]
+        a = e if e < a else a
+        a = a if a < t else t
+        v = _like(cost_here[d - 1] + a - m, a)
+        cur[d] = v
+        b = b if b < v else v
+    return b
+
+
 @njit(cache=True, parallel=True, fastmath=True)
 def _sgm_sweeps(cost, p1, p2map, diagonals, bufs, mins, out):  # pragma: no cover - compiled
     """Semi-global paths (Hirschmueller eq. 13) in two sweeps that run at once, one per thread.
@@ -315,52 +352,32 @@ def _sgm_sweeps(cost, p1, p2map, diagonals, bufs, mins, out):  # pragma: no cove
                 xi = x + 1
                 ph_row = buf[8, 1] if j == 0 else buf[hp, 1]
                 mh = mn[hp, 1] if j > 0 else mn[8, 1]
-                th = mh + p2map[0, y + 1, xi + k]
-                pv, mv, tv = buf[pr, xi], mn[pr, xi], mn[pr, xi] + p2map[1, y + 1 + k, xi]
+                th = _like(mh + p2map[0, y + 1, xi + k], mh)
+                pv, mv = buf[pr, xi], mn[pr, xi]
+                tv = _like(mv + p2map[1, y + 1 + k, xi], mv)
                 cv, ch = buf[cu, xi], buf[hc, 1]
                 c = cost[y, x]
                 oo = o[y, x]
-                bh, bv = ph_row[0], pv[0]  # the large padding value: the start of each running minimum
+                bv = _path(pv, c, cv, p1, tv, mv)
+                bh = _path(ph_row, c, ch, p1, th, mh)
                 if diagonals:
-                    pa, ma = buf[2 + pr, xi - s], mn[2 + pr, xi - s]
-                    pb, mb = buf[4 + pr, xi + s], mn[4 + pr, xi + s]
-                    ta = ma + p2map[2, y + 1 + k, xi + k]
-                    tb = mb + p2map[3, y + 1 + k, xi - k]
                     ca, cb = buf[2 + cu, xi], buf[4 + cu, xi]
-                    ba, bb = bh, bh
-                    for d in range(1, nd + 1):
-                        cd = c[d - 1]
-                        lh = cd + min(min(ph_row[d], min(ph_row[d - 1], ph_row[d + 1]) + p1), th) - mh
-                        lv = cd + min(min(pv[d], min(pv[d - 1], pv[d + 1]) + p1), tv) - mv
-                        la = cd + min(min(pa[d], min(pa[d - 1], pa[d + 1]) + p1), ta) - ma
-                        lb = cd + min(min(pb[d], min(pb[d - 1], pb[d + 1]) + p1), tb) - mb
-                        ch[d] = lh
-                        cv[d] = lv
-                        ca[d] = la
-                        cb[d] = lb
-                        bh = min(bh, lh)
-                        bv = min(bv, lv)
-                        ba = min(ba, la)
-                        bb = min(bb, lb)
-                        oo[d - 1] = lh + lv + la + lb
-                    mn[2 + cu, xi] = ba
-                    mn[4 + cu, xi] = bb
+                    ma, mb = mn[2 + pr, xi - s], mn[4 + pr, xi + s]
+                    mn[2 + cu, xi] = _path(buf[2 + pr, xi - s], c, ca, p1, _like(ma + p2map[2, y + 1 + k, xi + k], ma),
+                                           ma)
+                    mn[4 + cu, xi] = _path(buf[4 + pr, xi + s], c, cb, p1, _like(mb + p2map[3, y + 1 + k, xi - k], mb),
+                                           mb)
+                    for d in range(nd):
+                        oo[d] = ch[d + 1] + cv[d + 1] + ca[d + 1] + cb[d + 1]
                 else:
-                    for d in range(1, nd + 1):
-                        cd = c[d - 1]
-                        lh = cd + min(min(ph_row[d], min(ph_row[d - 1], ph_row[d + 1]) + p1), th) - mh
-                        lv = cd + min(min(pv[d], min(pv[d - 1], pv[d + 1]) + p1), tv) - mv
-                        ch[d] = lh
-                        cv[d] = lv
-                        bh = min(bh, lh)
-                        bv = min(bv, lv)
-                        oo[d - 1] = lh + lv
+                    for d in range(nd):
+                        oo[d] = ch[d + 1] + cv[d + 1]
                 mn[cu, xi] = bv
                 mn[hc, 1] = bh
                 hp, hc = hc, hp
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, parallel=True, fastmath=True)
 def _sum_wta_lr(parts, tolerance, wta, best_r, arg_r, disp):  # pragma: no cover - compiled
     """Add ``parts[1]`` into ``parts[0]``; with ``wta`` also the winner-take-all and left-right check.
 
@@ -386,25 +403,27 @@ def _sum_wta_lr(parts, tolerance, wta, best_r, arg_r, disp):  # pragma: no cover
             big = br[0]
             for x in range(w):
                 a, b = parts[0, y, x], parts[1, y, x]
-                m = a[0] + b[0]
-                for d in range(min(nd, x + 1)):  # left pixel x is right pixel x - d's candidate d
-                    v = a[d] + b[d]
+                m = big
+                for d in range(nd):
+                    v = _like(a[d] + b[d], big)
                     a[d] = v
-                    m = min(m, v)
-                    old = br[x - d + nd]
-                    better = v < old
-                    br[x - d + nd] = v if better else old
-                    ar[x - d + nd] = d if better else ar[x - d + nd]
-                for d in range(x + 1, nd):
-                    v = a[d] + b[d]
-                    a[d] = v
-                    m = min(m, v)
+                    m = m if m < v else v
                 arg = 0
                 for d in range(nd):
                     if a[d] == m:
                         arg = d
                         break
                 disp[y, x] = arg
+                # left pixel x is right pixel x - d's candidate d, kept at index x - d + nd (unsigned:
+                # numba then drops its negative-index test, and the loop vectorises)
+                base = np.uint64(x + nd)
+                for d in range(min(nd, x + 1)):
+                    i = base - np.uint64(d)
+                    v = a[d]
+                    old = br[i]
+                    better = v < old
+                    br[i] = v if better else old
+                    ar[i] = _like(d, ar[0]) if better else ar[i]
             for x in range(w):
                 d = disp[y, x]
                 if x - d < 0 or abs(ar[x - d + nd] - d) > tolerance:
@@ -435,7 +454,7 @@ def _sgm(cost: np.ndarray, p1, p2, directions: int, guide, edge_scale: float, lr
     _sgm_sweeps(cost, p1_, p2map, directions == 8, bufs, mins, parts)
     n_blocks = min(h, 16)
     best_r = np.full((n_blocks, w + nd), big, dtype)
-    arg_r = np.zeros((n_blocks, w + nd), np.int32)
+    arg_r = np.zeros((n_blocks, w + nd), np.int16 if nd < 2 ** 15 else np.int32)
     disp = np.empty((h, w), np.int32)
     _sum_wta_lr(parts, 0 if lr_tolerance is None else int(lr_tolerance), lr_tolerance is not None, best_r, arg_r,
                 disp)
