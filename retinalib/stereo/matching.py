@@ -103,7 +103,7 @@ def _check_cost(cost, name: str = "cost") -> np.ndarray:
 
 
 @njit(cache=True, parallel=True, fastmath=True)
-def _ncc_cost(lp, rp, mu_l, isd_l, mu_r, isd_r, radius, nd, scale, half, out):  # pragma: no cover - compiled
+def _ncc_cost(lp, rp, mu_l, isd_l, a_r, b_r, e_r, radius, nd, scale, half, out):  # pragma: no cover - compiled
     """``(1 - NCC) * scale + half`` for every (y, x, d) from images padded by ``radius`` (``rp`` by ``nd`` more on the left).
 
     Rows are split into blocks, one per task (a single fork and join); a block keeps, per
@@ -111,13 +111,14 @@ def _ncc_cost(lp, rp, mu_l, isd_l, mu_r, isd_r, radius, nd, scale, half, out):  
     by one row in and one out), then runs a sum along the row, so each cost is O(1) whatever
     the window. The innermost loops run over the disparity, so they vectorise and write
     ``out`` in its own order. The images are centred on their mean so the correlation's small
-    differences survive float32. ``isd`` is 1/std, or 0 for a textureless window. ``out`` is
+    differences survive float32. ``isd_l`` is 1/std, or 0 for a textureless window; per right
+    pixel ``a_r`` = 1 / (n std_r), ``b_r`` = mu_r / std_r and ``e_r`` = 0, or all 0 and ``e_r``
+    = -1 where it is textureless or outside (NCC -1 gives :data:`BAD_COST`). ``out`` is
     float32 (scale 1, half 0) or int16 (quantised: the store truncates ``+ half``); measured
     with float32 running sums (refreshed every 16 rows against drift) it was no faster.
     """
     h, w = mu_l.shape
     wp = w + 2 * radius
-    inv_n = 1.0 / (2 * radius + 1) ** 2
     bad = np.float32(BAD_COST * scale + half)
     n_blocks = min(h, 16)
     for blk in prange(n_blocks):
@@ -125,6 +126,7 @@ def _ncc_cost(lp, rp, mu_l, isd_l, mu_r, isd_r, radius, nd, scale, half, out):  
         y1 = (blk + 1) * h // n_blocks
         col = np.zeros((wp, nd), np.float64)  # float64: the running update must not drift
         acc = np.empty(nd, np.float64)
+        acc32 = np.empty(nd, np.float32)
         for v in range(2 * radius + 1):  # column sums of the block's first window rows
             for xp in range(wp):
                 lv = lp[y0 + v, xp]
@@ -144,14 +146,14 @@ def _ncc_cost(lp, rp, mu_l, isd_l, mu_r, isd_r, radius, nd, scale, half, out):  
             for x in range(w):
                 for d in range(nd):
                     acc[d] += col[x + 2 * radius, d]
+                    acc32[d] = acc[d]
                 m_l, i_l = mu_l[y, x], isd_l[y, x]
                 o = out[y, x]
                 if i_l > 0.0:
-                    for d in range(nd):  # mu_r, isd_r are padded by nd zeros on the left: x - d < 0 is textureless
-                        s = i_l * isd_r[y, x + nd - d]
-                        ncc = np.float32((acc[d] * inv_n - m_l * mu_r[y, x + nd - d]) * s)
-                        c = (np.float32(1.0) - min(max(ncc, np.float32(-1.0)), np.float32(1.0))) * scale + half
-                        o[d] = c if s > 0.0 else bad
+                    for d in range(nd):  # ncc = (mean(L R) - mu_l mu_r) / (std_l std_r); a, b, e: see below
+                        j = x + nd - d
+                        ncc = i_l * (acc32[d] * a_r[y, j] - m_l * b_r[y, j]) + e_r[y, j]
+                        o[d] = (np.float32(1.0) - min(max(ncc, np.float32(-1.0)), np.float32(1.0))) * scale + half
                 else:
                     o[:] = bad
                 for d in range(nd):
@@ -197,9 +199,15 @@ def _ncc_volume(left, right, max_disparity: int, window: int, scale):
     lp = cv2.copyMakeBorder(gl, r, r, r, r, cv2.BORDER_REFLECT)
     # the right image also gets max_disparity replicated columns on the left: R(x - d) never leaves it
     rp = cv2.copyMakeBorder(gr, r, r, r + max_disparity, r, cv2.BORDER_REFLECT)
-    mu_r, isd_r = (np.pad(a, ((0, 0), (max_disparity, 0))) for a in (mu_r, isd_r))
+    n = np.float32(window * window)
+    a_r = np.where(textured_r, isd_r / n, 0.0).astype(np.float32)
+    b_r = np.where(textured_r, mu_r * isd_r, 0.0).astype(np.float32)
+    e_r = np.where(textured_r, 0.0, -1.0).astype(np.float32)
+    # padded by max_disparity columns on the left: there x - d < 0, no match
+    a_r, b_r = (np.pad(a, ((0, 0), (max_disparity, 0))) for a in (a_r, b_r))
+    e_r = np.pad(e_r, ((0, 0), (max_disparity, 0)), constant_values=-1.0)
     cost = np.empty((gl.shape[0], gl.shape[1], max_disparity), np.float32 if scale is None else np.int16)
-    _ncc_cost(lp, rp, mu_l, isd_l, mu_r, isd_r, r, max_disparity, np.float32(1.0 if scale is None else scale),
+    _ncc_cost(lp, rp, mu_l, isd_l, a_r, b_r, e_r, r, max_disparity, np.float32(1.0 if scale is None else scale),
               np.float32(0.0 if scale is None else 0.5), cost)
     return cost, textured_l
 
