@@ -214,44 +214,61 @@ def _ncc_volume(left, right, max_disparity: int, window: int, scale):
 
 @njit(cache=True, parallel=True)
 def _dp_scanlines(cost, occlusion):  # pragma: no cover - compiled
+    """Scan-line DP over (left pixel a, disparity k), right pixel b = a - k (Cox et al.; ties: match, left, right).
+
+    ``acc[a, k]`` is the least cost of matching the first ``a`` left and ``b`` right pixels;
+    a step matches (a - 1, b - 1), occludes left pixel a - 1 (from (a - 1, k - 1)) or right
+    pixel b - 1 (from (a, k + 1)). Per column ``a`` the first two, which read only column
+    a - 1, run as one vectorised loop over k; the right occlusion is a chain down k.
+    Unreachable states (b < 0) hold inf, so no step needs a bounds test. One task per block
+    of rows, each with its own buffers.
+    """
     h, w, nd = cost.shape
     disp = np.full((h, w), -1, np.int32)
-    for y in prange(h):
-        acc = np.full((w + 1, nd), np.inf, np.float32)
-        move = np.zeros((w + 1, nd), np.int8)  # 0 match, 1 left occlusion, 2 right occlusion
-        acc[0, 0] = 0.0
-        for a in range(w + 1):
-            for k in range(nd - 1, -1, -1):
-                b = a - k
-                if b < 0:
-                    continue
-                best = acc[a, k] if (a == 0 and k == 0) else np.inf
-                mv = 0
-                if a >= 1 and b >= 1:
-                    c = acc[a - 1, k] + cost[y, a - 1, k]
-                    if c < best:
-                        best, mv = c, 0
-                if a >= 1 and k >= 1:
-                    c = acc[a - 1, k - 1] + occlusion
-                    if c < best:
-                        best, mv = c, 1
-                if k + 1 < nd and b - 1 >= 0:
-                    c = acc[a, k + 1] + occlusion
-                    if c < best:
-                        best, mv = c, 2
-                acc[a, k] = best
-                move[a, k] = mv
-        a, k = w, 0
-        while a > 0 or k > 0:
-            mv = move[a, k]
-            if mv == 0:
-                disp[y, a - 1] = k
-                a -= 1
-            elif mv == 1:
-                a -= 1
-                k -= 1
-            else:
-                k += 1
+    n_blocks = min(h, 16)
+    inf = np.float32(np.inf)
+    for blk in prange(n_blocks):
+        acc = np.empty((w + 1, nd), np.float32)
+        move = np.empty((w + 1, nd), np.int8)  # 0 match, 1 left occlusion, 2 right occlusion
+        for y in range(blk * h // n_blocks, (blk + 1) * h // n_blocks):
+            acc[0, :] = inf
+            acc[0, 0] = 0.0
+            move[0, :] = 0
+            for a in range(1, w + 1):
+                prev, cur, mv = acc[a - 1], acc[a], move[a]
+                c = cost[y, a - 1]
+                kmax = min(a, nd - 1)
+                cur[0] = prev[0] + c[0]  # k = 0: only a match
+                mv[0] = 0
+                for k in range(1, kmax + 1):
+                    m = prev[k] + c[k]  # inf where k = a (b = 0: nothing to match)
+                    left = prev[k - 1] + occlusion
+                    better = left < m
+                    cur[k] = left if better else m
+                    mv[k] = 1 if better else 0
+                for k in range(kmax + 1, nd):
+                    cur[k] = inf
+                    mv[k] = 0
+                r = cur[kmax]
+                for k in range(kmax - 1, -1, -1):  # right occlusion: (a, k + 1) -> (a, k)
+                    r = r + occlusion
+                    t = cur[k]
+                    if r < t:
+                        cur[k] = r
+                        mv[k] = 2
+                    else:
+                        r = t
+            a, k = w, 0
+            while a > 0 or k > 0:
+                m = move[a, k]
+                if m == 0:
+                    disp[y, a - 1] = k
+                    a -= 1
+                elif m == 1:
+                    a -= 1
+                    k -= 1
+                else:
+                    k += 1
     return disp
 
 
