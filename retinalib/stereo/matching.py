@@ -160,6 +160,25 @@ def _ncc_cost(lp, rp, mu_l, isd_l, a_r, b_r, e_r, radius, nd, scale, half, out):
                     acc[d] -= col[x, d]
 
 
+@njit(cache=True)
+def _ncc_stats(mu_l, sq_l, mu_r, sq_r, n, min_var, isd_l, a_r, b_r, e_r):  # pragma: no cover - compiled
+    """Window statistics for :func:`_ncc_cost` from the window means of I and I^2 (one pass, no temporaries)."""
+    h, w = mu_l.shape
+    nd = a_r.shape[1] - w
+    for y in range(h):
+        for x in range(w):
+            var = sq_l[y, x] - mu_l[y, x] * mu_l[y, x]
+            isd_l[y, x] = np.float32(1.0) / np.sqrt(var) if var >= min_var else np.float32(0.0)
+        for x in range(nd):
+            a_r[y, x], b_r[y, x], e_r[y, x] = 0.0, 0.0, -1.0
+        for x in range(w):
+            var = sq_r[y, x] - mu_r[y, x] * mu_r[y, x]
+            i = np.float32(1.0) / np.sqrt(var) if var >= min_var else np.float32(0.0)
+            a_r[y, x + nd] = i / n
+            b_r[y, x + nd] = mu_r[y, x] * i
+            e_r[y, x + nd] = 0.0 if var >= min_var else -1.0
+
+
 def ncc_cost_volume(left, right, max_disparity: int, window: int = 7):
     """Return the cost volume ``1 - NCC`` (H, W, D) as float32, and the mask of textured left pixels.
 
@@ -190,22 +209,16 @@ def _ncc_volume(left, right, max_disparity: int, window: int, scale):
         return cv2.boxFilter(img, cv2.CV_32F, (window, window), borderType=cv2.BORDER_REFLECT)
 
     mu_l, mu_r = mean(gl), mean(gr)
-    var_l = np.maximum(mean(gl * gl) - mu_l * mu_l, 0.0)
-    var_r = np.maximum(mean(gr * gr) - mu_r * mu_r, 0.0)
-    textured_l = var_l >= MIN_TEXTURE_STD ** 2
-    textured_r = var_r >= MIN_TEXTURE_STD ** 2
-    isd_l = np.where(textured_l, 1.0 / np.sqrt(np.maximum(var_l, 1e-12)), 0.0).astype(np.float32)
-    isd_r = np.where(textured_r, 1.0 / np.sqrt(np.maximum(var_r, 1e-12)), 0.0).astype(np.float32)
+    h, w = gl.shape
+    isd_l = np.empty((h, w), np.float32)
+    # per right pixel, padded by max_disparity columns on the left (there x - d < 0: no match)
+    a_r, b_r, e_r = (np.empty((h, w + max_disparity), np.float32) for _ in range(3))
+    _ncc_stats(mu_l, mean(gl * gl), mu_r, mean(gr * gr), np.float32(window * window),
+               np.float32(MIN_TEXTURE_STD ** 2), isd_l, a_r, b_r, e_r)
+    textured_l = isd_l > 0.0
     lp = cv2.copyMakeBorder(gl, r, r, r, r, cv2.BORDER_REFLECT)
     # the right image also gets max_disparity replicated columns on the left: R(x - d) never leaves it
     rp = cv2.copyMakeBorder(gr, r, r, r + max_disparity, r, cv2.BORDER_REFLECT)
-    n = np.float32(window * window)
-    a_r = np.where(textured_r, isd_r / n, 0.0).astype(np.float32)
-    b_r = np.where(textured_r, mu_r * isd_r, 0.0).astype(np.float32)
-    e_r = np.where(textured_r, 0.0, -1.0).astype(np.float32)
-    # padded by max_disparity columns on the left: there x - d < 0, no match
-    a_r, b_r = (np.pad(a, ((0, 0), (max_disparity, 0))) for a in (a_r, b_r))
-    e_r = np.pad(e_r, ((0, 0), (max_disparity, 0)), constant_values=-1.0)
     cost = np.empty((gl.shape[0], gl.shape[1], max_disparity), np.float32 if scale is None else np.int16)
     _ncc_cost(lp, rp, mu_l, isd_l, a_r, b_r, e_r, r, max_disparity, np.float32(1.0 if scale is None else scale),
               np.float32(0.0 if scale is None else 0.5), cost)
