@@ -44,12 +44,12 @@ def _sgm_reference_int(cost, p1, p2, directions, guide=None, edge_scale=0.0):
 def test_int16_sgm_equals_the_integer_recursion(directions, n_disparities, guided):
     """The int16 sweeps are exact: no saturation, the same sums as the recursion in int64."""
     rng = np.random.default_rng(7)
-    cost = rng.integers(0, 1024, (8, 13, n_disparities)).astype(np.int16)
-    cost[2, 3:6] = 1023  # runs of the worst cost: many ties
+    cost = rng.integers(0, 2048, (8, 13, n_disparities)).astype(np.int16)
+    cost[2, 3:6] = 2047  # runs of the worst cost: many ties
     guide = rng.uniform(0, 255, (8, 13)).astype(np.float32) if guided else None
-    agg, _ = _sgm(cost, 51.0, 205.0, directions, guide, 8.0, None)
+    agg, _ = _sgm(cost, 102.0, 409.0, directions, guide, 8.0, None)
     assert agg.dtype == np.int16
-    np.testing.assert_array_equal(agg, _sgm_reference_int(cost, 51, 205, directions, guide, 8.0))
+    np.testing.assert_array_equal(agg, _sgm_reference_int(cost, 102, 409, directions, guide, 8.0))
 
 
 def _wta_lr_reference(agg, tolerance):
@@ -111,7 +111,7 @@ def test_ncc_int16_is_the_rounded_float_volume():
     cost_q, textured_q = matching._ncc_volume(left, right, 10, 5, COST_SCALE)
     assert cost_q.dtype == np.int16 and np.array_equal(textured, textured_q)
     assert np.abs(cost_q - np.round(cost_f.astype(np.float64) * COST_SCALE)).max() <= 1
-    assert np.all(cost_q[:, 37, :6] == 1023)  # right pixels 32-37 see only the flat band: BAD_COST
+    assert np.all(cost_q[:, 37, :6] == 2047)  # right pixels 32-37 see only the flat band: BAD_COST
 
 
 def _dp_reference(cost, occlusion):

@@ -292,9 +292,9 @@ def dp_disparity(cost: np.ndarray, occlusion_cost: float = 0.4) -> np.ndarray:
     return _dp_scanlines(np.ascontiguousarray(cost, np.float32), np.float32(occlusion_cost))
 
 
-#: Improved mode: int16 cost units per unit of ``1 - NCC`` (its range [0, 2] becomes 0..1023). The
-#: sum of eight paths stays below 8 * (1023 + P2) < 2**15.
-COST_SCALE = 511.5
+#: Improved mode: int16 cost units per unit of ``1 - NCC`` (its range [0, 2] becomes 0..2047). The
+#: sum of eight paths stays below 8 * (2047 + P2) < 2**15 for P2 up to 1.9.
+COST_SCALE = 1023.5
 
 
 @njit(cache=True, parallel=True)
@@ -479,7 +479,9 @@ def _sgm(cost: np.ndarray, p1, p2, directions: int, guide, edge_scale: float, lr
     h, w, nd = cost.shape
     dtype = cost.dtype
     half = 0.5 if dtype.kind == "i" else 0.0
-    big = np.iinfo(dtype).max // 2 if dtype.kind == "i" else 1e30  # finite: the kernels use fastmath
+    # finite sentinels (the kernels use fastmath): one path's padding, and above any sum of paths
+    big = np.iinfo(dtype).max // 2 if dtype.kind == "i" else 1e30
+    top = np.iinfo(dtype).max if dtype.kind == "i" else 3e38
     p2map = np.empty((4, h + 2, w + 2), dtype)
     g = np.zeros((1, 1), np.float32) if guide is None else np.ascontiguousarray(guide, np.float32)
     _p2_maps(g, np.float32(p1), np.float32(p2), np.float32(edge_scale if guide is not None else 0.0),
@@ -491,7 +493,7 @@ def _sgm(cost: np.ndarray, p1, p2, directions: int, guide, edge_scale: float, lr
     p1_ = dtype.type(round(p1) if dtype.kind == "i" else p1)
     _sgm_sweeps(cost, p1_, p2map, directions == 8, bufs, mins, parts)
     n_blocks = min(h, 16)
-    best_r = np.full((n_blocks, w + nd), big, dtype)
+    best_r = np.full((n_blocks, w + nd), top, dtype)
     arg_r = np.zeros((n_blocks, w + nd), np.int16 if nd < 2 ** 15 else np.int32)
     disp = np.empty((h, w), np.int32)
     _sum_wta_lr(parts, 0 if lr_tolerance is None else int(lr_tolerance), lr_tolerance is not None, best_r, arg_r,
@@ -577,7 +579,8 @@ def _sgm_disparity(gl, gr, max_disparity: int, window: int, p1: float, p2: float
     sum of the paths fits, float32 otherwise.
     """
     p1_q, p2_q = p1 * COST_SCALE, p2 * COST_SCALE
-    if directions * (BAD_COST * COST_SCALE + p2_q) + 1 < np.iinfo(np.int16).max // 2:
+    path_max = BAD_COST * COST_SCALE + p2_q + 1  # a path's value exceeds its cost by at most P2
+    if directions * path_max < np.iinfo(np.int16).max and path_max + p1_q < np.iinfo(np.int16).max // 2:
         cost, textured = _ncc_volume(gl, gr, max_disparity, window, COST_SCALE)
         agg, disp = _sgm(cost, p1_q, p2_q, directions, gl, edge_scale, lr_tolerance)
     else:
