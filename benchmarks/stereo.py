@@ -11,7 +11,7 @@ Ours: NCC window 7, occlusion cost 0.4 (faithful) or NCC window 5, P1 0.1 / P2 0
 paths (improved, P2 lowered across intensity edges; left-right check within 1 px, or exact in
 ``improved_strict_lr``), affine refinement window 9 with 2 Gauss-Newton
 steps (uniform window in faithful, Gaussian sigma 9/4 in improved). ``stages_s`` gives the
-median time of each stage.
+median time of each stage, ``stage_ratio_to_sgbm`` its median ratio to SGBM timed right before.
 
 Usage: ``python benchmarks/stereo.py [--repeats 5]``.
 """
@@ -74,42 +74,64 @@ def run(repeats: int) -> dict:
         print(f"{name:18s} {rows[name]['median_s'] * 1e3:8.1f} ms  {rows[name]['ratio_to_sgbm']:5.1f} x SGBM  density "
               f"{m['density']:.3f}  filled bad-2 {m['filled']['bad_2']:5.2f} %  bad-0.5 {m['filled']['bad_0.5']:5.2f} %  "
               f"avgerr {m['filled']['avgerr']:.2f}", flush=True)
+    stages, stage_ratios = _stage_times(left, right, repeats, matchers["opencv_sgbm_3way"])
     return {"benchmark": "dense stereo, Middlebury Motorcycle (skimage)", "retinalib_version": __version__,
             "repeats": repeats, "image_size": list(gl.shape[::-1]), "max_disparity": 64,
             "opencv": cv2.__version__, "opencv_threads": cv2.getNumThreads(), "matchers": rows,
-            "stages_s": _stage_times(left, right, repeats)}
+            "stages_s": stages, "stage_ratio_to_sgbm": stage_ratios}
 
 
-def _stage_times(left, right, repeats: int) -> dict:
-    """Median time of each stage of our matcher (where the time goes)."""
+def _stage_times(left, right, repeats: int, sgbm) -> tuple[dict, dict]:
+    """Median time of each stage of our matcher (where the time goes), and its median ratio to SGBM.
+
+    SGBM is timed right before each run of a stage, as for the matchers. The two integer
+    stages are what the modes run before the sub-pixel step: ``integer_stage (improved)`` is
+    NCC window 5 quantised to int16, 8-path SGM, winner-take-all and the left-right check
+    (fused into the sum of the two sweeps); ``integer_stage (faithful)`` is NCC window 7 and
+    the scan-line DP. ``sgm_8_paths`` is the public float32 :func:`sgm_aggregate`.
+    """
     from retinalib.stereo import matching, refine
 
     gl, gr = matching.check_pair(left, right, 64)
     cost, _ = matching.ncc_cost_volume(gl, gr, 64, matching.CORRELATION_WINDOW["improved"])
+    cost_q, _ = matching._ncc_volume(gl, gr, 64, matching.CORRELATION_WINDOW["improved"], matching.COST_SCALE)
     guided = {"guide": gl, "edge_scale": matching.P2_EDGE_GREY}  # as the improved mode aggregates
+    p1_q, p2_q = 0.1 * matching.COST_SCALE, 0.4 * matching.COST_SCALE
     agg = matching.sgm_aggregate(cost, **guided)
     disp = matching.left_right_check(agg, np.argmin(agg, axis=2).astype(np.int32))
     start = refine.parabola_subpixel(agg, disp)
     stages = {
         "ncc_cost_volume (window 5)": lambda: matching.ncc_cost_volume(gl, gr, 64, 5),
+        "ncc_cost_volume (window 7, faithful)": lambda: matching.ncc_cost_volume(gl, gr, 64, 7),
+        "ncc_int16 (window 5, improved)": lambda: matching._ncc_volume(gl, gr, 64, 5, matching.COST_SCALE),
         "dp_scanlines (faithful)": lambda: matching.dp_disparity(cost),
         "sgm_8_paths (improved)": lambda: matching.sgm_aggregate(cost, **guided),
         "sgm_4_paths": lambda: matching.sgm_aggregate(cost, directions=4, **guided),
+        "sgm_8_paths_wta_lr (improved, int16)": lambda: matching._sgm(cost_q, p1_q, p2_q, 8, gl,
+                                                                      matching.P2_EDGE_GREY, 1),
+        "sgm_4_paths_wta_lr (int16)": lambda: matching._sgm(cost_q, p1_q, p2_q, 4, gl, matching.P2_EDGE_GREY, 1),
         "left_right_check": lambda: matching.left_right_check(agg, disp),
+        "integer_stage (improved)": lambda: matching._sgm_disparity(gl, gr, 64, 5, 0.1, 0.4, 8, matching.P2_EDGE_GREY,
+                                                                    1),
+        "integer_stage (faithful)": lambda: matching.dp_disparity(matching.ncc_cost_volume(gl, gr, 64, 7)[0]),
         "parabola": lambda: refine.parabola_subpixel(agg, disp),
         "affine_refinement_9px_2_steps (gaussian)": lambda: refine.refine_affine(gl, gr, start, 9, weight_sigma_px=2.25),
     }
-    out = {}
+    out, ratios = {}, {}
     for name, fn in stages.items():
         fn()
-        times = []
+        times, sgbm_times = [], []
         for _ in range(repeats):
             t0 = time.perf_counter()
+            sgbm()
+            t1 = time.perf_counter()
             fn()
-            times.append(time.perf_counter() - t0)
+            times.append(time.perf_counter() - t1)
+            sgbm_times.append(t1 - t0)
         out[name] = statistics.median(times)
-        print(f"  stage {name:32s} {out[name] * 1e3:7.1f} ms", flush=True)
-    return out
+        ratios[name] = statistics.median(t / s for t, s in zip(times, sgbm_times, strict=True))
+        print(f"  stage {name:40s} {out[name] * 1e3:7.1f} ms  {ratios[name]:5.2f} x SGBM", flush=True)
+    return out, ratios
 
 
 def main(argv=None) -> int:
