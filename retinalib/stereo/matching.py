@@ -15,7 +15,9 @@ two modes build the integer disparity from it:
 
 Both are followed by the sub-pixel least-squares affine patch matching of
 :mod:`retinalib.stereo.refine` (Gaussian-weighted window in ``improved``). Hot loops are
-compiled with numba.
+compiled with numba; each parallel kernel forks once (one task per block of rows, or one
+per SGM sweep). The improved mode's integer stage works on costs quantised to int16
+(:data:`COST_SCALE`), as OpenCV's SGBM does, so that sixteen disparities share a vector.
 """
 
 from __future__ import annotations
@@ -520,8 +522,14 @@ def sgm_aggregate(cost: np.ndarray, p1: float = 0.1, p2: float = 0.4, directions
                   edge_scale: float = 0.0) -> np.ndarray:
     """Return the cost summed over ``directions`` (4 or 8) semi-global paths (Hirschmueller 2008).
 
-    Horizontal paths run row by row, the vertical and diagonal ones column-parallel down
-    and up the image; every path starts on the border it enters from. With a ``guide``
+    Two sweeps run at once, one thread each (:func:`_sgm_sweeps`): down the image with the
+    paths from the left, above-left, above and above-right, and up it with the other four,
+    every pixel's paths from one read of its costs; every path starts on the border it
+    enters from. (Before: one parallel loop per row or column, about 1,000 forks and joins
+    per call, 0.13 s turning into 2-6 s on a loaded machine.) The improved mode runs the
+    same kernels on int16 costs with the winner-take-all and left-right check fused into
+    the sum of the sweeps (:func:`_sgm_disparity`); this float32 entry point keeps exact
+    sums for any cost. With a ``guide``
     image (the left one) and ``edge_scale`` > 0 (grey levels), the penalty for a jump is
     lowered where the path crosses an intensity edge, as Hirschmueller proposes (depth
     edges mostly lie on intensity edges): ``P2 / (1 + |I(p) - I(p - r)| / edge_scale)``,
@@ -566,7 +574,8 @@ def left_right_check(aggregated: np.ndarray, disp_left: np.ndarray, tolerance: i
     aggregated = _check_cost(aggregated, "aggregated")
     disp_left = check.as_real_array(disp_left, "disp_left", shape=aggregated.shape[:2], dtype=None)
     tolerance = check.non_negative_int(tolerance, "tolerance")
-    return _left_right(np.ascontiguousarray(aggregated, np.float32), np.ascontiguousarray(disp_left, np.int32),
+    kept = aggregated.dtype if aggregated.dtype in (np.float32, np.int16) else np.float32  # no copy of int16 sums
+    return _left_right(np.ascontiguousarray(aggregated, kept), np.ascontiguousarray(disp_left, np.int32),
                        int(tolerance))
 
 
