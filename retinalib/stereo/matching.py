@@ -22,6 +22,7 @@ per SGM sweep). The improved mode's integer stage works on costs quantised to in
 
 from __future__ import annotations
 
+import threading
 import warnings
 
 import cv2
@@ -173,12 +174,12 @@ def _ncc_cost(lp, rp, mu_l, isd_l, a_r, b_r, e_r, radius, nd, scale, half, cols,
                     acc[d] -= col[x, d]
 
 
-@njit(cache=True)
+@njit(cache=True, parallel=True)
 def _ncc_stats(mu_l, sq_l, mu_r, sq_r, n, min_var, isd_l, a_r, b_r, e_r):  # pragma: no cover - compiled
     """Window statistics for :func:`_ncc_cost` from the window means of I and I^2 (one pass, no temporaries)."""
     h, w = mu_l.shape
     nd = a_r.shape[1] - w
-    for y in range(h):
+    for y in prange(h):
         for x in range(w):
             var = sq_l[y, x] - mu_l[y, x] * mu_l[y, x]
             isd_l[y, x] = np.float32(1.0) / np.sqrt(var) if var >= min_var else np.float32(0.0)
@@ -433,8 +434,8 @@ def _sgm_sweeps(cost, p1, p2map, diagonals, bufs, mins, out):  # pragma: no cove
 
 
 @njit(cache=True, parallel=True, fastmath=True)
-def _sum_wta_lr(parts, tolerance, wta, best_r, arg_r, disp):  # pragma: no cover - compiled
-    """Add ``parts[1]`` into ``parts[0]``; with ``wta`` also the winner-take-all and left-right check.
+def _sum_wta_lr(parts, out, tolerance, wta, best_r, arg_r, disp):  # pragma: no cover - compiled
+    """Set ``out`` to ``parts[0] + parts[1]``; with ``wta`` also the winner-take-all and left-right check.
 
     Per row: the left image's winner (first minimum over d), the right image's winner for
     right pixel x - d (first minimum along that diagonal, kept while the left pixels pass),
@@ -451,16 +452,16 @@ def _sum_wta_lr(parts, tolerance, wta, best_r, arg_r, disp):  # pragma: no cover
         for y in range(y0, y1):
             if not wta:
                 for x in range(w):
-                    a, b = parts[0, y, x], parts[1, y, x]
+                    a, b, c = out[y, x], parts[0, y, x], parts[1, y, x]
                     for d in range(nd):
-                        a[d] += b[d]
+                        a[d] = b[d] + c[d]
                 continue
             big = br[0]
             for x in range(w):
-                a, b = parts[0, y, x], parts[1, y, x]
+                a, b, c = out[y, x], parts[0, y, x], parts[1, y, x]
                 m = big
                 for d in range(nd):
-                    v = _like(a[d] + b[d], big)
+                    v = _like(b[d] + c[d], big)
                     a[d] = v
                     m = m if m < v else v
                 arg = 0
@@ -488,10 +489,33 @@ def _sum_wta_lr(parts, tolerance, wta, best_r, arg_r, disp):  # pragma: no cover
                 ar[x] = 0
 
 
-def _sgm(cost: np.ndarray, p1, p2, directions: int, guide, edge_scale: float, lr_tolerance):
+#: One scratch volume pair of the SGM sweeps, kept between calls: fresh memory costs its page
+#: faults (95 MB for Motorcycle: 16 of 64 ms of the sweeps' CPU time). Only up to this size.
+_SCRATCH_MAX_BYTES = 256 * 2 ** 20
+_scratch_lock = threading.Lock()
+_scratch: list = []
+
+
+def _take_scratch(shape, dtype) -> np.ndarray:
+    """An uninitialised array from the one-slot cache, or a new one (concurrent callers each get their own)."""
+    with _scratch_lock:
+        if _scratch and _scratch[0].shape == shape and _scratch[0].dtype == dtype:
+            return _scratch.pop()
+    return np.empty(shape, dtype)
+
+
+def _give_scratch(arr: np.ndarray) -> None:
+    if arr.nbytes <= _SCRATCH_MAX_BYTES:
+        with _scratch_lock:
+            _scratch[:] = [arr]
+
+
+def _sgm(cost: np.ndarray, p1, p2, directions: int, guide, edge_scale: float, lr_tolerance, out=None):
     """Aggregated volume (the cost's dtype: float32 or int16) and, with ``lr_tolerance``, the checked disparity.
 
-    For int16 costs ``p1`` and ``p2`` must already be in cost units; the edge-lowered P2 is rounded.
+    For int16 costs ``p1`` and ``p2`` must already be in cost units; the edge-lowered P2 is
+    rounded. The sums go to ``out`` (may be ``cost`` itself, which the sweeps no longer need),
+    or to a new array.
     """
     h, w, nd = cost.shape
     dtype = cost.dtype
@@ -506,16 +530,18 @@ def _sgm(cost: np.ndarray, p1, p2, directions: int, guide, edge_scale: float, lr
     bufs = np.zeros((2, 9, w + 2, nd + 2), dtype)
     bufs[..., 0] = bufs[..., -1] = big
     mins = np.zeros((2, 9, w + 2), dtype)
-    parts = np.empty((2, h, w, nd), dtype)
+    parts = _take_scratch((2, h, w, nd), dtype)
     p1_ = dtype.type(round(p1) if dtype.kind == "i" else p1)
     _sgm_sweeps(cost, p1_, p2map, directions == 8, bufs, mins, parts)
     n_blocks = min(h, 16)
     best_r = np.full((n_blocks, w + nd), top, dtype)
     arg_r = np.zeros((n_blocks, w + nd), np.int16 if nd < 2 ** 15 else np.int32)
     disp = np.empty((h, w), np.int32)
-    _sum_wta_lr(parts, 0 if lr_tolerance is None else int(lr_tolerance), lr_tolerance is not None, best_r, arg_r,
-                disp)
-    return parts[0], (None if lr_tolerance is None else disp)
+    out = np.empty_like(cost) if out is None else out
+    _sum_wta_lr(parts, out, 0 if lr_tolerance is None else int(lr_tolerance), lr_tolerance is not None, best_r,
+                arg_r, disp)
+    _give_scratch(parts)
+    return out, (None if lr_tolerance is None else disp)
 
 
 def sgm_aggregate(cost: np.ndarray, p1: float = 0.1, p2: float = 0.4, directions: int = 8, guide=None,
@@ -606,10 +632,10 @@ def _sgm_disparity(gl, gr, max_disparity: int, window: int, p1: float, p2: float
     path_max = BAD_COST * COST_SCALE + p2_q + 1  # a path's value exceeds its cost by at most P2
     if directions * path_max < np.iinfo(np.int16).max and path_max + p1_q < np.iinfo(np.int16).max // 2:
         cost, textured = _ncc_volume(gl, gr, max_disparity, window, COST_SCALE)
-        agg, disp = _sgm(cost, p1_q, p2_q, directions, gl, edge_scale, lr_tolerance)
+        agg, disp = _sgm(cost, p1_q, p2_q, directions, gl, edge_scale, lr_tolerance, out=cost)
     else:
         cost, textured = ncc_cost_volume(gl, gr, max_disparity, window)
-        agg, disp = _sgm(cost, p1, p2, directions, gl, edge_scale, lr_tolerance)
+        agg, disp = _sgm(cost, p1, p2, directions, gl, edge_scale, lr_tolerance, out=cost)
     return agg, textured, disp
 
 
