@@ -135,19 +135,26 @@ def _ncc_cost(lp, rp, mu_l, isd_l, a_r, b_r, e_r, radius, nd, scale, half, cols,
         acc = accs[blk]
         acc32 = np.empty(nd, np.float32)
         for y in range(y0, y1):
+            # R(x - d) sits at x + nd - d of the padded rows; unsigned indices spare numba's test for
+            # negative ones, so that these reversed loads vectorise
             if (y - y0) % refresh == 0:  # column sums of the window's rows, from scratch
                 col[:] = 0.0
                 for v in range(2 * radius + 1):
+                    r_row = rp[y + v]
                     for xp in range(wp):
                         lv = lp[y + v, xp]
+                        base = np.uint64(xp + nd)
                         for d in range(nd):
-                            col[xp, d] += lv * rp[y + v, xp + nd - d]
+                            col[xp, d] += lv * r_row[base - np.uint64(d)]
             else:  # one row in, one row out
                 y_in, y_out = y + 2 * radius, y - 1
+                r_in, r_out = rp[y_in], rp[y_out]
                 for xp in range(wp):
                     l_in, l_out = lp[y_in, xp], lp[y_out, xp]
+                    base = np.uint64(xp + nd)
                     for d in range(nd):
-                        col[xp, d] += l_in * rp[y_in, xp + nd - d] - l_out * rp[y_out, xp + nd - d]
+                        col[xp, d] += l_in * r_in[base - np.uint64(d)] - l_out * r_out[base - np.uint64(d)]
+            a_row, b_row, e_row = a_r[y], b_r[y], e_r[y]
             acc[:] = 0.0
             for xp in range(2 * radius):
                 for d in range(nd):
@@ -164,9 +171,10 @@ def _ncc_cost(lp, rp, mu_l, isd_l, a_r, b_r, e_r, radius, nd, scale, half, cols,
                 m_l, i_l = mu_l[y, x], isd_l[y, x]
                 o = out[y, x]
                 if i_l > 0.0:
+                    base = np.uint64(x + nd)
                     for d in range(nd):  # ncc = (mean(L R) - mu_l mu_r) / (std_l std_r); a, b, e: see below
-                        j = x + nd - d
-                        ncc = i_l * (acc32[d] * a_r[y, j] - m_l * b_r[y, j]) + e_r[y, j]
+                        j = base - np.uint64(d)
+                        ncc = i_l * (acc32[d] * a_row[j] - m_l * b_row[j]) + e_row[j]
                         o[d] = (np.float32(1.0) - min(max(ncc, np.float32(-1.0)), np.float32(1.0))) * scale + half
                 else:
                     o[:] = bad
