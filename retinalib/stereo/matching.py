@@ -386,31 +386,46 @@ def _path(prev, cost_here, cur, p1, t, m):  # pragma: no cover - compiled
 
 
 @njit(cache=True, parallel=True, fastmath=True)
-def _sgm_sweeps(cost, p1, p2map, diagonals, bufs, mins, out):  # pragma: no cover - compiled
+def _sgm_sweeps(cost, p1, p2map, diagonals, bufs, mins, phase, half_sums, out, wta, tolerance, best_r, arg_r,
+                disp):  # pragma: no cover - compiled
     """Semi-global paths (Hirschmueller eq. 13) in two sweeps that run at once, one per thread.
 
-    ``out[0]`` gets the sum of the paths arriving from the left, above-left, above and
-    above-right (a sweep down the image, left to right), ``out[1]`` those from the right,
-    below-right, below and below-left (up, right to left); with ``diagonals`` False only the
-    horizontal and vertical ones. Each sweep visits every pixel once and computes all its
-    paths from the same cost vector, keeping only the previous row per path (``bufs``, padded
-    by one column on each side that stays 0: a path entering there starts from the pixel's
-    own cost, and by one disparity on each side holding a large value that no minimum takes).
-    ``mins`` keeps each buffered vector's minimum. Works alike on float32 and int16 volumes.
+    Job 0 sweeps down the image, left to right, with the paths arriving from the left,
+    above-left, above and above-right; job 1 up, right to left, with the other four (with
+    ``diagonals`` False only the horizontal and vertical ones). Each visits every pixel once
+    and computes all its paths from the same cost vector, keeping only the previous row per
+    path (``bufs``, padded by one column on each side that stays 0: a path entering there
+    starts from the pixel's own cost, and by one disparity on each side holding a large value
+    that no minimum takes; ``mins`` keeps each buffered vector's minimum).
+
+    The sweeps meet in the middle, so the call runs twice. ``phase`` 0: each job sweeps its
+    first half of the image (job 0 the top, job 1 the bottom) and stores its sums in
+    ``half_sums``. ``phase`` 1: each goes on through the other half, where the other job's
+    sums are complete: it adds them and writes the total to ``out`` (may be ``cost``: each
+    pixel's costs are read before its total is written); with ``wta`` also the winner-take-all
+    and the left-right check of each row it finishes (``disp``: the left winner, the first
+    minimum over d, or -1 where the right image's winner for x - d, the first minimum along
+    that diagonal, differs by more than ``tolerance``, as :func:`left_right_check`). No pass
+    over the volume follows and half of the partial sums are never stored. Works alike on
+    float32 and int16 volumes.
     """
     h, w, nd = cost.shape
+    split = h // 2
     for job in prange(2):
         s = 1 if job == 0 else -1
         k = 0 if job == 0 else 1  # the P2 map is indexed at the later pixel of each step in raster order
         buf = bufs[job]
         mn = mins[job]
-        o = out[job]
-        for i in range(h):
+        br = best_r[job]
+        ar = arg_r[job]
+        first = split if job == 0 else h - split  # rows of the first phase
+        i0, i1 = (0, first) if phase == 0 else (first, h)
+        for i in range(i0, i1):
             y = i if s == 1 else h - 1 - i
             pr = i % 2  # rows 0-1: vertical, 2-3: diagonal from x - s, 4-5: diagonal from x + s
             cu = 1 - pr
             hp, hc = 6, 7  # rows 6-7: horizontal; row 8 stays 0 (a path's start)
-            mn[hp, 1] = 0
+            top = br[0]
             for j in range(w):
                 x = j if s == 1 else w - 1 - j
                 xi = x + 1
@@ -421,7 +436,7 @@ def _sgm_sweeps(cost, p1, p2map, diagonals, bufs, mins, out):  # pragma: no cove
                 tv = _like(mv + p2map[1, y + 1 + k, xi], mv)
                 cv, ch = buf[cu, xi], buf[hc, 1]
                 c = cost[y, x]
-                oo = o[y, x]
+                hs = half_sums[y, x]
                 bv = _path(pv, c, cv, p1, tv, mv)
                 bh = _path(ph_row, c, ch, p1, th, mh)
                 if diagonals:
@@ -431,74 +446,54 @@ def _sgm_sweeps(cost, p1, p2map, diagonals, bufs, mins, out):  # pragma: no cove
                                            ma)
                     mn[4 + cu, xi] = _path(buf[4 + pr, xi + s], c, cb, p1, _like(mb + p2map[3, y + 1 + k, xi - k], mb),
                                            mb)
-                    for d in range(nd):
-                        oo[d] = ch[d + 1] + cv[d + 1] + ca[d + 1] + cb[d + 1]
-                else:
-                    for d in range(nd):
-                        oo[d] = ch[d + 1] + cv[d + 1]
+                else:  # zero paths (row 8) in their place
+                    ca, cb = buf[8, 0], buf[8, 0]
                 mn[cu, xi] = bv
                 mn[hc, 1] = bh
                 hp, hc = hc, hp
-
-
-@njit(cache=True, parallel=True, fastmath=True)
-def _sum_wta_lr(parts, out, tolerance, wta, best_r, arg_r, disp):  # pragma: no cover - compiled
-    """Set ``out`` to ``parts[0] + parts[1]``; with ``wta`` also the winner-take-all and left-right check.
-
-    Per row: the left image's winner (first minimum over d), the right image's winner for
-    right pixel x - d (first minimum along that diagonal, kept while the left pixels pass),
-    and ``disp`` = the left winner, or -1 where the right winner differs by more than
-    ``tolerance`` (as :func:`left_right_check`). One task per block of rows.
-    """
-    _, h, w, nd = parts.shape
-    n_blocks = best_r.shape[0]
-    for blk in prange(n_blocks):
-        y0 = blk * h // n_blocks
-        y1 = (blk + 1) * h // n_blocks
-        br = best_r[blk]
-        ar = arg_r[blk]
-        for y in range(y0, y1):
-            if not wta:
-                for x in range(w):
-                    a, b, c = out[y, x], parts[0, y, x], parts[1, y, x]
+                if phase == 0:
                     for d in range(nd):
-                        a[d] = b[d] + c[d]
-                continue
-            big = br[0]
-            for x in range(w):
-                a, b, c = out[y, x], parts[0, y, x], parts[1, y, x]
-                m = big
+                        hs[d] = ch[d + 1] + cv[d + 1] + ca[d + 1] + cb[d + 1]
+                    continue
+                o = out[y, x]
+                m = top
                 for d in range(nd):
-                    v = _like(b[d] + c[d], big)
-                    a[d] = v
+                    v = _like(ch[d + 1] + cv[d + 1] + ca[d + 1] + cb[d + 1] + hs[d], top)
+                    o[d] = v
                     m = m if m < v else v
+                if not wta:
+                    continue
                 arg = 0
                 for d in range(nd):
-                    if a[d] == m:
+                    if o[d] == m:
                         arg = d
                         break
                 disp[y, x] = arg
                 # left pixel x is right pixel x - d's candidate d, kept at index x - d + nd (unsigned:
-                # numba then drops its negative-index test, and the loop vectorises)
+                # numba then drops its negative-index test, and the loop vectorises). Job 0 meets the
+                # candidates of a right pixel in increasing d, job 1 in decreasing d: "<" and "<=" both
+                # keep the first minimum.
                 base = np.uint64(x + nd)
                 for d in range(min(nd, x + 1)):
-                    i = base - np.uint64(d)
-                    v = a[d]
-                    old = br[i]
-                    better = v < old
-                    br[i] = v if better else old
-                    ar[i] = _like(d, ar[0]) if better else ar[i]
-            for x in range(w):
-                d = disp[y, x]
-                if x - d < 0 or abs(ar[x - d + nd] - d) > tolerance:
-                    disp[y, x] = -1
-            for x in range(w + nd):
-                br[x] = big
-                ar[x] = 0
+                    ii = base - np.uint64(d)
+                    v = o[d]
+                    old = br[ii]
+                    better = v < old if s == 1 else v <= old
+                    br[ii] = v if better else old
+                    ar[ii] = _like(d, ar[0]) if better else ar[ii]
+            if phase == 1 and wta:
+                for x in range(w):
+                    d = disp[y, x]
+                    if x - d < 0 or abs(ar[x - d + nd] - d) > tolerance:
+                        disp[y, x] = -1
+                for x in range(w + nd):
+                    br[x] = top
+                    ar[x] = 0
 
 
-#: One scratch volume pair of the SGM sweeps, kept between calls: fresh memory costs its page
-#: faults (95 MB for Motorcycle: 16 of 64 ms of the sweeps' CPU time). Only up to this size.
+#: The scratch volume of the SGM sweeps (:func:`_sgm_sweeps`' ``half_sums``), kept between calls:
+#: fresh memory costs its page faults (95 MB for Motorcycle with the two partial volumes of an
+#: earlier version: 16 of 64 ms of the sweeps' CPU time). Only up to this size.
 _SCRATCH_MAX_BYTES = 256 * 2 ** 20
 _scratch_lock = threading.Lock()
 _scratch: list = []
@@ -522,8 +517,7 @@ def _sgm(cost: np.ndarray, p1, p2, directions: int, guide, edge_scale: float, lr
     """Aggregated volume (the cost's dtype: float32 or int16) and, with ``lr_tolerance``, the checked disparity.
 
     For int16 costs ``p1`` and ``p2`` must already be in cost units; the edge-lowered P2 is
-    rounded. The sums go to ``out`` (may be ``cost`` itself, which the sweeps no longer need),
-    or to a new array.
+    rounded. The sums go to ``out`` (may be ``cost`` itself), or to a new array.
     """
     h, w, nd = cost.shape
     dtype = cost.dtype
@@ -536,20 +530,21 @@ def _sgm(cost: np.ndarray, p1, p2, directions: int, guide, edge_scale: float, lr
     _p2_maps(g, np.float32(p1), np.float32(p2), np.float32(edge_scale if guide is not None else 0.0),
              np.float32(half), p2map)
     bufs = np.zeros((2, 9, w + 2, nd + 2), dtype)
-    bufs[..., 0] = bufs[..., -1] = big
+    bufs[:, :8, :, 0] = bufs[:, :8, :, -1] = big  # row 8: the zero path (also with zero padding)
+    bufs[:, 8, 1:, 0] = bufs[:, 8, 1:, -1] = big
     mins = np.zeros((2, 9, w + 2), dtype)
-    parts = _take_scratch((2, h, w, nd), dtype)
-    p1_ = dtype.type(round(p1) if dtype.kind == "i" else p1)
-    _sgm_sweeps(cost, p1_, p2map, directions == 8, bufs, mins, parts)
-    n_blocks = min(h, 16)
-    best_r = np.full((n_blocks, w + nd), top, dtype)
-    arg_r = np.zeros((n_blocks, w + nd), np.int16 if nd < 2 ** 15 else np.int32)
-    disp = np.empty((h, w), np.int32)
+    half_sums = _take_scratch((h, w, nd), dtype)
     out = np.empty_like(cost) if out is None else out
-    _sum_wta_lr(parts, out, 0 if lr_tolerance is None else int(lr_tolerance), lr_tolerance is not None, best_r,
-                arg_r, disp)
-    _give_scratch(parts)
-    return out, (None if lr_tolerance is None else disp)
+    best_r = np.full((2, w + nd), top, dtype)
+    arg_r = np.zeros((2, w + nd), np.int16 if nd < 2 ** 15 else np.int32)
+    wta = lr_tolerance is not None
+    disp = np.empty((h, w) if wta else (1, 1), np.int32)
+    p1_ = dtype.type(round(p1) if dtype.kind == "i" else p1)
+    for phase in (0, 1):
+        _sgm_sweeps(cost, p1_, p2map, directions == 8, bufs, mins, phase, half_sums, out, wta,
+                    int(lr_tolerance) if wta else 0, best_r, arg_r, disp)
+    _give_scratch(half_sums)
+    return out, (disp if wta else None)
 
 
 def sgm_aggregate(cost: np.ndarray, p1: float = 0.1, p2: float = 0.4, directions: int = 8, guide=None,
