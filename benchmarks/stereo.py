@@ -8,8 +8,8 @@ the usual background fill).
 OpenCV parameters (stated): StereoBM block 15; StereoSGBM 3-way, block 5, P1 = 8 * 5^2,
 P2 = 32 * 5^2, disp12MaxDiff 1, preFilterCap 63, uniqueness 10, speckle window 100 / range 32.
 Ours: NCC window 7, occlusion cost 0.4 (faithful) or NCC window 5, P1 0.1 / P2 0.4 with 8 (or 4)
-paths (improved, P2 lowered across intensity edges; left-right check within 1 px, or exact in
-``improved_strict_lr``), affine refinement window 9 with 2 Gauss-Newton
+paths (improved, P2 lowered across intensity edges; costs quantised to int16; left-right check
+within 1 px, or exact in ``improved_strict_lr``), affine refinement window 9 with 2 Gauss-Newton
 steps (uniform window in faithful, Gaussian sigma 9/4 in improved). ``stages_s`` gives the
 median time of each stage, ``stage_ratio_to_sgbm`` its median ratio to SGBM timed right before.
 

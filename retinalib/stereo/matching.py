@@ -122,7 +122,8 @@ def _ncc_cost(lp, rp, mu_l, isd_l, a_r, b_r, e_r, radius, nd, scale, half, cols,
     running sums are kept in ``cols`` and ``accs`` (one per block): float64 for the float32
     volume; float32 for the int16 one, recomputed every ``refresh`` rows and columns so that
     the drift stays below the quantum (measured on Motorcycle: 0.5 % of the costs differ by
-    one unit from the float64 sums, none by more; 17 % less time).
+    one unit from the float64 sums, none by more; 17 % less time). Rejected: the sums over the
+    window formed directly (2 ``window`` multiply-adds per cost) were 1.7x slower.
     """
     h, w = mu_l.shape
     wp = w + 2 * radius
@@ -204,8 +205,8 @@ def _ncc_stats(mu_l, sq_l, mu_r, sq_r, n, min_var, isd_l, a_r, b_r, e_r):  # pra
 def ncc_cost_volume(left, right, max_disparity: int, window: int = 7):
     """Return the cost volume ``1 - NCC`` (H, W, D) as float32, and the mask of textured left pixels.
 
-    Direct window sums in float32 (numba, vectorised over the disparity) give each cost in
-    ``2 * window`` multiply-adds. Pixels with ``x - d < 0`` or a textureless window (std below
+    Running sums over the window (numba, :func:`_ncc_cost`) make the cost O(H W D) whatever
+    the window. Pixels with ``x - d < 0`` or a textureless window (std below
     :data:`MIN_TEXTURE_STD`) get :data:`BAD_COST`. Image borders are reflected.
     """
     return _ncc_volume(left, right, max_disparity, window, None)
