@@ -87,7 +87,7 @@ def _stage_times(left, right, repeats: int, sgbm) -> tuple[dict, dict]:
     SGBM is timed right before each run of a stage, as for the matchers. The two integer
     stages are what the modes run before the sub-pixel step: ``integer_stage (improved)`` is
     NCC window 5 quantised to int16, 8-path SGM, winner-take-all and the left-right check
-    (fused into the sum of the two sweeps); ``integer_stage (faithful)`` is NCC window 7 and
+    (fused into the second half of the two SGM sweeps); ``integer_stage (faithful)`` is NCC window 7 and
     the scan-line DP. ``sgm_8_paths`` is the public float32 :func:`sgm_aggregate`.
     """
     from retinalib.stereo import matching, refine

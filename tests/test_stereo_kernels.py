@@ -72,7 +72,7 @@ def _wta_lr_reference(agg, tolerance):
 @pytest.mark.parametrize("dtype", [np.int16, np.float32])
 @pytest.mark.parametrize("tolerance", [0, 1])
 def test_fused_winner_and_left_right_check(dtype, tolerance):
-    """The winner-take-all and left-right check done in the sum pass equal the separate stages."""
+    """The winner-take-all and left-right check fused into the second SGM phase equal the separate stages."""
     rng = np.random.default_rng(8)
     cost = rng.integers(0, 40, (7, 30, 9)).astype(dtype)  # small integers: ties along both views
     p1, p2 = (3.0, 12.0)
