@@ -15,16 +15,20 @@ two modes build the integer disparity from it:
 
 Both are followed by the sub-pixel least-squares affine patch matching of
 :mod:`retinalib.stereo.refine` (Gaussian-weighted window in ``improved``). Hot loops are
-compiled with numba.
+compiled with numba; each parallel kernel forks once (one task per block of rows, or one
+per SGM sweep). The improved mode's integer stage works on costs quantised to int16
+(:data:`COST_SCALE`), as OpenCV's SGBM does, so that sixteen disparities share a vector.
 """
 
 from __future__ import annotations
 
+import threading
 import warnings
 
 import cv2
 import numpy as np
 from numba import njit, prange
+from numba.extending import overload
 
 from retinalib import validation as check
 from retinalib.errors import InputError
@@ -98,59 +102,114 @@ def _check_cost(cost, name: str = "cost") -> np.ndarray:
 
 
 @njit(cache=True, parallel=True, fastmath=True)
-def _ncc_cost(lp, rp, mu_l, isd_l, mu_r, isd_r, radius, nd, out):  # pragma: no cover - compiled
-    """1 - NCC for every (y, x, d) from images padded by ``radius`` (and ``nd`` more on the left of ``rp``).
+def _ncc_cost(lp, rp, mu_l, isd_l, a_r, b_r, e_r, radius, nd, scale, half, cols, accs, refresh,
+              out):  # pragma: no cover - compiled
+    """``(1 - NCC) * scale + half`` for every (y, x, d) from images padded by ``radius`` (``rp`` by ``nd`` more on the left).
 
-    Rows are split into blocks, one per task; a block keeps, per column and disparity, the
-    sums of L * R(x - d) over the window's rows (float64, updated by one row in and one out),
-    then runs a sum along the row, so each cost is O(1) whatever the window. The innermost
-    loops run over the disparity, so they vectorise and write ``out`` in its own order. The
-    images are centred on their mean so the correlation's small differences survive float32.
-    ``isd`` is 1/std, or 0 for a textureless window.
+    Rows are split into blocks, one per task (a single fork and join); a block keeps, per
+    column and disparity, the sums of L * R(x - d) over the window's rows (float64, updated
+    by one row in and one out), then runs a sum along the row, so each cost is O(1) whatever
+    the window. The innermost loops run over the disparity, so they vectorise and write
+    ``out`` in its own order. The images are centred on their mean so the correlation's small
+    differences survive float32. ``isd_l`` is 1/std, or 0 for a textureless window; per right
+    pixel ``a_r`` = 1 / (n std_r), ``b_r`` = mu_r / std_r and ``e_r`` = 0, or all 0 and ``e_r``
+    = -1 where it is textureless or outside (NCC -1 gives :data:`BAD_COST`). ``out`` is
+    float32 (scale 1, half 0) or int16 (quantised: the store truncates ``+ half``). The
+    running sums are kept in ``cols`` and ``accs`` (one per block): float64 for the float32
+    volume; float32 for the int16 one, recomputed every ``refresh`` rows and columns so that
+    the drift stays below the quantum (measured on Motorcycle: 0.5 % of the costs differ by
+    one unit from the float64 sums, none by more; 17 % less time). Rejected: the sums over the
+    window formed directly (2 ``window`` multiply-adds per cost) were 1.7x slower.
     """
     h, w = mu_l.shape
     wp = w + 2 * radius
-    inv_n = 1.0 / (2 * radius + 1) ** 2
-    n_blocks = min(h, 16)
+    bad = np.float32(BAD_COST * scale + half)
+    n_blocks = cols.shape[0]
     for blk in prange(n_blocks):
         y0 = blk * h // n_blocks
         y1 = (blk + 1) * h // n_blocks
-        col = np.zeros((wp, nd), np.float64)  # float64: the running update must not drift
-        acc = np.empty(nd, np.float64)
-        for v in range(2 * radius + 1):  # column sums of the block's first window rows
-            for xp in range(wp):
-                lv = lp[y0 + v, xp]
-                for d in range(nd):
-                    col[xp, d] += lv * rp[y0 + v, xp + nd - d]
+        col = cols[blk]
+        acc = accs[blk]
+        acc32 = np.empty(nd, np.float32)
         for y in range(y0, y1):
-            if y > y0:  # one row in, one row out
+            # R(x - d) sits at x + nd - d of the padded rows; unsigned indices spare numba's test for
+            # negative ones, so that these reversed loads vectorise
+            if (y - y0) % refresh == 0:  # column sums of the window's rows, from scratch
+                col[:] = 0.0
+                for v in range(2 * radius + 1):
+                    r_row = rp[y + v]
+                    for xp in range(wp):
+                        lv = lp[y + v, xp]
+                        base = np.uint64(xp + nd)
+                        for d in range(nd):
+                            col[xp, d] += lv * r_row[base - np.uint64(d)]
+            else:  # one row in, one row out
                 y_in, y_out = y + 2 * radius, y - 1
+                r_in, r_out = rp[y_in], rp[y_out]
                 for xp in range(wp):
                     l_in, l_out = lp[y_in, xp], lp[y_out, xp]
+                    base = np.uint64(xp + nd)
                     for d in range(nd):
-                        col[xp, d] += l_in * rp[y_in, xp + nd - d] - l_out * rp[y_out, xp + nd - d]
+                        col[xp, d] += l_in * r_in[base - np.uint64(d)] - l_out * r_out[base - np.uint64(d)]
+            a_row, b_row, e_row = a_r[y], b_r[y], e_r[y]
             acc[:] = 0.0
             for xp in range(2 * radius):
                 for d in range(nd):
                     acc[d] += col[xp, d]
             for x in range(w):
-                m_l, i_l = mu_l[y, x], isd_l[y, x]
-                for d in range(nd):  # mu_r, isd_r are padded by nd zeros on the left: x - d < 0 is textureless
+                if x % refresh == 0 and x > 0:
+                    acc[:] = 0.0
+                    for u in range(2 * radius):
+                        for d in range(nd):
+                            acc[d] += col[x + u, d]
+                for d in range(nd):
                     acc[d] += col[x + 2 * radius, d]
-                    s = i_l * isd_r[y, x + nd - d]
-                    ncc = (acc[d] * inv_n - m_l * mu_r[y, x + nd - d]) * s
-                    c = 1.0 - min(max(ncc, -1.0), 1.0)
-                    out[y, x, d] = np.float32(c) if s > 0.0 else np.float32(BAD_COST)
+                    acc32[d] = acc[d]
+                m_l, i_l = mu_l[y, x], isd_l[y, x]
+                o = out[y, x]
+                if i_l > 0.0:
+                    base = np.uint64(x + nd)
+                    for d in range(nd):  # ncc = (mean(L R) - mu_l mu_r) / (std_l std_r); a, b, e: see below
+                        j = base - np.uint64(d)
+                        ncc = i_l * (acc32[d] * a_row[j] - m_l * b_row[j]) + e_row[j]
+                        o[d] = (np.float32(1.0) - min(max(ncc, np.float32(-1.0)), np.float32(1.0))) * scale + half
+                else:
+                    o[:] = bad
+                for d in range(nd):
                     acc[d] -= col[x, d]
+
+
+@njit(cache=True, parallel=True)
+def _ncc_stats(mu_l, sq_l, mu_r, sq_r, n, min_var, isd_l, a_r, b_r, e_r):  # pragma: no cover - compiled
+    """Window statistics for :func:`_ncc_cost` from the window means of I and I^2 (one pass, no temporaries)."""
+    h, w = mu_l.shape
+    nd = a_r.shape[1] - w
+    for y in prange(h):
+        for x in range(w):
+            var = sq_l[y, x] - mu_l[y, x] * mu_l[y, x]
+            isd_l[y, x] = np.float32(1.0) / np.sqrt(var) if var >= min_var else np.float32(0.0)
+        for x in range(nd):
+            a_r[y, x], b_r[y, x], e_r[y, x] = 0.0, 0.0, -1.0
+        for x in range(w):
+            var = sq_r[y, x] - mu_r[y, x] * mu_r[y, x]
+            i = np.float32(1.0) / np.sqrt(var) if var >= min_var else np.float32(0.0)
+            a_r[y, x + nd] = i / n
+            b_r[y, x + nd] = mu_r[y, x] * i
+            e_r[y, x + nd] = 0.0 if var >= min_var else -1.0
 
 
 def ncc_cost_volume(left, right, max_disparity: int, window: int = 7):
     """Return the cost volume ``1 - NCC`` (H, W, D) as float32, and the mask of textured left pixels.
 
-    Running sums over the window (numba) make the cost O(H W D) whatever the window.
-    Pixels with ``x - d < 0`` or a textureless window (std below :data:`MIN_TEXTURE_STD`)
-    get :data:`BAD_COST`. Image borders are reflected.
+    Running sums over the window (numba, :func:`_ncc_cost`) make the cost O(H W D) whatever
+    the window. Pixels with ``x - d < 0`` or a textureless window (std below
+    :data:`MIN_TEXTURE_STD`) get :data:`BAD_COST`. Image borders are reflected.
     """
+    return _ncc_volume(left, right, max_disparity, window, None)
+
+
+def _ncc_volume(left, right, max_disparity: int, window: int, scale):
+    """:func:`ncc_cost_volume` as float32 (``scale`` None) or as int16 ``round((1 - NCC) * scale)``."""
     left, right = _check_pair_shapes(left, right)
     if left.ndim != 2:
         raise InputError(f"left and right must be grey images (H, W), got shape {left.shape}")
@@ -169,61 +228,83 @@ def ncc_cost_volume(left, right, max_disparity: int, window: int = 7):
         return cv2.boxFilter(img, cv2.CV_32F, (window, window), borderType=cv2.BORDER_REFLECT)
 
     mu_l, mu_r = mean(gl), mean(gr)
-    var_l = np.maximum(mean(gl * gl) - mu_l * mu_l, 0.0)
-    var_r = np.maximum(mean(gr * gr) - mu_r * mu_r, 0.0)
-    textured_l = var_l >= MIN_TEXTURE_STD ** 2
-    textured_r = var_r >= MIN_TEXTURE_STD ** 2
-    isd_l = np.where(textured_l, 1.0 / np.sqrt(np.maximum(var_l, 1e-12)), 0.0).astype(np.float32)
-    isd_r = np.where(textured_r, 1.0 / np.sqrt(np.maximum(var_r, 1e-12)), 0.0).astype(np.float32)
+    h, w = gl.shape
+    isd_l = np.empty((h, w), np.float32)
+    # per right pixel, padded by max_disparity columns on the left (there x - d < 0: no match)
+    a_r, b_r, e_r = (np.empty((h, w + max_disparity), np.float32) for _ in range(3))
+    _ncc_stats(mu_l, mean(gl * gl), mu_r, mean(gr * gr), np.float32(window * window),
+               np.float32(MIN_TEXTURE_STD ** 2), isd_l, a_r, b_r, e_r)
+    textured_l = isd_l > 0.0
     lp = cv2.copyMakeBorder(gl, r, r, r, r, cv2.BORDER_REFLECT)
     # the right image also gets max_disparity replicated columns on the left: R(x - d) never leaves it
     rp = cv2.copyMakeBorder(gr, r, r, r + max_disparity, r, cv2.BORDER_REFLECT)
-    mu_r, isd_r = (np.pad(a, ((0, 0), (max_disparity, 0))) for a in (mu_r, isd_r))
-    cost = np.empty((gl.shape[0], gl.shape[1], max_disparity), np.float32)
-    _ncc_cost(lp, rp, mu_l, isd_l, mu_r, isd_r, r, max_disparity, cost)
+    cost = np.empty((gl.shape[0], gl.shape[1], max_disparity), np.float32 if scale is None else np.int16)
+    n_blocks = min(h, 16)
+    acc_type = np.float64 if scale is None else np.float32  # see _ncc_cost
+    cols = np.empty((n_blocks, w + 2 * r, max_disparity), acc_type)
+    accs = np.empty((n_blocks, max_disparity), acc_type)
+    _ncc_cost(lp, rp, mu_l, isd_l, a_r, b_r, e_r, r, max_disparity, np.float32(1.0 if scale is None else scale),
+              np.float32(0.0 if scale is None else 0.5), cols, accs, h + w if scale is None else 16, cost)
     return cost, textured_l
 
 
 @njit(cache=True, parallel=True)
 def _dp_scanlines(cost, occlusion):  # pragma: no cover - compiled
+    """Scan-line DP over (left pixel a, disparity k), right pixel b = a - k (Cox et al.; ties: match, left, right).
+
+    ``acc[a, k]`` is the least cost of matching the first ``a`` left and ``b`` right pixels;
+    a step matches (a - 1, b - 1), occludes left pixel a - 1 (from (a - 1, k - 1)) or right
+    pixel b - 1 (from (a, k + 1)). Per column ``a`` the first two, which read only column
+    a - 1, run as one vectorised loop over k; the right occlusion is a chain down k.
+    Unreachable states (b < 0) hold inf, so no step needs a bounds test. One task per block
+    of rows, each with its own buffers.
+    """
     h, w, nd = cost.shape
     disp = np.full((h, w), -1, np.int32)
-    for y in prange(h):
-        acc = np.full((w + 1, nd), np.inf, np.float32)
-        move = np.zeros((w + 1, nd), np.int8)  # 0 match, 1 left occlusion, 2 right occlusion
-        acc[0, 0] = 0.0
-        for a in range(w + 1):
-            for k in range(nd - 1, -1, -1):
-                b = a - k
-                if b < 0:
-                    continue
-                best = acc[a, k] if (a == 0 and k == 0) else np.inf
-                mv = 0
-                if a >= 1 and b >= 1:
-                    c = acc[a - 1, k] + cost[y, a - 1, k]
-                    if c < best:
-                        best, mv = c, 0
-                if a >= 1 and k >= 1:
-                    c = acc[a - 1, k - 1] + occlusion
-                    if c < best:
-                        best, mv = c, 1
-                if k + 1 < nd and b - 1 >= 0:
-                    c = acc[a, k + 1] + occlusion
-                    if c < best:
-                        best, mv = c, 2
-                acc[a, k] = best
-                move[a, k] = mv
-        a, k = w, 0
-        while a > 0 or k > 0:
-            mv = move[a, k]
-            if mv == 0:
-                disp[y, a - 1] = k
-                a -= 1
-            elif mv == 1:
-                a -= 1
-                k -= 1
-            else:
-                k += 1
+    n_blocks = min(h, 16)
+    inf = np.float32(np.inf)
+    for blk in prange(n_blocks):
+        acc = np.empty((w + 1, nd), np.float32)
+        move = np.empty((w + 1, nd), np.int8)  # 0 match, 1 left occlusion, 2 right occlusion
+        for y in range(blk * h // n_blocks, (blk + 1) * h // n_blocks):
+            acc[0, :] = inf
+            acc[0, 0] = 0.0
+            move[0, :] = 0
+            for a in range(1, w + 1):
+                prev, cur, mv = acc[a - 1], acc[a], move[a]
+                c = cost[y, a - 1]
+                kmax = min(a, nd - 1)
+                cur[0] = prev[0] + c[0]  # k = 0: only a match
+                mv[0] = 0
+                for k in range(1, kmax + 1):
+                    m = prev[k] + c[k]  # inf where k = a (b = 0: nothing to match)
+                    left = prev[k - 1] + occlusion
+                    better = left < m
+                    cur[k] = left if better else m
+                    mv[k] = 1 if better else 0
+                for k in range(kmax + 1, nd):
+                    cur[k] = inf
+                    mv[k] = 0
+                r = cur[kmax]
+                for k in range(kmax - 1, -1, -1):  # right occlusion: (a, k + 1) -> (a, k)
+                    r = r + occlusion
+                    t = cur[k]
+                    if r < t:
+                        cur[k] = r
+                        mv[k] = 2
+                    else:
+                        r = t
+            a, k = w, 0
+            while a > 0 or k > 0:
+                m = move[a, k]
+                if m == 0:
+                    disp[y, a - 1] = k
+                    a -= 1
+                elif m == 1:
+                    a -= 1
+                    k -= 1
+                else:
+                    k += 1
     return disp
 
 
@@ -234,92 +315,247 @@ def dp_disparity(cost: np.ndarray, occlusion_cost: float = 0.4) -> np.ndarray:
     return _dp_scanlines(np.ascontiguousarray(cost, np.float32), np.float32(occlusion_cost))
 
 
+#: Improved mode: int16 cost units per unit of ``1 - NCC`` (its range [0, 2] becomes 0..2047). The
+#: sum of eight paths stays below 8 * (2047 + P2) < 2**15 for P2 up to 1.9.
+COST_SCALE = 1023.5
+
+
+@njit(cache=True, parallel=True)
+def _p2_maps(guide, p1, p2, tau, half, out):  # pragma: no cover - compiled
+    """P2 for each step between neighbours (Hirschmueller's lowering across intensity edges), padded by 1.
+
+    ``out[k, y + 1, x + 1]`` belongs to the step between (y, x) and its neighbour above-left
+    (k = 2), above (1), above-right (3) or left (0): ``max(P1, P2 / (1 + |dI| / tau))``, or P2
+    where ``tau`` is 0 or the neighbour lies outside; ``+ half`` before an integer store rounds.
+    """
+    h, w = guide.shape
+    dys = (0, -1, -1, -1)
+    dxs = (-1, 0, -1, 1)
+    for k in prange(4):
+        out[k] = p2 + half
+        if tau <= 0.0:
+            continue
+        for y in range(h):
+            yq = y + dys[k]
+            if yq < 0:
+                continue
+            for x in range(w):
+                xq = x + dxs[k]
+                if 0 <= xq < w:
+                    g = np.float32(abs(guide[y, x] - guide[yq, xq]))
+                    out[k, y + 1, x + 1] = max(p1, p2 / (np.float32(1.0) + g / tau)) + half
+
+
+def _like(x, ref):
+    """``x`` as the type of ``ref``; compiled, it truncates to int16 so that 16-bit lanes stay 16-bit."""
+    return type(ref)(x)
+
+
+@overload(_like, inline="always")
+def _like_compiled(x, ref):
+    cast = ref
+    return lambda x, ref: cast(x)
+
+
 @njit(cache=True, inline="always", fastmath=True)
-def _path_step(prev, cost_here, out_here, cur, p1, p2):  # pragma: no cover - compiled
-    """One step of a semi-global path (Hirschmueller eq. 13): ``cur`` from the previous pixel's ``prev``."""
-    nd = prev.shape[0]
-    m = prev[0]
-    for d in range(1, nd):
-        m = min(m, prev[d])
-    if nd == 1:
-        cur[0] = cost_here[0]
-        out_here[0] += cur[0]
-        return
-    cur[0] = cost_here[0] + min(min(prev[0], prev[1] + p1), m + p2) - m
-    for d in range(1, nd - 1):
-        cur[d] = cost_here[d] + min(min(prev[d], min(prev[d - 1], prev[d + 1]) + p1), m + p2) - m
-    cur[nd - 1] = cost_here[nd - 1] + min(min(prev[nd - 1], prev[nd - 2] + p1), m + p2) - m
-    for d in range(nd):
-        out_here[d] += cur[d]
+def _path(prev, cost_here, cur, p1, t, m):  # pragma: no cover - compiled
+    """One step of a semi-global path (Hirschmueller eq. 13); returns the minimum of ``cur``.
 
-
-@njit(cache=True, inline="always")
-def _p2_along(guide, tau, p1, p2, y, x, y_prev, x_prev):  # pragma: no cover - compiled
-    """P2 for the step from (y_prev, x_prev) to (y, x): lowered across an intensity edge of ``guide``."""
-    if tau <= 0.0:
-        return p2
-    return max(p1, p2 / (np.float32(1.0) + abs(guide[y, x] - guide[y_prev, x_prev]) / tau))
-
-
-@njit(cache=True, parallel=True, fastmath=True)
-def _aggregate_rows(cost, out, p1, p2, guide, tau):  # pragma: no cover - compiled
-    """Set ``out`` to the sum of the two horizontal paths (left to right, right to left); rows are independent."""
-    h, w, nd = cost.shape
-    for y in prange(h):
-        out[y] = 0.0  # here rather than a separate pass: the row is about to be used
-        a = np.empty(nd, np.float32)
-        b = np.empty(nd, np.float32)
-        for step in (1, -1):
-            x = 0 if step == 1 else w - 1
-            for d in range(nd):
-                a[d] = cost[y, x, d]
-                out[y, x, d] += a[d]
-            for _ in range(w - 1):
-                x += step
-                _path_step(a, cost[y, x], out[y, x], b, p1, _p2_along(guide, tau, p1, p2, y, x, y, x - step))
-                a, b = b, a
+    ``prev`` and ``cur`` are padded by one large value on each side of the disparity axis,
+    ``m`` is the minimum of ``prev`` and ``t`` = ``m`` + P2. Minima as comparisons and sums
+    truncated by :func:`_like` keep int16 volumes in 16-bit vector lanes (numba would widen
+    them to int64: measured 3.5x slower).
+    """
+    nd = cost_here.shape[0]
+    b = prev[0]
+    for d in range(1, nd + 1):
+        lo = prev[d - 1]
+        hi = prev[d + 1]
+        a = lo if lo < hi else hi
+        a = _like(a + p1, a)
+        e = prev[d]
+        a = e if e < a else a
+        a = a if a < t else t
+        v = _like(cost_here[d - 1] + a - m, a)
+        cur[d] = v
+        b = b if b < v else v
+    return b
 
 
 @njit(cache=True, parallel=True, fastmath=True)
-def _aggregate_columns(cost, out, p1, p2, diagonals, downward, guide, tau):  # pragma: no cover - compiled
-    """Add the vertical path (and the two diagonal ones) running down or up the image.
+def _sgm_sweeps(cost, p1, p2map, diagonals, bufs, mins, phase, half_sums, out, wta, tolerance, best_r, arg_r,
+                disp):  # pragma: no cover - compiled
+    """Semi-global paths (Hirschmueller eq. 13) in two sweeps that run at once, one per thread.
 
-    Rows follow one another; within a row every column is independent, so the columns of
-    one row run in parallel. Each path keeps its previous row's costs.
+    Job 0 sweeps down the image, left to right, with the paths arriving from the left,
+    above-left, above and above-right; job 1 up, right to left, with the other four (with
+    ``diagonals`` False only the horizontal and vertical ones). Each visits every pixel once
+    and computes all its paths from the same cost vector, keeping only the previous row per
+    path (``bufs``, padded by one column on each side that stays 0: a path entering there
+    starts from the pixel's own cost, and by one disparity on each side holding a large value
+    that no minimum takes; ``mins`` keeps each buffered vector's minimum).
+
+    The sweeps meet in the middle, so the call runs twice. ``phase`` 0: each job sweeps its
+    first half of the image (job 0 the top, job 1 the bottom) and stores its sums in
+    ``half_sums``. ``phase`` 1: each goes on through the other half, where the other job's
+    sums are complete: it adds them and writes the total to ``out`` (may be ``cost``: each
+    pixel's costs are read before its total is written); with ``wta`` also the winner-take-all
+    and the left-right check of each row it finishes (``disp``: the left winner, the first
+    minimum over d, or -1 where the right image's winner for x - d, the first minimum along
+    that diagonal, differs by more than ``tolerance``, as :func:`left_right_check`). No pass
+    over the volume follows and half of the partial sums are never stored. Works alike on
+    float32 and int16 volumes.
     """
     h, w, nd = cost.shape
-    slopes = np.array([0, -1, 1])
-    n_dir = 3 if diagonals else 1
-    prev = np.empty((n_dir, w, nd), np.float32)
-    cur = np.empty((n_dir, w, nd), np.float32)
-    y = 0 if downward else h - 1
-    for k in range(n_dir):
-        for x in range(w):
-            for d in range(nd):
-                prev[k, x, d] = cost[y, x, d]
-                out[y, x, d] += cost[y, x, d]
-    for _ in range(h - 1):
-        y += 1 if downward else -1
-        for x in prange(w):
-            for k in range(n_dir):
-                xs = x - slopes[k]  # the path arrives from column xs of the previous row
-                if 0 <= xs < w:
-                    y_prev = y - 1 if downward else y + 1
-                    _path_step(prev[k, xs], cost[y, x], out[y, x], cur[k, x], p1,
-                               _p2_along(guide, tau, p1, p2, y, x, y_prev, xs))
-                else:  # a diagonal path starts on the side border
+    split = h // 2
+    for job in prange(2):
+        s = 1 if job == 0 else -1
+        k = 0 if job == 0 else 1  # the P2 map is indexed at the later pixel of each step in raster order
+        buf = bufs[job]
+        mn = mins[job]
+        br = best_r[job]
+        ar = arg_r[job]
+        first = split if job == 0 else h - split  # rows of the first phase
+        i0, i1 = (0, first) if phase == 0 else (first, h)
+        for i in range(i0, i1):
+            y = i if s == 1 else h - 1 - i
+            pr = i % 2  # rows 0-1: vertical, 2-3: diagonal from x - s, 4-5: diagonal from x + s
+            cu = 1 - pr
+            hp, hc = 6, 7  # rows 6-7: horizontal; row 8 stays 0 (a path's start)
+            top = br[0]
+            for j in range(w):
+                x = j if s == 1 else w - 1 - j
+                xi = x + 1
+                ph_row = buf[8, 1] if j == 0 else buf[hp, 1]
+                mh = mn[hp, 1] if j > 0 else mn[8, 1]
+                th = _like(mh + p2map[0, y + 1, xi + k], mh)
+                pv, mv = buf[pr, xi], mn[pr, xi]
+                tv = _like(mv + p2map[1, y + 1 + k, xi], mv)
+                cv, ch = buf[cu, xi], buf[hc, 1]
+                c = cost[y, x]
+                hs = half_sums[y, x]
+                bv = _path(pv, c, cv, p1, tv, mv)
+                bh = _path(ph_row, c, ch, p1, th, mh)
+                if diagonals:
+                    ca, cb = buf[2 + cu, xi], buf[4 + cu, xi]
+                    ma, mb = mn[2 + pr, xi - s], mn[4 + pr, xi + s]
+                    mn[2 + cu, xi] = _path(buf[2 + pr, xi - s], c, ca, p1, _like(ma + p2map[2, y + 1 + k, xi + k], ma),
+                                           ma)
+                    mn[4 + cu, xi] = _path(buf[4 + pr, xi + s], c, cb, p1, _like(mb + p2map[3, y + 1 + k, xi - k], mb),
+                                           mb)
+                else:  # zero paths (row 8) in their place
+                    ca, cb = buf[8, 0], buf[8, 0]
+                mn[cu, xi] = bv
+                mn[hc, 1] = bh
+                hp, hc = hc, hp
+                if phase == 0:
                     for d in range(nd):
-                        cur[k, x, d] = cost[y, x, d]
-                        out[y, x, d] += cost[y, x, d]
-        prev, cur = cur, prev
+                        hs[d] = ch[d + 1] + cv[d + 1] + ca[d + 1] + cb[d + 1]
+                    continue
+                o = out[y, x]
+                m = top
+                for d in range(nd):
+                    v = _like(ch[d + 1] + cv[d + 1] + ca[d + 1] + cb[d + 1] + hs[d], top)
+                    o[d] = v
+                    m = m if m < v else v
+                if not wta:
+                    continue
+                arg = 0
+                for d in range(nd):
+                    if o[d] == m:
+                        arg = d
+                        break
+                disp[y, x] = arg
+                # left pixel x is right pixel x - d's candidate d, kept at index x - d + nd (unsigned:
+                # numba then drops its negative-index test, and the loop vectorises). Job 0 meets the
+                # candidates of a right pixel in increasing d, job 1 in decreasing d: "<" and "<=" both
+                # keep the first minimum.
+                base = np.uint64(x + nd)
+                for d in range(min(nd, x + 1)):
+                    ii = base - np.uint64(d)
+                    v = o[d]
+                    old = br[ii]
+                    better = v < old if s == 1 else v <= old
+                    br[ii] = v if better else old
+                    ar[ii] = _like(d, ar[0]) if better else ar[ii]
+            if phase == 1 and wta:
+                for x in range(w):
+                    d = disp[y, x]
+                    if x - d < 0 or abs(ar[x - d + nd] - d) > tolerance:
+                        disp[y, x] = -1
+                for x in range(w + nd):
+                    br[x] = top
+                    ar[x] = 0
+
+
+#: The scratch volume of the SGM sweeps (:func:`_sgm_sweeps`' ``half_sums``), kept between calls:
+#: fresh memory costs its page faults (95 MB for Motorcycle with the two partial volumes of an
+#: earlier version: 16 of 64 ms of the sweeps' CPU time). Only up to this size.
+_SCRATCH_MAX_BYTES = 256 * 2 ** 20
+_scratch_lock = threading.Lock()
+_scratch: list = []
+
+
+def _take_scratch(shape, dtype) -> np.ndarray:
+    """An uninitialised array from the one-slot cache, or a new one (concurrent callers each get their own)."""
+    with _scratch_lock:
+        if _scratch and _scratch[0].shape == shape and _scratch[0].dtype == dtype:
+            return _scratch.pop()
+    return np.empty(shape, dtype)
+
+
+def _give_scratch(arr: np.ndarray) -> None:
+    if arr.nbytes <= _SCRATCH_MAX_BYTES:
+        with _scratch_lock:
+            _scratch[:] = [arr]
+
+
+def _sgm(cost: np.ndarray, p1, p2, directions: int, guide, edge_scale: float, lr_tolerance, out=None):
+    """Aggregated volume (the cost's dtype: float32 or int16) and, with ``lr_tolerance``, the checked disparity.
+
+    For int16 costs ``p1`` and ``p2`` must already be in cost units; the edge-lowered P2 is
+    rounded. The sums go to ``out`` (may be ``cost`` itself), or to a new array.
+    """
+    h, w, nd = cost.shape
+    dtype = cost.dtype
+    half = 0.5 if dtype.kind == "i" else 0.0
+    # finite sentinels (the kernels use fastmath): one path's padding, and above any sum of paths
+    big = np.iinfo(dtype).max // 2 if dtype.kind == "i" else 1e30
+    top = np.iinfo(dtype).max if dtype.kind == "i" else 3e38
+    p2map = np.empty((4, h + 2, w + 2), dtype)
+    g = np.zeros((1, 1), np.float32) if guide is None else np.ascontiguousarray(guide, np.float32)
+    _p2_maps(g, np.float32(p1), np.float32(p2), np.float32(edge_scale if guide is not None else 0.0),
+             np.float32(half), p2map)
+    bufs = np.zeros((2, 9, w + 2, nd + 2), dtype)
+    bufs[:, :8, :, 0] = bufs[:, :8, :, -1] = big  # row 8: the zero path (also with zero padding)
+    bufs[:, 8, 1:, 0] = bufs[:, 8, 1:, -1] = big
+    mins = np.zeros((2, 9, w + 2), dtype)
+    half_sums = _take_scratch((h, w, nd), dtype)
+    out = np.empty_like(cost) if out is None else out
+    best_r = np.full((2, w + nd), top, dtype)
+    arg_r = np.zeros((2, w + nd), np.int16 if nd < 2 ** 15 else np.int32)
+    wta = lr_tolerance is not None
+    disp = np.empty((h, w) if wta else (1, 1), np.int32)
+    p1_ = dtype.type(round(p1) if dtype.kind == "i" else p1)
+    for phase in (0, 1):
+        _sgm_sweeps(cost, p1_, p2map, directions == 8, bufs, mins, phase, half_sums, out, wta,
+                    int(lr_tolerance) if wta else 0, best_r, arg_r, disp)
+    _give_scratch(half_sums)
+    return out, (disp if wta else None)
 
 
 def sgm_aggregate(cost: np.ndarray, p1: float = 0.1, p2: float = 0.4, directions: int = 8, guide=None,
                   edge_scale: float = 0.0) -> np.ndarray:
     """Return the cost summed over ``directions`` (4 or 8) semi-global paths (Hirschmueller 2008).
 
-    Horizontal paths run row by row, the vertical and diagonal ones column-parallel down
-    and up the image; every path starts on the border it enters from. With a ``guide``
+    Two sweeps run at once, one thread each (:func:`_sgm_sweeps`): down the image with the
+    paths from the left, above-left, above and above-right, and up it with the other four,
+    every pixel's paths from one read of its costs; every path starts on the border it
+    enters from. (Before: one parallel loop per row or column, about 1,000 forks and joins
+    per call, 0.13 s turning into 2-6 s on a loaded machine.) The improved mode runs the
+    same kernels on int16 costs with the winner-take-all and left-right check fused into
+    the sum of the sweeps (:func:`_sgm_disparity`); this float32 entry point keeps exact
+    sums for any cost. With a ``guide``
     image (the left one) and ``edge_scale`` > 0 (grey levels), the penalty for a jump is
     lowered where the path crosses an intensity edge, as Hirschmueller proposes (depth
     edges mostly lie on intensity edges): ``P2 / (1 + |I(p) - I(p - r)| / edge_scale)``,
@@ -334,15 +570,8 @@ def sgm_aggregate(cost: np.ndarray, p1: float = 0.1, p2: float = 0.4, directions
     edge_scale = check.non_negative_float(edge_scale, "edge_scale")
     if guide is not None:
         guide = check.finite_array(guide, "guide", shape=cost.shape[:2])
-    c = np.ascontiguousarray(cost, np.float32)
-    out = np.empty_like(c)  # _aggregate_rows sets it
-    p1_, p2_ = np.float32(p1), np.float32(p2)
-    g = np.zeros((1, 1), np.float32) if guide is None else np.ascontiguousarray(guide, np.float32)
-    tau = np.float32(edge_scale if guide is not None else 0.0)
-    _aggregate_rows(c, out, p1_, p2_, g, tau)
-    for downward in (True, False):
-        _aggregate_columns(c, out, p1_, p2_, directions == 8, downward, g, tau)
-    return out
+    agg, _ = _sgm(np.ascontiguousarray(cost, np.float32), p1, p2, directions, guide, edge_scale, None)
+    return agg
 
 
 @njit(cache=True, parallel=True)
@@ -371,7 +600,8 @@ def left_right_check(aggregated: np.ndarray, disp_left: np.ndarray, tolerance: i
     aggregated = _check_cost(aggregated, "aggregated")
     disp_left = check.as_real_array(disp_left, "disp_left", shape=aggregated.shape[:2], dtype=None)
     tolerance = check.non_negative_int(tolerance, "tolerance")
-    return _left_right(np.ascontiguousarray(aggregated, np.float32), np.ascontiguousarray(disp_left, np.int32),
+    kept = aggregated.dtype if aggregated.dtype in (np.float32, np.int16) else np.float32  # no copy of int16 sums
+    return _left_right(np.ascontiguousarray(aggregated, kept), np.ascontiguousarray(disp_left, np.int32),
                        int(tolerance))
 
 
@@ -389,14 +619,35 @@ def _winner_take_all(agg):  # pragma: no cover - compiled
     return out
 
 
+def _sgm_disparity(gl, gr, max_disparity: int, window: int, p1: float, p2: float, directions: int,
+                   edge_scale: float, lr_tolerance: int):
+    """Improved mode's integer stage: (aggregated volume, textured mask, left-right checked disparity).
+
+    The same as :func:`ncc_cost_volume`, :func:`sgm_aggregate` (guided by ``gl``),
+    :func:`_winner_take_all` and :func:`left_right_check`, on costs quantised to int16
+    (:data:`COST_SCALE`, P1 and P2 alike; the aggregated volume is in these units) where the
+    sum of the paths fits, float32 otherwise.
+    """
+    p1_q, p2_q = p1 * COST_SCALE, p2 * COST_SCALE
+    path_max = BAD_COST * COST_SCALE + p2_q + 1  # a path's value exceeds its cost by at most P2
+    if directions * path_max < np.iinfo(np.int16).max and path_max + p1_q < np.iinfo(np.int16).max // 2:
+        cost, textured = _ncc_volume(gl, gr, max_disparity, window, COST_SCALE)
+        agg, disp = _sgm(cost, p1_q, p2_q, directions, gl, edge_scale, lr_tolerance, out=cost)
+    else:
+        cost, textured = ncc_cost_volume(gl, gr, max_disparity, window)
+        agg, disp = _sgm(cost, p1, p2, directions, gl, edge_scale, lr_tolerance, out=cost)
+    return agg, textured, disp
+
+
 def integer_disparity(left, right, options: StereoOptions | None = None):
     """Return (integer disparity with -1 invalid, cost volume, textured mask) for a rectified pair.
 
     ``options`` (:class:`~retinalib.stereo.options.StereoOptions`, default the improved preset)
     gives the mode and its settings; ``min_disparity`` and the sub-pixel fields are not used
     here (see :func:`compute_disparity`). The cost volume returned is the one the disparity
-    minimises: ``1 - NCC`` in the ``faithful`` mode, the cost summed over the semi-global paths
-    in ``improved``. Textureless windows (std below :data:`MIN_TEXTURE_STD`) get no disparity in
+    minimises: ``1 - NCC`` in the ``faithful`` mode (float32), the cost summed over the semi-global
+    paths in ``improved`` (int16 in units of 1 / :data:`COST_SCALE` where the sums fit, float32
+    otherwise). Textureless windows (std below :data:`MIN_TEXTURE_STD`) get no disparity in
     the ``faithful`` mode; in ``improved`` with ``fill_textureless`` they keep the winner of the
     aggregated cost, which the paths bring in from textured neighbours (as in SGM), if it passes
     the left-right check (disparities may differ by ``lr_tolerance``; 0 keeps fewer, surer
@@ -406,12 +657,12 @@ def integer_disparity(left, right, options: StereoOptions | None = None):
     opt = StereoOptions() if options is None else _check_options(options)
     gl, gr = check_pair(left, right, opt.max_disparity)
     _check_fits(gl.shape, opt.max_disparity, opt.window)
-    cost, textured = ncc_cost_volume(gl, gr, opt.max_disparity, opt.window)
     if opt.mode == "faithful":
+        cost, textured = ncc_cost_volume(gl, gr, opt.max_disparity, opt.window)
         disp = dp_disparity(cost, opt.occlusion_cost)
     else:
-        cost = sgm_aggregate(cost, opt.p1, opt.p2, opt.directions, guide=gl, edge_scale=opt.p2_edge_grey)
-        disp = left_right_check(cost, _winner_take_all(cost), opt.lr_tolerance)
+        cost, textured, disp = _sgm_disparity(gl, gr, opt.max_disparity, opt.window, opt.p1, opt.p2, opt.directions,
+                                              opt.p2_edge_grey, opt.lr_tolerance)
     if opt.mode == "faithful" or not opt.fill_textureless or not textured.any():
         disp[~textured] = -1  # (improved: the paths carry the neighbours' evidence into flat windows)
     if not np.any(disp >= 0):

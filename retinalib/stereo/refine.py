@@ -549,7 +549,9 @@ def parabola_subpixel(cost: np.ndarray, disp: np.ndarray) -> np.ndarray:
         raise InputError(f"disp must hold integer disparities (-1 where invalid), got dtype {disp.dtype}")
     if disp.shape != cost.shape[:2]:
         raise InputError(f"disp {disp.shape} and cost {cost.shape} differ in size (disp must be (H, W) of cost)")
-    return _parabola(np.ascontiguousarray(cost, np.float32), np.ascontiguousarray(disp, np.int64))
+    # the matchers' int16 and float32 volumes go in as they are (a float32 copy of a volume costs more than the fit)
+    kept = cost.dtype if cost.dtype in (np.int16, np.float32) else np.float32
+    return _parabola(np.ascontiguousarray(cost, kept), np.ascontiguousarray(disp, np.int64))
 
 
 def refine_affine(left, right, disparity, window: int = 9, iterations: int = 2, huber_k: float = 1.5,
