@@ -719,6 +719,7 @@ def compute_disparity(left, right, options: StereoOptions | None = None, *, retu
     if 0 < h * w <= opt.speckle_size:
         raise InputError(f"the {w} x {h} image has {h * w} pixels, no more than speckle_size {opt.speckle_size}: the "
                          "speckle filter would remove every match (use speckle_size=0 or a larger image)")
+    left, right = to_grey(left, "left"), to_grey(right, "right")  # once: every stage matches grey levels
     if opt.min_disparity:
         return _compute_shifted(left, right, opt, return_sigma)
     disp, cost, _ = integer_disparity(left, right, opt)
@@ -727,7 +728,7 @@ def compute_disparity(left, right, options: StereoOptions | None = None, *, retu
         out = disp.astype(np.float32)
     else:
         start = parabola_subpixel(cost, disp)
-        out, _, sigma_px = refine_affine(to_grey(left), to_grey(right), start, opt.refine_window,
+        out, _, sigma_px = refine_affine(left, right, start, opt.refine_window,
                                          opt.refine_iterations, weight_sigma_px=opt.weight_sigma_px, return_sigma=True)
         out = out.astype(np.float32)
     # a refined match may move up to the refinement's shift limit: beyond half a pixel outside the
