@@ -198,7 +198,7 @@ def main(argv=None) -> int:
     if not args.no_benchmarks:
         # (script, quick arguments, full-run arguments): three repeats give a median in the main job's budget
         for script, quick_args, full_args in (("bundle.py", ["--quick"], ["--repeats", "3"]),
-                                              ("stereo.py", ["--repeats", "2"], ["--repeats", "3"]),
+                                              ("stereo.py", ["--repeats", "2"], ["--repeats", "5"]),
                                               ("correspondences.py", ["--repeats", "1"], ["--repeats", "3"]),
                                               ("sequence.py", ["--repeats", "1", "--frames", "3"], ["--repeats", "3"]),
                                               ("batch.py", ["--repeats", "1", "--sets", "20"], ["--repeats", "3"])):
