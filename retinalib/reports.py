@@ -63,9 +63,10 @@ STEREO_ROWS = {"opencv_sgbm_3way": "OpenCV SGBM (3-way)", "opencv_bm": "OpenCV B
                "improved": "improved (default)", "improved_integer": "improved, integer stage",
                "improved_4_paths": "improved, 4 paths", "improved_strict_lr": "improved, strict LR check",
                "faithful": "faithful (the paper)", "faithful_integer": "faithful, integer stage"}
-#: Markers of the README block that :func:`update_readme_block` rewrites from the benchmark.
-README_BLOCK = ("<!-- stereo-benchmark:start (written by the main job from reports/benchmarks/stereo.json) -->",
-                "<!-- stereo-benchmark:end -->")
+def readme_markers(name: str) -> tuple[str, str]:
+    """The README's start and end markers of the block written from ``reports/benchmarks/<name>.json``."""
+    return (f"<!-- {name}-benchmark:start (written by the main job from reports/benchmarks/{name}.json) -->",
+            f"<!-- {name}-benchmark:end -->")
 
 
 def stereo_benchmark_markdown(result: dict) -> str:
@@ -93,12 +94,34 @@ def stereo_benchmark_markdown(result: dict) -> str:
     return "\n".join(lines)
 
 
-def update_readme_block(readme: Path, text: str, markers=README_BLOCK) -> bool:
-    """Replace the text between ``markers`` in ``readme`` (atomically); return whether it changed."""
+def batch_benchmark_markdown(result: dict) -> str:
+    """Return the README's lines on the batch benchmark (``reports/benchmarks/batch.json``)."""
+    serial, batch_ = result["serial"], result["batch"]
+    target = result["targets"]
+    met = result["targets_met"]
+    return (f"In the committed run ({result['sets']} sets, {result['method']}, {result['workers']} workers, median of "
+            f"{result['repeats']} of {result['repeats_asked']} pairs, 1-minute load "
+            f"{result['load_average_1min']['before']:.1f} before): serial {serial['sets_per_s']:.1f} sets/s, batch "
+            f"{batch_['sets_per_s']:.1f} sets/s, x{result['ratio_batch_to_serial']:.2f} (target "
+            f">= {target['ratio_at_least']:g}: {'met' if met['ratio'] else 'not met'}); the engine's overhead "
+            f"{1e3 * result['overhead_per_set_s']:.1f} ms of wall time per set (target < "
+            f"{1e3 * target['overhead_per_set_below_s']:g} ms: {'met' if met['overhead'] else 'not met'}) and "
+            f"{1e3 * result['cpu_overhead_per_set_s']:.1f} ms of CPU; CPU seconds bound the ratio two idle cores "
+            f"would allow at x{result['ratio_bound_on_idle_cores']:.2f}. The cluster started in "
+            f"{result['cluster_start_s']:.1f} s and its workers warmed up in {result['worker_warmup_s']:.1f} s.")
+
+
+#: README blocks the main job writes: benchmark name -> renderer of its JSON.
+README_BLOCKS = {"stereo": stereo_benchmark_markdown, "batch": batch_benchmark_markdown}
+
+
+def update_readme_block(readme: Path, name: str, text: str) -> bool:
+    """Replace the text of block ``name`` (:func:`readme_markers`) in ``readme`` atomically; return whether it changed."""
     from retinalib.io import atomic_write_text
 
+    start_marker, end_marker = readme_markers(name)
     old = readme.read_text()
-    start, end = old.index(markers[0]) + len(markers[0]), old.index(markers[1])
+    start, end = old.index(start_marker) + len(start_marker), old.index(end_marker)
     new = old[:start] + "\n" + text + "\n" + old[end:]
     if new != old:
         atomic_write_text(readme, new)
@@ -208,9 +231,10 @@ def main(argv=None) -> int:
             subprocess.run(cmd + (quick_args if args.quick else full_args), check=True, cwd=ROOT)
             timings[f"benchmarks/{script}"] = time.perf_counter() - t0
     if not (args.no_benchmarks or args.quick) and out == REPORTS:  # the README quotes the committed full run only
-        stereo = json.loads((out / "benchmarks" / "stereo.json").read_text())
-        if update_readme_block(ROOT / "README.md", stereo_benchmark_markdown(stereo)):
-            print("[reports] README.md: stereo benchmark table updated")
+        for name, render in README_BLOCKS.items():
+            result = json.loads((out / "benchmarks" / f"{name}.json").read_text())
+            if update_readme_block(ROOT / "README.md", name, render(result)):
+                print(f"[reports] README.md: the {name} benchmark's figures updated")
     print(f"[reports] wrote {write_index(out, timings=timings)}")
     return 0
 

@@ -196,7 +196,7 @@ def estimate_motion(image_from, depth_from_mm, image_to, focal_px: float, princi
             pz = np.pad(pz, ((0, max(h - pz.shape[0], 0)), (0, max(w - pz.shape[1], 0))), constant_values=np.nan)[:h, :w]
         f, c = focal_px * s, ((principal_px[0] + 0.5) * s - 0.5, (principal_px[1] + 0.5) * s - 0.5)
         pts, vals, grads = _pixels(pz, pa, f, c, min_gradient * (1.0 if s == 1.0 else 0.5), max_depth_step)
-        if len(pts) < 12:
+        if len(pts) < (12 if s == 1.0 else MIN_PIXELS):  # a coarse level with few pixels is a guess: skip it
             continue
         rotation, translation, ata, sigma, n_used, its = _solve_level(pts, vals, grads, pb, f, c, rotation,
                                                                       translation, iterations, tol)

@@ -77,7 +77,8 @@ def disparity_search_from_pair(left, right, multiple: int = 16) -> tuple[int, in
 
     a, b = (cv2.resize(np.asarray(im, np.uint8), None, fx=0.25, fy=0.25, interpolation=cv2.INTER_AREA)
             for im in (left, right))
-    num = max(16, (a.shape[1] // 2) // 16 * 16)
+    # half the width, rounded up to SGBM's multiple of 16 (rounding down cut the near parts of a small image off)
+    num = min(max(16, -(-(a.shape[1] // 2) // 16) * 16), (a.shape[1] - 6) // 16 * 16)
     d = cv2.StereoSGBM_create(0, num, 5, 8 * 25, 32 * 25, 1, 63, 10, 100, 2).compute(a, b).astype(float) / 16.0
     valid = d[d > 0]
     if valid.size < 0.02 * d.size:
