@@ -105,8 +105,16 @@ def classify_set(folder: Path) -> SetInputs:
     """Return what a set folder holds (README "Cohort batch"); ``kind == 'missing'`` names what is lacking."""
     folder = Path(folder)
     csv, sidecar = folder / CSV_NAME, folder / SIDECAR_NAME
-    images = {p.stem: p for p in sorted(folder.iterdir()) if p.is_file() and p.stem in IMAGE_IDS
-              and p.suffix.lower() in IMAGE_SUFFIXES}
+    try:
+        found = [p for p in sorted(folder.iterdir()) if p.is_file() and p.stem in IMAGE_IDS
+                 and p.suffix.lower() in IMAGE_SUFFIXES]
+    except OSError as exc:  # an unreadable folder is that set's error row, not the end of the batch
+        return SetInputs(folder.name, folder, "missing", (), f"{folder}: cannot be read ({exc.strerror})")
+    images = {p.stem: p for p in found}
+    twice = sorted({p.stem for p in found if sum(q.stem == p.stem for q in found) > 1})
+    if twice and not csv.is_file():
+        return SetInputs(folder.name, folder, "missing", tuple(found), f"{folder}: more than one image for "
+                         f"{', '.join(twice)} ({', '.join(p.name for p in found if p.stem in twice)}); keep one each")
     if csv.is_file():
         if not sidecar.is_file():
             return SetInputs(folder.name, folder, "missing", (csv,), f"{folder}: {CSV_NAME} has no sidecar {SIDECAR_NAME}")
@@ -288,8 +296,17 @@ class Journal:
             with open(self.path, "rb") as f:  # a torn last line must not swallow the next row
                 f.seek(-1, os.SEEK_END)
                 torn = f.read(1) != b"\n"
-            if torn:
-                _truncate_torn_line(self.path)
+            if torn:  # a whole row that lost only its newline is kept (read_journal counts it), a part is cut
+                last = self.path.read_bytes().rsplit(b"\n", 1)[-1]
+                try:
+                    complete = isinstance(json.loads(last), dict)
+                except ValueError:
+                    complete = False
+                if complete:
+                    with open(self.path, "ab") as f:
+                        f.write(b"\n")
+                else:
+                    _truncate_torn_line(self.path)
         self._file = open(self.path, "a", encoding="utf-8")
 
     def append(self, row: dict) -> None:
@@ -372,9 +389,14 @@ class BatchSummary:
     n_failed: int
     n_unreliable: int
     wall_s: float
-    rows: list
+    rows: list  # every row of the table (other methods, and sets no longer in SETS_DIR, included)
     dashboard: str | None = None
     interrupted: bool = False
+    current: frozenset = frozenset()  # (set id, method) of this batch's sets
+
+    def current_rows(self) -> list:
+        """The rows of this batch's sets and method (what the counts and the exit code are about)."""
+        return [r for r in self.rows if (r["set_id"], r["method"]) in self.current]
 
 
 #: Environment of each LocalCluster worker process, set before it starts: one worker thread per
@@ -520,7 +542,7 @@ def run_batch(sets_dir, out_dir, method: str | None = None, scheduler: str | Non
     return BatchSummary(n_sets=len(sets), n_computed=len(todo), n_skipped=len(sets) - len(todo),
                         n_failed=sum(r["status"] != "ok" for r in mine),
                         n_unreliable=sum(r["reliable"] is False for r in mine), wall_s=time.perf_counter() - t0,
-                        rows=rows, dashboard=link)
+                        rows=rows, dashboard=link, current=frozenset(current))
 
 
 def _future_row(future, item, method: str) -> dict:

@@ -430,6 +430,7 @@ def _sidecar_metric(args, sidecar_path: Path) -> None:
                              f"got {images!r}")
     args.baseline_mm, args.camera_distance_mm = data.get("baseline_mm"), data.get("camera_distance_mm")
     args.baseline_images = args.baseline_images or images
+    args.metric_source = str(sidecar_path)  # errors in these values name the sidecar, not flags never given
 
 
 def _number_with_sigma(value, sigma, digits: int = 3) -> str:
@@ -486,22 +487,25 @@ def _metric(args, image_ids):
     """Return the MetricScale of --baseline-mm / --camera-distance-mm, or None."""
     from retinalib.pipeline import MetricScale
 
+    source = getattr(args, "metric_source", None)
+    name = (lambda key: f"{source}: {key.lstrip('-').replace('-', '_')}") if source else (lambda key: key)
     if args.baseline_mm is not None and args.camera_distance_mm is not None:
         raise RetinalibError("give one metric scale: --baseline-mm or --camera-distance-mm, not both")
-    for flag, value in (("--baseline-mm", args.baseline_mm), ("--camera-distance-mm", args.camera_distance_mm)):
+    for flag, value in ((name("--baseline-mm"), args.baseline_mm),
+                        (name("--camera-distance-mm"), args.camera_distance_mm)):
         if value is not None and not (np.isfinite(value) and 0.01 <= value <= 1000):
             raise RetinalibError(f"{flag} must be a length in mm between 0.01 and 1000, got {value!r}")
     if args.baseline_images is not None and args.baseline_mm is None:
         raise RetinalibError("--baseline-images needs --baseline-mm")
     if args.baseline_mm is not None:
         ids = args.baseline_images or image_ids[:2]
-        views = []
-        for name in ids:
-            if name not in image_ids:
-                raise RetinalibError(f"--baseline-images: no image {name!r} (images: {', '.join(image_ids)})")
-            views.append(image_ids.index(name))
+        views, label = [], name("--baseline-images")
+        for image in ids:
+            if image not in image_ids:
+                raise RetinalibError(f"{label}: no image {image!r} (images: {', '.join(image_ids)})")
+            views.append(image_ids.index(image))
         if views[0] == views[1]:
-            raise RetinalibError("--baseline-images: give two different images")
+            raise RetinalibError(f"{label}: give two different images")
         return MetricScale.baseline(args.baseline_mm, tuple(views))
     if args.camera_distance_mm is not None:
         return MetricScale.camera_distance(args.camera_distance_mm, 0)

@@ -95,7 +95,7 @@ def run_batch_command(args) -> int:
         sys.stdout.write(f"{summary.n_sets} sets: {summary.n_computed} computed, {summary.n_skipped} already done; "
                          f"{summary.n_failed} failed, {summary.n_unreliable} unreliable; {summary.wall_s:.1f} s\n"
                          f"wrote {args.out}/results.parquet, {args.out}/results.csv\n")
-    failed = [row for row in summary.rows if row["status"] != "ok"]
+    failed = [row for row in summary.current_rows() if row["status"] != "ok"]
     for row in failed[:MAX_FAILURES_SHOWN]:  # errors are shown even with --quiet
         sys.stderr.write(f"retinalib: set {row['set_id']} failed: {row['error']}\n")
     if len(failed) > MAX_FAILURES_SHOWN:

@@ -240,3 +240,13 @@ def test_progress_counts_done_failed_unreliable_and_rate():
     quiet = io.StringIO()
     batch.Progress(1, quiet=True, stream=quiet).update({"status": "ok", "reliable": True})
     assert quiet.getvalue() == ""
+
+
+def test_a_whole_last_row_without_its_newline_is_kept(tmp_path):
+    """A crash between a row's closing brace and its newline: the row counts as done and stays in the journal."""
+    row = batch.error_row("eye_0000", "0" * 64, batch.DEFAULT_METHOD, "boom")
+    (tmp_path / batch.JOURNAL).write_text(json.dumps(row, sort_keys=True))
+    assert list(batch.read_journal(tmp_path)) == [("eye_0000", batch.DEFAULT_METHOD)]
+    batch.Journal(tmp_path).close()
+    assert (tmp_path / batch.JOURNAL).read_text().endswith("}\n")
+    assert list(batch.read_journal(tmp_path)) == [("eye_0000", batch.DEFAULT_METHOD)]

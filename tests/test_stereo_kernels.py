@@ -157,3 +157,15 @@ def test_dp_equals_the_state_by_state_recursion(shape):
         for row in disp:  # ordering and uniqueness: matched right pixels strictly increase along the row
             x = np.flatnonzero(row >= 0)
             assert np.all(np.diff(x - row[x]) > 0)
+
+
+def test_large_p1_falls_back_to_float32_too():
+    """P2 lowered at an edge never goes below P1: with P1 > P2 a path may exceed its cost by P1, and the int16
+    sums of eight paths would wrap (review finding: negative sums won the winner-take-all)."""
+    left, right, _ = slanted_plane_pair(np.random.default_rng(5), shape=(40, 80))
+    gl, gr = left.astype(np.float32), right.astype(np.float32)
+    agg, _, disp = _sgm_disparity(gl, gr, 16, 5, 3.0, 0.4, 8, 8.0, 1)
+    assert agg.min() >= 0
+    cost, _ = ncc_cost_volume(gl, gr, 16, 5)
+    _, disp_f = _sgm(cost, 3.0, 0.4, 8, gl, 8.0, 1)
+    assert np.mean(disp == disp_f) >= 0.99

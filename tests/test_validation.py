@@ -221,6 +221,7 @@ BAD_CALLS = [
     ("stereo-p2-negative", lambda t: _integer(LEFT, RIGHT, 16, "improved", p2=-1.0), "p2"),
     ("stereo-directions", lambda t: _integer(LEFT, RIGHT, 16, "improved", directions=6), "directions"),
     ("integer-window-too-large", lambda t: _integer(LEFT, RIGHT, 8, window=45), "window 45"),
+    ("integer-min-disparity", lambda t: _integer(LEFT, RIGHT, 8, min_disparity=4), "min_disparity 4 needs compute_disparity"),
     ("refine-window-even", lambda t: refine_affine(LEFT, RIGHT, np.full(LEFT.shape, 8.0), window=4), "window"),
     ("refine-window-too-large", lambda t: refine_affine(LEFT, RIGHT, np.full(LEFT.shape, 8.0), window=41),
      "window 41"),

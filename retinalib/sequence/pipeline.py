@@ -79,6 +79,9 @@ def disparity_search_from_pair(left, right, multiple: int = 16) -> tuple[int, in
             for im in (left, right))
     # half the width, rounded up to SGBM's multiple of 16 (rounding down cut the near parts of a small image off)
     num = min(max(16, -(-(a.shape[1] // 2) // 16) * 16), (a.shape[1] - 6) // 16 * 16)
+    if num < 16:
+        raise InputError(f"the {left.shape[1]} px wide pair is too narrow to find its disparity range (at least 88 px); "
+                         "give --depth-range")
     d = cv2.StereoSGBM_create(0, num, 5, 8 * 25, 32 * 25, 1, 63, 10, 100, 2).compute(a, b).astype(float) / 16.0
     valid = d[d > 0]
     if valid.size < 0.02 * d.size:

@@ -38,6 +38,10 @@ from retinalib.errors import InputError
 MIN_PAIR_POINTS = 8
 #: solvePnP needs this many triangulated points seen by the view to register it.
 MIN_PNP_POINTS = 6
+#: A view placed by its essential matrix takes its scale from the median over this many known points at least
+#: (with 2 a wrong point can set it; the bundle adjustment and the reliability checks judge the result: on
+#: notebook 07's cohort one eye is placed so, within 2 degrees of its true curvature).
+MIN_SCALE_POINTS = 2
 #: Pairs scored for parallax use at most this many common points (evenly spaced), for speed.
 MAX_SCORING_POINTS = 150
 #: RANSAC inlier threshold in pixels for the essential matrix (distortion is not yet known).
@@ -196,13 +200,14 @@ def register_by_pair(uv, visible, rotations, centers, known_points, placed, i, f
     For views that see too few triangulated points for PnP (a second field linked to the
     first by only a handful of points seen three times): the placed view ``r`` sharing most
     points with ``i`` gives the rotation and the baseline's direction (``x_i ~ R x_r + s t``),
-    and each known point ``X`` seen by ``i`` the scale, from ``u x (R R_r (X - C_r) + s t) = 0``
-    (least squares over the points). Returns ``(R_i, C_i)`` or ``None``.
+    and each known point ``X`` seen by ``i`` a scale, from ``u x (R R_r (X - C_r) + s t) = 0``
+    (least squares per point; the median over at least :data:`MIN_SCALE_POINTS`). Returns
+    ``(R_i, C_i)`` or ``None``.
     """
     shared = [(int((visible[r] & visible[i]).sum()), r) for r in placed]
     count, r = max(shared)
     sel = visible[i] & np.isfinite(known_points).all(axis=1)
-    if count < MIN_PAIR_POINTS or sel.sum() < 2:
+    if count < MIN_PAIR_POINTS or sel.sum() < MIN_SCALE_POINTS:
         return None
     common = np.flatnonzero(visible[r] & visible[i])
     pose = relative_pose(uv[r, common], uv[i, common], focal_px)
@@ -213,7 +218,8 @@ def register_by_pair(uv, visible, rotations, centers, known_points, placed, i, f
     p = (known_points[sel] - centers[r]) @ rot_i.T
     u = np.column_stack([uv[i, sel], np.ones(int(sel.sum()))])
     c_p, c_t = np.cross(u, p), np.cross(u, t)
-    scale = -float(np.sum(c_p * c_t) / np.sum(c_t * c_t))
+    # one scale per point, the median of them: one wrong point does not set the view's scale
+    scale = float(np.median(-np.sum(c_p * c_t, axis=1) / np.maximum(np.sum(c_t * c_t, axis=1), 1e-300)))
     if not np.isfinite(scale) or scale <= 0:
         return None
     return rot_i, centers[r] - scale * rot_i.T @ t
@@ -241,7 +247,7 @@ def _register_remaining(uv, visible, rotations, centers, registered, names, foca
             if pose is None:
                 raise InputError(f"image {names[i]} shares only {count} points with the images registered so far "
                                  f"(at least {MIN_PNP_POINTS} needed to place it, or {MIN_PAIR_POINTS} common points "
-                                 "with one of them and 2 known points for its scale)")
+                                 f"with one of them and {MIN_SCALE_POINTS} known points for its scale)")
         rotations[i], centers[i] = pose
         order.append(i)
         pts = triangulate(uv, visible, rotations, centers, views=order)

@@ -629,7 +629,8 @@ def _sgm_disparity(gl, gr, max_disparity: int, window: int, p1: float, p2: float
     sum of the paths fits, float32 otherwise.
     """
     p1_q, p2_q = p1 * COST_SCALE, p2 * COST_SCALE
-    path_max = BAD_COST * COST_SCALE + p2_q + 1  # a path's value exceeds its cost by at most P2
+    # a path's value exceeds its cost by at most the larger penalty (P2 lowered at edges never goes below P1)
+    path_max = BAD_COST * COST_SCALE + max(p1_q, p2_q) + 1
     if directions * path_max < np.iinfo(np.int16).max and path_max + p1_q < np.iinfo(np.int16).max // 2:
         cost, textured = _ncc_volume(gl, gr, max_disparity, window, COST_SCALE)
         agg, disp = _sgm(cost, p1_q, p2_q, directions, gl, edge_scale, lr_tolerance, out=cost)
@@ -655,6 +656,9 @@ def integer_disparity(left, right, options: StereoOptions | None = None):
     :func:`sgm_aggregate`); 0 keeps it constant.
     """
     opt = StereoOptions() if options is None else _check_options(options)
+    if opt.min_disparity:  # its disparities would count from 0 and look plausible
+        raise InputError(f"integer_disparity searches from 0; min_disparity {opt.min_disparity} needs compute_disparity "
+                         "(which shifts the right image), or shift it yourself")
     gl, gr = check_pair(left, right, opt.max_disparity)
     _check_fits(gl.shape, opt.max_disparity, opt.window)
     if opt.mode == "faithful":

@@ -120,7 +120,19 @@ class StereoOptions:
         return cls(mode=mode, **{k: v for k, v in changes.items() if v is not None})
 
     def replace(self, **changes) -> "StereoOptions":
-        """A copy with ``changes`` (checked again)."""
+        """A copy with ``changes`` (checked again).
+
+        A change of ``mode`` takes the new mode's preset for every field still at the old
+        mode's preset value and not changed here:
+
+        >>> StereoOptions.improved().replace(mode="faithful").window
+        7
+        """
+        mode = changes.get("mode", self.mode)
+        if mode != self.mode and mode in PRESETS:
+            for name, value in PRESETS[self.mode].items():
+                if name not in changes and getattr(self, name) == value:
+                    changes[name] = None
         return dataclasses.replace(self, **changes)
 
     @property
