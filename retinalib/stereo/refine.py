@@ -84,6 +84,15 @@ def _cubic_sample(row, xi):  # pragma: no cover - compiled
     return value, slope
 
 
+@njit(cache=True, inline="always")
+def _cubic_weights(t):  # pragma: no cover - compiled
+    """The four Keys cubic (a = -1/2) weights of samples i-1, i, i+1, i+2 at the fraction ``t`` past i."""
+    t2 = t * t
+    t3 = t2 * t
+    return (0.5 * (-t3 + 2.0 * t2 - t), 0.5 * (3.0 * t3 - 5.0 * t2 + 2.0), 0.5 * (-3.0 * t3 + 4.0 * t2 + t),
+            0.5 * (t3 - t2))
+
+
 #: Coefficient of the noise-in-the-Jacobian term of the matching sigma (fitted; see :func:`refine_affine`).
 _EIV = 19.5
 _FASTMATH = {"contract", "reassoc", "arcp", "nsz"}  # keeps NaN/inf checks
@@ -280,12 +289,8 @@ def _first_sums(rflat, lflat, lxflat, rbase, lbase, t, m, uo, vo, wo, loff, acc)
     for offset (u, v) starts at flat index ``rbase + loff``, the left one is at ``lbase + loff``
     (one flat loop over the window's samples, as in :func:`_exact_sums_inside`).
     """
-    t2 = t * t
-    t3 = t2 * t
-    k0 = np.float32(0.5 * (-t3 + 2.0 * t2 - t))
-    k1 = np.float32(0.5 * (3.0 * t3 - 5.0 * t2 + 2.0))
-    k2 = np.float32(0.5 * (-3.0 * t3 + 4.0 * t2 + t))
-    k3 = np.float32(0.5 * (t3 - t2))
+    c0, c1, c2, c3 = _cubic_weights(t)
+    k0, k1, k2, k3 = np.float32(c0), np.float32(c1), np.float32(c2), np.float32(c3)
     m32 = np.float32(m)
     zero = np.float32(0.0)
     s_ge = s_geu = s_gev = s_le = s_e = s_ee = zero
@@ -315,13 +320,7 @@ def _first_sums(rflat, lflat, lxflat, rbase, lbase, t, m, uo, vo, wo, loff, acc)
 @njit(cache=True, inline="always")
 def _matching_sigma(var_e, a, xi, lsq_factor, eiv_factor, eiv):  # pragma: no cover - compiled
     """Standard deviation of the refined disparity from the residual variance ``var_e`` (see refine_affine)."""
-    t = xi - np.floor(xi)
-    t2 = t * t
-    t3 = t2 * t
-    c0 = 0.5 * (-t3 + 2.0 * t2 - t)
-    c1 = 0.5 * (3.0 * t3 - 5.0 * t2 + 2.0)
-    c2 = 0.5 * (-3.0 * t3 + 4.0 * t2 + t)
-    c3 = 0.5 * (t3 - t2)
+    c0, c1, c2, c3 = _cubic_weights(xi - np.floor(xi))
     s2 = c0 * c0 + c1 * c1 + c2 * c2 + c3 * c3
     a2 = a * a
     var_n = var_e / (1.0 + a2 * s2)
