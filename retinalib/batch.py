@@ -135,9 +135,14 @@ def discover_sets(sets_dir, exclude=()) -> list[SetInputs]:
     root = Path(sets_dir)
     if not root.is_dir():
         raise InputError(f"{root}: no such folder (SETS_DIR is a folder with one subfolder per set)")
-    skip = {Path(os.path.abspath(p)) for p in exclude}
+    skip = {Path(p).resolve() for p in exclude}  # resolve: an --out reached through a symlink is still excluded
     folders = sorted(p for p in root.iterdir() if p.is_dir() and not p.name.startswith(".")
-                     and Path(os.path.abspath(p)) not in skip)
+                     and p.resolve() not in skip)
+    for p in folders:
+        try:
+            p.name.encode("utf-8")
+        except UnicodeEncodeError:  # a name the OS holds as raw bytes: it cannot be a row's set id
+            raise InputError(f"{root}: the set folder {ascii(p.name)} has a name that is not UTF-8; rename it") from None
     if not folders:
         raise InputError(f"{root}: no set folders in it (each set is a subfolder holding {CSV_NAME} + "
                          f"{SIDECAR_NAME}, or the four images + {CALIBRATION_NAME})")
@@ -269,7 +274,11 @@ def read_journal(out_dir) -> dict:
     rows: dict = {}
     if not path.exists():
         return rows
-    text = path.read_text(encoding="utf-8")
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        raise InputError(f"{path}: not UTF-8 text ({exc.reason} at byte {exc.start}); move the file away to start "
+                         "over") from None
     lines = text.split("\n")
     for number, line in enumerate(lines, start=1):
         if not line.strip():
@@ -278,6 +287,7 @@ def read_journal(out_dir) -> dict:
             row = json.loads(line)
             if not isinstance(row, dict) or set(row) != set(COLUMN_NAMES):
                 raise ValueError("not a results row")
+            _check_row_values(row)
         except ValueError as exc:
             if number == len(lines):  # the last line has no newline: an append cut short
                 break
@@ -285,6 +295,25 @@ def read_journal(out_dir) -> dict:
                              ) from None
         rows[(row["set_id"], row["method"])] = row
     return rows
+
+
+#: The Python types a journal row's values may have, per column type (None is always allowed).
+_JSON_TYPES = {"string": (str,), "float64": (int, float), "int64": (int,), "bool": (bool,), "list<string>": (list,)}
+
+
+def _check_row_values(row: dict) -> None:
+    """Refuse a journal row whose values do not fit their columns (a hand-edited or foreign file)."""
+    for name, kind, _ in COLUMNS:
+        value = row[name]
+        if value is None and name not in ("set_id", "method", "status", "inputs_sha256"):
+            continue
+        ok = isinstance(value, _JSON_TYPES[kind]) and not (kind != "bool" and isinstance(value, bool))
+        if ok and kind == "float64":
+            ok = math.isfinite(value)
+        if ok and kind == "list<string>":
+            ok = all(isinstance(v, str) for v in value)
+        if not ok:
+            raise ValueError(f"column {name} holds {value!r:.60}, not a {kind}")
 
 
 class Journal:
@@ -424,6 +453,14 @@ def dask_client(scheduler: str | None = None, n_workers: int | None = None, dash
     from distributed import Client, LocalCluster
 
     if scheduler is not None:
+        from distributed.comm import parse_address
+
+        try:
+            protocol, location = parse_address(scheduler)
+        except (ValueError, TypeError) as exc:
+            raise InputError(f"--scheduler {scheduler!r}: not an address ({exc}); e.g. tcp://host:8786") from None
+        if protocol not in ("tcp", "tls", "ws", "wss") or not location or ":" not in location:
+            raise InputError(f"--scheduler {scheduler!r}: not a scheduler address; e.g. tcp://host:8786")
         try:
             client = Client(scheduler, timeout=f"{CONNECT_TIMEOUT_S}s", set_as_default=False)
         except (OSError, ValueError, TypeError) as exc:

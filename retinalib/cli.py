@@ -767,13 +767,14 @@ def _run_stereo(args) -> int:
               "shape": list(disp.shape), "density": float(valid.mean()),
               "median_sigma_px": float(np.median(finite_sigma)) if finite_sigma.size else None,
               "mode": args.mode, "min_disparity": args.min_disparity, "max_disparity": args.max_disparity,
-              "rectified": rect is not None, "options": options.as_dict()}
+              "rectified": rect is not None, "options": options.as_dict(),
+              "reliable": not notes, "warnings": notes}
     sigma_text = "" if report["median_sigma_px"] is None else f", median sigma {report['median_sigma_px']:.2g} px"
     written = ", ".join(str(p) for p in files)
     _say(args, f"disparity for {valid.mean():.1%} of the {disp.shape[1]} x {disp.shape[0]} px left image{sigma_text} "
                f"({args.mode} mode{', rectified with ' + str(args.calibration) if rect is not None else ''})\n"
                f"wrote {written}", report)
-    return 0
+    return EXIT_UNRELIABLE if notes else 0  # an empty map is written, and said to be nothing
 
 
 def _stereo_options(args):

@@ -97,7 +97,8 @@ def run_batch_command(args) -> int:
                          f"wrote {args.out}/results.parquet, {args.out}/results.csv\n")
     failed = [row for row in summary.current_rows() if row["status"] != "ok"]
     for row in failed[:MAX_FAILURES_SHOWN]:  # errors are shown even with --quiet
-        sys.stderr.write(f"retinalib: set {row['set_id']} failed: {row['error']}\n")
+        one_line = " ".join(f"set {row['set_id']} failed: {row['error']}".split())  # a name may hold a newline
+        sys.stderr.write(f"retinalib: {one_line}\n")
     if len(failed) > MAX_FAILURES_SHOWN:
         sys.stderr.write(f"retinalib: ... and {len(failed) - MAX_FAILURES_SHOWN} more failed sets (see the error "
                          f"column of {args.out}/results.csv)\n")

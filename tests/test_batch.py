@@ -18,6 +18,7 @@ import pytest
 
 from retinalib import batch
 from retinalib.cli import main
+from retinalib.errors import InputError
 from retinalib.synthetic.cohort import write_cohort
 
 N_EYES = 6
@@ -250,3 +251,27 @@ def test_a_whole_last_row_without_its_newline_is_kept(tmp_path):
     batch.Journal(tmp_path).close()
     assert (tmp_path / batch.JOURNAL).read_text().endswith("}\n")
     assert list(batch.read_journal(tmp_path)) == [("eye_0000", batch.DEFAULT_METHOD)]
+
+
+def test_hostile_inputs_found_by_the_sweep_are_one_line_errors(tmp_path, capsys, cohort):
+    """A malformed scheduler address, a journal that is not UTF-8 or holds a NaN, a set folder that is not
+    UTF-8: each one line, exit 2 (before: a traceback at exit, or exit 1)."""
+    for address in ("foo", "tcp://", "inproc://x"):
+        code, err = _command(["batch", str(cohort), "--out", str(tmp_path / "o"), "--scheduler", address], capsys)
+        assert code == 2 and len(err) == 1 and "not a scheduler address" in err[0], err
+    out = tmp_path / "journal"
+    out.mkdir()
+    (out / batch.JOURNAL).write_bytes(b"\xff\xfe\n")
+    with pytest.raises(InputError, match="not UTF-8"):
+        batch.read_journal(out)
+    row = batch.error_row("eye_0000", "0" * 64, batch.DEFAULT_METHOD, "boom")
+    (out / batch.JOURNAL).write_text(json.dumps({**row, "curvature_deg": float("nan")}) + "\n" + json.dumps(row) + "\n")
+    with pytest.raises(InputError, match="line 1: .*curvature_deg holds nan"):
+        batch.read_journal(out)
+    sets = tmp_path / "sets"
+    try:
+        (sets / os.fsdecode(b"bad\xff")).mkdir(parents=True)
+    except (OSError, UnicodeError):
+        pytest.skip("this file system refuses names that are not UTF-8")
+    with pytest.raises(InputError, match="not UTF-8; rename it"):
+        batch.discover_sets(sets)

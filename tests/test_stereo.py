@@ -250,6 +250,20 @@ def test_cli_stereo_and_eval(tmp_path, capsys):
     assert "--sigma-out" in capsys.readouterr().err and not (tmp_path / "e.pfm").exists()
 
 
+def test_cli_stereo_textureless_pair_is_written_but_flagged(tmp_path, capsys):
+    """An empty map is written (the run did what it was asked) but exits 3 with the reason, not 0."""
+    flat = np.zeros((60, 80), np.uint8)
+    for name in ("l.png", "r.png"):
+        cv2.imwrite(str(tmp_path / name), flat)
+    out = tmp_path / "d.pfm"
+    assert main(["stereo", str(tmp_path / "l.png"), str(tmp_path / "r.png"), "--out", str(out), "--max-disparity",
+                 "16", "--json"]) == 3
+    captured = capsys.readouterr()
+    report = json.loads(captured.out)
+    assert report["reliable"] is False and "no valid matches" in report["warnings"][0]
+    assert "retinalib: warning: no valid matches" in captured.err and np.isinf(read_pfm(out)).all()
+
+
 def test_cli_stereo_bad_input(tmp_path, capsys):
     (tmp_path / "corrupt.png").write_bytes(b"not an image")
     rng = np.random.default_rng(0)
