@@ -386,7 +386,7 @@ def curvature_from_csv(args, progress=None):
     where = "--image-size"
     sidecar_path = Path(args.correspondences).with_suffix(".json")
     sidecar = read_sidecar(args.correspondences)
-    _sidecar_metric(args, sidecar_path)
+    _sidecar_metric(args, sidecar_path, sidecar)
     if size is not None and sidecar.get("image_size") is not None and tuple(size) != tuple(sidecar["image_size"]):
         raise RetinalibError(f"--image-size {size[0]} {size[1]} contradicts {sidecar_path} "
                              f"({sidecar['image_size'][0]} x {sidecar['image_size'][1]})")
@@ -410,13 +410,12 @@ def curvature_from_csv(args, progress=None):
     return result, table
 
 
-def _sidecar_metric(args, sidecar_path: Path) -> None:
-    """Take a persp method's metric scale from the sidecar (``baseline_mm``, ``baseline_images``, ``camera_distance_mm``)
-    when no option gives one."""
-    if (args.method or "persp-caba-ldu") not in PERSPECTIVE_PIPELINE_METHODS or not sidecar_path.exists() \
+def _sidecar_metric(args, sidecar_path: Path, data: dict) -> None:
+    """Take a persp method's metric scale from the sidecar ``data`` (:func:`read_sidecar`: ``baseline_mm``,
+    ``baseline_images``, ``camera_distance_mm``) when no option gives one."""
+    if (args.method or "persp-caba-ldu") not in PERSPECTIVE_PIPELINE_METHODS or not data \
             or args.baseline_mm is not None or args.camera_distance_mm is not None:
         return
-    data = json.loads(sidecar_path.read_text(encoding="utf-8"))  # valid JSON: read_sidecar read it first
     for key in ("baseline_mm", "camera_distance_mm"):
         value = data.get(key)
         if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float))):

@@ -187,7 +187,9 @@ def read_sidecar(csv_path: str | os.PathLike) -> dict:
     """Return the JSON sidecar next to a correspondence CSV (same stem), validated; ``{}`` if there is none.
 
     Keys: ``image_size`` [W, H] (required in a sidecar) and, optionally, ``focal_px`` (what
-    ``retinalib synth`` writes so that ``curvature`` needs no ``--focal-px``).
+    ``retinalib synth`` writes so that ``curvature`` needs no ``--focal-px``). The metric-scale
+    keys ``baseline_mm``, ``baseline_images`` and ``camera_distance_mm`` are passed on as given:
+    the command checks them when it uses them.
     """
     sidecar = Path(csv_path).with_suffix(".json")
     if not sidecar.exists():
@@ -207,7 +209,12 @@ def read_sidecar(csv_path: str | os.PathLike) -> dict:
         if isinstance(focal, bool) or not isinstance(focal, (int, float)) or not math.isfinite(focal) or focal <= 0:
             raise InputError(f"{sidecar}: focal_px must be a positive number of pixels, got {focal!r}")
         out["focal_px"] = float(focal)
+    out.update({key: data[key] for key in METRIC_SIDECAR_KEYS if key in data})
     return out
+
+
+#: Sidecar keys of a metric scale (see :func:`read_sidecar`).
+METRIC_SIDECAR_KEYS = ("baseline_mm", "baseline_images", "camera_distance_mm")
 
 
 #: Larger images than this (pixels per side) are not fundus photographs.

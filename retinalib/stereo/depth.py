@@ -187,10 +187,11 @@ def _distort(n, coeffs):
 
 
 def _solve2(a, b):
-    """Solve the 2 x 2 systems ``a`` (N, 2, 2) ``x = b`` (N, 2)."""
+    """Solve the 2 x 2 systems ``a`` (N, 2, 2) ``x = b`` (N, 2) or (N, 2, K) by the closed-form inverse."""
     det = a[:, 0, 0] * a[:, 1, 1] - a[:, 0, 1] * a[:, 1, 0]
-    return np.stack([a[:, 1, 1] * b[:, 0] - a[:, 0, 1] * b[:, 1], a[:, 0, 0] * b[:, 1] - a[:, 1, 0] * b[:, 0]],
-                    axis=1) / det[:, None]
+    inv = np.stack([np.stack([a[:, 1, 1], -a[:, 0, 1]], axis=1), np.stack([-a[:, 1, 0], a[:, 0, 0]], axis=1)],
+                   axis=1) / det[:, None, None]
+    return np.einsum("nij,nj...->ni...", inv, b)
 
 
 def _undistort(u_px, camera, coeffs, start):
@@ -281,11 +282,8 @@ def _ray_jacobian(n, cam, coeffs):
     rhs[:, 1, 3] = -1.0 / fy
     rhs[:, :, 4] = -n * r2[:, None]  # dg / dk1 = n r^2, dg / dk2 = n r^4
     rhs[:, :, 5] = -n * (r2 * r2)[:, None]
-    det = jac[:, 0, 0] * jac[:, 1, 1] - jac[:, 0, 1] * jac[:, 1, 0]
-    inv = np.stack([np.stack([jac[:, 1, 1], -jac[:, 0, 1]], axis=1), np.stack([-jac[:, 1, 0], jac[:, 0, 0]], axis=1)],
-                   axis=1) / det[:, None, None]
     out = np.zeros((len(n), 3, 6))
-    out[:, :2] = np.einsum("nij,njk->nik", inv, rhs)
+    out[:, :2] = _solve2(jac, rhs)
     return out
 
 

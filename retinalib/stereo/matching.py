@@ -655,7 +655,7 @@ def integer_disparity(left, right, options: StereoOptions | None = None):
     matches). ``p2_edge_grey`` adapts P2 to the left image's intensity step along each path (see
     :func:`sgm_aggregate`); 0 keeps it constant.
     """
-    opt = StereoOptions() if options is None else _check_options(options)
+    opt = _check_options(options)
     if opt.min_disparity:  # its disparities would count from 0 and look plausible
         raise InputError(f"integer_disparity searches from 0; min_disparity {opt.min_disparity} needs compute_disparity "
                          "(which shifts the right image), or shift it yourself")
@@ -676,6 +676,9 @@ def integer_disparity(left, right, options: StereoOptions | None = None):
 
 
 def _check_options(options) -> StereoOptions:
+    """``options``, or the improved preset for ``None``; anything else is refused."""
+    if options is None:
+        return StereoOptions()
     if not isinstance(options, StereoOptions):
         raise InputError(f"options must be a StereoOptions (e.g. StereoOptions.improved()), got "
                          f"{type(options).__name__}")
@@ -715,7 +718,7 @@ def compute_disparity(left, right, options: StereoOptions | None = None, *, retu
     deviation of each refined disparity (NaN where the affine matching did not refine it or
     the disparity is invalid), the matching term of the depth covariance (eq. 6-7).
     """
-    opt = StereoOptions() if options is None else _check_options(options)
+    opt = _check_options(options)
     left, right = _check_pair_shapes(left, right)
     h, w = left.shape[:2]
     if opt.subpixel and (opt.refine_window > h or opt.refine_window > w):
