@@ -469,9 +469,19 @@ def dask_client(scheduler: str | None = None, n_workers: int | None = None, dash
             yield client
         return
     environ = {f"distributed.nanny.pre-spawn-environ.{k}": v for k, v in WORKER_ENVIRONMENT.items()}
-    with dask.config.set(environ):
-        cluster = LocalCluster(n_workers=n_workers or default_workers(), threads_per_worker=1, processes=True,
-                               dashboard_address=":0" if dashboard else None, silence_logs=logging.ERROR)
+    # the nannies set these in this process's own environment before spawning (os.environ.update): put
+    # ours back, or this process's numba would later launch, or re-read, one thread only (and fail)
+    saved = {k: os.environ.get(k) for k in WORKER_ENVIRONMENT}
+    try:
+        with dask.config.set(environ):
+            cluster = LocalCluster(n_workers=n_workers or default_workers(), threads_per_worker=1, processes=True,
+                                   dashboard_address=":0" if dashboard else None, silence_logs=logging.ERROR)
+    finally:
+        for key, value in saved.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value
     with cluster, Client(cluster, set_as_default=False) as client:
         yield client
 

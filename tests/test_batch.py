@@ -24,6 +24,10 @@ from retinalib.synthetic.cohort import write_cohort
 N_EYES = 6
 
 
+#: This process's environment before any cluster started (the worker settings must not leak into it).
+_ENV_BEFORE = {k: os.environ.get(k) for k in batch.WORKER_ENVIRONMENT}
+
+
 @pytest.fixture(scope="module")
 def client():
     with batch.dask_client(n_workers=2, dashboard=False) as c:
@@ -275,3 +279,11 @@ def test_hostile_inputs_found_by_the_sweep_are_one_line_errors(tmp_path, capsys,
         pytest.skip("this file system refuses names that are not UTF-8")
     with pytest.raises(InputError, match="not UTF-8; rename it"):
         batch.discover_sets(sets)
+
+
+def test_the_local_cluster_leaves_this_process_environment_alone(client):
+    """Dask's nannies write the worker environment into the process that starts them; it is put back, or this
+    process's numba would run on one thread (or refuse to run: 'Cannot set NUMBA_NUM_THREADS ...')."""
+    assert {k: os.environ.get(k) for k in batch.WORKER_ENVIRONMENT} == _ENV_BEFORE
+    env = client.run(lambda: {k: os.environ.get(k) for k in batch.WORKER_ENVIRONMENT})
+    assert all(e == batch.WORKER_ENVIRONMENT for e in env.values())  # the workers still get theirs
