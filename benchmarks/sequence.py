@@ -9,8 +9,10 @@ step itself is left out (notebook 05 and ``stereo.json`` time it).
 
 Timed, median of ``--repeats`` runs, per frame:
 
-* ours: direct motion estimation (eq. 8-11) from the previous frame + per-vertex Kalman fusion
-  (eq. 12-14) and model extension;
+* ours: the library's sequence pipeline on these depth maps (``fuse_sequence`` with ``depths``):
+  a start from sparse features (PnP against the previous frame's depth), the direct motion
+  estimation (eq. 8-11), per-vertex Kalman fusion (eq. 12-14), model extension and the
+  per-frame checks (the pair checks are left out: there is no right image here);
 * Open3D: ``compute_rgbd_odometry`` (its photometric Jacobian: a direct method too) from the
   previous frame + ``UniformTSDFVolume.integrate`` (a dense 1 m cube of VOXEL_MM voxels: the
   sparse ``ScalableTSDFVolume`` extracts no points with this wheel) with the tracked pose.
@@ -38,8 +40,9 @@ import numpy as np
 
 from retinalib import __version__
 from retinalib.io import write_json
-from retinalib.sequence.fusion import compose, extend_model, fuse_frame, init_model
-from retinalib.sequence.motion import estimate_motion, rotation_angle_deg
+from retinalib.geometry import rotation_angle_deg
+from retinalib.sequence.pipeline import RectifiedRig, fuse_sequence
+from retinalib.stereo.options import StereoOptions
 from retinalib.synthetic.house import HouseConfig, make_house_sequence
 
 DISPARITY_SIGMA_PX = 0.1
@@ -93,25 +96,14 @@ def _depth_error(seq, points):
 
 
 def ours(seq, images, depths, sigmas, known: bool):
+    """The library's own sequence pipeline on the given depth maps (tracking from a sparse start, fusion, checks)."""
     cfg = seq.config
-    model = init_model(depths[0], sigmas[0], cfg.focal_px, cfg.principal_px)
-    poses, step, frame_s = [(np.eye(3), np.zeros(3))], None, []
-    for k in range(1, cfg.n_frames):
-        t0 = time.perf_counter()
-        cov = None
-        if known:
-            pose = seq.relative_motion(0, k)
-        else:
-            est = estimate_motion(images[k - 1], depths[k - 1], images[k], cfg.focal_px, cfg.principal_px,
-                                  initial=step)
-            step, cov = (est.rotation, est.translation_mm), est.covariance
-            pose = compose(poses[-1], step)
-        model, _ = fuse_frame(model, *pose, depths[k], sigmas[k], cfg.focal_px, cfg.principal_px, pose_covariance=cov,
-                              covariance_translation_mm=None if known else step[1])
-        model, _ = extend_model(model, *pose, depths[k], sigmas[k], cfg.focal_px, cfg.principal_px)
-        frame_s.append(time.perf_counter() - t0)
-        poses.append(pose)
-    return poses, model.points_mm, frame_s
+    rig = RectifiedRig(cfg.focal_px, cfg.principal_px, cfg.baseline_mm)
+    poses = [seq.relative_motion(0, k) for k in range(cfg.n_frames)] if known else None
+    result = fuse_sequence(images, images, rig, StereoOptions.improved(), poses=poses,
+                           depths=list(zip(depths, sigmas, strict=True)), check_pairs=False)
+    frame_s = [row["time_s"] for row in result.log[1:]]
+    return [(p.rotation, p.translation) for p in result.poses], result.points(), frame_s
 
 
 def open3d_run(seq, images, depths, known: bool):
@@ -146,8 +138,8 @@ def open3d_run(seq, images, depths, known: bool):
         else:
             # T maps the source frame's camera coordinates to the target's (here k-1 -> k); metres
             ok, step, _ = o3d.pipelines.odometry.compute_rgbd_odometry(grey[k - 1], grey[k], intr, step, jac, option)
-            s = (step[:3, :3], 1000.0 * step[:3, 3])
-            r, t = compose(poses[-1], s)
+            r = step[:3, :3] @ poses[-1][0]
+            t = step[:3, :3] @ poses[-1][1] + 1000.0 * step[:3, 3]
         extrinsic = np.eye(4)
         extrinsic[:3, :3], extrinsic[:3, 3] = r, t / 1000.0  # world (frame 0) -> camera k
         volume.integrate(rgbd[k], intr, extrinsic)

@@ -91,7 +91,7 @@ import numpy as np
 import pyvista as pv
 
 from retinalib.plotting import save_figure, save_image, save_table
-from retinalib.sequence.motion import rotation_angle_deg
+from retinalib.geometry import rotation_angle_deg
 from retinalib.sequence.pipeline import RectifiedRig, fuse_sequence, stereo_depth
 from retinalib.stereo.options import StereoOptions
 from retinalib.synthetic.house import HouseConfig, make_house_sequence
@@ -141,7 +141,7 @@ def errors_after_each_view(poses):
     """Mean / median |depth error| (mm) and RMS stated sigma of frame 1's vertices after each view."""
     rows = []
     def record(k, res):
-        pts, var = res.model.points_mm[:res.reference_vertices], res.model.variance_mm2[:res.reference_vertices]
+        pts, var = res.points()[:res.reference_vertices], res.sigma[:res.reference_vertices] ** 2
         e = np.abs(pts[:, 2] - seq.ray_depth_mm(0, pts))
         ok = np.isfinite(e)
         rows.append({"views": k + 1, "mean_error_mm": float(np.mean(e[ok])), "median_error_mm": float(np.median(e[ok])),
@@ -181,10 +181,10 @@ save_figure(fig, NOTEBOOK, "fig5_depth_error", "Fig. 5: depth error of the fused
 track_rows = []
 for k in range(1, n_frames):
     r_true, t_true = true_poses[k]
-    angle = rotation_angle_deg(tracked.rotations[k] @ r_true.T)
-    cov = tracked.pose_covariances[k]
+    angle = rotation_angle_deg(tracked.poses[k].rotation @ r_true.T)
+    cov = tracked.step_covariances[k]
     track_rows.append({"frame": k + 1, "rotation_error_deg": angle,
-                       "translation_error_mm": float(np.linalg.norm(tracked.translations_mm[k] - t_true)),
+                       "translation_error_mm": float(np.linalg.norm(tracked.poses[k].translation - t_true)),
                        "step_sigma_rotation_deg": float(np.degrees(np.sqrt(np.trace(cov[:3, :3])))),
                        "step_sigma_translation_mm": float(np.sqrt(np.trace(cov[3:, 3:]))),
                        "tracking_time_s": tracked.log[k]["time_s"]})
@@ -212,13 +212,13 @@ save_figure(fig, NOTEBOOK, "tracking_error", "Tracking: error of each frame's ch
 
 # %%
 full = fuse_sequence(lefts, rights, rig, settings, depths=depths)
-cloud = pv.PolyData(full.model.points_mm)
-cloud["sigma_mm"] = full.model.sigma_mm
+cloud = pv.PolyData(full.points())
+cloud["sigma_mm"] = full.sigma
 plotter = pv.Plotter(off_screen=True, window_size=(900, 650))
 plotter.set_background("white")
 plotter.add_points(cloud, scalars="sigma_mm", cmap="viridis", point_size=2, clim=(0.0, 1.0),
                    scalar_bar_args={"title": "fused sigma (mm; 1 and above: yellow)", "color": "black"})
-centre = np.median(full.model.points_mm, axis=0)
+centre = np.median(full.points(), axis=0)
 plotter.camera_position = [tuple(centre + [-1400.0, -1100.0, -900.0]), tuple(centre), (0.0, -1.0, 0.0)]
 plotter.show_axes()
 shot = plotter.screenshot(return_img=True)
@@ -296,7 +296,7 @@ for r in surface_rows:
 from retinalib.sequence.mesh import render_mesh
 from retinalib.sequence.pipeline import reference_mesh
 
-mesh = reference_mesh(full, rig, lefts[0].shape)
+mesh = reference_mesh(full, lefts[0].shape)
 novel = render_mesh(mesh, lefts[0], *true_poses[-1], config.focal_px, config.image_size_px).mean(axis=2)
 both = (novel > 0) & (seq.left[-1] > 0)
 a, b = novel[both] - novel[both].mean(), lefts[-1][both] - lefts[-1][both].mean()

@@ -698,7 +698,7 @@ def _write_set(files: dict) -> None:
 
 
 def _run_stereo(args) -> int:
-    from retinalib.stereo.matching import compute_disparity
+    from retinalib.stereo.pair import match_pair
     from retinalib.stereo.pfm import disparity_bytes
 
     progress = _Progress(args.quiet)
@@ -712,12 +712,14 @@ def _run_stereo(args) -> int:
     _refuse_existing(args, {"--out": out, "--sigma-out": sigma_out, "--ply": ply_out})
     if args.ply and not args.calibration:
         raise RetinalibError("--ply needs --calibration (focal length and baseline)")
-    rect = None
     rig = None
     if args.calibration:
-        from retinalib.stereo.calibration import RigCalibration
+        from retinalib.stereo.calibration import RigCalibration, row_matching_problem
 
         rig = RigCalibration.from_json(args.calibration)
+        problem = row_matching_problem(rig, f"--calibration {args.calibration}")
+        if problem:
+            raise RetinalibError(problem)
     left, right = _read_image(args.left), _read_image(args.right)
     if left.ndim != right.ndim:  # one grey, one colour: match on grey levels, as the matcher does anyway
         import cv2
@@ -726,54 +728,53 @@ def _run_stereo(args) -> int:
     if left.shape[:2] != right.shape[:2]:
         raise RetinalibError(f"{args.left} and {args.right}: the images differ in size ({left.shape[1]} x "
                              f"{left.shape[0]} and {right.shape[1]} x {right.shape[0]}); a stereo pair has one size")
-    if rig is not None:
-        from retinalib.stereo.calibration import rectify, rectify_pair, row_matching_problem
-
-        if tuple(left.shape[1::-1]) != tuple(rig.image_size):
-            raise RetinalibError(f"{args.left}: image is {left.shape[1]} x {left.shape[0]}, the calibration is for "
-                                 f"{rig.image_size[0]} x {rig.image_size[1]}")
-        problem = row_matching_problem(rig, f"--calibration {args.calibration}")
-        if problem:
-            raise RetinalibError(problem)
-        rect = rectify(rig)
-        left, right = rectify_pair(rect, left, right)
+    if rig is not None and tuple(left.shape[1::-1]) != tuple(rig.image_size):
+        raise RetinalibError(f"{args.left}: image is {left.shape[1]} x {left.shape[0]}, the calibration is for "
+                             f"{rig.image_size[0]} x {rig.image_size[1]}")
     _check_stereo_windows(args, options, left.shape[:2])
     span = f"{args.min_disparity}-{args.min_disparity + args.max_disparity - 1}"
-    with warnings.catch_warnings(record=True) as caught, progress.stage(
-            f"matching {left.shape[1]} x {left.shape[0]} px ({args.mode} mode, disparities {span} px)"):
-        warnings.simplefilter("always")
-        disp, sigma_px = compute_disparity(left, right, options, return_sigma=True)
-    notes = [str(w.message) for w in caught
-             if issubclass(w.category, RuntimeWarning) and "no valid matches" in str(w.message)]
+    with progress.stage(f"matching {left.shape[1]} x {left.shape[0]} px ({args.mode} mode, disparities {span} px)"):
+        pair = match_pair(left, right, options, rig, where=f"{args.left} / {args.right}")
+    disp, sigma_px = pair.disparity, pair.sigma_px
     files = {out: disparity_bytes(out, disp)}
     if sigma_out is not None:
         files[sigma_out] = disparity_bytes(sigma_out, np.where(np.isfinite(sigma_px), sigma_px,
                                                                np.inf).astype(np.float32))
     n_points = None
     if ply_out is not None:
-        from retinalib.stereo.depth import ply_text, triangulate_rectified
+        from retinalib.geometry import CAMERA_AXES
+        from retinalib.ply import ply_bytes
 
-        pts = triangulate_rectified(disp, rect.focal_px, rect.baseline, (rect.p_left[0, 2], rect.p_left[1, 2]))
-        colors = left if left.ndim == 3 else np.repeat(left[..., None], 3, axis=2)
-        files[ply_out], n_points = ply_text(pts, colors)
+        pts = pair.points_left_camera().reshape(-1, 3)
+        image = pair.left if pair.left.ndim == 3 else np.repeat(pair.left[..., None], 3, axis=2)
+        keep = np.isfinite(pts).all(axis=1)
+        colour = np.asarray(image).reshape(-1, image.shape[-1])[keep, :3].astype(np.uint8)
+        pts = pts[keep]
+        n_points = len(pts)
+        files[ply_out] = ply_bytes({"x": pts[:, 0], "y": pts[:, 1], "z": pts[:, 2], "red": colour[:, 0],
+                                    "green": colour[:, 1], "blue": colour[:, 2]},
+                                   comments=["retinalib stereo cloud", f"frame: left camera of the pair ({CAMERA_AXES})",
+                                             f"length_unit: {pair.length_unit}"])
     _write_set(files)
-    for note in notes:
-        sys.stderr.write(f"retinalib: warning: {note}\n")
     valid = np.isfinite(disp)
     finite_sigma = sigma_px[np.isfinite(sigma_px)]
     report = {"out": str(out), "sigma_out": None if sigma_out is None else str(sigma_out),
               "ply": None if ply_out is None else str(ply_out), "n_ply_points": n_points,
+              "ply_frame": None if ply_out is None else pair.frame,
+              "length_unit": None if rig is None else pair.length_unit,
+              "disparity_frame": "rectified left image" if rig is not None else "left image (given rectified)",
               "shape": list(disp.shape), "density": float(valid.mean()),
               "median_sigma_px": float(np.median(finite_sigma)) if finite_sigma.size else None,
               "mode": args.mode, "min_disparity": args.min_disparity, "max_disparity": args.max_disparity,
-              "rectified": rect is not None, "options": options.as_dict(),
-              "reliable": not notes, "warnings": notes}
+              "rectified": rig is not None, "options": options.as_dict(),
+              "reliable": pair.reliable, "warnings": pair.warnings}
     sigma_text = "" if report["median_sigma_px"] is None else f", median sigma {report['median_sigma_px']:.2g} px"
     written = ", ".join(str(p) for p in files)
     _say(args, f"disparity for {valid.mean():.1%} of the {disp.shape[1]} x {disp.shape[0]} px left image{sigma_text} "
-               f"({args.mode} mode{', rectified with ' + str(args.calibration) if rect is not None else ''})\n"
+               f"({args.mode} mode{', rectified with ' + str(args.calibration) if rig is not None else ''}): "
+               f"{'reliable' if pair.reliable else 'UNRELIABLE (see the warnings)'}\n"
                f"wrote {written}", report)
-    return EXIT_UNRELIABLE if notes else 0  # an empty map is written, and said to be nothing
+    return _verdict_exit(pair.reliable, pair.warnings, "the disparity map is flagged unreliable", "outputs written")
 
 
 def _stereo_options(args):
@@ -1106,7 +1107,7 @@ def _run_fuse(args) -> int:
     from retinalib import cli_sequence
 
     return cli_sequence.run_fuse(args, _Progress(args.quiet), _say, _json_text, _read_image, write_outputs,
-                                 check_output_folder)
+                                 check_output_folder, _verdict_exit)
 
 
 COMMANDS = {"curvature": _run_curvature, "curvature-images": _run_curvature_images, "stereo": _run_stereo,

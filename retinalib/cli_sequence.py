@@ -80,28 +80,46 @@ def _frames(folder: Path) -> list[tuple[Path, Path]]:
     return [(found[n]["left"], found[n]["right"]) for n in numbers]
 
 
-def _vertices_ply(points, sigma) -> str:
-    """ASCII PLY of the fused vertices with each one's fused standard deviation (property ``sigma``)."""
-    header = ("ply\nformat ascii 1.0\ncomment retinalib fused model: x y z and sigma in the rig's length unit\n"
-              f"element vertex {len(points)}\nproperty float x\nproperty float y\nproperty float z\n"
-              "property float sigma\nend_header\n")
-    rows = np.concatenate([np.asarray(points, float), np.asarray(sigma, float)[:, None]], axis=1)
-    return header + "".join(f"{x:.4f} {y:.4f} {z:.4f} {s:.4g}\n" for x, y, z, s in rows)
+def _frame_comments(frame: str, unit: str) -> list[str]:
+    """The PLY / OBJ header lines that name a file's frame and length unit."""
+    from retinalib.geometry import CAMERA_AXES
+
+    return [f"frame: {frame} ({CAMERA_AXES})", f"length_unit: {unit}"]
+
+
+def _model_ply(result) -> bytes:
+    """Binary PLY of the fused vertices in frame 0's left camera with each one's stated depth sigma and its parts."""
+    from retinalib.ply import ply_bytes
+
+    pts, model = result.points(), result.model
+    sys_sigma = np.zeros(len(pts)) if result.systematic_sigma is None else result.systematic_sigma
+    return ply_bytes({"x": pts[:, 0], "y": pts[:, 1], "z": pts[:, 2], "sigma": result.sigma,
+                      "sigma_random": np.sqrt(model.variance), "sigma_common": model.bias_sigma,
+                      "sigma_rig": sys_sigma, "measurements": model.n_measurements.astype(np.int32)},
+                     comments=["retinalib fused model: vertices with the standard deviation of their depth (sigma = "
+                               "the fused random part, the matching's part common to all frames and the rig's "
+                               "calibration part together)", *_frame_comments(result.frame, result.rig.length_unit)])
 
 
 def _read_poses(path: str, n_frames: int):
+    """The ``--poses`` file's poses, world -> each frame's left camera (checked; converted by fuse_sequence)."""
     from retinalib.errors import InputError
     from retinalib.sequence.pipeline import checked_pose
 
     try:
-        frames = json.loads(Path(path).read_text())["frames"]
+        data = json.loads(Path(path).read_text())
+        frames = data["frames"]
         raw = [(f["rotation"], f["translation"]) for f in frames]
     except (OSError, ValueError, KeyError, TypeError) as exc:
         raise RetinalibError(f"--poses {path}: not a poses JSON ({exc.__class__.__name__}: {exc})") from None
     if len(raw) != n_frames:
         raise RetinalibError(f"--poses {path}: {len(raw)} poses for {n_frames} frames")
+    numbers = [f.get("frame") for f in frames if isinstance(f, dict)]
+    if all(isinstance(v, int) and not isinstance(v, bool) for v in numbers) and numbers != list(range(n_frames)):
+        raise RetinalibError(f"--poses {path}: the poses are numbered {numbers[:6]}{'...' if n_frames > 6 else ''}, "
+                             f"not 0..{n_frames - 1} in order")
     try:
-        return [checked_pose(pose, k) for k, pose in enumerate(raw)]  # fuse_sequence re-references them to frame 0
+        return [checked_pose(pose, k) for k, pose in enumerate(raw)], data.get("length_unit")
     except InputError as exc:
         raise RetinalibError(f"--poses {path}: {exc}") from None
 
@@ -130,8 +148,10 @@ def run_synth_house(args, progress, say, json_text, write_outputs, check_output_
             files[f"{k:02d}_{side}.png"] = cv2.imencode(".png", np.round(255.0 * img).astype(np.uint8))[1].tobytes()
     files["rig.json"] = house_rig(cfg).to_json()
     poses = [seq.relative_motion(0, k) for k in range(cfg.n_frames)]
-    files["poses_true.json"] = json_text({"length_unit": "mm", "frames": [
-        {"frame": k, "rotation": r.tolist(), "translation": t.tolist()} for k, (r, t) in enumerate(poses)]})
+    files["poses_true.json"] = json_text({
+        "convention": "X_k = R X_world + t: world points into frame k's left camera (here the world is frame 0's "
+                      "left camera)", "length_unit": "mm",
+        "frames": [{"frame": k, "rotation": r.tolist(), "translation": t.tolist()} for k, (r, t) in enumerate(poses)]})
     files["manifest.json"] = write_manifest_text(cfg)
     write_outputs(args.out, files, earlier=earlier)
     z = np.concatenate([d[np.isfinite(d)] for d in seq.depth_mm])
@@ -145,11 +165,12 @@ def run_synth_house(args, progress, say, json_text, write_outputs, check_output_
     return 0
 
 
-def run_fuse(args, progress, say, json_text, read_image, write_outputs, check_output_folder) -> int:
+def run_fuse(args, progress, say, json_text, read_image, write_outputs, check_output_folder, verdict_exit) -> int:
     import cv2
 
+    from retinalib.geometry import CAMERA_AXES
     from retinalib.io import format_rows
-    from retinalib.sequence.mesh import obj_files, ply_bytes
+    from retinalib.sequence.mesh import mesh_ply, obj_files, texture_coordinates
     from retinalib.sequence.pipeline import (RectifiedRig, disparity_search_from_depths,
                                              disparity_search_from_pair, fuse_sequence, reference_mesh)
     from retinalib.stereo.calibration import RigCalibration, rectify, rectify_pair, row_matching_problem
@@ -168,16 +189,23 @@ def run_fuse(args, progress, say, json_text, read_image, write_outputs, check_ou
     problem = row_matching_problem(rig, f"--calibration {args.calibration}")
     if problem:
         raise RetinalibError(problem)
-    poses = _read_poses(args.poses, len(frames)) if args.poses else None
+    poses = None
+    if args.poses:
+        poses, poses_unit = _read_poses(args.poses, len(frames))
+        if poses_unit is not None and rig.length_unit is not None and poses_unit != rig.length_unit:
+            raise RetinalibError(f"--poses {args.poses}: its translations are in {poses_unit}, the rig "
+                                 f"{args.calibration}'s in {rig.length_unit}; give both in one unit")
     with progress.stage(f"reading and rectifying {len(frames)} stereo pairs"):
         rect = rectify(rig)
-        lefts, rights = [], []
+        lefts, rights, first = [], [], None
         for k, (lp, rp) in enumerate(frames):
             a, b = read_image(str(lp)), read_image(str(rp))
             for path, img in ((lp, a), (rp, b)):
                 if (img.shape[1], img.shape[0]) != tuple(rig.image_size):
                     raise RetinalibError(f"{path}: {img.shape[1]} x {img.shape[0]} px, but the rig {args.calibration} "
                                          f"was calibrated for {rig.image_size[0]} x {rig.image_size[1]} px")
+            if k == 0:
+                first = a
             grey = [cv2.cvtColor(i, cv2.COLOR_RGB2GRAY) if i.ndim == 3 else i for i in (a, b)]
             ra, rb = rectify_pair(rect, *grey)
             for path, img in ((lp, ra), (rp, rb)):
@@ -186,7 +214,7 @@ def run_fuse(args, progress, say, json_text, read_image, write_outputs, check_ou
                                          "nothing to match or track")
             lefts.append(ra)
             rights.append(rb)
-    srig = RectifiedRig(rect.focal_px, (float(rect.p_left[0, 2]), float(rect.p_left[1, 2])), rect.baseline)
+    srig = RectifiedRig.from_calibration(rig, rect)
     if args.depth_range is not None:
         d_min, d_num = disparity_search_from_depths(srig, *args.depth_range)
     else:
@@ -195,26 +223,41 @@ def run_fuse(args, progress, say, json_text, read_image, write_outputs, check_ou
     with progress.stage(f"stereo, tracking and fusion of {len(frames)} frames "
                         f"(disparities {d_min}..{d_min + d_num})"):
         result = fuse_sequence(lefts, rights, srig, settings, poses=poses)
-        mesh = reference_mesh(result, srig, lefts[0].shape)
-    model = result.model
-    ply, n_points = _vertices_ply(model.points_mm, model.sigma_mm), len(model.points_mm)
+        mesh = reference_mesh(result, lefts[0].shape)
+    # texture from frame 0's own left image: project the (left-camera) vertices through its lens
+    mesh.active_texture_coordinates = texture_coordinates(mesh.points, 0.0, (0.0, 0.0), rig.image_size,
+                                                          rig.k_left, rig.dist_left)
+    unit = srig.length_unit
     pose_rows = []
     for k in range(len(frames)):
-        cov = result.pose_covariances[k]
-        pose_rows.append({"frame": k, "image": frames[k][0].name, "rotation": result.rotations[k].tolist(),
-                          "translation": result.translations_mm[k].tolist(),
-                          "step_covariance": None if cov is None else cov.tolist()})
-    payload = {"source": "given" if poses else "tracked (direct method, eq. 8-11)",
-               "length_unit": "the rig's translation unit", "frames": pose_rows,
-               "n_vertices": int(len(model.points_mm)),
-               "median_sigma": float(np.median(model.sigma_mm)) if len(model.points_mm) else None}
-    header = ["frame", "vertices", "fused", "gated", "added", "depth_density", "time_s"]
-    csv = format_rows(header, [tuple(r.get(h, 0) for h in header) for r in result.log], significant_digits=4)
+        cov, step_cov = result.pose_covariances[k], result.step_covariances[k]
+        pose_rows.append({"frame": k, "image": frames[k][0].name, **result.poses[k].as_dict(),
+                          "covariance": None if cov is None else cov.tolist(),
+                          "step_covariance": None if step_cov is None else step_cov.tolist(),
+                          "tracking": result.log[k].get("pose"), "warnings": result.log[k]["warnings"]})
+    sigma = result.sigma
+    payload = {"source": "given" if poses else "tracked (sparse features + direct method, eq. 8-11)",
+               "frame": f"{result.frame} ({CAMERA_AXES})", "length_unit": unit,
+               "convention": "X_k = R X_0 + t: points of frame 0's left camera into frame k's left camera; "
+                             "covariance: 6 x 6 of (rotation vector rad, translation) of a left perturbation "
+                             "X_k -> exp([dw]x) X_k + dt",
+               "frames": pose_rows, "n_vertices": int(len(sigma)),
+               "median_sigma": float(np.median(sigma)) if len(sigma) else None,
+               "disparity_search_px": [d_min, d_min + d_num - 1],
+               "reliable": result.reliable, "warnings": result.warnings}
+    header = ["frame", "pose", "vertices", "fused", "gated", "added", "depth_density", "median_z_score",
+              "residual_grey", "texture_grey", "flow_px", "correction_px", "sparse_inliers",
+              "time_s"]
+    csv = format_rows(header, [tuple("" if r.get(h) is None else r.get(h, "") for h in header) for r in result.log],
+                      significant_digits=4)
     payload["mesh"] = {"vertices": int(mesh.n_points), "triangles": int(mesh.n_cells)}
-    files = {"model.ply": ply, "model_mesh.ply": ply_bytes(mesh), **obj_files(mesh, lefts[0], "model"),
-             "poses.json": json_text(payload), "frames.csv": csv}
+    comments = _frame_comments(result.frame, unit)
+    texture = cv2.cvtColor(first, cv2.COLOR_GRAY2RGB) if first.ndim == 2 else first
+    files = {"model.ply": _model_ply(result), "model_mesh.ply": mesh_ply(mesh, comments),
+             **obj_files(mesh, texture, "model", comments), "poses.json": json_text(payload), "frames.csv": csv}
     write_outputs(args.out, files, earlier=FUSE_OUTPUTS)
-    say(args, f"fused {len(frames)} frames into {n_points} vertices (median sigma {payload['median_sigma']:.3g}, "
-              f"poses {payload['source']}); frame 0's wire-frame: {mesh.n_cells} triangles\n"
+    say(args, f"fused {len(frames)} frames into {len(sigma)} vertices (median sigma {payload['median_sigma']:.3g} "
+              f"{unit}, poses {payload['source']}); frame 0's wire-frame: {mesh.n_cells} triangles; in frame 0's "
+              f"left camera: {'reliable' if result.reliable else 'UNRELIABLE (see the warnings)'}\n"
               f"wrote {', '.join(str(out / n) for n in FUSE_OUTPUTS)}", payload)
-    return 0
+    return verdict_exit(result.reliable, result.warnings, "the fused model is flagged unreliable", "outputs written")

@@ -331,7 +331,7 @@ def test_synth_fundus_images_give_the_true_radius_and_a_rectifiable_pair(tmp_pat
     disp = read_disparity(eye / "F1_disparity.pfm")
     found = disp[np.isfinite(disp)]
     assert report["density"] > 0.1 and found.size and lo <= np.median(found) <= hi
-    assert report["n_ply_points"] == found.size and (eye / "F1.ply").read_text().startswith("ply\n")
+    assert report["n_ply_points"] == found.size and (eye / "F1.ply").read_bytes().startswith(b"ply\n")
 
 
 def test_result_json_is_byte_identical_across_processes(tmp_path):

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from retinalib.cli import main
+from retinalib.ply import read_ply
 
 
 @pytest.fixture(scope="module")
@@ -36,12 +37,14 @@ def test_fuse_tracks_the_synthetic_house(house, tmp_path, capsys):
     assert max(_pose_errors(out / "poses.json", house / "poses_true.json")) < 2.0
     poses = json.loads((out / "poses.json").read_text())
     assert poses["frames"][1]["step_covariance"] is not None and poses["frames"][0]["step_covariance"] is None
-    ply = (out / "model.ply").read_text()
-    assert int(ply.split("element vertex ")[1].split()[0]) > 1000 and "property float sigma" in ply
-    sigma = np.array([float(line.split()[3]) for line in ply.split("end_header\n")[1].splitlines()])
+    ply = read_ply(out / "model.ply")
+    assert len(ply.points) > 1000 and ply.comment("length_unit") == "mm"
+    assert ply.comment("frame").startswith("left camera of frame 0")
+    sigma = ply.vertices["sigma"]
     assert np.all(sigma > 0) and np.median(sigma) < 5.0  # mm: the fused per-vertex standard deviation
+    assert poses["reliable"] is True and poses["frames"][2]["source"] == "left camera of frame 0"
     rows = (out / "frames.csv").read_text().splitlines()
-    assert rows[0].startswith("frame,vertices,fused") and len(rows) == 4
+    assert rows[0].startswith("frame,pose,vertices,fused,gated") and len(rows) == 4
     import pyvista as pv
 
     mesh = pv.read(out / "model_mesh.ply")
@@ -133,8 +136,7 @@ def test_fuse_review_findings(house, tmp_path, capsys):
                  str(tmp_path / "a"), *args]) == 0
     assert main(["fuse", str(house), "--calibration", rig, "--poses", str(tmp_path / "world.json"), "--out",
                  str(tmp_path / "b"), *args]) == 0
-    a, b = ((tmp_path / d / "model.ply").read_text().split("end_header\n")[1] for d in ("a", "b"))
-    va, vb = (np.array([[float(v) for v in line.split()] for line in text.splitlines()]) for text in (a, b))
+    va, vb = (read_ply(tmp_path / d / "model.ply").points for d in ("a", "b"))
     assert va.shape == vb.shape and np.allclose(va, vb, atol=2e-3)  # the same model, in frame 0's camera
     nan = json.loads((house / "poses_true.json").read_text())
     nan["frames"][1]["translation"][0] = float("nan")

@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from retinalib.errors import InputError
-from retinalib.sequence.mesh import obj_files, ply_bytes, render_mesh, segment_mesh
+from retinalib.ply import read_ply
+from retinalib.sequence.mesh import mesh_ply, obj_files, render_mesh, segment_mesh
 from retinalib.sequence.surfaces import back_project, segment_by_normals
 from retinalib.synthetic.house import HouseConfig, make_house_sequence
 
@@ -70,7 +71,7 @@ def test_obj_and_ply_exports(house):
     assert "map_Kd house_texture.png" in files["house.mtl"] and files["house_texture.png"][:4] == b"\x89PNG"
     uv = np.asarray(mesh.active_texture_coordinates)
     assert uv.min() >= -1e-6 and uv.max() <= 1 + 1e-6  # float32 vertices
-    assert ply_bytes(mesh)[:3] == b"ply"
+    assert mesh_ply(mesh)[:3] == b"ply"
 
 
 def test_nothing_to_triangulate_is_an_error():
@@ -85,7 +86,9 @@ def test_ply_reads_back(house, tmp_path):
 
     _, _, _, mesh = house
     path = tmp_path / "m.ply"
-    path.write_bytes(ply_bytes(mesh))
-    back = pv.read(path)
+    path.write_bytes(mesh_ply(mesh, ["frame: test frame"]))
+    back = pv.read(path)  # VTK reads the project's PLY
     assert back.n_points == mesh.n_points and back.n_cells == mesh.n_cells
     assert np.allclose(back.points, mesh.points, atol=1e-3)
+    ours = read_ply(path)
+    assert ours.comment("frame") == "test frame" and np.array_equal(ours.faces, np.asarray(mesh.faces).reshape(-1, 4)[:, 1:])

@@ -5,8 +5,9 @@ import numpy as np
 import pytest
 
 from retinalib.errors import InputError
-from retinalib.sequence.fusion import compose, extend_model, fuse_frame, init_model
-from retinalib.sequence.motion import _sample, estimate_motion, rotation_angle_deg
+from retinalib.geometry import Pose, rotation_angle_deg
+from retinalib.sequence.fusion import extend_model, fuse_frame, init_model
+from retinalib.sequence.motion import _sample, estimate_motion
 from retinalib.synthetic.house import HouseConfig, make_house_sequence, read_manifest, write_manifest
 
 CONFIG = HouseConfig(image_size_px=(320, 240), focal_px=400.0)
@@ -72,7 +73,7 @@ def test_motion_on_exact_frames_is_within_the_issue_bounds(seq):
         r, t = seq.relative_motion(k, k + 1)
         # measured: about 0.001-0.003 deg and 0.02-0.06 mm at 320 x 240
         assert _angle_deg(est.rotation @ r.T) <= 0.05
-        assert np.linalg.norm(est.translation_mm - t) <= 0.5
+        assert np.linalg.norm(est.translation - t) <= 0.5
 
 
 @pytest.fixture(scope="module")
@@ -96,8 +97,8 @@ def test_motion_covariance_matches_the_spread_over_noisy_trials(full_size):
         a = seq.left[0] + rng.normal(0.0, 0.02, seq.left[0].shape).astype(np.float32)
         b = seq.left[1] + rng.normal(0.0, 0.02, seq.left[1].shape).astype(np.float32)
         est = estimate_motion(a, seq.depth_mm[0], b, cfg.focal_px, cfg.principal_px)
-        dw = cv2.Rodrigues(est.rotation @ r.T)[0].ravel()
-        errors.append(np.concatenate([dw, est.translation_mm - t]))
+        dw = cv2.Rodrigues(est.rotation @ r.T)[0].ravel()  # a left perturbation at the second camera's centre
+        errors.append(np.concatenate([dw, est.translation - (est.rotation @ r.T) @ t]))
         covs.append(est.covariance)
     errors = np.array(errors)
     centred = errors - errors.mean(axis=0)
@@ -119,7 +120,7 @@ def test_motion_refuses_bad_input(seq):
 
 
 def _reference_error(seq, model, n):
-    pts = model.points_mm[:n]
+    pts = model.points[:n]
     e = pts[:, 2] - seq.ray_depth_mm(0, pts)
     return float(np.mean(np.abs(e[np.isfinite(e)])))
 
@@ -127,15 +128,17 @@ def _reference_error(seq, model, n):
 def test_fusion_with_known_poses_shrinks_error_and_variance(seq):
     rng = np.random.default_rng(0)
     z0, s0 = _measured(seq, 0, rng)
-    model = init_model(z0, s0, CONFIG.focal_px, CONFIG.principal_px)
-    n0 = len(model.points_mm)
-    errors, sigmas = [_reference_error(seq, model, n0)], [float(np.sqrt(np.mean(model.variance_mm2)))]
+    model = init_model(z0, s0, CONFIG.focal_px, CONFIG.principal_px, correlated_share=0.0)  # independent noise
+    n0 = len(model.points)
+    errors, sigmas = [_reference_error(seq, model, n0)], [float(np.sqrt(np.mean(model.variance)))]
     for k in range(1, CONFIG.n_frames):
         z, s = _measured(seq, k, rng)
-        model, flags = fuse_frame(model, *seq.relative_motion(0, k), z, s, CONFIG.focal_px, CONFIG.principal_px)
+        step = fuse_frame(model, *seq.relative_motion(0, k), z, s, CONFIG.focal_px, CONFIG.principal_px,
+                          correlated_share=0.0)
+        model, flags = step.model, step.flags
         assert np.mean(flags[:n0] == "fused") > 0.9
         errors.append(_reference_error(seq, model, n0))
-        sigmas.append(float(np.sqrt(np.mean(model.variance_mm2[:n0]))))
+        sigmas.append(float(np.sqrt(np.mean(model.variance[:n0]))))
     # measured: 1.15 mm -> 0.31 mm over 9 views, predicted RMS sigma 1.48 -> 0.57 mm
     assert all(b < a for a, b in zip(errors, errors[1:], strict=False))  # monotone
     assert errors[-1] < errors[0] / 2.5 and sigmas[-1] < sigmas[0] / 2.4
@@ -147,18 +150,20 @@ def test_fusion_with_estimated_poses_stays_within_a_millimetre(seq):
     rng = np.random.default_rng(1)
     z_prev, s0 = _measured(seq, 0, rng)
     model = init_model(z_prev, s0, CONFIG.focal_px, CONFIG.principal_px)
-    n0, pose, step = len(model.points_mm), (np.eye(3), np.zeros(3)), None
+    n0, step = len(model.points), None
+    pose = Pose.identity("camera 0", "mm")
     images = [im + rng.normal(0.0, 0.01, im.shape).astype(np.float32) for im in seq.left]
     for k in range(1, CONFIG.n_frames):
         est = estimate_motion(images[k - 1], z_prev, images[k], CONFIG.focal_px, CONFIG.principal_px, initial=step)
-        step = (est.rotation, est.translation_mm)
-        pose = compose(pose, step)
+        step = (est.rotation, est.translation)
+        pose = pose.then(Pose(*step, f"camera {k - 1}", f"camera {k}", "mm"))
         z_prev, s = _measured(seq, k, rng)
-        model, _ = fuse_frame(model, *pose, z_prev, s, CONFIG.focal_px, CONFIG.principal_px,
-                              pose_covariance=est.covariance, covariance_translation_mm=step[1])
+        model = fuse_frame(model, pose.rotation, pose.translation, z_prev, s, CONFIG.focal_px, CONFIG.principal_px,
+                           pose_covariance=est.covariance).model
     r, t = seq.relative_motion(0, CONFIG.n_frames - 1)
     # measured: the chained pose drifts by about 0.03 deg / 1.4 mm over 8 steps; depth error 0.5 mm
-    assert _angle_deg(pose[0] @ r.T) < 0.1 and np.linalg.norm(pose[1] - t) < 3.0
+    assert pose.target == "camera 8" and _angle_deg(pose.rotation @ r.T) < 0.1
+    assert np.linalg.norm(pose.translation - t) < 3.0
     assert _reference_error(seq, model, n0) <= 1.0  # the paper: about 1 mm with estimated motion
 
 
@@ -169,9 +174,40 @@ def test_extend_model_adds_the_surface_that_comes_into_view(seq):
     z8, s8 = _measured(seq, 8, rng)
     pose = seq.relative_motion(0, 8)
     extended, added = extend_model(model, *pose, z8, s8, CONFIG.focal_px, CONFIG.principal_px)
-    assert added > 100 and len(extended.points_mm) == len(model.points_mm) + added
+    assert added > 100 and len(extended.points) == len(model.points) + added
     again, more = extend_model(extended, *pose, z8, s8, CONFIG.focal_px, CONFIG.principal_px)
     assert more == 0  # everything frame 8 sees is now covered
-    new = extended.points_mm[len(model.points_mm):] @ pose[0].T + pose[1]
+    new = extended.points[len(model.points):] @ pose[0].T + pose[1]
     err = new[:, 2] - seq.ray_depth_mm(8, new)
     assert np.median(np.abs(err[np.isfinite(err)])) < 3.0  # new vertices lie on frame 8's true surface
+
+
+def test_fused_sigma_keeps_the_error_common_to_all_frames(seq):
+    """Errors shared by every frame (a bias per surface point) do not average out, and the stated sigma says so.
+
+    Each frame's depth error is a fixed bias per reference pixel (the same in every frame) plus
+    independent noise of the same size, the regime measured for the matcher
+    (fusion.CORRELATED_SHARE = 0.5). Fusing 9 frames leaves the bias; the fused sigma with the
+    common share keeps about 95 % of the errors within 2 sigma, the plain Kalman sigma far fewer.
+    """
+    rng = np.random.default_rng(5)
+    z0 = seq.depth_mm[0]
+    sigma = np.where(np.isfinite(z0), z0**2 * 0.1 / (CONFIG.focal_px * CONFIG.baseline_mm), np.nan)
+    half = sigma / np.sqrt(2.0)
+    bias = rng.normal(size=z0.shape) * np.nan_to_num(half)  # per pixel of frame 0, the same in every frame
+    models = {}
+    for share in (0.5, 0.0):
+        model = init_model(np.where(np.isfinite(z0), z0 + bias + rng.normal(size=z0.shape) * np.nan_to_num(half),
+                                    np.inf), sigma, CONFIG.focal_px, CONFIG.principal_px, correlated_share=share)
+        for _ in range(1, CONFIG.n_frames):  # the same view again: the bias repeats, the noise does not
+            z = np.where(np.isfinite(z0), z0 + bias + rng.normal(size=z0.shape) * np.nan_to_num(half), np.inf)
+            model = fuse_frame(model, np.eye(3), np.zeros(3), z, sigma, CONFIG.focal_px, CONFIG.principal_px,
+                               correlated_share=share).model
+        models[share] = model
+    inside = {}
+    for share, model in models.items():
+        e = model.points[:, 2] - seq.ray_depth_mm(0, model.points)
+        ok = np.isfinite(e)
+        inside[share] = float(np.mean(np.abs(e[ok]) <= 2.0 * model.sigma[ok]))
+    # measured: 0.95 with the common share, 0.66 without it
+    assert 0.9 <= inside[0.5] <= 0.99 and inside[0.0] < 0.8, inside

@@ -9,6 +9,7 @@ import pytest
 from retinalib.cli import main
 from retinalib.errors import InputError
 from retinalib.metrics import middlebury_metrics
+from retinalib.ply import read_ply
 from retinalib.stereo.calibration import RigCalibration, find_corners, rectify
 from retinalib.stereo.matching import compute_disparity, integer_disparity, ncc_cost_volume, sgm_aggregate
 from retinalib.stereo.options import StereoOptions
@@ -260,8 +261,8 @@ def test_cli_stereo_textureless_pair_is_written_but_flagged(tmp_path, capsys):
                  "16", "--json"]) == 3
     captured = capsys.readouterr()
     report = json.loads(captured.out)
-    assert report["reliable"] is False and "no valid matches" in report["warnings"][0]
-    assert "retinalib: warning: no valid matches" in captured.err and np.isinf(read_pfm(out)).all()
+    assert report["reliable"] is False and any("no valid matches" in w for w in report["warnings"])
+    assert "no valid matches" in captured.err and np.isinf(read_pfm(out)).all()
 
 
 def test_cli_stereo_bad_input(tmp_path, capsys):
@@ -318,7 +319,7 @@ def test_wrong_pattern_is_a_clear_error():
 
 
 def test_depth_and_covariance_of_a_plane(tmp_path):
-    from retinalib.stereo.depth import depth_covariance, triangulate_rectified, write_ply
+    from retinalib.stereo.depth import depth_covariance, triangulate_rectified
 
     disp = np.full((4, 5), 20.0)
     disp[0, 0] = np.inf
@@ -327,9 +328,6 @@ def test_depth_and_covariance_of_a_plane(tmp_path):
     cov = depth_covariance(pts, disp, 600.0, 0.12, 0.1, sigma_baseline=0.001)
     z = 3.6
     assert cov[2, 2, 2, 2] == pytest.approx((z / 20 * 0.1) ** 2 + (z / 0.12 * 0.001) ** 2)
-    n = write_ply(tmp_path / "p.ply", pts, np.full(pts.shape, 200))
-    text = (tmp_path / "p.ply").read_text().splitlines()
-    assert n == 19 and "element vertex 19" in text and len(text) == 19 + 10
 
 
 @needs_shared
@@ -356,7 +354,8 @@ def test_cli_calibrate_rig_then_rectified_stereo_with_ply(tmp_path, capsys):
     # the board covers about a third of the view; the dark, noisy background is mostly left unmatched by the
     # improved mode (measured density 0.09; 0.40 before its speckle filter, 0.61 in the faithful mode)
     assert info["rectified"] and info["density"] > 0.05 and info["mode"] == "improved"
-    assert int(ply.read_text().splitlines()[2].split()[-1]) > 1000
+    cloud = read_ply(ply)
+    assert len(cloud.points) > 1000 and cloud.comment("frame").startswith("left camera of the pair")
     # the board's corners, rectified, give the true disparity of the board: the map agrees there
     calib = RigCalibration.from_json(rig)
     rect = rectify(calib)

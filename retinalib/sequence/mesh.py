@@ -4,7 +4,7 @@ A depth map (or a model whose vertices lie on one view's pixel grid) becomes, pe
 segment, a grid of triangles: two per grid cell whose four corners have a depth, belong to
 the same segment and do not straddle a depth jump, so no triangle bridges an occlusion.
 Each segment is then decimated (VTK's quadric decimation, its border kept): strongly where
-the segment is planar within ``planar_tol_mm``, less where it is curved, so planar faces
+the segment is planar within ``planar_tolerance`` of its depth, less where it is curved, so planar faces
 get few triangles. Texture coordinates are the vertices' projections into the view's image,
 so the texture map is that image itself.
 """
@@ -35,25 +35,44 @@ def _grid_faces(valid: np.ndarray, labels: np.ndarray, z: np.ndarray, max_jump: 
     return tri
 
 
-def texture_coordinates(points, focal_px: float, principal_px, image_size) -> np.ndarray:
-    """Return (u, v) in [0, 1] of camera-frame points (n, 3) in a view of ``image_size`` (W, H), OpenGL's v up."""
+def texture_coordinates(points, focal_px: float, principal_px, image_size, camera_matrix=None,
+                        dist_coeffs=None) -> np.ndarray:
+    """Return (u, v) in [0, 1] of camera-frame points (n, 3) in a view of ``image_size`` (W, H), OpenGL's v up.
+
+    The view is the pinhole ``focal_px``, ``principal_px``, or, with ``camera_matrix`` (and
+    OpenCV ``dist_coeffs``), that camera with its lens distortion (a real, unrectified image).
+    """
     pts = np.asarray(points, float)
     w, h = image_size
-    x = focal_px * pts[:, 0] / pts[:, 2] + principal_px[0]
-    y = focal_px * pts[:, 1] / pts[:, 2] + principal_px[1]
+    if camera_matrix is None:
+        x = focal_px * pts[:, 0] / pts[:, 2] + principal_px[0]
+        y = focal_px * pts[:, 1] / pts[:, 2] + principal_px[1]
+    else:
+        import cv2
+
+        dist = np.zeros(5) if dist_coeffs is None else np.asarray(dist_coeffs, float)
+        xy = cv2.projectPoints(pts.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), np.asarray(camera_matrix, float),
+                               dist)[0].reshape(-1, 2) if len(pts) else np.zeros((0, 2))
+        x, y = xy[:, 0], xy[:, 1]
     # texture coordinates run over the pixels' edges: pixel centre x maps to (x + 0.5) / W
     return np.stack([(x + 0.5) / w, 1.0 - (y + 0.5) / h], axis=1)
 
 
+#: A segment counts as planar when a plane fits its vertices within this fraction of their median depth
+#: (0.5 mm at the house's 1.3 m): a relative tolerance, so a scene in metres is meshed as in millimetres.
+PLANAR_TOLERANCE = 4e-4
+
+
 def segment_mesh(points_grid, labels, focal_px: float, principal_px, image_size, max_jump: float = 0.02,
-                 planar_tol_mm: float = 0.5, planar_reduction: float = 0.95, curved_reduction: float = 0.5):
+                 planar_tolerance: float = PLANAR_TOLERANCE, planar_reduction: float = 0.95,
+                 curved_reduction: float = 0.5):
     """Return a pyvista mesh of the grid ``points_grid`` (h, w, 3; NaN where none) split by ``labels`` (h, w).
 
     ``points_grid`` are camera-frame points of a view (focal length, principal point and
     ``image_size`` of that view, for the texture coordinates); grid neighbours need not be
     pixel neighbours (a model sampled every few pixels). Each segment is decimated by
-    ``planar_reduction`` when a plane fits all its vertices within ``planar_tol_mm``, by
-    ``curved_reduction`` otherwise (0: no decimation). Point data: ``segment``.
+    ``planar_reduction`` when a plane fits all its vertices within ``planar_tolerance`` of their
+    median depth, by ``curved_reduction`` otherwise (0: no decimation). Point data: ``segment``.
     """
     import pyvista as pv
 
@@ -72,7 +91,7 @@ def segment_mesh(points_grid, labels, focal_px: float, principal_px, image_size,
         part = pv.PolyData(v, np.concatenate([np.full((len(faces), 1), 3), inverse.reshape(-1, 3)], axis=1).ravel())
         centred = v - v.mean(axis=0)
         normal = np.linalg.svd(centred, full_matrices=False)[2][2]
-        planar = np.max(np.abs(centred @ normal)) <= planar_tol_mm
+        planar = np.max(np.abs(centred @ normal)) <= planar_tolerance * float(np.median(v[:, 2]))
         reduction = planar_reduction if planar else curved_reduction
         if reduction > 0 and part.n_cells > 20:
             part = part.decimate(reduction, boundary_constraints=True, boundary_weight=100.0)
@@ -85,37 +104,35 @@ def segment_mesh(points_grid, labels, focal_px: float, principal_px, image_size,
     return mesh
 
 
-def ply_bytes(mesh) -> bytes:
-    """Return the mesh as binary little-endian PLY: vertices with texture coordinates (s, t), triangles.
+def mesh_ply(mesh, comments=()) -> bytes:
+    """Return the mesh as binary PLY (:func:`retinalib.ply.ply_bytes`): vertices with texture coordinates (s, t), triangles.
 
-    Written here rather than by VTK's PLY writer, which crashed on these meshes.
+    Written by the project's PLY writer rather than VTK's, which crashed on these meshes.
     """
-    pts = np.asarray(mesh.points, "<f4")
+    from retinalib.ply import ply_bytes
+
+    pts = np.asarray(mesh.points, float)
     uv = np.asarray(mesh.active_texture_coordinates if mesh.active_texture_coordinates is not None
-                    else np.zeros((len(pts), 2)), "<f4")
+                    else np.zeros((len(pts), 2)), float)
     faces = np.asarray(mesh.faces).reshape(-1, 4)[:, 1:]
-    header = ("ply\nformat binary_little_endian 1.0\ncomment retinalib textured wire-frame\n"
-              f"element vertex {len(pts)}\nproperty float x\nproperty float y\nproperty float z\n"
-              "property float s\nproperty float t\n"
-              f"element face {len(faces)}\nproperty list uchar int vertex_indices\nend_header\n")
-    vertex = np.concatenate([pts, uv], axis=1).astype("<f4")
-    face = np.zeros(len(faces), dtype=[("n", "u1"), ("idx", "<i4", (3,))])
-    face["n"], face["idx"] = 3, faces
-    return header.encode("ascii") + vertex.tobytes() + face.tobytes()
+    return ply_bytes({"x": pts[:, 0], "y": pts[:, 1], "z": pts[:, 2], "s": uv[:, 0], "t": uv[:, 1]}, faces,
+                     ["retinalib textured wire-frame", *comments])
 
 
-def obj_files(mesh, image, name: str = "model") -> dict:
+def obj_files(mesh, image, name: str = "model", comments=()) -> dict:
     """Return ``{file name: text or bytes}`` of a textured OBJ: ``name.obj``, ``name.mtl``, ``name_texture.png``.
 
-    The texture is ``image`` (grey or RGB, uint8), the view the texture coordinates project into.
+    The texture is ``image`` (grey or RGB, uint8), the view the texture coordinates project into;
+    ``comments`` go into the OBJ's header (e.g. its frame and length unit).
     """
     import cv2
 
     faces = np.asarray(mesh.faces).reshape(-1, 4)[:, 1:] + 1
     uv = np.asarray(mesh.active_texture_coordinates)
     out = io.StringIO()
-    out.write(f"# retinalib textured wire-frame\nmtllib {name}.mtl\nusemtl texture\n")
-    np.savetxt(out, np.asarray(mesh.points), fmt="v %.6f %.6f %.6f")
+    out.write("# retinalib textured wire-frame\n" + "".join(f"# {c}\n" for c in comments)
+              + f"mtllib {name}.mtl\nusemtl texture\n")
+    np.savetxt(out, np.asarray(mesh.points), fmt="v %.9g %.9g %.9g")
     np.savetxt(out, uv, fmt="vt %.6f %.6f")
     np.savetxt(out, np.repeat(faces, 2, axis=1), fmt="f %d/%d %d/%d %d/%d")
     img = np.asarray(image)
@@ -124,7 +141,7 @@ def obj_files(mesh, image, name: str = "model") -> dict:
     return {f"{name}.obj": out.getvalue(), f"{name}.mtl": mtl, f"{name}_texture.png": png}
 
 
-def render_mesh(mesh, texture_image, rotation, translation_mm, focal_px: float, image_size, background="black"):
+def render_mesh(mesh, texture_image, rotation, translation, focal_px: float, image_size, background="black"):
     """Render the textured mesh off-screen as a pinhole camera with pose ``X_cam = R X + t`` would see it.
 
     The principal point is taken at the image centre (the rectified views of this project);
@@ -134,7 +151,7 @@ def render_mesh(mesh, texture_image, rotation, translation_mm, focal_px: float, 
     import pyvista as pv
 
     w, h = image_size
-    rot, t = np.asarray(rotation, float), np.asarray(translation_mm, float)
+    rot, t = np.asarray(rotation, float), np.asarray(translation, float)
     centre = -rot.T @ t  # the camera centre in the mesh's frame
     forward, down = rot[2], rot[1]  # camera z and y axes in the mesh's frame
     tex = np.asarray(texture_image)
@@ -143,11 +160,14 @@ def render_mesh(mesh, texture_image, rotation, translation_mm, focal_px: float, 
     try:
         plotter.set_background(background)
         plotter.add_mesh(mesh, texture=pv.numpy_to_texture(np.ascontiguousarray(tex)), lighting=False)
+        depth = np.asarray(mesh.points, float) @ rot[2] + t[2]  # the mesh's depths in this camera: its scale
+        front = depth[depth > 0]
+        near, far = (float(front.min()), float(front.max())) if front.size else (1.0, 2.0)
         plotter.camera.position = tuple(centre)
-        plotter.camera.focal_point = tuple(centre + 1000.0 * forward)
+        plotter.camera.focal_point = tuple(centre + float(np.median(front) if front.size else 1.0) * forward)
         plotter.camera.up = tuple(-down)
         plotter.camera.view_angle = float(np.degrees(2.0 * np.arctan(h / 2.0 / focal_px)))
-        plotter.camera.clipping_range = (1.0, 1e5)
+        plotter.camera.clipping_range = (0.5 * near, 2.0 * far)  # relative: a scene in metres renders as in mm
         return plotter.screenshot(return_img=True)
     finally:
         plotter.close()

@@ -14,6 +14,15 @@ Gauss-Markov estimate (eq. 11): ``[dw; dt] = (A^T W A)^-1 A^T W r`` with covaria
 iterated (the second image is re-sampled at the current ``x'``) and run coarse to fine on
 an image pyramid, so motions of several pixels converge. Robust (Huber) weights keep
 occlusions and depth edges from pulling the estimate.
+
+The pyramid reaches motions of a few pixels at the coarsest level; beyond that (a fast
+turn, a large step) the linearisation converges to a wrong motion. :func:`sparse_motion`
+gives a start from the data that does not depend on the motion's size: SIFT features of the
+first image with their depth, matched in the second, and the camera pose by PnP with RANSAC.
+The direct method then refines it; the pipeline compares both (see
+:mod:`retinalib.stereo.reliability`).
+
+Lengths are in the depth's unit (the rig's): nothing here assumes millimetres.
 """
 
 from __future__ import annotations
@@ -25,7 +34,11 @@ import numpy as np
 
 from retinalib import validation as check
 from retinalib.errors import InputError
+from retinalib.geometry import rotation_angle_deg, rotation_from_vector, rotation_vector
+from retinalib.stereo.reliability import image_noise_sigma
 
+__all__ = ["MIN_PIXELS", "MotionEstimate", "SparseMotion", "estimate_motion", "rotation_angle_deg",
+           "rotation_from_vector", "sparse_motion"]
 
 #: Fewest pixels the full-resolution solve may rest on (six unknowns, but a handful of pixels is no estimate).
 MIN_PIXELS = 200
@@ -33,32 +46,32 @@ MIN_PIXELS = 200
 
 @dataclass(frozen=True)
 class MotionEstimate:
-    """Motion ``X' = R X + t`` between two frames with its 6 x 6 covariance (rotation vector rad, then mm)."""
+    """Motion ``X' = R X + t`` between two frames with its 6 x 6 covariance (rotation vector rad, then translation).
+
+    The covariance is eq. 11's, ``s^2 (A^T W A)^-1``, of a left perturbation at the second
+    camera's centre, ``X' -> exp([dw]x) X' + dt`` (``dw`` in rad, ``dt`` in the depth's unit). It
+    describes the image noise only: the depth map's and the images' systematic errors are not in
+    it (see :func:`retinalib.sequence.pipeline.fuse_sequence` for the chained covariance).
+    ``residual_sigma`` is the robust residual's standard deviation and ``noise_sigma`` the
+    images' own noise (grey levels); ``texture_sigma`` the grey-level spread of the pixels used;
+    ``flow_px`` the median image motion of those pixels and ``correction_px`` the median distance
+    the solve moved them from the start it was given (px, full resolution).
+    """
 
     rotation: np.ndarray
-    translation_mm: np.ndarray
+    translation: np.ndarray
     covariance: np.ndarray
-    residual_sigma: float  # grey levels (image units) of the final weighted residuals
+    residual_sigma: float
     n_pixels: int
     iterations: int
+    noise_sigma: float = float("nan")
+    texture_sigma: float = float("nan")
+    flow_px: float = float("nan")
+    correction_px: float = float("nan")
 
     @property
     def rotation_vector(self) -> np.ndarray:
-        return cv2.Rodrigues(self.rotation)[0].ravel()
-
-
-def rotation_from_vector(w) -> np.ndarray:
-    """Return the rotation matrix exp([w]x) of a rotation vector ``w`` (rad)."""
-    return cv2.Rodrigues(np.asarray(w, float).reshape(3, 1))[0]
-
-
-def rotation_angle_deg(rotation) -> float:
-    """Return the angle (degrees) of a rotation matrix, e.g. of ``R_estimated @ R_true.T`` (an error).
-
-    >>> round(rotation_angle_deg(rotation_from_vector([0.0, 0.0, np.radians(4.0)])), 9)
-    4.0
-    """
-    return float(np.degrees(np.arccos(np.clip((np.trace(np.asarray(rotation, float)) - 1.0) / 2.0, -1.0, 1.0))))
+        return rotation_vector(self.rotation)
 
 
 def _sample(image, x, y):
@@ -99,32 +112,40 @@ def _pixels(depth_mm, image, focal_px, principal_px, min_gradient, max_depth_ste
     return points, image[yy, xx].astype(float), np.stack([gx[yy, xx], gy[yy, xx]], axis=1).astype(float)
 
 
+def _project(points, focal_px, principal_px):
+    z = points[:, 2]
+    return focal_px * points[:, 0] / z + principal_px[0], focal_px * points[:, 1] / z + principal_px[1]
+
+
 def _solve_level(points, values, grad_from, target, focal_px, principal_px, rotation, translation, iterations, tol):
-    """Gauss-Newton iterations of eq. 11 at one pyramid level; returns (R, t, normal matrix, sigma, n, its)."""
+    """Gauss-Newton iterations of eq. 11 at one pyramid level.
+
+    Returns (R, t, normal matrix, sigma, mask of the pixels used, iterations).
+    """
     gx = cv2.Sobel(target, cv2.CV_32F, 1, 0, ksize=3) / 8.0
     gy = cv2.Sobel(target, cv2.CV_32F, 0, 1, ksize=3) / 8.0
-    cx, cy = principal_px
-    ata, sigma, n_used, it = np.eye(6), np.nan, 0, 0
+    ata, sigma, it = np.eye(6), np.nan, 0
+    ok = np.zeros(len(points), bool)
     for it in range(1, iterations + 1):
-        rx = points @ rotation.T
-        xp = rx + translation
+        xp = points @ rotation.T + translation
         z = xp[:, 2]
-        u, v = focal_px * xp[:, 0] / z + cx, focal_px * xp[:, 1] / z + cy
+        u, v = _project(xp, focal_px, principal_px)
         i2, ix, iy = _sample(target, u, v), _sample(gx, u, v), _sample(gy, u, v)
         ok = np.isfinite(i2) & np.isfinite(ix) & np.isfinite(iy) & (z > 0)
         if ok.sum() < 12:
             raise InputError(f"motion estimation: only {int(ok.sum())} pixels remain in view; the frames do not "
                              "overlap or the depth is wrong")
         r = (values - i2)[ok]
-        xo, yo, zo, rxo = xp[ok, 0], xp[ok, 1], z[ok], rx[ok]
-        # d(u, v)/dX' (2 x 3 per pixel) times dX'/d(dw, dt) = [-[R X]x | I]
+        xo, yo, zo = xp[ok, 0], xp[ok, 1], z[ok]
+        # d(u, v)/dX' (2 x 3 per pixel) times dX'/d(dw, dt) = [-[X']x | I]: the perturbation
+        # exp([dw]x) X' + dt acts at the second camera's centre, as the update below applies it
         du = np.stack([focal_px / zo, np.zeros_like(zo), -focal_px * xo / zo**2], axis=1)
         dv = np.stack([np.zeros_like(zo), focal_px / zo, -focal_px * yo / zo**2], axis=1)
         # the mean of both images' gradients (as in ESM): noise in one image's gradient alone biases the
         # motion towards zero (errors in variables), the mean halves that noise and converges faster
         gxm, gym = 0.5 * (ix[ok] + grad_from[ok, 0]), 0.5 * (iy[ok] + grad_from[ok, 1])
         grad = gxm[:, None] * du + gym[:, None] * dv  # (n, 3): d I' / d X'
-        a = np.concatenate([np.cross(rxo, grad), grad], axis=1)  # d I'/d dw = (R X) x grad
+        a = np.concatenate([np.cross(xp[ok], grad), grad], axis=1)  # d I'/d dw = X' x grad
         scale = 1.4826 * np.median(np.abs(r - np.median(r))) + 1e-12
         k = 1.345 * scale
         w = k / np.maximum(np.abs(r), k)  # Huber: 1 inside k, k/|r| beyond
@@ -136,14 +157,13 @@ def _solve_level(points, values, grad_from, target, focal_px, principal_px, rota
                              "equations: too little texture, or frames that do not show the same scene)") from None
         rotation = rotation_from_vector(step[:3]) @ rotation
         translation = rotation_from_vector(step[:3]) @ translation + step[3:]
-        n_used = int(ok.sum())
         sigma = float(np.sqrt(np.sum(w * r**2) / max(np.sum(w) - 6.0, 1.0)))
-        if np.linalg.norm(step[:3]) < tol and np.linalg.norm(step[3:]) < tol * 1e3:
+        if np.linalg.norm(step[:3]) < tol and np.linalg.norm(step[3:]) < tol * float(np.median(zo)):
             break
-    return rotation, translation, ata, sigma, n_used, it
+    return rotation, translation, ata, sigma, ok, it
 
 
-def estimate_motion(image_from, depth_from_mm, image_to, focal_px: float, principal_px, levels: int = 4,
+def estimate_motion(image_from, depth_from, image_to, focal_px: float, principal_px, levels: int = 4,
                     initial=None, iterations: int = 12, min_gradient: float | None = None,
                     max_depth_step: float = 0.02, tol: float = 1e-7, smooth_px: float = 0.0) -> MotionEstimate:
     """Estimate the camera motion ``X_to = R X_from + t`` from two grey images and the first one's depth.
@@ -152,44 +172,50 @@ def estimate_motion(image_from, depth_from_mm, image_to, focal_px: float, princi
     ----------
     image_from, image_to
         Grey images (H, W) of the same camera, any intensity scale (float or uint8).
-    depth_from_mm
-        Depth Z (H, W) of ``image_from`` (mm; inf or NaN where unknown).
+    depth_from
+        Depth Z (H, W) of ``image_from`` (any length unit, the translation comes out in it; inf
+        or NaN where unknown).
     focal_px, principal_px
         The (rectified) camera's intrinsics at full resolution.
     levels
         Pyramid levels, coarse to fine (each halves the image); 1 = full resolution only.
     initial
-        Starting ``(R, t)``, e.g. the previous frame's motion; identity by default.
+        Starting ``(R, t)``, e.g. :func:`sparse_motion`'s or the previous frame's motion;
+        identity by default.
     min_gradient
         Pixels with a smaller gradient magnitude (image units per px) are not used; default
-        three times a noise level estimated from the image's Laplacian.
+        three times the noise level of :func:`image_noise_sigma`.
     smooth_px
         Standard deviation (px) of a Gaussian applied to both images first: noisy gradients
         in the linearisation bias the motion towards zero (errors in variables).
     max_depth_step
         Pixels whose 3 x 3 neighbourhood spans more than this relative depth are left out
         (depth edges, where the motion field is not smooth).
+
+    The covariance is eq. 11's ``s^2 (A^T W A)^-1``, the residuals' own scatter treated as
+    independent noise per pixel.
     """
     a = check.as_real_array(image_from, "image_from", shape=(None, None)).astype(np.float32)
     b = check.as_real_array(image_to, "image_to", shape=(None, None)).astype(np.float32)
-    z = np.asarray(depth_from_mm, float)
+    z = np.asarray(depth_from, float)
     if a.shape != b.shape or z.shape != a.shape:
         raise InputError(f"motion estimation: image_from {a.shape}, image_to {b.shape} and depth {z.shape} must have "
                          "the same shape")
     focal_px = check.positive_float(focal_px, "focal_px")
     levels = check.positive_int(levels, "levels")
+    noise = image_noise_sigma(a)
     if smooth_px > 0:  # noise in the gradients biases the estimate (errors in variables): smooth both images
         a, b = (cv2.GaussianBlur(im, (0, 0), smooth_px) for im in (a, b))
     if min_gradient is None:
-        lap = cv2.Laplacian(a, cv2.CV_32F)
-        min_gradient = 3.0 * 1.4826 * float(np.median(np.abs(lap))) / np.sqrt(20.0) + 1e-6
+        min_gradient = 3.0 * (image_noise_sigma(a) if smooth_px > 0 else noise) + 1e-6
     rotation, translation = (np.eye(3), np.zeros(3)) if initial is None else (np.asarray(initial[0], float),
                                                                                np.asarray(initial[1], float))
+    start = (rotation, translation)
     pyramid = [(a, b, z, 1.0)]
     for _ in range(levels - 1):
         pa, pb, pz, s = pyramid[-1]
         pyramid.append((cv2.pyrDown(pa), cv2.pyrDown(pb), _half_depth(pz), s * 0.5))
-    total = 0
+    total, full = 0, None
     for pa, pb, pz, s in reversed(pyramid):
         h, w = pa.shape
         if pz.shape != (h, w):  # pyrDown rounds odd sizes up
@@ -198,17 +224,100 @@ def estimate_motion(image_from, depth_from_mm, image_to, focal_px: float, princi
         pts, vals, grads = _pixels(pz, pa, f, c, min_gradient * (1.0 if s == 1.0 else 0.5), max_depth_step)
         if len(pts) < (12 if s == 1.0 else MIN_PIXELS):  # a coarse level with few pixels is a guess: skip it
             continue
-        rotation, translation, ata, sigma, n_used, its = _solve_level(pts, vals, grads, pb, f, c, rotation,
-                                                                      translation, iterations, tol)
+        rotation, translation, ata, sigma, ok, its = _solve_level(pts, vals, grads, pb, f, c, rotation, translation,
+                                                                  iterations, tol)
         total += its
-    if total == 0:
+        if s == 1.0:
+            full = (pts, vals, ata, sigma, ok)
+    if total == 0 or full is None:
         raise InputError("motion estimation: no pixel has both a depth and an image gradient above the noise "
                          "(a textureless frame?)")
-    if n_used < MIN_PIXELS:
-        raise InputError(f"motion estimation: only {n_used} pixels with depth and gradient at full resolution (at "
-                         f"least {MIN_PIXELS} needed): too little texture or depth in the first frame")
+    pts, vals, ata, sigma, ok = full
+    if ok.sum() < MIN_PIXELS:
+        raise InputError(f"motion estimation: only {int(ok.sum())} pixels with depth and gradient at full resolution "
+                         f"(at least {MIN_PIXELS} needed): too little texture or depth in the first frame")
+    x0, y0 = _project(pts, focal_px, principal_px)
     try:
-        cov = sigma**2 * np.linalg.inv(ata)
+        n_inv = np.linalg.inv(ata)
     except np.linalg.LinAlgError:
         raise InputError("motion estimation: singular normal equations at full resolution") from None
-    return MotionEstimate(rotation, translation, cov, sigma, n_used, total)
+    cov = sigma**2 * n_inv
+    cov = 0.5 * (cov + cov.T)
+    u1, v1 = _project(pts[ok] @ rotation.T + translation, focal_px, principal_px)
+    us, vs = _project(pts[ok] @ start[0].T + start[1], focal_px, principal_px)
+    flow = float(np.median(np.hypot(u1 - x0[ok], v1 - y0[ok])))
+    correction = float(np.median(np.hypot(u1 - us, v1 - vs)))
+    return MotionEstimate(rotation, translation, cov, sigma, int(ok.sum()), total, noise_sigma=noise,
+                          texture_sigma=float(np.std(vals[ok])), flow_px=flow, correction_px=correction)
+
+
+@dataclass(frozen=True)
+class SparseMotion:
+    """Motion ``X_to = R X_from + t`` from sparse features by PnP: the start of the direct method.
+
+    ``n_matches`` feature matches passed the ratio test and had a depth; ``n_inliers`` agree with
+    the pose to ``reprojection_px``; ``rms_px`` is the inliers' reprojection RMS.
+    """
+
+    rotation: np.ndarray
+    translation: np.ndarray
+    n_matches: int
+    n_inliers: int
+    rms_px: float
+
+
+#: Fewest PnP inliers for a sparse start (six unknowns; fewer is no evidence).
+MIN_SPARSE_INLIERS = 25
+
+
+def _uint8(image) -> np.ndarray:
+    img = np.asarray(image, np.float32)
+    lo, hi = float(np.nanmin(img)), float(np.nanmax(img))
+    return np.clip(np.round(255.0 * (img - lo) / max(hi - lo, 1e-12)), 0, 255).astype(np.uint8)
+
+
+def sparse_motion(image_from, depth_from, image_to, focal_px: float, principal_px, max_features: int = 3000,
+                  ratio: float = 0.8, reprojection_px: float = 2.0) -> SparseMotion | None:
+    """Estimate the motion from SIFT features of ``image_from`` with depth, matched in ``image_to`` (PnP, RANSAC).
+
+    Independent of the motion's size (the direct method's basin is a few pixels at its
+    coarsest level); None when fewer than :data:`MIN_SPARSE_INLIERS` matches agree. Features on
+    a depth edge (the 3 x 3 depth spread above 2 %) are not used. OpenCV's RANSAC draws from its
+    own fixed-seed generator, so the result is reproducible.
+    """
+    a, b = _uint8(image_from), _uint8(image_to)
+    z = np.asarray(depth_from, float)
+    sift = cv2.SIFT_create(nfeatures=int(max_features))
+    ka, da = sift.detectAndCompute(a, None)
+    kb, db = sift.detectAndCompute(b, None)
+    if da is None or db is None or len(ka) < MIN_SPARSE_INLIERS or len(kb) < MIN_SPARSE_INLIERS:
+        return None
+    pairs = cv2.BFMatcher(cv2.NORM_L2).knnMatch(da, db, k=2)
+    good = [p[0] for p in pairs if len(p) == 2 and p[0].distance < ratio * p[1].distance]
+    if len(good) < MIN_SPARSE_INLIERS:
+        return None
+    pa = np.array([ka[m.queryIdx].pt for m in good], float)
+    pb = np.array([kb[m.trainIdx].pt for m in good], float)
+    zf = np.where(np.isfinite(z), z, np.nan).astype(np.float32)
+    za = _sample(zf, pa[:, 0], pa[:, 1])
+    lo = -cv2.dilate(-np.nan_to_num(zf, nan=np.inf), np.ones((3, 3), np.uint8))
+    hi = cv2.dilate(np.nan_to_num(zf, nan=0.0), np.ones((3, 3), np.uint8))
+    xi = np.clip(np.round(pa[:, 0]).astype(int), 0, z.shape[1] - 1)
+    yi = np.clip(np.round(pa[:, 1]).astype(int), 0, z.shape[0] - 1)
+    smooth = (hi[yi, xi] - lo[yi, xi]) <= 0.02 * za
+    keep = np.isfinite(za) & (za > 0) & smooth
+    if keep.sum() < MIN_SPARSE_INLIERS:
+        return None
+    cx, cy = principal_px
+    obj = np.stack([(pa[keep, 0] - cx) / focal_px * za[keep], (pa[keep, 1] - cy) / focal_px * za[keep], za[keep]], 1)
+    k = np.array([[focal_px, 0.0, cx], [0.0, focal_px, cy], [0.0, 0.0, 1.0]])
+    found, rvec, tvec, inliers = cv2.solvePnPRansac(obj, pb[keep], k, None, reprojectionError=float(reprojection_px),
+                                                    iterationsCount=500, confidence=0.999,
+                                                    flags=cv2.SOLVEPNP_EPNP)
+    if not found or inliers is None or len(inliers) < MIN_SPARSE_INLIERS:
+        return None
+    idx = inliers.ravel()
+    rvec, tvec = cv2.solvePnPRefineLM(obj[idx], pb[keep][idx], k, None, rvec, tvec)
+    proj = cv2.projectPoints(obj[idx], rvec, tvec, k, None)[0].reshape(-1, 2)
+    rms = float(np.sqrt(np.mean(np.sum((proj - pb[keep][idx]) ** 2, axis=1))))
+    return SparseMotion(rotation_from_vector(rvec), tvec.ravel(), int(keep.sum()), len(idx), rms)

@@ -1,12 +1,27 @@
-"""A rectified stereo sequence to one fused model: stereo depth per frame, tracking, Kalman fusion.
+"""A stereo sequence to one fused model: stereo depth per frame, tracking, Kalman fusion, a verdict.
 
 Per frame k (Koch 1995, §3.3-§4): dense disparity of the rectified pair with its per-pixel
 matching sigma (:func:`retinalib.stereo.matching.compute_disparity`), depth and its standard
-deviation (eq. 4-7, matching term only: the rig's baseline and focal errors are one shared
-scale of the whole sequence, not independent per frame), then the camera motion from frame
-k-1 by the direct method (eq. 8-11, :mod:`retinalib.sequence.motion`) unless the poses are
-given, the fusion of the depth into the model (eq. 12-14, :mod:`retinalib.sequence.fusion`)
-and its extension where new surface appears.
+deviation (eq. 4-6), then the camera motion from frame k-1 unless the poses are given: a
+start from sparse features (:func:`~retinalib.sequence.motion.sparse_motion`, PnP against the
+previous frame's depth), refined by the direct method (eq. 8-11,
+:func:`~retinalib.sequence.motion.estimate_motion`); the fusion of the depth into the model
+(eq. 12-14, :mod:`retinalib.sequence.fusion`) with the chained pose's covariance, and its
+extension where new surface appears. Every frame runs the checks of
+:mod:`retinalib.stereo.reliability` (the pair, the tracking, the fusion).
+
+**Frames.** The matcher and the tracker work in the rectified left cameras (rows are epipolar
+lines); fusion works in frame 0's rectified left camera. Everything a caller receives
+(:attr:`SequenceResult.poses`, :meth:`SequenceResult.points`) is in the left cameras' own
+frames: rectification turns each camera about its centre by ``R1`` (``X_rect = R1 X_left``),
+which is undone. Given poses are read in the same convention (world to each frame's left
+camera) and converted once, here. Lengths are in the rig's unit throughout.
+
+**Uncertainty.** Each vertex's stated sigma has three parts: the Kalman-fused random part of
+the matching error, the part of it common to all frames (the matcher's bias at that surface
+point, :data:`~retinalib.sequence.fusion.CORRELATED_SHARE`), and the rig's calibration error
+(eq. 7, shared by every frame: :func:`~retinalib.stereo.depth.systematic_depth_sigma`). The
+pose's uncertainty enters each prediction through the chained covariance of the tracked steps.
 """
 
 from __future__ import annotations
@@ -17,41 +32,117 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from retinalib.errors import InputError
-from retinalib.sequence.fusion import FusedModel, back_project, compose, extend_model, fuse_frame, init_model
-from retinalib.sequence.motion import estimate_motion
+from retinalib.geometry import Pose, is_rotation, left_camera, rebased_covariance, rectified_left_camera
+from retinalib.reliability import summarise
+from retinalib.sequence.fusion import FusedModel, back_project, extend_model, fuse_frame, init_model
+from retinalib.sequence.motion import estimate_motion, sparse_motion
+from retinalib.stereo import reliability as checks
 from retinalib.stereo.matching import compute_disparity
 from retinalib.stereo.options import StereoOptions
 
 
 @dataclass(frozen=True)
 class RectifiedRig:
-    """A rectified pair's geometry: focal length and principal point (px), baseline (mm)."""
+    """A rectified pair's geometry and how it sits in the real rig.
+
+    ``focal_px``, ``principal_px``: the rectified cameras' intrinsics; ``baseline`` in
+    ``length_unit``; ``rectifying_rotation``: OpenCV's ``R1``, ``X_rectified = R1 X_left`` (the
+    identity for a rig that is rectified already); ``calibration`` / ``rectification``: the
+    :class:`~retinalib.stereo.calibration.RigCalibration` and its
+    :class:`~retinalib.stereo.calibration.Rectification`, when known (for the rig's systematic
+    error, eq. 7, and to texture meshes with the original images).
+    """
 
     focal_px: float
     principal_px: tuple[float, float]
-    baseline_mm: float
+    baseline: float
+    rectifying_rotation: np.ndarray = field(default_factory=lambda: np.eye(3))
+    length_unit: str = "mm"
+    calibration: object = None
+    rectification: object = None
+
+    def __post_init__(self):
+        if not (np.isfinite(self.focal_px) and self.focal_px > 0 and np.isfinite(self.baseline) and self.baseline > 0):
+            raise InputError(f"a rectified rig needs a focal length and baseline > 0, got {self.focal_px}, "
+                             f"{self.baseline}")
+        if not is_rotation(self.rectifying_rotation):
+            raise InputError("rectifying_rotation must be a rotation matrix")
+
+    @classmethod
+    def from_calibration(cls, rig, rect) -> "RectifiedRig":
+        """The rectified geometry of a calibrated rig (``rect = rectify(rig)``)."""
+        return cls(rect.focal_px, (float(rect.p_left[0, 2]), float(rect.p_left[1, 2])), rect.baseline,
+                   np.asarray(rect.r_left, float), rig.length_unit or "the rig's translation unit", rig, rect)
 
     def depth_from_disparity(self, disparity_px, sigma_px) -> tuple[np.ndarray, np.ndarray]:
         """Depth Z = f b / d (eq. 4) and its matching standard deviation Z sigma_d / d (eq. 6); inf / NaN where none."""
         d = np.asarray(disparity_px, float)
         ok = np.isfinite(d) & (d > 0)
-        z = np.where(ok, self.focal_px * self.baseline_mm / np.where(ok, d, 1.0), np.inf)
+        z = np.where(ok, self.focal_px * self.baseline / np.where(ok, d, 1.0), np.inf)
         s = np.where(ok & np.isfinite(sigma_px), z * np.asarray(sigma_px, float) / np.where(ok, d, 1.0), np.nan)
         return z, s
+
+    def to_left_camera(self, points) -> np.ndarray:
+        """Points (..., 3) of a rectified left camera in that frame's own left camera: ``R1^T X``."""
+        return np.asarray(points, float) @ self.rectifying_rotation
+
+    def pose_to_cameras(self, pose: Pose, source: int, target: int) -> Pose:
+        """A pose between rectified left cameras, re-expressed between the left cameras themselves."""
+        back = self.rectifying_rotation.T
+        return pose.rebased(back, back, left_camera(source), left_camera(target))
+
+    def pose_to_rectified(self, pose: Pose, source: int, target: int) -> Pose:
+        """A pose between left cameras, re-expressed between their rectified cameras."""
+        r1 = self.rectifying_rotation
+        return pose.rebased(r1, r1, rectified_left_camera(source), rectified_left_camera(target))
 
 
 @dataclass
 class SequenceResult:
-    """The fused model, per-frame poses (reference -> frame, with covariance) and a per-frame log."""
+    """The fused model, each frame's pose, the per-frame log and the verdict.
+
+    ``model`` is in frame 0's *rectified* left camera (the frame fusion works in); use
+    :meth:`points` for the vertices in frame 0's left camera, the frame outputs are written in.
+    ``poses[k]``: left camera of frame 0 -> left camera of frame k (given or tracked);
+    ``pose_covariances[k]``: the 6 x 6 covariance of that chained pose (a left perturbation at
+    frame k's camera centre, in frame k's left camera; None for given poses and frame 0);
+    ``step_covariances[k]``: that of the tracked step k-1 -> k alone. ``log``: one row per frame
+    (counts of fused, gated and added vertices, the tracking's figures, the frame's warnings).
+    """
 
     model: FusedModel
-    rotations: list
-    translations_mm: list
-    pose_covariances: list  # 6 x 6 of each frame-to-frame step (None for given poses and frame 0)
+    rig: RectifiedRig
+    poses: list
+    pose_covariances: list
+    step_covariances: list
     log: list = field(default_factory=list)
+    findings: list = field(default_factory=list)
     reference_vertices: int = 0  # the first ones come from frame 0
     reference_pixels: np.ndarray | None = None  # (n, 2) their pixels in frame 0 (on the step_px grid)
     step_px: int = 2
+    systematic_sigma: np.ndarray | None = None  # (n,) the rig's share of each vertex's sigma (eq. 7)
+
+    @property
+    def frame(self) -> str:
+        return left_camera(0)
+
+    def points(self) -> np.ndarray:
+        """The fused vertices (n, 3) in frame 0's left camera, in the rig's unit."""
+        return self.rig.to_left_camera(self.model.points)
+
+    @property
+    def sigma(self) -> np.ndarray:
+        """Each vertex's stated depth standard deviation: fused random part, common matching part, the rig's part."""
+        sys = np.zeros(len(self.model.points)) if self.systematic_sigma is None else self.systematic_sigma
+        return np.sqrt(self.model.sigma**2 + sys**2)
+
+    @property
+    def reliable(self) -> bool:
+        return summarise(self.findings)[0]
+
+    @property
+    def warnings(self) -> list[str]:
+        return summarise(self.findings)[1]
 
 
 def disparity_search_from_depths(rig: RectifiedRig, near: float, far: float, multiple: int = 16) -> tuple[int, int]:
@@ -62,8 +153,8 @@ def disparity_search_from_depths(rig: RectifiedRig, near: float, far: float, mul
     """
     if not (np.isfinite(near) and np.isfinite(far) and 0 < near < far):
         raise InputError(f"depth range must be 0 < NEAR < FAR, got {near:g} {far:g}")
-    d_min = int(np.floor(rig.focal_px * rig.baseline_mm / far))
-    num = int(np.ceil((rig.focal_px * rig.baseline_mm / near - d_min) / multiple)) * multiple
+    d_min = int(np.floor(rig.focal_px * rig.baseline / far))
+    num = int(np.ceil((rig.focal_px * rig.baseline / near - d_min) / multiple)) * multiple
     return d_min, max(num, multiple)
 
 
@@ -93,7 +184,7 @@ def disparity_search_from_pair(left, right, multiple: int = 16) -> tuple[int, in
 
 
 def stereo_depth(left, right, rig: RectifiedRig, settings: StereoOptions):
-    """Return (depth mm, sigma mm, disparity px) of one rectified pair matched with ``settings``."""
+    """Return (depth, sigma, disparity px) of one rectified pair matched with ``settings`` (the rig's unit)."""
     d, sigma_d = compute_disparity(left, right, settings, return_sigma=True)
     z, s = rig.depth_from_disparity(d, sigma_d)
     return z, s, d
@@ -105,12 +196,13 @@ MIN_DEPTH_DENSITY = 0.01
 
 def checked_pose(pose, k: int):
     """A given pose as (R, t) arrays, refused unless R is a rotation and both are finite."""
+    if isinstance(pose, Pose):
+        return pose.rotation, pose.translation
     try:
         r, t = np.asarray(pose[0], float), np.asarray(pose[1], float)
     except (TypeError, ValueError, IndexError):
         r = t = None
-    if r is None or r.shape != (3, 3) or t.shape != (3,) or not (np.isfinite(r).all() and np.isfinite(t).all()) \
-            or not np.allclose(r.T @ r, np.eye(3), atol=1e-6) or np.linalg.det(r) < 0:
+    if r is None or r.shape != (3, 3) or t.shape != (3,) or not is_rotation(r) or not np.isfinite(t).all():
         raise InputError(f"frame {k}: rotation must be a 3 x 3 rotation matrix and translation 3 finite numbers")
     return r, t
 
@@ -120,16 +212,76 @@ def _grey(image):
     return img.mean(axis=2) if img.ndim == 3 else img
 
 
-def fuse_sequence(lefts, rights, rig: RectifiedRig, settings: StereoOptions, poses=None, step_px: int = 2,
-                  extend: bool = True, depths=None, progress=None) -> SequenceResult:
-    """Fuse a rectified stereo sequence into one model (reference = frame 0's left camera).
+def _step_adjoint(step: Pose) -> np.ndarray:
+    """How a left perturbation of the previous pose appears after ``step``: (dw, dt) -> (R dw, [t]x R dw + R dt)."""
+    r, t = step.rotation, step.translation
+    tx = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
+    ad = np.zeros((6, 6))
+    ad[:3, :3] = ad[3:, 3:] = r
+    ad[3:, :3] = tx @ r
+    return ad
 
-    ``poses``: optional list of ``(R, t)``, world to each frame's left camera (``X_k = R_k X +
-    t_k``, any world frame: they are re-referenced to frame 0's camera); without them the
-    motion is tracked frame to frame and chained. ``depths``:
-    optional precomputed ``(depth_mm, sigma_mm)`` per frame (skips the stereo step, e.g. to
-    compare trackers on the same depth). ``progress(k, result)`` is called after each frame
-(frame 0 included) with the result so far.
+
+#: The tracked step's covariance is eq. 11's times this factor. Eq. 11 treats every pixel's residual as
+#: independent noise; the step's error is mostly systematic (the rendered images' sampling, the depth map's
+#: bias): on the house at 320 x 240 px with its own stereo depth, the steps' rotation errors are 1.0-1.6 times
+#: eq. 11's sigma (and as large with the exact depth and noise-free images).
+STEP_VARIANCE_FACTOR = 2.0
+#: Share of each step's (scaled) covariance common to all steps: the same bias every step, so it adds up
+#: linearly along the chain (on the house the chained rotation drifts 4 mdeg per step, always the same way).
+STEP_COMMON_SHARE = 0.7
+
+
+def _chain(random, common, step: Pose, motion):
+    """The chained pose's covariance after one more tracked step: (random part, factor of the common part).
+
+    The step's covariance (:data:`STEP_VARIANCE_FACTOR` times eq. 11's) is split into a part
+    independent between steps and a share :data:`STEP_COMMON_SHARE` common to all steps, carried
+    as a factor ``F`` (covariance ``F F^T``) whose contributions add linearly; both are moved to
+    the new frame by the step's adjoint.
+    """
+    ad = _step_adjoint(step)
+    cov = STEP_VARIANCE_FACTOR * motion.covariance
+    shared = STEP_COMMON_SHARE * cov
+    w, v = np.linalg.eigh(0.5 * (shared + shared.T))
+    factor = v * np.sqrt(np.maximum(w, 0.0))
+    return ad @ random @ ad.T + (1.0 - STEP_COMMON_SHARE) * cov, ad @ common + factor
+
+
+def _relative_poses(poses, rig: RectifiedRig) -> list[Pose]:
+    """Given poses (world -> left camera of each frame) as poses from frame 0's rectified left camera."""
+    raw = [checked_pose(p, k) for k, p in enumerate(poses)]
+    unit = rig.length_unit
+    world = [Pose(r, t, "world (of the given poses)", left_camera(k), unit) for k, (r, t) in enumerate(raw)]
+    from_0 = [world[0].inverse().then(w) for w in world]  # left camera 0 -> left camera k
+    return [rig.pose_to_rectified(p, 0, k) for k, p in enumerate(from_0)]
+
+
+def _track(prev_image, prev_depth, image, rig: RectifiedRig, previous: Pose | None, k: int):
+    """One tracked step (rectified left cameras k-1 -> k): the direct method from a sparse start; findings."""
+    sparse = sparse_motion(prev_image, prev_depth, image, rig.focal_px, rig.principal_px)
+    start = (sparse.rotation, sparse.translation) if sparse is not None else (
+        None if previous is None else (previous.rotation, previous.translation))
+    try:
+        est = estimate_motion(prev_image, prev_depth, image, rig.focal_px, rig.principal_px, initial=start)
+    except InputError as exc:
+        raise InputError(f"frame {k - 1} -> {k}: {exc}") from None
+    step = Pose(est.rotation, est.translation, rectified_left_camera(k - 1), rectified_left_camera(k), rig.length_unit)
+    return step, est, sparse, checks.check_tracking(est, sparse, k)
+
+
+def fuse_sequence(lefts, rights, rig: RectifiedRig, settings: StereoOptions, poses=None, step_px: int = 2,
+                  extend: bool = True, depths=None, progress=None, check_pairs: bool = True) -> SequenceResult:
+    """Fuse a rectified stereo sequence into one model of frame 0's left camera; check every frame.
+
+    ``lefts`` / ``rights``: the rectified pairs (``rig`` says how they were rectified).
+    ``poses``: optional list of :class:`~retinalib.geometry.Pose` or ``(R, t)``, world to each
+    frame's (unrectified) left camera, ``X_k = R_k X + t_k`` in the rig's unit, any world frame;
+    without them the motion is tracked frame to frame and chained. ``depths``: optional
+    precomputed ``(depth, sigma)`` per frame in the rectified left cameras (skips the stereo
+    step, e.g. to compare trackers on the same depth). ``check_pairs``: run the sparse checks of
+    each pair (:mod:`retinalib.stereo.reliability`). ``progress(k, result)`` is called after
+    each frame (frame 0 included) with the result so far.
     """
     n = len(lefts)
     if n < 1 or len(rights) != n:
@@ -141,79 +293,119 @@ def fuse_sequence(lefts, rights, rig: RectifiedRig, settings: StereoOptions, pos
         if np.shape(lefts[k]) != shape or np.shape(rights[k]) != shape:
             raise InputError(f"frame {k}: image size {np.shape(lefts[k])[:2]} / {np.shape(rights[k])[:2]} differs "
                              f"from frame 0's {shape[:2]}")
-    if poses is not None:
-        poses = [checked_pose(p, k) for k, p in enumerate(poses)]
-        r0, t0 = poses[0]  # any world frame: re-reference to frame 0's camera, X_k = R_k R_0^T (X_0 - t_0) + t_k
-        poses = [(r @ r0.T, t - r @ r0.T @ t0) for r, t in poses]
+    given = None if poses is None else _relative_poses(poses, rig)
+    unit = rig.length_unit
+    findings = []
+
+    def pair(k):
+        found = []
+        if check_pairs:
+            from retinalib.stereo.pair import pair_findings_after, pair_findings_before
+
+            where = f"frame {k}"
+            found = pair_findings_before(lefts[k], rights[k], settings, True, where)
+        if depths is not None:
+            z, s = depths[k]
+        else:
+            z, s, d = stereo_depth(lefts[k], rights[k], rig, settings)
+            if check_pairs:
+                found += pair_findings_after(lefts[k], d, settings, where)
+        return z, s, found
+
     t0 = time.perf_counter()
-    z, s = depths[0] if depths is not None else stereo_depth(lefts[0], rights[0], rig, settings)[:2]
+    z, s, found = pair(0)
+    findings += found
     density0 = float(np.mean(np.isfinite(s)))
     if density0 < MIN_DEPTH_DENSITY:
         raise InputError(f"frame 0: depth for only {density0:.1%} of the image: the pair does not match (no texture, "
                          "a wrong disparity search, or images of different scenes)")
     model = init_model(z, s, rig.focal_px, rig.principal_px, step=step_px)
     pixels = back_project(np.where(np.isfinite(s) & (s > 0), z, np.nan), rig.focal_px, rig.principal_px, step_px)[1]
-    result = SequenceResult(model, [np.eye(3)], [np.zeros(3)], [None], reference_vertices=len(model.points_mm),
-                            reference_pixels=pixels, step_px=step_px)
-    result.log.append({"frame": 0, "vertices": len(model.points_mm), "fused": 0, "gated": 0, "added": 0,
-                       "depth_density": float(np.isfinite(s).mean()), "time_s": time.perf_counter() - t0})
+    identity = Pose.identity(rectified_left_camera(0), unit)
+    result = SequenceResult(model, rig, [rig.pose_to_cameras(identity, 0, 0)], [None], [None],
+                            reference_vertices=len(model.points), reference_pixels=pixels, step_px=step_px)
+    result.log.append({"frame": 0, "vertices": len(model.points), "fused": 0, "gated": 0, "added": 0,
+                       "depth_density": density0, "time_s": time.perf_counter() - t0, "pose": "reference",
+                       "warnings": [f.message for f in found]})
+    result.findings = list(findings)
     if progress is not None:
         progress(0, result)
-    z_prev, step, pose = z, None, (np.eye(3), np.zeros(3))
+    z_prev, step, pose, chained, common = z, None, identity, np.zeros((6, 6)), np.zeros((6, 6))
     for k in range(1, n):
         t0 = time.perf_counter()
-        z, s = depths[k] if depths is not None else stereo_depth(lefts[k], rights[k], rig, settings)[:2]
+        z, s, found = pair(k)
         t_stereo = time.perf_counter() - t0
         density = float(np.mean(np.isfinite(s)))
         if density < 0.25 * density0:
             raise InputError(f"frame {k}: depth for only {density:.1%} of the image against {density0:.1%} in frame 0: "
                              "its pair does not match (a right image of another scene, no texture)")
+        row = {"frame": k}
         cov = None
-        if poses is None:
-            try:
-                est = estimate_motion(_grey(lefts[k - 1]), z_prev, _grey(lefts[k]), rig.focal_px, rig.principal_px,
-                                      initial=step)
-            except InputError as exc:
-                raise InputError(f"frame {k - 1} -> {k}: {exc}") from None
-            step, cov = (est.rotation, est.translation_mm), est.covariance
-            pose = compose(pose, step)
+        if given is None:
+            step, est, sparse, tracked = _track(_grey(lefts[k - 1]), z_prev, _grey(lefts[k]), rig, step, k)
+            found += tracked
+            chained, common = _chain(chained, common, step, est)
+            pose, cov = pose.then(step), chained + common @ common.T
+            row.update({"pose": "sparse + direct" if sparse is not None else "direct",
+                        "residual_grey": est.residual_sigma, "noise_grey": est.noise_sigma,
+                        "texture_grey": est.texture_sigma, "flow_px": est.flow_px, "correction_px": est.correction_px,
+                        "sparse_inliers": 0 if sparse is None else sparse.n_inliers})
         else:
-            pose = (np.asarray(poses[k][0], float), np.asarray(poses[k][1], float))
-        model, flags = fuse_frame(model, *pose, z, s, rig.focal_px, rig.principal_px, pose_covariance=cov,
-                                  covariance_translation_mm=None if step is None else step[1])
+            pose = given[k]
+            row["pose"] = "given"
+        fused = fuse_frame(model, pose.rotation, pose.translation, z, s, rig.focal_px, rig.principal_px,
+                           pose_covariance=cov)
+        model, flags = fused.model, fused.flags
+        n_gated, n_fused = int(np.sum(flags == "gated")), int(np.sum(flags == "fused"))
+        found += [f for f in (checks.check_gated_share(n_gated, n_gated + n_fused, k),
+                              checks.check_innovations(fused.z_scores, k)) if f is not None]
         added = 0
         if extend:
-            model, added = extend_model(model, *pose, z, s, rig.focal_px, rig.principal_px, step=step_px)
+            model, added = extend_model(model, pose.rotation, pose.translation, z, s, rig.focal_px, rig.principal_px,
+                                        step=step_px)
         result.model = model
-        result.rotations.append(pose[0])
-        result.translations_mm.append(pose[1])
-        result.pose_covariances.append(cov)
-        result.log.append({"frame": k, "vertices": len(model.points_mm), "fused": int(np.sum(flags == "fused")),
-                           "gated": int(np.sum(flags == "gated")), "added": int(added),
-                           "depth_density": float(np.isfinite(s).mean()), "stereo_s": t_stereo,
-                           "time_s": time.perf_counter() - t0})
+        result.poses.append(rig.pose_to_cameras(pose, 0, k))
+        result.pose_covariances.append(None if cov is None else rebased_covariance(cov, rig.rectifying_rotation.T))
+        result.step_covariances.append(None if given is not None else
+                                       rebased_covariance(STEP_VARIANCE_FACTOR * est.covariance,
+                                                          rig.rectifying_rotation.T))
+        z_abs = np.abs(fused.z_scores[np.isfinite(fused.z_scores)])
+        row.update({"vertices": len(model.points), "fused": n_fused, "gated": n_gated, "added": int(added),
+                    "depth_density": density, "median_z_score": float(np.median(z_abs)) if z_abs.size else None,
+                    "stereo_s": t_stereo, "time_s": time.perf_counter() - t0, "warnings": [f.message for f in found]})
+        result.log.append(row)
+        result.findings += found
         z_prev = z
         if progress is not None:
             progress(k, result)
+    if rig.calibration is not None and rig.rectification is not None:
+        from retinalib.stereo.depth import systematic_depth_sigma
+
+        result.systematic_sigma = systematic_depth_sigma(rig.calibration, rig.rectification, model.points)
     return result
 
 
-def reference_mesh(result: SequenceResult, rig: RectifiedRig, image_shape):
-    """Return the textured wire-frame of the fused vertices frame 0 created (frame 0's pixel grid).
+def reference_mesh(result: SequenceResult, image_shape):
+    """Return the wire-frame of the fused vertices frame 0 created (frame 0's pixel grid), in frame 0's left camera.
 
     The fused vertices keep their grid neighbours; the grid's depth is segmented by the
     histogram of normals (:func:`retinalib.sequence.surfaces.segment_by_normals`) and
-    triangulated per segment (:func:`retinalib.sequence.mesh.segment_mesh`); texture
-    coordinates point into frame 0's left image.
+    triangulated per segment (:func:`retinalib.sequence.mesh.segment_mesh`) in the rectified
+    camera; the vertices are then turned into the left camera's own frame. Texture coordinates
+    point into frame 0's rectified left image (:func:`texture_in_original` re-points them
+    into the original image).
     """
     from retinalib.sequence.mesh import segment_mesh
     from retinalib.sequence.surfaces import segment_by_normals
 
+    rig = result.rig
     h, w = image_shape[:2]
     step = result.step_px
     grid = np.full(((h + step - 1) // step, (w + step - 1) // step, 3), np.nan)
     px = result.reference_pixels.astype(int) // step
-    grid[px[:, 1], px[:, 0]] = result.model.points_mm[:result.reference_vertices]
+    grid[px[:, 1], px[:, 0]] = result.model.points[:result.reference_vertices]
     principal_grid = (rig.principal_px[0] / step, rig.principal_px[1] / step)
     labels = segment_by_normals(grid[..., 2], rig.focal_px / step, principal_grid)
-    return segment_mesh(grid, labels, rig.focal_px, rig.principal_px, (w, h))
+    mesh = segment_mesh(grid, labels, rig.focal_px, rig.principal_px, (w, h))
+    mesh.points = rig.to_left_camera(np.asarray(mesh.points))
+    return mesh

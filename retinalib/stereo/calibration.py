@@ -235,6 +235,7 @@ class RigCalibration:
     std_left: np.ndarray | None = None  # fx, fy, cx, cy (px), k1, k2, p1, p2, k3 standard deviations (OpenCV)
     std_right: np.ndarray | None = None
     rig_covariance: np.ndarray | None = None  # 18 x 18 in the order of RIG_PARAMETERS
+    length_unit: str | None = None  # the unit of ``translation`` ("mm", "m"), when the file names it
 
     @property
     def parameters(self) -> np.ndarray:
@@ -306,8 +307,8 @@ class RigCalibration:
             "pose_covariance": self.pose_covariance.tolist(), "pose_sigma": self.pose_sigma.tolist(),
             "n_views": self.n_views, "std_intrinsics_left": _std_dict(self.std_left),
             "std_intrinsics_right": _std_dict(self.std_right), "rig_parameters": list(RIG_PARAMETERS),
-            "rig_covariance": None if self.rig_covariance is None else np.asarray(self.rig_covariance).tolist()},
-            indent=2) + "\n"
+            "rig_covariance": None if self.rig_covariance is None else np.asarray(self.rig_covariance).tolist(),
+            "length_unit": self.length_unit}, indent=2) + "\n"
 
     @classmethod
     def from_json(cls, path) -> "RigCalibration":
@@ -362,9 +363,13 @@ class RigCalibration:
         n_views = d["n_views"]
         if isinstance(n_views, bool) or not isinstance(n_views, int) or n_views < 0:
             raise InputError(f"{path}: key 'n_views' must be a whole number >= 0, got {n_views!r:.80}")
+        unit = d.get("length_unit")
+        if unit is not None and not (isinstance(unit, str) and 0 < len(unit) <= 20 and unit.isprintable()):
+            raise InputError(f"{path}: key 'length_unit' must be a short name of the translation's unit (e.g. \"mm\"), "
+                             f"got {unit!r:.80}")
         return cls(tuple(size), k_left, dist_left, k_right, dist_right, rot, trans, *rms, cov, n_views,
                    _json_std(d, "std_intrinsics_left", path), _json_std(d, "std_intrinsics_right", path),
-                   _json_rig_covariance(d, cov, path))
+                   _json_rig_covariance(d, cov, path), unit)
 
 
 def _json_rig_covariance(d: dict, pose_cov: np.ndarray, where) -> np.ndarray | None:

@@ -4,13 +4,13 @@ Two error sources reach a depth map (eq. 6-7): the matching, a random error of e
 disparity, and the calibration, one error of the rig (rotation, translation, both cameras'
 intrinsics) shared by every pixel of every map of that rig: it does not average out over a
 surface. :func:`rig_depth_covariance` keeps them apart (:class:`DepthCovariance`).
+Points are in the rectified left camera's frame; :class:`retinalib.stereo.pair.PairDepth`
+turns them into the left camera's own frame for writing.
 """
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -404,34 +404,39 @@ def rig_depth_covariance(rig, rect, disparity, sigma_disparity_px) -> DepthCovar
         dx_dd = -points / d[..., None]
     matching = sd[..., None, None] ** 2 * dx_dd[..., :, None] * dx_dd[..., None, :]
     yy, xx = np.nonzero(valid)
-    xy, d_valid, theta = np.stack([xx, yy], axis=1).astype(float), d[valid], rig.parameters
-    jac = np.empty((len(xy), 3, len(theta)))
-    for i in range(0, len(xy), _CHUNK):  # chunks keep the (n, 3, 18) temporaries in cache
-        part = slice(i, i + _CHUNK)
-        jac[part] = _rig_jacobian(_rectified_rays(rig, rect, xy[part], d_valid[part]), theta)
+    jac = rig_jacobian(rig, rect, np.stack([xx, yy], axis=1).astype(float), d[valid])
     return DepthCovariance(matching, valid, jac, rig.parameter_covariance, tuple(RIG_PARAMETERS))
 
 
-def ply_text(points, colors=None) -> tuple[str, int]:
-    """Return the finite points (N, 3) or (H, W, 3), with optional RGB colours, as ASCII PLY text, and N."""
+def rig_jacobian(rig, rect, xy, disparity) -> np.ndarray:
+    """``dX/dθ`` (N, 3, 18) of rectified matches (left pixels ``xy`` (N, 2), any real positions; disparities (N,)).
+
+    The point is in the rectified left camera's frame; ``θ`` are the rig's parameters
+    (:data:`~retinalib.stereo.calibration.RIG_PARAMETERS`). See :func:`rig_depth_covariance`.
+    """
+    xy, d = np.asarray(xy, float).reshape(-1, 2), np.asarray(disparity, float).reshape(-1)
+    theta = rig.parameters
+    jac = np.empty((len(xy), 3, len(theta)))
+    for i in range(0, len(xy), _CHUNK):  # chunks keep the (n, 3, 18) temporaries in cache
+        part = slice(i, i + _CHUNK)
+        jac[part] = _rig_jacobian(_rectified_rays(rig, rect, xy[part], d[part]), theta)
+    return jac
+
+
+def systematic_depth_sigma(rig, rect, points) -> np.ndarray:
+    """Standard deviation (N,) of the depth Z of rectified-frame points from the rig's calibration error.
+
+    The rig's error (eq. 7) is one error shared by every map of that rig: fusing frames does not
+    reduce it. ``points`` (N, 3) are in the rectified left camera's frame (e.g. a fused model's
+    vertices); each is taken as the rectified match it would be in that camera. Zero for a rig
+    whose covariance is zero (an exact, rendered rig).
+    """
+    cov = rig.parameter_covariance
     pts = np.asarray(points, float).reshape(-1, 3)
-    keep = np.isfinite(pts).all(axis=1)
-    pts = pts[keep]
-    lines = ["ply", "format ascii 1.0", f"element vertex {len(pts)}", "property float x", "property float y",
-             "property float z"]
-    if colors is not None:
-        col = np.asarray(colors).reshape(-1, np.asarray(colors).shape[-1])[keep][:, :3].astype(np.uint8)
-        lines += ["property uchar red", "property uchar green", "property uchar blue"]
-    lines.append("end_header")
-    body = [f"{x:.6g} {y:.6g} {z:.6g}" for x, y, z in pts] if colors is None else [
-        f"{x:.6g} {y:.6g} {z:.6g} {r} {g} {b}" for (x, y, z), (r, g, b) in zip(pts, col, strict=True)]
-    return "\n".join(lines + body) + "\n", len(pts)
-
-
-def write_ply(path: str | os.PathLike, points, colors=None) -> int:
-    """Write the finite points (N, 3) or (H, W, 3), with optional RGB colours, as ASCII PLY atomically; return N."""
-    from retinalib.io import atomic_write_text
-
-    text, n = ply_text(points, colors)
-    atomic_write_text(Path(path), text)
-    return n
+    if not np.any(cov) or len(pts) == 0:
+        return np.zeros(len(pts))
+    f, cx, cy = rect.focal_px, rect.p_left[0, 2], rect.p_left[1, 2]
+    xy = np.stack([f * pts[:, 0] / pts[:, 2] + cx, f * pts[:, 1] / pts[:, 2] + cy], axis=1)
+    jac = rig_jacobian(rig, rect, xy, f * rect.baseline / pts[:, 2])
+    along = jac[:, 2, :]  # dZ / dθ: the fused models carry the depth Z's variance
+    return np.sqrt(np.maximum(np.einsum("np,pq,nq->n", along, cov, along), 0.0))

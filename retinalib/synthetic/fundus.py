@@ -169,7 +169,7 @@ def stereo_rig(fundus: FundusEye, left: int = 0, right: int = 1):
     rot = c1.rotation @ c0.rotation.T
     trans = c1.rotation @ (c0.center_mm - c1.center_mm)
     return RigCalibration(tuple(fundus.config.image_size_px), k, dist, k.copy(), dist.copy(), rot, trans,
-                          0.0, 0.0, 0.0, np.zeros((6, 6)), 0)
+                          0.0, 0.0, 0.0, np.zeros((6, 6)), 0, length_unit="mm")
 
 
 def true_rectified_disparity(fundus: FundusEye, rect, left: int = 0, right: int = 1) -> np.ndarray:

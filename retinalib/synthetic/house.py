@@ -321,7 +321,8 @@ def house_rig(config: HouseConfig):
     (cx, cy), f = config.principal_px, config.focal_px
     k = np.array([[f, 0.0, cx], [0.0, f, cy], [0.0, 0.0, 1.0]])
     return RigCalibration(tuple(config.image_size_px), k, np.zeros(5), k.copy(), np.zeros(5), np.eye(3),
-                          np.array([-config.baseline_mm, 0.0, 0.0]), 0.0, 0.0, 0.0, np.zeros((6, 6)), 0)
+                          np.array([-config.baseline_mm, 0.0, 0.0]), 0.0, 0.0, 0.0, np.zeros((6, 6)), 0,
+                          length_unit="mm")
 
 
 def read_manifest(path) -> HouseConfig:

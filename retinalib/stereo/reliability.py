@@ -1,0 +1,297 @@
+"""Checks that decide whether a stereo pair's or a fused sequence's result can be trusted.
+
+A disparity map, a cloud or a fused model that is wrong but looks right is the worst output
+of the stereo half, so every ``stereo`` and ``fuse`` result runs these checks. Each returns
+``None`` (passed) or a :class:`~retinalib.reliability.Finding`; a critical one makes the result
+``reliable: false`` (the command writes it, prints the warning on stderr and exits 3). Input
+that cannot be a rectified pair is refused instead (:class:`~retinalib.errors.InputError`,
+exit 2). The thresholds, in one place:
+
+========================  ===============================================================  ===========
+check                     fails when                                                       outcome
+========================  ===============================================================  ===========
+rectification             sparse SIFT matches of the (rectified) pair lie on different     refused
+                          rows: median vertical offset above 0.5 px or its 90th            without a
+                          percentile above 1.5 px                                          rig, else
+                                                                                           critical
+disparity sign            more than half of the sparse matches have x_left < x_right       refused
+                          (the images are swapped, or mirrored)
+search range              more than 5 % of the sparse matches lie outside the disparity    critical
+                          search (it ends below the nearest surface or starts beyond the
+                          farthest)
+range ends                more than 2 % of the dense disparities lie within 1 px of an     critical
+                          end of the search: the true values lie beyond it
+left-right consistency    fewer than 30 % of the textured pixels (spread above 4 x the     critical
+                          image's noise) keep a disparity after the left-right check (the
+                          views do not show one scene)
+gated share (fuse)        more than 25 % of a frame's measurements of model vertices are   critical
+                          rejected as outliers (a wrong pose, or poses in another frame)
+innovation scatter        the measurements' median normalised distance from the model      critical
+(fuse)                    exceeds 2 (0.67 expected): stated sigmas or poses are wrong
+tracking residual         the tracked step's robust photometric residual exceeds 0.35 of   critical
+(fuse)                    the texture's grey-level spread: the images are not aligned
+tracking agreement        the direct method's step and the sparse features' PnP step       critical
+(fuse)                    move the image by more than 3 px apart, or no sparse start was
+                          found and the direct method moved more than its basin, 8 px,
+                          from its start
+========================  ===============================================================  ===========
+
+All thresholds are relative (pixels, shares, ratios): nothing depends on the length unit.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from retinalib.errors import InputError
+from retinalib.reliability import Finding
+
+#: Median |y_left - y_right| (px) of sparse matches above which a pair is not rectified ...
+RECTIFIED_MEDIAN_DY_PX = 0.5
+#: ... or the 90th percentile above this.
+RECTIFIED_P90_DY_PX = 1.5
+#: Fewest sparse matches that allow the sparse checks (fewer: an informational note).
+MIN_SPARSE_MATCHES = 20
+#: Share of sparse matches with negative disparity above which the pair is swapped or mirrored.
+NEGATIVE_SHARE = 0.5
+#: Share of sparse matches outside the disparity search above which the search misses the scene.
+OUTSIDE_SEARCH_SHARE = 0.05
+#: Share of dense disparities within 1 px of an end of the search above which values pile there.
+RANGE_END_SHARE = 0.02
+#: Share of textured left pixels that must keep a disparity after the left-right check.
+MIN_CONSISTENT_SHARE = 0.30
+#: Share of a frame's measurements of model vertices that may be gated as outliers.
+MAX_GATED_SHARE = 0.25
+#: Median |normalised innovation| above which measurements and model disagree beyond their sigma.
+MAX_MEDIAN_Z = 2.0
+#: Tracking residual (robust sigma) over the texture's grey-level spread above which frames are not aligned.
+MAX_RESIDUAL_TEXTURE_RATIO = 0.35
+#: Image distance (median, px) between the direct and the sparse step above which they disagree.
+MAX_SPARSE_DIRECT_PX = 3.0
+#: Median image distance (px) the direct method can move pixels from its start (its coarse-to-fine basin).
+DIRECT_BASIN_PX = 8.0
+
+
+@dataclass(frozen=True)
+class PairMatches:
+    """Sparse matches of a pair (SIFT, ratio test, RANSAC on the fundamental matrix): left and right pixels (n, 2)."""
+
+    left: np.ndarray
+    right: np.ndarray
+
+    @property
+    def vertical_offset_px(self) -> np.ndarray:
+        return self.left[:, 1] - self.right[:, 1]
+
+    @property
+    def disparity_px(self) -> np.ndarray:
+        return self.left[:, 0] - self.right[:, 0]
+
+
+def _uint8(image) -> np.ndarray:
+    img = np.asarray(image)
+    if img.ndim == 3:
+        img = cv2.cvtColor(img.astype(np.float32), cv2.COLOR_RGB2GRAY)
+    if img.dtype != np.uint8:
+        img = np.clip(np.round(np.asarray(img, np.float32)), 0, 255).astype(np.uint8)
+    return img
+
+
+def sparse_pair_matches(left, right, max_features: int = 3000, ratio: float = 0.75) -> PairMatches:
+    """Match SIFT features between two images; keep those consistent with one epipolar geometry.
+
+    The ratio test (Lowe) and a mutual best match discard ambiguous features; RANSAC on the
+    fundamental matrix (1 px) discards the remaining mismatches without assuming the pair is
+    rectified, so the matches can tell whether it is.
+    """
+    a, b = _uint8(left), _uint8(right)
+    sift = cv2.SIFT_create(nfeatures=int(max_features))
+    ka, da = sift.detectAndCompute(a, None)
+    kb, db = sift.detectAndCompute(b, None)
+    empty = PairMatches(np.zeros((0, 2)), np.zeros((0, 2)))
+    if da is None or db is None or len(ka) < 8 or len(kb) < 8:
+        return empty
+    matcher = cv2.BFMatcher(cv2.NORM_L2)
+    forward = matcher.knnMatch(da, db, k=2)
+    backward = {m[0].queryIdx: m[0].trainIdx for m in matcher.knnMatch(db, da, k=1) if m}
+    good = [p[0] for p in forward if len(p) == 2 and p[0].distance < ratio * p[1].distance
+            and backward.get(p[0].trainIdx) == p[0].queryIdx]
+    if len(good) < 8:
+        return empty
+    pa = np.array([ka[m.queryIdx].pt for m in good], float)
+    pb = np.array([kb[m.trainIdx].pt for m in good], float)
+    _, mask = cv2.findFundamentalMat(pa, pb, cv2.FM_RANSAC, 1.0, 0.999)
+    if mask is None:
+        return empty
+    keep = mask.ravel().astype(bool)
+    return PairMatches(pa[keep], pb[keep])
+
+
+def _too_few(matches: PairMatches) -> Finding | None:
+    if len(matches.left) >= MIN_SPARSE_MATCHES:
+        return None
+    return Finding("sparse matches", f"only {len(matches.left)} sparse feature matches between the images (at least "
+                                     f"{MIN_SPARSE_MATCHES}): rectification, sign and search range were not checked",
+                   critical=False)
+
+
+def rectification_problem(matches: PairMatches) -> str | None:
+    """Why the pair is not rectified (its matches lie on different rows), or None."""
+    if len(matches.left) < MIN_SPARSE_MATCHES:
+        return None
+    dy = np.abs(matches.vertical_offset_px)
+    med, p90 = float(np.median(dy)), float(np.percentile(dy, 90))
+    if med <= RECTIFIED_MEDIAN_DY_PX and p90 <= RECTIFIED_P90_DY_PX:
+        return None
+    return (f"the pair is not rectified: {len(dy)} sparse matches lie {med:.2g} px apart vertically (median; 90th "
+            f"percentile {p90:.2g} px), where a rectified pair has them on one row (below {RECTIFIED_MEDIAN_DY_PX:g} px)")
+
+
+def check_pair_geometry(matches: PairMatches, calibrated: bool, where: str = "the pair") -> list:
+    """Refuse a pair that cannot be matched along rows as (left, right); return the findings for one that can.
+
+    Without a calibration an unrectified pair is refused (give ``--calibration``); with one, a
+    rectification residual is a critical finding (the calibration does not fit these images).
+    Swapped or mirrored images (most matches with negative disparity) are refused either way.
+    """
+    few = _too_few(matches)
+    if few is not None:
+        return [few]
+    problem = rectification_problem(matches)
+    if problem is not None and not calibrated:
+        raise InputError(f"{where}: {problem}; rectify it first or give the rig's --calibration")
+    d = matches.disparity_px
+    negative = float(np.mean(d < 0))
+    if negative > NEGATIVE_SHARE:
+        raise InputError(f"{where}: {negative:.0%} of {len(d)} sparse matches lie further right in the left image "
+                         f"than in the right one (median disparity {np.median(d):.3g} px): the images are swapped or "
+                         "mirrored; give the left camera's image first")
+    if problem is not None:
+        return [Finding("rectification", f"{where}: {problem}, after rectifying with the calibration: the calibration "
+                                         "does not fit these images (another rig, a moved camera, or swapped images)")]
+    return []
+
+
+def check_search_range(matches: PairMatches, min_disparity: int, num_disparities: int, where: str = "the pair"):
+    """Critical when many sparse matches lie outside the disparity search ``[min, min + num)``."""
+    if len(matches.left) < MIN_SPARSE_MATCHES:
+        return None
+    d = matches.disparity_px
+    lo, hi = min_disparity - 1.0, min_disparity + num_disparities
+    outside = (d < lo) | (d > hi)
+    if np.mean(outside) <= OUTSIDE_SEARCH_SHARE:
+        return None
+    need_lo, need_hi = int(np.floor(np.percentile(d, 1))), int(np.ceil(np.percentile(d, 99)))
+    return Finding("search range", f"{where}: {np.mean(outside):.0%} of {len(d)} sparse matches have disparities "
+                                   f"outside the search {min_disparity}..{min_disparity + num_disparities - 1} px (they "
+                                   f"span {need_lo}..{need_hi} px): the map holds wrong values there; widen the search "
+                                   "(--min-disparity / --max-disparity, or --depth-range)")
+
+
+def check_range_ends(disparity, min_disparity: int, num_disparities: int, where: str = "the pair"):
+    """Critical when dense disparities pile within 1 px of either end of the search."""
+    d = np.asarray(disparity, float)
+    valid = d[np.isfinite(d)]
+    if valid.size == 0:
+        return None
+    lo, hi = float(min_disparity), float(min_disparity + num_disparities - 1)
+    ends = {"lower": float(np.mean(valid <= lo + 1.0)), "upper": float(np.mean(valid >= hi - 1.0))}
+    piled = {name: share for name, share in ends.items() if share > RANGE_END_SHARE}
+    if not piled:
+        return None
+    text = " and ".join(f"{share:.1%} at the {name} end" for name, share in piled.items())
+    return Finding("range ends", f"{where}: disparities pile up at the ends of the search {lo:g}..{hi:g} px ({text}): "
+                                 "the scene's true disparities lie beyond it; widen the search")
+
+
+def check_consistency(disparity, textured, where: str = "the pair"):
+    """Critical when few textured pixels keep a disparity (left-right check, speckle filter)."""
+    d = np.asarray(disparity, float)
+    tex = np.asarray(textured, bool)
+    if not tex.any():
+        return None
+    share = float(np.mean(np.isfinite(d[tex])))
+    if share >= MIN_CONSISTENT_SHARE:
+        return None
+    return Finding("left-right consistency", f"{where}: only {share:.0%} of the textured pixels keep a consistent "
+                                             "disparity (left-right check): the views do not show one scene, or the "
+                                             "search range is wrong")
+
+
+def image_noise_sigma(image) -> float:
+    """Return a robust estimate of an image's noise standard deviation (grey levels) from its Laplacian.
+
+    The 4-neighbour Laplacian of white noise of variance s^2 has variance 20 s^2; the median
+    absolute value over the image is little affected by the texture's edges (Immerkaer's idea).
+    """
+    lap = cv2.Laplacian(np.asarray(image, np.float32), cv2.CV_32F)
+    return float(1.4826 * np.median(np.abs(lap)) / np.sqrt(20.0))
+
+
+#: A window counts as textured (for the consistency check) when its grey-level spread exceeds this many
+#: times the image's noise (and the matcher's own 2 grey levels): a dark, noisy background is not texture
+#: (on OpenCV's real chessboard pairs, 1.7 grey levels of noise: 84 % of the image has a spread above 2).
+TEXTURE_NOISE_RATIO = 4.0
+
+
+def textured_mask(image, window: int = 5, min_std: float | None = None) -> np.ndarray:
+    """Pixels whose ``window`` neighbourhood's grey-level spread is at least ``min_std``.
+
+    Default: the larger of the matcher's 2 grey levels and :data:`TEXTURE_NOISE_RATIO` times the
+    image's noise (:func:`image_noise_sigma`).
+    """
+    g = _uint8(image).astype(np.float32)
+    if min_std is None:
+        min_std = max(2.0, TEXTURE_NOISE_RATIO * image_noise_sigma(g))
+    mean = cv2.boxFilter(g, cv2.CV_32F, (window, window))
+    mean_sq = cv2.boxFilter(g * g, cv2.CV_32F, (window, window))
+    return np.sqrt(np.maximum(mean_sq - mean * mean, 0.0)) >= min_std
+
+
+def check_gated_share(n_gated: int, n_seen: int, frame: int):
+    """Critical when a frame's measurements of the model are mostly rejected as outliers."""
+    if n_seen == 0 or n_gated / n_seen <= MAX_GATED_SHARE:
+        return None
+    return Finding("gated share", f"frame {frame}: {n_gated / n_seen:.0%} of {n_seen} measurements of model vertices "
+                                  "were rejected as outliers: its pose does not fit the model (a tracking failure, or "
+                                  "--poses in another frame or order)")
+
+
+def check_innovations(z_scores, frame: int):
+    """Critical when the frame's measurements lie further from the model than their stated sigmas allow."""
+    z = np.asarray(z_scores, float)
+    z = np.abs(z[np.isfinite(z)])
+    if z.size < 100:
+        return None
+    med = float(np.median(z))
+    if med <= MAX_MEDIAN_Z:
+        return None
+    return Finding("innovation scatter", f"frame {frame}: its depths lie {med:.2g} stated sigmas from the model "
+                                         f"(median; 0.67 expected): the pose or the stated uncertainties are wrong")
+
+
+def check_tracking(motion, sparse, frame: int) -> list:
+    """Findings on one tracked step: residual against the texture, agreement with the sparse start, basin.
+
+    ``motion`` is the direct method's :class:`~retinalib.sequence.motion.MotionEstimate`
+    (``correction_px`` measured from the start it was given), ``sparse`` the
+    :class:`~retinalib.sequence.motion.SparseMotion` it started from, or None.
+    """
+    out = []
+    ratio = motion.residual_sigma / max(motion.texture_sigma, 1e-12)
+    if ratio > MAX_RESIDUAL_TEXTURE_RATIO:
+        out.append(Finding("tracking residual", f"frame {frame}: the tracked images still differ by {ratio:.2f} of "
+                                                "their texture's spread after alignment: the step is wrong (too "
+                                                "fast a motion, moving or changing scene)"))
+    if sparse is not None and motion.correction_px > MAX_SPARSE_DIRECT_PX:
+        out.append(Finding("tracking agreement", f"frame {frame}: the direct method's step and the sparse features' "
+                                                 f"step move the image {motion.correction_px:.3g} px apart: one of "
+                                                 "them is wrong"))
+    if sparse is None and motion.correction_px > DIRECT_BASIN_PX:
+        out.append(Finding("tracking basin", f"frame {frame}: no sparse features to start from, and the direct method "
+                                             f"moved {motion.correction_px:.3g} px from its start (its reach is about "
+                                             f"{DIRECT_BASIN_PX:g} px): the step is beyond what it can be trusted for"))
+    return out
