@@ -245,7 +245,7 @@ def run_fuse(args, progress, say, json_text, read_image, write_outputs, check_ou
                "median_sigma": float(np.median(sigma)) if len(sigma) else None,
                "disparity_search_px": [d_min, d_min + d_num - 1],
                "reliable": result.reliable, "warnings": result.warnings}
-    header = ["frame", "pose", "vertices", "fused", "gated", "added", "depth_density", "median_z_score",
+    header = ["frame", "pose", "vertices", "fused", "occluded", "gated", "added", "depth_density", "innovation_scatter", "sigma_scale",
               "residual_grey", "texture_grey", "flow_px", "correction_px", "sparse_inliers",
               "time_s"]
     csv = format_rows(header, [tuple("" if r.get(h) is None else r.get(h, "") for h in header) for r in result.log],

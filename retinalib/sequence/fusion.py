@@ -69,6 +69,11 @@ class FusedModel:
         """Each vertex's depth standard deviation: the fused random part and the common part together."""
         return np.sqrt(self.variance + self.bias_sigma**2)
 
+    def scaled(self, factor: float) -> "FusedModel":
+        """The same model with every stated standard deviation multiplied by ``factor``."""
+        return FusedModel(self.points, self.variance * factor**2, self.n_measurements, self.n_rejected,
+                          self.bias_sigma * factor)
+
 
 def _split(sigma, share: float):
     """A measurement's (random variance, common sigma) from its total sigma and the common share."""
@@ -141,9 +146,11 @@ def fuse_frame(model: FusedModel, rotation, translation, depth, sigma, focal_px:
     ``X_k -> exp([dw]x) X_k + dt``, as :class:`~retinalib.sequence.motion.MotionEstimate` states
     it) adds the pose's uncertainty to each prediction. ``depth`` / ``sigma``: the frame's depth
     map and its standard deviation; a share ``correlated_share`` of its variance is common to all
-    frames (see the module's docstring). The flags are ``"fused"``, ``"gated"`` (rejected as an
-    outlier: more than ``gate`` standard deviations from the prediction), ``"reset"`` or
-    ``"unseen"`` (outside the image, behind an edge, no measurement). With ``reset_after`` > 0 a
+    frames (see the module's docstring). The flags are ``"fused"``, ``"occluded"`` (the measured
+    surface lies more than ``gate`` standard deviations *in front of* the prediction: something
+    nearer hides the vertex), ``"gated"`` (rejected as an outlier: the measurement lies that far
+    *behind* it, where nothing should be seen if the vertex and the pose are right), ``"reset"``
+    or ``"unseen"`` (outside the image, behind an edge, no measurement). With ``reset_after`` > 0 a
     vertex whose measurements are gated that many times in a row is taken for the outlier (a
     mismatch in the frame that created it, with a small stated sigma) and re-initialised from the
     current measurement. Off by default: on the house sequence it re-initialised as many good
@@ -177,7 +184,8 @@ def fuse_frame(model: FusedModel, rotation, translation, depth, sigma, focal_px:
     points = (xk * (z_new / zk)[:, None] - t) @ rot
     variance = np.where(ok, (1.0 - gain) * p_pred, np.where(reset, r_meas, model.variance))
     bias = np.where(ok | reset, (1.0 - gain) * model.bias_sigma + gain * np.nan_to_num(b_meas), model.bias_sigma)
-    flags = np.where(ok, "fused", np.where(reset, "reset", np.where(seen, "gated", "unseen")))
+    flags = np.where(ok, "fused", np.where(reset, "reset", np.where(
+        seen, np.where(nu < 0, "occluded", "gated"), "unseen")))
     n_meas = np.where(reset, 1, model.n_measurements + ok)
     return FusionStep(FusedModel(points, variance, n_meas, np.where(reset, 0, rejected), bias), flags, z_scores)
 

@@ -22,6 +22,14 @@ the matching error, the part of it common to all frames (the matcher's bias at t
 point, :data:`~retinalib.sequence.fusion.CORRELATED_SHARE`), and the rig's calibration error
 (eq. 7, shared by every frame: :func:`~retinalib.stereo.depth.systematic_depth_sigma`). The
 pose's uncertainty enters each prediction through the chained covariance of the tracked steps.
+The matcher's per-pixel sigma is calibrated on the project's own renderings; on other images
+(another texture, resampling by a strong rectification) it can be too small, and the frames
+show it: each frame's measurements scatter about the model by ``median |z| / 0.6745`` stated
+sigmas (1 where the sigmas hold). The running median of that scatter, when above 1, scales every
+stated sigma (the model's and the following frames'): the sequence calibrates its own sigma.
+On the independent verged sequence (480 x 360, tests/independent_sequence.py) the frames scatter
+by 1.5-2.3 of the matcher's sigma; on the house, by 0.6-0.9 (no scaling: a sigma is never
+lowered, the innovations do not see the part common to all frames).
 """
 
 from __future__ import annotations
@@ -121,6 +129,7 @@ class SequenceResult:
     reference_pixels: np.ndarray | None = None  # (n, 2) their pixels in frame 0 (on the step_px grid)
     step_px: int = 2
     systematic_sigma: np.ndarray | None = None  # (n,) the rig's share of each vertex's sigma (eq. 7)
+    sigma_scale: float = 1.0  # the factor the matcher's stated sigmas were scaled by (the frames' own scatter)
 
     @property
     def frame(self) -> str:
@@ -248,6 +257,18 @@ def _chain(random, common, step: Pose, motion):
     return ad @ random @ ad.T + (1.0 - STEP_COMMON_SHARE) * cov, ad @ common + factor
 
 
+def _scatter(z_scores) -> float:
+    """The measurements' scatter about the model in units of their stated sigma: median |z| / 0.6745 (1 expected).
+
+    NaN with fewer than 100 measurements. The innovations see only the errors that differ
+    between the model and the frame (not the part common to both), so this can only show a
+    stated sigma too small, never one too large.
+    """
+    z = np.abs(np.asarray(z_scores, float))
+    z = z[np.isfinite(z)]
+    return float(np.median(z) / 0.6745) if z.size >= 100 else float("nan")
+
+
 def _relative_poses(poses, rig: RectifiedRig) -> list[Pose]:
     """Given poses (world -> left camera of each frame) as poses from frame 0's rectified left camera."""
     raw = [checked_pose(p, k) for k, p in enumerate(poses)]
@@ -324,13 +345,14 @@ def fuse_sequence(lefts, rights, rig: RectifiedRig, settings: StereoOptions, pos
     identity = Pose.identity(rectified_left_camera(0), unit)
     result = SequenceResult(model, rig, [rig.pose_to_cameras(identity, 0, 0)], [None], [None],
                             reference_vertices=len(model.points), reference_pixels=pixels, step_px=step_px)
-    result.log.append({"frame": 0, "vertices": len(model.points), "fused": 0, "gated": 0, "added": 0,
+    result.log.append({"frame": 0, "vertices": len(model.points), "fused": 0, "occluded": 0, "gated": 0, "added": 0,
                        "depth_density": density0, "time_s": time.perf_counter() - t0, "pose": "reference",
                        "warnings": [f.message for f in found]})
     result.findings = list(findings)
     if progress is not None:
         progress(0, result)
     z_prev, step, pose, chained, common = z, None, identity, np.zeros((6, 6)), np.zeros((6, 6))
+    scale, scales = 1.0, []  # the factor on every stated matching sigma, from the frames' own consistency
     for k in range(1, n):
         t0 = time.perf_counter()
         z, s, found = pair(k)
@@ -353,31 +375,42 @@ def fuse_sequence(lefts, rights, rig: RectifiedRig, settings: StereoOptions, pos
         else:
             pose = given[k]
             row["pose"] = "given"
+        s = s * scale
         fused = fuse_frame(model, pose.rotation, pose.translation, z, s, rig.focal_px, rig.principal_px,
                            pose_covariance=cov)
         model, flags = fused.model, fused.flags
-        n_gated, n_fused = int(np.sum(flags == "gated")), int(np.sum(flags == "fused"))
-        found += [f for f in (checks.check_gated_share(n_gated, n_gated + n_fused, k),
-                              checks.check_innovations(fused.z_scores, k)) if f is not None]
+        n_gated, n_fused, n_hidden = (int(np.sum(flags == f)) for f in ("gated", "fused", "occluded"))
+        consistent = fused.z_scores[(flags == "fused") | (flags == "gated")]
+        relative = _scatter(consistent)
+        found += [f for f in (checks.check_gated_share(n_gated, n_gated + n_fused + n_hidden, k),
+                              checks.check_innovations(relative, k)) if f is not None]
         added = 0
         if extend:
             model, added = extend_model(model, pose.rotation, pose.translation, z, s, rig.focal_px, rig.principal_px,
                                         step=step_px)
+        if np.isfinite(relative):
+            scales.append(scale * relative)
+            new_scale = max(1.0, float(np.median(scales)))
+            model, scale = model.scaled(new_scale / scale), new_scale
         result.model = model
         result.poses.append(rig.pose_to_cameras(pose, 0, k))
         result.pose_covariances.append(None if cov is None else rebased_covariance(cov, rig.rectifying_rotation.T))
         result.step_covariances.append(None if given is not None else
                                        rebased_covariance(STEP_VARIANCE_FACTOR * est.covariance,
                                                           rig.rectifying_rotation.T))
-        z_abs = np.abs(fused.z_scores[np.isfinite(fused.z_scores)])
-        row.update({"vertices": len(model.points), "fused": n_fused, "gated": n_gated, "added": int(added),
-                    "depth_density": density, "median_z_score": float(np.median(z_abs)) if z_abs.size else None,
+        row.update({"vertices": len(model.points), "fused": n_fused, "occluded": n_hidden, "gated": n_gated,
+                    "added": int(added), "innovation_scatter": relative, "sigma_scale": scale,
+                    "depth_density": density,
                     "stereo_s": t_stereo, "time_s": time.perf_counter() - t0, "warnings": [f.message for f in found]})
         result.log.append(row)
         result.findings += found
         z_prev = z
         if progress is not None:
             progress(k, result)
+    result.sigma_scale = scale
+    check = checks.check_sigma_scale(scale)
+    if check is not None:
+        result.findings.append(check)
     if rig.calibration is not None and rig.rectification is not None:
         from retinalib.stereo.depth import systematic_depth_sigma
 

@@ -583,7 +583,15 @@ def rectify(rig: RigCalibration, alpha: float = 0.0) -> Rectification:
 
 
 def rectify_pair(rect: Rectification, left, right):
-    """Return the rectified left and right images."""
+    """Return the rectified left and right images (bilinear resampling).
+
+    The matcher sees the resampled images, so the interpolation's error becomes disparity
+    error. Measured: on the independent verged sequence (tests/independent_sequence.py,
+    480 x 360, 1 grey level of noise) Lanczos resampling lowers one pair's median depth error
+    from 0.34 to 0.26 mm, but on the rendered fundus pair (noisier against its texture) it raises
+    the improved mode's mean disparity error from 0.41 to 0.47 px and the faithful mode's from
+    0.50 to 0.62 px (cubic: in between; Lanczos and a 0.7 px Gaussian: mixed). Bilinear is kept.
+    """
     return (cv2.remap(np.asarray(left), *rect.maps_left, cv2.INTER_LINEAR),
             cv2.remap(np.asarray(right), *rect.maps_right, cv2.INTER_LINEAR))
 

@@ -24,10 +24,12 @@ range ends                more than 2 % of the dense disparities lie within 1 px
 left-right consistency    fewer than 30 % of the textured pixels (spread above 4 x the     critical
                           image's noise) keep a disparity after the left-right check (the
                           views do not show one scene)
-gated share (fuse)        more than 25 % of a frame's measurements of model vertices are   critical
-                          rejected as outliers (a wrong pose, or poses in another frame)
-innovation scatter        the measurements' median normalised distance from the model      critical
-(fuse)                    exceeds 2 (0.67 expected): stated sigmas or poses are wrong
+gated share (fuse)        more than 25 % of a frame's measurements of model vertices lie   critical
+                          more than 3 sigma behind them (occlusions put them in front):
+                          a wrong pose, or poses in another frame
+innovation scatter        a frame's measurements scatter about the model by more than 4    critical
+(fuse)                    times their stated sigma (median |z| / 0.6745; 1 expected)
+sigma scale (fuse)        the frames' scatter scaled the matcher's sigmas by more than 3   critical
 tracking residual         the tracked step's robust photometric residual exceeds 0.35 of   critical
 (fuse)                    the texture's grey-level spread: the images are not aligned
 tracking agreement        the direct method's step and the sparse features' PnP step       critical
@@ -65,8 +67,10 @@ RANGE_END_SHARE = 0.02
 MIN_CONSISTENT_SHARE = 0.30
 #: Share of a frame's measurements of model vertices that may be gated as outliers.
 MAX_GATED_SHARE = 0.25
-#: Median |normalised innovation| above which measurements and model disagree beyond their sigma.
-MAX_MEDIAN_Z = 2.0
+#: A frame's innovations' scatter (median |z| / 0.6745, 1 expected) above which it disagrees with the model.
+MAX_INNOVATION_SCATTER = 4.0
+#: The factor the sequence's own scatter may scale the matcher's stated sigmas by before the result is flagged.
+MAX_SIGMA_SCALE = 3.0
 #: Tracking residual (robust sigma) over the texture's grey-level spread above which frames are not aligned.
 MAX_RESIDUAL_TEXTURE_RATIO = 0.35
 #: Image distance (median, px) between the direct and the sparse step above which they disagree.
@@ -256,21 +260,28 @@ def check_gated_share(n_gated: int, n_seen: int, frame: int):
     if n_seen == 0 or n_gated / n_seen <= MAX_GATED_SHARE:
         return None
     return Finding("gated share", f"frame {frame}: {n_gated / n_seen:.0%} of {n_seen} measurements of model vertices "
-                                  "were rejected as outliers: its pose does not fit the model (a tracking failure, or "
+                                  "lie far behind them: its pose does not fit the model (a tracking failure, or "
                                   "--poses in another frame or order)")
 
 
-def check_innovations(z_scores, frame: int):
-    """Critical when the frame's measurements lie further from the model than their stated sigmas allow."""
-    z = np.asarray(z_scores, float)
-    z = np.abs(z[np.isfinite(z)])
-    if z.size < 100:
+def check_innovations(scatter: float, frame: int):
+    """Critical when the frame's measurements scatter about the model far beyond their stated sigmas.
+
+    ``scatter`` is ``median |z| / 0.6745`` of the frame's normalised innovations (1 expected).
+    """
+    if not np.isfinite(scatter) or scatter <= MAX_INNOVATION_SCATTER:
         return None
-    med = float(np.median(z))
-    if med <= MAX_MEDIAN_Z:
+    return Finding("innovation scatter", f"frame {frame}: its depths scatter about the model by {scatter:.2g} times "
+                                         "their stated sigma (1 expected): its pose, or its depth map, is wrong")
+
+
+def check_sigma_scale(scale: float):
+    """Critical when the matcher's stated sigmas had to be scaled up by more than :data:`MAX_SIGMA_SCALE`."""
+    if scale <= MAX_SIGMA_SCALE:
         return None
-    return Finding("innovation scatter", f"frame {frame}: its depths lie {med:.2g} stated sigmas from the model "
-                                         f"(median; 0.67 expected): the pose or the stated uncertainties are wrong")
+    return Finding("sigma scale", f"the frames scatter about the model by {scale:.2g} times the matcher's stated "
+                                  "sigma (the stated sigmas were scaled by it): the depth maps disagree between "
+                                  "frames far more than matching errors explain (wrong poses, or a wrong rig)")
 
 
 def check_tracking(motion, sparse, frame: int) -> list:
