@@ -1,0 +1,160 @@
+"""Issue #22: ``stereo`` and ``fuse`` never give a confident answer on a pair or sequence that cannot hold one.
+
+Each hostile case the issue lists is run through the command line: refused (exit 2, one line,
+nothing written) or written and flagged (exit 3, the warning on stderr and in the JSON). The
+good cases (Middlebury Motorcycle, the rendered fundus pair with its rig, the house) stay
+reliable.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import cv2
+import numpy as np
+import pytest
+import skimage.data
+
+from retinalib.cli import main
+from retinalib.stereo import reliability as checks
+
+
+@pytest.fixture(scope="module")
+def motorcycle(tmp_path_factory):
+    left, right, _ = skimage.data.stereo_motorcycle()
+    d = tmp_path_factory.mktemp("moto")
+    h, w = right.shape[:2]
+    rotated = cv2.warpAffine(right, cv2.getRotationMatrix2D((w / 2, h / 2), 2.0, 1.0), (w, h))
+    for name, img in (("l.png", left), ("r.png", right), ("lf.png", left[:, ::-1]), ("rf.png", right[:, ::-1]),
+                      ("r_rot.png", rotated)):
+        cv2.imwrite(str(d / name), cv2.cvtColor(np.ascontiguousarray(img), cv2.COLOR_RGB2BGR))
+    return d
+
+
+def _stereo(d, left, right, *extra):
+    out = d / f"{left}_{right}_{len(extra)}.pfm"
+    if out.exists():
+        out.unlink()
+    code = main(["stereo", str(d / left), str(d / right), "--out", str(out), "--quiet", "--json", *extra])
+    return code, out
+
+
+def _refused(capsys, code, out, needle):
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1 and needle in err, err
+    assert not out.exists()
+
+
+def test_motorcycle_is_reliable(motorcycle, capsys):
+    code, out = _stereo(motorcycle, "l.png", "r.png", "--max-disparity", "80")
+    report = json.loads(capsys.readouterr().out)
+    assert code == 0 and report["reliable"] and report["warnings"] == [] and out.exists()
+
+
+@pytest.mark.parametrize("left,right", [("r.png", "l.png"), ("lf.png", "rf.png")], ids=["swapped", "mirrored"])
+def test_swapped_or_mirrored_pair_is_refused(motorcycle, capsys, left, right):
+    code, out = _stereo(motorcycle, left, right, "--max-disparity", "80")
+    _refused(capsys, code, out, "swapped or mirrored")
+
+
+def test_unrectified_pair_without_a_rig_is_refused(motorcycle, capsys):
+    """The right image turned by 2 deg: its matches lie up to 11 px off their rows."""
+    code, out = _stereo(motorcycle, "l.png", "r_rot.png", "--max-disparity", "80")
+    _refused(capsys, code, out, "the pair is not rectified")
+
+
+def test_a_search_that_ends_below_the_scene_is_flagged(motorcycle, capsys):
+    """Motorcycle's disparities reach 60 px: a 32 px search writes a map that says it is wrong."""
+    code, out = _stereo(motorcycle, "l.png", "r.png", "--max-disparity", "32")
+    captured = capsys.readouterr()
+    report = json.loads(captured.out)
+    assert code == 3 and out.exists() and report["reliable"] is False
+    assert any("outside the search 0..31 px" in w for w in report["warnings"])
+    assert "outside the search" in captured.err
+
+
+@pytest.fixture(scope="module")
+def fundus(tmp_path_factory):
+    d = tmp_path_factory.mktemp("eye") / "eye"
+    assert main(["synth-fundus", "--out", str(d), "--quiet"]) == 0
+    return d
+
+
+def test_unrectified_fundus_pair_without_its_rig_is_refused(fundus, capsys):
+    """Was: a map of 44 % density with values under 3 px where the truth is 360-397 px, exit 0."""
+    capsys.readouterr()
+    code, out = _stereo(fundus, "F1A.png", "F1B.png")
+    _refused(capsys, code, out, "the pair is not rectified")
+
+
+def test_the_rectified_fundus_pair_stays_reliable(fundus, capsys):
+    code, out = _stereo(fundus, "F1A.png", "F1B.png", "--calibration", str(fundus / "rig_F1.json"), "--mode",
+                        "faithful", "--min-disparity", "360", "--max-disparity", "38")
+    report = json.loads(capsys.readouterr().out)
+    assert code == 0 and report["reliable"] and out.exists()
+    assert all("rectification, sign and search range were not checked" in w for w in report["warnings"])
+
+
+@pytest.fixture(scope="module")
+def house(tmp_path_factory):
+    out = tmp_path_factory.mktemp("house") / "seq"
+    assert main(["synth-house", "--out", str(out), "--frames", "3", "--width-px", "240", "--quiet"]) == 0
+    return out
+
+
+def test_fuse_with_swapped_images_is_refused_or_flagged(house, tmp_path, capsys):
+    """NN_left.png and NN_right.png exchanged (with --depth-range): was a model of 138-195 mm sigma, exit 0."""
+    seq = tmp_path / "seq"
+    shutil.copytree(house, seq)
+    for k in range(3):
+        a, b = seq / f"{k:02d}_left.png", seq / f"{k:02d}_right.png"
+        a.rename(seq / "tmp.png")
+        b.rename(a)
+        (seq / "tmp.png").rename(b)
+    out = tmp_path / "fused"
+    code = main(["fuse", str(seq), "--calibration", str(seq / "rig.json"), "--depth-range", "800", "1800", "--out",
+                 str(out), "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 2 and "swapped or mirrored" in err and not out.exists(), err
+
+
+def test_fuse_with_a_swapped_rig_is_refused(house, tmp_path, capsys):
+    rig = json.loads((house / "rig.json").read_text())
+    r, t = np.array(rig["rotation"]), np.array(rig["translation"])
+    rig["rotation"], rig["translation"] = r.T.tolist(), (-r.T @ t).tolist()
+    rig["camera_matrix_left"], rig["camera_matrix_right"] = rig["camera_matrix_right"], rig["camera_matrix_left"]
+    (tmp_path / "rig.json").write_text(json.dumps(rig))
+    out = tmp_path / "fused"
+    code = main(["fuse", str(house), "--calibration", str(tmp_path / "rig.json"), "--depth-range", "800", "1800",
+                 "--out", str(out), "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 2 and "swap the left and right images" in err and not out.exists(), err
+
+
+def test_range_end_and_consistency_checks():
+    d = np.full((50, 60), np.inf)
+    d[:, :30] = 47.0  # piled at the upper end of 0..47
+    d[:, 30:40] = 20.0
+    found = checks.check_range_ends(d, 0, 48)
+    assert found is not None and found.critical and "upper end" in found.message
+    assert checks.check_range_ends(np.where(d == 47.0, 30.0, d), 0, 48) is None
+    textured = np.ones(d.shape, bool)
+    assert checks.check_consistency(d, textured) is None  # 67 % kept
+    sparse = np.full(d.shape, np.inf)
+    sparse[:5] = 20.0
+    assert checks.check_consistency(sparse, textured).critical  # 10 % kept
+
+
+def test_tracking_checks_flag_a_step_beyond_the_basin():
+    from retinalib.sequence.motion import MotionEstimate, SparseMotion
+
+    good = MotionEstimate(np.eye(3), np.zeros(3), np.eye(6), 2.0, 5000, 20, noise_sigma=1.0, texture_sigma=40.0,
+                          flow_px=30.0, correction_px=0.05)
+    sparse = SparseMotion(np.eye(3), np.zeros(3), 800, 700, 0.3)
+    assert checks.check_tracking(good, sparse, 3) == []
+    lost = MotionEstimate(np.eye(3), np.zeros(3), np.eye(6), 20.0, 5000, 20, noise_sigma=1.0, texture_sigma=40.0,
+                          flow_px=30.0, correction_px=12.0)
+    names = {f.check for f in checks.check_tracking(lost, None, 3)}
+    assert names == {"tracking residual", "tracking basin"}
+    assert {f.check for f in checks.check_tracking(lost, sparse, 3)} == {"tracking residual", "tracking agreement"}
