@@ -245,9 +245,9 @@ def run_fuse(args, progress, say, json_text, read_image, write_outputs, check_ou
                "median_sigma": float(np.median(sigma)) if len(sigma) else None,
                "disparity_search_px": [d_min, d_min + d_num - 1],
                "reliable": result.reliable, "warnings": result.warnings}
-    header = ["frame", "pose", "vertices", "fused", "occluded", "gated", "added", "depth_density", "innovation_scatter", "sigma_scale",
-              "residual_grey", "texture_grey", "flow_px", "correction_px", "sparse_inliers",
-              "time_s"]
+    header = ["frame", "pose", "tracked_from", "fused_into_model", "vertices", "fused", "occluded", "gated", "added",
+              "depth_density", "innovation_scatter", "sigma_scale", "residual_grey", "texture_grey", "flow_px",
+              "correction_px", "sparse_inliers", "time_s"]
     csv = format_rows(header, [tuple("" if r.get(h) is None else r.get(h, "") for h in header) for r in result.log],
                       significant_digits=4)
     payload["mesh"] = {"vertices": int(mesh.n_points), "triangles": int(mesh.n_cells)}

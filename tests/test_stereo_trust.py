@@ -158,3 +158,29 @@ def test_tracking_checks_flag_a_step_beyond_the_basin():
     names = {f.check for f in checks.check_tracking(lost, None, 3)}
     assert names == {"tracking residual", "tracking basin"}
     assert {f.check for f in checks.check_tracking(lost, sparse, 3)} == {"tracking residual", "tracking agreement"}
+
+
+def test_a_frame_that_cannot_be_tracked_is_flagged_and_left_out(house, tmp_path, capsys):
+    """Frame 2 shows another house (other textures): its step is flagged and it is not fused; frame 3 is
+    tracked from frame 1 instead and the model stays where it was."""
+    seq, other = tmp_path / "seq", tmp_path / "other"
+    shutil.copytree(house, seq)
+    assert main(["synth-house", "--out", str(other), "--frames", "3", "--width-px", "240", "--seed", "7",
+                 "--quiet"]) == 0
+    for side in ("left", "right"):
+        shutil.copy(other / f"02_{side}.png", seq / f"02_{side}.png")
+    shutil.copy(house / "00_left.png", seq / "03_left.png")  # a fourth frame: frame 0 again (tracked from 1)
+    shutil.copy(house / "00_right.png", seq / "03_right.png")
+    out = tmp_path / "fused"
+    code = main(["fuse", str(seq), "--calibration", str(seq / "rig.json"), "--depth-range", "800", "1800", "--out",
+                 str(out), "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 3 and "frame 2:" in err and "frame 3:" not in err, err
+    rows = (out / "frames.csv").read_text().splitlines()
+    header = rows[0].split(",")
+    row2, row3 = (dict(zip(header, rows[i].split(","), strict=True)) for i in (3, 4))
+    assert row2["fused_into_model"] == "False" and row3["fused_into_model"] == "True" and row3["tracked_from"] == "1"
+    poses = json.loads((out / "poses.json").read_text())
+    assert np.allclose(poses["frames"][3]["rotation"], np.eye(3), atol=1e-3)  # frame 3 is frame 0's view
+    assert np.linalg.norm(poses["frames"][3]["translation"]) < 1.0  # mm
+    assert poses["frames"][2]["warnings"] and not poses["frames"][3]["warnings"]

@@ -114,8 +114,10 @@ class SequenceResult:
     ``poses[k]``: left camera of frame 0 -> left camera of frame k (given or tracked);
     ``pose_covariances[k]``: the 6 x 6 covariance of that chained pose (a left perturbation at
     frame k's camera centre, in frame k's left camera; None for given poses and frame 0);
-    ``step_covariances[k]``: that of the tracked step k-1 -> k alone. ``log``: one row per frame
-    (counts of fused, gated and added vertices, the tracking's figures, the frame's warnings).
+    ``step_covariances[k]``: that of the tracked step to frame k alone (from the last frame fused
+    into the model, ``log[k]["tracked_from"]``). ``log``: one row per frame (counts of fused,
+    occluded, gated and added vertices, the tracking's figures, whether the frame was fused into
+    the model, its warnings). A frame with a critical finding is left out of the model.
     """
 
     model: FusedModel
@@ -278,16 +280,16 @@ def _relative_poses(poses, rig: RectifiedRig) -> list[Pose]:
     return [rig.pose_to_rectified(p, 0, k) for k, p in enumerate(from_0)]
 
 
-def _track(prev_image, prev_depth, image, rig: RectifiedRig, previous: Pose | None, k: int):
-    """One tracked step (rectified left cameras k-1 -> k): the direct method from a sparse start; findings."""
+def _track(prev_image, prev_depth, image, rig: RectifiedRig, previous: Pose | None, j: int, k: int):
+    """One tracked step (rectified left cameras j -> k): the direct method from a sparse start; findings."""
     sparse = sparse_motion(prev_image, prev_depth, image, rig.focal_px, rig.principal_px)
     start = (sparse.rotation, sparse.translation) if sparse is not None else (
         None if previous is None else (previous.rotation, previous.translation))
     try:
         est = estimate_motion(prev_image, prev_depth, image, rig.focal_px, rig.principal_px, initial=start)
     except InputError as exc:
-        raise InputError(f"frame {k - 1} -> {k}: {exc}") from None
-    step = Pose(est.rotation, est.translation, rectified_left_camera(k - 1), rectified_left_camera(k), rig.length_unit)
+        raise InputError(f"frame {j} -> {k}: {exc}") from None
+    step = Pose(est.rotation, est.translation, rectified_left_camera(j), rectified_left_camera(k), rig.length_unit)
     return step, est, sparse, checks.check_tracking(est, sparse, k)
 
 
@@ -351,7 +353,9 @@ def fuse_sequence(lefts, rights, rig: RectifiedRig, settings: StereoOptions, pos
     result.findings = list(findings)
     if progress is not None:
         progress(0, result)
-    z_prev, step, pose, chained, common = z, None, identity, np.zeros((6, 6)), np.zeros((6, 6))
+    # the anchor: the last frame accepted into the model, which the next frame is tracked from
+    anchor, z_anchor, step = 0, z, None
+    pose_anchor, chained, common = identity, np.zeros((6, 6)), np.zeros((6, 6))
     scale, scales = 1.0, []  # the factor on every stated matching sigma, from the frames' own consistency
     for k in range(1, n):
         t0 = time.perf_counter()
@@ -362,13 +366,15 @@ def fuse_sequence(lefts, rights, rig: RectifiedRig, settings: StereoOptions, pos
             raise InputError(f"frame {k}: depth for only {density:.1%} of the image against {density0:.1%} in frame 0: "
                              "its pair does not match (a right image of another scene, no texture)")
         row = {"frame": k}
-        cov = None
+        cov = step_cov = None
         if given is None:
-            step, est, sparse, tracked = _track(_grey(lefts[k - 1]), z_prev, _grey(lefts[k]), rig, step, k)
+            track, est, sparse, tracked = _track(_grey(lefts[anchor]), z_anchor, _grey(lefts[k]), rig, step,
+                                                 anchor, k)
             found += tracked
-            chained, common = _chain(chained, common, step, est)
-            pose, cov = pose.then(step), chained + common @ common.T
-            row.update({"pose": "sparse + direct" if sparse is not None else "direct",
+            chain_k = _chain(chained, common, track, est)
+            pose, cov = pose_anchor.then(track), chain_k[0] + chain_k[1] @ chain_k[1].T
+            step_cov = STEP_VARIANCE_FACTOR * est.covariance
+            row.update({"pose": "sparse + direct" if sparse is not None else "direct", "tracked_from": anchor,
                         "residual_grey": est.residual_sigma, "noise_grey": est.noise_sigma,
                         "texture_grey": est.texture_sigma, "flow_px": est.flow_px, "correction_px": est.correction_px,
                         "sparse_inliers": 0 if sparse is None else sparse.n_inliers})
@@ -378,33 +384,39 @@ def fuse_sequence(lefts, rights, rig: RectifiedRig, settings: StereoOptions, pos
         s = s * scale
         fused = fuse_frame(model, pose.rotation, pose.translation, z, s, rig.focal_px, rig.principal_px,
                            pose_covariance=cov)
-        model, flags = fused.model, fused.flags
+        flags = fused.flags
         n_gated, n_fused, n_hidden = (int(np.sum(flags == f)) for f in ("gated", "fused", "occluded"))
-        consistent = fused.z_scores[(flags == "fused") | (flags == "gated")]
-        relative = _scatter(consistent)
+        relative = _scatter(fused.z_scores[(flags == "fused") | (flags == "gated")])
         found += [f for f in (checks.check_gated_share(n_gated, n_gated + n_fused + n_hidden, k),
                               checks.check_innovations(relative, k)) if f is not None]
+        # a frame that cannot be trusted is left out of the model: its pose is reported (and flagged), and the
+        # next frame is tracked from the last frame that was fused
+        accepted = not any(f.critical for f in found)
         added = 0
-        if extend:
-            model, added = extend_model(model, pose.rotation, pose.translation, z, s, rig.focal_px, rig.principal_px,
-                                        step=step_px)
-        if np.isfinite(relative):
-            scales.append(scale * relative)
-            new_scale = max(1.0, float(np.median(scales)))
-            model, scale = model.scaled(new_scale / scale), new_scale
+        if accepted:
+            model = fused.model
+            if extend:
+                model, added = extend_model(model, pose.rotation, pose.translation, z, s, rig.focal_px,
+                                            rig.principal_px, step=step_px)
+            if np.isfinite(relative):
+                scales.append(scale * relative)
+                new_scale = max(1.0, float(np.median(scales)))
+                model, scale = model.scaled(new_scale / scale), new_scale
+            if given is None:
+                step, (chained, common) = track, chain_k
+            anchor, z_anchor, pose_anchor = k, z, pose
         result.model = model
         result.poses.append(rig.pose_to_cameras(pose, 0, k))
         result.pose_covariances.append(None if cov is None else rebased_covariance(cov, rig.rectifying_rotation.T))
-        result.step_covariances.append(None if given is not None else
-                                       rebased_covariance(STEP_VARIANCE_FACTOR * est.covariance,
-                                                          rig.rectifying_rotation.T))
-        row.update({"vertices": len(model.points), "fused": n_fused, "occluded": n_hidden, "gated": n_gated,
+        result.step_covariances.append(None if step_cov is None else
+                                       rebased_covariance(step_cov, rig.rectifying_rotation.T))
+        row.update({"fused_into_model": accepted, "vertices": len(model.points),
+                    "fused": n_fused if accepted else 0, "occluded": n_hidden, "gated": n_gated,
                     "added": int(added), "innovation_scatter": relative, "sigma_scale": scale,
                     "depth_density": density,
                     "stereo_s": t_stereo, "time_s": time.perf_counter() - t0, "warnings": [f.message for f in found]})
         result.log.append(row)
         result.findings += found
-        z_prev = z
         if progress is not None:
             progress(k, result)
     result.sigma_scale = scale
