@@ -44,7 +44,7 @@ def test_fuse_tracks_the_synthetic_house(house, tmp_path, capsys):
     assert np.all(sigma > 0) and np.median(sigma) < 5.0  # mm: the fused per-vertex standard deviation
     assert poses["reliable"] is True and poses["frames"][2]["source"] == "left camera of frame 0"
     rows = (out / "frames.csv").read_text().splitlines()
-    assert rows[0].startswith("frame,pose,vertices,fused,gated") and len(rows) == 4
+    assert rows[0].startswith("frame,pose,tracked_from,fused_into_model,vertices,fused,occluded,gated") and len(rows) == 4
     import pyvista as pv
 
     mesh = pv.read(out / "model_mesh.ply")
