@@ -27,8 +27,9 @@
 # frame in front of a rectified rig with the paper's baseline and distance, rendered by exact
 # ray casting, so every depth, pose and face is known.
 #
-# **Figures:** `house_frames.png`, `fig5_depth_error.png`, `tracking_error.png`, `surfaces.png`, `fused_model.png`, `novel_view.png`.
-# **Tables:** `fig5_depth_error.csv`, `tracking.csv`, `surfaces.csv`.
+# **Figures:** `house_frames.png`, `fig5_depth_error.png`, `error_correlation.png`, `tracking_error.png`,
+# `surfaces.png`, `fused_model.png`, `novel_view.png`.
+# **Tables:** `fig5_depth_error.csv`, `error_correlation.csv`, `tracking.csv`, `surfaces.csv`.
 
 # %% [markdown]
 # ## The equations
@@ -138,22 +139,24 @@ true_poses = [seq.relative_motion(0, k) for k in range(n_frames)]
 
 
 def errors_after_each_view(poses):
-    """Mean / median |depth error| (mm) and RMS stated sigma of frame 1's vertices after each view."""
+    """Mean / median |depth error| (mm), RMS stated sigma and the share within 2 sigma of frame 1's vertices."""
     rows = []
     def record(k, res):
-        pts, var = res.points()[:res.reference_vertices], res.sigma[:res.reference_vertices] ** 2
+        pts, sigma = res.points()[:res.reference_vertices], res.sigma[:res.reference_vertices]
         e = np.abs(pts[:, 2] - seq.ray_depth_mm(0, pts))
         ok = np.isfinite(e)
         rows.append({"views": k + 1, "mean_error_mm": float(np.mean(e[ok])), "median_error_mm": float(np.median(e[ok])),
-                     "rms_stated_sigma_mm": float(np.sqrt(np.mean(var[ok])))})
+                     "rms_stated_sigma_mm": float(np.sqrt(np.mean(sigma[ok] ** 2))),
+                     "within_2_sigma": float(np.mean(e[ok] <= 2.0 * sigma[ok]))})
     return fuse_sequence(lefts, rights, rig, settings, poses=poses, depths=depths, extend=False, progress=record), rows
 
 # %%
 known, known_rows = errors_after_each_view(true_poses)
 tracked, tracked_rows = errors_after_each_view(None)
 fig5 = [{"poses": "known", **r} for r in known_rows] + [{"poses": "estimated", **r} for r in tracked_rows]
-save_table(fig5, NOTEBOOK, "fig5_depth_error", "Fig. 5: mean and median absolute depth error (mm) of the fused model "
-           "and its RMS stated sigma after each view, with known and with estimated poses")
+save_table(fig5, NOTEBOOK, "fig5_depth_error", "Fig. 5: mean and median absolute depth error (mm) of the fused model, "
+           "its RMS stated sigma and the share of vertices within 2 stated sigma of the truth, after each view, with "
+           "known and with estimated poses")
 fig, ax = plt.subplots(figsize=(8, 4.8))
 for rows, label, colour, style in ((known_rows, "known poses", "tab:blue", "-"),
                                    (tracked_rows, "estimated poses", "tab:red", "--")):
@@ -170,6 +173,56 @@ ax.set(xlabel="number of views fused", ylabel="depth error (mm, log scale)", ysc
 ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=9)
 save_figure(fig, NOTEBOOK, "fig5_depth_error", "Fig. 5: depth error of the fused model against the number of views, "
             "known and estimated poses, log scale (lines: ours; crosses: Koch's figures)", data=fig5)
+
+# %% [markdown]
+# ## Why the error falls so slowly: errors that repeat from frame to frame
+#
+# If every view measured each surface point with an independent error, nine views would divide
+# the error by three. Fig. 5 falls far less. The reason is in the matcher, not the fusion: a
+# surface point's sub-pixel disparity error is mostly a *bias* of the texture around it and of
+# the image interpolation, and the next frame, 4° further on, sees nearly the same texture at
+# nearly the same sub-pixel position, so it makes nearly the same error. Below, each frame's
+# measured depth at frame 1's vertices (with the true poses) is compared with the exact depth:
+# the errors of one vertex correlate strongly between frames, and the correlation decays only
+# slowly with the frames between them. The same stereo step on the exact, noise-free images still
+# makes about half the error. Fusion averages the part that changes between frames and keeps
+# the rest; the fused sigma says so, because it keeps half of each measurement's variance as
+# common to all frames (`retinalib.sequence.fusion.CORRELATED_SHARE`), which is why the stated
+# sigma of fig. 5 follows the error instead of falling as $1/\sqrt{n}$.
+
+# %%
+from retinalib.sequence.fusion import measure_points
+
+reference = known.points()[:known.reference_vertices]
+per_frame = []
+for k in range(n_frames):
+    xk, z_meas, _ = measure_points(reference, *true_poses[k], *depths[k], config.focal_px, config.principal_px)
+    per_frame.append(z_meas - seq.ray_depth_mm(k, xk))  # the measured depth's error along frame k's ray
+per_frame = np.array(per_frame)
+seen_by_all = np.all(np.isfinite(per_frame), axis=0) & np.all(np.abs(per_frame) < 5.0, axis=0)  # not occluded
+errors = per_frame[:, seen_by_all]
+correlation_rows = [{"frames_apart": lag, "correlation": float(np.mean([np.corrcoef(errors[i], errors[i + lag])[0, 1]
+                                                                       for i in range(n_frames - lag)]))}
+                    for lag in range(1, n_frames)]
+exact = [np.round(255.0 * im).astype(np.uint8) for im in (seq.left[0], seq.right[0])]
+z_exact = stereo_depth(exact[0], exact[1], rig, settings)[0]
+x0, z0_exact, _ = measure_points(reference, np.eye(3), np.zeros(3), z_exact, np.ones_like(z_exact),
+                                 config.focal_px, config.principal_px)
+bias = (z0_exact - seq.ray_depth_mm(0, x0))[seen_by_all]
+fused_of_all = errors.mean(axis=0)
+save_table(correlation_rows, NOTEBOOK, "error_correlation", "Correlation of one vertex's depth error between two "
+           f"frames, by the frames between them ({int(seen_by_all.sum())} vertices of frame 1 seen by every frame)")
+fig, ax = plt.subplots(figsize=(7, 4))
+ax.plot([r["frames_apart"] for r in correlation_rows], [r["correlation"] for r in correlation_rows], "o-")
+ax.axhline(0.0, color="k", lw=0.8)
+ax.set(xlabel="frames between the two measurements", ylabel="correlation of their depth errors", ylim=(-0.1, 1.0),
+       title="The same surface point, measured again: the same error")
+save_figure(fig, NOTEBOOK, "error_correlation", "Correlation of a vertex's depth error between frames against the "
+            "number of frames between them: independent errors would give 0", data=correlation_rows)
+print(f"one frame's median |error| {np.median(np.abs(errors[0])):.3f} mm; with the exact, noise-free images "
+      f"{np.nanmedian(np.abs(bias)):.3f} mm (the matcher's bias); the mean of all {n_frames} frames' measurements "
+      f"{np.median(np.abs(fused_of_all)):.3f} mm, where independent errors would give "
+      f"{np.median(np.abs(errors[0])) / np.sqrt(n_frames):.3f} mm")
 
 # %% [markdown]
 # ## How good is the tracking?
@@ -325,9 +378,12 @@ print(f"- After {n_frames} views with known poses: {last_k['mean_error_mm']:.2f}
 print(f"- With estimated poses: {last_t['mean_error_mm']:.2f} mm (median {last_t['median_error_mm']:.2f} mm); "
       f"Koch about {PAPER['estimated_poses_mm']} mm. The chained pose of the last frame is off by "
       f"{track_rows[-1]['rotation_error_deg']:.3f}° and {track_rows[-1]['translation_error_mm']:.2f} mm.")
-print(f"- The mean falls more slowly than sigma / sqrt(n): a few mismatched pixels of frame 1 (depth edges) keep their "
-      f"wrong depth, because later, correct measurements disagree with them by more than the gate and are rejected. "
-      f"The median follows the statistics: {known_rows[0]['median_error_mm']:.2f} -> {last_k['median_error_mm']:.2f} mm.")
+print(f"- The error falls more slowly than sigma / sqrt(n) because a surface point's matching error repeats from frame "
+      f"to frame (correlation {correlation_rows[0]['correlation']:.2f} between adjacent frames, "
+      f"{correlation_rows[-1]['correlation']:.2f} {correlation_rows[-1]['frames_apart']} frames apart): the matcher's "
+      f"bias, which no number of views averages out. The stated sigma keeps it: after {n_frames} views "
+      f"{last_k['within_2_sigma']:.0%} of the vertices (known poses) and {last_t['within_2_sigma']:.0%} (estimated) "
+      f"lie within 2 stated sigma of the truth.")
 print(f"- Tracking took {np.mean([r['tracking_time_s'] for r in track_rows]):.2f} s per frame here (tracking and fusion "
       "only; the stereo step is timed in notebook 05).")
 
@@ -337,9 +393,11 @@ print(f"- Tracking took {np.mean([r['tracking_time_s'] for r in track_rows]):.2f
 # 1. Set `IMAGE_NOISE_GREY = 4.0`. The stereo matching and the tracking both see more noise:
 #    the one-view error grows, the tracking error grows faster than the depth error, and the
 #    gap between the known-pose and estimated-pose curves of fig. 5 widens.
-# 2. Set `STEP_DEG = 8.0`. Larger steps leave less overlap between frames and larger motions
-#    for the coarse-to-fine tracking; fewer vertices are seen again (the `fused` counts), and
-#    the fused error falls less per view.
+# 2. Set `STEP_DEG = 8.0`. Larger steps leave less overlap between frames and move the image
+#    by tens of pixels, beyond what the coarse-to-fine direct method reaches on its own; the
+#    sparse features (PnP against the previous frame's depth) give it its start, so it still
+#    converges. Fewer vertices are seen again (the `fused` counts), and the fused error falls
+#    less per view.
 # 3. Set `IMAGE_WIDTH_PX = 320` (faster). At half the focal length eq. 6 alone predicts twice
 #    the one-view depth error; the matching also loses precision on the coarser texture, so
 #    expect several times more, and a fused error that no longer reaches Koch's 0.6 mm.

@@ -227,7 +227,12 @@ def test_notebook_06_sequence_fusion(quick_reports):
     assert len(known) == len(tracked) >= 4
     # fusing more views lowers the error and the stated sigma (quick: 320 px, 4 frames)
     assert all(b["mean_error_mm"] < a["mean_error_mm"] for a, b in zip(known, known[1:], strict=False))
-    assert known[-1]["rms_stated_sigma_mm"] < 0.7 * known[0]["rms_stated_sigma_mm"]
+    assert known[-1]["rms_stated_sigma_mm"] < known[0]["rms_stated_sigma_mm"]
+    # the stated sigma is honest (measured, quick: 0.94 of the vertices within 2 sigma after each view)
+    assert all(0.85 <= r["within_2_sigma"] <= 0.99 for r in known + tracked)
+    # why fusion gains little: one vertex's errors repeat between frames (measured: correlation 0.61 adjacent)
+    correlation = _table(quick_reports, nb, "error_correlation")
+    assert correlation[0]["frames_apart"] == 1 and correlation[0]["correlation"] > 0.3
     assert tracked[-1]["mean_error_mm"] < 1.2 * known[-1]["mean_error_mm"]  # tracking costs little over 4 frames
     track = _table(quick_reports, nb, "tracking")
     assert all(t["rotation_error_deg"] < 0.1 and t["translation_error_mm"] < 2.0 for t in track)
@@ -235,7 +240,8 @@ def test_notebook_06_sequence_fusion(quick_reports):
     # measured (320 px, stereo depth): the front wall and the roof stay one segment each
     assert surfaces["front"]["share_in_one_segment"] > 0.9 and surfaces["roof_front"]["share_in_one_segment"] > 0.9
     assert all(r["filled_share"] >= r["measured_share"] for r in surfaces.values())  # the fill only adds depth
-    for name in ("fig5_depth_error", "tracking_error", "fused_model", "house_frames", "surfaces", "novel_view"):
+    for name in ("fig5_depth_error", "error_correlation", "tracking_error", "fused_model", "house_frames", "surfaces",
+                 "novel_view"):
         assert (quick_reports / "figures" / nb / f"{name}.png").stat().st_size > 1000
 
 

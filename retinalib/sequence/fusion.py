@@ -122,6 +122,22 @@ def _sample_depth(depth, sigma, u, v, max_spread: float):
     return np.where(ok, zs, np.nan), np.where(ok, ss, np.nan)
 
 
+def measure_points(points, rotation, translation, depth, sigma, focal_px: float, principal_px,
+                   max_spread: float = 0.02):
+    """What a frame's depth map says about points: (points in the frame (n, 3), measured depth, its sigma).
+
+    ``points`` (n, 3) are moved into the frame by ``X_k = R X + t``, projected, and the frame's
+    depth and sigma sampled bilinearly there (NaN outside the image, at a depth edge, or without
+    a measurement): the observation eq. 12-14 compare each vertex's predicted depth with.
+    """
+    xk = np.asarray(points, float) @ np.asarray(rotation, float).T + np.asarray(translation, float)
+    cx, cy = principal_px
+    with np.errstate(invalid="ignore", divide="ignore"):
+        u, v = focal_px * xk[:, 0] / xk[:, 2] + cx, focal_px * xk[:, 1] / xk[:, 2] + cy
+    z_meas, s_meas = _sample_depth(depth, sigma, np.nan_to_num(u, nan=-1.0), np.nan_to_num(v, nan=-1.0), max_spread)
+    return xk, z_meas, s_meas
+
+
 @dataclass(frozen=True)
 class FusionStep:
     """One frame fused: the new model, each vertex's flag and, for the vertices seen, the normalised innovation.
@@ -157,12 +173,8 @@ def fuse_frame(model: FusedModel, rotation, translation, depth, sigma, focal_px:
     vertices from mismatched measurements as it repaired (mean error 0.69 -> 0.93 mm over 9 views).
     """
     rot, t = np.asarray(rotation, float), np.asarray(translation, float)
-    cx, cy = principal_px
-    xk = model.points @ rot.T + t
+    xk, z_meas, s_meas = measure_points(model.points, rot, t, depth, sigma, focal_px, principal_px, max_spread)
     zk = xk[:, 2]
-    with np.errstate(invalid="ignore", divide="ignore"):
-        u, v = focal_px * xk[:, 0] / zk + cx, focal_px * xk[:, 1] / zk + cy
-    z_meas, s_meas = _sample_depth(depth, sigma, u, v, max_spread)
     r_meas, b_meas = _split(s_meas, correlated_share)
     p_pred = model.variance.copy()
     if pose_covariance is not None:
