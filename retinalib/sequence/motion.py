@@ -35,7 +35,7 @@ import numpy as np
 from retinalib import validation as check
 from retinalib.errors import InputError
 from retinalib.geometry import rotation_angle_deg, rotation_from_vector, rotation_vector
-from retinalib.stereo.reliability import image_noise_sigma
+from retinalib.stereo.reliability import image_noise_sigma, sift
 
 __all__ = ["MIN_PIXELS", "MotionEstimate", "SparseMotion", "estimate_motion", "rotation_angle_deg",
            "rotation_from_vector", "sparse_motion"]
@@ -287,9 +287,9 @@ def sparse_motion(image_from, depth_from, image_to, focal_px: float, principal_p
     """
     a, b = _uint8(image_from), _uint8(image_to)
     z = np.asarray(depth_from, float)
-    sift = cv2.SIFT_create(nfeatures=int(max_features))
-    ka, da = sift.detectAndCompute(a, None)
-    kb, db = sift.detectAndCompute(b, None)
+    detector = sift(max_features)
+    ka, da = detector.detectAndCompute(a, None)
+    kb, db = detector.detectAndCompute(b, None)
     if da is None or db is None or len(ka) < MIN_SPARSE_INLIERS or len(kb) < MIN_SPARSE_INLIERS:
         return None
     pairs = cv2.BFMatcher(cv2.NORM_L2).knnMatch(da, db, k=2)

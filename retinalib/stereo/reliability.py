@@ -104,6 +104,16 @@ def _uint8(image) -> np.ndarray:
     return img
 
 
+#: SIFT's contrast threshold: OpenCV's 0.04 suits natural photographs; a fundus image's vessels and a rendered
+#: texture have less contrast (the rendered fundus pair keeps 16 ratio-test matches at 0.04, 761 at 0.01).
+SIFT_CONTRAST = 0.01
+
+
+def sift(max_features: int = 3000):
+    """The SIFT detector the sparse checks and the tracker's sparse start use."""
+    return cv2.SIFT_create(nfeatures=int(max_features), contrastThreshold=SIFT_CONTRAST)
+
+
 def sparse_pair_matches(left, right, max_features: int = 3000, ratio: float = 0.75) -> PairMatches:
     """Match SIFT features between two images; keep those consistent with one epipolar geometry.
 
@@ -112,9 +122,9 @@ def sparse_pair_matches(left, right, max_features: int = 3000, ratio: float = 0.
     rectified, so the matches can tell whether it is.
     """
     a, b = _uint8(left), _uint8(right)
-    sift = cv2.SIFT_create(nfeatures=int(max_features))
-    ka, da = sift.detectAndCompute(a, None)
-    kb, db = sift.detectAndCompute(b, None)
+    detector = sift(max_features)
+    ka, da = detector.detectAndCompute(a, None)
+    kb, db = detector.detectAndCompute(b, None)
     empty = PairMatches(np.zeros((0, 2)), np.zeros((0, 2)))
     if da is None or db is None or len(ka) < 8 or len(kb) < 8:
         return empty
