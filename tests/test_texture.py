@@ -78,8 +78,8 @@ def test_perspective_model_rows_need_the_auto_selection(persp_result):
     rows = perspective_model_rows(res, "eye", "CABA")
     assert [r["model"] for r in rows] == ["CABA", "LDU(1)", "LDU(2)", "LDU(3)", "LDU(4)", "LDU(5)"]
     assert all(r["e2"] < 1e-6 for r in rows)  # noise-free sphere: every model fits it
-    assert min(rows, key=lambda r: r["bic"])["model"] == res.adjustment.distortion_model or \
-        res.adjustment.distortion_model is None
+    chosen = res.adjustment.distortion_model  # the row with the lowest BIC is the model the selection kept
+    assert min(rows, key=lambda r: r["bic"])["model"] == ("CABA" if chosen is None else f"LDU({chosen})")
     res_fixed = reconstruct_curvature_perspective(persp_result[0].observations_px, persp_result[1],
                                                   "persp-caba-ldu", distortion_model=2)
     with pytest.raises(ValueError, match="no per-model fits"):

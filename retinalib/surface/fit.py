@@ -131,7 +131,7 @@ def fit_ellipsoid(points, origin=None) -> EllipsoidFit:
     >>> rng = np.random.default_rng(1)
     >>> d = rng.normal(size=(200, 3)); d /= np.linalg.norm(d, axis=1)[:, None]
     >>> fit = fit_ellipsoid(d * [3.0, 2.0, 1.0] + [1.0, 0.0, 0.0])
-    >>> np.round(fit.semi_axes, 6).tolist(), np.round(fit.center, 6).tolist()
+    >>> np.round(fit.semi_axes, 6).tolist(), (np.round(fit.center, 6) + 0.0).tolist()  # + 0.0: no -0.0
     ([1.0, 2.0, 3.0], [1.0, 0.0, 0.0])
     """
     pts = _check_points(points)
