@@ -91,8 +91,9 @@ import matplotlib.pyplot as plt
 import numpy as np
 import pyvista as pv
 
-from retinalib.plotting import save_figure, save_image, save_table
 from retinalib.geometry import rotation_angle_deg
+from retinalib.metrics import depth_error_summary, error_correlation_by_lag
+from retinalib.plotting import save_figure, save_image, save_table
 from retinalib.sequence.pipeline import RectifiedRig, fuse_sequence, stereo_depth
 from retinalib.stereo.options import StereoOptions
 from retinalib.synthetic.house import HouseConfig, make_house_sequence
@@ -143,11 +144,7 @@ def errors_after_each_view(poses):
     rows = []
     def record(k, res):
         pts, sigma = res.points()[:res.reference_vertices], res.sigma[:res.reference_vertices]
-        e = np.abs(pts[:, 2] - seq.ray_depth_mm(0, pts))
-        ok = np.isfinite(e)
-        rows.append({"views": k + 1, "mean_error_mm": float(np.mean(e[ok])), "median_error_mm": float(np.median(e[ok])),
-                     "rms_stated_sigma_mm": float(np.sqrt(np.mean(sigma[ok] ** 2))),
-                     "within_2_sigma": float(np.mean(e[ok] <= 2.0 * sigma[ok]))})
+        rows.append({"views": k + 1, **depth_error_summary(pts[:, 2] - seq.ray_depth_mm(0, pts), sigma)})
     return fuse_sequence(lefts, rights, rig, settings, poses=poses, depths=depths, extend=False, progress=record), rows
 
 # %%
@@ -201,9 +198,7 @@ for k in range(n_frames):
 per_frame = np.array(per_frame)
 seen_by_all = np.all(np.isfinite(per_frame), axis=0) & np.all(np.abs(per_frame) < 5.0, axis=0)  # not occluded
 errors = per_frame[:, seen_by_all]
-correlation_rows = [{"frames_apart": lag, "correlation": float(np.mean([np.corrcoef(errors[i], errors[i + lag])[0, 1]
-                                                                       for i in range(n_frames - lag)]))}
-                    for lag in range(1, n_frames)]
+correlation_rows = error_correlation_by_lag(errors)
 exact = [np.round(255.0 * im).astype(np.uint8) for im in (seq.left[0], seq.right[0])]
 z_exact = stereo_depth(exact[0], exact[1], rig, settings)[0]
 x0, z0_exact, _ = measure_points(reference, np.eye(3), np.zeros(3), z_exact, np.ones_like(z_exact),

@@ -168,3 +168,44 @@ def middlebury_metrics(disp, gt, thresholds=(0.5, 1.0, 2.0, 4.0), scale: float =
         m["rms"] = float(np.sqrt(np.mean(err[finite] ** 2))) if finite.any() else float("nan")
         out[label] = m
     return out
+
+
+def depth_error_summary(error, sigma, unit: str = "mm") -> dict:
+    """Mean and median |depth error|, RMS stated sigma and the share within 2 stated sigma (finite errors only).
+
+    ``error`` (n,) is each point's depth error against the truth, ``sigma`` (n,) its stated
+    standard deviation, both in ``unit`` (named in the keys). The share is about 0.95 when the
+    sigmas are honest and the errors normal.
+
+    >>> depth_error_summary([0.1, -0.2, np.nan], [0.1, 0.2, 0.1])["within_2_sigma"]
+    1.0
+    """
+    e, s = np.abs(np.asarray(error, float)), np.asarray(sigma, float)
+    ok = np.isfinite(e) & np.isfinite(s)
+    if not ok.any():
+        raise InputError("no finite depth error to summarise")
+    return {f"mean_error_{unit}": float(np.mean(e[ok])), f"median_error_{unit}": float(np.median(e[ok])),
+            f"rms_stated_sigma_{unit}": float(np.sqrt(np.mean(s[ok] ** 2))),
+            "within_2_sigma": float(np.mean(e[ok] <= 2.0 * s[ok]))}
+
+
+def error_correlation_by_lag(errors) -> list[dict]:
+    """Correlation of the same points' errors between two measurements, by how many measurements apart they are.
+
+    ``errors`` (m, n): the error of each of n points in each of m measurements in order (e.g.
+    the frames of a sequence). Row ``lag`` of the result is the mean over all pairs of
+    measurements ``lag`` apart; independent errors give about 0, a bias every measurement
+    shares gives 1.
+
+    >>> rng = np.random.default_rng(0)
+    >>> bias = rng.normal(size=1000)
+    >>> rows = error_correlation_by_lag(bias + 0.5 * rng.normal(size=(3, 1000)))
+    >>> [(r["frames_apart"], round(r["correlation"], 1)) for r in rows]
+    [(1, 0.8), (2, 0.8)]
+    """
+    e = np.asarray(errors, float)
+    if e.ndim != 2 or e.shape[0] < 2 or e.shape[1] < 3 or not np.isfinite(e).all():
+        raise InputError(f"errors must be finite, (measurements >= 2, points >= 3), got shape {e.shape}")
+    return [{"frames_apart": lag, "correlation": float(np.mean([np.corrcoef(e[i], e[i + lag])[0, 1]
+                                                                for i in range(len(e) - lag)]))}
+            for lag in range(1, len(e))]
