@@ -80,6 +80,18 @@ def summarise(findings) -> tuple[bool, list[str]]:
     return not any(f.critical for f in found), [f.message for f in found]
 
 
+class Verdict:
+    """Mixin of a result that keeps its checks' ``findings``: its ``reliable`` and ``warnings`` (see :func:`summarise`)."""
+
+    @property
+    def reliable(self) -> bool:
+        return summarise(self.findings)[0]
+
+    @property
+    def warnings(self) -> list[str]:
+        return summarise(self.findings)[1]
+
+
 def check_convergence(converged: bool, status: str, iterations: int):
     if converged:
         return None

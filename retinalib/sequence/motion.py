@@ -35,7 +35,7 @@ import numpy as np
 from retinalib import validation as check
 from retinalib.errors import InputError
 from retinalib.geometry import rotation_angle_deg, rotation_from_vector, rotation_vector
-from retinalib.stereo.reliability import image_noise_sigma, sift
+from retinalib.stereo.reliability import feature_image, image_noise_sigma, sift
 
 __all__ = ["MIN_PIXELS", "MotionEstimate", "SparseMotion", "estimate_motion", "rotation_angle_deg",
            "rotation_from_vector", "sparse_motion"]
@@ -270,12 +270,6 @@ class SparseMotion:
 MIN_SPARSE_INLIERS = 25
 
 
-def _uint8(image) -> np.ndarray:
-    img = np.asarray(image, np.float32)
-    lo, hi = float(np.nanmin(img)), float(np.nanmax(img))
-    return np.clip(np.round(255.0 * (img - lo) / max(hi - lo, 1e-12)), 0, 255).astype(np.uint8)
-
-
 def sparse_motion(image_from, depth_from, image_to, focal_px: float, principal_px, max_features: int = 3000,
                   ratio: float = 0.8, reprojection_px: float = 2.0) -> SparseMotion | None:
     """Estimate the motion from SIFT features of ``image_from`` with depth, matched in ``image_to`` (PnP, RANSAC).
@@ -285,7 +279,7 @@ def sparse_motion(image_from, depth_from, image_to, focal_px: float, principal_p
     a depth edge (the 3 x 3 depth spread above 2 %) are not used. OpenCV's RANSAC draws from its
     own fixed-seed generator, so the result is reproducible.
     """
-    a, b = _uint8(image_from), _uint8(image_to)
+    a, b = feature_image(image_from), feature_image(image_to)
     z = np.asarray(depth_from, float)
     detector = sift(max_features)
     ka, da = detector.detectAndCompute(a, None)

@@ -41,7 +41,7 @@ import numpy as np
 
 from retinalib.errors import InputError
 from retinalib.geometry import Pose, is_rotation, left_camera, rebased_covariance, rectified_left_camera
-from retinalib.reliability import summarise
+from retinalib.reliability import Verdict
 from retinalib.sequence.fusion import FusedModel, back_project, extend_model, fuse_frame, init_model
 from retinalib.sequence.motion import estimate_motion, sparse_motion
 from retinalib.stereo import reliability as checks
@@ -106,7 +106,7 @@ class RectifiedRig:
 
 
 @dataclass
-class SequenceResult:
+class SequenceResult(Verdict):
     """The fused model, each frame's pose, the per-frame log and the verdict.
 
     ``model`` is in frame 0's *rectified* left camera (the frame fusion works in); use
@@ -147,13 +147,6 @@ class SequenceResult:
         sys = np.zeros(len(self.model.points)) if self.systematic_sigma is None else self.systematic_sigma
         return np.sqrt(self.model.sigma**2 + sys**2)
 
-    @property
-    def reliable(self) -> bool:
-        return summarise(self.findings)[0]
-
-    @property
-    def warnings(self) -> list[str]:
-        return summarise(self.findings)[1]
 
 
 def disparity_search_from_depths(rig: RectifiedRig, near: float, far: float, multiple: int = 16) -> tuple[int, int]:

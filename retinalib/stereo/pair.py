@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from retinalib.geometry import CAMERA_AXES
-from retinalib.reliability import Finding, summarise
+from retinalib.reliability import Finding, Verdict
 from retinalib.stereo import reliability as checks
 from retinalib.stereo.matching import compute_disparity
 from retinalib.stereo.options import StereoOptions
@@ -38,7 +38,7 @@ def pair_findings_after(left, disparity, options: StereoOptions, where: str = "t
 
 
 @dataclass
-class PairDepth:
+class PairDepth(Verdict):
     """A matched pair: rectified images, disparity and its sigma (px, rectified left image), the verdict.
 
     ``rectification`` and ``rig`` are None for a pair given rectified (no metric geometry).
@@ -53,13 +53,6 @@ class PairDepth:
     rectification: object = None
     findings: list = field(default_factory=list)
 
-    @property
-    def reliable(self) -> bool:
-        return summarise(self.findings)[0]
-
-    @property
-    def warnings(self) -> list[str]:
-        return summarise(self.findings)[1]
 
     @property
     def length_unit(self) -> str:

@@ -95,13 +95,16 @@ class PairMatches:
         return self.left[:, 0] - self.right[:, 0]
 
 
-def _uint8(image) -> np.ndarray:
+def feature_image(image) -> np.ndarray:
+    """A grey uint8 image for feature detection: uint8 grey kept, colour made grey, any other range stretched to 0-255."""
     img = np.asarray(image)
     if img.ndim == 3:
-        img = cv2.cvtColor(img.astype(np.float32), cv2.COLOR_RGB2GRAY)
-    if img.dtype != np.uint8:
-        img = np.clip(np.round(np.asarray(img, np.float32)), 0, 255).astype(np.uint8)
-    return img
+        img = cv2.cvtColor(img.astype(np.float32) if img.dtype != np.uint8 else img, cv2.COLOR_RGB2GRAY)
+    if img.dtype == np.uint8:
+        return img
+    img = np.asarray(img, np.float32)
+    lo, hi = float(np.nanmin(img)), float(np.nanmax(img))
+    return np.clip(np.round(255.0 * (img - lo) / max(hi - lo, 1e-12)), 0, 255).astype(np.uint8)
 
 
 #: SIFT's contrast threshold: OpenCV's 0.04 suits natural photographs; a fundus image's vessels and a rendered
@@ -121,7 +124,7 @@ def sparse_pair_matches(left, right, max_features: int = 3000, ratio: float = 0.
     fundamental matrix (1 px) discards the remaining mismatches without assuming the pair is
     rectified, so the matches can tell whether it is.
     """
-    a, b = _uint8(left), _uint8(right)
+    a, b = feature_image(left), feature_image(right)
     detector = sift(max_features)
     ka, da = detector.detectAndCompute(a, None)
     kb, db = detector.detectAndCompute(b, None)
@@ -257,7 +260,7 @@ def textured_mask(image, window: int = 5, min_std: float | None = None) -> np.nd
     Default: the larger of the matcher's 2 grey levels and :data:`TEXTURE_NOISE_RATIO` times the
     image's noise (:func:`image_noise_sigma`).
     """
-    g = _uint8(image).astype(np.float32)
+    g = feature_image(image).astype(np.float32)
     if min_std is None:
         min_std = max(2.0, TEXTURE_NOISE_RATIO * image_noise_sigma(g))
     mean = cv2.boxFilter(g, cv2.CV_32F, (window, window))
