@@ -714,6 +714,7 @@ def _run_stereo(args) -> int:
         raise RetinalibError("--ply needs --calibration (focal length and baseline)")
     rect = None
     rig = None
+    rig_notes = []  # an unusual (not impossible) rig: the result is written, flagged
     if args.calibration:
         from retinalib.stereo.calibration import RigCalibration
 
@@ -727,7 +728,7 @@ def _run_stereo(args) -> int:
         raise RetinalibError(f"{args.left} and {args.right}: the images differ in size ({left.shape[1]} x "
                              f"{left.shape[0]} and {right.shape[1]} x {right.shape[0]}); a stereo pair has one size")
     if rig is not None:
-        from retinalib.stereo.calibration import rectify, rectify_pair, row_matching_problem
+        from retinalib.stereo.calibration import rectify, rectify_pair, rig_geometry_warnings, row_matching_problem
 
         if tuple(left.shape[1::-1]) != tuple(rig.image_size):
             raise RetinalibError(f"{args.left}: image is {left.shape[1]} x {left.shape[0]}, the calibration is for "
@@ -735,6 +736,7 @@ def _run_stereo(args) -> int:
         problem = row_matching_problem(rig, f"--calibration {args.calibration}")
         if problem:
             raise RetinalibError(problem)
+        rig_notes = rig_geometry_warnings(rig, f"--calibration {args.calibration}")
         rect = rectify(rig)
         left, right = rectify_pair(rect, left, right)
     _check_stereo_windows(args, options, left.shape[:2])
@@ -743,8 +745,8 @@ def _run_stereo(args) -> int:
             f"matching {left.shape[1]} x {left.shape[0]} px ({args.mode} mode, disparities {span} px)"):
         warnings.simplefilter("always")
         disp, sigma_px = compute_disparity(left, right, options, return_sigma=True)
-    notes = [str(w.message) for w in caught
-             if issubclass(w.category, RuntimeWarning) and "no valid matches" in str(w.message)]
+    notes = rig_notes + [str(w.message) for w in caught
+                         if issubclass(w.category, RuntimeWarning) and "no valid matches" in str(w.message)]
     files = {out: disparity_bytes(out, disp)}
     if sigma_out is not None:
         files[sigma_out] = disparity_bytes(sigma_out, np.where(np.isfinite(sigma_px), sigma_px,

@@ -248,6 +248,12 @@ def A():
     for i in (3, 4, 5):
         files[f"v{i}big.png"] = _png(cv2.resize(views[i], None, fx=1.25, fy=1.25))
     files["blank.png"] = _png(np.full_like(views[0], 255))
+    # a rendered rig (4 pairs, coarse supersampling: ~1 s) for the good calibrate-rig case; the homography views
+    # above are no rig (each is its own warp), and calibrate-rig refuses them
+    from retinalib.synthetic.chessboard import ChessboardRigConfig, render_chessboard_rig
+
+    for i, (cl, cr) in enumerate(zip(*render_chessboard_rig(ChessboardRigConfig(n_poses=4, supersampling=2))[:2])):
+        files[f"cl{i}.png"], files[f"cr{i}.png"] = _png(cl), _png(cr)
     files["fake.png"] = b"this is a text file, not a PNG\n"
     files["empty.png"] = b""
     gt = np.full((STEREO_H, STEREO_W), float(STEREO_D), np.float32)
@@ -624,6 +630,26 @@ STEREO = [
          r"rig\.json|l\.png"),
     Case("rig_broken_json", stereo("--calibration", "rig.json", rig="{broken"), r"rig\.json"),
     Case("rig_empty_object", stereo("--calibration", "rig.json", rig="{}"), r"rig\.json"),
+    # rigs that calibrate-rig could never write (retinalib.stereo.calibration.rig_geometry_problem)
+    Case("rig_fx_1e12", stereo("--calibration", "rig.json", rig=_rig(camera_matrix_left=[[1e12, 0, 40], [0, 1e12, 24],
+                                                                                          [0, 0, 1]])),
+         r"rig\.json: key 'camera_matrix_left': field of view"),
+    Case("rig_fy_a_quarter_of_fx", stereo("--calibration", "rig.json",
+                                          rig=_rig(camera_matrix_right=[[100, 0, 40], [0, 25, 24], [0, 0, 1]])),
+         r"rig\.json: key 'camera_matrix_right': fx / fy = 4"),
+    Case("rig_baseline_along_the_optical_axis", stereo("--calibration", "rig.json", rig=_rig(translation=[0, 0, -10])),
+         r"rig\.json: keys 'rotation', 'translation': rectification would turn"),
+    Case("rig_roll_of_90_deg", stereo("--calibration", "rig.json",
+                                      rig=_rig(rotation=[[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])),
+         r"rig\.json: key 'rotation': the cameras are turned 90"),
+    Case("rig_toe_in_of_60_deg", stereo("--calibration", "rig.json", rig=_rig(
+        rotation=cv2.Rodrigues(np.radians([0.0, -60.0, 0.0]))[0].tolist(),
+        translation=(cv2.Rodrigues(np.radians([0.0, -30.0, 0.0]))[0] @ [-10.0, 0.0, 0.0]).tolist())),
+         r"rig\.json: key 'rotation': the cameras are turned 60"),
+    Case("rig_translation_1e300", stereo("--calibration", "rig.json", rig=_rig(translation=[-1e300, 0, 0])),
+         r"rig\.json: key 'translation': baseline"),
+    Case("rig_distortion_1e4", stereo("--calibration", "rig.json", rig=_rig(dist_right=[0, 1e4, 0, 0, 0])),
+         r"rig\.json: key 'dist_right'"),
 ]
 
 STEREO_EVAL = [
@@ -701,6 +727,9 @@ CALIBRATE_RIG = [
     Case("left_right_sizes_differ", calibrate_rig(right=("v3big.png", "v4big.png", "v5big.png")),
          r"v[0-5](big)?\.png"),
     Case("out_is_a_folder", calibrate_rig(OVERWRITE, setup=_mkdir("rig.json")), r"rig\.json"),
+    Case("views_that_are_not_pairs", calibrate_rig(), r"--left, --right: the pairs calibrate to a rig no real one has"),
+    Case("pairs_out_of_order", calibrate_rig(left=tuple(f"cl{i}.png" for i in range(4)),
+                                             right=tuple(f"cr{i}.png" for i in (3, 2, 1, 0))), r"--left, --right"),
 ]
 
 SYNTH = [
@@ -824,9 +853,9 @@ def _good(name, d, A):
         put_files(d, A, "v0.png", "v1.png", "v2.png", "v3.png")
         return run_cli(["calibrate", "v0.png", "v1.png", "v2.png", "v3.png", "--out", "calib.json"], d), ("calib.json",)
     if name == "calibrate_rig":
-        put_files(d, A, *[f"v{i}.png" for i in range(6)])
-        return run_cli(["calibrate-rig", "--left", "v0.png", "v1.png", "v2.png", "--right", "v3.png", "v4.png",
-                        "v5.png", "--out", "rig.json"], d), ("rig.json",)
+        put_files(d, A, *[f"c{side}{i}.png" for side in "lr" for i in range(4)])
+        return run_cli(["calibrate-rig", "--left", *[f"cl{i}.png" for i in range(4)], "--right",
+                        *[f"cr{i}.png" for i in range(4)], "--out", "rig.json"], d), ("rig.json",)
     raise AssertionError(name)
 
 

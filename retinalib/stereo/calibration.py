@@ -201,10 +201,6 @@ def _json_std(d: dict, key: str, where) -> np.ndarray | None:
     return std
 
 
-def _camera_matrix_ok(k: np.ndarray) -> bool:
-    return bool(k[0, 0] > 0 and k[1, 1] > 0 and k[1, 0] == 0 and np.allclose(k[2], [0.0, 0.0, 1.0]))
-
-
 @dataclass
 class RigCalibration:
     """Intrinsics of both cameras, the relative orientation and its covariance.
@@ -218,6 +214,8 @@ class RigCalibration:
     ``rig_covariance`` is the joint covariance (18 x 18, order :data:`RIG_PARAMETERS`) of the
     relative pose and both cameras' intrinsics, marginalised over the board poses; None for a rig
     read from a file written before it was kept (only the pose block is known then).
+    ``views``, ``per_view_rms_px`` and ``per_view_camera_chi2`` are the per-view checks of a rig
+    calibrated from images (None otherwise, or from an older file); ``rig_warnings`` reads them.
     """
 
     image_size: tuple[int, int]
@@ -235,6 +233,9 @@ class RigCalibration:
     std_left: np.ndarray | None = None  # fx, fy, cx, cy (px), k1, k2, p1, p2, k3 standard deviations (OpenCV)
     std_right: np.ndarray | None = None
     rig_covariance: np.ndarray | None = None  # 18 x 18 in the order of RIG_PARAMETERS
+    views: tuple[tuple[str, str], ...] | None = None  # each pair's (left, right) file as given, or left_images[k] ..
+    per_view_rms_px: np.ndarray | None = None  # (n_views, 2): each view's reprojection RMS, left and right camera
+    per_view_camera_chi2: np.ndarray | None = None  # (n_views, 2): :func:`one_camera_chi2`, left and right camera
 
     @property
     def parameters(self) -> np.ndarray:
@@ -306,7 +307,10 @@ class RigCalibration:
             "pose_covariance": self.pose_covariance.tolist(), "pose_sigma": self.pose_sigma.tolist(),
             "n_views": self.n_views, "std_intrinsics_left": _std_dict(self.std_left),
             "std_intrinsics_right": _std_dict(self.std_right), "rig_parameters": list(RIG_PARAMETERS),
-            "rig_covariance": None if self.rig_covariance is None else np.asarray(self.rig_covariance).tolist()},
+            "rig_covariance": None if self.rig_covariance is None else np.asarray(self.rig_covariance).tolist(),
+            "views": None if self.views is None else [list(v) for v in self.views],
+            "per_view_rms_px": _list_or_none(self.per_view_rms_px),
+            "per_view_camera_chi2": _list_or_none(self.per_view_camera_chi2)},
             indent=2) + "\n"
 
     @classmethod
@@ -314,11 +318,11 @@ class RigCalibration:
         """Read a rig JSON written by :meth:`to_json` (older files without the intrinsic sigmas or ``rig_covariance`` too).
 
         Refused with ``InputError`` naming the file and the key: missing keys, wrong shapes,
-        NaN or infinite numbers, a camera matrix that is not ``[[fx, 0, cx], [0, fy, cy], [0, 0, 1]]``
-        with fx, fy > 0, a rotation that is not one (``R^T R = I`` and ``det R = 1`` to 1e-6),
-        a zero translation, a covariance that is not symmetric with a non-negative diagonal, a
+        NaN or infinite numbers, a covariance that is not symmetric with a non-negative diagonal, a
         ``rig_covariance`` that is not 18 x 18 symmetric positive semi-definite in the order of
-        :data:`RIG_PARAMETERS` or whose pose block differs from ``pose_covariance``.
+        :data:`RIG_PARAMETERS` or whose pose block differs from ``pose_covariance``, and a rig
+        that no calibration of a real stereo rig gives (:func:`rig_geometry_problem`: camera
+        matrices, rotation, baseline, distortion, field of view, rectification).
         """
         try:
             d = json.loads(Path(path).read_text())
@@ -335,21 +339,10 @@ class RigCalibration:
             raise InputError(f"{path}: key 'image_size' must be [width, height] positive integers, got {size!r:.80}")
         k_left = _json_array(d, "camera_matrix_left", path, (3, 3))
         k_right = _json_array(d, "camera_matrix_right", path, (3, 3))
-        for key, k in (("camera_matrix_left", k_left), ("camera_matrix_right", k_right)):
-            if not _camera_matrix_ok(k):
-                raise InputError(f"{path}: key {key!r} must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0")
-            if not (0 <= k[0, 2] <= size[0] and 0 <= k[1, 2] <= size[1]):
-                raise InputError(f"{path}: key {key!r}: principal point ({k[0, 2]:g}, {k[1, 2]:g}) lies outside the "
-                                 f"{size[0]} x {size[1]} image")
         dist_left = _json_array(d, "dist_left", path, lengths=(4, 5, 8, 12, 14))
         dist_right = _json_array(d, "dist_right", path, lengths=(4, 5, 8, 12, 14))
         rot = _json_array(d, "rotation", path, (3, 3))
-        if np.abs(rot.T @ rot - np.eye(3)).max() > 1e-6 or abs(np.linalg.det(rot) - 1.0) > 1e-6:
-            raise InputError(f"{path}: key 'rotation' is not a rotation matrix (R^T R = I and det R = 1 to 1e-6; "
-                             f"det {np.linalg.det(rot):.6g})")
         trans = _json_array(d, "translation", path, (3,))
-        if not np.linalg.norm(trans) > 0:
-            raise InputError(f"{path}: key 'translation' is zero: the two cameras coincide")
         rms = []
         for key in ("rms_left_px", "rms_right_px", "rms_stereo_px"):
             v = d[key]
@@ -362,9 +355,38 @@ class RigCalibration:
         n_views = d["n_views"]
         if isinstance(n_views, bool) or not isinstance(n_views, int) or n_views < 0:
             raise InputError(f"{path}: key 'n_views' must be a whole number >= 0, got {n_views!r:.80}")
-        return cls(tuple(size), k_left, dist_left, k_right, dist_right, rot, trans, *rms, cov, n_views,
-                   _json_std(d, "std_intrinsics_left", path), _json_std(d, "std_intrinsics_right", path),
-                   _json_rig_covariance(d, cov, path))
+        rig = cls(tuple(size), k_left, dist_left, k_right, dist_right, rot, trans, *rms, cov, n_views,
+                  _json_std(d, "std_intrinsics_left", path), _json_std(d, "std_intrinsics_right", path),
+                  _json_rig_covariance(d, cov, path), *_json_per_view(d, n_views, path))
+        problem = rig_geometry_problem(rig, str(path))
+        if problem:
+            raise InputError(problem)
+        return rig
+
+
+def _json_per_view(d: dict, n_views: int, where) -> tuple:
+    """Read the optional per-view checks (``views``, ``per_view_rms_px``, ``per_view_camera_chi2``; None if absent)."""
+    views = d.get("views")
+    if views is not None:
+        if (not isinstance(views, list) or len(views) != n_views
+                or not all(isinstance(v, list) and len(v) == 2 and all(isinstance(n, str) for n in v) for v in views)):
+            raise InputError(f"{where}: key 'views' must list n_views ({n_views}) pairs of names [left, right]")
+        views = tuple(tuple(v) for v in views)
+    out = [views]
+    for key in ("per_view_rms_px", "per_view_camera_chi2"):
+        if d.get(key) is None:
+            out.append(None)
+            continue
+        try:
+            a = np.asarray(d[key], dtype=np.float64)
+        except (TypeError, ValueError):
+            raise InputError(f"{where}: key {key!r} must hold numbers, got {d[key]!r:.80}") from None
+        # NaN marks a view the one-camera test could not judge; a negative value or a wrong shape is no check's
+        if a.shape != (n_views, 2) or np.any(a < 0) or np.isinf(a).any():
+            raise InputError(f"{where}: key {key!r} must be n_views ({n_views}) pairs of numbers >= 0 "
+                             f"(left, right), got shape {a.shape}")
+        out.append(a)
+    return tuple(out)
 
 
 def _json_rig_covariance(d: dict, pose_cov: np.ndarray, where) -> np.ndarray | None:
@@ -467,29 +489,41 @@ def _joint_solution(obj, corners_l, corners_r, size) -> dict:
                                                               flags=cv2.CALIB_FIX_INTRINSIC, criteria=criteria)
     # refine both cameras' intrinsics with the relative pose: the rigid rig ties the two calibrations
     # together, and this joint least-squares solution is the one whose covariance is computed below
-    rms_s, k1, d1, k2, d2, rot, trans, _, _, rv_l, tv_l, _ = cv2.stereoCalibrateExtended(
+    rms_s, k1, d1, k2, d2, rot, trans, _, _, rv_l, tv_l, per_view = cv2.stereoCalibrateExtended(
         objs, cl, cr, k1, d1, k2, d2, size, rot, trans,
         flags=flags | cv2.CALIB_USE_INTRINSIC_GUESS | cv2.CALIB_USE_EXTRINSIC_GUESS, criteria=criteria)
     return {"obj": np.asarray(obj, np.float64), "corners_l": [np.asarray(c, np.float64) for c in cl],
             "corners_r": [np.asarray(c, np.float64) for c in cr], "rig_r": rot, "rig_t": trans,
             "poses": list(zip(rv_l, tv_l, strict=True)), "k1": k1, "d1": d1, "k2": k2, "d2": d2,
-            "size": size, "rms": (float(rms_l), float(rms_r), float(rms_s))}
+            "size": size, "rms": (float(rms_l), float(rms_r), float(rms_s)),
+            "per_view_rms_px": np.asarray(per_view, np.float64).reshape(-1, 2)}
 
 
 #: The entries of :func:`_joint_solution` that :func:`_joint_problem` and :func:`_joint_covariance` take.
 _PROBLEM_KEYS = ("obj", "corners_l", "corners_r", "rig_r", "rig_t", "poses", "k1", "d1", "k2", "d2")
 
 
-def _calibrate_from_corners(obj, corners_l, corners_r, size) -> RigCalibration:
-    """Calibrate the rig from matched corners (:func:`_joint_solution`) with the covariance at its solution."""
+def _calibrate_from_corners(obj, corners_l, corners_r, size, views=None) -> RigCalibration:
+    """Calibrate the rig from matched corners (:func:`_joint_solution`) with the covariance at its solution.
+
+    With the per-view checks of both cameras (reprojection RMS of the joint solution, and
+    :func:`one_camera_chi2` against its intrinsics with each camera's corner noise); ``views``
+    names the pairs ((left, right) per view; default ``left_images[k]``, ``right_images[k]``).
+    """
     sol = _joint_solution(obj, corners_l, corners_r, size)
     cov = _joint_covariance(**{k: sol[k] for k in _PROBLEM_KEYS})
     rig_cov = cov[:18, :18].copy()  # marginal of a Gaussian: the block of the rig's parameters
     sd = np.sqrt(np.diag(rig_cov))
     fixed = np.zeros(len(INTRINSIC_NAMES) - 6)  # p1, p2, k3 are held at 0
+    rms_l, rms_r, _ = sol["rms"]
+    chi2 = np.stack([_views_camera_chi2(obj, sol["corners_l"], sol["k1"], sol["d1"], rms_l),
+                     _views_camera_chi2(obj, sol["corners_r"], sol["k2"], sol["d2"], rms_r)], axis=1)
+    if views is None:
+        views = [(f"left_images[{k}]", f"right_images[{k}]") for k in range(len(corners_l))]
     return RigCalibration(sol["size"], sol["k1"], sol["d1"], sol["k2"], sol["d2"], sol["rig_r"], sol["rig_t"].ravel(),
                           *sol["rms"], rig_cov[:6, :6].copy(), len(corners_l), np.concatenate([sd[6:12], fixed]),
-                          np.concatenate([sd[12:18], fixed]), rig_cov)
+                          np.concatenate([sd[12:18], fixed]), rig_cov, tuple(tuple(v) for v in views),
+                          sol["per_view_rms_px"], chi2)
 
 
 def calibrate_rig(left_images, right_images, pattern=(9, 6), square_size: float = 1.0) -> RigCalibration:
@@ -517,7 +551,9 @@ def calibrate_rig(left_images, right_images, pattern=(9, 6), square_size: float 
     InputError
         Naming the argument or image: a bad pattern or square size, lists of different lengths,
         fewer than 3 views, the same view given twice (the same file, or corners agreeing to
-        within ``DUPLICATE_VIEW_PX``), images of different sizes, no chessboard found.
+        within ``DUPLICATE_VIEW_PX``), images of different sizes, no chessboard found; and pairs
+        that calibrate to a rig :func:`rig_geometry_problem` refuses (lists in different orders
+        do: the joint refinement then ends at fx / fy of 0.06 or 3).
     """
     pattern = check_pattern(pattern)
     square_size = check_square_size(square_size)
@@ -542,7 +578,15 @@ def calibrate_rig(left_images, right_images, pattern=(9, 6), square_size: float 
         corners_r.append(find_corners(gr, pattern, name_r))
     _refuse_duplicate_views(corners_l, left_images, "left_images")
     _refuse_duplicate_views(corners_r, right_images, "right_images")
-    return _calibrate_from_corners(obj, corners_l, corners_r, size)
+    views = [(_view_label(li, "left_images", k), _view_label(ri, "right_images", k))
+             for k, (li, ri) in enumerate(zip(left_images, right_images, strict=True))]
+    rig = _calibrate_from_corners(obj, corners_l, corners_r, size, views)
+    problem, _ = _rig_geometry_findings(rig)
+    if problem:  # what from_json would refuse is not written: pairs out of order end here (stereo RMS 18-50 px)
+        raise InputError(f"left_images, right_images: the pairs calibrate to a rig no real one has (as rig.json: "
+                         f"{problem}; stereo reprojection RMS {rig.rms_stereo_px:.3g} px): are the lists in the same "
+                         "order, one pair per board pose, each list from one camera?")
+    return rig
 
 
 @dataclass
@@ -567,11 +611,16 @@ class Rectification:
         return float(abs(self.p_right[0, 3] / self.p_right[0, 0]))
 
 
+def _stereo_rectify(rig: RigCalibration, alpha: float = 0.0):
+    """OpenCV's ``stereoRectify`` of ``rig`` (CALIB_ZERO_DISPARITY): r1, r2, p1, p2, q, roi1, roi2."""
+    t = np.asarray(rig.translation, np.float64).reshape(3, 1)
+    return cv2.stereoRectify(rig.k_left, rig.dist_left, rig.k_right, rig.dist_right, tuple(rig.image_size),
+                             np.asarray(rig.rotation, np.float64), t, alpha=alpha, flags=cv2.CALIB_ZERO_DISPARITY)
+
+
 def rectify(rig: RigCalibration, alpha: float = 0.0) -> Rectification:
     """Return the rectification of ``rig`` onto coplanar virtual cameras (rows are epipolar lines)."""
-    r1, r2, p1, p2, q, _, _ = cv2.stereoRectify(rig.k_left, rig.dist_left, rig.k_right, rig.dist_right,
-                                                rig.image_size, rig.rotation, rig.translation.reshape(3, 1), alpha=alpha,
-                                                flags=cv2.CALIB_ZERO_DISPARITY)
+    r1, r2, p1, p2, q, _, _ = _stereo_rectify(rig, alpha)
     ml = cv2.initUndistortRectifyMap(rig.k_left, rig.dist_left, r1, p1, rig.image_size, cv2.CV_32FC1)
     mr = cv2.initUndistortRectifyMap(rig.k_right, rig.dist_right, r2, p2, rig.image_size, cv2.CV_32FC1)
     return Rectification(r1, r2, p1, p2, q, ml, mr)
@@ -602,6 +651,9 @@ class CameraCalibration:
     rms_px: float
     n_views: int
     std_intrinsics: np.ndarray  # fx, fy, cx, cy, k1, k2, p1, p2, k3 ... standard deviations (OpenCV)
+    views: tuple[str, ...] | None = None  # each view's file (as given) or images[k]
+    per_view_rms_px: np.ndarray | None = None  # each view's reprojection RMS (OpenCV's perViewErrors)
+    per_view_camera_chi2: np.ndarray | None = None  # each view's one-camera test (:func:`one_camera_chi2`)
 
     @property
     def sigma(self) -> dict:
@@ -609,10 +661,17 @@ class CameraCalibration:
         return _std_dict(self.std_intrinsics)
 
     def to_json(self) -> str:
-        """JSON with ``std_intrinsics`` as a mapping name -> standard deviation (fx, fy, cx, cy in px)."""
+        """JSON with ``std_intrinsics`` as a mapping name -> standard deviation (fx, fy, cx, cy in px).
+
+        With the per-view checks: ``views``, ``per_view_rms_px`` and ``per_view_camera_chi2``, in
+        the order of the views.
+        """
         return json.dumps({"image_size": list(self.image_size), "camera_matrix": self.camera_matrix.tolist(),
                            "dist_coeffs": self.dist_coeffs.ravel().tolist(), "rms_px": self.rms_px,
-                           "n_views": self.n_views, "std_intrinsics": self.sigma}, indent=2) + "\n"
+                           "n_views": self.n_views, "std_intrinsics": self.sigma,
+                           "views": None if self.views is None else list(self.views),
+                           "per_view_rms_px": _list_or_none(self.per_view_rms_px),
+                           "per_view_camera_chi2": _list_or_none(self.per_view_camera_chi2)}, indent=2) + "\n"
 
     def undistort_points(self, points_px) -> np.ndarray:
         """Return pixel points (N, 2) with the lens distortion removed (same camera matrix)."""
@@ -643,8 +702,119 @@ def calibrate_camera(images, pattern=(9, 6), square_size: float = 1.0) -> Camera
         size = grey.shape[::-1]
         corners.append(find_corners(grey, pattern, name).astype(np.float32))
     _refuse_duplicate_views(corners, images, "images")
-    rms, k, dist, _, _, std_in, _, _ = cv2.calibrateCameraExtended([obj] * len(corners), corners, size, None, None)
-    return CameraCalibration(tuple(size), k, dist.ravel(), float(rms), len(corners), std_in.ravel())
+    rms, k, dist, _, _, std_in, _, per_view = cv2.calibrateCameraExtended([obj] * len(corners), corners, size, None,
+                                                                          None)
+    chi2 = _views_camera_chi2(obj, corners, k, dist, float(rms))
+    return CameraCalibration(tuple(size), k, dist.ravel(), float(rms), len(corners), std_in.ravel(),
+                             tuple(_view_label(image, "images", i) for i, image in enumerate(images)),
+                             per_view.ravel().astype(np.float64), chi2)
+
+
+def _view_label(image, argument: str, k: int) -> str:
+    """A view's name in per-view warnings: its file as given, or ``argument[k]`` for an array."""
+    return str(image) if isinstance(image, (str, os.PathLike)) else f"{argument}[{k}]"
+
+
+def _list_or_none(values):
+    """``values`` as (nested) lists for JSON, NaN as null; None stays None."""
+    if values is None:
+        return None
+    a = np.asarray(values, np.float64)
+    return np.where(np.isfinite(a), a, None).tolist()
+
+
+# ---------------------------------------------------------------- per-view checks: do the views fit one camera?
+
+
+def _normalising_similarity(points: np.ndarray) -> np.ndarray:
+    """Hartley's normalisation (3 x 3): centroid to the origin, mean distance sqrt 2."""
+    centre = points.mean(axis=0)
+    spread = max(float(np.mean(np.linalg.norm(points - centre, axis=1))), 1e-300)
+    s = np.sqrt(2.0) / spread
+    return np.array([[s, 0.0, -s * centre[0]], [0.0, s, -s * centre[1]], [0.0, 0.0, 1.0]])
+
+
+def _homography_with_jacobian(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Normalised-DLT homography ``dst ~ H src`` of (N, 2) points, and its Jacobian in ``dst`` to first order.
+
+    The Jacobian (9, 2 N) is of the row-major entries of ``H`` with respect to ``dst`` ordered
+    x_0..x_{N-1}, y_0..y_{N-1}: the DLT's null vector ``h`` of ``A`` moves by
+    ``-(A^T A)^+ A^T (dA) h`` (the pseudo-inverse on the complement of ``h``), exact to first
+    order for points that nearly fit one homography (the normalisations held fixed).
+    """
+    ts, td = _normalising_similarity(src), _normalising_similarity(dst)
+    s = np.c_[src, np.ones(len(src))] @ ts.T
+    d = np.c_[dst, np.ones(len(dst))] @ td.T
+    z = np.zeros_like(s)
+    a = np.block([[s, z, -d[:, :1] * s], [z, s, -d[:, 1:2] * s]])
+    _, sv, vt = np.linalg.svd(a, full_matrices=False)
+    h = vt[-1]
+    pinv = vt[:8].T @ np.diag(sv[:8] ** -2.0) @ vt[:8]
+    # row i of A h depends on destination x_i (row N + i on y_i) through -x_i (s_i . h_3); td scales dst
+    w = s @ h[6:9]
+    jac_normalised = pinv @ (a.T * np.concatenate([w, w])) * td[0, 0]
+    back = np.linalg.inv(td)
+    return back @ h.reshape(3, 3) @ ts, np.kron(back, ts.T) @ jac_normalised
+
+
+def _zhang_residuals(hom: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Zhang's two constraints on ``H = K [r1 r2 t]`` with ``K`` already removed, and their Jacobian (2, 9).
+
+    ``m1, m2`` (the first two columns) must be orthogonal and of equal length: the residuals are
+    ``cos(m1, m2)`` and ``log(|m1| / |m2|)``, both 0 for a view of the camera ``K`` describes.
+    """
+    m1, m2 = hom[:, 0], hom[:, 1]
+    n1, n2 = np.linalg.norm(m1), np.linalg.norm(m2)
+    cos = float(m1 @ m2 / (n1 * n2))
+    jac = np.zeros((2, 9))
+    jac[0, 0::3] = m2 / (n1 * n2) - cos * m1 / n1 ** 2
+    jac[0, 1::3] = m1 / (n1 * n2) - cos * m2 / n2 ** 2
+    jac[1, 0::3] = m1 / n1 ** 2
+    jac[1, 1::3] = -m2 / n2 ** 2
+    return np.array([cos, np.log(n1 / n2)]), jac
+
+
+def one_camera_chi2(corners_px, board_xy, camera_matrix, dist_coeffs, sigma_px: float) -> float:
+    """How far one chessboard view is from being a view of the camera ``camera_matrix``, ``dist_coeffs``.
+
+    The view's corners are undistorted into that camera's normalised coordinates and a homography
+    ``H`` is fitted from the board plane ``board_xy`` (N, 2); for a view of that camera
+    ``H ~ [r1 r2 t]``, so its first two columns are orthogonal and of equal length (Zhang's two
+    constraints per view). Their residuals ``r`` (:func:`_zhang_residuals`) are compared with the
+    covariance ``C`` that corner noise of ``sigma_px`` per coordinate gives them (propagated to
+    first order through the undistortion and the DLT): the result ``r^T C^-1 r`` is chi-square
+    with 2 degrees of freedom when the view fits. Unlike the view's reprojection RMS, where a
+    wrong camera is diluted among ~100 corner coordinates and partly absorbed by the board's
+    pose, it weighs exactly what another camera changes: the focal length and the principal point
+    (a mirrored image is a view of a camera whose principal point is reflected across the image).
+    A board facing the camera square-on constrains neither and gives a small value whatever the
+    camera. NaN for a view that cannot be tested (corners on a line).
+    """
+    c = np.asarray(corners_px, np.float64).reshape(-1, 1, 2)
+    k = np.asarray(camera_matrix, np.float64)
+    dist = np.asarray(dist_coeffs, np.float64).ravel()
+    und = cv2.undistortPoints(c, k, dist).reshape(-1, 2)
+    step_px = 1e-3  # each corner undistorts on its own: one shifted call per axis gives every 2 x 2 Jacobian
+    d_du = (cv2.undistortPoints(c + [step_px, 0.0], k, dist).reshape(-1, 2) - und) / step_px
+    d_dv = (cv2.undistortPoints(c + [0.0, step_px], k, dist).reshape(-1, 2) - und) / step_px
+    hom, jac_h = _homography_with_jacobian(np.asarray(board_xy, np.float64)[:, :2], und)
+    resid, jac_r = _zhang_residuals(hom)
+    jac = jac_r @ jac_h
+    n = len(und)
+    jac_x, jac_y = jac[:, :n], jac[:, n:]
+    jac_u = jac_x * d_du[:, 0] + jac_y * d_du[:, 1]  # d residuals / d pixel u of each corner
+    jac_v = jac_x * d_dv[:, 0] + jac_y * d_dv[:, 1]
+    cov = sigma_px ** 2 * (jac_u @ jac_u.T + jac_v @ jac_v.T)
+    if not np.isfinite(cov).all() or np.linalg.det(cov) <= 0:
+        return float("nan")
+    return float(resid @ np.linalg.solve(cov, resid))
+
+
+def _views_camera_chi2(obj, corners, k, dist, rms_px: float) -> np.ndarray:
+    """:func:`one_camera_chi2` of each view, with the corner noise the calibration's RMS implies."""
+    sigma = max(float(rms_px), MIN_CORNER_SIGMA_PX)
+    board = np.asarray(obj, np.float64)[:, :2]
+    return np.array([one_camera_chi2(c, board, k, dist, sigma) for c in corners])
 
 
 # ---------------------------------------------------------------- verdict
@@ -659,6 +829,43 @@ MAX_PRINCIPAL_SIGMA_FRACTION = 0.02
 MAX_DISTORTION_SIGMA = 0.5
 #: ... or, for a rig, when the baseline's exceeds this fraction of it.
 MAX_RELATIVE_BASELINE_SIGMA = 0.02
+#
+# Per-view checks (:func:`view_warnings`): do the views fit one camera? Measured with calibrate_camera, per view:
+# reprojection RMS (px) and the one-camera chi-square (:func:`one_camera_chi2`, 2 degrees of freedom), and the
+# set's p (the sum of the chi-squares against chi-square with 2 N degrees of freedom):
+#   set (views)                                     view RMS px (max / median)   chi2 max (median)   set p
+#   rendered chessboard set, left camera (12)       0.020-0.034 (1.5)            2.2 (0.33)          1.0
+#   the same, right camera (12)                     0.020-0.033 (1.5)            2.1 (0.47)          1.0
+#   rendered through 0.75 x the focal length (12)   0.020-0.049 (2.1)            2.5 (0.59)          0.98
+#   real set (../shared), left camera (14)          0.091-0.168 (1.5)            7.2 (0.98)          0.65
+#   real set, right camera (14)                     0.096-0.194 (1.5)            12.3 (0.83)         0.34
+#   750 random 3-8 view subsets of those five       -                            12.6                >= 0.021
+#   rendered 12 + 6 through 0.75 x f (18)           0.075-0.844 (3.7)            262 (17.5)          2e-154
+#   rendered 12 + 3 through 0.75 x f (15)           0.038-0.707 (6.1)            298 (9.2)           7e-121
+#   real left + right camera's views (28)           0.105-0.241 (1.6)            91 (10.4)           8e-71
+#   rendered left / right, every other mirrored     (1.3 / 1.6)                  52 / 56             1e-38 / 8e-37
+#   real left / right, every other mirrored         (1.4 / 1.4)                  21 / 41             4e-10 / 2e-25
+#   real left, one view mirrored (14)               0.090-0.184 (1.6)            22 (that view)      0.012: missed
+#   calibrate_rig, rendered / real rig (both cameras, against the joint intrinsics): chi2 max 2.6 / 10.0
+# The RMS hardly separates the bad sets from the good (a wrong camera is diluted among ~100 corner coordinates and
+# partly absorbed by the board poses); the chi-square does, per view or as a set. A per-view focal length from the
+# same homography (Zhang's constraints with the calibrated principal point; one constraint instead of two) was
+# weaker: |f_view - fx| / sigma reached 2.6-2.9 on the real sets and only 2.6 on the half-mirrored real left one.
+
+#: A view is flagged when its reprojection RMS exceeds this factor times the median view's ...
+VIEW_RMS_FACTOR = 3.0
+#: ... and this (px): below it a view is good enough whatever the others (mis-detected corners are off by pixels).
+VIEW_RMS_FLOOR_PX = 0.5
+#: Corner noise (px per coordinate) of the one-camera test: the calibration's RMS (a 2-D RMS, so sqrt 2 too large:
+#: real corners have correlated errors, and their chi-squares average 2 with it), never below this floor (the
+#: corner finder's own error on rendered boards, 0.014-0.02 px).
+MIN_CORNER_SIGMA_PX = 0.02
+#: A view whose one-camera chi-square (2 degrees of freedom) exceeds this is flagged: p = 1e-5 for one camera;
+#: the good sets above stay below 12.6.
+VIEW_CAMERA_CHI2_MAX = 23.0
+#: The views together are flagged when the sum of their chi-squares (2 degrees of freedom per view) is less likely
+#: than this for one camera: the good sets above give p >= 0.02, the mixed and half-mirrored ones 1e-10 or less.
+SET_CAMERA_P_MIN = 1e-4
 
 
 def camera_warnings(camera_matrix, sigma: dict, rms_px: float, image_size, label: str = "camera") -> list[str]:
@@ -691,35 +898,101 @@ def camera_warnings(camera_matrix, sigma: dict, rms_px: float, image_size, label
     return out
 
 
+def view_warnings(views, per_view_rms_px, per_view_camera_chi2, label: str = "camera") -> list[str]:
+    """Return which views do not fit the calibrated camera (empty when all do, or when the checks are absent).
+
+    Views whose reprojection RMS exceeds both :data:`VIEW_RMS_FACTOR` times the median view's and
+    :data:`VIEW_RMS_FLOOR_PX` (mis-detected corners, a moved board); views whose
+    :func:`one_camera_chi2` exceeds :data:`VIEW_CAMERA_CHI2_MAX`; and the views together, when the
+    sum of their chi-squares is less likely than :data:`SET_CAMERA_P_MIN` for one camera
+    (chi-square with 2 degrees of freedom per view): views through two cameras, or some mirrored.
+    OpenCV orders the corners it finds with one handedness in the image, so a mirrored image
+    (``np.fliplr``) does not flip the detected grid: it is a view of a camera whose ``cx`` is
+    reflected (``W - 1 - cx``) and ``p1`` negated, and only that difference can give it away
+    (measurements above the thresholds).
+
+    >>> view_warnings(["a.png", "b.png", "c.png", "d.png"], [0.1, 0.12, 0.09, 0.8], [1.0, 0.5, 2.0, 3.0])
+    ... # doctest: +ELLIPSIS
+    ['camera: views that fit worse than the others (reprojection RMS above 3 x ... 0.5 px): d.png (0.8 px); ...']
+    """
+    if views is None or per_view_rms_px is None or per_view_camera_chi2 is None:
+        return []
+    out = []
+    rms = np.asarray(per_view_rms_px, np.float64)
+    median = float(np.median(rms))
+    worse = _named_values(views, rms, rms > max(VIEW_RMS_FACTOR * median, VIEW_RMS_FLOOR_PX), " px")
+    if worse:
+        out.append(f"{label}: views that fit worse than the others (reprojection RMS above {VIEW_RMS_FACTOR:g} x the "
+                   f"median {median:.2g} px and {VIEW_RMS_FLOOR_PX:g} px): {worse}; mis-detected corners, a board "
+                   "that moved or bent, or another camera: drop or retake them")
+    chi2 = np.asarray(per_view_camera_chi2, np.float64)
+    discordant = _named_values(views, chi2, chi2 > VIEW_CAMERA_CHI2_MAX, "")
+    if discordant:
+        out.append(f"{label}: views that do not fit the camera the views give (one-camera chi-square on 2 degrees of "
+                   f"freedom above {VIEW_CAMERA_CHI2_MAX:g}): {discordant}; views through another camera or lens "
+                   "setting, or mirrored images")
+    judged = np.isfinite(chi2)
+    if judged.any():
+        from scipy.stats import chi2 as chi_square
+
+        total, dof = float(chi2[judged].sum()), 2 * int(judged.sum())
+        p_value = float(chi_square.sf(total, dof))
+        if p_value < SET_CAMERA_P_MIN:
+            largest = np.argsort(np.where(judged, -chi2, np.inf))[:3]
+            out.append(f"{label}: the {int(judged.sum())} views do not agree on one camera (one-camera chi-square "
+                       f"{total:.3g} on {dof} degrees of freedom, p = {p_value:.2g} below {SET_CAMERA_P_MIN:g}; "
+                       f"largest: {_named_values(views, chi2, np.isin(np.arange(len(chi2)), largest), '')}): views "
+                       "through two cameras, or some of them mirrored")
+    return out
+
+
+def _named_values(views, values, selected, unit: str) -> str:
+    """``a.png (9.1), b.png (3.2)``: the selected views with their values, largest first ('' if none)."""
+    picked = sorted((i for i in range(len(values)) if selected[i]), key=lambda i: -values[i])
+    return ", ".join(f"{views[i]} ({values[i]:.3g}{unit})" for i in picked)
+
+
 def calibration_warnings(calib: CameraCalibration) -> list[str]:
-    """Return why a single-camera calibration cannot be trusted (see :func:`camera_warnings`)."""
-    return camera_warnings(calib.camera_matrix, calib.sigma, calib.rms_px, calib.image_size)
+    """Return why a single-camera calibration cannot be trusted (:func:`camera_warnings`, :func:`view_warnings`)."""
+    return (camera_warnings(calib.camera_matrix, calib.sigma, calib.rms_px, calib.image_size)
+            + view_warnings(calib.views, calib.per_view_rms_px, calib.per_view_camera_chi2))
 
 
 def rig_warnings(rig: RigCalibration) -> list[str]:
-    """Return why a rig calibration cannot be trusted: each camera's verdict, the stereo RMS and the baseline's sigma."""
+    """Return why a rig calibration cannot be trusted.
+
+    Each camera's verdict (:func:`camera_warnings`) and its views' (:func:`view_warnings`), the
+    stereo RMS, the baseline's sigma and an unusual geometry (:func:`rig_geometry_warnings`).
+    """
     out = []
-    for label, k, std, rms in (("left camera", rig.k_left, rig.std_left, rig.rms_left_px),
-                               ("right camera", rig.k_right, rig.std_right, rig.rms_right_px)):
+    for side, (label, k, std, rms) in enumerate((("left camera", rig.k_left, rig.std_left, rig.rms_left_px),
+                                                 ("right camera", rig.k_right, rig.std_right, rig.rms_right_px))):
         out += camera_warnings(k, _std_dict(std) or {}, rms, rig.image_size, label)
+        if rig.views is not None and rig.per_view_rms_px is not None and rig.per_view_camera_chi2 is not None:
+            out += view_warnings([v[side] for v in rig.views], np.asarray(rig.per_view_rms_px)[:, side],
+                                 np.asarray(rig.per_view_camera_chi2)[:, side], label)
     if rig.rms_stereo_px > MAX_CALIBRATION_RMS_PX:
         out.append(f"rig: stereo reprojection RMS {rig.rms_stereo_px:.3g} px (above {MAX_CALIBRATION_RMS_PX:g} px): "
                    "are the left and right lists in the same order, one pair per board pose?")
     if rig.sigma_baseline > MAX_RELATIVE_BASELINE_SIGMA * rig.baseline:
         out.append(f"rig: baseline {rig.baseline:.4g} ± {rig.sigma_baseline:.2g} is poorly determined (sigma above "
                    f"{100 * MAX_RELATIVE_BASELINE_SIGMA:g} %)")
-    return out
+    return out + rig_geometry_warnings(rig)
 
 
 def row_matching_problem(rig: RigCalibration, where: str) -> str | None:
     """Why the rig's pairs cannot be matched along rows as (left, right), or None if they can.
 
-    The matchers take the left pixel ``x`` to the right pixel ``x - d`` with ``d > 0``: the
-    camera given as right must sit to the right of the left one. A mostly vertical baseline is
-    refused (rows are not epipolar lines), and so is a right camera to the left of the left one
-    (``T_x > 0`` in OpenCV's ``X_right = R X_left + T``): every disparity would be negative,
-    and a matcher searching positive ones returns confident nonsense.
+    First :func:`rig_geometry_problem` (a rig no real calibration gives). Then: the matchers
+    take the left pixel ``x`` to the right pixel ``x - d`` with ``d > 0``: the camera given as
+    right must sit to the right of the left one. A mostly vertical baseline is refused (rows are
+    not epipolar lines), and so is a right camera to the left of the left one (``T_x > 0`` in
+    OpenCV's ``X_right = R X_left + T``): every disparity would be negative, and a matcher
+    searching positive ones returns confident nonsense.
     """
+    problem = rig_geometry_problem(rig, where)
+    if problem:
+        return problem
     t = np.asarray(rig.translation, float)
     if abs(t[0]) < abs(t[1]):
         return (f"{where}: the baseline {t.round(4).tolist()} is mostly vertical; the matcher searches along rows, "
@@ -728,3 +1001,190 @@ def row_matching_problem(rig: RigCalibration, where: str) -> str | None:
         return (f"{where}: the camera given as right lies to the left of the left one (translation x = "
                 f"{t[0]:.4g} > 0): swap the left and right images, in the calibration and in the pair")
     return None
+
+
+# ---------------------------------------------------------------- plausible rigs
+#
+# What no calibration of a real stereo rig gives is refused (:func:`rig_geometry_problem`: ``from_json``,
+# ``calibrate_rig``, and through :func:`row_matching_problem` ``stereo`` and ``fuse``); what is only unusual is
+# flagged (:func:`rig_geometry_warnings`). The project's own rigs, measured (rectifying rotation of the left / right
+# camera by stereoRectify with CALIB_ZERO_DISPARITY; rotation between the cameras; fx / fy; field of view):
+#   synthetic house rig (retinalib.synthetic.house.house_rig)      0 / 0 deg,     0 deg,   1,      43.6 x 33.4 deg
+#   rendered chessboard rig (its truth; calibrated: the same)      1.1 / 1.6 deg, 1.5 deg, 0.9975, 56.1 x 43.5 deg
+#   real chessboard rig (../shared, right*.jpg as left)            7.5 / 3.9 deg, 4.3 deg, 0.9986, 63.2 x 52.3 deg
+#   rendered fundus pair (fundus.stereo_rig(sphere 12 mm, 0, 1))   4.0 / 4.0 deg, 8.1 deg, 1,      30 x 30 deg
+#   verged rig, right camera toed in 10 deg and rolled 5 deg        0.2 / 11.2 deg, 11.2 deg
+#   the same toe-in and roll shared by both cameras                 5.6 / 5.6 deg, 11.2 deg
+# and the hand-written rigs that must not pass: a baseline along the optical axis turns both cameras by 90 deg,
+# a 90 deg roll between the cameras turns the left one by 90 deg (and is 90 deg of relative rotation); a
+# baseline 45 deg out of the image plane, 45 deg.
+
+#: fx / fy outside this range is refused (pixels twice as wide as tall, or more); real sensors are square to ~1 %.
+RIG_PIXEL_ASPECT_RANGE = (0.5, 2.0)
+#: Horizontal and vertical fields of view (deg, from fx, fy, the principal point and the image size) outside this
+#: range are refused: fx = 1e12 px is a field of 3e-8 deg, and below 1 deg no chessboard calibrates.
+RIG_FIELD_OF_VIEW_DEG_RANGE = (1.0, 170.0)
+#: ``|T|`` (the baseline, in the unit of square_size) outside this range is refused (1e300 gives clouds at 1e12).
+RIG_BASELINE_RANGE = (1e-9, 1e9)
+#: A distortion coefficient beyond this magnitude is refused (real lenses: |k| below ~1, the rational model tens).
+RIG_MAX_ABS_DISTORTION = 1e3
+#: The cameras rotated more than this (deg) from each other are refused. The project's rigs turn at most 11 deg
+#: (above); beyond 45 deg a surface patch seen square-on by one camera is foreshortened by more than cos 45 = 0.7
+#: in the other, and the matcher's fixed square windows no longer compare the same patch.
+MAX_RELATIVE_ROTATION_DEG = 45.0
+#: Either rectifying rotation (stereoRectify's R1, R2) turning its camera by more than this (deg) is refused: image
+#: rows are far from epipolar lines (a baseline out of the image plane, or cameras rolled apart). The project's rigs
+#: need at most 11.2 deg (above), the rigs that must be refused 45-90; at 30 deg a rectified view is turned by
+#: f tan 30 = 0.58 f, the half-width of a 60 deg field, so the rectified images hardly overlap the originals.
+RECTIFY_MAX_DEG = 30.0
+#: Flagged, not refused: a rectifying rotation above this (deg), beyond the project's rigs' 11.2 deg ...
+RECTIFY_WARN_DEG = 15.0
+#: ... fx / fy further than this from 1 (real pixels are square to ~1 %; old frame grabbers 0.93 or 1.07) ...
+PIXEL_ASPECT_WARN = 0.1
+#: ... and focal lengths of the two cameras differing by more than this factor (the matcher's windows then cover
+#: surface patches of different sizes; the project's rigs differ by 1 % at most).
+FOCAL_RATIO_WARN = 1.25
+
+
+def _rotation_deg(r) -> float:
+    """Angle (deg) of the rotation matrix ``r``."""
+    return float(np.degrees(np.linalg.norm(cv2.Rodrigues(np.asarray(r, np.float64))[0])))
+
+
+def _field_of_view_deg(k, image_size) -> tuple[float, float]:
+    """Horizontal and vertical field of view (deg) of camera matrix ``k`` over ``image_size`` (W, H)."""
+    (fx, _, cx), (_, fy, cy) = np.asarray(k, np.float64)[:2]
+    w, h = image_size
+    return (float(np.degrees(np.arctan(cx / fx) + np.arctan((w - cx) / fx))),
+            float(np.degrees(np.arctan(cy / fy) + np.arctan((h - cy) / fy))))
+
+
+#: OpenCV's names of the distortion coefficients, in its order (4 to 14 of them).
+_DISTORTION_NAMES = ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6", "s1", "s2", "s3", "s4", "tx", "ty")
+
+
+def _camera_problem(key: str, k: np.ndarray, dist: np.ndarray, image_size) -> str | None:
+    """Why one camera (``key``: its JSON key) cannot be a real one, or None."""
+    w, h = image_size
+    if not (k[0, 0] > 0 and k[1, 1] > 0 and k[1, 0] == 0 and np.allclose(k[2], [0.0, 0.0, 1.0])):
+        return f"key {key!r} must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0"
+    if not (0 <= k[0, 2] <= w and 0 <= k[1, 2] <= h):
+        return f"key {key!r}: principal point ({k[0, 2]:g}, {k[1, 2]:g}) lies outside the {w} x {h} image"
+    fx, fy = k[0, 0], k[1, 1]
+    lo, hi = RIG_PIXEL_ASPECT_RANGE
+    if not lo <= fx / fy <= hi:
+        return (f"key {key!r}: fx / fy = {fx / fy:.3g} (fx {fx:.4g}, fy {fy:.4g} px) is outside [{lo:g}, {hi:g}]: "
+                "pixels that far from square; a real camera has fx / fy within a few percent of 1")
+    fov = _field_of_view_deg(k, image_size)
+    lo, hi = RIG_FIELD_OF_VIEW_DEG_RANGE
+    if not all(lo <= v <= hi for v in fov):
+        return (f"key {key!r}: field of view {fov[0]:.3g} x {fov[1]:.3g} deg (fx {fx:.4g}, fy {fy:.4g} px over "
+                f"{w} x {h} px) is outside {lo:g}-{hi:g} deg; a real lens sees a few to ~120 deg (fx about the "
+                "image width for 53 deg)")
+    d = np.asarray(dist, np.float64).ravel()
+    worst = int(np.argmax(np.abs(d))) if d.size else 0
+    if d.size and abs(d[worst]) > RIG_MAX_ABS_DISTORTION:
+        dist_key = "dist_" + key.rsplit("_", 1)[-1]
+        return (f"key {dist_key!r}: distortion coefficient {_DISTORTION_NAMES[worst]} = {d[worst]:.3g} (magnitude "
+                f"above {RIG_MAX_ABS_DISTORTION:g}); a real lens has |k| below ~1 (OpenCV's rational model tens)")
+    return None
+
+
+def _rig_geometry_findings(rig: RigCalibration) -> tuple[str | None, list[str]]:
+    """The first reason no real calibration gives ``rig`` (None if none), and what is unusual about it.
+
+    Each text starts with the key of the rig JSON it concerns (``key 'rotation': ...``).
+    """
+    size = tuple(rig.image_size)
+    arrays = {"camera_matrix_left": rig.k_left, "dist_left": rig.dist_left, "camera_matrix_right": rig.k_right,
+              "dist_right": rig.dist_right, "rotation": rig.rotation, "translation": rig.translation}
+    for key, value in arrays.items():
+        if not np.isfinite(np.asarray(value, np.float64)).all():
+            return f"key {key!r} holds NaN or infinite values", []
+    ks = {"camera_matrix_left": np.asarray(rig.k_left, np.float64),
+          "camera_matrix_right": np.asarray(rig.k_right, np.float64)}
+    for (key, k), dist in zip(ks.items(), (rig.dist_left, rig.dist_right), strict=True):
+        problem = _camera_problem(key, k, dist, size)
+        if problem:
+            return problem, []
+    rot = np.asarray(rig.rotation, np.float64)
+    if np.abs(rot.T @ rot - np.eye(3)).max() > 1e-6 or abs(np.linalg.det(rot) - 1.0) > 1e-6:
+        return (f"key 'rotation' is not a rotation matrix (R^T R = I and det R = 1 to 1e-6; "
+                f"det {np.linalg.det(rot):.6g})"), []
+    t = np.asarray(rig.translation, np.float64).ravel()
+    scale = float(np.abs(t).max())
+    baseline = scale * float(np.linalg.norm(t / scale)) if scale > 0 else 0.0  # no overflow for |T| = 1e300
+    lo, hi = RIG_BASELINE_RANGE
+    if baseline == 0:
+        return "key 'translation' is zero: the two cameras coincide", []
+    if not lo <= baseline <= hi:
+        return (f"key 'translation': baseline |T| = {baseline:.3g} is outside [{lo:g}, {hi:g}] (in the unit of the "
+                "calibration's square size); a real rig's baseline is a few mm to a few m"), []
+    relative_deg = _rotation_deg(rot)
+    if relative_deg > MAX_RELATIVE_ROTATION_DEG:
+        return (f"key 'rotation': the cameras are turned {relative_deg:.1f} deg from each other (above "
+                f"{MAX_RELATIVE_ROTATION_DEG:g}); a stereo rig's cameras look the same way to within a few degrees "
+                "(toe-in or roll of 10 deg at most)"), []
+    r1, r2 = _stereo_rectify(rig)[:2]
+    turn = {"left": _rotation_deg(r1), "right": _rotation_deg(r2)}
+    side = max(turn, key=turn.get)
+    centre = -rot.T @ t  # the right camera's centre in the left camera's frame
+    out_of_plane_deg = float(np.degrees(np.arcsin(min(1.0, abs(centre[2]) / baseline))))
+    geometry = (f"the baseline points {out_of_plane_deg:.0f} deg out of the image plane, the cameras are turned "
+                f"{relative_deg:.1f} deg from each other")
+    if turn[side] > RECTIFY_MAX_DEG:
+        return (f"keys 'rotation', 'translation': rectification would turn the {side} camera by {turn[side]:.1f} deg "
+                f"(above {RECTIFY_MAX_DEG:g}; {geometry}): image rows are far from epipolar lines; a side-by-side rig "
+                "is rectified by turning each camera a few degrees (at most 11 on the project's rigs)"), []
+    warnings = []
+    if turn[side] > RECTIFY_WARN_DEG:
+        warnings.append(f"keys 'rotation', 'translation': rectification turns the {side} camera by {turn[side]:.1f} "
+                        f"deg (above {RECTIFY_WARN_DEG:g}; {geometry}): a strongly verged rig, whose rectified images "
+                        "are warped; check the calibration (side-by-side rigs need a few degrees)")
+    aspects = {key: k[0, 0] / k[1, 1] for key, k in ks.items()}
+    for key, aspect in aspects.items():
+        if abs(aspect - 1.0) > PIXEL_ASPECT_WARN:
+            warnings.append(f"key {key!r}: fx / fy = {aspect:.3g} (beyond 1 +- {PIXEL_ASPECT_WARN:g}): unusually "
+                            "non-square pixels; real sensors are square to ~1 %")
+    focal = [np.sqrt(k[0, 0] * k[1, 1]) for k in ks.values()]
+    ratio = max(focal) / min(focal)
+    if ratio > FOCAL_RATIO_WARN:
+        warnings.append(f"keys 'camera_matrix_left', 'camera_matrix_right': focal lengths {focal[0]:.4g} and "
+                        f"{focal[1]:.4g} px differ by a factor {ratio:.3g} (above {FOCAL_RATIO_WARN:g}): two unlike "
+                        "cameras, whose images the matcher compares at different scales")
+    return None, warnings
+
+
+def rig_geometry_problem(rig: RigCalibration, where: str = "rig") -> str | None:
+    """Why no calibration of a real stereo rig gives ``rig`` (one line starting with ``where``), or None.
+
+    Refused: a camera matrix that is not ``[[fx, 0, cx], [0, fy, cy], [0, 0, 1]]`` with fx, fy > 0
+    or whose principal point lies outside the image; fx / fy outside :data:`RIG_PIXEL_ASPECT_RANGE`;
+    a field of view outside :data:`RIG_FIELD_OF_VIEW_DEG_RANGE`; a distortion coefficient beyond
+    :data:`RIG_MAX_ABS_DISTORTION`; a rotation that is not one (``R^T R = I``, ``det R = 1`` to
+    1e-6); a zero baseline or one outside :data:`RIG_BASELINE_RANGE`; cameras turned more than
+    :data:`MAX_RELATIVE_ROTATION_DEG` from each other; a rectifying rotation above
+    :data:`RECTIFY_MAX_DEG` (a baseline that is not across the images). The measurements behind
+    the limits are listed above them.
+
+    >>> from retinalib.synthetic.house import HouseConfig, house_rig
+    >>> rig = house_rig(HouseConfig())
+    >>> rig_geometry_problem(rig) is None
+    True
+    >>> from dataclasses import replace
+    >>> print(rig_geometry_problem(replace(rig, translation=np.array([0.0, 0.0, -230.0]))))  # doctest: +ELLIPSIS
+    rig: keys 'rotation', 'translation': rectification would turn the left camera by 90.0 deg (above 30; ...)
+    """
+    problem, _ = _rig_geometry_findings(rig)
+    return None if problem is None else f"{where}: {problem}"
+
+
+def rig_geometry_warnings(rig: RigCalibration, where: str = "rig") -> list[str]:
+    """What is unusual, though possible, about a rig's geometry (each line starting with ``where``).
+
+    A rectifying rotation above :data:`RECTIFY_WARN_DEG`, fx / fy further than
+    :data:`PIXEL_ASPECT_WARN` from 1, or the cameras' focal lengths differing by more than
+    :data:`FOCAL_RATIO_WARN`. Empty for a rig :func:`rig_geometry_problem` refuses (that comes first).
+    """
+    problem, warnings = _rig_geometry_findings(rig)
+    return [] if problem else [f"{where}: {w}" for w in warnings]
