@@ -222,7 +222,7 @@ def run_fuse(args, progress, say, json_text, read_image, write_outputs, check_ou
     settings = StereoOptions.improved(min_disparity=d_min, max_disparity=d_num)
     with progress.stage(f"stereo, tracking and fusion of {len(frames)} frames "
                         f"(disparities {d_min}..{d_min + d_num})"):
-        result = fuse_sequence(lefts, rights, srig, settings, poses=poses)
+        result = fuse_sequence(lefts, rights, srig, settings, poses=poses, rig_where=f"--calibration {args.calibration}")
         mesh = reference_mesh(result, lefts[0].shape)
     # texture from frame 0's own left image: project the (left-camera) vertices through its lens
     mesh.active_texture_coordinates = texture_coordinates(mesh.points, 0.0, (0.0, 0.0), rig.image_size,

@@ -41,7 +41,7 @@ import numpy as np
 
 from retinalib.errors import InputError
 from retinalib.geometry import Pose, is_rotation, left_camera, rebased_covariance, rectified_left_camera
-from retinalib.reliability import Verdict
+from retinalib.reliability import Finding, Verdict
 from retinalib.sequence.fusion import FusedModel, back_project, extend_model, fuse_frame, init_model
 from retinalib.sequence.motion import estimate_motion, sparse_motion
 from retinalib.stereo import reliability as checks
@@ -287,7 +287,8 @@ def _track(prev_image, prev_depth, image, rig: RectifiedRig, previous: Pose | No
 
 
 def fuse_sequence(lefts, rights, rig: RectifiedRig, settings: StereoOptions, poses=None, step_px: int = 2,
-                  extend: bool = True, depths=None, progress=None, check_pairs: bool = True) -> SequenceResult:
+                  extend: bool = True, depths=None, progress=None, check_pairs: bool = True,
+                  rig_where: str = "the rig") -> SequenceResult:
     """Fuse a rectified stereo sequence into one model of frame 0's left camera; check every frame.
 
     ``lefts`` / ``rights``: the rectified pairs (``rig`` says how they were rectified).
@@ -297,7 +298,9 @@ def fuse_sequence(lefts, rights, rig: RectifiedRig, settings: StereoOptions, pos
     precomputed ``(depth, sigma)`` per frame in the rectified left cameras (skips the stereo
     step, e.g. to compare trackers on the same depth). ``check_pairs``: run the sparse checks of
     each pair (:mod:`retinalib.stereo.reliability`). ``progress(k, result)`` is called after
-    each frame (frame 0 included) with the result so far.
+    each frame (frame 0 included) with the result so far. An unusual rig (its
+    :func:`~retinalib.stereo.calibration.rig_geometry_warnings`, named ``rig_where``) is a
+    critical finding of the whole result.
     """
     n = len(lefts)
     if n < 1 or len(rights) != n:
@@ -312,6 +315,10 @@ def fuse_sequence(lefts, rights, rig: RectifiedRig, settings: StereoOptions, pos
     given = None if poses is None else _relative_poses(poses, rig)
     unit = rig.length_unit
     findings = []
+    if rig.calibration is not None:
+        from retinalib.stereo.calibration import rig_geometry_warnings
+
+        findings = [Finding("rig", w) for w in rig_geometry_warnings(rig.calibration, rig_where)]
 
     def pair(k):
         found = []

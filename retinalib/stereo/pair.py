@@ -71,20 +71,23 @@ class PairDepth(Verdict):
         return pts @ np.asarray(rect.r_left, float)  # X_left = R1^T X_rect, row vectors
 
 
-def match_pair(left, right, options: StereoOptions, rig=None, where: str = "the pair") -> PairDepth:
+def match_pair(left, right, options: StereoOptions, rig=None, where: str = "the pair",
+               rig_where: str = "the rig") -> PairDepth:
     """Rectify (with ``rig``), check and match one pair; raise :class:`~retinalib.errors.InputError` if it cannot be.
 
     Without ``rig`` the images must already be rectified (epipolar lines are rows), and a pair
-    that is not is refused. The findings (:mod:`retinalib.stereo.reliability`) say whether the
-    map can be trusted.
+    that is not is refused. The findings (:mod:`retinalib.stereo.reliability`, and an unusual
+    rig's :func:`~retinalib.stereo.calibration.rig_geometry_warnings`, named ``rig_where``) say
+    whether the map can be trusted.
     """
-    rect = None
+    rect, found = None, []
     if rig is not None:
-        from retinalib.stereo.calibration import rectify, rectify_pair
+        from retinalib.stereo.calibration import rectify, rectify_pair, rig_geometry_warnings
 
+        found = [Finding("rig", w) for w in rig_geometry_warnings(rig, rig_where)]
         rect = rectify(rig)
         left, right = rectify_pair(rect, left, right)
-    found = pair_findings_before(left, right, options, rig is not None, where)
+    found += pair_findings_before(left, right, options, rig is not None, where)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         disp, sigma_px = compute_disparity(left, right, options, return_sigma=True)
