@@ -133,6 +133,12 @@ def _square_size(text):
 MAX_SQUARE_SIZE = 1e4
 
 
+def _length_unit(text):
+    if not (0 < len(text) <= 20 and text.isprintable() and text.strip() == text):
+        raise argparse.ArgumentTypeError(f"expected a short unit name such as mm, got {text!r}")
+    return text
+
+
 def _output_options(p, overwrite: bool = True) -> None:
     """Add --json, --quiet (and --overwrite) to a subcommand."""
     p.add_argument("--json", action="store_true",
@@ -242,6 +248,9 @@ def build_parser() -> argparse.ArgumentParser:
     cr.add_argument("--pattern", default="9x6", help="inner corners, COLSxROWS, each 3 to 50 (default 9x6)")
     cr.add_argument("--square-size", type=_square_size, default=1.0,
                     help="side of one square, in the unit of the baseline (e.g. mm; default 1)")
+    cr.add_argument("--length-unit", type=_length_unit, default=None,
+                    help="name of --square-size's unit (e.g. mm), written into rig.json as length_unit: stereo and "
+                         "fuse then name it in their outputs (default: none, 'the rig's translation unit')")
     cr.add_argument("--out", required=True, help="rig.json")
     _output_options(cr)
 
@@ -925,12 +934,14 @@ def _run_calibrate_rig(args) -> int:
             raise RetinalibError(f"--left {a} and --right {b}: the same file; a pair holds one image from each camera")
     with progress.stage(f"finding corners in {len(args.left)} pairs and calibrating the rig"):
         rig = _named_options(CALIBRATION_OPTIONS, calibrate_rig, args.left, args.right, pattern, args.square_size)
+    rig.length_unit = args.length_unit
     verdict = rig_warnings(rig)
     d = {**json.loads(rig.to_json()), "reliable": not verdict, "warnings": verdict}
     text = _json_text(d)
     _write_set({out: text})
     angle_deg = float(np.degrees(np.linalg.norm(rig.pose_sigma[:3])))
-    _say(args, f"baseline {rig.baseline:.4g} ± {rig.sigma_baseline:.2g} (unit of --square-size); rotation sigma "
+    unit = rig.length_unit or "(unit of --square-size)"
+    _say(args, f"baseline {rig.baseline:.4g} ± {rig.sigma_baseline:.2g} {unit}; rotation sigma "
                f"{angle_deg:.2g} deg; stereo reprojection RMS {rig.rms_stereo_px:.3g} px over {rig.n_views} pairs: "
                f"{'reliable' if not verdict else 'UNRELIABLE (see the warnings)'}\nwrote {out}", d)
     return _calibration_exit(verdict)

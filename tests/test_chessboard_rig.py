@@ -224,9 +224,9 @@ def test_cli_calibrate_rig_on_the_rendered_set(rendered, tmp_path):
     out = tmp_path / "rig.json"
     assert main(["calibrate-rig", "--left", *(str(folder / p.name) for p in lefts),
                  "--right", *(str(folder / p.name) for p in rights), "--pattern", "9x6", "--square-size", "25",
-                 "--out", str(out)]) == 0
+                 "--length-unit", "mm", "--out", str(out)]) == 0
     rig = RigCalibration.from_json(out)
-    assert rig.baseline == pytest.approx(truth.baseline_mm, rel=0.005)
+    assert rig.baseline == pytest.approx(truth.baseline_mm, rel=0.005) and rig.length_unit == "mm"
     np.testing.assert_allclose(rig.k_left, truth.k_left, rtol=0.005, atol=2.0)
 
 
