@@ -47,8 +47,16 @@ def rotation_from_vector(w) -> np.ndarray:
 
 
 def rotation_vector(rotation) -> np.ndarray:
-    """Return the rotation vector (rad) of a rotation matrix, log(R)."""
-    return cv2.Rodrigues(np.asarray(rotation, float))[0].ravel()
+    """Return the rotation vector (rad) of a rotation matrix, log(R); exact for tiny angles too.
+
+    (OpenCV's Rodrigues returns zero below about 1e-5 rad, which hides the errors this is used for.)
+
+    >>> round(float(np.linalg.norm(rotation_vector(rotation_from_vector([1e-7, 0.0, 0.0])))) * 1e7, 9)
+    1.0
+    """
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_matrix(np.asarray(rotation, float)).as_rotvec()
 
 
 def rotation_angle_deg(rotation) -> float:

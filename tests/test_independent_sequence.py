@@ -146,16 +146,25 @@ def test_three_degrees_per_frame_meets_the_bounds(case, known_mm, tracked_mm):
     assert m["mesh_median"] <= 0.3  # the wire-frame lies on the surface too, in the same frame
 
 
-def test_tracked_poses_are_within_a_tenth_of_a_degree(tracked_mm, slow_mm):
+def test_tracked_poses_are_within_a_tenth_of_a_degree_and_their_covariance_covers_them(tracked_mm, slow_mm):
+    from scipy.spatial.transform import Rotation
+
     seq, _ = slow_mm
     _, m = tracked_mm
     assert m["poses"]["source"].startswith("tracked")
     assert max(m["rotation_errors_deg"]) <= 0.1, m["rotation_errors_deg"]
     frames = m["poses"]["frames"]
+    d2 = []
     for k in range(1, seq.n_frames):
-        _, t_true = seq.relative_pose(0, k)
+        r_true, t_true = seq.relative_pose(0, k)
         assert frames[k]["source"] == "left camera of frame 0" and frames[k]["target"] == f"left camera of frame {k}"
-        assert np.linalg.norm(np.array(frames[k]["translation"]) - t_true) <= 0.01 * np.linalg.norm(t_true) + 0.5
+        r, t = np.array(frames[k]["rotation"]), np.array(frames[k]["translation"])
+        assert np.linalg.norm(t - t_true) <= 0.01 * np.linalg.norm(t_true) + 0.5
+        # the stated covariance: a left perturbation at frame k's camera, X_k -> exp([dw]x) X_k + dt
+        e = np.concatenate([Rotation.from_matrix(r @ r_true.T).as_rotvec(), t - (r @ r_true.T) @ t_true])
+        d2.append(float(e @ np.linalg.solve(np.array(frames[k]["covariance"]), e)))
+    # measured: d^2 3.1-6.8 over the 9 chained poses (chi^2 with 6 dof: median 5.3, 99 % below 16.8)
+    assert max(d2) <= 16.8, d2
 
 
 def test_seven_degrees_per_frame_is_tracked_within_a_degree_or_flagged(tmp_path_factory):

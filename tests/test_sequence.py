@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from retinalib.errors import InputError
-from retinalib.geometry import Pose, rotation_angle_deg
+from retinalib.geometry import Pose, rotation_angle_deg, rotation_vector
 from retinalib.sequence.fusion import extend_model, fuse_frame, init_model
 from retinalib.sequence.motion import _sample, estimate_motion
 from retinalib.synthetic.house import HouseConfig, make_house_sequence, read_manifest, write_manifest
@@ -97,7 +97,7 @@ def test_motion_covariance_matches_the_spread_over_noisy_trials(full_size):
         a = seq.left[0] + rng.normal(0.0, 0.02, seq.left[0].shape).astype(np.float32)
         b = seq.left[1] + rng.normal(0.0, 0.02, seq.left[1].shape).astype(np.float32)
         est = estimate_motion(a, seq.depth_mm[0], b, cfg.focal_px, cfg.principal_px)
-        dw = cv2.Rodrigues(est.rotation @ r.T)[0].ravel()  # a left perturbation at the second camera's centre
+        dw = rotation_vector(est.rotation @ r.T)  # a left perturbation at the second camera's centre
         errors.append(np.concatenate([dw, est.translation - (est.rotation @ r.T) @ t]))
         covs.append(est.covariance)
     errors = np.array(errors)

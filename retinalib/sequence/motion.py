@@ -42,16 +42,21 @@ __all__ = ["MIN_PIXELS", "MotionEstimate", "SparseMotion", "estimate_motion", "r
 
 #: Fewest pixels the full-resolution solve may rest on (six unknowns, but a handful of pixels is no estimate).
 MIN_PIXELS = 200
+#: Side (px) of the blocks within which a stereo depth map's errors are taken as one shared error when they are
+#: propagated into the motion's covariance. Measured on the house (320 x 240, improved matcher): the disparity
+#: errors of pixels 1, 2, 4, 8, 16 and 32 px apart correlate by 0.64, 0.35, 0.19, 0.09, 0.07 and 0.06, an
+#: effective correlated area of about 200 px^2, a 14 px square.
+DEPTH_ERROR_BLOCK_PX = 16
 
 
 @dataclass(frozen=True)
 class MotionEstimate:
     """Motion ``X' = R X + t`` between two frames with its 6 x 6 covariance (rotation vector rad, then translation).
 
-    The covariance is eq. 11's, ``s^2 (A^T W A)^-1``, of a left perturbation at the second
-    camera's centre, ``X' -> exp([dw]x) X' + dt`` (``dw`` in rad, ``dt`` in the depth's unit). It
-    describes the image noise only: the depth map's and the images' systematic errors are not in
-    it (see :func:`retinalib.sequence.pipeline.fuse_sequence` for the chained covariance).
+    The covariance is eq. 11's ``s^2 (A^T W A)^-1`` of a left perturbation at the second
+    camera's centre, ``X' -> exp([dw]x) X' + dt`` (``dw`` in rad, ``dt`` in the depth's unit),
+    plus, when the depth map's sigma was given, the part its errors bring (``depth_covariance``,
+    included in ``covariance``).
     ``residual_sigma`` is the robust residual's standard deviation and ``noise_sigma`` the
     images' own noise (grey levels); ``texture_sigma`` the grey-level spread of the pixels used;
     ``flow_px`` the median image motion of those pixels and ``correction_px`` the median distance
@@ -68,6 +73,7 @@ class MotionEstimate:
     texture_sigma: float = float("nan")
     flow_px: float = float("nan")
     correction_px: float = float("nan")
+    depth_covariance: np.ndarray | None = None
 
     @property
     def rotation_vector(self) -> np.ndarray:
@@ -120,12 +126,13 @@ def _project(points, focal_px, principal_px):
 def _solve_level(points, values, grad_from, target, focal_px, principal_px, rotation, translation, iterations, tol):
     """Gauss-Newton iterations of eq. 11 at one pyramid level.
 
-    Returns (R, t, normal matrix, sigma, mask of the pixels used, iterations).
+    Returns (R, t, normal matrix, sigma, mask of the pixels used, the last linearisation, iterations);
+    the linearisation holds the Jacobian rows ``a``, the weights ``w`` and ``grad`` = dI'/dX' of the pixels used.
     """
     gx = cv2.Sobel(target, cv2.CV_32F, 1, 0, ksize=3) / 8.0
     gy = cv2.Sobel(target, cv2.CV_32F, 0, 1, ksize=3) / 8.0
     ata, sigma, it = np.eye(6), np.nan, 0
-    ok = np.zeros(len(points), bool)
+    ok, last = np.zeros(len(points), bool), {}
     for it in range(1, iterations + 1):
         xp = points @ rotation.T + translation
         z = xp[:, 2]
@@ -158,14 +165,34 @@ def _solve_level(points, values, grad_from, target, focal_px, principal_px, rota
         rotation = rotation_from_vector(step[:3]) @ rotation
         translation = rotation_from_vector(step[:3]) @ translation + step[3:]
         sigma = float(np.sqrt(np.sum(w * r**2) / max(np.sum(w) - 6.0, 1.0)))
+        last = {"a": a, "w": w, "grad": grad}
         if np.linalg.norm(step[:3]) < tol and np.linalg.norm(step[3:]) < tol * float(np.median(zo)):
             break
-    return rotation, translation, ata, sigma, ok, it
+    return rotation, translation, ata, sigma, ok, last, it
+
+
+def _depth_error_term(points, pixels_xy, rotation, jac, weights, grad, depth_sigma, block_px: int):
+    """``sum_b g_b g_b^T``: the depth map's errors seen by the normal equations, one shared error per block.
+
+    A pixel's depth error ``e_Z`` moves its predicted position, changing its residual by
+    ``d e_Z`` with ``d = dI'/dX' . R ray``. Errors shared within a ``block_px`` block (the
+    matcher's correlated errors) contribute ``g_b = sum_{i in b} w_i a_i d_i sigma_Z,i`` each; the
+    motion's covariance gains ``N^-1 (sum_b g_b g_b^T) N^-1``.
+    """
+    ray = points / points[:, 2:3]
+    d = np.einsum("ni,ni->n", grad, ray @ rotation.T)
+    contrib = jac * (weights * d * depth_sigma)[:, None]
+    cols = 1 + int(pixels_xy[:, 0].max()) // block_px
+    _, index = np.unique((pixels_xy[:, 1] // block_px) * cols + pixels_xy[:, 0] // block_px, return_inverse=True)
+    g = np.zeros((index.max() + 1, 6))
+    np.add.at(g, index, contrib)
+    return g.T @ g
 
 
 def estimate_motion(image_from, depth_from, image_to, focal_px: float, principal_px, levels: int = 4,
                     initial=None, iterations: int = 12, min_gradient: float | None = None,
-                    max_depth_step: float = 0.02, tol: float = 1e-7, smooth_px: float = 0.0) -> MotionEstimate:
+                    max_depth_step: float = 0.02, tol: float = 1e-7, smooth_px: float = 0.0,
+                    depth_sigma=None) -> MotionEstimate:
     """Estimate the camera motion ``X_to = R X_from + t`` from two grey images and the first one's depth.
 
     Parameters
@@ -191,9 +218,11 @@ def estimate_motion(image_from, depth_from, image_to, focal_px: float, principal
     max_depth_step
         Pixels whose 3 x 3 neighbourhood spans more than this relative depth are left out
         (depth edges, where the motion field is not smooth).
-
-    The covariance is eq. 11's ``s^2 (A^T W A)^-1``, the residuals' own scatter treated as
-    independent noise per pixel.
+    depth_sigma
+        Standard deviation (H, W) of ``depth_from`` when known (a stereo depth map's). Its errors
+        are propagated into the covariance (:func:`_depth_error_term`): eq. 11 alone treats every
+        residual as independent noise, but a stereo depth map's errors are shared by neighbouring
+        pixels and move the estimate as one.
     """
     a = check.as_real_array(image_from, "image_from", shape=(None, None)).astype(np.float32)
     b = check.as_real_array(image_to, "image_to", shape=(None, None)).astype(np.float32)
@@ -224,15 +253,15 @@ def estimate_motion(image_from, depth_from, image_to, focal_px: float, principal
         pts, vals, grads = _pixels(pz, pa, f, c, min_gradient * (1.0 if s == 1.0 else 0.5), max_depth_step)
         if len(pts) < (12 if s == 1.0 else MIN_PIXELS):  # a coarse level with few pixels is a guess: skip it
             continue
-        rotation, translation, ata, sigma, ok, its = _solve_level(pts, vals, grads, pb, f, c, rotation, translation,
-                                                                  iterations, tol)
+        rotation, translation, ata, sigma, ok, linear, its = _solve_level(pts, vals, grads, pb, f, c, rotation,
+                                                                          translation, iterations, tol)
         total += its
         if s == 1.0:
-            full = (pts, vals, ata, sigma, ok)
+            full = (pts, vals, ata, sigma, ok, linear)
     if total == 0 or full is None:
         raise InputError("motion estimation: no pixel has both a depth and an image gradient above the noise "
                          "(a textureless frame?)")
-    pts, vals, ata, sigma, ok = full
+    pts, vals, ata, sigma, ok, linear = full
     if ok.sum() < MIN_PIXELS:
         raise InputError(f"motion estimation: only {int(ok.sum())} pixels with depth and gradient at full resolution "
                          f"(at least {MIN_PIXELS} needed): too little texture or depth in the first frame")
@@ -241,14 +270,27 @@ def estimate_motion(image_from, depth_from, image_to, focal_px: float, principal
         n_inv = np.linalg.inv(ata)
     except np.linalg.LinAlgError:
         raise InputError("motion estimation: singular normal equations at full resolution") from None
-    cov = sigma**2 * n_inv
+    cov, extra = sigma**2 * n_inv, None
+    if depth_sigma is not None:
+        sz = np.asarray(depth_sigma, float)
+        if sz.shape != z.shape:
+            raise InputError(f"motion estimation: depth_sigma {sz.shape} must have the depth's shape {z.shape}")
+        pixels = np.stack([np.round(x0), np.round(y0)], axis=1).astype(int)[ok]
+        s_used = sz[pixels[:, 1], pixels[:, 0]]
+        known = np.isfinite(s_used)
+        s_used = np.where(known, s_used, np.median(s_used[known]) if known.any() else 0.0)
+        extra = n_inv @ _depth_error_term(pts[ok], pixels, rotation, linear["a"], linear["w"], linear["grad"], s_used,
+                                          DEPTH_ERROR_BLOCK_PX) @ n_inv
+        extra = 0.5 * (extra + extra.T)
+        cov = cov + extra
     cov = 0.5 * (cov + cov.T)
     u1, v1 = _project(pts[ok] @ rotation.T + translation, focal_px, principal_px)
     us, vs = _project(pts[ok] @ start[0].T + start[1], focal_px, principal_px)
     flow = float(np.median(np.hypot(u1 - x0[ok], v1 - y0[ok])))
     correction = float(np.median(np.hypot(u1 - us, v1 - vs)))
     return MotionEstimate(rotation, translation, cov, sigma, int(ok.sum()), total, noise_sigma=noise,
-                          texture_sigma=float(np.std(vals[ok])), flow_px=flow, correction_px=correction)
+                          texture_sigma=float(np.std(vals[ok])), flow_px=flow, correction_px=correction,
+                          depth_covariance=extra)
 
 
 @dataclass(frozen=True)

@@ -226,29 +226,36 @@ def _step_adjoint(step: Pose) -> np.ndarray:
     return ad
 
 
-#: The tracked step's covariance is eq. 11's times this factor. Eq. 11 treats every pixel's residual as
-#: independent noise; the step's error is mostly systematic (the rendered images' sampling, the depth map's
-#: bias): on the house at 320 x 240 px with its own stereo depth, the steps' rotation errors are 1.0-1.6 times
-#: eq. 11's sigma (and as large with the exact depth and noise-free images).
+#: The tracked step's image-noise covariance (eq. 11's) is taken times this factor: on the house at 320 x 240 px
+#: with its own stereo depth, and on the independent verged sequence, the steps' errors exceed eq. 11's sigma
+#: by 1.0-1.6 in rotation even with the exact depth (the rendered images' sampling; measured d^2 4-12, 6 expected).
 STEP_VARIANCE_FACTOR = 2.0
-#: Share of each step's (scaled) covariance common to all steps: the same bias every step, so it adds up
-#: linearly along the chain (on the house the chained rotation drifts 4 mdeg per step, always the same way).
+#: Share of each step's covariance common to all steps: the same bias every step (the matcher's bias in the
+#: depth maps), so it adds up linearly along the chain (on the house the chained rotation drifts 4 mdeg per step,
+#: always the same way).
 STEP_COMMON_SHARE = 0.7
+
+
+def _step_covariance(motion) -> np.ndarray:
+    """A tracked step's stated covariance: eq. 11's part times :data:`STEP_VARIANCE_FACTOR`, plus the depth map's part."""
+    depth = np.zeros((6, 6)) if motion.depth_covariance is None else motion.depth_covariance
+    return STEP_VARIANCE_FACTOR * (motion.covariance - depth) + depth
 
 
 def _chain(random, common, step: Pose, motion):
     """The chained pose's covariance after one more tracked step: (random part, factor of the common part).
 
-    The step's covariance (:data:`STEP_VARIANCE_FACTOR` times eq. 11's) is split into a part
+    The step's covariance (:func:`_step_covariance`) is split into a part
     independent between steps and a share :data:`STEP_COMMON_SHARE` common to all steps, carried
-    as a factor ``F`` (covariance ``F F^T``) whose contributions add linearly; both are moved to
-    the new frame by the step's adjoint.
+    as a factor ``F`` (covariance ``F F^T``) whose contributions add linearly (each step's is the
+    symmetric square root of its share: another root would turn the steps' errors against each
+    other); both are moved to the new frame by the step's adjoint.
     """
     ad = _step_adjoint(step)
-    cov = STEP_VARIANCE_FACTOR * motion.covariance
+    cov = _step_covariance(motion)
     shared = STEP_COMMON_SHARE * cov
     w, v = np.linalg.eigh(0.5 * (shared + shared.T))
-    factor = v * np.sqrt(np.maximum(w, 0.0))
+    factor = (v * np.sqrt(np.maximum(w, 0.0))) @ v.T  # the symmetric square root: unique, so the steps' add up
     return ad @ random @ ad.T + (1.0 - STEP_COMMON_SHARE) * cov, ad @ common + factor
 
 
@@ -273,13 +280,14 @@ def _relative_poses(poses, rig: RectifiedRig) -> list[Pose]:
     return [rig.pose_to_rectified(p, 0, k) for k, p in enumerate(from_0)]
 
 
-def _track(prev_image, prev_depth, image, rig: RectifiedRig, previous: Pose | None, j: int, k: int):
+def _track(prev_image, prev_depth, prev_sigma, image, rig: RectifiedRig, previous: Pose | None, j: int, k: int):
     """One tracked step (rectified left cameras j -> k): the direct method from a sparse start; findings."""
     sparse = sparse_motion(prev_image, prev_depth, image, rig.focal_px, rig.principal_px)
     start = (sparse.rotation, sparse.translation) if sparse is not None else (
         None if previous is None else (previous.rotation, previous.translation))
     try:
-        est = estimate_motion(prev_image, prev_depth, image, rig.focal_px, rig.principal_px, initial=start)
+        est = estimate_motion(prev_image, prev_depth, image, rig.focal_px, rig.principal_px, initial=start,
+                              depth_sigma=prev_sigma)
     except InputError as exc:
         raise InputError(f"frame {j} -> {k}: {exc}") from None
     step = Pose(est.rotation, est.translation, rectified_left_camera(j), rectified_left_camera(k), rig.length_unit)
@@ -354,7 +362,7 @@ def fuse_sequence(lefts, rights, rig: RectifiedRig, settings: StereoOptions, pos
     if progress is not None:
         progress(0, result)
     # the anchor: the last frame accepted into the model, which the next frame is tracked from
-    anchor, z_anchor, step = 0, z, None
+    anchor, z_anchor, s_anchor, step = 0, z, s, None
     pose_anchor, chained, common = identity, np.zeros((6, 6)), np.zeros((6, 6))
     scale, scales = 1.0, []  # the factor on every stated matching sigma, from the frames' own consistency
     for k in range(1, n):
@@ -368,12 +376,12 @@ def fuse_sequence(lefts, rights, rig: RectifiedRig, settings: StereoOptions, pos
         row = {"frame": k}
         cov = step_cov = None
         if given is None:
-            track, est, sparse, tracked = _track(_grey(lefts[anchor]), z_anchor, _grey(lefts[k]), rig, step,
-                                                 anchor, k)
+            track, est, sparse, tracked = _track(_grey(lefts[anchor]), z_anchor, s_anchor, _grey(lefts[k]), rig,
+                                                 step, anchor, k)
             found += tracked
             chain_k = _chain(chained, common, track, est)
             pose, cov = pose_anchor.then(track), chain_k[0] + chain_k[1] @ chain_k[1].T
-            step_cov = STEP_VARIANCE_FACTOR * est.covariance
+            step_cov = _step_covariance(est)
             row.update({"pose": "sparse + direct" if sparse is not None else "direct", "tracked_from": anchor,
                         "residual_grey": est.residual_sigma, "noise_grey": est.noise_sigma,
                         "texture_grey": est.texture_sigma, "flow_px": est.flow_px, "correction_px": est.correction_px,
@@ -404,7 +412,7 @@ def fuse_sequence(lefts, rights, rig: RectifiedRig, settings: StereoOptions, pos
                 model, scale = model.scaled(new_scale / scale), new_scale
             if given is None:
                 step, (chained, common) = track, chain_k
-            anchor, z_anchor, pose_anchor = k, z, pose
+            anchor, z_anchor, s_anchor, pose_anchor = k, z, s, pose
         result.model = model
         result.poses.append(rig.pose_to_cameras(pose, 0, k))
         result.pose_covariances.append(None if cov is None else rebased_covariance(cov, rig.rectifying_rotation.T))
