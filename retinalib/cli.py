@@ -676,6 +676,8 @@ def _read_image(path: str):
         image = (image // 257).astype(np.uint8)
     if np.issubdtype(image.dtype, np.floating) and not np.isfinite(image).all():
         raise RetinalibError(f"{path}: image has NaN or infinite pixels")
+    if np.issubdtype(image.dtype, np.floating) and image.size and image.min() >= 0.0 and image.max() <= 1.0:
+        image = image * 255.0  # a float image in [0, 1] (TIFF): the commands work in grey levels 0-255
     if image.ndim == 3 and image.shape[2] in (3, 4):
         image = cv2.cvtColor(image, cv2.COLOR_BGR2RGB if image.shape[2] == 3 else cv2.COLOR_BGRA2RGB)
     return image
@@ -752,7 +754,6 @@ def _run_stereo(args) -> int:
                                                                np.inf).astype(np.float32))
     n_points = None
     if ply_out is not None:
-        from retinalib.geometry import CAMERA_AXES
         from retinalib.ply import ply_bytes
 
         pts = pair.points_left_camera().reshape(-1, 3)
@@ -763,7 +764,7 @@ def _run_stereo(args) -> int:
         n_points = len(pts)
         files[ply_out] = ply_bytes({"x": pts[:, 0], "y": pts[:, 1], "z": pts[:, 2], "red": colour[:, 0],
                                     "green": colour[:, 1], "blue": colour[:, 2]},
-                                   comments=["retinalib stereo cloud", f"frame: left camera of the pair ({CAMERA_AXES})",
+                                   comments=["retinalib stereo cloud", f"frame: {pair.frame}",
                                              f"length_unit: {pair.length_unit}"])
     _write_set(files)
     valid = np.isfinite(disp)

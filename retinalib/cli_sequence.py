@@ -98,7 +98,7 @@ def _model_ply(result) -> bytes:
                       "sigma_rig": sys_sigma, "measurements": model.n_measurements.astype(np.int32)},
                      comments=["retinalib fused model: vertices with the standard deviation of their depth (sigma = "
                                "the fused random part, the matching's part common to all frames and the rig's "
-                               "calibration part together)", *_frame_comments(result.frame, result.rig.length_unit)])
+                               "calibration part together)", *_frame_comments(result.frame, result.rig.unit)])
 
 
 def _read_poses(path: str, n_frames: int):
@@ -170,7 +170,7 @@ def run_fuse(args, progress, say, json_text, read_image, write_outputs, check_ou
 
     from retinalib.geometry import CAMERA_AXES
     from retinalib.io import format_rows
-    from retinalib.sequence.mesh import mesh_ply, obj_files, texture_coordinates
+    from retinalib.sequence.mesh import mesh_ply, obj_files
     from retinalib.sequence.pipeline import (RectifiedRig, disparity_search_from_depths,
                                              disparity_search_from_pair, fuse_sequence, reference_mesh)
     from retinalib.stereo.calibration import RigCalibration, rectify, rectify_pair, row_matching_problem
@@ -215,23 +215,35 @@ def run_fuse(args, progress, say, json_text, read_image, write_outputs, check_ou
             lefts.append(ra)
             rights.append(rb)
     srig = RectifiedRig.from_calibration(rig, rect)
+    width = lefts[0].shape[1]
     if args.depth_range is not None:
-        d_min, d_num = disparity_search_from_depths(srig, *args.depth_range)
+        try:
+            d_min, d_num = disparity_search_from_depths(srig, *args.depth_range)
+        except RetinalibError as exc:
+            raise RetinalibError(f"--depth-range: {exc}") from None
+        if d_min + d_num >= width:
+            raise RetinalibError(f"--depth-range {args.depth_range[0]:g} {args.depth_range[1]:g}: asks for disparities "
+                                 f"{d_min}..{d_min + d_num} px, beyond the {width} px wide images; the nearest depth "
+                                 f"these images can match is about {srig.focal_px * srig.baseline / width:.4g} "
+                                 f"({srig.unit})")
     else:
         d_min, d_num = disparity_search_from_pair(lefts[0], rights[0])
     settings = StereoOptions.improved(min_disparity=d_min, max_disparity=d_num)
     with progress.stage(f"stereo, tracking and fusion of {len(frames)} frames "
                         f"(disparities {d_min}..{d_min + d_num})"):
         result = fuse_sequence(lefts, rights, srig, settings, poses=poses, rig_where=f"--calibration {args.calibration}")
-        mesh = reference_mesh(result, lefts[0].shape)
-    # texture from frame 0's own left image: project the (left-camera) vertices through its lens
-    mesh.active_texture_coordinates = texture_coordinates(mesh.points, 0.0, (0.0, 0.0), rig.image_size,
-                                                          rig.k_left, rig.dist_left)
-    unit = srig.length_unit
+        try:
+            mesh = reference_mesh(result, lefts[0].shape)
+        except RetinalibError as exc:  # frame 0's depth has no surface: say why the pair gave none
+            reasons = "; ".join(result.warnings[:2]) or "its pair gives no smooth surface"
+            raise RetinalibError(f"frame 0: {exc} ({reasons})") from None
+    unit = srig.unit
     pose_rows = []
     for k in range(len(frames)):
         cov, step_cov = result.pose_covariances[k], result.step_covariances[k]
-        pose_rows.append({"frame": k, "image": frames[k][0].name, **result.poses[k].as_dict(),
+        pose = result.poses[k]  # None where the motion could not be estimated (the frame was left out)
+        pose_rows.append({"frame": k, "image": frames[k][0].name,
+                          **(pose.as_dict() if pose is not None else {"rotation": None, "translation": None}),
                           "covariance": None if cov is None else cov.tolist(),
                           "step_covariance": None if step_cov is None else step_cov.tolist(),
                           "tracking": result.log[k].get("pose"), "warnings": result.log[k]["warnings"]})
@@ -246,7 +258,7 @@ def run_fuse(args, progress, say, json_text, read_image, write_outputs, check_ou
                "disparity_search_px": [d_min, d_min + d_num - 1],
                "reliable": result.reliable, "warnings": result.warnings}
     header = ["frame", "pose", "tracked_from", "fused_into_model", "vertices", "fused", "occluded", "gated", "added",
-              "depth_density", "innovation_scatter", "sigma_scale", "residual_grey", "texture_grey", "flow_px",
+              "depth_density", "innovation_scatter", "innovation_offset", "sigma_scale", "residual_grey", "noise_grey", "texture_grey", "flow_px",
               "correction_px", "sparse_inliers", "time_s"]
     csv = format_rows(header, [tuple("" if r.get(h) is None else r.get(h, "") for h in header) for r in result.log],
                       significant_digits=4)

@@ -31,6 +31,11 @@ from retinalib.errors import InputError
 CAMERA_AXES = "OpenCV camera axes: x right, y down, z forward"
 
 
+def length_unit_name(unit: str | None) -> str:
+    """The name outputs give a length unit: the unit itself, or "the rig's translation unit" when none is known."""
+    return unit or "the rig's translation unit"
+
+
 def left_camera(k: int) -> str:
     """Name of the (unrectified) left camera's frame of sequence frame ``k``."""
     return f"left camera of frame {int(k)}"

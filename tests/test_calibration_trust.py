@@ -22,7 +22,8 @@ from scipy import stats
 
 from retinalib.cli import main
 from retinalib.errors import InputError
-from retinalib.stereo.calibration import (SET_CAMERA_P_MIN, VIEW_CAMERA_CHI2_MAX, RigCalibration, _rotation_deg,
+from retinalib.geometry import rotation_angle_deg
+from retinalib.stereo.calibration import (SET_CAMERA_P_MIN, VIEW_CAMERA_CHI2_MAX, RigCalibration,
                                           _stereo_rectify, calibrate_rig, one_camera_chi2, rig_geometry_problem,
                                           rig_geometry_warnings, rig_warnings, row_matching_problem, view_warnings)
 from retinalib.synthetic.chessboard import (DEFAULT_MANIFEST, ChessboardRigConfig, chessboard_rig_truth,
@@ -67,7 +68,7 @@ def _verged(toe_deg: float, roll_deg: float, symmetric: bool, **kw) -> RigCalibr
 
 def _rectifying_deg(rig) -> tuple[float, float]:
     r1, r2 = _stereo_rectify(rig)[:2]
-    return _rotation_deg(r1), _rotation_deg(r2)
+    return rotation_angle_deg(r1), rotation_angle_deg(r2)
 
 
 @pytest.fixture(scope="module")

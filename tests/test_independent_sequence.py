@@ -7,11 +7,11 @@ before a tilted background, a y-up world, the rig moving about a tilted axis wit
 exact depth. Everything goes through the command line as a user would run it, and the model is
 judged in the frame its files name (frame 0's left camera) against the exact surfaces.
 
-Measured at 480 x 360 px, 10 frames, 1 grey level of noise: see the closing table of issue #22
-(``docs/design.md`` repeats it). The distances are those of the model's vertices to the exact
-surface; the issue's bounds are for the surface at about 1 m (the blob, 0.7-1.0 m away), the
-background (1.5-2.2 m) is held to them scaled by (Z / 1 m)^2 (eq. 6). "Within 2 sigma" compares
-each vertex's depth error along frame 0's line of sight with its stated sigma.
+At 480 x 360 px, 10 frames (8 at 7 deg), 1 grey level of noise. The distances are those of the
+model's vertices to the exact surface; the issue's bounds are for the surface at about 1 m (the
+blob, 0.7-1.0 m away), the background (1.5-2.2 m) is held to them scaled by (Z / 1 m)^2, as a
+stereo depth error grows (eq. 6). "Within 2 sigma" compares each vertex's depth error along frame
+0's line of sight with its stated sigma. Run with ``-s`` to print the measured figures.
 """
 
 from __future__ import annotations
@@ -89,9 +89,15 @@ def _model(seq, out):
         r = np.array(poses["frames"][k]["rotation"])
         errors.append(float(np.degrees(np.arccos(np.clip((np.trace(r @ r_true.T) - 1) / 2, -1, 1)))))
     mesh = read_ply(out / "model_mesh.ply")
-    sc = seq.scene_in_camera0()
+    sc = seq.scene_in_camera0()  # the figures printed below are the ones the closing note quotes
     to_plane = np.abs(pts @ sc["plane_normal"] - sc["plane_offset"])
     on_blob = (dist < to_plane) & ~np.isclose(dist, to_plane, rtol=1e-9, atol=0.0)  # nearer the blob than the plane
+    figures = {"vertices": len(pts), "blob median": float(np.median(dist[on_blob])),
+               "blob p95": float(np.percentile(dist[on_blob], 95)), "background median": float(np.median(dist[~on_blob])),
+               "background p95": float(np.percentile(dist[~on_blob], 95)),
+               "within 2 sigma": float(np.mean(np.abs(los) <= 2 * sigma)), "max rotation error deg": max(errors),
+               "exit": "reliable" if poses["reliable"] else "flagged"}
+    print(f"\n{out}: " + ", ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in figures.items()))
     return {"ply": ply, "mesh": mesh, "poses": poses, "rotation_errors_deg": errors,
             "within_2_sigma": float(np.mean(np.abs(los) <= 2 * sigma)), "n_vertices": len(pts),
             "median": float(np.median(dist[on_blob])), "p95": float(np.percentile(dist[on_blob], 95)),
@@ -163,8 +169,9 @@ def test_tracked_poses_are_within_a_tenth_of_a_degree_and_their_covariance_cover
         # the stated covariance: a left perturbation at frame k's camera, X_k -> exp([dw]x) X_k + dt
         e = np.concatenate([Rotation.from_matrix(r @ r_true.T).as_rotvec(), t - (r @ r_true.T) @ t_true])
         d2.append(float(e @ np.linalg.solve(np.array(frames[k]["covariance"]), e)))
-    # measured: d^2 3.1-6.8 over the 9 chained poses (chi^2 with 6 dof: median 5.3, 99 % below 16.8)
-    assert max(d2) <= 16.8, d2
+    # measured: d^2 3.1-6.8 over the 9 chained poses (chi^2 with 6 dof: median 5.3, 99 % below 16.8); not so
+    # wide that it says nothing either
+    assert max(d2) <= 16.8 and np.median(d2) >= 1.0, d2
 
 
 def test_seven_degrees_per_frame_is_tracked_within_a_degree_or_flagged(tmp_path_factory):
@@ -177,11 +184,12 @@ def test_seven_degrees_per_frame_is_tracked_within_a_degree_or_flagged(tmp_path_
     assert code == 0, "tracked and reliable at 7 deg per frame (measured), not merely flagged"
 
 
-def test_the_same_sequence_in_metres_gives_the_same_model_up_to_scale(known_mm, tmp_path_factory):
+def test_the_same_sequence_in_metres_gives_the_same_model_up_to_scale(tracked_mm, tmp_path_factory):
+    """Tracked, so that the tracker's tolerances are tested for the unit too."""
     seq_m, folder = _render(tmp_path_factory, "slow_m", step_deg=3.0, unit="m")
     out = folder.parent / "fused"
-    code = _fuse(seq_m, folder, out, "--poses", str(folder / "poses.json"))
-    _, mm = known_mm
+    code = _fuse(seq_m, folder, out)
+    _, mm = tracked_mm
     m = _model(seq_m, out)
     assert code == 0 and m["ply"].comment("length_unit") == "m"
     assert abs(m["n_vertices"] / mm["n_vertices"] - 1) <= 0.02

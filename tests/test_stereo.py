@@ -338,8 +338,9 @@ def test_cli_calibrate_rig_then_rectified_stereo_with_ply(tmp_path, capsys):
     named_right = [p.with_name(p.name.replace("left", "right")) for p in named_left]
     as_named = tmp_path / "as_named.json"
     assert main(["calibrate-rig", "--left", *map(str, named_left), "--right", *map(str, named_right), "--out",
-                 str(as_named), "--json"]) == 0
-    assert json.loads(capsys.readouterr().out)["rms_stereo_px"] < 0.5
+                 str(as_named), "--json"]) == 3  # written, but flagged: stereo and fuse would refuse this rig
+    calibrated = json.loads(capsys.readouterr().out)
+    assert calibrated["rms_stereo_px"] < 0.5 and any("swap the left and right" in w for w in calibrated["warnings"])
     out, ply = tmp_path / "d.pfm", tmp_path / "c.ply"
     assert main(["stereo", str(named_left[0]), str(named_right[0]), "--calibration", str(as_named),
                  "--max-disparity", "64", "--out", str(out)]) == 2

@@ -93,7 +93,7 @@ def test_the_rectified_fundus_pair_stays_reliable(fundus, capsys):
                         "faithful", "--min-disparity", "360", "--max-disparity", "38")
     report = json.loads(capsys.readouterr().out)
     assert code == 0 and report["reliable"] and out.exists()
-    assert all("rectification, sign and search range were not checked" in w for w in report["warnings"])
+    assert report["warnings"] == []  # the sparse checks ran (SIFT finds 761 matches in the rectified pair)
 
 
 @pytest.fixture(scope="module")
@@ -184,3 +184,77 @@ def test_a_frame_that_cannot_be_tracked_is_flagged_and_left_out(house, tmp_path,
     assert np.allclose(poses["frames"][3]["rotation"], np.eye(3), atol=1e-3)  # frame 3 is frame 0's view
     assert np.linalg.norm(poses["frames"][3]["translation"]) < 1.0  # mm
     assert poses["frames"][2]["warnings"] and not poses["frames"][3]["warnings"]
+
+
+def test_disparities_at_zero_are_the_far_background_not_a_short_search(tmp_path, capsys):
+    """Half the pair at infinity (disparity 0) and half at 20 px: a right map, searched from 0, is not flagged."""
+    rng = np.random.default_rng(3)
+    texture = cv2.GaussianBlur(rng.uniform(0, 255, (120, 200)).astype(np.float32), (0, 0), 1.2)
+    texture = np.clip((texture - texture.mean()) * 4 + 128, 0, 255).astype(np.uint8)
+    left, right = texture.copy(), texture.copy()
+    right[:, :100 - 20] = texture[:, 20:100]  # the left half moves 20 px; the right half stays (infinity)
+    for name, img in (("l.png", left), ("r.png", right)):
+        cv2.imwrite(str(tmp_path / name), img)
+    code, out = _stereo(tmp_path, "l.png", "r.png", "--max-disparity", "32")
+    report = json.loads(capsys.readouterr().out)
+    assert code == 0 and report["reliable"], report["warnings"]
+    d = checks.check_range_ends(np.where(np.arange(200) < 100, 20.0, 0.0)[None, :].repeat(50, 0), 0, 32)
+    assert d is None
+    assert checks.check_range_ends(np.full((10, 10), 4.0), 4, 32).message.count("lower end") == 1
+
+
+def test_a_faint_texture_aligned_to_its_noise_is_not_flagged():
+    from retinalib.sequence.motion import MotionEstimate
+
+    faint = MotionEstimate(np.eye(3), np.zeros(3), np.eye(6), 2.2, 5000, 20, noise_sigma=1.5, texture_sigma=3.9,
+                           flow_px=8.0, correction_px=0.05)  # residual 2.2 = sqrt(2) x the noise: aligned
+    assert checks.check_tracking(faint, None, 2) == []
+    lost = MotionEstimate(np.eye(3), np.zeros(3), np.eye(6), 9.0, 5000, 20, noise_sigma=1.5, texture_sigma=3.9,
+                          flow_px=8.0, correction_px=0.05)
+    assert [f.check for f in checks.check_tracking(lost, None, 2)] == ["tracking residual"]
+
+
+def test_fuse_refuses_a_depth_range_no_image_has(house, tmp_path, capsys):
+    out = tmp_path / "fused"
+    code = main(["fuse", str(house), "--calibration", str(house / "rig.json"), "--depth-range", "1e-320", "1e-310",
+                 "--out", str(out), "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1 and "depth range" in err, err
+    assert not out.exists()
+
+
+def test_a_swapped_frame_in_the_middle_is_left_out(house, tmp_path, capsys):
+    """Frame 1's images exchanged: that frame is refused as a pair and left out; the others are fused."""
+    seq = tmp_path / "seq"
+    shutil.copytree(house, seq)
+    a, b = seq / "01_left.png", seq / "01_right.png"
+    a.rename(seq / "tmp.png")
+    b.rename(a)
+    (seq / "tmp.png").rename(b)
+    out = tmp_path / "fused"
+    code = main(["fuse", str(seq), "--calibration", str(seq / "rig.json"), "--depth-range", "800", "1800", "--out",
+                 str(out), "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 3 and "frame 1" in err and "swapped or mirrored" in err, err
+    rows = (out / "frames.csv").read_text().splitlines()
+    header = rows[0].split(",")
+    fused = [dict(zip(header, r.split(","), strict=True))["fused_into_model"] for r in rows[1:]]
+    assert fused == ["", "False", "True"]
+    poses = json.loads((out / "poses.json").read_text())
+    assert poses["frames"][1]["rotation"] is None and poses["frames"][2]["rotation"] is not None
+
+
+def test_given_poses_must_name_their_frames():
+    from retinalib.errors import InputError
+    from retinalib.geometry import Pose, left_camera, rectified_left_camera
+    from retinalib.sequence.pipeline import _relative_poses
+    from retinalib.stereo.depth import RectifiedRig
+
+    rig = RectifiedRig(800.0, (319.5, 239.5), 230.0, length_unit="mm")
+    good = [Pose(np.eye(3), [0.0, 0.0, float(k)], "world", left_camera(k), "mm") for k in range(3)]
+    assert len(_relative_poses(good, rig)) == 3
+    wrong_frame = good[:2] + [Pose(np.eye(3), [0.0, 0.0, 2.0], "world", rectified_left_camera(2), "mm")]
+    with pytest.raises(InputError, match="rectified left camera of frame 2"):
+        _relative_poses(wrong_frame, rig)
+    with pytest.raises(InputError, match="in m, the rig in mm"):
+        _relative_poses([Pose(np.eye(3), np.zeros(3), "world", left_camera(k), "m") for k in range(3)], rig)

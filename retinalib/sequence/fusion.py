@@ -6,9 +6,12 @@ camera, in the rig's length unit), each with a depth variance along its current 
 deviation, each vertex is predicted into frame k, its pixel's measured depth is the
 observation, and the scalar Kalman update of eq. 12-14 moves it along the ray of camera k:
 
-    P_k = P + J Sigma_pose J^T                 (prediction; J = dZ_k / d(w, t))
-    K = P_k / (P_k + sigma_z^2)                (gain, eq. 13)
-    Z_k+ = Z_k + K (z - Z_k),   P+ = (1 - K) P_k   (update, eq. 12 and 14)
+    R = sigma_z^2 + J Sigma_pose J^T           (the measurement's variance, with the pose's; J = dZ_k / d(w, t))
+    K = P / (P + R)                            (gain, eq. 13)
+    Z_k+ = Z_k + K (z - Z_k),   P+ = (1 - K) P     (update, eq. 12 and 14)
+
+The pose's uncertainty belongs to the measurement, not the prediction: the vertex is moved into
+frame k and back with the same pose, so a pose error displaces only what frame k measured.
 
 Observations more than ``gate`` standard deviations from the prediction (occlusions, a
 mismatch) are rejected. Where the new frame sees surface that no vertex covers (the object
@@ -21,8 +24,8 @@ px median disparity error against 0.018 px with one grey level of noise, and the
 one point in adjacent frames correlate by 0.6, falling to 0.2 eight frames apart), so fusing
 n frames does not divide the error by sqrt(n). Each measurement's variance is therefore split:
 a share :data:`CORRELATED_SHARE` is taken as common to all frames (``bias_sigma``, carried as
-the gain-weighted mean of the fused measurements' and never reduced), the rest is fused by the
-Kalman filter (``variance``). The stated ``sigma`` is both.
+the gain-weighted mean of the fused measurements': it is not averaged away, whatever the number
+of frames), the rest is fused by the Kalman filter (``variance``). The stated ``sigma`` is both.
 """
 
 from __future__ import annotations
@@ -48,8 +51,9 @@ class FusedModel:
     """Fused vertices with their uncertainty along the line of sight (lengths in the rig's unit).
 
     ``points`` (n, 3) in the reference frame; ``variance`` (n,) the Kalman-fused random part of
-    each depth's variance; ``bias_sigma`` (n,) the part common to all frames (never reduced by
-    fusion); ``n_measurements`` fused per vertex; ``n_rejected`` consecutive gated measurements.
+    each depth's variance (matching and pose); ``bias_sigma`` (n,) the part common to all frames
+    (a weighted mean, not averaged away by fusion); ``n_measurements`` fused per vertex;
+    ``n_rejected`` consecutive gated measurements.
     """
 
     points: np.ndarray
@@ -176,25 +180,29 @@ def fuse_frame(model: FusedModel, rotation, translation, depth, sigma, focal_px:
     xk, z_meas, s_meas = measure_points(model.points, rot, t, depth, sigma, focal_px, principal_px, max_spread)
     zk = xk[:, 2]
     r_meas, b_meas = _split(s_meas, correlated_share)
-    p_pred = model.variance.copy()
+    p_prior = model.variance
+    # the pose's error is the measurement's: the vertex is moved into frame k and back with the same pose, so
+    # only the measurement, seen from the reference frame, carries it (q: its variance along frame k's ray)
+    q_pose = np.zeros_like(p_prior)
     if pose_covariance is not None:
         e3 = np.array([0.0, 0.0, 1.0])
         jac = np.concatenate([np.cross(xk, e3), np.broadcast_to(e3, xk.shape)], axis=1)  # dZ_k / d(dw, dt)
-        p_pred = p_pred + np.einsum("ni,ij,nj->n", jac, np.asarray(pose_covariance, float), jac)
+        q_pose = np.einsum("ni,ij,nj->n", jac, np.asarray(pose_covariance, float), jac)
+    r_total = r_meas + q_pose
     seen = np.isfinite(z_meas) & (zk > 0)
     nu = z_meas - zk
     # the gate also allows for the common parts of model and measurement differing (another view of the bias)
-    spread = np.sqrt(p_pred + r_meas + (b_meas - model.bias_sigma) ** 2)
+    spread = np.sqrt(p_prior + r_total + (b_meas - model.bias_sigma) ** 2)
     with np.errstate(invalid="ignore"):
         z_scores = np.where(seen, nu / spread, np.nan)
     ok = seen & (np.abs(nu) <= gate * spread)
     gated = seen & ~ok
     rejected = np.where(gated, model.n_rejected + 1, np.where(ok, 0, model.n_rejected))
     reset = gated & (rejected >= reset_after) if reset_after > 0 else np.zeros_like(gated)
-    gain = np.where(ok, p_pred / (p_pred + r_meas), np.where(reset, 1.0, 0.0))
+    gain = np.where(ok, p_prior / (p_prior + r_total), np.where(reset, 1.0, 0.0))
     z_new = zk + gain * np.where(ok | reset, nu, 0.0)
     points = (xk * (z_new / zk)[:, None] - t) @ rot
-    variance = np.where(ok, (1.0 - gain) * p_pred, np.where(reset, r_meas, model.variance))
+    variance = np.where(ok, (1.0 - gain) * p_prior, np.where(reset, r_total, model.variance))
     bias = np.where(ok | reset, (1.0 - gain) * model.bias_sigma + gain * np.nan_to_num(b_meas), model.bias_sigma)
     flags = np.where(ok, "fused", np.where(reset, "reset", np.where(
         seen, np.where(nu < 0, "occluded", "gated"), "unseen")))

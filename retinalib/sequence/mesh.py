@@ -40,7 +40,8 @@ def texture_coordinates(points, focal_px: float, principal_px, image_size, camer
     """Return (u, v) in [0, 1] of camera-frame points (n, 3) in a view of ``image_size`` (W, H), OpenGL's v up.
 
     The view is the pinhole ``focal_px``, ``principal_px``, or, with ``camera_matrix`` (and
-    OpenCV ``dist_coeffs``), that camera with its lens distortion (a real, unrectified image).
+    OpenCV ``dist_coeffs``; ``focal_px`` and ``principal_px`` are then not used), that camera with
+    its lens distortion (a real, unrectified image).
     """
     pts = np.asarray(points, float)
     w, h = image_size

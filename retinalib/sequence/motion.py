@@ -35,7 +35,7 @@ import numpy as np
 from retinalib import validation as check
 from retinalib.errors import InputError
 from retinalib.geometry import rotation_angle_deg, rotation_from_vector, rotation_vector
-from retinalib.stereo.reliability import feature_image, image_noise_sigma, sift
+from retinalib.stereo.features import feature_image, image_noise_sigma, sift
 
 __all__ = ["MIN_PIXELS", "MotionEstimate", "SparseMotion", "estimate_motion", "rotation_angle_deg",
            "rotation_from_vector", "sparse_motion"]

@@ -40,69 +40,18 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from retinalib.errors import InputError
-from retinalib.geometry import Pose, is_rotation, left_camera, rebased_covariance, rectified_left_camera
+from retinalib.geometry import (Pose, is_rotation, left_camera, length_unit_name, rebased_covariance,
+                                rectified_left_camera)
 from retinalib.reliability import Finding, Verdict
 from retinalib.sequence.fusion import FusedModel, back_project, extend_model, fuse_frame, init_model
 from retinalib.sequence.motion import estimate_motion, sparse_motion
 from retinalib.stereo import reliability as checks
-from retinalib.stereo.matching import compute_disparity
+from retinalib.stereo.depth import RectifiedRig
+from retinalib.stereo.matching import compute_disparity, to_grey
 from retinalib.stereo.options import StereoOptions
 
-
-@dataclass(frozen=True)
-class RectifiedRig:
-    """A rectified pair's geometry and how it sits in the real rig.
-
-    ``focal_px``, ``principal_px``: the rectified cameras' intrinsics; ``baseline`` in
-    ``length_unit``; ``rectifying_rotation``: OpenCV's ``R1``, ``X_rectified = R1 X_left`` (the
-    identity for a rig that is rectified already); ``calibration`` / ``rectification``: the
-    :class:`~retinalib.stereo.calibration.RigCalibration` and its
-    :class:`~retinalib.stereo.calibration.Rectification`, when known (for the rig's systematic
-    error, eq. 7, and to texture meshes with the original images).
-    """
-
-    focal_px: float
-    principal_px: tuple[float, float]
-    baseline: float
-    rectifying_rotation: np.ndarray = field(default_factory=lambda: np.eye(3))
-    length_unit: str = "mm"
-    calibration: object = None
-    rectification: object = None
-
-    def __post_init__(self):
-        if not (np.isfinite(self.focal_px) and self.focal_px > 0 and np.isfinite(self.baseline) and self.baseline > 0):
-            raise InputError(f"a rectified rig needs a focal length and baseline > 0, got {self.focal_px}, "
-                             f"{self.baseline}")
-        if not is_rotation(self.rectifying_rotation):
-            raise InputError("rectifying_rotation must be a rotation matrix")
-
-    @classmethod
-    def from_calibration(cls, rig, rect) -> "RectifiedRig":
-        """The rectified geometry of a calibrated rig (``rect = rectify(rig)``)."""
-        return cls(rect.focal_px, (float(rect.p_left[0, 2]), float(rect.p_left[1, 2])), rect.baseline,
-                   np.asarray(rect.r_left, float), rig.length_unit or "the rig's translation unit", rig, rect)
-
-    def depth_from_disparity(self, disparity_px, sigma_px) -> tuple[np.ndarray, np.ndarray]:
-        """Depth Z = f b / d (eq. 4) and its matching standard deviation Z sigma_d / d (eq. 6); inf / NaN where none."""
-        d = np.asarray(disparity_px, float)
-        ok = np.isfinite(d) & (d > 0)
-        z = np.where(ok, self.focal_px * self.baseline / np.where(ok, d, 1.0), np.inf)
-        s = np.where(ok & np.isfinite(sigma_px), z * np.asarray(sigma_px, float) / np.where(ok, d, 1.0), np.nan)
-        return z, s
-
-    def to_left_camera(self, points) -> np.ndarray:
-        """Points (..., 3) of a rectified left camera in that frame's own left camera: ``R1^T X``."""
-        return np.asarray(points, float) @ self.rectifying_rotation
-
-    def pose_to_cameras(self, pose: Pose, source: int, target: int) -> Pose:
-        """A pose between rectified left cameras, re-expressed between the left cameras themselves."""
-        back = self.rectifying_rotation.T
-        return pose.rebased(back, back, left_camera(source), left_camera(target))
-
-    def pose_to_rectified(self, pose: Pose, source: int, target: int) -> Pose:
-        """A pose between left cameras, re-expressed between their rectified cameras."""
-        r1 = self.rectifying_rotation
-        return pose.rebased(r1, r1, rectified_left_camera(source), rectified_left_camera(target))
+__all__ = ["RectifiedRig", "SequenceResult", "disparity_search_from_depths", "disparity_search_from_pair",
+           "fuse_sequence", "reference_mesh", "stereo_depth"]
 
 
 @dataclass
@@ -149,6 +98,10 @@ class SequenceResult(Verdict):
 
 
 
+#: Largest disparity (px) a depth range may ask for (wider than any image the matcher takes).
+MAX_SEARCH_PX = 1e5
+
+
 def disparity_search_from_depths(rig: RectifiedRig, near: float, far: float, multiple: int = 16) -> tuple[int, int]:
     """Return (min_disparity, num_disparities) covering depths ``near``..``far`` (the rig's unit), eq. 4.
 
@@ -157,8 +110,14 @@ def disparity_search_from_depths(rig: RectifiedRig, near: float, far: float, mul
     """
     if not (np.isfinite(near) and np.isfinite(far) and 0 < near < far):
         raise InputError(f"depth range must be 0 < NEAR < FAR, got {near:g} {far:g}")
-    d_min = int(np.floor(rig.focal_px * rig.baseline / far))
-    num = int(np.ceil((rig.focal_px * rig.baseline / near - d_min) / multiple)) * multiple
+    with np.errstate(over="ignore", divide="ignore"):
+        lo, hi = rig.focal_px * rig.baseline / far, rig.focal_px * rig.baseline / near
+    if not (np.isfinite(hi) and hi <= MAX_SEARCH_PX):
+        raise InputError(f"depth range {near:g} {far:g}: the nearest depth's disparity f b / NEAR = {hi:.3g} px is not "
+                         f"a disparity any image has (the depths are in the rig's unit, "
+                         f"{length_unit_name(rig.length_unit)}; baseline {rig.baseline:.4g})")
+    d_min = int(np.floor(lo))
+    num = int(np.ceil((hi - d_min) / multiple)) * multiple
     return d_min, max(num, multiple)
 
 
@@ -194,6 +153,8 @@ def stereo_depth(left, right, rig: RectifiedRig, settings: StereoOptions):
     return z, s, d
 
 
+#: Largest translation a given pose may hold, in any unit (the rig's range: 1e9 mm is 1000 km).
+MAX_TRANSLATION = 1e9
 #: Fewest pixels of frame 0 with a depth (a sequence whose first pair barely matches has nothing to fuse).
 MIN_DEPTH_DENSITY = 0.01
 
@@ -208,12 +169,10 @@ def checked_pose(pose, k: int):
         r = t = None
     if r is None or r.shape != (3, 3) or t.shape != (3,) or not is_rotation(r) or not np.isfinite(t).all():
         raise InputError(f"frame {k}: rotation must be a 3 x 3 rotation matrix and translation 3 finite numbers")
+    if np.abs(t).max() > MAX_TRANSLATION:
+        raise InputError(f"frame {k}: translation {np.abs(t).max():.3g} is beyond any scene (at most "
+                         f"{MAX_TRANSLATION:g} in any unit)")
     return r, t
-
-
-def _grey(image):
-    img = np.asarray(image, np.float32)
-    return img.mean(axis=2) if img.ndim == 3 else img
 
 
 def _step_adjoint(step: Pose) -> np.ndarray:
@@ -259,20 +218,52 @@ def _chain(random, common, step: Pose, motion):
     return ad @ random @ ad.T + (1.0 - STEP_COMMON_SHARE) * cov, ad @ common + factor
 
 
-def _scatter(z_scores) -> float:
+def _scatter(z_scores, flags) -> float:
     """The measurements' scatter about the model in units of their stated sigma: median |z| / 0.6745 (1 expected).
 
-    NaN with fewer than 100 measurements. The innovations see only the errors that differ
-    between the model and the frame (not the part common to both), so this can only show a
-    stated sigma too small, never one too large.
+    Over the measurements that were fused or gated (not those hidden behind nearer surface) and
+    within twice the gate (6 sigma: gross outliers say nothing about the sigma); NaN with fewer
+    than 100. The innovations see only the errors that differ between the model and the frame
+    (not the part common to both), so this can show a stated sigma too small, not one too large.
     """
-    z = np.abs(np.asarray(z_scores, float))
-    z = z[np.isfinite(z)]
+    z = np.abs(np.asarray(z_scores, float))[(flags == "fused") | (flags == "gated")]
+    z = z[np.isfinite(z) & (z <= 6.0)]
     return float(np.median(z) / 0.6745) if z.size >= 100 else float("nan")
 
 
+def _systematic_offset(z_scores, flags, points, pose: Pose, rig: RectifiedRig, image_shape) -> float:
+    """The smooth part of a frame's innovations: a plane ``a + b u + c v`` fitted to the z-scores over the image.
+
+    A wrong pose displaces the model smoothly (an offset or a tilt of its depths), matching errors
+    do not: the largest |plane| at the image's corners, in stated sigmas (about 0 for a right
+    pose; NaN with fewer than 100 measurements). Uses the fused and gated measurements within 6 sigma.
+    """
+    z = np.asarray(z_scores, float)
+    use = ((flags == "fused") | (flags == "gated")) & np.isfinite(z) & (np.abs(z) <= 6.0)
+    if use.sum() < 100:
+        return float("nan")
+    xk = pose.apply(np.asarray(points, float)[use])
+    h, w = image_shape[:2]
+    u = (rig.focal_px * xk[:, 0] / xk[:, 2] + rig.principal_px[0]) / w - 0.5
+    v = (rig.focal_px * xk[:, 1] / xk[:, 2] + rig.principal_px[1]) / h - 0.5
+    coef = np.linalg.lstsq(np.stack([np.ones_like(u), u, v], axis=1), z[use], rcond=None)[0]
+    corners = np.array([[1.0, su, sv] for su in (-0.5, 0.5) for sv in (-0.5, 0.5)]) @ coef
+    return float(np.max(np.abs(corners)))
+
+
 def _relative_poses(poses, rig: RectifiedRig) -> list[Pose]:
-    """Given poses (world -> left camera of each frame) as poses from frame 0's rectified left camera."""
+    """Given poses (world -> left camera of each frame) as poses from frame 0's rectified left camera.
+
+    A :class:`~retinalib.geometry.Pose` must say it: target ``left camera of frame k``, one
+    source for all, and the rig's unit when both name one.
+    """
+    typed = [p for p in poses if isinstance(p, Pose)]
+    for k, p in enumerate(poses):
+        if isinstance(p, Pose) and (p.target != left_camera(k) or p.source != typed[0].source):
+            raise InputError(f"frame {k}: a given pose must map one world frame into {left_camera(k)!r}, got "
+                             f"{p.source!r} -> {p.target!r}")
+        if isinstance(p, Pose) and None not in (p.length_unit, rig.length_unit) and p.length_unit != rig.length_unit:
+            raise InputError(f"frame {k}: the pose is in {p.length_unit}, the rig in {rig.length_unit}")
     raw = [checked_pose(p, k) for k, p in enumerate(poses)]
     unit = rig.length_unit
     world = [Pose(r, t, "world (of the given poses)", left_camera(k), unit) for k, (r, t) in enumerate(raw)]
@@ -290,8 +281,13 @@ def _track(prev_image, prev_depth, prev_sigma, image, rig: RectifiedRig, previou
                               depth_sigma=prev_sigma)
     except InputError as exc:
         raise InputError(f"frame {j} -> {k}: {exc}") from None
-    step = Pose(est.rotation, est.translation, rectified_left_camera(j), rectified_left_camera(k), rig.length_unit)
-    return step, est, sparse, checks.check_tracking(est, sparse, k)
+    found = checks.check_tracking(est, sparse, k)
+    disagree = sparse is not None and any(f.check == "tracking agreement" for f in found)
+    # when the two disagree the frame is left out; its pose is reported from the features, which a change of
+    # exposure or a moving part of the scene misleads less than the image gradients
+    r, t = (sparse.rotation, sparse.translation) if disagree else (est.rotation, est.translation)
+    step = Pose(r, t, rectified_left_camera(j), rectified_left_camera(k), rig.length_unit)
+    return step, est, sparse, found
 
 
 def fuse_sequence(lefts, rights, rig: RectifiedRig, settings: StereoOptions, poses=None, step_px: int = 2,
@@ -329,19 +325,18 @@ def fuse_sequence(lefts, rights, rig: RectifiedRig, settings: StereoOptions, pos
         findings = [Finding("rig", w) for w in rig_geometry_warnings(rig.calibration, rig_where)]
 
     def pair(k):
-        found = []
-        if check_pairs:
-            from retinalib.stereo.pair import pair_findings_after, pair_findings_before
+        """Frame k's depth and sigma (rectified left camera) and the findings of its pair."""
+        from retinalib.stereo.pair import match_pair, pair_findings_before
 
-            where = f"frame {k}"
-            found = pair_findings_before(lefts[k], rights[k], settings, True, where)
+        remedy = "--depth-range"
         if depths is not None:
-            z, s = depths[k]
-        else:
-            z, s, d = stereo_depth(lefts[k], rights[k], rig, settings)
-            if check_pairs:
-                found += pair_findings_after(lefts[k], d, settings, where)
-        return z, s, found
+            found = (pair_findings_before(lefts[k], rights[k], settings, True, f"frame {k}", remedy) if check_pairs
+                     else [])
+            return *depths[k], found
+        if not check_pairs:
+            return *stereo_depth(lefts[k], rights[k], rig, settings)[:2], []
+        matched = match_pair(lefts[k], rights[k], settings, where=f"frame {k}", calibrated=True, remedy=remedy)
+        return *rig.depth_from_disparity(matched.disparity, matched.sigma_px), matched.findings
 
     t0 = time.perf_counter()
     z, s, found = pair(0)
@@ -367,60 +362,84 @@ def fuse_sequence(lefts, rights, rig: RectifiedRig, settings: StereoOptions, pos
     scale, scales = 1.0, []  # the factor on every stated matching sigma, from the frames' own consistency
     for k in range(1, n):
         t0 = time.perf_counter()
-        z, s, found = pair(k)
+        row, pose, cov, step_cov, fused, found = {"frame": k}, None, None, None, None, []
+        try:
+            z, s, found = pair(k)
+        except InputError as exc:  # this pair cannot be matched as (left, right): the frame is left out
+            z = s = None
+            found = [Finding("pair", str(exc))]
         t_stereo = time.perf_counter() - t0
-        density = float(np.mean(np.isfinite(s)))
-        if density < 0.25 * density0:
-            raise InputError(f"frame {k}: depth for only {density:.1%} of the image against {density0:.1%} in frame 0: "
-                             "its pair does not match (a right image of another scene, no texture)")
-        row = {"frame": k}
-        cov = step_cov = None
-        if given is None:
-            track, est, sparse, tracked = _track(_grey(lefts[anchor]), z_anchor, s_anchor, _grey(lefts[k]), rig,
-                                                 step, anchor, k)
-            found += tracked
-            chain_k = _chain(chained, common, track, est)
-            pose, cov = pose_anchor.then(track), chain_k[0] + chain_k[1] @ chain_k[1].T
-            step_cov = _step_covariance(est)
-            row.update({"pose": "sparse + direct" if sparse is not None else "direct", "tracked_from": anchor,
-                        "residual_grey": est.residual_sigma, "noise_grey": est.noise_sigma,
-                        "texture_grey": est.texture_sigma, "flow_px": est.flow_px, "correction_px": est.correction_px,
-                        "sparse_inliers": 0 if sparse is None else sparse.n_inliers})
-        else:
+        density = float(np.mean(np.isfinite(s))) if s is not None else 0.0
+        if s is not None and density < 0.25 * density0:
+            found.append(Finding("depth density", f"frame {k}: depth for only {density:.1%} of the image against "
+                                                  f"{density0:.1%} in frame 0: its pair does not match (a right image "
+                                                  "of another scene, no texture)"))
+            z = s = None
+        if z is not None and given is None:
+            try:
+                track, est, sparse, tracked = _track(to_grey(lefts[anchor]), z_anchor, s_anchor, to_grey(lefts[k]), rig,
+                                                     step, anchor, k)
+            except InputError as exc:
+                found.append(Finding("tracking failure", str(exc)))
+            else:
+                found += tracked
+                chain_k = _chain(chained, common, track, est)
+                pose, cov = pose_anchor.then(track), chain_k[0] + chain_k[1] @ chain_k[1].T
+                step_cov = _step_covariance(est)
+                row.update({"pose": "sparse + direct" if sparse is not None else "direct", "tracked_from": anchor,
+                            "residual_grey": est.residual_sigma, "noise_grey": est.noise_sigma,
+                            "texture_grey": est.texture_sigma, "flow_px": est.flow_px,
+                            "correction_px": est.correction_px,
+                            "sparse_inliers": 0 if sparse is None else sparse.n_inliers})
+        elif given is not None:
             pose = given[k]
             row["pose"] = "given"
-        s = s * scale
-        fused = fuse_frame(model, pose.rotation, pose.translation, z, s, rig.focal_px, rig.principal_px,
-                           pose_covariance=cov)
-        flags = fused.flags
-        n_gated, n_fused, n_hidden = (int(np.sum(flags == f)) for f in ("gated", "fused", "occluded"))
-        relative = _scatter(fused.z_scores[(flags == "fused") | (flags == "gated")])
-        found += [f for f in (checks.check_gated_share(n_gated, n_gated + n_fused + n_hidden, k),
-                              checks.check_innovations(relative, k)) if f is not None]
+        relative, trial_scale, n_gated, n_fused, n_hidden, offset = float("nan"), scale, 0, 0, 0, float("nan")
+        if pose is not None and z is not None:
+            fused = fuse_frame(model, pose.rotation, pose.translation, z, s * scale, rig.focal_px, rig.principal_px,
+                               pose_covariance=cov)
+            relative = _scatter(fused.z_scores, fused.flags)
+            judged = relative
+            # the first frame that scatters sets the scale and is judged with it, up to the most the matcher's sigma
+            # may be off (beyond, the frame is wrong, not the sigma)
+            if not scales and 1.0 < relative <= checks.MAX_SIGMA_SCALE:
+                trial_scale = scale * relative
+                fused = fuse_frame(model.scaled(relative), pose.rotation, pose.translation, z, s * trial_scale,
+                                   rig.focal_px, rig.principal_px, pose_covariance=cov)
+                judged = _scatter(fused.z_scores, fused.flags)
+            flags = fused.flags
+            n_gated, n_fused, n_hidden = (int(np.sum(flags == f)) for f in ("gated", "fused", "occluded"))
+            offset = _systematic_offset(fused.z_scores, flags, model.points, pose, rig, np.shape(lefts[k]))
+            seen = n_gated + n_fused + n_hidden
+            own = int(np.sum(np.isfinite(s[::step_px, ::step_px])))
+            found += [f for f in (checks.check_overlap(seen, own, k), checks.check_gated_share(n_gated, seen, k),
+                                  checks.check_fused_share(n_fused, seen, k), checks.check_innovations(judged, k),
+                                  checks.check_offset(offset, k)) if f is not None]
         # a frame that cannot be trusted is left out of the model: its pose is reported (and flagged), and the
         # next frame is tracked from the last frame that was fused
-        accepted = not any(f.critical for f in found)
+        accepted = fused is not None and not any(f.critical for f in found)
         added = 0
         if accepted:
             model = fused.model
             if extend:
-                model, added = extend_model(model, pose.rotation, pose.translation, z, s, rig.focal_px,
+                model, added = extend_model(model, pose.rotation, pose.translation, z, s * trial_scale, rig.focal_px,
                                             rig.principal_px, step=step_px)
-            if np.isfinite(relative):
-                scales.append(scale * relative)
-                new_scale = max(1.0, float(np.median(scales)))
-                model, scale = model.scaled(new_scale / scale), new_scale
+            if np.isfinite(judged):
+                scales.append(trial_scale * judged)
+            new_scale = max(1.0, float(np.median(scales))) if scales else trial_scale
+            model, scale = model.scaled(new_scale / trial_scale), new_scale
             if given is None:
                 step, (chained, common) = track, chain_k
-            anchor, z_anchor, s_anchor, pose_anchor = k, z, s, pose
+            anchor, z_anchor, s_anchor, pose_anchor = k, z, s * scale, pose
         result.model = model
-        result.poses.append(rig.pose_to_cameras(pose, 0, k))
+        result.poses.append(None if pose is None else rig.pose_to_cameras(pose, 0, k))
         result.pose_covariances.append(None if cov is None else rebased_covariance(cov, rig.rectifying_rotation.T))
         result.step_covariances.append(None if step_cov is None else
                                        rebased_covariance(step_cov, rig.rectifying_rotation.T))
         row.update({"fused_into_model": accepted, "vertices": len(model.points),
                     "fused": n_fused if accepted else 0, "occluded": n_hidden, "gated": n_gated,
-                    "added": int(added), "innovation_scatter": relative, "sigma_scale": scale,
+                    "added": int(added), "innovation_scatter": relative, "innovation_offset": offset,
+                    "sigma_scale": scale,
                     "depth_density": density,
                     "stereo_s": t_stereo, "time_s": time.perf_counter() - t0, "warnings": [f.message for f in found]})
         result.log.append(row)
@@ -445,10 +464,11 @@ def reference_mesh(result: SequenceResult, image_shape):
     histogram of normals (:func:`retinalib.sequence.surfaces.segment_by_normals`) and
     triangulated per segment (:func:`retinalib.sequence.mesh.segment_mesh`) in the rectified
     camera; the vertices are then turned into the left camera's own frame. Texture coordinates
-    point into frame 0's rectified left image (:func:`texture_in_original` re-points them
-    into the original image).
+    point into frame 0's own left image (projected through its lens) when the rig's
+    calibration is known, else into the rectified left image (the same image for a rig that
+    needs no rectification).
     """
-    from retinalib.sequence.mesh import segment_mesh
+    from retinalib.sequence.mesh import segment_mesh, texture_coordinates
     from retinalib.sequence.surfaces import segment_by_normals
 
     rig = result.rig
@@ -461,4 +481,8 @@ def reference_mesh(result: SequenceResult, image_shape):
     labels = segment_by_normals(grid[..., 2], rig.focal_px / step, principal_grid)
     mesh = segment_mesh(grid, labels, rig.focal_px, rig.principal_px, (w, h))
     mesh.points = rig.to_left_camera(np.asarray(mesh.points))
+    if rig.calibration is not None:
+        cal = rig.calibration
+        mesh.active_texture_coordinates = texture_coordinates(mesh.points, 0.0, (0.0, 0.0), cal.image_size,
+                                                              cal.k_left, cal.dist_left)
     return mesh

@@ -33,6 +33,7 @@ import cv2
 import numpy as np
 
 from retinalib.errors import InputError
+from retinalib.geometry import is_rotation, rotation_angle_deg
 
 
 #: Inner corners per side accepted for a chessboard pattern (OpenCV needs 3; 50 is beyond any printed board).
@@ -170,10 +171,19 @@ _RIG_KEYS = ("image_size", "camera_matrix_left", "dist_left", "camera_matrix_rig
              "translation", "rms_left_px", "rms_right_px", "rms_stereo_px", "pose_covariance", "n_views")
 
 
+def _json_numbers(value) -> bool:
+    """True when a JSON value is a number or (nested) lists of numbers only (no strings, no booleans)."""
+    if isinstance(value, list):
+        return all(_json_numbers(v) for v in value)
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
 def _json_array(d: dict, key: str, where, shape=None, lengths=None) -> np.ndarray:
     try:
+        if not _json_numbers(d[key]):
+            raise TypeError
         a = np.asarray(d[key], dtype=np.float64)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, RecursionError):
         raise InputError(f"{where}: key {key!r} must hold numbers, got {d[key]!r:.80}") from None
     if shape is not None and a.shape != shape:
         raise InputError(f"{where}: key {key!r} must have shape {shape}, got {a.shape}")
@@ -990,6 +1000,9 @@ def rig_warnings(rig: RigCalibration) -> list[str]:
     if rig.sigma_baseline > MAX_RELATIVE_BASELINE_SIGMA * rig.baseline:
         out.append(f"rig: baseline {rig.baseline:.4g} ± {rig.sigma_baseline:.2g} is poorly determined (sigma above "
                    f"{100 * MAX_RELATIVE_BASELINE_SIGMA:g} %)")
+    problem = row_matching_problem(rig, "rig")
+    if problem is not None:  # a rig stereo and fuse refuse: say so now, where the lists can still be swapped
+        out.append(problem)
     return out + rig_geometry_warnings(rig)
 
 
@@ -1059,11 +1072,6 @@ PIXEL_ASPECT_WARN = 0.1
 FOCAL_RATIO_WARN = 1.25
 
 
-def _rotation_deg(r) -> float:
-    """Angle (deg) of the rotation matrix ``r``."""
-    return float(np.degrees(np.linalg.norm(cv2.Rodrigues(np.asarray(r, np.float64))[0])))
-
-
 def _field_of_view_deg(k, image_size) -> tuple[float, float]:
     """Horizontal and vertical field of view (deg) of camera matrix ``k`` over ``image_size`` (W, H)."""
     (fx, _, cx), (_, fy, cy) = np.asarray(k, np.float64)[:2]
@@ -1121,7 +1129,7 @@ def _rig_geometry_findings(rig: RigCalibration) -> tuple[str | None, list[str]]:
         if problem:
             return problem, []
     rot = np.asarray(rig.rotation, np.float64)
-    if np.abs(rot.T @ rot - np.eye(3)).max() > 1e-6 or abs(np.linalg.det(rot) - 1.0) > 1e-6:
+    if not is_rotation(rot):
         return (f"key 'rotation' is not a rotation matrix (R^T R = I and det R = 1 to 1e-6; "
                 f"det {np.linalg.det(rot):.6g})"), []
     t = np.asarray(rig.translation, np.float64).ravel()
@@ -1133,13 +1141,13 @@ def _rig_geometry_findings(rig: RigCalibration) -> tuple[str | None, list[str]]:
     if not lo <= baseline <= hi:
         return (f"key 'translation': baseline |T| = {baseline:.3g} is outside [{lo:g}, {hi:g}] (in the unit of the "
                 "calibration's square size); a real rig's baseline is a few mm to a few m"), []
-    relative_deg = _rotation_deg(rot)
+    relative_deg = rotation_angle_deg(rot)
     if relative_deg > MAX_RELATIVE_ROTATION_DEG:
         return (f"key 'rotation': the cameras are turned {relative_deg:.1f} deg from each other (above "
                 f"{MAX_RELATIVE_ROTATION_DEG:g}); a stereo rig's cameras look the same way to within a few degrees "
                 "(toe-in or roll of 10 deg at most)"), []
     r1, r2 = _stereo_rectify(rig)[:2]
-    turn = {"left": _rotation_deg(r1), "right": _rotation_deg(r2)}
+    turn = {"left": rotation_angle_deg(r1), "right": rotation_angle_deg(r2)}
     side = max(turn, key=turn.get)
     centre = -rot.T @ t  # the right camera's centre in the left camera's frame
     out_of_plane_deg = float(np.degrees(np.arcsin(min(1.0, abs(centre[2]) / baseline))))

@@ -10,12 +10,13 @@ turns them into the left camera's own frame for writing.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
 
 from retinalib.errors import InputError
+from retinalib.geometry import Pose, is_rotation, left_camera, length_unit_name, rectified_left_camera
 
 
 def triangulate_rectified(disparity, focal_px: float, baseline: float, principal_px):
@@ -38,6 +39,72 @@ def triangulate_rectified(disparity, focal_px: float, baseline: float, principal
     valid = np.isfinite(d) & (d > 0)
     z = np.where(valid, focal_px * baseline / np.where(valid, d, 1.0), np.nan)
     return np.stack([(xx - principal_px[0]) * z / focal_px, (yy - principal_px[1]) * z / focal_px, z], axis=-1)
+
+
+@dataclass(frozen=True)
+class RectifiedRig:
+    """A rectified pair's geometry and how it sits in the real rig.
+
+    ``focal_px``, ``principal_px``: the rectified cameras' intrinsics; ``baseline`` in
+    ``length_unit``; ``rectifying_rotation``: OpenCV's ``R1``, ``X_rectified = R1 X_left`` (the
+    identity for a rig that is rectified already); ``calibration`` / ``rectification``: the
+    :class:`~retinalib.stereo.calibration.RigCalibration` and its
+    :class:`~retinalib.stereo.calibration.Rectification`, when known (for the rig's systematic
+    error, eq. 7, and to texture meshes with the original images).
+    """
+
+    focal_px: float
+    principal_px: tuple[float, float]
+    baseline: float
+    rectifying_rotation: np.ndarray = field(default_factory=lambda: np.eye(3))
+    length_unit: str | None = None
+    calibration: object = None
+    rectification: object = None
+
+    def __post_init__(self):
+        if not (np.isfinite(self.focal_px) and self.focal_px > 0 and np.isfinite(self.baseline) and self.baseline > 0):
+            raise InputError(f"a rectified rig needs a focal length and baseline > 0, got {self.focal_px}, "
+                             f"{self.baseline}")
+        if not is_rotation(self.rectifying_rotation):
+            raise InputError("rectifying_rotation must be a rotation matrix")
+
+    @classmethod
+    def from_calibration(cls, rig, rect) -> "RectifiedRig":
+        """The rectified geometry of a calibrated rig (``rect = rectify(rig)``)."""
+        return cls(rect.focal_px, (float(rect.p_left[0, 2]), float(rect.p_left[1, 2])), rect.baseline,
+                   np.asarray(rect.r_left, float), rig.length_unit, rig, rect)
+
+    @property
+    def unit(self) -> str:
+        """The length unit's name for outputs."""
+        return length_unit_name(self.length_unit)
+
+    def depth_from_disparity(self, disparity_px, sigma_px) -> tuple[np.ndarray, np.ndarray]:
+        """Depth Z = f b / d (eq. 4) and its matching standard deviation Z sigma_d / d (eq. 6); inf / NaN where none."""
+        d = np.asarray(disparity_px, float)
+        ok = np.isfinite(d) & (d > 0)
+        z = np.where(ok, self.focal_px * self.baseline / np.where(ok, d, 1.0), np.inf)
+        s = np.where(ok & np.isfinite(sigma_px), z * np.asarray(sigma_px, float) / np.where(ok, d, 1.0), np.nan)
+        return z, s
+
+    def points(self, disparity_px) -> np.ndarray:
+        """Points (H, W, 3) of a rectified left disparity map in the left camera's own frame (eq. 4-5, then R1^T)."""
+        pts = triangulate_rectified(disparity_px, self.focal_px, self.baseline, self.principal_px)
+        return self.to_left_camera(pts)
+
+    def to_left_camera(self, points) -> np.ndarray:
+        """Points (..., 3) of a rectified left camera in that frame's own left camera: ``R1^T X``."""
+        return np.asarray(points, float) @ self.rectifying_rotation
+
+    def pose_to_cameras(self, pose: Pose, source: int, target: int) -> Pose:
+        """A pose between rectified left cameras, re-expressed between the left cameras themselves."""
+        back = self.rectifying_rotation.T
+        return pose.rebased(back, back, left_camera(source), left_camera(target))
+
+    def pose_to_rectified(self, pose: Pose, source: int, target: int) -> Pose:
+        """A pose between left cameras, re-expressed between their rectified cameras."""
+        r1 = self.rectifying_rotation
+        return pose.rebased(r1, r1, rectified_left_camera(source), rectified_left_camera(target))
 
 
 def depth_covariance(points, disparity, focal_px: float, baseline: float, sigma_disparity_px,

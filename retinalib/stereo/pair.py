@@ -15,25 +15,33 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from retinalib.geometry import CAMERA_AXES
+from retinalib.geometry import CAMERA_AXES, length_unit_name
 from retinalib.reliability import Finding, Verdict
 from retinalib.stereo import reliability as checks
+from retinalib.stereo.features import sparse_pair_matches
 from retinalib.stereo.matching import compute_disparity
 from retinalib.stereo.options import StereoOptions
 
 
-def pair_findings_before(left, right, options: StereoOptions, calibrated: bool, where: str = "the pair") -> list:
+#: How the commands widen the disparity search (named in the range warnings).
+SEARCH_OPTIONS = "--min-disparity / --max-disparity"
+
+
+def pair_findings_before(left, right, options: StereoOptions, calibrated: bool, where: str = "the pair",
+                         remedy: str = SEARCH_OPTIONS) -> list:
     """The checks on the (rectified) images before dense matching: geometry (may refuse) and search range."""
-    matches = checks.sparse_pair_matches(left, right)
+    matches = sparse_pair_matches(left, right)
     found = checks.check_pair_geometry(matches, calibrated, where)
-    found.append(checks.check_search_range(matches, options.min_disparity, options.max_disparity, where))
+    found.append(checks.check_search_range(matches, options.min_disparity, options.max_disparity, where, remedy))
     return [f for f in found if f is not None]
 
 
-def pair_findings_after(left, disparity, options: StereoOptions, where: str = "the pair") -> list:
-    """The checks on the dense disparity map: values piled at the search's ends, left-right consistency."""
-    found = [checks.check_range_ends(disparity, options.min_disparity, options.max_disparity, where),
-             checks.check_consistency(disparity, checks.textured_mask(left), where)]
+def pair_findings_after(left, disparity, sigma_px, options: StereoOptions, where: str = "the pair",
+                        remedy: str = SEARCH_OPTIONS) -> list:
+    """The checks on the dense disparity map: values piled at the search's ends, left-right consistency, refinement."""
+    found = [checks.check_range_ends(disparity, options.min_disparity, options.max_disparity, where, remedy),
+             checks.check_consistency(disparity, checks.textured_mask(left), where),
+             checks.check_refined(disparity, sigma_px, where) if options.subpixel else None]
     return [f for f in found if f is not None]
 
 
@@ -56,29 +64,29 @@ class PairDepth(Verdict):
 
     @property
     def length_unit(self) -> str:
-        return getattr(self.rig, "length_unit", None) or "the rig's translation unit"
+        return length_unit_name(getattr(self.rig, "length_unit", None))
 
     @property
     def frame(self) -> str:
-        return f"left camera ({CAMERA_AXES})"
+        """The frame :meth:`points_left_camera` is in (named in the cloud's header)."""
+        return f"left camera of the pair ({CAMERA_AXES})"
 
     def points_left_camera(self) -> np.ndarray:
         """Points (H, W, 3) of each rectified left pixel in the left camera's own frame; NaN where none."""
-        from retinalib.stereo.depth import triangulate_rectified
+        from retinalib.stereo.depth import RectifiedRig
 
-        rect = self.rectification
-        pts = triangulate_rectified(self.disparity, rect.focal_px, rect.baseline, (rect.p_left[0, 2], rect.p_left[1, 2]))
-        return pts @ np.asarray(rect.r_left, float)  # X_left = R1^T X_rect, row vectors
+        return RectifiedRig.from_calibration(self.rig, self.rectification).points(self.disparity)
 
 
 def match_pair(left, right, options: StereoOptions, rig=None, where: str = "the pair",
-               rig_where: str = "the rig") -> PairDepth:
+               rig_where: str = "the rig", calibrated: bool | None = None, remedy: str = SEARCH_OPTIONS) -> PairDepth:
     """Rectify (with ``rig``), check and match one pair; raise :class:`~retinalib.errors.InputError` if it cannot be.
 
     Without ``rig`` the images must already be rectified (epipolar lines are rows), and a pair
-    that is not is refused. The findings (:mod:`retinalib.stereo.reliability`, and an unusual
-    rig's :func:`~retinalib.stereo.calibration.rig_geometry_warnings`, named ``rig_where``) say
-    whether the map can be trusted.
+    that is not is refused, unless ``calibrated`` says they were rectified with a rig (a
+    residual is then a finding, as with ``rig``). The findings (:mod:`retinalib.stereo.reliability`,
+    and an unusual rig's :func:`~retinalib.stereo.calibration.rig_geometry_warnings`, named
+    ``rig_where``) say whether the map can be trusted.
     """
     rect, found = None, []
     if rig is not None:
@@ -87,7 +95,8 @@ def match_pair(left, right, options: StereoOptions, rig=None, where: str = "the 
         found = [Finding("rig", w) for w in rig_geometry_warnings(rig, rig_where)]
         rect = rectify(rig)
         left, right = rectify_pair(rect, left, right)
-    found += pair_findings_before(left, right, options, rig is not None, where)
+    found += pair_findings_before(left, right, options, rig is not None if calibrated is None else calibrated, where,
+                                  remedy)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         disp, sigma_px = compute_disparity(left, right, options, return_sigma=True)
@@ -96,5 +105,5 @@ def match_pair(left, right, options: StereoOptions, rig=None, where: str = "the 
             found.append(Finding("empty map", f"{where}: {w.message}"))
         else:  # pragma: no cover - any other warning is the caller's to see
             warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
-    found += pair_findings_after(left, disp, options, where)
+    found += pair_findings_after(left, disp, sigma_px, options, where, remedy)
     return PairDepth(left, right, disp, sigma_px, options, rig, rect, found)

@@ -20,22 +20,34 @@ search range              more than 5 % of the sparse matches lie outside the di
                           search (it ends below the nearest surface or starts beyond the
                           farthest)
 range ends                more than 2 % of the dense disparities lie within 1 px of an     critical
-                          end of the search: the true values lie beyond it
+                          end of the search (the lower end only above 0: disparity 0 is
+                          the infinitely far): the true values lie beyond it
 left-right consistency    fewer than 30 % of the textured pixels (spread above 4 x the     critical
                           image's noise) keep a disparity after the left-right check (the
                           views do not show one scene)
+sub-pixel matching        fewer than half the disparities get a sub-pixel sigma (the       critical
+                          images differ too much in brightness, sharpness or noise)
 gated share (fuse)        more than 25 % of a frame's measurements of model vertices lie   critical
                           more than 3 sigma behind them (occlusions put them in front):
                           a wrong pose, or poses in another frame
+agreeing share (fuse)     fewer than 40 % of them lie within 3 sigma of the model          critical
+overlap (fuse)            the frame measures fewer model vertices than 20 % of its own     critical
+                          depth points (its pose puts it elsewhere)
+innovation offset (fuse)  a plane fitted to the frame's z-scores over the image exceeds 1  critical
+                          stated sigma at a corner (a wrong pose shifts or tilts them)
 innovation scatter        a frame's measurements scatter about the model by more than 4    critical
 (fuse)                    times their stated sigma (median |z| / 0.6745; 1 expected)
 sigma scale (fuse)        the frames' scatter scaled the matcher's sigmas by more than 3   critical
 tracking residual         the tracked step's robust photometric residual exceeds 0.35 of   critical
-(fuse)                    the texture's grey-level spread: the images are not aligned
+(fuse)                    the texture's grey-level spread and 3 x what the images' noise
+                          leaves (sqrt(2) x its sigma): the images are not aligned
 tracking agreement        the direct method's step and the sparse features' PnP step       critical
-(fuse)                    move the image by more than 3 px apart, or no sparse start was
-                          found and the direct method moved more than its basin, 8 px,
-                          from its start
+(fuse)                    move the image by more than 3 px apart
+tracking basin (fuse)     no sparse start was found and the direct method moved the image  critical
+                          more than its basin, 8 px, from its start
+tracking failure (fuse)   the direct method found no motion (too few pixels in view,      critical
+                          singular normal equations), or the pair has far less depth than
+                          frame 0
 ========================  ===============================================================  ===========
 
 All thresholds are relative (pixels, shares, ratios): nothing depends on the length unit.
@@ -43,13 +55,12 @@ All thresholds are relative (pixels, shares, ratios): nothing depends on the len
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import cv2
 import numpy as np
 
 from retinalib.errors import InputError
 from retinalib.reliability import Finding
+from retinalib.stereo.features import PairMatches, feature_image, image_noise_sigma
 
 #: Median |y_left - y_right| (px) of sparse matches above which a pair is not rectified ...
 RECTIFIED_MEDIAN_DY_PX = 0.5
@@ -65,86 +76,34 @@ OUTSIDE_SEARCH_SHARE = 0.05
 RANGE_END_SHARE = 0.02
 #: Share of textured left pixels that must keep a disparity after the left-right check.
 MIN_CONSISTENT_SHARE = 0.30
-#: Share of a frame's measurements of model vertices that may be gated as outliers.
+#: Share of the disparities that the sub-pixel matching must refine (give a sigma): below, the two images do not
+#: look alike at the sub-pixel scale (one darkened tenfold: 1.3 % refined; Motorcycle as it is: 98 %).
+MIN_REFINED_SHARE = 0.5
+#: Share of a frame's measurements of model vertices that may be gated as outliers (behind the model) ...
 MAX_GATED_SHARE = 0.25
+#: ... and the least share that must agree with the model (the rest hidden by nearer surface or gated): on the
+#: independent sequence turning 7 deg per frame, 0.51 agree after 56 deg; the house with one pose 30 mm off, 0.36;
+#: with the poses in reverse order, 0.09.
+MIN_FUSED_SHARE = 0.4
+#: A frame whose depths measure fewer model vertices than this share of its own depth points does not overlap
+#: the model (a pose metres off): it would only add a second copy of the scene.
+MIN_OVERLAP_SHARE = 0.2
+#: Largest smooth offset (stated sigmas, at the image's corners) of a frame's depths from the model: a wrong pose
+#: tilts or shifts them as a whole. Measured: 0.02-0.37 with right poses (house, independent sequence at 3 and
+#: 7 deg per frame); 2.4 with the house's second frame given the first one's pose.
+MAX_INNOVATION_OFFSET = 1.0
 #: A frame's innovations' scatter (median |z| / 0.6745, 1 expected) above which it disagrees with the model.
 MAX_INNOVATION_SCATTER = 4.0
 #: The factor the sequence's own scatter may scale the matcher's stated sigmas by before the result is flagged.
 MAX_SIGMA_SCALE = 3.0
-#: Tracking residual (robust sigma) over the texture's grey-level spread above which frames are not aligned.
+#: Tracking residual (robust sigma) over the texture's grey-level spread above which frames are not aligned ...
 MAX_RESIDUAL_TEXTURE_RATIO = 0.35
+#: ... unless it is within this many times what both images' noise leaves (sqrt(2) x the noise's sigma).
+RESIDUAL_NOISE_RATIO = 3.0
 #: Image distance (median, px) between the direct and the sparse step above which they disagree.
 MAX_SPARSE_DIRECT_PX = 3.0
 #: Median image distance (px) the direct method can move pixels from its start (its coarse-to-fine basin).
 DIRECT_BASIN_PX = 8.0
-
-
-@dataclass(frozen=True)
-class PairMatches:
-    """Sparse matches of a pair (SIFT, ratio test, RANSAC on the fundamental matrix): left and right pixels (n, 2)."""
-
-    left: np.ndarray
-    right: np.ndarray
-
-    @property
-    def vertical_offset_px(self) -> np.ndarray:
-        return self.left[:, 1] - self.right[:, 1]
-
-    @property
-    def disparity_px(self) -> np.ndarray:
-        return self.left[:, 0] - self.right[:, 0]
-
-
-def feature_image(image) -> np.ndarray:
-    """A grey uint8 image for feature detection: uint8 grey kept, colour made grey, any other range stretched to 0-255."""
-    img = np.asarray(image)
-    if img.ndim == 3:
-        img = cv2.cvtColor(img.astype(np.float32) if img.dtype != np.uint8 else img, cv2.COLOR_RGB2GRAY)
-    if img.dtype == np.uint8:
-        return img
-    img = np.asarray(img, np.float32)
-    lo, hi = float(np.nanmin(img)), float(np.nanmax(img))
-    return np.clip(np.round(255.0 * (img - lo) / max(hi - lo, 1e-12)), 0, 255).astype(np.uint8)
-
-
-#: SIFT's contrast threshold: OpenCV's 0.04 suits natural photographs; a fundus image's vessels and a rendered
-#: texture have less contrast (the rendered fundus pair keeps 16 ratio-test matches at 0.04, 761 at 0.01).
-SIFT_CONTRAST = 0.01
-
-
-def sift(max_features: int = 3000):
-    """The SIFT detector the sparse checks and the tracker's sparse start use."""
-    return cv2.SIFT_create(nfeatures=int(max_features), contrastThreshold=SIFT_CONTRAST)
-
-
-def sparse_pair_matches(left, right, max_features: int = 3000, ratio: float = 0.75) -> PairMatches:
-    """Match SIFT features between two images; keep those consistent with one epipolar geometry.
-
-    The ratio test (Lowe) and a mutual best match discard ambiguous features; RANSAC on the
-    fundamental matrix (1 px) discards the remaining mismatches without assuming the pair is
-    rectified, so the matches can tell whether it is.
-    """
-    a, b = feature_image(left), feature_image(right)
-    detector = sift(max_features)
-    ka, da = detector.detectAndCompute(a, None)
-    kb, db = detector.detectAndCompute(b, None)
-    empty = PairMatches(np.zeros((0, 2)), np.zeros((0, 2)))
-    if da is None or db is None or len(ka) < 8 or len(kb) < 8:
-        return empty
-    matcher = cv2.BFMatcher(cv2.NORM_L2)
-    forward = matcher.knnMatch(da, db, k=2)
-    backward = {m[0].queryIdx: m[0].trainIdx for m in matcher.knnMatch(db, da, k=1) if m}
-    good = [p[0] for p in forward if len(p) == 2 and p[0].distance < ratio * p[1].distance
-            and backward.get(p[0].trainIdx) == p[0].queryIdx]
-    if len(good) < 8:
-        return empty
-    pa = np.array([ka[m.queryIdx].pt for m in good], float)
-    pb = np.array([kb[m.trainIdx].pt for m in good], float)
-    _, mask = cv2.findFundamentalMat(pa, pb, cv2.FM_RANSAC, 1.0, 0.999)
-    if mask is None:
-        return empty
-    keep = mask.ravel().astype(bool)
-    return PairMatches(pa[keep], pb[keep])
 
 
 def _too_few(matches: PairMatches) -> Finding | None:
@@ -164,7 +123,8 @@ def rectification_problem(matches: PairMatches) -> str | None:
     if med <= RECTIFIED_MEDIAN_DY_PX and p90 <= RECTIFIED_P90_DY_PX:
         return None
     return (f"the pair is not rectified: {len(dy)} sparse matches lie {med:.2g} px apart vertically (median; 90th "
-            f"percentile {p90:.2g} px), where a rectified pair has them on one row (below {RECTIFIED_MEDIAN_DY_PX:g} px)")
+            f"percentile {p90:.2g} px), where a rectified pair keeps the median below {RECTIFIED_MEDIAN_DY_PX:g} px and "
+            f"the 90th percentile below {RECTIFIED_P90_DY_PX:g} px")
 
 
 def check_pair_geometry(matches: PairMatches, calibrated: bool, where: str = "the pair") -> list:
@@ -183,17 +143,20 @@ def check_pair_geometry(matches: PairMatches, calibrated: bool, where: str = "th
     d = matches.disparity_px
     negative = float(np.mean(d < 0))
     if negative > NEGATIVE_SHARE:
+        cause = ("the images are swapped or mirrored, or the calibration is not this rig's (a rotation or translation "
+                 "of the other camera)" if calibrated else "the images are swapped or mirrored")
         raise InputError(f"{where}: {negative:.0%} of {len(d)} sparse matches lie further right in the left image "
-                         f"than in the right one (median disparity {np.median(d):.3g} px): the images are swapped or "
-                         "mirrored; give the left camera's image first")
+                         f"than in the right one (median disparity {np.median(d):.3g} px): {cause}; give the left "
+                         "camera's image first")
     if problem is not None:
         return [Finding("rectification", f"{where}: {problem}, after rectifying with the calibration: the calibration "
                                          "does not fit these images (another rig, a moved camera, or swapped images)")]
     return []
 
 
-def check_search_range(matches: PairMatches, min_disparity: int, num_disparities: int, where: str = "the pair"):
-    """Critical when many sparse matches lie outside the disparity search ``[min, min + num)``."""
+def check_search_range(matches: PairMatches, min_disparity: int, num_disparities: int, where: str = "the pair",
+                       remedy: str = "--min-disparity / --max-disparity"):
+    """Critical when many sparse matches lie outside the disparity search ``[min, min + num)``; ``remedy`` names the options."""
     if len(matches.left) < MIN_SPARSE_MATCHES:
         return None
     d = matches.disparity_px
@@ -205,23 +168,26 @@ def check_search_range(matches: PairMatches, min_disparity: int, num_disparities
     return Finding("search range", f"{where}: {np.mean(outside):.0%} of {len(d)} sparse matches have disparities "
                                    f"outside the search {min_disparity}..{min_disparity + num_disparities - 1} px (they "
                                    f"span {need_lo}..{need_hi} px): the map holds wrong values there; widen the search "
-                                   "(--min-disparity / --max-disparity, or --depth-range)")
+                                   f"({remedy})")
 
 
-def check_range_ends(disparity, min_disparity: int, num_disparities: int, where: str = "the pair"):
+def check_range_ends(disparity, min_disparity: int, num_disparities: int, where: str = "the pair",
+                     remedy: str = "--min-disparity / --max-disparity"):
     """Critical when dense disparities pile within 1 px of either end of the search."""
     d = np.asarray(disparity, float)
     valid = d[np.isfinite(d)]
     if valid.size == 0:
         return None
     lo, hi = float(min_disparity), float(min_disparity + num_disparities - 1)
-    ends = {"lower": float(np.mean(valid <= lo + 1.0)), "upper": float(np.mean(valid >= hi - 1.0))}
+    ends = {"upper": float(np.mean(valid >= hi - 1.0))}
+    if min_disparity > 0:  # from 0 the lower end is the infinitely far, a real value (the sign check refuses less)
+        ends["lower"] = float(np.mean(valid <= lo + 1.0))
     piled = {name: share for name, share in ends.items() if share > RANGE_END_SHARE}
     if not piled:
         return None
     text = " and ".join(f"{share:.1%} at the {name} end" for name, share in piled.items())
     return Finding("range ends", f"{where}: disparities pile up at the ends of the search {lo:g}..{hi:g} px ({text}): "
-                                 "the scene's true disparities lie beyond it; widen the search")
+                                 f"the scene's true disparities lie beyond it; widen the search ({remedy})")
 
 
 def check_consistency(disparity, textured, where: str = "the pair"):
@@ -238,20 +204,23 @@ def check_consistency(disparity, textured, where: str = "the pair"):
                                              "search range is wrong")
 
 
-def image_noise_sigma(image) -> float:
-    """Return a robust estimate of an image's noise standard deviation (grey levels) from its Laplacian.
-
-    The 4-neighbour Laplacian of white noise of variance s^2 has variance 20 s^2; the median
-    absolute value over the image is little affected by the texture's edges (Immerkaer's idea).
-    """
-    lap = cv2.Laplacian(np.asarray(image, np.float32), cv2.CV_32F)
-    return float(1.4826 * np.median(np.abs(lap)) / np.sqrt(20.0))
-
-
 #: A window counts as textured (for the consistency check) when its grey-level spread exceeds this many
 #: times the image's noise (and the matcher's own 2 grey levels): a dark, noisy background is not texture
 #: (on OpenCV's real chessboard pairs, 1.7 grey levels of noise: 84 % of the image has a spread above 2).
 TEXTURE_NOISE_RATIO = 4.0
+
+
+def check_refined(disparity, sigma_px, where: str = "the pair"):
+    """Critical when most disparities have no sub-pixel sigma: the affine matching found no fit for them."""
+    d = np.isfinite(np.asarray(disparity, float))
+    if d.sum() < 100:
+        return None
+    share = float(np.mean(np.isfinite(np.asarray(sigma_px, float))[d]))
+    if share >= MIN_REFINED_SHARE:
+        return None
+    return Finding("sub-pixel matching", f"{where}: only {share:.0%} of the disparities were refined to sub-pixel "
+                                         "precision (the rest have no sigma): the two images do not look alike "
+                                         "closely enough (one much darker, blurred or noisier than the other?)")
 
 
 def textured_mask(image, window: int = 5, min_std: float | None = None) -> np.ndarray:
@@ -275,6 +244,32 @@ def check_gated_share(n_gated: int, n_seen: int, frame: int):
     return Finding("gated share", f"frame {frame}: {n_gated / n_seen:.0%} of {n_seen} measurements of model vertices "
                                   "lie far behind them: its pose does not fit the model (a tracking failure, or "
                                   "--poses in another frame or order)")
+
+
+def check_overlap(n_seen: int, n_points: int, frame: int):
+    """Critical when a frame with depth measures almost none of the model: its pose puts it elsewhere."""
+    if n_points < 100 or n_seen >= MIN_OVERLAP_SHARE * n_points:
+        return None
+    return Finding("overlap", f"frame {frame}: its pose puts only {n_seen} model vertices in its view, against "
+                              f"{n_points} depth points of its own: it does not overlap the model (a pose far off, or "
+                              "--poses in another unit)")
+
+
+def check_offset(offset: float, frame: int):
+    """Critical when a frame's depths are offset or tilted from the model as a whole (a wrong pose)."""
+    if not np.isfinite(offset) or offset <= MAX_INNOVATION_OFFSET:
+        return None
+    return Finding("innovation offset", f"frame {frame}: its depths are offset or tilted from the model by up to "
+                                        f"{offset:.2g} stated sigmas across the image: its pose is off")
+
+
+def check_fused_share(n_fused: int, n_seen: int, frame: int):
+    """Critical when few of a frame's measurements of model vertices agree with the model (a wrong pose)."""
+    if n_seen == 0 or n_fused / n_seen >= MIN_FUSED_SHARE:
+        return None
+    return Finding("agreeing share", f"frame {frame}: only {n_fused / n_seen:.0%} of {n_seen} measurements of model "
+                                     "vertices agree with the model (the rest lie in front of or behind it): its pose "
+                                     "does not fit the model (a tracking failure, or --poses in another frame or order)")
 
 
 def check_innovations(scatter: float, frame: int):
@@ -306,7 +301,9 @@ def check_tracking(motion, sparse, frame: int) -> list:
     """
     out = []
     ratio = motion.residual_sigma / max(motion.texture_sigma, 1e-12)
-    if ratio > MAX_RESIDUAL_TEXTURE_RATIO:
+    # both images' noise alone leaves sqrt(2) x its sigma: a faint texture's aligned residual is that, not a failure
+    noise_floor = RESIDUAL_NOISE_RATIO * np.sqrt(2.0) * np.nan_to_num(motion.noise_sigma)
+    if ratio > MAX_RESIDUAL_TEXTURE_RATIO and motion.residual_sigma > noise_floor:
         out.append(Finding("tracking residual", f"frame {frame}: the tracked images still differ by {ratio:.2f} of "
                                                 "their texture's spread after alignment: the step is wrong (too "
                                                 "fast a motion, moving or changing scene)"))
