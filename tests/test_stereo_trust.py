@@ -258,3 +258,59 @@ def test_given_poses_must_name_their_frames():
         _relative_poses(wrong_frame, rig)
     with pytest.raises(InputError, match="in m, the rig in mm"):
         _relative_poses([Pose(np.eye(3), np.zeros(3), "world", left_camera(k), "m") for k in range(3)], rig)
+
+
+def _edit_poses(house, tmp_path, edit):
+    poses = json.loads((house / "poses_true.json").read_text())
+    edit(poses["frames"])
+    (tmp_path / "poses.json").write_text(json.dumps(poses))
+    return tmp_path / "poses.json"
+
+
+def _shift(k, axis, amount):
+    def edit(frames):
+        frames[k]["translation"][axis] += amount
+    return edit
+
+
+def _scale_all(factor):
+    def edit(frames):
+        for f in frames:
+            f["translation"] = [factor * v for v in f["translation"]]
+    return edit
+
+
+def _identity(k):
+    def edit(frames):
+        frames[k]["rotation"], frames[k]["translation"] = frames[k - 1]["rotation"], frames[k - 1]["translation"]
+    return edit
+
+
+@pytest.mark.parametrize("edit,frame,needle", [
+    (_shift(2, 0, 2000.0), 2, "does not overlap the model"),     # a pose metres off: was a second house, exit 0
+    (_scale_all(10.0), 1, "does not overlap the model"),          # poses in another unit, unlabelled: was exit 0
+    (_shift(2, 0, 30.0), 2, "agree with the model"),              # 30 mm off at 1.3 m: was exit 0
+    (_identity(1), 1, "offset or tilted from the model"),         # frame 1 given frame 0's pose: was exit 0
+], ids=["metres_off", "ten_times", "30_mm_off", "previous_pose"])
+def test_given_poses_that_do_not_fit_leave_their_frame_out(house, tmp_path, capsys, edit, frame, needle):
+    poses = _edit_poses(house, tmp_path, edit)
+    out = tmp_path / "fused"
+    code = main(["fuse", str(house), "--calibration", str(house / "rig.json"), "--poses", str(poses), "--depth-range",
+                 "800", "1800", "--out", str(out), "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 3 and f"frame {frame}:" in err and needle in err, err
+    rows = (out / "frames.csv").read_text().splitlines()
+    header = rows[0].split(",")
+    assert dict(zip(header, rows[1 + frame].split(","), strict=True))["fused_into_model"] == "False"
+    from retinalib.ply import read_ply
+
+    assert np.isfinite(read_ply(out / "model.ply").points).all()
+
+
+def test_a_translation_beyond_any_scene_is_refused(house, tmp_path, capsys):
+    poses = _edit_poses(house, tmp_path, _shift(2, 0, 1e300))
+    out = tmp_path / "fused"
+    code = main(["fuse", str(house), "--calibration", str(house / "rig.json"), "--poses", str(poses), "--out",
+                 str(out), "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 2 and "beyond any scene" in err and not out.exists(), err
