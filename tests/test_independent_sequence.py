@@ -204,9 +204,10 @@ def _write_poses(path, frames):
         {"rotation": np.asarray(r).tolist(), "translation": np.asarray(t).tolist()} for r, t in frames]}))
 
 
-@pytest.mark.parametrize("case", ["reversed", "rectified frame"])
+@pytest.mark.parametrize("case", ["rectified frame"])
 def test_poses_that_do_not_fit_are_flagged(case, slow_mm, tmp_path):
-    """Poses in reverse order, or in the rectified cameras' frame instead of the cameras' own: never a quiet answer."""
+    """Poses in the rectified cameras' frame instead of the cameras' own (the verged rig's mix-up): never a quiet
+    answer. (Poses in reverse order: tests/test_stereo_trust.py, on the house.)"""
     from retinalib.stereo.calibration import RigCalibration, rectify
 
     seq, folder = slow_mm

@@ -286,12 +286,17 @@ def _identity(k):
     return edit
 
 
+def _reversed(frames):
+    frames[:] = [dict(f, frame=k) for k, f in enumerate(frames[::-1])]
+
+
 @pytest.mark.parametrize("edit,frame,needle", [
+    (_reversed, 1, "frame 1:"),                                   # --poses in reverse order: was exit 0
     (_shift(2, 0, 2000.0), 2, "does not overlap the model"),     # a pose metres off: was a second house, exit 0
     (_scale_all(10.0), 1, "does not overlap the model"),          # poses in another unit, unlabelled: was exit 0
     (_shift(2, 0, 30.0), 2, "agree with the model"),              # 30 mm off at 1.3 m: was exit 0
     (_identity(1), 1, "offset or tilted from the model"),         # frame 1 given frame 0's pose: was exit 0
-], ids=["metres_off", "ten_times", "30_mm_off", "previous_pose"])
+], ids=["reversed", "metres_off", "ten_times", "30_mm_off", "previous_pose"])
 def test_given_poses_that_do_not_fit_leave_their_frame_out(house, tmp_path, capsys, edit, frame, needle):
     poses = _edit_poses(house, tmp_path, edit)
     out = tmp_path / "fused"

@@ -50,7 +50,12 @@ def sift(max_features: int = 3000):
     return cv2.SIFT_create(nfeatures=int(max_features), contrastThreshold=SIFT_CONTRAST)
 
 
-def sparse_pair_matches(left, right, max_features: int = 3000, ratio: float = 0.75) -> PairMatches:
+#: Features per image for the pair checks: a few hundred matches decide a median and a share (Motorcycle: 1000
+#: features give about 300 matches in 0.15 s, 3000 give 1000 in 0.47 s).
+PAIR_FEATURES = 1000
+
+
+def sparse_pair_matches(left, right, max_features: int = PAIR_FEATURES, ratio: float = 0.75) -> PairMatches:
     """Match SIFT features between two images; keep those consistent with one epipolar geometry.
 
     The ratio test (Lowe) and a mutual best match discard ambiguous features; RANSAC on the
