@@ -319,3 +319,20 @@ def test_a_translation_beyond_any_scene_is_refused(house, tmp_path, capsys):
                  str(out), "--quiet"])
     err = capsys.readouterr().err
     assert code == 2 and "beyond any scene" in err and not out.exists(), err
+
+
+def test_ten_degrees_per_frame_is_tracked(tmp_path, capsys):
+    """The issue's reach: 10 deg per frame (the image moves by tens of pixels), tracked within a degree from the
+    sparse start; the direct method alone lost such steps."""
+    seq = tmp_path / "seq"
+    assert main(["synth-house", "--out", str(seq), "--frames", "3", "--width-px", "240", "--step-deg", "10",
+                 "--quiet"]) == 0
+    out = tmp_path / "fused"
+    code = main(["fuse", str(seq), "--calibration", str(seq / "rig.json"), "--depth-range", "800", "1800", "--out",
+                 str(out), "--quiet"])
+    capsys.readouterr()
+    poses = json.loads((out / "poses.json").read_text())["frames"]
+    truth = json.loads((seq / "poses_true.json").read_text())["frames"]
+    errors = [float(np.degrees(np.arccos(np.clip((np.trace(np.array(p["rotation"]) @ np.array(t["rotation"]).T) - 1)
+                                                 / 2, -1, 1)))) for p, t in zip(poses, truth, strict=True)]
+    assert code == 0 and max(errors) < 1.0, errors

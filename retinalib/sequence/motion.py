@@ -312,7 +312,7 @@ class SparseMotion:
 MIN_SPARSE_INLIERS = 25
 
 
-def sparse_motion(image_from, depth_from, image_to, focal_px: float, principal_px, max_features: int = 2000,
+def sparse_motion(image_from, depth_from, image_to, focal_px: float, principal_px, max_features: int = 1000,
                   ratio: float = 0.8, reprojection_px: float = 2.0) -> SparseMotion | None:
     """Estimate the motion from SIFT features of ``image_from`` with depth, matched in ``image_to`` (PnP, RANSAC).
 
