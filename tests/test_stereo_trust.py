@@ -103,15 +103,20 @@ def house(tmp_path_factory):
     return out
 
 
+def _swap_images(seq, k):
+    """Exchange frame k's NN_left.png and NN_right.png."""
+    a, b = seq / f"{k:02d}_left.png", seq / f"{k:02d}_right.png"
+    a.rename(seq / "tmp.png")
+    b.rename(a)
+    (seq / "tmp.png").rename(b)
+
+
 def test_fuse_with_swapped_images_is_refused_or_flagged(house, tmp_path, capsys):
     """NN_left.png and NN_right.png exchanged (with --depth-range): was a model of 138-195 mm sigma, exit 0."""
     seq = tmp_path / "seq"
     shutil.copytree(house, seq)
     for k in range(3):
-        a, b = seq / f"{k:02d}_left.png", seq / f"{k:02d}_right.png"
-        a.rename(seq / "tmp.png")
-        b.rename(a)
-        (seq / "tmp.png").rename(b)
+        _swap_images(seq, k)
     out = tmp_path / "fused"
     code = main(["fuse", str(seq), "--calibration", str(seq / "rig.json"), "--depth-range", "800", "1800", "--out",
                  str(out), "--quiet"])
@@ -227,10 +232,7 @@ def test_a_swapped_frame_in_the_middle_is_left_out(house, tmp_path, capsys):
     """Frame 1's images exchanged: that frame is refused as a pair and left out; the others are fused."""
     seq = tmp_path / "seq"
     shutil.copytree(house, seq)
-    a, b = seq / "01_left.png", seq / "01_right.png"
-    a.rename(seq / "tmp.png")
-    b.rename(a)
-    (seq / "tmp.png").rename(b)
+    _swap_images(seq, 1)
     out = tmp_path / "fused"
     code = main(["fuse", str(seq), "--calibration", str(seq / "rig.json"), "--depth-range", "800", "1800", "--out",
                  str(out), "--quiet"])
