@@ -251,7 +251,9 @@ REASONS = (("shares only", "too few points shared with the other images"),
            ("did not converge", "no convergence"), ("near 180", "curvature near 0 or 180 deg"),
            ("near 0", "curvature near 0 or 180 deg"), ("two starts", "competing minima"),
            ("residuals", "structure left in the residuals"), ("interval", "interval too wide"),
-           ("centre lies beyond", "sphere centre on the wrong side"))
+           ("centre lies beyond", "sphere centre on the wrong side"), ("no human eye", "a radius no eye has"),
+           ("one camera pose", "the same view twice"), ("sigma exceeds", "radius undetermined"),
+           ("prior, not the images", "prior outweighs the data"))
 
 
 def reasons(row: dict) -> list[str]:

@@ -755,7 +755,11 @@ def reconstruct_curvature_perspective(observations_px, intrinsics, method: str =
                 rl.check_curvature_range(info["curvature"].largest_deg),
                 rl.check_interval(info["curvature"].largest_deg, sigma_l, adj.residual_sigma_px),
                 rl.check_competing_minima(hypotheses, best_hyp, best_hyp.get("sigma_deg"), adj.residual_sigma_px),
-                rl.check_surface_side(adj.points, info["center"], adj.rotations[0], adj.centers_mm[0])]
+                rl.check_surface_side(adj.points, info["center"], adj.rotations[0], adj.centers_mm[0]),
+                rl.check_radius_sigma(scale * info["radius"], radius_sigma),
+                rl.check_duplicate_views(adj.rotations, adj.centers_mm, names),
+                rl.check_prior_weight(rho) if method != "persp" else None,
+                rl.check_eye_size(scale * info["radius"]) if metric is not None else None]
     findings += [rl.Finding("assumption", a, critical=False) for a in assumptions]
     reliable, warnings_ = rl.summarise(findings)
     start_info["residual_structure"] = structure

@@ -29,6 +29,13 @@ surface side (persp)           the fitted centre lies beyond the surface as seen
 affine validity (affine)       sigma4 / sigma3 of the centred measurement matrix      yes
                                above 0.5: the views are not affine (a note, not
                                critical, above 0.05)
+eye size (persp, metric)       a radius in mm outside 5-25 mm (no human eye)          yes
+radius sigma (persp)           the radius's standard deviation exceeds the radius     yes
+same view twice (persp)        two images' cameras coincide (centres within 1e-3 of   yes
+                               the views' spread, turned by under 0.05 degrees): a
+                               copy of one image has no parallax
+prior weight (persp)           rho above 100: one prior residual outweighs 100 px     yes
+                               of reprojection error, the sphere overrides the data
 focal length assumed           no focal length or calibration was given               no
 =============================  =====================================================  ========
 """
@@ -59,6 +66,13 @@ AFFINE_RATIO_LIMIT = 0.5
 AFFINE_RATIO_NOTE = 0.05
 #: Upgrade conditioning (sigma5 / sigma1 of the eq. 16 system) below which the depth scale is free.
 UPGRADE_CONDITIONING_LIMIT = 1e-4
+#: Radii (mm) a human globe can have (axial lengths of about 14-36 mm span it with margin).
+EYE_RADIUS_RANGE_MM = (5.0, 25.0)
+#: Two views closer than this fraction of the views' spread, and turned by less than DUPLICATE_VIEW_DEG, are one.
+DUPLICATE_VIEW_BASELINE = 1e-3
+DUPLICATE_VIEW_DEG = 0.05
+#: The sphere prior's weight above which it overrides the data (rho = 1 weighs a prior residual like one pixel).
+MAX_PRIOR_RHO = 100.0
 
 
 @dataclass(frozen=True)
@@ -238,6 +252,49 @@ def check_upgrade(flatness: float, conditioning: float, flatness_limit: float):
         return Finding("upgrade conditioning", f"the affine views' metric constraints leave the depth scale "
                                                f"undetermined (conditioning {conditioning:.1e})")
     return None
+
+
+def check_eye_size(radius_mm: float):
+    """Critical when a metric radius is no human eye's (a wrong metric scale, or wrong images for it)."""
+    lo, hi = EYE_RADIUS_RANGE_MM
+    if not np.isfinite(radius_mm) or not lo <= radius_mm <= hi:
+        return Finding("eye size", f"the fitted radius {radius_mm:.4g} mm is no human eye's ({lo:g}-{hi:g} mm): the "
+                                   "metric scale (--baseline-mm and its --baseline-images, or --camera-distance-mm) does "
+                                   "not fit these images")
+    return None
+
+
+def check_radius_sigma(radius: float, radius_sigma):
+    """Critical when the radius's standard deviation exceeds the radius: it is undetermined."""
+    if radius_sigma is None or (np.isfinite(radius_sigma) and radius_sigma <= abs(radius)):
+        return None
+    return Finding("radius sigma", f"the radius {radius:.4g} +- {radius_sigma:.3g} is undetermined (its sigma exceeds "
+                                   "it): the images barely see the surface in depth (a copy of one image, or views "
+                                   "with too little parallax)")
+
+
+def check_duplicate_views(rotations, centers, names):
+    """Critical when two images were taken by one camera pose (a copy): their points have no parallax between them."""
+    from retinalib.geometry import rotation_angle_deg
+
+    c = np.asarray(centers, float)
+    spread = float(np.ptp(c, axis=0).max()) if len(c) > 1 else 0.0
+    for a in range(len(c)):
+        for b in range(a):
+            close = np.linalg.norm(c[a] - c[b]) <= DUPLICATE_VIEW_BASELINE * spread
+            if close and rotation_angle_deg(np.asarray(rotations[a]) @ np.asarray(rotations[b]).T) < DUPLICATE_VIEW_DEG:
+                return Finding("same view twice", f"images {names[b]} and {names[a]} were taken from one camera pose "
+                                                  "(a copy of one image?): they add no parallax; give distinct views")
+    return None
+
+
+def check_prior_weight(rho: float):
+    """Critical when the sphere prior's weight is so large that it, not the images, shapes the result."""
+    if rho <= MAX_PRIOR_RHO:
+        return None
+    return Finding("prior weight", f"rho {rho:g} weighs the sphere prior above {MAX_PRIOR_RHO:g} px of reprojection "
+                                   "error per prior residual: the prior, not the images, decides the curvature and its "
+                                   "interval; use rho 1 (the default) to 10")
 
 
 def check_affine_validity(singular_values):

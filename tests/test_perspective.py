@@ -257,3 +257,39 @@ def test_metric_scale_refuses_views_that_are_not_indices():
     for views in ((-1, 0), (0.9, 1.2), (True, 1)):
         with pytest.raises(InputError, match="view indices"):
             MetricScale.baseline(2.4, views)
+
+
+def _clean_scene(seed=3):
+    return make_scene(SceneConfig(arc_deg=40.0, globe_radius_mm=12.0, noise_px=0.5), seed)
+
+
+def test_a_copied_image_is_flagged():
+    """One image given twice (a JPEG copy): was 'radius 8.5e3 +- 1.1e5 mm ... reliable' on the image route."""
+    scene = _clean_scene()
+    obs = scene.observations_px
+    rng = np.random.default_rng(0)
+    copied = np.concatenate([obs, obs[:1] + rng.normal(0.0, 0.05, obs[:1].shape)])  # image 0 again, re-encoded
+    res = reconstruct_curvature_perspective(copied, _intrinsics(scene.config), "persp-caba")
+    assert not res.reliable and any("one camera pose" in w or "undetermined" in w for w in res.warnings), res.warnings
+    assert reconstruct_curvature_perspective(obs, _intrinsics(scene.config), "persp-caba").reliable
+
+
+def test_a_radius_no_eye_has_is_flagged():
+    """A metric scale ten times too large (the wrong images for --baseline-mm, or a typo) makes a 120 mm eye."""
+    from retinalib.pipeline import MetricScale
+
+    scene = _clean_scene()
+    baseline = float(np.linalg.norm(scene.cameras[0].center_mm - scene.cameras[1].center_mm))
+    right = reconstruct_curvature_perspective(scene.observations_px, _intrinsics(scene.config), "persp-caba",
+                                              metric=MetricScale.baseline(baseline, (0, 1)))
+    assert right.reliable and abs(right.radius - 12.0) < 1.0
+    wrong = reconstruct_curvature_perspective(scene.observations_px, _intrinsics(scene.config), "persp-caba",
+                                              metric=MetricScale.baseline(10 * baseline, (0, 1)))
+    assert not wrong.reliable and any("no human eye" in w for w in wrong.warnings), wrong.warnings
+
+
+def test_a_prior_that_overrides_the_data_is_flagged():
+    """--rho 1e6 was accepted: the interval then misses the truth and the result said reliable."""
+    scene = _clean_scene()
+    res = reconstruct_curvature_perspective(scene.observations_px, _intrinsics(scene.config), "persp-caba", rho=1e6)
+    assert not res.reliable and any("prior, not the images" in w for w in res.warnings), res.warnings
