@@ -136,3 +136,21 @@ def test_affine_methods_on_rendered_fundus_views_are_flagged(rendered):
     persp = reconstruct_curvature_perspective(corr.points_px, Intrinsics.centred(fe.config.focal_px,
                                                                                  fe.config.image_size_px))
     assert persp.reliable is True, persp.warnings
+
+
+def test_cli_curvature_images_with_a_copied_image_is_flagged(rendered, tmp_path, capsys):
+    """F1B a JPEG copy of F1A: was "radius 8.51e+03 +- 1.1e+05 mm ... reliable" (#23)."""
+    import cv2
+
+    from retinalib.cli import main
+
+    fe, images = rendered
+    copied = list(images)
+    ok, jpeg = cv2.imencode(".jpg", np.ascontiguousarray(images[0][..., ::-1]), [cv2.IMWRITE_JPEG_QUALITY, 95])
+    copied[1] = cv2.imdecode(jpeg, cv2.IMREAD_COLOR)[..., ::-1]
+    paths = _write(tmp_path, copied)
+    out = tmp_path / "out"
+    code = main(["curvature-images", *paths, "--focal-px", str(fe.config.focal_px), "--baseline-mm", "2.4", "--out",
+                 str(out), "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 3 and ("undetermined" in err or "one camera pose" in err or "no human eye" in err), err
