@@ -253,7 +253,8 @@ REASONS = (("shares only", "too few points shared with the other images"),
            ("residuals", "structure left in the residuals"), ("interval", "interval too wide"),
            ("centre lies beyond", "sphere centre on the wrong side"), ("no human eye", "a radius no eye has"),
            ("one camera pose", "the same view twice"), ("sigma exceeds", "radius undetermined"),
-           ("prior, not the images", "prior outweighs the data"))
+           ("prior, not the images", "prior outweighs the data"),
+           ("surround the principal point", "image size or principal point wrong"))
 
 
 def reasons(row: dict) -> list[str]:

@@ -759,6 +759,7 @@ def reconstruct_curvature_perspective(observations_px, intrinsics, method: str =
                 rl.check_radius_sigma(scale * info["radius"], radius_sigma),
                 rl.check_duplicate_views(adj.rotations, adj.centers_mm, names),
                 rl.check_prior_weight(rho) if method != "persp" else None,
+                rl.check_principal_point(obs, intrinsics.principal_px, intrinsics.image_size),
                 rl.check_eye_size(scale * info["radius"]) if metric is not None else None]
     findings += [rl.Finding("assumption", a, critical=False) for a in assumptions]
     reliable, warnings_ = rl.summarise(findings)

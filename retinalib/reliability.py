@@ -36,6 +36,9 @@ same view twice (persp)        two images' cameras coincide (centres within 1e-3
                                copy of one image has no parallax
 prior weight (persp)           rho above 100: one prior residual outweighs 100 px     yes
                                of reprojection error, the sphere overrides the data
+principal point (persp)        the observations of all images together do not        yes
+                               surround the principal point (a wrong image size or
+                               calibration: the centre is assumed where none is)
 focal length assumed           no focal length or calibration was given               no
 =============================  =====================================================  ========
 """
@@ -286,6 +289,27 @@ def check_duplicate_views(rotations, centers, names):
                 return Finding("same view twice", f"images {names[b]} and {names[a]} were taken from one camera pose "
                                                   "(a copy of one image?): they add no parallax; give distinct views")
     return None
+
+
+def check_principal_point(observations_px, principal_px, image_size):
+    """Critical when the observations, all images together, do not surround the principal point.
+
+    Fundus landmarks lie all round the optical axis of a field; when they all lie to one side of
+    the assumed principal point, the stated image size (or the calibration) is not these images'.
+    """
+    xy = np.asarray(observations_px, float).reshape(-1, 2)
+    xy = xy[np.isfinite(xy).all(axis=1)]
+    if len(xy) < 6:
+        return None
+    lo, hi = xy.min(axis=0), xy.max(axis=0)
+    c = np.asarray(principal_px, float)
+    if np.all((lo <= c) & (c <= hi)):
+        return None
+    w, h = image_size
+    return Finding("principal point", f"the observations span x {lo[0]:.0f}..{hi[0]:.0f}, y {lo[1]:.0f}..{hi[1]:.0f} px "
+                                      f"and do not surround the principal point ({c[0]:.1f}, {c[1]:.1f}) of the "
+                                      f"{w} x {h} px image: is that the images' size (--image-size, the sidecar) or "
+                                      "their calibration?")
 
 
 def check_prior_weight(rho: float):

@@ -293,3 +293,13 @@ def test_a_prior_that_overrides_the_data_is_flagged():
     scene = _clean_scene()
     res = reconstruct_curvature_perspective(scene.observations_px, _intrinsics(scene.config), "persp-caba", rho=1e6)
     assert not res.reliable and any("prior, not the images" in w for w in res.warnings), res.warnings
+
+
+def test_an_image_size_twice_the_real_one_is_flagged():
+    """--image-size twice the real size puts the principal point at the observations' corner: was 62.8 deg for a
+    61.2 deg truth with a 95 % interval [61.5, 64.1], 'reliable' (#23)."""
+    scene = _clean_scene()
+    w, h = scene.config.image_size_px
+    wrong = Intrinsics.centred(scene.config.focal_px, (2 * w, 2 * h))
+    res = reconstruct_curvature_perspective(scene.observations_px, wrong, "persp-caba")
+    assert not res.reliable and any("do not surround the principal point" in w for w in res.warnings), res.warnings
