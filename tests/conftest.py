@@ -14,3 +14,11 @@ def affine_scene():
 @pytest.fixture
 def rng():
     return np.random.default_rng(12345)
+
+
+@pytest.fixture(autouse=True)
+def _no_progress_lines(monkeypatch):
+    """Progress lines appear for a stage slower than 2 s; on a busy machine they would break the
+    tests that count stderr lines, so in-process commands announce nothing (the tests of the
+    progress lines themselves set their own delay)."""
+    monkeypatch.setenv("RETINALIB_PROGRESS_DELAY_S", "1e6")
