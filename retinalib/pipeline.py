@@ -10,7 +10,7 @@ import numpy as np
 from retinalib import __version__
 from retinalib.errors import InputError, UpgradeError
 from retinalib.sfm.bundle import DEFAULT_RHO, BundleProblem, BundleResult, Quadric, adjust
-from retinalib.sfm.distortion import DistortionFrame
+from retinalib.sfm.distortion import DistortionFrame, model_indices
 from retinalib.sfm.factorization import factorize
 from retinalib.sfm.upgrade import FLATNESS_LIMIT, UpgradeReport, euclidean_upgrade
 from retinalib.surface.curvature import Curvature, curvature
@@ -532,6 +532,47 @@ def _subset(visible: np.ndarray, limit: int) -> np.ndarray:
     return idx
 
 
+def _place_points(obs, visible, uv, fit) -> np.ndarray:
+    """Return a start (n, 3) for every point on the selected cameras and lens ``fit``.
+
+    Candidates per point: its triangulation and, with a sphere prior, where each of its rays
+    meets the selected sphere; the one with the lowest cost of the adjustment's own objective
+    (reprojection through the lens, plus the prior) is kept. A point seen only by a stereo pair
+    triangulates with a depth its noise decides (2 px can put it metres away, and the full
+    fit then ends at ~100 px RMS, #23); on the sphere it starts where the prior says.
+    """
+    from retinalib.sfm.distortion import distort_normalised
+    from retinalib.sfm.initialization import rays_from_pixels, triangulate
+
+    problem = fit.problem
+    cands = [triangulate(uv, visible, fit.rotations, fit.centers_mm)]
+    if fit.sphere is not None:
+        c, radius = fit.sphere[:3], float(fit.sphere[3])
+        rays = np.einsum("vji,vnj->vni", fit.rotations, rays_from_pixels(uv))  # world directions
+        rays /= np.linalg.norm(rays, axis=2, keepdims=True)
+        oc = (fit.centers_mm - c)[:, None, :]
+        b = np.sum(rays * oc, axis=2)
+        disc = b * b - (np.sum(oc * oc, axis=2) - radius * radius)
+        with np.errstate(invalid="ignore"):
+            for sign in (1.0, -1.0):
+                t = -b + sign * np.sqrt(disc)
+                t = np.where(visible & (disc >= 0) & (t > 0), t, np.nan)
+                cands += list(fit.centers_mm[:, None, :] + t[..., None] * rays)
+    best, best_cost = np.full((obs.shape[1], 3), np.nan), np.full(obs.shape[1], np.inf)
+    for x in cands:
+        pc = np.matmul(x[None] - fit.centers_mm[:, None], fit.rotations.transpose(0, 2, 1))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            pred = problem.frame.to_pixels(distort_normalised(pc[..., :2] / pc[..., 2:3], fit.distortion_k))
+            r2 = np.where(visible, np.sum((pred - obs) ** 2, axis=2), 0.0)
+            r2 = np.where(visible & ~(pc[..., 2] > 0), np.inf, r2)
+            cost = r2.sum(axis=0)
+            if fit.sphere is not None:
+                cost = cost + (problem.prior_weight * (np.linalg.norm(x - fit.sphere[:3], axis=1) - fit.sphere[3]))**2
+        better = np.isfinite(cost) & (cost < best_cost)
+        best[better], best_cost[better] = x[better], cost[better]
+    return best
+
+
 def _select_start(obs, intrinsics, method, rho, max_iterations, names, select_model=None):
     """Return (start geometry for the full fit, start report, hypotheses, the selected one, its distortion).
 
@@ -539,7 +580,8 @@ def _select_start(obs, intrinsics, method, rho, max_iterations, names, select_mo
     ``MAX_SELECTION_POINTS`` points for ``SCREEN_ITERATIONS`` iterations; the
     ``FINALISTS`` lowest continue to convergence and the lowest cost wins.
     """
-    from retinalib.sfm.initialization import StartGeometry, data_driven_start, relief_hypotheses, triangulate
+    from retinalib.sfm.distortion import undistort_normalised
+    from retinalib.sfm.initialization import StartGeometry, data_driven_start, relief_hypotheses
     from retinalib.sfm.perspective import curvature_with_uncertainty, mean_depth, prepare, result_of
 
     visible = np.isfinite(obs).all(axis=2)
@@ -560,6 +602,17 @@ def _select_start(obs, intrinsics, method, rho, max_iterations, names, select_mo
         try:
             problem, g0, pts0 = prepare(obs[:, sub], intrinsics, cand, select_method, select_model, rho, depth=depth)
             sol = problem.solve(g0, pts0, min(SCREEN_ITERATIONS, max_iterations))
+            if select_model is not None and select_model != FIRST_STAGE_MODEL:  # also kc1 first (STAGE_BEFORE)
+                first, g0, pts0 = prepare(obs[:, sub], intrinsics, cand, select_method, FIRST_STAGE_MODEL, rho,
+                                          depth=depth)
+                stage = first.solve(g0, pts0, min(SCREEN_ITERATIONS, max_iterations))
+                rot, cen, k0, sphere0 = first.unpack(stage.g)
+                staged = StartGeometry(rot, cen, stage.points, cand.reference_pair, cand.pair_parallax_deg,
+                                       cand.registration_order, cand.name)
+                _, g0, pts0 = prepare(obs[:, sub], intrinsics, staged, select_method, select_model, rho, k_start=k0,
+                                      depth=depth, sphere_start=sphere0)
+                stage = problem.solve(g0, pts0, min(SCREEN_ITERATIONS, max_iterations))
+                sol = min((sol, stage), key=lambda r: r.cost_history[-1])
             runs.append((problem, sol))
             report.append({"name": cand.name, "screen_cost": float(sol.cost_history[-1])})
         except (InputError, np.linalg.LinAlgError) as exc:
@@ -587,8 +640,11 @@ def _select_start(obs, intrinsics, method, rho, max_iterations, names, select_mo
         r.setdefault("cost", float("nan"))
     best = min(fits, key=lambda i: report[i]["cost"])
     fit = fits[best]
-    # the full fit continues from the selected solution: its points, and the others triangulated
-    pts = triangulate(uv, visible, fit.rotations, fit.centers_mm)
+    # the full fit continues from the selected solution: its points, and the others placed through its
+    # lens (rays of the distorted positions miss by tens of px under strong distortion, #23)
+    if np.any(fit.distortion_k != 0.0):
+        uv = np.where(visible[..., None], undistort_normalised(uv, fit.distortion_k), 0.0)
+    pts = _place_points(obs, visible, uv, fit)
     pts[sub] = fit.points
     if not np.isfinite(pts).all():
         j = int(np.flatnonzero(~np.isfinite(pts).all(axis=1))[0])
@@ -649,6 +705,44 @@ def _length_scale(adj, metric: MetricScale | None, names, unit_views):
     return scale, "mm", grad
 
 
+#: The nested model each distortion model's fit also continues from (distortion in stages, kc1 first):
+#: a full model started from the selection's coefficients can stall in the valley where radial
+#: terms trade against relief; started from its smaller model's solution it does not (#23).
+STAGE_BEFORE = {1: 2, 3: 4, 5: 1}
+#: The model the start selection fits before its own (radial kc1 alone).
+FIRST_STAGE_MODEL = 2
+
+
+def _fit_models(obs, intrinsics, method, models, geometry, k_start, rho, max_iterations) -> dict:
+    """Return {model: full adjustment} for ``models``, each from the selected start and, where
+    ``STAGE_BEFORE`` names one, from its smaller model's solution (the missing coefficients from
+    the start); the lower cost wins (the costs share one prior weight, so they compare)."""
+    from retinalib.sfm.initialization import StartGeometry
+    from retinalib.sfm.perspective import adjust_from
+
+    done = {}
+
+    def fit(m):
+        if m in done:
+            return done[m]
+        fit_method = method if m is not None or method == "persp" else "persp-caba"
+        runs = [adjust_from(obs, intrinsics, geometry, fit_method, m, rho, max_iterations, k_start=k_start,
+                            depth=geometry.depth, sphere_start=geometry.sphere)]
+        if m in STAGE_BEFORE:
+            prev = fit(STAGE_BEFORE[m])
+            k, kept = np.zeros(5) if k_start is None else np.array(k_start, float), list(model_indices(STAGE_BEFORE[m]))
+            k[kept] = prev.distortion_k[kept]
+            staged = StartGeometry(prev.rotations, prev.centers_mm, prev.points, geometry.reference_pair,
+                                   geometry.pair_parallax_deg, geometry.registration_order, geometry.name)
+            runs.append(adjust_from(obs, intrinsics, staged, fit_method, m, rho, max_iterations, k_start=k,
+                                    depth=geometry.depth, sphere_start=prev.sphere))
+        done[m] = min(runs, key=lambda r: r.cost_history[-1])
+        done[m].method = method
+        return done[m]
+
+    return {m: fit(m) for m in models}
+
+
 def _fit_summary(adj) -> dict:
     """e2 (eq. 22) against the fit's own sphere, reprojection RMS and k of one candidate model (table II)."""
     if adj.sphere is None:
@@ -661,7 +755,7 @@ def _fit_summary(adj) -> dict:
 
 
 def reconstruct_curvature_perspective(observations_px, intrinsics, method: str = "persp-caba-ldu",
-                                      distortion_model="auto", rho: float = PERSPECTIVE_DEFAULT_RHO, max_iterations: int = 200,
+                                      distortion_model="auto", rho: float = PERSPECTIVE_DEFAULT_RHO, max_iterations: int = 1000,
                                       metric: MetricScale | None = None, view_names=None,
                                       focal_source: str = "given", assumptions=()) -> PerspectiveCurvatureResult:
     """Run the calibrated perspective pipeline (beyond the paper) from the data alone.
@@ -680,7 +774,7 @@ def reconstruct_curvature_perspective(observations_px, intrinsics, method: str =
     (``assumptions``: informational warnings to add, such as an assumed focal length).
     """
     from retinalib import reliability as rl
-    from retinalib.sfm.perspective import adjust_from, curvature_with_uncertainty
+    from retinalib.sfm.perspective import curvature_with_uncertainty
 
     t0 = time.perf_counter()
     if method not in PERSPECTIVE_PIPELINE_METHODS:
@@ -718,12 +812,7 @@ def reconstruct_curvature_perspective(observations_px, intrinsics, method: str =
     select_model = None if not estimated else (SELECTION_MODEL if len(estimated) > 1 else estimated[0])
     geometry, start_info, hypotheses, best_hyp, k_start = _select_start(obs, intrinsics, method, rho, max_iterations,
                                                                         names, select_model)
-    fits = {}
-    for m in models:
-        fit_method = method if m is not None or method == "persp" else "persp-caba"
-        fits[m] = adjust_from(obs, intrinsics, geometry, fit_method, m, rho, max_iterations, k_start=k_start,
-                              depth=geometry.depth, sphere_start=geometry.sphere)
-        fits[m].method = method
+    fits = _fit_models(obs, intrinsics, method, models, geometry, k_start, rho, max_iterations)
     selection = None
     if len(models) > 1:
         best, selection = _select_by_bic({m: f.reprojection_rms_px for m, f in fits.items()},
