@@ -31,7 +31,8 @@ from retinalib.io import (check_distinct_outputs, check_output_file, check_outpu
                           read_correspondences, read_sidecar, to_jsonable, validate_image_size, write_files,
                           write_outputs)
 from retinalib.pipeline import (PERSPECTIVE_DEFAULT_RHO, PERSPECTIVE_PIPELINE_METHODS, PIPELINE_METHODS,
-                                reconstruct_curvature, reconstruct_curvature_perspective)
+                                reconstruct_curvature, reconstruct_curvature_focal_unknown,
+                                reconstruct_curvature_perspective)
 from retinalib.sfm.bundle import DEFAULT_RHO
 from retinalib.sfm.distortion import PAPER_DISTORTION_K
 
@@ -164,7 +165,11 @@ def _curvature_options(c) -> None:
                         "focal_px + principal_px): its distortion is removed before the adjustment")
     c.add_argument("--focal-px", type=_plain_float, default=None,
                    help="focal length in pixels, principal point at the image centre (default: the CSV sidecar's "
-                        "focal_px, else a 30-degree horizontal field of view is assumed, and said so)")
+                        "focal_px, else estimated from the images with a prior from --field-deg, and said so)")
+    c.add_argument("--field-deg", type=_positive_float, default=None,
+                   help="without a focal length: the camera's field of view in degrees across the aperture's "
+                        "diameter (found in the images, or the sidecar's aperture), else across the image width; "
+                        "the prior of the focal length the adjustment estimates (default 30, the ETDRS field)")
     c.add_argument("--baseline-mm", type=_plain_float, default=None,
                    help="metric scale: distance in mm between the projection centres of two images (default the "
                         "first two; see --baseline-images); without a metric input lengths are relative")
@@ -411,7 +416,8 @@ def curvature_from_csv(args, progress=None):
     with progress.stage(f"reconstructing with {args.method or 'persp-caba-ldu'} ({table.n_points} points, "
                         f"{table.n_views} images)"):
         try:
-            result = _reconstruct(args, table, size, sidecar_focal_px=sidecar.get("focal_px"))
+            aperture = None if "aperture" not in sidecar else (*sidecar["aperture"], f"{sidecar_path}")
+            result = _reconstruct(args, table, size, sidecar_focal_px=sidecar.get("focal_px"), aperture=aperture)
         except RetinalibError as exc:
             if str(args.correspondences) in str(exc):
                 raise
@@ -472,6 +478,8 @@ def _validate_curvature_options(args, size, image_ids, sidecar_focal_px=None) ->
     if method in PERSPECTIVE_PIPELINE_METHODS:
         _intrinsics(args, size, sidecar_focal_px)
         _metric(args, image_ids)
+    elif getattr(args, "field_deg", None) is not None:
+        raise RetinalibError("--field-deg applies to the persp methods (the affine ones estimate no focal length)")
     elif args.focal_px is not None:
         _check_focal(args.focal_px, size)
 
@@ -520,19 +528,23 @@ def _metric(args, image_ids):
     return None
 
 
-def _reconstruct(args, table, size, sidecar_focal_px=None):
+def _reconstruct(args, table, size, sidecar_focal_px=None, aperture=None):
     """Run the perspective (default) or affine pipeline chosen by ``args.method`` on a correspondence table."""
     method = args.method or "persp-caba-ldu"
     if method in PERSPECTIVE_PIPELINE_METHODS:
-        intrinsics, source, assumptions = _intrinsics(args, size, sidecar_focal_px)
+        intrinsics, source, assumptions, prior = _intrinsics(args, size, sidecar_focal_px, aperture)
         if args.sphere_weight:
             raise RetinalibError("--sphere-weight applies to the affine methods only")
         model = args.distortion_model if args.distortion_model is not None else "auto"
-        return reconstruct_curvature_perspective(table.observations_px, intrinsics, method=method,
-                                                 distortion_model=model,
-                                                 rho=PERSPECTIVE_DEFAULT_RHO if args.rho is None else args.rho,
-                                                 metric=_metric(args, table.image_ids), view_names=table.image_ids,
-                                                 focal_source=source, assumptions=assumptions)
+        options = dict(method=method, distortion_model=model,
+                       rho=PERSPECTIVE_DEFAULT_RHO if args.rho is None else args.rho,
+                       metric=_metric(args, table.image_ids), view_names=table.image_ids)
+        if prior is not None:
+            return reconstruct_curvature_focal_unknown(table.observations_px, prior, size, **options)
+        return reconstruct_curvature_perspective(table.observations_px, intrinsics, focal_source=source,
+                                                 assumptions=assumptions, **options)
+    if getattr(args, "field_deg", None) is not None:
+        raise RetinalibError("--field-deg applies to the persp methods (the affine ones estimate no focal length)")
     if args.calibration:
         raise RetinalibError("--calibration applies to the persp methods; affine methods take --focal-px")
     if args.baseline_mm is not None or args.camera_distance_mm is not None:
@@ -618,8 +630,32 @@ def curvature_from_images(args, progress=None):
             raise RetinalibError(f"{', '.join(names)}: {exc}") from None
     table = CorrespondenceTable([str(j) for j in range(corr.points_px.shape[1])], ids, corr.points_px, "images")
     with progress.stage(f"reconstructing with {args.method or 'persp-caba-ldu'} ({table.n_points} points)"):
-        result = _reconstruct(args, table, size)
+        result = _reconstruct(args, table, size, aperture=_images_aperture(images, names, args))
     return result, corr, images, ids, names
+
+
+def _images_aperture(images, names, args):
+    """Return (centre, diameter px, where) of the images' circular field, or None (then the width is used).
+
+    Only needed without a focal length. The median over the images; each image's own circle is found
+    by :func:`retinalib.imaging.aperture.find_aperture`, and an image without one is skipped.
+    """
+    from retinalib.errors import InputError
+    from retinalib.imaging.aperture import find_aperture
+
+    if args.calibration or args.focal_px is not None:
+        return None
+    found = []
+    for name, image in zip(names, images, strict=True):
+        try:
+            found.append(find_aperture(image, name))
+        except InputError:
+            continue
+    if not found:
+        return None
+    centre = tuple(float(np.median([a.center_px[i] for a in found])) for i in (0, 1))
+    diameter = float(np.median([a.diameter_px for a in found]))
+    return centre, diameter, f"found in {len(found)} of {len(images)} images"
 
 
 def _check_focal(focal_px, size, where: str = "--focal-px") -> None:
@@ -634,25 +670,43 @@ def _check_focal(focal_px, size, where: str = "--focal-px") -> None:
         raise RetinalibError(f"{where}: {exc}") from None
 
 
-def _intrinsics(args, size, sidecar_focal_px=None):
-    """Return (intrinsics, where the focal length came from, assumptions to report)."""
-    from retinalib.sfm.distortion import nominal_focal_px
+def _intrinsics(args, size, sidecar_focal_px=None, aperture=None):
+    """Return (intrinsics, where the focal length came from, assumptions to report, focal prior or None).
+
+    Without a focal length the prior is the field (``--field-deg``, 30 degrees) over ``aperture``'s
+    diameter with the principal point at its centre (``aperture``: (centre (x, y), diameter px,
+    where it came from)), else over the image width; the adjustment then estimates f.
+    """
+    from retinalib.pipeline import FocalPrior
     from retinalib.sfm.perspective import Intrinsics
 
     if args.calibration and args.focal_px is not None:
         raise RetinalibError("give either --calibration or --focal-px, not both")
+    if getattr(args, "field_deg", None) is not None and (args.calibration or args.focal_px is not None):
+        raise RetinalibError("--field-deg sets the prior of a focal length nobody gave: not with --focal-px or "
+                             "--calibration")
     if args.calibration:
-        return Intrinsics.from_json(args.calibration, size), "calibration", ()
+        return Intrinsics.from_json(args.calibration, size), "calibration", (), None
     if args.focal_px is not None:
         _check_focal(args.focal_px, size)
-        return Intrinsics.centred(args.focal_px, size), "--focal-px", ()
+        return Intrinsics.centred(args.focal_px, size), "--focal-px", (), None
     if sidecar_focal_px is not None:
         _check_focal(sidecar_focal_px, size, "the sidecar's focal_px")
-        return Intrinsics.centred(sidecar_focal_px, size), "sidecar focal_px", ()
-    focal = nominal_focal_px(size, ASSUMED_FIELD_OF_VIEW_DEG)
-    note = (f"no --focal-px or --calibration: assuming a {ASSUMED_FIELD_OF_VIEW_DEG:g}-degree horizontal field of "
-            f"view (the ETDRS field), focal length {focal:.1f} px, principal point at the image centre")
-    return Intrinsics.centred(focal, size), "assumed", (note,)
+        return Intrinsics.centred(sidecar_focal_px, size), "sidecar focal_px", (), None
+    field = ASSUMED_FIELD_OF_VIEW_DEG if getattr(args, "field_deg", None) is None else args.field_deg
+    if field >= 180.0:
+        raise RetinalibError(f"--field-deg must be below 180 degrees, got {field:g}")
+    if aperture is not None:
+        (cx, cy), diameter, where = aperture
+        prior = FocalPrior.from_field(field, diameter, (cx, cy), f"assuming a {field:g}-degree field over the "
+                                      f"aperture's diameter {diameter:.0f} px ({where}), principal point at its "
+                                      f"centre ({cx:.0f}, {cy:.0f})")
+    else:
+        w, h = size
+        prior = FocalPrior.from_field(field, w, ((w - 1) / 2.0, (h - 1) / 2.0),
+                                      f"assuming a {field:g}-degree field over the image width {w} px (no aperture "
+                                      "known), principal point at the image centre")
+    return Intrinsics(prior.focal_px, prior.principal_px, size), "estimated", (), prior
 
 
 ASSUMED_FIELD_OF_VIEW_DEG = 30.0

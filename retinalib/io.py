@@ -187,7 +187,9 @@ def read_sidecar(csv_path: str | os.PathLike) -> dict:
     """Return the JSON sidecar next to a correspondence CSV (same stem), validated; ``{}`` if there is none.
 
     Keys: ``image_size`` [W, H] (required in a sidecar) and, optionally, ``focal_px`` (what
-    ``retinalib synth`` writes so that ``curvature`` needs no ``--focal-px``). The metric-scale
+    ``retinalib synth`` writes so that ``curvature`` needs no ``--focal-px``) and ``aperture``
+    ``{"center_px": [x, y], "diameter_px": d}`` (the camera's circular field in the images: without a
+    focal length, the field angle is taken over its diameter). The metric-scale
     keys ``baseline_mm``, ``baseline_images`` and ``camera_distance_mm`` are passed on as given:
     the command checks them when it uses them.
     """
@@ -209,8 +211,30 @@ def read_sidecar(csv_path: str | os.PathLike) -> dict:
         if isinstance(focal, bool) or not isinstance(focal, (int, float)) or not math.isfinite(focal) or focal <= 0:
             raise InputError(f"{sidecar}: focal_px must be a positive number of pixels, got {focal!r}")
         out["focal_px"] = float(focal)
+    if "aperture" in data:
+        out["aperture"] = _sidecar_aperture(data["aperture"], out["image_size"], sidecar)
     out.update({key: data[key] for key in METRIC_SIDECAR_KEYS if key in data})
     return out
+
+
+def _sidecar_aperture(value, image_size, sidecar) -> tuple[tuple[float, float], float]:
+    """Return ((x, y), diameter px) of a sidecar's ``aperture``: {"center_px": [x, y], "diameter_px": d}."""
+    def number(v):
+        return not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v)
+
+    try:
+        (x, y), d = value["center_px"], value["diameter_px"]
+    except (TypeError, KeyError, ValueError):
+        raise InputError(f"{sidecar}: aperture must be {{'center_px': [x, y], 'diameter_px': d}} (pixels), got "
+                         f"{value!r}") from None
+    w, h = image_size
+    if not all(number(v) for v in (x, y, d)) or d <= 0:
+        raise InputError(f"{sidecar}: aperture: center_px must be two numbers and diameter_px a positive number, "
+                         f"got {value!r}")
+    if not (-0.5 <= x <= w - 0.5 and -0.5 <= y <= h - 0.5) or d > 4 * max(w, h):
+        raise InputError(f"{sidecar}: aperture centre ({x:g}, {y:g}) lies outside the {w} x {h} image or its "
+                         f"diameter {d:g} px is over four times the image size")
+    return (float(x), float(y)), float(d)
 
 
 #: Sidecar keys of a metric scale (see :func:`read_sidecar`).

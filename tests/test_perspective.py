@@ -213,10 +213,13 @@ def test_cli_without_focal_length_says_what_it_assumes(tmp_path, capsys):
     code = main(["curvature", str(_csv(tmp_path, scene)), "--image-size", "1000", "1000", "--out", str(out)])
     err = capsys.readouterr().err
     res = json.loads((out / "result.json").read_text())
-    assert code == 0 and "assuming a 30-degree horizontal field of view" in err
-    assert res["method"] == "persp-caba-ldu" and res["details"]["focal_source"] == "assumed"
+    assert code == 0 and "no focal length given" in err and "assuming a 30-degree field over the image width" in err
+    assert res["method"] == "persp-caba-ldu" and res["details"]["focal_source"] == "estimated"
+    fe = res["details"]["focal_estimate"]
+    assert fe["prior_px"] == pytest.approx(1866.03, abs=0.01) and len(fe["profile"]) == 5
+    assert abs(fe["focal_px"] / scene.config.focal_px - 1) < 0.02  # exact data: the images give f
     assert any("assuming" in w for w in res["warnings"]) and res["reliable"] is True
-    assert abs(res["curvature_deg"]["largest_chord"] - true_curvature(scene).largest_deg) < 0.05
+    assert abs(res["curvature_deg"]["largest_chord"] - true_curvature(scene).largest_deg) < 0.2
 
 
 def test_scale_is_relative_without_a_metric_input_and_mm_with_one():

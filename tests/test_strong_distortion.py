@@ -92,3 +92,126 @@ def test_one_px_noise_under_strong_distortion_mean_error_and_coverage():
     covered = np.mean(errors <= 1.96 * sigmas)
     assert 0.90 <= covered <= 0.99, (covered, errors / sigmas)
     assert not any(e > 1.96 * s and not f for e, s, f in zip(errors, sigmas, flagged) if e > 3.0)
+
+
+# ---- #23, part 2: no focal length given -------------------------------------------------------------
+
+
+def _unknown_focal(scene, factor):
+    from retinalib.pipeline import FocalPrior, reconstruct_curvature_focal_unknown
+
+    prior = FocalPrior(scene.focal_px * factor, scene.principal_px, "a test's prior")
+    return reconstruct_curvature_focal_unknown(scene.observations_px, prior, scene.image_size,
+                                               view_names=scene.view_labels)
+
+
+def test_unknown_focal_within_25_percent_is_estimated_and_its_uncertainty_carried():
+    """The prior is off by a factor drawn in [0.8, 1.25]; measured when written (12 seeds, 120 points,
+    1 px): f within 2-11 % of the truth, the truth inside the 95 % interval 11 of 12 times (z at most
+    2.3); with 200 points and 24 seeds 21 of 24 (87.5 %, below the issue's 90 %: see the note of #23)."""
+    z, focal_errors, flagged = [], [], []
+    for seed in range(12):
+        rng = np.random.default_rng(500 + seed)
+        scene = random_scene(rng, "4 views", 120, noise_px=1.0)
+        factor = float(np.exp(rng.uniform(np.log(0.8), np.log(1.25))))
+        result = _unknown_focal(scene, factor)
+        fe = result.focal_estimate
+        assert fe["prior_px"] == pytest.approx(scene.focal_px * factor) and fe["source"] == "a test's prior"
+        assert result.as_dict()["details"]["focal_source"] == "estimated"
+        focal_errors.append(abs(np.log(fe["focal_px"] / scene.focal_px)))
+        sigma = result.curvature_info["sigma_deg"]["largest_chord"]
+        z.append((result.curvature.largest_deg - scene.true_largest_chord_deg) / sigma)
+        flagged.append(not result.reliable)
+    z, focal_errors = np.abs(z), np.array(focal_errors)
+    # the data move f towards the truth (the prior was up to 22 % off)
+    assert np.all((focal_errors < 0.15) | np.array(flagged)), focal_errors
+    assert np.median(focal_errors) < 0.06, focal_errors
+    assert np.mean((z <= 1.96) | flagged) >= 10 / 12, z
+    assert not any(zi > 3.0 and not f for zi, f in zip(z, flagged)), z  # never a tight wrong interval
+
+
+def test_unknown_focal_interval_is_wider_than_with_the_focal_length_known():
+    rng = np.random.default_rng(501)
+    scene = random_scene(rng, "4 views", 120, noise_px=1.0)
+    known = _run(scene)
+    unknown = _unknown_focal(scene, 1.0)
+    s_known = known.curvature_info["sigma_deg"]["largest_chord"]
+    s_unknown = unknown.curvature_info["sigma_deg"]["largest_chord"]
+    slope = unknown.focal_estimate["slopes_per_log_focal"]["largest_chord"]
+    assert slope < -20  # a longer focal length reads a flatter retina
+    assert s_unknown > 1.2 * s_known
+    assert any("no focal length given" in w for w in unknown.warnings)
+
+
+def test_unknown_focal_far_outside_the_profile_is_flagged():
+    scene = random_scene(np.random.default_rng(7), "4 views", 120, noise_px=0.5)
+    result = _unknown_focal(scene, 2.0)  # a prior twice the true focal length
+    assert not result.reliable
+    assert any("prefer a focal length" in w for w in result.warnings)
+
+
+def test_cli_padded_frame_takes_the_field_over_the_sidecars_aperture(tmp_path, capsys):
+    """A frame padded by 300 px left and 100 px top: the image width would put the 30-degree prior 35 %
+    off; the sidecar's aperture (its diameter 10 % off the true 30-degree one) puts it near, and at its
+    centre the principal point."""
+    import json
+    import math
+
+    from independent_eye import write_correspondence_csv
+    from retinalib.cli import main
+
+    scene = random_scene(np.random.default_rng(11), "4 views", 120, noise_px=0.5)
+    scene.observations_px = scene.observations_px + np.array([300.0, 100.0])
+    w, h = scene.image_size
+    centre = (scene.principal_px[0] + 300.0, scene.principal_px[1] + 100.0)
+    diameter = 1.1 * 2 * scene.focal_px * math.tan(math.radians(15.0))
+    csv_path = tmp_path / "padded.csv"
+    write_correspondence_csv(scene, csv_path)
+    csv_path.with_suffix(".json").write_text(json.dumps(
+        {"image_size": [w + 600, h + 200], "aperture": {"center_px": list(centre), "diameter_px": diameter}}))
+    code = main(["curvature", str(csv_path), "--out", str(tmp_path / "r")])
+    err = capsys.readouterr().err
+    res = json.loads((tmp_path / "r" / "result.json").read_text())
+    fe = res["details"]["focal_estimate"]
+    assert code in (0, 3) and "aperture's diameter" in err and str(csv_path.with_suffix(".json")) in fe["source"]
+    assert fe["principal_px"] == pytest.approx(list(centre)) and fe["prior_px"] == pytest.approx(1.1 * scene.focal_px)
+    assert abs(math.log(fe["focal_px"] / scene.focal_px)) < 0.06
+    error = res["curvature_deg"]["largest_chord"] - scene.true_largest_chord_deg
+    assert abs(error) <= 1.96 * res["curvature_sigma_deg"]["largest_chord"] or code == 3
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--field-deg", "45", "--focal-px", "2000"], "--field-deg sets the prior of a focal length nobody gave"),
+    (["--field-deg", "190"], "--field-deg must be below 180 degrees"),
+    (["--field-deg", "30", "--method", "caba"], "--field-deg applies to the persp methods"),
+])
+def test_cli_field_deg_misuse_is_refused(tmp_path, capsys, extra, message):
+    from independent_eye import write_correspondence_csv
+    from retinalib.cli import main
+
+    scene = random_scene(np.random.default_rng(3), "4 views", 60)
+    csv_path = tmp_path / "c.csv"
+    write_correspondence_csv(scene, csv_path)
+    w, h = scene.image_size
+    code = main(["curvature", str(csv_path), "--image-size", str(w), str(h), "--out", str(tmp_path / "r"), *extra])
+    err = capsys.readouterr().err
+    assert code == 2 and message in err and err.count("\n") == 1 and not (tmp_path / "r").exists()
+
+
+@pytest.mark.parametrize("aperture, message", [
+    ({"center_px": [500, 500]}, "aperture must be"),
+    ({"center_px": [500, 500], "diameter_px": -3}, "diameter_px a positive number"),
+    ({"center_px": [5000, 500], "diameter_px": 900}, "lies outside the 1000 x 1000 image"),
+    ("round", "aperture must be"),
+])
+def test_sidecar_aperture_is_checked(tmp_path, aperture, message):
+    import json
+
+    from retinalib.errors import InputError
+    from retinalib.io import read_sidecar
+
+    csv_path = tmp_path / "c.csv"
+    csv_path.with_suffix(".json").write_text(json.dumps({"image_size": [1000, 1000], "aperture": aperture}))
+    with pytest.raises(InputError, match=message) as info:
+        read_sidecar(csv_path)
+    assert str(csv_path.with_suffix(".json")) in str(info.value)
