@@ -172,7 +172,8 @@ def _curvature_options(c) -> None:
                         "the prior of the focal length the adjustment estimates (default 30, the ETDRS field)")
     c.add_argument("--baseline-mm", type=_plain_float, default=None,
                    help="metric scale: distance in mm between the projection centres of two images (default the "
-                        "first two; see --baseline-images); without a metric input lengths are relative")
+                        "stereo pair identified from the geometry; see --baseline-images); without a metric input "
+                        "lengths are relative")
     c.add_argument("--baseline-images", nargs=2, default=None, metavar=("ID_A", "ID_B"),
                    help="the two images of --baseline-mm (image ids of the CSV, or F1A..F2B)")
     c.add_argument("--camera-distance-mm", type=_plain_float, default=None,
@@ -514,9 +515,10 @@ def _metric(args, image_ids):
     if args.baseline_images is not None and args.baseline_mm is None:
         raise RetinalibError("--baseline-images needs --baseline-mm")
     if args.baseline_mm is not None:
-        ids = args.baseline_images or image_ids[:2]
+        if not args.baseline_images:
+            return MetricScale.baseline(args.baseline_mm)  # on the stereo pair the reconstruction identifies
         views, label = [], name("--baseline-images")
-        for image in ids:
+        for image in args.baseline_images:
             if image not in image_ids:
                 raise RetinalibError(f"{label}: no image {image!r} (images: {', '.join(image_ids)})")
             views.append(image_ids.index(image))

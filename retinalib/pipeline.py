@@ -343,7 +343,8 @@ class MetricScale:
     """One metric length that fixes the scale of a perspective reconstruction (fundus images have none).
 
     ``baseline``: the distance in mm between the projection centres of views ``views[0]``
-    and ``views[1]`` (e.g. the pupil shift between the two images of a stereo pair).
+    and ``views[1]`` (e.g. the pupil shift between the two images of a stereo pair); with
+    ``views=()`` the stereo pair the reconstruction identifies (:mod:`retinalib.sfm.roles`).
     ``camera_distance``: the distance in mm of view ``views[0]``'s projection centre (the
     eye's nodal point) from the centre of the globe.
     """
@@ -362,15 +363,18 @@ class MetricScale:
         if any(isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0 for v in self.views):
             raise InputError(f"metric scale: views must be view indices (whole numbers >= 0), got {self.views}")
         views = tuple(int(v) for v in self.views)
-        if len(views) != (2 if self.kind == "baseline" else 1) or len(set(views)) != len(views):
+        if self.kind == "baseline" and views == ():
+            pass  # the identified stereo pair
+        elif len(views) != (2 if self.kind == "baseline" else 1) or len(set(views)) != len(views):
             raise InputError(f"metric scale: {self.kind} needs {2 if self.kind == 'baseline' else 1} distinct "
                              f"view(s), got {self.views}")
         object.__setattr__(self, "views", views)
         object.__setattr__(self, "value_mm", float(value))
 
     @classmethod
-    def baseline(cls, baseline_mm: float, views=(0, 1)) -> "MetricScale":
-        """Return the scale given by the distance (mm) between two views' projection centres."""
+    def baseline(cls, baseline_mm: float, views=()) -> "MetricScale":
+        """Return the scale given by the distance (mm) between two views' projection centres (default: the
+        stereo pair the reconstruction identifies)."""
         return cls("baseline", baseline_mm, tuple(views))
 
     @classmethod
@@ -379,6 +383,8 @@ class MetricScale:
         return cls("camera_distance", distance_mm, (int(view),))
 
     def describe(self, names) -> str:
+        if self.kind == "baseline" and not self.views:
+            return f"baseline {self.value_mm:g} mm between the projection centres of the identified stereo pair"
         if self.kind == "baseline":
             a, b = (names[v] for v in self.views)
             return f"baseline {self.value_mm:g} mm between the projection centres of images {a} and {b}"
@@ -406,6 +412,7 @@ class PerspectiveCurvatureResult(ResultContract):
     reliable: bool = True
     warnings: list = field(default_factory=list)
     focal_estimate: dict | None = None  # the focal length taken from the images (see FocalPrior)
+    roles: dict | None = None  # stereo pairs and fields identified from the geometry (sfm.roles)
 
     @property
     def points(self) -> np.ndarray:
@@ -460,6 +467,7 @@ class PerspectiveCurvatureResult(ResultContract):
                 "principal_px": list(adj.problem.intrinsics.principal_px),
                 "focal_source": self.focal_source,
                 "focal_estimate": self.focal_estimate,
+                "roles": None if self.roles is None else {k: v for k, v in self.roles.items() if k != "pair_views"},
                 "start": self.start,
                 "model_selection": self.model_selection,
                 "cost_history": adj.cost_history,
@@ -572,6 +580,8 @@ def _place_points(obs, visible, uv, fit) -> np.ndarray:
                 cost = cost + (problem.prior_weight * (np.linalg.norm(x - fit.sphere[:3], axis=1) - fit.sphere[3]))**2
         better = np.isfinite(cost) & (cost < best_cost)
         best[better], best_cost[better] = x[better], cost[better]
+    none = ~np.isfinite(best).all(axis=1)  # no candidate in front of every camera: the triangulation, as it is
+    best[none] = cands[0][none]
     return best
 
 
@@ -745,6 +755,53 @@ def _fit_models(obs, intrinsics, method, models, geometry, k_start, rho, max_ite
     return {m: fit(m) for m in models}
 
 
+def _baseline_views(metric, roles, names):
+    """Return (the metric scale with its baseline's views resolved, a finding or None).
+
+    A baseline without views is taken on the identified stereo pair (the first, if there are
+    several: the pupil shift is one per set); none identified is an input error. Named views that
+    are not an identified pair get a warning (a distance between other images is not wrong, but
+    rarely known).
+    """
+    from retinalib import reliability as rl
+
+    if metric is None or metric.kind != "baseline":
+        return metric, None
+    pairs = roles["pair_views"]
+    if not metric.views:
+        if not pairs:
+            raise InputError(f"the metric baseline needs a stereo pair, and none of the images form one (where their "
+                             f"principal rays meet the globe, degrees: {roles['spot_angle_deg']}); name its images "
+                             "(--baseline-images)")
+        return MetricScale.baseline(metric.value_mm, pairs[0]), None
+    if tuple(sorted(metric.views)) in pairs:
+        return metric, None
+    a, b = metric.views
+    angle = roles["spot_angle_deg"][a][b]
+    found = "; ".join(" and ".join(p) for p in roles["stereo_pairs"]) or "none"
+    return metric, rl.Finding("roles", f"the metric baseline's images {names[a]} and {names[b]} are not a stereo pair "
+                                       f"(they look at retinal spots {angle:.1f} deg apart; stereo pairs found: "
+                                       f"{found}): the radius in mm is right only if the baseline is the distance "
+                                       "between these two images' projection centres", critical=False)
+
+
+def lens_shift(adj) -> float:
+    """Return the largest share of its distance from the principal point by which the fit's distortion
+    moves a point it reprojects (0 without distortion); compared with ``MAX_LENS_DISTORTION``."""
+    from retinalib.sfm.distortion import distort_normalised
+
+    if not np.any(adj.distortion_k != 0.0):
+        return 0.0
+    prob = adj.problem
+    _, uv = prob.predict(prob.pack(adj.rotations, adj.centers_mm, adj.distortion_k[prob.k_index], adj.sphere),
+                         adj.points)
+    uv = uv[prob.visible]
+    r = np.linalg.norm(uv, axis=1)
+    far = r > 0.1 * np.max(r)  # near the centre the ratio is 0/0
+    moved = np.linalg.norm(distort_normalised(uv[far], adj.distortion_k) - uv[far], axis=1)
+    return float(np.max(moved / r[far])) if far.any() else 0.0
+
+
 def _fit_summary(adj) -> dict:
     """e2 (eq. 22) against the fit's own sphere, reprojection RMS and k of one candidate model (table II)."""
     if adj.sphere is None:
@@ -776,7 +833,8 @@ def reconstruct_curvature_perspective(observations_px, intrinsics, method: str =
     (``assumptions``: informational warnings to add, such as an assumed focal length).
     """
     from retinalib import reliability as rl
-    from retinalib.sfm.perspective import curvature_with_uncertainty
+    from retinalib.sfm.perspective import MAX_LENS_DISTORTION, curvature_with_uncertainty
+    from retinalib.sfm.roles import check_named_roles, identify_roles
 
     t0 = time.perf_counter()
     if method not in PERSPECTIVE_PIPELINE_METHODS:
@@ -791,7 +849,7 @@ def reconstruct_curvature_perspective(observations_px, intrinsics, method: str =
     obs = validate_tracks(check.as_real_array(observations_px, "observations_px", shape=(None, None, 2)), view_names)
     v = obs.shape[0]
     if metric is not None:
-        if max(metric.views) >= v:
+        if metric.views and max(metric.views) >= v:
             raise InputError(f"metric scale refers to view {max(metric.views)}, but there are {v} views")
         if metric.kind == "camera_distance" and method == "persp":
             raise InputError("metric scale camera_distance needs the globe's sphere: use persp-caba or persp-caba-ldu")
@@ -816,17 +874,29 @@ def reconstruct_curvature_perspective(observations_px, intrinsics, method: str =
                                                                         names, select_model)
     fits = _fit_models(obs, intrinsics, method, models, geometry, k_start, rho, max_iterations)
     selection = None
+    shift = {m: lens_shift(f) for m, f in fits.items()}
     if len(models) > 1:
-        best, selection = _select_by_bic({m: f.reprojection_rms_px for m, f in fits.items()},
+        # a lens no camera has (two views let distortion absorb the noise: kc2 = -2e5) is no candidate
+        plausible = {m: f for m, f in fits.items() if shift[m] <= MAX_LENS_DISTORTION}
+        best, selection = _select_by_bic({m: f.reprojection_rms_px for m, f in plausible.items()},
                                          2 * fits[models[0]].problem.n_observations)
-        selection["per_model"] = {("none" if m is None else str(m)): _fit_summary(f) for m, f in fits.items()}
+        selection["per_model"] = {("none" if m is None else str(m)): {**_fit_summary(f), "lens_shift": shift[m],
+                                                                      "plausible": m in plausible}
+                                  for m, f in fits.items()}
         adj = fits[best]
     else:
         adj = fits[models[0]]
+    lens_finding = None if shift[adj.distortion_model] <= MAX_LENS_DISTORTION else rl.Finding(
+        "lens", f"the estimated distortion moves image points by up to {100 * shift[adj.distortion_model]:.0f} % of "
+                f"their distance from the principal point (a fundus camera's lens: a few per cent): the distortion "
+                "model fits the noise, not a lens (too few views?); try --distortion-model none")
     if adj.distortion_model is None and distortion_source == "estimated":
         distortion_source = "none (no distortion model fitted better by BIC)"
     info = curvature_with_uncertainty(adj)
     e2 = surface_error(adj.points, info["center"], info["radius"])
+    roles = identify_roles(adj.rotations, adj.centers_mm, info["center"], info["radius"], names)
+    metric, role_finding = _baseline_views(metric, roles, names)
+    named = check_named_roles(roles, names)
     unit_views = (0, 1)
     scale, unit, grad = _length_scale(adj, metric, names, unit_views)
     radius_sigma = None
@@ -851,13 +921,16 @@ def reconstruct_curvature_perspective(observations_px, intrinsics, method: str =
                 rl.check_duplicate_views(adj.rotations, adj.centers_mm, names),
                 rl.check_prior_weight(rho) if method != "persp" else None,
                 rl.check_principal_point(obs, intrinsics.principal_px, intrinsics.image_size),
-                rl.check_eye_size(scale * info["radius"]) if metric is not None else None]
+                rl.check_eye_size(scale * info["radius"]) if metric is not None else None, role_finding,
+                lens_finding]
     findings += [rl.Finding("assumption", a, critical=False) for a in assumptions]
+    findings.append(None if named is None else rl.Finding("roles", named, critical=False))
     reliable, warnings_ = rl.summarise(findings)
     start_info["residual_structure"] = structure
     return PerspectiveCurvatureResult(adj, info, e2, tuple(intrinsics.image_size), float(rho),
                                       time.perf_counter() - t0, unit, scale, metric is not None, start_info,
-                                      distortion_source, focal_source, radius_sigma, selection, reliable, warnings_)
+                                      distortion_source, focal_source, radius_sigma, selection, reliable, warnings_,
+                                      roles=roles)
 
 
 #: Offsets of log f at which the reconstruction is repeated when the focal length is not known

@@ -215,3 +215,86 @@ def test_sidecar_aperture_is_checked(tmp_path, aperture, message):
     with pytest.raises(InputError, match=message) as info:
         read_sidecar(csv_path)
     assert str(csv_path.with_suffix(".json")) in str(info.value)
+
+
+# ---- #23, part 3: image roles from the data --------------------------------------------------------
+
+
+@pytest.mark.parametrize("layout, pairs", [("4 views", 2), ("7 views", 0), ("2 views", 1)])
+def test_stereo_pairs_and_fields_are_identified_from_the_geometry(layout, pairs):
+    """The independent generator names its views F1L/F1R (a stereo pair of field 1) ... and shuffles them; the
+    roles come from where the principal rays meet the globe (a pair: 0.0-0.1 deg apart, fields 10-21)."""
+    checked = 0
+    for seed in range(3):
+        scene = random_scene(np.random.default_rng(seed + 20), layout, 150, noise_px=0.5)
+        ids = [f"img{k}" for k in range(scene.n_views)]  # names that say nothing
+        intr = Intrinsics(scene.focal_px, scene.principal_px, scene.image_size)
+        result = reconstruct_curvature_perspective(scene.observations_px, intr, view_names=ids)
+        if not result.reliable:
+            continue
+        found = {frozenset(scene.view_labels[ids.index(n)] for n in p) for p in result.roles["stereo_pairs"]}
+        truth = {frozenset(lab for lab in scene.view_labels if lab[:2] == f) for f in {lab[:2] for lab in
+                 scene.view_labels}} if pairs else set()
+        truth = {p for p in truth if len(p) == 2}
+        assert len(found) == pairs and found == truth, (found, truth)
+        assert len(result.roles["fields"]) == scene.n_views - pairs
+        checked += 1
+    assert checked >= 2  # flagged results may be skipped, not most of them
+
+
+def test_metric_baseline_is_taken_on_the_identified_stereo_pair_in_any_image_order(tmp_path, capsys):
+    """#23: F1A F2A F1B F2B with --baseline-mm gave 'radius 22.5 +- 0.87 mm, reliable' for a 12 mm eye (the
+    first two images, two fields, taken as the pair). Now the pair comes from the geometry."""
+    import json
+
+    from independent_eye import write_correspondence_csv
+    from retinalib.cli import main
+
+    scene = random_scene(np.random.default_rng(4), "4 views", 150, noise_px=0.5)
+    a, b = scene.view_index("F1L"), scene.view_index("F1R")
+    baseline = scene.baseline_mm(a, b)
+    order = [scene.view_index(lab) for lab in ("F1L", "F2L", "F1R", "F2R")]  # two fields first
+    scene.observations_px = scene.observations_px[order]
+    scene.view_labels = [scene.view_labels[k] for k in order]
+    csv_path = tmp_path / "c.csv"
+    write_correspondence_csv(scene, csv_path)
+    w, h = scene.image_size
+    common = ["curvature", str(csv_path), "--image-size", str(w), str(h), "--focal-px", str(scene.focal_px),
+              "--baseline-mm", str(baseline)]
+    code = main([*common, "--out", str(tmp_path / "r")])
+    res = json.loads((tmp_path / "r" / "result.json").read_text())
+    capsys.readouterr()
+    assert code == 0 and sorted(map(sorted, res["details"]["roles"]["stereo_pairs"])) == [["F1L", "F1R"],
+                                                                                       ["F2L", "F2R"]]
+    assert abs(res["radius_mm"] - scene.radius_mm) <= 2.5 * res["radius_sigma_mm"] + 0.01 * scene.radius_mm
+    # naming two images of different fields is a warning: their distance is rarely the one given
+    code = main([*common, "--baseline-images", "F1L", "F2L", "--out", str(tmp_path / "r2")])
+    err = capsys.readouterr().err
+    assert "F1L and F2L are not a stereo pair" in err
+
+
+def test_names_that_pair_images_otherwise_than_the_geometry_are_warned_about():
+    scene = random_scene(np.random.default_rng(5), "4 views", 150, noise_px=0.5)
+    swapped = {"F1L": "F1A", "F1R": "F2A", "F2L": "F1B", "F2R": "F2B"}  # each name pair joins two fields
+    ids = [swapped[lab] for lab in scene.view_labels]
+    intr = Intrinsics(scene.focal_px, scene.principal_px, scene.image_size)
+    result = reconstruct_curvature_perspective(scene.observations_px, intr, view_names=ids)
+    assert any("the image names pair" in w for w in result.warnings), result.warnings
+    right = {"F1L": "F1A", "F1R": "F1B", "F2L": "F2A", "F2R": "F2B"}
+    result = reconstruct_curvature_perspective(scene.observations_px, intr,
+                                               view_names=[right[lab] for lab in scene.view_labels])
+    assert not any("the image names pair" in w for w in result.warnings), result.warnings
+
+
+def test_two_views_do_not_let_distortion_absorb_the_noise():
+    """Two views of an undistorted eye at 1 px: model 5 fitted kc2 = -1.9e5 (a lens moving points 100x their
+    radius), BIC chose it and '16.9 +- 2.5 deg, reliable' came out for 51.3. Such lenses are no candidates."""
+    for seed in (1, 2):
+        scene = random_scene(np.random.default_rng(seed), "2 views", 150, noise_px=1.0)
+        intr = Intrinsics(scene.focal_px, scene.principal_px, scene.image_size)
+        result = reconstruct_curvature_perspective(scene.observations_px, intr, view_names=scene.view_labels)
+        sigma = result.curvature_info["sigma_deg"]["largest_chord"]
+        error = abs(result.curvature.largest_deg - scene.true_largest_chord_deg)
+        assert error <= 1.96 * sigma or not result.reliable, (error, sigma)
+        per_model = result.model_selection["per_model"]
+        assert all(v["plausible"] == (v["lens_shift"] <= 0.3) for v in per_model.values())

@@ -38,9 +38,9 @@ from retinalib.sfm.bundle import NormalEquations
 from retinalib.sfm.distortion import DistortionFrame, distort_normalised, distortion_jacobians, model_indices
 
 PERSPECTIVE_METHODS = ("persp", "persp-caba", "persp-caba-ldu")
-#: A calibrated distortion may move an observation by at most this fraction of its distance from
-#: the principal point (fundus-camera lenses: a few per cent).
-MAX_CALIBRATED_DISTORTION = 0.3
+#: A lens (calibrated or estimated) may move an observation by at most this fraction of its distance
+#: from the principal point (fundus-camera lenses: a few per cent, 10 % at the corners at most).
+MAX_LENS_DISTORTION = 0.3
 N_POSE = 6
 N_SPHERE = 4
 
@@ -139,10 +139,10 @@ class Intrinsics:
             radius = np.linalg.norm(flat[ok] - np.asarray(self.principal_px), axis=1)
             moved = np.linalg.norm(undistorted - flat[ok], axis=1)
             far = radius > 0.1 * max(self.image_size)
-            if far.any() and np.max(moved[far] / radius[far]) > MAX_CALIBRATED_DISTORTION:
+            if far.any() and np.max(moved[far] / radius[far]) > MAX_LENS_DISTORTION:
                 raise InputError(f"{self.source}: the calibration's distortion moves observations by up to "
                                  f"{100 * np.max(moved[far] / radius[far]):.0f} % of their distance from the "
-                                 f"principal point (more than {100 * MAX_CALIBRATED_DISTORTION:.0f} %): not a "
+                                 f"principal point (more than {100 * MAX_LENS_DISTORTION:.0f} %): not a "
                                  "plausible fundus-camera lens; check dist_coeffs")
             out[ok] = undistorted
         return out.reshape(obs.shape)
@@ -505,7 +505,10 @@ class PerspectiveResult:
         cached = getattr(self, "_inverse_cache", None)
         if cached is None:
             ne, prob = self.normal_equations, self.problem
-            v_inv = np.linalg.inv(ne.vblk)
+            # a point its rays do not fix (behind a camera, at infinity) has a singular block: its
+            # own covariance is unbounded (see :meth:`covariance`), the rest is taken without it
+            self.undetermined = np.linalg.matrix_rank(ne.vblk) < 3
+            v_inv = np.linalg.pinv(ne.vblk) if self.undetermined.any() else np.linalg.inv(ne.vblk)
             reduced, _ = ne.coupling.schur(v_inv, ne.gp)
             free = prob.free_index
             s_inv = np.zeros((prob.n_global, prob.n_global))
@@ -525,10 +528,14 @@ class PerspectiveResult:
 
         From the undamped Gauss-Newton matrix with the gauge removed, scaled by the residual
         variance: Cov(g) = S^-1 (S the Schur complement), Cov(X_a, g) = -V_a^-1 W_a^T S^-1,
-        Cov(X_a, X_b) = delta_ab V_a^-1 + V_a^-1 W_a^T S^-1 W_b V_b^-1.
+        Cov(X_a, X_b) = delta_ab V_a^-1 + V_a^-1 W_a^T S^-1 W_b V_b^-1. A point the data do not
+        fix (a singular block) has infinite variance.
         """
         ne, prob = self.normal_equations, self.problem
         v_inv, s_inv = self._inverses()
+        if any(self.undetermined[a] for a in point_indices):
+            m = 3 * len(list(point_indices)) + (N_SPHERE if prob.use_prior else 0)
+            return np.full((m, m), np.inf)
         w_all = ne.coupling.dense()
         idx = list(point_indices)
         blocks = [v_inv[a] @ w_all[a].T for a in idx]  # V_a^-1 W_a^T, (3, P)
@@ -653,6 +660,9 @@ def curvature_with_uncertainty(result: PerspectiveResult, horizontal_hint=None) 
         cov = result.covariance([i, j])
         theta, grad = _chord_gradient(pts[i], pts[j], radius)
         full = np.concatenate([grad[:6], np.zeros(3), grad[6:]])  # sphere block is (c, R)
+        if not np.isfinite(cov).all():
+            sigmas[name] = float("inf")
+            continue
         sigmas[name] = float(np.degrees(np.sqrt(max(full @ cov @ full, 0.0))))
     out["sigma_deg"] = sigmas
     out["radius_sigma"] = float(np.sqrt(max(result.covariance([])[3, 3], 0.0)))
