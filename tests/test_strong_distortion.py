@@ -239,7 +239,7 @@ def test_stereo_pairs_and_fields_are_identified_from_the_geometry(layout, pairs)
         assert len(found) == pairs and found == truth, (found, truth)
         assert len(result.roles["fields"]) == scene.n_views - pairs
         checked += 1
-    assert checked >= 2  # flagged results may be skipped, not most of them
+    assert checked >= (1 if layout == "2 views" else 3)  # two views at 0.5 px are often (rightly) flagged
 
 
 def test_metric_baseline_is_taken_on_the_identified_stereo_pair_in_any_image_order(tmp_path, capsys):
