@@ -202,9 +202,13 @@ def build_parser() -> argparse.ArgumentParser:
     _curvature_options(c)
     c.add_argument("--out", required=True, help="output folder for result.json, points.csv and timings.json")
 
-    ci = sub.add_parser("curvature-images", help="curvature from the four ETDRS images (F1A F1B F2A F2B)",
+    ci = sub.add_parser("curvature-images", help="curvature from 2 to 7 fundus images (e.g. the ETDRS F1A F1B F2A F2B)",
                         epilog=EXIT_CODES_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ci.add_argument("images", nargs=4, metavar="IMAGE", help="F1A F1B F2A F2B")
+    ci.add_argument("images", nargs="+", metavar="IMAGE",
+                    help="2 to 7 images of one eye; their ids are the file names when every name is an ETDRS role "
+                         "(F1A.png, F2R.jpg, f3.tif, ...), else F1A F1B F2A F2B for four images and image1.. for "
+                         "others; stereo pairs and fields are identified from the geometry and checked against "
+                         "the names")
     _curvature_options(ci)
     ci.add_argument("--out", required=True,
                     help="folder for correspondences.csv, overlay.png, result.json, points.csv, timings.json")
@@ -313,6 +317,9 @@ IMAGE_OUTPUTS = ("correspondences.csv", "overlay.png") + CURVATURE_OUTPUTS
 #: claims correspondences.csv or overlay.png: its own input may be a correspondences.csv in that folder.
 EARLIER_CURVATURE_OUTPUTS = CURVATURE_OUTPUTS + ("timing.json",)
 EARLIER_IMAGE_OUTPUTS = IMAGE_OUTPUTS + ("timing.json",)
+
+#: ``curvature-images`` takes this many images of one eye (two: one stereo pair; seven: the ETDRS fields).
+MIN_IMAGES, MAX_IMAGES = 2, 7
 
 #: Progress is reported for a stage still running after this many seconds.
 PROGRESS_DELAY_S = 2.0
@@ -601,15 +608,19 @@ def _run_curvature_images(args) -> int:
 
 
 def curvature_from_images(args, progress=None):
-    """Match and reconstruct the four ``args.images`` as ``retinalib curvature-images`` does.
+    """Match and reconstruct the 2-7 ``args.images`` as ``retinalib curvature-images`` does.
 
     Returns (result, correspondences, images, image ids, file names); ``args`` is the subcommand's namespace.
     """
     from retinalib.imaging.correspondences import find_correspondences
     from retinalib.io import CorrespondenceTable
 
+    from retinalib.sfm.roles import named_fields
+
     progress = progress or _Progress(True)
     names = [str(p) for p in args.images]
+    if not MIN_IMAGES <= len(names) <= MAX_IMAGES:
+        raise RetinalibError(f"curvature-images takes {MIN_IMAGES} to {MAX_IMAGES} images of one eye, got {len(names)}")
     images = [_read_image(p) for p in names]
     for name, image in zip(names, images, strict=True):
         if min(image.shape[:2]) < MIN_FUNDUS_SIDE_PX:
@@ -621,11 +632,19 @@ def curvature_from_images(args, progress=None):
     for a in range(len(images)):
         for b in range(a + 1, len(images)):
             if images[a].shape == images[b].shape and np.array_equal(images[a], images[b]):
-                raise RetinalibError(f"{names[a]} and {names[b]} are the same image: four different views are needed")
+                raise RetinalibError(f"{names[a]} and {names[b]} are the same image: {len(names)} different views "
+                                     "are needed")
     size = (images[0].shape[1], images[0].shape[0])
-    ids = ["F1A", "F1B", "F2A", "F2B"]
+    stems = [Path(n).stem for n in names]
+    if named_fields(stems) is not None and len(set(s.upper() for s in stems)) == len(stems):
+        ids = [s.upper() for s in stems]  # the file names carry the roles
+    elif len(names) == 4:
+        ids = ["F1A", "F1B", "F2A", "F2B"]  # the documented order
+    else:
+        ids = [f"image{k + 1}" for k in range(len(names))]
     _validate_curvature_options(args, size, ids)
-    with progress.stage("matching vessel bifurcations across the four images"):
+    count = {2: "two", 3: "three", 4: "four", 5: "five", 6: "six", 7: "seven"}[len(names)]
+    with progress.stage(f"matching vessel bifurcations across the {count} images"):
         try:
             corr = find_correspondences(images, names=names)
         except RetinalibError as exc:

@@ -154,3 +154,50 @@ def test_cli_curvature_images_with_a_copied_image_is_flagged(rendered, tmp_path,
                  str(out), "--quiet"])
     err = capsys.readouterr().err
     assert code == 3 and ("undetermined" in err or "one camera pose" in err or "no human eye" in err), err
+
+
+def test_cli_curvature_images_takes_roles_from_the_geometry_in_any_order(rendered, tmp_path, capsys):
+    """#23: images given as F1A F2A F1B F2B. Named by role (F1A.png ...) they are paired by the geometry and
+    agree with their names; named a..d in that order (taken as F1A F1B F2A F2B) the names are warned about;
+    either way the metric baseline is taken on an identified stereo pair (it was the first two: 22.5 mm
+    for a 12 mm eye)."""
+    import json
+
+    import cv2
+
+    from retinalib.cli import main
+
+    fe, images = rendered
+    order = [0, 2, 1, 3]  # F1A F2A F1B F2B
+    named = []
+    for k in order:
+        path = tmp_path / f"{('F1A', 'F1B', 'F2A', 'F2B')[k]}.png"
+        cv2.imwrite(str(path), np.ascontiguousarray(images[k][..., ::-1]))
+        named.append(str(path))
+    code = main(["curvature-images", *named, "--focal-px", str(fe.config.focal_px), "--baseline-mm", "2.4",
+                 "--out", str(tmp_path / "r"), "--quiet"])
+    res = json.loads((tmp_path / "r" / "result.json").read_text())
+    capsys.readouterr()
+    assert code == 0 and sorted(map(sorted, res["details"]["roles"]["stereo_pairs"])) == [["F1A", "F1B"], ["F2A", "F2B"]]
+    assert abs(res["radius_mm"] - 12.0) <= 2 * res["radius_sigma_mm"] + 0.3
+    anonymous = []
+    for name, path in zip("abcd", named):
+        anonymous.append(str(tmp_path / f"{name}.png"))
+        Path(anonymous[-1]).write_bytes(Path(path).read_bytes())
+    code = main(["curvature-images", *anonymous, "--focal-px", str(fe.config.focal_px), "--baseline-mm", "2.4",
+                 "--out", str(tmp_path / "r2"), "--quiet"])
+    err = capsys.readouterr().err
+    res2 = json.loads((tmp_path / "r2" / "result.json").read_text())
+    assert "the image names pair F1A and F1B; F2A and F2B as stereo pairs" in err
+    assert res2["radius_mm"] == pytest.approx(res["radius_mm"], rel=0.02)
+
+
+@pytest.mark.parametrize("count", [1, 8])
+def test_cli_curvature_images_takes_two_to_seven_images(rendered, tmp_path, capsys, count):
+    from retinalib.cli import main
+
+    _, images = rendered
+    paths = (_write(tmp_path, images) * 2)[:count]
+    assert main(["curvature-images", *paths, "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "takes 2 to 7 images" in err and err.count("\n") == 1
