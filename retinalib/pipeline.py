@@ -1003,16 +1003,22 @@ def reconstruct_curvature_focal_unknown(observations_px, prior: FocalPrior, imag
         intr = Intrinsics(prior.focal_px * float(np.exp(step)), prior.principal_px, image_size)
         return reconstruct_curvature_perspective(observations_px, intr, view_names=view_names, **extra, **kwargs)
 
-    runs = []
+    from retinalib import validation as check
+
+    # the data's own faults first, once (not as five failed profile fits)
+    validate_tracks(check.as_real_array(observations_px, "observations_px", shape=(None, None, 2)), view_names)
+    runs, failures = [], []
     for step in FOCAL_PROFILE_STEPS:
         try:
             runs.append((step, run(step, focal_source="profile")))
-        except InputError:
-            continue
+        except InputError as exc:
+            failures.append(exc)
     if len(runs) < 3:
+        if len(failures) == len(FOCAL_PROFILE_STEPS):
+            raise failures[len(failures) // 2]  # every focal length fails: the prior's own error says why
         raise InputError("the focal length cannot be estimated: fewer than three of the profile's focal lengths "
-                         f"({prior.focal_px:.0f} px x exp({FOCAL_PROFILE_STEPS})) gave a reconstruction; give "
-                         "--focal-px or --calibration")
+                         f"({prior.focal_px:.0f} px x exp({FOCAL_PROFILE_STEPS})) gave a reconstruction ({failures[0]});"
+                         " give --focal-px or --calibration")
 
     steps = np.array([s for s, _ in runs])
     sse = np.array([r.adjustment.reprojection_rms_px ** 2 * r.adjustment.problem.n_observations for _, r in runs])
