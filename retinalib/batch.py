@@ -254,7 +254,13 @@ REASONS = (("shares only", "too few points shared with the other images"),
            ("centre lies beyond", "sphere centre on the wrong side"), ("no human eye", "a radius no eye has"),
            ("one camera pose", "the same view twice"), ("sigma exceeds", "radius undetermined"),
            ("prior, not the images", "prior outweighs the data"),
-           ("surround the principal point", "image size or principal point wrong"))
+           ("surround the principal point", "image size or principal point wrong"),
+           ("not a stereo pair", "images in other roles than named"),
+           ("the image names pair", "images in other roles than named"),
+           ("moves image points by up to", "a lens no camera has"),
+           ("prefer a focal length", "the focal length contradicts its prior"),
+           ("focal length profile has no minimum", "the focal length undetermined"),
+           ("no focal length given", "focal length estimated"))
 
 
 def reasons(row: dict) -> list[str]:
