@@ -201,3 +201,38 @@ def test_cli_curvature_images_takes_two_to_seven_images(rendered, tmp_path, caps
     assert main(["curvature-images", *paths, "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err
     assert "takes 2 to 7 images" in err and err.count("\n") == 1
+
+
+def test_cli_curvature_images_without_a_focal_length_on_padded_frames(rendered, tmp_path, capsys):
+    """#23: the camera was guessed from the image width (a padded 1400 x 1000 frame: 2612 px for 1866).
+    Now the aperture is found in the images (here 960 px across, its centre 300 px right of the frame's),
+    the 30-degree field over it is the prior (1791 px) and the adjustment estimates f."""
+    import json
+
+    import cv2
+
+    from retinalib.cli import main
+
+    fe, images = rendered
+    paths = []
+    for name, img in zip(["F1A", "F1B", "F2A", "F2B"], images, strict=True):
+        padded = np.zeros((1000, 1400, 3), np.uint8)
+        padded[:, 300:1300] = img
+        paths.append(str(tmp_path / f"{name}.png"))
+        cv2.imwrite(paths[-1], cv2.cvtColor(padded, cv2.COLOR_RGB2BGR))
+    code = main(["curvature-images", *paths, "--baseline-mm", "2.4", "--out", str(tmp_path / "r"), "--quiet"])
+    err = capsys.readouterr().err
+    res = json.loads((tmp_path / "r" / "result.json").read_text())
+    fe_ = res["details"]["focal_estimate"]
+    assert "aperture's diameter" in err and "found in 4 of 4 images" in fe_["source"]
+    assert fe_["principal_px"] == pytest.approx([799.5, 499.5], abs=1.5)
+    assert abs(np.log(fe_["prior_px"] / 1791.0)) < 0.01  # 30 degrees over 960 px
+    # measured: f = 2026 +- 44 px for 1866 (8.5 % high; the paper's distortion of this eye trades against f,
+    # which the profile's sigma understates), the curvature 23.2 +- 0.99 deg
+    assert abs(np.log(fe_["focal_px"] / fe.config.focal_px)) < 0.1 and fe_["sigma_px"] > 0
+    # against the same images with the focal length known, within the stated interval
+    assert main(["curvature-images", *paths, "--baseline-mm", "2.4", "--focal-px", str(fe.config.focal_px),
+                 "--out", str(tmp_path / "known"), "--quiet"]) in (0, 3)
+    known = json.loads((tmp_path / "known" / "result.json").read_text())["curvature_deg"]["largest_chord"]
+    sigma = res["curvature_sigma_deg"]["largest_chord"]
+    assert abs(res["curvature_deg"]["largest_chord"] - known) <= 1.96 * sigma or code == 3, (known, res)
