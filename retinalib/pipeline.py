@@ -551,30 +551,24 @@ def _place_points(obs, visible, uv, fit) -> np.ndarray:
     triangulates with a depth its noise decides (2 px can put it metres away, and the full
     fit then ends at ~100 px RMS, #23); on the sphere it starts where the prior says.
     """
-    from retinalib.sfm.distortion import distort_normalised
     from retinalib.sfm.initialization import rays_from_pixels, triangulate
+    from retinalib.surface.texture import ray_sphere_hits
 
     problem = fit.problem
+    g = problem.pack(fit.rotations, fit.centers_mm, fit.distortion_k[problem.k_index], fit.sphere)
     cands = [triangulate(uv, visible, fit.rotations, fit.centers_mm)]
     if fit.sphere is not None:
-        c, radius = fit.sphere[:3], float(fit.sphere[3])
         rays = np.einsum("vji,vnj->vni", fit.rotations, rays_from_pixels(uv))  # world directions
-        rays /= np.linalg.norm(rays, axis=2, keepdims=True)
-        oc = (fit.centers_mm - c)[:, None, :]
-        b = np.sum(rays * oc, axis=2)
-        disc = b * b - (np.sum(oc * oc, axis=2) - radius * radius)
         with np.errstate(invalid="ignore"):
-            for sign in (1.0, -1.0):
-                t = -b + sign * np.sqrt(disc)
-                t = np.where(visible & (disc >= 0) & (t > 0), t, np.nan)
-                cands += list(fit.centers_mm[:, None, :] + t[..., None] * rays)
+            for hits in ray_sphere_hits(fit.centers_mm[:, None, :], rays, fit.sphere[:3], fit.sphere[3]):
+                cands += list(np.where(visible[..., None], hits, np.nan))
     best, best_cost = np.full((obs.shape[1], 3), np.nan), np.full(obs.shape[1], np.inf)
     for x in cands:
-        pc = np.matmul(x[None] - fit.centers_mm[:, None], fit.rotations.transpose(0, 2, 1))
         with np.errstate(invalid="ignore", divide="ignore"):
-            pred = problem.frame.to_pixels(distort_normalised(pc[..., :2] / pc[..., 2:3], fit.distortion_k))
+            pred, _ = problem.predict(g, x)  # the adjustment's own projection, through the selected lens
+            depth = problem._camera_points(g, x)[1][..., 2]
             r2 = np.where(visible, np.sum((pred - obs) ** 2, axis=2), 0.0)
-            r2 = np.where(visible & ~(pc[..., 2] > 0), np.inf, r2)
+            r2 = np.where(visible & ~(depth > 0), np.inf, r2)
             cost = r2.sum(axis=0)
             if fit.sphere is not None:
                 cost = cost + (problem.prior_weight * (np.linalg.norm(x - fit.sphere[:3], axis=1) - fit.sphere[3]))**2

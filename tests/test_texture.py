@@ -8,7 +8,7 @@ from retinalib.pipeline import reconstruct_curvature_perspective
 from retinalib.rendered_eyes import COLLAPSED, model_selection_rows, perspective_model_rows
 from retinalib.sfm.distortion import DistortionFrame, PAPER_DISTORTION_K, distort_normalised, smallest_model_containing
 from retinalib.sfm.perspective import Intrinsics, rotation_matrices
-from retinalib.surface.texture import (EstimatedView, angle_deg, aperture_circle, ray_sphere_far, render_cap,
+from retinalib.surface.texture import (EstimatedView, angle_deg, ray_sphere_far, render_cap,
                                        textured_cap)
 from retinalib.synthetic.scene import SceneConfig, make_scene
 
@@ -91,13 +91,6 @@ def _disc_image(cx=300.0, cy=260.0, r=200.0, size=(600, 560)):
     img = np.zeros((size[1], size[0], 3), np.uint8)
     img[(xx - cx) ** 2 + (yy - cy) ** 2 <= r * r] = (180, 60, 40)
     return img
-
-
-def test_aperture_circle_from_the_image():
-    c, r = aperture_circle(_disc_image())
-    assert np.allclose(c, [300.0, 260.0], atol=0.1) and r == pytest.approx(200.0, abs=0.5)
-    with pytest.raises(InputError, match="no fundus aperture"):
-        aperture_circle(np.zeros((50, 50)))
 
 
 def test_textured_cap_has_a_round_border_on_the_sphere():

@@ -22,16 +22,12 @@ STEREO_MAX_SHARE = 0.3
 
 def principal_spots_deg(rotations, centers, sphere_center, sphere_radius) -> np.ndarray:
     """Return the angles (v, v), degrees at the globe's centre, between where the images' principal rays
-    meet the sphere (the far intersection: the camera's nodal point lies inside the globe; a ray
-    that misses it is taken at its closest approach)."""
-    rotations, centers = np.asarray(rotations, float), np.asarray(centers, float)
-    c, r = np.asarray(sphere_center, float), float(sphere_radius)
-    axes = rotations[:, 2, :]  # world direction of each optical axis
-    oc = centers - c
-    b = np.sum(axes * oc, axis=1)
-    disc = b * b - (np.sum(oc * oc, axis=1) - r * r)
-    t = -b + np.sqrt(np.maximum(disc, 0.0))
-    spots = centers + t[:, None] * axes - c
+    meet the sphere (the far intersection: the camera's nodal point lies inside the globe; NaN for
+    a ray that misses it)."""
+    from retinalib.surface.texture import ray_sphere_far
+
+    rotations = np.asarray(rotations, float)
+    spots = ray_sphere_far(centers, rotations[:, 2, :], sphere_center, sphere_radius) - np.asarray(sphere_center)
     spots /= np.linalg.norm(spots, axis=1, keepdims=True)
     return np.degrees(np.arccos(np.clip(spots @ spots.T, -1.0, 1.0)))
 

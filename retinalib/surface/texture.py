@@ -34,6 +34,22 @@ def angle_deg(a, b, center) -> float:
     return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
 
 
+def ray_sphere_hits(origins, directions, center, radius) -> tuple[np.ndarray, np.ndarray]:
+    """Return the near and far intersections (..., 3) of rays with a sphere, NaN where a ray misses it.
+
+    ``origins`` broadcast against ``directions`` (..., 3) (any length); the roots of
+    ``|o + t d - c|^2 = r^2``, smaller first (the near one may lie behind the origin).
+    """
+    d = np.asarray(directions, float)
+    d = d / np.linalg.norm(d, axis=-1, keepdims=True)
+    c = np.asarray(center, float)
+    oc = np.broadcast_to(np.asarray(origins, float), d.shape) - c
+    b = np.sum(oc * d, axis=-1)
+    disc = b * b - (np.sum(oc * oc, axis=-1) - float(radius) ** 2)
+    root = np.sqrt(np.where(disc >= 0.0, disc, np.nan))
+    return oc + c + (-b - root)[..., None] * d, oc + c + (-b + root)[..., None] * d
+
+
 def ray_sphere_far(origins, directions, center, radius) -> np.ndarray:
     """Return the far intersection (n, 3) of rays with a sphere, NaN where a ray misses it.
 
@@ -43,13 +59,7 @@ def ray_sphere_far(origins, directions, center, radius) -> np.ndarray:
     >>> ray_sphere_far([0.0, 0.0, 0.0], [[0.0, 0.0, 1.0]], [0.0, 0.0, 0.0], 2.0).tolist()
     [[0.0, 0.0, 2.0]]
     """
-    d = np.atleast_2d(np.asarray(directions, float))
-    d = d / np.linalg.norm(d, axis=1, keepdims=True)
-    oc = np.broadcast_to(np.asarray(origins, float), d.shape) - np.asarray(center, float)
-    b = np.sum(oc * d, axis=1)
-    disc = b * b - (np.sum(oc * oc, axis=1) - float(radius) ** 2)
-    t = -b + np.sqrt(np.where(disc >= 0.0, disc, np.nan))
-    return oc + np.asarray(center, float) + t[:, None] * d
+    return ray_sphere_hits(origins, np.atleast_2d(np.asarray(directions, float)), center, radius)[1]
 
 
 @dataclass(frozen=True)
@@ -97,37 +107,12 @@ class EstimatedView:
         return ray_sphere_far(self.center, self.rays(pixels_px), center, radius)
 
 
-def aperture_circle(image, threshold_grey: float = 20.0) -> tuple[np.ndarray, float]:
-    """Return the centre (x, y) px and radius px of a fundus image's circular aperture.
-
-    Found from the image alone: the pixels brighter than ``threshold_grey`` (mean over the
-    colour channels) are the aperture; its centre is their centroid and its radius
-    ``sqrt(area / pi)``, which is exact for a disc and robust to a few dark vessels inside.
-
-    >>> yy, xx = np.mgrid[0:101, 0:101]
-    >>> disc = 200.0 * ((xx - 40) ** 2 + (yy - 55) ** 2 <= 30 ** 2)
-    >>> c, r = aperture_circle(disc)
-    >>> c.round(1).tolist(), round(r, 0)
-    ([40.0, 55.0], 30.0)
-    """
-    img = check.as_real_array(image, "image")
-    grey = img.mean(axis=2) if img.ndim == 3 else img
-    if grey.ndim != 2:
-        raise InputError(f"image must be (H, W) or (H, W, C), got shape {img.shape}")
-    inside = grey > threshold_grey
-    if inside.sum() < 100:
-        raise InputError(f"image: fewer than 100 pixels brighter than {threshold_grey:g} grey levels; no fundus "
-                         "aperture to map")
-    yy, xx = np.nonzero(inside)
-    return np.array([xx.mean(), yy.mean()]), float(np.sqrt(inside.sum() / np.pi))
-
-
 def textured_cap(view: EstimatedView, image, center, radius, n_rings: int = 60, n_sectors: int = 180,
                  margin_px: float = 3.0):
     """Return a pyvista mesh of the sphere seen through ``view``'s aperture, textured by ``image``.
 
     A polar grid of ``n_rings`` x ``n_sectors`` pixels over the aperture (found by
-    :func:`aperture_circle`, shrunk by ``margin_px`` so the dark rim is not mapped) is
+    :func:`retinalib.imaging.aperture.find_aperture`, shrunk by ``margin_px`` so the dark rim is not mapped) is
     traced onto the sphere (``center``, ``radius``, in the reconstruction's unit). Texture
     coordinates are the grid pixels themselves, so each vertex shows the image where the
     estimated camera sees it. Grid pixels whose ray misses the sphere are dropped with
@@ -138,10 +123,15 @@ def textured_cap(view: EstimatedView, image, center, radius, n_rings: int = 60, 
     n_rings, n_sectors = check.positive_int(n_rings, "n_rings"), check.positive_int(n_sectors, "n_sectors")
     img = np.asarray(image)
     h, w = img.shape[:2]
-    centre_px, r_px = aperture_circle(img)
+    from retinalib.imaging.aperture import find_aperture
+
+    aperture = find_aperture(img, "image")
+    centre_px, r_px = np.asarray(aperture.center_px), 0.5 * aperture.diameter_px
     radii = np.linspace(0.0, max(r_px - margin_px, 1.0), n_rings + 1)[1:]
     theta = np.linspace(0.0, 2.0 * np.pi, n_sectors, endpoint=False)
     grid = centre_px + radii[:, None, None] * np.stack([np.cos(theta), np.sin(theta)], axis=-1)[None]
+    outside = (grid < -0.5).any(axis=-1) | (grid[..., 0] > w - 0.5) | (grid[..., 1] > h - 0.5)
+    grid[outside] = np.nan  # a cropped aperture: the frame, not the circle, bounds the cap there
     pixels = np.concatenate([centre_px[None], grid.reshape(-1, 2)])
     points = view.on_sphere(pixels, center, radius)
     faces = [[3, 0, 1 + s, 1 + (s + 1) % n_sectors] for s in range(n_sectors)]  # the central fan
