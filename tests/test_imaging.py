@@ -236,3 +236,29 @@ def test_cli_curvature_images_without_a_focal_length_on_padded_frames(rendered, 
     known = json.loads((tmp_path / "known" / "result.json").read_text())["curvature_deg"]["largest_chord"]
     sigma = res["curvature_sigma_deg"]["largest_chord"]
     assert abs(res["curvature_deg"]["largest_chord"] - known) <= 1.96 * sigma or code == 3, (known, res)
+
+
+def test_cli_curvature_images_with_a_field_from_another_eye_is_refused(tmp_path, capsys):
+    """#23: 'Field 2 from another eye' gave '24 +- 1.2 deg, radius 12.7 mm, reliable' when both eyes were
+    rendered from one photograph (the same vessel tree on two globes: geometrically one eye, which no
+    check can tell apart; measured: 11 + 13 mm eyes give 11.7 +- 0.49 mm, and each field's own two-view
+    fit has a radius sigma of 0.4-40 mm, too weak to compare). Another eye has another vessel tree; its
+    field shares no bifurcations with the first (measured: 0 for this one, 4 for a mirrored tree)."""
+    import cv2
+    import skimage.data
+
+    from retinalib.cli import main
+
+    (_, eye_a, k_a), _, (_, eye_b, k_b) = six_eyes()[:3]
+    fa = make_fundus_eye(eye_a, k_a, image_size=(1000, 1000))
+    fb = make_fundus_eye(eye_b, k_b, image_size=(1000, 1000), texture=np.ascontiguousarray(np.rot90(skimage.data.retina())))
+    images = [fa.render(0, np.random.default_rng(0)), fa.render(1, np.random.default_rng(1)),
+              fb.render(2, np.random.default_rng(2)), fb.render(3, np.random.default_rng(3))]
+    paths = []
+    for name, img in zip(["F1A", "F1B", "F2A", "F2B"], images, strict=True):
+        paths.append(str(tmp_path / f"{name}.png"))
+        cv2.imwrite(paths[-1], cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+    out = tmp_path / "o"
+    assert main(["curvature-images", *paths, "--focal-px", str(fa.config.focal_px), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "bifurcations found in all 4 images" in err and err.count("\n") == 1 and not out.exists()
