@@ -166,10 +166,11 @@ def _curvature_options(c) -> None:
     c.add_argument("--focal-px", type=_plain_float, default=None,
                    help="focal length in pixels, principal point at the image centre (default: the CSV sidecar's "
                         "focal_px, else estimated from the images with a prior from --field-deg, and said so)")
-    c.add_argument("--field-deg", type=_positive_float, default=None,
+    c.add_argument("--field-deg", type=_plain_float, default=None,
                    help="without a focal length: the camera's field of view in degrees across the aperture's "
                         "diameter (found in the images, or the sidecar's aperture), else across the image width; "
-                        "the prior of the focal length the adjustment estimates (default 30, the ETDRS field)")
+                        "the prior of the focal length the adjustment estimates (1 to 170; default 30, the ETDRS "
+                        "field)")
     c.add_argument("--baseline-mm", type=_plain_float, default=None,
                    help="metric scale: distance in mm between the projection centres of two images (default the "
                         "stereo pair identified from the geometry; see --baseline-images); without a metric input "
@@ -425,6 +426,8 @@ def curvature_from_csv(args, progress=None):
                         f"{table.n_views} images)"):
         try:
             aperture = None if "aperture" not in sidecar else (*sidecar["aperture"], f"{sidecar_path}")
+            if aperture is not None:
+                _check_inside_aperture(table.observations_px, aperture)
             result = _reconstruct(args, table, size, sidecar_focal_px=sidecar.get("focal_px"), aperture=aperture)
         except RetinalibError as exc:
             if str(args.correspondences) in str(exc):
@@ -635,9 +638,16 @@ def curvature_from_images(args, progress=None):
                 raise RetinalibError(f"{names[a]} and {names[b]} are the same image: {len(names)} different views "
                                      "are needed")
     size = (images[0].shape[1], images[0].shape[0])
-    stems = [Path(n).stem for n in names]
-    if named_fields(stems) is not None and len(set(s.upper() for s in stems)) == len(stems):
-        ids = [s.upper() for s in stems]  # the file names carry the roles
+    stems = [Path(n).stem.upper() for n in names]
+    if named_fields(stems) is not None:  # the file names carry the roles
+        twice = next((s for s in stems if stems.count(s) > 1), None)
+        if twice is not None:
+            raise RetinalibError(f"{', '.join(n for n, s in zip(names, stems) if s == twice)}: two images are named "
+                                 f"for role {twice}; one image per role")
+        # matching takes the first image as its reference: in the roles' order any order gives one answer
+        order = sorted(range(len(names)), key=lambda k: (named_fields([stems[k]])[stems[k]], stems[k]))
+        names, images, stems = [names[k] for k in order], [images[k] for k in order], [stems[k] for k in order]
+        ids = stems
     elif len(names) == 4:
         ids = ["F1A", "F1B", "F2A", "F2B"]  # the documented order
     else:
@@ -653,6 +663,22 @@ def curvature_from_images(args, progress=None):
     with progress.stage(f"reconstructing with {args.method or 'persp-caba-ldu'} ({table.n_points} points)"):
         result = _reconstruct(args, table, size, aperture=_images_aperture(images, names, args))
     return result, corr, images, ids, names
+
+
+#: Observations may lie this far outside an aperture (a share of its radius: the edge is blurred) ...
+APERTURE_EDGE_SHARE = 0.03
+#: ... and this share of them anywhere outside it.
+APERTURE_OUTSIDE_SHARE = 0.01
+
+
+def _check_inside_aperture(observations_px, aperture) -> None:
+    """Refuse a sidecar's aperture that the points do not lie in (it sets the camera's prior)."""
+    (cx, cy), diameter, where = aperture
+    obs = observations_px[np.isfinite(observations_px).all(axis=2)]
+    outside = np.hypot(obs[:, 0] - cx, obs[:, 1] - cy) > 0.5 * diameter * (1 + APERTURE_EDGE_SHARE)
+    if outside.mean() > APERTURE_OUTSIDE_SHARE:
+        raise RetinalibError(f"{where}: {int(outside.sum())} of {len(obs)} observations lie outside the aperture "
+                             f"(centre ({cx:g}, {cy:g}), diameter {diameter:g} px): is it the aperture of these images?")
 
 
 def _images_aperture(images, names, args):
@@ -703,9 +729,15 @@ def _intrinsics(args, size, sidecar_focal_px=None, aperture=None):
 
     if args.calibration and args.focal_px is not None:
         raise RetinalibError("give either --calibration or --focal-px, not both")
-    if getattr(args, "field_deg", None) is not None and (args.calibration or args.focal_px is not None):
-        raise RetinalibError("--field-deg sets the prior of a focal length nobody gave: not with --focal-px or "
-                             "--calibration")
+    field = getattr(args, "field_deg", None)
+    if field is not None and (args.calibration or args.focal_px is not None or sidecar_focal_px is not None):
+        given = "--calibration" if args.calibration else "--focal-px" if args.focal_px is not None else \
+            "the sidecar's focal_px"
+        raise RetinalibError(f"--field-deg sets the prior of a focal length nobody gave: not with --focal-px or "
+                             f"--calibration (here {given} gives it)")
+    if field is not None and not (np.isfinite(field) and MIN_FIELD_DEG <= field <= MAX_FIELD_DEG):
+        raise RetinalibError(f"--field-deg must be between {MIN_FIELD_DEG:g} and {MAX_FIELD_DEG:g} degrees, got "
+                             f"{field:g}")
     if args.calibration:
         return Intrinsics.from_json(args.calibration, size), "calibration", (), None
     if args.focal_px is not None:
@@ -714,9 +746,7 @@ def _intrinsics(args, size, sidecar_focal_px=None, aperture=None):
     if sidecar_focal_px is not None:
         _check_focal(sidecar_focal_px, size, "the sidecar's focal_px")
         return Intrinsics.centred(sidecar_focal_px, size), "sidecar focal_px", (), None
-    field = ASSUMED_FIELD_OF_VIEW_DEG if getattr(args, "field_deg", None) is None else args.field_deg
-    if field >= 180.0:
-        raise RetinalibError(f"--field-deg must be below 180 degrees, got {field:g}")
+    field = ASSUMED_FIELD_OF_VIEW_DEG if field is None else field
     if aperture is not None:
         (cx, cy), diameter, where = aperture
         prior = FocalPrior.from_field(field, diameter, (cx, cy), f"assuming a {field:g}-degree field over the "
@@ -731,6 +761,9 @@ def _intrinsics(args, size, sidecar_focal_px=None, aperture=None):
 
 
 ASSUMED_FIELD_OF_VIEW_DEG = 30.0
+#: The fields of view --field-deg accepts (fundus cameras: 20-60 degrees; wide-field ones up to ~200 are
+#: not pinhole cameras).
+MIN_FIELD_DEG, MAX_FIELD_DEG = 1.0, 170.0
 
 
 def _read_image(path: str):

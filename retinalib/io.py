@@ -231,9 +231,10 @@ def _sidecar_aperture(value, image_size, sidecar) -> tuple[tuple[float, float], 
     if not all(number(v) for v in (x, y, d)) or d <= 0:
         raise InputError(f"{sidecar}: aperture: center_px must be two numbers and diameter_px a positive number, "
                          f"got {value!r}")
-    if not (-0.5 <= x <= w - 0.5 and -0.5 <= y <= h - 0.5) or d > 4 * max(w, h):
-        raise InputError(f"{sidecar}: aperture centre ({x:g}, {y:g}) lies outside the {w} x {h} image or its "
-                         f"diameter {d:g} px is over four times the image size")
+    if not (-0.5 <= x <= w - 0.5 and -0.5 <= y <= h - 0.5):
+        raise InputError(f"{sidecar}: aperture centre ({x:g}, {y:g}) lies outside the {w} x {h} image")
+    if d > 4 * max(w, h):
+        raise InputError(f"{sidecar}: aperture diameter {d:g} px is over four times the {w} x {h} image")
     return (float(x), float(y)), float(d)
 
 

@@ -764,9 +764,11 @@ def _baseline_views(metric, roles, names):
     pairs = roles["pair_views"]
     if not metric.views:
         if not pairs:
-            raise InputError(f"the metric baseline needs a stereo pair, and none of the images form one (where their "
-                             f"principal rays meet the globe, degrees: {roles['spot_angle_deg']}); name its images "
-                             "(--baseline-images)")
+            ang = np.array(roles["spot_angle_deg"], float) + np.diag(np.full(len(names), np.inf))
+            a, b = np.unravel_index(np.nanargmin(ang), ang.shape) if np.isfinite(ang).any() else (0, 1)
+            raise InputError(f"the metric baseline needs a stereo pair, and no two images form one (the closest, "
+                             f"{names[a]} and {names[b]}, look at retinal spots {ang[a, b]:.1f} deg apart); name the "
+                             "baseline's images (--baseline-images)")
         return MetricScale.baseline(metric.value_mm, pairs[0]), None
     if tuple(sorted(metric.views)) in pairs:
         return metric, None

@@ -262,3 +262,27 @@ def test_cli_curvature_images_with_a_field_from_another_eye_is_refused(tmp_path,
     assert main(["curvature-images", *paths, "--focal-px", str(fa.config.focal_px), "--out", str(out)]) == 2
     err = capsys.readouterr().err
     assert "bifurcations found in all 4 images" in err and err.count("\n") == 1 and not out.exists()
+
+
+def test_cli_curvature_images_named_by_role_give_one_answer_in_any_order(rendered, tmp_path, capsys):
+    """Matching takes the first image as its reference; role-named files are put in the roles' order first
+    (the sweep of #23: F2A F2B F1A F1B gave 29.5 +- 53 deg against 26.6 +- 0.73 in order)."""
+    import json
+
+    from retinalib.cli import main
+
+    fe, images = rendered
+    paths = _write(tmp_path, images)
+    results = []
+    for k, order in enumerate(([0, 1, 2, 3], [2, 3, 0, 1])):
+        out = tmp_path / f"r{k}"
+        assert main(["curvature-images", *[paths[i] for i in order], "--focal-px", str(fe.config.focal_px),
+                     "--out", str(out), "--quiet"]) in (0, 3)
+        results.append(json.loads((out / "result.json").read_text()))
+    assert results[0]["curvature_deg"] == results[1]["curvature_deg"]
+    copy = tmp_path / "other"
+    copy.mkdir()
+    (copy / "f1a.png").write_bytes(Path(paths[1]).read_bytes())
+    assert main(["curvature-images", paths[0], str(copy / "f1a.png"), *paths[2:], "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "two images are named for role F1A" in err and err.count("\n") == 1

@@ -151,9 +151,9 @@ def test_unknown_focal_far_outside_the_profile_is_flagged():
 
 
 def test_cli_padded_frame_takes_the_field_over_the_sidecars_aperture(tmp_path, capsys):
-    """A frame padded by 300 px left and 100 px top: the image width would put the 30-degree prior 35 %
-    off; the sidecar's aperture (its diameter 10 % off the true 30-degree one) puts it near, and at its
-    centre the principal point."""
+    """A frame padded by 300 px left and 100 px top: the image width would put the prior 35 % or more off;
+    the sidecar's aperture (a circle holding every point) and ``--field-deg`` (10 % off the true field over
+    it) put it near, and at its centre the principal point."""
     import json
     import math
 
@@ -164,12 +164,13 @@ def test_cli_padded_frame_takes_the_field_over_the_sidecars_aperture(tmp_path, c
     scene.observations_px = scene.observations_px + np.array([300.0, 100.0])
     w, h = scene.image_size
     centre = (scene.principal_px[0] + 300.0, scene.principal_px[1] + 100.0)
-    diameter = 1.1 * 2 * scene.focal_px * math.tan(math.radians(15.0))
+    diameter = 1.01 * math.hypot(w, h)
+    field_deg = 2 * math.degrees(math.atan(diameter / (2 * 1.1 * scene.focal_px)))  # a prior 1.1 x the truth
     csv_path = tmp_path / "padded.csv"
     write_correspondence_csv(scene, csv_path)
     csv_path.with_suffix(".json").write_text(json.dumps(
         {"image_size": [w + 600, h + 200], "aperture": {"center_px": list(centre), "diameter_px": diameter}}))
-    code = main(["curvature", str(csv_path), "--out", str(tmp_path / "r")])
+    code = main(["curvature", str(csv_path), "--field-deg", str(field_deg), "--out", str(tmp_path / "r")])
     err = capsys.readouterr().err
     res = json.loads((tmp_path / "r" / "result.json").read_text())
     fe = res["details"]["focal_estimate"]
@@ -182,7 +183,9 @@ def test_cli_padded_frame_takes_the_field_over_the_sidecars_aperture(tmp_path, c
 
 @pytest.mark.parametrize("extra, message", [
     (["--field-deg", "45", "--focal-px", "2000"], "--field-deg sets the prior of a focal length nobody gave"),
-    (["--field-deg", "190"], "--field-deg must be below 180 degrees"),
+    (["--field-deg", "190"], "--field-deg must be between 1 and 170 degrees, got 190"),
+    (["--field-deg", "0"], "--field-deg must be between 1 and 170 degrees, got 0"),
+    (["--field-deg", "179.9"], "--field-deg must be between 1 and 170 degrees, got 179.9"),
     (["--field-deg", "30", "--method", "caba"], "--field-deg applies to the persp methods"),
 ])
 def test_cli_field_deg_misuse_is_refused(tmp_path, capsys, extra, message):
@@ -298,3 +301,40 @@ def test_two_views_do_not_let_distortion_absorb_the_noise():
         assert error <= 1.96 * sigma or not result.reliable, (error, sigma)
         per_model = result.model_selection["per_model"]
         assert all(v["plausible"] == (v["lens_shift"] <= 0.3) for v in per_model.values())
+
+
+def test_cli_field_deg_with_a_sidecar_focal_length_and_an_aperture_the_points_miss_are_refused(tmp_path, capsys):
+    import json
+
+    from independent_eye import write_correspondence_csv
+    from retinalib.cli import main
+
+    scene = random_scene(np.random.default_rng(3), "4 views", 60)
+    w, h = scene.image_size
+    csv_path = tmp_path / "c.csv"
+    write_correspondence_csv(scene, csv_path)
+    sidecar = csv_path.with_suffix(".json")
+    sidecar.write_text(json.dumps({"image_size": [w, h], "focal_px": scene.focal_px}))
+    assert main(["curvature", str(csv_path), "--field-deg", "45", "--out", str(tmp_path / "r")]) == 2
+    err = capsys.readouterr().err
+    assert "not with --focal-px or --calibration (here the sidecar's focal_px gives it)" in err and err.count("\n") == 1
+    # an aperture of 50 px while the points span the frame: the prior would be 94 px for 2389
+    sidecar.write_text(json.dumps({"image_size": [w, h], "aperture": {"center_px": [w / 2, h / 2], "diameter_px": 50}}))
+    assert main(["curvature", str(csv_path), "--out", str(tmp_path / "r")]) == 2
+    err = capsys.readouterr().err
+    assert "observations lie outside the aperture" in err and str(sidecar) in err and not (tmp_path / "r").exists()
+
+
+def test_cli_baseline_without_a_stereo_pair_names_the_closest_images(tmp_path, capsys):
+    from independent_eye import write_correspondence_csv
+    from retinalib.cli import main
+
+    scene = random_scene(np.random.default_rng(5), "7 views", 120, noise_px=0.5)
+    csv_path = tmp_path / "c.csv"
+    write_correspondence_csv(scene, csv_path)
+    w, h = scene.image_size
+    code = main(["curvature", str(csv_path), "--image-size", str(w), str(h), "--focal-px", str(scene.focal_px),
+                 "--baseline-mm", "2.4", "--out", str(tmp_path / "r")])
+    err = capsys.readouterr().err
+    assert code == 2 and "no two images form one (the closest, " in err and "--baseline-images" in err
+    assert err.count("\n") == 1 and len(err) < 300 and not (tmp_path / "r").exists()
