@@ -964,8 +964,9 @@ class FocalPrior:
         if not field_deg < 180.0:
             raise InputError(f"field_deg must be between 0 and 180 degrees, got {field_deg!r}")
         length_px = check.positive_float(length_px, "length_px")
-        return cls(float(0.5 * length_px / np.tan(np.radians(field_deg) / 2.0)),
-                   tuple(float(v) for v in principal_px), source)
+        from retinalib.sfm.distortion import focal_px_of_field
+
+        return cls(focal_px_of_field(length_px, field_deg), tuple(float(v) for v in principal_px), source)
 
 
 def _profile_fit(x, y):

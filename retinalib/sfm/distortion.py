@@ -84,8 +84,16 @@ def nominal_focal_px(image_size: tuple[int, int], field_of_view_deg: float = 30.
     fov = check.positive_float(field_of_view_deg, "field_of_view_deg")
     if not fov < 180.0:
         raise InputError(f"field_of_view_deg must be between 0 and 180 degrees, got {field_of_view_deg!r}")
-    width = max(image_size)
-    return float(0.5 * width / np.tan(np.radians(field_of_view_deg) / 2.0))
+    return focal_px_of_field(max(image_size), fov)
+
+
+def focal_px_of_field(length_px: float, field_of_view_deg: float) -> float:
+    """Return the focal length (px) of a pinhole camera whose field ``field_of_view_deg`` spans ``length_px``.
+
+    >>> round(focal_px_of_field(1000.0, 30.0), 1)
+    1866.0
+    """
+    return float(0.5 * length_px / np.tan(np.radians(field_of_view_deg) / 2.0))
 
 
 @dataclass(frozen=True)
