@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 
@@ -613,8 +614,7 @@ def _select_start(obs, intrinsics, method, rho, max_iterations, names, select_mo
                                           depth=depth)
                 stage = first.solve(g0, pts0, min(SCREEN_ITERATIONS, max_iterations))
                 rot, cen, k0, sphere0 = first.unpack(stage.g)
-                staged = StartGeometry(rot, cen, stage.points, cand.reference_pair, cand.pair_parallax_deg,
-                                       cand.registration_order, cand.name)
+                staged = dataclasses.replace(cand, rotations=rot, centers=cen, points=stage.points)
                 _, g0, pts0 = prepare(obs[:, sub], intrinsics, staged, select_method, select_model, rho, k_start=k0,
                                       depth=depth, sphere_start=sphere0)
                 stage = problem.solve(g0, pts0, min(SCREEN_ITERATIONS, max_iterations))
@@ -723,7 +723,6 @@ def _fit_models(obs, intrinsics, method, models, geometry, k_start, rho, max_ite
     """Return {model: full adjustment} for ``models``, each from the selected start and, where
     ``STAGE_BEFORE`` names one, from its smaller model's solution (the missing coefficients from
     the start); the lower cost wins (the costs share one prior weight, so they compare)."""
-    from retinalib.sfm.initialization import StartGeometry
     from retinalib.sfm.perspective import adjust_from
 
     done = {}
@@ -738,8 +737,8 @@ def _fit_models(obs, intrinsics, method, models, geometry, k_start, rho, max_ite
             prev = fit(STAGE_BEFORE[m])
             k, kept = np.zeros(5) if k_start is None else np.array(k_start, float), list(model_indices(STAGE_BEFORE[m]))
             k[kept] = prev.distortion_k[kept]
-            staged = StartGeometry(prev.rotations, prev.centers_mm, prev.points, geometry.reference_pair,
-                                   geometry.pair_parallax_deg, geometry.registration_order, geometry.name)
+            staged = dataclasses.replace(geometry, rotations=prev.rotations, centers=prev.centers_mm,
+                                         points=prev.points)
             runs.append(adjust_from(obs, intrinsics, staged, fit_method, m, rho, max_iterations, k_start=k,
                                     depth=geometry.depth, sphere_start=prev.sphere))
         done[m] = min(runs, key=lambda r: r.cost_history[-1])
@@ -959,13 +958,12 @@ class FocalPrior:
     def from_field(cls, field_deg: float, length_px: float, principal_px, source: str) -> "FocalPrior":
         """Return the prior of a camera whose field ``field_deg`` spans ``length_px`` (an aperture's diameter)."""
         from retinalib import validation as check
+        from retinalib.sfm.distortion import focal_px_of_field
 
         field_deg = check.positive_float(field_deg, "field_deg")
         if not field_deg < 180.0:
             raise InputError(f"field_deg must be between 0 and 180 degrees, got {field_deg!r}")
         length_px = check.positive_float(length_px, "length_px")
-        from retinalib.sfm.distortion import focal_px_of_field
-
         return cls(focal_px_of_field(length_px, field_deg), tuple(float(v) for v in principal_px), source)
 
 
@@ -992,22 +990,26 @@ def reconstruct_curvature_focal_unknown(observations_px, prior: FocalPrior, imag
     ``result.focal_estimate`` records f, its sigma, the prior and the profile.
     """
     from retinalib import reliability as rl
+    from retinalib import validation as check
     from retinalib.sfm.perspective import Intrinsics
 
     if not isinstance(prior, FocalPrior):
         raise InputError(f"prior must be a FocalPrior, got {type(prior).__name__}")
-    def run(step, **extra):
-        intr = Intrinsics(prior.focal_px * float(np.exp(step)), prior.principal_px, image_size)
-        return reconstruct_curvature_perspective(observations_px, intr, view_names=view_names, **extra, **kwargs)
+    fitted = {}  # log-f offset -> reconstruction: the final fit is one the search already made
 
-    from retinalib import validation as check
+    def run(step):
+        if step not in fitted:
+            intr = Intrinsics(prior.focal_px * float(np.exp(step)), prior.principal_px, image_size)
+            fitted[step] = reconstruct_curvature_perspective(observations_px, intr, view_names=view_names,
+                                                             focal_source="profile", **kwargs)
+        return fitted[step]
 
     # the data's own faults first, once (not as five failed profile fits)
     validate_tracks(check.as_real_array(observations_px, "observations_px", shape=(None, None, 2)), view_names)
     runs, failures = [], []
     for step in FOCAL_PROFILE_STEPS:
         try:
-            runs.append((step, run(step, focal_source="profile")))
+            runs.append((step, run(step)))
         except InputError as exc:
             failures.append(exc)
     if len(runs) < 3:
@@ -1045,7 +1047,7 @@ def reconstruct_curvature_focal_unknown(observations_px, prior: FocalPrior, imag
 
             def objective(step):
                 try:
-                    r = run(step, focal_source="profile")
+                    r = run(float(step))
                 except InputError:
                     return np.inf
                 return r.adjustment.reprojection_rms_px ** 2 * r.adjustment.problem.n_observations / var \
@@ -1059,7 +1061,8 @@ def reconstruct_curvature_focal_unknown(observations_px, prior: FocalPrior, imag
                 step_hat = float(best.x)
     sigma_step = max(sigma_step, FOCAL_RESOLUTION)
     focal_hat = prior.focal_px * float(np.exp(step_hat))
-    result = run(step_hat, focal_source="estimated", assumptions=assumptions)
+    result = run(float(step_hat))
+    result.focal_source = "estimated"
 
     def slope(values):  # d value / d log f at the estimate: the profile's two fits either side of it
         j = int(np.clip(np.searchsorted(steps, step_hat) - 1, 0, len(steps) - 2))
@@ -1079,6 +1082,7 @@ def reconstruct_curvature_focal_unknown(observations_px, prior: FocalPrior, imag
     sigma_l = None if info["sigma_deg"] is None else info["sigma_deg"]["largest_chord"]
     findings += [rl.check_interval(info["curvature"].largest_deg, sigma_l, result.adjustment.residual_sigma_px),
                  rl.check_radius_sigma(result.radius, result.radius_sigma)]
+    findings += [rl.Finding("assumption", a, critical=False) for a in assumptions]
     findings.append(rl.Finding("assumption", f"no focal length given: f = {focal_hat:.0f} +- "
                                f"{focal_hat * sigma_step:.0f} px estimated from the images with a prior of "
                                f"{prior.focal_px:.0f} px +- {100 * prior.sigma_log:.0f} % ({prior.source}); the "
