@@ -6,15 +6,15 @@ persp-caba-ldu, the default method), written once to a temporary folder.
 
 Threads: this process and every worker run with one numba / BLAS / OpenMP thread
 (``NUMBA_NUM_THREADS`` etc. set to 1 here before numpy is imported, and by
-``retinalib.batch.WORKER_ENVIRONMENT`` in the workers), and each worker has one task thread;
+``retinalib.apps.batch.WORKER_ENVIRONMENT`` in the workers), and each worker has one task thread;
 2 workers on 2 cores therefore never oversubscribe, and the serial loop is one core's work.
 
 Timed, median of ``--repeats`` runs of each, run alternately (serial, then batch) so that
 a change of the machine's load hits both:
 
-* serial: :func:`retinalib.batch.process_set` over the sets in this process (warmed up by one
+* serial: :func:`retinalib.apps.batch.process_set` over the sets in this process (warmed up by one
   untimed set: numba's cached kernels loaded);
-* batch: :func:`retinalib.batch.run_batch` into a fresh results folder on a LocalCluster started
+* batch: :func:`retinalib.apps.batch.run_batch` into a fresh results folder on a LocalCluster started
   once (its start and the workers' warm-up are timed apart and reported): discovery, hashing,
   the tasks, the journal (an fsync per row) and the Parquet / CSV table.
 
@@ -51,9 +51,9 @@ import tempfile  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
-from retinalib import __version__  # noqa: E402
-from retinalib import batch  # noqa: E402
-from retinalib.io import write_json  # noqa: E402
+from retinalib._version import __version__  # noqa: E402
+from retinalib.apps import batch  # noqa: E402
+from retinalib.io.files import write_json  # noqa: E402
 from retinalib.synthetic.cohort import write_cohort  # noqa: E402
 
 SEED = 0

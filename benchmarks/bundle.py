@@ -7,10 +7,10 @@ ratio of ours to pycolmap measured in the same run.
 Scenes: perspective ETDRS-like views (40-degree cap, 1 px noise, the paper's lens
 distortion), so every solver sees identical image points.
 
-* ours: the affine bundle adjustment alone (``retinalib.sfm.bundle.adjust``), started from
+* ours: the affine bundle adjustment alone (``retinalib.curvature.affine.bundle.adjust``), started from
   the affine factorization, as in the pipeline; and the calibrated perspective
   persp-caba-ldu with LDU(2), the whole pipeline including its start from the data alone
-  (``retinalib.pipeline.reconstruct_curvature_perspective``).
+  (``retinalib.curvature.perspective_route.reconstruct_curvature_perspective``).
 * pycolmap: ``create_default_bundle_adjuster(...).solve()`` alone, SIMPLE_RADIAL camera
   shared by all views (focal length, principal point, one radial coefficient: the peer of
   LDU(2)), default options, started from the true poses rotated by 0.3 degrees and points
@@ -29,12 +29,12 @@ import time
 
 import numpy as np
 
-from retinalib import __version__
-from retinalib.io import write_json
-from retinalib.pipeline import initial_quadric
-from retinalib.sfm.bundle import BundleProblem, adjust
-from retinalib.sfm.distortion import PAPER_DISTORTION_K
-from retinalib.sfm.factorization import factorize
+from retinalib._version import __version__
+from retinalib.curvature.affine.bundle import BundleProblem, adjust
+from retinalib.curvature.affine.factorization import factorize
+from retinalib.curvature.affine_route import initial_quadric
+from retinalib.geometry.distortion import PAPER_DISTORTION_K
+from retinalib.io.files import write_json
 from retinalib.synthetic.scene import SceneConfig, make_scene
 
 SIZES = [(4, 300), (4, 3000), (4, 30000), (20, 3000)]
@@ -72,8 +72,8 @@ def time_perspective(scene, repeats: int) -> dict:
     the paper's k, and the residual-structure check sees the pattern it leaves (``auto``
     selects LDU(5) on these scenes and is reliable).
     """
-    from retinalib.pipeline import reconstruct_curvature_perspective
-    from retinalib.sfm.perspective import Intrinsics
+    from retinalib.curvature.perspective.adjustment import Intrinsics
+    from retinalib.curvature.perspective_route import reconstruct_curvature_perspective
 
     intr = Intrinsics.centred(scene.config.focal_px, scene.config.image_size_px)
     times, last = [], None

@@ -1,7 +1,7 @@
 """Benchmark: four 1000 x 1000 ETDRS images -> bifurcation correspondences (target: under 10 s on 2 cores).
 
 Writes ``reports/benchmarks/correspondences.json``: median wall time of several runs of
-``retinalib.imaging.correspondences.find_correspondences`` on rendered views of one eye
+``retinalib.curvature.imaging.correspondences.find_correspondences`` on rendered views of one eye
 (vessel segmentation of four images, SIFT + RANSAC + ICP registration of three, NCC
 refinement), and the number and accuracy of the correspondences against the renderer.
 
@@ -17,9 +17,9 @@ import time
 
 import numpy as np
 
-from retinalib import __version__
-from retinalib.imaging.correspondences import find_correspondences
-from retinalib.io import write_json
+from retinalib._version import __version__
+from retinalib.curvature.imaging.correspondences import find_correspondences
+from retinalib.io.files import write_json
 from retinalib.synthetic.fundus import make_fundus_eye, six_eyes
 
 

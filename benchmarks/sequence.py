@@ -38,11 +38,11 @@ import time
 import cv2
 import numpy as np
 
-from retinalib import __version__
-from retinalib.io import write_json
-from retinalib.geometry import rotation_angle_deg
-from retinalib.sequence.pipeline import RectifiedRig, fuse_sequence
-from retinalib.stereo.options import StereoOptions
+from retinalib._version import __version__
+from retinalib.dense.options import StereoOptions
+from retinalib.dense.sequence.pipeline import RectifiedRig, fuse_sequence
+from retinalib.geometry.rotation import rotation_angle_deg
+from retinalib.io.files import write_json
 from retinalib.synthetic.house import HouseConfig, make_house_sequence
 
 DISPARITY_SIGMA_PX = 0.1

@@ -26,11 +26,11 @@ import time
 import cv2
 import numpy as np
 
-from retinalib import __version__
-from retinalib.io import write_json
-from retinalib.metrics import middlebury_metrics
-from retinalib.stereo.matching import compute_disparity
-from retinalib.stereo.options import StereoOptions
+from retinalib._version import __version__
+from retinalib.dense.matching import compute_disparity
+from retinalib.dense.options import StereoOptions
+from retinalib.evaluation.metrics import middlebury_metrics
+from retinalib.io.files import write_json
 
 
 def _opencv(matcher, gl, gr):
@@ -92,31 +92,31 @@ def _stage_times(left, right, repeats: int, sgbm) -> tuple[dict, dict]:
     (fused into the second half of the two SGM sweeps); ``integer_stage (faithful)`` is NCC window 7 and
     the scan-line DP. ``sgm_8_paths`` is the public float32 :func:`sgm_aggregate`.
     """
-    from retinalib.stereo import matching, refine
+    from retinalib.dense import correlation, matching, refine, sgm
 
-    gl, gr = matching.check_pair(left, right, 64)
-    cost, _ = matching.ncc_cost_volume(gl, gr, 64, matching.CORRELATION_WINDOW["improved"])
-    cost_q, _ = matching._ncc_volume(gl, gr, 64, matching.CORRELATION_WINDOW["improved"], matching.COST_SCALE)
+    gl, gr = correlation.check_pair(left, right, 64)
+    cost, _ = correlation.ncc_cost_volume(gl, gr, 64, matching.CORRELATION_WINDOW["improved"])
+    cost_q, _ = correlation._ncc_volume(gl, gr, 64, matching.CORRELATION_WINDOW["improved"], sgm.COST_SCALE)
     imp = StereoOptions.improved(max_disparity=64)
     edge = imp.p2_edge_grey
     guided = {"guide": gl, "edge_scale": edge}  # as the improved mode aggregates
-    p1_q, p2_q = imp.p1 * matching.COST_SCALE, imp.p2 * matching.COST_SCALE
-    agg = matching.sgm_aggregate(cost, **guided)
-    disp = matching.left_right_check(agg, np.argmin(agg, axis=2).astype(np.int32))
+    p1_q, p2_q = imp.p1 * sgm.COST_SCALE, imp.p2 * sgm.COST_SCALE
+    agg = sgm.sgm_aggregate(cost, **guided)
+    disp = sgm.left_right_check(agg, np.argmin(agg, axis=2).astype(np.int32))
     start = refine.parabola_subpixel(agg, disp)
     stages = {
-        "ncc_cost_volume (window 5)": lambda: matching.ncc_cost_volume(gl, gr, 64, 5),
-        "ncc_cost_volume (window 7, faithful)": lambda: matching.ncc_cost_volume(gl, gr, 64, 7),
-        "ncc_int16 (window 5, improved)": lambda: matching._ncc_volume(gl, gr, 64, 5, matching.COST_SCALE),
+        "ncc_cost_volume (window 5)": lambda: correlation.ncc_cost_volume(gl, gr, 64, 5),
+        "ncc_cost_volume (window 7, faithful)": lambda: correlation.ncc_cost_volume(gl, gr, 64, 7),
+        "ncc_int16 (window 5, improved)": lambda: correlation._ncc_volume(gl, gr, 64, 5, sgm.COST_SCALE),
         "dp_scanlines (faithful)": lambda: matching.dp_disparity(cost),
-        "sgm_8_paths (improved)": lambda: matching.sgm_aggregate(cost, **guided),
-        "sgm_4_paths": lambda: matching.sgm_aggregate(cost, directions=4, **guided),
-        "sgm_8_paths_wta_lr (improved, int16)": lambda: matching._sgm(cost_q, p1_q, p2_q, 8, gl, edge, 1),
-        "sgm_4_paths_wta_lr (int16)": lambda: matching._sgm(cost_q, p1_q, p2_q, 4, gl, edge, 1),
-        "left_right_check": lambda: matching.left_right_check(agg, disp),
-        "integer_stage (improved)": lambda: matching._sgm_disparity(gl, gr, 64, imp.window, imp.p1, imp.p2,
+        "sgm_8_paths (improved)": lambda: sgm.sgm_aggregate(cost, **guided),
+        "sgm_4_paths": lambda: sgm.sgm_aggregate(cost, directions=4, **guided),
+        "sgm_8_paths_wta_lr (improved, int16)": lambda: sgm._sgm(cost_q, p1_q, p2_q, 8, gl, edge, 1),
+        "sgm_4_paths_wta_lr (int16)": lambda: sgm._sgm(cost_q, p1_q, p2_q, 4, gl, edge, 1),
+        "left_right_check": lambda: sgm.left_right_check(agg, disp),
+        "integer_stage (improved)": lambda: sgm._sgm_disparity(gl, gr, 64, imp.window, imp.p1, imp.p2,
                                                                     imp.directions, edge, imp.lr_tolerance),
-        "integer_stage (faithful)": lambda: matching.dp_disparity(matching.ncc_cost_volume(gl, gr, 64, 7)[0]),
+        "integer_stage (faithful)": lambda: matching.dp_disparity(correlation.ncc_cost_volume(gl, gr, 64, 7)[0]),
         "parabola": lambda: refine.parabola_subpixel(agg, disp),
         "affine_refinement_9px_2_steps (gaussian)": lambda: refine.refine_affine(gl, gr, start, 9, weight_sigma_px=2.25),
     }

@@ -94,10 +94,16 @@ import matplotlib.pyplot as plt
 import numpy as np
 from IPython.display import Markdown, display
 
-from retinalib.plotting import save_figure, save_table
-from retinalib.sfm.factorization import measurement_matrix
-from retinalib.synthetic.scene import (VIEW_NAMES, SceneConfig, affine_validity_ratio, field_relative_depth,
-                                       make_scene, save_scene)
+from retinalib.curvature.affine.factorization import measurement_matrix
+from retinalib.synthetic.scene import (
+    VIEW_NAMES,
+    SceneConfig,
+    affine_validity_ratio,
+    field_relative_depth,
+    make_scene,
+    save_scene,
+)
+from retinalib.viz.plotting import save_figure, save_table
 
 NOTEBOOK = "01_synthetic_sphere"
 config = SceneConfig(arc_deg=ARC_DEG, n_points=N_POINTS, noise_px=NOISE_PX)

@@ -175,15 +175,30 @@ import numpy as np
 from IPython.display import Markdown, display
 from tqdm.auto import tqdm
 
-from retinalib.plotting import add_sigma_axis, plot_error_curves, save_figure, save_table
-from retinalib.sfm.bundle import DEFAULT_RHO
-from retinalib.sfm.distortion import PAPER_DISTORTION_K, distort_pixels
-from retinalib.sfm.factorization import affine_singular_value_ratio
-from retinalib.sfm.upgrade import FLATNESS_LIMIT
-from retinalib.studies import (COLLAPSED, PAPER_METHODS, collapse_summary, describe_curvature, evaluate,
-                               median_runtimes, noise_levels_px, prior_weight_sweep, process_pool, sweep)
-from retinalib.synthetic.scene import (SceneConfig, affine_validity_ratio, distant_camera_config, field_relative_depth,
-                                       make_scene)
+from retinalib.curvature.affine.bundle import DEFAULT_RHO
+from retinalib.curvature.affine.factorization import affine_singular_value_ratio
+from retinalib.curvature.affine.upgrade import FLATNESS_LIMIT
+from retinalib.evaluation.studies import (
+    COLLAPSED,
+    PAPER_METHODS,
+    collapse_summary,
+    describe_curvature,
+    evaluate,
+    median_runtimes,
+    noise_levels_px,
+    prior_weight_sweep,
+    process_pool,
+    sweep,
+)
+from retinalib.geometry.distortion import PAPER_DISTORTION_K, distort_pixels
+from retinalib.synthetic.scene import (
+    SceneConfig,
+    affine_validity_ratio,
+    distant_camera_config,
+    field_relative_depth,
+    make_scene,
+)
+from retinalib.viz.plotting import add_sigma_axis, plot_error_curves, save_figure, save_table
 
 NOTEBOOK = "02_aba_caba_cabaldu"
 n_trials = 2 if QUICK else N_TRIALS

@@ -24,8 +24,8 @@
 # e2 rewards the most spherical reconstruction whatever the number of parameters, so we add
 # a criterion the paper lacks: the Bayesian information criterion (BIC) of the reprojection
 # residuals, which charges every extra coefficient. It is the same score the pipeline's
-# `distortion_model="auto"` uses (`retinalib.pipeline.model_bic`); the fits are
-# `retinalib.pipeline.compare_distortion_models`.
+# `distortion_model="auto"` uses (`retinalib.curvature.model_selection.model_bic`); the fits are
+# `retinalib.curvature.affine_route.compare_distortion_models`.
 #
 # **Tables made here:** `table2_e2.csv` (e2 per set and model, table II layout),
 # `table2_bic.csv`, `selection.csv` (the model each criterion picks against the truth).
@@ -52,7 +52,7 @@
 #
 # **The five models of table I.** CABA-LDU estimates only the coefficients its model frees; the
 # others stay 0. Our copy of table I is partly unreadable; the reading used here (see
-# `retinalib.sfm.distortion`) is
+# `retinalib.geometry.distortion`) is
 #
 # $$
 # \text{LDU(1)}: \{k_{c1}, k_{c2}, k_{c3}\}, \quad \text{LDU(2)}: \{k_{c1}\}, \quad
@@ -124,11 +124,11 @@ import matplotlib.pyplot as plt
 import numpy as np
 from tqdm.auto import tqdm
 
-from retinalib.plotting import save_figure, save_table
-from retinalib.pipeline import compare_distortion_models
-from retinalib.selection_studies import mean_table
-from retinalib.sfm.distortion import DISTORTION_MODELS, PAPER_DISTORTION_K
+from retinalib.curvature.affine_route import compare_distortion_models
+from retinalib.evaluation.selection_studies import mean_table
+from retinalib.geometry.distortion import DISTORTION_MODELS, PAPER_DISTORTION_K
 from retinalib.synthetic.scene import SceneConfig, make_scene
+from retinalib.viz.plotting import save_figure, save_table
 
 NOTEBOOK = "03_distortion_model_selection"
 n_trials = 1 if QUICK else N_TRIALS

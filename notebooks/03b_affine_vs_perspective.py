@@ -159,10 +159,10 @@ import numpy as np
 from matplotlib.lines import Line2D
 from tqdm.auto import tqdm
 
-from retinalib.plotting import plot_error_curves, save_figure, save_table
-from retinalib.selection_studies import bas_relief_profile, coverage_row, error_sweep, mean_table
-from retinalib.sfm.distortion import PAPER_DISTORTION_K
+from retinalib.evaluation.selection_studies import bas_relief_profile, coverage_row, error_sweep, mean_table
+from retinalib.geometry.distortion import PAPER_DISTORTION_K
 from retinalib.synthetic.scene import SceneConfig, affine_validity_ratio, field_relative_depth, make_scene
+from retinalib.viz.plotting import plot_error_curves, save_figure, save_table
 
 NOTEBOOK = "03b_affine_vs_perspective"
 n_trials = 2 if QUICK else N_TRIALS

@@ -101,14 +101,15 @@ import matplotlib.pyplot as plt
 import numpy as np
 from tqdm.auto import tqdm
 
-from retinalib.imaging.correspondences import find_correspondences, overlay_png
-from retinalib.pipeline import reconstruct_curvature_perspective
-from retinalib.plotting import save_figure, save_image, save_table
-from retinalib.rendered_eyes import COLLAPSED, VIEW_NAMES, analyse_rendered_eye, model_selection_rows
-from retinalib.sfm.distortion import nominal_focal_px
-from retinalib.sfm.perspective import Intrinsics
-from retinalib.surface.texture import EstimatedView, cap_plotter, render_cap, textured_cap
+from retinalib.curvature.imaging.correspondences import find_correspondences, overlay_png
+from retinalib.curvature.perspective.adjustment import Intrinsics
+from retinalib.curvature.perspective_route import reconstruct_curvature_perspective
+from retinalib.curvature.texture import EstimatedView
+from retinalib.evaluation.rendered_eyes import COLLAPSED, VIEW_NAMES, analyse_rendered_eye, model_selection_rows
+from retinalib.geometry.distortion import nominal_focal_px
 from retinalib.synthetic.fundus import six_eyes
+from retinalib.viz.fundus_cap import cap_plotter, render_cap, textured_cap
+from retinalib.viz.plotting import save_figure, save_image, save_table
 
 NOTEBOOK = "04_real_set_curvature"
 PAPER = {"vertical_deg": 25.1, "horizontal_deg": 19.5, "fovea_disc_deg": 14.1, "anatomical_fovea_disc_deg": 17.8}

@@ -113,7 +113,7 @@
 # $\mathbf X = (X, Y, Z)$ is in the baseline's unit (mm for the rendered rig). $J_\theta$ holds the
 # rectification fixed at the estimated rig (the matcher measured the right column $x - d$
 # through it) and moves the true rig: the point is where the left pixel's ray meets the plane
-# the right column back-projects to (`retinalib.stereo.depth.rig_depth_covariance`). For two
+# the right column back-projects to (`retinalib.dense.depth.rig_depth_covariance`). For two
 # pixels $a, b$ the rig term gives a covariance $J_a \Sigma_\theta J_b^\top$ too, so it does not
 # average out when a surface is fitted to many points.
 #
@@ -148,11 +148,12 @@ import numpy as np
 from IPython.display import Markdown, display
 from skimage.data import stereo_motorcycle
 
-from retinalib.plotting import save_figure, save_table, show_map
-from retinalib.stereo import evaluation as ev
-from retinalib.stereo.matching import compute_disparity, integer_disparity, to_grey
-from retinalib.stereo.options import StereoOptions
-from retinalib.stereo.refine import parabola_subpixel, refine_affine
+from retinalib.dense.correlation import to_grey
+from retinalib.dense.matching import compute_disparity, integer_disparity
+from retinalib.dense.options import StereoOptions
+from retinalib.dense.refine import parabola_subpixel, refine_affine
+from retinalib.evaluation import stereo as ev
+from retinalib.viz.plotting import save_figure, save_table, show_map
 
 NOTEBOOK = "05_dense_stereo"
 n_planes = 2 if QUICK else N_PLANES
@@ -399,8 +400,10 @@ print(f"planes with 4 grey levels of noise, 9 px window: the RMS error is {loud_
 # the matching one.
 
 # %%
-from retinalib.stereo.calibration import calibrate_rig, find_corners, rectify
-from retinalib.synthetic.chessboard import DEFAULT_MANIFEST, calibration_error_rows, generate_from_manifest
+from retinalib.dense.calibration import calibrate_rig, find_corners
+from retinalib.dense.rectification import rectify
+from retinalib.synthetic.chessboard_files import DEFAULT_MANIFEST, generate_from_manifest
+from retinalib.evaluation.calibration import calibration_error_rows
 
 rig_pattern, rig_truth, rig_tmp = (9, 6), None, None
 if CALIBRATION_DIR:
@@ -509,7 +512,7 @@ if rig_error_rows:
 # share beside each mode's density.
 
 # %%
-from retinalib.sfm.distortion import PAPER_DISTORTION_K
+from retinalib.geometry.distortion import PAPER_DISTORTION_K
 from retinalib.synthetic.fundus import EyeModel, make_fundus_eye
 
 fundus = make_fundus_eye(EyeModel.sphere(12.0), PAPER_DISTORTION_K, image_size=(FUNDUS_SIZE_PX, FUNDUS_SIZE_PX))

@@ -91,12 +91,12 @@ import matplotlib.pyplot as plt
 import numpy as np
 import pyvista as pv
 
-from retinalib.geometry import rotation_angle_deg
-from retinalib.metrics import depth_error_summary, error_correlation_by_lag
-from retinalib.plotting import save_figure, save_image, save_table
-from retinalib.sequence.pipeline import RectifiedRig, fuse_sequence, stereo_depth
-from retinalib.stereo.options import StereoOptions
+from retinalib.dense.options import StereoOptions
+from retinalib.dense.sequence.pipeline import RectifiedRig, fuse_sequence, stereo_depth
+from retinalib.evaluation.metrics import depth_error_summary, error_correlation_by_lag
+from retinalib.geometry.rotation import rotation_angle_deg
 from retinalib.synthetic.house import HouseConfig, make_house_sequence
+from retinalib.viz.plotting import save_figure, save_image, save_table
 
 NOTEBOOK = "06_sequence_fusion"
 PAPER = {"one_view_mm": 3.5, "known_poses_mm": 0.6, "estimated_poses_mm": 1.0}
@@ -184,11 +184,11 @@ save_figure(fig, NOTEBOOK, "fig5_depth_error", "Fig. 5: depth error of the fused
 # slowly with the frames between them. The same stereo step on the exact, noise-free images still
 # makes about half the error. Fusion averages the part that changes between frames and keeps
 # the rest; the fused sigma says so, because it keeps half of each measurement's variance as
-# common to all frames (`retinalib.sequence.fusion.CORRELATED_SHARE`), which is why the stated
+# common to all frames (`retinalib.dense.sequence.fusion.CORRELATED_SHARE`), which is why the stated
 # sigma of fig. 5 follows the error instead of falling as $1/\sqrt{n}$.
 
 # %%
-from retinalib.sequence.fusion import measure_points
+from retinalib.dense.sequence.fusion import measure_points
 
 reference = known.points()[:known.reference_vertices]
 per_frame = []
@@ -285,7 +285,7 @@ plt.axis("off");
 # fitted to its neighbourhood; the 2-D histogram of the normals (a Lambert equal-area map of
 # directions) has one peak per surface orientation, its valleys are the boundaries; each
 # pixel joins its nearest peak, and each orientation class is cut into connected pieces at
-# depth jumps (`retinalib.sequence.surfaces.segment_by_normals`). **Thin plate:** within each
+# depth jumps (`retinalib.dense.sequence.surfaces.segment_by_normals`). **Thin plate:** within each
 # segment the depth $z$ minimises
 #
 # $$ E(z) = \sum_{\text{measured}} \frac{(z - d)^2}{\sigma^2} + \lambda \sum \left(z_{xx}^2 + 2 z_{xy}^2 + z_{yy}^2\right), $$
@@ -295,7 +295,7 @@ plt.axis("off");
 # Here it is applied to $1/Z$, in which a plane seen in perspective is exactly affine.
 
 # %%
-from retinalib.sequence.surfaces import segment_by_normals, thin_plate_fill
+from retinalib.dense.sequence.surfaces import segment_by_normals, thin_plate_fill
 
 z0, s0 = depths[0]
 measured = np.where(np.isfinite(z0) & np.isfinite(s0) & (s0 > 0), z0, np.nan)
@@ -336,13 +336,13 @@ for r in surface_rows:
 # The fused vertices that frame 1 created keep their neighbours on frame 1's pixel grid; the
 # grid is segmented by its normals and triangulated per segment, with few triangles where a
 # segment is planar, and textured with frame 1's left image
-# (`retinalib.sequence.pipeline.reference_mesh`). Rendered from the pose of the last frame, it
+# (`retinalib.dense.sequence.pipeline.reference_mesh`). Rendered from the pose of the last frame, it
 # should look like the last frame's own image, which it never saw: the normalised
 # cross-correlation of the two over the pixels both show measures it.
 
 # %%
-from retinalib.sequence.mesh import render_mesh
-from retinalib.sequence.pipeline import reference_mesh
+from retinalib.dense.sequence.mesh import render_mesh
+from retinalib.dense.sequence.pipeline import reference_mesh
 
 mesh = reference_mesh(full, lefts[0].shape)
 novel = render_mesh(mesh, lefts[0], *true_poses[-1], config.focal_px, config.image_size_px).mean(axis=2)

@@ -26,7 +26,7 @@
 # The eyes come from `retinalib.synthetic.cohort`, a generator written from the data contract
 # and the physical geometry, independently of the scenes the estimators were developed on
 # (its docstring gives the distributions and their sources). They run through
-# `retinalib.batch`, the engine behind `retinalib batch`: one Dask task per set on a
+# `retinalib.apps.batch`, the engine behind `retinalib batch`: one Dask task per set on a
 # LocalCluster of worker processes, one row per set in a Parquet / CSV table.
 #
 # **Figures:** `agreement.png`, `curvature_vs_axial_length.png`.
@@ -99,9 +99,9 @@ from pathlib import Path
 import matplotlib.pyplot as plt
 import numpy as np
 
-from retinalib import batch
-from retinalib.plotting import save_figure, save_table
+from retinalib.apps import batch
 from retinalib.synthetic.cohort import CohortConfig, agreement, with_truth, write_cohort
+from retinalib.viz.plotting import save_figure, save_table
 
 NOTEBOOK = "07_cohort"
 n_eyes = QUICK_EYES if QUICK else N_EYES
@@ -180,7 +180,7 @@ save_figure(fig, NOTEBOOK, "agreement", f"{METHOD} on {n_eyes} synthetic eyes: e
 # ## Why eyes fail or are flagged
 #
 # A failed set is a row with its error; a flagged one keeps its result with `reliable` false
-# and its warnings. Each is counted under the short reason of `retinalib.batch.reasons`, and
+# and its warnings. Each is counted under the short reason of `retinalib.apps.batch.reasons`, and
 # the flagged eyes' errors show whether the flag caught the wrong answers.
 
 # %%

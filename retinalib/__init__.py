@@ -1,23 +1,26 @@
 """retinalib: retinal curvature by structure from motion, and dense stereo.
 
-The library behind the study notebooks. Stages live in sub-packages:
+The library behind the study notebooks, in layers whose imports run one way (docs/design.md):
 
-- :mod:`retinalib.synthetic` -- ETDRS-like synthetic scenes with ground truth
-- :mod:`retinalib.sfm` -- distortion models, factorization, bundle adjustment, Euclidean upgrade,
-  the calibrated perspective adjustment and its data-driven start
-- :mod:`retinalib.surface` -- sphere and ellipsoid fits, curvature
-- :mod:`retinalib.reliability` -- the checks behind every result's ``reliable`` and ``warnings``
-- :mod:`retinalib.metrics` -- errors against ground truth (Horn alignment, e1)
-- :mod:`retinalib.pipeline` -- the end-to-end curvature pipelines used by the CLI
+- :mod:`retinalib.curvature` -- system 1: imaging, the affine and perspective routes, roles, chords,
+  reliability, the result contract and the request the commands and the batch make
+- :mod:`retinalib.dense` -- system 2: calibration, rectification, matching, sub-pixel refinement,
+  depth with covariance, one checked pair, and :mod:`retinalib.dense.sequence`
+- :mod:`retinalib.geometry` -- rotations, poses between named frames, the stereo rig, lens models,
+  sphere and ellipsoid fits
+- :mod:`retinalib.io` -- the correspondence contract, atomic output sets, PLY, PFM, images
+- :mod:`retinalib.synthetic` -- simulators with ground truth; :mod:`retinalib.evaluation` -- metrics,
+  studies, reproduction; :mod:`retinalib.viz` -- figures; :mod:`retinalib.apps` -- batch, reports;
+  :mod:`retinalib.cli` -- the ``retinalib`` command
 
 The public API is exported here::
 
     from retinalib import Intrinsics, MetricScale, reconstruct_curvature_perspective, read_correspondences
 """
 
-__version__ = "0.1.0"
-
 import os as _os  # noqa: E402
+
+from retinalib._version import __version__  # noqa: E402,F401
 
 
 def _numba_cache_dir() -> None:
@@ -42,12 +45,16 @@ def _numba_cache_dir() -> None:
 
 _numba_cache_dir()  # before any module imports numba
 
+from retinalib.curvature.affine_route import reconstruct_curvature  # noqa: E402
+from retinalib.curvature.focal import FocalPrior, reconstruct_curvature_focal_unknown  # noqa: E402
+from retinalib.curvature.perspective.adjustment import Intrinsics  # noqa: E402
+from retinalib.curvature.perspective_route import reconstruct_curvature_perspective  # noqa: E402
+from retinalib.curvature.request import CurvatureOptions, curvature_from_csv, curvature_from_images  # noqa: E402
+from retinalib.curvature.result import CurvatureResult, MetricScale, PerspectiveCurvatureResult  # noqa: E402
 from retinalib.errors import InputError, RetinalibError, UpgradeError  # noqa: E402
-from retinalib.io import CorrespondenceTable, read_correspondences  # noqa: E402
-from retinalib.pipeline import (CurvatureResult, MetricScale, PerspectiveCurvatureResult,  # noqa: E402
-                                reconstruct_curvature, reconstruct_curvature_perspective)
-from retinalib.sfm.perspective import Intrinsics  # noqa: E402
+from retinalib.io.correspondences import CorrespondenceTable, read_correspondences  # noqa: E402
 
-__all__ = ["CorrespondenceTable", "CurvatureResult", "InputError", "Intrinsics", "MetricScale",
-           "PerspectiveCurvatureResult", "RetinalibError", "UpgradeError", "__version__", "read_correspondences",
-           "reconstruct_curvature", "reconstruct_curvature_perspective"]
+__all__ = ["CorrespondenceTable", "CurvatureOptions", "CurvatureResult", "FocalPrior", "InputError", "Intrinsics",
+           "MetricScale", "PerspectiveCurvatureResult", "RetinalibError", "UpgradeError", "__version__",
+           "curvature_from_csv", "curvature_from_images", "read_correspondences", "reconstruct_curvature",
+           "reconstruct_curvature_focal_unknown", "reconstruct_curvature_perspective"]

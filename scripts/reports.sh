@@ -16,4 +16,4 @@ if ! python -c "import open3d" >/dev/null 2>&1; then
   fi
 fi
 unset MPLBACKEND  # notebooks use the inline backend; papermill keeps their figures
-python -m retinalib.reports "$@"
+python -m retinalib.apps.reports "$@"

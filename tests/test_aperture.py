@@ -8,8 +8,8 @@ from scipy import ndimage
 from scipy.special import erfc
 from skimage import data
 
+from retinalib.curvature.imaging.aperture import find_aperture
 from retinalib.errors import InputError
-from retinalib.imaging.aperture import find_aperture
 
 
 def fundus(shape_hw, centre_xy, diameter_px, seed, kind="rgb", edge_sigma_px=1.2):

@@ -13,11 +13,12 @@ import signal
 import socket
 import threading
 import time
+from pathlib import Path
 
 import pytest
 
-from retinalib import batch
-from retinalib.cli import main
+from retinalib.apps import batch
+from retinalib.cli.main import main
 from retinalib.errors import InputError
 from retinalib.synthetic.cohort import write_cohort
 
@@ -99,6 +100,30 @@ def test_command_and_batch_give_the_same_answer(cohort, first_run, tmp_path):
     result = json.loads((tmp_path / "r" / "result.json").read_text())
     assert result["curvature_deg"]["largest_chord"] == row["curvature_deg"]
     assert result["radius_mm"] == row["radius"] and result["reliable"] == row["reliable"]
+    assert result["curvature_sigma_deg"]["largest_chord"] == row["curvature_sigma_deg"]
+    assert result["curvature_interval95_deg"]["largest_chord"] == [row["curvature_lo95_deg"], row["curvature_hi95_deg"]]
+    assert (result["radius_sigma_mm"], result["reprojection_rms_px"]) == (row["radius_sigma"], row["reprojection_rms_px"])
+    assert (result["distortion_model"], result["n_points"], result["warnings"]) == \
+        (row["distortion_model"], row["n_points"], row["warnings"])
+
+
+@pytest.mark.parametrize("method", [None, "persp-caba", "caba-ldu"])
+def test_the_batch_requests_what_the_command_parses(cohort, tmp_path, method):
+    """The batch builds its request itself: it must be the one the command parses from the same files."""
+    from retinalib.cli.main import build_parser
+    from retinalib.curvature.request import CurvatureOptions
+
+    chosen = method or batch.DEFAULT_METHOD
+    entry, files, options = batch._request(batch.classify_set(cohort / "eye_0002"), chosen)
+    parsed = build_parser().parse_args(["curvature", files, "--out", str(tmp_path), "--method", chosen])
+    assert entry.__name__ == "curvature_from_csv" and options == CurvatureOptions.from_namespace(parsed)
+    images = [str(tmp_path / f"{r}.png") for r in ("F1A", "F1B", "F2A", "F2B")]
+    inputs = batch.SetInputs("s", tmp_path, "images", (*map(Path, images), tmp_path / "calibration.json"))
+    entry, files, options = batch._request(inputs, chosen)
+    parsed = build_parser().parse_args(["curvature-images", *images, "--calibration", str(tmp_path / "calibration.json"),
+                                        "--out", str(tmp_path), "--method", chosen])
+    assert entry.__name__ == "curvature_from_images" and files == images
+    assert options == CurvatureOptions.from_namespace(parsed)
 
 
 def test_results_folder_inside_the_sets_folder_is_not_a_set(tmp_path, client):

@@ -3,12 +3,12 @@
 import numpy as np
 import pytest
 
-from retinalib.pipeline import initial_quadric, reconstruct_curvature
-from retinalib.sfm.bundle import BundleProblem, Quadric, adjust
-from retinalib.sfm.distortion import DistortionFrame
-from retinalib.sfm.factorization import factorize, project_affine
-from retinalib.metrics import registration_error
-from retinalib.surface.curvature import curvature
+from retinalib.curvature.affine.bundle import BundleProblem, Quadric, adjust
+from retinalib.curvature.affine.factorization import factorize, project_affine
+from retinalib.curvature.affine_route import initial_quadric, reconstruct_curvature
+from retinalib.curvature.chords import curvature
+from retinalib.evaluation.metrics import registration_error
+from retinalib.geometry.distortion import DistortionFrame
 from retinalib.synthetic.scene import SceneConfig, make_scene
 
 
@@ -119,7 +119,7 @@ def test_structured_normal_equations_equal_dense_jtj(method, model, rng):
 
 
 def test_factored_schur_complement_equals_dense(rng):
-    from retinalib.sfm.bundle import _schur
+    from retinalib.curvature.affine.bundle import _schur
 
     frame = DistortionFrame.for_image((400, 300), 500.0)
     cams = rng.normal(size=(4, 2, 4))

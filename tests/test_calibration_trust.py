@@ -20,14 +20,26 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from retinalib.cli import main
+from retinalib.cli.main import main
+from retinalib.dense.calibration import (
+    SET_CAMERA_P_MIN,
+    VIEW_CAMERA_CHI2_MAX,
+    calibrate_rig,
+    one_camera_chi2,
+    rig_warnings,
+    view_warnings,
+)
 from retinalib.errors import InputError
-from retinalib.geometry import rotation_angle_deg
-from retinalib.stereo.calibration import (SET_CAMERA_P_MIN, VIEW_CAMERA_CHI2_MAX, RigCalibration,
-                                          _stereo_rectify, calibrate_rig, one_camera_chi2, rig_geometry_problem,
-                                          rig_geometry_warnings, rig_warnings, row_matching_problem, view_warnings)
-from retinalib.synthetic.chessboard import (DEFAULT_MANIFEST, ChessboardRigConfig, chessboard_rig_truth,
-                                            generate_from_manifest, render_chessboard_rig)
+from retinalib.geometry.rig import (
+    RigCalibration,
+    rig_geometry_problem,
+    rig_geometry_warnings,
+    row_matching_problem,
+    stereo_rectify,
+)
+from retinalib.geometry.rotation import rotation_angle_deg
+from retinalib.synthetic.chessboard import ChessboardRigConfig, chessboard_rig_truth, render_chessboard_rig
+from retinalib.synthetic.chessboard_files import DEFAULT_MANIFEST, generate_from_manifest
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data" / "stereo_calibration"
 needs_shared = pytest.mark.skipif(not SHARED.exists(), reason="../shared/data/stereo_calibration not present")
@@ -67,7 +79,7 @@ def _verged(toe_deg: float, roll_deg: float, symmetric: bool, **kw) -> RigCalibr
 
 
 def _rectifying_deg(rig) -> tuple[float, float]:
-    r1, r2 = _stereo_rectify(rig)[:2]
+    r1, r2 = stereo_rectify(rig)[:2]
     return rotation_angle_deg(r1), rotation_angle_deg(r2)
 
 

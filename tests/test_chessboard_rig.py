@@ -16,13 +16,19 @@ import cv2
 import numpy as np
 import pytest
 
-from retinalib.cli import main
+from retinalib.cli.main import main
+from retinalib.dense.calibration import calibrate_camera, calibrate_rig, find_corners
+from retinalib.dense.rectification import rectified_corner_offsets, rectify
 from retinalib.errors import InputError
-from retinalib.stereo.calibration import (RigCalibration, calibrate_camera, calibrate_rig, find_corners,
-                                          rectified_corner_offsets, rectify)
-from retinalib.synthetic.chessboard import (DEFAULT_MANIFEST, ChessboardRigConfig, calibration_error_rows,
-                                            generate_from_manifest, load_manifest, render_chessboard_rig,
-                                            write_chessboard_set)
+from retinalib.evaluation.calibration import calibration_error_rows
+from retinalib.geometry.rig import RigCalibration
+from retinalib.synthetic.chessboard import ChessboardRigConfig, render_chessboard_rig
+from retinalib.synthetic.chessboard_files import (
+    DEFAULT_MANIFEST,
+    generate_from_manifest,
+    load_manifest,
+    write_chessboard_set,
+)
 
 SQUARE_MM = 25.0
 

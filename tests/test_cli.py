@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from retinalib.cli import main
-from retinalib.stereo.pfm import read_disparity
+from retinalib.cli.main import main
+from retinalib.io.disparity import read_disparity
 from retinalib.synthetic.scene import SceneConfig, make_scene, observations_to_rows
 
 
@@ -306,7 +306,7 @@ def test_outputs_get_the_umask_mode_and_reruns_are_identical(tmp_path, capsys):
         os.umask(old)
     assert (tmp_path / "a" / "result.json").stat().st_mode & 0o777 == 0o644
     assert (tmp_path / "a" / "result.json").read_bytes() == (tmp_path / "b" / "result.json").read_bytes()
-    from retinalib.studies import true_curvature
+    from retinalib.evaluation.studies import true_curvature
 
     res = json.loads((tmp_path / "a" / "result.json").read_text())
     assert abs(res["curvature_deg"]["largest_chord"] - true_curvature(scene).largest_deg) < 1.0

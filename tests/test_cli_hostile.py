@@ -630,7 +630,7 @@ STEREO = [
          r"rig\.json|l\.png"),
     Case("rig_broken_json", stereo("--calibration", "rig.json", rig="{broken"), r"rig\.json"),
     Case("rig_empty_object", stereo("--calibration", "rig.json", rig="{}"), r"rig\.json"),
-    # rigs that calibrate-rig could never write (retinalib.stereo.calibration.rig_geometry_problem)
+    # rigs that calibrate-rig could never write (retinalib.geometry.rig.rig_geometry_problem)
     Case("rig_fx_1e12", stereo("--calibration", "rig.json", rig=_rig(camera_matrix_left=[[1e12, 0, 40], [0, 1e12, 24],
                                                                                           [0, 0, 1]])),
          r"rig\.json: key 'camera_matrix_left': field of view"),
@@ -872,7 +872,7 @@ def test_good_inputs_exit_0_or_3_and_write_their_outputs(name, A, tmp_path):
     if name == "stereo_eval":
         assert "density" in proc.stdout
     if name == "stereo_small_pair":  # the pair's true disparity is STEREO_D everywhere
-        from retinalib.stereo.pfm import read_pfm
+        from retinalib.io.disparity import read_pfm
 
         found = read_pfm(tmp_path / "d.pfm")
         found = found[np.isfinite(found)]

@@ -78,7 +78,7 @@ def test_ctrl_c_during_curvature(correspondence_set, tmp_path):
 
 def test_ctrl_c_is_held_back_until_a_set_of_files_has_landed(tmp_path, monkeypatch):
     """Ctrl-C between the temporary files and the renames waits for the whole set (then the handler runs)."""
-    from retinalib import io
+    from retinalib.io import files as io
 
     seen_by_handler = []
     previous = signal.signal(signal.SIGINT, lambda signum, frame: seen_by_handler.append(_listing(tmp_path)))

@@ -7,8 +7,8 @@ import cv2
 import numpy as np
 import pytest
 
-from retinalib.cli import main
-from retinalib.ply import read_ply
+from retinalib.cli.main import main
+from retinalib.io.mesh import read_ply
 
 
 @pytest.fixture(scope="module")

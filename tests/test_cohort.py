@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 import retinalib.synthetic.cohort as cohort_module
-from retinalib.batch import process_set
+from retinalib.apps.batch import process_set
 from retinalib.errors import InputError
-from retinalib.io import read_correspondences, read_sidecar
+from retinalib.io.correspondences import read_correspondences, read_sidecar
 from retinalib.synthetic.cohort import CohortConfig, fit_sphere, make_eye, read_truth, write_cohort
 
 
@@ -81,8 +81,8 @@ def test_independent_of_the_development_scenes():
     tree = ast.parse(Path(cohort_module.__file__).read_text())
     imported = {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)} | \
         {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
-    assert not any(m.startswith(("retinalib.synthetic.scene", "retinalib.sfm", "retinalib.synthetic.fundus",
-                                 "retinalib.surface", "retinalib.pipeline")) for m in imported if m)
+    assert not any(m.startswith(("retinalib.synthetic.scene", "retinalib.synthetic.fundus", "retinalib.curvature",
+                                 "retinalib.geometry.distortion", "retinalib.geometry.quadric")) for m in imported if m)
 
 
 def test_refusals(tmp_path, written):
@@ -115,8 +115,8 @@ def test_a_second_field_linked_by_few_points_is_placed_by_its_pair(tmp_path, mon
     """Eye 94 of seed 2026: each stereo pair shares 26-33 points, but too few points seen three times link the
     fields for PnP; the view is placed from its essential matrix with a placed view and the scale from the
     points it shares (measured: 68.0 deg against the true 66.9 deg)."""
-    from retinalib.io import format_rows
-    from retinalib.sfm import initialization
+    from retinalib.curvature.perspective import initialization
+    from retinalib.io.files import format_rows
 
     eye = make_eye(94, seed=2026)
     (tmp_path / "correspondences.csv").write_text(format_rows(["point_id", "image_id", "x", "y"], eye.rows))

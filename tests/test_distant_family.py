@@ -13,10 +13,10 @@ import dataclasses
 import numpy as np
 import pytest
 
+from retinalib.curvature.affine_route import reconstruct_curvature
 from retinalib.errors import InputError
-from retinalib.pipeline import reconstruct_curvature
-from retinalib.sfm.distortion import PAPER_DISTORTION_K
-from retinalib.studies import evaluate, true_curvature
+from retinalib.evaluation.studies import evaluate, true_curvature
+from retinalib.geometry.distortion import PAPER_DISTORTION_K
 from retinalib.synthetic.scene import SceneConfig, affine_validity_ratio, distant_camera_config, make_scene
 
 

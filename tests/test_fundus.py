@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from retinalib.errors import InputError
-from retinalib.sfm.distortion import PAPER_DISTORTION_K
+from retinalib.geometry.distortion import PAPER_DISTORTION_K
 from retinalib.synthetic.fundus import EyeModel, make_fundus_eye, six_eyes
 
 
@@ -50,7 +50,7 @@ def test_six_eyes_cover_the_requested_range():
 
 def test_exact_rig_rectifies_rendered_views():
     """The renderer's exact rig: rectified rows are epipolar lines (vertical disparity of true points ~0)."""
-    from retinalib.stereo.calibration import rectify
+    from retinalib.dense.rectification import rectify
     from retinalib.synthetic.fundus import stereo_rig
 
     fe = make_fundus_eye(EyeModel.sphere(12.0), PAPER_DISTORTION_K, image_size=(300, 300), texture=np.zeros((8, 8, 3)))

@@ -1,12 +1,12 @@
-"""Poses with frames (retinalib.geometry), the covariance algebra of the chained tracking, and the rig's term per vertex."""
+"""Poses with frames (retinalib.geometry.pose), the covariance algebra of the chained tracking, and the rig's term per vertex."""
 
 import numpy as np
 import pytest
 
+from retinalib.dense.sequence.pipeline import _step_adjoint
 from retinalib.errors import InputError
-from retinalib.geometry import (Pose, left_camera, rebased_covariance, rectified_left_camera, rotation_from_vector,
-                                rotation_vector)
-from retinalib.sequence.pipeline import _step_adjoint
+from retinalib.geometry.pose import Pose, left_camera, rebased_covariance, rectified_left_camera
+from retinalib.geometry.rotation import rotation_from_vector, rotation_vector
 
 
 def _random_pose(rng, source, target):
@@ -74,8 +74,9 @@ def test_rebased_covariance_and_the_step_adjoint_match_monte_carlo():
 
 def test_systematic_depth_sigma_is_the_rig_term_of_the_depth_covariance():
     """Per-vertex rig term (fused models) = the z part of rig_depth_covariance's systematic term at that pixel."""
-    from retinalib.stereo.calibration import RIG_PARAMETERS, RigCalibration, rectify
-    from retinalib.stereo.depth import rig_depth_covariance, systematic_depth_sigma, triangulate_rectified
+    from retinalib.dense.depth import rig_depth_covariance, systematic_depth_sigma, triangulate_rectified
+    from retinalib.dense.rectification import rectify
+    from retinalib.geometry.rig import RIG_PARAMETERS, RigCalibration
 
     k = np.array([[800.0, 0.0, 330.0], [0.0, 805.0, 236.0], [0.0, 0.0, 1.0]])
     rig = RigCalibration((640, 480), k, np.array([-0.05, 0.01, 0, 0, 0]), k.copy(), np.array([0.03, 0.0, 0, 0, 0]),

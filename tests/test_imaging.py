@@ -5,9 +5,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from retinalib.curvature.imaging.correspondences import find_correspondences
+from retinalib.curvature.imaging.vessels import bifurcations, segment_vessels
 from retinalib.errors import InputError
-from retinalib.imaging.correspondences import find_correspondences
-from retinalib.imaging.vessels import bifurcations, segment_vessels
 from retinalib.synthetic.fundus import make_fundus_eye, six_eyes
 
 
@@ -60,8 +60,8 @@ def _write(tmp_path, images):
 
 def test_curvature_from_images_matches_exact_correspondences(rendered):
     """Stated tolerance: 3 degrees between image-derived and exact correspondences (measured <= 2.6 on six eyes)."""
-    from retinalib.pipeline import reconstruct_curvature_perspective
-    from retinalib.sfm.perspective import Intrinsics
+    from retinalib.curvature.perspective.adjustment import Intrinsics
+    from retinalib.curvature.perspective_route import reconstruct_curvature_perspective
 
     fe, images = rendered
     corr = find_correspondences(images)
@@ -76,7 +76,7 @@ def test_curvature_from_images_matches_exact_correspondences(rendered):
 def test_cli_curvature_images(rendered, tmp_path, capsys):
     import json
 
-    from retinalib.cli import main
+    from retinalib.cli.main import main
 
     fe, images = rendered
     paths = _write(tmp_path, images)
@@ -92,7 +92,7 @@ def test_cli_curvature_images(rendered, tmp_path, capsys):
 def test_cli_curvature_images_bad_input(rendered, tmp_path, capsys):
     import cv2
 
-    from retinalib.cli import main
+    from retinalib.cli.main import main
 
     _, images = rendered
     paths = _write(tmp_path, images)
@@ -125,8 +125,9 @@ def test_too_few_correspondences_is_a_clear_error(rendered):
 
 def test_affine_methods_on_rendered_fundus_views_are_flagged(rendered):
     """The case that used to print 3.0 (caba-ldu) or 180 degrees (aba, caba) with exit 0 on a rendered eye."""
-    from retinalib.pipeline import reconstruct_curvature, reconstruct_curvature_perspective
-    from retinalib.sfm.perspective import Intrinsics
+    from retinalib.curvature.affine_route import reconstruct_curvature
+    from retinalib.curvature.perspective.adjustment import Intrinsics
+    from retinalib.curvature.perspective_route import reconstruct_curvature_perspective
 
     fe, images = rendered
     corr = find_correspondences(images)
@@ -142,7 +143,7 @@ def test_cli_curvature_images_with_a_copied_image_is_flagged(rendered, tmp_path,
     """F1B a JPEG copy of F1A: was "radius 8.51e+03 +- 1.1e+05 mm ... reliable" (#23)."""
     import cv2
 
-    from retinalib.cli import main
+    from retinalib.cli.main import main
 
     fe, images = rendered
     copied = list(images)
@@ -165,7 +166,7 @@ def test_cli_curvature_images_takes_roles_from_the_geometry_in_any_order(rendere
 
     import cv2
 
-    from retinalib.cli import main
+    from retinalib.cli.main import main
 
     fe, images = rendered
     order = [0, 2, 1, 3]  # F1A F2A F1B F2B
@@ -194,7 +195,7 @@ def test_cli_curvature_images_takes_roles_from_the_geometry_in_any_order(rendere
 
 @pytest.mark.parametrize("count", [1, 8])
 def test_cli_curvature_images_takes_two_to_seven_images(rendered, tmp_path, capsys, count):
-    from retinalib.cli import main
+    from retinalib.cli.main import main
 
     _, images = rendered
     paths = (_write(tmp_path, images) * 2)[:count]
@@ -211,7 +212,7 @@ def test_cli_curvature_images_without_a_focal_length_on_padded_frames(rendered, 
 
     import cv2
 
-    from retinalib.cli import main
+    from retinalib.cli.main import main
 
     fe, images = rendered
     paths = []
@@ -247,7 +248,7 @@ def test_cli_curvature_images_with_a_field_from_another_eye_is_refused(tmp_path,
     import cv2
     import skimage.data
 
-    from retinalib.cli import main
+    from retinalib.cli.main import main
 
     (_, eye_a, k_a), _, (_, eye_b, k_b) = six_eyes()[:3]
     fa = make_fundus_eye(eye_a, k_a, image_size=(1000, 1000))
@@ -269,7 +270,7 @@ def test_cli_curvature_images_named_by_role_give_one_answer_in_any_order(rendere
     (the sweep of #23: F2A F2B F1A F1B gave 29.5 +- 53 deg against 26.6 +- 0.73 in order)."""
     import json
 
-    from retinalib.cli import main
+    from retinalib.cli.main import main
 
     fe, images = rendered
     paths = _write(tmp_path, images)

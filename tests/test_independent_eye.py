@@ -19,7 +19,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-
 from independent_eye import (
     LAYOUTS,
     build_cameras,
@@ -28,8 +27,8 @@ from independent_eye import (
     inside_frame,
     largest_chord_deg,
     make_distortion,
-    opencv_distort_normalized,
     observe_without_distortion,
+    opencv_distort_normalized,
     own_project,
     pinhole_project_gl,
     random_geometry,

@@ -20,12 +20,11 @@ import json
 import sys
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pytest
 
-from retinalib.cli import main
-from retinalib.ply import read_ply
+from retinalib.cli.main import main
+from retinalib.io.mesh import read_ply
 
 sys.path.insert(0, str(Path(__file__).parent))
 from independent_sequence import SequenceParams, make_sequence, write_sequence  # noqa: E402
@@ -129,7 +128,8 @@ def tracked_mm(slow_mm, tmp_path_factory):
 
 def test_the_simulated_rig_is_verged(slow_mm):
     """A parallel rig would hide a frame mix-up: this one's rectification turns the left camera by degrees."""
-    from retinalib.stereo.calibration import RigCalibration, rectify
+    from retinalib.dense.rectification import rectify
+    from retinalib.geometry.rig import RigCalibration
 
     _, folder = slow_mm
     r1 = rectify(RigCalibration.from_json(folder / "rig.json")).r_left
@@ -208,7 +208,8 @@ def _write_poses(path, frames):
 def test_poses_that_do_not_fit_are_flagged(case, slow_mm, tmp_path):
     """Poses in the rectified cameras' frame instead of the cameras' own (the verged rig's mix-up): never a quiet
     answer. (Poses in reverse order: tests/test_stereo_trust.py, on the house.)"""
-    from retinalib.stereo.calibration import RigCalibration, rectify
+    from retinalib.dense.rectification import rectify
+    from retinalib.geometry.rig import RigCalibration
 
     seq, folder = slow_mm
     poses = seq.poses

@@ -16,11 +16,10 @@ import sys
 from pathlib import Path
 
 import cv2
+import independent_sequence as isq
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
-
-import independent_sequence as isq
 
 HERE = Path(__file__).resolve().parent
 SMALL = dict(image_size=(240, 180), n_frames=3, step_deg=7.0)

@@ -1,12 +1,12 @@
-"""Textured wire-frames (retinalib.sequence.mesh): adaptive per segment, no bridges, a faithful novel view."""
+"""Textured wire-frames (retinalib.dense.sequence.mesh): adaptive per segment, no bridges, a faithful novel view."""
 
 import numpy as np
 import pytest
 
+from retinalib.dense.sequence.mesh import mesh_ply, obj_files, render_mesh, segment_mesh
+from retinalib.dense.sequence.surfaces import back_project, segment_by_normals
 from retinalib.errors import InputError
-from retinalib.ply import read_ply
-from retinalib.sequence.mesh import mesh_ply, obj_files, render_mesh, segment_mesh
-from retinalib.sequence.surfaces import back_project, segment_by_normals
+from retinalib.io.mesh import read_ply
 from retinalib.synthetic.house import HouseConfig, make_house_sequence
 
 CONFIG = HouseConfig(image_size_px=(320, 240), focal_px=400.0, n_frames=3)

@@ -9,7 +9,7 @@ import re
 import jupytext
 import pytest
 
-from retinalib.reports import notebook_sources
+from retinalib.apps.reports import notebook_sources
 
 MAX_FUNCTION_LINES = 10
 SOURCES = notebook_sources()

@@ -6,7 +6,7 @@ from pathlib import Path
 import jupytext
 import pytest
 
-from retinalib.reports import notebook_sources
+from retinalib.apps.reports import notebook_sources
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -67,7 +67,7 @@ def quick_reports(tmp_path_factory):
     reports = tmp_path_factory.mktemp("reports")
     env = {**os.environ, "PYTHONPATH": str(clone)}  # the notebooks' kernels import the copy's retinalib
     env.pop("RETINALIB_REPORTS", None)
-    proc = subprocess.run([sys.executable, "-m", "retinalib.reports", "--quick", "--no-benchmarks", "--out",
+    proc = subprocess.run([sys.executable, "-m", "retinalib.apps.reports", "--quick", "--no-benchmarks", "--out",
                            str(reports)], cwd=clone, env=env, capture_output=True, text=True, timeout=1800)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     assert (reports / "executed").is_dir()

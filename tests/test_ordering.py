@@ -9,8 +9,8 @@ import json
 import numpy as np
 import pytest
 
-from retinalib.sfm.distortion import PAPER_DISTORTION_K
-from retinalib.studies import summarise, sweep
+from retinalib.evaluation.studies import summarise, sweep
+from retinalib.geometry.distortion import PAPER_DISTORTION_K
 from retinalib.synthetic.scene import SceneConfig
 
 METHODS = (("ABA", "aba", None), ("CABA", "caba", None), ("CABA-LDU(2)", "caba-ldu", 2))

@@ -5,12 +5,12 @@ import json
 import numpy as np
 import pytest
 
-from retinalib.cli import main
+from retinalib.cli.main import main
+from retinalib.curvature.perspective.adjustment import Intrinsics, PerspectiveProblem, _chord_gradient
+from retinalib.curvature.perspective_route import reconstruct_curvature_perspective
 from retinalib.errors import InputError
-from retinalib.pipeline import reconstruct_curvature_perspective
-from retinalib.sfm.distortion import PAPER_DISTORTION_K
-from retinalib.sfm.perspective import Intrinsics, PerspectiveProblem, _chord_gradient
-from retinalib.studies import sweep, true_curvature
+from retinalib.evaluation.studies import sweep, true_curvature
+from retinalib.geometry.distortion import PAPER_DISTORTION_K
 from retinalib.synthetic.scene import SceneConfig, make_scene, observations_to_rows
 
 # Real eyes differ from the nominal start: radius, and each view's pose.
@@ -86,7 +86,7 @@ def test_compiled_normal_equations_equal_the_reference(method, model):
 
 
 def test_compiled_solver_reaches_the_python_solver_solution():
-    from retinalib.sfm.bundle import levenberg_marquardt
+    from retinalib.curvature.affine.bundle import levenberg_marquardt
 
     scene = make_scene(SceneConfig(arc_deg=40.0, n_points=40, noise_px=1.0, distortion_k=PAPER_DISTORTION_K), 5)
     rot = np.stack([c.rotation for c in scene.cameras])
@@ -245,7 +245,7 @@ def test_scale_is_relative_without_a_metric_input_and_mm_with_one():
 def test_compiled_rotation_log_is_exact_near_pi():
     from scipy.spatial.transform import Rotation
 
-    from retinalib.sfm import _perspective_kernels as kernels
+    from retinalib.curvature.perspective import _kernels as kernels
 
     for angle in (np.pi - 1e-5, np.pi - 9e-5, np.pi - 1e-3, np.pi, 1e-9, 0.3):
         axis = np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8])
@@ -279,7 +279,7 @@ def test_a_copied_image_is_flagged():
 
 def test_a_radius_no_eye_has_is_flagged():
     """A metric scale ten times too large (the wrong images for --baseline-mm, or a typo) makes a 120 mm eye."""
-    from retinalib.pipeline import MetricScale
+    from retinalib.curvature.result import MetricScale
 
     scene = _clean_scene()
     baseline = float(np.linalg.norm(scene.cameras[0].center_mm - scene.cameras[1].center_mm))

@@ -9,8 +9,14 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-from retinalib import plotting  # noqa: E402
-from retinalib.plotting import TABLE_DIGITS, add_sigma_axis, plot_error_curves, save_figure, save_table  # noqa: E402
+from retinalib.viz import plotting  # noqa: E402
+from retinalib.viz.plotting import (  # noqa: E402
+    TABLE_DIGITS,
+    add_sigma_axis,
+    plot_error_curves,
+    save_figure,
+    save_table,
+)
 
 
 @pytest.fixture

@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from retinalib import reports
+from retinalib.apps import reports
 
 
 def _block(name):

@@ -11,8 +11,9 @@ import numpy as np
 import pytest
 
 from retinalib import InputError, Intrinsics, reconstruct_curvature, reconstruct_curvature_perspective
-from retinalib.cli import main
-from retinalib.reliability import Finding, check_competing_minima, residual_structure, summarise
+from retinalib.cli.main import main
+from retinalib.curvature.reliability import check_competing_minima, residual_structure
+from retinalib.findings import Finding, summarise
 from retinalib.synthetic.scene import SceneConfig, make_scene, observations_to_rows
 
 NODAL = SceneConfig(arc_deg=25.0, n_points=120)  # camera at the eye's nodal point: the real geometry
@@ -60,7 +61,7 @@ def test_ten_perspective_views_affine_flagged_perspective_right():
         res = reconstruct_curvature(_complete(obs), scene.config.image_size_px, method, strict=False)
         assert res.reliable is False, method
     res = reconstruct_curvature_perspective(obs, Intrinsics.centred(scene.config.focal_px, scene.config.image_size_px))
-    from retinalib.studies import true_curvature
+    from retinalib.evaluation.studies import true_curvature
 
     seen = np.isfinite(obs).all(axis=2).sum(axis=0) >= 2
     assert seen.all()
@@ -104,7 +105,7 @@ def test_a_bug_is_an_internal_error_not_an_input_error(tmp_path, capsys, monkeyp
     def broken(*args, **kwargs):
         raise ValueError("operands could not be broadcast together")
 
-    monkeypatch.setattr("retinalib.cli.reconstruct_curvature_perspective", broken)
+    monkeypatch.setattr("retinalib.curvature.request.reconstruct_curvature_perspective", broken)
     code = main(["curvature", str(path), "--image-size", "1000", "1000", "--focal-px", "1866", "--out",
                  str(tmp_path / "o")])
     err = capsys.readouterr().err
@@ -177,8 +178,8 @@ def test_starts_are_compared_under_one_objective():
 
 def test_a_surface_bulging_toward_the_cameras_is_flagged():
     """A convex cap (not a retina seen through the pupil) fits a sphere as well as a concave one: say so."""
-    from retinalib.pipeline import reconstruct_curvature_perspective
-    from retinalib.sfm.perspective import Intrinsics
+    from retinalib.curvature.perspective.adjustment import Intrinsics
+    from retinalib.curvature.perspective_route import reconstruct_curvature_perspective
     from retinalib.synthetic.scene import SceneConfig, make_scene
 
     config = SceneConfig(arc_deg=40, n_points=120, noise_px=0.3)

@@ -2,7 +2,7 @@
 
 import json
 
-from retinalib.reproduction import Claim, claims, ordering_claim, range_claim, write_reproduction_table
+from retinalib.evaluation.reproduction import Claim, claims, ordering_claim, range_claim, write_reproduction_table
 
 
 def _summary_row(family, distorted, method, e1):

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from retinalib.errors import InputError
-from retinalib.synthetic.scene import (SceneConfig, affine_validity_ratio, load_scene, make_scene, save_scene)
+from retinalib.synthetic.scene import SceneConfig, affine_validity_ratio, load_scene, make_scene, save_scene
 
 
 def test_same_seed_same_scene_and_different_seed_differs():

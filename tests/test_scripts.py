@@ -18,7 +18,7 @@ def test_sourcing_env_sh_changes_no_shell_options():
 def test_reports_only_names_the_notebooks_when_nothing_matches(capsys):
     import pytest
 
-    from retinalib.reports import main
+    from retinalib.apps.reports import main
 
     with pytest.raises(SystemExit) as exc:
         main(["--only", "99", "--out", "unused"])

@@ -1,4 +1,4 @@
-"""Tests of retinalib.selection_studies (notebooks 03 and 03b)."""
+"""Tests of retinalib.evaluation.selection_studies (notebooks 03 and 03b)."""
 
 import dataclasses
 import math
@@ -6,10 +6,15 @@ import math
 import numpy as np
 import pytest
 
-from retinalib.pipeline import compare_distortion_models
-from retinalib.selection_studies import bas_relief_profile, coverage_row, curvature_error_deg, error_sweep, mean_table
+from retinalib.curvature.affine_route import compare_distortion_models
+from retinalib.evaluation.selection_studies import (
+    bas_relief_profile,
+    coverage_row,
+    curvature_error_deg,
+    error_sweep,
+    mean_table,
+)
 from retinalib.synthetic.scene import SceneConfig, make_scene
-
 
 # ---------------------------------------------------------------- mean_table
 

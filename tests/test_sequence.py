@@ -1,13 +1,13 @@
 """Stereo sequences (issue #14, first part): the synthetic house, direct motion estimation, Kalman fusion."""
 
-import cv2
 import numpy as np
 import pytest
 
+from retinalib.dense.sequence.fusion import extend_model, fuse_frame, init_model
+from retinalib.dense.sequence.motion import _sample, estimate_motion
 from retinalib.errors import InputError
-from retinalib.geometry import Pose, rotation_angle_deg, rotation_vector
-from retinalib.sequence.fusion import extend_model, fuse_frame, init_model
-from retinalib.sequence.motion import _sample, estimate_motion
+from retinalib.geometry.pose import Pose
+from retinalib.geometry.rotation import rotation_angle_deg, rotation_vector
 from retinalib.synthetic.house import HouseConfig, make_house_sequence, read_manifest, write_manifest
 
 CONFIG = HouseConfig(image_size_px=(320, 240), focal_px=400.0)

@@ -6,16 +6,20 @@ import cv2
 import numpy as np
 import pytest
 
-from retinalib.cli import main
+from retinalib.cli.main import main
+from retinalib.dense.calibration import find_corners
+from retinalib.dense.correlation import ncc_cost_volume
+from retinalib.dense.matching import compute_disparity, integer_disparity
+from retinalib.dense.options import StereoOptions
+from retinalib.dense.rectification import rectify
+from retinalib.dense.refine import parabola_subpixel, refine_affine
+from retinalib.dense.sgm import sgm_aggregate
 from retinalib.errors import InputError
-from retinalib.metrics import middlebury_metrics
-from retinalib.ply import read_ply
-from retinalib.stereo.calibration import RigCalibration, find_corners, rectify
-from retinalib.stereo.matching import compute_disparity, integer_disparity, ncc_cost_volume, sgm_aggregate
-from retinalib.stereo.options import StereoOptions
-from retinalib.stereo.pfm import read_disparity, read_pfm, write_pfm
-from retinalib.stereo.refine import parabola_subpixel, refine_affine
-from retinalib.stereo.synthetic import depth_step_pair, slanted_plane_pair
+from retinalib.evaluation.metrics import middlebury_metrics
+from retinalib.geometry.rig import RigCalibration
+from retinalib.io.disparity import read_disparity, read_pfm, write_pfm
+from retinalib.io.mesh import read_ply
+from retinalib.synthetic.stereo import depth_step_pair, slanted_plane_pair
 
 INTERIOR = (slice(20, -20), slice(40, -20))
 
@@ -117,7 +121,7 @@ def test_least_squares_sigma_tracks_the_disparity_error():
 
 def test_cubic_interpolation_is_exact_for_quadratics():
     """Keys' cubic convolution reproduces quadratics, and the refinement uses its exact slope."""
-    from retinalib.stereo.refine import _cubic_sample
+    from retinalib.dense.refine import _cubic_sample
 
     xs = np.arange(12.0)
     row = 0.3 * xs ** 2 - 2.0 * xs + 5.0
@@ -288,7 +292,7 @@ needs_shared = pytest.mark.skipif(not SHARED.exists(), reason="../shared/data/st
 
 @pytest.fixture(scope="module")
 def rig():
-    from retinalib.stereo.calibration import calibrate_rig
+    from retinalib.dense.calibration import calibrate_rig
 
     left = sorted(SHARED.glob("left*.jpg"))
     return calibrate_rig(left, [p.with_name(p.name.replace("left", "right")) for p in left]), left
@@ -296,7 +300,9 @@ def rig():
 
 @needs_shared
 def test_rig_calibration_and_rectification(rig, tmp_path):
-    from retinalib.stereo.calibration import RigCalibration, find_corners, rectified_corner_offsets, rectify
+    from retinalib.dense.calibration import find_corners
+    from retinalib.dense.rectification import rectified_corner_offsets, rectify
+    from retinalib.geometry.rig import RigCalibration
 
     calib, left = rig
     assert calib.rms_left_px < 0.5 and calib.rms_right_px < 0.5 and calib.rms_stereo_px < 0.5
@@ -312,14 +318,14 @@ def test_rig_calibration_and_rectification(rig, tmp_path):
 
 @needs_shared
 def test_wrong_pattern_is_a_clear_error():
-    from retinalib.stereo.calibration import find_corners
+    from retinalib.dense.calibration import find_corners
 
     with pytest.raises(InputError, match="no 7x5 chessboard found"):
         find_corners(SHARED / "left01.jpg", (7, 5), "left01.jpg")
 
 
 def test_depth_and_covariance_of_a_plane(tmp_path):
-    from retinalib.stereo.depth import depth_covariance, triangulate_rectified
+    from retinalib.dense.depth import depth_covariance, triangulate_rectified
 
     disp = np.full((4, 5), 20.0)
     disp[0, 0] = np.inf
@@ -378,8 +384,8 @@ def test_cli_calibrate_rig_then_rectified_stereo_with_ply(tmp_path, capsys):
 
 @needs_shared
 def test_single_camera_calibration_agrees_with_opencv_and_feeds_persp(tmp_path, capsys):
-    from retinalib.sfm.perspective import Intrinsics
-    from retinalib.stereo.calibration import board_points, calibrate_camera, find_corners
+    from retinalib.curvature.perspective.adjustment import Intrinsics
+    from retinalib.dense.calibration import board_points, calibrate_camera, find_corners
 
     images = sorted(SHARED.glob("left*.jpg"))
     calib = calibrate_camera(images)
@@ -404,7 +410,7 @@ def test_single_camera_calibration_agrees_with_opencv_and_feeds_persp(tmp_path, 
 
 
 def test_remove_speckles_drops_small_blobs_only():
-    from retinalib.stereo.matching import remove_speckles
+    from retinalib.dense.matching import remove_speckles
 
     d = np.full((40, 40), 10.0, np.float32)
     d[5:7, 5:8] = 30.0  # a 6-pixel speckle

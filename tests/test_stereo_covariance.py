@@ -3,7 +3,7 @@
 No images are rendered: the rendered chessboard set's exact corners
 (``chessboard_rig_truth`` of the committed manifest) get Gaussian noise and are calibrated by the
 corner-based part of ``calibrate_rig``; the depth's Monte Carlo re-triangulates with OpenCV's
-own projection and undistortion, independently of ``retinalib.stereo.depth``.
+own projection and undistortion, independently of ``retinalib.dense.depth``.
 """
 
 from __future__ import annotations
@@ -14,10 +14,13 @@ import cv2
 import numpy as np
 import pytest
 
+from retinalib.dense import calibration as cal
+from retinalib.dense import depth as dp
+from retinalib.dense.rectification import rectify
 from retinalib.errors import InputError
-from retinalib.stereo import calibration as cal
-from retinalib.stereo import depth as dp
-from retinalib.synthetic.chessboard import DEFAULT_MANIFEST, chessboard_rig_truth, load_manifest
+from retinalib.geometry.rig import RIG_PARAMETERS, RigCalibration
+from retinalib.synthetic.chessboard import chessboard_rig_truth
+from retinalib.synthetic.chessboard_files import DEFAULT_MANIFEST, load_manifest
 
 #: Corner noise per coordinate (px): the real photos' residual level (0.097 px on ../shared's 14 pairs).
 CORNER_NOISE_PX = 0.1
@@ -67,7 +70,7 @@ def test_rig_covariance_is_the_joint_one_linearised_at_the_joint_solution(settin
     cov = cal._joint_covariance(**{k: sol[k] for k in cal._PROBLEM_KEYS})
     step = np.linalg.solve(jac.T @ jac, -jac.T @ resid)  # one Gauss-Newton step: ~0 at the optimum
     assert np.abs(step / np.sqrt(np.diag(cov))).max() < 0.01  # measured 0.001
-    assert rig.rig_covariance.shape == (18, 18) and len(cal.RIG_PARAMETERS) == 18
+    assert rig.rig_covariance.shape == (18, 18) and len(RIG_PARAMETERS) == 18
     np.testing.assert_allclose(rig.rig_covariance, cov[:18, :18], rtol=1e-12)
     np.testing.assert_array_equal(rig.pose_covariance, rig.rig_covariance[:6, :6])
     np.testing.assert_allclose(rig.std_left[:6], np.sqrt(np.diag(rig.rig_covariance))[6:12])
@@ -81,7 +84,7 @@ def test_rig_covariance_matches_resampled_calibrations(setting, rig, resampled):
     thetas, covs = resampled
     predicted = np.sqrt(np.diag(rig.rig_covariance))
     ratio = thetas.std(axis=0, ddof=1) / predicted
-    names = cal.RIG_PARAMETERS
+    names = RIG_PARAMETERS
     checked = [names.index(n) for n in ("rx", "ry", "rz", "tx", "ty", "tz", "fx_left", "fy_left", "fx_right",
                                         "fy_right")]
     assert np.all((ratio[checked] > 0.7) & (ratio[checked] < 1.4)), dict(zip(names, np.round(ratio, 2)))
@@ -106,15 +109,15 @@ def test_parameters_round_trip_and_json(rig, tmp_path):
         rig.with_parameters(np.zeros(6))
     path = tmp_path / "rig.json"
     path.write_text(rig.to_json())
-    back = cal.RigCalibration.from_json(path)
+    back = RigCalibration.from_json(path)
     np.testing.assert_allclose(back.rig_covariance, rig.rig_covariance, rtol=1e-15)
     np.testing.assert_array_equal(back.parameter_covariance, rig.rig_covariance)
     d = json.loads(rig.to_json())
-    assert d["rig_parameters"] == list(cal.RIG_PARAMETERS)
+    assert d["rig_parameters"] == list(RIG_PARAMETERS)
     for key in ("rig_covariance", "rig_parameters"):  # a file from before: the pose block only
         d.pop(key)
     path.write_text(json.dumps(d))
-    old = cal.RigCalibration.from_json(path)
+    old = RigCalibration.from_json(path)
     assert old.rig_covariance is None
     full = old.parameter_covariance
     np.testing.assert_allclose(full[:6, :6], rig.pose_covariance, rtol=1e-15)
@@ -134,7 +137,7 @@ def test_bad_rig_covariance_in_json_is_refused(rig, tmp_path, edit, message):
     path = tmp_path / "bad.json"
     path.write_text(json.dumps(d))
     with pytest.raises(InputError, match=message):
-        cal.RigCalibration.from_json(path)
+        RigCalibration.from_json(path)
 
 
 def _sparse_disparity(rig, rect, pixels, depths):
@@ -152,7 +155,7 @@ DEPTHS_MM = (500.0, 1200.0)
 
 
 def test_model_points_and_jacobian(rig):
-    rect = cal.rectify(rig)
+    rect = rectify(rig)
     pixels = PIXELS * 2
     depths = [DEPTHS_MM[0]] * len(PIXELS) + [DEPTHS_MM[1]] * len(PIXELS)
     xy = np.array(pixels, float)
@@ -175,7 +178,7 @@ def test_model_points_and_jacobian(rig):
 
 def test_model_inverts_the_measurement_of_a_true_rig(rig):
     """A point seen by a (perturbed) true rig, measured through the estimated rectification, is given back."""
-    rect = cal.rectify(rig)
+    rect = rectify(rig)
     rng = np.random.default_rng(5)
     cov = rig.rig_covariance
     true_theta = rig.parameters + 3 * np.linalg.cholesky(cov + 1e-30 * np.eye(18)) @ rng.normal(size=18)
@@ -223,7 +226,7 @@ def _monte_carlo_points(rig, rect, xy, disp, theta, rng_d, sigma_d):
 
 
 def test_depth_covariance_matches_monte_carlo(rig):
-    rect = cal.rectify(rig)
+    rect = rectify(rig)
     sigma_d = 0.05
     rng = np.random.default_rng(7)
     theta0 = rig.parameters
@@ -232,7 +235,7 @@ def test_depth_covariance_matches_monte_carlo(rig):
     for z in DEPTHS_MM:
         disparity = _sparse_disparity(rig, rect, PIXELS, [z] * len(PIXELS))
         cov = dp.rig_depth_covariance(rig, rect, disparity, sigma_d)
-        assert cov.valid.sum() == len(PIXELS) and cov.parameter_names == cal.RIG_PARAMETERS
+        assert cov.valid.sum() == len(PIXELS) and cov.parameter_names == RIG_PARAMETERS
         xy = np.array(PIXELS, float)
         disp = disparity[xy[:, 1].astype(int), xy[:, 0].astype(int)]
         draws = np.array([_monte_carlo_points(rig, rect, xy, disp, theta0 + root @ rng.normal(size=18), rng, sigma_d)
@@ -255,7 +258,7 @@ def test_depth_covariance_matches_monte_carlo(rig):
 
 
 def test_systematic_depth_error_grows_faster_than_z(rig):
-    rect = cal.rectify(rig)
+    rect = rectify(rig)
     sig = []
     for z in DEPTHS_MM:
         cov = dp.rig_depth_covariance(rig, rect, _sparse_disparity(rig, rect, PIXELS, [z] * len(PIXELS)), 0.05)
@@ -271,7 +274,7 @@ def test_systematic_depth_error_grows_faster_than_z(rig):
 
 
 def test_depth_covariance_api_and_bad_input(rig):
-    rect = cal.rectify(rig)
+    rect = rectify(rig)
     w, h = rig.image_size
     disparity = _sparse_disparity(rig, rect, PIXELS[:2], [800.0, 800.0])
     sigma = np.full((h, w), 0.05)

@@ -12,8 +12,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from retinalib.stereo.matching import dp_disparity, left_right_check, ncc_cost_volume, sgm_aggregate
-from retinalib.stereo.synthetic import depth_step_pair, slanted_plane_pair
+from retinalib.dense.correlation import ncc_cost_volume
+from retinalib.dense.matching import dp_disparity
+from retinalib.dense.sgm import left_right_check, sgm_aggregate
+from retinalib.synthetic.stereo import depth_step_pair, slanted_plane_pair
 
 MAX_DISPARITY = 24
 WINDOW = 7

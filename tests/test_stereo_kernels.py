@@ -3,10 +3,11 @@
 import numpy as np
 import pytest
 
-from retinalib.stereo import matching
-from retinalib.stereo.matching import (COST_SCALE, _sgm, _sgm_disparity, _winner_take_all, dp_disparity,
-                                       left_right_check, ncc_cost_volume)
-from retinalib.stereo.synthetic import depth_step_pair, slanted_plane_pair
+from retinalib.dense import correlation
+from retinalib.dense.correlation import ncc_cost_volume
+from retinalib.dense.matching import dp_disparity
+from retinalib.dense.sgm import COST_SCALE, _sgm, _sgm_disparity, _winner_take_all, left_right_check
+from retinalib.synthetic.stereo import depth_step_pair, slanted_plane_pair
 
 DIRECTIONS = [(0, 1), (0, -1), (1, 0), (-1, 0), (1, 1), (1, -1), (-1, 1), (-1, -1)]
 
@@ -108,7 +109,7 @@ def test_ncc_int16_is_the_rounded_float_volume():
     right = np.roll(left, -4, axis=1) + rng.normal(0, 3, left.shape).astype(np.float32)
     right[:, 30:40] = 100.0  # textureless windows in the right image
     cost_f, textured = ncc_cost_volume(left, right, 10, 5)
-    cost_q, textured_q = matching._ncc_volume(left, right, 10, 5, COST_SCALE)
+    cost_q, textured_q = correlation._ncc_volume(left, right, 10, 5, COST_SCALE)
     assert cost_q.dtype == np.int16 and np.array_equal(textured, textured_q)
     assert np.abs(cost_q - np.round(cost_f.astype(np.float64) * COST_SCALE)).max() <= 1
     assert np.all(cost_q[:, 37, :6] == 2047)  # right pixels 32-37 see only the flat band: BAD_COST

@@ -1,4 +1,4 @@
-"""The evaluation steps notebook 05 calls (retinalib.stereo.evaluation), on small synthetic inputs and the rendered rig.
+"""The evaluation steps notebook 05 calls (retinalib.evaluation.stereo), on small synthetic inputs and the rendered rig.
 
 The rendered chessboard rig (data_synthetic/chessboard_rig) is generated and calibrated once for
 the module; nothing here needs ../shared.
@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 from retinalib.errors import InputError
-from retinalib.metrics import middlebury_metrics
-from retinalib.stereo import evaluation as ev
-from retinalib.stereo.synthetic import slanted_plane_pair
+from retinalib.evaluation import stereo as ev
+from retinalib.evaluation.metrics import middlebury_metrics
+from retinalib.synthetic.stereo import slanted_plane_pair
 
 SQUARE_MM = 25.0
 
@@ -25,8 +25,9 @@ def plane():
 
 @pytest.fixture(scope="module")
 def rendered_rig(tmp_path_factory):
-    from retinalib.stereo.calibration import calibrate_rig, find_corners, rectify
-    from retinalib.synthetic.chessboard import DEFAULT_MANIFEST, generate_from_manifest
+    from retinalib.dense.calibration import calibrate_rig, find_corners
+    from retinalib.dense.rectification import rectify
+    from retinalib.synthetic.chessboard_files import DEFAULT_MANIFEST, generate_from_manifest
 
     lefts, rights, truth = generate_from_manifest(DEFAULT_MANIFEST, tmp_path_factory.mktemp("rig"))
     rig = calibrate_rig(lefts, rights, (9, 6), SQUARE_MM)
@@ -136,7 +137,7 @@ def test_calibration_pairs_pairs_left_with_right(tmp_path):
 
 def _true_corner_disparity(rig, rect, truth, i):
     """f B / Z of pair i's board corners, Z in the rectified left frame, from the rendering's board pose."""
-    from retinalib.stereo.calibration import board_points
+    from retinalib.dense.calibration import board_points
 
     r_board = cv2.Rodrigues(truth.board_rvecs[i])[0]
     pts = board_points((9, 6), truth.square_size_mm) @ r_board.T + truth.board_tvecs[i]
@@ -164,7 +165,7 @@ def test_choose_figure_pair_on_the_rendered_rig(rendered_rig):
 def test_rig_calibration_row_sees_a_bad_rectification(rendered_rig):
     from dataclasses import replace
 
-    from retinalib.stereo.calibration import rectify
+    from retinalib.dense.rectification import rectify
 
     rig, rect, corners, truth, _, _ = rendered_rig
     row = ev.rig_calibration_row(rig, rect, corners, "rendered", "mm")
@@ -189,7 +190,7 @@ def test_rig_depth_recovers_the_board_and_sigma_grows_with_z_squared(rendered_ri
     # the rig's systematic term adds to each pixel's matching term (its growth with Z: test_stereo_covariance)
     ok = np.isfinite(depth.sigma_z)
     assert ok.mean() > 0.5 and np.all(depth.sigma_z[ok] > depth.uncertainty.sigma_z("matching")[ok])
-    from retinalib.stereo.depth import depth_covariance
+    from retinalib.dense.depth import depth_covariance
 
     matching_only = depth_covariance(depth.points, depth.disparity, rect.focal_px, rect.baseline,
                                      depth.sigma_disparity_px)
@@ -232,8 +233,8 @@ def test_fundus_pair_evaluation_is_bounded_by_what_the_right_view_sees():
 def test_improved_ablation_rows_apply_each_option(plane):
     left, right, truth = plane
     rows = ev.improved_ablation_rows(left, right, truth, 32, ablations={"base": {}, "window 7": {"window": 7}})
-    from retinalib.stereo.matching import compute_disparity
-    from retinalib.stereo.options import StereoOptions
+    from retinalib.dense.matching import compute_disparity
+    from retinalib.dense.options import StereoOptions
 
     options = StereoOptions.improved(max_disparity=32, window=7, refine_window=9)
     direct = ev.metrics_row("window 7", compute_disparity(left, right, options), truth, key="variant")

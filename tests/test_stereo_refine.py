@@ -3,9 +3,17 @@
 import numpy as np
 import pytest
 
-from retinalib.stereo.refine import (_cholesky_solve5, _cubic_table, _exact_sums_inside, _first_step_filters,
-                                     _forward_sums, _window_samples, parabola_subpixel, refine_affine)
-from retinalib.stereo.synthetic import slanted_plane_pair
+from retinalib.dense.refine import (
+    _cholesky_solve5,
+    _cubic_table,
+    _exact_sums_inside,
+    _first_step_filters,
+    _forward_sums,
+    _window_samples,
+    parabola_subpixel,
+    refine_affine,
+)
+from retinalib.synthetic.stereo import slanted_plane_pair
 
 
 def test_parabola_moves_only_towards_a_minimum():

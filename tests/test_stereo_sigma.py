@@ -10,7 +10,7 @@ texture (blur 2.2 px), other slants, both window weightings and noise 4 and 8.
 import numpy as np
 import pytest
 
-from retinalib.stereo.refine import refine_affine
+from retinalib.dense.refine import refine_affine
 
 INNER = (slice(12, -12), slice(30, -16))
 

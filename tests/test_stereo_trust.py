@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 import skimage.data
 
-from retinalib.cli import main
-from retinalib.stereo import reliability as checks
+from retinalib.cli.main import main
+from retinalib.dense import reliability as checks
 
 
 @pytest.fixture(scope="module")
@@ -152,7 +152,7 @@ def test_range_end_and_consistency_checks():
 
 
 def test_tracking_checks_flag_a_step_beyond_the_basin():
-    from retinalib.sequence.motion import MotionEstimate, SparseMotion
+    from retinalib.dense.sequence.motion import MotionEstimate, SparseMotion
 
     good = MotionEstimate(np.eye(3), np.zeros(3), np.eye(6), 2.0, 5000, 20, noise_sigma=1.0, texture_sigma=40.0,
                           flow_px=30.0, correction_px=0.05)
@@ -209,7 +209,7 @@ def test_disparities_at_zero_are_the_far_background_not_a_short_search(tmp_path,
 
 
 def test_a_faint_texture_aligned_to_its_noise_is_not_flagged():
-    from retinalib.sequence.motion import MotionEstimate
+    from retinalib.dense.sequence.motion import MotionEstimate
 
     faint = MotionEstimate(np.eye(3), np.zeros(3), np.eye(6), 2.2, 5000, 20, noise_sigma=1.5, texture_sigma=3.9,
                            flow_px=8.0, correction_px=0.05)  # residual 2.2 = sqrt(2) x the noise: aligned
@@ -247,10 +247,10 @@ def test_a_swapped_frame_in_the_middle_is_left_out(house, tmp_path, capsys):
 
 
 def test_given_poses_must_name_their_frames():
+    from retinalib.dense.depth import RectifiedRig
+    from retinalib.dense.sequence.pipeline import _relative_poses
     from retinalib.errors import InputError
-    from retinalib.geometry import Pose, left_camera, rectified_left_camera
-    from retinalib.sequence.pipeline import _relative_poses
-    from retinalib.stereo.depth import RectifiedRig
+    from retinalib.geometry.pose import Pose, left_camera, rectified_left_camera
 
     rig = RectifiedRig(800.0, (319.5, 239.5), 230.0, length_unit="mm")
     good = [Pose(np.eye(3), [0.0, 0.0, float(k)], "world", left_camera(k), "mm") for k in range(3)]
@@ -309,7 +309,7 @@ def test_given_poses_that_do_not_fit_leave_their_frame_out(house, tmp_path, caps
     rows = (out / "frames.csv").read_text().splitlines()
     header = rows[0].split(",")
     assert dict(zip(header, rows[1 + frame].split(","), strict=True))["fused_into_model"] == "False"
-    from retinalib.ply import read_ply
+    from retinalib.io.mesh import read_ply
 
     assert np.isfinite(read_ply(out / "model.ply").points).all()
 

@@ -19,11 +19,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from independent_eye import InsufficientOverlap, corner_displacement_fraction, make_scene, random_geometry, random_scene
 
-from independent_eye import InsufficientOverlap, corner_displacement_fraction, make_scene, random_geometry, \
-    random_scene
-from retinalib.pipeline import reconstruct_curvature_perspective
-from retinalib.sfm.perspective import Intrinsics
+from retinalib.curvature.perspective.adjustment import Intrinsics
+from retinalib.curvature.perspective_route import reconstruct_curvature_perspective
 
 PAPER_K_HALF_WIDTH = (0.03, -0.08, 0.02, 0.01, -0.02)  # kc1, kc2, kc3 (radial), kc4, kc5 (tangential)
 
@@ -98,7 +97,7 @@ def test_one_px_noise_under_strong_distortion_mean_error_and_coverage():
 
 
 def _unknown_focal(scene, factor):
-    from retinalib.pipeline import FocalPrior, reconstruct_curvature_focal_unknown
+    from retinalib.curvature.focal import FocalPrior, reconstruct_curvature_focal_unknown
 
     prior = FocalPrior(scene.focal_px * factor, scene.principal_px, "a test's prior")
     return reconstruct_curvature_focal_unknown(scene.observations_px, prior, scene.image_size,
@@ -158,7 +157,8 @@ def test_cli_padded_frame_takes_the_field_over_the_sidecars_aperture(tmp_path, c
     import math
 
     from independent_eye import write_correspondence_csv
-    from retinalib.cli import main
+
+    from retinalib.cli.main import main
 
     scene = random_scene(np.random.default_rng(11), "4 views", 120, noise_px=0.5)
     scene.observations_px = scene.observations_px + np.array([300.0, 100.0])
@@ -190,7 +190,8 @@ def test_cli_padded_frame_takes_the_field_over_the_sidecars_aperture(tmp_path, c
 ])
 def test_cli_field_deg_misuse_is_refused(tmp_path, capsys, extra, message):
     from independent_eye import write_correspondence_csv
-    from retinalib.cli import main
+
+    from retinalib.cli.main import main
 
     scene = random_scene(np.random.default_rng(3), "4 views", 60)
     csv_path = tmp_path / "c.csv"
@@ -211,7 +212,7 @@ def test_sidecar_aperture_is_checked(tmp_path, aperture, message):
     import json
 
     from retinalib.errors import InputError
-    from retinalib.io import read_sidecar
+    from retinalib.io.correspondences import read_sidecar
 
     csv_path = tmp_path / "c.csv"
     csv_path.with_suffix(".json").write_text(json.dumps({"image_size": [1000, 1000], "aperture": aperture}))
@@ -251,7 +252,8 @@ def test_metric_baseline_is_taken_on_the_identified_stereo_pair_in_any_image_ord
     import json
 
     from independent_eye import write_correspondence_csv
-    from retinalib.cli import main
+
+    from retinalib.cli.main import main
 
     scene = random_scene(np.random.default_rng(4), "4 views", 150, noise_px=0.5)
     a, b = scene.view_index("F1L"), scene.view_index("F1R")
@@ -307,7 +309,8 @@ def test_cli_field_deg_with_a_sidecar_focal_length_and_an_aperture_the_points_mi
     import json
 
     from independent_eye import write_correspondence_csv
-    from retinalib.cli import main
+
+    from retinalib.cli.main import main
 
     scene = random_scene(np.random.default_rng(3), "4 views", 60)
     w, h = scene.image_size
@@ -327,7 +330,8 @@ def test_cli_field_deg_with_a_sidecar_focal_length_and_an_aperture_the_points_mi
 
 def test_cli_baseline_without_a_stereo_pair_names_the_closest_images(tmp_path, capsys):
     from independent_eye import write_correspondence_csv
-    from retinalib.cli import main
+
+    from retinalib.cli.main import main
 
     scene = random_scene(np.random.default_rng(5), "7 views", 120, noise_px=0.5)
     csv_path = tmp_path / "c.csv"

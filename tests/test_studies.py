@@ -3,8 +3,14 @@
 import numpy as np
 import pytest
 
-from retinalib.studies import (COLLAPSED, collapse_summary, describe_curvature, evaluate, noise_levels_px,
-                               prior_weight_sweep)
+from retinalib.evaluation.studies import (
+    COLLAPSED,
+    collapse_summary,
+    describe_curvature,
+    evaluate,
+    noise_levels_px,
+    prior_weight_sweep,
+)
 from retinalib.synthetic.scene import SceneConfig, make_scene
 
 # measured: with 60 points at 1 px on the 40-degree perspective cap, ABA's upgrade collapses for seed 1, not seed 0
@@ -69,7 +75,7 @@ def test_noise_levels_have_evenly_spaced_variances():
 
 
 def test_sweep_in_two_processes_gives_the_serial_rows():
-    from retinalib.studies import process_pool, sweep
+    from retinalib.evaluation.studies import process_pool, sweep
 
     base = SceneConfig(n_points=60)
     serial = sweep(base, [0.5, 1.0], [0, 1])

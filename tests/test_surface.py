@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from retinalib.metrics import horn_similarity, registration_error
-from retinalib.sfm.distortion import (DISTORTION_MODELS, DistortionFrame, distort_pixels, undistort_pixels)
-from retinalib.surface.curvature import chord_angle_deg, curvature
-from retinalib.surface.fit import fit_ellipsoid, fit_sphere_algebraic, fit_sphere_reference, surface_error
+from retinalib.curvature.chords import chord_angle_deg, curvature
+from retinalib.evaluation.metrics import horn_similarity, registration_error
+from retinalib.geometry.distortion import DISTORTION_MODELS, DistortionFrame, distort_pixels, undistort_pixels
+from retinalib.geometry.quadric import fit_ellipsoid, fit_sphere_algebraic, fit_sphere_reference, surface_error
 from retinalib.synthetic.scene import sample_cap
 
 

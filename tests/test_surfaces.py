@@ -4,9 +4,14 @@ import numpy as np
 import pytest
 import scipy.ndimage as ndi
 
+from retinalib.dense.sequence.surfaces import (
+    histogram_peaks,
+    normal_histogram,
+    normals_from_depth,
+    segment_by_normals,
+    thin_plate_fill,
+)
 from retinalib.errors import InputError
-from retinalib.sequence.surfaces import (histogram_peaks, normal_histogram, normals_from_depth, segment_by_normals,
-                                         thin_plate_fill)
 from retinalib.synthetic.house import HouseConfig, make_house_sequence
 
 CONFIG = HouseConfig(image_size_px=(320, 240), focal_px=400.0, n_frames=1)

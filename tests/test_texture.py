@@ -1,16 +1,21 @@
-"""Fig. 9 geometry (retinalib.surface.texture) and notebook 04's per-eye analysis (retinalib.rendered_eyes)."""
+"""Fig. 9 geometry (retinalib.curvature.texture) and notebook 04's per-eye analysis (retinalib.evaluation.rendered_eyes)."""
 
 import numpy as np
 import pytest
 
+from retinalib.curvature.perspective.adjustment import Intrinsics, rotation_matrices
+from retinalib.curvature.perspective_route import reconstruct_curvature_perspective
+from retinalib.curvature.texture import EstimatedView, angle_deg, ray_sphere_far
 from retinalib.errors import InputError
-from retinalib.pipeline import reconstruct_curvature_perspective
-from retinalib.rendered_eyes import COLLAPSED, model_selection_rows, perspective_model_rows
-from retinalib.sfm.distortion import DistortionFrame, PAPER_DISTORTION_K, distort_normalised, smallest_model_containing
-from retinalib.sfm.perspective import Intrinsics, rotation_matrices
-from retinalib.surface.texture import (EstimatedView, angle_deg, ray_sphere_far, render_cap,
-                                       textured_cap)
+from retinalib.evaluation.rendered_eyes import COLLAPSED, model_selection_rows, perspective_model_rows
+from retinalib.geometry.distortion import (
+    PAPER_DISTORTION_K,
+    DistortionFrame,
+    distort_normalised,
+    smallest_model_containing,
+)
 from retinalib.synthetic.scene import SceneConfig, make_scene
+from retinalib.viz.fundus_cap import render_cap, textured_cap
 
 
 def _project(view: EstimatedView, points):

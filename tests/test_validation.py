@@ -3,20 +3,25 @@
 import numpy as np
 import pytest
 
+from retinalib.curvature.affine.bundle import BundleProblem, Quadric
+from retinalib.curvature.affine.factorization import factorize, project_affine
+from retinalib.curvature.affine.upgrade import euclidean_upgrade
+from retinalib.curvature.affine_route import reconstruct_curvature
+from retinalib.curvature.chords import chord_angle_deg, curvature, largest_chord_pair
+from retinalib.dense.matching import compute_disparity, integer_disparity
+from retinalib.dense.options import StereoOptions
+from retinalib.dense.refine import parabola_subpixel, refine_affine
 from retinalib.errors import InputError
-from retinalib.metrics import horn_similarity, middlebury_metrics, registration_error
-from retinalib.pipeline import reconstruct_curvature
-from retinalib.sfm.bundle import BundleProblem, Quadric
-from retinalib.sfm.distortion import DistortionFrame, distort_pixels, expand_coefficients, model_indices, \
-    nominal_focal_px
-from retinalib.sfm.factorization import factorize, project_affine
-from retinalib.sfm.upgrade import euclidean_upgrade
-from retinalib.stereo.matching import compute_disparity, integer_disparity
-from retinalib.stereo.options import StereoOptions
-from retinalib.stereo.pfm import read_disparity, read_pfm, write_pfm
-from retinalib.stereo.refine import parabola_subpixel, refine_affine
-from retinalib.surface.curvature import chord_angle_deg, curvature, largest_chord_pair
-from retinalib.surface.fit import fit_ellipsoid, fit_sphere_reference, surface_error
+from retinalib.evaluation.metrics import horn_similarity, middlebury_metrics, registration_error
+from retinalib.geometry.distortion import (
+    DistortionFrame,
+    distort_pixels,
+    expand_coefficients,
+    model_indices,
+    nominal_focal_px,
+)
+from retinalib.geometry.quadric import fit_ellipsoid, fit_sphere_reference, surface_error
+from retinalib.io.disparity import read_disparity, read_pfm, write_pfm
 from retinalib.validation import finite_array, image_size, non_negative_float, odd_window, positive_int
 
 RNG = np.random.default_rng(0)

@@ -45,8 +45,8 @@ from pathlib import Path
 
 import numpy as np
 
-from retinalib import __version__
 from retinalib import validation as check
+from retinalib._version import __version__
 from retinalib.errors import InputError
 
 IMAGE_IDS = ("F1A", "F1B", "F2A", "F2B")
@@ -230,7 +230,7 @@ def write_cohort(out_dir, n_eyes: int, seed: int = 0, config: CohortConfig | Non
 
     Refuses a folder that already holds a cohort (no silent mixing of two seeds).
     """
-    from retinalib.io import format_rows, write_files
+    from retinalib.io.files import format_rows, write_files
 
     config = config or CohortConfig()
     n_eyes = check.positive_int(n_eyes, "n_eyes")

@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 
 from retinalib.errors import InputError
-from retinalib.sfm.distortion import DistortionFrame, distort_pixels, undistort_pixels
+from retinalib.geometry.distortion import DistortionFrame, distort_pixels, undistort_pixels
 from retinalib.synthetic.scene import Camera, SceneConfig, etdrs_cameras
 
 #: Half-angle (from the globe centre) covered by the fundus photograph when wrapped on the eye,
@@ -124,7 +124,7 @@ def make_fundus_eye(eye: EyeModel, distortion_k=(0.0,) * 5, image_size=(1000, 10
 
 def six_eyes() -> list[tuple[str, EyeModel, tuple]]:
     """Return the six test eyes: radius 11-13 mm, sphere or Atchison-like ellipsoid, with or without distortion."""
-    from retinalib.sfm.distortion import PAPER_DISTORTION_K
+    from retinalib.geometry.distortion import PAPER_DISTORTION_K
 
     none = (0.0,) * 5
     return [("sphere_11", EyeModel.sphere(11.0), none), ("sphere_12", EyeModel.sphere(12.0), PAPER_DISTORTION_K),
@@ -155,12 +155,12 @@ def landmarks(texture: np.ndarray) -> dict:
 
 
 def stereo_rig(fundus: FundusEye, left: int = 0, right: int = 1):
-    """Return the exact :class:`~retinalib.stereo.calibration.RigCalibration` of two rendered views.
+    """Return the exact :class:`~retinalib.geometry.rig.RigCalibration` of two rendered views.
 
     OpenCV orders distortion as (k1, k2, p1, p2, k3) = (kc1, kc2, kc4, kc5, kc3); the
     renderer's distortion is on coordinates normalised by the focal length, as OpenCV's.
     """
-    from retinalib.stereo.calibration import RigCalibration
+    from retinalib.geometry.rig import RigCalibration
 
     c0, c1 = fundus.cameras[left], fundus.cameras[right]
     k = np.array([[c0.focal_px, 0, c0.principal_px[0]], [0, c0.focal_px, c0.principal_px[1]], [0, 0, 1.0]])

@@ -23,11 +23,10 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
-
 from numba import njit, prange
 
-from retinalib import __version__
 from retinalib import validation as check
+from retinalib._version import __version__
 from retinalib.errors import InputError
 
 
@@ -307,7 +306,7 @@ def write_manifest_text(config: HouseConfig) -> str:
 
 def write_manifest(config: HouseConfig, path) -> Path:
     """Write :func:`write_manifest_text` to ``path`` (atomically)."""
-    from retinalib.io import atomic_write_text
+    from retinalib.io.files import atomic_write_text
 
     path = Path(path)
     atomic_write_text(path, write_manifest_text(config))
@@ -315,8 +314,8 @@ def write_manifest(config: HouseConfig, path) -> Path:
 
 
 def house_rig(config: HouseConfig):
-    """Return the rig of the sequence as a :class:`~retinalib.stereo.calibration.RigCalibration` (mm, exact)."""
-    from retinalib.stereo.calibration import RigCalibration
+    """Return the rig of the sequence as a :class:`~retinalib.geometry.rig.RigCalibration` (mm, exact)."""
+    from retinalib.geometry.rig import RigCalibration
 
     (cx, cy), f = config.principal_px, config.focal_px
     k = np.array([[f, 0.0, cx], [0.0, f, cy], [0.0, 0.0, 1.0]])

@@ -23,9 +23,9 @@ from pathlib import Path
 
 import numpy as np
 
-from retinalib import __version__
+from retinalib._version import __version__
 from retinalib.errors import InputError
-from retinalib.sfm.distortion import DistortionFrame, distort_pixels, nominal_focal_px
+from retinalib.geometry.distortion import DistortionFrame, distort_pixels, nominal_focal_px
 
 VIEW_NAMES = ("F1A", "F1B", "F2A", "F2B")
 DISTORTION_NORMALISATIONS = ("focal", "half_width")
@@ -333,7 +333,7 @@ def save_scene(scene: Scene, directory: str | os.PathLike, in_frame_only: bool =
     reads. With ``in_frame_only`` only the observations inside the images are written (see
     :func:`in_frame_observations`), as a real camera would record them.
     """
-    from retinalib.io import check_output_folder, format_rows, write_outputs
+    from retinalib.io.files import check_output_folder, format_rows, write_outputs
 
     check_output_folder(directory, SCENE_FILES, overwrite=overwrite)
     obs = in_frame_observations(scene) if in_frame_only else scene.observations_px
@@ -377,7 +377,7 @@ def load_scene(directory: str | os.PathLike, check: bool = True) -> Scene:
         raise InputError(f"{path}: not a readable retinalib scene manifest ({exc})") from None
     scene = make_scene(config, seed)
     if check:
-        from retinalib.io import read_correspondences
+        from retinalib.io.correspondences import read_correspondences
 
         table = read_correspondences(Path(directory) / "correspondences.csv")
         expected = in_frame_observations(scene) if manifest.get("in_frame_only") else scene.observations_px

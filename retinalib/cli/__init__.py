@@ -1,0 +1,1 @@
+"""The ``retinalib`` command: one module per command group (``main`` parses and dispatches)."""

@@ -1,0 +1,110 @@
+"""The synth and synth-fundus commands: synthetic sets with ground truth."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from retinalib._version import __version__
+from retinalib.cli.common import _json_text, _Progress, _say
+from retinalib.cli.stereo import _named_options
+from retinalib.errors import RetinalibError
+from retinalib.geometry.distortion import PAPER_DISTORTION_K
+from retinalib.io.files import (
+    check_output_folder,
+    write_outputs,
+)
+
+#: SceneConfig fields and the synth options that set them.
+SYNTH_OPTIONS = {"arc_deg": "--arc-deg", "n_points": "--n-points", "noise_px": "--noise-px",
+                 "distortion_k": "--distortion", "field_of_view_deg": "--field-of-view-deg"}
+
+
+def _run_synth(args) -> int:
+    from retinalib.synthetic.scene import SCENE_FILES, SceneConfig, in_frame_observations, make_scene, save_scene
+
+    check_output_folder(args.out, SCENE_FILES, overwrite=args.overwrite)
+    k = PAPER_DISTORTION_K if args.paper_distortion else (args.distortion or (0.0,) * 5)
+    config = _named_options(SYNTH_OPTIONS, SceneConfig, arc_deg=args.arc_deg, n_points=args.n_points,
+                            noise_px=args.noise_px, distortion_k=tuple(k), camera_model=args.camera_model,
+                            field_of_view_deg=args.field_of_view_deg)
+    scene = make_scene(config, args.seed)
+    kept = np.isfinite(in_frame_observations(scene)).all(axis=2)
+    if not args.keep_outside_frame and int(kept.any(axis=0).sum()) < 6:
+        raise RetinalibError(f"--arc-deg {args.arc_deg:g} / --field-of-view-deg {args.field_of_view_deg:g}: only "
+                             f"{int(kept.any(axis=0).sum())} points are seen inside two images; widen the field of "
+                             "view or use --keep-outside-frame")
+    out = save_scene(scene, args.out, in_frame_only=not args.keep_outside_frame, overwrite=args.overwrite)
+    corr = out / "correspondences.csv"
+    w, h = config.image_size_px
+    if args.keep_outside_frame:
+        seen = f"all {scene.observations_px.shape[0] * config.n_points} observations written " \
+               f"({scene.fraction_in_frame():.0%} inside the frames)"
+    else:
+        seen = (f"{int(kept.sum())} of {kept.size} observations lie inside the {w} x {h} frames "
+                f"({int(kept.any(axis=0).sum())} of {config.n_points} points seen in at least two views)")
+    manifest = json.loads((out / "manifest.json").read_text())
+    baseline_mm = float(np.linalg.norm(scene.cameras[0].center_mm - scene.cameras[1].center_mm))
+    _say(args, f"synthetic ETDRS set: {seen}; focal length {config.focal_px:.2f} px and the image size are in "
+               f"{corr.with_suffix('.json')}; true radius {scene.true_radius_mm:g} mm, baseline of the first two "
+               f"views {baseline_mm:.4g} mm\n"
+               f"wrote {', '.join(str(out / n) for n in SCENE_FILES)}\n"
+               f"next: retinalib curvature {corr} --baseline-mm {baseline_mm:.4g} --baseline-images 0 1 "
+               f"--out {out / 'result'}", manifest)
+    return 0
+
+
+FUNDUS_FILES = ("F1A.png", "F1B.png", "F2A.png", "F2B.png", "rig_F1.json", "manifest.json")
+
+
+def _run_synth_fundus(args) -> int:
+    import cv2
+
+    from retinalib.synthetic.fundus import EyeModel, make_fundus_eye, stereo_rig
+
+    progress = _Progress(args.quiet)
+    check_output_folder(args.out, FUNDUS_FILES, overwrite=args.overwrite, earlier=FUNDUS_FILES)
+    if not 9.0 <= args.radius_mm <= 15.0:
+        raise RetinalibError(f"--radius-mm must be between 9 and 15 mm (a human eye), got {args.radius_mm:g}")
+    if not 600 <= args.image_size_px <= 2000:
+        raise RetinalibError(f"--image-size-px must be between 600 and 2000 (smaller views show too few vessel "
+                             f"bifurcations), got {args.image_size_px}")
+    k = PAPER_DISTORTION_K if args.paper_distortion else (0.0,) * 5
+    fundus = make_fundus_eye(EyeModel.sphere(args.radius_mm), k, image_size=(args.image_size_px,) * 2)
+    files = {}
+    with progress.stage("rendering four fundus views"):
+        for view, name in enumerate(FUNDUS_FILES[:4]):
+            image = fundus.render(view, np.random.default_rng([args.seed, view]))
+            ok, png = cv2.imencode(".png", cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+            files[name] = png.tobytes()
+    focal = fundus.cameras[0].focal_px
+    rig = stereo_rig(fundus, 0, 1)
+    files["rig_F1.json"] = rig.to_json()
+    from retinalib.dense.rectification import rectify
+    from retinalib.synthetic.fundus import true_rectified_disparity
+
+    truth = true_rectified_disparity(fundus, rectify(rig))
+    truth = truth[np.isfinite(truth)]
+    d_lo, d_hi = int(np.floor(truth.min())) - 4, int(np.ceil(truth.max())) + 4
+    manifest = {"kind": "retinalib rendered fundus eye", "retinalib_version": __version__, "seed": args.seed,
+                "true_radius_mm": args.radius_mm, "image_size": [args.image_size_px] * 2, "focal_px": focal,
+                "distortion_k": list(k), "views": list(FUNDUS_FILES[:4]),
+                "rectified_disparity_range_F1_px": [d_lo, d_hi],
+                "baseline_F1A_F1B_mm": float(np.linalg.norm(fundus.cameras[0].center_mm - fundus.cameras[1].center_mm)),
+                "cameras": [{"rotation": c.rotation.tolist(), "center_mm": c.center_mm.tolist()}
+                            for c in fundus.cameras]}
+    files["manifest.json"] = _json_text(manifest)
+    write_outputs(args.out, files, earlier=FUNDUS_FILES)
+    out = Path(args.out)
+    views = " ".join(str(out / n) for n in FUNDUS_FILES[:4])
+    _say(args, f"rendered a {args.radius_mm:g} mm model eye: four {args.image_size_px} x {args.image_size_px} px "
+               f"views, focal length {focal:.2f} px, F1A-F1B baseline {manifest['baseline_F1A_F1B_mm']:.3g} mm\n"
+               f"wrote {', '.join(str(out / n) for n in FUNDUS_FILES)}\n"
+               f"next: retinalib curvature-images {views} --focal-px {focal:.2f} "
+               f"--baseline-mm {manifest['baseline_F1A_F1B_mm']:.4g} --out {out / 'result'}\n"
+               f"next: retinalib stereo {out / 'F1A.png'} {out / 'F1B.png'} --calibration {out / 'rig_F1.json'} "
+               f"--min-disparity {d_lo} --max-disparity {d_hi - d_lo + 1} --out {out / 'F1_disparity.pfm'} "
+               f"--ply {out / 'F1.ply'}", manifest)
+    return 0

@@ -1,0 +1,555 @@
+"""Bundle adjustment in the affine space: ABA (eq. 11), CABA (eq. 12), CABA-LDU (eq. 15).
+
+Unknowns: per view an affine camera ``[A | t]`` (8 parameters: the paper's 6 for centred
+data plus the translation, which lens distortion needs because it does not commute with
+centring), per point ``X_j`` (3), for CABA the ellipsoid ``Q`` (9), for CABA-LDU the free
+distortion coefficients of one model of table I.
+
+Residuals (all in pixels):
+
+* reprojection ``d(A_i X_j + t_i; k) - x_ij`` (eq. 11, with the distortion ``d`` of
+  eq. 13-14 for CABA-LDU, eq. 15);
+* the ellipsoid prior of eq. 12, ``sqrt(rho) * f(X_j) / g0`` with
+  ``f(X) = y^T A y + 2 b^T y - 1``, ``y = X - o``. This is ``M^T Q M`` with the
+  normalisation ``q10 = -1`` in a frame centred at ``o`` (the centre of the initial
+  sphere fit; normalising at the centroid, which nearly lies on the surface, is
+  ill-conditioned). ``g0`` is the median gradient norm of ``f`` at the start, so the
+  prior residual is about the distance to the ellipsoid in affine units of image-0
+  pixels and ``rho = 1`` weighs it like one pixel of reprojection error. The default
+  ``DEFAULT_RHO = 10`` comes from notebook 02's sweep (0.01-1000, 1 and 2 px of noise):
+  on the distant-camera family CABA has a higher e1 than ABA at rho <= 1 and a lower one
+  for every rho >= 10; on exact affine cameras rho >= 10 is also the best. rho = 1 was
+  too weak a prior for the ordering the paper claims.
+
+Solver: Levenberg-Marquardt with analytic Jacobians. Each reprojection residual touches
+one camera and one point, so the point blocks (3 x 3) are eliminated by the Schur
+complement and only the small reduced camera system (8 v + |k| + 9) is factorised: the
+cost per iteration is linear in the number of points. The affine gauge (12 dof) is fixed
+explicitly by holding camera 0 (8 parameters) and the first row and x-translation of
+camera 1 (4 parameters) at their initial values.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from retinalib import validation as check
+from retinalib.curvature.affine.factorization import project_affine, validate_observations
+from retinalib.errors import InputError
+from retinalib.geometry.distortion import DistortionFrame, distort_normalised, distortion_jacobians, model_indices
+
+METHODS = ("aba", "caba", "caba-ldu")
+DEFAULT_RHO = 10.0  # weight of the eq.-12 prior; see the module docstring for the evidence
+N_CAMERA = 8
+N_QUADRIC = 9
+
+
+@dataclass(frozen=True)
+class Quadric:
+    """Ellipsoid ``f(X) = (X-o)^T A (X-o) + 2 b^T (X-o) - 1 = 0`` (the paper's Q, eq. 12)."""
+
+    origin: np.ndarray
+    a: np.ndarray
+    b: np.ndarray
+
+    @classmethod
+    def from_sphere(cls, center, radius) -> "Quadric":
+        """Return the quadric of the sphere |X - center| = radius."""
+        radius = check.positive_float(radius, "radius")
+        return cls(check.finite_array(center, "center", shape=(3,)), np.eye(3) / radius**2, np.zeros(3))
+
+    @classmethod
+    def from_vector(cls, origin, q) -> "Quadric":
+        """Return the quadric of parameters ``q = (a11, a22, a33, a12, a13, a23, b1, b2, b3)``."""
+        q = check.as_real_array(q, "q", shape=(9,))
+        origin = check.as_real_array(origin, "origin", shape=(3,))
+        a = np.array([[q[0], q[3], q[4]], [q[3], q[1], q[5]], [q[4], q[5], q[2]]])
+        return cls(origin, a, np.asarray(q[6:9], float))
+
+    def vector(self) -> np.ndarray:
+        a = self.a
+        return np.array([a[0, 0], a[1, 1], a[2, 2], a[0, 1], a[0, 2], a[1, 2], *self.b])
+
+    def matrix(self) -> np.ndarray:
+        """Return Q (4 x 4) in the frame of ``origin``, with Q[3, 3] = -1."""
+        q = np.zeros((4, 4))
+        q[:3, :3], q[:3, 3], q[3, :3], q[3, 3] = self.a, self.b, self.b, -1.0
+        return q
+
+    def evaluate(self, points: np.ndarray) -> np.ndarray:
+        """Return f at points (n, 3): zero on the surface."""
+        y = points - self.origin
+        return np.einsum("na,ab,nb->n", y, self.a, y) + 2.0 * y @ self.b - 1.0
+
+
+@dataclass
+class BundleResult:
+    """Outcome of one bundle adjustment."""
+
+    method: str
+    cameras: np.ndarray  # (v, 2, 4)
+    points: np.ndarray  # (n, 3)
+    distortion_k: np.ndarray  # kc1..kc5 (zeros unless CABA-LDU)
+    distortion_model: int | None
+    quadric: Quadric | None
+    cost_history: list[float] = field(default_factory=list)
+    iterations: int = 0
+    converged: bool = False
+    status: str = ""
+    reprojection_rms_px: float = float("nan")
+    runtime_s: float = 0.0
+
+
+class BundleProblem:
+    """Residuals and analytic Jacobians of ABA / CABA / CABA-LDU for fixed observations."""
+
+    def __init__(self, observations_px, frame: DistortionFrame, method="aba", distortion_model=None,
+                 rho=DEFAULT_RHO, quadric_origin=None, prior_scale=1.0):
+        if method not in METHODS:
+            raise InputError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
+        if method == "caba-ldu" and distortion_model is None:
+            raise InputError("method caba-ldu needs a distortion model 1..5")
+        if not check.is_real(rho) or not 0 <= rho <= 1e6:  # also refuses NaN
+            raise InputError(f"rho must be a number between 0 and 1e6 (1 weighs a prior residual like one pixel), "
+                             f"got {rho!r}")
+        if not isinstance(frame, DistortionFrame):
+            raise InputError(f"frame must be a DistortionFrame, got {type(frame).__name__}")
+        prior_scale = check.positive_float(prior_scale, "prior_scale")
+        # the gauge holds camera 0 and half of camera 1; an affine reconstruction needs 4 points
+        self.obs = validate_observations(observations_px, "observations_px", min_views=2, min_points=4)
+        self.n_views, self.n_points = self.obs.shape[:2]
+        self.frame = frame
+        self.method = method
+        self.model = distortion_model if method == "caba-ldu" else None
+        self.k_index = list(model_indices(self.model)) if self.model else []
+        self.use_prior = method in ("caba", "caba-ldu")
+        self.prior_weight = np.sqrt(rho) / prior_scale
+        self.origin = np.zeros(3) if quadric_origin is None else check.finite_array(quadric_origin, "quadric_origin",
+                                                                                     shape=(3,))
+        self.n_k = len(self.k_index)
+        self.n_global = N_CAMERA * self.n_views + self.n_k + (N_QUADRIC if self.use_prior else 0)
+        free = np.ones(self.n_global, bool)
+        free[:N_CAMERA] = False  # camera 0
+        free[N_CAMERA:N_CAMERA + 4] = False  # camera 1: first row and t_x
+        self.free = free
+        self.free_index = np.flatnonzero(free)
+
+    # ------------------------------------------------------------ packing
+    def pack(self, cameras, k_free=None, quadric: Quadric | None = None) -> np.ndarray:
+        parts = [np.asarray(cameras, float).reshape(-1)]
+        parts.append(np.zeros(self.n_k) if k_free is None else np.asarray(k_free, float))
+        if self.use_prior:
+            parts.append(quadric.vector())
+        return np.concatenate(parts)
+
+    def unpack(self, g: np.ndarray):
+        nc = N_CAMERA * self.n_views
+        cameras = g[:nc].reshape(self.n_views, 2, 4)
+        k = np.zeros(5)
+        k[self.k_index] = g[nc:nc + self.n_k]
+        q = g[nc + self.n_k:] if self.use_prior else None
+        return cameras, k, q
+
+    def quadric(self, g) -> Quadric | None:
+        q = self.unpack(g)[2]
+        return None if q is None else Quadric.from_vector(self.origin, q)
+
+    # ------------------------------------------------------------ residuals
+    def predict(self, g, points):
+        """Return predicted image points (v, n, 2) and the undistorted ones."""
+        cameras, k, _ = self.unpack(g)
+        p = project_affine(cameras, points)
+        if self.model is None:
+            return p, p
+        return self.frame.to_pixels(distort_normalised(self.frame.normalise(p), k)), p
+
+    def _prior(self, q, points):
+        y = points - self.origin
+        a = np.array([[q[0], q[3], q[4]], [q[3], q[1], q[5]], [q[4], q[5], q[2]]])
+        ay = y @ a
+        f = np.einsum("na,na->n", ay, y) + 2.0 * y @ q[6:9] - 1.0
+        return f, ay, y
+
+    def residuals(self, g, points) -> np.ndarray:
+        """Return the stacked residual vector: reprojection (v*n*2), then prior (n) if CABA."""
+        pred, _ = self.predict(g, points)
+        r = (pred - self.obs).reshape(-1)
+        if not self.use_prior:
+            return r
+        f, _, _ = self._prior(self.unpack(g)[2], points)
+        return np.concatenate([r, self.prior_weight * f])
+
+    def cost(self, g, points) -> float:
+        r = self.residuals(g, points)
+        return 0.5 * float(r @ r)
+
+    def retract(self, g, dg):
+        """Return the parameters after the step ``dg`` (all of them are additive here)."""
+        return g + dg
+
+    def reprojection_rms_px(self, g, points) -> float:
+        pred, _ = self.predict(g, points)
+        return float(np.sqrt(np.mean(np.sum((pred - self.obs) ** 2, axis=-1))))
+
+    def linearise(self, g, points):
+        """Return residual blocks and analytic Jacobians.
+
+        Returns ``(r, jc, jk, jp, e, jq, jx)``: reprojection residuals (v, n, 2) with
+        Jacobians wrt the camera (v, n, 2, 8), distortion (v, n, 2, |k|) and point
+        (v, n, 2, 3); prior residuals (n,) with Jacobians wrt Q (n, 9) and the point (n, 3).
+        """
+        cameras, k, q = self.unpack(g)
+        a = cameras[:, :, :3]
+        p = project_affine(cameras, points)
+        xh = np.concatenate([points, np.ones((self.n_points, 1))], axis=1)  # (n, 4)
+        v, n = self.n_views, self.n_points
+        jc = np.zeros((v, n, 2, N_CAMERA))
+        if self.model is None:
+            r = p - self.obs
+            jc[:, :, 0, :4] = xh
+            jc[:, :, 1, 4:] = xh
+            jp = np.broadcast_to(a[:, None], (v, n, 2, 3))
+            jk = np.zeros((v, n, 2, 0))
+        else:
+            uv = self.frame.normalise(p)
+            r = self.frame.to_pixels(distort_normalised(uv, k)) - self.obs
+            j_uv, j_k = distortion_jacobians(uv, k)  # d/d(uv) is d/d(p) since the scale cancels
+            jc[..., :4] = j_uv[..., :, 0, None] * xh[None, :, None, :]
+            jc[..., 4:] = j_uv[..., :, 1, None] * xh[None, :, None, :]
+            jp = np.einsum("inrs,isc->inrc", j_uv, a)
+            jk = self.frame.scale_px * j_k[..., self.k_index]
+        if not self.use_prior:
+            return r, jc, jk, jp, None, None, None
+        f, ay, y = self._prior(q, points)
+        w = self.prior_weight
+        e = w * f
+        jq = w * np.stack([y[:, 0] ** 2, y[:, 1] ** 2, y[:, 2] ** 2, 2 * y[:, 0] * y[:, 1], 2 * y[:, 0] * y[:, 2],
+                           2 * y[:, 1] * y[:, 2], 2 * y[:, 0], 2 * y[:, 1], 2 * y[:, 2]], axis=1)
+        jx = w * 2.0 * (ay + q[6:9])
+        return r, jc, jk, jp, e, jq, jx
+
+    def dense_jacobian(self, g, points) -> np.ndarray:
+        """Return the full Jacobian (residuals x [global params, points]); for tests on small problems."""
+        r, jc, jk, jp, e, jq, jx = self.linearise(g, points)
+        v, n = self.n_views, self.n_points
+        n_res = v * n * 2 + (n if self.use_prior else 0)
+        jac = np.zeros((n_res, self.n_global + 3 * n))
+        nc = N_CAMERA * v
+        for i in range(v):
+            for j in range(n):
+                rows = slice((i * n + j) * 2, (i * n + j) * 2 + 2)
+                jac[rows, i * N_CAMERA:(i + 1) * N_CAMERA] = jc[i, j]
+                jac[rows, nc:nc + self.n_k] = jk[i, j]
+                jac[rows, self.n_global + 3 * j:self.n_global + 3 * j + 3] = jp[i, j]
+        if self.use_prior:
+            base = v * n * 2
+            for j in range(n):
+                jac[base + j, nc + self.n_k:self.n_global] = jq[j]
+                jac[base + j, self.n_global + 3 * j:self.n_global + 3 * j + 3] = jx[j]
+        return jac
+
+    # ------------------------------------------------------------ normal equations
+    def normal_equations(self, g, points):
+        """Return (U, gc, W, V, gp): global block, its gradient, coupling (n, P, 3), point blocks, gradients.
+
+        Uses the structure of the camera Jacobian instead of forming it: for one observation
+        ``J_cam = [J_d[:, 0] (x) [X, 1], J_d[:, 1] (x) [X, 1]]`` and ``J_point = J_d A`` with
+        ``J_d`` the 2 x 2 distortion Jacobian (identity without distortion), so every block of
+        ``J^T J`` is a weighted sum of outer products of ``[X, 1]`` with ``M = J_d^T J_d``.
+        Equal to ``J^T J`` and ``J^T r`` of :meth:`dense_jacobian` (tested).
+        """
+        cameras, k, q = self.unpack(g)
+        v, n, nk = self.n_views, self.n_points, self.n_k
+        nc = N_CAMERA * v
+        a = cameras[:, :, :3]
+        p = project_affine(cameras, points)
+        xh = np.concatenate([points, np.ones((n, 1))], axis=1)  # (n, 4)
+        outer = (xh[:, :, None] * xh[:, None, :]).reshape(n, 16)
+        big_p = self.n_global
+        u = np.zeros((big_p, big_p))
+        gc = np.zeros(big_p)
+        if self.model is None:
+            r = p - self.obs
+            qv = r  # J_d^T r
+            gram = xh.T @ xh
+            for i in range(v):
+                blk = slice(i * N_CAMERA, (i + 1) * N_CAMERA)
+                u[blk, blk][:4, :4] = gram
+                u[blk, blk][4:, 4:] = gram
+            g_mat = np.broadcast_to(a[:, None], (v, n, 2, 3))  # M A with M = I
+            ata = np.einsum("irc,ird->icd", a, a)
+            vblk = np.broadcast_to(ata.sum(axis=0), (n, 3, 3)).copy()
+        else:
+            uv = self.frame.normalise(p)
+            ud, jd, jk = distortion_jacobians(uv, k, self.k_index, with_value=True)
+            r = self.frame.to_pixels(ud) - self.obs
+            jk *= self.frame.scale_px  # (v, n, 2, nk)
+            qv = np.einsum("inrs,inr->ins", jd, r)  # J_d^T r
+            m = np.empty_like(jd)  # J_d^T J_d (v, n, 2, 2), written out: einsum is slow for 2 x 2
+            m[..., 0, 0] = jd[..., 0, 0] ** 2 + jd[..., 1, 0] ** 2
+            m[..., 1, 1] = jd[..., 0, 1] ** 2 + jd[..., 1, 1] ** 2
+            m[..., 0, 1] = m[..., 1, 0] = jd[..., 0, 0] * jd[..., 0, 1] + jd[..., 1, 0] * jd[..., 1, 1]
+            # U_cc[i] = sum_n kron(M_in, [X,1][X,1]^T): one GEMM over points for all cameras
+            ucc = np.matmul(m.reshape(v, n, 4).transpose(0, 2, 1), outer).reshape(v, 2, 2, 4, 4)
+            ucc = ucc.transpose(0, 1, 3, 2, 4).reshape(v, N_CAMERA, N_CAMERA)
+            for i in range(v):
+                u[i * N_CAMERA:(i + 1) * N_CAMERA, i * N_CAMERA:(i + 1) * N_CAMERA] = ucc[i]
+            g_mat = np.matmul(m, a[:, None])  # (v, n, 2, 3) = M A
+            vblk = np.tensordot(a, g_mat, axes=([0, 1], [0, 2])).transpose(1, 0, 2)  # sum_i A_i^T M A_i
+            h = np.einsum("inrs,inrk->insk", jd, jk)  # J_d^T J_k (v, n, 2, nk)
+            uck = np.tensordot(h, xh, axes=([1], [0])).transpose(0, 1, 3, 2).reshape(v, N_CAMERA, nk)
+            for i in range(v):
+                u[i * N_CAMERA:(i + 1) * N_CAMERA, nc:nc + nk] = uck[i]
+                u[nc:nc + nk, i * N_CAMERA:(i + 1) * N_CAMERA] = uck[i].T
+            jk2 = jk.reshape(-1, nk)
+            u[nc:nc + nk, nc:nc + nk] = jk2.T @ jk2
+            gc[nc:nc + nk] = jk2.T @ r.reshape(-1)
+        gc[:nc] = np.matmul(qv.transpose(0, 2, 1), xh).reshape(-1)  # (v, 2, 4) -> row-major [A | t]
+        gp = np.tensordot(qv, a, axes=([0, 2], [0, 1]))
+        gv = np.ascontiguousarray(g_mat.transpose(1, 0, 2, 3)).reshape(n, 2 * v, 3)  # rows (camera, image row)
+        rk = np.tensordot(h, a, axes=([0, 2], [0, 1])) if nk else np.zeros((n, 0, 3))  # distortion x point
+        jq = jx = None
+        if self.use_prior:
+            f, ay, y = self._prior(q, points)
+            wgt = self.prior_weight
+            e = wgt * f
+            jq = wgt * np.stack([y[:, 0] ** 2, y[:, 1] ** 2, y[:, 2] ** 2, 2 * y[:, 0] * y[:, 1],
+                                 2 * y[:, 0] * y[:, 2], 2 * y[:, 1] * y[:, 2], 2 * y[:, 0], 2 * y[:, 1],
+                                 2 * y[:, 2]], axis=1)
+            jx = wgt * 2.0 * (ay + q[6:9])
+            qs = slice(nc + nk, big_p)
+            u[qs, qs] = jq.T @ jq
+            gc[qs] = jq.T @ e
+            vblk += jx[:, :, None] * jx[:, None, :]
+            gp = gp + jx * e[:, None]
+        return NormalEquations(u, gc, Coupling(xh, gv, rk, jq, jx, outer), vblk, gp)
+
+
+class Coupling:
+    """The global-parameter x point blocks W_j (P x 3) of J^T J, kept in factored form.
+
+    Camera rows: ``W_j[(i, s, c), :] = [X_j, 1]_c * G_ij[s, :]`` with ``G_ij = J_d^T J_d A_i``
+    (``gv`` stacks G_ij over (i, s)); distortion rows ``rk`` (n, |k|, 3); the prior's rows
+    are the rank-one ``jq_j jx_j^T`` (9 x 3). Never forming W saves memory and lets the
+    Schur complement use GEMMs of size O(n v^2) instead of O(n P^2).
+    """
+
+    def __init__(self, xh, gv, rk, jq=None, jx=None, outer=None):
+        self.xh, self.gv, self.rk, self.jq, self.jx = xh, gv, rk, jq, jx
+        self.outer = (xh[:, :, None] * xh[:, None, :]).reshape(len(xh), 16) if outer is None else outer
+
+    def dense(self) -> np.ndarray:
+        """Return W as (n, P, 3); for tests."""
+        n, two_v, _ = self.gv.shape
+        cam = self.xh[:, None, :, None] * self.gv[:, :, None, :]  # (n, 2v, 4, 3)
+        parts = [cam.reshape(n, two_v * 4, 3), self.rk]
+        if self.jq is not None:
+            parts.append(self.jq[:, :, None] * self.jx[:, None, :])
+        return np.concatenate(parts, axis=1)
+
+    def schur(self, v_inv, gp):
+        """Return sum_j W_j V_j^-1 W_j^T and sum_j W_j V_j^-1 gp_j; see :func:`_schur`."""
+        return _schur(self, v_inv, gp)
+
+    def times(self, dg) -> np.ndarray:
+        """Return W_j^T dg for every point, (n, 3)."""
+        two_v, nk = self.gv.shape[1], self.rk.shape[1]
+        nc = two_v * 4
+        e = self.xh @ dg[:nc].reshape(two_v, 4).T  # (n, 2v)
+        out = np.matmul(e[:, None, :], self.gv)[:, 0, :]
+        if nk:
+            out += np.tensordot(self.rk, dg[nc:nc + nk], axes=([1], [0]))
+        if self.jq is not None:
+            out += self.jx * (self.jq @ dg[nc + nk:])[:, None]
+        return out
+
+
+class NormalEquations:
+    """``J^T J`` and ``J^T r`` split into global (U, gc), coupling (W) and point (V, gp) parts."""
+
+    def __init__(self, u, gc, coupling: Coupling, vblk, gp):
+        self.u, self.gc, self.coupling, self.vblk, self.gp = u, gc, coupling, vblk, gp
+        # Marquardt's damping scales, floored so that a zero diagonal still gets damped
+        diag_u = np.diag(u)
+        self.damp_u = np.maximum(diag_u, 1e-12 * max(diag_u.max(), 1.0))
+        diag_v = np.einsum("naa->na", vblk)
+        self.damp_v = np.maximum(diag_v, 1e-12 * max(diag_v.max(), 1.0))
+
+
+def _inverse_3x3(m: np.ndarray) -> np.ndarray:
+    """Return the inverses of a stack of symmetric 3 x 3 matrices (n, 3, 3) by the adjugate."""
+    a, b, c = m[:, 0, 0], m[:, 0, 1], m[:, 0, 2]
+    d, e, f = m[:, 1, 1], m[:, 1, 2], m[:, 2, 2]
+    c00 = d * f - e * e
+    c01 = c * e - b * f
+    c02 = b * e - c * d
+    c11 = a * f - c * c
+    c12 = b * c - a * e
+    c22 = a * d - b * b
+    det = a * c00 + b * c01 + c * c02
+    inv = np.empty_like(m)
+    inv[:, 0, 0], inv[:, 0, 1], inv[:, 0, 2] = c00, c01, c02
+    inv[:, 1, 0], inv[:, 1, 1], inv[:, 1, 2] = c01, c11, c12
+    inv[:, 2, 0], inv[:, 2, 1], inv[:, 2, 2] = c02, c12, c22
+    return inv / det[:, None, None]
+
+
+def _schur(coupling: Coupling, v_inv: np.ndarray, gp: np.ndarray):
+    """Return sum_j W_j V_j^-1 W_j^T (P x P) and sum_j W_j V_j^-1 gp_j (P) from the factored W."""
+    xh, gv, rk = coupling.xh, coupling.gv, coupling.rk
+    n, two_v, _ = gv.shape
+    nk = rk.shape[1]
+    nc = 4 * two_v
+    nr = nk + (N_QUADRIC if coupling.jq is not None else 0)
+    gb = np.matmul(gv, v_inv)  # (n, 2v, 3): G V^-1
+    t = np.matmul(gb, gv.transpose(0, 2, 1))  # (n, 2v, 2v)
+    cc = (t.reshape(n, -1).T @ coupling.outer).reshape(two_v, two_v, 4, 4).transpose(0, 2, 1, 3).reshape(nc, nc)
+    s = np.empty((nc + nr, nc + nr))
+    s[:nc, :nc] = cc
+    z = np.matmul(gb, gp[:, :, None])[:, :, 0]  # G V^-1 gp, (n, 2v)
+    rhs = np.empty(nc + nr)
+    rhs[:nc] = (z.T @ xh).reshape(-1)
+    if nk:
+        rb = np.matmul(rk, v_inv)  # (n, nk, 3)
+        cr = np.matmul(rb, gv.transpose(0, 2, 1))  # (n, nk, 2v)
+        s[nc:nc + nk, :nc] = np.tensordot(cr, xh, axes=([0], [0])).reshape(nk, nc)
+        s[nc:nc + nk, nc:nc + nk] = np.tensordot(rb, rk, axes=([0, 2], [0, 2]))
+        rhs[nc:nc + nk] = np.tensordot(rb, gp, axes=([0, 2], [0, 1]))
+    if coupling.jq is not None:  # rank-one rows jq jx^T: contract V^-1 with jx once
+        jq, jx = coupling.jq, coupling.jx
+        qs = slice(nc + nk, nc + nk + N_QUADRIC)
+        vjx = np.matmul(v_inv, jx[:, :, None])[:, :, 0]
+        y = np.matmul(gv, vjx[:, :, None])[:, :, 0]  # (n, 2v)
+        s[qs, :nc] = jq.T @ (y[:, :, None] * xh[:, None, :]).reshape(n, nc)
+        s[qs, qs] = (jq * np.einsum("na,na->n", jx, vjx)[:, None]).T @ jq
+        rhs[qs] = jq.T @ np.einsum("na,na->n", vjx, gp)
+        if nk:
+            s[qs, nc:nc + nk] = jq.T @ np.einsum("nka,na->nk", rk, vjx)
+            s[nc:nc + nk, qs] = s[qs, nc:nc + nk].T
+    s[:nc, nc:] = s[nc:, :nc].T
+    return s, rhs
+
+
+def _solve_step(problem: BundleProblem, ne: NormalEquations, lam: float):
+    """Return the damped Gauss-Newton step (dg, dpoints, predicted decrease) by the Schur complement."""
+    free = problem.free_index
+    du, dv = ne.damp_u, ne.damp_v
+    v_d = ne.vblk.copy()
+    v_d[:, [0, 1, 2], [0, 1, 2]] += lam * dv
+    v_inv = _inverse_3x3(v_d)  # adjugate: 5x faster than batched LAPACK for 3 x 3 (measured)
+    reduced, rhs_w = ne.coupling.schur(v_inv, ne.gp)
+    s = ne.u + lam * np.diag(du) - reduced
+    rhs = -ne.gc + rhs_w
+    dg = np.zeros(problem.n_global)
+    sf = s[np.ix_(free, free)]
+    # Jacobi scaling: parameters differ by orders of magnitude (pixels, unit-free A, 1/R^2 in Q).
+    scale = 1.0 / np.sqrt(np.maximum(np.diag(sf), 1e-300))
+    sf_scaled = sf * scale[:, None] * scale[None, :]
+    try:  # LU on the small (< 200) reduced system; numpy's has the least call overhead
+        dg[free] = scale * np.linalg.solve(sf_scaled, scale * rhs[free])
+    except np.linalg.LinAlgError:
+        dg[free] = scale * np.linalg.lstsq(sf_scaled, scale * rhs[free], rcond=None)[0]
+    b = ne.gp + ne.coupling.times(dg)
+    dpts = -np.matmul(v_inv, b[:, :, None])[:, :, 0]
+    # decrease of the Gauss-Newton model: -(g.d) - 1/2 d^T J^T J d = 1/2 (-(g.d) + lam d^T D d)
+    grad_dot = ne.gc @ dg + np.sum(ne.gp * dpts)
+    damp = lam * (du @ (dg * dg) + np.sum(dv * dpts * dpts))
+    return dg, dpts, 0.5 * (-grad_dot + damp)
+
+
+@dataclass
+class SolverResult:
+    """Outcome of :func:`levenberg_marquardt`: final global parameters and points, and how it got there."""
+
+    g: np.ndarray
+    points: np.ndarray
+    cost_history: list[float]
+    iterations: int
+    converged: bool
+    status: str
+    runtime_s: float
+    normal_equations: object = None  # at the solution, undamped: for covariances
+
+
+def levenberg_marquardt(problem, g0, points, max_iterations: int = 100, ftol: float = 1e-5, xtol: float = 1e-10,
+                        keep_normal_equations: bool = False) -> SolverResult:
+    """Minimise ``problem.cost`` by Levenberg-Marquardt with the Schur complement on the points.
+
+    ``problem`` provides ``cost(g, points)``, ``normal_equations(g, points)`` (whose coupling
+    has ``times`` and ``schur``), ``free_index``, ``n_global`` and ``retract(g, dg)`` (the update,
+    additive except for rotations). Stops when the relative cost decrease of an accepted step
+    is below ``ftol``, the step is below ``xtol`` relative to the parameters, or after
+    ``max_iterations``. ``ftol = 1e-5`` because on perspective data CABA's Gauss-Newton steps
+    converge only linearly along the poorly determined ellipsoid (measured: ~4 % less cost
+    per step, i.e. the remaining decrease is ~2e-4 of the cost); exact data converge
+    quadratically.
+    """
+    max_iterations = check.positive_int(max_iterations, "max_iterations")
+    ftol = check.non_negative_float(ftol, "ftol")
+    xtol = check.non_negative_float(xtol, "xtol")
+    t0 = time.perf_counter()
+    g = check.finite_array(g0, "g0", shape=(problem.n_global,)).copy()
+    pts = check.finite_array(points, "points", shape=(None, 3)).copy()
+    if hasattr(problem, "n_points") and len(pts) != problem.n_points:
+        raise InputError(f"points: {len(pts)} points for {problem.n_points} observed ones")
+    cost = problem.cost(g, pts)
+    history = [cost]
+    lam, nu = 1e-3, 2.0
+    converged, status, it = False, "maximum iterations reached", 0
+    floor = 1e-24 * problem.obs.size
+    for it in range(1, max_iterations + 1):
+        if cost <= floor:
+            converged, status, it = True, "cost at zero (exact data)", it - 1
+            break
+        ne = problem.normal_equations(g, pts)
+        while True:
+            dg, dpts, predicted = _solve_step(problem, ne, lam)
+            g_new, pts_new = problem.retract(g, dg), pts + dpts
+            new_cost = problem.cost(g_new, pts_new)
+            if np.isfinite(new_cost) and new_cost < cost:
+                # Nielsen's update from the gain ratio (actual / predicted decrease)
+                gain = (cost - new_cost) / max(predicted, 1e-300)
+                lam = max(lam * max(1.0 / 3.0, 1.0 - (2.0 * gain - 1.0) ** 3), 1e-12)
+                nu = 2.0
+                break
+            lam *= nu
+            nu *= 2.0
+            if lam > 1e12:
+                break
+        if lam > 1e12:
+            converged, status = True, "no further decrease (damping saturated)"
+            break
+        step = np.sqrt(dg @ dg + np.sum(dpts * dpts))
+        size = np.sqrt(g @ g + np.sum(pts * pts))
+        decrease = cost - new_cost
+        g, pts, cost = g_new, pts_new, new_cost
+        history.append(cost)
+        if decrease <= ftol * history[-2]:
+            converged, status = True, "relative cost decrease below ftol"
+            break
+        if step <= xtol * (size + xtol):
+            converged, status = True, "step below xtol"
+            break
+    final_ne = problem.normal_equations(g, pts) if keep_normal_equations else None
+    return SolverResult(g, pts, history, it, converged, status, time.perf_counter() - t0, final_ne)
+
+
+def adjust(problem: BundleProblem, cameras, points, quadric: Quadric | None = None, k_free=None,
+           max_iterations: int = 100, ftol: float = 1e-5, xtol: float = 1e-10) -> BundleResult:
+    """Run ABA / CABA / CABA-LDU from the given start (see :func:`levenberg_marquardt`)."""
+    cameras = check.finite_array(cameras, "cameras", shape=(problem.n_views, 2, 4))
+    if problem.use_prior and not isinstance(quadric, Quadric):
+        raise InputError(f"method {problem.method} needs a start quadric (a Quadric), got {type(quadric).__name__}")
+    if problem.n_k:
+        k_free = np.zeros(problem.n_k) if k_free is None else check.finite_array(k_free, "k_free", shape=(problem.n_k,))
+    sol = levenberg_marquardt(problem, problem.pack(cameras, k_free, quadric), points, max_iterations, ftol, xtol)
+    cams, k, _ = problem.unpack(sol.g)
+    return BundleResult(
+        method=problem.method, cameras=cams.copy(), points=sol.points, distortion_k=k, distortion_model=problem.model,
+        quadric=problem.quadric(sol.g), cost_history=sol.cost_history, iterations=sol.iterations,
+        converged=sol.converged, status=sol.status, reprojection_rms_px=problem.reprojection_rms_px(sol.g, sol.points),
+        runtime_s=sol.runtime_s,
+    )

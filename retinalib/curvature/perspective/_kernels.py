@@ -1,0 +1,428 @@
+"""Compiled inner loops of the perspective bundle adjustment (numba): one pass over the observations.
+
+:meth:`retinalib.curvature.perspective.adjustment.PerspectiveProblem.normal_equations_reference` is the
+vectorised numpy statement of the same sums (and is tested against finite differences);
+these kernels compute them in one pass without the (views x points x 2 x 6) temporaries,
+which is what made an iteration cost milliseconds on small problems. Equality with the
+reference is tested.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True)
+def _distort(x, y, k, jd, jkf):
+    """Return the distorted (xd, yd) of eq. 13-14; fill jd (2x2) and jkf (2x5, all five coefficients)."""
+    k1, k2, k3, p1, p2 = k[0], k[1], k[2], k[3], k[4]
+    r2 = x * x + y * y
+    r4 = r2 * r2
+    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    g = 2.0 * k1 + 4.0 * k2 * r2 + 6.0 * k3 * r4
+    cross = g * x * y + 2.0 * p1 * x + 2.0 * p2 * y
+    jd[0, 0] = radial + g * x * x + 2.0 * p1 * y + 6.0 * p2 * x
+    jd[0, 1] = cross
+    jd[1, 0] = cross
+    jd[1, 1] = radial + g * y * y + 6.0 * p1 * y + 2.0 * p2 * x
+    jkf[0, 0], jkf[1, 0] = x * r2, y * r2
+    jkf[0, 1], jkf[1, 1] = x * r4, y * r4
+    jkf[0, 2], jkf[1, 2] = x * r4 * r2, y * r4 * r2
+    jkf[0, 3], jkf[1, 3] = 2.0 * x * y, r2 + 2.0 * y * y
+    jkf[0, 4], jkf[1, 4] = r2 + 2.0 * x * x, 2.0 * x * y
+    xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+    yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+    return xd, yd
+
+
+@njit(cache=True, inline="always")
+def _to_camera(r, c, x):
+    """Return R (X - C), the point in the camera's frame."""
+    d0, d1, d2 = x[0] - c[0], x[1] - c[1], x[2] - c[2]
+    return (r[0, 0] * d0 + r[0, 1] * d1 + r[0, 2] * d2, r[1, 0] * d0 + r[1, 1] * d1 + r[1, 2] * d2,
+            r[2, 0] * d0 + r[2, 1] * d1 + r[2, 2] * d2)
+
+
+@njit(cache=True)
+def residual_sum(rot, cen, pts, k, obs, vis, f, cx, cy, sphere, prior_w, use_prior):
+    """Return 0.5 * (sum of squared reprojection residuals + sum of squared prior residuals)."""
+    v, n = vis.shape
+    jd = np.empty((2, 2))
+    jkf = np.empty((2, 5))
+    total = 0.0
+    for i in range(v):
+        r = rot[i]
+        for j in range(n):
+            if not vis[i, j]:
+                continue
+            p0, p1, p2 = _to_camera(r, cen[i], pts[j])
+            xd, yd = _distort(p0 / p2, p1 / p2, k, jd, jkf)
+            ex = f * xd + cx - obs[i, j, 0]
+            ey = f * yd + cy - obs[i, j, 1]
+            total += ex * ex + ey * ey
+    if use_prior:
+        for j in range(n):
+            d = np.sqrt((pts[j, 0] - sphere[0]) ** 2 + (pts[j, 1] - sphere[1]) ** 2 + (pts[j, 2] - sphere[2]) ** 2)
+            e = prior_w * (d - sphere[3])
+            total += e * e
+    return 0.5 * total
+
+
+@njit(cache=True)
+def normal_equations(rot, cen, pts, k, k_index, obs, vis, f, cx, cy, sphere, prior_w, use_prior):
+    """Return (U, gc, W, V, gp) of J^T J and J^T r: global (6 v + |k| + 4 sphere), coupling, point blocks.
+
+    Global parameters per view: rotation increment (R <- exp(d omega) R) then projection centre;
+    then the free distortion coefficients ``k_index``; then the sphere (c, R) if ``use_prior``.
+    The prior's rows are folded into W (its global x point block is ``jq jx^T``).
+    """
+    v, n = vis.shape
+    nk = k_index.shape[0]
+    nc = 6 * v
+    ng = nc + nk + (4 if use_prior else 0)
+    u = np.zeros((ng, ng))
+    gc = np.zeros(ng)
+    w = np.zeros((n, ng, 3))
+    vb = np.zeros((n, 3, 3))
+    gp = np.zeros((n, 3))
+    jd = np.empty((2, 2))
+    jkf = np.empty((2, 5))
+    a = np.empty((2, 3))
+    jx = np.empty((2, 3))
+    jcam = np.empty((2, 6))
+    jk = np.empty((2, nk))
+    for i in range(v):
+        r = rot[i]
+        o = 6 * i
+        for j in range(n):
+            if not vis[i, j]:
+                continue
+            q0, q1, q2 = _to_camera(r, cen[i], pts[j])
+            iz = 1.0 / q2
+            x, y = q0 * iz, q1 * iz
+            xd, yd = _distort(x, y, k, jd, jkf)
+            res0 = f * xd + cx - obs[i, j, 0]
+            res1 = f * yd + cy - obs[i, j, 1]
+            # a = f jd d(uv)/d(pc), d(uv)/d(pc) = [[iz, 0, -x iz], [0, iz, -y iz]]
+            for s in range(2):
+                a[s, 0] = f * jd[s, 0] * iz
+                a[s, 1] = f * jd[s, 1] * iz
+                a[s, 2] = -f * (jd[s, 0] * x + jd[s, 1] * y) * iz
+            for s in range(2):
+                for c in range(3):
+                    jx[s, c] = a[s, 0] * r[0, c] + a[s, 1] * r[1, c] + a[s, 2] * r[2, c]
+                # -a [pc]_x: columns d/d(omega)
+                jcam[s, 0] = -(a[s, 1] * q2 - a[s, 2] * q1)
+                jcam[s, 1] = -(a[s, 2] * q0 - a[s, 0] * q2)
+                jcam[s, 2] = -(a[s, 0] * q1 - a[s, 1] * q0)
+                jcam[s, 3] = -jx[s, 0]
+                jcam[s, 4] = -jx[s, 1]
+                jcam[s, 5] = -jx[s, 2]
+                for t in range(nk):
+                    jk[s, t] = f * jkf[s, k_index[t]]
+            for p in range(6):
+                gc[o + p] += jcam[0, p] * res0 + jcam[1, p] * res1
+                for q in range(p, 6):
+                    u[o + p, o + q] += jcam[0, p] * jcam[0, q] + jcam[1, p] * jcam[1, q]
+                for t in range(nk):
+                    u[o + p, nc + t] += jcam[0, p] * jk[0, t] + jcam[1, p] * jk[1, t]
+                for c in range(3):
+                    w[j, o + p, c] += jcam[0, p] * jx[0, c] + jcam[1, p] * jx[1, c]
+            for t in range(nk):
+                gc[nc + t] += jk[0, t] * res0 + jk[1, t] * res1
+                for t2 in range(t, nk):
+                    u[nc + t, nc + t2] += jk[0, t] * jk[0, t2] + jk[1, t] * jk[1, t2]
+                for c in range(3):
+                    w[j, nc + t, c] += jk[0, t] * jx[0, c] + jk[1, t] * jx[1, c]
+            for c in range(3):
+                gp[j, c] += jx[0, c] * res0 + jx[1, c] * res1
+                for c2 in range(3):
+                    vb[j, c, c2] += jx[0, c] * jx[0, c2] + jx[1, c] * jx[1, c2]
+    if use_prior:
+        base = nc + nk
+        for j in range(n):
+            e0, e1, e2 = pts[j, 0] - sphere[0], pts[j, 1] - sphere[1], pts[j, 2] - sphere[2]
+            d = np.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+            un = (e0 / d, e1 / d, e2 / d)
+            e = prior_w * (d - sphere[3])
+            jq = (-prior_w * un[0], -prior_w * un[1], -prior_w * un[2], -prior_w)
+            for p in range(4):
+                gc[base + p] += jq[p] * e
+                for q in range(p, 4):
+                    u[base + p, base + q] += jq[p] * jq[q]
+                for c in range(3):
+                    w[j, base + p, c] += jq[p] * prior_w * un[c]
+            for c in range(3):
+                gp[j, c] += prior_w * un[c] * e
+                for c2 in range(3):
+                    vb[j, c, c2] += prior_w * prior_w * un[c] * un[c2]
+    for p in range(ng):  # U was filled on and above the diagonal
+        for q in range(p + 1, ng):
+            u[q, p] = u[p, q]
+    return u, gc, w, vb, gp
+
+
+@njit(cache=True)
+def schur(w, v_inv, gp):
+    """Return sum_j W_j V_j^-1 W_j^T (P x P) and sum_j W_j V_j^-1 gp_j as one matrix product (BLAS).
+
+    With Y = [W_1 V_1^-1, ..., W_n V_n^-1] (P x 3n) and A = [W_1, ..., W_n]^T (3n x P) the sum
+    is Y A; most rows of W_j are nonzero for fundus sets (every view sees most points), so
+    the dense product beats a sparse accumulation.
+    """
+    n, ng, _ = w.shape
+    y = np.empty((ng, 3 * n))
+    a = np.empty((3 * n, ng))
+    for j in range(n):
+        vi = v_inv[j]
+        for p in range(ng):
+            w0, w1, w2 = w[j, p, 0], w[j, p, 1], w[j, p, 2]
+            a[3 * j, p], a[3 * j + 1, p], a[3 * j + 2, p] = w0, w1, w2
+            y[p, 3 * j] = w0 * vi[0, 0] + w1 * vi[1, 0] + w2 * vi[2, 0]
+            y[p, 3 * j + 1] = w0 * vi[0, 1] + w1 * vi[1, 1] + w2 * vi[2, 1]
+            y[p, 3 * j + 2] = w0 * vi[0, 2] + w1 * vi[1, 2] + w2 * vi[2, 2]
+    s = y @ a
+    rhs = y @ gp.reshape(3 * n)
+    return 0.5 * (s + s.T), rhs
+
+
+# ---------------------------------------------------------------- the whole Levenberg-Marquardt loop
+
+#: Solver outcomes, in the words of :func:`retinalib.curvature.affine.bundle.levenberg_marquardt`.
+STATUS = ("cost at zero (exact data)", "no further decrease (damping saturated)",
+          "relative cost decrease below ftol", "step below xtol", "maximum iterations reached")
+
+
+@njit(cache=True)
+def rodrigues(rv):
+    """Return the rotation matrix of a rotation vector."""
+    theta = np.sqrt(rv[0] * rv[0] + rv[1] * rv[1] + rv[2] * rv[2])
+    if theta < 1e-8:
+        a, b = 1.0 - theta * theta / 6.0, 0.5 - theta * theta / 24.0
+    else:
+        a, b = np.sin(theta) / theta, (1.0 - np.cos(theta)) / (theta * theta)
+    k = np.array([[0.0, -rv[2], rv[1]], [rv[2], 0.0, -rv[0]], [-rv[1], rv[0], 0.0]])
+    return np.eye(3) + a * k + b * (k @ k)
+
+
+@njit(cache=True)
+def log_rotation(r):
+    """Return the rotation vector of a rotation matrix (the inverse of :func:`rodrigues`)."""
+    cos = min(1.0, max(-1.0, (r[0, 0] + r[1, 1] + r[2, 2] - 1.0) / 2.0))
+    axis = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
+    sin = 0.5 * np.sqrt(axis @ axis)
+    theta = np.arctan2(sin, cos)  # accurate at every angle, unlike arccos near 0 and pi
+    if theta < 1e-6:
+        return (0.5 + theta * theta / 12.0) * axis
+    if theta < np.pi - 1e-2:
+        return theta / (2.0 * sin) * axis
+    # near pi: u u^T = ((R + R^T) / 2 - cos(theta) I) / (1 - cos(theta)); take its largest column
+    m = (0.5 * (r + r.T) - cos * np.eye(3)) / (1.0 - cos)
+    c = 0
+    for i in range(1, 3):
+        if m[i, i] > m[c, c]:
+            c = i
+    u = m[:, c] / np.sqrt(max(m[c, c], 1e-300))
+    if u @ axis < 0.0:
+        u = -u
+    return theta * u / np.sqrt(u @ u)
+
+
+@njit(cache=True)
+def unpack(g, v, k_index, use_prior):
+    """Return (rotations, centres, kc1..kc5, sphere) of the global parameter vector."""
+    rot = np.empty((v, 3, 3))
+    cen = np.empty((v, 3))
+    for i in range(v):
+        rot[i] = rodrigues(g[6 * i:6 * i + 3])
+        cen[i] = g[6 * i + 3:6 * i + 6]
+    k = np.zeros(5)
+    nk = k_index.shape[0]
+    for t in range(nk):
+        k[k_index[t]] = g[6 * v + t]
+    sphere = np.zeros(4)
+    if use_prior:
+        sphere[:] = g[6 * v + nk:6 * v + nk + 4]
+    return rot, cen, k, sphere
+
+
+@njit(cache=True)
+def _inverse_3x3(m):
+    a, b, c = m[0, 0], m[0, 1], m[0, 2]
+    d, e, f = m[1, 1], m[1, 2], m[2, 2]
+    c00, c01, c02 = d * f - e * e, c * e - b * f, b * e - c * d
+    c11, c12, c22 = a * f - c * c, b * c - a * e, a * d - b * b
+    det = a * c00 + b * c01 + c * c02
+    out = np.empty((3, 3))
+    out[0, 0], out[0, 1], out[0, 2] = c00 / det, c01 / det, c02 / det
+    out[1, 0], out[1, 1], out[1, 2] = c01 / det, c11 / det, c12 / det
+    out[2, 0], out[2, 1], out[2, 2] = c02 / det, c12 / det, c22 / det
+    return out
+
+
+@njit(cache=True)
+def _solve_scaled(a, b):
+    """Solve a x = b (a Jacobi-scaled, damped normal matrix) by Gaussian elimination with partial pivoting.
+
+    Written out so that a singular or non-finite system never raises inside the compiled loop:
+    a pivot below 1e-13 of the largest leaves its unknown at zero (a minimum-change step), and
+    a non-finite system gives a zero step, which the damping loop then rejects.
+    """
+    n = b.shape[0]
+    m = a.copy()
+    x = b.copy()
+    if not (np.isfinite(m).all() and np.isfinite(x).all()):
+        return np.zeros(n)
+    tol = 1e-13 * max(np.abs(m).max(), 1e-300)
+    perm = np.arange(n)
+    usable = np.ones(n, np.bool_)
+    for col in range(n):
+        piv = col + np.argmax(np.abs(m[col:, col]))
+        if piv != col:
+            for c in range(n):
+                m[col, c], m[piv, c] = m[piv, c], m[col, c]
+            x[col], x[piv] = x[piv], x[col]
+            perm[col], perm[piv] = perm[piv], perm[col]
+        if abs(m[col, col]) < tol:
+            usable[col] = False
+            continue
+        for r in range(col + 1, n):
+            factor = m[r, col] / m[col, col]
+            if factor != 0.0:
+                for c in range(col, n):
+                    m[r, c] -= factor * m[col, c]
+                x[r] -= factor * x[col]
+    out = np.zeros(n)
+    for col in range(n - 1, -1, -1):
+        if not usable[col]:
+            continue
+        total = x[col]
+        for c in range(col + 1, n):
+            total -= m[col, c] * out[c]
+        out[col] = total / m[col, col]
+    return out
+
+
+@njit(cache=True)
+def levenberg_marquardt(g0, pts0, k_index, obs, vis, f, cx, cy, prior_w, use_prior, free, max_iterations, ftol,
+                        xtol):
+    """Minimise the perspective bundle adjustment cost; the same algorithm as the Python solver.
+
+    Levenberg-Marquardt with Marquardt's diagonal damping and Nielsen's update, the points
+    eliminated by the Schur complement, Jacobi scaling of the reduced system; rotations are
+    updated multiplicatively. Returns (g, points, cost history, number of costs, iterations,
+    status index into :data:`STATUS`).
+    """
+    v, n = vis.shape
+    g = g0.copy()
+    pts = pts0.copy()
+    ng = g.shape[0]
+    rot, cen, k, sph = unpack(g, v, k_index, use_prior)
+    cost = residual_sum(rot, cen, pts, k, obs, vis, f, cx, cy, sph, prior_w, use_prior)
+    history = np.empty(max_iterations + 1)
+    history[0] = cost
+    nh = 1
+    lam, nu = 1e-3, 2.0
+    status, it = 4, 0
+    floor = 1e-24 * (v * n * 2)
+    free_idx = np.flatnonzero(free)
+    nf = free_idx.shape[0]
+    for it in range(1, max_iterations + 1):
+        if cost <= floor:
+            status, it = 0, it - 1
+            break
+        u, gc, w, vb, gp = normal_equations(rot, cen, pts, k, k_index, obs, vis, f, cx, cy, sph, prior_w, use_prior)
+        du = np.empty(ng)
+        umax = 1.0
+        for p in range(ng):
+            umax = max(umax, u[p, p])
+        for p in range(ng):
+            du[p] = max(u[p, p], 1e-12 * umax)
+        dv = np.empty((n, 3))
+        vmax = 1.0
+        for j in range(n):
+            for c in range(3):
+                vmax = max(vmax, vb[j, c, c])
+        for j in range(n):
+            for c in range(3):
+                dv[j, c] = max(vb[j, c, c], 1e-12 * vmax)
+        saturated = False
+        while True:
+            v_inv = np.empty((n, 3, 3))
+            for j in range(n):
+                m = vb[j].copy()
+                for c in range(3):
+                    m[c, c] += lam * dv[j, c]
+                v_inv[j] = _inverse_3x3(m)
+            reduced, rhs_w = schur(w, v_inv, gp)
+            sf = np.empty((nf, nf))
+            rf = np.empty(nf)
+            scale = np.empty(nf)
+            for a in range(nf):
+                p = free_idx[a]
+                scale[a] = 1.0 / np.sqrt(max(u[p, p] + lam * du[p] - reduced[p, p], 1e-300))
+            for a in range(nf):
+                p = free_idx[a]
+                rf[a] = scale[a] * (-gc[p] + rhs_w[p])
+                for b in range(nf):
+                    q = free_idx[b]
+                    val = u[p, q] - reduced[p, q]
+                    if p == q:
+                        val += lam * du[p]
+                    sf[a, b] = val * scale[a] * scale[b]
+            x = _solve_scaled(sf, rf)
+            dg = np.zeros(ng)
+            for a in range(nf):
+                dg[free_idx[a]] = scale[a] * x[a]
+            dpts = np.empty((n, 3))
+            grad_dot = 0.0
+            damp = 0.0
+            for p in range(ng):
+                grad_dot += gc[p] * dg[p]
+                damp += du[p] * dg[p] * dg[p]
+            for j in range(n):
+                bj = gp[j].copy()
+                for p in range(ng):
+                    if dg[p] != 0.0:
+                        for c in range(3):
+                            bj[c] += w[j, p, c] * dg[p]
+                for c in range(3):
+                    dpts[j, c] = -(v_inv[j, c, 0] * bj[0] + v_inv[j, c, 1] * bj[1] + v_inv[j, c, 2] * bj[2])
+                    grad_dot += gp[j, c] * dpts[j, c]
+                    damp += dv[j, c] * dpts[j, c] * dpts[j, c]
+            predicted = 0.5 * (-grad_dot + lam * damp)
+            g_new = g + dg
+            for i in range(v):
+                r_new = rodrigues(dg[6 * i:6 * i + 3]) @ rodrigues(g[6 * i:6 * i + 3])
+                g_new[6 * i:6 * i + 3] = log_rotation(r_new)
+            pts_new = pts + dpts
+            rot_n, cen_n, k_n, sph_n = unpack(g_new, v, k_index, use_prior)
+            new_cost = residual_sum(rot_n, cen_n, pts_new, k_n, obs, vis, f, cx, cy, sph_n, prior_w, use_prior)
+            if np.isfinite(new_cost) and new_cost < cost:
+                gain = (cost - new_cost) / max(predicted, 1e-300)
+                lam = max(lam * max(1.0 / 3.0, 1.0 - (2.0 * gain - 1.0) ** 3), 1e-12)
+                nu = 2.0
+                break
+            lam *= nu
+            nu *= 2.0
+            if lam > 1e12:
+                saturated = True
+                break
+        if saturated:
+            status = 1
+            break
+        step = np.sqrt(np.sum(dg * dg) + np.sum(dpts * dpts))
+        size = np.sqrt(np.sum(g * g) + np.sum(pts * pts))
+        decrease = cost - new_cost
+        g, pts, cost = g_new, pts_new, new_cost
+        rot, cen, k, sph = rot_n, cen_n, k_n, sph_n
+        history[nh] = cost
+        nh += 1
+        if decrease <= ftol * history[nh - 2]:
+            status = 2
+            break
+        if step <= xtol * (size + xtol):
+            status = 3
+            break
+    return g, pts, history[:nh], nh, it, status

@@ -1,0 +1,174 @@
+"""Triangular wire-frames with texture maps (Koch 1995, §3): per segment, adaptive, PLY and OBJ.
+
+A depth map (or a model whose vertices lie on one view's pixel grid) becomes, per surface
+segment, a grid of triangles: two per grid cell whose four corners have a depth, belong to
+the same segment and do not straddle a depth jump, so no triangle bridges an occlusion.
+Each segment is then decimated (VTK's quadric decimation, its border kept): strongly where
+the segment is planar within ``planar_tolerance`` of its depth, less where it is curved, so planar faces
+get few triangles. Texture coordinates are the vertices' projections into the view's image,
+so the texture map is that image itself.
+"""
+
+from __future__ import annotations
+
+import io
+
+import numpy as np
+
+from retinalib import validation as check
+from retinalib.errors import InputError
+
+
+def _grid_faces(valid: np.ndarray, labels: np.ndarray, z: np.ndarray, max_jump: float) -> np.ndarray:
+    """Triangles (m, 3) of vertex indices (row-major) over the grid cells that may be triangulated."""
+    h, w = valid.shape
+    idx = np.arange(h * w).reshape(h, w)
+    a, b, c, d = idx[:-1, :-1], idx[:-1, 1:], idx[1:, :-1], idx[1:, 1:]
+    corners = [(slice(None, -1), slice(None, -1)), (slice(None, -1), slice(1, None)),
+               (slice(1, None), slice(None, -1)), (slice(1, None), slice(1, None))]
+    ok = np.all([valid[s] for s in corners], axis=0)
+    lab = [labels[s] for s in corners]
+    ok &= (lab[0] == lab[1]) & (lab[0] == lab[2]) & (lab[0] == lab[3]) & (lab[0] >= 0)
+    zs = np.stack([np.where(valid[s], z[s], 1.0) for s in corners])  # only cells with four depths are kept
+    ok &= (zs.max(axis=0) - zs.min(axis=0)) <= max_jump * zs.min(axis=0)
+    tri = np.concatenate([np.stack([a[ok], c[ok], b[ok]], axis=1), np.stack([b[ok], c[ok], d[ok]], axis=1)])
+    return tri
+
+
+def texture_coordinates(points, focal_px: float, principal_px, image_size, camera_matrix=None,
+                        dist_coeffs=None) -> np.ndarray:
+    """Return (u, v) in [0, 1] of camera-frame points (n, 3) in a view of ``image_size`` (W, H), OpenGL's v up.
+
+    The view is the pinhole ``focal_px``, ``principal_px``, or, with ``camera_matrix`` (and
+    OpenCV ``dist_coeffs``; ``focal_px`` and ``principal_px`` are then not used), that camera with
+    its lens distortion (a real, unrectified image).
+    """
+    pts = np.asarray(points, float)
+    w, h = image_size
+    if camera_matrix is None:
+        x = focal_px * pts[:, 0] / pts[:, 2] + principal_px[0]
+        y = focal_px * pts[:, 1] / pts[:, 2] + principal_px[1]
+    else:
+        import cv2
+
+        dist = np.zeros(5) if dist_coeffs is None else np.asarray(dist_coeffs, float)
+        xy = cv2.projectPoints(pts.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), np.asarray(camera_matrix, float),
+                               dist)[0].reshape(-1, 2) if len(pts) else np.zeros((0, 2))
+        x, y = xy[:, 0], xy[:, 1]
+    # texture coordinates run over the pixels' edges: pixel centre x maps to (x + 0.5) / W
+    return np.stack([(x + 0.5) / w, 1.0 - (y + 0.5) / h], axis=1)
+
+
+#: A segment counts as planar when a plane fits its vertices within this fraction of their median depth
+#: (0.5 mm at the house's 1.3 m): a relative tolerance, so a scene in metres is meshed as in millimetres.
+PLANAR_TOLERANCE = 4e-4
+
+
+def segment_mesh(points_grid, labels, focal_px: float, principal_px, image_size, max_jump: float = 0.02,
+                 planar_tolerance: float = PLANAR_TOLERANCE, planar_reduction: float = 0.95,
+                 curved_reduction: float = 0.5):
+    """Return a pyvista mesh of the grid ``points_grid`` (h, w, 3; NaN where none) split by ``labels`` (h, w).
+
+    ``points_grid`` are camera-frame points of a view (focal length, principal point and
+    ``image_size`` of that view, for the texture coordinates); grid neighbours need not be
+    pixel neighbours (a model sampled every few pixels). Each segment is decimated by
+    ``planar_reduction`` when a plane fits all its vertices within ``planar_tolerance`` of their
+    median depth, by ``curved_reduction`` otherwise (0: no decimation). Point data: ``segment``.
+    """
+    import pyvista as pv
+
+    pts = check.as_real_array(points_grid, "points_grid", shape=(None, None, 3))
+    lab = np.asarray(labels)
+    if lab.shape != pts.shape[:2]:
+        raise InputError(f"labels {lab.shape} must match the point grid {pts.shape[:2]}")
+    valid = np.all(np.isfinite(pts), axis=2) & (pts[..., 2] > 0)
+    tri = _grid_faces(valid, lab, pts[..., 2], max_jump)
+    flat = pts.reshape(-1, 3)
+    parts = []
+    for seg in np.unique(lab.reshape(-1)[tri[:, 0]]) if len(tri) else []:
+        faces = tri[lab.reshape(-1)[tri[:, 0]] == seg]
+        used, inverse = np.unique(faces, return_inverse=True)
+        v = flat[used]
+        part = pv.PolyData(v, np.concatenate([np.full((len(faces), 1), 3), inverse.reshape(-1, 3)], axis=1).ravel())
+        centred = v - v.mean(axis=0)
+        normal = np.linalg.svd(centred, full_matrices=False)[2][2]
+        planar = np.max(np.abs(centred @ normal)) <= planar_tolerance * float(np.median(v[:, 2]))
+        reduction = planar_reduction if planar else curved_reduction
+        if reduction > 0 and part.n_cells > 20:
+            part = part.decimate(reduction, boundary_constraints=True, boundary_weight=100.0)
+        part.point_data["segment"] = np.full(part.n_points, int(seg))
+        parts.append(part)
+    if not parts:
+        raise InputError("no grid cell has four corners with a depth in one segment: nothing to triangulate")
+    mesh = pv.merge(parts) if len(parts) > 1 else parts[0]
+    mesh.active_texture_coordinates = texture_coordinates(mesh.points, focal_px, principal_px, image_size)
+    return mesh
+
+
+def mesh_ply(mesh, comments=()) -> bytes:
+    """Return the mesh as binary PLY (:func:`retinalib.io.mesh.ply_bytes`): vertices with texture coordinates (s, t), triangles.
+
+    Written by the project's PLY writer rather than VTK's, which crashed on these meshes.
+    """
+    from retinalib.io.mesh import ply_bytes
+
+    pts = np.asarray(mesh.points, float)
+    uv = np.asarray(mesh.active_texture_coordinates if mesh.active_texture_coordinates is not None
+                    else np.zeros((len(pts), 2)), float)
+    faces = np.asarray(mesh.faces).reshape(-1, 4)[:, 1:]
+    return ply_bytes({"x": pts[:, 0], "y": pts[:, 1], "z": pts[:, 2], "s": uv[:, 0], "t": uv[:, 1]}, faces,
+                     ["retinalib textured wire-frame", *comments])
+
+
+def obj_files(mesh, image, name: str = "model", comments=()) -> dict:
+    """Return ``{file name: text or bytes}`` of a textured OBJ: ``name.obj``, ``name.mtl``, ``name_texture.png``.
+
+    The texture is ``image`` (grey or RGB, uint8), the view the texture coordinates project into;
+    ``comments`` go into the OBJ's header (e.g. its frame and length unit).
+    """
+    import cv2
+
+    faces = np.asarray(mesh.faces).reshape(-1, 4)[:, 1:] + 1
+    uv = np.asarray(mesh.active_texture_coordinates)
+    out = io.StringIO()
+    out.write("# retinalib textured wire-frame\n" + "".join(f"# {c}\n" for c in comments)
+              + f"mtllib {name}.mtl\nusemtl texture\n")
+    np.savetxt(out, np.asarray(mesh.points), fmt="v %.9g %.9g %.9g")
+    np.savetxt(out, uv, fmt="vt %.6f %.6f")
+    np.savetxt(out, np.repeat(faces, 2, axis=1), fmt="f %d/%d %d/%d %d/%d")
+    img = np.asarray(image)
+    png = cv2.imencode(".png", img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_RGB2BGR))[1].tobytes()
+    mtl = f"newmtl texture\nKa 1 1 1\nKd 1 1 1\nmap_Kd {name}_texture.png\n"
+    return {f"{name}.obj": out.getvalue(), f"{name}.mtl": mtl, f"{name}_texture.png": png}
+
+
+def render_mesh(mesh, texture_image, rotation, translation, focal_px: float, image_size, background="black"):
+    """Render the textured mesh off-screen as a pinhole camera with pose ``X_cam = R X + t`` would see it.
+
+    The principal point is taken at the image centre (the rectified views of this project);
+    returns the RGB screenshot (H, W, 3). Used for novel views and to check a model against
+    an image it was not built from.
+    """
+    import pyvista as pv
+
+    w, h = image_size
+    rot, t = np.asarray(rotation, float), np.asarray(translation, float)
+    centre = -rot.T @ t  # the camera centre in the mesh's frame
+    forward, down = rot[2], rot[1]  # camera z and y axes in the mesh's frame
+    tex = np.asarray(texture_image)
+    tex = np.repeat(tex[..., None], 3, axis=2) if tex.ndim == 2 else tex
+    plotter = pv.Plotter(off_screen=True, window_size=(int(w), int(h)))
+    try:
+        plotter.set_background(background)
+        plotter.add_mesh(mesh, texture=pv.numpy_to_texture(np.ascontiguousarray(tex)), lighting=False)
+        depth = np.asarray(mesh.points, float) @ rot[2] + t[2]  # the mesh's depths in this camera: its scale
+        front = depth[depth > 0]
+        near, far = (float(front.min()), float(front.max())) if front.size else (1.0, 2.0)
+        plotter.camera.position = tuple(centre)
+        plotter.camera.focal_point = tuple(centre + float(np.median(front) if front.size else 1.0) * forward)
+        plotter.camera.up = tuple(-down)
+        plotter.camera.view_angle = float(np.degrees(2.0 * np.arctan(h / 2.0 / focal_px)))
+        plotter.camera.clipping_range = (0.5 * near, 2.0 * far)  # relative: a scene in metres renders as in mm
+        return plotter.screenshot(return_img=True)
+    finally:
+        plotter.close()

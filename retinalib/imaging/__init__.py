@@ -1,1 +1,0 @@
-"""Fundus image front end: vessels, bifurcations, registration, correspondences."""

@@ -1,1 +1,0 @@
-"""Structure from motion in the affine space: distortion, factorization, bundle adjustment, upgrade."""

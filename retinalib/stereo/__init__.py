@@ -1,1 +1,0 @@
-"""Dense stereo after Koch (1995): correlation + dynamic programming, sub-pixel affine matching, evaluation."""

@@ -1,1 +1,0 @@
-"""Surface approximation (sphere, ellipsoid) and curvature."""
