@@ -29,7 +29,7 @@ from retinalib.curvature.perspective_route import (
     PERSPECTIVE_PIPELINE_METHODS,
     reconstruct_curvature_perspective,
 )
-from retinalib.errors import RetinalibError
+from retinalib.errors import InputError, RetinalibError
 from retinalib.io.correspondences import read_correspondences, read_sidecar, validate_image_size
 from retinalib.io.images import read_image
 
@@ -75,8 +75,6 @@ class CurvatureOptions:
     metric_source: str | None = None
 
     def __post_init__(self):
-        from retinalib.errors import InputError
-
         if self.method is not None and self.method not in PIPELINE_METHODS + PERSPECTIVE_PIPELINE_METHODS:
             raise InputError(f"method: expected one of {', '.join(PIPELINE_METHODS + PERSPECTIVE_PIPELINE_METHODS)}, "
                              f"got {self.method!r}")
