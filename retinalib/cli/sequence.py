@@ -181,6 +181,7 @@ def run_fuse(args, progress, say, json_text, read_image, write_outputs, check_ou
     from retinalib.geometry.pose import CAMERA_AXES
     from retinalib.geometry.rig import RigCalibration, row_matching_problem
     from retinalib.io.files import format_rows
+    from retinalib.io.images import to_grey
 
     out = check_output_folder(args.out, FUSE_OUTPUTS, overwrite=args.overwrite, earlier=FUSE_OUTPUTS)
     frames = _frames(Path(args.sequence))
@@ -212,7 +213,7 @@ def run_fuse(args, progress, say, json_text, read_image, write_outputs, check_ou
                                          f"was calibrated for {rig.image_size[0]} x {rig.image_size[1]} px")
             if k == 0:
                 first = a
-            grey = [cv2.cvtColor(i, cv2.COLOR_RGB2GRAY) if i.ndim == 3 else i for i in (a, b)]
+            grey = [to_grey(i, str(path), dtype=None) for path, i in ((lp, a), (rp, b))]
             ra, rb = rectify_pair(rect, *grey)
             for path, img in ((lp, ra), (rp, rb)):
                 if float(np.std(img)) < 1.0:

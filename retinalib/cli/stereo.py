@@ -24,7 +24,7 @@ from retinalib.io.files import (
     check_distinct_outputs,
     check_output_file,
 )
-from retinalib.io.images import read_image
+from retinalib.io.images import read_image, to_grey
 
 
 def _run_stereo(args) -> int:
@@ -52,9 +52,7 @@ def _run_stereo(args) -> int:
             raise RetinalibError(problem)
     left, right = read_image(args.left), read_image(args.right)
     if left.ndim != right.ndim:  # one grey, one colour: match on grey levels, as the matcher does anyway
-        import cv2
-
-        left, right = (cv2.cvtColor(im, cv2.COLOR_RGB2GRAY) if im.ndim == 3 else im for im in (left, right))
+        left, right = (to_grey(im, path, dtype=None) for path, im in ((args.left, left), (args.right, right)))
     if left.shape[:2] != right.shape[:2]:
         raise RetinalibError(f"{args.left} and {args.right}: the images differ in size ({left.shape[1]} x "
                              f"{left.shape[0]} and {right.shape[1]} x {right.shape[0]}); a stereo pair has one size")

@@ -41,6 +41,7 @@ from retinalib.geometry.rig import (
     rig_geometry_warnings,
     row_matching_problem,
 )
+from retinalib.io.images import to_grey
 
 #: Inner corners per side accepted for a chessboard pattern (OpenCV needs 3; 50 is beyond any printed board).
 PATTERN_SIDE_RANGE = (3, 50)
@@ -95,7 +96,7 @@ def _grey(image, name: str) -> np.ndarray:
     if img is None:
         raise InputError(f"{name}: cannot read image")
     if img.ndim == 3 and img.shape[2] in (3, 4):
-        img = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY if img.shape[2] == 3 else cv2.COLOR_RGBA2GRAY)
+        img = to_grey(img, name, dtype=None)  # in the image's own depth: a uint8 photograph stays uint8
     if img.ndim != 2 or min(img.shape) < 16:
         raise InputError(f"{name}: expected a grey or colour image, got an array of shape {img.shape}")
     if img.dtype != np.uint8:

@@ -13,6 +13,7 @@ from numba import njit, prange
 
 from retinalib import validation as check
 from retinalib.errors import InputError
+from retinalib.io import images
 
 #: Windows whose grey-level standard deviation is below this carry no match.
 MIN_TEXTURE_STD = 2.0
@@ -36,13 +37,11 @@ def _check_image(image, name: str) -> np.ndarray:
 
 
 def to_grey(image: np.ndarray, name: str = "image") -> np.ndarray:
-    """Return a float32 grey image from grey or RGB input (checked by :func:`_check_image`)."""
-    img = _check_image(image, name)
-    if img.ndim == 3 and img.shape[2] in (3, 4):
-        img = cv2.cvtColor(img[..., :3].astype(np.float32), cv2.COLOR_RGB2GRAY)
-    if img.ndim != 2:
-        raise InputError(f"{name}: expected a grey or RGB image, got shape {img.shape}")
-    return img.astype(np.float32)
+    """Return a float32 grey image from grey or RGB input checked by :func:`_check_image` (real, non-empty, finite).
+
+    The conversion is :func:`retinalib.io.images.to_grey` in float32.
+    """
+    return images.to_grey(_check_image(image, name), name, np.float32)
 
 
 def check_pair(left, right, max_disparity: int):

@@ -12,6 +12,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from retinalib.io.images import to_grey
+
 
 @dataclass(frozen=True)
 class PairMatches:
@@ -32,8 +34,7 @@ class PairMatches:
 def feature_image(image) -> np.ndarray:
     """A grey uint8 image for feature detection: uint8 grey kept, colour made grey, any other range stretched to 0-255."""
     img = np.asarray(image)
-    if img.ndim == 3:
-        img = cv2.cvtColor(img.astype(np.float32) if img.dtype != np.uint8 else img, cv2.COLOR_RGB2GRAY)
+    img = to_grey(img, dtype=np.uint8 if img.dtype == np.uint8 else np.float32)
     if img.dtype == np.uint8:
         return img
     img = np.asarray(img, np.float32)

@@ -17,6 +17,7 @@ import numpy as np
 from retinalib.dense.depth import DepthCovariance
 from retinalib.errors import InputError
 from retinalib.evaluation.metrics import middlebury_metrics
+from retinalib.io.images import to_grey
 
 #: Image suffixes of a folder of chessboard pairs.
 PAIR_SUFFIXES = (".jpg", ".jpeg", ".png")
@@ -26,10 +27,7 @@ FIGURE_PAIR_MARGIN = 0.85
 
 
 def _grey_u8(image) -> np.ndarray:
-    img = np.asarray(image)
-    if img.ndim == 3:
-        img = cv2.cvtColor(img[..., :3], cv2.COLOR_RGB2GRAY)
-    return np.ascontiguousarray(img, np.uint8)
+    return np.ascontiguousarray(to_grey(image, dtype=None), np.uint8)
 
 
 def opencv_disparity(matcher, left, right) -> np.ndarray:
