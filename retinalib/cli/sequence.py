@@ -89,16 +89,16 @@ def _frame_comments(frame: str, unit: str) -> list[str]:
 
 def _model_ply(result) -> bytes:
     """Binary PLY of the fused vertices in frame 0's left camera with each one's stated depth sigma and its parts."""
-    from retinalib.io.mesh import ply_bytes
+    from retinalib.io.mesh import points_ply
 
     pts, model = result.points(), result.model
     sys_sigma = np.zeros(len(pts)) if result.systematic_sigma is None else result.systematic_sigma
-    return ply_bytes({"x": pts[:, 0], "y": pts[:, 1], "z": pts[:, 2], "sigma": result.sigma,
-                      "sigma_random": np.sqrt(model.variance), "sigma_common": model.bias_sigma,
-                      "sigma_rig": sys_sigma, "measurements": model.n_measurements.astype(np.int32)},
-                     comments=["retinalib fused model: vertices with the standard deviation of their depth (sigma = "
-                               "the fused random part, the matching's part common to all frames and the rig's "
-                               "calibration part together)", *_frame_comments(result.frame, result.rig.unit)])
+    return points_ply(pts, properties={"sigma": result.sigma, "sigma_random": np.sqrt(model.variance),
+                                       "sigma_common": model.bias_sigma, "sigma_rig": sys_sigma,
+                                       "measurements": model.n_measurements.astype(np.int32)},
+                      comments=["retinalib fused model: vertices with the standard deviation of their depth (sigma = "
+                                "the fused random part, the matching's part common to all frames and the rig's "
+                                "calibration part together)", *_frame_comments(result.frame, result.rig.unit)])
 
 
 def _read_poses(path: str, n_frames: int):

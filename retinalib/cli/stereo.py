@@ -71,7 +71,7 @@ def _run_stereo(args) -> int:
                                                                np.inf).astype(np.float32))
     n_points = None
     if ply_out is not None:
-        from retinalib.io.mesh import ply_bytes
+        from retinalib.io.mesh import points_ply
 
         pts = pair.points_left_camera().reshape(-1, 3)
         image = pair.left if pair.left.ndim == 3 else np.repeat(pair.left[..., None], 3, axis=2)
@@ -79,10 +79,8 @@ def _run_stereo(args) -> int:
         colour = np.asarray(image).reshape(-1, image.shape[-1])[keep, :3].astype(np.uint8)
         pts = pts[keep]
         n_points = len(pts)
-        files[ply_out] = ply_bytes({"x": pts[:, 0], "y": pts[:, 1], "z": pts[:, 2], "red": colour[:, 0],
-                                    "green": colour[:, 1], "blue": colour[:, 2]},
-                                   comments=["retinalib stereo cloud", f"frame: {pair.frame}",
-                                             f"length_unit: {pair.length_unit}"])
+        files[ply_out] = points_ply(pts, colours=colour, comments=["retinalib stereo cloud", f"frame: {pair.frame}",
+                                                                   f"length_unit: {pair.length_unit}"])
     _write_set(files)
     valid = np.isfinite(disp)
     finite_sigma = sigma_px[np.isfinite(sigma_px)]

@@ -1,6 +1,8 @@
 """PLY files, the one writer and reader of the project: binary little-endian, vertex properties, triangles.
 
-Every cloud and mesh the commands write goes through :func:`ply_bytes`, with comments that
+Every cloud and mesh the commands write goes through :func:`ply_bytes` (a table of vertex
+properties) or :func:`points_ply` (points with optional triangles, colours, normals and further
+properties, which builds that table), with comments that
 name its frame and length unit (``comment frame: ...``, ``comment length_unit: ...``), so a
 file says what its coordinates mean. Floats are written as 32-bit ``float`` (7 significant
 digits at any scale: the same scene in mm or in m gives the same file up to scale), integers
@@ -71,6 +73,39 @@ def ply_bytes(vertices: dict, faces=None, comments=()) -> bytes:
         face["n"], face["idx"] = 3, tri
         body += face.tobytes()
     return ("\n".join(lines) + "\n").encode("ascii") + body
+
+
+def points_ply(points, faces=None, colours=None, normals=None, properties=None, comments=()) -> bytes:
+    """Return a binary PLY (:func:`ply_bytes`) of ``points`` (n, 3) with optional per-vertex data and triangles.
+
+    The vertex properties are, in this order: ``x, y, z``; ``red, green, blue`` from ``colours``
+    (n, 3) uint8; ``nx, ny, nz`` from ``normals`` (n, 3); then ``properties`` ({name: (n,) array},
+    in their order). Each column keeps its dtype (floats are written as 32-bit ``float``, see
+    :func:`ply_bytes`). ``faces`` (m, 3) are vertex indices; ``comments`` header lines.
+
+    >>> cloud = read_ply(points_ply([[0.0, 0.0, 1.0]], colours=np.array([[255, 0, 0]], np.uint8),
+    ...                             properties={"sigma": [0.5]}))
+    >>> list(cloud.vertices), int(cloud.vertices["red"][0])
+    (['x', 'y', 'z', 'red', 'green', 'blue', 'sigma'], 255)
+    """
+    pts = np.asarray(points)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise InputError(f"PLY points must have shape (n, 3), got {pts.shape}")
+    vertices = {"x": pts[:, 0], "y": pts[:, 1], "z": pts[:, 2]}
+    for what, values, names in (("colours", colours, ("red", "green", "blue")), ("normals", normals, ("nx", "ny", "nz"))):
+        if values is None:
+            continue
+        arr = np.asarray(values)
+        if arr.shape != pts.shape:
+            raise InputError(f"PLY {what} must have the points' shape {pts.shape}, got {arr.shape}")
+        if what == "colours" and arr.dtype != np.uint8:
+            raise InputError(f"PLY colours must be uint8 (0-255), got dtype {arr.dtype}")
+        vertices.update({name: arr[:, i] for i, name in enumerate(names)})
+    for name, values in (properties or {}).items():
+        if name in vertices:
+            raise InputError(f"PLY property {name!r} is given twice")
+        vertices[name] = values
+    return ply_bytes(vertices, faces, comments)
 
 
 @dataclass(frozen=True)

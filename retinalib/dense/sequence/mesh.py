@@ -106,18 +106,18 @@ def segment_mesh(points_grid, labels, focal_px: float, principal_px, image_size,
 
 
 def mesh_ply(mesh, comments=()) -> bytes:
-    """Return the mesh as binary PLY (:func:`retinalib.io.mesh.ply_bytes`): vertices with texture coordinates (s, t), triangles.
+    """Return the mesh as binary PLY (:func:`retinalib.io.mesh.points_ply`): vertices with texture coordinates (s, t), triangles.
 
     Written by the project's PLY writer rather than VTK's, which crashed on these meshes.
     """
-    from retinalib.io.mesh import ply_bytes
+    from retinalib.io.mesh import points_ply
 
     pts = np.asarray(mesh.points, float)
     uv = np.asarray(mesh.active_texture_coordinates if mesh.active_texture_coordinates is not None
                     else np.zeros((len(pts), 2)), float)
     faces = np.asarray(mesh.faces).reshape(-1, 4)[:, 1:]
-    return ply_bytes({"x": pts[:, 0], "y": pts[:, 1], "z": pts[:, 2], "s": uv[:, 0], "t": uv[:, 1]}, faces,
-                     ["retinalib textured wire-frame", *comments])
+    return points_ply(pts, faces, properties={"s": uv[:, 0], "t": uv[:, 1]},
+                      comments=["retinalib textured wire-frame", *comments])
 
 
 def obj_files(mesh, image, name: str = "model", comments=()) -> dict:
