@@ -242,18 +242,6 @@ def test_scale_is_relative_without_a_metric_input_and_mm_with_one():
         MetricScale.baseline(float("inf"))
 
 
-def test_compiled_rotation_log_is_exact_near_pi():
-    from scipy.spatial.transform import Rotation
-
-    from retinalib.curvature.perspective import _kernels as kernels
-
-    for angle in (np.pi - 1e-5, np.pi - 9e-5, np.pi - 1e-3, np.pi, 1e-9, 0.3):
-        axis = np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8])
-        r = Rotation.from_rotvec(angle * axis).as_matrix()
-        back = kernels.rodrigues(kernels.log_rotation(r))
-        assert np.abs(back - r).max() < 1e-12, angle
-
-
 def test_metric_scale_refuses_views_that_are_not_indices():
     from retinalib import MetricScale
 

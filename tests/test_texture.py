@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from retinalib.curvature.perspective.adjustment import Intrinsics, rotation_matrices
+from retinalib.curvature.perspective.adjustment import Intrinsics
 from retinalib.curvature.perspective_route import reconstruct_curvature_perspective
 from retinalib.curvature.texture import EstimatedView, angle_deg, ray_sphere_far
 from retinalib.errors import InputError
@@ -14,6 +14,7 @@ from retinalib.geometry.distortion import (
     distort_normalised,
     smallest_model_containing,
 )
+from retinalib.geometry.rotation import rotation_matrices
 from retinalib.synthetic.scene import SceneConfig, make_scene
 from retinalib.viz.fundus_cap import render_cap, textured_cap
 

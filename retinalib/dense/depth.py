@@ -16,7 +16,17 @@ import cv2
 import numpy as np
 
 from retinalib.errors import InputError
-from retinalib.geometry.pose import Pose, left_camera, length_unit_name, rectified_left_camera
+from retinalib.geometry.distortion import (
+    distortion_jacobians,
+    kc_from_opencv,
+    undistort_normalised,
+)
+from retinalib.geometry.pose import (
+    Pose,
+    left_camera,
+    length_unit_name,
+    rectified_left_camera,
+)
 from retinalib.geometry.rotation import is_rotation
 
 
@@ -237,21 +247,13 @@ class DepthCovariance:
         return cov
 
 
-def _distort(n, coeffs):
-    """OpenCV's distortion of normalised points ``n`` (N, 2) with ``coeffs`` (k1, k2, p1, p2, k3), and its Jacobian (N, 2, 2)."""
-    k1, k2, p1, p2, k3 = coeffs
-    x, y = n[:, 0], n[:, 1]
-    r2 = x * x + y * y
-    radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
-    dradial = 2 * k1 + r2 * (4 * k2 + 6 * k3 * r2)  # d radial / d r2, times 2
-    out = np.stack([x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x),
-                    y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y], axis=1)
-    jac = np.empty((len(n), 2, 2))
-    jac[:, 0, 0] = radial + dradial * x * x + 2 * p1 * y + 6 * p2 * x
-    jac[:, 0, 1] = dradial * x * y + 2 * p1 * x + 2 * p2 * y
-    jac[:, 1, 0] = dradial * x * y + 2 * p1 * x + 2 * p2 * y
-    jac[:, 1, 1] = radial + dradial * y * y + 6 * p1 * y + 2 * p2 * x
-    return out, jac
+def _distort(n, coeffs, which=()):
+    """OpenCV's distortion of normalised points ``n`` (N, 2) with ``coeffs`` (k1, k2, p1, p2, k3), and its Jacobian (N, 2, 2).
+
+    With ``which`` (indices into kc1..kc5) also the derivatives by those coefficients (N, 2, len(which)).
+    """
+    value, j_n, j_k = distortion_jacobians(n, kc_from_opencv(coeffs), which, with_value=True)
+    return (value, j_n, j_k) if which else (value, j_n)
 
 
 def _solve2(a, b):
@@ -270,13 +272,7 @@ def _undistort(u_px, camera, coeffs, start):
     """
     fx, fy, cx, cy = camera
     target = np.stack([(u_px[:, 0] - cx) / fx, (u_px[:, 1] - cy) / fy], axis=1)
-    n = start.copy()
-    for _ in range(30):
-        g, jac = _distort(n, coeffs)
-        step = _solve2(jac, target - g)
-        n += step
-        if not np.abs(step).max(initial=0.0) > 1e-15:
-            break
+    n = undistort_normalised(target, kc_from_opencv(coeffs), iterations=30, start=start)
     return n, _distort(n, coeffs)[1]
 
 
@@ -341,15 +337,13 @@ def _ray_jacobian(n, cam, coeffs):
     distortion, so ``D dn = d target - (dg / dk) dk`` with ``D = dg / dn``.
     """
     fx, fy = cam[0], cam[1]
-    g, jac = _distort(n, coeffs)
-    r2 = (n * n).sum(axis=1)
+    g, jac, j_k = _distort(n, coeffs, which=(0, 1))
     rhs = np.zeros((len(n), 2, 6))
     rhs[:, 0, 0] = -g[:, 0] / fx  # target x = (u - cx) / fx
     rhs[:, 1, 1] = -g[:, 1] / fy
     rhs[:, 0, 2] = -1.0 / fx
     rhs[:, 1, 3] = -1.0 / fy
-    rhs[:, :, 4] = -n * r2[:, None]  # dg / dk1 = n r^2, dg / dk2 = n r^4
-    rhs[:, :, 5] = -n * (r2 * r2)[:, None]
+    rhs[:, :, 4:] = -j_k  # dg / dk1 = n r^2, dg / dk2 = n r^4
     out = np.zeros((len(n), 3, 6))
     out[:, :2] = _solve2(jac, rhs)
     return out

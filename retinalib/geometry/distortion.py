@@ -27,6 +27,7 @@ import numpy as np
 
 from retinalib import validation as check
 from retinalib.errors import InputError
+from retinalib.geometry import _kernels
 
 #: Indices (0-based into kc1..kc5) that each LDU model of table I leaves free.
 DISTORTION_MODELS: dict[int, tuple[int, ...]] = {
@@ -138,19 +139,21 @@ def _check_frame(frame) -> "DistortionFrame":
     return frame
 
 
+def _as_points(uv) -> tuple[np.ndarray, tuple]:
+    """Return ``uv`` (..., 2) as a contiguous (N, 2) float array for the kernels, and its leading shape."""
+    uv = np.asarray(uv, float)
+    return np.ascontiguousarray(uv.reshape(-1, 2)), uv.shape[:-1]
+
+
 def distort_normalised(uv: np.ndarray, k: np.ndarray) -> np.ndarray:
     """Apply eq. 13-14 to normalised coordinates ``uv`` (..., 2) with ``k = kc1..kc5``.
 
     >>> distort_normalised(np.array([0.5, 0.0]), [0.1, 0, 0, 0, 0])
     array([0.5125, 0.    ])
     """
-    k1, k2, k3, p1, p2 = _full_k(k)
-    x, y = uv[..., 0], uv[..., 1]
-    r2 = x * x + y * y
-    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-    xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
-    yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
-    return np.stack([xd, yd], axis=-1)
+    k = np.ascontiguousarray(_full_k(k))
+    points, lead = _as_points(uv)
+    return _kernels.distort_many(points, k).reshape(lead + (2,))
 
 
 def distortion_jacobians(uv: np.ndarray, k: np.ndarray, which=(0, 1, 2, 3, 4), with_value: bool = False):
@@ -158,37 +161,22 @@ def distortion_jacobians(uv: np.ndarray, k: np.ndarray, which=(0, 1, 2, 3, 4), w
 
     With ``with_value`` the distorted coordinates come first (one pass for the bundle adjustment).
     """
-    k1, k2, k3, p1, p2 = _full_k(k)
-    x, y = uv[..., 0], uv[..., 1]
-    r2 = x * x + y * y
-    r4 = r2 * r2
-    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-    g = 2.0 * k1 + 4.0 * k2 * r2 + 6.0 * k3 * r4  # d(radial)/d(r2) * 2
-    j_uv = np.empty(uv.shape[:-1] + (2, 2))
-    cross = g * x * y + 2.0 * p1 * x + 2.0 * p2 * y
-    j_uv[..., 0, 0] = radial + g * x * x + 2.0 * p1 * y + 6.0 * p2 * x
-    j_uv[..., 0, 1] = cross
-    j_uv[..., 1, 0] = cross
-    j_uv[..., 1, 1] = radial + g * y * y + 6.0 * p1 * y + 2.0 * p2 * x
-    j_k = np.empty(uv.shape[:-1] + (2, len(which)))
-    for col, idx in enumerate(which):
-        if idx < 3:  # radial: x r^(2(idx+1))
-            power = r2 if idx == 0 else (r4 if idx == 1 else r4 * r2)
-            j_k[..., 0, col], j_k[..., 1, col] = x * power, y * power
-        elif idx == 3:
-            j_k[..., 0, col], j_k[..., 1, col] = 2.0 * x * y, r2 + 2.0 * y * y
-        else:
-            j_k[..., 0, col], j_k[..., 1, col] = r2 + 2.0 * x * x, 2.0 * x * y
+    k = np.ascontiguousarray(_full_k(k))
+    points, lead = _as_points(uv)
+    value, j_uv, j_k = _kernels.distort_many_jacobians(points, k)
+    j_uv = j_uv.reshape(lead + (2, 2))
+    j_k = j_k[:, :, list(which)].reshape(lead + (2, len(which)))
     if with_value:
-        value = np.empty(uv.shape)
-        value[..., 0] = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
-        value[..., 1] = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
-        return value, j_uv, j_k
+        return value.reshape(lead + (2,)), j_uv, j_k
     return j_uv, j_k
 
 
-def undistort_normalised(uv_d: np.ndarray, k: np.ndarray, iterations: int = 20) -> np.ndarray:
+def undistort_normalised(uv_d: np.ndarray, k: np.ndarray, iterations: int = 20, start=None) -> np.ndarray:
     """Invert :func:`distort_normalised` by Newton's method (exact to ~1e-12 for moderate k).
+
+    ``start`` (same shape as ``uv_d``) is where Newton begins, by default at ``uv_d``; the
+    stereo rig's Jacobian starts at the exact answer of the estimated rig, so that the few
+    steps a perturbed rig needs converge to rounding.
 
     >>> k = [0.03, -0.08, 0.02, 0.01, -0.02]
     >>> uv = np.array([[0.2, -0.1], [0.4, 0.3]])
@@ -198,14 +186,39 @@ def undistort_normalised(uv_d: np.ndarray, k: np.ndarray, iterations: int = 20) 
     uv_d = check.as_real_array(uv_d, "uv_d")
     k = _finite_k(k)
     iterations = check.positive_int(iterations, "iterations")
-    uv = uv_d.copy()
+    uv = uv_d.copy() if start is None else np.array(start, float).reshape(uv_d.shape)
     for _ in range(iterations):
-        resid = distort_normalised(uv, k) - uv_d
+        value, j_uv, _ = distortion_jacobians(uv, k, with_value=True)
+        resid = value - uv_d
         if np.max(np.abs(resid), initial=0.0) < 1e-14:
             break
-        j_uv, _ = distortion_jacobians(uv, k)
         uv = uv - np.linalg.solve(j_uv, resid[..., None])[..., 0]
     return uv
+
+
+def kc_from_opencv(dist) -> np.ndarray:
+    """Return OpenCV's distortion vector (k1, k2, p1, p2, k3[, ...]) as this module's kc1..kc5 (k1, k2, k3, p1, p2).
+
+    Both act on coordinates normalised by the focal length, so for square pixels the mapping is
+    a reordering. Missing trailing coefficients are zero; OpenCV's rational and prism terms
+    (k4.. onwards) have no kc counterpart and are ignored here (callers that must refuse them do).
+
+    >>> kc_from_opencv([0.1, -0.2, 0.01, 0.02, 0.3]).tolist()
+    [0.1, -0.2, 0.3, 0.01, 0.02]
+    """
+    d = np.zeros(5)
+    values = np.asarray(dist, float).ravel()[:5]
+    d[:len(values)] = values
+    return d[[0, 1, 4, 2, 3]]
+
+
+def opencv_from_kc(kc) -> np.ndarray:
+    """Return kc1..kc5 as OpenCV's (k1, k2, p1, p2, k3), the inverse of :func:`kc_from_opencv`.
+
+    >>> opencv_from_kc([0.1, -0.2, 0.3, 0.01, 0.02]).tolist()
+    [0.1, -0.2, 0.01, 0.02, 0.3]
+    """
+    return np.asarray(_full_k(kc), float)[[0, 1, 3, 4, 2]]
 
 
 def distort_pixels(xy_px: np.ndarray, k: np.ndarray, frame: DistortionFrame) -> np.ndarray:

@@ -1,27 +1,49 @@
-"""Rotations: exp and log of rotation vectors (rad), the angle of a rotation, the rotation test."""
+"""Rotations: exp and log of rotation vectors (rad), one or many, the angle of a rotation, the rotation test.
+
+The formulas are the compiled ones of :mod:`retinalib.geometry._kernels` (which the bundle
+adjustments' inner loops call too), tested against scipy's ``Rotation``.
+"""
 
 from __future__ import annotations
 
-import cv2
 import numpy as np
+
+from retinalib.geometry import _kernels
 
 
 def rotation_from_vector(w) -> np.ndarray:
-    """Return the rotation matrix exp([w]x) of a rotation vector ``w`` (rad)."""
-    return cv2.Rodrigues(np.asarray(w, float).reshape(3, 1))[0]
+    """Return the rotation matrix exp([w]x) of a rotation vector ``w`` (rad) (Rodrigues' formula)."""
+    return _kernels.rodrigues(np.asarray(w, float).reshape(3))
 
 
 def rotation_vector(rotation) -> np.ndarray:
-    """Return the rotation vector (rad) of a rotation matrix, log(R); exact for tiny angles too.
+    """Return the rotation vector (rad) of a rotation matrix, log(R); exact for tiny angles and near pi too.
 
     (OpenCV's Rodrigues returns zero below about 1e-5 rad, which hides the errors this is used for.)
 
     >>> round(float(np.linalg.norm(rotation_vector(rotation_from_vector([1e-7, 0.0, 0.0])))) * 1e7, 9)
     1.0
     """
-    from scipy.spatial.transform import Rotation
+    return _kernels.log_rotation(np.ascontiguousarray(rotation, float).reshape(3, 3))
 
-    return Rotation.from_matrix(np.asarray(rotation, float)).as_rotvec()
+
+def rotation_matrices(rotvecs: np.ndarray) -> np.ndarray:
+    """Return the rotation matrices (m, 3, 3) of rotation vectors (m, 3) (:func:`rotation_from_vector` of each).
+
+    >>> bool(np.allclose(rotation_matrices(np.array([[0.0, 0.0, np.pi / 2]]))[0] @ [1, 0, 0], [0, 1, 0]))
+    True
+    """
+    return _kernels.rodrigues_many(np.ascontiguousarray(rotvecs, float).reshape(-1, 3))
+
+
+def rotation_vectors(matrices: np.ndarray) -> np.ndarray:
+    """Return the rotation vectors (m, 3) of rotation matrices (m, 3, 3) (the inverse of :func:`rotation_matrices`).
+
+    >>> rv = np.array([[0.1, -0.2, 0.3], [0.0, 0.0, 0.0]])
+    >>> bool(np.allclose(rotation_vectors(rotation_matrices(rv)), rv))
+    True
+    """
+    return _kernels.log_rotation_many(np.ascontiguousarray(matrices, float).reshape(-1, 3, 3))
 
 
 def rotation_angle_deg(rotation) -> float:

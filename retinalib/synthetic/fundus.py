@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 
 from retinalib.errors import InputError
-from retinalib.geometry.distortion import DistortionFrame, distort_pixels, undistort_pixels
+from retinalib.geometry.distortion import DistortionFrame, distort_pixels, opencv_from_kc, undistort_pixels
 from retinalib.synthetic.scene import Camera, SceneConfig, etdrs_cameras
 
 #: Half-angle (from the globe centre) covered by the fundus photograph when wrapped on the eye,
@@ -164,8 +164,7 @@ def stereo_rig(fundus: FundusEye, left: int = 0, right: int = 1):
 
     c0, c1 = fundus.cameras[left], fundus.cameras[right]
     k = np.array([[c0.focal_px, 0, c0.principal_px[0]], [0, c0.focal_px, c0.principal_px[1]], [0, 0, 1.0]])
-    kc = np.asarray(fundus.config.distortion_k)
-    dist = np.array([kc[0], kc[1], kc[3], kc[4], kc[2]])
+    dist = opencv_from_kc(fundus.config.distortion_k)
     rot = c1.rotation @ c0.rotation.T
     trans = c1.rotation @ (c0.center_mm - c1.center_mm)
     return RigCalibration(tuple(fundus.config.image_size_px), k, dist, k.copy(), dist.copy(), rot, trans,

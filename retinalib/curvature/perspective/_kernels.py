@@ -12,28 +12,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-
-@njit(cache=True)
-def _distort(x, y, k, jd, jkf):
-    """Return the distorted (xd, yd) of eq. 13-14; fill jd (2x2) and jkf (2x5, all five coefficients)."""
-    k1, k2, k3, p1, p2 = k[0], k[1], k[2], k[3], k[4]
-    r2 = x * x + y * y
-    r4 = r2 * r2
-    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-    g = 2.0 * k1 + 4.0 * k2 * r2 + 6.0 * k3 * r4
-    cross = g * x * y + 2.0 * p1 * x + 2.0 * p2 * y
-    jd[0, 0] = radial + g * x * x + 2.0 * p1 * y + 6.0 * p2 * x
-    jd[0, 1] = cross
-    jd[1, 0] = cross
-    jd[1, 1] = radial + g * y * y + 6.0 * p1 * y + 2.0 * p2 * x
-    jkf[0, 0], jkf[1, 0] = x * r2, y * r2
-    jkf[0, 1], jkf[1, 1] = x * r4, y * r4
-    jkf[0, 2], jkf[1, 2] = x * r4 * r2, y * r4 * r2
-    jkf[0, 3], jkf[1, 3] = 2.0 * x * y, r2 + 2.0 * y * y
-    jkf[0, 4], jkf[1, 4] = r2 + 2.0 * x * x, 2.0 * x * y
-    xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
-    yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
-    return xd, yd
+from retinalib.geometry._kernels import distort_point, distort_value, log_rotation, rodrigues
 
 
 @njit(cache=True, inline="always")
@@ -48,8 +27,6 @@ def _to_camera(r, c, x):
 def residual_sum(rot, cen, pts, k, obs, vis, f, cx, cy, sphere, prior_w, use_prior):
     """Return 0.5 * (sum of squared reprojection residuals + sum of squared prior residuals)."""
     v, n = vis.shape
-    jd = np.empty((2, 2))
-    jkf = np.empty((2, 5))
     total = 0.0
     for i in range(v):
         r = rot[i]
@@ -57,7 +34,7 @@ def residual_sum(rot, cen, pts, k, obs, vis, f, cx, cy, sphere, prior_w, use_pri
             if not vis[i, j]:
                 continue
             p0, p1, p2 = _to_camera(r, cen[i], pts[j])
-            xd, yd = _distort(p0 / p2, p1 / p2, k, jd, jkf)
+            xd, yd = distort_value(p0 / p2, p1 / p2, k)
             ex = f * xd + cx - obs[i, j, 0]
             ey = f * yd + cy - obs[i, j, 1]
             total += ex * ex + ey * ey
@@ -101,7 +78,7 @@ def normal_equations(rot, cen, pts, k, k_index, obs, vis, f, cx, cy, sphere, pri
             q0, q1, q2 = _to_camera(r, cen[i], pts[j])
             iz = 1.0 / q2
             x, y = q0 * iz, q1 * iz
-            xd, yd = _distort(x, y, k, jd, jkf)
+            xd, yd = distort_point(x, y, k, jd, jkf)
             res0 = f * xd + cx - obs[i, j, 0]
             res1 = f * yd + cy - obs[i, j, 1]
             # a = f jd d(uv)/d(pc), d(uv)/d(pc) = [[iz, 0, -x iz], [0, iz, -y iz]]
@@ -192,41 +169,6 @@ def schur(w, v_inv, gp):
 #: Solver outcomes, in the words of :func:`retinalib.curvature.affine.bundle.levenberg_marquardt`.
 STATUS = ("cost at zero (exact data)", "no further decrease (damping saturated)",
           "relative cost decrease below ftol", "step below xtol", "maximum iterations reached")
-
-
-@njit(cache=True)
-def rodrigues(rv):
-    """Return the rotation matrix of a rotation vector."""
-    theta = np.sqrt(rv[0] * rv[0] + rv[1] * rv[1] + rv[2] * rv[2])
-    if theta < 1e-8:
-        a, b = 1.0 - theta * theta / 6.0, 0.5 - theta * theta / 24.0
-    else:
-        a, b = np.sin(theta) / theta, (1.0 - np.cos(theta)) / (theta * theta)
-    k = np.array([[0.0, -rv[2], rv[1]], [rv[2], 0.0, -rv[0]], [-rv[1], rv[0], 0.0]])
-    return np.eye(3) + a * k + b * (k @ k)
-
-
-@njit(cache=True)
-def log_rotation(r):
-    """Return the rotation vector of a rotation matrix (the inverse of :func:`rodrigues`)."""
-    cos = min(1.0, max(-1.0, (r[0, 0] + r[1, 1] + r[2, 2] - 1.0) / 2.0))
-    axis = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
-    sin = 0.5 * np.sqrt(axis @ axis)
-    theta = np.arctan2(sin, cos)  # accurate at every angle, unlike arccos near 0 and pi
-    if theta < 1e-6:
-        return (0.5 + theta * theta / 12.0) * axis
-    if theta < np.pi - 1e-2:
-        return theta / (2.0 * sin) * axis
-    # near pi: u u^T = ((R + R^T) / 2 - cos(theta) I) / (1 - cos(theta)); take its largest column
-    m = (0.5 * (r + r.T) - cos * np.eye(3)) / (1.0 - cos)
-    c = 0
-    for i in range(1, 3):
-        if m[i, i] > m[c, c]:
-            c = i
-    u = m[:, c] / np.sqrt(max(m[c, c], 1e-300))
-    if u @ axis < 0.0:
-        u = -u
-    return theta * u / np.sqrt(u @ u)
 
 
 @njit(cache=True)

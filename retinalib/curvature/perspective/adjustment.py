@@ -30,12 +30,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from retinalib.curvature.affine.bundle import NormalEquations
 from retinalib.curvature.perspective import _kernels as kernels
 from retinalib.errors import InputError
-from retinalib.geometry.distortion import DistortionFrame, distort_normalised, distortion_jacobians, model_indices
+from retinalib.geometry.distortion import (DistortionFrame, distort_normalised, distortion_jacobians, kc_from_opencv,
+                                           model_indices)
+from retinalib.geometry.rotation import rotation_matrices, rotation_vectors
 
 PERSPECTIVE_METHODS = ("persp", "persp-caba", "persp-caba-ldu")
 #: A lens (calibrated or estimated) may move an observation by at most this fraction of its distance
@@ -101,10 +102,7 @@ class Intrinsics:
         >>> Intrinsics(1000.0, (499.5, 499.5), (1000, 1000), (0.1, -0.2, 0.01, 0.02, 0.3)).distortion_kc.tolist()
         [0.1, -0.2, 0.3, 0.01, 0.02]
         """
-        k = np.zeros(8)
-        if self.dist_coeffs is not None:
-            k[:len(self.dist_coeffs)] = self.dist_coeffs
-        return np.array([k[0], k[1], k[4], k[2], k[3]])
+        return kc_from_opencv(() if self.dist_coeffs is None else self.dist_coeffs)
 
     def undistort_pixels(self, observations_px: np.ndarray) -> np.ndarray:
         """Return observations (..., 2) with the calibrated distortion removed, on this square-pixel camera.
@@ -216,42 +214,6 @@ class Intrinsics:
             raise InputError(f"{path}: {exc}") from None
 
 
-def rotation_matrices(rotvecs: np.ndarray) -> np.ndarray:
-    """Return the rotation matrices (m, 3, 3) of rotation vectors (m, 3) (Rodrigues' formula).
-
-    >>> bool(np.allclose(rotation_matrices(np.array([[0.0, 0.0, np.pi / 2]]))[0] @ [1, 0, 0], [0, 1, 0]))
-    True
-    """
-    rv = np.asarray(rotvecs, float).reshape(-1, 3)
-    theta = np.linalg.norm(rv, axis=1)
-    small = theta < 1e-8
-    safe = np.where(small, 1.0, theta)
-    a = np.where(small, 1.0 - theta**2 / 6.0, np.sin(theta) / safe)
-    b = np.where(small, 0.5 - theta**2 / 24.0, (1.0 - np.cos(theta)) / safe**2)
-    k = _skew(rv)
-    return np.eye(3) + a[:, None, None] * k + b[:, None, None] * np.matmul(k, k)
-
-
-def rotation_vectors(matrices: np.ndarray) -> np.ndarray:
-    """Return the rotation vectors (m, 3) of rotation matrices (m, 3, 3) (the inverse of :func:`rotation_matrices`).
-
-    >>> rv = np.array([[0.1, -0.2, 0.3], [0.0, 0.0, 0.0]])
-    >>> bool(np.allclose(rotation_vectors(rotation_matrices(rv)), rv))
-    True
-    """
-    r = np.asarray(matrices, float).reshape(-1, 3, 3)
-    cos = np.clip((np.trace(r, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
-    theta = np.arccos(cos)
-    axis = np.stack([r[:, 2, 1] - r[:, 1, 2], r[:, 0, 2] - r[:, 2, 0], r[:, 1, 0] - r[:, 0, 1]], axis=1)
-    small = theta < 1e-6
-    factor = np.where(small, 0.5 + theta**2 / 12.0, theta / (2.0 * np.sin(np.where(small, 1.0, theta))))
-    out = factor[:, None] * axis
-    near_pi = theta > np.pi - 1e-4  # sin(theta) vanishes: let scipy take the symmetric part
-    if near_pi.any():
-        out[near_pi] = Rotation.from_matrix(r[near_pi]).as_rotvec()
-    return out
-
-
 def _skew(p: np.ndarray) -> np.ndarray:
     """Return [p]_x for vectors p (..., 3), shape (..., 3, 3)."""
     out = np.zeros(p.shape[:-1] + (3, 3))
@@ -334,7 +296,7 @@ class PerspectiveProblem:
 
     # ------------------------------------------------------------ packing
     def pack(self, rotations, centers_mm, k_free=None, sphere=None) -> np.ndarray:
-        rv = Rotation.from_matrix(np.asarray(rotations, float)).as_rotvec()
+        rv = rotation_vectors(rotations)
         parts = [np.concatenate([rv, np.asarray(centers_mm, float)], axis=1).reshape(-1)]
         parts.append(np.zeros(self.n_k) if k_free is None else np.asarray(k_free, float))
         if self.use_prior:
