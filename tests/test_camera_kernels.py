@@ -7,19 +7,9 @@ from scipy.spatial.transform import Rotation
 
 from retinalib.dense.depth import _distort, _undistort
 from retinalib.errors import InputError
-from retinalib.geometry.distortion import (
-    distort_normalised,
-    distortion_jacobians,
-    kc_from_opencv,
-    opencv_from_kc,
-    undistort_normalised,
-)
-from retinalib.geometry.rotation import (
-    rotation_from_vector,
-    rotation_matrices,
-    rotation_vector,
-    rotation_vectors,
-)
+from retinalib.geometry.distortion import (distort_normalised, distortion_jacobians, kc_from_opencv, opencv_from_kc,
+                                           undistort_normalised)
+from retinalib.geometry.rotation import rotation_from_vector, rotation_matrices, rotation_vector, rotation_vectors
 
 STRONG_OPENCV = np.array([-0.28, 0.09, 0.004, -0.003, -0.015])  # k1, k2, p1, p2, k3: a wide-angle lens
 

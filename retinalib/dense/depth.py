@@ -16,17 +16,8 @@ import cv2
 import numpy as np
 
 from retinalib.errors import InputError
-from retinalib.geometry.distortion import (
-    distortion_jacobians,
-    kc_from_opencv,
-    undistort_normalised,
-)
-from retinalib.geometry.pose import (
-    Pose,
-    left_camera,
-    length_unit_name,
-    rectified_left_camera,
-)
+from retinalib.geometry.distortion import distortion_jacobians, kc_from_opencv, undistort_normalised
+from retinalib.geometry.pose import Pose, left_camera, length_unit_name, rectified_left_camera
 from retinalib.geometry.rotation import is_rotation
 
 
