@@ -18,6 +18,10 @@ class Finding:
     message: str
     critical: bool = True
 
+    def as_dict(self) -> dict:
+        """``{"check", "critical", "message"}``, as ``result.json`` and the stereo metadata list them."""
+        return {"check": self.check, "critical": self.critical, "message": self.message}
+
 
 def summarise(findings) -> tuple[bool, list[str]]:
     """Return (reliable, warnings) from a list of findings and ``None`` (passed checks).
@@ -25,8 +29,13 @@ def summarise(findings) -> tuple[bool, list[str]]:
     >>> summarise([None, Finding("x", "note", critical=False)])
     (True, ['note'])
     """
-    found = [f for f in findings if f is not None]
+    found = present(findings)
     return not any(f.critical for f in found), [f.message for f in found]
+
+
+def present(findings) -> tuple:
+    """Return the findings of a list of findings and ``None`` (passed checks), in order."""
+    return tuple(f for f in findings if f is not None)
 
 
 class Verdict:

@@ -105,6 +105,51 @@ def test_command_and_batch_give_the_same_answer(cohort, first_run, tmp_path):
     assert (result["radius_sigma_mm"], result["reprojection_rms_px"]) == (row["radius_sigma"], row["reprojection_rms_px"])
     assert (result["distortion_model"], result["n_points"], result["warnings"]) == \
         (row["distortion_model"], row["n_points"], row["warnings"])
+    assert [f["message"] for f in result["findings"]] == result["warnings"]
+    assert [f["check"] for f in result["findings"]] == row["checks"]
+
+
+def test_every_check_the_library_can_raise_has_a_short_reason():
+    """A new check id without a reason would count its eyes as "other": the table must name every id."""
+    import ast
+
+    root = Path(batch.__file__).parents[1] / "curvature"
+    ids = set()
+    for path in root.rglob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Call) and getattr(node.func, "id", None) == "Finding" and node.args \
+                    and isinstance(node.args[0], ast.Constant):
+                ids.add(node.args[0].value)
+    assert len(ids) >= 15, ids  # the scan found the checks
+    assert ids <= set(batch.CHECK_REASONS), ids - set(batch.CHECK_REASONS)
+
+
+def test_reasons_come_from_check_ids_not_from_warning_texts():
+    row = batch.empty_row("s", "0", "persp-caba-ldu")
+    row.update(status="ok", reliable=False, warnings=["reworded text", "another", "a note"],
+               checks=["surface side", "eye size", "assumption"])
+    assert batch.reasons(row) == ["sphere centre on the wrong side", "a radius no eye has"]
+    row.update(checks=["a check from a newer version"])
+    assert batch.reasons(row) == ["other"]
+    row.update(reliable=True)
+    assert batch.reasons(row) == []
+    failed = batch.error_row("s", "0", "persp-caba-ldu", "x.csv: image 2 shares only 3 points with the others")
+    assert batch.reasons(failed) == ["too few points shared with the other images"]
+
+
+def test_a_journal_from_before_the_checks_column_is_read_and_its_rows_recomputed(cohort, first_run, tmp_path):
+    out, _ = first_run
+    old = tmp_path / "old"
+    old.mkdir()
+    lines = (out / batch.JOURNAL).read_text().splitlines()
+    rows = [json.loads(line) for line in lines]
+    for row in rows:
+        del row["checks"]
+    (old / batch.JOURNAL).write_text("".join(json.dumps(r) + "\n" for r in rows))
+    done = batch.read_journal(old)
+    assert len(done) == len(rows) and all(r["checks"] is None for r in done.values())
+    sets = batch.discover_sets(cohort)
+    assert len(batch.plan(sets, done, batch.DEFAULT_METHOD, retry_failed=False)) == len(sets)
 
 
 @pytest.mark.parametrize("method", [None, "persp-caba", "caba-ldu"])

@@ -211,6 +211,8 @@ def test_collapsed_upgrade_is_flagged_not_silent(tmp_path, capsys):
     result = json.loads((out / "result.json").read_text())
     assert code == 3 and result["reliable"] is False
     assert "not affine" in err and any("not affine" in w for w in result["warnings"])
+    assert {"check": "affine validity", "critical": True} in [{k: f[k] for k in ("check", "critical")}
+                                                              for f in result["findings"]]
 
 
 def _persp_set(tmp_path):

@@ -223,3 +223,4 @@ def test_poses_that_do_not_fit_are_flagged(case, slow_mm, tmp_path):
     assert _fuse(seq, folder, out, "--poses", str(tmp_path / "poses.json")) == 3
     report = json.loads((out / "poses.json").read_text())
     assert report["reliable"] is False and report["warnings"]
+    assert [f["message"] for f in report["findings"]] == report["warnings"]

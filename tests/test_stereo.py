@@ -266,6 +266,8 @@ def test_cli_stereo_textureless_pair_is_written_but_flagged(tmp_path, capsys):
     captured = capsys.readouterr()
     report = json.loads(captured.out)
     assert report["reliable"] is False and any("no valid matches" in w for w in report["warnings"])
+    assert [f["message"] for f in report["findings"]] == report["warnings"]
+    assert any(f["critical"] and f["check"] for f in report["findings"])
     assert "no valid matches" in captured.err and np.isinf(read_pfm(out)).all()
 
 

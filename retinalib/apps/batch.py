@@ -74,6 +74,7 @@ COLUMNS = (
     ("distortion_model", "int64", "LDU model chosen (null: none)"),
     ("reliable", "bool", "the result's reliable flag (null for an error)"),
     ("warnings", "list<string>", "the result's warnings (CSV: a JSON array)"),
+    ("checks", "list<string>", "the ids of the checks behind the warnings, in their order (CSV: a JSON array)"),
     ("runtime_s", "float64", "wall time of the set on its worker, s"),
     ("retinalib_version", "string", "version that computed the row"),
 )
@@ -161,7 +162,8 @@ def _request(inputs: SetInputs, method: str | None):
 def empty_row(set_id: str, sha256: str, method: str) -> dict:
     """A row with every column null but the set's identity."""
     row = dict.fromkeys(COLUMN_NAMES)
-    row.update(set_id=set_id, inputs_sha256=sha256, method=method, retinalib_version=__version__, warnings=[])
+    row.update(set_id=set_id, inputs_sha256=sha256, method=method, retinalib_version=__version__, warnings=[],
+               checks=[])
     return row
 
 
@@ -189,7 +191,8 @@ def result_row(set_id: str, sha256: str, method: str, result, runtime_s: float) 
                radius=_number(d["radius"]), radius_sigma=_number(d.get("radius_sigma")), length_unit=d["length_unit"],
                reprojection_rms_px=_number(d["reprojection_rms_px"]), n_points=int(d["n_points"]),
                n_views=int(d["n_views"]), distortion_model=d["distortion_model"], reliable=bool(d["reliable"]),
-               warnings=[str(w) for w in d["warnings"]], runtime_s=float(runtime_s))
+               warnings=[str(w) for w in d["warnings"]], checks=[str(f["check"]) for f in d["findings"]],
+               runtime_s=float(runtime_s))
     return row
 
 
@@ -237,27 +240,37 @@ def sort_rows(rows) -> list[dict]:
 
 
 #: Why a set failed or was flagged: (words of its error or warning, short reason); the first match wins.
-REASONS = (("shares only", "too few points shared with the other images"),
-           ("did not converge", "no convergence"), ("near 180", "curvature near 0 or 180 deg"),
-           ("near 0", "curvature near 0 or 180 deg"), ("two starts", "competing minima"),
-           ("residuals", "structure left in the residuals"), ("interval", "interval too wide"),
-           ("centre lies beyond", "sphere centre on the wrong side"), ("no human eye", "a radius no eye has"),
-           ("one camera pose", "the same view twice"), ("sigma exceeds", "radius undetermined"),
-           ("prior, not the images", "prior outweighs the data"),
-           ("surround the principal point", "image size or principal point wrong"),
-           ("not a stereo pair", "images in other roles than named"),
-           ("the image names pair", "images in other roles than named"),
-           ("moves image points by up to", "a lens no camera has"),
-           ("prefer a focal length", "the focal length contradicts its prior"),
-           ("focal length profile has no minimum", "the focal length undetermined"),
-           ("no focal length given", "focal length estimated"))
+#: The short reason of each check id of a result's findings (retinalib.findings.Finding.check);
+#: None: a note that is never a reason (an assumption the result states).
+CHECK_REASONS = {
+    "convergence": "no convergence", "curvature range": "curvature near 0 or 180 deg",
+    "competing minima": "competing minima", "residual structure": "structure left in the residuals",
+    "interval width": "interval too wide", "surface side": "sphere centre on the wrong side",
+    "eye size": "a radius no eye has", "same view twice": "the same view twice",
+    "radius sigma": "radius undetermined", "prior weight": "prior outweighs the data",
+    "principal point": "image size or principal point wrong", "roles": "images in other roles than named",
+    "lens": "a lens no camera has", "focal prior": "the focal length contradicts its prior",
+    "focal profile": "the focal length undetermined", "focal estimated": "focal length estimated",
+    "affine validity": "views not affine", "upgrade conditioning": "depth scale undetermined",
+    "assumption": None,
+}
+
+#: The short reason of a failed set's error, by words of its message (errors carry no check id).
+ERROR_REASONS = (("shares only", "too few points shared with the other images"),
+                 ("did not converge", "no convergence"))
 
 
 def reasons(row: dict) -> list[str]:
-    """Short reasons of a failed or unreliable row (:data:`REASONS`; ``other`` when none matches), else []."""
-    texts = [row["error"]] if row["status"] != "ok" else (row["warnings"] if row["reliable"] is False else [])
-    found = [next((why for words, why in REASONS if words in text), "other") for text in texts if text]
-    return list(dict.fromkeys(found))
+    """Short reasons of a failed or unreliable row, else []: its findings' checks (:data:`CHECK_REASONS`) or
+    its error's words (:data:`ERROR_REASONS`); ``other`` for a check or an error neither table knows."""
+    if row["status"] != "ok":
+        text = row["error"] or ""
+        found = [next((why for words, why in ERROR_REASONS if words in text), "other")]
+    elif row["reliable"] is False:
+        found = [CHECK_REASONS.get(check, "other") for check in row["checks"] or ()]
+    else:
+        found = []
+    return list(dict.fromkeys(why for why in found if why is not None))
 
 
 # ---------------------------------------------------------------- the journal and the table
@@ -284,6 +297,8 @@ def read_journal(out_dir) -> dict:
             continue
         try:
             row = json.loads(line)
+            if isinstance(row, dict) and set(COLUMN_NAMES) - set(row) == {"checks"}:
+                row["checks"] = None  # a row of a journal from before the column: computed again (see plan)
             if not isinstance(row, dict) or set(row) != set(COLUMN_NAMES):
                 raise ValueError("not a results row")
             _check_row_values(row)
@@ -370,7 +385,8 @@ def table_files(rows) -> dict:
     table = pa.Table.from_pylist(list(rows), schema=schema)
     buf = io.BytesIO()
     pq.write_table(table, buf)
-    csv_rows = [tuple(json.dumps(r[c]) if c == "warnings" else ("" if r[c] is None else r[c]) for c in COLUMN_NAMES)
+    lists = {name for name, kind, _ in COLUMNS if kind == "list<string>"}
+    csv_rows = [tuple(json.dumps(r[c]) if c in lists else ("" if r[c] is None else r[c]) for c in COLUMN_NAMES)
                 for r in rows]
     return {TABLE_PARQUET: buf.getvalue(), TABLE_CSV: format_rows(list(COLUMN_NAMES), csv_rows).encode()}
 
@@ -520,8 +536,8 @@ class Progress:
 
 
 def plan(sets: list[SetInputs], done: dict, method: str, retry_failed: bool) -> list[tuple[SetInputs, str]]:
-    """Return the (set, inputs' hash) pairs that need work: no row yet, changed inputs or version, or a
-    failed row with ``retry_failed``."""
+    """Return the (set, inputs' hash) pairs that need work: no row yet, changed inputs or version, a row
+    from before the ``checks`` column, or a failed row with ``retry_failed``."""
     todo = []
     for inputs in sets:
         try:
@@ -531,7 +547,7 @@ def plan(sets: list[SetInputs], done: dict, method: str, retry_failed: bool) -> 
                                        f"{inputs.folder}: cannot read the inputs ({exc})"), ""
         row = done.get((inputs.set_id, method))
         if row is None or row["inputs_sha256"] != sha256 or row["retinalib_version"] != __version__ \
-                or (row["status"] != "ok" and retry_failed):
+                or row["checks"] is None or (row["status"] != "ok" and retry_failed):
             todo.append((inputs, sha256))
     return todo
 

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from retinalib.errors import RetinalibError
+from retinalib.findings import present
 
 FRAME_PATTERN = re.compile(r"^(\d+)_(left|right)\.png$")
 FUSE_OUTPUTS = ("model.ply", "model_mesh.ply", "model.obj", "model.mtl", "model_texture.png", "poses.json",
@@ -263,7 +264,8 @@ def run_fuse(args, progress, say, json_text, read_image, write_outputs, check_ou
                "frames": pose_rows, "n_vertices": int(len(sigma)),
                "median_sigma": float(np.median(sigma)) if len(sigma) else None,
                "disparity_search_px": [d_min, d_min + d_num - 1],
-               "reliable": result.reliable, "warnings": result.warnings}
+               "reliable": result.reliable, "warnings": result.warnings,
+               "findings": [f.as_dict() for f in present(result.findings)]}
     header = ["frame", "pose", "tracked_from", "fused_into_model", "vertices", "fused", "occluded", "gated", "added",
               "depth_density", "innovation_scatter", "innovation_offset", "sigma_scale", "residual_grey", "noise_grey", "texture_grey", "flow_px",
               "correction_px", "sparse_inliers", "time_s"]

@@ -20,6 +20,7 @@ from retinalib.cli.common import (
     _write_set,
 )
 from retinalib.errors import RetinalibError
+from retinalib.findings import present
 from retinalib.io.files import (
     check_distinct_outputs,
     check_output_file,
@@ -93,7 +94,8 @@ def _run_stereo(args) -> int:
               "median_sigma_px": float(np.median(finite_sigma)) if finite_sigma.size else None,
               "mode": args.mode, "min_disparity": args.min_disparity, "max_disparity": args.max_disparity,
               "rectified": rig is not None, "options": options.as_dict(),
-              "reliable": pair.reliable, "warnings": pair.warnings}
+              "reliable": pair.reliable, "warnings": pair.warnings,
+              "findings": [f.as_dict() for f in present(pair.findings)]}
     sigma_text = "" if report["median_sigma_px"] is None else f", median sigma {report['median_sigma_px']:.2g} px"
     written = ", ".join(str(p) for p in files)
     _say(args, f"disparity for {valid.mean():.1%} of the {disp.shape[1]} x {disp.shape[0]} px left image{sigma_text} "

@@ -10,7 +10,7 @@ from retinalib.curvature.perspective_route import reconstruct_curvature_perspect
 from retinalib.curvature.result import PerspectiveCurvatureResult
 from retinalib.curvature.tracks import validate_tracks
 from retinalib.errors import InputError
-from retinalib.findings import Finding, summarise
+from retinalib.findings import Finding, present, summarise
 
 #: Offsets of log f at which the reconstruction is repeated when the focal length is not known
 #: (f from 0.74 to 1.35 times the prior's).
@@ -121,16 +121,16 @@ def reconstruct_curvature_focal_unknown(observations_px, prior: FocalPrior, imag
     lo, hi = steps.min(), steps.max()
     if a <= 0 and 0 < lowest < len(steps) - 1:  # no bowl: keep the prior
         step_hat, sigma_step = 0.0, prior.sigma_log
-        findings.append(Finding("focal", "the focal length profile has no minimum: the prior's focal length is "
-                                   "kept and the interval carries its full uncertainty", critical=True))
+        findings.append(Finding("focal profile", "the focal length profile has no minimum: the prior's focal length "
+                                "is kept and the interval carries its full uncertainty", critical=True))
     else:
         step_hat = -b / (2 * a) if a > 0 else steps[lowest]
         sigma_step = float(np.sqrt(1.0 / a)) if a > 0 else prior.sigma_log
         if not lo < step_hat < hi:
-            findings.append(Finding("focal", f"the images prefer a focal length {np.exp(step_hat):.2f} times "
-                                       f"the assumed {prior.focal_px:.0f} px ({prior.source}), outside the profile "
-                                       f"({np.exp(lo):.2f}-{np.exp(hi):.2f}): the field or the aperture is wrong; "
-                                       "give --focal-px, --field-deg or --calibration", critical=True))
+            findings.append(Finding("focal prior", f"the images prefer a focal length {np.exp(step_hat):.2f} times "
+                                    f"the assumed {prior.focal_px:.0f} px ({prior.source}), outside the profile "
+                                    f"({np.exp(lo):.2f}-{np.exp(hi):.2f}): the field or the aperture is wrong; "
+                                    "give --focal-px, --field-deg or --calibration", critical=True))
             step_hat = float(np.clip(step_hat, lo, hi))
         else:  # the parabola's minimum is biased where the profile is not one: Brent's search near it
             from scipy.optimize import minimize_scalar
@@ -173,13 +173,15 @@ def reconstruct_curvature_focal_unknown(observations_px, prior: FocalPrior, imag
     findings += [rl.check_interval(info["curvature"].largest_deg, sigma_l, result.adjustment.residual_sigma_px),
                  rl.check_radius_sigma(result.radius, result.radius_sigma)]
     findings += [Finding("assumption", a, critical=False) for a in assumptions]
-    findings.append(Finding("assumption", f"no focal length given: f = {focal_hat:.0f} +- "
-                               f"{focal_hat * sigma_step:.0f} px estimated from the images with a prior of "
-                               f"{prior.focal_px:.0f} px +- {100 * prior.sigma_log:.0f} % ({prior.source}); the "
-                               "interval includes it; give --focal-px or --calibration to replace it", critical=False))
+    findings.append(Finding("focal estimated", f"no focal length given: f = {focal_hat:.0f} +- "
+                            f"{focal_hat * sigma_step:.0f} px estimated from the images with a prior of "
+                            f"{prior.focal_px:.0f} px +- {100 * prior.sigma_log:.0f} % ({prior.source}); the "
+                            "interval includes it; give --focal-px or --calibration to replace it", critical=False))
     ok, extra = summarise(findings)
     result.reliable = result.reliable and ok
     result.warnings = list(result.warnings) + [w for w in extra if w not in result.warnings]
+    result.findings = result.findings + tuple(f for f in present(findings) if f.message not in
+                                              {g.message for g in result.findings})
     result.focal_estimate = {
         "focal_px": focal_hat, "sigma_px": focal_hat * sigma_step, "sigma_log": sigma_step,
         "prior_px": prior.focal_px, "prior_sigma_log": prior.sigma_log, "source": prior.source,

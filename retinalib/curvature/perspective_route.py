@@ -11,7 +11,7 @@ from retinalib.curvature.model_selection import select_by_bic
 from retinalib.curvature.result import MetricScale, PerspectiveCurvatureResult
 from retinalib.curvature.tracks import validate_tracks
 from retinalib.errors import InputError
-from retinalib.findings import Finding, summarise
+from retinalib.findings import Finding, present, summarise
 from retinalib.geometry.distortion import model_indices
 from retinalib.geometry.quadric import fit_sphere_reference, surface_error
 
@@ -430,6 +430,6 @@ def reconstruct_curvature_perspective(observations_px, intrinsics, method: str =
     return PerspectiveCurvatureResult(adj, info, e2, tuple(intrinsics.image_size), float(rho),
                                       time.perf_counter() - t0, unit, scale, metric is not None, start_info,
                                       distortion_source, focal_source, radius_sigma, selection, reliable, warnings_,
-                                      roles=roles)
+                                      roles=roles, findings=present(findings))
 
 

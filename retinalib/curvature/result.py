@@ -25,8 +25,9 @@ class ResultContract:
     image_size, n_views, n_points, n_observations, length_unit, radius, radius_sigma,
     center, curvature_deg {vertical, horizontal, largest_chord}, curvature_sigma_deg,
     curvature_interval95_deg, surface_error, reprojection_rms_px, residual_sigma_px,
-    converged, iterations, status, reliable, warnings, details`` (method-specific
-    diagnostics). Run times are not part of it (``runtime_s`` is an attribute), so the
+    converged, iterations, status, reliable, warnings, findings, details``: ``findings`` lists
+    the checks behind the warnings as ``{check, critical, message}`` (``check`` a stable id);
+    ``details`` holds method-specific diagnostics. Run times are not part of it (``runtime_s`` is an attribute), so the
     same input gives the same file.
     """
 
@@ -76,6 +77,7 @@ class CurvatureResult(ResultContract):
     reliable: bool = True
     warnings: list = field(default_factory=list)
     residual_sigma_px: float = float("nan")
+    findings: tuple = ()  # the checks behind ``reliable`` and ``warnings`` (retinalib.findings.Finding)
 
     @property
     def distortion_k(self) -> np.ndarray:
@@ -115,6 +117,7 @@ class CurvatureResult(ResultContract):
             "status": "factorization only" if b is None else b.status,
             "reliable": self.reliable,
             "warnings": list(self.warnings),
+            "findings": [f.as_dict() for f in self.findings],
             "details": {
                 "w_singular_value_ratio_4_to_3": float(sv[3] / sv[2]) if len(sv) > 3 else 0.0,
                 "upgrade": self.upgrade.as_dict(),
@@ -198,7 +201,8 @@ class PerspectiveCurvatureResult(ResultContract):
     reliable: bool = True
     warnings: list = field(default_factory=list)
     focal_estimate: dict | None = None  # the focal length taken from the images (see FocalPrior)
-    roles: dict | None = None  # stereo pairs and fields identified from the geometry (sfm.roles)
+    roles: dict | None = None  # stereo pairs and fields identified from the geometry (curvature.roles)
+    findings: tuple = ()  # the checks behind ``reliable`` and ``warnings`` (retinalib.findings.Finding)
 
     @property
     def points(self) -> np.ndarray:
@@ -248,6 +252,7 @@ class PerspectiveCurvatureResult(ResultContract):
             "status": adj.status,
             "reliable": self.reliable,
             "warnings": list(self.warnings),
+            "findings": [f.as_dict() for f in self.findings],
             "details": {
                 "focal_px": adj.problem.intrinsics.focal_px,
                 "principal_px": list(adj.problem.intrinsics.principal_px),
