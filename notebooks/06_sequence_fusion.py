@@ -341,8 +341,8 @@ for r in surface_rows:
 # cross-correlation of the two over the pixels both show measures it.
 
 # %%
-from retinalib.dense.sequence.mesh import render_mesh
 from retinalib.dense.sequence.pipeline import reference_mesh
+from retinalib.viz.meshes import render_mesh
 
 mesh = reference_mesh(full, lefts[0].shape)
 novel = render_mesh(mesh, lefts[0], *true_poses[-1], config.focal_px, config.image_size_px).mean(axis=2)

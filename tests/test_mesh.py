@@ -1,13 +1,15 @@
-"""Textured wire-frames (retinalib.dense.sequence.mesh): adaptive per segment, no bridges, a faithful novel view."""
+"""Textured wire-frames (retinalib.dense.sequence.mesh, rendered by retinalib.viz.meshes): adaptive per segment, no
+bridges, a faithful novel view."""
 
 import numpy as np
 import pytest
 
-from retinalib.dense.sequence.mesh import mesh_ply, obj_files, render_mesh, segment_mesh
+from retinalib.dense.sequence.mesh import TriangleMesh, mesh_ply, obj_files, segment_mesh
 from retinalib.dense.sequence.surfaces import back_project, segment_by_normals
 from retinalib.errors import InputError
 from retinalib.io.mesh import read_ply
 from retinalib.synthetic.house import HouseConfig, make_house_sequence
+from retinalib.viz.meshes import render_mesh, to_polydata
 
 CONFIG = HouseConfig(image_size_px=(320, 240), focal_px=400.0, n_frames=3)
 
@@ -32,7 +34,7 @@ def test_planar_segments_get_few_triangles_and_keep_their_shape(house):
     full = segment_mesh(pts, labels, CONFIG.focal_px, CONFIG.principal_px, CONFIG.image_size_px,
                         planar_reduction=0.0, curved_reduction=0.0)
     assert mesh.n_cells < 0.1 * full.n_cells  # measured: 79,914 -> 3,992 triangles on the planar house
-    deviation = np.abs(full.compute_implicit_distance(mesh)["implicit_distance"])
+    deviation = np.abs(to_polydata(full).compute_implicit_distance(to_polydata(mesh))["implicit_distance"])
     assert deviation.max() < 0.01  # mm (measured 1e-4)
 
 
@@ -40,12 +42,10 @@ def test_no_triangle_bridges_a_depth_jump(house):
     _, pts, labels, mesh = house
     full = segment_mesh(pts, labels, CONFIG.focal_px, CONFIG.principal_px, CONFIG.image_size_px,
                         planar_reduction=0.0, curved_reduction=0.0)
-    faces = np.asarray(full.faces).reshape(-1, 4)[:, 1:]
-    z = np.asarray(full.points)[:, 2][faces]
+    z = full.points[:, 2][full.faces]
     assert np.all(z.max(axis=1) <= 1.02 * z.min(axis=1))  # grid cells: no jump across a triangle
     for m in (full, mesh):  # decimated too: one segment per triangle
-        f = np.asarray(m.faces).reshape(-1, 4)[:, 1:]
-        seg = np.asarray(m.point_data["segment"])[f]
+        seg = m.segment[m.faces]
         assert np.all(seg == seg[:, :1])
 
 
@@ -69,7 +69,7 @@ def test_obj_and_ply_exports(house):
     assert sum(line.startswith("vt ") for line in obj) == mesh.n_points
     assert sum(line.startswith("f ") for line in obj) == mesh.n_cells
     assert "map_Kd house_texture.png" in files["house.mtl"] and files["house_texture.png"][:4] == b"\x89PNG"
-    uv = np.asarray(mesh.active_texture_coordinates)
+    uv = mesh.texture_uv
     assert uv.min() >= -1e-6 and uv.max() <= 1 + 1e-6  # float32 vertices
     assert mesh_ply(mesh)[:3] == b"ply"
 
@@ -91,4 +91,16 @@ def test_ply_reads_back(house, tmp_path):
     assert back.n_points == mesh.n_points and back.n_cells == mesh.n_cells
     assert np.allclose(back.points, mesh.points, atol=1e-3)
     ours = read_ply(path)
-    assert ours.comment("frame") == "test frame" and np.array_equal(ours.faces, np.asarray(mesh.faces).reshape(-1, 4)[:, 1:])
+    assert ours.comment("frame") == "test frame" and np.array_equal(ours.faces, mesh.faces)
+
+
+def test_wire_frame_is_plain_arrays_and_its_polydata_matches(house):
+    """The dense core returns arrays (no pyvista object); the viz conversion keeps points, triangles, texture, segment."""
+    _, _, _, mesh = house
+    assert isinstance(mesh, TriangleMesh) and mesh.faces.shape == (mesh.n_cells, 3)
+    assert mesh.texture_uv.shape == (mesh.n_points, 2) and mesh.segment.shape == (mesh.n_points,)
+    poly = to_polydata(mesh)
+    assert np.array_equal(poly.points, mesh.points) and poly.points.dtype == mesh.points.dtype
+    assert np.array_equal(np.asarray(poly.faces).reshape(-1, 4)[:, 1:], mesh.faces)
+    assert np.array_equal(poly.active_texture_coordinates, mesh.texture_uv)
+    assert np.array_equal(poly.point_data["segment"], mesh.segment)

@@ -7,11 +7,16 @@ Each segment is then decimated (VTK's quadric decimation, its border kept): stro
 the segment is planar within ``planar_tolerance`` of its depth, less where it is curved, so planar faces
 get few triangles. Texture coordinates are the vertices' projections into the view's image,
 so the texture map is that image itself.
+
+A wire-frame is a :class:`TriangleMesh` of plain arrays. The decimation and the merging of the
+segments run in VTK (``vtkQuadricDecimation``, ``vtkAppendFilter``), which comes with pyvista
+(the notebooks extra); views and renderings of a mesh are in :mod:`retinalib.viz.meshes`.
 """
 
 from __future__ import annotations
 
 import io
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -59,6 +64,90 @@ def texture_coordinates(points, focal_px: float, principal_px, image_size, camer
     return np.stack([(x + 0.5) / w, 1.0 - (y + 0.5) / h], axis=1)
 
 
+@dataclass(frozen=True)
+class TriangleMesh:
+    """A triangle mesh as arrays: ``points`` (n, 3), ``faces`` (m, 3) vertex indices, ``texture_uv`` (n, 2) or
+    None (OpenGL's (u, v) into the texture image), ``segment`` (n,) each vertex's surface segment."""
+
+    points: np.ndarray
+    faces: np.ndarray
+    texture_uv: np.ndarray | None = None
+    segment: np.ndarray | None = None
+
+    @property
+    def n_points(self) -> int:
+        return len(self.points)
+
+    @property
+    def n_cells(self) -> int:
+        """The number of triangles."""
+        return len(self.faces)
+
+
+def _vtk_triangles(points: np.ndarray, faces: np.ndarray, segment: int | None = None):
+    """A ``vtkPolyData`` of ``points`` (n, 3) and triangles ``faces`` (m, 3), with point data ``segment`` if given."""
+    from vtkmodules.util.numpy_support import numpy_to_vtk, numpy_to_vtkIdTypeArray
+    from vtkmodules.vtkCommonCore import vtkPoints
+    from vtkmodules.vtkCommonDataModel import vtkCellArray, vtkPolyData
+
+    vtk_points = vtkPoints()
+    vtk_points.SetData(numpy_to_vtk(np.ascontiguousarray(points), deep=True))
+    cells = vtkCellArray()
+    cells.SetData(numpy_to_vtkIdTypeArray(np.arange(0, 3 * len(faces) + 1, 3, dtype=np.int64), deep=True),
+                  numpy_to_vtkIdTypeArray(np.ascontiguousarray(faces, np.int64).ravel(), deep=True))
+    poly = vtkPolyData()
+    poly.SetPoints(vtk_points)
+    poly.SetPolys(cells)
+    if segment is not None:
+        labels = numpy_to_vtk(np.full(len(points), segment, np.int64), deep=True)
+        labels.SetName("segment")
+        poly.GetPointData().AddArray(labels)
+    return poly
+
+
+def _vtk_arrays(data):
+    """``(points, faces)`` of a VTK data set of triangles, copied out (points in VTK's own precision)."""
+    from vtkmodules.util.numpy_support import vtk_to_numpy
+
+    points = np.array(vtk_to_numpy(data.GetPoints().GetData()))
+    cells = data.GetPolys() if hasattr(data, "GetPolys") else data.GetCells()
+    return points, np.array(vtk_to_numpy(cells.GetConnectivityArray()), np.int64).reshape(-1, 3)
+
+
+def _decimate(points: np.ndarray, faces: np.ndarray, reduction: float):
+    """VTK's quadric decimation by ``reduction`` with the border kept (weight 100): ``(points, faces)``."""
+    from vtkmodules.vtkFiltersCore import vtkQuadricDecimation
+
+    alg = vtkQuadricDecimation()
+    alg.SetVolumePreservation(False)
+    alg.SetAttributeErrorMetric(False)
+    for attribute in ("Scalars", "Vectors", "Normals", "TCoords", "Tensors"):
+        getattr(alg, f"Set{attribute}Attribute")(False)
+        getattr(alg, f"Set{attribute}Weight")(0.1)
+    alg.SetTargetReduction(reduction)
+    alg.SetWeighBoundaryConstraintsByLength(True)
+    alg.SetBoundaryWeightFactor(100.0)
+    alg.SetInputData(_vtk_triangles(points, faces))
+    alg.Update()
+    return _vtk_arrays(alg.GetOutput())
+
+
+def _merge(parts):
+    """One mesh of the segments ``[(points, faces, segment)]``: VTK's append filter, coincident points merged."""
+    from vtkmodules.util.numpy_support import vtk_to_numpy
+    from vtkmodules.vtkFiltersCore import vtkAppendFilter
+
+    alg = vtkAppendFilter()
+    alg.SetMergePoints(True)
+    alg.SetTolerance(0.0)
+    for points, faces, seg in parts:
+        alg.AddInputData(_vtk_triangles(points, faces, seg))
+    alg.Update()
+    merged = alg.GetOutput()
+    points, faces = _vtk_arrays(merged)
+    return points, faces, np.array(vtk_to_numpy(merged.GetPointData().GetArray("segment")))
+
+
 #: A segment counts as planar when a plane fits its vertices within this fraction of their median depth
 #: (0.5 mm at the house's 1.3 m): a relative tolerance, so a scene in metres is meshed as in millimetres.
 PLANAR_TOLERANCE = 4e-4
@@ -67,16 +156,14 @@ PLANAR_TOLERANCE = 4e-4
 def segment_mesh(points_grid, labels, focal_px: float, principal_px, image_size, max_jump: float = 0.02,
                  planar_tolerance: float = PLANAR_TOLERANCE, planar_reduction: float = 0.95,
                  curved_reduction: float = 0.5):
-    """Return a pyvista mesh of the grid ``points_grid`` (h, w, 3; NaN where none) split by ``labels`` (h, w).
+    """Return the :class:`TriangleMesh` of the grid ``points_grid`` (h, w, 3; NaN where none) split by ``labels`` (h, w).
 
     ``points_grid`` are camera-frame points of a view (focal length, principal point and
     ``image_size`` of that view, for the texture coordinates); grid neighbours need not be
     pixel neighbours (a model sampled every few pixels). Each segment is decimated by
     ``planar_reduction`` when a plane fits all its vertices within ``planar_tolerance`` of their
-    median depth, by ``curved_reduction`` otherwise (0: no decimation). Point data: ``segment``.
+    median depth, by ``curved_reduction`` otherwise (0: no decimation); ``segment`` holds each vertex's label.
     """
-    import pyvista as pv
-
     pts = check.as_real_array(points_grid, "points_grid", shape=(None, None, 3))
     lab = np.asarray(labels)
     if lab.shape != pts.shape[:2]:
@@ -88,24 +175,24 @@ def segment_mesh(points_grid, labels, focal_px: float, principal_px, image_size,
     for seg in np.unique(lab.reshape(-1)[tri[:, 0]]) if len(tri) else []:
         faces = tri[lab.reshape(-1)[tri[:, 0]] == seg]
         used, inverse = np.unique(faces, return_inverse=True)
-        v = flat[used]
-        part = pv.PolyData(v, np.concatenate([np.full((len(faces), 1), 3), inverse.reshape(-1, 3)], axis=1).ravel())
+        v, part_faces = flat[used], inverse.reshape(-1, 3).astype(np.int64)
         centred = v - v.mean(axis=0)
         normal = np.linalg.svd(centred, full_matrices=False)[2][2]
         planar = np.max(np.abs(centred @ normal)) <= planar_tolerance * float(np.median(v[:, 2]))
         reduction = planar_reduction if planar else curved_reduction
-        if reduction > 0 and part.n_cells > 20:
-            part = part.decimate(reduction, boundary_constraints=True, boundary_weight=100.0)
-        part.point_data["segment"] = np.full(part.n_points, int(seg))
-        parts.append(part)
+        if reduction > 0 and len(part_faces) > 20:
+            v, part_faces = _decimate(v, part_faces, reduction)
+        parts.append((v, part_faces, int(seg)))
     if not parts:
         raise InputError("no grid cell has four corners with a depth in one segment: nothing to triangulate")
-    mesh = pv.merge(parts) if len(parts) > 1 else parts[0]
-    mesh.active_texture_coordinates = texture_coordinates(mesh.points, focal_px, principal_px, image_size)
-    return mesh
+    if len(parts) > 1:
+        points, faces, segment = _merge(parts)
+    else:
+        points, faces, segment = parts[0][0], parts[0][1], np.full(len(parts[0][0]), parts[0][2], np.int64)
+    return TriangleMesh(points, faces, texture_coordinates(points, focal_px, principal_px, image_size), segment)
 
 
-def mesh_ply(mesh, comments=()) -> bytes:
+def mesh_ply(mesh: TriangleMesh, comments=()) -> bytes:
     """Return the mesh as binary PLY (:func:`retinalib.io.mesh.points_ply`): vertices with texture coordinates (s, t), triangles.
 
     Written by the project's PLY writer rather than VTK's, which crashed on these meshes.
@@ -113,14 +200,12 @@ def mesh_ply(mesh, comments=()) -> bytes:
     from retinalib.io.mesh import points_ply
 
     pts = np.asarray(mesh.points, float)
-    uv = np.asarray(mesh.active_texture_coordinates if mesh.active_texture_coordinates is not None
-                    else np.zeros((len(pts), 2)), float)
-    faces = np.asarray(mesh.faces).reshape(-1, 4)[:, 1:]
-    return points_ply(pts, faces, properties={"s": uv[:, 0], "t": uv[:, 1]},
+    uv = np.asarray(mesh.texture_uv if mesh.texture_uv is not None else np.zeros((len(pts), 2)), float)
+    return points_ply(pts, mesh.faces, properties={"s": uv[:, 0], "t": uv[:, 1]},
                       comments=["retinalib textured wire-frame", *comments])
 
 
-def obj_files(mesh, image, name: str = "model", comments=()) -> dict:
+def obj_files(mesh: TriangleMesh, image, name: str = "model", comments=()) -> dict:
     """Return ``{file name: text or bytes}`` of a textured OBJ: ``name.obj``, ``name.mtl``, ``name_texture.png``.
 
     The texture is ``image`` (grey or RGB, uint8), the view the texture coordinates project into;
@@ -128,8 +213,8 @@ def obj_files(mesh, image, name: str = "model", comments=()) -> dict:
     """
     import cv2
 
-    faces = np.asarray(mesh.faces).reshape(-1, 4)[:, 1:] + 1
-    uv = np.asarray(mesh.active_texture_coordinates)
+    faces = np.asarray(mesh.faces) + 1
+    uv = np.asarray(mesh.texture_uv)
     out = io.StringIO()
     out.write("# retinalib textured wire-frame\n" + "".join(f"# {c}\n" for c in comments)
               + f"mtllib {name}.mtl\nusemtl texture\n")
@@ -140,35 +225,3 @@ def obj_files(mesh, image, name: str = "model", comments=()) -> dict:
     png = cv2.imencode(".png", img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_RGB2BGR))[1].tobytes()
     mtl = f"newmtl texture\nKa 1 1 1\nKd 1 1 1\nmap_Kd {name}_texture.png\n"
     return {f"{name}.obj": out.getvalue(), f"{name}.mtl": mtl, f"{name}_texture.png": png}
-
-
-def render_mesh(mesh, texture_image, rotation, translation, focal_px: float, image_size, background="black"):
-    """Render the textured mesh off-screen as a pinhole camera with pose ``X_cam = R X + t`` would see it.
-
-    The principal point is taken at the image centre (the rectified views of this project);
-    returns the RGB screenshot (H, W, 3). Used for novel views and to check a model against
-    an image it was not built from.
-    """
-    import pyvista as pv
-
-    w, h = image_size
-    rot, t = np.asarray(rotation, float), np.asarray(translation, float)
-    centre = -rot.T @ t  # the camera centre in the mesh's frame
-    forward, down = rot[2], rot[1]  # camera z and y axes in the mesh's frame
-    tex = np.asarray(texture_image)
-    tex = np.repeat(tex[..., None], 3, axis=2) if tex.ndim == 2 else tex
-    plotter = pv.Plotter(off_screen=True, window_size=(int(w), int(h)))
-    try:
-        plotter.set_background(background)
-        plotter.add_mesh(mesh, texture=pv.numpy_to_texture(np.ascontiguousarray(tex)), lighting=False)
-        depth = np.asarray(mesh.points, float) @ rot[2] + t[2]  # the mesh's depths in this camera: its scale
-        front = depth[depth > 0]
-        near, far = (float(front.min()), float(front.max())) if front.size else (1.0, 2.0)
-        plotter.camera.position = tuple(centre)
-        plotter.camera.focal_point = tuple(centre + float(np.median(front) if front.size else 1.0) * forward)
-        plotter.camera.up = tuple(-down)
-        plotter.camera.view_angle = float(np.degrees(2.0 * np.arctan(h / 2.0 / focal_px)))
-        plotter.camera.clipping_range = (0.5 * near, 2.0 * far)  # relative: a scene in metres renders as in mm
-        return plotter.screenshot(return_img=True)
-    finally:
-        plotter.close()

@@ -35,7 +35,7 @@ lowered, the innovations do not see the part common to all frames).
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -459,7 +459,8 @@ def fuse_sequence(lefts, rights, rig: RectifiedRig, settings: StereoOptions, pos
 
 
 def reference_mesh(result: SequenceResult, image_shape):
-    """Return the wire-frame of the fused vertices frame 0 created (frame 0's pixel grid), in frame 0's left camera.
+    """Return the wire-frame (a :class:`~retinalib.dense.sequence.mesh.TriangleMesh`) of the fused vertices frame 0
+    created (frame 0's pixel grid), in frame 0's left camera.
 
     The fused vertices keep their grid neighbours; the grid's depth is segmented by the
     histogram of normals (:func:`retinalib.dense.sequence.surfaces.segment_by_normals`) and
@@ -481,9 +482,9 @@ def reference_mesh(result: SequenceResult, image_shape):
     principal_grid = (rig.principal_px[0] / step, rig.principal_px[1] / step)
     labels = segment_by_normals(grid[..., 2], rig.focal_px / step, principal_grid)
     mesh = segment_mesh(grid, labels, rig.focal_px, rig.principal_px, (w, h))
-    mesh.points = rig.to_left_camera(np.asarray(mesh.points))
+    mesh = replace(mesh, points=rig.to_left_camera(np.asarray(mesh.points)))
     if rig.calibration is not None:
         cal = rig.calibration
-        mesh.active_texture_coordinates = texture_coordinates(mesh.points, 0.0, (0.0, 0.0), cal.image_size,
-                                                              cal.k_left, cal.dist_left)
+        mesh = replace(mesh, texture_uv=texture_coordinates(mesh.points, 0.0, (0.0, 0.0), cal.image_size,
+                                                            cal.k_left, cal.dist_left))
     return mesh
