@@ -18,43 +18,20 @@ The public API is exported here::
     from retinalib import Intrinsics, MetricScale, reconstruct_curvature_perspective, read_correspondences
 """
 
-import os as _os  # noqa: E402
+import lazy_loader as _lazy
 
-from retinalib._version import __version__  # noqa: E402,F401
+from retinalib._version import __version__  # noqa: F401
 
-
-def _numba_cache_dir() -> None:
-    """Send numba's compiled-kernel cache to the user's cache folder, not into the installed package.
-
-    Respects an explicit ``NUMBA_CACHE_DIR``; uses ``$XDG_CACHE_HOME/retinalib/numba`` (default
-    ``~/.cache/retinalib/numba``) when it can be created, else leaves numba's own choice.
-    """
-    if _os.environ.get("NUMBA_CACHE_DIR"):
-        return
-    base = _os.environ.get("XDG_CACHE_HOME") or _os.path.join(_os.path.expanduser("~"), ".cache")
-    if not _os.path.isabs(base):  # a relative XDG_CACHE_HOME, or no HOME to expand "~": leave numba's choice
-        return
-    folder = _os.path.join(base, "retinalib", "numba")
-    try:
-        _os.makedirs(folder, exist_ok=True)
-    except OSError:
-        return
-    if _os.access(folder, _os.W_OK | _os.X_OK):
-        _os.environ["NUMBA_CACHE_DIR"] = folder
-
-
-_numba_cache_dir()  # before any module imports numba
-
-from retinalib.curvature.affine_route import reconstruct_curvature  # noqa: E402
-from retinalib.curvature.focal import FocalPrior, reconstruct_curvature_focal_unknown  # noqa: E402
-from retinalib.curvature.perspective.adjustment import Intrinsics  # noqa: E402
-from retinalib.curvature.perspective_route import reconstruct_curvature_perspective  # noqa: E402
-from retinalib.curvature.request import CurvatureOptions, curvature_from_csv, curvature_from_images  # noqa: E402
-from retinalib.curvature.result import CurvatureResult, MetricScale, PerspectiveCurvatureResult  # noqa: E402
-from retinalib.errors import InputError, RetinalibError, UpgradeError  # noqa: E402
-from retinalib.io.correspondences import CorrespondenceTable, read_correspondences  # noqa: E402
-
-__all__ = ["CorrespondenceTable", "CurvatureOptions", "CurvatureResult", "FocalPrior", "InputError", "Intrinsics",
-           "MetricScale", "PerspectiveCurvatureResult", "RetinalibError", "UpgradeError", "__version__",
-           "curvature_from_csv", "curvature_from_images", "read_correspondences", "reconstruct_curvature",
-           "reconstruct_curvature_focal_unknown", "reconstruct_curvature_perspective"]
+# The public API, imported on first use: ``import retinalib`` (and the command's start) stays cheap
+# and sets nothing in the process; ``from retinalib import Intrinsics`` loads what it names.
+__getattr__, __dir__, __all__ = _lazy.attach(__name__, submod_attrs={
+    "curvature.affine_route": ["reconstruct_curvature"],
+    "curvature.focal": ["FocalPrior", "reconstruct_curvature_focal_unknown"],
+    "curvature.perspective.adjustment": ["Intrinsics"],
+    "curvature.perspective_route": ["reconstruct_curvature_perspective"],
+    "curvature.request": ["CurvatureOptions", "curvature_from_csv", "curvature_from_images"],
+    "curvature.result": ["CurvatureResult", "MetricScale", "PerspectiveCurvatureResult"],
+    "errors": ["InputError", "RetinalibError", "UpgradeError"],
+    "io.correspondences": ["CorrespondenceTable", "read_correspondences"],
+})
+__all__ = sorted([*__all__, "__version__"])

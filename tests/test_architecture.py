@@ -7,6 +7,7 @@ The import graph is read from the source with ``ast`` (every ``import``, functio
 from __future__ import annotations
 
 import ast
+import os
 from collections import defaultdict
 from pathlib import Path
 
@@ -171,3 +172,17 @@ def test_the_graph_sees_function_level_imports():
 @pytest.mark.parametrize("package", sorted(ALLOWED))
 def test_every_layer_is_a_package(package):
     assert package == "base" or (ROOT / package / "__init__.py").is_file()
+
+
+def test_importing_the_library_is_cheap_and_changes_nothing_in_the_process():
+    """The facade loads its names on first use; only the command's entry point chooses numba's cache."""
+    import subprocess
+    import sys
+
+    code = ("import os, sys; import retinalib, retinalib.cli.entry; "
+            "print(sorted(m for m in ('numba', 'cv2', 'scipy') if m in sys.modules), "
+            "'NUMBA_CACHE_DIR' in os.environ); "
+            "from retinalib import Intrinsics, __version__; print(Intrinsics.__module__, 'numba' in sys.modules)")
+    env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True).stdout
+    assert out.splitlines() == ["[] False", "retinalib.curvature.perspective.adjustment True"]

@@ -1,1 +1,1 @@
-"""The ``retinalib`` command: one module per command group (``main`` parses and dispatches)."""
+"""The ``retinalib`` command: one module per command group (``main`` parses and dispatches, ``entry`` starts it)."""

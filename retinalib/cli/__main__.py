@@ -1,5 +1,5 @@
 """``python -m retinalib.cli``: the ``retinalib`` command."""
 
-from retinalib.cli.main import run
+from retinalib.cli.entry import run
 
 run()

@@ -1,0 +1,36 @@
+"""The installed ``retinalib`` command's entry point: application settings first, then the command.
+
+:func:`run` picks numba's cache folder before anything imports numba: a setting of the
+application, so the library itself never changes a process's environment.
+"""
+
+import os
+
+
+def use_user_numba_cache() -> None:
+    """Send numba's compiled-kernel cache to the user's cache folder, not into the installed package.
+
+    Respects an explicit ``NUMBA_CACHE_DIR``; uses ``$XDG_CACHE_HOME/retinalib/numba`` (default
+    ``~/.cache/retinalib/numba``) when it can be created, else leaves numba's own choice (beside
+    the sources, or numba's user-wide folder when they are read-only).
+    """
+    if os.environ.get("NUMBA_CACHE_DIR"):
+        return
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    if not os.path.isabs(base):  # a relative XDG_CACHE_HOME, or no HOME to expand "~": leave numba's choice
+        return
+    folder = os.path.join(base, "retinalib", "numba")
+    try:
+        os.makedirs(folder, exist_ok=True)
+    except OSError:
+        return
+    if os.access(folder, os.W_OK | os.X_OK):
+        os.environ["NUMBA_CACHE_DIR"] = folder
+
+
+def run() -> None:
+    """The ``retinalib`` command (see :func:`retinalib.cli.main.run`)."""
+    use_user_numba_cache()
+    from retinalib.cli.main import run as run_command
+
+    run_command()
