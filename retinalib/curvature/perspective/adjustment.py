@@ -224,42 +224,21 @@ def _skew(p: np.ndarray) -> np.ndarray:
 
 
 class DenseCoupling:
-    """Global x point blocks W_j (n, P, 3) stored densely, prior rows as rank one ``jq jx^T``."""
+    """Global x point blocks W_j (n, P, 3) stored densely (the sphere prior's rank-one rows included)."""
 
-    def __init__(self, w, jq=None, jx=None):
-        self.w, self.jq, self.jx = w, jq, jx
+    def __init__(self, w):
+        self.w = np.ascontiguousarray(w)
 
     def dense(self) -> np.ndarray:
-        if self.jq is None:
-            return self.w
-        return np.concatenate([self.w, self.jq[:, :, None] * self.jx[:, None, :]], axis=1)
+        return self.w
 
     def times(self, dg) -> np.ndarray:
-        pw = self.w.shape[1]
-        out = np.tensordot(self.w, dg[:pw], axes=([1], [0]))
-        if self.jq is not None:
-            out += self.jx * (self.jq @ dg[pw:])[:, None]
-        return out
+        """Return W_j^T dg for every point, (n, 3)."""
+        return np.tensordot(self.w, dg, axes=([1], [0]))
 
     def schur(self, v_inv, gp):
-        if self.jq is None:
-            return kernels.schur(self.w, v_inv, np.ascontiguousarray(gp))
-        n, pw, _ = self.w.shape
-        nq = 0 if self.jq is None else self.jq.shape[1]
-        s = np.empty((pw + nq, pw + nq))
-        rhs = np.empty(pw + nq)
-        y = self.w[:, :, 0:1] * v_inv[:, None, 0, :]
-        y += self.w[:, :, 1:2] * v_inv[:, None, 1, :]
-        y += self.w[:, :, 2:3] * v_inv[:, None, 2, :]
-        s[:pw, :pw] = np.tensordot(y, self.w, axes=([0, 2], [0, 2]))
-        rhs[:pw] = np.tensordot(y, gp, axes=([0, 2], [0, 1]))
-        if nq:
-            vjx = np.einsum("nab,nb->na", v_inv, self.jx)
-            s[pw:, :pw] = self.jq.T @ np.einsum("npa,na->np", self.w, vjx)
-            s[:pw, pw:] = s[pw:, :pw].T
-            s[pw:, pw:] = (self.jq * np.einsum("na,na->n", self.jx, vjx)[:, None]).T @ self.jq
-            rhs[pw:] = self.jq.T @ np.einsum("na,na->n", vjx, gp)
-        return s, rhs
+        """Return sum_j W_j V_j^-1 W_j^T and sum_j W_j V_j^-1 gp_j (the compiled kernel)."""
+        return kernels.schur(self.w, v_inv, np.ascontiguousarray(gp))
 
 
 class PerspectiveProblem:
@@ -425,7 +404,6 @@ class PerspectiveProblem:
             u[nc:nc + nk, nc:nc + nk] = jk2.T @ jk2
             gc[nc:nc + nk] = jk2.T @ r.reshape(-1)
             w[:, nc:] = np.einsum("inrk,inrb->nkb", jk, j_x, optimize=True)
-        jq = jx = None
         if self.use_prior:
             diff = points - sphere[:3]
             d = np.linalg.norm(diff, axis=1)
@@ -438,7 +416,9 @@ class PerspectiveProblem:
             gc[qs] = jq.T @ e
             vblk = vblk + jx[:, :, None] * jx[:, None, :]
             gp = gp + jx * e[:, None]
-        return NormalEquations(u, gc, DenseCoupling(w, jq, jx), vblk, gp)
+        if self.use_prior:  # the prior's global x point blocks jq_j jx_j^T, stored as the kernels store them
+            w = np.concatenate([w, jq[:, :, None] * jx[:, None, :]], axis=1)
+        return NormalEquations(u, gc, DenseCoupling(w), vblk, gp)
 
 
 @dataclass
