@@ -16,6 +16,7 @@ import cv2
 import numpy as np
 
 from retinalib.errors import InputError
+from retinalib.geometry.camera import back_project
 from retinalib.geometry.distortion import distortion_jacobians, kc_from_opencv, undistort_normalised
 from retinalib.geometry.pose import Pose, left_camera, length_unit_name, rectified_left_camera
 from retinalib.geometry.rotation import is_rotation
@@ -24,8 +25,9 @@ from retinalib.geometry.rotation import is_rotation
 def triangulate_rectified(disparity, focal_px: float, baseline: float, principal_px):
     """Return points (H, W, 3) of the left camera from a disparity map (eq. 4-5); NaN where invalid.
 
-    For coplanar rectified cameras the two viewing rays meet at ``Z = f B / d``,
-    ``X = (x - cx) Z / f``, ``Y = (y - cy) Z / f`` (units of the baseline).
+    For coplanar rectified cameras the two viewing rays meet at ``Z = f B / d``, then
+    ``X = (x - cx) Z / f``, ``Y = (y - cy) Z / f`` (units of the baseline;
+    :func:`retinalib.geometry.camera.back_project`).
 
     >>> p = triangulate_rectified(np.array([[10.0]]), 500.0, 0.1, (0.0, 0.0))
     >>> [round(float(v), 6) for v in p[0, 0]]
@@ -40,7 +42,7 @@ def triangulate_rectified(disparity, focal_px: float, baseline: float, principal
     yy, xx = np.mgrid[0:h, 0:w].astype(float)
     valid = np.isfinite(d) & (d > 0)
     z = np.where(valid, focal_px * baseline / np.where(valid, d, 1.0), np.nan)
-    return np.stack([(xx - principal_px[0]) * z / focal_px, (yy - principal_px[1]) * z / focal_px, z], axis=-1)
+    return back_project(xx, yy, z, focal_px, principal_px)
 
 
 @dataclass(frozen=True)

@@ -37,6 +37,7 @@ import numpy as np
 from retinalib import validation as check
 from retinalib.dense.sequence.motion import _sample
 from retinalib.errors import InputError
+from retinalib.geometry import camera
 
 #: Share of a measurement's depth variance taken as common to every frame that sees the same surface point
 #: (the matcher's bias). Measured on the rendered house (640 x 480, 1 grey level of noise, known poses): the
@@ -92,9 +93,8 @@ def back_project(depth, focal_px: float, principal_px, step: int = 1):
     yy, xx = np.mgrid[0:h:step, 0:w:step]
     zz = z[yy, xx]
     ok = np.isfinite(zz) & (zz > 0)
-    cx, cy = principal_px
     x, y, zz = xx[ok].astype(float), yy[ok].astype(float), zz[ok]
-    return np.stack([(x - cx) / focal_px * zz, (y - cy) / focal_px * zz, zz], axis=1), np.stack([x, y], axis=1)
+    return camera.back_project(x, y, zz, focal_px, principal_px), np.stack([x, y], axis=1)
 
 
 def init_model(depth, sigma, focal_px: float, principal_px, step: int = 2,

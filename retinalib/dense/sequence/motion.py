@@ -35,6 +35,7 @@ import numpy as np
 from retinalib import validation as check
 from retinalib.dense.features import feature_image, image_noise_sigma, sift
 from retinalib.errors import InputError
+from retinalib.geometry import camera
 from retinalib.geometry.rotation import rotation_angle_deg, rotation_from_vector, rotation_vector
 
 __all__ = ["MIN_PIXELS", "MotionEstimate", "SparseMotion", "estimate_motion", "rotation_angle_deg",
@@ -113,8 +114,7 @@ def _pixels(depth_mm, image, focal_px, principal_px, min_gradient, max_depth_ste
     use = np.isfinite(z) & smooth & (np.hypot(gx, gy) > min_gradient)
     yy, xx = np.nonzero(use)
     zz = z[yy, xx].astype(float)
-    cx, cy = principal_px
-    points = np.stack([(xx - cx) / focal_px * zz, (yy - cy) / focal_px * zz, zz], axis=1)
+    points = camera.back_project(xx, yy, zz, focal_px, principal_px)
     return points, image[yy, xx].astype(float), np.stack([gx[yy, xx], gy[yy, xx]], axis=1).astype(float)
 
 
@@ -345,7 +345,7 @@ def sparse_motion(image_from, depth_from, image_to, focal_px: float, principal_p
     if keep.sum() < MIN_SPARSE_INLIERS:
         return None
     cx, cy = principal_px
-    obj = np.stack([(pa[keep, 0] - cx) / focal_px * za[keep], (pa[keep, 1] - cy) / focal_px * za[keep], za[keep]], 1)
+    obj = camera.back_project(pa[keep, 0], pa[keep, 1], za[keep], focal_px, principal_px)
     k = np.array([[focal_px, 0.0, cx], [0.0, focal_px, cy], [0.0, 0.0, 1.0]])
     found, rvec, tvec, inliers = cv2.solvePnPRansac(obj, pb[keep], k, None, reprojectionError=float(reprojection_px),
                                                     iterationsCount=500, confidence=0.999,

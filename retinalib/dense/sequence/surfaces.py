@@ -26,6 +26,7 @@ from numba import njit
 
 from retinalib import validation as check
 from retinalib.errors import InputError
+from retinalib.geometry import camera
 
 __all__ = ["MultigridInfo", "back_project", "histogram_peaks", "normal_histogram", "normals_from_depth",
            "segment_by_normals", "thin_plate_fill", "thin_plate_system"]
@@ -46,13 +47,16 @@ def _rays(shape, focal_px: float, principal_px) -> np.ndarray:
     c = check.finite_array(principal_px, "principal_px", shape=(2,))
     h, w = shape
     yy, xx = np.mgrid[0:h, 0:w].astype(float)
-    return np.stack([(xx - c[0]) / f, (yy - c[1]) / f, np.ones_like(xx)], axis=-1)
+    return camera.back_project(xx, yy, 1.0, f, c)
 
 
 def back_project(depth_mm, focal_px: float, principal_px) -> np.ndarray:
     """Return the camera-frame points (H, W, 3) in mm of a depth map; NaN where the depth is not finite."""
     depth = _depth_image(depth_mm)
-    pts = _rays(depth.shape, focal_px, principal_px) * depth[..., None]
+    f = check.positive_float(focal_px, "focal_px")
+    c = check.finite_array(principal_px, "principal_px", shape=(2,))
+    yy, xx = np.mgrid[0:depth.shape[0], 0:depth.shape[1]].astype(float)
+    pts = camera.back_project(xx, yy, depth, f, c)
     pts[~np.isfinite(depth)] = np.nan
     return pts
 
