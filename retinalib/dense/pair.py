@@ -78,14 +78,17 @@ class PairDepth(Verdict):
 
 
 def match_pair(left, right, options: StereoOptions, rig=None, where: str = "the pair",
-               rig_where: str = "the rig", calibrated: bool | None = None, remedy: str = SEARCH_OPTIONS) -> PairDepth:
+               rig_where: str = "the rig", calibrated: bool | None = None, remedy: str = SEARCH_OPTIONS,
+               rectification=None) -> PairDepth:
     """Rectify (with ``rig``), check and match one pair; raise :class:`~retinalib.errors.InputError` if it cannot be.
 
     Without ``rig`` the images must already be rectified (epipolar lines are rows), and a pair
     that is not is refused, unless ``calibrated`` says they were rectified with a rig (a
-    residual is then a finding, as with ``rig``). The findings (:mod:`retinalib.dense.reliability`,
-    and an unusual rig's :func:`~retinalib.geometry.rig.rig_geometry_warnings`, named
-    ``rig_where``) say whether the map can be trusted.
+    residual is then a finding, as with ``rig``). ``rectification`` is the rig's
+    :func:`~retinalib.dense.rectification.rectify`, when the caller has it already (computed
+    here otherwise). The findings (:mod:`retinalib.dense.reliability`, and an unusual rig's
+    :func:`~retinalib.geometry.rig.rig_geometry_warnings`, named ``rig_where``) say whether the
+    map can be trusted.
     """
     rect, found = None, []
     if rig is not None:
@@ -93,7 +96,7 @@ def match_pair(left, right, options: StereoOptions, rig=None, where: str = "the 
         from retinalib.geometry.rig import rig_geometry_warnings
 
         found = [Finding("rig", w) for w in rig_geometry_warnings(rig, rig_where)]
-        rect = rectify(rig)
+        rect = rectify(rig) if rectification is None else rectification
         left, right = rectify_pair(rect, left, right)
     found += pair_findings_before(left, right, options, rig is not None if calibrated is None else calibrated, where,
                                   remedy)

@@ -8,7 +8,7 @@ pair rectified with its exact geometry. The notebook is a sequence of calls to t
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
@@ -338,6 +338,7 @@ class RigDepth:
     points: np.ndarray  #: (H, W, 3) in the baseline's unit, NaN where invalid
     covariance: np.ndarray  #: (H, W, 3, 3), eq. 6-7: each pixel's total, matching plus the rig's systematic term
     uncertainty: DepthCovariance  #: the two terms apart (the rig's is shared by every pixel)
+    findings: list = field(default_factory=list)  #: the pair pipeline's checks (:func:`retinalib.dense.pair.match_pair`)
 
     @property
     def sigma_z(self) -> np.ndarray:
@@ -348,6 +349,10 @@ class RigDepth:
 def rig_depth(rig, rect, left_image, right_image, max_disparity: int, window: int = 7, refine_window: int = 9,
               min_disparity_px: float = 2.0) -> RigDepth:
     """Rectify one pair, match it (faithful mode) and triangulate it with its covariance (eq. 4-7).
+
+    The pair goes through the pipeline of ``retinalib stereo``
+    (:func:`retinalib.dense.pair.match_pair`: rectification with ``rect``, the pair's checks,
+    the dense match with its sigma); its findings are kept in :attr:`RigDepth.findings`.
 
     Parameters
     ----------
@@ -372,18 +377,17 @@ def rig_depth(rig, rect, left_image, right_image, max_disparity: int, window: in
         order (:func:`retinalib.dense.depth.rig_depth_covariance`).
     """
     from retinalib.dense.depth import rig_depth_covariance, triangulate_rectified
-    from retinalib.dense.matching import compute_disparity
     from retinalib.dense.options import StereoOptions
-    from retinalib.dense.rectification import rectify_pair
+    from retinalib.dense.pair import match_pair
 
-    rl, rr = rectify_pair(rect, left_image, right_image)
     options = StereoOptions.faithful(max_disparity=max_disparity, window=window, refine_window=refine_window)
-    d, sigma_d = compute_disparity(rl, rr, options, return_sigma=True)
+    pair = match_pair(left_image, right_image, options, rig, rectification=rect)
+    d = np.array(pair.disparity)
     d[d < min_disparity_px] = np.inf
-    sigma_d = np.where(np.isfinite(d), sigma_d, np.nan)
+    sigma_d = np.where(np.isfinite(d), pair.sigma_px, np.nan)
     pts = triangulate_rectified(d, rect.focal_px, rect.baseline, (rect.p_left[0, 2], rect.p_left[1, 2]))
     uncertainty = rig_depth_covariance(rig, rect, d, sigma_d)
-    return RigDepth(rl, rr, d, sigma_d, pts, uncertainty.total(), uncertainty)
+    return RigDepth(pair.left, pair.right, d, sigma_d, pts, uncertainty.total(), uncertainty, pair.findings)
 
 
 def depth_sigma_exponent(depth, sigma_z, sigma_disparity_px) -> float:
