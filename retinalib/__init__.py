@@ -24,7 +24,9 @@ from retinalib._version import __version__  # noqa: F401
 
 # The public API, imported on first use: ``import retinalib`` (and the command's start) stays cheap
 # and sets nothing in the process; ``from retinalib import Intrinsics`` loads what it names.
-__getattr__, __dir__, __all__ = _lazy.attach(__name__, submod_attrs={
+_SUBPACKAGES = ["apps", "cli", "curvature", "dense", "errors", "evaluation", "findings", "geometry", "io", "synthetic",
+                "validation", "viz"]
+__getattr__, _lazy_dir, _names = _lazy.attach(__name__, submodules=_SUBPACKAGES, submod_attrs={
     "curvature.affine_route": ["reconstruct_curvature"],
     "curvature.focal": ["FocalPrior", "reconstruct_curvature_focal_unknown"],
     "curvature.perspective.adjustment": ["Intrinsics"],
@@ -34,4 +36,8 @@ __getattr__, __dir__, __all__ = _lazy.attach(__name__, submod_attrs={
     "errors": ["InputError", "RetinalibError", "UpgradeError"],
     "io.correspondences": ["CorrespondenceTable", "read_correspondences"],
 })
-__all__ = sorted([*__all__, "__version__"])
+__all__ = sorted({*_names, "__version__"} - set(_SUBPACKAGES))  # the API, not the layers (``import *`` stays light)
+
+
+def __dir__():
+    return sorted({*_lazy_dir(), "__version__"})

@@ -22,6 +22,12 @@ _retinalib_env() {
   fi
   ROOT="$root"
   export PATH="$venv/bin:$PATH"
+  # numba's cache, one folder per version of the compiled kernels' sources: numba checks only the
+  # file of a cached function, not the kernel files it calls (see retinalib/cli/entry.py).
+  if [[ -z "${NUMBA_CACHE_DIR:-}" || "$NUMBA_CACHE_DIR" == "$root/.numba-cache/"* ]]; then
+    export NUMBA_CACHE_DIR="$root/.numba-cache/$("$venv/bin/python" -c \
+      'from retinalib.cli.entry import kernel_sources_digest as d; print(d())')" || return 1
+  fi
   # Headless rendering: matplotlib files, pyvista through EGL without a display.
   export MPLBACKEND="${MPLBACKEND:-Agg}"
   export VTK_DEFAULT_OPENGL_WINDOW=vtkEGLRenderWindow PYVISTA_OFF_SCREEN=true PYVISTA_JUPYTER_BACKEND=static

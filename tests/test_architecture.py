@@ -186,3 +186,22 @@ def test_importing_the_library_is_cheap_and_changes_nothing_in_the_process():
     env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True).stdout
     assert out.splitlines() == ["[] False", "retinalib.curvature.perspective.adjustment True"]
+
+
+def test_the_kernel_cache_is_keyed_by_every_kernel_source(tmp_path):
+    """numba revalidates a cached kernel against its own file only: an edited callee must change the folder."""
+    import shutil
+
+    from retinalib.cli.entry import kernel_sources_digest
+
+    for rel in ("geometry/_kernels.py", "curvature/perspective/_kernels.py", "geometry/pose.py"):
+        (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(ROOT / rel, tmp_path / rel)
+    before = kernel_sources_digest(tmp_path)
+    with open(tmp_path / "geometry/pose.py", "a") as f:  # no kernel there: the same compiled code
+        f.write("\n# a comment\n")
+    assert kernel_sources_digest(tmp_path) == before
+    with open(tmp_path / "geometry/_kernels.py", "a") as f:  # the callee of the perspective loop
+        f.write("\n# a comment\n")
+    assert kernel_sources_digest(tmp_path) != before
+    assert kernel_sources_digest() == kernel_sources_digest(ROOT)

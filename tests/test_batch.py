@@ -137,19 +137,26 @@ def test_reasons_come_from_check_ids_not_from_warning_texts():
     assert batch.reasons(failed) == ["too few points shared with the other images"]
 
 
-def test_a_journal_from_before_the_checks_column_is_read_and_its_rows_recomputed(cohort, first_run, tmp_path):
+def test_a_journal_from_before_the_checks_column_keeps_its_rows_and_their_reasons(cohort, first_run, tmp_path):
     out, _ = first_run
     old = tmp_path / "old"
     old.mkdir()
-    lines = (out / batch.JOURNAL).read_text().splitlines()
-    rows = [json.loads(line) for line in lines]
-    for row in rows:
+    rows = [json.loads(line) for line in (out / batch.JOURNAL).read_text().splitlines()]
+    legacy = batch.empty_row("eye_gone", "0" * 64, "caba-ldu")  # a set no longer in the folder: never recomputed
+    legacy.update(status="ok", reliable=False, warnings=["the fitted radius 30 mm is no human eye's (9-15 mm): ...",
+                                                         "a note the old version wrote"])
+    for row in [*rows, legacy]:
         del row["checks"]
-    (old / batch.JOURNAL).write_text("".join(json.dumps(r) + "\n" for r in rows))
+    (old / batch.JOURNAL).write_text("".join(json.dumps(r) + "\n" for r in [*rows, legacy]))
     done = batch.read_journal(old)
-    assert len(done) == len(rows) and all(r["checks"] is None for r in done.values())
-    sets = batch.discover_sets(cohort)
-    assert len(batch.plan(sets, done, batch.DEFAULT_METHOD, retry_failed=False)) == len(sets)
+    assert all(len(r["checks"]) == len(r["warnings"]) for r in done.values())
+    assert done[("eye_gone", "caba-ldu")]["checks"] == ["eye size", "unknown"]
+    assert batch.reasons(done[("eye_gone", "caba-ldu")]) == ["a radius no eye has", "other"]
+    current = {(r["set_id"], r["method"]): r for r in rows}
+    assert {key: done[key]["checks"] for key in current} == {key: r["checks"] for key, r in
+                                                           ((k, v) for k, v in batch.read_journal(out).items())
+                                                           if key in current}
+    assert batch.plan(batch.discover_sets(cohort), done, batch.DEFAULT_METHOD, retry_failed=False) == []
 
 
 @pytest.mark.parametrize("method", [None, "persp-caba", "caba-ldu"])

@@ -255,6 +255,27 @@ CHECK_REASONS = {
     "assumption": None,
 }
 
+#: The check ids of a journal written before rows had them (0.1.0 of 2026-12-18 and earlier), recovered
+#: once from the words of their warnings when the journal is read; "unknown" where none matches.
+_LEGACY_WORDS = (("did not converge", "convergence"), ("near 180", "curvature range"), ("near 0", "curvature range"),
+                 ("two starts", "competing minima"), ("residuals", "residual structure"),
+                 ("interval", "interval width"), ("centre lies beyond", "surface side"), ("no human eye", "eye size"),
+                 ("one camera pose", "same view twice"), ("sigma exceeds", "radius sigma"),
+                 ("prior, not the images", "prior weight"), ("surround the principal point", "principal point"),
+                 ("not a stereo pair", "roles"), ("the image names pair", "roles"),
+                 ("moves image points by up to", "lens"), ("prefer a focal length", "focal prior"),
+                 ("focal length profile has no minimum", "focal profile"), ("no focal length given", "focal estimated"),
+                 ("not affine", "affine validity"), ("Euclidean upgrade", "upgrade conditioning"),
+                 ("metric constraints", "upgrade conditioning"), ("assum", "assumption"))
+
+
+def _legacy_checks(warnings_) -> list[str] | None:
+    if not isinstance(warnings_, list):
+        return None  # refused by the row check
+    return [next((check for words, check in _LEGACY_WORDS if isinstance(text, str) and words in text), "unknown")
+            for text in warnings_]
+
+
 #: The short reason of a failed set's error, by words of its message (errors carry no check id).
 ERROR_REASONS = (("shares only", "too few points shared with the other images"),
                  ("did not converge", "no convergence"))
@@ -298,7 +319,7 @@ def read_journal(out_dir) -> dict:
         try:
             row = json.loads(line)
             if isinstance(row, dict) and set(COLUMN_NAMES) - set(row) == {"checks"}:
-                row["checks"] = None  # a row of a journal from before the column: computed again (see plan)
+                row["checks"] = _legacy_checks(row.get("warnings"))  # a journal from before the column
             if not isinstance(row, dict) or set(row) != set(COLUMN_NAMES):
                 raise ValueError("not a results row")
             _check_row_values(row)
@@ -536,8 +557,8 @@ class Progress:
 
 
 def plan(sets: list[SetInputs], done: dict, method: str, retry_failed: bool) -> list[tuple[SetInputs, str]]:
-    """Return the (set, inputs' hash) pairs that need work: no row yet, changed inputs or version, a row
-    from before the ``checks`` column, or a failed row with ``retry_failed``."""
+    """Return the (set, inputs' hash) pairs that need work: no row yet, changed inputs or version, or a
+    failed row with ``retry_failed``."""
     todo = []
     for inputs in sets:
         try:
@@ -547,7 +568,7 @@ def plan(sets: list[SetInputs], done: dict, method: str, retry_failed: bool) -> 
                                        f"{inputs.folder}: cannot read the inputs ({exc})"), ""
         row = done.get((inputs.set_id, method))
         if row is None or row["inputs_sha256"] != sha256 or row["retinalib_version"] != __version__ \
-                or row["checks"] is None or (row["status"] != "ok" and retry_failed):
+                or (row["status"] != "ok" and retry_failed):
             todo.append((inputs, sha256))
     return todo
 

@@ -4,22 +4,41 @@
 application, so the library itself never changes a process's environment.
 """
 
+import hashlib
 import os
+from pathlib import Path
+
+
+def kernel_sources_digest(root=None) -> str:
+    """A digest of every source under ``root`` (the package) that defines compiled kernels (16 hex digits).
+
+    numba's cache checks only the file of the function it loads, not the files of the kernels
+    that function calls (``curvature.perspective._kernels`` calls ``geometry._kernels``): a cache
+    folder per digest means an edited kernel can never be run from a stale caller.
+    """
+    root = Path(__file__).resolve().parents[1] if root is None else Path(root)
+    digest = hashlib.sha256()
+    for path in sorted(root.rglob("*.py")):
+        text = path.read_bytes()
+        if b"@njit" in text:
+            digest.update(path.relative_to(root).as_posix().encode() + b"\0" + text)
+    return digest.hexdigest()[:16]
 
 
 def use_user_numba_cache() -> None:
     """Send numba's compiled-kernel cache to the user's cache folder, not into the installed package.
 
-    Respects an explicit ``NUMBA_CACHE_DIR``; uses ``$XDG_CACHE_HOME/retinalib/numba`` (default
-    ``~/.cache/retinalib/numba``) when it can be created, else leaves numba's own choice (beside
-    the sources, or numba's user-wide folder when they are read-only).
+    Respects an explicit ``NUMBA_CACHE_DIR``; uses ``$XDG_CACHE_HOME/retinalib/numba/<digest>``
+    (default ``~/.cache/retinalib/numba/<digest>``, :func:`kernel_sources_digest`) when it can be
+    created, else leaves numba's own choice (beside the sources, or numba's user-wide folder when
+    they are read-only).
     """
     if os.environ.get("NUMBA_CACHE_DIR"):
         return
     base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
     if not os.path.isabs(base):  # a relative XDG_CACHE_HOME, or no HOME to expand "~": leave numba's choice
         return
-    folder = os.path.join(base, "retinalib", "numba")
+    folder = os.path.join(base, "retinalib", "numba", kernel_sources_digest())
     try:
         os.makedirs(folder, exist_ok=True)
     except OSError:

@@ -5,11 +5,13 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from retinalib.geometry.rotation import rotation_vector
 from retinalib.synthetic.chessboard import ChessboardRigTruth
 
 
 def _rotation_angle(r: np.ndarray) -> float:
-    return float(np.linalg.norm(cv2.Rodrigues(np.asarray(r, np.float64))[0]))
+    """The angle (rad) of a rotation; exact below 1e-5 rad, where ``cv2.Rodrigues`` returns zero."""
+    return float(np.linalg.norm(rotation_vector(r)))
 
 
 def calibration_error_rows(rig_calibration, truth: ChessboardRigTruth) -> list[dict]:

@@ -140,9 +140,10 @@ def _check_frame(frame) -> "DistortionFrame":
 
 
 def _as_points(uv) -> tuple[np.ndarray, tuple]:
-    """Return ``uv`` (..., 2) as a contiguous (N, 2) float array for the kernels, and its leading shape."""
+    """Return ``uv`` (..., 2) as a contiguous, writeable (N, 2) float array for the kernels (one compiled
+    version for every caller), and its leading shape."""
     uv = np.asarray(uv, float)
-    return np.ascontiguousarray(uv.reshape(-1, 2)), uv.shape[:-1]
+    return np.require(uv.reshape(-1, 2), requirements=("C", "W")), uv.shape[:-1]
 
 
 def distort_normalised(uv: np.ndarray, k: np.ndarray) -> np.ndarray:
@@ -151,7 +152,7 @@ def distort_normalised(uv: np.ndarray, k: np.ndarray) -> np.ndarray:
     >>> distort_normalised(np.array([0.5, 0.0]), [0.1, 0, 0, 0, 0])
     array([0.5125, 0.    ])
     """
-    k = np.ascontiguousarray(_full_k(k))
+    k = np.require(_full_k(k), requirements=("C", "W"))
     points, lead = _as_points(uv)
     return _kernels.distort_many(points, k).reshape(lead + (2,))
 
@@ -161,11 +162,11 @@ def distortion_jacobians(uv: np.ndarray, k: np.ndarray, which=(0, 1, 2, 3, 4), w
 
     With ``with_value`` the distorted coordinates come first (one pass for the bundle adjustment).
     """
-    k = np.ascontiguousarray(_full_k(k))
+    k = np.require(_full_k(k), requirements=("C", "W"))
     points, lead = _as_points(uv)
     value, j_uv, j_k = _kernels.distort_many_jacobians(points, k)
     j_uv = j_uv.reshape(lead + (2, 2))
-    j_k = j_k[:, :, list(which)].reshape(lead + (2, len(which)))
+    j_k = np.ascontiguousarray(j_k[:, :, list(which)]).reshape(lead + (2, len(which)))  # C order, as numpy built it
     if with_value:
         return value.reshape(lead + (2,)), j_uv, j_k
     return j_uv, j_k

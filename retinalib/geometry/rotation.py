@@ -13,7 +13,7 @@ from retinalib.geometry import _kernels
 
 def rotation_from_vector(w) -> np.ndarray:
     """Return the rotation matrix exp([w]x) of a rotation vector ``w`` (rad) (Rodrigues' formula)."""
-    return _kernels.rodrigues(np.asarray(w, float).reshape(3))
+    return _kernels.rodrigues(np.require(np.asarray(w, float).reshape(3), requirements=("C", "W")))
 
 
 def rotation_vector(rotation) -> np.ndarray:
@@ -24,7 +24,7 @@ def rotation_vector(rotation) -> np.ndarray:
     >>> round(float(np.linalg.norm(rotation_vector(rotation_from_vector([1e-7, 0.0, 0.0])))) * 1e7, 9)
     1.0
     """
-    return _kernels.log_rotation(np.ascontiguousarray(rotation, float).reshape(3, 3))
+    return _kernels.log_rotation(np.require(np.asarray(rotation, float).reshape(3, 3), requirements=("C", "W")))
 
 
 def rotation_matrices(rotvecs: np.ndarray) -> np.ndarray:
@@ -33,7 +33,7 @@ def rotation_matrices(rotvecs: np.ndarray) -> np.ndarray:
     >>> bool(np.allclose(rotation_matrices(np.array([[0.0, 0.0, np.pi / 2]]))[0] @ [1, 0, 0], [0, 1, 0]))
     True
     """
-    return _kernels.rodrigues_many(np.ascontiguousarray(rotvecs, float).reshape(-1, 3))
+    return _kernels.rodrigues_many(np.require(np.asarray(rotvecs, float).reshape(-1, 3), requirements=("C", "W")))
 
 
 def rotation_vectors(matrices: np.ndarray) -> np.ndarray:
@@ -43,16 +43,20 @@ def rotation_vectors(matrices: np.ndarray) -> np.ndarray:
     >>> bool(np.allclose(rotation_vectors(rotation_matrices(rv)), rv))
     True
     """
-    return _kernels.log_rotation_many(np.ascontiguousarray(matrices, float).reshape(-1, 3, 3))
+    return _kernels.log_rotation_many(np.require(np.asarray(matrices, float).reshape(-1, 3, 3),
+                                                 requirements=("C", "W")))
 
 
 def rotation_angle_deg(rotation) -> float:
     """Return the angle (degrees) of a rotation matrix, e.g. of ``R_estimated @ R_true.T`` (an error).
 
+    The norm of :func:`rotation_vector`: exact for tiny angles too, where ``arccos`` of the
+    trace loses all digits (an error of 1e-7 rad would read 9.9e-8).
+
     >>> round(rotation_angle_deg(rotation_from_vector([0.0, 0.0, np.radians(4.0)])), 9)
     4.0
     """
-    return float(np.degrees(np.arccos(np.clip((np.trace(np.asarray(rotation, float)) - 1.0) / 2.0, -1.0, 1.0))))
+    return float(np.degrees(np.linalg.norm(rotation_vector(rotation))))
 
 
 def is_rotation(rotation, tolerance: float = 1e-6) -> bool:
