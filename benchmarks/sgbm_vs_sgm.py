@@ -138,16 +138,16 @@ def sgbm_pipeline(sgbm, start: str, pad: bool = False):
 
     def run(left, right, opt):
         with patched(integer, parabola):
-            return matching.compute_disparity(left, right, opt)
+            return matching.compute_disparity(left, right, opt).disparity
     return run
 
 
 def ours_pipeline(parabola: bool):
     def run(left, right, opt):
         if parabola:
-            return matching.compute_disparity(left, right, opt)
+            return matching.compute_disparity(left, right, opt).disparity
         with patched(parabola=_integer_start):
-            return matching.compute_disparity(left, right, opt)
+            return matching.compute_disparity(left, right, opt).disparity
     return run
 
 
@@ -271,7 +271,7 @@ def operating_points(uniqueness=(0, 10, 20, 30, 40, 50, 60)) -> dict:
 
     left, right, gt = stereo_motorcycle()
     opt = StereoOptions.improved(max_disparity=64)
-    rows = {"ours_sgm": middlebury_metrics(matching.compute_disparity(left, right, opt), gt)}
+    rows = {"ours_sgm": middlebury_metrics(matching.compute_disparity(left, right, opt).disparity, gt)}
     for mode in PADDED_MODES:
         for u in uniqueness:
             sgbm = cv2.StereoSGBM_create(**(sgbm_params(opt, mode) | {"uniquenessRatio": u}))

@@ -50,12 +50,12 @@ def run(repeats: int) -> dict:
     matchers = {
         "opencv_bm": lambda: _opencv(bm, gl, gr),
         "opencv_sgbm_3way": lambda: _opencv(sgbm, gl, gr),
-        "faithful_integer": lambda: compute_disparity(left, right, faithful.replace(subpixel=False)),
-        "faithful": lambda: compute_disparity(left, right, faithful),
-        "improved_integer": lambda: compute_disparity(left, right, improved.replace(subpixel=False)),
-        "improved": lambda: compute_disparity(left, right, improved),
-        "improved_4_paths": lambda: compute_disparity(left, right, improved.replace(directions=4)),
-        "improved_strict_lr": lambda: compute_disparity(left, right, improved.replace(lr_tolerance=0)),
+        "faithful_integer": lambda: compute_disparity(left, right, faithful.replace(subpixel=False)).disparity,
+        "faithful": lambda: compute_disparity(left, right, faithful).disparity,
+        "improved_integer": lambda: compute_disparity(left, right, improved.replace(subpixel=False)).disparity,
+        "improved": lambda: compute_disparity(left, right, improved).disparity,
+        "improved_4_paths": lambda: compute_disparity(left, right, improved.replace(directions=4)).disparity,
+        "improved_strict_lr": lambda: compute_disparity(left, right, improved.replace(lr_tolerance=0)).disparity,
     }
     rows = {}
     for name, fn in matchers.items():

@@ -203,9 +203,9 @@ improved = StereoOptions.improved(max_disparity=MAX_DISPARITY, window=IMPROVED_W
 disp_int, cost, _ = integer_disparity(left, right, faithful)
 maps["NCC + DP (integer)"] = np.where(disp_int >= 0, disp_int, np.inf).astype(np.float32)
 maps["NCC + DP + parabola"] = np.where(disp_int >= 0, parabola_subpixel(cost, disp_int), np.inf).astype(np.float32)
-maps["faithful (+ affine matching)"] = compute_disparity(left, right, faithful)
-maps["improved (8 paths + LR check)"] = compute_disparity(left, right, improved)
-maps["improved, strict LR check"] = compute_disparity(left, right, improved.replace(lr_tolerance=0))
+maps["faithful (+ affine matching)"] = compute_disparity(left, right, faithful).disparity
+maps["improved (8 paths + LR check)"] = compute_disparity(left, right, improved).disparity
+maps["improved, strict LR check"] = compute_disparity(left, right, improved.replace(lr_tolerance=0)).disparity
 metrics_rows = [ev.metrics_row(name, d, gt) for name, d in maps.items()]
 save_table(metrics_rows, NOTEBOOK, "motorcycle_metrics", f"Middlebury metrics on Motorcycle ({left.shape[1]} x "
            f"{left.shape[0]}, {MAX_DISPARITY} disparities): our steps and modes beside OpenCV BM and SGBM; bad-t in "

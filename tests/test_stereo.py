@@ -183,8 +183,8 @@ def test_motorcycle_against_ground_truth_and_sgbm(motorcycle):
     """Real Middlebury 2014 pair: metrics side by side with OpenCV SGBM (3-way, block 5)."""
     left, right, gt = motorcycle
     faithful = StereoOptions.faithful(max_disparity=64)
-    ours = middlebury_metrics(compute_disparity(left, right, faithful), gt)
-    integer = middlebury_metrics(compute_disparity(left, right, faithful.replace(subpixel=False)), gt)
+    ours = middlebury_metrics(compute_disparity(left, right, faithful).disparity, gt)
+    integer = middlebury_metrics(compute_disparity(left, right, faithful.replace(subpixel=False)).disparity, gt)
     gl, gr = (cv2.cvtColor(im, cv2.COLOR_RGB2GRAY) for im in (left, right))
     sgbm = cv2.StereoSGBM_create(0, 64, 5, 8 * 25, 32 * 25, 1, 63, 10, 100, 32, cv2.STEREO_SGBM_MODE_SGBM_3WAY)
     s = sgbm.compute(gl, gr).astype(float) / 16.0
@@ -194,7 +194,7 @@ def test_motorcycle_against_ground_truth_and_sgbm(motorcycle):
     assert ours["filled"]["bad_2"] < 1.3 * ref["filled"]["bad_2"]
     assert ours["density"] > 0.75
     # the issue's accuracy target, met by the improved mode (measured 7.7 % / 1.28 px vs 10.0 % / 1.59 px)
-    improved = middlebury_metrics(compute_disparity(left, right, StereoOptions.improved(max_disparity=64)), gt)
+    improved = middlebury_metrics(compute_disparity(left, right, StereoOptions.improved(max_disparity=64)).disparity, gt)
     assert improved["filled"]["bad_2"] <= ref["filled"]["bad_2"]
     assert improved["filled"]["avgerr"] <= ref["filled"]["avgerr"]
     # issue #15's bounds: no worse than before its faster kernels (measured 7.69 %, 1.279 px, 18.50 %;
@@ -207,17 +207,34 @@ def test_motorcycle_against_ground_truth_and_sgbm(motorcycle):
     # improved: 18.6 %, a little below SGBM's 19.0 % but not clearly (see notebook 05)
     assert improved["filled"]["bad_0.5"] < ref["filled"]["bad_0.5"] + 0.5
     # with the strict left-right check clearly below (measured 17.0 % at density 0.75)
-    strict = middlebury_metrics(compute_disparity(left, right, StereoOptions.improved(lr_tolerance=0)), gt)
+    strict = middlebury_metrics(compute_disparity(left, right, StereoOptions.improved(lr_tolerance=0)).disparity, gt)
     assert strict["filled"]["bad_0.5"] < ref["filled"]["bad_0.5"] - 1.0
     assert strict["density"] < improved["density"] - 0.05  # what it costs
 
 
 @pytest.mark.parametrize("mode", ["faithful", "improved"])
-def test_textureless_pair_warns_and_returns_empty(mode):
+def test_textureless_pair_is_an_empty_map_flagged_unreliable(mode):
     flat = np.full((60, 80), 128, np.uint8)
-    with pytest.warns(RuntimeWarning, match="no valid matches"):
-        disp = compute_disparity(flat, flat, StereoOptions(mode=mode, max_disparity=16))
-    assert np.isinf(disp).all()
+    matched = compute_disparity(flat, flat, StereoOptions(mode=mode, max_disparity=16), where="flat.png")
+    assert np.isinf(matched.disparity).all() and np.isnan(matched.sigma_px).all()
+    assert matched.reliable is False and matched.findings[0].check == "empty map"
+    assert matched.warnings[0].startswith("flat.png: no valid matches")
+
+
+def test_a_good_pair_is_reliable_and_its_sigma_marks_the_refined_matches():
+    left, right, gt = slanted_plane_pair(np.random.default_rng(5), shape=(120, 160))
+    matched = compute_disparity(left, right, StereoOptions.improved(max_disparity=32))
+    assert matched.reliable and matched.findings == []
+    refined = np.isfinite(matched.sigma_px)
+    assert refined.mean() > 0.8 and np.isfinite(matched.disparity[refined]).all()
+    assert np.median(np.abs(matched.disparity[refined] - gt[refined])) < 0.1
+
+
+def test_a_search_that_misses_the_scene_names_the_callers_remedy():
+    left, right, _ = slanted_plane_pair(np.random.default_rng(6), shape=(120, 160))
+    matched = compute_disparity(left, right, StereoOptions.improved(max_disparity=8), remedy="--max-disparity")
+    assert not matched.reliable
+    assert any(f.check == "range ends" and "--max-disparity" in f.message for f in matched.findings), matched.warnings
 
 
 @pytest.mark.parametrize("left_shape,right_shape,max_d,message", [
@@ -425,12 +442,12 @@ def test_remove_speckles_drops_small_blobs_only():
 def test_min_disparity_shifts_the_search_range():
     left, right, gt = slanted_plane_pair(np.random.default_rng(4), d0=40.0, slope_x=0.0, slope_y=0.0)
     for mode in ("faithful", "improved"):
-        d = compute_disparity(left, right, StereoOptions(mode=mode, max_disparity=16, min_disparity=32))
+        d = compute_disparity(left, right, StereoOptions(mode=mode, max_disparity=16, min_disparity=32)).disparity
         assert np.nanmedian(np.where(np.isfinite(d), d, np.nan)[INTERIOR]) == pytest.approx(40.0, abs=0.05)
         # left columns whose match would lie left of the right image get none, in both modes
         assert not np.isfinite(d[:, :32]).any()
     with pytest.raises(InputError, match="min disparity"):
-        compute_disparity(left, right, StereoOptions(max_disparity=16, min_disparity=left.shape[1]))
+        compute_disparity(left, right, StereoOptions(max_disparity=16, min_disparity=left.shape[1])).disparity
 
 
 @pytest.mark.parametrize("weighting", ["uniform", "gaussian"])
@@ -446,6 +463,6 @@ def test_subpixel_rms_on_slanted_planes_within_the_issue_bound(weighting):
         errors = []
         for seed in range(3):
             left, right, gt = slanted_plane_pair(np.random.default_rng(seed), noise=noise)
-            d = compute_disparity(left, right, options)
+            d = compute_disparity(left, right, options).disparity
             errors.append(_rms(np.where(np.isfinite(d), d, np.nan), gt))
         assert np.sqrt(np.mean(np.square(errors))) <= bound, (noise, errors)

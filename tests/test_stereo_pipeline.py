@@ -237,6 +237,6 @@ def test_improved_ablation_rows_apply_each_option(plane):
     from retinalib.dense.options import StereoOptions
 
     options = StereoOptions.improved(max_disparity=32, window=7, refine_window=9)
-    direct = ev.metrics_row("window 7", compute_disparity(left, right, options), truth, key="variant")
+    direct = ev.metrics_row("window 7", compute_disparity(left, right, options).disparity, truth, key="variant")
     assert [r["variant"] for r in rows] == ["base", "window 7"] and rows[1] == pytest.approx(direct)
     assert rows[0]["avgerr_filled"] != rows[1]["avgerr_filled"]

@@ -37,7 +37,7 @@ GT = np.full((4, 5), 10.0)
 
 def _disparity(left, right, max_disparity, mode="faithful", **settings):
     """compute_disparity with the options built from keywords (the checks of both are exercised)."""
-    return compute_disparity(left, right, StereoOptions(mode=mode, max_disparity=max_disparity, **settings))
+    return compute_disparity(left, right, StereoOptions(mode=mode, max_disparity=max_disparity, **settings)).disparity
 
 
 def _integer(left, right, max_disparity, mode="faithful", **settings):

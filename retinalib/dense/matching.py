@@ -18,13 +18,15 @@ in ``improved``). The dynamic programme is compiled with numba, one task per blo
 
 from __future__ import annotations
 
-import warnings
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
 from numba import njit, prange
 
 from retinalib import validation as check
+from retinalib.dense import reliability as checks
+from retinalib.dense.reliability import SEARCH_ARGUMENTS
 from retinalib.dense.correlation import (
     _check_cost,
     _check_fits,
@@ -37,6 +39,7 @@ from retinalib.dense.options import PRESETS, StereoOptions
 from retinalib.dense.refine import parabola_subpixel, refine_affine
 from retinalib.dense.sgm import _sgm_disparity
 from retinalib.errors import InputError
+from retinalib.findings import Finding, Verdict, present
 
 #: Default correlation window of each mode (from the presets).
 CORRELATION_WINDOW = {mode: preset["window"] for mode, preset in PRESETS.items()}
@@ -140,9 +143,6 @@ def integer_disparity(left, right, options: StereoOptions | None = None):
                                               opt.p2_edge_grey, opt.lr_tolerance)
     if opt.mode == "faithful" or not opt.fill_textureless or not textured.any():
         disp[~textured] = -1  # (improved: the paths carry the neighbours' evidence into flat windows)
-    if not np.any(disp >= 0):
-        warnings.warn("no valid matches (textureless or unrelated images): the disparity is empty", RuntimeWarning,
-                      stacklevel=2)
     return disp, cost, textured
 
 
@@ -171,8 +171,26 @@ def remove_speckles(disparity: np.ndarray, max_size: int = 100, max_diff_px: flo
     return np.where(fixed >= 0, d, np.inf).astype(np.float32)
 
 
-def compute_disparity(left, right, options: StereoOptions | None = None, *, return_sigma: bool = False):
-    """Return the float disparity of the left image (``inf`` where invalid) for a rectified pair.
+@dataclass
+class DisparityMap(Verdict):
+    """A rectified pair's disparity map with its sigma and its checks: what :func:`compute_disparity` returns.
+
+    ``disparity`` (H, W) float32 px of the left image, ``inf`` where there is no match;
+    ``sigma_px`` the least-squares standard deviation of each refined disparity (NaN where the
+    affine matching did not refine it, or there is no match), the matching term of the depth
+    covariance (eq. 6-7); ``findings`` the checks on the map (``reliable``, ``warnings``): an empty
+    map, disparities piled at the search's ends, few textured pixels kept, few refined.
+    """
+
+    disparity: np.ndarray
+    sigma_px: np.ndarray
+    options: StereoOptions
+    findings: list = field(default_factory=list)
+
+
+def compute_disparity(left, right, options: StereoOptions | None = None, *, where: str = "the pair",
+                      remedy: str = SEARCH_ARGUMENTS) -> DisparityMap:
+    """Return the :class:`DisparityMap` of the left image of a rectified pair: disparity, sigma, checks.
 
     ``options`` (:class:`~retinalib.dense.options.StereoOptions`) holds every setting; the
     default is the improved preset, ``StereoOptions.faithful()`` is Koch's method. Integer
@@ -183,11 +201,8 @@ def compute_disparity(left, right, options: StereoOptions | None = None, *, retu
     Gaussian of standard deviation ``refine_window / 4`` (``"gaussian"``). A positive
     ``speckle_size`` ends with :func:`remove_speckles`. Disparities are searched in
     ``[min_disparity, min_disparity + max_disparity)`` (the right image is shifted by
-    ``min_disparity`` first), as for converging views.
-
-    With ``return_sigma`` it returns ``(disparity, sigma_px)``: the least-squares standard
-    deviation of each refined disparity (NaN where the affine matching did not refine it or
-    the disparity is invalid), the matching term of the depth covariance (eq. 6-7).
+    ``min_disparity`` first), as for converging views. The checks name the pair ``where`` and,
+    for a search that misses the scene, ``remedy`` (how the caller widens it).
     """
     opt = _check_options(options)
     left, right = _check_pair_shapes(left, right)
@@ -198,8 +213,17 @@ def compute_disparity(left, right, options: StereoOptions | None = None, *, retu
         raise InputError(f"the {w} x {h} image has {h * w} pixels, no more than speckle_size {opt.speckle_size}: the "
                          "speckle filter would remove every match (use speckle_size=0 or a larger image)")
     left, right = to_grey(left, "left"), to_grey(right, "right")  # once: every stage matches grey levels
-    if opt.min_disparity:
-        return _compute_shifted(left, right, opt, return_sigma)
+    disp, sigma_px = (_compute_shifted if opt.min_disparity else _match)(left, right, opt)
+    found = [None if np.isfinite(disp).any() else
+             Finding("empty map", f"{where}: no valid matches (textureless or unrelated images): the disparity is empty"),
+             checks.check_range_ends(disp, opt.min_disparity, opt.max_disparity, where, remedy),
+             checks.check_consistency(disp, checks.textured_mask(left), where),
+             checks.check_refined(disp, sigma_px, where) if opt.subpixel else None]
+    return DisparityMap(disp, sigma_px, opt, list(present(found)))
+
+
+def _match(left, right, opt: StereoOptions):
+    """(disparity, sigma_px) of grey images searched in ``[0, max_disparity)``: the stages of :func:`compute_disparity`."""
     disp, cost, _ = integer_disparity(left, right, opt)
     sigma_px = np.full(disp.shape, np.nan)
     if not opt.subpixel:
@@ -215,12 +239,10 @@ def compute_disparity(left, right, options: StereoOptions | None = None, *, retu
     out[~np.isfinite(out) | (disp < 0) | outside] = np.inf
     if opt.speckle_size > 0:
         out = remove_speckles(out, opt.speckle_size, opt.speckle_range_px)
-    if return_sigma:
-        return out, np.where(np.isfinite(out), sigma_px, np.nan)
-    return out
+    return out, np.where(np.isfinite(out), sigma_px, np.nan)
 
 
-def _compute_shifted(left, right, opt: StereoOptions, return_sigma: bool):
+def _compute_shifted(left, right, opt: StereoOptions):
     """:func:`compute_disparity` over ``[min_disparity, min_disparity + max_disparity)`` by shifting the right image."""
     d_min = opt.min_disparity
     if not d_min < right.shape[1] - opt.max_disparity:
@@ -228,11 +250,11 @@ def _compute_shifted(left, right, opt: StereoOptions, return_sigma: bool):
                          f"(min_disparity + max_disparity = {d_min + opt.max_disparity} must be below the width)")
     shifted = np.zeros_like(right)
     shifted[:, d_min:] = right[:, :right.shape[1] - d_min]
-    disp, sigma_px = compute_disparity(left, shifted, opt.replace(min_disparity=0), return_sigma=True)
+    disp, sigma_px = _match(left, shifted, opt.replace(min_disparity=0))
     disp = disp + np.float32(d_min)
     # the shifted image's first columns stand for the space left of the right image: a match
     # there (the improved mode fills such flat costs from its paths) sees nothing
     outside = np.arange(disp.shape[1])[None, :] - disp < 0
     disp[outside] = np.inf
     sigma_px[outside] = np.nan
-    return (disp, sigma_px) if return_sigma else disp
+    return disp, sigma_px

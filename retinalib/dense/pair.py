@@ -10,37 +10,26 @@ turns each camera about its centre): what is written is in the frame it names.
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from retinalib.dense import reliability as checks
+from retinalib.dense.reliability import SEARCH_ARGUMENTS
 from retinalib.dense.features import sparse_pair_matches
 from retinalib.dense.matching import compute_disparity
 from retinalib.dense.options import StereoOptions
 from retinalib.findings import Finding, Verdict
 from retinalib.geometry.pose import CAMERA_AXES, length_unit_name
 
-#: How the commands widen the disparity search (named in the range warnings).
-SEARCH_OPTIONS = "--min-disparity / --max-disparity"
 
 
 def pair_findings_before(left, right, options: StereoOptions, calibrated: bool, where: str = "the pair",
-                         remedy: str = SEARCH_OPTIONS) -> list:
+                         remedy: str = SEARCH_ARGUMENTS) -> list:
     """The checks on the (rectified) images before dense matching: geometry (may refuse) and search range."""
     matches = sparse_pair_matches(left, right)
     found = checks.check_pair_geometry(matches, calibrated, where)
     found.append(checks.check_search_range(matches, options.min_disparity, options.max_disparity, where, remedy))
-    return [f for f in found if f is not None]
-
-
-def pair_findings_after(left, disparity, sigma_px, options: StereoOptions, where: str = "the pair",
-                        remedy: str = SEARCH_OPTIONS) -> list:
-    """The checks on the dense disparity map: values piled at the search's ends, left-right consistency, refinement."""
-    found = [checks.check_range_ends(disparity, options.min_disparity, options.max_disparity, where, remedy),
-             checks.check_consistency(disparity, checks.textured_mask(left), where),
-             checks.check_refined(disparity, sigma_px, where) if options.subpixel else None]
     return [f for f in found if f is not None]
 
 
@@ -78,7 +67,7 @@ class PairDepth(Verdict):
 
 
 def match_pair(left, right, options: StereoOptions, rig=None, where: str = "the pair",
-               rig_where: str = "the rig", calibrated: bool | None = None, remedy: str = SEARCH_OPTIONS,
+               rig_where: str = "the rig", calibrated: bool | None = None, remedy: str = SEARCH_ARGUMENTS,
                rectification=None) -> PairDepth:
     """Rectify (with ``rig``), check and match one pair; raise :class:`~retinalib.errors.InputError` if it cannot be.
 
@@ -100,13 +89,6 @@ def match_pair(left, right, options: StereoOptions, rig=None, where: str = "the 
         left, right = rectify_pair(rect, left, right)
     found += pair_findings_before(left, right, options, rig is not None if calibrated is None else calibrated, where,
                                   remedy)
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        disp, sigma_px = compute_disparity(left, right, options, return_sigma=True)
-    for w in caught:
-        if issubclass(w.category, RuntimeWarning) and "no valid matches" in str(w.message):
-            found.append(Finding("empty map", f"{where}: {w.message}"))
-        else:  # pragma: no cover - any other warning is the caller's to see
-            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
-    found += pair_findings_after(left, disp, sigma_px, options, where, remedy)
-    return PairDepth(left, right, disp, sigma_px, options, rig, rect, found)
+    matched = compute_disparity(left, right, options, where=where, remedy=remedy)
+    found += matched.findings
+    return PairDepth(left, right, matched.disparity, matched.sigma_px, options, rig, rect, found)

@@ -62,6 +62,9 @@ from retinalib.dense.features import PairMatches, feature_image, image_noise_sig
 from retinalib.errors import InputError
 from retinalib.findings import Finding
 
+#: How to widen the disparity search, named in the range findings (the commands name their flags instead).
+SEARCH_ARGUMENTS = "min_disparity / max_disparity"
+
 #: Median |y_left - y_right| (px) of sparse matches above which a pair is not rectified ...
 RECTIFIED_MEDIAN_DY_PX = 0.5
 #: ... or the 90th percentile above this.
@@ -155,7 +158,7 @@ def check_pair_geometry(matches: PairMatches, calibrated: bool, where: str = "th
 
 
 def check_search_range(matches: PairMatches, min_disparity: int, num_disparities: int, where: str = "the pair",
-                       remedy: str = "--min-disparity / --max-disparity"):
+                       remedy: str = SEARCH_ARGUMENTS):
     """Critical when many sparse matches lie outside the disparity search ``[min, min + num)``; ``remedy`` names the options."""
     if len(matches.left) < MIN_SPARSE_MATCHES:
         return None
@@ -172,7 +175,7 @@ def check_search_range(matches: PairMatches, min_disparity: int, num_disparities
 
 
 def check_range_ends(disparity, min_disparity: int, num_disparities: int, where: str = "the pair",
-                     remedy: str = "--min-disparity / --max-disparity"):
+                     remedy: str = SEARCH_ARGUMENTS):
     """Critical when dense disparities pile within 1 px of either end of the search."""
     d = np.asarray(disparity, float)
     valid = d[np.isfinite(d)]

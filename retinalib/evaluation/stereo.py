@@ -468,7 +468,7 @@ def fundus_pair_evaluation(fundus, seed: int, max_disparity: int, windows: dict,
     for mode, window in windows.items():
         options = StereoOptions.preset(mode, max_disparity=max_disparity, window=window, refine_window=refine_window,
                                        min_disparity=d_min)
-        maps[mode] = compute_disparity(left, right, options)
+        maps[mode] = compute_disparity(left, right, options).disparity
         row = metrics_row(mode, maps[mode], truth, key="mode", conventions=("as_bad",))
         rows.append({"mode": mode, "visible_in_right_view": share, **{k: v for k, v in row.items() if k != "mode"}})
     return FundusPairEvaluation(left, right, truth, visible, d_min, maps, rows)
@@ -522,6 +522,6 @@ def improved_ablation_rows(left, right, truth, max_disparity: int, window: int =
     rows = []
     base = StereoOptions.improved(max_disparity=max_disparity, window=window, refine_window=refine_window)
     for label, changes in (IMPROVED_ABLATIONS if ablations is None else ablations).items():
-        d = compute_disparity(left, right, base.replace(**changes))
+        d = compute_disparity(left, right, base.replace(**changes)).disparity
         rows.append(metrics_row(label, d, truth, key="variant"))
     return rows

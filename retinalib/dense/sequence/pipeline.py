@@ -149,8 +149,9 @@ def disparity_search_from_pair(left, right, multiple: int = 16) -> tuple[int, in
 
 def stereo_depth(left, right, rig: RectifiedRig, settings: StereoOptions):
     """Return (depth, sigma, disparity px) of one rectified pair matched with ``settings`` (the rig's unit)."""
-    d, sigma_d = compute_disparity(left, right, settings, return_sigma=True)
-    z, s = rig.depth_from_disparity(d, sigma_d)
+    matched = compute_disparity(left, right, settings)
+    d = matched.disparity
+    z, s = rig.depth_from_disparity(d, matched.sigma_px)
     return z, s, d
 
 
