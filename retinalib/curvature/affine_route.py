@@ -14,7 +14,7 @@ from retinalib.curvature.model_selection import model_bic, select_by_bic
 from retinalib.curvature.result import CurvatureResult
 from retinalib.curvature.tracks import validate_tracks
 from retinalib.errors import InputError, UpgradeError
-from retinalib.findings import present, summarise
+from retinalib.findings import present
 from retinalib.geometry.distortion import DistortionFrame
 from retinalib.geometry.quadric import SphereFit, fit_ellipsoid, fit_sphere_reference, surface_error
 
@@ -133,11 +133,10 @@ def reconstruct_curvature(observations_px, image_size, method: str = "caba", dis
                 rl.check_upgrade(up.flatness, up.conditioning, FLATNESS_LIMIT),
                 rl.check_residual_structure(structure),
                 rl.check_curvature_range(curv.largest_deg)]
-    reliable, warnings_ = summarise(findings)
     sigma = float(np.sqrt(rss / max(obs.size - n_params, 1)))
     return CurvatureResult(method, distortion_model, float(rho), tuple(int(v) for v in image_size), up.points,
                            sphere, curv, e2, up, bundle, pts, cams, rec.singular_values,
-                           time.perf_counter() - t0, extra, reliable, warnings_, sigma, present(findings))
+                           time.perf_counter() - t0, extra, sigma, present(findings))
 
 
 #: The affine Euclidean upgrade (eq. 16) needs this many views.

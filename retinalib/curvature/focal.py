@@ -10,7 +10,7 @@ from retinalib.curvature.perspective_route import reconstruct_curvature_perspect
 from retinalib.curvature.result import PerspectiveCurvatureResult
 from retinalib.curvature.tracks import validate_tracks
 from retinalib.errors import InputError
-from retinalib.findings import Finding, present, summarise
+from retinalib.findings import Finding, present
 
 #: Offsets of log f at which the reconstruction is repeated when the focal length is not known
 #: (f from 0.74 to 1.35 times the prior's).
@@ -177,11 +177,8 @@ def reconstruct_curvature_focal_unknown(observations_px, prior: FocalPrior, imag
                             f"{focal_hat * sigma_step:.0f} px estimated from the images with a prior of "
                             f"{prior.focal_px:.0f} px +- {100 * prior.sigma_log:.0f} % ({prior.source}); the "
                             "interval includes it; give --focal-px or --calibration to replace it", critical=False))
-    ok, extra = summarise(findings)
-    result.reliable = result.reliable and ok
-    result.warnings = list(result.warnings) + [w for w in extra if w not in result.warnings]
-    result.findings = result.findings + tuple(f for f in present(findings) if f.message not in
-                                              {g.message for g in result.findings})
+    known = {f.message for f in result.findings}  # a check both fits ran says the same once
+    result.findings = result.findings + tuple(f for f in present(findings) if f.message not in known)
     result.focal_estimate = {
         "focal_px": focal_hat, "sigma_px": focal_hat * sigma_step, "sigma_log": sigma_step,
         "prior_px": prior.focal_px, "prior_sigma_log": prior.sigma_log, "source": prior.source,

@@ -11,7 +11,7 @@ from retinalib.curvature.model_selection import select_by_bic
 from retinalib.curvature.result import MetricScale, PerspectiveCurvatureResult
 from retinalib.curvature.tracks import validate_tracks
 from retinalib.errors import InputError
-from retinalib.findings import Finding, present, summarise
+from retinalib.findings import Finding, present
 from retinalib.geometry.distortion import model_indices
 from retinalib.geometry.quadric import fit_sphere_reference, surface_error
 
@@ -425,11 +425,10 @@ def reconstruct_curvature_perspective(observations_px, intrinsics, method: str =
                 lens_finding]
     findings += [Finding("assumption", a, critical=False) for a in assumptions]
     findings.append(None if named is None else Finding("roles", named, critical=False))
-    reliable, warnings_ = summarise(findings)
     start_info["residual_structure"] = structure
     return PerspectiveCurvatureResult(adj, info, e2, tuple(intrinsics.image_size), float(rho),
                                       time.perf_counter() - t0, unit, scale, metric is not None, start_info,
-                                      distortion_source, focal_source, radius_sigma, selection, reliable, warnings_,
+                                      distortion_source, focal_source, radius_sigma, selection,
                                       roles=roles, findings=present(findings))
 
 

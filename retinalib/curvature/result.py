@@ -11,6 +11,7 @@ from retinalib.curvature.affine.bundle import BundleResult
 from retinalib.curvature.affine.upgrade import UpgradeReport
 from retinalib.curvature.chords import Curvature
 from retinalib.errors import InputError
+from retinalib.findings import Verdict
 from retinalib.geometry.quadric import SphereFit
 
 AFFINE_UNIT = "image-0 pixels (an affine reconstruction has no absolute scale)"
@@ -56,7 +57,7 @@ class ResultContract:
 
 
 @dataclass
-class CurvatureResult(ResultContract):
+class CurvatureResult(ResultContract, Verdict):
     """Everything the affine pipeline computed; :meth:`as_dict` gives the ``result.json`` contract."""
 
     method: str
@@ -74,10 +75,8 @@ class CurvatureResult(ResultContract):
     singular_values: np.ndarray
     runtime_s: float
     extra: dict = field(default_factory=dict)
-    reliable: bool = True
-    warnings: list = field(default_factory=list)
     residual_sigma_px: float = float("nan")
-    findings: tuple = ()  # the checks behind ``reliable`` and ``warnings`` (retinalib.findings.Finding)
+    findings: tuple = ()  # the checks (retinalib.findings.Finding): ``reliable`` and ``warnings`` derive from them
 
     @property
     def distortion_k(self) -> np.ndarray:
@@ -181,7 +180,7 @@ class MetricScale:
 
 
 @dataclass
-class PerspectiveCurvatureResult(ResultContract):
+class PerspectiveCurvatureResult(ResultContract, Verdict):
     """Result of the calibrated perspective pipeline; :meth:`as_dict` follows the ``result.json`` contract."""
 
     adjustment: object  # retinalib.curvature.perspective.adjustment.PerspectiveResult (solution in start units)
@@ -198,11 +197,9 @@ class PerspectiveCurvatureResult(ResultContract):
     focal_source: str
     radius_sigma: float | None
     model_selection: dict | None = None
-    reliable: bool = True
-    warnings: list = field(default_factory=list)
     focal_estimate: dict | None = None  # the focal length taken from the images (see FocalPrior)
     roles: dict | None = None  # stereo pairs and fields identified from the geometry (curvature.roles)
-    findings: tuple = ()  # the checks behind ``reliable`` and ``warnings`` (retinalib.findings.Finding)
+    findings: tuple = ()  # the checks (retinalib.findings.Finding): ``reliable`` and ``warnings`` derive from them
 
     @property
     def points(self) -> np.ndarray:
