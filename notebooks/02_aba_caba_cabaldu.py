@@ -160,9 +160,10 @@ N_LEVELS = 9
 ARC_DEG = 90.0
 REALISTIC_ARC_DEG = 40.0
 N_POINTS = 300
-DISTANT_CAMERA_MM = 100.0
-DISTANT_FIELD_OF_VIEW_DEG = 12.0
+DISTANT_CAMERA_MM = 60.0
+DISTANT_FIELD_OF_VIEW_DEG = 20.0
 FIG8_VARIANCE_PX2 = 0.0
+UPGRADE_NOISE_PX = 1.0
 WORKERS = 2  # processes running the sweep's scenes (the rows do not depend on it)
 QUICK = False
 
@@ -177,7 +178,7 @@ from tqdm.auto import tqdm
 
 from retinalib.curvature.affine.bundle import DEFAULT_RHO
 from retinalib.curvature.affine.factorization import affine_singular_value_ratio
-from retinalib.curvature.affine.upgrade import FLATNESS_LIMIT
+from retinalib.curvature.affine.upgrade import FLATNESS_LIMIT, UPGRADE_CONSTRAINTS
 from retinalib.evaluation.evidence import PairedComparison, paired_table
 from retinalib.evaluation.studies import (
     COLLAPSED,
@@ -242,6 +243,8 @@ for family, config in FAMILIES.items():
                         "field_of_view_deg": config.field_of_view_deg,
                         "delta_over_dz_one_field": field_relative_depth(scene, 0),
                         "delta_over_dz_cap": affine_validity_ratio(scene.points_mm, scene.cameras[0]),
+                        "delta_over_dz_one_field_min": min(field_relative_depth(scene, i) for i in range(4)),
+                        "delta_over_dz_one_field_max": max(field_relative_depth(scene, i) for i in range(4)),
                         "fraction_in_frame": scene.fraction_in_frame(),
                         "normalisation": f"{config.distortion_normalisation} ({config.distortion_scale_px:.0f} px)",
                         "corner_shift_radial_px": shift(k * [1, 1, 1, 0, 0]),
@@ -253,6 +256,10 @@ display(Markdown("| family | camera from centre | field of view | δ/Dz one fiel
                      f"{r['fraction_in_frame']:.0%} | {r['normalisation']} | "
                      f"{r['corner_shift_radial_px']:.1f} / {r['corner_shift_tangential_px']:.1f} px |"
                      for r in family_rows)))
+save_table(family_rows, NOTEBOOK, "families", "The four scene families: camera distance and field of view, relative "
+           "depth δ/Dz (eq. 7: largest distance from the plane at the points' mean depth over that depth) in view F1A "
+           "for the points it sees and cap-wide, and its range over the four views; share of observations in frame; "
+           "how far the paper's k moves the image corner")
 
 # %% [markdown]
 # Where the tangential shift is larger than the radial one, LDU(2) (kc1 only) cannot absorb
@@ -465,9 +472,11 @@ for r in noise_only:
 # choice: ρ over several decades on the exact-affine and distant-camera families (noise σ = 1
 # and 2 px, the same trials for every ρ). ABA has no prior: it is the dashed line.
 #
-# **How far to trust it.** `DEFAULT_RHO` was chosen from this very sweep, on this simulator and
-# on these trials (seeds offset by 1000 from fig. 7's), so the sweep's verdict at the chosen ρ is
-# optimistic: it is a choice fitted to the evidence that now supports it. Fig. 7's trials are
+# **How far to trust it.** `DEFAULT_RHO` was chosen from this sweep, on this simulator and on
+# these trials (seeds offset by 1000 from fig. 7's), but on an earlier distant family (100 mm
+# from the globe centre, 2.7 % relative depth by eq. 7, below the paper's 3-6 %): on the present
+# one it is no longer the best weight, and the table says where it still puts CABA below ABA.
+# A weight chosen on the evidence that then supports it is optimistic in any case. Fig. 7's trials are
 # other draws of the same simulator, a fairer check of the same families, but not of real images.
 
 # %%
@@ -480,7 +489,7 @@ for family in ("affine_90", "distant_90"):
         rho_rows += [{"family": family, "noise_px": noise, **row} for row in prior_weight_sweep(scenes, RHO_VALUES)]
 save_table(rho_rows, NOTEBOOK, "rho_sweep", f"Mean e1 of CABA against the prior's weight rho, beside ABA (no prior), "
            f"exact-affine and distant-camera families, noise σ = 1 and 2 px, {n_trials} trials (seeds offset by "
-           f"1000); the figures use rho = {DEFAULT_RHO:g}, chosen on this sweep")
+           f"1000); the figures use rho = {DEFAULT_RHO:g}, chosen on the same sweep of an earlier distant family (100 mm)")
 fig, axes = plt.subplots(1, 2, figsize=(13, 4.5), layout="constrained")
 for ax, family in zip(axes, ("affine_90", "distant_90")):
     for noise in RHO_SWEEP_NOISE_PX:
@@ -563,6 +572,56 @@ for c in conditioning:
           f"σ5/σ1 = {c['median_upgrade_conditioning']:.1e}  collapsed {c['upgrade_collapse_fraction']:.0%}")
 
 # %% [markdown]
+# ## Eq. 16 as Quan writes it, beside ours
+#
+# The upgrade above uses the project's form of eq. 16: one camera with **square pixels and no
+# skew**, so every view's $M_i = A_i X A_i^\top$ must be proportional to the identity (2
+# linear constraints per view, 8 on four views). Quan (1996) assumes less: the intrinsic
+# matrix is **unknown but shared**, so consecutive views' $M_i$ must be proportional, written as
+# equal ratios $m^{11}_i / m^{22}_i = m^{11}_{i+1} / m^{22}_{i+1}$ and
+# $m^{12}_i / m^{22}_i = m^{12}_{i+1} / m^{22}_{i+1}$ (2 quadratic constraints per pair, 6 on
+# four views, for the 5 unknowns of $X$). We run both on the same CABA reconstructions (noise
+# σ = `UPGRADE_NOISE_PX`, no distortion) and report e1, the curvature error, the collapse rate,
+# the conditioning and the pixel shape (aspect ratio and skew) that Quan's form estimates. Why
+# ours differs: a fundus camera's sensor has square pixels, and the two extra constraints per
+# view are what little the small ETDRS rotations give.
+
+# %%
+upgrade_rows = []
+for family, base in FAMILIES.items():
+    for seed in seeds:
+        scene = make_scene(dataclasses.replace(base, noise_px=UPGRADE_NOISE_PX), seed)
+        for form in UPGRADE_CONSTRAINTS:
+            r = evaluate(scene, "caba", upgrade_constraints=form)
+            upgrade_rows.append({"family": family, "seed": seed, "form": form, **{
+                k: r[k] for k in ("e1", "curvature_error_deg", "upgrade_conditioning", "upgrade_failed",
+                                  "pixel_aspect", "pixel_skew")}})
+upgrade_forms = []
+for family in FAMILIES:
+    rows_f = {form: [r for r in upgrade_rows if r["family"] == family and r["form"] == form]
+              for form in UPGRADE_CONSTRAINTS}
+    comp = PairedComparison.of([r["e1"] for r in rows_f["equal_ratio"]], [r["e1"] for r in rows_f["square_pixels"]])
+    for form, sel in rows_f.items():
+        stats = collapse_summary(sel, ("e1", "curvature_error_deg"))
+        upgrade_forms.append({"family": family, "form": form, "n_runs": len(sel),
+                              "median_e1": float(np.median([r["e1"] for r in sel])),
+                              "upgrade_collapse_fraction": stats["upgrade_collapse_fraction"],
+                              "mean_curvature_error_deg_not_collapsed": stats["mean_curvature_error_deg_not_collapsed"],
+                              "median_upgrade_conditioning": float(np.median([r["upgrade_conditioning"] for r in sel])),
+                              "median_pixel_aspect": float(np.median([r["pixel_aspect"] for r in sel])),
+                              "median_abs_pixel_skew": float(np.median([abs(r["pixel_skew"]) for r in sel])),
+                              **{f"paired_{k}": v for k, v in comp.row().items()}})
+save_table(upgrade_forms, NOTEBOOK, "upgrade_forms", f"Euclidean upgrade of the same CABA reconstructions (noise "
+           f"σ = {UPGRADE_NOISE_PX:g} px, no distortion, {len(seeds)} trials) with the project's square-pixel form "
+           "of eq. 16 and Quan's equal-ratio form (unknown shared intrinsics): median e1, collapse rate, mean "
+           "curvature error of the runs that did not collapse, median conditioning σ5/σ1, the estimated pixel "
+           "aspect ratio and |skew|; paired_*: e1 of equal-ratio minus square-pixel over the trials")
+for r in upgrade_forms:
+    print(f"{r['family']:15s} {r['form']:13s} median e1 {r['median_e1']:.4f}  collapsed "
+          f"{r['upgrade_collapse_fraction']:4.0%}  σ5/σ1 {r['median_upgrade_conditioning']:.1e}  aspect "
+          f"{r['median_pixel_aspect']:.3f}  |skew| {r['median_abs_pixel_skew']:.3f}")
+
+# %% [markdown]
 # ## Summary
 #
 # The findings of this run, with its numbers:
@@ -625,9 +684,10 @@ print(f"- Bundle adjustment of 4 x {N_POINTS} takes {bundle_s['CABA-LDU(2)'] * 1
 #    offset that does not grow with σ, and at large noise CABA-LDU(5) loses its lead over CABA:
 #    its five extra coefficients fit part of the noise too.
 # 3. Set `DISTANT_CAMERA_MM` to `300.0` and `DISTANT_FIELD_OF_VIEW_DEG` to `4.0` (a farther,
-#    narrower camera that still sees the whole cap). The family table shows δ/Dz falling to
-#    about 1 % and `conditioning.csv` σ4/σ3 halving: the images are more affine. Yet e1 does
-#    not fall: in a 4° view the same pixel noise is a larger error in angle, the upgrade's
-#    conditioning σ5/σ1 drops, and with distortion some upgrades collapse. The ρ sweep's
-#    best weight also moves below `DEFAULT_RHO` (in QUICK mode it is 0.1-1): the default was
-#    chosen on the 100 mm geometry and does not transfer to another one.
+#    narrower camera that still sees the whole cap). The family table shows δ/Dz falling from
+#    4.2 % to about 1 % and `conditioning.csv` σ4/σ3 falling to about a third: the images are
+#    more affine, and without distortion CABA's e1 about halves. With the paper's distortion it
+#    rises instead (about 0.04 to 0.08 at σ = 1 px): normalised by half the image width the same
+#    k bends a 4° view far more in angle, and the upgrade's conditioning σ5/σ1 drops about
+#    five-fold. The ρ sweep's best weight moves too: `DEFAULT_RHO` was chosen on an earlier
+#    100 mm geometry and does not transfer to another one.

@@ -1,11 +1,11 @@
-"""The paper's own regime: a distant camera (relative depth ~4 %) that sees the whole 90-degree cap.
+"""The paper's own regime: a distant camera (relative depth 4.2 % by eq. 7) that sees the whole 90-degree cap.
 
-Measured while writing these tests (seed 0, 300 points, noise-free, the paper's k normalised by
-half the image width): with exact affine cameras CABA-LDU(5) returns the paper's k to 4 decimals
-and the curvature exactly; with perspective cameras at 100 mm the curvature is still within
-0.3 deg but kc1 comes out near 0.08 instead of 0.03: the residual perspective (4 % relative depth)
-looks like barrel distortion and is absorbed there (kc1 ~0.05 even on undistorted data). The bias
-shrinks as the camera moves away (kc1 ~0.017 without distortion at 400 mm).
+Measured while writing these tests (300 points, noise-free, the paper's k normalised by half the
+image width): with exact affine cameras CABA-LDU(5) returns the paper's k to 4 decimals and the
+curvature exactly; with perspective cameras at 60 mm (20-degree field) the curvature is off by
+-0.3 to +2.4 deg (seeds 0-3) and kc1 comes out near 0.12 instead of 0.03: the residual
+perspective looks like barrel distortion and is absorbed there (kc1 0.094 even on undistorted
+data). The bias shrinks as the camera moves away (kc1 0.053 at 100 mm, 0.017 at 400 mm).
 """
 
 import dataclasses
@@ -34,14 +34,14 @@ def test_the_distant_family_is_in_the_papers_regime():
 
 
 def test_normalisation_decides_how_strong_the_papers_k_is():
-    """Same k, two normalisations: invisible under the focal length of a 12-degree view, tens of px under W/2."""
+    """Same k, two normalisations: a few px under the focal length of a 20-degree view, tens of px under W/2."""
     shifts = {}
     for normalisation in ("focal", "half_width"):
         config = distant_camera_config(distortion_normalisation=normalisation)
         clean = make_scene(config, 0)
         distorted = make_scene(dataclasses.replace(config, distortion_k=PAPER_DISTORTION_K), 0)
         shifts[normalisation] = float(np.abs(distorted.observations_px - clean.observations_px).max())
-    assert shifts["focal"] < 3.0 and shifts["half_width"] > 15.0  # measured: 2.4 px and 26 px
+    assert shifts["focal"] < 5.0 and shifts["half_width"] > 15.0  # measured: 3.7 px and 22.5 px
 
 
 def test_affine_cameras_recover_the_papers_k_and_curvature_noise_free():
@@ -52,15 +52,17 @@ def test_affine_cameras_recover_the_papers_k_and_curvature_noise_free():
     assert abs(res.curvature.largest_deg - true_curvature(scene).largest_deg) < 0.5
 
 
-def test_perspective_distant_camera_keeps_the_curvature_but_biases_kc1():
+def test_perspective_distant_camera_keeps_the_curvature_roughly_but_biases_kc1():
     scene = make_scene(distant_camera_config(distortion_k=PAPER_DISTORTION_K), 0)
     res = _caba_ldu5(scene)
-    assert abs(res.curvature.largest_deg - true_curvature(scene).largest_deg) < 0.5
+    assert abs(res.curvature.largest_deg - true_curvature(scene).largest_deg) < 1.5  # measured 0.95 deg
     # the finding the notebook reports: kc1 absorbs the residual perspective, more when the camera is nearer
     near = _caba_ldu5(make_scene(distant_camera_config(), 0)).distortion_k[0]
+    middle = _caba_ldu5(make_scene(distant_camera_config(nodal_offset_mm=100.0, field_of_view_deg=12.0), 0)
+                        ).distortion_k[0]
     far = _caba_ldu5(make_scene(distant_camera_config(nodal_offset_mm=400.0, field_of_view_deg=3.5), 0)
                      ).distortion_k[0]
-    assert res.distortion_k[0] > 1.5 * PAPER_DISTORTION_K[0] and near > 2 * far > 0
+    assert res.distortion_k[0] > 1.5 * PAPER_DISTORTION_K[0] and near > middle > 2 * far > 0
 
 
 def test_noise_only_ldu5_costs_less_than_dropping_the_prior_with_affine_cameras():

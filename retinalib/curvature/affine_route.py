@@ -36,7 +36,8 @@ def initial_quadric(points) -> tuple[Quadric, float]:
 
 def reconstruct_curvature(observations_px, image_size, method: str = "caba", distortion_model: int | str | None = None,
                           rho: float = DEFAULT_RHO, distortion_scale_px: float | None = None, sphere_weight: float = 0.0,
-                          max_iterations: int = 100, strict: bool = True) -> CurvatureResult:
+                          max_iterations: int = 100, strict: bool = True,
+                          upgrade_constraints: str = "square_pixels") -> CurvatureResult:
     """Run the full pipeline on observations (v, n, 2) of images of ``image_size`` = (W, H) pixels.
 
     Parameters
@@ -57,6 +58,10 @@ def reconstruct_curvature(observations_px, image_size, method: str = "caba", dis
         the paper's eq. 16). Needs an ellipsoid: CABA's Q, or one fitted to the affine points.
     strict
         Raise :class:`~retinalib.errors.UpgradeError` on a collapsed (flat) upgrade.
+    upgrade_constraints
+        The metric constraints of the upgrade: ``"square_pixels"`` (the project's form) or
+        ``"equal_ratio"`` (Quan's eq. 16 as written, one unknown K shared by the views; 4 views
+        or more); see :mod:`retinalib.curvature.affine.upgrade`.
     """
     t0 = time.perf_counter()
     spec = parse_method(method, AFFINE_METHODS)
@@ -77,7 +82,8 @@ def reconstruct_curvature(observations_px, image_size, method: str = "caba", dis
                          "needs a persp method")
     if len(models) > 1:  # "auto"
         fits = {m: reconstruct_curvature(obs, image_size, spec.name, m, rho, distortion_scale_px, sphere_weight,
-                                         max_iterations, strict=False) for m in models}
+                                         max_iterations, strict=False, upgrade_constraints=upgrade_constraints)
+                for m in models}
         best, selection = select_by_bic({m: f.bundle.reprojection_rms_px for m, f in fits.items()}, obs.size)
         result = fits[best]  # already fitted: only the strict check is left
         if strict and result.upgrade.flatness < FLATNESS_LIMIT:
@@ -110,7 +116,8 @@ def reconstruct_curvature(observations_px, image_size, method: str = "caba", dis
     extra = {"reprojection_rms_px": float(np.sqrt(rss / (obs.shape[0] * obs.shape[1])))}
     if sphere_weight > 0 and quadric_a is None:
         quadric_a = fit_ellipsoid(pts).a
-    up = euclidean_upgrade(cams, pts, quadric_a=quadric_a, sphere_weight=sphere_weight, strict=strict)
+    up = euclidean_upgrade(cams, pts, quadric_a=quadric_a, sphere_weight=sphere_weight, strict=strict,
+                           constraints=upgrade_constraints)
     try:
         sphere = fit_sphere_reference(up.points)
         curv = curvature(up.points, sphere.center, sphere.radius, horizontal_hint=(1.0, 0.0, 0.0))

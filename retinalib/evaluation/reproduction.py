@@ -152,10 +152,12 @@ def claims(tables: Path) -> list[Claim]:
                                        note="the points one view sees, against the plane at their mean depth: "
                                             "the paper's quantity; small δ/Dz in one field does not make the "
                                             "four-view set affine (see notebook 02)"))
+    out += _family_depth_claims(tables)
     out += _fig7_claims(tables)
     out += _fig8_claims(tables)
     out += _noise_only_claims(tables)
     out += _rho_claims(tables)
+    out += _upgrade_form_claims(tables)
     out += _runtime_claims(tables)
     out += _table2_claims(tables)
     out += _added_claims(tables)
@@ -318,6 +320,43 @@ def _eyes_table2_claims(tables: Path) -> list[Claim]:
                          f"of {len(sel)} eyes, BIC on {sum(s['bic_right'] for s in sel)}",
                          note=(f"{collapsed} of {6 * len(sel)} affine fits collapsed; " if route == "affine" else "")
                               + "true model: the smallest of table I containing the eye's distortion"))
+    return out
+
+
+def _family_depth_claims(tables: Path) -> list[Claim]:
+    """δ/Dz (eq. 7) of notebook 02's families that claim the paper's regime, over the four views."""
+    families = _load(tables, "02_aba_caba_cabaldu", "families") or []
+    return [range_claim(f"relative depth δ/Dz (eq. 7), {f['family']} (notebook 02's 'paper's regime'), one field",
+                        "3–6 % for ETDRS", *PAPER_DELTA_OVER_DZ, f["delta_over_dz_one_field_min"],
+                        f["delta_over_dz_one_field_max"],
+                        note=f"camera {f['camera_from_centre_mm']:g} mm from the globe centre, "
+                             f"{f['field_of_view_deg']:g}° field, the whole cap in every view; range over the four views")
+            for f in families if f["family"].startswith("distant")]
+
+
+def _upgrade_form_claims(tables: Path) -> list[Claim]:
+    """Eq. 16 as Quan writes it (equal ratios, unknown shared intrinsics) beside the project's square-pixel form."""
+    rows = _load(tables, "02_aba_caba_cabaldu", "upgrade_forms")
+    if not rows:
+        return []
+    out = []
+    for family in dict.fromkeys(r["family"] for r in rows):
+        by = {r["form"]: r for r in rows if r["family"] == family}
+        if set(by) != {"square_pixels", "equal_ratio"}:
+            continue
+        sq, eq = by["square_pixels"], by["equal_ratio"]
+        comp = PairedComparison(int(eq["paired_n"]), float(eq["paired_mean_difference"]),
+                                float(eq["paired_standard_error"]), int(eq["paired_n_lower"]))
+        out.append(Claim(f"eq. 16 as written (Quan's equal ratios, shared unknown intrinsics) against the project's "
+                         f"square-pixel form, CABA, {family}", "the paper's upgrade",
+                         f"median e1 {eq['median_e1']:.4f} against {sq['median_e1']:.4f}, collapsed "
+                         f"{eq['upgrade_collapse_fraction']:.0%} against {sq['upgrade_collapse_fraction']:.0%}, "
+                         f"conditioning {eq['median_upgrade_conditioning']:.1e} against "
+                         f"{sq['median_upgrade_conditioning']:.1e}, estimated pixel aspect {eq['median_pixel_aspect']:.3g}; "
+                         + comp.text("equal-ratio", "square-pixel"),
+                         note="not a claim of the paper: why the project's form differs. A fundus sensor has square "
+                              "pixels; assuming so gives 8 constraints on four views instead of 6, and the small ETDRS "
+                              "rotations need them (notebook 02)"))
     return out
 
 

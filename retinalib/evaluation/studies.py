@@ -30,7 +30,7 @@ def true_curvature(scene):
 
 
 def evaluate(scene, method: str, distortion_model=None, rho: float = DEFAULT_RHO, sphere_weight: float = 0.0,
-             keep_points: bool = False) -> dict:
+             keep_points: bool = False, upgrade_constraints: str = "square_pixels") -> dict:
     """Run the pipeline on ``scene`` and return e1, e2, curvature errors and diagnostics.
 
     With ``keep_points`` the row also holds ``aligned_points`` (the reconstruction after the
@@ -46,7 +46,7 @@ def evaluate(scene, method: str, distortion_model=None, rho: float = DEFAULT_RHO
             res = reconstruct_curvature(scene.observations_px, scene.config.image_size_px, method=method,
                                         distortion_model=distortion_model, rho=rho,
                                         distortion_scale_px=scene.config.distortion_scale_px,
-                                        sphere_weight=sphere_weight,
+                                        sphere_weight=sphere_weight, upgrade_constraints=upgrade_constraints,
                                         strict=False)
         except RetinalibError as exc:
             return {"failed": str(exc), "e1": np.nan, "e2": np.nan, "curvature_error_deg": np.nan}
@@ -72,6 +72,8 @@ def evaluate(scene, method: str, distortion_model=None, rho: float = DEFAULT_RHO
         "upgrade_conditioning": res.upgrade.conditioning,
         "upgrade_flatness": res.upgrade.flatness,
         "upgrade_failed": bool(flat),
+        "pixel_aspect": res.upgrade.pixel_aspect,
+        "pixel_skew": res.upgrade.pixel_skew,
         "distortion_k": res.distortion_k.tolist(),
         **extra,
     }

@@ -123,18 +123,20 @@ class SceneConfig:
 def distant_camera_config(**changes) -> SceneConfig:
     """Return the paper's own regime: a distant camera that sees the whole 90-degree cap in every view.
 
-    The projection centre is 100 mm from the globe centre with a 12-degree field of view, so
-    the cap's relative depth delta/Dz (eq. 7) is about 4 %, inside the paper's 3-6 % for
-    ETDRS, and every point lies in every frame; the views keep the ETDRS arrangement (two
-    fields rotated -/+8 degrees about the globe centre, each a stereo pair). The distortion
-    is normalised by half the image width: under the focal-length normalisation of a
-    12-degree view the paper's k would move no pixel by more than about 0.1 px.
+    The projection centre is 60 mm from the globe centre with a 20-degree field of view, so
+    the cap's relative depth delta/Dz (eq. 7) is 4.2 %, inside the paper's 3-6 % for ETDRS,
+    and every point lies in every frame; the views keep the ETDRS arrangement (two fields
+    rotated -/+8 degrees about the globe centre, each a stereo pair). The distortion is
+    normalised by half the image width: under the focal-length normalisation of a narrow
+    view the paper's k would move pixels by only a few px.
 
     >>> config = distant_camera_config()
     >>> round(config.nodal_offset_mm), config.field_of_view_deg, config.distortion_normalisation
-    (100, 12.0, 'half_width')
+    (60, 20.0, 'half_width')
+    >>> round(affine_validity_ratio(make_scene(config, 0).points_mm, make_scene(config, 0).cameras[0]), 3)
+    0.042
     """
-    values = {"arc_deg": 90.0, "nodal_offset_mm": 100.0, "field_of_view_deg": 12.0,
+    values = {"arc_deg": 90.0, "nodal_offset_mm": 60.0, "field_of_view_deg": 20.0,
               "distortion_normalisation": "half_width", **changes}
     return SceneConfig(**values)
 
@@ -265,12 +267,16 @@ def make_scene(config: SceneConfig, seed: int) -> Scene:
 
 
 def affine_validity_ratio(points_mm: np.ndarray, camera: Camera) -> float:
-    """Return delta / Dz of eq. 7: the depth range of the points over their mean depth in ``camera``.
+    """Return delta / Dz of eq. 7 over every point of the cap, in frame or not, in ``camera``.
 
-    The affine camera is justified when this is small (3-6 % for ETDRS per the paper).
+    Dz is the depth of the reference plane (the points' mean depth) and delta the largest
+    distance of a point from it. The affine camera is justified when this is small (3-6 % for
+    ETDRS per the paper). (The depth range over the mean depth, used before, is about twice
+    this: it counts both sides of the plane.)
     """
     depth = camera.to_camera(points_mm)[:, 2]
-    return float((depth.max() - depth.min()) / depth.mean())
+    reference = float(depth.mean())
+    return float(np.abs(depth - reference).max() / reference)
 
 
 def field_relative_depth(scene: Scene, view: int) -> float:
@@ -278,8 +284,9 @@ def field_relative_depth(scene: Scene, view: int) -> float:
 
     Dz is the depth of the reference plane (the mean depth, in ``view``'s camera, of the points
     inside its frame) and delta the largest distance of those points from that plane. The
-    cap-wide :func:`affine_validity_ratio` instead takes the full depth range of every point of
-    the cap, in frame or not, so it is larger (about 0.27 against 0.06 for the 90-degree cap).
+    cap-wide :func:`affine_validity_ratio` instead takes every point of the cap, in frame or
+    not, so it is larger where the cap overflows the frame (0.16-0.24 against 0.06 for the
+    90-degree cap seen from the nodal point).
 
     >>> round(field_relative_depth(make_scene(SceneConfig(arc_deg=40.0), 0), 0), 3)
     0.033

@@ -16,10 +16,13 @@ Residuals (all in pixels):
   ill-conditioned). ``g0`` is the median gradient norm of ``f`` at the start, so the
   prior residual is about the distance to the ellipsoid in affine units of image-0
   pixels and ``rho = 1`` weighs it like one pixel of reprojection error. The default
-  ``DEFAULT_RHO = 10`` comes from notebook 02's sweep (0.01-1000, 1 and 2 px of noise):
-  on the distant-camera family CABA has a higher e1 than ABA at rho <= 1 and a lower one
-  for every rho >= 10; on exact affine cameras rho >= 10 is also the best. rho = 1 was
-  too weak a prior for the ordering the paper claims.
+  ``DEFAULT_RHO = 10`` comes from notebook 02's sweep (0.01-1000, 1 and 2 px of noise)
+  on an earlier distant-camera family (100 mm, 2.7 % relative depth by eq. 7): there CABA
+  had a higher e1 than ABA at rho <= 1 and a lower one for every rho >= 10; on exact affine
+  cameras rho >= 10 is also the best. rho = 1 was too weak a prior for the ordering the
+  paper claims. On the present distant family (60 mm, 4.2 %, inside the paper's 3-6 %)
+  rho = 10 is still below ABA at 1 px but level with it at 2 px, where only rho = 100 is
+  below: the sweep's table says so, and the default was not re-chosen.
 
 Solver: Levenberg-Marquardt with analytic Jacobians. Each reprojection residual touches
 one camera and one point, so the point blocks (3 x 3) are eliminated by the Schur
