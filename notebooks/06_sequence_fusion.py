@@ -84,16 +84,22 @@ IMAGE_NOISE_GREY = 1.0
 NEAREST_MM = 900.0
 FARTHEST_MM = 2000.0
 SMOOTHNESS = 10.0
+KOCH_BASELINE_MM = 40.0
+KOCH_NOISE_GREY = 4.0
+LONG_FRAMES = 25
+LONG_STEP_DEG = 2.0
 QUICK = False
 
 # %%
+import dataclasses
+
 import matplotlib.pyplot as plt
 import numpy as np
 import pyvista as pv
 
-from retinalib.dense.options import StereoOptions
 from retinalib.dense.sequence.pipeline import RectifiedRig, fuse_sequence, stereo_depth
-from retinalib.evaluation.metrics import depth_error_summary, error_correlation_by_lag
+from retinalib.evaluation.metrics import error_correlation_by_lag
+from retinalib.evaluation.sequences import fusion_error_by_views, house_fall, house_stereo_options, noisy_grey
 from retinalib.geometry.rotation import rotation_angle_deg
 from retinalib.synthetic.house import HouseConfig, make_house_sequence
 from retinalib.viz.plotting import save_figure, save_image, save_table
@@ -106,12 +112,10 @@ config = HouseConfig(image_size_px=(width, width * 3 // 4), focal_px=1.25 * widt
                      step_deg=STEP_DEG, seed=SEED)
 seq = make_house_sequence(config)
 rng = np.random.default_rng(SEED)
-to_grey = lambda im: np.clip(255.0 * im + rng.normal(0.0, IMAGE_NOISE_GREY, im.shape), 0, 255).astype(np.uint8)
-lefts, rights = [to_grey(im) for im in seq.left], [to_grey(im) for im in seq.right]
+lefts, rights = noisy_grey(seq.left, IMAGE_NOISE_GREY, rng), noisy_grey(seq.right, IMAGE_NOISE_GREY, rng)
 rig = RectifiedRig(config.focal_px, config.principal_px, config.baseline_mm)
-d_min = int(np.floor(config.focal_px * config.baseline_mm / FARTHEST_MM))
-d_num = int(np.ceil((config.focal_px * config.baseline_mm / NEAREST_MM - d_min) / 16.0)) * 16
-settings = StereoOptions.improved(min_disparity=d_min, max_disparity=d_num)
+settings = house_stereo_options(rig, NEAREST_MM, FARTHEST_MM)
+d_min, d_num = settings.min_disparity, settings.max_disparity
 print(f"{n_frames} frames of {config.image_size_px[0]} x {config.image_size_px[1]} px, f = {config.focal_px:.0f} px, "
       f"baseline {config.baseline_mm:.0f} mm; disparity search {d_min}..{d_min + d_num} px "
       f"(depths {NEAREST_MM:.0f}-{FARTHEST_MM:.0f} mm)")
@@ -138,19 +142,9 @@ save_figure(fig, NOTEBOOK, "house_frames", "The synthetic house: the first recti
 depths = [stereo_depth(l, r, rig, settings)[:2] for l, r in zip(lefts, rights, strict=True)]
 true_poses = [seq.relative_motion(0, k) for k in range(n_frames)]
 
-
-def errors_after_each_view(poses):
-    """Mean / median |depth error| (mm), RMS stated sigma and the share within 2 sigma of frame 1's vertices."""
-    rows = []
-    def record(k, res):
-        pts, sigma = res.points()[:res.reference_vertices], res.sigma[:res.reference_vertices]
-        rows.append({"views": k + 1, **depth_error_summary(pts[:, 2] - seq.ray_depth_mm(0, pts), sigma),
-                     "mean_depth_mm": float(np.mean(pts[:, 2]))})
-    return fuse_sequence(lefts, rights, rig, settings, poses=poses, depths=depths, extend=False, progress=record), rows
-
 # %%
-known, known_rows = errors_after_each_view(true_poses)
-tracked, tracked_rows = errors_after_each_view(None)
+known, known_rows = fusion_error_by_views(seq, lefts, rights, rig, settings, depths, true_poses)
+tracked, tracked_rows = fusion_error_by_views(seq, lefts, rights, rig, settings, depths, None)
 fig5 = [{"poses": "known", **r} for r in known_rows] + [{"poses": "estimated", **r} for r in tracked_rows]
 save_table(fig5, NOTEBOOK, "fig5_depth_error", "Fig. 5: mean and median absolute depth error (mm) of the fused model, "
            "its RMS stated sigma, the share of vertices within 2 stated sigma of the truth and the vertices' mean "
@@ -219,6 +213,73 @@ print(f"one frame's median |error| {np.median(np.abs(errors[0])):.3f} mm; with t
       f"{np.nanmedian(np.abs(bias)):.3f} mm (the matcher's bias); the mean of all {n_frames} frames' measurements "
       f"{np.median(np.abs(fused_of_all)):.3f} mm, where independent errors would give "
       f"{np.median(np.abs(errors[0])) / np.sqrt(n_frames):.3f} mm")
+
+# %% [markdown]
+# ## Fig. 5 on Koch's terms, and where our fall stops
+#
+# Koch's one view had a standard deviation of 3.5 mm, ours 0.9 mm: his camera was coarser and
+# noisier. A fall is comparable only between similar one-view errors, so here the same house is
+# seen by a **narrower, noisier rig** (`KOCH_BASELINE_MM`, `KOCH_NOISE_GREY` grey levels of
+# noise), whose one-view stated sigma comes near his. Koch's fig. 5 plots the fused depth's
+# *standard deviation*; we show it (stated sigma) beside the measured error. Second, on the
+# default rig a **longer sequence** (`LONG_FRAMES` frames, `LONG_STEP_DEG`° apart) shows where
+# the fall of the measured error stops. Known poses throughout: this is fusion, not tracking.
+#
+# Two reference points: n independent measurements of equal variance give at most a factor
+# √n (3 for nine views); Koch's ×5.8 over nine views is more than that, so his views cannot
+# have been independent equal measurements (a gate that removes the first view's mismatches,
+# or later views that measure better, would do it).
+
+# %%
+koch_config = dataclasses.replace(config, baseline_mm=KOCH_BASELINE_MM)
+koch_rows = house_fall(koch_config, KOCH_NOISE_GREY, NEAREST_MM, FARTHEST_MM)
+long_config = dataclasses.replace(config, n_frames=6 if QUICK else LONG_FRAMES, step_deg=LONG_STEP_DEG)
+long_rows = house_fall(long_config, IMAGE_NOISE_GREY, NEAREST_MM, FARTHEST_MM)
+fall_rows = ([{"run": "Koch-like rig", **r} for r in koch_rows] + [{"run": "long sequence", **r} for r in long_rows])
+save_table(fall_rows, NOTEBOOK, "fig5_fall", "Fig. 5's fall on other rigs (known poses): a narrower, noisier rig whose "
+           "one-view stated sigma is near Koch's 3.5 mm, and a longer sequence on the default rig; per view the mean and "
+           "median |depth error| (mm), RMS stated sigma, the share within 2 sigma, and the falls (one view over this "
+           "view) of the error and the stated sigma")
+fig, axes = plt.subplots(1, 2, figsize=(13, 4.5))
+ax = axes[0]
+views = [r["views"] for r in koch_rows]
+ax.plot(views, [r["mean_error_mm"] for r in koch_rows], "o-", label="mean |error|")
+ax.plot(views, [r["rms_stated_sigma_mm"] for r in koch_rows], "s--", label="stated sigma")
+ax.plot(views, [koch_rows[0]["mean_error_mm"] / np.sqrt(v) for v in views], ":", color="0.5",
+        label="one view / sqrt(n) (independent errors)")
+ax.plot([1, 9], [PAPER["one_view_mm"], PAPER["known_poses_mm"]], "x:", color="k", ms=10,
+        label="Koch: 3.5 mm -> 0.6 mm")
+ax.set(xlabel="number of views fused", ylabel="depth (mm, log scale)", yscale="log",
+       title=f"Koch-like rig: baseline {KOCH_BASELINE_MM:g} mm, noise {KOCH_NOISE_GREY:g} grey levels")
+ax.legend(fontsize=8)
+ax = axes[1]
+views = [r["views"] for r in long_rows]
+ax.plot(views, [r["error_fall"] for r in long_rows], "o-", label="fall of the mean |error|")
+ax.plot(views, [r["sigma_fall"] for r in long_rows], "s--", label="fall of the stated sigma")
+ax.plot(views, np.sqrt(views), ":", color="0.5", label="sqrt(n) (independent errors)")
+ax.set(xlabel="number of views fused", ylabel="one view's value over the fused one",
+       title=f"Default rig, {len(long_rows)} frames {LONG_STEP_DEG:g}° apart: where the fall stops")
+ax.legend(fontsize=8)
+save_figure(fig, NOTEBOOK, "fig5_fall", "Left: fig. 5 on a rig whose one-view error is near Koch's (mean |error| and "
+            "stated sigma, with sqrt(n) and Koch's figures); right: the fall of the error and of the stated sigma over "
+            "a longer sequence on the default rig, against sqrt(n)", data=fall_rows)
+k1, k9 = koch_rows[0], koch_rows[min(8, len(koch_rows) - 1)]
+plateau = next((r for r in long_rows if r["mean_error_mm"] <= 1.05 * long_rows[-1]["mean_error_mm"]), long_rows[-1])
+print(f"Koch-like rig: one view {k1['rms_stated_sigma_mm']:.2f} mm stated sigma, {k1['mean_error_mm']:.2f} mm mean "
+      f"|error|; after {k9['views']} views {k9['rms_stated_sigma_mm']:.2f} mm and {k9['mean_error_mm']:.2f} mm: the error "
+      f"falls x{k9['error_fall']:.2f} (sqrt(n) = {np.sqrt(k9['views']):.2f}), the stated sigma x{k9['sigma_fall']:.2f}; "
+      f"{k9['within_2_sigma']:.0%} within 2 stated sigma")
+print(f"long sequence: the error falls x{long_rows[-1]['error_fall']:.2f} over {len(long_rows)} views and is within 5 % "
+      f"of its last value from view {plateau['views']} on")
+
+# %% [markdown]
+# **What this shows.** On a rig whose single view is as poor as Koch's, the measured error falls
+# about as fast as independent errors allow (√n), because image noise, which changes from frame
+# to frame, now dominates the matcher's bias. The stated sigma hardly falls there: fusion takes
+# half of every measurement's variance as common to all frames (`CORRELATED_SHARE`, measured on
+# the default rig, where the bias dominates), so on this rig it is cautious: the error ends well
+# inside it. On the default rig the fall stops after about fifteen to twenty views near ×2.3:
+# what is left is the part of the matcher's error that every view repeats.
 
 # %% [markdown]
 # ## How good is the tracking?

@@ -1,5 +1,7 @@
 """Stereo sequences (issue #14, first part): the synthetic house, direct motion estimation, Kalman fusion."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -211,3 +213,19 @@ def test_fused_sigma_keeps_the_error_common_to_all_frames(seq):
         inside[share] = float(np.mean(np.abs(e[ok]) <= 2.0 * model.sigma[ok]))
     # measured: 0.95 with the common share, 0.66 without it
     assert 0.9 <= inside[0.5] <= 0.99 and inside[0.0] < 0.8, inside
+
+
+def test_house_fall_measures_the_fall_against_the_exact_scene():
+    """Koch's fig. 5 as one call: a rig and noise in, the error per number of views out (known poses)."""
+    from retinalib.evaluation.sequences import house_fall
+
+    config = HouseConfig(image_size_px=(320, 240), focal_px=400.0, n_frames=3, step_deg=4.0, seed=2)
+    rows = house_fall(config, 2.0, 900.0, 2000.0)
+    assert [r["views"] for r in rows] == [1, 2, 3]
+    assert rows[0]["error_fall"] == 1.0 and rows[0]["baseline_mm"] == config.baseline_mm
+    assert 0.05 < rows[0]["mean_error_mm"] < 5.0  # 320 px, f = 400 px, 230 mm at 1.3 m: eq. 6 gives about 1 mm / 0.1 px
+    assert rows[-1]["mean_error_mm"] < rows[0]["mean_error_mm"]  # fusing views lowers the error
+    narrow = house_fall(dataclasses.replace(config, baseline_mm=60.0), 2.0, 900.0, 2000.0)
+    # eq. 6 says depth error ~ 1 / baseline at a fixed disparity error, but a wider baseline also matches worse
+    # (more foreshortening between left and right): measured 1.75 mm at 60 mm against 1.42 mm at 230 mm
+    assert narrow[0]["mean_error_mm"] > rows[0]["mean_error_mm"]

@@ -396,6 +396,7 @@ def _sequence_claims(tables: Path) -> list[Claim]:
                          "below 1 per mille", f"{1000 * relative:.2f} per mille ({known[-1]['mean_error_mm']:.3f} mm at "
                          f"{known[-1]['mean_depth_mm']:.0f} mm)", accuracy=bool(relative < 1e-3),
                          note="mean absolute error over the mean depth of the vertices frame 0 created"))
+    out += _fall_claims(tables, paper_fall)
     if tracked:
         penalty = tracked[-1]["mean_error_mm"] / known[-1]["mean_error_mm"]
         out.append(Claim(f"Koch fig. 5: estimated motion costs accuracy against known poses ({len(tracked)} views)",
@@ -405,6 +406,37 @@ def _sequence_claims(tables: Path) -> list[Claim]:
                          ordering=bool(tracked[-1]["mean_error_mm"] >= known[-1]["mean_error_mm"] - 1e-9),
                          note="direct tracking chained frame to frame on exact renderings: the motion is nearly exact, "
                               "so the penalty is far smaller than Koch's"))
+    return out
+
+
+def _fall_claims(tables: Path, paper_fall: float) -> list[Claim]:
+    """Fig. 5's fall on a rig whose one view is near Koch's, and where the fall stops (notebook 06's fig5_fall)."""
+    rows = _load(tables, "06_sequence_fusion", "fig5_fall") or []
+    out = []
+    koch = [r for r in rows if r["run"] == "Koch-like rig"]
+    if koch:
+        last = koch[min(8, len(koch) - 1)]
+        falls = all(b["mean_error_mm"] < a["mean_error_mm"] for a, b in zip(koch, koch[1:]))
+        out.append(Claim(f"Koch fig. 5 on his terms: one view near his 3.5 mm, the fall over {last['views']} views "
+                         "(known poses)", f"x{paper_fall:.1f}",
+                         f"one view: stated sigma {koch[0]['rms_stated_sigma_mm']:.2f} mm, mean |error| "
+                         f"{koch[0]['mean_error_mm']:.2f} mm; fall of the error x{last['error_fall']:.2f}, of the stated "
+                         f"sigma x{last['sigma_fall']:.2f} (sqrt(n) = {last['views'] ** 0.5:.1f})",
+                         ordering=falls, accuracy=bool(last["sigma_fall"] >= paper_fall),
+                         note=f"baseline {koch[0]['baseline_mm']:g} mm, {koch[0]['noise_grey']:g} grey levels of noise; "
+                              "Koch's x5.8 exceeds the sqrt(n) that independent equal measurements allow; our stated "
+                              f"sigma keeps half of each view's variance as common ({last['within_2_sigma']:.0%} of the "
+                              "vertices within 2 sigma): cautious on a noise-dominated rig"))
+    long = [r for r in rows if r["run"] == "long sequence"]
+    if len(long) > 1:
+        plateau = next(r for r in long if r["mean_error_mm"] <= 1.05 * long[-1]["mean_error_mm"])
+        out.append(Claim(f"(added) where the fall of the fused error stops (default rig, {len(long)} views "
+                         f"{long[0]['step_deg']:g}° apart, known poses)", "not in paper",
+                         f"x{long[-1]['error_fall']:.2f} after {len(long)} views, within 5 % of that from view "
+                         f"{plateau['views']} on (x{plateau['error_fall']:.2f}); sqrt(n) would be "
+                         f"x{len(long) ** 0.5:.1f}",
+                         note="what is left is the part of the matcher's error that every view repeats (notebook 06's "
+                              "error_correlation table)"))
     return out
 
 
