@@ -126,6 +126,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from retinalib.curvature.affine_route import compare_distortion_models
+from retinalib.evaluation.evidence import PairedComparison
 from retinalib.evaluation.selection_studies import mean_table
 from retinalib.geometry.distortion import DISTORTION_MODELS, PAPER_DISTORTION_K
 from retinalib.synthetic.scene import SceneConfig, make_scene
@@ -181,6 +182,33 @@ for row in e2_table:
 print("\nBIC".ljust(19) + "".join(f"{m:>10s}" for m in labels))
 for row in bic_table:
     print(row["set"].ljust(18) + "".join(f"{row[m]:10.0f}" for m in labels))
+
+# %% [markdown]
+# ### Do the tangential models help? Paired, per set
+#
+# The paper finds that the tangential models LDU(3) and LDU(4) "help little". Per set, each
+# trial's e2 of LDU(3) and LDU(4) is compared with CABA's on the same scene: the paired
+# difference of log10 e2 (negative: the tangential model fits better) with its standard error.
+# A tangential model cannot express a radial distortion, so on the radial sets the answer is
+# known before running; the sets with tangential terms are the test.
+
+# %%
+tangential = []
+for set_name in TRUE_DISTORTION:
+    by_model = {m: {r["trial"]: np.log10(r["e2"]) for r in records if r["set"] == set_name and r["model"] == m}
+                for m in ("CABA", "LDU(3)", "LDU(4)")}
+    trials = sorted(by_model["CABA"])
+    for model in ("LDU(3)", "LDU(4)"):
+        comp = PairedComparison.of([by_model[model][t] for t in trials], [by_model["CABA"][t] for t in trials])
+        tangential.append({"set": set_name, "model": model,
+                           "tangential_terms": bool(np.any(np.asarray(TRUE_DISTORTION[set_name])[3:] != 0.0)),
+                           **comp.row()})
+save_table(tangential, NOTEBOOK, "tangential_paired", "LDU(3) and LDU(4) against CABA, paired over the trials of each "
+           "set: n, mean difference of log10 e2 (model - CABA; negative: the tangential model fits better) with its "
+           "standard error, trials where the model is lower, and the verdict on 'model below CABA' (beyond 2 SE)")
+for r in tangential:
+    print(f"{r['set']:18s} {r['model']}: log10 e2 - CABA's = {r['mean_difference']:+.2f} ± {r['standard_error']:.2f} "
+          f"({r['verdict']} that it fits better)")
 
 # %% [markdown]
 # ### Eq. 22 as the paper writes it

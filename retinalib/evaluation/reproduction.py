@@ -451,11 +451,17 @@ def _table2_claims(tables: Path) -> list[Claim]:
     out.append(Claim("table II: every LDU model beats CABA by e2", "all six sets",
                      f"{n_all} of {len(selection)} synthetic sets", ordering=n_all == len(selection),
                      note="a model that cannot express the true distortion does not help"))
-    radial = [r for r in e2 if r["set"] in ("low-order radial", "full radial", "paper k")]
-    helps = [float(np.mean([r["CABA"] / r[m] for r in radial])) for m in ("LDU(3)", "LDU(4)")]
-    out.append(Claim("table II: tangential models help little", "LDU(3), LDU(4) close to CABA",
-                     f"e2 gain CABA/LDU(3) {helps[0]:.2f}x, CABA/LDU(4) {helps[1]:.2f}x on radial sets",
-                     ordering=max(helps) < 2.0))
+    tangential = _load(tables, "03_distortion_model_selection", "tangential_paired") or []
+    for r in (r for r in tangential if r["tangential_terms"]):
+        comp = comparison_of(r)
+        # "help little" holds unless the tangential model fits better than CABA beyond 2 SE
+        out.append(Claim(f"table II: tangential models help little ({r['model']}, set '{r['set']}', which has "
+                         "tangential terms)", "LDU(3), LDU(4) close to CABA",
+                         f"log10 e2 {comp.text(r['model'], 'CABA', digits=2)}: its e2 "
+                         f"{10 ** comp.mean_difference:.2f} x CABA's", ordering={"agree": "disagree", "disagree": "agree"}.get(comp.verdict, "inconclusive"),
+                         note="paired over the set's trials; against the claim when the model fits better than CABA "
+                              "beyond 2 SE (the factor says how much); the radial-only sets are no test, as a "
+                              "tangential model cannot help there by construction (notebook 03's tangential_paired)"))
     paper_k = next((s for s in selection if s["set"] == "paper k"), None)
     if paper_k:
         out.append(Claim("table II: LDU(2) (kc1 only) is best", "LDU(2)",
