@@ -101,7 +101,15 @@ def paired_table(rows, comparisons, key: str = "e1", condition=("family", "disto
     return out
 
 
-def comparison_of(row: dict) -> PairedComparison:
-    """The :class:`PairedComparison` of one row of :func:`paired_table`."""
-    return PairedComparison(int(row["n"]), float(row["mean_difference"]), float(row["standard_error"]),
-                            int(row["n_lower"]))
+def comparison_of(row: dict, prefix: str = "") -> PairedComparison:
+    """The :class:`PairedComparison` of one row of :func:`paired_table` (or of ``prefix``-named fields).
+
+    A value saved as JSON ``null`` (a NaN: one pair has no standard error) reads as NaN.
+
+    >>> comparison_of({"paired_n": 1, "paired_mean_difference": 0.5, "paired_standard_error": None,
+    ...                "paired_n_lower": 0}, "paired_").verdict
+    'inconclusive'
+    """
+    value = lambda key: float("nan") if row[prefix + key] is None else float(row[prefix + key])  # noqa: E731
+    return PairedComparison(int(row[prefix + "n"]), value("mean_difference"), value("standard_error"),
+                            int(row[prefix + "n_lower"]))

@@ -282,7 +282,7 @@ def _rho_claims(tables: Path) -> list[Claim]:
             means = {"CABA": r["mean_e1_caba"], "ABA": r["mean_e1_aba"]}
             note = "chosen on these trials (optimistic)" if which == "the best swept" else ""
             if "paired_n" in r:
-                comp = comparison_of({k.removeprefix("paired_"): v for k, v in r.items()})
+                comp = comparison_of(r, "paired_")
                 out.append(paired_claim(claim, "CABA below ABA", comp, "CABA", "ABA", means, usable_below=USABLE_E1,
                                         note=note))
             else:
@@ -345,8 +345,7 @@ def _upgrade_form_claims(tables: Path) -> list[Claim]:
         if set(by) != {"square_pixels", "equal_ratio"}:
             continue
         sq, eq = by["square_pixels"], by["equal_ratio"]
-        comp = PairedComparison(int(eq["paired_n"]), float(eq["paired_mean_difference"]),
-                                float(eq["paired_standard_error"]), int(eq["paired_n_lower"]))
+        comp = comparison_of(eq, "paired_")
         out.append(Claim(f"eq. 16 as written (Quan's equal ratios, shared unknown intrinsics) against the project's "
                          f"square-pixel form, CABA, {family}", "the paper's upgrade",
                          f"median e1 {eq['median_e1']:.4f} against {sq['median_e1']:.4f}, collapsed "
