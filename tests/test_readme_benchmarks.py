@@ -1,4 +1,4 @@
-"""The README's benchmark figures are the committed benchmarks', not typed (issue #15)."""
+"""The README's benchmark figures and findings are the committed reports', not typed (issues #15, #25)."""
 
 import json
 
@@ -36,3 +36,15 @@ def test_update_readme_block_rewrites_only_between_its_markers(tmp_path):
     assert reports.update_readme_block(readme, "stereo", "new table")
     assert readme.read_text() == f"# title\n\nbefore\n{start}\nnew table\n{end}\nafter\n"
     assert not reports.update_readme_block(readme, "stereo", "new table")  # unchanged: not rewritten
+
+
+@pytest.mark.parametrize("name", sorted(reports.README_TABLE_BLOCKS))
+def test_readme_findings_are_the_committed_tables(name):
+    """The README's findings are written from the tables (issue #25), so a regenerated table cannot leave them stale."""
+    assert _block(name) == reports.README_TABLE_BLOCKS[name](reports.REPORTS / "tables").strip()
+
+
+def test_findings_leave_out_what_has_no_table(tmp_path):
+    from retinalib.evaluation.readme_findings import findings_markdown
+
+    assert findings_markdown(tmp_path) == ""  # no tables: no finding, not a stale one

@@ -64,7 +64,10 @@ STEREO_ROWS = {"opencv_sgbm_3way": "OpenCV SGBM (3-way)", "opencv_bm": "OpenCV B
                "improved_4_paths": "improved, 4 paths", "improved_strict_lr": "improved, strict LR check",
                "faithful": "faithful (the paper)", "faithful_integer": "faithful, integer stage"}
 def readme_markers(name: str) -> tuple[str, str]:
-    """The README's start and end markers of the block written from ``reports/benchmarks/<name>.json``."""
+    """The README's start and end markers of block ``name``: a benchmark's (from ``reports/benchmarks/<name>.json``)
+    or one of :data:`README_TABLE_BLOCKS` (from ``reports/tables``)."""
+    if name in README_TABLE_BLOCKS:
+        return f"<!-- {name}:start (written by the main job from reports/tables) -->", f"<!-- {name}:end -->"
     return (f"<!-- {name}-benchmark:start (written by the main job from reports/benchmarks/{name}.json) -->",
             f"<!-- {name}-benchmark:end -->")
 
@@ -113,6 +116,16 @@ def batch_benchmark_markdown(result: dict) -> str:
 
 #: README blocks the main job writes: benchmark name -> renderer of its JSON.
 README_BLOCKS = {"stereo": stereo_benchmark_markdown, "batch": batch_benchmark_markdown}
+
+
+def _findings(tables: Path) -> str:
+    from retinalib.evaluation.readme_findings import findings_markdown
+
+    return findings_markdown(tables)
+
+
+#: README blocks written from the notebooks' tables: name -> renderer of ``reports/tables``.
+README_TABLE_BLOCKS = {"findings": _findings}
 
 
 def update_readme_block(readme: Path, name: str, text: str) -> bool:
@@ -219,6 +232,10 @@ def main(argv=None) -> int:
     from retinalib.evaluation.reproduction import write_reproduction_table
 
     print(f"[reports] wrote {write_reproduction_table(out)}")
+    if not args.quick and out == REPORTS:  # the README quotes the committed full run only
+        for name, render in README_TABLE_BLOCKS.items():
+            if update_readme_block(ROOT / "README.md", name, render(out / "tables")):
+                print(f"[reports] README.md: the {name} written from the tables")
     if not args.no_benchmarks:
         # (script, quick arguments, full-run arguments): three repeats give a median in the main job's budget
         for script, quick_args, full_args in (("bundle.py", ["--quick"], ["--repeats", "3"]),
