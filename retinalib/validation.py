@@ -165,3 +165,63 @@ def finite_array(value, name: str, shape=None, min_shape=None, dtype=float, allo
             more = f" ({int(bad.sum())} such values)" if bad.sum() > 1 else ""
             raise InputError(f"{name}: non-finite value {float(arr[idx])!r} at index {where}{more}")
     return arr
+
+
+#: Text inputs (a correspondence table, a sidecar, a calibration or poses JSON) larger than this are refused
+#: before they are read: no such file of a real study comes near it.
+MAX_TEXT_INPUT_BYTES = 256 << 20
+
+
+def open_regular(path, what: str = "input file"):
+    """Open ``path`` for reading in binary mode if it is a regular file, else raise naming what it is.
+
+    A FIFO, a device (``/dev/zero``), a socket or a folder is refused instead of blocking forever or
+    reading without end; the file is opened without blocking and checked on the open descriptor, so
+    it cannot be swapped between the check and the read.
+    """
+    import os
+    import stat
+
+    try:
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read {what} ({exc.strerror or exc})") from None
+    mode = os.fstat(fd).st_mode
+    if not stat.S_ISREG(mode):
+        os.close(fd)
+        kind = ("a folder" if stat.S_ISDIR(mode) else "a FIFO (named pipe)" if stat.S_ISFIFO(mode)
+                else "a device" if stat.S_ISCHR(mode) or stat.S_ISBLK(mode) else "a socket" if stat.S_ISSOCK(mode)
+                else "not a regular file")
+        raise InputError(f"{path}: {what} must be a regular file, not {kind}")
+    if hasattr(os, "set_blocking"):
+        os.set_blocking(fd, True)
+    return os.fdopen(fd, "rb")
+
+
+def read_text_input(path, what: str = "input file", max_bytes: int = MAX_TEXT_INPUT_BYTES) -> str:
+    """Return a regular text file's content (UTF-8), refusing other kinds of file and sizes over ``max_bytes``.
+
+    >>> import tempfile, pathlib
+    >>> p = pathlib.Path(tempfile.mkdtemp()) / "a.csv"
+    >>> _ = p.write_text("image_id,point_id,x,y\\n")
+    >>> read_text_input(p, "correspondence file")[:8]
+    'image_id'
+    >>> read_text_input("/dev/zero", "correspondence file")
+    Traceback (most recent call last):
+    ...
+    retinalib.errors.InputError: /dev/zero: correspondence file must be a regular file, not a device
+    """
+    with open_regular(path, what) as f:
+        import os
+
+        size = os.fstat(f.fileno()).st_size
+        if size > max_bytes:
+            raise InputError(f"{path}: {what} is {size / 2**20:.0f} MiB, larger than any such file can be "
+                             f"({max_bytes >> 20} MiB at most)")
+        data = f.read(max_bytes + 1)
+    if len(data) > max_bytes:  # grew while being read
+        raise InputError(f"{path}: {what} is larger than {max_bytes >> 20} MiB")
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise InputError(f"{path}: {what} is not UTF-8 text ({exc.reason} at byte {exc.start})") from None

@@ -935,3 +935,41 @@ def test_planted_symlinks_are_not_written_through(A, tmp_path):
     for name in ("result.json", "points.csv", "timings.json"):
         assert not (out / name).is_symlink() and (out / name).is_file(), name
     assert json.loads((out / "result.json").read_text())["n_points"] == 20
+
+
+# ---------------------------------------------------------------- files that are not regular files (#27)
+
+
+@pytest.mark.parametrize("kind", ["fifo", "device"])
+@pytest.mark.parametrize("command", ["curvature", "stereo-eval"])
+def test_a_fifo_or_device_is_refused_at_once_not_read(tmp_path, kind, command):
+    """A named pipe would block the read forever and /dev/zero would fill memory: both are refused by kind."""
+    if kind == "fifo":
+        source = tmp_path / "pipe.csv"
+        os.mkfifo(source)
+    else:
+        source = Path("/dev/zero")
+    argv = (["curvature", source, "--focal-px", "1000", "--out", "out"] if command == "curvature"
+            else ["stereo-eval", source, "gt.npy"])
+    if command == "stereo-eval":
+        np.save(tmp_path / "gt.npy", np.zeros((4, 5), np.float32))
+    proc = run_cli(argv, tmp_path, timeout=60)
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2 and len(lines) == 1, proc.stderr
+    assert re.search(r"must be a regular file, not (a FIFO|a device)", lines[0]) and str(source) in lines[0]
+    assert not (tmp_path / "out").exists()
+
+
+def test_stereo_eval_compares_the_sizes_from_the_headers_before_reading(tmp_path):
+    """A 4.8 GB disparity against a small truth: the size mismatch is in the headers, so nothing is read
+    (under the harness's 4 GiB address-space limit, reading it could not even be tried)."""
+    big = tmp_path / "d.pfm"
+    header = b"Pf\n40000 30000\n-1.0\n"
+    with open(big, "wb") as f:
+        f.write(header)
+        f.truncate(len(header) + 40000 * 30000 * 4)  # sparse: no disk space used
+    np.save(tmp_path / "gt.npy", np.zeros((30, 40), np.float32))
+    proc = run_cli(["stereo-eval", "d.pfm", "gt.npy"], tmp_path, timeout=60)
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2 and len(lines) == 1, proc.stderr
+    assert "40000 x 30000" in lines[0] and "40 x 30" in lines[0] and "differ in size" in lines[0]

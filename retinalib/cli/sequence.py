@@ -107,8 +107,11 @@ def _read_poses(path: str, n_frames: int):
     from retinalib.dense.sequence.pipeline import checked_pose
     from retinalib.errors import InputError
 
+    from retinalib.validation import read_text_input
+
+    text = read_text_input(path, "--poses file", max_bytes=16 << 20)
     try:
-        data = json.loads(Path(path).read_text())
+        data = json.loads(text)
         frames = data["frames"]
         raw = [(f["rotation"], f["translation"]) for f in frames]
     except (OSError, ValueError, KeyError, TypeError) as exc:

@@ -159,12 +159,14 @@ def _labelled_metrics(metrics: dict) -> dict:
 
 def _run_stereo_eval(args) -> int:
     from retinalib.evaluation.metrics import middlebury_metrics
-    from retinalib.io.disparity import read_disparity
+    from retinalib.io.disparity import disparity_shape, read_disparity
 
+    # the sizes from the headers first: a mismatch is reported without reading either file's data
+    shape, truth_shape = disparity_shape(args.disparity), disparity_shape(args.ground_truth)
+    if shape != truth_shape:
+        raise RetinalibError(f"{args.disparity} ({shape[1]} x {shape[0]}) and {args.ground_truth} "
+                             f"({truth_shape[1]} x {truth_shape[0]}) differ in size")
     estimate, truth = read_disparity(args.disparity), read_disparity(args.ground_truth)
-    if estimate.shape != truth.shape:
-        raise RetinalibError(f"{args.disparity} ({estimate.shape[1]} x {estimate.shape[0]}) and {args.ground_truth} "
-                             f"({truth.shape[1]} x {truth.shape[0]}) differ in size")
     try:
         metrics = middlebury_metrics(estimate, truth, scale=args.scale)
     except RetinalibError as exc:

@@ -13,6 +13,7 @@ import cv2
 import numpy as np
 
 from retinalib.errors import InputError
+from retinalib.validation import read_text_input
 from retinalib.geometry.rotation import is_rotation, rotation_angle_deg
 
 #: Distortion coefficients named in the order of OpenCV's ``stdDeviationsIntrinsics`` after fx, fy, cx, cy.
@@ -202,9 +203,10 @@ class RigCalibration:
         that no calibration of a real stereo rig gives (:func:`rig_geometry_problem`: camera
         matrices, rotation, baseline, distortion, field of view, rectification).
         """
+        text = read_text_input(path, "rig calibration JSON", max_bytes=16 << 20)
         try:
-            d = json.loads(Path(path).read_text())
-        except (OSError, ValueError, RecursionError) as exc:
+            d = json.loads(text)
+        except (ValueError, RecursionError) as exc:
             raise InputError(f"{path}: not a rig calibration JSON ({exc})") from None
         if not isinstance(d, dict):
             raise InputError(f"{path}: not a rig calibration JSON (expected an object)")

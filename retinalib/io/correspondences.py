@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from retinalib.errors import InputError, argument
+from retinalib.validation import read_text_input
 
 CORRESPONDENCE_COLUMNS = ("point_id", "image_id", "x", "y")
 
@@ -175,11 +176,7 @@ def _parse_correspondences(text: str, source: str = "<memory>") -> Correspondenc
 def read_correspondences(path: str | os.PathLike) -> CorrespondenceTable:
     """Read and validate a correspondence CSV file; see :func:`parse_correspondences`."""
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"{path}: cannot read correspondence file ({exc.__class__.__name__}: {exc})") from None
-    return parse_correspondences(text, str(path))
+    return parse_correspondences(read_text_input(path, "correspondence file"), str(path))
 
 
 def read_sidecar(csv_path: str | os.PathLike) -> dict:
@@ -195,8 +192,9 @@ def read_sidecar(csv_path: str | os.PathLike) -> dict:
     sidecar = Path(csv_path).with_suffix(".json")
     if not sidecar.exists():
         return {}
+    text = read_text_input(sidecar, "sidecar JSON", max_bytes=16 << 20)
     try:
-        data = json.loads(sidecar.read_text(encoding="utf-8"))
+        data = json.loads(text)
         w, h = data["image_size"]
     except (OSError, UnicodeDecodeError, ValueError, KeyError, TypeError, RecursionError) as exc:
         raise InputError(f"{sidecar}: expected JSON with 'image_size': [W, H] ({exc.__class__.__name__}: {exc})"

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from retinalib.errors import InputError
+from retinalib.validation import open_regular
 
 
 def pfm_bytes(image: np.ndarray) -> bytes:
@@ -91,7 +92,7 @@ def read_pfm(path: str | os.PathLike) -> np.ndarray:
     """
     path = Path(path)
     try:
-        with open(path, "rb") as f:
+        with open_regular(path, "disparity file") as f:
             head = f.read(PFM_HEADER_LIMIT)
             channels, w, h, dtype, offset = _pfm_header(path, head)
             need = w * h * channels * 4
@@ -107,6 +108,45 @@ def read_pfm(path: str | os.PathLike) -> np.ndarray:
         raise InputError(f"{path}: PFM truncated ({len(body)} bytes for {w} x {h} x {channels} floats)")
     data = np.frombuffer(body, dtype=dtype).reshape(h, w, channels)[::-1]
     return np.ascontiguousarray(data[..., 0] if channels == 1 else data).astype(np.float32)
+
+
+def disparity_shape(path: str | os.PathLike) -> tuple[int, int]:
+    """Return the (H, W) a ``.pfm`` or ``.npy`` disparity file declares, from its header alone.
+
+    Lets a caller compare sizes before reading (or allocating) any data; the header is checked
+    as :func:`read_disparity` checks it.
+
+    >>> import tempfile, pathlib
+    >>> p = pathlib.Path(tempfile.mkdtemp()) / "d.pfm"
+    >>> write_pfm(p, np.zeros((2, 3)))
+    >>> disparity_shape(p)
+    (2, 3)
+    """
+    path = Path(path)
+    try:
+        with open_regular(path, "disparity file") as f:
+            if path.suffix.lower() == ".npy":
+                from numpy.lib import format as npy_format
+
+                if f.read(6) != b"\x93NUMPY":
+                    raise InputError(f"{path}: not a .npy file (no NUMPY header; a text or other file renamed?)")
+                f.seek(0)
+                version = npy_format.read_magic(f)
+                reader = {(1, 0): npy_format.read_array_header_1_0, (2, 0): npy_format.read_array_header_2_0}.get(version)
+                if reader is None:
+                    raise InputError(f"{path}: .npy format version {version} is not supported")
+                shape, _, dtype = reader(f, max_header_size=10000)
+                _check_disparity_array(path, dtype, shape)
+                return int(shape[0]), int(shape[1])
+            channels, w, h, _, _ = _pfm_header(path, f.read(PFM_HEADER_LIMIT))
+    except InputError:
+        raise
+    except (OSError, ValueError, EOFError) as exc:
+        raise InputError(f"{path}: cannot read the disparity file's header ({exc})") from None
+    if channels != 1:
+        raise InputError(f"{path}: colour PFM ('PF', {channels} channels); a disparity map must be a single-channel "
+                         "'Pf' file")
+    return h, w
 
 
 def read_disparity(path: str | os.PathLike) -> np.ndarray:
@@ -146,7 +186,7 @@ def _read_npy_disparity(path: Path) -> np.ndarray:
     from numpy.lib import format as npy_format
 
     try:
-        with open(path, "rb") as f:
+        with open_regular(path, "disparity file") as f:
             magic = f.read(6)
             if magic.startswith(b"PK\x03\x04"):
                 raise InputError(f"{path}: a .npz archive, not a .npy array file")

@@ -38,6 +38,7 @@ from retinalib.curvature.perspective import _kernels as kernels
 from retinalib.errors import InputError
 from retinalib.geometry.distortion import DistortionFrame, distort_normalised, kc_from_opencv, model_indices
 from retinalib.geometry.rotation import rotation_matrices, rotation_vectors
+from retinalib.validation import read_text_input
 
 #: A lens (calibrated or estimated) may move an observation by at most this fraction of its distance
 #: from the principal point (fundus-camera lenses: a few per cent, 10 % at the corners at most).
@@ -167,9 +168,10 @@ class Intrinsics:
         pixels (fx and fy differing by more than 1 %) are refused.
         """
         path = Path(path)
+        text = read_text_input(path, "calibration JSON", max_bytes=16 << 20)
         try:
-            data = json.loads(path.read_text())
-        except (OSError, ValueError, RecursionError) as exc:
+            data = json.loads(text)
+        except (ValueError, RecursionError) as exc:
             raise InputError(f"{path}: cannot read calibration JSON ({exc})") from None
         if not isinstance(data, dict):
             raise InputError(f"{path}: calibration JSON must be an object with 'camera_matrix' or 'focal_px'")
