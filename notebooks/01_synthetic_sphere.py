@@ -264,11 +264,13 @@ print(f"- Under perspective the 4th singular value of W is {sv_rows[1]['sigma4_o
 #    0.98), which barely move: there the 4th singular value is the perspective effect, not noise.
 #    (δ/Dz does not change: it is a property of the geometry.)
 # 2. Set `REALISTIC_ARC_DEG` to `20.0`. The smaller cap is shallower: its cap-wide δ/Dz
-#    drops to about half (about 2–5 %, at or below the paper's 3–6 %). But its σ4/σ3 stays at
-#    about 0.99: σ3, the parallax that carries the depth, shrinks with the cap (about 30 px
-#    instead of 125 px) as fast as the perspective effect does. A small δ/Dz does not make
-#    the depth easier to recover.
+#    drops to about 40 % of the 40° cap's (about 1–3 % instead of 4–8 %, below the paper's
+#    3–6 %). But its σ4/σ3 stays at about 0.99: σ3, the parallax that carries the depth,
+#    shrinks with the cap (about 30 px instead of 125 px) as fast as the perspective effect
+#    does. A small δ/Dz does not make the depth easier to recover.
 # 3. Set `ARC_DEG` to `40.0` (and `OUT_DIR` to a scratch folder, so the paper's set in
 #    `data_synthetic/` is not overwritten). The "paper" set becomes the ETDRS-sized cap: the
 #    fraction of observations inside the frames (the title of `synthetic_images.png`) rises from
 #    about a third to about 90 %, and its δ/Dz rows match the second set's.
+#
+# (Each prediction above is checked by `tests/test_exercises.py`.)
