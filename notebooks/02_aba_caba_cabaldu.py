@@ -675,19 +675,26 @@ print(f"- Bundle adjustment of 4 x {N_POINTS} takes {bundle_s['CABA-LDU(2)'] * 1
 #    affine cameras the prior now helps most points (the share better with CABA rises from
 #    about half to about two thirds: noise pushes points off the sphere and the prior pulls
 #    them back), and CABA-LDU(5) still beats CABA on every point because the distortion is
-#    still there. In the 40° perspective family the upgrades now collapse, and the axis labels say
-#    so. The distant family can go either way: one trial is not a mean (compare fig. 7).
+#    still there. In the 40° perspective family the upgrades of the three methods drawn (ABA,
+#    CABA, CABA-LDU(5)) now collapse, and the axis labels say so. The distant family can go
+#    either way: one trial is not a mean (compare fig. 7).
 # 2. Set `MAX_VARIANCE_PX2` to `40.0` (σ up to about 6.3 px). In the noise-only panel of the
-#    exact-affine family every curve keeps growing like σ, not σ², so its last point is about
-#    twice that of the 10 px² run, and CABA stays well below ABA: where the affine model is
-#    right the prior helps at every noise level. In the right panel the distortion adds an
-#    offset that does not grow with σ, and at large noise CABA-LDU(5) loses its lead over CABA:
-#    its five extra coefficients fit part of the noise too.
+#    exact-affine family the ABA and CABA curves keep growing like σ, not σ², so their last
+#    point is about twice that of the 10 px² run (CABA-LDU(5)'s a little more, about 2.2–2.5
+#    times), and CABA stays well below ABA: where the affine model is right the prior helps at
+#    every noise level. In the right panel the distortion adds an offset that does not grow
+#    with σ, and at large noise CABA-LDU(5) loses its lead over CABA: its five extra
+#    coefficients fit part of the noise too.
 # 3. Set `DISTANT_CAMERA_MM` to `300.0` and `DISTANT_FIELD_OF_VIEW_DEG` to `4.0` (a farther,
 #    narrower camera that still sees the whole cap). The family table shows δ/Dz falling from
 #    4.2 % to about 1 % and `conditioning.csv` σ4/σ3 falling to about a third: the images are
 #    more affine, and without distortion CABA's e1 about halves. With the paper's distortion it
-#    rises instead (about 0.04 to 0.08 at σ = 1 px): normalised by half the image width the same
-#    k bends a 4° view far more in angle, and the upgrade's conditioning σ5/σ1 drops about
-#    five-fold. The ρ sweep's best weight moves too: `DEFAULT_RHO` was chosen on an earlier
-#    100 mm geometry and does not transfer to another one.
+#    rises instead (about 0.04 to 0.07 at σ = 1 px, the mean over `N_TRIALS` scenes):
+#    normalised by half the image width the same k bends a 4° view far more in angle, and the
+#    upgrade's conditioning σ5/σ1 drops about five-fold. Now look at the ρ sweep: does its best
+#    weight stay at `DEFAULT_RHO`, which was chosen on an earlier 100 mm geometry? ρ weighs
+#    the prior's residual (about a distance in image-0 pixels) against the reprojection error:
+#    which of the two changes when the camera moves away and its field narrows, and why would
+#    a weight chosen on one geometry then not transfer to another?
+#
+# (The predictions above, all but the ρ sweep's, are checked by `tests/test_exercises.py`.)
