@@ -288,14 +288,17 @@ print("- e2 never charges for parameters, so a larger model can only tie or win 
 # 1. Set `NOISE_PX` to 2.0. The tangential set's coefficients (0.01) now move the points by
 #    less than the noise can reveal: BIC keeps plain CABA there, a smaller model than the truth
 #    (it keeps only what the data can support), while on the paper's k, with its larger radial
-#    terms, it still finds LDU(5). Does e2 pick differently than at 0.5 px? (Checked when this
-#    was written: it picks the same model on all five sets; it follows the shape, not the noise.)
+#    terms, it still finds LDU(5). e2, on the other hand, picks the same model on all five sets
+#    as at 0.5 px: it follows the shape, not the noise.
 # 2. Set `NOISE_PX` to 0.0. Every model that contains the true distortion now recovers it
-#    exactly, so its e2 is drawn at the 1e-6 floor and its BIC is set by rounding error: both
-#    criteria pick among the exact models by rounding (checked: BIC misses the smallest true
-#    model on three sets, e2 on two; both take LDU(5) for "full radial"). Selection by residuals
-#    needs noise to mean anything.
-# 3. Set `N_POINTS` to 60. With a fifth of the points, does either criterion get worse?
-#    (Checked: BIC stays right on all five sets, and e2 misses the same two sets as at 300
-#    points, "none" and "low-order radial": its misses come from its blindness to the number of
-#    coefficients, not from a lack of points.)
+#    exactly, so its e2 is drawn at the 1e-6 floor and its reprojection residuals, and so its
+#    BIC, are rounding error. Which model does each criterion pick now (the `selection` table
+#    and its printout), and does it still pick the smallest true model? Ask yourself what a
+#    comparison of rounding errors between exact models can mean, and whether the same picks
+#    would come out on another machine. Selection by residuals needs noise to mean anything.
+# 3. Set `N_POINTS` to 60. With a fifth of the points neither criterion gets worse: BIC stays
+#    right on all five sets, and e2 misses the same two sets as at 300 points, "none" and
+#    "low-order radial": its misses come from its blindness to the number of coefficients, not
+#    from a lack of points.
+#
+# (The predictions above are checked by `tests/test_exercises.py`.)
