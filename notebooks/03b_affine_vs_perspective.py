@@ -325,15 +325,20 @@ print("- The affine methods' failure is the model, not the data: the same images
 # %% [markdown]
 # ## Try it yourself
 #
-# 1. Set `MAX_DISTORTION_SCALE` to 4.0 (four times the paper's k). Expect the perspective
-#    methods without a distortion model (persp, persp-caba) to lose accuracy steeply at the
-#    strongest distortion, because they must explain the bent images with a wrong shape, while
+# 1. Set `MAX_DISTORTION_SCALE` to 4.0 (four times the paper's k). The perspective methods
+#    without a distortion model (persp, persp-caba) lose accuracy steeply at the strongest
+#    distortion, because they must explain the bent images with a wrong shape, while
 #    persp-caba-ldu(auto) stays about where it was at no distortion; CABA-LDU(2) also degrades,
 #    since LDU(2) frees only kc1 and the paper's k has tangential terms. Read the summary's
 #    second block of lines (and `error_vs_distortion.png`).
 # 2. Set `ARC_DEG` to 20.0 (a smaller patch of retina). δ/Dz drops (first printed lines), so
-#    perspective matters less and the affine methods do better at low noise; but the smaller cap
-#    carries less relief, so at the highest noise persp and all the affine methods lose the
-#    depth scale, while persp-caba, held by its sphere prior, keeps it. Expect the coverage
-#    of the stated 95 % interval to fall and the z-scores to spread wider than N(0, 1): on a
-#    small cap the linearised uncertainty is too optimistic.
+#    perspective should matter less: do the affine methods do better at low noise in
+#    `error_vs_noise.png`? The smaller cap also carries less relief. At the highest noise,
+#    which methods lose the depth scale (an error near the whole curvature, in the summary's
+#    first block of lines), and does persp-caba's sphere prior hold it? Then read the coverage
+#    line and `coverage.png`: does the stated 95 % interval still cover the truth about 95 % of
+#    the time, and do the z-scores stay close to N(0, 1)? The stated σ comes from linearising
+#    the estimate around the solution (the delta method): is that linearisation as good when
+#    the relief that fixes the curvature is small against the noise?
+#
+# (Exercise 1 and the drop of δ/Dz are checked by `tests/test_exercises.py`.)
