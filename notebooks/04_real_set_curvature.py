@@ -288,11 +288,18 @@ print("- The chords span only the bifurcations common to all four 30° views, wh
 # %% [markdown]
 # ## Try it yourself
 #
-# 1. Set `IMAGE_SIZE_PX = 600` (and `QUICK = True` for speed). Fewer pixels per vessel give
-#    fewer and less precise bifurcations: watch `n_correspondences` and `median_error_px` in
-#    the correspondence table, and the curvature's stated ± grow with them.
+# 1. Set `IMAGE_SIZE_PX = 600` (and `QUICK = True` for speed). With fewer pixels per vessel,
+#    do you get fewer and less precise bifurcations? Watch `n_correspondences` and
+#    `median_error_px` in the correspondence table (`correspondence_accuracy`). Does the
+#    curvature's stated ± (the persp column of the printed rows, `table3`) grow with the
+#    correspondence error? Why should it: how do fewer points and a larger position error
+#    enter the stated σ of a least-squares fit? And does the error against the truth grow by
+#    as much as the ± says?
 # 2. Change `SEED` to 1 or 2: the rendered noise and illumination change, the eyes do not.
 #    How much do the curvatures and the BIC's pick move? That spread is the method's
 #    repeatability on one eye; compare it with the stated ±.
-# 3. Set `FIG9_AZIMUTH_DEG = 80` and `FIG9_ELEVATION_DEG = 5`: the cap is seen almost edge-on,
-#    and its bend against the globe's lines is the curvature that table III puts in degrees.
+# 3. Set `FIG9_AZIMUTH_DEG = 80` and `FIG9_ELEVATION_DEG = 5`: the cap is seen almost edge-on.
+#    How does its bend against the globe's lines in `fig9_grid.png` relate to the curvature
+#    that table III gives in degrees (each title prints it beside the truth)? The sphere drawn
+#    is the estimated one, seen through the estimated camera: could this picture show you that
+#    a curvature is wrong, or only what the reconstruction believes?
