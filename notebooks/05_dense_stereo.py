@@ -587,28 +587,29 @@ if rig_error_rows:
 # %% [markdown]
 # ## Try it yourself
 #
-# 1. Set `WINDOW = 11` (the faithful mode's correlation window; the paper uses 5-7). On
-#    Motorcycle the faithful row's density rises (more windows hold enough texture to match)
-#    and its filled bad-0.5 drops a little, but its filled bad-2 *rises*: an 11 px window near a
-#    depth edge holds both surfaces, and the nearer, more textured one wins, so the foreground
-#    grows ("fattening"). Compare the faithful row of `motorcycle_metrics` with the default run.
-#    On the fundus pair the faithful mode's density rises too: its smooth background shows
-#    enough texture only in larger windows.
+# 1. Set `WINDOW = 11` (the faithful mode's correlation window; the paper uses 5-7) and compare
+#    the faithful row of `motorcycle_metrics` with the default run. Does its density rise
+#    (do more windows hold enough texture to match)? Its filled bad-0.5 and bad-2 can move in
+#    opposite directions: which pixels would a larger window help, and which would it hurt?
+#    Think of an 11 px window near a depth edge that holds both surfaces, the nearer one more
+#    textured: which disparity wins, and what does that do to the foreground's outline
+#    ("fattening")? On the fundus pair (`fundus_stereo`), does the faithful mode's density
+#    change, and what does its smooth background need from a window?
 # 2. Set `REFINE_WINDOW = 19` (the largest window of the paper's affine matching; the run
 #    takes longer, as the matching's cost grows with the window's area). On the slanted
-#    planes 19 px is the most accurate window (see `subpixel_accuracy`), yet on Motorcycle
-#    the filled bad-0.5 of both the faithful and the improved mode gets *worse*: real surfaces
-#    are neither planar nor unbroken over 19 x 19 px, and a window that straddles a depth edge
-#    cannot be explained by one affine patch. On the smooth rendered fundus the mean error of
-#    both modes falls instead, and on the rig the median matching sigma drops. Does the
-#    printed power of Z in the rig's σZ / σd move towards the matching term's 2 or away from
-#    it, and the printed centre and corner sigmas? (The rig's shared term does not shrink
-#    with the window.)
+#    planes, which window is the most accurate (see `subpixel_accuracy`)? Then compare the
+#    filled bad-0.5 of the faithful and the improved mode on Motorcycle: does the window that
+#    wins on planes also win there? Real surfaces are neither planar nor unbroken over
+#    19 x 19 px, and a window that straddles a depth edge cannot be explained by one affine
+#    patch. On the smooth rendered fundus, does the mean error of both modes fall or rise,
+#    and on the rig, the median matching sigma? Does the printed power of Z in the rig's
+#    σZ / σd move towards the matching term's 2 or away from it, and the printed centre and
+#    corner sigmas? (The rig's shared term does not shrink with the window.)
 # 3. Set `MAX_DISPARITY = 48`. The first printed line now says what share of Motorcycle's
 #    known pixels lies beyond the search range: the near parts of the motorcycle and the
-#    floor, where no method (ours or OpenCV's) can look. Every row of `motorcycle_metrics`
-#    gets several times worse in bad-2 and bad-4. The densities drop too (the left-right check
-#    and SGBM's uniqueness test reject some of those pixels), but many of them get the best
-#    *wrong* disparity inside the range: a matcher cannot tell that the truth lies outside it.
-#    The fundus pair barely changes: its true disparities (printed in its cell) lie well inside
-#    48 px above the nominal start.
+#    floor, where no method (ours or OpenCV's) can look. How much worse does each row of
+#    `motorcycle_metrics` get in bad-2 and bad-4, and how much do the densities drop? The
+#    left-right check and SGBM's uniqueness test can reject some of those pixels, but can a
+#    matcher tell that the truth lies outside its range, or will it return the best *wrong*
+#    disparity inside it? Does the fundus pair change? Compare its true disparities (printed
+#    in its cell) with 48 px above the nominal start.
