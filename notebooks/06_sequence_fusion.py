@@ -447,14 +447,19 @@ print(f"- Tracking took {np.mean([r['tracking_time_s'] for r in track_rows]):.2f
 # %% [markdown]
 # ## Try it yourself
 #
-# 1. Set `IMAGE_NOISE_GREY = 4.0`. The stereo matching and the tracking both see more noise:
-#    the one-view error grows, the tracking error grows faster than the depth error, and the
-#    gap between the known-pose and estimated-pose curves of fig. 5 widens.
+# 1. Set `IMAGE_NOISE_GREY = 4.0`. The stereo matching and the tracking both see more noise.
+#    How much does the one-view error (the first row of `fig5_depth_error`) grow? Does the
+#    tracking error (`tracking`, `tracking_error.png`) grow faster or slower than the depth
+#    error, and does the gap between the known-pose and estimated-pose curves of fig. 5 widen?
+#    Think about what each uses: the matcher averages over a window, the direct tracking over
+#    every textured pixel of the frame, and a pose error moves every vertex fused after it.
 # 2. Set `STEP_DEG = 8.0`. Larger steps leave less overlap between frames and move the image
 #    by tens of pixels, beyond what the coarse-to-fine direct method reaches on its own; the
-#    sparse features (PnP against the previous frame's depth) give it its start, so it still
-#    converges. Fewer vertices are seen again (the `fused` counts), and the fused error falls
-#    less per view.
+#    sparse features (PnP against the previous frame's depth) give it its start. Does the
+#    tracking still converge (`tracking`)? How many of frame 1's vertices are now seen by
+#    every frame (the count in the `error_correlation` caption), and does the fused error
+#    fall less per view? Why would fewer views of the same vertex change the fall?
 # 3. Set `IMAGE_WIDTH_PX = 320` (faster). At half the focal length eq. 6 alone predicts twice
-#    the one-view depth error; the matching also loses precision on the coarser texture, so
-#    expect several times more, and a fused error that no longer reaches Koch's 0.6 mm.
+#    the one-view depth error. Is the measured one-view error twice as large, or more? The
+#    matching also works on coarser texture: what does that do to the disparity's own
+#    precision in px? Does the fused error still reach Koch's 0.6 mm?
