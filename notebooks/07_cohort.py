@@ -242,9 +242,11 @@ print(f"- Slope against axial length: truth {trend[0]['slope_deg_per_mm']:+.2f},
 # %% [markdown]
 # ## Try it yourself
 #
-# 1. Set `NOISE_PX_MAX = 3.0`. Noisier bifurcation positions widen the stated intervals and
-#    the limits of agreement together; watch whether the interval coverage stays near 95 %
-#    and whether more eyes are flagged.
+# 1. Set `NOISE_PX_MAX = 3.0`. Noisier bifurcation positions: do the stated intervals and the
+#    limits of agreement (`agreement`) widen together, or does one widen more than the other?
+#    Watch whether the interval coverage stays near 95 % and whether more eyes are flagged.
+#    If the stated σ comes from the residuals of each eye's own fit, should it follow the
+#    noise, and what would it mean if the coverage fell?
 # 2. Set `SPHERE_SHARE = 1.0`: every eye a sphere, so the sphere prior of persp-caba-ldu is
 #    exact. Does the bias change, or is it the noise and not the shape that limits agreement?
 # 3. Set `METHOD = "persp"` (no sphere prior, no distortion update) and compare the share
