@@ -95,3 +95,43 @@ def test_ctrl_c_is_held_back_until_a_set_of_files_has_landed(tmp_path, monkeypat
     finally:
         signal.signal(signal.SIGINT, previous)
     assert seen_by_handler == [["a.json", "b.json"]]  # one interrupt, delivered once both files were in place
+
+
+def test_ctrl_c_while_the_modules_load_is_one_line_and_exit_130(monkeypatch, capsys):
+    """The command's SIGINT handler is installed after numpy, OpenCV and numba load (about a second cold):
+    an interrupt in that second is still one line and exit code 130, not an import traceback (#27)."""
+    from retinalib.cli import entry
+
+    def interrupted_import():
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(entry, "_load_command", interrupted_import)
+    with pytest.raises(SystemExit) as exit_info:
+        entry.run()
+    assert exit_info.value.code == 130
+    assert capsys.readouterr().err.strip().splitlines() == ["retinalib: interrupted (Ctrl-C); no output written"]
+
+
+def test_ctrl_c_while_the_arguments_are_parsed(monkeypatch, capsys):
+    from retinalib.cli import main as cli_main
+
+    def interrupted_parser():
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cli_main, "build_parser", interrupted_parser)
+    assert cli_main.main(["curvature", "x.csv"]) == 130
+    assert capsys.readouterr().err.strip().splitlines() == ["retinalib: interrupted (Ctrl-C); no output written"]
+
+
+def test_a_real_interrupt_at_start_up_never_prints_a_traceback(tmp_path):
+    """SIGINT at several moments of a cold start: whatever moment it lands, no traceback reaches the user."""
+    env = {k: v for k, v in os.environ.items() if k != "RETINALIB_DEBUG"}
+    for delay_s in (0.4, 0.8, 1.2):  # after the interpreter itself has started (its own start-up is not ours)
+        proc = subprocess.Popen([sys.executable, "-m", "retinalib.cli", "curvature", "nothing.csv", "--out", "o"],
+                                cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+        time.sleep(delay_s)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+        assert "Traceback" not in err, (delay_s, err)
+        assert len(err.strip().splitlines()) <= 1, (delay_s, err)

@@ -6,6 +6,7 @@ application, so the library itself never changes a process's environment.
 
 import hashlib
 import os
+import sys
 from pathlib import Path
 
 
@@ -47,9 +48,28 @@ def use_user_numba_cache() -> None:
         os.environ["NUMBA_CACHE_DIR"] = folder
 
 
-def run() -> None:
-    """The ``retinalib`` command (see :func:`retinalib.cli.main.run`)."""
-    use_user_numba_cache()
+#: Exit code after Ctrl-C (128 + SIGINT), as :mod:`retinalib.cli.common` states it; repeated here so that an
+#: interrupt while the command's modules load needs none of them.
+EXIT_INTERRUPTED = 130
+
+
+def _load_command():
+    """Import the command line (numpy, OpenCV, numba: about a second on a cold start) and return its runner."""
     from retinalib.cli.main import run as run_command
 
+    return run_command
+
+
+def run() -> None:
+    """The ``retinalib`` command (see :func:`retinalib.cli.main.run`).
+
+    Ctrl-C while the modules load (before the command's own handler is installed) ends with one line
+    and exit code 130, like an interrupt later on, not with a traceback of the import.
+    """
+    use_user_numba_cache()
+    try:
+        run_command = _load_command()
+    except KeyboardInterrupt:
+        sys.stderr.write("\nretinalib: interrupted (Ctrl-C); no output written\n")
+        raise SystemExit(EXIT_INTERRUPTED) from None
     run_command()

@@ -210,6 +210,9 @@ def main(argv=None) -> int:
         args = build_parser().parse_args(argv)
     except SystemExit as exc:  # usage errors (one line, exit 2), --help and --version
         return int(exc.code or 0)
+    except KeyboardInterrupt:  # before the handler below: nothing has started
+        sys.stderr.write("\nretinalib: interrupted (Ctrl-C); no output written\n")
+        return EXIT_INTERRUPTED
     global _STDERR_FD
     in_main_thread = threading.current_thread() is threading.main_thread()
     previous = None
