@@ -44,7 +44,7 @@ from retinalib.synthetic.schematic_eye import RayTraceError, SchematicEye, trace
 #: The eye's centre of rotation behind the corneal vertex (mm): a conventional value for an adult eye.
 ROTATION_CENTER_BEHIND_CORNEA_MM = 13.5
 #: Newton stops when every residual is below this (pixels, or mm on the retina).
-_NEWTON_TOL = 1e-10
+_NEWTON_TOL = 1e-9
 _NEWTON_MAX_ITER = 30
 _FD_STEP = 1e-7  # forward-difference step on the slopes
 
@@ -69,6 +69,7 @@ class EyeView:
     focal_px: float
     principal_px: tuple[float, float]
     name: str = "view"
+    _starts: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def __post_init__(self):
         self.camera_from_eye = np.asarray(self.camera_from_eye, float)
@@ -92,7 +93,8 @@ class EyeView:
 
     def pixels_of_directions(self, directions: np.ndarray) -> np.ndarray:
         """Return pixels (n, 2) of directions (n, 3) in the eye frame looking into the eye: f tan(theta)."""
-        q = np.asarray(directions, float) @ self.camera_from_eye.T
+        q = np.einsum("ij,nj->ni", self.camera_from_eye, np.asarray(directions, float).reshape(-1, 3))
+        q = q.reshape(np.shape(directions))
         with np.errstate(invalid="ignore", divide="ignore"):
             return self.focal_px * q[..., :2] / np.where(q[..., 2:3] > 0, q[..., 2:3], np.nan) \
                 + np.asarray(self.principal_px)
@@ -157,6 +159,73 @@ def _newton(residual, uv: np.ndarray) -> np.ndarray:
     return uv
 
 
+#: The start table's grid: normalised camera coordinates (tan of the field angle) -0.9..0.9 (+-42 deg).
+_START_GRID = np.linspace(-0.9, 0.9, 37)
+
+
+def _start_table(view: EyeView) -> dict:
+    """Exact chief rays of coarse grids, solved once per view: Newton's starting points.
+
+    ``"pixel"`` interpolates the aqueous slopes bilinearly over a grid of directions (normalised
+    camera coordinates), ``"retina"`` over a grid of retinal points (x, y over the part of the retina
+    the direction grid sees). Newton then needs one or two steps instead of four or five; NaN where a
+    grid has no ray (the caller's guess is used there).
+    """
+    if not view._starts:
+        from scipy.interpolate import RegularGridInterpolator
+
+        g = _START_GRID
+        xx, yy = np.meshgrid(g, g, indexing="ij")
+        pixels = np.column_stack([xx.ravel(), yy.ravel()]) * view.focal_px + np.asarray(view.principal_px)
+        uv = _solve_pixels(view, pixels, _pixel_guess(view, pixels))
+        view._starts["pixel"] = RegularGridInterpolator((g, g), uv.reshape(len(g), len(g), 2), bounds_error=False)
+        hits = _retina_hits(view, uv[np.isfinite(uv).all(axis=1)])
+        hits = hits[np.isfinite(hits).all(axis=1)]
+        gx, gy = (np.linspace(hits[:, i].min(), hits[:, i].max(), len(g)) for i in (0, 1))
+        xx, yy = np.meshgrid(gx, gy, indexing="ij")
+        retina, r = view.eye.retina, np.hypot(xx, yy).ravel()
+        c, k = retina.curvature_per_mm, 1.0 + retina.conic
+        with np.errstate(invalid="ignore"):
+            z = view.eye.vertex_z_mm[-1] + c * r * r / (1.0 + np.sqrt(1.0 - k * c * c * r * r))
+        points = np.column_stack([xx.ravel(), yy.ravel(), z])
+        inside = np.isfinite(z) & (r <= retina.semi_diameter_mm)
+        uv = np.full((len(points), 2), np.nan)
+        uv[inside] = _solve_retina(view, points[inside], _retina_guess(view, points[inside]))
+        view._starts["retina"] = RegularGridInterpolator((gx, gy), uv.reshape(len(gx), len(gy), 2),
+                                                         bounds_error=False)
+    return view._starts
+
+
+def _pixel_guess(view: EyeView, pixels: np.ndarray) -> np.ndarray:
+    looks = view.directions_of_pixels(pixels)
+    return 0.8 * looks[:, :2] / looks[:, 2:3]  # the cornea bends rays towards the axis
+
+
+def _retina_guess(view: EyeView, points: np.ndarray) -> np.ndarray:
+    a = view.pupil_point_mm
+    return (points[:, :2] - a[:2]) / (points[:, 2:3] - a[2])  # the straight line from the pupil point
+
+
+def _solve_retina(view: EyeView, points: np.ndarray, uv0: np.ndarray) -> np.ndarray:
+    def residual(uv, mask):
+        return _retina_hits(view, uv)[:, :2] - points[mask, :2]
+
+    return _newton(residual, uv0)
+
+
+def _solve_pixels(view: EyeView, pixels: np.ndarray, uv0: np.ndarray) -> np.ndarray:
+    def residual(uv, mask):
+        return view.pixels_of_directions(_look_directions(view, uv)) - pixels[mask]
+
+    return _newton(residual, uv0)
+
+
+def _with_fallback(start: np.ndarray, guess: np.ndarray) -> np.ndarray:
+    bad = ~np.isfinite(start).all(axis=1)
+    start[bad] = guess[bad]
+    return start
+
+
 def _check_on_retina(eye: SchematicEye, points: np.ndarray) -> None:
     s = eye.retina
     local = points - [0.0, 0.0, eye.vertex_z_mm[-1]]
@@ -176,13 +245,8 @@ def chief_ray_slopes(view: EyeView, retina_points_mm: np.ndarray, strict: bool =
     """Return the aqueous slopes (dx/dz, dy/dz) at the pupil point of the chief rays to retinal points (n, 2)."""
     p = np.atleast_2d(np.asarray(retina_points_mm, float))
     _check_on_retina(view.eye, p)
-    a = view.pupil_point_mm
-    uv0 = (p[:, :2] - a[:2]) / (p[:, 2:3] - a[2])
-
-    def residual(uv, mask):
-        return _retina_hits(view, uv)[:, :2] - p[mask, :2]
-
-    uv = _newton(residual, uv0)
+    uv0 = _with_fallback(_start_table(view)["retina"](p[:, :2]), _retina_guess(view, p))
+    uv = _solve_retina(view, p, uv0)
     if strict and not np.isfinite(uv).all():
         j = int(np.flatnonzero(~np.isfinite(uv).all(axis=1))[0])
         raise RayTraceError(f"no chief ray of view {view.name!r} reaches retinal point {j} {p[j].tolist()} "
@@ -203,13 +267,9 @@ def retina_to_pixel(view: EyeView, retina_points_mm: np.ndarray, strict: bool = 
 def pixel_to_retina(view: EyeView, pixels: np.ndarray, strict: bool = False) -> np.ndarray:
     """Return the retinal points (n, 3, eye optical frame, mm) imaged at ``pixels`` (n, 2); NaN where none."""
     px = np.atleast_2d(np.asarray(pixels, float))
-    looks = view.directions_of_pixels(px)
-    uv0 = 0.8 * looks[:, :2] / looks[:, 2:3]  # the cornea bends rays towards the axis
-
-    def residual(uv, mask):
-        return view.pixels_of_directions(_look_directions(view, uv)) - px[mask]
-
-    uv = _newton(residual, uv0)
+    normalised = (px - np.asarray(view.principal_px)) / view.focal_px
+    uv0 = _with_fallback(_start_table(view)["pixel"](normalised), _pixel_guess(view, px))
+    uv = _solve_pixels(view, px, uv0)
     if strict and not np.isfinite(uv).all():
         j = int(np.flatnonzero(~np.isfinite(uv).all(axis=1))[0])
         raise RayTraceError(f"pixel {j} {px[j].tolist()} of view {view.name!r} sees no retina through "
