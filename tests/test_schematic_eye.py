@@ -250,3 +250,56 @@ def test_a_schematic_fundus_eye_renders_and_its_known_points_land_on_their_pixel
     summary = fe.eye_model_summary()
     assert summary["name"] == "navarro_1999" and summary["camera_field_deg"] == 45.0
     assert summary["retinal_field_deg"] == pytest.approx(2 * retinal_eccentricity_deg(NAVARRO, 22.5)[0])
+
+
+# ---------------------------------------------------------------- the equivalent rig and synth-fundus --eye-model navarro
+
+
+def test_the_paraxial_pinhole_of_a_view_is_exact_near_its_axis():
+    from retinalib.synthetic.schematic_rig import paraxial_pinhole
+
+    # paraxial in field and in pupil: the camera on the eye's axis, its pupil points 0.05 mm off it (at the 1.2 mm
+    # of a real pair the pupil's own spherical aberration shifts the image by 0.3 px, which the fitted rig takes up)
+    for view in etdrs_views(NAVARRO, SceneConfig(n_fields=1, field_of_view_deg=45.0, pupil_shift_mm=0.05)):
+        k, rot, centre = paraxial_pinhole(view)
+        angle = np.linspace(0, 2 * np.pi, 12, endpoint=False)
+        pixels = 499.5 + 20.0 * np.column_stack([np.cos(angle), np.sin(angle)])  # 0.95 degrees off the axis
+        points = pixel_to_retina(view, pixels, strict=True)
+        seen = (k @ rot @ (points - centre).T).T
+        np.testing.assert_allclose(seen[:, :2] / seen[:, 2:], pixels, atol=0.01, rtol=0)
+
+
+def test_the_fitted_rig_reproduces_the_traced_pair():
+    from retinalib.synthetic.schematic_rig import equivalent_rig
+
+    fe = make_schematic_fundus_eye(config=SceneConfig(image_size_px=(600, 600)), texture=np.zeros((8, 8, 3)))
+    rig, left, right = equivalent_rig(fe)
+    assert left.rms_px < 1.0 and right.rms_px < 1.0 and max(left.max_px, right.max_px) < 2.0
+    np.testing.assert_allclose(np.linalg.norm(rig.translation), np.linalg.norm(left.center_mm - right.center_mm))
+    points = fe.surface_points(0, np.array([[299.5, 299.5], [200.0, 350.0]])) + fe.optical_from_globe_mm
+    assert np.abs(left.project(points) - [[299.5, 299.5], [200.0, 350.0]]).max() < 2.0
+
+
+def test_synth_fundus_renders_through_the_navarro_eye(tmp_path, capsys):
+    import json
+
+    from retinalib.cli.main import main
+    from retinalib.geometry.rig import RigCalibration
+
+    out = tmp_path / "eye"
+    assert main(["synth-fundus", "--eye-model", "navarro", "--image-size-px", "600", "--out", str(out), "--quiet"]) == 0
+    manifest = json.loads((out / "manifest.json").read_text())
+    eye = manifest["eye_model"]
+    assert eye["name"] == "navarro_1999" and eye["retina_radius_mm"] == 12.0 and eye["camera_field_deg"] == 30.0
+    assert eye["equivalent_power_dpt"] == pytest.approx(paraxial_properties(NAVARRO).equivalent_power_dpt)
+    assert eye["axial_length_mm"] == pytest.approx(23.9203) and eye["retinal_field_deg"] > 30.0
+    lo, hi = manifest["rectified_disparity_range_F1_px"]
+    assert lo < hi and manifest["rig_F1_fit_rms_px"][0] < 1.0 and len(manifest["views_through_eye"]) == 4
+    rig = RigCalibration.from_json(out / "rig_F1.json")
+    assert rig.length_unit == "mm" and abs(np.linalg.norm(rig.translation) - manifest["baseline_F1A_F1B_mm"]) < 1e-9
+    assert all((out / name).stat().st_size > 1000 for name in ("F1A.png", "F1B.png", "F2A.png", "F2B.png"))
+    capsys.readouterr()
+    assert main(["synth-fundus", "--eye-model", "navarro", "--radius-mm", "11", "--out", str(tmp_path / "b")]) == 2
+    assert "--radius-mm sets the pinhole eye's retina" in capsys.readouterr().err
+    assert main(["synth-fundus", "--eye-model", "navarro", "--paper-distortion", "--out", str(tmp_path / "c")]) == 2
+    assert "--paper-distortion is a lens model of the pinhole eye" in capsys.readouterr().err

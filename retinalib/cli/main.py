@@ -157,8 +157,11 @@ def build_parser() -> argparse.ArgumentParser:
     sf = sub.add_parser("synth-fundus", help="render four ETDRS fundus images of a model eye (+ rig JSON, truth)")
     sf.add_argument("--out", required=True, help="output folder for F1A.png F1B.png F2A.png F2B.png, rig_F1.json, "
                                                  "manifest.json")
-    sf.add_argument("--radius-mm", type=_finite_float, default=12.0,
-                    help="radius of the spherical model retina in mm, 9 to 15 (default 12)")
+    sf.add_argument("--radius-mm", type=_finite_float, default=None,
+                    help="radius of the spherical model retina in mm, 9 to 15 (default 12; pinhole eye only)")
+    sf.add_argument("--eye-model", choices=("pinhole", "navarro"), default="pinhole",
+                    help="pinhole: a camera at the eye's nodal point with a lens distortion (default); navarro: a "
+                         "fundus camera looking through the ray-traced Escudero-Sanz & Navarro (1999) eye, 543 nm")
     sf.add_argument("--image-size-px", type=_plain_positive_int, default=1000,
                     help="side of the square images in px, 600 to 2000 (default 1000; smaller views show too few "
                          "vessel bifurcations for curvature-images)")

@@ -60,12 +60,14 @@ FUNDUS_FILES = ("F1A.png", "F1B.png", "F2A.png", "F2B.png", "rig_F1.json", "mani
 
 
 def _run_synth_fundus(args) -> int:
-    import cv2
-
     from retinalib.synthetic.fundus import EyeModel, make_fundus_eye, stereo_rig
 
     progress = _Progress(args.quiet)
     check_output_folder(args.out, FUNDUS_FILES, overwrite=args.overwrite, earlier=FUNDUS_FILES)
+    if getattr(args, "eye_model", "pinhole") == "navarro":
+        return _run_synth_fundus_navarro(args, progress)
+    if args.radius_mm is None:
+        args.radius_mm = 12.0
     if not 9.0 <= args.radius_mm <= 15.0:
         raise RetinalibError(f"--radius-mm must be between 9 and 15 mm (a human eye), got {args.radius_mm:g}")
     if not 600 <= args.image_size_px <= 2000:
@@ -73,12 +75,7 @@ def _run_synth_fundus(args) -> int:
                              f"bifurcations), got {args.image_size_px}")
     k = PAPER_DISTORTION_K if args.paper_distortion else (0.0,) * 5
     fundus = make_fundus_eye(EyeModel.sphere(args.radius_mm), k, image_size=(args.image_size_px,) * 2)
-    files = {}
-    with progress.stage("rendering four fundus views"):
-        for view, name in enumerate(FUNDUS_FILES[:4]):
-            image = fundus.render(view, np.random.default_rng([args.seed, view]))
-            ok, png = cv2.imencode(".png", cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
-            files[name] = png.tobytes()
+    files = _render_views(fundus, args.seed, progress)
     focal = fundus.cameras[0].focal_px
     rig = stereo_rig(fundus, 0, 1)
     files["rig_F1.json"] = rig.to_json()
@@ -104,6 +101,81 @@ def _run_synth_fundus(args) -> int:
                f"wrote {', '.join(str(out / n) for n in FUNDUS_FILES)}\n"
                f"next: retinalib curvature-images {views} --focal-px {focal:.2f} "
                f"--baseline-mm {manifest['baseline_F1A_F1B_mm']:.4g} --out {out / 'result'}\n"
+               f"next: retinalib stereo {out / 'F1A.png'} {out / 'F1B.png'} --calibration {out / 'rig_F1.json'} "
+               f"--min-disparity {d_lo} --max-disparity {d_hi - d_lo + 1} --out {out / 'F1_disparity.pfm'} "
+               f"--ply {out / 'F1.ply'}", manifest)
+    return 0
+
+
+def _render_views(fundus, seed: int, progress) -> dict:
+    import cv2
+
+    files = {}
+    with progress.stage("rendering four fundus views"):
+        for view, name in enumerate(FUNDUS_FILES[:4]):
+            image = fundus.render(view, np.random.default_rng([seed, view]))
+            ok, png = cv2.imencode(".png", cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+            files[name] = png.tobytes()
+    return files
+
+
+def _run_synth_fundus_navarro(args, progress) -> int:
+    """``synth-fundus --eye-model navarro``: views through the ray-traced eye, an equivalent (fitted) rig."""
+    from retinalib.dense.rectification import rectify
+    from retinalib.synthetic.scene import SceneConfig
+    from retinalib.synthetic.schematic_fundus import make_schematic_fundus_eye
+    from retinalib.synthetic.schematic_rig import equivalent_rig, paraxial_pinhole, true_rectified_disparity
+
+    if args.radius_mm is not None:
+        raise RetinalibError("--radius-mm sets the pinhole eye's retina; --eye-model navarro has its own (12 mm)")
+    if args.paper_distortion:
+        raise RetinalibError("--paper-distortion is a lens model of the pinhole eye; with --eye-model navarro the "
+                             "distortion is the eye's own optics")
+    if not 600 <= args.image_size_px <= 2000:
+        raise RetinalibError(f"--image-size-px must be between 600 and 2000 (smaller views show too few vessel "
+                             f"bifurcations), got {args.image_size_px}")
+    fundus = make_schematic_fundus_eye(config=SceneConfig(image_size_px=(args.image_size_px,) * 2))
+    files = _render_views(fundus, args.seed, progress)
+    with progress.stage("fitting the equivalent pinhole rig of F1A-F1B"):
+        rig, left, right = equivalent_rig(fundus, 0, 1)
+        disparity, vertical = true_rectified_disparity(fundus, rig, rectify(rig), step=4)
+    files["rig_F1.json"] = rig.to_json()
+    seen = np.isfinite(disparity)
+    d_lo, d_hi = int(np.floor(disparity[seen].min())) - 4, int(np.ceil(disparity[seen].max())) + 4
+    offset = fundus.optical_from_globe_mm
+    baseline = float(np.linalg.norm(left.center_mm - right.center_mm))
+    pinholes = [paraxial_pinhole(v) for v in fundus.views]
+    manifest = {"kind": "retinalib rendered fundus eye", "retinalib_version": __version__, "seed": args.seed,
+                "true_radius_mm": abs(fundus.schematic.retina.radius_mm), "image_size": [args.image_size_px] * 2,
+                "focal_px": fundus.config.focal_px, "distortion_k": [0.0] * 5, "views": list(FUNDUS_FILES[:4]),
+                "eye_model": fundus.eye_model_summary(),
+                "rectified_disparity_range_F1_px": [d_lo, d_hi],
+                "rectified_row_error_F1_max_px": float(np.nanmax(np.abs(vertical))),
+                "rig_F1_fit_rms_px": [left.rms_px, right.rms_px], "rig_F1_fit_max_px": [left.max_px, right.max_px],
+                "baseline_F1A_F1B_mm": baseline,
+                "frames": {"cameras": "globe: the retina's centre at the origin, posterior pole on +z",
+                           "views_through_eye": "eye optical: the corneal vertex at the origin, +z into the eye",
+                           "optical_from_globe_mm": offset.tolist()},
+                "cameras": [{"rotation": rot.tolist(), "center_mm": (centre - offset).tolist(), "camera_matrix": k.tolist(),
+                             "model": "paraxial pinhole of the view through the eye (no distortion)"}
+                            for k, rot, centre in pinholes],
+                "views_through_eye": [{"name": v.name, "camera_from_eye": v.camera_from_eye.tolist(),
+                                       "pupil_point_mm": v.pupil_point_mm.tolist(), "focal_px": v.focal_px,
+                                       "principal_px": list(v.principal_px)} for v in fundus.views]}
+    files["manifest.json"] = _json_text(manifest)
+    write_outputs(args.out, files, earlier=FUNDUS_FILES)
+    out = Path(args.out)
+    eye = manifest["eye_model"]
+    _say(args, f"rendered four {args.image_size_px} x {args.image_size_px} px views through the {eye['name']} eye "
+               f"({eye['equivalent_power_dpt']:.2f} D, axial length {eye['axial_length_mm']:.4g} mm, retina radius "
+               f"{eye['retina_radius_mm']:g} mm): a {eye['camera_field_deg']:g} degree camera sees "
+               f"{eye['retinal_field_deg']:.3g} degrees of retina (at its centre)\n"
+               f"rig_F1.json is the equivalent pinhole rig fitted to the traced views (RMS "
+               f"{left.rms_px:.2f} / {right.rms_px:.2f} px, rectified rows off by up to "
+               f"{manifest['rectified_row_error_F1_max_px']:.2f} px); baseline {baseline:.4g} mm between exit pupils\n"
+               f"wrote {', '.join(str(out / n) for n in FUNDUS_FILES)}\n"
+               f"note: curvature-images models pinhole cameras; these views look through the eye's optics "
+               f"(their paraxial pinholes are the manifest's cameras)\n"
                f"next: retinalib stereo {out / 'F1A.png'} {out / 'F1B.png'} --calibration {out / 'rig_F1.json'} "
                f"--min-disparity {d_lo} --max-disparity {d_hi - d_lo + 1} --out {out / 'F1_disparity.pfm'} "
                f"--ply {out / 'F1.ply'}", manifest)

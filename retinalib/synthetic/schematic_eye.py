@@ -241,10 +241,12 @@ def intersect_conicoid(origins_mm: np.ndarray, directions: np.ndarray, radius_mm
         t1 = np.where(a != 0, q / a, np.nan)
         t2 = np.where(q != 0, g / q, np.nan)
         best = np.full(np.shape(b), np.nan)
+        limit = semi_diameter_mm * semi_diameter_mm
         for t in (t1, t2):
-            p = o + t[..., None] * d
-            good = (t > 1e-12) & (1.0 - k * c * p[..., 2] >= -1e-12) \
-                & (np.hypot(p[..., 0], p[..., 1]) <= semi_diameter_mm) & ~(t >= best)
+            x, y, z = (o[..., i] + t * d[..., i] for i in range(3))
+            good = (t > 1e-12) & (1.0 - k * c * z >= -1e-12) & ~(t >= best)
+            if math.isfinite(limit):
+                good &= x * x + y * y <= limit
             best = np.where(good, t, best)
     return best, o + best[..., None] * d
 
@@ -254,7 +256,7 @@ def conicoid_normals(points_mm: np.ndarray, radius_mm: float, conic: float) -> n
     p = np.asarray(points_mm, float)
     c = 0.0 if math.isinf(radius_mm) else 1.0 / radius_mm
     n = np.stack([c * p[..., 0], c * p[..., 1], c * (1.0 + conic) * p[..., 2] - 1.0], axis=-1)
-    return n / np.linalg.norm(n, axis=-1, keepdims=True)
+    return n / np.sqrt(np.einsum("...i,...i->...", n, n))[..., None]
 
 
 def refract(directions: np.ndarray, normals: np.ndarray, index_before: float, index_after: float
@@ -266,7 +268,7 @@ def refract(directions: np.ndarray, normals: np.ndarray, index_before: float, in
     """
     d = np.asarray(directions, float)
     n = np.asarray(normals, float)
-    cos_i = -np.sum(n * d, axis=-1)
+    cos_i = -np.einsum("...i,...i->...", n, d)
     n = np.where((cos_i < 0)[..., None], -n, n)
     cos_i = np.abs(cos_i)
     mu = index_before / index_after
@@ -274,7 +276,7 @@ def refract(directions: np.ndarray, normals: np.ndarray, index_before: float, in
     tir = sin2_t > 1.0
     cos_t = np.sqrt(np.where(tir, np.nan, 1.0 - sin2_t))
     out = mu * d + (mu * cos_i - cos_t)[..., None] * n
-    return out / np.linalg.norm(out, axis=-1, keepdims=True), tir
+    return out / np.sqrt(np.einsum("...i,...i->...", out, out))[..., None], tir
 
 
 def trace(eye: SchematicEye, origins_mm, directions, first: int = 0, last: int | None = None,

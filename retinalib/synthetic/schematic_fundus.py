@@ -43,8 +43,11 @@ from retinalib.synthetic.schematic_eye import RayTraceError, SchematicEye, trace
 
 #: The eye's centre of rotation behind the corneal vertex (mm): a conventional value for an adult eye.
 ROTATION_CENTER_BEHIND_CORNEA_MM = 13.5
+#: Where the camera images its pupil: this far in front of the stop's vertex (mm; the iris lies a little
+#: in front of the lens), so that a pair's points, square to a turned camera's axis, stay in the aqueous.
+PUPIL_PLANE_BEFORE_STOP_MM = 0.25
 #: Newton stops when every residual is below this (pixels, or mm on the retina).
-_NEWTON_TOL = 1e-9
+_NEWTON_TOL = 1e-7
 _NEWTON_MAX_ITER = 30
 _FD_STEP = 1e-7  # forward-difference step on the slopes
 
@@ -315,11 +318,13 @@ def etdrs_views(eye: SchematicEye, config: SceneConfig | None = None,
     air). For field angle ``a`` (``-/+config.field_rotation_deg``, as :func:`~retinalib.synthetic.scene.etdrs_cameras`)
     the eye turns by ``-a`` about the vertical axis through its centre of rotation,
     ``rotation_center_mm`` behind the corneal vertex; in the eye's frame the camera's axes turn by
-    ``a`` about that centre. The pair's pupil points are ``-/+config.pupil_shift_mm`` along the
-    camera's x axis from the centre of the eye's pupil (``recentre_on_pupil``: the photographer
-    re-centres the camera on the pupil) or from where the room-fixed camera's pupil lands in the
-    turned eye (otherwise; the pupil then moves by about (13.5 - 3.6) sin a mm); either point is
-    moved along the camera's axis onto the stop's plane (where the camera images its pupil).
+    ``a`` about that centre. The camera images its pupil onto a plane square to its axis,
+    :data:`PUPIL_PLANE_BEFORE_STOP_MM` in front of the stop's vertex on the eye's axis (so that both
+    points of a turned pair stay in the aqueous, and the pair's baseline is square to the camera's
+    axis, as in a stereo fundus camera); the pair's pupil points are ``-/+config.pupil_shift_mm``
+    along the camera's x axis from there (``recentre_on_pupil``: the photographer re-centres the
+    camera on the pupil), or from where the room-fixed camera's pupil centre lands in the turned eye
+    (otherwise; it moves by about (13.5 - 3.35) sin a mm).
     """
     config = SceneConfig() if config is None else config
     if not 5.0 <= rotation_center_mm <= 20.0:
@@ -327,20 +332,18 @@ def etdrs_views(eye: SchematicEye, config: SceneConfig | None = None,
     w, h = config.image_size_px
     principal = ((w - 1) / 2.0, (h - 1) / 2.0)
     centre = np.array([0.0, 0.0, rotation_center_mm])
-    stop = eye.stop_center_mm - [0.0, 0.0, 1e-6]  # in the chamber, a hair in front of the stop's vertex
+    middle = eye.stop_center_mm - [0.0, 0.0, PUPIL_PLANE_BEFORE_STOP_MM]  # the camera's pupil image, centred
     angles = np.linspace(-1.0, 1.0, config.n_fields) if config.n_fields > 1 else np.zeros(1)
     views = []
     names = iter(("F1A", "F1B", "F2A", "F2B"))
     for sign in angles:
         turn = _rot_y(math.radians(sign * config.field_rotation_deg))  # the camera, seen in the eye's frame
-        axis, lateral = turn[:, 2], turn[:, 0]
         for stereo in (-1.0, 1.0):
             name = next(names, f"V{len(views)}")
             if recentre_on_pupil:
-                room = stop + stereo * config.pupil_shift_mm * lateral
+                pupil = middle + stereo * config.pupil_shift_mm * turn[:, 0]
             else:
-                room = turn @ (stop + stereo * config.pupil_shift_mm * np.array([1.0, 0.0, 0.0]) - centre) + centre
-            pupil = room + (stop[2] - room[2]) / axis[2] * axis  # along the camera's axis onto the stop's plane
+                pupil = turn @ (middle + stereo * config.pupil_shift_mm * np.array([1.0, 0.0, 0.0]) - centre) + centre
             views.append(EyeView(eye, turn.T, pupil, config.focal_px, principal, name))
     return views
 
