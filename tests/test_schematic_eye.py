@@ -96,8 +96,9 @@ def test_snell_at_a_flat_surface_between_1_and_1_5():
     (-12.0, 0.0, -12.0 + math.sqrt(140.0)),  # a concave retina met from beyond its centre (the far root)
     (10.2, -3.1316, (10.2 - math.sqrt(10.2 ** 2 + 2.1316 * 4.0)) / -2.1316),  # hyperboloid, its vertex sheet
 ])
-def test_an_axial_ray_at_height_h_meets_a_conicoid_where_hand_algebra_says(radius, conic, expected_z):
-    start = -16.0 if radius < 0 else -5.0
+@pytest.mark.parametrize("start", [-5.0, -30.0])  # from -30 the ray crosses the hyperboloid's other sheet first
+def test_an_axial_ray_at_height_h_meets_a_conicoid_where_hand_algebra_says(radius, conic, expected_z, start):
+    start = start - 11.0 if radius < 0 else start  # the concave retina: from beyond its centre
     t, p = intersect_conicoid(np.array([[2.0, 0.0, start]]), np.array([[0.0, 0.0, 1.0]]), radius, conic)
     np.testing.assert_allclose(p, [[2.0, 0.0, expected_z]], atol=1e-12)
     assert t[0] == pytest.approx(expected_z - start, abs=1e-12)
