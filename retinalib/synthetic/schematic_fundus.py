@@ -23,6 +23,14 @@ vertex** (a conventional value; :func:`etdrs_views`), the camera staying in the 
 photographer re-centres the camera on the turned pupil, as in practice (and as the pinhole scene of
 :mod:`retinalib.synthetic.scene`, whose camera stays at the nodal point, assumes).
 
+What this means for depth: a camera focused at infinity sees an emmetropic retina at infinity, so
+two views differ only where the retina departs from the eye's (curved) focal surface or by the
+eye's aberrations. Re-centred fields through the same pupil point differ by a pure rotation (no
+parallax at all); a stereo pair's parallax is that departure times the pupil separation. On the
+default eye and pair (1.2 mm each side, a 45-degree camera over 1000 px) the posterior pole moves by
+0.78 px between F1A and F1B, a point 20 degrees out (at the globe centre) by 1.57 px; the nodal-point pinhole scene gives
+0.5 and 6.7 px. The stereo pair still recovers the retina: :mod:`retinalib.synthetic.schematic_rig`.
+
 :class:`SchematicFundusEye` is a :class:`~retinalib.synthetic.fundus.FundusEye` whose ``project`` and
 ``surface_points`` go through the eye, in FundusEye's frame (the **globe frame**: origin at the
 retina's centre of curvature, posterior pole on +z, axes parallel to the eye optical frame's), so
@@ -352,8 +360,9 @@ def etdrs_views(eye: SchematicEye, config: SceneConfig | None = None,
 class SchematicFundusEye(FundusEye):
     """A :class:`FundusEye` whose views look through a ray-traced :class:`SchematicEye` (globe frame, mm).
 
-    ``cameras`` is empty: no pinhole camera stands for a view through the eye (so
-    :func:`~retinalib.synthetic.fundus.stereo_rig` does not apply); ``views`` are the cameras.
+    ``cameras`` is empty: no pinhole camera is exact for a view through the eye (so
+    :func:`~retinalib.synthetic.fundus.stereo_rig` does not apply; the fitted
+    :func:`~retinalib.synthetic.schematic_rig.equivalent_rig` does); ``views`` are the cameras.
     """
 
     schematic: SchematicEye = field(default=None)
