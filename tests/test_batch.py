@@ -364,3 +364,20 @@ def test_the_local_cluster_leaves_this_process_environment_alone(client):
     assert {k: os.environ.get(k) for k in batch.WORKER_ENVIRONMENT} == _ENV_BEFORE
     env = client.run(lambda: {k: os.environ.get(k) for k in batch.WORKER_ENVIRONMENT})
     assert all(e == batch.WORKER_ENVIRONMENT for e in env.values())  # the workers still get theirs
+
+
+def test_no_dashboard_serves_no_dashboard_and_leaves_port_8787_alone(client):
+    """``--no-dashboard``: distributed's scheduler still runs an HTTP server (health checks), but on a free
+    local port, with no dashboard behind it; the default dashboard port 8787 is never taken (#27)."""
+    import urllib.error
+    import urllib.request
+
+    scheduler = client.cluster.scheduler
+    port = scheduler.http_server.port
+    assert port != 8787
+    with pytest.raises(urllib.error.HTTPError) as not_found:
+        urllib.request.urlopen(f"http://127.0.0.1:{port}/status", timeout=10).close()
+    not_found.value.close()
+    assert not_found.value.code == 404
+    with urllib.request.urlopen(f"http://127.0.0.1:{port}/health", timeout=10) as health:
+        assert health.status == 200

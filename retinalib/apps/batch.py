@@ -518,8 +518,13 @@ def dask_client(scheduler: str | None = None, n_workers: int | None = None, dash
     saved = {k: os.environ.get(k) for k in WORKER_ENVIRONMENT}
     try:
         with dask.config.set(environ):
+            # without a dashboard: distributed still starts the scheduler's HTTP server (health routes) on
+            # dashboard_address, and None means its default :8787 (dask/distributed#8136, #7207); a free
+            # local port with the dashboard switched off opens no dashboard and never 8787
             cluster = LocalCluster(n_workers=n_workers or default_workers(), threads_per_worker=1, processes=True,
-                                   dashboard_address=":0" if dashboard else None, silence_logs=logging.ERROR)
+                                   dashboard_address=":0" if dashboard else "127.0.0.1:0",
+                                   scheduler_kwargs=None if dashboard else {"dashboard": False},
+                                   silence_logs=logging.ERROR)
     finally:
         for key, value in saved.items():
             if value is None:
