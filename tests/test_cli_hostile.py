@@ -973,3 +973,43 @@ def test_stereo_eval_compares_the_sizes_from_the_headers_before_reading(tmp_path
     lines = proc.stderr.strip().splitlines()
     assert proc.returncode == 2 and len(lines) == 1, proc.stderr
     assert "40000 x 30000" in lines[0] and "40 x 30" in lines[0] and "differ in size" in lines[0]
+
+
+# ---------------------------------------------------------------- one writer per output (#27)
+
+
+def test_an_output_changed_by_another_run_between_check_and_write_is_not_replaced(tmp_path):
+    """In-process: the set is checked, another process writes the same file, then this run's write is refused."""
+    from retinalib.errors import InputError
+    from retinalib.io.files import check_output_folder, single_writer, write_outputs
+
+    out = tmp_path / "out"
+    with single_writer():
+        check_output_folder(out, ["result.json"], overwrite=False)
+        subprocess.run([sys.executable, "-c", f"import os; os.makedirs({str(out)!r}); "
+                        f"open(os.path.join({str(out)!r}, 'result.json'), 'w').write('theirs')"], check=True)
+        with pytest.raises(InputError, match="another run"):
+            write_outputs(out, {"result.json": "mine"})
+        assert (out / "result.json").read_text() == "theirs"
+        assert sorted(p.name for p in out.iterdir()) == ["result.json"]  # no temporary file left
+    with single_writer():  # unchanged since the check: written, and written again by the same run
+        check_output_folder(out, ["result.json"], overwrite=True)
+        write_outputs(out, {"result.json": "mine"})
+        write_outputs(out, {"result.json": "mine again"})
+    assert (out / "result.json").read_text() == "mine again"
+
+
+def test_two_runs_given_the_same_out_at_once_never_both_succeed(tmp_path):
+    """Two ``synth --out same`` started together: whatever the interleaving, one writes the set and the other
+    is refused (by the earlier-results check, or at write time); before, both reported success."""
+    procs = [subprocess.Popen([sys.executable, "-m", "retinalib.cli", "synth", "--out", "same", "--seed", str(seed)],
+                              cwd=tmp_path, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for seed in (1, 2)]
+    results = [(p.wait(timeout=120), p.stderr.read()) for p in procs]
+    for p in procs:
+        p.stdout.close()
+        p.stderr.close()
+    codes = sorted(code for code, _ in results)
+    assert codes == [0, 2], results
+    refused = next(err for code, err in results if code == 2)
+    assert "another run" in refused or "earlier run" in refused, refused

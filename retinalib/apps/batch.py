@@ -445,7 +445,8 @@ def check_results_folder(out_dir) -> Path:
     """Return ``--out`` after refusing a file, an empty name or a folder that cannot be created."""
     from retinalib.io.files import check_output_folder
 
-    out = check_output_folder(out_dir, (JOURNAL, TABLE_PARQUET, TABLE_CSV))
+    # not claimed: the batch appends to its own journal as rows finish (and resumes from it)
+    out = check_output_folder(out_dir, (JOURNAL, TABLE_PARQUET, TABLE_CSV), claim=False)
     return out
 
 

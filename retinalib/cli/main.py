@@ -46,6 +46,7 @@ from retinalib.errors import RetinalibError, naming_flags
 from retinalib.geometry.distortion import PAPER_DISTORTION_K
 from retinalib.io.files import (
     check_output_folder,
+    single_writer,
     write_outputs,
 )
 from retinalib.io.images import read_image
@@ -224,7 +225,7 @@ def main(argv=None) -> int:
             _STDERR_FD = os.dup(2)
         previous = signal.signal(signal.SIGINT, _interrupted)
     try:
-        with warnings.catch_warnings(), naming_flags():  # messages name this command's flags
+        with warnings.catch_warnings(), naming_flags(), single_writer():  # flags named; one writer per output
             warnings.simplefilter("ignore", RuntimeWarning)  # numerical warnings are reported in the outputs
             return COMMANDS[args.command](args)
     except KeyboardInterrupt:  # raised before our handler was installed, or by a caller's own handler

@@ -7,6 +7,7 @@ leaves half a file behind; a set of files lands together or not at all.
 from __future__ import annotations
 
 import contextlib
+import contextvars
 import csv
 import io
 import json
@@ -144,6 +145,65 @@ def _interrupts_deferred():
             raise KeyboardInterrupt
 
 
+#: Inside :func:`single_writer`: each output path the run checked, with its state then (None: absent).
+_CLAIMS: contextvars.ContextVar[dict | None] = contextvars.ContextVar("retinalib_output_claims", default=None)
+
+
+@contextlib.contextmanager
+def single_writer():
+    """Within the block, outputs that changed on disk between their check and their writing are refused.
+
+    A command checks its outputs before the work and writes them after it: two runs given the same
+    ``--out`` at once would both pass the check, and the later one would silently replace the
+    other's set. Here every checked path's state is recorded; when the set is written, under an
+    exclusive lock of its folder, a path that another process wrote or removed meanwhile stops the
+    write with nothing written. The command line runs every command inside this block.
+    """
+    token = _CLAIMS.set({})
+    try:
+        yield
+    finally:
+        _CLAIMS.reset(token)
+
+
+def _state(path) -> tuple | None:
+    try:
+        st = os.lstat(path)
+    except FileNotFoundError:
+        return None
+    return st.st_ino, st.st_mtime_ns, st.st_size
+
+
+def _claim(paths) -> None:
+    claims = _CLAIMS.get()
+    if claims is not None:
+        for path in paths:
+            claims.setdefault(os.path.abspath(path), _state(path))
+
+
+@contextlib.contextmanager
+def _folders_locked(paths):
+    """Hold an exclusive advisory lock on each existing folder of ``paths`` (sorted: no two writers deadlock)."""
+    import fcntl
+
+    fds = []
+    try:
+        for folder in sorted({os.path.dirname(os.path.abspath(p)) for p in paths}):
+            if os.path.isdir(folder):
+                fd = os.open(folder, os.O_RDONLY)
+                fds.append(fd)
+                fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        for fd in fds:
+            os.close(fd)  # closing releases the lock
+
+
+def _changed_since_checked(paths) -> list[str]:
+    claims = _CLAIMS.get() or {}
+    return [str(p) for p in paths if os.path.abspath(p) in claims and _state(p) != claims[os.path.abspath(p)]]
+
+
 def write_files(files: dict, remove=()) -> None:
     """Write several files as one set: every temporary file first, then every rename.
 
@@ -158,8 +218,13 @@ def write_files(files: dict, remove=()) -> None:
         if Path(path).is_dir():
             raise InputError(f"{path}: is a folder, cannot write a file there")
     written = []
-    with _interrupts_deferred():
+    targets = [*files, *remove]
+    with _interrupts_deferred(), _folders_locked(targets):
         try:
+            changed = _changed_since_checked(targets)
+            if changed:
+                raise InputError(f"{changed[0]}: written or removed by another run while this one was working; "
+                                 "nothing written (give each run its own output, or run again)")
             for path, data in files.items():
                 written.append((_temporary(Path(path), data), Path(path)))
             for path in remove:
@@ -172,6 +237,10 @@ def write_files(files: dict, remove=()) -> None:
                 if os.path.exists(tmp):
                     os.unlink(tmp)
             raise
+        claims = _CLAIMS.get()
+        if claims is not None:  # this run's own set is the state its next write starts from
+            for path in targets:
+                claims[os.path.abspath(path)] = _state(path)
         OUTPUTS_WRITTEN = True
 
 
@@ -206,6 +275,7 @@ def check_output_file(path: str | os.PathLike, flag: str | None = None, suffixes
     if suffixes and out.suffix.lower() not in suffixes:
         raise InputError(f"{flag} {out}: use a {' or '.join(suffixes)} file name")
     _creatable_folder(out.parent, flag)
+    _claim([out])
     return out
 
 
@@ -222,10 +292,12 @@ def check_distinct_outputs(paths: dict) -> None:
 
 
 def check_output_folder(directory: str | os.PathLike, names=(), overwrite: bool = True, earlier=(),
-                        name: str = "out") -> Path:
+                        name: str = "out", claim: bool = True) -> Path:
     """Return the output folder after checking it can hold ``names`` (before any work is done).
 
     Errors name the folder as the option ``name`` (:func:`~retinalib.errors.argument`: ``--out`` in a command).
+    Inside :func:`single_writer` the checked files are claimed: changed by another process before
+    this one writes them, the write is refused (``claim=False``: files the caller itself appends to).
 
     ``earlier`` lists the file names an earlier run of any of our commands may have left there:
     without ``overwrite`` a folder holding one of them is refused (nothing is silently replaced).
@@ -244,6 +316,8 @@ def check_output_folder(directory: str | os.PathLike, names=(), overwrite: bool 
             raise InputError(f"{flag} {out}: holds the results of an earlier run ({', '.join(found)}); "
                              f"pass {argument('overwrite', True)} to replace them or choose another folder")
     _creatable_folder(out, flag)
+    if claim:
+        _claim(out / file for file in dict.fromkeys([*names, *earlier]))
     return out
 
 
