@@ -43,13 +43,21 @@ from numba import njit
 
 from retinalib import validation as check
 from retinalib.dense.sequence.fusion import CORRELATED_SHARE, FusedModel, FusionStep, _split, fuse_frame
-from retinalib.dense.sequence.mesh_checks import _bucket, _overlap_2d, boundary_edges, triangles_intersect
+from retinalib.dense.sequence.mesh_checks import (
+    _bucket,
+    _overlap_2d,
+    boundary_cycles,
+    boundary_edges,
+    triangles_intersect,
+)
 from retinalib.errors import InputError
 from retinalib.geometry import camera
 
 #: Relative depth agreement for "the mesh covers this pixel" and "the frame measures this boundary vertex"
 #: (1 %: 13 mm at the house's 1.3 m, seven times one frame's depth sigma at 0.1 px of disparity error).
 DEPTH_TOLERANCE = 0.01
+#: Longest open-boundary loop (edges) :func:`grow_mesh` closes by ear clipping when a frame sees all of it.
+MAX_HOLE_EDGES = 128
 #: Largest relative depth difference of a triangle's corners (as :func:`~retinalib.dense.sequence.mesh.segment_mesh`).
 MAX_JUMP = 0.02
 
@@ -77,8 +85,8 @@ class GrowthStep:
     triangles) and ``stitched_faces`` (those using an old vertex: the zipper); ``boundary_vertices`` the frame saw;
     ``triangles``: how many candidates the image's Delaunay triangulation gave and how many each rule rejected
     (``long`` edges, depth ``jump``, ``disagreeing`` with the measured depth inside, ``edge_rules`` of the manifold,
-    ``overlapping`` the mesh), and how many were ``kept``; ``hidden``: vertices the fusion was not allowed to move
-    (:func:`fuse_and_grow`)."""
+    ``overlapping`` the mesh), and how many were ``kept``; ``hidden``: vertices the frame does not see, which the
+    fusion leaves; ``held``: vertices whose fusion would have made triangles intersect (:func:`fuse_and_grow`)."""
 
     mesh: GrowingMesh
     flags: np.ndarray | None
@@ -89,6 +97,7 @@ class GrowthStep:
     boundary_vertices: int
     triangles: dict
     hidden: int = 0
+    held: int = 0
 
 
 # ---------------------------------------------------------------- the z-buffer
@@ -254,62 +263,235 @@ def _edge_rules(cand: np.ndarray, faces: np.ndarray, n: int) -> np.ndarray:
     return ok
 
 
-def _triangulate(uv, xk, ids, zv, old_faces, old_xk, old_uv, n_ids, max_jump, tol, max_edge_px, stats=None):
-    """Candidate triangles over the image points ``uv`` (p, 2) (frame-k points ``xk``, vertex ``ids``) that pass
-    every rule of the module's step 3; returns them (t, 3) as vertex ids, each facing frame k's camera."""
-    from scipy.spatial import Delaunay
-
-    if len(uv) < 3:
-        return np.zeros((0, 3), np.int64)
-    try:
-        tri = Delaunay(uv).simplices.astype(np.int64)
-    except Exception:  # all points on a line (qhull refuses): nothing to triangulate
-        return np.zeros((0, 3), np.int64)
+def _filter(tri, uv, xk, ids, zv, old_faces, old_xk, old_uv, n_ids, max_jump, tol, max_edge_px, stats,
+            orient: bool):
+    """The candidates ``tri`` (t, 3) (indices into ``uv`` / ``xk`` / ``ids``) that pass every rule of the module's
+    step 3, as vertex ids; ``orient``: turn each towards the camera (else a candidate facing away is rejected)."""
+    tri = np.asarray(tri, np.int64).reshape(-1, 3)
     p = uv[tri]
     edge = np.linalg.norm(p - np.roll(p, 1, axis=1), axis=2).max(axis=1)
     z = xk[tri, 2]
     area = 0.5 * np.abs((p[:, 1, 0] - p[:, 0, 0]) * (p[:, 2, 1] - p[:, 0, 1])
                         - (p[:, 2, 0] - p[:, 0, 0]) * (p[:, 1, 1] - p[:, 0, 1]))
-    stats = {} if stats is None else stats
-    stats["delaunay"] = len(tri)
     jump = z.max(axis=1) - z.min(axis=1) > max_jump * z.min(axis=1)
-    stats["long"], stats["jump"] = int(np.sum(edge > max_edge_px)), int(np.sum(jump & (edge <= max_edge_px)))
+    stats["long"] = stats.get("long", 0) + int(np.sum(edge > max_edge_px))
+    stats["jump"] = stats.get("jump", 0) + int(np.sum(jump & (edge <= max_edge_px)))
     tri = tri[(edge <= max_edge_px) & ~jump & (area > 1e-3)]
-    # orient each towards the camera (outwards: the camera sees the outside)
-    flip = _facing(xk, tri) == False  # noqa: E712 - an array
-    tri[flip] = tri[flip][:, [0, 2, 1]]
+    facing = _facing(xk, tri)
+    if orient:  # towards the camera: outwards, as the camera sees the outside
+        tri[~facing] = tri[~facing][:, [0, 2, 1]]
+    else:
+        stats["facing_away"] = stats.get("facing_away", 0) + int(np.sum(~facing))
+        tri = tri[facing]
     inside = _inside_agreement(np.ascontiguousarray(uv[tri]), np.ascontiguousarray(xk[tri, 2]), zv, tol)
     agree = (inside[:, 2] == 0) & (2 * inside[:, 1] <= inside[:, 0])
-    stats["disagreeing"] = int(np.sum(~agree))
+    stats["disagreeing"] = stats.get("disagreeing", 0) + int(np.sum(~agree))
     tri = tri[agree]
     rules = _edge_rules(ids[tri], old_faces, n_ids)
-    stats["edge_rules"] = int(np.sum(~rules))
+    stats["edge_rules"] = stats.get("edge_rules", 0) + int(np.sum(~rules))
     tri = tri[rules]
     if len(tri) and len(old_faces):
-        cand = ids[tri]
         ouv = old_uv[old_faces]
         finite = np.all(np.isfinite(ouv), axis=(1, 2)) & np.all(old_xk[old_faces, 2] > 0, axis=1)
         of = np.ascontiguousarray(old_faces[finite])
-        ouv = np.ascontiguousarray(ouv[finite])
+        ouv = np.ascontiguousarray(np.clip(ouv[finite], -1e6, 1e6))
         oxyz = np.ascontiguousarray(old_xk[of])
         cell = 8.0
-        lo = np.concatenate([ouv.min(axis=1), np.zeros((len(ouv), 1))], axis=1)
-        hi = np.concatenate([ouv.max(axis=1), np.zeros((len(ouv), 1))], axis=1)
-        lo[:, :2] = np.clip(lo[:, :2], -1e6, 1e6)
-        hi[:, :2] = np.clip(hi[:, :2], -1e6, 1e6)
-        origin = np.array([uv[:, 0].min() - cell, uv[:, 1].min() - cell, 0.0])
-        dims = np.array([int((uv[:, 0].max() - origin[0]) / cell) + 2, int((uv[:, 1].max() - origin[1]) / cell) + 2, 1])
+        zeros = np.zeros((len(ouv), 1))
+        lo, hi = np.concatenate([ouv.min(axis=1), zeros], axis=1), np.concatenate([ouv.max(axis=1), zeros], axis=1)
+        cuv = uv[tri]
+        origin = np.array([cuv[..., 0].min() - cell, cuv[..., 1].min() - cell, 0.0])
+        dims = np.array([int((cuv[..., 0].max() - origin[0]) / cell) + 2,
+                         int((cuv[..., 1].max() - origin[1]) / cell) + 2, 1])
         start, items, _ = _bucket(lo, hi, origin, cell, dims)
-        bad = _conflicts(np.ascontiguousarray(uv[tri]), np.ascontiguousarray(xk[tri]), np.ascontiguousarray(cand),
+        bad = _conflicts(np.ascontiguousarray(cuv), np.ascontiguousarray(xk[tri]), np.ascontiguousarray(ids[tri]),
                          ouv, oxyz, of, _facing(old_xk, of), oxyz[:, :, 2].min(axis=1), start, items, origin, cell,
                          dims, tol)
+        stats["overlapping"] = stats.get("overlapping", 0) + int(np.sum(bad))
         tri = tri[~bad]
-        stats["overlapping"] = int(np.sum(bad))
-    stats["kept"] = len(tri)
+    stats["kept"] = stats.get("kept", 0) + len(tri)
     return ids[tri]
 
 
+def _delaunay(uv) -> np.ndarray:
+    """Delaunay triangles (t, 3) of image points (p, 2); none when they lie on a line."""
+    from scipy.spatial import Delaunay
+
+    if len(uv) < 3:
+        return np.zeros((0, 3), np.int64)
+    try:
+        return Delaunay(uv).simplices.astype(np.int64)
+    except Exception:  # qhull refuses points on a line (QhullError): nothing to triangulate
+        return np.zeros((0, 3), np.int64)
+
+
+def _ear_clip(poly: np.ndarray):
+    """Triangles (list of index triples, in the polygon's order) of a simple 2-D polygon (m, 2); None if not simple."""
+    m = len(poly)
+    signed = 0.5 * np.sum(poly[:, 0] * np.roll(poly[:, 1], -1) - np.roll(poly[:, 0], -1) * poly[:, 1])
+    if abs(signed) < 1e-9:
+        return None
+    sense = np.sign(signed)
+    idx, tris = list(range(m)), []
+    while len(idx) > 3:
+        for k in range(len(idx)):
+            i0, i1, i2 = idx[k - 1], idx[k], idx[(k + 1) % len(idx)]
+            a, b, c = poly[i0], poly[i1], poly[i2]
+            cross = (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])
+            if cross * sense <= 1e-12:
+                continue
+            others = [j for j in idx if j not in (i0, i1, i2)]
+            q = poly[others]
+            d1 = ((b[0] - a[0]) * (q[:, 1] - a[1]) - (b[1] - a[1]) * (q[:, 0] - a[0])) * sense
+            d2 = ((c[0] - b[0]) * (q[:, 1] - b[1]) - (c[1] - b[1]) * (q[:, 0] - b[0])) * sense
+            d3 = ((a[0] - c[0]) * (q[:, 1] - c[1]) - (a[1] - c[1]) * (q[:, 0] - c[0])) * sense
+            if np.any((d1 >= 0) & (d2 >= 0) & (d3 >= 0)):
+                continue
+            tris.append((i0, i1, i2))
+            idx.pop(k)
+            break
+        else:
+            return None
+    tris.append(tuple(idx))
+    return tris
+
+
+def boundary_loops(faces, max_edges: int) -> list[np.ndarray]:
+    """The open-boundary loops (:func:`~retinalib.dense.sequence.mesh_checks.boundary_cycles`) of at most
+    ``max_edges`` edges that pass through no vertex twice, each in the order the triangles beside it traverse it
+    (a filling triangle runs the other way)."""
+    return [loop for loop in boundary_cycles(faces) if 3 <= len(loop) <= max_edges
+            and len(np.unique(loop)) == len(loop)]
+
+
 # ---------------------------------------------------------------- growing the mesh
+
+
+def _measured(u, v, z, zv, tol) -> np.ndarray:
+    """Points at image positions (u, v), depth z, that one of their four nearest pixels measures within ``tol``."""
+    h, w = zv.shape
+    with np.errstate(invalid="ignore"):
+        inside = np.isfinite(u) & np.isfinite(v) & (z > 0) & (u >= 0) & (v >= 0) & (u <= w - 1) & (v <= h - 1)
+    x0 = np.floor(np.where(inside, u, 0)).astype(int)
+    y0 = np.floor(np.where(inside, v, 0)).astype(int)
+    out = np.zeros(len(z), bool)
+    for dx in (0, 1):
+        for dy in (0, 1):
+            with np.errstate(invalid="ignore"):
+                out |= np.abs(zv[np.minimum(y0 + dy, h - 1), np.minimum(x0 + dx, w - 1)] - z) <= tol * z
+    return out & inside
+
+
+def _fill_holes(mesh: GrowingMesh, rot, t, zv, focal_px, principal_px, frame, max_hole_edges, max_jump, tol,
+                max_edge_px, stats) -> GrowingMesh:
+    """Close the small open-boundary loops frame ``frame`` sees: each loop, in the order a filling triangle runs,
+    is cut into ears in the frame's image; the ears that pass the rules of :func:`grow_mesh` (facing the camera,
+    agreeing with the measured depth, no overlap) are added."""
+    loops = boundary_loops(mesh.faces, max_hole_edges)
+    if not loops:
+        return mesh
+    pts = np.asarray(mesh.points, float)
+    xk = pts @ rot.T + t
+    with np.errstate(invalid="ignore", divide="ignore"):
+        u, v = camera.project(xk, focal_px, principal_px)
+    seen = _measured(u, v, xk[:, 2], zv, tol)
+    uv = np.stack([u, v], axis=1)
+    cand = []
+    for loop in loops:
+        if not seen[loop].all():
+            continue
+        rev = loop[::-1]
+        ears = _ear_clip(uv[rev])
+        if ears is not None:
+            cand += [(rev[a], rev[b], rev[c]) for a, b, c in ears]
+    stats["hole_candidates"] = len(cand)
+    if not cand:
+        return mesh
+    sub = {}
+    kept = _filter(np.array(cand, np.int64), uv, xk, np.arange(len(pts)), zv, mesh.faces, xk, uv, len(pts), max_jump,
+                   tol, max_edge_px, sub, orient=False)
+    stats["hole_faces"] = len(kept)
+    stats["hole_rejects"] = {k_: v_ for k_, v_ in sub.items() if v_ and k_ != "kept"}
+    return replace(mesh, faces=np.concatenate([mesh.faces, kept]),
+                   face_frame=np.concatenate([mesh.face_frame, np.full(len(kept), frame, np.int64)]))
+
+
+def _zip(faces, xk, uv, seen, zv, max_jump, tol, max_edge_px, stats, passes: int = 8) -> np.ndarray:
+    """Zip open boundaries the frame sees: per boundary edge ``a -> b`` the triangle ``(b, a, x)`` to the nearest
+    boundary vertex ``x`` on its open side (the smallest perimeter in the image among the three nearest that face the
+    camera), under the rules of :func:`grow_mesh`; non-conflicting ones are added, pass after pass. Returns the new
+    triangles (t, 3). ``seen`` (n,): the vertices the frame measures and the mesh does not hide."""
+    from scipy.spatial import cKDTree
+
+    added = np.zeros((0, 3), np.int64)
+    n = len(xk)
+    for _ in range(passes):
+        current = np.concatenate([faces, added])
+        be = boundary_edges(current)
+        be = be[seen[be].all(axis=1)]
+        if not len(be):
+            break
+        bv = np.unique(be)
+        mid = 0.5 * (uv[be[:, 0]] + uv[be[:, 1]])
+        near = cKDTree(uv[bv]).query_ball_point(mid, r=max_edge_px)
+        counts = np.array([len(x) for x in near])
+        edge_of = np.repeat(np.arange(len(be)), counts)
+        x = bv[np.concatenate([np.asarray(x, np.int64) for x in near])] if counts.sum() else np.zeros(0, np.int64)
+        a, b = be[edge_of, 0], be[edge_of, 1]
+        cand = np.stack([b, a, x], axis=1)
+        ok = (x != a) & (x != b)
+        cand, edge_of = cand[ok], edge_of[ok]
+        facing = _facing(xk, cand)
+        cand, edge_of = cand[facing], edge_of[facing]
+        p = uv[cand]
+        perimeter = np.linalg.norm(p - np.roll(p, 1, axis=1), axis=2).sum(axis=1)
+        order = np.lexsort((perimeter, edge_of))
+        cand, edge_of = cand[order], edge_of[order]
+        rank = np.arange(len(edge_of)) - np.searchsorted(edge_of, edge_of)
+        cand, edge_of = cand[rank < 3], edge_of[rank < 3]
+        sub = {}
+        kept = _filter(cand, uv, xk, np.arange(n), zv, current, xk, uv, n, max_jump, tol, max_edge_px, sub,
+                       orient=False)
+        if not len(kept):
+            break
+        accepted = _accept(kept, current, uv)
+        if not len(accepted):
+            break
+        added = np.concatenate([added, accepted])
+    stats["zipped"] = len(added)
+    return added
+
+
+def _accept(cand: np.ndarray, faces: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """A subset of candidates (each valid against ``faces`` alone) that is valid together: in order, a candidate is
+    taken unless it repeats a taken triangle, runs a taken directed edge again, makes an edge's third triangle, or
+    overlaps a taken one in the image."""
+    old = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    directed = set(map(tuple, old.tolist()))
+    uses = {}
+    for e in np.sort(old, axis=1).tolist():
+        uses[tuple(e)] = uses.get(tuple(e), 0) + 1
+    taken, cells, seen_tri = [], {}, set()
+    for tri in cand.tolist():
+        key = tuple(sorted(tri))
+        if key in seen_tri:
+            continue
+        hedges = [(tri[0], tri[1]), (tri[1], tri[2]), (tri[2], tri[0])]
+        if any(h in directed or uses.get(tuple(sorted(h)), 0) >= 2 for h in hedges):
+            continue
+        p = np.ascontiguousarray(uv[tri])
+        lo, hi = np.floor(p.min(axis=0) / 8.0).astype(int), np.floor(p.max(axis=0) / 8.0).astype(int)
+        cell_keys = [(i, j) for i in range(lo[0], hi[0] + 1) for j in range(lo[1], hi[1] + 1)]
+        if any(_overlap_2d(p, q, 1e-9) for ck in cell_keys for q in cells.get(ck, ())):
+            continue
+        taken.append(tri)
+        seen_tri.add(key)
+        directed.update(hedges)
+        for h in hedges:
+            uses[tuple(sorted(h))] = uses.get(tuple(sorted(h)), 0) + 1
+        for ck in cell_keys:
+            cells.setdefault(ck, []).append(p)
+    return np.array(taken, np.int64).reshape(-1, 3)
 
 
 def _frame_arrays(depth, sigma):
@@ -343,20 +525,24 @@ def start_mesh(model: FusedModel, pixels, depth, sigma, focal_px: float, princip
     if len(pix) != len(model.points):
         raise InputError(f"{len(pix)} pixels for {len(model.points)} vertices")
     n = len(model.points)
-    faces = _triangulate(pix, np.asarray(model.points, float), np.arange(n), zv, np.zeros((0, 3), np.int64),
-                         np.zeros((0, 3)), np.zeros((0, 2)), n, max_jump, tol, edge)
+    faces = _filter(_delaunay(pix), pix, np.asarray(model.points, float), np.arange(n), zv, np.zeros((0, 3), np.int64),
+                    np.zeros((0, 3)), np.zeros((0, 2)), n, max_jump, tol, edge, {}, orient=True)
     return GrowingMesh(model, faces, np.zeros(len(faces), np.int64), np.zeros(n, np.int64))
 
 
 def grow_mesh(mesh: GrowingMesh, rotation, translation, depth, sigma, focal_px: float, principal_px, frame: int,
               step: int = 2, max_jump: float = MAX_JUMP, depth_tolerance: float = DEPTH_TOLERANCE,
-              max_edge_px: float | None = None, correlated_share: float = CORRELATED_SHARE) -> GrowthStep:
+              max_edge_px: float | None = None, max_hole_edges: int = MAX_HOLE_EDGES, zip_passes: int = 8,
+              correlated_share: float = CORRELATED_SHARE) -> GrowthStep:
     """Extend the mesh with the surface frame ``frame`` sees beyond its open boundaries (the module's steps 1-4).
 
     ``rotation``, ``translation``: the pose ``X_k = R X + t`` from the reference frame to this
     frame's (rectified) left camera, in the model's unit; ``depth`` / ``sigma``: the frame's depth
     map and its standard deviation (NaN or inf where none: pixels to leave out, e.g. the
-    background, are simply not measured). ``max_edge_px`` defaults to three grid steps. The
+    background, are simply not measured). ``max_edge_px`` defaults to three grid steps. Then
+    the open-boundary loops of at most ``max_hole_edges`` edges that the frame sees and measures
+    (holes the triangulation left, a seam about to close) are filled by ear clipping in the image,
+    the ears under the same rules (edges up to twice ``max_edge_px``; 0: no filling). The
     vertices are not fused here (:func:`fuse_and_grow` does both).
     """
     step, max_jump, tol, edge = _options(step, max_jump, depth_tolerance, max_edge_px)
@@ -378,16 +564,7 @@ def grow_mesh(mesh: GrowingMesh, rotation, translation, depth, sigma, focal_px: 
     # the open boundary frame k sees: in the image, in front, measured at its depth, not hidden by the mesh
     bverts = np.unique(boundary_edges(faces)) if len(faces) else np.zeros(0, np.int64)
     bu, bv, bz = u[bverts], v[bverts], xk[bverts, 2]
-    with np.errstate(invalid="ignore"):
-        seen = (bz > 0) & np.isfinite(bu) & np.isfinite(bv) & (bu >= 0) & (bv >= 0) & (bu <= w - 1) & (bv <= h - 1)
-    bverts, bu, bv, bz = bverts[seen], bu[seen], bv[seen], bz[seen]
-    x0, y0 = np.floor(bu).astype(int), np.floor(bv).astype(int)
-    measured = np.zeros(len(bverts), bool)
-    for dx in (0, 1):
-        for dy in (0, 1):
-            xi, yi = np.minimum(x0 + dx, w - 1), np.minimum(y0 + dy, h - 1)
-            with np.errstate(invalid="ignore"):
-                measured |= np.abs(zv[yi, xi] - bz) <= tol * bz
+    measured = _measured(bu, bv, bz, zv, tol)
     ri, ci = np.clip(np.round(bv).astype(int), 0, h - 1), np.clip(np.round(bu).astype(int), 0, w - 1)
     unhidden = ~(zbuf[ri, ci] < bz * (1.0 - tol))
     bverts = bverts[measured & unhidden]
@@ -406,7 +583,9 @@ def grow_mesh(mesh: GrowingMesh, rotation, translation, depth, sigma, focal_px: 
     ids = np.concatenate([bverts, n + np.arange(len(nuv))]).astype(np.int64)
     old_uv = np.stack([u, v], axis=1)
     stats = {}
-    cand = _triangulate(uv, pk, ids, zv, faces, xk, old_uv, n + len(nuv), max_jump, tol, edge, stats)
+    tri = _delaunay(uv)
+    stats["delaunay"] = len(tri)
+    cand = _filter(tri, uv, pk, ids, zv, faces, xk, old_uv, n + len(nuv), max_jump, tol, edge, stats, orient=True)
     # keep the new vertices the kept triangles use, renumbered after the old ones
     used = np.unique(cand[cand >= n]) - n
     remap = np.full(len(nuv), -1, np.int64)
@@ -424,7 +603,22 @@ def grow_mesh(mesh: GrowingMesh, rotation, translation, depth, sigma, focal_px: 
                       np.concatenate([mesh.face_frame, np.full(len(new_faces), frame, np.int64)]),
                       np.concatenate([mesh.vertex_frame, np.full(len(used), frame, np.int64)]))
     stitched = int(np.sum(np.any(new_faces < n, axis=1)))
-    return GrowthStep(out, None, covered_share, len(used), len(new_faces), stitched, len(bverts), stats)
+    if zip_passes:
+        allx = np.asarray(out.points) @ rot.T + t
+        with np.errstate(invalid="ignore", divide="ignore"):
+            au, av = camera.project(allx, focal_px, principal_px)
+        zb, _ = render_depth(out.points, out.faces, rot, t, focal_px, principal_px, (h, w))
+        ri = np.clip(np.round(np.nan_to_num(av)).astype(int), 0, h - 1)
+        ci = np.clip(np.round(np.nan_to_num(au)).astype(int), 0, w - 1)
+        seen = _measured(au, av, allx[:, 2], zv, tol) & ~(zb[ri, ci] < allx[:, 2] * (1.0 - tol))
+        zipped = _zip(out.faces, allx, np.stack([au, av], axis=1), seen, zv, max_jump, tol, edge, stats, zip_passes)
+        out = replace(out, faces=np.concatenate([out.faces, zipped]),
+                      face_frame=np.concatenate([out.face_frame, np.full(len(zipped), frame, np.int64)]))
+        stitched += len(zipped)
+    if max_hole_edges:
+        out = _fill_holes(out, rot, t, zv, focal_px, principal_px, frame, int(max_hole_edges), max_jump, tol,
+                          2.0 * edge, stats)
+    return GrowthStep(out, None, covered_share, len(used), len(out.faces) - len(faces), stitched, len(bverts), stats)
 
 
 #: Smallest cosine between a vertex's normal and its line of sight for frame k to fuse it (72.5 degrees): a surface
@@ -474,9 +668,9 @@ def visible_vertices(mesh: GrowingMesh, rotation, translation, focal_px: float, 
     return np.where(np.isfinite(cos), (cos >= min_cosine) & unhidden, True)
 
 
-def restrict_fusion(step: FusionStep, before: FusedModel, visible) -> FusionStep:
+def restrict_fusion(step: FusionStep, before: FusedModel, visible, flag: str = "hidden") -> FusionStep:
     """A :class:`~retinalib.dense.sequence.fusion.FusionStep` with the vertices not ``visible`` left as ``before``
-    (flag ``"hidden"``, no z-score): the mesh's visibility applied to :func:`~retinalib.dense.sequence.fusion.fuse_frame`."""
+    (flag ``flag``, no z-score): the mesh's visibility applied to :func:`~retinalib.dense.sequence.fusion.fuse_frame`."""
     keep = ~np.asarray(visible, bool)
     m = step.model
 
@@ -486,13 +680,46 @@ def restrict_fusion(step: FusionStep, before: FusedModel, visible) -> FusionStep
     model = FusedModel(pick(m.points, before.points), pick(m.variance, before.variance),
                        pick(m.n_measurements, before.n_measurements), pick(m.n_rejected, before.n_rejected),
                        pick(m.bias_sigma, before.bias_sigma))
-    return FusionStep(model, np.where(keep, "hidden", step.flags), np.where(keep, np.nan, step.z_scores))
+    return FusionStep(model, np.where(keep, flag, step.flags), np.where(keep, np.nan, step.z_scores))
+
+
+def guard_fusion(step: FusionStep, before: FusedModel, faces, max_rounds: int = 6) -> tuple[FusionStep, int]:
+    """Undo the fusion of the vertices whose move makes two triangles intersect: (the step, vertices held back).
+
+    Fusion moves each vertex along the new frame's line of sight; where two sheets of the mesh
+    meet (a zipped crease, a seam) two vertices moved towards each other can push a triangle
+    through another. Those vertices keep their state before the frame (flag ``"held"``);
+    repeated until no moved triangle intersects another (at most ``max_rounds`` times, then every
+    moved vertex of the triangles still intersecting is held).
+    """
+    from retinalib.dense.sequence.mesh_checks import overlapping_triangles
+
+    f = np.asarray(faces, np.int64).reshape(-1, 3)
+    moved = np.any(step.model.points != before.points, axis=1)
+    held = np.zeros(len(moved), bool)
+    current = step
+    for _ in range(max_rounds):
+        if not len(f):
+            break
+        pairs = overlapping_triangles(current.model.points, f, layer=0.0, among=moved[f].any(axis=1))
+        if not len(pairs):
+            break
+        bad = np.zeros(len(moved), bool)
+        bad[f[pairs.ravel()].ravel()] = True
+        bad &= moved
+        if not bad.any():
+            break
+        held |= bad
+        moved &= ~bad
+        current = restrict_fusion(step, before, ~held, flag="held")
+    return current, int(held.sum())
 
 
 def fuse_and_grow(mesh: GrowingMesh, rotation, translation, depth, sigma, focal_px: float, principal_px, frame: int,
                   pose_covariance=None, step: int = 2, max_jump: float = MAX_JUMP,
                   depth_tolerance: float = DEPTH_TOLERANCE, max_edge_px: float | None = None,
-                  min_cosine: float = MIN_VIEW_COSINE, correlated_share: float = CORRELATED_SHARE) -> GrowthStep:
+                  max_hole_edges: int = MAX_HOLE_EDGES, min_cosine: float = MIN_VIEW_COSINE,
+                  correlated_share: float = CORRELATED_SHARE) -> GrowthStep:
     """Fuse a frame into the vertices it can see (eq. 12-14, :func:`~retinalib.dense.sequence.fusion.fuse_frame`,
     restricted to :func:`visible_vertices`), then grow the mesh at its open boundaries (:func:`grow_mesh`).
 
@@ -500,13 +727,13 @@ def fuse_and_grow(mesh: GrowingMesh, rotation, translation, depth, sigma, focal_
     """
     visible = visible_vertices(mesh, rotation, translation, focal_px, principal_px, np.shape(depth), min_cosine,
                                depth_tolerance)
-    fused = restrict_fusion(fuse_frame(mesh.model, rotation, translation, depth, sigma, focal_px, principal_px,
-                                       pose_covariance=pose_covariance, correlated_share=correlated_share),
-                            mesh.model, visible)
+    full = fuse_frame(mesh.model, rotation, translation, depth, sigma, focal_px, principal_px,
+                      pose_covariance=pose_covariance, correlated_share=correlated_share)
+    fused, held = guard_fusion(restrict_fusion(full, mesh.model, visible), mesh.model, mesh.faces)
     grown = grow_mesh(replace(mesh, model=fused.model), rotation, translation, depth, sigma, focal_px, principal_px,
                       frame, step=step, max_jump=max_jump, depth_tolerance=depth_tolerance, max_edge_px=max_edge_px,
-                      correlated_share=correlated_share)
-    return replace(grown, flags=fused.flags, hidden=int(np.sum(~visible)))
+                      max_hole_edges=max_hole_edges, correlated_share=correlated_share)
+    return replace(grown, flags=fused.flags, hidden=int(np.sum(~visible)), held=held)
 
 
 def compact(mesh: GrowingMesh) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

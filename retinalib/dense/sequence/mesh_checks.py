@@ -46,7 +46,7 @@ def half_edges(faces) -> tuple[np.ndarray, np.ndarray]:
 class EdgeSummary:
     """Edge use of a mesh: ``boundary_edges`` (in one triangle), ``nonmanifold_edges`` (in three or more),
     ``inconsistent_edges`` (interior edges both triangles traverse the same way: orientation flips),
-    ``boundary_loops`` (connected chains of boundary edges), ``degenerate_faces`` (a vertex repeated)."""
+    ``boundary_loops`` (:func:`boundary_cycles`), ``degenerate_faces`` (a vertex repeated)."""
 
     n_edges: int
     boundary_edges: int
@@ -88,10 +88,52 @@ def boundary_edges(faces) -> np.ndarray:
     return edges[counts[inv.ravel()] == 1]
 
 
+def boundary_cycles(faces) -> list[np.ndarray]:
+    """The open boundary as loops: each an array of its vertices in the order the triangles beside it traverse them.
+
+    After a boundary edge ``p -> v`` the loop goes on along the boundary edge out of ``v`` that
+    bounds the same fan of triangles around ``v`` (walked across interior edges), so two holes
+    that touch at a vertex stay two loops. Needs every edge in at most two consistently
+    oriented triangles (:func:`boundary_summary` says whether they are).
+    """
+    f = _faces(faces)
+    if not len(f):
+        return []
+    edges, _ = half_edges(f)
+    m = len(f)
+    n = int(f.max()) + 1
+    key = edges[:, 0] * n + edges[:, 1]
+    order = np.argsort(key)
+    twin_key = edges[:, 1] * n + edges[:, 0]
+    pos = np.clip(np.searchsorted(key[order], twin_key), 0, len(key) - 1)
+    twin = np.where(key[order][pos] == twin_key, order[pos], -1)
+    # half-edge h = (triangle t, corner i) is stored at i * m + t: the next in its triangle is ((i + 1) % 3) * m + t
+    nxt = ((np.arange(3 * m) // m + 1) % 3) * m + np.arange(3 * m) % m
+    boundary = np.nonzero(twin < 0)[0]
+    follow = {}
+    for h in boundary:
+        g, steps = nxt[h], 0
+        while twin[g] >= 0 and steps < 10000:
+            g, steps = nxt[twin[g]], steps + 1
+        follow[int(h)] = int(g)
+    loops, done = [], set()
+    for h in follow:
+        if h in done:
+            continue
+        loop, g = [], h
+        while g not in done and g in follow:
+            done.add(g)
+            loop.append(edges[g, 0])
+            g = follow[g]
+        loops.append(np.array(loop, np.int64))
+    return loops
+
+
 def boundary_summary(faces) -> EdgeSummary:
     """Count boundary, non-manifold and inconsistently oriented edges and the boundary loops of ``faces``.
 
-    A boundary loop is a connected chain of boundary edges (two holes that touch at a vertex count once).
+    Boundary loops are :func:`boundary_cycles` (two holes that touch at a vertex are two loops);
+    where edges are not manifold, the connected chains of boundary edges.
     """
     f = _faces(faces)
     degenerate = int(np.sum((f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 0] == f[:, 2])))
@@ -105,7 +147,7 @@ def boundary_summary(faces) -> EdgeSummary:
     n_forward = np.bincount(inv, weights=forward, minlength=len(uniq))
     interior = counts == 2
     inconsistent = int(np.sum(interior & (n_forward != 1)))
-    loops = _components(uniq[counts == 1])
+    loops = len(boundary_cycles(f)) if not np.any(counts > 2) and not inconsistent else _components(uniq[counts == 1])
     return EdgeSummary(len(uniq), int(np.sum(counts == 1)), int(np.sum(counts > 2)), inconsistent, loops, degenerate)
 
 
@@ -193,13 +235,27 @@ def _overlap_2d(pa, pb, eps):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
+def _one_side(a, b, tol):  # pragma: no cover - compiled
+    """Do all corners of b lie more than ``tol`` to one side of a's plane?"""
+    n = _cross(a[1] - a[0], a[2] - a[0])
+    nn = np.sqrt(_dot(n, n))
+    if nn == 0.0:
+        return True
+    s0, s1, s2 = _dot(b[0] - a[0], n) / nn, _dot(b[1] - a[0], n) / nn, _dot(b[2] - a[0], n) / nn
+    return (s0 > tol and s1 > tol and s2 > tol) or (s0 < -tol and s1 < -tol and s2 < -tol)
+
+
+@njit(cache=True)
 def triangles_intersect(a, b, layer):  # pragma: no cover - compiled
     """Do triangles a, b (3 x 3 each, sharing no vertex) intersect, or lie over each other within ``layer``?
 
     Intersect: an edge of one crosses the other (non-coplanar), or, nearly coplanar, their
-    interiors overlap. Lie over: the segment along a triangle's normal through its centroid,
-    ``layer`` to either side, meets the other (two sheets of surface, one over the other).
+    interiors overlap. Lie over (``layer`` > 0): the segment along a triangle's normal through its
+    centroid, ``layer`` to either side, meets the other and their normals are within 45 degrees
+    of each other, or of opposite ones (two sheets of surface, one over the other).
     """
+    if _one_side(a, b, layer) or _one_side(b, a, layer):
+        return False
     for i in range(3):
         if _seg_tri(a[i], a[(i + 1) % 3], b[0], b[1], b[2], 1e-9):
             return True
@@ -209,13 +265,15 @@ def triangles_intersect(a, b, layer):  # pragma: no cover - compiled
     if _coplanar_overlap(a, b, 1e-6 * size) or _coplanar_overlap(b, a, 1e-6 * size):
         return True
     if layer > 0.0:
+        na = _cross(a[1] - a[0], a[2] - a[0])
+        nb = _cross(b[1] - b[0], b[2] - b[0])
+        la, lb = np.sqrt(_dot(na, na)), np.sqrt(_dot(nb, nb))
+        if la == 0.0 or lb == 0.0 or abs(_dot(na, nb)) < 0.7071 * la * lb:
+            return False
         for k in range(2):
             tri, other = (a, b) if k == 0 else (b, a)
             n = _cross(tri[1] - tri[0], tri[2] - tri[0])
-            nn = np.sqrt(_dot(n, n))
-            if nn == 0.0:
-                continue
-            n = n * (layer / nn)
+            n = n * (layer / np.sqrt(_dot(n, n)))
             g = (tri[0] + tri[1] + tri[2]) / 3.0
             if _seg_tri(g - n, g + n, other[0], other[1], other[2], 0.0):
                 return True
@@ -250,7 +308,7 @@ def _bucket(lo, hi, origin, cell, dims):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def _overlap_kernel(tris, faces, start, items, rng, dims, layer):  # pragma: no cover - compiled
+def _overlap_kernel(tris, faces, lo, hi, among, start, items, rng, dims, layer):  # pragma: no cover - compiled
     """Pairs (i, j), i < j, of triangles sharing no vertex that intersect (each pair tested once, in its first cell)."""
     out = []
     n_cells = dims[0] * dims[1] * dims[2]
@@ -265,8 +323,10 @@ def _overlap_kernel(tris, faces, start, items, rng, dims, layer):  # pragma: no 
                 if (max(rng[i, 0], rng[j, 0]) != x or max(rng[i, 1], rng[j, 1]) != y
                         or max(rng[i, 2], rng[j, 2]) != z):
                     continue
-                if (rng[i, 0] > rng[j, 3] or rng[j, 0] > rng[i, 3] or rng[i, 1] > rng[j, 4] or rng[j, 1] > rng[i, 4]
-                        or rng[i, 2] > rng[j, 5] or rng[j, 2] > rng[i, 5]):
+                if not (among[i] or among[j]):
+                    continue
+                if (lo[i, 0] > hi[j, 0] or lo[j, 0] > hi[i, 0] or lo[i, 1] > hi[j, 1] or lo[j, 1] > hi[i, 1]
+                        or lo[i, 2] > hi[j, 2] or lo[j, 2] > hi[i, 2]):
                     continue
                 shared = False
                 for p in range(3):
@@ -297,15 +357,16 @@ def median_edge_length(points, faces) -> float:
     return float(np.median(np.linalg.norm(p[f] - p[np.roll(f, 1, axis=1)], axis=2)))
 
 
-def overlapping_triangles(points, faces, layer: float | None = None) -> np.ndarray:
+def overlapping_triangles(points, faces, layer: float | None = None, among=None) -> np.ndarray:
     """Pairs (k, 2) of triangles that share no vertex and intersect or lie over each other (none: an empty array).
 
     Two triangles overlap when an edge of one crosses the other, when, coplanar, their interiors
     overlap, or when the short segment along one's normal through its centroid, ``layer`` to
-    either side (default a quarter of the median edge length), meets the other: two sheets of
-    the same surface a fraction of an edge apart, which need not touch. Triangles that share a
-    vertex are adjacent and not tested; folds between them show as orientation flips in
-    :func:`boundary_summary`.
+    either side (default a quarter of the median edge length; 0: intersections only), meets the
+    other while their normals are within 45 degrees of parallel: two sheets of the same surface a
+    fraction of an edge apart, which need not touch. Triangles that share a vertex are adjacent
+    and not tested; folds between them show as orientation flips in :func:`boundary_summary`.
+    ``among`` (m,) bool: report only pairs with at least one of these triangles (faster).
     """
     p, f = np.asarray(points, float), _faces(faces, len(points))
     if len(f) < 2:
@@ -313,11 +374,22 @@ def overlapping_triangles(points, faces, layer: float | None = None) -> np.ndarr
     layer = 0.25 * median_edge_length(p, f) if layer is None else float(layer)
     tris = np.ascontiguousarray(p[f])
     lo, hi = tris.min(axis=1) - layer, tris.max(axis=1) + layer
+    sel = np.arange(len(f))
+    if among is not None:
+        among = np.asarray(among, bool)
+        if not among.any():
+            return np.zeros((0, 2), np.int64)
+        # only the triangles whose boxes meet the box of some chosen one
+        box_lo, box_hi = lo[among].min(axis=0), hi[among].max(axis=0)
+        sel = np.nonzero(np.all(hi >= box_lo, axis=1) & np.all(lo <= box_hi, axis=1))[0]
     cell = max(2.0 * median_edge_length(p, f), 1e-12)
-    origin, cell, dims = _grid(lo, hi, cell)
-    start, items, rng = _bucket(lo, hi, origin, cell, dims)
-    pairs = _overlap_kernel(tris, f, start, items, rng, dims, layer)
-    return np.array(sorted(set(pairs)), np.int64).reshape(-1, 2)
+    origin, cell, dims = _grid(lo[sel], hi[sel], cell)
+    start, items, rng = _bucket(lo[sel], hi[sel], origin, cell, dims)
+    flag = np.ones(len(sel), bool) if among is None else among[sel]
+    pairs = _overlap_kernel(np.ascontiguousarray(tris[sel]), f[sel], np.ascontiguousarray(lo[sel]),
+                            np.ascontiguousarray(hi[sel]), flag, start, items, rng, dims, layer)
+    out = np.array(sorted(set(pairs)), np.int64).reshape(-1, 2)
+    return sel[out] if len(out) else out
 
 
 # ---------------------------------------------------------------- distances and coverage
