@@ -83,9 +83,10 @@ def boundary_edges(faces) -> np.ndarray:
     edges, _ = half_edges(faces)
     if not len(edges):
         return np.zeros((0, 2), np.int64)
-    key = np.sort(edges, axis=1)
-    _, inv, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
-    return edges[counts[inv.ravel()] == 1]
+    n = int(edges.max()) + 1
+    key = np.minimum(edges[:, 0], edges[:, 1]) * n + np.maximum(edges[:, 0], edges[:, 1])
+    _, inv, counts = np.unique(key, return_inverse=True, return_counts=True)
+    return edges[counts[inv] == 1]
 
 
 def boundary_cycles(faces) -> list[np.ndarray]:

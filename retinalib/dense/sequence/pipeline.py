@@ -53,7 +53,7 @@ from retinalib.geometry.pose import Pose, left_camera, length_unit_name, rebased
 from retinalib.geometry.rotation import is_rotation
 
 __all__ = ["RectifiedRig", "SequenceResult", "disparity_search_from_depths", "disparity_search_from_pair",
-           "fuse_sequence", "reference_mesh", "stereo_depth"]
+           "fuse_sequence", "model_mesh", "reference_mesh", "stereo_depth"]
 
 
 @dataclass
@@ -83,6 +83,7 @@ class SequenceResult(Verdict):
     step_px: int = 2
     systematic_sigma: np.ndarray | None = None  # (n,) the rig's share of each vertex's sigma (eq. 7)
     sigma_scale: float = 1.0  # the factor the matcher's stated sigmas were scaled by (the frames' own scatter)
+    mesh: object = None  # with boundary_fusion: the grown GrowingMesh (rectified frame 0; its model is ``model``)
 
     @property
     def frame(self) -> str:
@@ -294,7 +295,8 @@ def _track(prev_image, prev_depth, prev_sigma, image, rig: RectifiedRig, previou
 
 def fuse_sequence(lefts, rights, rig: RectifiedRig, settings: StereoOptions, poses=None, step_px: int = 2,
                   extend: bool = True, depths=None, progress=None, check_pairs: bool = True,
-                  rig_where: str = "the rig", remedy: str | None = None) -> SequenceResult:
+                  rig_where: str = "the rig", remedy: str | None = None,
+                  boundary_fusion: bool = False) -> SequenceResult:
     """Fuse a rectified stereo sequence into one model of frame 0's left camera; check every frame.
 
     ``lefts`` / ``rights``: the rectified pairs (``rig`` says how they were rectified).
@@ -308,6 +310,12 @@ def fuse_sequence(lefts, rights, rig: RectifiedRig, settings: StereoOptions, pos
     :func:`~retinalib.geometry.rig.rig_geometry_warnings`, named ``rig_where``) is a
     critical finding of the whole result. ``remedy``: how the caller widens the disparity search,
     named by the range findings (default the settings' ``min_disparity`` / ``max_disparity``).
+
+    ``boundary_fusion`` (Koch's §4.3, :mod:`~retinalib.dense.sequence.boundary`): the model is a
+    triangle mesh from frame 0 on (:attr:`SequenceResult.mesh`, :func:`model_mesh`), each frame
+    fuses only the vertices it sees (facing it, not hidden by the mesh; a move that would make
+    triangles overlap is held back) and grows the mesh at its open boundaries instead of adding
+    loose vertices (``extend`` is then not used). Off by default: the default outputs are as before.
     """
     n = len(lefts)
     if n < 1 or len(rights) != n:
@@ -349,12 +357,18 @@ def fuse_sequence(lefts, rights, rig: RectifiedRig, settings: StereoOptions, pos
                          "a wrong disparity search, or images of different scenes)")
     model = init_model(z, s, rig.focal_px, rig.principal_px, step=step_px)
     pixels = back_project(np.where(np.isfinite(s) & (s > 0), z, np.nan), rig.focal_px, rig.principal_px, step_px)[1]
+    mesh = None
+    if boundary_fusion:
+        from retinalib.dense.sequence import boundary
+
+        mesh = boundary.start_mesh(model, pixels, z, s, rig.focal_px, rig.principal_px, step=step_px)
     identity = Pose.identity(rectified_left_camera(0), unit)
     result = SequenceResult(model, rig, [rig.pose_to_cameras(identity, 0, 0)], [None], [None],
                             reference_vertices=len(model.points), reference_pixels=pixels, step_px=step_px)
+    result.mesh = mesh
     result.log.append({"frame": 0, "vertices": len(model.points), "fused": 0, "occluded": 0, "gated": 0, "added": 0,
                        "depth_density": density0, "time_s": time.perf_counter() - t0, "pose": "reference",
-                       "warnings": [f.message for f in found]})
+                       "warnings": [f.message for f in found], **_mesh_row(mesh)})
     result.findings = list(findings)
     if progress is not None:
         progress(0, result)
@@ -397,17 +411,28 @@ def fuse_sequence(lefts, rights, rig: RectifiedRig, settings: StereoOptions, pos
             pose = given[k]
             row["pose"] = "given"
         relative, trial_scale, n_gated, n_fused, n_hidden, offset = float("nan"), scale, 0, 0, 0, float("nan")
+
+        def fuse(start, sigma_scale):
+            """The frame fused into ``start``: with boundary fusion under the mesh's visibility (the vertices the frame
+            cannot see are neither fused nor judged by the checks). Returned twice: the step judged, the one taken."""
+            step_k = fuse_frame(start, pose.rotation, pose.translation, z, s * sigma_scale, rig.focal_px,
+                                rig.principal_px, pose_covariance=cov)
+            if mesh is None:
+                return step_k, step_k
+            used, hidden, held = boundary.mesh_fusion(step_k, replace(mesh, model=start), pose.rotation,
+                                                      pose.translation, rig.focal_px, rig.principal_px, np.shape(z))
+            row.update({"hidden": hidden, "held": held})
+            return used, used
+
         if pose is not None and z is not None:
-            fused = fuse_frame(model, pose.rotation, pose.translation, z, s * scale, rig.focal_px, rig.principal_px,
-                               pose_covariance=cov)
+            fused, taken = fuse(model, scale)
             relative = _scatter(fused.z_scores, fused.flags)
             judged = relative
             # the first frame that scatters sets the scale and is judged with it, up to the most the matcher's sigma
             # may be off (beyond, the frame is wrong, not the sigma)
             if not scales and 1.0 < relative <= checks.MAX_SIGMA_SCALE:
                 trial_scale = scale * relative
-                fused = fuse_frame(model.scaled(relative), pose.rotation, pose.translation, z, s * trial_scale,
-                                   rig.focal_px, rig.principal_px, pose_covariance=cov)
+                fused, taken = fuse(model.scaled(relative), trial_scale)
                 judged = _scatter(fused.z_scores, fused.flags)
             flags = fused.flags
             n_gated, n_fused, n_hidden = (int(np.sum(flags == f)) for f in ("gated", "fused", "occluded"))
@@ -422,18 +447,26 @@ def fuse_sequence(lefts, rights, rig: RectifiedRig, settings: StereoOptions, pos
         accepted = fused is not None and not any(f.critical for f in found)
         added = 0
         if accepted:
-            model = fused.model
-            if extend:
+            model = taken.model
+            if mesh is not None:
+                grown = boundary.grow_mesh(replace(mesh, model=model), pose.rotation, pose.translation, z,
+                                           s * trial_scale, rig.focal_px, rig.principal_px, k, step=step_px)
+                mesh, model, added = grown.mesh, grown.mesh.model, grown.new_vertices
+            elif extend:
                 model, added = extend_model(model, pose.rotation, pose.translation, z, s * trial_scale, rig.focal_px,
                                             rig.principal_px, step=step_px)
             if np.isfinite(judged):
                 scales.append(trial_scale * judged)
             new_scale = max(1.0, float(np.median(scales))) if scales else trial_scale
             model, scale = model.scaled(new_scale / trial_scale), new_scale
+            if mesh is not None:
+                mesh = replace(mesh, model=model)
             if given is None:
                 step, (chained, common) = track, chain_k
             anchor, z_anchor, s_anchor, pose_anchor = k, z, s * scale, pose
         result.model = model
+        result.mesh = mesh
+        row.update(_mesh_row(mesh))
         result.poses.append(None if pose is None else rig.pose_to_cameras(pose, 0, k))
         result.pose_covariances.append(None if cov is None else rebased_covariance(cov, rig.rectifying_rotation.T))
         result.step_covariances.append(None if step_cov is None else
@@ -457,6 +490,35 @@ def fuse_sequence(lefts, rights, rig: RectifiedRig, settings: StereoOptions, pos
 
         result.systematic_sigma = systematic_depth_sigma(rig.calibration, rig.rectification, model.points)
     return result
+
+
+def _mesh_row(mesh) -> dict:
+    """A frame's log entries for the grown mesh: its triangles, open-boundary edges and loops (none without one)."""
+    if mesh is None:
+        return {}
+    from retinalib.dense.sequence.mesh_checks import boundary_summary
+
+    edges = boundary_summary(mesh.faces)
+    return {"mesh_triangles": int(len(mesh.faces)), "boundary_edges": edges.boundary_edges,
+            "boundary_loops": edges.boundary_loops}
+
+
+def model_mesh(result: SequenceResult):
+    """The grown wire-frame of a sequence fused with ``boundary_fusion`` (Koch §4.3), in frame 0's left camera.
+
+    A :class:`~retinalib.dense.sequence.mesh.TriangleMesh` of the vertices in triangles (the
+    fused model's, turned from frame 0's rectified camera into its left camera; rig unit), no
+    texture coordinates (its triangles come from many views), ``segment`` the frame that created
+    each vertex. Raises :class:`~retinalib.errors.InputError` for a result fused without it.
+    """
+    from retinalib.dense.sequence.boundary import compact
+    from retinalib.dense.sequence.mesh import TriangleMesh
+
+    if result.mesh is None:
+        raise InputError("the sequence was fused without boundary_fusion: it has no grown mesh (reference_mesh "
+                         "gives frame 0's wire-frame)")
+    points, faces, index = compact(result.mesh)
+    return TriangleMesh(result.rig.to_left_camera(points), faces, None, np.asarray(result.mesh.vertex_frame)[index])
 
 
 def reference_mesh(result: SequenceResult, image_shape):
