@@ -47,6 +47,12 @@ def add_parsers(sub, output_options, positive_int, finite_float) -> None:
                     help="known poses (JSON: {\"frames\": [{\"rotation\": 3x3, \"translation\": 3}, ...]}: world -> "
                          "left camera of each frame, X_k = R_k X + t_k, in the rig's unit; any world frame, the model "
                          "is in frame 0's); without it the motion is tracked from the images")
+    fu.add_argument("--boundary-fusion", action="store_true",
+                    help="grow the wire-frame at its open boundaries with every frame (Koch 1995, section 4.3): each "
+                         "frame's new surface is triangulated and zipped onto the mesh, so views all round the object "
+                         "close it; model_mesh.ply is then this grown mesh (every frame's triangles, no texture) "
+                         "instead of frame 0's wire-frame, with each vertex's sigma and the frame that created it; "
+                         "model.obj stays frame 0's textured wire-frame; model.ply holds the fused vertices (a new one only where a triangle uses it)")
     fu.add_argument("--depth-range", nargs=2, type=finite_float, default=None, metavar=("NEAR", "FAR"),
                     help="depths the scene spans, in the rig's unit: sets the disparity search (default: found "
                          "from the first pair by a coarse OpenCV SGBM)")
@@ -100,6 +106,22 @@ def _model_ply(result) -> bytes:
                       comments=["retinalib fused model: vertices with the standard deviation of their depth (sigma = "
                                 "the fused random part, the matching's part common to all frames and the rig's "
                                 "calibration part together)", *_frame_comments(result.frame, result.rig.unit)])
+
+
+def _grown_mesh_ply(result) -> bytes:
+    """Binary PLY of the mesh grown at its open boundaries (Koch §4.3) in frame 0's left camera: vertices with their
+    stated depth sigma and the frame that created them, triangles."""
+    from retinalib.dense.sequence.boundary import compact
+    from retinalib.dense.sequence.pipeline import model_mesh
+    from retinalib.io.mesh import points_ply
+
+    mesh = model_mesh(result)
+    index = compact(result.mesh)[2]
+    return points_ply(mesh.points, mesh.faces, properties={"sigma": result.sigma[index],
+                                                            "frame": np.asarray(mesh.segment, np.int32)},
+                      comments=["retinalib model grown at its open boundaries (Koch 1995, section 4.3): triangles "
+                                "from every frame, sigma = each vertex's stated depth standard deviation, frame = "
+                                "the frame that created it", *_frame_comments(result.frame, result.rig.unit)])
 
 
 def _read_poses(path: str, n_frames: int):
@@ -246,7 +268,7 @@ def run_fuse(args, progress, say, json_text, read_image, write_outputs, check_ou
     with progress.stage(f"stereo, tracking and fusion of {len(frames)} frames "
                         f"(disparities {d_min}..{d_min + d_num})"):
         result = fuse_sequence(lefts, rights, srig, settings, poses=poses, rig_where=f"--calibration {args.calibration}",
-                               remedy="--depth-range")
+                               remedy="--depth-range", boundary_fusion=args.boundary_fusion)
         try:
             mesh = reference_mesh(result, lefts[0].shape)
         except RetinalibError as exc:  # frame 0's depth has no surface: say why the pair gave none
@@ -276,16 +298,29 @@ def run_fuse(args, progress, say, json_text, read_image, write_outputs, check_ou
     header = ["frame", "pose", "tracked_from", "fused_into_model", "vertices", "fused", "occluded", "gated", "added",
               "depth_density", "innovation_scatter", "innovation_offset", "sigma_scale", "residual_grey", "noise_grey", "texture_grey", "flow_px",
               "correction_px", "sparse_inliers", "time_s"]
+    if args.boundary_fusion:
+        header += ["hidden", "held", "mesh_triangles", "boundary_edges", "boundary_loops"]
     csv = format_rows(header, [tuple("" if r.get(h) is None else r.get(h, "") for h in header) for r in result.log],
                       significant_digits=4)
     payload["mesh"] = {"vertices": int(mesh.n_points), "triangles": int(mesh.n_cells)}
     comments = _frame_comments(result.frame, unit)
     texture = cv2.cvtColor(first, cv2.COLOR_GRAY2RGB) if first.ndim == 2 else first
-    files = {"model.ply": _model_ply(result), "model_mesh.ply": mesh_ply(mesh, comments),
+    mesh_file = mesh_ply(mesh, comments)
+    if args.boundary_fusion:
+        from retinalib.dense.sequence.mesh_checks import boundary_summary
+
+        mesh_file = _grown_mesh_ply(result)
+        edges = boundary_summary(result.mesh.faces)
+        payload["grown_mesh"] = {"file": "model_mesh.ply", "triangles": int(len(result.mesh.faces)),
+                                 "boundary_edges": edges.boundary_edges, "boundary_loops": edges.boundary_loops,
+                                 "manifold": edges.manifold}
+    files = {"model.ply": _model_ply(result), "model_mesh.ply": mesh_file,
              **obj_files(mesh, texture, "model", comments), "poses.json": json_text(payload), "frames.csv": csv}
     write_outputs(args.out, files, earlier=FUSE_OUTPUTS)
     say(args, f"fused {len(frames)} frames into {len(sigma)} vertices (median sigma {payload['median_sigma']:.3g} "
-              f"{unit}, poses {payload['source']}); frame 0's wire-frame: {mesh.n_cells} triangles; in frame 0's "
-              f"left camera: {'reliable' if result.reliable else 'UNRELIABLE (see the warnings)'}\n"
+              f"{unit}, poses {payload['source']}); frame 0's wire-frame: {mesh.n_cells} triangles; "
+              + (f"grown mesh (model_mesh.ply): {payload['grown_mesh']['triangles']} triangles, "
+                 f"{payload['grown_mesh']['boundary_loops']} open boundary loops; " if args.boundary_fusion else "")
+              + f"in frame 0's left camera: {'reliable' if result.reliable else 'UNRELIABLE (see the warnings)'}\n"
               f"wrote {', '.join(str(out / n) for n in FUSE_OUTPUTS)}", payload)
     return verdict_exit(result.reliable, result.warnings, "the fused model is flagged unreliable", "outputs written")

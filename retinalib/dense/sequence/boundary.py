@@ -42,13 +42,14 @@ import numpy as np
 
 from retinalib import validation as check
 from retinalib.dense.sequence.fusion import CORRELATED_SHARE, FusedModel, FusionStep, _split, fuse_frame
-from retinalib.dense.sequence.mesh_checks import boundary_edges, median_edge_length, overlapping_triangles
+from retinalib.dense.sequence.mesh_checks import boundary_edges
 from retinalib.dense.sequence.stitching import (
     covered_pixels,
     delaunay,
     fill_holes,
     filter_candidates,
     measured_points,
+    overlapping,
     render_depth,
     zip_boundary,
 )
@@ -60,6 +61,11 @@ from retinalib.geometry import camera
 DEPTH_TOLERANCE = 0.01
 #: Longest open-boundary loop (edges) :func:`grow_mesh` closes by ear clipping when a frame sees all of it.
 MAX_HOLE_EDGES = 128
+#: Smallest cosine between a vertex's normal and its line of sight for frame k to fuse it, and of a new patch's
+#: triangles for frame k to add them (72.5 degrees): a surface
+#: seen more obliquely, or from behind, is not measured there (its pixel shows a neighbouring face or a depth smeared
+#: along the slope), and moving its vertices along such rays folds the thin triangles of the zipper.
+MIN_VIEW_COSINE = 0.3
 #: Largest relative depth difference of a triangle's corners (as :func:`~retinalib.dense.sequence.mesh.segment_mesh`).
 MAX_JUMP = 0.02
 
@@ -102,17 +108,6 @@ class GrowthStep:
     held: int = 0
 
 
-#: The mesh is kept clear of overlaps by a margin over the check's own bound: two sheets closer than this times
-#: a quarter of the median edge count as overlapping while growing (the median edge drifts as the mesh grows).
-LAYER_MARGIN = 1.5
-
-
-def _overlapping(points, faces, among) -> np.ndarray:
-    """:func:`~retinalib.dense.sequence.mesh_checks.overlapping_triangles` among ``among``, with the margin."""
-    layer = LAYER_MARGIN * 0.25 * median_edge_length(points, faces)
-    return overlapping_triangles(points, faces, layer=layer, among=among)
-
-
 def _frame_arrays(depth, sigma):
     z, s = np.asarray(depth, float), np.asarray(sigma, float)
     if z.shape != s.shape or z.ndim != 2:
@@ -152,7 +147,7 @@ def start_mesh(model: FusedModel, pixels, depth, sigma, focal_px: float, princip
 def grow_mesh(mesh: GrowingMesh, rotation, translation, depth, sigma, focal_px: float, principal_px, frame: int,
               step: int = 2, max_jump: float = MAX_JUMP, depth_tolerance: float = DEPTH_TOLERANCE,
               max_edge_px: float | None = None, max_hole_edges: int = MAX_HOLE_EDGES, zip_passes: int = 8,
-              correlated_share: float = CORRELATED_SHARE) -> GrowthStep:
+              min_cosine: float = MIN_VIEW_COSINE, correlated_share: float = CORRELATED_SHARE) -> GrowthStep:
     """Extend the mesh with the surface frame ``frame`` sees beyond its open boundaries (the module's steps 1-4).
 
     ``rotation``, ``translation``: the pose ``X_k = R X + t`` from the reference frame to this
@@ -179,6 +174,17 @@ def grow_mesh(mesh: GrowingMesh, rotation, translation, depth, sigma, focal_px: 
     yy, xx = np.mgrid[0:h:step, 0:w:step]
     grid_valid = np.isfinite(zv[yy, xx])
     fresh = grid_valid & ~covered[yy, xx]
+    if min_cosine > 0:  # new surface only where the frame sees it at no more than arccos(min_cosine)
+        from retinalib.dense.sequence.surfaces import normals_from_depth
+
+        normals = normals_from_depth(np.where(np.isfinite(zv), zv, np.inf), focal_px, principal_px)[yy, xx]
+        rays = camera.back_project(xx.astype(float), yy.astype(float), 1.0, focal_px, principal_px)
+        with np.errstate(invalid="ignore"):
+            cos = -np.einsum("...i,...i->...", normals, rays) / np.linalg.norm(rays, axis=-1)
+        stats_grazing = int(np.sum(fresh & ~(cos >= min_cosine)))
+        fresh &= cos >= min_cosine
+    else:
+        stats_grazing = 0
     covered_share = float(1.0 - fresh.sum() / max(grid_valid.sum(), 1))
     # the open boundary frame k sees: in the image, in front, measured at its depth, not hidden by the mesh
     bverts = np.unique(boundary_edges(faces)) if len(faces) else np.zeros(0, np.int64)
@@ -193,7 +199,7 @@ def grow_mesh(mesh: GrowingMesh, rotation, translation, depth, sigma, focal_px: 
     if len(buv) and len(nuv):
         from scipy.spatial import cKDTree
 
-        near = cKDTree(buv).query(nuv, distance_upper_bound=0.5 * step)[0]
+        near = cKDTree(buv).query(nuv, distance_upper_bound=1.5 * step)[0]
         nuv = nuv[~np.isfinite(near)]
     nz = zv[nuv[:, 1].astype(int), nuv[:, 0].astype(int)]
     nxk = camera.back_project(nuv[:, 0], nuv[:, 1], nz, focal_px, principal_px).reshape(-1, 3)
@@ -201,7 +207,7 @@ def grow_mesh(mesh: GrowingMesh, rotation, translation, depth, sigma, focal_px: 
     pk = np.concatenate([xk[bverts], nxk])
     ids = np.concatenate([bverts, n + np.arange(len(nuv))]).astype(np.int64)
     old_uv = np.stack([u, v], axis=1)
-    stats = {}
+    stats = {"grazing_pixels": stats_grazing}
     tri = delaunay(uv)
     stats["delaunay"] = len(tri)
     cand = filter_candidates(tri, uv, pk, ids, zv, faces, xk, old_uv, n + len(nuv), max_jump, tol, edge, stats, orient=True)
@@ -245,7 +251,7 @@ def grow_mesh(mesh: GrowingMesh, rotation, translation, depth, sigma, focal_px: 
                       face_frame=np.concatenate([out.face_frame, np.full(len(extra), frame, np.int64)]))
     # last, any new triangle that still lies over or cuts through another (a near miss of the image tests) goes
     is_new = np.arange(len(out.faces)) >= len(faces)
-    pairs = _overlapping(out.points, out.faces, is_new)
+    pairs = overlapping(out.points, out.faces, is_new)
     drop = np.zeros(len(out.faces), bool)
     drop[pairs.ravel()] = True
     drop &= is_new
@@ -254,10 +260,6 @@ def grow_mesh(mesh: GrowingMesh, rotation, translation, depth, sigma, focal_px: 
     return GrowthStep(out, None, covered_share, len(used), len(out.faces) - len(faces), stitched, len(bverts), stats)
 
 
-#: Smallest cosine between a vertex's normal and its line of sight for frame k to fuse it (72.5 degrees): a surface
-#: seen more obliquely, or from behind, is not measured there (its pixel shows a neighbouring face or a depth smeared
-#: along the slope), and moving its vertices along such rays folds the thin triangles of the zipper.
-MIN_VIEW_COSINE = 0.3
 
 
 def vertex_normals(points, faces) -> np.ndarray:
@@ -334,7 +336,8 @@ def guard_fusion(step: FusionStep, before: FusedModel, faces, max_rounds: int = 
 
     Fusion moves each vertex along the new frame's line of sight; where two sheets of the mesh
     meet (a zipped crease, a seam) two vertices moved towards each other can push a triangle
-    through another, or over it (:func:`~retinalib.dense.sequence.mesh_checks.overlapping_triangles`). Those vertices keep their state before the frame (flag ``"held"``);
+    through another, or over it (:func:`~retinalib.dense.sequence.mesh_checks.overlapping_triangles`), and a
+    vertex moved across a thin triangle turns it over (a fold). Those vertices keep their state before the frame (flag ``"held"``);
     repeated until no moved triangle overlaps another (at most ``max_rounds`` times, then every
     vertex the frame moved is held).
     """
@@ -342,14 +345,19 @@ def guard_fusion(step: FusionStep, before: FusedModel, faces, max_rounds: int = 
     moved = np.any(step.model.points != before.points, axis=1)
     held = np.zeros(len(moved), bool)
     current = step
+    before_normals = _normals(before.points, f)
     for _ in range(max_rounds + 1):
         if not len(f) or not moved.any():
             break
-        pairs = _overlapping(current.model.points, f, moved[f].any(axis=1))
-        if not len(pairs):
+        active = moved[f].any(axis=1)
+        # a triangle turned over (its normal reversed: a sliver flipped by the move) or one overlapping another
+        flipped = active & (np.einsum("ij,ij->i", _normals(current.model.points, f), before_normals) <= 0)
+        pairs = overlapping(current.model.points, f, active)
+        if not len(pairs) and not flipped.any():
             break
         bad = np.zeros(len(moved), bool)
         bad[f[pairs.ravel()].ravel()] = True
+        bad[f[flipped].ravel()] = True
         bad &= moved
         if _ == max_rounds or not bad.any():  # still overlapping: the frame moves no vertex
             bad = moved
@@ -357,6 +365,22 @@ def guard_fusion(step: FusionStep, before: FusedModel, faces, max_rounds: int = 
         moved &= ~bad
         current = restrict_fusion(step, before, ~held, flag="held")
     return current, int(held.sum())
+
+
+def _normals(points, faces) -> np.ndarray:
+    p = np.asarray(points, float)
+    return np.cross(p[faces[:, 1]] - p[faces[:, 0]], p[faces[:, 2]] - p[faces[:, 0]])
+
+
+def agreeing_pixels(mesh: GrowingMesh, rotation, translation, depth, focal_px: float, principal_px, step: int = 2,
+                    depth_tolerance: float = DEPTH_TOLERANCE) -> int:
+    """How many of a frame's depth pixels on the ``step`` grid the mesh, rendered with the frame's pose, meets within
+    ``depth_tolerance``: the overlap of the frame with the model (0 for a pose that puts the model elsewhere)."""
+    z = np.asarray(depth, float)
+    zbuf, _ = render_depth(mesh.points, mesh.faces, rotation, translation, focal_px, principal_px, z.shape)
+    zs, ms = z[::step, ::step], zbuf[::step, ::step]
+    with np.errstate(invalid="ignore"):
+        return int(np.sum(np.isfinite(zs) & (np.abs(ms - zs) <= depth_tolerance * zs)))
 
 
 def mesh_fusion(step: FusionStep, mesh: GrowingMesh, rotation, translation, focal_px: float, principal_px,

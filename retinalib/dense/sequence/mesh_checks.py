@@ -152,6 +152,25 @@ def boundary_summary(faces) -> EdgeSummary:
     return EdgeSummary(len(uniq), int(np.sum(counts == 1)), int(np.sum(counts > 2)), inconsistent, loops, degenerate)
 
 
+def folded_edges(points, faces, max_angle_deg: float = 120.0) -> int:
+    """Interior edges whose two triangles' normals differ by more than ``max_angle_deg``: folds, where a triangle
+    lies turned over onto its neighbour (a consistently oriented mesh has both normals on the same side; a
+    sharp crease of the object itself, 90 degrees on a box, stays below the default)."""
+    p, f = np.asarray(points, float), _faces(faces, len(points))
+    if not len(f):
+        return 0
+    n = np.cross(p[f[:, 1]] - p[f[:, 0]], p[f[:, 2]] - p[f[:, 0]])
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+    edges, tri = half_edges(f)
+    m = int(f.max()) + 1
+    key = np.minimum(edges[:, 0], edges[:, 1]) * m + np.maximum(edges[:, 0], edges[:, 1])
+    order = np.argsort(key, kind="stable")
+    k, t = key[order], tri[order]
+    pair = np.nonzero(k[1:] == k[:-1])[0]
+    cos = np.einsum("ij,ij->i", n[t[pair]], n[t[pair + 1]])
+    return int(np.sum(cos < np.cos(np.radians(max_angle_deg))))
+
+
 # ---------------------------------------------------------------- compiled geometry
 
 

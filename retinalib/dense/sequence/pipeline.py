@@ -412,6 +412,8 @@ def fuse_sequence(lefts, rights, rig: RectifiedRig, settings: StereoOptions, pos
             row["pose"] = "given"
         relative, trial_scale, n_gated, n_fused, n_hidden, offset = float("nan"), scale, 0, 0, 0, float("nan")
 
+        overlap = [0]  # with boundary fusion: the frame's pixels the mesh meets (the overlap check's count)
+
         def fuse(start, sigma_scale):
             """The frame fused into ``start``: with boundary fusion under the mesh's visibility (the vertices the frame
             cannot see are neither fused nor judged by the checks). Returned twice: the step judged, the one taken."""
@@ -422,6 +424,8 @@ def fuse_sequence(lefts, rights, rig: RectifiedRig, settings: StereoOptions, pos
             used, hidden, held = boundary.mesh_fusion(step_k, replace(mesh, model=start), pose.rotation,
                                                       pose.translation, rig.focal_px, rig.principal_px, np.shape(z))
             row.update({"hidden": hidden, "held": held})
+            overlap[0] = boundary.agreeing_pixels(mesh, pose.rotation, pose.translation, z, rig.focal_px,
+                                                  rig.principal_px, step_px)
             return used, used
 
         if pose is not None and z is not None:
@@ -438,8 +442,9 @@ def fuse_sequence(lefts, rights, rig: RectifiedRig, settings: StereoOptions, pos
             n_gated, n_fused, n_hidden = (int(np.sum(flags == f)) for f in ("gated", "fused", "occluded"))
             offset = _systematic_offset(fused.z_scores, flags, model.points, pose, rig, np.shape(lefts[k]))
             seen = n_gated + n_fused + n_hidden
+            own_overlap = seen if mesh is None else overlap[0]
             own = int(np.sum(np.isfinite(s[::step_px, ::step_px])))
-            found += [f for f in (checks.check_overlap(seen, own, k), checks.check_gated_share(n_gated, seen, k),
+            found += [f for f in (checks.check_overlap(own_overlap, own, k), checks.check_gated_share(n_gated, seen, k),
                                   checks.check_fused_share(n_fused, seen, k), checks.check_innovations(judged, k),
                                   checks.check_offset(offset, k)) if f is not None]
         # a frame that cannot be trusted is left out of the model: its pose is reported (and flagged), and the

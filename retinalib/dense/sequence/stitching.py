@@ -28,6 +28,8 @@ from retinalib.dense.sequence.mesh_checks import (
     _overlap_2d,
     boundary_cycles,
     boundary_edges,
+    median_edge_length,
+    overlapping_triangles,
     triangles_intersect,
 )
 from retinalib.geometry import camera
@@ -207,12 +209,49 @@ def _edge_rules(cand: np.ndarray, faces: np.ndarray, n: int) -> np.ndarray:
     return ok
 
 
+#: A new triangle may turn from its neighbour across their shared edge by at most this much (degrees): more is a
+#: fold (the new one lies over the old), where a box's crease is 90.
+MAX_FOLD_DEG = 120.0
+
+
+def _folds(cand: np.ndarray, xk: np.ndarray, faces: np.ndarray, n: int) -> np.ndarray:
+    """Candidates (c, 3) that turn by more than :data:`MAX_FOLD_DEG` from an old triangle across a shared edge."""
+    out = np.zeros(len(cand), bool)
+    if not len(faces) or not len(cand):
+        return out
+    near = faces[_member(faces, np.unique(cand)).any(axis=1)].astype(np.int64)
+    if not len(near):
+        return out
+    keys = np.concatenate([near[:, 0] * n + near[:, 1], near[:, 1] * n + near[:, 2], near[:, 2] * n + near[:, 0]])
+    owner = np.tile(np.arange(len(near)), 3)
+    order = np.argsort(keys)
+    keys, owner = keys[order], owner[order]
+
+    def normal(f):
+        a, b, c = xk[f[:, 0]], xk[f[:, 1]], xk[f[:, 2]]
+        v = np.cross(b - a, c - a)
+        return v / np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-300)
+
+    nc, no = normal(cand), normal(near)
+    limit = np.cos(np.radians(MAX_FOLD_DEG))
+    for a, b in ((0, 1), (1, 2), (2, 0)):
+        twin = cand[:, b].astype(np.int64) * n + cand[:, a]  # the old triangle runs the shared edge the other way
+        pos = np.clip(np.searchsorted(keys, twin), 0, len(keys) - 1)
+        has = keys[pos] == twin
+        out |= has & (np.einsum("ij,ij->i", nc, no[owner[pos]]) < limit)
+    return out
+
+
 def filter_candidates(tri, uv, xk, ids, zv, old_faces, old_xk, old_uv, n_ids, max_jump, tol, max_edge_px, stats,
-            orient: bool, max_length: float | None = None):
+            orient: bool, max_length: float | None = None, image_overlap: bool = True, min_cosine: float = 0.0,
+            new_from: int | None = None):
     """The candidates ``tri`` (t, 3) (indices into ``uv`` / ``xk`` / ``ids``) that pass every rule of the module's
     step 3, as vertex ids; ``orient``: turn each towards the camera (else a candidate facing away is rejected).
     ``max_length``: instead of the depth-jump rule, a triangle's 3-D edges may be at most this times its nearest
-    corner's depth (for triangles between mesh vertices, which are surface already)."""
+    corner's depth (for triangles between mesh vertices, which are surface already). ``image_overlap=False``: no
+    overlap test here (the caller tests the triangles in 3-D, :func:`overlapping`). ``min_cosine``: a triangle of
+    new vertices only (ids from ``new_from`` on) must face the camera at least this much (cosine between its normal
+    and the line of sight): a surface seen at a grazing angle is left to a later view that sees it better."""
     tri = np.asarray(tri, np.int64).reshape(-1, 3)
     p = uv[tri]
     edge = np.linalg.norm(p - np.roll(p, 1, axis=1), axis=2).max(axis=1)
@@ -228,6 +267,15 @@ def filter_candidates(tri, uv, xk, ids, zv, old_faces, old_xk, old_uv, n_ids, ma
     stats["jump"] = stats.get("jump", 0) + int(np.sum(jump & (edge <= max_edge_px)))
     tri = tri[(edge <= max_edge_px) & ~jump & (area > 1e-3)]
     facing = _facing(xk, tri)
+    if min_cosine > 0 and new_from is not None and len(tri):
+        a, b, c = xk[tri[:, 0]], xk[tri[:, 1]], xk[tri[:, 2]]
+        nrm = np.cross(b - a, c - a)
+        g = (a + b + c) / 3.0
+        with np.errstate(invalid="ignore", divide="ignore"):
+            cos = np.abs(np.einsum("ij,ij->i", nrm, g)) / (np.linalg.norm(nrm, axis=1) * np.linalg.norm(g, axis=1))
+        grazing = np.all(ids[tri] >= new_from, axis=1) & ~(cos >= min_cosine)
+        stats["grazing"] = stats.get("grazing", 0) + int(np.sum(grazing))
+        tri, facing = tri[~grazing], facing[~grazing]
     if orient:  # towards the camera: outwards, as the camera sees the outside
         tri[~facing] = tri[~facing][:, [0, 2, 1]]
     else:
@@ -240,7 +288,11 @@ def filter_candidates(tri, uv, xk, ids, zv, old_faces, old_xk, old_uv, n_ids, ma
     rules = _edge_rules(ids[tri], old_faces, n_ids)
     stats["edge_rules"] = stats.get("edge_rules", 0) + int(np.sum(~rules))
     tri = tri[rules]
-    if len(tri) and len(old_faces):
+    if len(old_faces) and len(tri):
+        fold = _folds(ids[tri], _by_id(xk, ids, old_xk, n_ids), old_faces, n_ids)
+        stats["folded"] = stats.get("folded", 0) + int(np.sum(fold))
+        tri = tri[~fold]
+    if len(tri) and len(old_faces) and image_overlap:
         ouv = old_uv[old_faces]
         finite = np.all(np.isfinite(ouv), axis=(1, 2)) & np.all(old_xk[old_faces, 2] > 0, axis=1)
         of = np.ascontiguousarray(old_faces[finite])
@@ -261,6 +313,14 @@ def filter_candidates(tri, uv, xk, ids, zv, old_faces, old_xk, old_uv, n_ids, ma
         tri = tri[~bad]
     stats["kept"] = stats.get("kept", 0) + len(tri)
     return ids[tri]
+
+
+def _by_id(xk, ids, old_xk, n_ids) -> np.ndarray:
+    """Frame-k positions of every vertex id below ``n_ids``: the old vertices' and the candidates' own."""
+    out = np.full((n_ids, 3), np.nan)
+    out[:len(old_xk)] = old_xk
+    out[ids] = xk
+    return out
 
 
 def delaunay(uv) -> np.ndarray:
@@ -315,6 +375,17 @@ def boundary_loops(faces, max_edges: int) -> list[np.ndarray]:
 
 
 # ---------------------------------------------------------------- zipper and holes
+
+
+#: The mesh is kept clear of overlaps by a margin over the check's own bound: two sheets closer than this times
+#: a quarter of the median edge count as overlapping while growing (the median edge drifts as the mesh grows).
+LAYER_MARGIN = 1.5
+
+
+def overlapping(points, faces, among) -> np.ndarray:
+    """:func:`~retinalib.dense.sequence.mesh_checks.overlapping_triangles` among ``among``, with the margin."""
+    layer = LAYER_MARGIN * 0.25 * median_edge_length(points, faces)
+    return overlapping_triangles(points, faces, layer=layer, among=among)
 
 
 def measured_points(u, v, z, zv, tol) -> np.ndarray:
@@ -394,10 +465,22 @@ def zip_boundary(faces, xk, uv, seen, zv, max_jump, tol, max_edge_px, stats, pas
         cand, edge_of = cand[rank < 3], edge_of[rank < 3]
         sub = {}
         kept = filter_candidates(cand, uv, xk, np.arange(n), zv, current, xk, uv, n, max_jump, tol, max_edge_px, sub,
-                       orient=False, max_length=max_length)
+                                 orient=False, max_length=max_length, image_overlap=False)
         if not len(kept):
             break
         accepted = _accept(kept, current, uv)
+        # between vertices on both sides of a crease the image test is too strict (slivers overlap in the image by
+        # the noise): the triangles are tested in 3-D instead, and those that overlap the mesh or each other go
+        for _ in range(3):
+            if not len(accepted):
+                break
+            both = np.concatenate([current, accepted])
+            pairs = overlapping(xk, both, np.arange(len(both)) >= len(current))
+            bad = np.zeros(len(both), bool)
+            bad[pairs.ravel()] = True
+            if not bad[len(current):].any():
+                break
+            accepted = accepted[~bad[len(current):]]
         if not len(accepted):
             break
         added = np.concatenate([added, accepted])
