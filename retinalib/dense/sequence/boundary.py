@@ -108,6 +108,26 @@ class GrowthStep:
     held: int = 0
 
 
+def _without_islands(faces: np.ndarray, n_old: int, min_faces: int) -> np.ndarray:
+    """New triangles less the small islands: connected pieces of fewer than ``min_faces`` triangles that touch no old
+    vertex (ids below ``n_old``), specks in a gap that would only add open boundary."""
+    if not len(faces) or min_faces <= 1:
+        return faces
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
+
+    used, inv = np.unique(faces, return_inverse=True)
+    inv = inv.reshape(-1, 3)
+    rows = np.concatenate([inv[:, 0], inv[:, 1]])
+    cols = np.concatenate([inv[:, 1], inv[:, 2]])
+    graph = sp.coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(len(used), len(used)))
+    label = connected_components(graph, directed=False)[1][inv[:, 0]]
+    size = np.bincount(label)
+    joined = np.zeros(len(size), bool)
+    np.logical_or.at(joined, label, np.any(faces < n_old, axis=1))
+    return faces[joined[label] | (size[label] >= min_faces)]
+
+
 def _frame_arrays(depth, sigma):
     z, s = np.asarray(depth, float), np.asarray(sigma, float)
     if z.shape != s.shape or z.ndim != 2:
@@ -147,7 +167,8 @@ def start_mesh(model: FusedModel, pixels, depth, sigma, focal_px: float, princip
 def grow_mesh(mesh: GrowingMesh, rotation, translation, depth, sigma, focal_px: float, principal_px, frame: int,
               step: int = 2, max_jump: float = MAX_JUMP, depth_tolerance: float = DEPTH_TOLERANCE,
               max_edge_px: float | None = None, max_hole_edges: int = MAX_HOLE_EDGES, zip_passes: int = 8,
-              min_cosine: float = MIN_VIEW_COSINE, correlated_share: float = CORRELATED_SHARE) -> GrowthStep:
+              min_cosine: float = MIN_VIEW_COSINE, min_island: int = 12,
+              correlated_share: float = CORRELATED_SHARE) -> GrowthStep:
     """Extend the mesh with the surface frame ``frame`` sees beyond its open boundaries (the module's steps 1-4).
 
     ``rotation``, ``translation``: the pose ``X_k = R X + t`` from the reference frame to this
@@ -211,6 +232,8 @@ def grow_mesh(mesh: GrowingMesh, rotation, translation, depth, sigma, focal_px: 
     tri = delaunay(uv)
     stats["delaunay"] = len(tri)
     cand = filter_candidates(tri, uv, pk, ids, zv, faces, xk, old_uv, n + len(nuv), max_jump, tol, edge, stats, orient=True)
+    cand = _without_islands(cand, n, min_island)
+    stats["kept"] = len(cand)
     # keep the new vertices the kept triangles use, renumbered after the old ones
     used = np.unique(cand[cand >= n]) - n
     remap = np.full(len(nuv), -1, np.int64)
@@ -346,13 +369,14 @@ def guard_fusion(step: FusionStep, before: FusedModel, faces, max_rounds: int = 
     held = np.zeros(len(moved), bool)
     current = step
     before_normals = _normals(before.points, f)
+    check = moved[f].any(axis=1) if len(f) else np.zeros(0, bool)  # first every moved triangle, then around the held
     for _ in range(max_rounds + 1):
-        if not len(f) or not moved.any():
+        if not len(f) or not moved.any() or not check.any():
             break
-        active = moved[f].any(axis=1)
+        active = check & moved[f].any(axis=1)
         # a triangle turned over (its normal reversed: a sliver flipped by the move) or one overlapping another
         flipped = active & (np.einsum("ij,ij->i", _normals(current.model.points, f), before_normals) <= 0)
-        pairs = overlapping(current.model.points, f, active)
+        pairs = overlapping(current.model.points, f, check)
         if not len(pairs) and not flipped.any():
             break
         bad = np.zeros(len(moved), bool)
@@ -360,9 +384,11 @@ def guard_fusion(step: FusionStep, before: FusedModel, faces, max_rounds: int = 
         bad[f[flipped].ravel()] = True
         bad &= moved
         if _ == max_rounds or not bad.any():  # still overlapping: the frame moves no vertex
-            bad = moved
+            bad = moved.copy()
         held |= bad
         moved &= ~bad
+        check = bad[f].any(axis=1)
+        check = np.isin(f, np.unique(f[check])).any(axis=1)  # the held vertices' triangles and their neighbours
         current = restrict_fusion(step, before, ~held, flag="held")
     return current, int(held.sum())
 

@@ -335,6 +335,13 @@ def _overlap_kernel(tris, faces, lo, hi, among, start, items, rng, dims, layer):
     for c in range(n_cells):
         x, rest = c // (dims[1] * dims[2]), c % (dims[1] * dims[2])
         y, z = rest // dims[2], rest % dims[2]
+        wanted = False
+        for s in range(start[c], start[c + 1]):
+            if among[items[s]]:
+                wanted = True
+                break
+        if not wanted:
+            continue
         for s in range(start[c], start[c + 1]):
             i = items[s]
             for r in range(s + 1, start[c + 1]):
@@ -399,7 +406,7 @@ def overlapping_triangles(points, faces, layer: float | None = None, among=None)
         among = np.asarray(among, bool)
         if not among.any():
             return np.zeros((0, 2), np.int64)
-        # only the triangles whose boxes meet the box of some chosen one
+        # only the triangles whose boxes meet the box of some chosen one (the kernel skips cells without one)
         box_lo, box_hi = lo[among].min(axis=0), hi[among].max(axis=0)
         sel = np.nonzero(np.all(hi >= box_lo, axis=1) & np.all(lo <= box_hi, axis=1))[0]
     cell = max(2.0 * median_edge_length(p, f), 1e-12)
