@@ -53,11 +53,25 @@ def test_fuse_tracks_the_synthetic_house(house, tmp_path, capsys):
 
 
 def test_fuse_with_given_poses_and_depth_range(house, tmp_path):
+    """Given poses, a depth range, and --boundary-fusion: model_mesh.ply is the mesh grown at its open boundaries
+    (Koch §4.3) in frame 0's left camera; the OBJ stays frame 0's textured wire-frame."""
     out = tmp_path / "fused"
     assert main(["fuse", str(house), "--calibration", str(house / "rig.json"), "--poses", str(house / "poses_true.json"),
-                 "--depth-range", "800", "1800", "--out", str(out), "--quiet"]) == 0
-    assert json.loads((out / "poses.json").read_text())["source"] == "given"
+                 "--depth-range", "800", "1800", "--boundary-fusion", "--out", str(out), "--quiet"]) == 0
+    payload = json.loads((out / "poses.json").read_text())
+    assert payload["source"] == "given"
     assert max(_pose_errors(out / "poses.json", house / "poses_true.json")) < 1e-9
+    grown = payload["grown_mesh"]
+    assert grown["manifold"] is True and grown["triangles"] > 100 and grown["boundary_loops"] >= 1
+    ply = read_ply(out / "model_mesh.ply")
+    assert len(ply.faces) == grown["triangles"] and set(np.unique(ply.vertices["frame"])) <= {0, 1, 2}
+    assert ply.comment("length_unit") == "mm" and ply.comment("frame").startswith("left camera of frame 0")
+    assert np.all(ply.vertices["sigma"] > 0)
+    rows = (out / "frames.csv").read_text().splitlines()
+    assert rows[0].endswith("hidden,held,mesh_triangles,boundary_edges,boundary_loops") and len(rows) == 4
+    import pyvista as pv
+
+    assert pv.read(out / "model.obj").n_cells == payload["mesh"]["triangles"]
 
 
 def _refused(args, capsys, message, out):
