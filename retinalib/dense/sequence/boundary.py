@@ -7,31 +7,55 @@ mesh does not cover, the mesh is *extended*: the open boundaries (edges in one t
 projected into the new view, the view's depth beyond them is triangulated into a new patch, and
 the patch is joined to the boundary, so that after views all round the object the model closes.
 
-Per new frame k with pose ``X_k = R X + t`` (reference -> frame k), :func:`grow_mesh`:
+Per new frame k with pose ``X_k = R X + t`` (reference -> frame k), :func:`fuse_and_grow` (or
+:func:`~retinalib.dense.sequence.pipeline.fuse_sequence` with ``boundary_fusion``):
 
-1. renders the mesh into frame k with a z-buffer (:func:`render_depth`: triangles that face the
-   camera; each triangle is oriented towards the camera that created it, so outwards): a pixel
-   is *covered* when the mesh's surface there lies at or in front of the measured depth
-   (within ``depth_tolerance``, relative);
-2. takes the frame's valid depth pixels on a ``step`` grid that are not covered (the new
-   surface) and the open-boundary vertices frame k sees (in the image, measured at their depth
-   within ``depth_tolerance``, not hidden by the mesh);
+0. fuses the vertices frame k can see (:func:`visible_vertices`: the surface around them faces
+   the camera within ``min_cosine`` and the mesh does not hide them); a vertex whose move would
+   make triangles overlap or turn one over is held back (:func:`guard_fusion`);
+
+then :func:`grow_mesh`:
+
+1. renders the mesh into frame k with a z-buffer (:func:`~retinalib.dense.sequence.stitching.render_depth`:
+   triangles that face the camera; each triangle is oriented towards the camera that created
+   it, so outwards): a pixel is *covered* when the mesh's surface there lies at or in front of
+   the measured depth (within ``depth_tolerance``, relative);
+2. takes the frame's valid depth pixels on a ``step`` grid that are not covered and that it sees
+   within ``min_cosine`` of their depth map's normal (the new surface; a grazing view leaves it
+   to a better one), less those within 1.5 grid steps of an open-boundary vertex (no slivers),
+   and the open-boundary vertices frame k sees (in the image, measured at their depth within
+   ``depth_tolerance``, not hidden by the mesh);
 3. triangulates both together in frame k's image (Delaunay): the triangles among new pixels are
-   the new patch, those joining new pixels to boundary vertices (or boundary vertices to each
-   other across a gap) are the zipper between the patch's border and the open boundary. A
-   triangle is kept when its edges are at most ``max_edge_px`` long in the image, its corners'
-   depths differ by at most ``max_jump`` of the nearest (no triangle bridges an occlusion, as in
-   :mod:`~retinalib.dense.sequence.mesh`), the frame's measured depth inside it agrees with it,
-   it overlaps no triangle of the mesh that frame k sees (2-D separating axes in the image; a
-   3-D intersection test against the triangles facing away), and it keeps the mesh a
-   consistently oriented manifold (an old edge in two triangles is not used again; a boundary
-   edge only in the direction opposite to its triangle's);
+   the new patch, those joining new pixels to boundary vertices are the first zipper between the
+   patch's border and the open boundary; pieces of fewer than ``min_island`` triangles touching
+   nothing old are dropped. Then, pass after pass, each open-boundary edge the frame sees gets
+   the triangle to the nearest boundary vertex across the gap (the zipper proper,
+   :func:`~retinalib.dense.sequence.stitching.zip_boundary`), and boundary loops of at most
+   ``max_hole_edges`` edges are cut into ears (:func:`~retinalib.dense.sequence.stitching.fill_holes`).
+   Every triangle passes the rules of
+   :func:`~retinalib.dense.sequence.stitching.filter_candidates`: edges at most ``max_edge_px``
+   in the image; corners' depths within ``max_jump`` of the nearest (no triangle bridges an
+   occlusion, as in :mod:`~retinalib.dense.sequence.mesh`; between mesh vertices a bound on the
+   3-D edges instead); the measured depth inside it agreeing; facing the camera; no fold over
+   120 degrees from a neighbour; a consistently oriented manifold (an edge in two triangles is
+   not used again, a boundary edge only against its triangle's direction); no overlap with the
+   mesh (2-D separating axes in the image against the facing triangles not far behind, an
+   exact 3-D test against the turned ones; the zipper's in 3-D);
 4. adds the new vertices used by kept triangles, moved to the reference frame, with the depth
-   variance of their pixel (as :func:`~retinalib.dense.sequence.fusion.init_model`).
+   variance of their pixel (as :func:`~retinalib.dense.sequence.fusion.init_model`), and drops
+   any new triangle that still overlaps another (3-D, :func:`~retinalib.dense.sequence.mesh_checks.overlapping_triangles`
+   with a margin).
 
 Triangles among new pixels cannot overlap one another (a Delaunay triangulation in frame k's
-image, and distinct rays of one camera never meet), so overlaps could only come from the old
-mesh; :mod:`~retinalib.dense.sequence.mesh_checks` checks the result independently.
+image, and distinct rays of one camera never meet); :mod:`~retinalib.dense.sequence.mesh_checks`
+checks the result independently.
+
+On the house turned through 360 degrees (25 views, known poses, the true depth with eq. 6's
+error, tests/test_boundary_fusion.py) the grown mesh covers 99.96 % of the walls and roofs
+within 5.2 mm and is a manifold without overlaps; the open boundary away from the never-seen
+bottom falls from 213 edges after a quarter turn to 113 after the full turn, left in short loops
+along the ridge and two vertical corners, which every view sees from one side only or too
+obliquely (the rig looks down by 12 degrees, so the ridge is never seen from both roofs at once).
 """
 
 from __future__ import annotations

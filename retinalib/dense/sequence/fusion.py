@@ -15,7 +15,8 @@ frame k and back with the same pose, so a pose error displaces only what frame k
 
 Observations more than ``gate`` standard deviations from the prediction (occlusions, a
 mismatch) are rejected. Where the new frame sees surface that no vertex covers (the object
-turned, a new face appeared), :func:`extend_model` adds vertices at the open boundary.
+turned, a new face appeared), :func:`extend_model` adds vertices at the open boundary
+(:mod:`~retinalib.dense.sequence.boundary` instead grows a triangle mesh there, Koch's §4.3).
 
 **Errors that do not average out.** Eq. 12-14 assume that the frames' depth errors are
 independent. They are not: the sub-pixel matcher's error at a surface point is mostly a bias
