@@ -185,6 +185,15 @@ def test_results_folder_inside_the_sets_folder_is_not_a_set(tmp_path, client):
     assert batch.run_batch(tmp_path, tmp_path / "results", client=client).n_computed == 0
 
 
+def test_a_set_folder_given_as_results_folder_is_refused(tmp_path, capsys):
+    """``--out`` naming one of the sets would drop that set from the batch and write among its files (#27)."""
+    write_cohort(tmp_path, 2, seed=5)
+    before = sorted(p.name for p in (tmp_path / "eye_0001").iterdir())
+    code, err = _command(["batch", str(tmp_path), "--out", str(tmp_path / "eye_0001"), "--no-dashboard"], capsys)
+    assert code == 2 and len(err) == 1 and "--out" in err[0] and "is the set eye_0001" in err[0], err
+    assert sorted(p.name for p in (tmp_path / "eye_0001").iterdir()) == before
+
+
 def test_rerun_does_no_work(cohort, first_run):
     out, _ = first_run
     journal = (out / batch.JOURNAL).read_text()

@@ -130,6 +130,21 @@ def classify_set(folder: Path) -> SetInputs:
                      f"{'/'.join(IMAGE_IDS)} images (+ {CALIBRATION_NAME})")
 
 
+def refuse_set_as_results(sets_dir, out) -> None:
+    """Raise if the results folder ``out`` is one of ``sets_dir``'s sets (it holds a set's inputs).
+
+    A results folder inside SETS_DIR is left out of the sets; were it a set, that set would be
+    silently dropped from the batch and the results written among its images.
+    """
+    out, root = Path(out), Path(sets_dir)
+    if not (out.is_dir() and root.is_dir() and out.resolve().parent == root.resolve()):
+        return
+    inputs = classify_set(out)
+    if inputs.files:
+        raise InputError(f"{argument('out')} {out}: is the set {inputs.set_id} of {root} (it holds "
+                         f"{', '.join(f.name for f in inputs.files[:2])}); give a results folder that is not a set")
+
+
 def discover_sets(sets_dir, exclude=()) -> list[SetInputs]:
     """Return the sets of ``sets_dir`` (every non-hidden subfolder but ``exclude``), sorted by id; refuse none."""
     root = Path(sets_dir)
@@ -603,6 +618,7 @@ def run_batch(sets_dir, out_dir, method: str | None = None, scheduler: str | Non
     t0 = time.perf_counter()
     method = method or DEFAULT_METHOD
     out = check_results_folder(out_dir)
+    refuse_set_as_results(sets_dir, out)
     sets = discover_sets(sets_dir, exclude=(out,))  # a results folder inside SETS_DIR is not a set
     done = read_journal(out)
     todo = plan(sets, done, method, retry_failed)
