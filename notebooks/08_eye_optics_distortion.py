@@ -109,8 +109,8 @@ SEED = 0
 NOISE_PX = 0.25
 N_POINTS = 200
 OFF_AXIS_DEG = 8.0
-FIELDS_DEG = [30, 45, 50]
-AXIAL_LENGTHS_MM = [21, 23, 25, 27]
+FIELDS_DEG = "30, 45, 50"  # camera field widths in air (deg), comma-separated (papermill takes literals)
+AXIAL_LENGTHS_MM = "21, 23, 25, 27"  # eyes (mm), comma-separated
 QUICK = False
 
 # %%
@@ -126,11 +126,13 @@ from retinalib.viz.plotting import save_figure, save_table
 NOTEBOOK = "08_eye_optics_distortion"
 t_start = time.perf_counter()
 n_points = 60 if QUICK else N_POINTS
-axial_lengths = AXIAL_LENGTHS_MM[1:2] if QUICK else AXIAL_LENGTHS_MM
+fields = [float(v) for v in FIELDS_DEG.split(",")]
+axial_lengths = [float(v) for v in AXIAL_LENGTHS_MM.split(",")]
+axial_lengths = axial_lengths[1:2] if QUICK else axial_lengths
 rng = np.random.default_rng(SEED)
 navarro = SchematicEye.navarro_1999()
 views = {"centred": 0.0, f"field at +{OFF_AXIS_DEG:g} deg": OFF_AXIS_DEG}
-print(f"Navarro eye: axial length {navarro.axial_length_mm:.2f} mm; {len(FIELDS_DEG)} fields x "
+print(f"Navarro eye: axial length {navarro.axial_length_mm:.2f} mm; {len(fields)} fields x "
       f"{len(axial_lengths)} eyes x {len(views)} views x 2 centres x {len(eye_optics.FIT_MODELS)} models, "
       f"{n_points} points, noise σ = {NOISE_PX} px")
 
@@ -147,7 +149,7 @@ print(f"Navarro eye: axial length {navarro.axial_length_mm:.2f} mm; {len(FIELDS_
 studies, model_rows = {}, []
 for axial in axial_lengths:
     eye = navarro.with_axial_length(float(axial))
-    for field in FIELDS_DEG:
+    for field in fields:
         for view_name, off_axis in views.items():
             held = eye_optics.study_view(eye_optics.view_through_eye(eye, field, off_axis), n_points, NOISE_PX, rng)
             for study in (held, eye_optics.refit(held, "fitted")):
@@ -178,7 +180,7 @@ save_table(answer, NOTEBOOK, "answer",
            "residual and BIC excess over the selected model; LDU(2) adequate where its noise-free RMS is at most "
            f"the noise σ = {NOISE_PX} px on every eye")
 for r in answer:
-    print(f"{r['field_deg']:>3}°  {r['view']:<18} centre {r['centre']:<10}  BIC: {r['bic_pick_most_eyes']:<13} "
+    print(f"{r['field_deg']:>3g}°  {r['view']:<18} centre {r['centre']:<10}  BIC: {r['bic_pick_most_eyes']:<13} "
           f"pinhole {r['pinhole_rms_exact_px_max']:.4f} px, LDU(2) {r['ldu2_rms_exact_px_max']:.4f} px -> "
           f"{'adequate' if r['ldu2_adequate'] else 'not adequate'}")
 kinds = sorted({r["kind"] for r in model_rows if r["centre"] == "exit pupil"})
@@ -210,7 +212,7 @@ map_eye = min(axial_lengths, key=lambda a: abs(a - navarro.axial_length_mm))
 map_rows = []
 fig, axes = plt.subplots(2, 2, figsize=(10, 10))
 for row, view_name in zip(axes, views):
-    study = studies[(map_eye, max(FIELDS_DEG), view_name, "exit pupil")]
+    study = studies[(map_eye, max(fields), view_name, "exit pupil")]
     for ax, model, label in zip(row, (study.selected(), "LDU(2)"), ("BIC's pick", "the paper's")):
         res = eye_optics.residual_map(study, model)
         map_rows += [{"view": view_name, **r} for r in res]
@@ -221,7 +223,7 @@ for row, view_name in zip(axes, views):
         ax.invert_yaxis()
 save_figure(fig, NOTEBOOK, "residual_maps",
             f"Residual vectors (traced minus fitted, noise-free) of the BIC-selected model and of LDU(2), {map_eye:g} mm "
-            f"eye, {max(FIELDS_DEG)}° field, centre held at the exit pupil; top: centred view, bottom: the field "
+            f"eye, {max(fields):g}° field, centre held at the exit pupil; top: centred view, bottom: the field "
             f"{OFF_AXIS_DEG:g}° off axis; arrows scaled per panel", data=map_rows)
 
 # %% [markdown]
@@ -236,10 +238,10 @@ rms_rows = []
 for ax, (view_name, centre) in zip(axes.ravel(), [(v, c) for v in views for c in eye_optics.CENTRES]):
     for model in eye_optics.FIT_MODELS:
         worst = [max(r["rms_exact_px"] for r in model_rows if (r["view"], r["centre"], r["model"], r["field_deg"])
-                     == (view_name, centre, model, f)) for f in FIELDS_DEG]
+                     == (view_name, centre, model, f)) for f in fields]
         rms_rows += [{"view": view_name, "centre": centre, "model": model, "field_deg": f, "rms_exact_px_worst_eye": w}
-                     for f, w in zip(FIELDS_DEG, worst)]
-        ax.semilogy(FIELDS_DEG, np.maximum(worst, 1e-6), "o-", label=model)
+                     for f, w in zip(fields, worst)]
+        ax.semilogy(fields, np.maximum(worst, 1e-6), "o-", label=model)
     ax.axhline(NOISE_PX, ls="--", color="k")
     ax.set(title=f"{view_name}, centre {centre}", xlabel="camera field (deg)", ylabel="noise-free RMS (px)")
 axes[0, 0].legend(fontsize=8)

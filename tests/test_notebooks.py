@@ -258,3 +258,19 @@ def test_notebook_07_cohort(quick_reports):
     assert set(slopes) == {"true curvature", "estimated curvature"}
     for name in ("agreement", "curvature_vs_axial_length"):
         assert (quick_reports / "figures" / nb / f"{name}.png").stat().st_size > 1000
+
+
+def test_notebook_08_eye_optics(quick_reports):
+    nb = "08_eye_optics_distortion"
+    answer = _table(quick_reports, nb, "answer")
+    assert {r["field_deg"] for r in answer} == {30, 45, 50}
+    assert {r["centre"] for r in answer} == {"exit pupil", "fitted"}
+    centred = [r for r in answer if r["view"] == "centred"]
+    # measured (quick: the 23 mm eye): one radial coefficient leaves < 0.01 px on a centred view at every width
+    assert all(r["ldu2_adequate"] for r in centred)
+    assert all(r["pinhole_rms_exact_px_max"] > 0.5 for r in centred if r["centre"] == "exit pupil")
+    fits = _table(quick_reports, nb, "model_fit")
+    assert {r["model"] for r in fits} == {"pinhole", "LDU(1)", "LDU(2)", "LDU(3)", "LDU(4)", "LDU(5)", "Brown-Conrady",
+                                          "division"}
+    for name in ("residual_maps", "rms_vs_field"):
+        assert (quick_reports / "figures" / nb / f"{name}.png").stat().st_size > 1000

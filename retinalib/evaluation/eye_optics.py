@@ -21,6 +21,14 @@ optical frame, mm) the *ideal* pixel is the one a distortion-free pinhole camera
   eye nor the exact pose (structure from motion estimates both), so a model is not charged for what a
   focal length or a small turn of the camera absorbs.
 
+The same fits are made with the projection centre **fitted** as well (``centre="fitted"``, three more
+parameters common to every model: the best pinhole of all, a camera resection on the known retina, as
+a reconstruction that estimates each camera's centre could find it). The two answers differ: the retina
+is curved, so moving the centre along the axis moves its edge in the image radially, as kc1 does. On
+the Navarro eye a centred view is nearly a pinhole (hundredths of a pixel at 50 degrees) a few
+millimetres behind the exit pupil, while against the exit pupil pinhole it shows a pincushion of kc1
+about +0.2; an off-axis field leaves about a pixel with the centre held, whatever the model.
+
 A lens model maps ``u`` to distorted normalised coordinates ``u_d = D(u; k)`` and the pixel is
 ``c + f u_d``; the distortion the eye adds is what remains between the traced pixel and the best
 ``f``, ``R`` with no ``D``, and a model fits it as far as its residual falls. The models

@@ -192,6 +192,7 @@ def claims(tables: Path) -> list[Claim]:
                               "with anatomy tests nothing; only the reconstruction's error against the rendered "
                               "truth is measured here"))
     out += _eyes_table2_claims(tables)
+    out += _eye_optics_claims(tables)
     out += _stereo_claims(tables)
     out += _sequence_claims(tables)
     return out
@@ -321,6 +322,43 @@ def _eyes_table2_claims(tables: Path) -> list[Claim]:
                          note=(f"{collapsed} of {6 * len(sel)} affine fits collapsed; " if route == "affine" else "")
                               + "true model: the smallest of table I containing the eye's distortion"))
     return out
+
+
+def _eye_optics_claims(tables: Path) -> list[Claim]:
+    """Which distortion model the traced schematic eye's optics call for, per field width (notebook 08's answer).
+
+    >>> rows = [{"field_deg": f, "view": v, "centre": c, "bic_pick_most_eyes": "LDU(2)", "ldu2_rms_exact_px_max": 0.01,
+    ...          "ldu2_adequate": True, "noise_px": 0.25} for f in (30, 50) for v in ("centred", "off") for c in
+    ...         ("exit pupil", "fitted")]
+    >>> import json, tempfile; d = Path(tempfile.mkdtemp()); (d / "08_eye_optics_distortion").mkdir()
+    >>> _ = (d / "08_eye_optics_distortion" / "answer.json").write_text(json.dumps(rows))
+    >>> c = _eye_optics_claims(d)[0]; c.verdicts(), c.ours.startswith("BIC picks per field 30° / 50°")
+    (('n/a', 'agree'), True)
+    """
+    answer = _load(tables, "08_eye_optics_distortion", "answer")
+    if not answer:
+        return []
+    fields = list(dict.fromkeys(r["field_deg"] for r in answer))
+
+    def part(view, centre):
+        rows = [next(r for r in answer if (r["field_deg"], r["view"], r["centre"]) == (f, view, centre)) for f in fields]
+        return (f"{view}, centre {centre}: " + " / ".join(r["bic_pick_most_eyes"] for r in rows) + "; LDU(2) misfit "
+                + " / ".join(f"{r['ldu2_rms_exact_px_max']:.3g}" for r in rows) + " px")
+
+    views = list(dict.fromkeys(r["view"] for r in answer))
+    parts = [part(v, c) for c in ("exit pupil", "fitted") for v in views
+             if any((r["view"], r["centre"]) == (v, c) for r in answer)]
+    fitted = [r for r in answer if r["centre"] == "fitted"]
+    held = [r for r in answer if r["centre"] == "exit pupil"]
+    noise = answer[0]["noise_px"]
+    return [Claim("(added) the distortion model that fits the eye's optics, per field width (ray-traced Navarro eye, "
+                  "21-27 mm)", "open question; LDU(2) on its real sets",
+                  f"BIC picks per field {' / '.join(f'{f:g}°' for f in fields)}: " + "; ".join(parts),
+                  accuracy=bool(fitted) and all(r["ldu2_adequate"] for r in fitted),
+                  note=f"accuracy: LDU(2)'s noise-free misfit at most the noise σ = {noise:g} px on every eye and view "
+                       "with the projection centre fitted (as a reconstruction estimating each camera's centre can); "
+                       f"with it held at the exit pupil LDU(2) is adequate on {sum(r['ldu2_adequate'] for r in held)} "
+                       f"of {len(held)} field/view rows; e2 does not apply to a 2-D mapping fit; notebook 08")]
 
 
 def _family_depth_claims(tables: Path) -> list[Claim]:
