@@ -25,7 +25,7 @@ The same fits are made with the projection centre **fitted** as well (``centre="
 parameters common to every model: the best pinhole of all, a camera resection on the known retina, as
 a reconstruction that estimates each camera's centre could find it). The two answers differ: the retina
 is curved, so moving the centre along the axis moves its edge in the image radially, as kc1 does. On
-the Navarro eye a centred view is nearly a pinhole (hundredths of a pixel at 50 degrees) a few
+the Navarro eye a centred view is nearly a pinhole (below 0.01 px RMS at 50 degrees) a few
 millimetres behind the exit pupil, while against the exit pupil pinhole it shows a pincushion of kc1
 about +0.2; an off-axis field leaves about a pixel with the centre held, whatever the model.
 
