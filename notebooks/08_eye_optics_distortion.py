@@ -197,7 +197,10 @@ print(f"against the exit pupil pinhole the eye's distortion is {', '.join(kinds)
 # is not centred on the image, and with the centre held no model of table I removes it. Once the
 # centre is fitted, a centred view needs hardly any distortion at all: the best pinhole sits a few
 # millimetres behind the exit pupil, and what looked like distortion was the parallax of the
-# curved retina. The printed lines above give the numbers of this run.
+# curved retina. Off axis with the centre fitted, the pinhole alone leaves about a tenth of a pixel
+# and one radial coefficient a few hundredths, both below the noise, so LDU(2) (or the division
+# model, or on some eyes no coefficient at all) is what BIC asks for. The printed lines above give
+# the numbers of this run.
 
 # %% [markdown]
 # ## Residual maps
