@@ -243,3 +243,31 @@ def test_fusion_is_held_where_it_would_fold_the_mesh():
     step = FusionStep(FusedModel(moved, np.ones(4), np.ones(4, int)), np.full(4, "fused"), np.zeros(4))
     guarded, held = boundary.guard_fusion(step, before, faces)
     assert held == 1 and np.allclose(guarded.model.points, pts) and guarded.flags[3] == "held"
+
+
+
+def test_a_patch_of_old_vertices_only_is_grown_without_error():
+    """Found by notebook 06: with seed 0's depth noise, frame 1's new pixels all lie on boundary vertices, so
+    its patch is stitched from old vertices alone and the renumbering of new ones must not index an empty
+    table (it raised IndexError)."""
+    import numpy as np
+
+    from retinalib.dense.options import StereoOptions
+    from retinalib.dense.sequence.pipeline import RectifiedRig, fuse_sequence
+    from retinalib.synthetic.house import HouseConfig, make_house_sequence
+
+    cfg = HouseConfig(image_size_px=(320, 240), focal_px=400.0, n_frames=2, step_deg=15.0, supersample=1, seed=0)
+    seq = make_house_sequence(cfg, right=False)
+    ground = next(i for i, f in enumerate(seq.faces) if f.name == "ground")
+    rng = np.random.default_rng(0)
+    depths = []
+    for k in range(cfg.n_frames):
+        z = np.where(seq.face_index[k] == ground, np.inf, seq.depth_mm[k])
+        sigma = np.where(np.isfinite(z), z**2 * 0.1 / (cfg.focal_px * cfg.baseline_mm), np.nan)
+        depths.append((np.where(np.isfinite(z), z + rng.normal(size=z.shape) * np.nan_to_num(sigma), np.inf), sigma))
+    images = [np.round(255 * im).astype(np.uint8) for im in seq.left]
+    result = fuse_sequence(images, images, RectifiedRig(cfg.focal_px, cfg.principal_px, cfg.baseline_mm),
+                           StereoOptions.improved(), poses=[seq.relative_motion(0, k) for k in range(2)], depths=depths,
+                           check_pairs=False, boundary_fusion=True)
+    faces = np.asarray(result.mesh.faces)
+    assert len(faces) and faces.min() >= 0 and faces.max() < len(result.mesh.points)

@@ -262,7 +262,9 @@ def grow_mesh(mesh: GrowingMesh, rotation, translation, depth, sigma, focal_px: 
     used = np.unique(cand[cand >= n]) - n
     remap = np.full(len(nuv), -1, np.int64)
     remap[used] = n + np.arange(len(used))
-    new_faces = np.where(cand >= n, remap[np.clip(cand - n, 0, None)], cand)
+    new_faces = cand.copy()
+    fresh_corner = cand >= n  # (np.where would index remap even where no new vertex is used: none may exist)
+    new_faces[fresh_corner] = remap[cand[fresh_corner] - n]
     px = nuv[used]
     var, bias = _split(s[px[:, 1].astype(int), px[:, 0].astype(int)], share)
     model = mesh.model
