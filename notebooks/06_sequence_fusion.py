@@ -88,6 +88,8 @@ KOCH_BASELINE_MM = 40.0
 KOCH_NOISE_GREY = 4.0
 LONG_FRAMES = 25
 LONG_STEP_DEG = 2.0
+ROUND_FRAMES = 25
+ROUND_STEP_DEG = 15.0
 QUICK = False
 
 # %%
@@ -421,6 +423,110 @@ save_figure(fig, NOTEBOOK, "novel_view", f"The textured wire-frame of frame 1 ({
             f"from the last frame's pose beside that frame's image (normalised cross-correlation {novel_ncc:.2f})")
 print(f"wire-frame: {mesh.n_points} vertices, {mesh.n_cells} triangles; novel view against the real frame: "
       f"NCC {novel_ncc:.3f} over {both.mean():.0%} of the image")
+
+# %% [markdown]
+# ## Koch §4.3: growing the model at its open boundaries, all round the object
+#
+# So far new surface only added loose vertices. Koch grows the *wire-frame*: the model's open
+# boundaries (edges of one triangle only) are projected into the new view, the surface that
+# view sees beyond them is triangulated into new patches, and the patches are zipped to the
+# boundary, so that after views all round the object the model closes. Here the house turns
+# through a full circle (`ROUND_FRAMES` views, `ROUND_STEP_DEG`° apart) with the true poses, and
+# `fuse_sequence(..., boundary_fusion=True)` fuses each frame's depth into the vertices the mesh
+# says it sees and grows the mesh (`retinalib.dense.sequence.boundary`). Each frame's depth is the
+# exact depth plus eq. 6's error for 0.1 px of disparity, the turntable left out by the renderer's
+# face ids: this section tests the growing, not the matching. The house's bottom stands on the
+# turntable and is never seen, so its rim is the one boundary a perfect result keeps.
+#
+# The checks (`retinalib.dense.sequence.mesh_checks`): how much of the true walls and roofs lies
+# within a tolerance of the mesh (and of the mesh within it of them), whether every edge has at
+# most two triangles (manifold), whether any two triangles cross or lie over each other, and the
+# open edges and loops left.
+
+# %%
+from retinalib.dense.options import StereoOptions
+from retinalib.dense.sequence import mesh_checks
+from retinalib.dense.sequence.pipeline import model_mesh
+
+round_config = HouseConfig(image_size_px=(320, 240), focal_px=400.0, n_frames=7 if QUICK else ROUND_FRAMES,
+                           step_deg=60.0 if QUICK else ROUND_STEP_DEG, supersample=1, seed=SEED)
+round_seq = make_house_sequence(round_config, right=False)
+ground_id = next(i for i, face in enumerate(round_seq.faces) if face.name == "ground")
+depth_rng = np.random.default_rng(SEED)
+ROUND_DISPARITY_SIGMA_PX = 0.1
+
+
+def object_depth(k):
+    """Frame k's exact depth without the turntable, with eq. 6's error for ROUND_DISPARITY_SIGMA_PX (mm)."""
+    z = np.where(round_seq.face_index[k] == ground_id, np.inf, round_seq.depth_mm[k])
+    sigma = np.where(np.isfinite(z), z**2 * ROUND_DISPARITY_SIGMA_PX / (round_config.focal_px * round_config.baseline_mm),
+                     np.nan)
+    return np.where(np.isfinite(z), z + depth_rng.normal(size=z.shape) * np.nan_to_num(sigma), np.inf), sigma
+
+
+round_depths = [object_depth(k) for k in range(round_config.n_frames)]
+round_rig = RectifiedRig(round_config.focal_px, round_config.principal_px, round_config.baseline_mm)
+round_images = [np.round(255 * im).astype(np.uint8) for im in round_seq.left]
+round_poses = [round_seq.relative_motion(0, k) for k in range(round_config.n_frames)]
+bottom_y_mm = round_config.house_size_mm[1] / 2
+growth = []
+
+
+def record_growth(k, result):
+    y = ((result.mesh.points - round_seq.translations_mm[0]) @ round_seq.rotations[0])[:, 1]
+    edges = mesh_checks.boundary_edges(result.mesh.faces)
+    summary = mesh_checks.boundary_summary(result.mesh.faces)
+    growth.append({"frame": k, "turn_deg": k * round_config.step_deg, "triangles": len(result.mesh.faces),
+                   "boundary_edges": summary.boundary_edges, "boundary_loops": summary.boundary_loops,
+                   "open_above_rim": int(np.sum(np.any(y[edges] <= bottom_y_mm - 15.0, axis=1)))})
+
+
+round_result = fuse_sequence(round_images, round_images, round_rig, StereoOptions.improved(), poses=round_poses,
+                             depths=round_depths, check_pairs=False, boundary_fusion=True, progress=record_growth)
+round_mesh = model_mesh(round_result)
+house_triangles = np.array([[f.vertices[0], f.vertices[i], f.vertices[i + 1]] for f in round_seq.faces
+                            if f.name != "ground" for i in range(1, len(f.vertices) - 1)])
+house_triangles = house_triangles @ round_seq.rotations[0].T + round_seq.translations_mm[0]
+COVERAGE_TOLERANCE_MM = 5.2
+cover = mesh_checks.surface_coverage(round_mesh.points, round_mesh.faces, house_triangles, COVERAGE_TOLERANCE_MM,
+                                     np.random.default_rng(SEED))
+final = mesh_checks.boundary_summary(round_mesh.faces)
+n_overlapping = len(mesh_checks.overlapping_triangles(round_mesh.points, round_mesh.faces))
+closing = [{**row, "reference_covered": cover.reference_covered if row is growth[-1] else None,
+            "mesh_on_reference": cover.mesh_on_reference if row is growth[-1] else None,
+            "manifold": final.manifold if row is growth[-1] else None,
+            "overlapping_pairs": n_overlapping if row is growth[-1] else None} for row in growth]
+save_table(closing, NOTEBOOK, "closing_the_model", f"Koch §4.3 on the house turning {round_config.n_frames - 1} x "
+           f"{round_config.step_deg:g}° (known poses, exact depth with eq. 6's error for {ROUND_DISPARITY_SIGMA_PX} px): "
+           "per frame the triangles, open boundary edges and loops, and the open edges above the bottom rim; on the "
+           f"last row the share of the true walls and roofs within {COVERAGE_TOLERANCE_MM} mm of the mesh and of the "
+           "mesh within it of them, whether the mesh is manifold and its overlapping triangle pairs")
+fig, ax = plt.subplots(figsize=(7, 3.5))
+turn = [r["turn_deg"] for r in growth]
+ax.plot(turn, [r["boundary_edges"] for r in growth], "o-", label="open boundary edges")
+ax.plot(turn, [r["open_above_rim"] for r in growth], "s-", label="... of them above the bottom rim")
+ax.plot(turn, [r["boundary_loops"] for r in growth], "^-", label="open boundary loops")
+ax.set(xlabel="turn of the house (degrees)", ylabel="count", xticks=range(0, 361, 90),
+       title="Koch §4.3: the open boundary as the views go round")
+ax.legend()
+save_figure(fig, NOTEBOOK, "closing_the_model", "The model's open boundary (edges, loops, and edges above the never "
+            "seen bottom rim) as the house turns through a full circle (Koch §4.3, known poses)", data=closing)
+print(f"{round_config.n_frames} views: {round_mesh.n_cells} triangles; {cover.reference_covered:.2%} of the walls and "
+      f"roofs within {COVERAGE_TOLERANCE_MM} mm of the mesh, {cover.mesh_on_reference:.2%} of the mesh within it of them; "
+      f"manifold {final.manifold}, {n_overlapping} overlapping pairs, {final.boundary_edges} open edges in "
+      f"{final.boundary_loops} loops ({growth[-1]['open_above_rim']} above the bottom rim)")
+
+# %% [markdown]
+# **What this shows.** The grown model covers the walls and roofs and never lays one triangle
+# over another, and its open boundary shrinks as the house turns; but it does **not** close. What
+# is left are thin slits along the roof ridge and near two vertical corners: the rig looks down
+# by 12°, so no view sees both sides of the ridge at once, and zipping a slit part-way splits it
+# into several short loops. With the matcher's depth instead of the exact one (measured once
+# while building this, not rerun here) the truth stays covered, but only about 94 % of the mesh
+# lies within the tolerance of it, and the open boundary grows over the turn instead of
+# falling; and tracking the motion at 15° per frame fails after two frames (those frames are
+# flagged and left out). Koch's closed all-round model is therefore reached here neither with the
+# matcher's depth nor at this step size.
 
 # %% [markdown]
 # ## Summary

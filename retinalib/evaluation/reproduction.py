@@ -434,6 +434,7 @@ def _sequence_claims(tables: Path) -> list[Claim]:
                          f"{known[-1]['mean_depth_mm']:.0f} mm)", accuracy=bool(relative < 1e-3),
                          note="mean absolute error over the mean depth of the vertices frame 0 created"))
     out += _fall_claims(tables, paper_fall)
+    out += _closing_claims(tables)
     if tracked:
         penalty = tracked[-1]["mean_error_mm"] / known[-1]["mean_error_mm"]
         out.append(Claim(f"Koch fig. 5: estimated motion costs accuracy against known poses ({len(tracked)} views)",
@@ -444,6 +445,27 @@ def _sequence_claims(tables: Path) -> list[Claim]:
                          note="direct tracking chained frame to frame on exact renderings: the motion is nearly exact, "
                               "so the penalty is far smaller than Koch's"))
     return out
+
+
+def _closing_claims(tables: Path) -> list[Claim]:
+    """Koch §4.3: the model grown at its open boundaries over views all round (notebook 06's closing_the_model)."""
+    rows = _load(tables, "06_sequence_fusion", "closing_the_model") or []
+    if len(rows) < 2:
+        return []
+    last = rows[-1]
+    quarter = max(1, (len(rows) - 1) // 4)
+    falls = all(b["boundary_edges"] <= a["boundary_edges"] for a, b in zip(rows[::quarter], rows[quarter::quarter]))
+    return [Claim(f"Koch §4.3: surface fusion at open boundaries closes the model after views all round "
+                  f"({len(rows) - 1} x {rows[1]['turn_deg']:g}°, known poses, exact depth with eq. 6's error)",
+                  "a closed model",
+                  f"{last['reference_covered']:.1%} of the true walls and roofs covered, {last['mesh_on_reference']:.1%} "
+                  f"of the mesh on them; manifold {last['manifold']}, {last['overlapping_pairs']} overlapping pairs; "
+                  f"{last['boundary_edges']} open edges in {last['boundary_loops']} loops, {last['open_above_rim']} "
+                  "above the never-seen bottom rim",
+                  ordering=bool(falls), accuracy=bool(last["open_above_rim"] == 0),
+                  note="ordering: the open boundary shrinks every quarter turn; accuracy: closed except the bottom "
+                       "rim. Slits stay along the roof ridge, which the down-looking rig never sees from both sides "
+                       "at once; with the matcher's depth, not rerun here, the boundary grows instead")]
 
 
 def _fall_claims(tables: Path, paper_fall: float) -> list[Claim]:
