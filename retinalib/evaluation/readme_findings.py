@@ -76,6 +76,10 @@ def _prior_weight(tables: Path) -> list[str]:
             + "; ".join(parts) + ". The affine default is rho = 10; the paper's is 1."]
 
 
+#: Notebook 03b's label of persp-caba-ldu with the distortion model chosen by BIC.
+FULL_PERSPECTIVE_LABEL = "persp-caba-ldu(auto)"
+
+
 def _perspective(tables: Path) -> list[str]:
     noise = _load(tables, "03b_affine_vs_perspective", "error_vs_noise")
     coverage = _load(tables, "03b_affine_vs_perspective", "coverage")
@@ -87,8 +91,8 @@ def _perspective(tables: Path) -> list[str]:
     levels = sorted({r["noise_px"] for r in noise})
     return [f"A calibrated perspective bundle adjustment on the same kind of views (notebook 03b: an ETDRS eye with "
             f"the paper's distortion, noise {levels[0]:g}-{levels[-1]:g} px) has a mean largest-chord curvature error "
-            f"of {means['persp-caba-ldu(auto)']:.2f}° (persp-caba-ldu, distortion model by BIC), against "
-            + ", ".join(f"{m} {v:.1f}°" for m, v in means.items() if not m.startswith("persp"))
+            f"of {means[FULL_PERSPECTIVE_LABEL]:.2f}° (persp-caba-ldu, distortion model by BIC), against "
+            + ", ".join(f"{m} {v:.1f}°" for m, v in means.items() if m != FULL_PERSPECTIVE_LABEL)
             + f"; its stated 95 % interval covers the truth in {hit:.0%} of {len(coverage)} runs at 1 px."]
 
 
