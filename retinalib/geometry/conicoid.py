@@ -1,0 +1,343 @@
+"""Retinal shape beyond the sphere: a conicoid of revolution (vertex radius R, asphericity Q) with a free axis.
+
+**The surface.** In its vertex frame (origin at the vertex, z along the axis of revolution,
+positive from the vertex towards the centre of curvature, i.e. into the concave side) the conicoid is
+
+    x^2 + y^2 + (1 + Q) z^2 - 2 R z = 0,
+
+the form myopia research writes retinal shape in (Atchison, Pritchard, Schmid, Scott, Jones, Pope,
+"Shape of the retinal surface in emmetropia and myopia", IOVS 46:2698-2707, 2005, eq. 1; the
+conic constant of Baker's conicoid equation). ``R`` is the radius of curvature at the vertex and
+``Q`` the asphericity:
+
+- ``Q = 0``: a sphere of radius R;
+- ``Q > 0``: an oblate ellipsoid (flattened along the axis: equatorial semi-axis
+  ``R / sqrt(1 + Q)`` longer than the axial one ``R / (1 + Q)``); Atchison 2005's emmetropic
+  retinas, whose ``Q`` falls as the eye elongates in myopia;
+- ``-1 < Q < 0``: a prolate ellipsoid (elongated along the axis, axial semi-axis the longer);
+- ``Q = -1``: a paraboloid (``z = (x^2 + y^2) / 2R``); ``Q < -1``: a hyperboloid (one sheet of two).
+
+The convention is Atchison 2005's (and optics' conic constant ``k = Q``): same sign, same
+meaning, Q dimensionless. An ellipsoid of revolution with axial semi-axis ``c`` and equatorial
+``a`` (the cohort's globe, :mod:`retinalib.synthetic.cohort`) is the conicoid with ``R = a^2 / c``
+and ``Q = a^2 / c^2 - 1``, so the ellipsoid-of-revolution fit is this one (``semi_axes``).
+
+**The fit** (:func:`fit_conicoid`): 7 parameters (vertex 3, axis direction 2, R, Q) by nonlinear
+least squares on the Sampson distance ``F / |grad F|`` of the implicit form
+``F = |X - V|^2 + Q z^2 - 2 R z`` (``z = (X - V) . a``): the first-order geometric distance
+(Taubin 1991; Sampson 1982). Its error against the true orthogonal distance ``d`` is of order
+``d^2 / R`` (0.02 mm of noise on a 12 mm retina: 3e-5 mm, a 0.2 % change of a residual), so the
+estimate and its covariance are the geometric fit's to that precision; on points exactly on a
+conicoid both are exact. The start is the least-squares (geometric) sphere with Q = 0 and the
+axis through the sphere's centre and the points' centroid. The covariance of the parameters is
+``s^2 (J^T J)^+`` (J the Jacobian of the distances at the solution, ``s^2 = RSS / (n - 7)``); at
+``Q = 0`` the axis is undetermined (any axis through the centre is the same sphere) and the
+pseudo-inverse leaves that null direction out, which does not touch R and Q (they are estimable).
+
+**Sphere or conicoid.** Both are scored by the BIC of their geometric residuals,
+``n ln(RSS / n) + p ln n`` (``curvature.model_selection``'s convention, n = number of points),
+with ``p = 4`` for the sphere and ``p = 7`` for the conicoid; :func:`choose_shape` takes the
+conicoid only when its BIC is lower **and** Q's 95 % interval excludes 0.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from retinalib import validation as check
+from retinalib.errors import InputError
+
+#: The conicoid's parameter count (vertex 3, axis direction 2, R, Q) and the sphere's (centre 3, radius).
+CONICOID_PARAMETERS, SPHERE_PARAMETERS = 7, 4
+#: Two-sided 95 % normal quantile of the intervals.
+Z95 = 1.959963984540054
+
+
+def _bic(rss: float, n: int, p: int) -> float:
+    """``n ln(RSS / n) + p ln n`` (``curvature.model_selection.bic``'s convention, floor included)."""
+    return float(n * np.log(max(rss, 1e-30 * n) / n) + p * np.log(n))
+
+
+@dataclass(frozen=True)
+class SphereGeometricFit:
+    """The least-squares sphere on geometric distances ``|X - c| - r``: centre, radius, RSS, BIC (p = 4)."""
+
+    center: np.ndarray
+    radius: float
+    rss: float
+    n_points: int
+
+    @property
+    def bic(self) -> float:
+        return _bic(self.rss, self.n_points, SPHERE_PARAMETERS)
+
+
+@dataclass(frozen=True)
+class ConicoidFit:
+    """A conicoid of revolution fitted to points, with the sphere fitted to the same points.
+
+    ``vertex`` (3,) and ``axis`` (3,, unit, from the vertex towards the centre of curvature) in
+    the points' frame; ``vertex_radius`` (R) in the points' length unit; ``asphericity`` (Q,
+    dimensionless, Atchison 2005's sign: module docstring); ``covariance_rq`` the 2 x 2 covariance
+    of (R, Q); ``rms_distance`` the RMS Sampson (first-order geometric) distance; ``rss`` its sum of
+    squares; ``sphere`` the geometric sphere fit; ``converged`` and ``iterations`` of the optimiser.
+    """
+
+    vertex: np.ndarray
+    axis: np.ndarray
+    vertex_radius: float
+    asphericity: float
+    covariance_rq: np.ndarray
+    rms_distance: float
+    rss: float
+    n_points: int
+    sphere: SphereGeometricFit
+    converged: bool
+    iterations: int
+
+    @property
+    def vertex_radius_sigma(self) -> float:
+        return float(np.sqrt(max(self.covariance_rq[0, 0], 0.0)))
+
+    @property
+    def asphericity_sigma(self) -> float:
+        return float(np.sqrt(max(self.covariance_rq[1, 1], 0.0)))
+
+    @property
+    def vertex_radius_interval95(self) -> tuple[float, float]:
+        s = Z95 * self.vertex_radius_sigma
+        return (self.vertex_radius - s, self.vertex_radius + s)
+
+    @property
+    def asphericity_interval95(self) -> tuple[float, float]:
+        s = Z95 * self.asphericity_sigma
+        return (self.asphericity - s, self.asphericity + s)
+
+    @property
+    def bic(self) -> float:
+        """BIC of the conicoid (p = 7) on the points' geometric residuals."""
+        return _bic(self.rss, self.n_points, CONICOID_PARAMETERS)
+
+    @property
+    def bic_sphere(self) -> float:
+        """BIC of the sphere (p = 4) on the same points."""
+        return self.sphere.bic
+
+    @property
+    def semi_axes(self) -> tuple[float, float] | None:
+        """(axial, equatorial) semi-axes ``R / (1 + Q)``, ``R / sqrt(1 + Q)`` of the ellipsoid of
+        revolution; None when ``Q <= -1`` (a paraboloid or hyperboloid has none)."""
+        if self.asphericity <= -1.0:
+            return None
+        q1 = 1.0 + self.asphericity
+        return (self.vertex_radius / q1, self.vertex_radius / np.sqrt(q1))
+
+    @property
+    def shape(self) -> str:
+        """``"conicoid"`` or ``"sphere"``: :func:`choose_shape`."""
+        return choose_shape(self)
+
+    def distances(self, points) -> np.ndarray:
+        """Return the signed Sampson distances of ``points`` (n, 3) to this conicoid."""
+        pts = check.finite_array(points, "points", shape=(None, 3))
+        return _sampson(pts, self.vertex, self.axis, self.vertex_radius, self.asphericity)
+
+
+def choose_shape(fit: ConicoidFit) -> str:
+    """Return ``"conicoid"`` when it beats the sphere by BIC and Q's 95 % interval excludes 0, else ``"sphere"``.
+
+    >>> rng = np.random.default_rng(3)
+    >>> r, phi = 5.0 * np.sqrt(rng.random(200)), rng.uniform(0, 2 * np.pi, 200)
+    >>> pts = points_on_conicoid(12.0, 0.3, r, phi) + rng.normal(0, 0.002, (200, 3))
+    >>> choose_shape(fit_conicoid(pts)), choose_shape(fit_conicoid(points_on_conicoid(12.0, 0.0, r, phi)
+    ...                                                             + rng.normal(0, 0.002, (200, 3))))
+    ('conicoid', 'sphere')
+    """
+    lo, hi = fit.asphericity_interval95
+    return "conicoid" if fit.bic < fit.bic_sphere and not lo <= 0.0 <= hi else "sphere"
+
+
+def points_on_conicoid(vertex_radius: float, asphericity: float, radial, azimuth_rad, axis=(0.0, 0.0, 1.0),
+                       vertex=(0.0, 0.0, 0.0)) -> np.ndarray:
+    """Return points (n, 3) of the conicoid at distance ``radial`` from its axis and azimuth ``azimuth_rad``.
+
+    The sheet through the vertex: ``z = rho^2 / (R (1 + sqrt(1 - (1 + Q) rho^2 / R^2)))`` (the
+    sag of the conic, exact for every Q), turned so that +z is ``axis`` and moved to ``vertex``.
+
+    >>> points_on_conicoid(2.0, -1.0, [2.0], [0.0]).round(12).tolist()  # paraboloid: z = rho^2 / 2R
+    [[2.0, 0.0, 1.0]]
+    """
+    r = check.positive_float(vertex_radius, "vertex_radius")
+    q = check.finite_float(asphericity, "asphericity")
+    rho = check.finite_array(radial, "radial", shape=(None,))
+    phi = check.finite_array(azimuth_rad, "azimuth_rad", shape=(len(rho),))
+    if np.any((1.0 + q) * rho**2 > r**2):
+        raise InputError(f"radial: the conicoid R = {r:g}, Q = {q:g} reaches only rho <= R / sqrt(1 + Q) = "
+                         f"{r / np.sqrt(1.0 + q):g} from its axis, got up to {np.max(rho):g}")
+    z = rho**2 / (r * (1.0 + np.sqrt(1.0 - (1.0 + q) * rho**2 / r**2)))
+    local = np.stack([rho * np.cos(phi), rho * np.sin(phi), z], axis=1)
+    a = _unit(check.finite_array(axis, "axis", shape=(3,)), "axis")
+    e1, e2 = _perpendicular(a)
+    return local @ np.stack([e1, e2, a]) + check.finite_array(vertex, "vertex", shape=(3,))
+
+
+def _unit(v: np.ndarray, name: str) -> np.ndarray:
+    n = float(np.linalg.norm(v))
+    if not n > 0:
+        raise InputError(f"{name} must be a non-zero vector, got {v.tolist()}")
+    return v / n
+
+
+def _perpendicular(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two unit vectors completing the unit ``a`` to a right-handed orthonormal frame (e1, e2, a)."""
+    helper = np.eye(3)[int(np.argmin(np.abs(a)))]
+    e2 = np.cross(a, helper)
+    e2 /= np.linalg.norm(e2)
+    return np.cross(e2, a), e2
+
+
+def _sampson(pts, vertex, axis, r, q) -> np.ndarray:
+    """Sampson distance ``F / |grad F|`` of ``F = |d|^2 + Q z^2 - 2 R z``, ``d = X - V``, ``z = d . a``."""
+    d = pts - vertex
+    z = d @ axis
+    f = np.einsum("na,na->n", d, d) + q * z * z - 2.0 * r * z
+    grad = 2.0 * (d + ((q * z - r))[:, None] * axis)  # d F / d X
+    return f / np.linalg.norm(grad, axis=1)
+
+
+def _sampson_jacobian(x, p, a0, e1, e2) -> np.ndarray:
+    """Return d r / d p (n, 7) of the Sampson distance ``r = F / g``, ``g = |grad F| = 2 |w|``.
+
+    With ``d = X - V``, ``z = d . a``, ``w = d + (Q z - R) a``: ``dF/dV = -2 w``, ``dF/da = 2 (Q z - R) d``,
+    ``dF/dR = -2 z``, ``dF/dQ = z^2``; ``dw/dV = -I - Q a a^T``, ``dw/da = (Q z - R) I + Q a d^T``,
+    ``dw/dR = -a``, ``dw/dQ = z a``; ``dg = 2 w^T dw / |w|``; ``dr = dF / g - F dg / g^2``; the axis
+    ``a = (a0 + alpha e1 + beta e2) / |.|``, so ``da/dalpha = (I - a a^T) e1 / |.|``.
+    """
+    raw = a0 + p[3] * e1 + p[4] * e2
+    norm = np.linalg.norm(raw)
+    a = raw / norm
+    v, r, q = p[:3], p[5], p[6]
+    d = x - v
+    z = d @ a
+    k = q * z - r
+    f = np.einsum("na,na->n", d, d) + q * z * z - 2.0 * r * z
+    w = d + k[:, None] * a
+    wn = np.linalg.norm(w, axis=1)
+    g = 2.0 * wn
+    u = w / wn[:, None]  # unit w
+    proj = (np.eye(3) - np.outer(a, a)) / norm
+    da = np.stack([proj @ e1, proj @ e2], axis=1)  # (3, 2): d a / d (alpha, beta)
+    # F's derivatives
+    f_v = -2.0 * w
+    f_a = 2.0 * k[:, None] * d
+    f_p = np.column_stack([f_v, f_a @ da, -2.0 * z, z * z])
+    # g's derivatives: 2 u^T dw
+    g_v = 2.0 * (-u - q * (u @ a)[:, None] * a)
+    g_a = 2.0 * (k[:, None] * u + q * (u @ a)[:, None] * d)
+    g_p = np.column_stack([g_v, g_a @ da, -2.0 * (u @ a), 2.0 * z * (u @ a)])
+    return f_p / g[:, None] - (f / g**2)[:, None] * g_p
+
+
+def fit_sphere_geometric(points) -> SphereGeometricFit:
+    """Fit a sphere by nonlinear least squares on the distances ``|X - c| - r``, started from eq. 17-20.
+
+    >>> rng = np.random.default_rng(0)
+    >>> d = rng.normal(size=(40, 3)); d /= np.linalg.norm(d, axis=1)[:, None]
+    >>> fit = fit_sphere_geometric(np.array([1.0, 2.0, 3.0]) + 5.0 * d)
+    >>> np.round(fit.center, 9).tolist(), round(fit.radius, 9)
+    ([1.0, 2.0, 3.0], 5.0)
+    """
+    from scipy.optimize import least_squares
+
+    from retinalib.geometry.quadric import fit_sphere_reference
+
+    pts = check.finite_array(points, "points", shape=(None, 3))
+    if len(pts) < SPHERE_PARAMETERS + 1:
+        raise InputError(f"points: a sphere needs at least {SPHERE_PARAMETERS + 1} points, got {len(pts)}")
+    start = fit_sphere_reference(pts)
+    shift = pts.mean(axis=0)
+    x = pts - shift
+
+    def residual(p):
+        return np.linalg.norm(x - p[:3], axis=1) - p[3]
+
+    def jacobian(p):
+        diff = x - p[:3]
+        dist = np.linalg.norm(diff, axis=1)
+        return np.column_stack([-diff / dist[:, None], -np.ones(len(x))])
+
+    sol = least_squares(residual, np.append(start.center - shift, start.radius), jac=jacobian, method="lm",
+                        xtol=1e-15, ftol=1e-15, gtol=1e-15, max_nfev=200)
+    return SphereGeometricFit(sol.x[:3] + shift, float(abs(sol.x[3])), float(np.sum(sol.fun**2)), len(pts))
+
+
+def fit_conicoid(points, sphere: SphereGeometricFit | None = None, max_evaluations: int = 400) -> ConicoidFit:
+    """Fit a conicoid of revolution ``x^2 + y^2 + (1 + Q) z^2 - 2 R z = 0`` with a free axis to ``points``.
+
+    Nonlinear least squares (scipy's Levenberg-Marquardt, MINPACK, analytic Jacobian) on
+    the Sampson distance over 7 parameters: the vertex, two angles that turn the start's axis, R
+    and Q; started from the geometric sphere (``sphere``, default :func:`fit_sphere_geometric`) with
+    Q = 0, the axis from the points' centroid through the sphere's centre and the vertex where it
+    leaves the sphere on the points' side. The returned axis points from the vertex towards the
+    centre of curvature (R > 0). The covariance of (R, Q) is ``s^2 (J^T J)^+`` restricted to them,
+    ``s^2 = RSS / (n - 7)`` (module docstring). Needs at least 8 points; the cap should span enough
+    angle for Q to show (its effect on the sag grows as rho^4 / R^3: 0.045 Q mm at rho = 5 mm,
+    R = 12 mm).
+
+    >>> r, phi = np.linspace(0.5, 5.0, 30), np.linspace(0.0, 12 * np.pi, 30)
+    >>> fit = fit_conicoid(points_on_conicoid(12.0, -0.5, r, phi, axis=(0.1, 0.2, 1.0), vertex=(1.0, 0.0, 2.0)))
+    >>> round(fit.vertex_radius, 9), round(fit.asphericity, 9), (np.round(fit.vertex, 9) + 0.0).tolist()
+    (12.0, -0.5, [1.0, 0.0, 2.0])
+    """
+    from scipy.optimize import least_squares
+
+    pts = check.finite_array(points, "points", shape=(None, 3))
+    n = len(pts)
+    if n < CONICOID_PARAMETERS + 1:
+        raise InputError(f"points: a conicoid (7 parameters) needs at least {CONICOID_PARAMETERS + 1} points, got {n}")
+    max_evaluations = check.positive_int(max_evaluations, "max_evaluations")
+    sph = fit_sphere_geometric(pts) if sphere is None else sphere
+    shift = pts.mean(axis=0)
+    x = pts - shift
+    centre = sph.center - shift
+    a0 = _unit(centre, "the sphere centre's offset from the centroid") if np.linalg.norm(centre) > 1e-12 * sph.radius \
+        else np.array([0.0, 0.0, 1.0])
+    e1, e2 = _perpendicular(a0)
+    scale = sph.radius  # lengths in units of the sphere radius: a well-scaled problem
+
+    def unpack(p):
+        a = a0 + p[3] * e1 + p[4] * e2
+        return p[:3], a / np.linalg.norm(a), p[5], p[6]
+
+    xs = x / scale
+
+    def residual(p):
+        v, a, r, q = unpack(p)
+        return _sampson(xs, v, a, r, q)
+
+    def jacobian(p):
+        return _sampson_jacobian(xs, p, a0, e1, e2)
+
+    v0 = (centre - sph.radius * a0) / scale
+    p0 = np.concatenate([v0, [0.0, 0.0, 1.0, 0.0]])
+    sol = least_squares(residual, p0, jac=jacobian, method="lm", xtol=1e-15, ftol=1e-15, gtol=1e-15,
+                        max_nfev=max_evaluations)
+    v, a, r, q = unpack(sol.x)
+    if r < 0:  # the same surface seen from its other side: F(-a, -R) = F(a, R)
+        a, r = -a, -r
+    rss = float(np.sum(sol.fun**2)) * scale**2
+    # the Jacobian in the points' units: residuals and lengths (vertex, R) were in units of ``scale``
+    units = np.array([scale, scale, scale, 1.0, 1.0, scale, 1.0])
+    j = sol.jac * scale / units[None, :]
+    dof = max(n - CONICOID_PARAMETERS, 1)
+    s2 = rss / dof
+    norms = np.linalg.norm(j, axis=0)
+    norms[norms == 0] = 1.0
+    jn = j / norms
+    cov_n = np.linalg.pinv(jn.T @ jn, rcond=1e-12, hermitian=True)
+    cov = s2 * cov_n / np.outer(norms, norms)
+    cov_rq = cov[5:7, 5:7].copy()
+    return ConicoidFit(v * scale + shift, a, float(r * scale), float(q), cov_rq, float(np.sqrt(rss / n)), rss, n,
+                       sph, bool(sol.status > 0), int(sol.nfev))
