@@ -26,9 +26,11 @@ class ResultContract:
     image_size, n_views, n_points, n_observations, length_unit, radius, radius_sigma,
     center, curvature_deg {vertical, horizontal, largest_chord}, curvature_sigma_deg,
     curvature_interval95_deg, surface_error, reprojection_rms_px, residual_sigma_px,
-    converged, iterations, status, reliable, warnings, findings, details``: ``findings`` lists
-    the checks behind the warnings as ``{check, critical, message}`` (``check`` a stable id);
-    ``details`` holds method-specific diagnostics. Run times are not part of it (``runtime_s`` is an attribute), so the
+    converged, iterations, status, reliable, warnings, findings, retinal_shape, details``:
+    ``findings`` lists the checks behind the warnings as ``{check, critical, message}`` (``check`` a
+    stable id); ``retinal_shape`` the sphere or conicoid of revolution fitted to the points
+    (:mod:`retinalib.curvature.shape`; null when they cannot carry one); ``details`` holds
+    method-specific diagnostics. Run times are not part of it (``runtime_s`` is an attribute), so the
     same input gives the same file.
     """
 
@@ -52,8 +54,22 @@ class ResultContract:
         out["curvature_interval95_deg"] = None if sigma is None else {
             k: [max(0.0, val - 1.96 * sigma[k]), min(180.0, val + 1.96 * sigma[k])] for k, val in curv.as_dict().items()}
         out.update(c)
+        out["retinal_shape"] = self.retinal_shape
         out["details"] = details
         return out
+
+    @property
+    def retinal_shape(self) -> dict | None:
+        """Sphere or conicoid of revolution fitted to :attr:`points` (:mod:`retinalib.curvature.shape`);
+        computed once, on first use."""
+        if "_retinal_shape" not in self.__dict__:
+            from retinalib.curvature.methods import parse_method
+            from retinalib.curvature.shape import retinal_shape
+
+            c = self.contract()
+            self.__dict__["_retinal_shape"] = retinal_shape(self.points, bool(c["metric"]),
+                                                            parse_method(c["method"]).prior)
+        return self.__dict__["_retinal_shape"]
 
 
 @dataclass

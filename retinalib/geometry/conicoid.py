@@ -51,6 +51,9 @@ from retinalib.errors import InputError
 
 #: The conicoid's parameter count (vertex 3, axis direction 2, R, Q) and the sphere's (centre 3, radius).
 CONICOID_PARAMETERS, SPHERE_PARAMETERS = 7, 4
+#: The fit starts from the sphere with each of these Q (the lowest cost wins): from Q = 0 alone the axis,
+#: which a near-sphere does not determine, can wander off the cap into the valley of near-spheres.
+START_ASPHERICITIES = (0.0, -0.5, 0.5)
 #: Two-sided 95 % normal quantile of the intervals.
 Z95 = 1.959963984540054
 
@@ -273,7 +276,7 @@ def fit_sphere_geometric(points) -> SphereGeometricFit:
     return SphereGeometricFit(sol.x[:3] + shift, float(abs(sol.x[3])), float(np.sum(sol.fun**2)), len(pts))
 
 
-def fit_conicoid(points, sphere: SphereGeometricFit | None = None, max_evaluations: int = 400) -> ConicoidFit:
+def fit_conicoid(points, sphere: SphereGeometricFit | None = None, max_evaluations: int = 150) -> ConicoidFit:
     """Fit a conicoid of revolution ``x^2 + y^2 + (1 + Q) z^2 - 2 R z = 0`` with a free axis to ``points``.
 
     Nonlinear least squares (scipy's Levenberg-Marquardt, MINPACK, analytic Jacobian) on
@@ -321,9 +324,14 @@ def fit_conicoid(points, sphere: SphereGeometricFit | None = None, max_evaluatio
         return _sampson_jacobian(xs, p, a0, e1, e2)
 
     v0 = (centre - sph.radius * a0) / scale
-    p0 = np.concatenate([v0, [0.0, 0.0, 1.0, 0.0]])
-    sol = least_squares(residual, p0, jac=jacobian, method="lm", xtol=1e-15, ftol=1e-15, gtol=1e-15,
-                        max_nfev=max_evaluations)
+    sol = None
+    for q0 in START_ASPHERICITIES:
+        # the vertex radius of the start: the conicoid with Q = q0 osculating the sphere's cap at its centre
+        p0 = np.concatenate([v0, [0.0, 0.0, 1.0, q0]])
+        run = least_squares(residual, p0, jac=jacobian, method="lm", xtol=1e-12, ftol=1e-12, gtol=1e-12,
+                            max_nfev=max_evaluations)
+        if sol is None or run.cost < sol.cost * (1.0 - 1e-9):
+            sol = run
     v, a, r, q = unpack(sol.x)
     if r < 0:  # the same surface seen from its other side: F(-a, -R) = F(a, R)
         a, r = -a, -r
