@@ -44,6 +44,7 @@ def test_exact_recovery_noise_free(q):
     if q != 0.0:  # a sphere has no axis
         assert np.linalg.norm(fit.vertex - vertex) < 1e-6 and abs(fit.axis @ axis) > 1 - 1e-9
         assert fit.axis @ axis > 0  # from the vertex towards the centre of curvature
+        assert fit.vertex_in_cap and fit.vertex_angle_deg < 0.25 * fit.cap_half_angle_deg
     assert choose_shape(fit) == ("sphere" if q == 0.0 else "conicoid")
 
 
@@ -104,8 +105,9 @@ def _coverage(q, seeds=100, noise=NOISE_MM):
 #: of 0.25-0.31. The misses are fits whose axis tilts 20-85 degrees off the cap (the vertex outside
 #: the points): near a sphere the axis is undetermined, the fit slides along that valley and its
 #: linearised sigma there is small. Kept as a strict xfail, the issue's acceptance not met.
-MISSED = pytest.mark.xfail(strict=True, reason="Wald interval of Q under-covers at 0.015 mm on a 50-degree cap "
-                                                "(axis free): 62-76 % for Q != 0")
+MISSED = pytest.mark.xfail(strict=True, raises=AssertionError,
+                           reason="Wald interval of Q under-covers at 0.015 mm on a 50-degree cap (axis free): "
+                                  "62-76 % for Q != 0")
 
 
 @pytest.mark.parametrize("q", [pytest.param(-0.5, marks=MISSED), pytest.param(-0.2, marks=MISSED), 0.0,
@@ -149,6 +151,72 @@ def test_result_json_reports_the_shape(tmp_path):
     assert "vertex_radius_mm" not in shape  # no metric scale: R in the reference baseline's unit
     lo, hi = shape["asphericity_q_interval95"]
     assert lo < shape["asphericity_q"] < hi and shape["bic_sphere"] is not None
+    assert isinstance(shape["vertex_in_cap"], bool)
     assert list(d)[-2:] == ["retinal_shape", "details"]
     prior = reconstruct_curvature_perspective(obs, intr, "persp-caba", distortion_model=None).as_dict()
     assert prior["retinal_shape"]["model"] is None and prior["retinal_shape"]["sphere_prior"] is True
+
+
+def _etdrs_conicoid(q, seed, noise_px=0.5, n=100, radius=12.0, rho_max_mm=6.5):
+    """``n`` points of a conicoid retina (vertex at the scene's pole, axis towards the globe centre) seen
+    by the four ETDRS views of :func:`retinalib.synthetic.scene.etdrs_cameras` (SceneConfig's defaults:
+    30-degree field, nodal point 5 mm in front of the centre, fields +-8 degrees), ``noise_px`` Gaussian
+    noise, NaN outside a frame; only points in >= 2 frames are kept. Returns (points, observations,
+    intrinsics)."""
+    from retinalib.curvature.perspective.adjustment import Intrinsics
+    from retinalib.synthetic.scene import SceneConfig, etdrs_cameras
+
+    config = SceneConfig()
+    cams = etdrs_cameras(config)
+    w, h = config.image_size_px
+    rng = np.random.default_rng([2605, seed])
+    pts_all, obs_all = [], []
+    while sum(len(p) for p in pts_all) < n:
+        rho, phi = rho_max_mm * np.sqrt(rng.random(4 * n)), rng.uniform(0, 2 * np.pi, 4 * n)
+        pts = points_on_conicoid(radius, q, rho, phi, axis=(0, 0, -1.0), vertex=(0, 0, config.globe_radius_mm))
+        obs = np.stack([c.project(pts) for c in cams]) + rng.normal(0, noise_px, (len(cams), len(pts), 2))
+        inside = (obs[..., 0] >= -0.5) & (obs[..., 0] <= w - 0.5) & (obs[..., 1] >= -0.5) & (obs[..., 1] <= h - 0.5)
+        obs[~inside] = np.nan
+        seen = inside.sum(axis=0) >= 2
+        pts_all.append(pts[seen])
+        obs_all.append(obs[:, seen])
+    return (np.concatenate(pts_all)[:n], np.concatenate(obs_all, axis=1)[:, :n],
+            Intrinsics(config.focal_px, ((w - 1) / 2, (h - 1) / 2), (w, h)))
+
+
+def _pipeline_shapes(q, seeds):
+    from retinalib.curvature.perspective_route import reconstruct_curvature_perspective
+
+    out = []
+    for seed in range(seeds):
+        _, obs, intr = _etdrs_conicoid(q, seed)
+        out.append(reconstruct_curvature_perspective(obs, intr, "persp", distortion_model=None).retinal_shape)
+    return out
+
+
+def test_pipeline_bic_keeps_the_sphere_on_a_sphere_retina():
+    """Through persp (four ETDRS views, 0.5 px): the sphere in 95 of 100 seeds measured; 40 here."""
+    shapes = _pipeline_shapes(0.0, 40)
+    assert np.mean([s["model"] == "sphere" for s in shapes]) >= 0.90
+
+
+@pytest.mark.xfail(strict=True, raises=AssertionError,
+                   reason="through persp Q's interval covers 52-57 % for Q != 0 and 88 % for Q = 0 (100 seeds each): "
+                          "the points' errors (0.037 mm RMS) are correlated")
+def test_pipeline_q_within_its_interval():
+    """The issue's acceptance through the pipeline, at Q = 0.3 (measured: 52 % of 100 seeds; bias -0.06,
+    SD 0.37 against a median sigma of 0.18; the points scatter 0.037 mm RMS about the truth)."""
+    shapes = _pipeline_shapes(0.3, 40)
+    lo_hi = [s["asphericity_q_interval95"] for s in shapes]
+    assert 0.90 <= np.mean([lo <= 0.3 <= hi for lo, hi in lo_hi]) <= 0.99
+
+
+def test_affine_and_prior_methods_report_no_shape():
+    from retinalib.curvature.shape import retinal_shape
+
+    pts, _, _ = _cap(np.random.default_rng(3), 0.3, noise=0.0)
+    assert retinal_shape(pts, True, sphere_prior=False, perspective=False)["model"] is None
+    assert retinal_shape(pts, True, sphere_prior=True)["sphere_prior"] is True
+    shape = retinal_shape(pts, True, sphere_prior=False)
+    assert shape["model"] == "conicoid" and shape["vertex_radius_mm"] == pytest.approx(12.0, abs=1e-6)
+    assert retinal_shape(pts[:5], False, sphere_prior=False) is None  # too few points for 7 parameters

@@ -67,8 +67,9 @@ class ResultContract:
             from retinalib.curvature.shape import retinal_shape
 
             c = self.contract()
-            self.__dict__["_retinal_shape"] = retinal_shape(self.points, bool(c["metric"]),
-                                                            parse_method(c["method"]).prior)
+            method = parse_method(c["method"])
+            self.__dict__["_retinal_shape"] = retinal_shape(self.points, bool(c["metric"]), method.prior,
+                                                            method.perspective)
         return self.__dict__["_retinal_shape"]
 
 

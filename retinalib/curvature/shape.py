@@ -8,15 +8,25 @@ holds (lengths in the result's ``length_unit``; the ``*_mm`` twins only with a m
 ``vertex_radius_sigma``, ``vertex_radius_interval95``, ``asphericity_q`` (dimensionless, so defined
 without a scale too), ``asphericity_q_sigma``, ``asphericity_q_interval95``, ``bic_sphere``,
 ``bic_conicoid``, ``sphere_radius`` (the geometric sphere's), ``vertex``, ``axis`` (unit, from the
-vertex towards the centre of curvature, in the points' frame), ``rms_distance``, ``n_points``,
-``converged``, ``sphere_prior`` (false) and ``note`` (null).
+vertex towards the centre of curvature, in the points' frame), ``vertex_in_cap``
+(:attr:`~retinalib.geometry.conicoid.ConicoidFit.vertex_in_cap`), ``rms_distance``, ``n_points``,
+``converged``, ``sphere_prior`` (false) and ``note`` (null, or why Q is not to be trusted).
 
 **A sphere prior removes the asphericity.** persp-caba and persp-caba-ldu (and the affine CABA
 methods) pull every point onto one sphere during the adjustment: on a conicoid retina with Q = 0.3
 seen by four ETDRS views at 0.5 px, persp-caba's points lie within 3e-4 of their sphere (persp's:
 0.015, in units of the reference baseline) and give Q = 0.002 +- 0.010, an interval that excludes the
-truth. So a method with a prior reports no shape: ``{"model": null, "sphere_prior": true, "note"}``;
+truth; persp-caba-ldu's (40 seeds per Q) read Q = 0.000 +- 0.008 whatever the truth (Q = -0.5, 0, +0.3:
+bias +0.49, 0.00, -0.30; coverage 0 %, 95 %, 0 %). So a method with a prior reports no shape: ``{"model": null, "sphere_prior": true, "note"}``;
 the shape needs ``persp`` (no prior).
+
+**Q is the relief.** Scaling a sphere's depth along the axis by ``s`` gives a conicoid with
+``R' = R / s`` and ``Q = 1 / s^2 - 1``: a relief 5 % too deep reads Q = -0.09. The relief is what four
+ETDRS views determine worst (docs/design.md, "the hard part"), so Q carries that error on top of the
+points' scatter, and the points' errors are correlated, which the interval (from the points' residuals
+alone) does not know: through persp at 0.5 px it covers Q in 52-57 % of seeds for Q != 0 (88 % for
+Q = 0; tests/test_conicoid.py). The affine methods, whose upgrade can stretch the relief freely (on a
+sphere scene of the distant family, aba reads Q = 0.53), report no shape.
 """
 
 from __future__ import annotations
@@ -29,14 +39,21 @@ CRITERION = "conicoid only where its BIC is below the sphere's and the 95 % inte
 PRIOR_NOTE = ("not estimated: the method's sphere prior pulls the points onto a sphere, which takes Q to 0 "
               "whatever the retina's shape; use persp (no prior) for the retinal shape")
 
+AFFINE_NOTE = ("not estimated: an affine reconstruction's relief is not determined (its upgrade can stretch the "
+               "depth), and a depth scaled by s turns a sphere into a conicoid with Q = 1 / s^2 - 1; use persp")
+VERTEX_NOTE = ("the fitted vertex lies outside the points' cap: Q describes the surface where no point is, and "
+               "its interval is not to be trusted")
 
-def retinal_shape(points, metric: bool, sphere_prior: bool) -> dict | None:
+
+def retinal_shape(points, metric: bool, sphere_prior: bool, perspective: bool = True) -> dict | None:
     """Return the ``retinal_shape`` entry of ``result.json`` for reconstructed ``points`` (n, 3), or None
-    when they cannot carry a conicoid (fewer than 8 points, degenerate or not finite)."""
+    when they cannot carry a conicoid (fewer than 8 points, degenerate or not finite). A method with a
+    sphere prior, or an affine one (``perspective`` false), gets ``{"model": null, ..., "note"}``."""
     from retinalib.geometry.conicoid import choose_shape, fit_conicoid
 
-    if sphere_prior:
-        return {"model": None, "criterion": CRITERION, "sphere_prior": True, "note": PRIOR_NOTE}
+    if sphere_prior or not perspective:
+        return {"model": None, "criterion": CRITERION, "sphere_prior": bool(sphere_prior),
+                "note": PRIOR_NOTE if sphere_prior else AFFINE_NOTE}
     pts = np.asarray(points, float)
     if pts.ndim != 2 or pts.shape[1] != 3 or not np.isfinite(pts).all():
         return None
@@ -45,7 +62,8 @@ def retinal_shape(points, metric: bool, sphere_prior: bool) -> dict | None:
     except (InputError, np.linalg.LinAlgError, ValueError):
         return None
     model = choose_shape(fit)
-    out = {"model": model, "criterion": CRITERION, "vertex_radius": fit.vertex_radius, "vertex_radius_sigma": fit.vertex_radius_sigma,
+    out = {"model": model, "criterion": CRITERION, "vertex_radius": fit.vertex_radius,
+           "vertex_radius_sigma": fit.vertex_radius_sigma,
            "vertex_radius_interval95": list(fit.vertex_radius_interval95)}
     if metric:
         out.update(vertex_radius_mm=fit.vertex_radius, vertex_radius_sigma_mm=fit.vertex_radius_sigma)
@@ -53,5 +71,6 @@ def retinal_shape(points, metric: bool, sphere_prior: bool) -> dict | None:
                asphericity_q_interval95=list(fit.asphericity_interval95),
                bic_sphere=fit.bic_sphere, bic_conicoid=fit.bic, sphere_radius=fit.sphere.radius,
                vertex=fit.vertex.tolist(), axis=fit.axis.tolist(), rms_distance=fit.rms_distance,
-               n_points=fit.n_points, converged=fit.converged, sphere_prior=False, note=None)
+               vertex_in_cap=fit.vertex_in_cap, n_points=fit.n_points, converged=fit.converged, sphere_prior=False,
+               note=None if fit.vertex_in_cap else VERTEX_NOTE)
     return out

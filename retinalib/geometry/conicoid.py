@@ -99,6 +99,20 @@ class ConicoidFit:
     sphere: SphereGeometricFit
     converged: bool
     iterations: int
+    vertex_angle_deg: float = float("nan")
+    cap_half_angle_deg: float = float("nan")
+
+    @property
+    def vertex_in_cap(self) -> bool:
+        """Whether the vertex lies within the points' cap: seen from the sphere's centre, its angle from the
+        points' mean direction (``vertex_angle_deg``) is at most the farthest point's (``cap_half_angle_deg``).
+
+        A vertex outside is an extrapolation, and there the interval of Q is not to be trusted: near a
+        sphere the axis is barely determined and the fit can slide far off the cap along that valley,
+        where its linearised sigma is small (0.015 mm on a 50-degree cap, Q != 0: 15-21 % of fits have their
+        vertex outside, and their intervals cover Q in 0-29 % of seeds; those inside, in 74-89 %).
+        """
+        return bool(self.vertex_angle_deg <= self.cap_half_angle_deg)
 
     @property
     def vertex_radius_sigma(self) -> float:
@@ -347,5 +361,12 @@ def fit_conicoid(points, sphere: SphereGeometricFit | None = None, max_evaluatio
     cov_n = np.linalg.pinv(jn.T @ jn, rcond=1e-12, hermitian=True)
     cov = s2 * cov_n / np.outer(norms, norms)
     cov_rq = cov[5:7, 5:7].copy()
-    return ConicoidFit(v * scale + shift, a, float(r * scale), float(q), cov_rq, float(np.sqrt(rss / n)), rss, n,
-                       sph, bool(sol.status > 0), int(sol.nfev))
+    vertex = v * scale + shift
+    rays = pts - sph.center
+    rays /= np.linalg.norm(rays, axis=1)[:, None]
+    mean = _unit(rays.sum(axis=0), "the points' mean direction from the sphere's centre")
+    to_vertex = _unit(vertex - sph.center, "the vertex's offset from the sphere's centre")
+    cap = float(np.degrees(np.arccos(np.clip(rays @ mean, -1.0, 1.0))).max())
+    at = float(np.degrees(np.arccos(np.clip(to_vertex @ mean, -1.0, 1.0))))
+    return ConicoidFit(vertex, a, float(r * scale), float(q), cov_rq, float(np.sqrt(rss / n)), rss, n,
+                       sph, bool(sol.status > 0), int(sol.nfev), at, cap)
