@@ -100,14 +100,14 @@ def _coverage(q, seeds=100, noise=NOISE_MM):
     return float(np.mean(hits)), float(np.mean(errors)), shapes
 
 
-#: Measured (100 seeds, 0.015 mm, 50-degree cap, 100 points): coverage 0.62 / 0.76 / 0.92 / 0.67 for
+#: Measured (100 seeds, 0.015 mm, 50-degree cap, 100 points): coverage 0.62 / 0.77 / 0.92 / 0.68 for
 #: Q = -0.5 / -0.2 / 0 / +0.3, bias of Q within +-0.06 but an SD of 0.38-0.46 against a stated sigma
 #: of 0.25-0.31. The misses are fits whose axis tilts 20-85 degrees off the cap (the vertex outside
 #: the points): near a sphere the axis is undetermined, the fit slides along that valley and its
 #: linearised sigma there is small. Kept as a strict xfail, the issue's acceptance not met.
 MISSED = pytest.mark.xfail(strict=True, raises=AssertionError,
                            reason="Wald interval of Q under-covers at 0.015 mm on a 50-degree cap (axis free): "
-                                  "62-76 % for Q != 0")
+                                  "62-77 % for Q != 0")
 
 
 @pytest.mark.parametrize("q", [pytest.param(-0.5, marks=MISSED), pytest.param(-0.2, marks=MISSED), 0.0,
@@ -201,11 +201,11 @@ def test_pipeline_bic_keeps_the_sphere_on_a_sphere_retina():
 
 
 @pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="through persp Q's interval covers 52-57 % for Q != 0 and 88 % for Q = 0 (100 seeds each): "
+                   reason="through persp Q's interval covers 54-57 % for Q != 0 and 88 % for Q = 0 (100 seeds each): "
                           "the points' errors (0.037 mm RMS) are correlated")
 def test_pipeline_q_within_its_interval():
-    """The issue's acceptance through the pipeline, at Q = 0.3 (measured: 52 % of 100 seeds; bias -0.06,
-    SD 0.37 against a median sigma of 0.18; the points scatter 0.037 mm RMS about the truth)."""
+    """The issue's acceptance through the pipeline, at Q = 0.3 (measured: 54 % of 100 seeds; bias -0.05,
+    SD 0.36 against a median sigma of 0.17; the points scatter 0.037 mm RMS about the truth)."""
     shapes = _pipeline_shapes(0.3, 40)
     lo_hi = [s["asphericity_q_interval95"] for s in shapes]
     assert 0.90 <= np.mean([lo <= 0.3 <= hi for lo, hi in lo_hi]) <= 0.99

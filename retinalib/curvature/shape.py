@@ -24,7 +24,7 @@ the shape needs ``persp`` (no prior).
 ``R' = R / s`` and ``Q = 1 / s^2 - 1``: a relief 5 % too deep reads Q = -0.09. The relief is what four
 ETDRS views determine worst (docs/design.md, "the hard part"), so Q carries that error on top of the
 points' scatter, and the points' errors are correlated, which the interval (from the points' residuals
-alone) does not know: through persp at 0.5 px it covers Q in 52-57 % of seeds for Q != 0 (88 % for
+alone) does not know: through persp at 0.5 px it covers Q in 54-57 % of seeds for Q != 0 (88 % for
 Q = 0; tests/test_conicoid.py). The affine methods, whose upgrade can stretch the relief freely (on a
 sphere scene of the distant family, aba reads Q = 0.53), report no shape.
 """

@@ -51,7 +51,8 @@ from retinalib.errors import InputError
 
 #: The conicoid's parameter count (vertex 3, axis direction 2, R, Q) and the sphere's (centre 3, radius).
 CONICOID_PARAMETERS, SPHERE_PARAMETERS = 7, 4
-#: The fit starts from the sphere with each of these Q (the lowest cost wins): from Q = 0 alone the axis,
+#: The fit starts from the sphere with Q = 0; where that run does not converge, or its vertex lies off the
+#: points' cap, it starts again from the next Q here (the lowest cost wins): from Q = 0 alone the axis,
 #: which a near-sphere does not determine, can wander off the cap into the valley of near-spheres.
 START_ASPHERICITIES = (0.0, -0.5, 0.5)
 #: Two-sided 95 % normal quantile of the intervals.
@@ -110,7 +111,7 @@ class ConicoidFit:
         A vertex outside is an extrapolation, and there the interval of Q is not to be trusted: near a
         sphere the axis is barely determined and the fit can slide far off the cap along that valley,
         where its linearised sigma is small (0.015 mm on a 50-degree cap, Q != 0: 15-21 % of fits have their
-        vertex outside, and their intervals cover Q in 0-29 % of seeds; those inside, in 74-89 %).
+        vertex outside, and their intervals cover Q in 0-29 % of seeds; those inside, in 73-90 %).
         """
         return bool(self.vertex_angle_deg <= self.cap_half_angle_deg)
 
@@ -338,14 +339,24 @@ def fit_conicoid(points, sphere: SphereGeometricFit | None = None, max_evaluatio
         return _sampson_jacobian(xs, p, a0, e1, e2)
 
     v0 = (centre - sph.radius * a0) / scale
+    rays = xs - centre / scale  # directions of the points from the sphere's centre
+    rays /= np.linalg.norm(rays, axis=1)[:, None]
+    mean = _unit(rays.sum(axis=0), "the points' mean direction from the sphere's centre")
+    cap = float(np.degrees(np.arccos(np.clip(rays @ mean, -1.0, 1.0))).max())
+
+    def vertex_angle(p):
+        v = unpack(p)[0] - centre / scale
+        return float(np.degrees(np.arccos(np.clip(mean @ v / max(np.linalg.norm(v), 1e-300), -1.0, 1.0))))
+
     sol = None
     for q0 in START_ASPHERICITIES:
-        # the vertex radius of the start: the conicoid with Q = q0 osculating the sphere's cap at its centre
         p0 = np.concatenate([v0, [0.0, 0.0, 1.0, q0]])
         run = least_squares(residual, p0, jac=jacobian, method="lm", xtol=1e-12, ftol=1e-12, gtol=1e-12,
                             max_nfev=max_evaluations)
         if sol is None or run.cost < sol.cost * (1.0 - 1e-9):
             sol = run
+        if sol.status > 0 and vertex_angle(sol.x) <= cap:  # converged with the vertex on the cap: done
+            break
     v, a, r, q = unpack(sol.x)
     if r < 0:  # the same surface seen from its other side: F(-a, -R) = F(a, R)
         a, r = -a, -r
@@ -362,11 +373,6 @@ def fit_conicoid(points, sphere: SphereGeometricFit | None = None, max_evaluatio
     cov = s2 * cov_n / np.outer(norms, norms)
     cov_rq = cov[5:7, 5:7].copy()
     vertex = v * scale + shift
-    rays = pts - sph.center
-    rays /= np.linalg.norm(rays, axis=1)[:, None]
-    mean = _unit(rays.sum(axis=0), "the points' mean direction from the sphere's centre")
-    to_vertex = _unit(vertex - sph.center, "the vertex's offset from the sphere's centre")
-    cap = float(np.degrees(np.arccos(np.clip(rays @ mean, -1.0, 1.0))).max())
-    at = float(np.degrees(np.arccos(np.clip(to_vertex @ mean, -1.0, 1.0))))
+    at = vertex_angle(sol.x)
     return ConicoidFit(vertex, a, float(r * scale), float(q), cov_rq, float(np.sqrt(rss / n)), rss, n,
                        sph, bool(sol.status > 0), int(sol.nfev), at, cap)
