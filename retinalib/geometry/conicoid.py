@@ -6,8 +6,8 @@ positive from the vertex towards the centre of curvature, i.e. into the concave 
     x^2 + y^2 + (1 + Q) z^2 - 2 R z = 0,
 
 the form myopia research writes retinal shape in (Atchison, Pritchard, Schmid, Scott, Jones, Pope,
-"Shape of the retinal surface in emmetropia and myopia", IOVS 46:2698-2707, 2005, eq. 1; the
-conic constant of Baker's conicoid equation). ``R`` is the radius of curvature at the vertex and
+"Shape of the retinal surface in emmetropia and myopia", IOVS 46:2698-2707, 2005; the conic
+constant of Baker's conicoid equation). ``R`` is the radius of curvature at the vertex and
 ``Q`` the asphericity:
 
 - ``Q = 0``: a sphere of radius R;
@@ -18,7 +18,8 @@ conic constant of Baker's conicoid equation). ``R`` is the radius of curvature a
 - ``Q = -1``: a paraboloid (``z = (x^2 + y^2) / 2R``); ``Q < -1``: a hyperboloid (one sheet of two).
 
 The convention is Atchison 2005's (and optics' conic constant ``k = Q``): same sign, same
-meaning, Q dimensionless. An ellipsoid of revolution with axial semi-axis ``c`` and equatorial
+meaning (Q > 0 oblate, Q < 0 prolate), Q dimensionless; for a retina seen from the front the
+concave side faces the pupil, so +z points forwards from the posterior vertex. An ellipsoid of revolution with axial semi-axis ``c`` and equatorial
 ``a`` (the cohort's globe, :mod:`retinalib.synthetic.cohort`) is the conicoid with ``R = a^2 / c``
 and ``Q = a^2 / c^2 - 1``, so the ellipsoid-of-revolution fit is this one (``semi_axes``).
 
