@@ -10,7 +10,8 @@ without a scale too), ``asphericity_q_sigma``, ``asphericity_q_interval95``, ``b
 ``bic_conicoid``, ``sphere_radius`` (the geometric sphere's), ``vertex``, ``axis`` (unit, from the
 vertex towards the centre of curvature, in the points' frame), ``vertex_in_cap``
 (:attr:`~retinalib.geometry.conicoid.ConicoidFit.vertex_in_cap`), ``rms_distance``, ``n_points``,
-``converged``, ``sphere_prior`` (false) and ``note`` (null, or why Q is not to be trusted).
+``converged``, ``sphere_prior`` (false), ``q_interval_calibrated`` (false: the interval under-covers,
+see below) and ``note`` (why Q is not to be trusted).
 
 **A sphere prior removes the asphericity.** persp-caba and persp-caba-ldu (and the affine CABA
 methods) pull every point onto one sphere during the adjustment: on a conicoid retina with Q = 0.3
@@ -41,6 +42,9 @@ PRIOR_NOTE = ("not estimated: the method's sphere prior pulls the points onto a 
 
 AFFINE_NOTE = ("not estimated: an affine reconstruction's relief is not determined (its upgrade can stretch the "
                "depth), and a depth scaled by s turns a sphere into a conicoid with Q = 1 / s^2 - 1; use persp")
+INTERVAL_NOTE = ("the 95 % interval of Q is too narrow: through persp at 0.5 px it covered the true Q in only 54-57 % "
+                 "of simulated retinas with Q != 0 (tests/test_conicoid.py), as the relief's error is not in it; "
+                 "treat Q as indicative, not measured")
 VERTEX_NOTE = ("the fitted vertex lies outside the points' cap: Q describes the surface where no point is, and "
                "its interval is not to be trusted")
 
@@ -72,5 +76,5 @@ def retinal_shape(points, metric: bool, sphere_prior: bool, perspective: bool = 
                bic_sphere=fit.bic_sphere, bic_conicoid=fit.bic, sphere_radius=fit.sphere.radius,
                vertex=fit.vertex.tolist(), axis=fit.axis.tolist(), rms_distance=fit.rms_distance,
                vertex_in_cap=fit.vertex_in_cap, n_points=fit.n_points, converged=fit.converged, sphere_prior=False,
-               note=None if fit.vertex_in_cap else VERTEX_NOTE)
+               q_interval_calibrated=False, note=INTERVAL_NOTE if fit.vertex_in_cap else VERTEX_NOTE)
     return out
