@@ -89,6 +89,7 @@ WORKERS = 2
 METHOD = "persp-caba-ldu"
 SPHERE_SHARE = 0.4
 NOISE_PX_MAX = 1.0
+N_SHAPE_EYES = 40
 QUICK = False
 
 # %%
@@ -222,6 +223,58 @@ save_figure(fig, NOTEBOOK, "curvature_vs_axial_length", "Estimated curvature of 
             "shape", "curvature_deg", "true_curvature_deg")} for r in good])
 for row in trend:
     print(f"{row['quantity']}: {row['slope_deg_per_mm']:+.2f} deg per mm of axial length")
+
+# %% [markdown]
+# ## Retinal shape beyond the sphere: asphericity against axial length
+#
+# Myopia research describes the retina as a conicoid of revolution, $x^2 + y^2 + (1+Q) z^2 = 2Rz$
+# (vertex radius $R$, asphericity $Q$: 0 a sphere, $> 0$ oblate, $< 0$ prolate). Atchison et al.
+# (2005) report emmetropic retinas oblate, becoming less oblate or prolate as myopic eyes
+# elongate; the cohort's generator follows that trend (dashed). `result.json` reports the fitted
+# conicoid (`retinal_shape`) only for methods without a sphere prior, since the prior pulls every
+# point onto one sphere; so here each of the first `N_SHAPE_EYES` eyes is reconstructed with
+# `persp`. The intervals are drawn, but they are **too narrow**: through four ETDRS views the
+# error of the relief enters Q and the interval (from the points' scatter) does not know it
+# (`tests/test_conicoid.py` measures 54-57 % coverage for Q ≠ 0); `result.json` says so.
+
+# %%
+from retinalib.evaluation.studies import asphericity_rows
+
+shape_rows = asphericity_rows(sorted((work / "sets").glob("eye_*"))[: 6 if QUICK else N_SHAPE_EYES])
+save_table(shape_rows, NOTEBOOK, "asphericity", "Conicoid asphericity Q per eye: the truth (Q = a²/c² - 1 of the "
+           "generator's ellipsoid of revolution), persp's estimate and its stated sigma (too narrow: see the text), the "
+           "model BIC chose, whether the fitted vertex lies on the points' cap, and the error of a refused set")
+estimated = [r for r in shape_rows if r["q"] is not None]
+axial = np.linspace(21.0, 27.0, 50)
+fig, ax = plt.subplots(figsize=(7, 5))
+ax.plot(axial, ((11.9 + 0.3 * (axial - 23.5)) / (axial / 2)) ** 2 - 1, "k--",
+        label="generator's trend (a = 11.9 + 0.3 (AL - 23.5) mm, c = AL / 2)")
+ax.plot([r["axial_length_mm"] for r in shape_rows], [r["true_q"] for r in shape_rows], "k.", label="true Q")
+ax.errorbar([r["axial_length_mm"] for r in estimated], [r["q"] for r in estimated],
+            yerr=[1.96 * r["q_sigma"] for r in estimated], fmt="o", color="tab:blue", alpha=0.6, ms=4,
+            label="persp's estimate, stated 95 % interval (too narrow)")
+ax.axhline(0.0, color="0.6", lw=0.8)
+ax.set(xlabel="axial length (mm)", ylabel="asphericity Q (> 0 oblate, < 0 prolate)",
+       title="Retinal asphericity against axial length")
+ax.legend(fontsize=8)
+save_figure(fig, NOTEBOOK, "asphericity_vs_axial_length", "Conicoid asphericity Q against axial length: the "
+            "cohort's truth and trend, and persp's estimates with their stated 95 % intervals, which cover the truth "
+            "far less often than 95 %", data=shape_rows)
+errors = np.array([r["q"] - r["true_q"] for r in estimated])
+covered = np.mean([abs(r["q"] - r["true_q"]) <= 1.96 * r["q_sigma"] for r in estimated]) if estimated else float("nan")
+print(f"{len(estimated)} of {len(shape_rows)} eyes give a Q: error {np.mean(errors):+.2f} ± {np.std(errors):.2f} "
+      f"(mean ± SD); the stated 95 % interval holds the truth for {covered:.0%}; reported as a conicoid: "
+      f"{sum(r['model'] == 'conicoid' for r in estimated)}, undetermined (the conicoid won by BIC with an absurd Q "
+      f"or its vertex off the cap): {sum(r['model'] == 'undetermined' for r in estimated)}")
+
+# %% [markdown]
+# **What this shows.** Four ETDRS views do not determine a retina's asphericity: on these
+# near-spherical eyes (true |Q| below 0.1) persp's Q scatters over several units, far beyond
+# its stated interval, because the relief's error and the unmodelled distortion of these eyes
+# enter it. `result.json` therefore calls a conicoid that wins by BIC with an implausible Q, or a
+# vertex off the cap, "undetermined", and marks every Q interval as not calibrated. The trend
+# Atchison et al. report cannot be read from such estimates; it needs more views, a wider field,
+# or a measurement of the relief (e.g. the axial length) from elsewhere.
 
 # %% [markdown]
 # ## Summary

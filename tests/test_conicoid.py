@@ -220,3 +220,21 @@ def test_affine_and_prior_methods_report_no_shape():
     shape = retinal_shape(pts, True, sphere_prior=False)
     assert shape["model"] == "conicoid" and shape["vertex_radius_mm"] == pytest.approx(12.0, abs=1e-6)
     assert retinal_shape(pts[:5], False, sphere_prior=False) is None  # too few points for 7 parameters
+
+
+def test_on_the_independent_cohort_no_absurd_or_extrapolated_conicoid_is_reported(tmp_path):
+    """On the cohort generator's near-spherical eyes (true |Q| < 0.1) persp's conicoid often wins by BIC with Q
+    of -28 .. +11 or its vertex off the cap (notebook 07): such a fit is reported as "undetermined", never as
+    a conicoid, and a reported conicoid has a retina's Q."""
+    from retinalib.curvature.shape import PLAUSIBLE_ASPHERICITY
+    from retinalib.evaluation.studies import asphericity_rows
+    from retinalib.synthetic.cohort import CohortConfig, write_cohort
+
+    folders = write_cohort(tmp_path / "sets", 10, seed=2026, config=CohortConfig(sphere_share=0.4,
+                                                                                 noise_px_range=(0.2, 1.0)))
+    rows = asphericity_rows(folders)
+    assert all(r["error"] is None for r in rows)
+    assert any(r["model"] == "undetermined" for r in rows)  # the gate is exercised (4 of these 10 eyes)
+    for r in rows:
+        if r["model"] == "conicoid":
+            assert abs(r["q"]) <= PLAUSIBLE_ASPHERICITY and r["vertex_in_cap"], r

@@ -4,7 +4,8 @@ The reconstruction's points are fitted by :func:`retinalib.geometry.conicoid.fit
 radius R, asphericity Q, axis free; Atchison et al., IOVS 46:2698, 2005) and by the geometric sphere;
 :func:`retinalib.geometry.conicoid.choose_shape` names the model. ``result.json``'s ``retinal_shape``
 holds (lengths in the result's ``length_unit``; the ``*_mm`` twins only with a metric scale, as
-``radius_mm``): ``model`` (``"sphere"`` or ``"conicoid"``), ``criterion``, ``vertex_radius``,
+``radius_mm``): ``model`` (``"sphere"``, ``"conicoid"``, or ``"undetermined"`` where the conicoid wins
+by BIC but its vertex lies off the points' cap or its Q outside :data:`PLAUSIBLE_ASPHERICITY`), ``criterion``, ``vertex_radius``,
 ``vertex_radius_sigma``, ``vertex_radius_interval95``, ``asphericity_q`` (dimensionless, so defined
 without a scale too), ``asphericity_q_sigma``, ``asphericity_q_interval95``, ``bic_sphere``,
 ``bic_conicoid``, ``sphere_radius`` (the geometric sphere's), ``vertex``, ``axis`` (unit, from the
@@ -42,6 +43,12 @@ PRIOR_NOTE = ("not estimated: the method's sphere prior pulls the points onto a 
 
 AFFINE_NOTE = ("not estimated: an affine reconstruction's relief is not determined (its upgrade can stretch the "
                "depth), and a depth scaled by s turns a sphere into a conicoid with Q = 1 / s^2 - 1; use persp")
+#: Retinas are conicoids of modest asphericity (Atchison et al. 2005 report Q within about -0.5..+0.5); a fit
+#: outside this is an artefact of points that do not determine the shape.
+PLAUSIBLE_ASPHERICITY = 1.0
+IMPLAUSIBLE_NOTE = ("undetermined: the fitted Q is outside the range a retina has (|Q| <= {limit:g}); the points do not "
+                    "determine the shape beyond the sphere (on the cohort's near-spherical eyes persp gave such Q for a "
+                    "third of them)")
 INTERVAL_NOTE = ("the 95 % interval of Q is too narrow: through persp at 0.5 px it covered the true Q in only 54-57 % "
                  "of simulated retinas with Q != 0 (tests/test_conicoid.py), as the relief's error is not in it; "
                  "treat Q as indicative, not measured")
@@ -66,6 +73,9 @@ def retinal_shape(points, metric: bool, sphere_prior: bool, perspective: bool = 
     except (InputError, np.linalg.LinAlgError, ValueError):
         return None
     model = choose_shape(fit)
+    plausible = abs(fit.asphericity) <= PLAUSIBLE_ASPHERICITY
+    if model == "conicoid" and not (plausible and fit.vertex_in_cap):
+        model = "undetermined"  # a "better" conicoid off the cap or of absurd Q is an artefact, not a finding
     out = {"model": model, "criterion": CRITERION, "vertex_radius": fit.vertex_radius,
            "vertex_radius_sigma": fit.vertex_radius_sigma,
            "vertex_radius_interval95": list(fit.vertex_radius_interval95)}
@@ -76,5 +86,7 @@ def retinal_shape(points, metric: bool, sphere_prior: bool, perspective: bool = 
                bic_sphere=fit.bic_sphere, bic_conicoid=fit.bic, sphere_radius=fit.sphere.radius,
                vertex=fit.vertex.tolist(), axis=fit.axis.tolist(), rms_distance=fit.rms_distance,
                vertex_in_cap=fit.vertex_in_cap, n_points=fit.n_points, converged=fit.converged, sphere_prior=False,
-               q_interval_calibrated=False, note=INTERVAL_NOTE if fit.vertex_in_cap else VERTEX_NOTE)
+               q_interval_calibrated=False,
+               note=(INTERVAL_NOTE if fit.vertex_in_cap else VERTEX_NOTE) if plausible
+               else IMPLAUSIBLE_NOTE.format(limit=PLAUSIBLE_ASPHERICITY))
     return out

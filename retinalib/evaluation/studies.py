@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import warnings
+from pathlib import Path
 
 import numpy as np
 
@@ -244,4 +245,33 @@ def depth_scale_profile(result, scales) -> list[dict]:
         except RetinalibError:
             curv = 0.0
         rows.append({"depth_scale": float(s), "metric_residual": metric_residual_rms(c), "largest_deg": curv})
+    return rows
+
+
+def asphericity_rows(set_dirs, method: str = "persp") -> list[dict]:
+    """The retinal shape (``result.json``'s ``retinal_shape``) of written cohort sets against their truth.
+
+    Per set: axial length, the true conicoid asphericity of its ellipsoid of revolution (equatorial a,
+    axial c: ``Q = a^2 / c^2 - 1``, > 0 oblate), and the estimate of ``method`` (default persp: a method
+    with a sphere prior reports no shape). A set the pipeline refuses is a row with its one-line error.
+    """
+    from retinalib.curvature.request import CurvatureOptions, curvature_from_csv
+    from retinalib.synthetic.cohort import read_truth
+
+    rows = []
+    for folder in set_dirs:
+        truth = read_truth(folder)
+        a, _, c = truth["semi_axes_mm"]
+        row = {"set_id": Path(folder).name, "axial_length_mm": truth["axial_length_mm"], "shape": truth["shape"],
+               "true_q": (a / c) ** 2 - 1.0, "q": None, "q_sigma": None, "model": None, "vertex_in_cap": None,
+               "error": None}
+        try:
+            result, _ = curvature_from_csv(Path(folder) / "correspondences.csv", CurvatureOptions(method=method))
+        except RetinalibError as exc:
+            row["error"] = str(exc).splitlines()[0]
+        else:
+            shape = result.retinal_shape or {}
+            row.update(q=shape.get("asphericity_q"), q_sigma=shape.get("asphericity_q_sigma"),
+                       model=shape.get("model"), vertex_in_cap=shape.get("vertex_in_cap"))
+        rows.append(row)
     return rows
