@@ -271,3 +271,47 @@ def test_a_patch_of_old_vertices_only_is_grown_without_error():
                            check_pairs=False, boundary_fusion=True)
     faces = np.asarray(result.mesh.faces)
     assert len(faces) and faces.min() >= 0 and faces.max() < len(result.mesh.points)
+
+
+def _small_house(n_frames=3, step_deg=15.0):
+    """A 160 x 120 house sequence (known poses, exact depth, sigma 1 mm; the turntable left out): images, rig, poses,
+    depths as fuse_sequence takes them."""
+    cfg = HouseConfig(image_size_px=(160, 120), focal_px=200.0, n_frames=n_frames, step_deg=step_deg, supersample=1)
+    seq = make_house_sequence(cfg, right=False)
+    ground = next(i for i, f in enumerate(seq.faces) if f.name == "ground")
+    depths = []
+    for k in range(n_frames):
+        z = np.where(seq.face_index[k] == ground, np.inf, seq.depth_mm[k])
+        depths.append((z, np.where(np.isfinite(z), 1.0, np.nan)))
+    images = [np.round(255 * im).astype(np.uint8) for im in seq.left]
+    rig = RectifiedRig(cfg.focal_px, cfg.principal_px, cfg.baseline_mm)
+    return images, rig, [seq.relative_motion(0, k) for k in range(n_frames)], depths
+
+
+@pytest.mark.parametrize("sigma0", ["zeros", "odd columns"])
+def test_a_first_frame_without_vertices_is_refused(sigma0):
+    """Found by the hostile-input sweep: frame 0's sigma all zero (finite, so its depth density looked full), or
+    its depth only on the odd columns the 2 px grid skips, left an empty model, and the next frame's fusion failed
+    inside cv2.remap. It is an input error naming frame 0."""
+    images, rig, poses, depths = _small_house(2)
+    z, s = depths[0]
+    s = np.zeros_like(s) if sigma0 == "zeros" else np.where(np.arange(s.shape[1])[None] % 2 == 1, s, np.nan)
+    depths[0] = (z, s)
+    with pytest.raises(InputError, match="frame 0: no pixel of the 2 px grid"):
+        fuse_sequence(images, images, rig, StereoOptions.improved(), poses=poses, depths=depths, check_pairs=False,
+                      boundary_fusion=True)
+
+
+def test_given_depths_of_another_size_or_number_are_refused():
+    """Found by the hostile-input sweep: a frame's depth map one row short was fused silently (every frame accepted),
+    and a list of fewer depth maps than frames raised IndexError at its end."""
+    images, rig, poses, depths = _small_house(3)
+    short = list(depths)
+    short[2] = (depths[2][0][:-1], depths[2][1][:-1])
+    with pytest.raises(InputError, match=r"frame 2: depth \(119, 160\) and sigma \(119, 160\) must both have the "
+                                         r"images' size \(120, 160\)"):
+        fuse_sequence(images, images, rig, StereoOptions.improved(), poses=poses, depths=short, check_pairs=False,
+                      boundary_fusion=True)
+    with pytest.raises(InputError, match="2 depth maps for 3 frames"):
+        fuse_sequence(images, images, rig, StereoOptions.improved(), poses=poses, depths=depths[:2],
+                      check_pairs=False, boundary_fusion=True)

@@ -327,6 +327,8 @@ def fuse_sequence(lefts, rights, rig: RectifiedRig, settings: StereoOptions, pos
         if np.shape(lefts[k]) != shape or np.shape(rights[k]) != shape:
             raise InputError(f"frame {k}: image size {np.shape(lefts[k])[:2]} / {np.shape(rights[k])[:2]} differs "
                              f"from frame 0's {shape[:2]}")
+    if depths is not None:
+        _check_depths(depths, n, shape[:2])
     given = None if poses is None else _relative_poses(poses, rig)
     unit = rig.length_unit
     findings = []
@@ -356,6 +358,11 @@ def fuse_sequence(lefts, rights, rig: RectifiedRig, settings: StereoOptions, pos
         raise InputError(f"frame 0: depth for only {density0:.1%} of the image: the pair does not match (no texture, "
                          "a wrong disparity search, or images of different scenes)")
     model = init_model(z, s, rig.focal_px, rig.principal_px, step=step_px)
+    if not len(model.points):
+        # density0 counts finite sigmas only: a sigma map of zeros, or depth only between the step_px grid's pixels,
+        # leaves no vertex, and an empty model failed deep inside the first frame's fusion (cv2.remap of no points)
+        raise InputError(f"frame 0: no pixel of the {step_px} px grid has a depth and a finite positive sigma: "
+                         "nothing to start the model from")
     pixels = back_project(np.where(np.isfinite(s) & (s > 0), z, np.nan), rig.focal_px, rig.principal_px, step_px)[1]
     mesh = None
     if boundary_fusion:
@@ -495,6 +502,24 @@ def fuse_sequence(lefts, rights, rig: RectifiedRig, settings: StereoOptions, pos
 
         result.systematic_sigma = systematic_depth_sigma(rig.calibration, rig.rectification, model.points)
     return result
+
+
+def _check_depths(depths, n: int, shape) -> None:
+    """Refuse given ``depths`` that are not one (depth, sigma) pair of the images' size per frame.
+
+    A depth map of another size was fused silently (its pixels read against the rig's principal
+    point as if they were the image's), and a short list failed with an IndexError at its end.
+    """
+    if len(depths) != n:
+        raise InputError(f"{len(depths)} depth maps for {n} frames")
+    for k, pair in enumerate(depths):
+        try:
+            z, s = pair
+        except (TypeError, ValueError):
+            raise InputError(f"frame {k}: a given depth must be a (depth, sigma) pair of images") from None
+        if np.shape(z) != tuple(shape) or np.shape(s) != tuple(shape):
+            raise InputError(f"frame {k}: depth {np.shape(z)} and sigma {np.shape(s)} must both have the images' "
+                             f"size {tuple(shape)} (rows, columns)")
 
 
 def _mesh_row(mesh) -> dict:
