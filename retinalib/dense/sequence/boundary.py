@@ -79,6 +79,7 @@ from retinalib.dense.sequence.stitching import (
 )
 from retinalib.errors import InputError
 from retinalib.geometry import camera
+from retinalib.geometry.rotation import is_rotation
 
 #: Relative depth agreement for "the mesh covers this pixel" and "the frame measures this boundary vertex"
 #: (1 %: 13 mm at the house's 1.3 m, seven times one frame's depth sigma at 0.1 px of disparity error).
@@ -161,6 +162,18 @@ def _frame_arrays(depth, sigma):
     return np.where(valid, z, np.nan), s
 
 
+def _pose(rotation, translation, frame) -> tuple[np.ndarray, np.ndarray]:
+    """The pose as arrays, refused unless a finite rotation and translation: a NaN or inf translation failed deep in
+    the overlap test (ValueError of an empty reduction), and a matrix that is no rotation grew a distorted patch."""
+    r, t = np.asarray(rotation, float), np.asarray(translation, float)
+    if not is_rotation(r) or t.shape != (3,) or not np.isfinite(t).all():
+        raise InputError(f"frame {frame}: the pose must be a 3 x 3 rotation matrix and a translation of 3 finite "
+                         f"numbers, got shapes {r.shape} and {t.shape}"
+                         + ("" if r.shape != (3, 3) or t.shape != (3,) else
+                            " (not a rotation, or not finite)"))
+    return r, t
+
+
 def _options(step, max_jump, depth_tolerance, max_edge_px):
     step = check.positive_int(step, "step")
     max_jump = check.positive_float(max_jump, "max_jump")
@@ -206,7 +219,7 @@ def grow_mesh(mesh: GrowingMesh, rotation, translation, depth, sigma, focal_px: 
     """
     step, max_jump, tol, edge = _options(step, max_jump, depth_tolerance, max_edge_px)
     share = check.non_negative_float(correlated_share, "correlated_share", maximum=1.0)
-    rot, t = np.asarray(rotation, float), np.asarray(translation, float)
+    rot, t = _pose(rotation, translation, frame)
     zv, s = _frame_arrays(depth, sigma)
     h, w = zv.shape
     pts, faces = np.asarray(mesh.points, float), np.asarray(mesh.faces, np.int64)
@@ -457,6 +470,7 @@ def fuse_and_grow(mesh: GrowingMesh, rotation, translation, depth, sigma, focal_
 
     Returns the step with the fusion's flags (``"hidden"``, ``"held"`` for the vertices left as they were).
     """
+    rotation, translation = _pose(rotation, translation, frame)
     full = fuse_frame(mesh.model, rotation, translation, depth, sigma, focal_px, principal_px,
                       pose_covariance=pose_covariance, correlated_share=correlated_share)
     fused, hidden, held = mesh_fusion(full, mesh, rotation, translation, focal_px, principal_px, np.shape(depth),
