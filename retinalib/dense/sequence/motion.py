@@ -85,6 +85,8 @@ def _sample(image, x, y):
     """Bilinear samples of ``image`` at float pixel positions ``x``, ``y`` (1-D); NaN outside."""
     h, w = image.shape
     n = len(x)
+    if n == 0:  # cv2.remap refuses an empty map (a model without vertices, e.g. a mesh grown from nothing yet)
+        return np.zeros(0)
     pad = -n % 1024  # remap wants maps under 32767 rows: fold the list into 1024 columns
     mx = np.pad(np.asarray(x, np.float32), (0, pad)).reshape(-1, 1024)
     my = np.pad(np.asarray(y, np.float32), (0, pad)).reshape(-1, 1024)
