@@ -315,3 +315,43 @@ def test_given_depths_of_another_size_or_number_are_refused():
     with pytest.raises(InputError, match="2 depth maps for 3 frames"):
         fuse_sequence(images, images, rig, StereoOptions.improved(), poses=poses, depths=depths[:2],
                       check_pairs=False, boundary_fusion=True)
+
+
+@pytest.mark.parametrize("rotation, translation", [(np.eye(3), [np.nan, 0.0, 0.0]), (np.eye(3), [np.inf, 0.0, 0.0]),
+                                                   (2.0 * np.eye(3), [0.0, 0.0, 0.0]), (np.eye(2), [0.0, 0.0, 0.0])])
+def test_growing_with_a_pose_that_is_no_finite_rotation_is_refused(rotation, translation):
+    """Found by the hostile-input sweep: grow_mesh with a NaN or inf translation raised ValueError (an empty
+    reduction in the overlap test), a 2 x 2 matrix a matmul ValueError, and 2 I grew a patch scaled by half."""
+    z, s, f, c = _plane()
+    left = np.where(np.arange(z.shape[1])[None, :] < 30, z, np.nan)
+    model = init_model(left, np.where(np.isfinite(left), s, np.nan), f, c, step=2)
+    mesh = boundary.start_mesh(model, back_project(left, f, c, 2)[1], left, s, f, c)
+    for grow in (boundary.grow_mesh, boundary.fuse_and_grow):
+        with pytest.raises(InputError, match="frame 3: the pose must be a 3 x 3 rotation"):
+            grow(mesh, rotation, np.array(translation), z, s, f, c, frame=3)
+
+
+def test_fuse_and_grow_starts_from_an_empty_mesh():
+    """Found by the hostile-input sweep: grow_mesh grows a mesh from no vertices, but fuse_and_grow failed first in
+    the fusion's cv2.remap of no points."""
+    z, s, f, c = _plane()
+    empty = np.full_like(z, np.nan)
+    model = init_model(empty, s, f, c, step=2)
+    mesh = boundary.start_mesh(model, np.zeros((0, 2)), empty, s, f, c)
+    grown = boundary.fuse_and_grow(mesh, np.eye(3), np.zeros(3), z, s, f, c, frame=1).mesh
+    assert len(grown.faces) > 0 and mesh_checks.boundary_summary(grown.faces).manifold
+
+
+def test_a_first_frame_without_triangles_is_refused():
+    """Found by the hostile-input sweep: frame 0's depth on isolated pixels 8 px apart gives vertices but no
+    triangle; every later frame then failed the overlap check against the empty mesh ("its pose puts only 0 model
+    vertices in its view"), a misleading verdict, and the model never grew. It is an input error naming frame 0."""
+    images = [np.random.default_rng(0).integers(0, 255, (120, 160)).astype(np.uint8)] * 2
+    z, s = np.full((120, 160), 1000.0), np.full((120, 160), 1.0)
+    keep = np.zeros(z.shape, bool)
+    keep[::8, ::8] = True
+    depths = [(np.where(keep, z, np.inf), np.where(keep, s, np.nan)), (z, s)]
+    poses = [(np.eye(3), np.zeros(3)), (np.eye(3), np.array([20.0, 0.0, 0.0]))]
+    with pytest.raises(InputError, match="frame 0: its 300 depth pixels on the 2 px grid make no triangle"):
+        fuse_sequence(images, images, RectifiedRig(200.0, (79.5, 59.5), 230.0), StereoOptions.improved(),
+                      poses=poses, depths=depths, check_pairs=False, boundary_fusion=True)

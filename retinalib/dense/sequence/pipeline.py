@@ -369,6 +369,11 @@ def fuse_sequence(lefts, rights, rig: RectifiedRig, settings: StereoOptions, pos
         from retinalib.dense.sequence import boundary
 
         mesh = boundary.start_mesh(model, pixels, z, s, rig.focal_px, rig.principal_px, step=step_px)
+        if not len(mesh.faces):
+            # without a triangle the mesh covers nothing, so every later frame failed the overlap check ("its pose
+            # puts only 0 model vertices in its view") and the model never grew: say what is wrong instead
+            raise InputError(f"frame 0: its {len(model.points)} depth pixels on the {step_px} px grid make no "
+                             "triangle of the wire-frame to grow (no neighbouring pixels at nearby depths)")
     identity = Pose.identity(rectified_left_camera(0), unit)
     result = SequenceResult(model, rig, [rig.pose_to_cameras(identity, 0, 0)], [None], [None],
                             reference_vertices=len(model.points), reference_pixels=pixels, step_px=step_px)
