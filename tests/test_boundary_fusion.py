@@ -355,3 +355,31 @@ def test_a_first_frame_without_triangles_is_refused():
     with pytest.raises(InputError, match="frame 0: its 300 depth pixels on the 2 px grid make no triangle"):
         fuse_sequence(images, images, RectifiedRig(200.0, (79.5, 59.5), 230.0), StereoOptions.improved(),
                       poses=poses, depths=depths, check_pairs=False, boundary_fusion=True)
+
+
+def test_a_sigma_of_zero_is_no_measurement_and_a_negative_one_is_refused():
+    """Found by the hostile-input sweep: a frame whose sigma map is all 0 was fused as exact (gain 1), leaving
+    thousands of vertices with variance 0 (a stated sigma of 0 in model.ply) while the mesh's growth read the same
+    pixels as unmeasured; a negative sigma was fused by its square."""
+    images, rig, poses, depths = _small_house(3)
+    depths[1] = (depths[1][0], np.where(np.isfinite(depths[1][1]), 0.0, np.nan))
+    result = fuse_sequence(images, images, rig, StereoOptions.improved(), poses=poses, depths=depths,
+                           check_pairs=False, boundary_fusion=True)
+    assert result.log[1]["fused"] == 0 and np.all(result.model.variance > 0) and np.all(result.sigma > 0)
+    depths[1] = (depths[1][0], np.where(np.isfinite(depths[1][0]), -1.0, np.nan))
+    with pytest.raises(InputError, match="frame 1: [0-9]+ pixels of its sigma are negative"):
+        fuse_sequence(images, images, rig, StereoOptions.improved(), poses=poses, depths=depths, check_pairs=False,
+                      boundary_fusion=True)
+
+
+def test_a_frame_with_the_object_out_of_view_is_left_out_quietly():
+    """Found by the hostile-input sweep: a frame without any depth (the object out of view: all inf, or all NaN)
+    warned "Mean of empty slice" from the fusion's depth sampling (an error under pytest's filter); it is left out
+    and the next frame is fused."""
+    images, rig, poses, depths = _small_house(3)
+    for empty in (np.inf, np.nan):
+        depths[1] = (np.full_like(depths[1][0], empty), depths[1][1])
+        result = fuse_sequence(images, images, rig, StereoOptions.improved(), poses=poses, depths=depths,
+                               check_pairs=False, boundary_fusion=True)
+        assert not result.log[1]["fused_into_model"] and result.log[2]["fused_into_model"]
+        assert mesh_checks.boundary_summary(result.mesh.faces).manifold

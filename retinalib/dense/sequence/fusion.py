@@ -121,7 +121,9 @@ def _sample_depth(depth, sigma, u, v, max_spread: float):
     xi, yi = np.where(inside, x0, 0).astype(int), np.where(inside, y0, 0).astype(int)
     corners = np.stack([z[yi, xi], z[yi, xi + 1], z[yi + 1, xi], z[yi + 1, xi + 1]], axis=1)
     with np.errstate(invalid="ignore"):
-        spread = np.ptp(corners, axis=1) / np.nanmean(corners, axis=1)
+        # np.mean, not np.nanmean: only cells with four finite corners are used, and nanmean warned "Mean of empty
+        # slice" (an error under pytest's filter) for a frame without any depth, e.g. its sigma all 0
+        spread = np.ptp(corners, axis=1) / np.mean(corners, axis=1)
     ok = inside & np.all(np.isfinite(corners), axis=1) & (spread <= max_spread)
     ss = _sample(np.where(np.isfinite(sigma), sigma, np.nan).astype(np.float32), u, v)
     return np.where(ok, zs, np.nan), np.where(ok, ss, np.nan)
@@ -177,6 +179,12 @@ def fuse_frame(model: FusedModel, rotation, translation, depth, sigma, focal_px:
     vertices from mismatched measurements as it repaired (mean error 0.69 -> 0.93 mm over 9 views).
     """
     rot, t = np.asarray(rotation, float), np.asarray(translation, float)
+    with np.errstate(invalid="ignore"):
+        zero = np.asarray(sigma, float) <= 0
+    if zero.any():
+        # a sigma <= 0 is no measurement, as init_model and the mesh's growth read it: fused, a 0 made each vertex it
+        # met exact (variance 0, a stated sigma of 0 in the outputs), and a mix of 0 and >0 understated the sampled one
+        depth = np.where(zero, np.nan, np.asarray(depth, float))
     xk, z_meas, s_meas = measure_points(model.points, rot, t, depth, sigma, focal_px, principal_px, max_spread)
     zk = xk[:, 2]
     r_meas, b_meas = _split(s_meas, correlated_share)

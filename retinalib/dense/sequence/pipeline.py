@@ -525,6 +525,11 @@ def _check_depths(depths, n: int, shape) -> None:
         if np.shape(z) != tuple(shape) or np.shape(s) != tuple(shape):
             raise InputError(f"frame {k}: depth {np.shape(z)} and sigma {np.shape(s)} must both have the images' "
                              f"size {tuple(shape)} (rows, columns)")
+        with np.errstate(invalid="ignore"):
+            negative = int(np.sum(np.asarray(s, float) < 0))
+        if negative:  # fusion counted a negative sigma by its square, the mesh's growth as no measurement
+            raise InputError(f"frame {k}: {negative} pixels of its sigma are negative (a standard deviation is >= 0; "
+                             "NaN where there is no measurement)")
 
 
 def _mesh_row(mesh) -> dict:
