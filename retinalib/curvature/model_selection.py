@@ -4,18 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-
-def bic(rss: float, n_obs: int, n_k: int) -> float:
-    """Return the BIC of a least-squares fit whose models differ only by ``n_k`` coefficients.
-
-    ``N ln(RSS / N) + p ln N`` with the common parameters (cameras, points) dropped, since
-    they are the same for every distortion model.
-
-    >>> bic(100.0, 1000, 1) < bic(100.0, 1000, 3)
-    True
-    """
-    # exact data leave no residual: floor the RSS so that the logarithm stays finite
-    return float(n_obs * np.log(max(rss, 1e-30 * n_obs) / n_obs) + n_k * np.log(n_obs))
+from retinalib.geometry.information import bic
 
 
 def _model_size(model) -> int:

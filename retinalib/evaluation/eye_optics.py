@@ -66,7 +66,7 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
-from retinalib.curvature.model_selection import bic
+from retinalib.geometry.information import bic
 from retinalib.errors import InputError
 from retinalib.geometry.distortion import DISTORTION_MODELS, distort_normalised, focal_px_of_field
 from retinalib.synthetic.scene import SceneConfig

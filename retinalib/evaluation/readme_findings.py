@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from retinalib.evaluation.evidence import comparison_of
-from retinalib.evaluation.reproduction import _load
+from retinalib.evaluation.reproduction import _load, interval_coverage, mean_by_method
 
 
 def _row(rows, **match):
@@ -85,9 +85,8 @@ def _perspective(tables: Path) -> list[str]:
     coverage = _load(tables, "03b_affine_vs_perspective", "coverage")
     if not (noise and coverage):
         return []
-    methods = list(dict.fromkeys(r["method"] for r in noise))
-    means = {m: float(np.mean([r["curvature_error_deg"] for r in noise if r["method"] == m])) for m in methods}
-    hit = float(np.mean([abs(r["z"]) < 1.96 for r in coverage]))
+    means = mean_by_method(noise, "curvature_error_deg")
+    hit = interval_coverage(coverage)
     levels = sorted({r["noise_px"] for r in noise})
     return [f"A calibrated perspective bundle adjustment on the same kind of views (notebook 03b: an ETDRS eye with "
             f"the paper's distortion, noise {levels[0]:g}-{levels[-1]:g} px) has a mean largest-chord curvature error "

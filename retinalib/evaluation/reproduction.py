@@ -30,6 +30,17 @@ PAPER_DELTA_OVER_DZ = (0.03, 0.06)
 PAPER_RHO = 1.0
 
 
+def mean_by_method(rows, key: str) -> dict:
+    """``{method: mean of key}`` over table rows, methods in the order they first appear."""
+    methods = list(dict.fromkeys(r["method"] for r in rows))
+    return {m: float(np.mean([r[key] for r in rows if r["method"] == m])) for m in methods}
+
+
+def interval_coverage(rows) -> float:
+    """The share of rows whose z-score (estimate - truth over the stated sigma) lies inside the 95 % interval."""
+    return float(np.mean([abs(r["z"]) < 1.96 for r in rows]))
+
+
 def _load(tables: Path, notebook: str, name: str):
     path = tables / notebook / f"{name}.json"
     return json.loads(path.read_text()) if path.exists() else None
@@ -546,14 +557,13 @@ def _added_claims(tables: Path) -> list[Claim]:
     out = []
     noise_rows = _load(tables, "03b_affine_vs_perspective", "error_vs_noise")
     if noise_rows:
-        methods = list(dict.fromkeys(r["method"] for r in noise_rows))
-        means = {m: float(np.mean([r["curvature_error_deg"] for r in noise_rows if r["method"] == m])) for m in methods}
+        means = mean_by_method(noise_rows, "curvature_error_deg")
         out.append(Claim("(added) curvature error, affine vs calibrated perspective (ETDRS eye, paper's k)",
                          "not in paper (affine only)", ", ".join(f"{m} {v:.2f}°" for m, v in means.items()),
                          note="mean over noise levels and trials; notebook 03b"))
     coverage = _load(tables, "03b_affine_vs_perspective", "coverage")
     if coverage:
-        hit = float(np.mean([abs(r["z"]) < 1.96 for r in coverage]))
+        hit = interval_coverage(coverage)
         out.append(Claim("(added) 95 % curvature interval of persp-caba-ldu covers the truth", "not in paper",
                          f"{hit:.0%} of {len(coverage)} trials", note="delta method from the Jacobian at the solution"))
     return out

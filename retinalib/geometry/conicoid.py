@@ -36,7 +36,7 @@ axis through the sphere's centre and the points' centroid. The covariance of the
 pseudo-inverse leaves that null direction out, which does not touch R and Q (they are estimable).
 
 **Sphere or conicoid.** Both are scored by the BIC of their geometric residuals,
-``n ln(RSS / n) + p ln n`` (``curvature.model_selection``'s convention, n = number of points),
+``n ln(RSS / n) + p ln n`` (:func:`retinalib.geometry.information.bic`, the one the distortion choice uses; n = number of points),
 with ``p = 4`` for the sphere and ``p = 7`` for the conicoid; :func:`choose_shape` takes the
 conicoid only when its BIC is lower **and** Q's 95 % interval excludes 0.
 """
@@ -49,6 +49,7 @@ import numpy as np
 
 from retinalib import validation as check
 from retinalib.errors import InputError
+from retinalib.geometry.information import bic
 
 #: The conicoid's parameter count (vertex 3, axis direction 2, R, Q) and the sphere's (centre 3, radius).
 CONICOID_PARAMETERS, SPHERE_PARAMETERS = 7, 4
@@ -59,10 +60,6 @@ START_ASPHERICITIES = (0.0, -0.5, 0.5)
 #: Two-sided 95 % normal quantile of the intervals.
 Z95 = 1.959963984540054
 
-
-def _bic(rss: float, n: int, p: int) -> float:
-    """``n ln(RSS / n) + p ln n`` (``curvature.model_selection.bic``'s convention, floor included)."""
-    return float(n * np.log(max(rss, 1e-30 * n) / n) + p * np.log(n))
 
 
 @dataclass(frozen=True)
@@ -76,7 +73,7 @@ class SphereGeometricFit:
 
     @property
     def bic(self) -> float:
-        return _bic(self.rss, self.n_points, SPHERE_PARAMETERS)
+        return bic(self.rss, self.n_points, SPHERE_PARAMETERS)
 
 
 @dataclass(frozen=True)
@@ -137,7 +134,7 @@ class ConicoidFit:
     @property
     def bic(self) -> float:
         """BIC of the conicoid (p = 7) on the points' geometric residuals."""
-        return _bic(self.rss, self.n_points, CONICOID_PARAMETERS)
+        return bic(self.rss, self.n_points, CONICOID_PARAMETERS)
 
     @property
     def bic_sphere(self) -> float:
