@@ -111,6 +111,8 @@ N_POINTS = 200
 OFF_AXIS_DEG = 8.0
 FIELDS_DEG = "30, 45, 50"  # camera field widths in air (deg), comma-separated (papermill takes literals)
 AXIAL_LENGTHS_MM = "21, 23, 25, 27"  # eyes (mm), comma-separated
+CURVATURE_NOISE_PX = 0.5
+CURVATURE_SEEDS = 3
 QUICK = False
 
 # %%
@@ -253,6 +255,54 @@ save_figure(fig, NOTEBOOK, "rms_vs_field",
             f"camera's field width, centred and {OFF_AXIS_DEG:g}° off-axis views, projection centre held at the exit "
             f"pupil or fitted; dashed: the noise σ = {NOISE_PX} px", data=rms_rows)
 print(f"notebook run {time.perf_counter() - t_start:.1f} s")
+
+# %% [markdown]
+# ## Curvature through the optics
+#
+# A lens model that fits the mapping is one question; whether the curvature comes out right is
+# another. Here retinal points of the eye's known spherical retina are imaged into the four ETDRS
+# views through the traced optics (exact chief-ray pixels plus `CURVATURE_NOISE_PX` of noise) and
+# `persp-caba-ldu` (distortion model by BIC) reconstructs them from the pixels alone, told the
+# focal length of the view's paraxial pinhole (the field through the eye) and the image centre.
+# No image matching is involved (`retinalib.evaluation.through_the_eye`). The estimate is compared
+# with the true points' curvature over the same chords (eq. 23); `z` is the error over the stated
+# sigma, and `reliable` is the pipeline's own verdict.
+
+# %%
+from retinalib.evaluation.through_the_eye import curvature_through_eye
+
+through_rows = [curvature_through_eye(al, f, CURVATURE_NOISE_PX, SEED + 100 * i + s)
+                for i, (al, f) in enumerate([(al, f) for al in axial_lengths for f in fields])
+                for s in range(1 if QUICK else CURVATURE_SEEDS)]
+save_table(through_rows, NOTEBOOK, "curvature_through_eye", "persp-caba-ldu (auto) on the four ETDRS views traced "
+           f"through the Navarro eye (noise σ = {CURVATURE_NOISE_PX} px): per eye, camera field and seed the true and "
+           "estimated largest-chord curvature (deg), the error, the stated sigma, z = error / sigma, the pipeline's "
+           "reliable verdict and the distortion model BIC chose")
+fig, ax = plt.subplots(figsize=(7, 4.5))
+for al in axial_lengths:
+    sel = [r for r in through_rows if abs(r["axial_length_mm"] - al) < 0.05 and r["error_deg"] is not None]
+    ax.errorbar([r["field_deg"] + 0.4 * (al - 24) for r in sel], [r["error_deg"] for r in sel],
+                yerr=[1.96 * r["sigma_deg"] for r in sel], fmt="o", alpha=0.7, label=f"axial length {al:g} mm")
+ax.axhline(0.0, color="k", lw=0.8)
+ax.set(xlabel="camera field (deg)", ylabel="curvature error (deg), with the stated 95 % interval",
+       title="Curvature through the eye's optics: persp-caba-ldu")
+ax.legend(fontsize=8)
+save_figure(fig, NOTEBOOK, "curvature_through_eye", "Error of the largest-chord curvature of persp-caba-ldu on views "
+            "traced through the schematic eye, against the camera's field, per axial length, with the stated 95 % "
+            "intervals", data=through_rows)
+ok = [r for r in through_rows if r["error_deg"] is not None]
+covered = np.mean([abs(r["z"]) < 1.96 for r in ok]) if ok else float("nan")
+print(f"{len(ok)} of {len(through_rows)} reconstructions: mean error {np.mean([r['error_deg'] for r in ok]):+.1f}° "
+      f"(range {min(r['error_deg'] for r in ok):+.1f} .. {max(r['error_deg'] for r in ok):+.1f}°); the stated 95 % "
+      f"interval holds the truth in {covered:.0%}; flagged unreliable: {sum(not r['reliable'] for r in through_rows)}")
+
+# %% [markdown]
+# **What this shows.** Through the eye's optics the pipeline's camera model (a pinhole with lens
+# distortion) no longer describes the views, and the curvature comes out too **flat** by several
+# degrees to more than ten, while the pipeline calls most of these results reliable with an
+# interval a fraction of the error. The renderer used elsewhere in the project (a pinhole at the
+# nodal point) cannot show this. Until the optics are modelled in the reconstruction, a curvature
+# from real fundus photographs must be read with this bias in mind.
 
 # %% [markdown]
 # ## Try it yourself

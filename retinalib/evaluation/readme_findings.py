@@ -95,6 +95,22 @@ def _perspective(tables: Path) -> list[str]:
             + f"; its stated 95 % interval covers the truth in {hit:.0%} of {len(coverage)} runs at 1 px."]
 
 
+def _through_the_eye(tables: Path) -> list[str]:
+    rows = [r for r in _load(tables, "08_eye_optics_distortion", "curvature_through_eye") or []
+            if r["error_deg"] is not None]
+    if not rows:
+        return []
+    reliable = [r for r in rows if r["reliable"]]
+    covered = float(np.mean([r["z"] is not None and abs(r["z"]) < 1.96 for r in rows]))
+    return [f"**Through the eye's own optics the curvature comes out too flat.** Views traced through a schematic eye "
+            f"(Navarro 1999, 21-27 mm, notebook 08), reconstructed by persp-caba-ldu from exact pixels plus noise: mean "
+            f"error {np.mean([r['error_deg'] for r in rows]):+.1f}° ({sum(r['error_deg'] < 0 for r in rows)} of "
+            f"{len(rows)} too flat), the stated 95 % interval covering in {covered:.0%}, and {len(reliable)} of "
+            f"{len(rows)} called reliable (mean error {np.mean([r['error_deg'] for r in reliable]):+.1f}°). The "
+            "pinhole-plus-distortion camera model does not describe a fundus camera looking through the eye; the "
+            "project's nodal-point renderer, on which the rows above were measured, cannot show it."]
+
+
 def _model_selection(tables: Path) -> list[str]:
     synthetic = _load(tables, "03_distortion_model_selection", "selection")
     eyes = _load(tables, "04_real_set_curvature", "table2_eyes_selection")
@@ -176,6 +192,7 @@ def _dense_stereo(tables: Path) -> list[str]:
 
 def findings_markdown(tables: Path) -> str:
     """The README's findings block: one bullet per finding, from the tables under ``tables``."""
-    bullets = (_affine_families(tables) + _prior_weight(tables) + _perspective(tables) + _model_selection(tables)
+    bullets = (_affine_families(tables) + _prior_weight(tables) + _perspective(tables) + _through_the_eye(tables)
+               + _model_selection(tables)
                + _rendered_eyes(tables) + _sequence(tables) + _dense_stereo(tables))
     return "\n".join(f"- {b}" for b in bullets)

@@ -204,6 +204,7 @@ def claims(tables: Path) -> list[Claim]:
                               "truth is measured here"))
     out += _eyes_table2_claims(tables)
     out += _eye_optics_claims(tables)
+    out += _through_eye_claims(tables)
     out += _stereo_claims(tables)
     out += _sequence_claims(tables)
     return out
@@ -456,6 +457,26 @@ def _sequence_claims(tables: Path) -> list[Claim]:
                          note="direct tracking chained frame to frame on exact renderings: the motion is nearly exact, "
                               "so the penalty is far smaller than Koch's"))
     return out
+
+
+def _through_eye_claims(tables: Path) -> list[Claim]:
+    """Curvature of persp-caba-ldu on views traced through the schematic eye (notebook 08)."""
+    rows = [r for r in _load(tables, "08_eye_optics_distortion", "curvature_through_eye") or []
+            if r["error_deg"] is not None]
+    if not rows:
+        return []
+    covered = float(np.mean([r["z"] is not None and abs(r["z"]) < 1.96 for r in rows]))
+    reliable = [r for r in rows if r["reliable"]]
+    errors = [r["error_deg"] for r in rows]
+    return [Claim("(added) curvature through the eye's optics: persp-caba-ldu on the four ETDRS views traced through "
+                  "the Navarro eye (21-27 mm, 30-50° fields)", "not tested (the paper's camera model: pinhole + LDU)",
+                  f"mean error {np.mean(errors):+.1f}° (range {min(errors):+.1f} .. {max(errors):+.1f}°, too flat "
+                  f"in {sum(e < 0 for e in errors)} of {len(errors)}); the 95 % interval covers in {covered:.0%}; "
+                  f"{len(reliable)} of {len(rows)} called reliable, with mean error {np.mean([r['error_deg'] for r in reliable]):+.1f}°",
+                  accuracy=bool(covered >= 0.9),
+                  note="exact traced pixels plus noise, focal length of the paraxial pinhole given: the pinhole-plus-LDU "
+                       "model does not describe a camera looking through the eye; the project's nodal-point renderer "
+                       "cannot show this (notebook 08)")]
 
 
 def _closing_claims(tables: Path) -> list[Claim]:

@@ -1,0 +1,78 @@
+"""Curvature through the eye's optics (#26, item 4): the perspective pipeline on views traced through a schematic eye.
+
+Retinal points of a known sphere (the schematic eye's retina) are imaged into the four ETDRS views of
+:func:`retinalib.synthetic.schematic_fundus.etdrs_views` along their chief rays (exact traced pixels, then
+Gaussian noise), and ``persp-caba-ldu`` reconstructs them from the pixels alone, told the focal length of
+the view's paraxially exact pinhole (the field through the eye, what a user who knows it would give; the
+camera's own field in air is another, larger, error) and the image centre as principal point. The
+estimate is compared with the curvature of the true points on the true sphere (eq. 23, the same chords).
+
+No correspondence matching is involved: what this measures is whether the pinhole-plus-LDU camera model
+of the pipeline describes a fundus camera looking through the eye's optics.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from retinalib.curvature.chords import curvature
+from retinalib.curvature.perspective.adjustment import Intrinsics
+from retinalib.curvature.perspective_route import reconstruct_curvature_perspective
+from retinalib.errors import RetinalibError
+from retinalib.synthetic.scene import SceneConfig
+from retinalib.synthetic.schematic_eye import SchematicEye
+from retinalib.synthetic.schematic_fundus import etdrs_views, retina_to_pixel
+from retinalib.synthetic.schematic_rig import paraxial_pinhole
+
+#: Retinal points are drawn within this angle of the posterior pole, seen from the retina's centre.
+CAP_HALF_ANGLE_DEG = 30.0
+
+
+def traced_observations(eye: SchematicEye, field_deg: float, n_points: int, rng: np.random.Generator,
+                        noise_px: float = 0.0):
+    """Return (observations (4, n, 2) px, true points (n, 3) mm in the eye's optical frame, focal px, image size).
+
+    Points are spread over the retina (polar angle as the square root of a uniform draw, i.e. evenly over the area)
+    within :data:`CAP_HALF_ANGLE_DEG` of the pole and kept where all four views see them.
+    """
+    config = SceneConfig(field_of_view_deg=float(field_deg))
+    views = etdrs_views(eye, config)
+    centre = np.asarray(eye.retina_center_mm, float)
+    radius = float(abs(eye.retina_semi_axes_mm[0]))
+    polar = np.radians(CAP_HALF_ANGLE_DEG) * np.sqrt(rng.random(4 * n_points))
+    azimuth = rng.uniform(0.0, 2.0 * np.pi, 4 * n_points)
+    points = centre + radius * np.stack([np.sin(polar) * np.cos(azimuth), np.sin(polar) * np.sin(azimuth),
+                                         np.cos(polar)], axis=1)
+    w, h = config.image_size_px
+    obs = np.array([retina_to_pixel(view, points, strict=False) for view in views])
+    seen = np.all(np.isfinite(obs).all(axis=2) & (obs[..., 0] >= 0) & (obs[..., 0] <= w - 1)
+                  & (obs[..., 1] >= 0) & (obs[..., 1] <= h - 1), axis=0)
+    keep = np.flatnonzero(seen)[:n_points]
+    obs = obs[:, keep] + rng.normal(0.0, noise_px, obs[:, keep].shape)
+    return obs, points[keep], float(paraxial_pinhole(views[0])[0][0, 0]), (w, h)
+
+
+def curvature_through_eye(axial_length_mm: float | None, field_deg: float, noise_px: float, seed: int,
+                          n_points: int = 300, method: str = "persp-caba-ldu") -> dict:
+    """One reconstruction of a traced Navarro eye (``axial_length_mm`` None: the model's own 23.9 mm): a row."""
+    eye = SchematicEye.navarro_1999()
+    if axial_length_mm is not None:
+        eye = eye.with_axial_length(float(axial_length_mm))
+    rng = np.random.default_rng(seed)
+    obs, points, focal_px, (w, h) = traced_observations(eye, field_deg, n_points, rng, noise_px)
+    truth = curvature(points, np.asarray(eye.retina_center_mm, float), float(abs(eye.retina_semi_axes_mm[0])),
+                      horizontal_hint=(1.0, 0.0, 0.0))
+    row = {"axial_length_mm": float(eye.axial_length_mm), "field_deg": float(field_deg), "noise_px": float(noise_px),
+           "seed": int(seed), "n_points": int(points.shape[0]), "focal_px": focal_px,
+           "true_curvature_deg": truth.largest_deg}
+    try:
+        res = reconstruct_curvature_perspective(obs, Intrinsics(focal_px, ((w - 1) / 2.0, (h - 1) / 2.0), (w, h)),
+                                                method, "auto")
+    except RetinalibError as exc:
+        return {**row, "curvature_deg": None, "error_deg": None, "sigma_deg": None, "z": None, "reliable": False,
+                "distortion_model": None, "failed": str(exc).splitlines()[0]}
+    sigma = float(res.curvature_info["sigma_deg"]["largest_chord"])
+    error = res.curvature.largest_deg - truth.largest_deg
+    return {**row, "curvature_deg": res.curvature.largest_deg, "error_deg": error, "sigma_deg": sigma,
+            "z": error / sigma if sigma > 0 else None, "reliable": bool(res.reliable),
+            "distortion_model": (res.model_selection or {}).get("selected"), "failed": None}
