@@ -97,3 +97,18 @@ def test_sigma_axis_is_the_square_root_of_the_variance_axis():
     assert sec.get_xlabel() == "noise σ (px)"
     assert list(sec.get_xticks()) == [0.0, 1.0, 1.5, 2.0, 2.5, 3.0]  # 0.5 (at 0.25 px²) would crowd 0
     plt.close(fig)
+
+
+def test_a_notebook_run_by_hand_never_writes_into_the_committed_reports(monkeypatch):
+    """Without $RETINALIB_REPORTS (JupyterLab, a class) outputs go to reports/interactive/, which git ignores (#27)."""
+    import subprocess
+
+    from retinalib.viz import plotting
+
+    monkeypatch.delenv(plotting.REPORTS_ENV, raising=False)
+    folder = plotting.reports_dir()
+    assert folder == plotting.INTERACTIVE_REPORTS and folder.parent.name == "reports"
+    root = folder.parents[1]
+    if (root / ".git").exists():
+        ignored = subprocess.run(["git", "-C", str(root), "check-ignore", "-q", "reports/interactive/tables/x.csv"])
+        assert ignored.returncode == 0

@@ -25,9 +25,14 @@ REPORTS_ENV = "RETINALIB_REPORTS"
 TABLE_DIGITS = 4
 
 
+#: Where a notebook run by hand (JupyterLab, without ``$RETINALIB_REPORTS``) writes: beside the committed
+#: reports, ignored by git, so a class's experiments never change the reports the main job regenerates.
+INTERACTIVE_REPORTS = Path(__file__).resolve().parents[2] / "reports" / "interactive"
+
+
 def reports_dir() -> Path:
-    """Return the reports folder: ``$RETINALIB_REPORTS`` or ``<repository>/reports``."""
-    return Path(os.environ.get(REPORTS_ENV, Path(__file__).resolve().parents[2] / "reports"))
+    """Return the reports folder: ``$RETINALIB_REPORTS`` (the main job sets it), else :data:`INTERACTIVE_REPORTS`."""
+    return Path(os.environ.get(REPORTS_ENV, INTERACTIVE_REPORTS))
 
 
 def _add_caption(folder: Path, name: str, caption: str) -> None:
