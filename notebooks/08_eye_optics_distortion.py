@@ -263,46 +263,57 @@ print(f"notebook run {time.perf_counter() - t_start:.1f} s")
 # another. Here retinal points of the eye's known spherical retina are imaged into the four ETDRS
 # views through the traced optics (exact chief-ray pixels plus `CURVATURE_NOISE_PX` of noise) and
 # `persp-caba-ldu` (distortion model by BIC) reconstructs them from the pixels alone, told the
-# focal length of the view's paraxial pinhole (the field through the eye) and the image centre.
+# image centre and one of two focal lengths: the **camera's** own (what a chessboard calibration
+# of the fundus camera gives: `f` of `f tan θ` for rays leaving the cornea at θ), or that of the
+# view's **paraxial** pinhole inside the eye (the field on the retina).
 # No image matching is involved (`retinalib.evaluation.through_the_eye`). The estimate is compared
 # with the true points' curvature over the same chords (eq. 23); `z` is the error over the stated
 # sigma, and `reliable` is the pipeline's own verdict.
 
 # %%
-from retinalib.evaluation.through_the_eye import curvature_through_eye
+from retinalib.evaluation.through_the_eye import FOCAL_CHOICES, curvature_through_eye
 
-through_rows = [curvature_through_eye(al, f, CURVATURE_NOISE_PX, SEED + 100 * i + s)
+through_rows = [curvature_through_eye(al, f, CURVATURE_NOISE_PX, SEED + 100 * i + s, focal=focal)
+                for focal in FOCAL_CHOICES
                 for i, (al, f) in enumerate([(al, f) for al in axial_lengths for f in fields])
                 for s in range(1 if QUICK else CURVATURE_SEEDS)]
 save_table(through_rows, NOTEBOOK, "curvature_through_eye", "persp-caba-ldu (auto) on the four ETDRS views traced "
            f"through the Navarro eye (noise σ = {CURVATURE_NOISE_PX} px): per eye, camera field and seed the true and "
            "estimated largest-chord curvature (deg), the error, the stated sigma, z = error / sigma, the pipeline's "
            "reliable verdict and the distortion model BIC chose")
-fig, ax = plt.subplots(figsize=(7, 4.5))
-for al in axial_lengths:
-    sel = [r for r in through_rows if abs(r["axial_length_mm"] - al) < 0.05 and r["error_deg"] is not None]
-    ax.errorbar([r["field_deg"] + 0.4 * (al - 24) for r in sel], [r["error_deg"] for r in sel],
-                yerr=[1.96 * r["sigma_deg"] for r in sel], fmt="o", alpha=0.7, label=f"axial length {al:g} mm")
-ax.axhline(0.0, color="k", lw=0.8)
-ax.set(xlabel="camera field (deg)", ylabel="curvature error (deg), with the stated 95 % interval",
-       title="Curvature through the eye's optics: persp-caba-ldu")
-ax.legend(fontsize=8)
+fig, axes = plt.subplots(1, 2, figsize=(13, 4.5), sharey=True)
+for ax, focal in zip(axes, FOCAL_CHOICES, strict=True):
+    for al in axial_lengths:
+        sel = [r for r in through_rows if abs(r["axial_length_mm"] - al) < 0.05 and r["error_deg"] is not None
+               and r["focal"] == focal]
+        ax.errorbar([r["field_deg"] + 0.4 * (al - 24) for r in sel], [r["error_deg"] for r in sel],
+                    yerr=[1.96 * r["sigma_deg"] for r in sel], fmt="o", alpha=0.7, label=f"axial length {al:g} mm")
+    ax.axhline(0.0, color="k", lw=0.8)
+    ax.set(xlabel="camera field (deg)", title=f"told the {focal} focal length")
+axes[0].set_ylabel("curvature error (deg), with the stated 95 % interval")
+axes[0].legend(fontsize=8)
 save_figure(fig, NOTEBOOK, "curvature_through_eye", "Error of the largest-chord curvature of persp-caba-ldu on views "
             "traced through the schematic eye, against the camera's field, per axial length, with the stated 95 % "
             "intervals", data=through_rows)
-ok = [r for r in through_rows if r["error_deg"] is not None]
-covered = np.mean([abs(r["z"]) < 1.96 for r in ok]) if ok else float("nan")
-print(f"{len(ok)} of {len(through_rows)} reconstructions: mean error {np.mean([r['error_deg'] for r in ok]):+.1f}° "
-      f"(range {min(r['error_deg'] for r in ok):+.1f} .. {max(r['error_deg'] for r in ok):+.1f}°); the stated 95 % "
-      f"interval holds the truth in {covered:.0%}; flagged unreliable: {sum(not r['reliable'] for r in through_rows)}")
+for focal in FOCAL_CHOICES:
+    rows_f = [r for r in through_rows if r["focal"] == focal]
+    ok = [r for r in rows_f if r["error_deg"] is not None]
+    covered = np.mean([r["z"] is not None and abs(r["z"]) < 1.96 for r in ok]) if ok else float("nan")
+    print(f"{focal} focal length: {len(ok)} of {len(rows_f)} reconstructions, mean error "
+          f"{np.mean([r['error_deg'] for r in ok]):+.1f}° (range {min(r['error_deg'] for r in ok):+.1f} .. "
+          f"{max(r['error_deg'] for r in ok):+.1f}°); the stated 95 % interval holds the truth in {covered:.0%}; "
+          f"flagged unreliable: {sum(not r['reliable'] for r in rows_f)}")
 
 # %% [markdown]
-# **What this shows.** Through the eye's optics the pipeline's camera model (a pinhole with lens
-# distortion) no longer describes the views, and the curvature comes out too **flat** by several
-# degrees to more than ten, while the pipeline calls most of these results reliable with an
-# interval a fraction of the error. The renderer used elsewhere in the project (a pinhole at the
-# nodal point) cannot show this. Until the optics are modelled in the reconstruction, a curvature
-# from real fundus photographs must be read with this bias in mind.
+# **What this shows.** Neither focal length gives the curvature within its interval. Told the
+# camera's own (a calibrated fundus camera), the bias follows the eye's length, i.e. its refraction
+# (the scaled eyes keep the model's optics): too curved by 2-8° in the 21 mm eye, within about ±5°
+# at 23 mm, too flat by 4-15° at 25 mm and worse, mostly flagged, at 27 mm. Told the paraxial
+# pinhole's (the field on the retina), it is too flat everywhere, by several degrees to more than
+# ten. In both cases most results are called reliable and many of those lie outside their
+# interval: the pinhole-plus-distortion model only approximates a camera looking through the eye,
+# and the project's nodal-point renderer cannot show it. The table gives the numbers per eye,
+# field and focal length.
 
 # %% [markdown]
 # ## Try it yourself

@@ -133,12 +133,13 @@ def test_bad_inputs_are_refused(eye, samples):
         eye_optics.study_view(eye_optics.view_through_eye(eye, 30.0), 50, 0.0, np.random.default_rng(0))
 
 
-@pytest.mark.xfail(strict=True, reason="measured: -7.2 deg against a stated sigma of 0.15 deg, called reliable (notebook "
-                   "08): the pinhole-plus-LDU model does not describe views through the eye's optics (#26, item 4)")
+@pytest.mark.xfail(strict=True, reason="measured, told the paraxial focal length: -7.2 deg against a stated sigma of "
+                   "0.15 deg, called reliable (notebook 08; with the camera's own focal length -1.4 deg): the pinhole-plus-"
+                   "LDU model does not describe views through the eye's optics (#26, item 4)")
 def test_curvature_through_the_optics_lies_within_its_interval_or_is_flagged():
     """The acceptance of #26, item 4: a curvature through the traced eye is right within its interval, or flagged."""
     from retinalib.evaluation.through_the_eye import curvature_through_eye
 
-    row = curvature_through_eye(None, 30.0, 0.0, 0)
+    row = curvature_through_eye(None, 30.0, 0.0, 0, focal="paraxial")
     assert row["n_points"] >= 200 and row["failed"] is None
     assert abs(row["z"]) < 1.96 or not row["reliable"], row

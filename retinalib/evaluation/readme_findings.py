@@ -96,19 +96,23 @@ def _perspective(tables: Path) -> list[str]:
 
 
 def _through_the_eye(tables: Path) -> list[str]:
-    rows = [r for r in _load(tables, "08_eye_optics_distortion", "curvature_through_eye") or []
-            if r["error_deg"] is not None]
-    if not rows:
+    all_rows = [r for r in _load(tables, "08_eye_optics_distortion", "curvature_through_eye") or []
+                if r["error_deg"] is not None]
+    if not all_rows:
         return []
-    reliable = [r for r in rows if r["reliable"]]
-    covered = float(np.mean([r["z"] is not None and abs(r["z"]) < 1.96 for r in rows]))
-    return [f"**Through the eye's own optics the curvature comes out too flat.** Views traced through a schematic eye "
-            f"(Navarro 1999, 21-27 mm, notebook 08), reconstructed by persp-caba-ldu from exact pixels plus noise: mean "
-            f"error {np.mean([r['error_deg'] for r in rows]):+.1f}° ({sum(r['error_deg'] < 0 for r in rows)} of "
-            f"{len(rows)} too flat), the stated 95 % interval covering in {covered:.0%}, and {len(reliable)} of "
-            f"{len(rows)} called reliable (mean error {np.mean([r['error_deg'] for r in reliable]):+.1f}°). The "
-            "pinhole-plus-distortion camera model does not describe a fundus camera looking through the eye; the "
-            "project's nodal-point renderer, on which the rows above were measured, cannot show it."]
+    parts = []
+    for focal in dict.fromkeys(r.get("focal", "paraxial") for r in all_rows):
+        rows = [r for r in all_rows if r.get("focal", "paraxial") == focal]
+        reliable = [r for r in rows if r["reliable"]]
+        wrong = [r for r in reliable if r["z"] is not None and abs(r["z"]) >= 1.96]
+        parts.append(f"told the {focal} focal length, mean error {np.mean([r['error_deg'] for r in rows]):+.1f}° "
+                     f"(median |error| {np.median([abs(r['error_deg']) for r in rows]):.1f}°), and {len(wrong)} of "
+                     f"{len(reliable)} results called reliable lie outside their 95 % interval")
+    return ["**Through the eye's own optics the curvature is biased.** Views traced through a schematic eye (Navarro "
+            "1999, 21-27 mm, 30-50° fields; notebook 08), reconstructed by persp-caba-ldu from exact pixels plus "
+            "noise: " + "; ".join(parts) + ". The pinhole-plus-distortion camera model only approximates a fundus "
+            "camera looking through the eye, and the project's nodal-point renderer, on which the rows above were "
+            "measured, cannot show it."]
 
 
 def _model_selection(tables: Path) -> list[str]:

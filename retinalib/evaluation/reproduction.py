@@ -460,23 +460,27 @@ def _sequence_claims(tables: Path) -> list[Claim]:
 
 
 def _through_eye_claims(tables: Path) -> list[Claim]:
-    """Curvature of persp-caba-ldu on views traced through the schematic eye (notebook 08)."""
-    rows = [r for r in _load(tables, "08_eye_optics_distortion", "curvature_through_eye") or []
-            if r["error_deg"] is not None]
-    if not rows:
-        return []
-    covered = float(np.mean([r["z"] is not None and abs(r["z"]) < 1.96 for r in rows]))
-    reliable = [r for r in rows if r["reliable"]]
-    errors = [r["error_deg"] for r in rows]
-    return [Claim("(added) curvature through the eye's optics: persp-caba-ldu on the four ETDRS views traced through "
-                  "the Navarro eye (21-27 mm, 30-50° fields)", "not tested (the paper's camera model: pinhole + LDU)",
-                  f"mean error {np.mean(errors):+.1f}° (range {min(errors):+.1f} .. {max(errors):+.1f}°, too flat "
-                  f"in {sum(e < 0 for e in errors)} of {len(errors)}); the 95 % interval covers in {covered:.0%}; "
-                  f"{len(reliable)} of {len(rows)} called reliable, with mean error {np.mean([r['error_deg'] for r in reliable]):+.1f}°",
-                  accuracy=bool(covered >= 0.9),
-                  note="exact traced pixels plus noise, focal length of the paraxial pinhole given: the pinhole-plus-LDU "
-                       "model does not describe a camera looking through the eye; the project's nodal-point renderer "
-                       "cannot show this (notebook 08)")]
+    """Curvature of persp-caba-ldu on views traced through the schematic eye, per focal length told (notebook 08)."""
+    all_rows = [r for r in _load(tables, "08_eye_optics_distortion", "curvature_through_eye") or []
+                if r["error_deg"] is not None]
+    out = []
+    for focal in dict.fromkeys(r.get("focal", "paraxial") for r in all_rows):
+        rows = [r for r in all_rows if r.get("focal", "paraxial") == focal]
+        covered = float(np.mean([r["z"] is not None and abs(r["z"]) < 1.96 for r in rows]))
+        reliable = [r for r in rows if r["reliable"]]
+        errors = [r["error_deg"] for r in rows]
+        wrong = [r for r in reliable if r["z"] is not None and abs(r["z"]) >= 1.96]
+        out.append(Claim(f"(added) curvature through the eye's optics, told the {focal} focal length: persp-caba-ldu on "
+                         "the four ETDRS views traced through the Navarro eye (21-27 mm, 30-50° fields)",
+                         "not tested (the paper's camera model: pinhole + LDU)",
+                         f"mean error {np.mean(errors):+.1f}° (range {min(errors):+.1f} .. {max(errors):+.1f}°, too flat in "
+                         f"{sum(e < 0 for e in errors)} of {len(errors)}); the 95 % interval covers in {covered:.0%}; "
+                         f"{len(reliable)} of {len(rows)} called reliable, {len(wrong)} of them outside their interval",
+                         accuracy=bool(covered >= 0.9),
+                         note="exact traced pixels plus noise; camera: the fundus camera's calibrated f, paraxial: the "
+                              "pinhole inside the eye; the pinhole-plus-LDU model only approximates a camera looking "
+                              "through the eye, and the project's nodal-point renderer cannot show it (notebook 08)"))
+    return out
 
 
 def _closing_claims(tables: Path) -> list[Claim]:

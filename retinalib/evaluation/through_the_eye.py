@@ -2,9 +2,10 @@
 
 Retinal points of a known sphere (the schematic eye's retina) are imaged into the four ETDRS views of
 :func:`retinalib.synthetic.schematic_fundus.etdrs_views` along their chief rays (exact traced pixels, then
-Gaussian noise), and ``persp-caba-ldu`` reconstructs them from the pixels alone, told the focal length of
-the view's paraxially exact pinhole (the field through the eye, what a user who knows it would give; the
-camera's own field in air is another, larger, error) and the image centre as principal point. The
+Gaussian noise), and ``persp-caba-ldu`` reconstructs them from the pixels alone, told the image centre as
+principal point and one of two focal lengths (:data:`FOCAL_CHOICES`): the fundus camera's own, ``f`` of
+``f tan θ`` for rays leaving the cornea at θ (what a chessboard calibration of the camera gives), or the
+focal length of the view's paraxially exact pinhole inside the eye (the field on the retina). The
 estimate is compared with the curvature of the true points on the true sphere (eq. 23, the same chords).
 
 No correspondence matching is involved: what this measures is whether the pinhole-plus-LDU camera model
@@ -26,11 +27,14 @@ from retinalib.synthetic.schematic_rig import paraxial_pinhole
 
 #: Retinal points are drawn within this angle of the posterior pole, seen from the retina's centre.
 CAP_HALF_ANGLE_DEG = 30.0
+#: The focal lengths the reconstruction may be told: the camera's calibrated one, or the paraxial pinhole's.
+FOCAL_CHOICES = ("camera", "paraxial")
 
 
 def traced_observations(eye: SchematicEye, field_deg: float, n_points: int, rng: np.random.Generator,
                         noise_px: float = 0.0):
-    """Return (observations (4, n, 2) px, true points (n, 3) mm in the eye's optical frame, focal px, image size).
+    """Return (observations (4, n, 2) px, true points (n, 3) mm in the eye's optical frame, focal px of the
+    paraxial pinhole, image size).
 
     Points are spread over the retina (polar angle as the square root of a uniform draw, i.e. evenly over the area)
     within :data:`CAP_HALF_ANGLE_DEG` of the pole and kept where all four views see them.
@@ -53,17 +57,26 @@ def traced_observations(eye: SchematicEye, field_deg: float, n_points: int, rng:
 
 
 def curvature_through_eye(axial_length_mm: float | None, field_deg: float, noise_px: float, seed: int,
-                          n_points: int = 300, method: str = "persp-caba-ldu") -> dict:
-    """One reconstruction of a traced Navarro eye (``axial_length_mm`` None: the model's own 23.9 mm): a row."""
+                          n_points: int = 300, method: str = "persp-caba-ldu", focal: str = "camera") -> dict:
+    """One reconstruction of a traced Navarro eye (``axial_length_mm`` None: the model's own 23.9 mm): a row.
+
+    ``focal``: ``"camera"`` (the fundus camera's calibrated focal length) or ``"paraxial"`` (the paraxial
+    pinhole's inside the eye); see the module docstring.
+    """
+    from retinalib import validation as check
+    from retinalib.geometry.distortion import focal_px_of_field
+
+    focal = check.choice(focal, "focal", FOCAL_CHOICES)
     eye = SchematicEye.navarro_1999()
     if axial_length_mm is not None:
         eye = eye.with_axial_length(float(axial_length_mm))
     rng = np.random.default_rng(seed)
-    obs, points, focal_px, (w, h) = traced_observations(eye, field_deg, n_points, rng, noise_px)
+    obs, points, paraxial_px, (w, h) = traced_observations(eye, field_deg, n_points, rng, noise_px)
+    focal_px = focal_px_of_field(w, field_deg) if focal == "camera" else paraxial_px
     truth = curvature(points, np.asarray(eye.retina_center_mm, float), float(abs(eye.retina_semi_axes_mm[0])),
                       horizontal_hint=(1.0, 0.0, 0.0))
     row = {"axial_length_mm": float(eye.axial_length_mm), "field_deg": float(field_deg), "noise_px": float(noise_px),
-           "seed": int(seed), "n_points": int(points.shape[0]), "focal_px": focal_px,
+           "seed": int(seed), "n_points": int(points.shape[0]), "focal": focal, "focal_px": focal_px,
            "true_curvature_deg": truth.largest_deg}
     try:
         res = reconstruct_curvature_perspective(obs, Intrinsics(focal_px, ((w - 1) / 2.0, (h - 1) / 2.0), (w, h)),
