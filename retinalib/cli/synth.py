@@ -175,8 +175,8 @@ def _run_synth_fundus_navarro(args, progress) -> int:
                f"{manifest['rectified_row_error_F1_max_px']:.2f} px); baseline {baseline:.4g} mm between exit pupils\n"
                f"wrote {', '.join(str(out / n) for n in FUNDUS_FILES)}\n"
                f"note: curvature-images models pinhole cameras; these views look through the eye's optics "
-               f"(their paraxial pinholes are the manifest's cameras), and through them its curvature comes out too "
-               f"flat while looking reliable (notebook 08's curvature_through_eye)\n"
+               f"(their paraxial pinholes are the manifest's cameras), and through them its curvature is biased by "
+               f"degrees while looking reliable (notebook 08's curvature_through_eye)\n"
                f"next: retinalib stereo {out / 'F1A.png'} {out / 'F1B.png'} --calibration {out / 'rig_F1.json'} "
                f"--min-disparity {d_lo} --max-disparity {d_hi - d_lo + 1} --out {out / 'F1_disparity.pfm'} "
                f"--ply {out / 'F1.ply'}", manifest)
