@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from retinalib.evaluation.evidence import comparison_of
-from retinalib.evaluation.reproduction import _load, interval_coverage, mean_by_method
+from retinalib.evaluation.reproduction import _load, interval_coverage, mean_by_method, through_eye_summary
 
 
 def _row(rows, **match):
@@ -96,18 +96,12 @@ def _perspective(tables: Path) -> list[str]:
 
 
 def _through_the_eye(tables: Path) -> list[str]:
-    all_rows = [r for r in _load(tables, "08_eye_optics_distortion", "curvature_through_eye") or []
-                if r["error_deg"] is not None]
-    if not all_rows:
+    summary = through_eye_summary(tables)
+    if not summary:
         return []
-    parts = []
-    for focal in dict.fromkeys(r.get("focal", "paraxial") for r in all_rows):
-        rows = [r for r in all_rows if r.get("focal", "paraxial") == focal]
-        reliable = [r for r in rows if r["reliable"]]
-        wrong = [r for r in reliable if r["z"] is not None and abs(r["z"]) >= 1.96]
-        parts.append(f"told the {focal} focal length, mean error {np.mean([r['error_deg'] for r in rows]):+.1f}° "
-                     f"(median |error| {np.median([abs(r['error_deg']) for r in rows]):.1f}°), and {len(wrong)} of "
-                     f"{len(reliable)} results called reliable lie outside their 95 % interval")
+    parts = [f"told the {focal} focal length, mean error {np.mean(s['errors']):+.1f}° (median |error| "
+             f"{np.median(np.abs(s['errors'])):.1f}°), and {s['n_reliable_outside']} of {s['n_reliable']} results "
+             "called reliable lie outside their 95 % interval" for focal, s in summary.items()]
     return ["**Through the eye's own optics the curvature is biased.** Views traced through a schematic eye (Navarro "
             "1999, 21-27 mm, 30-50° fields; notebook 08), reconstructed by persp-caba-ldu from exact pixels plus "
             "noise: " + "; ".join(parts) + ". The pinhole-plus-distortion camera model only approximates a fundus "

@@ -459,24 +459,36 @@ def _sequence_claims(tables: Path) -> list[Claim]:
     return out
 
 
+def through_eye_summary(tables: Path) -> dict:
+    """Per focal length told, the summary of notebook 08's ``curvature_through_eye`` rows that ran.
+
+    ``{focal: {errors, covered, n_reliable, n_reliable_outside, n}}``: the curvature errors (deg), the
+    share inside the stated 95 % interval, the results called reliable and those of them outside it.
+    """
+    rows = [r for r in _load(tables, "08_eye_optics_distortion", "curvature_through_eye") or []
+            if r["error_deg"] is not None]
+    out = {}
+    for focal in dict.fromkeys(r.get("focal", "paraxial") for r in rows):
+        sel = [r for r in rows if r.get("focal", "paraxial") == focal]
+        inside = [r["z"] is not None and abs(r["z"]) < 1.96 for r in sel]
+        out[focal] = {"errors": [r["error_deg"] for r in sel], "covered": float(np.mean(inside)), "n": len(sel),
+                      "n_reliable": sum(r["reliable"] for r in sel),
+                      "n_reliable_outside": sum(r["reliable"] and not ok for r, ok in zip(sel, inside))}
+    return out
+
+
 def _through_eye_claims(tables: Path) -> list[Claim]:
     """Curvature of persp-caba-ldu on views traced through the schematic eye, per focal length told (notebook 08)."""
-    all_rows = [r for r in _load(tables, "08_eye_optics_distortion", "curvature_through_eye") or []
-                if r["error_deg"] is not None]
     out = []
-    for focal in dict.fromkeys(r.get("focal", "paraxial") for r in all_rows):
-        rows = [r for r in all_rows if r.get("focal", "paraxial") == focal]
-        covered = float(np.mean([r["z"] is not None and abs(r["z"]) < 1.96 for r in rows]))
-        reliable = [r for r in rows if r["reliable"]]
-        errors = [r["error_deg"] for r in rows]
-        wrong = [r for r in reliable if r["z"] is not None and abs(r["z"]) >= 1.96]
+    for focal, s in through_eye_summary(tables).items():
+        errors = s["errors"]
         out.append(Claim(f"(added) curvature through the eye's optics, told the {focal} focal length: persp-caba-ldu on "
                          "the four ETDRS views traced through the Navarro eye (21-27 mm, 30-50° fields)",
                          "not tested (the paper's camera model: pinhole + LDU)",
                          f"mean error {np.mean(errors):+.1f}° (range {min(errors):+.1f} .. {max(errors):+.1f}°, too flat in "
-                         f"{sum(e < 0 for e in errors)} of {len(errors)}); the 95 % interval covers in {covered:.0%}; "
-                         f"{len(reliable)} of {len(rows)} called reliable, {len(wrong)} of them outside their interval",
-                         accuracy=bool(covered >= 0.9),
+                         f"{sum(e < 0 for e in errors)} of {len(errors)}); the 95 % interval covers in {s['covered']:.0%}; "
+                         f"{s['n_reliable']} of {s['n']} called reliable, {s['n_reliable_outside']} of them outside their "
+                         "interval", accuracy=bool(s["covered"] >= 0.9),
                          note="exact traced pixels plus noise; camera: the fundus camera's calibrated f, paraxial: the "
                               "pinhole inside the eye; the pinhole-plus-LDU model only approximates a camera looking "
                               "through the eye, and the project's nodal-point renderer cannot show it (notebook 08)"))

@@ -50,9 +50,10 @@ import numpy as np
 from retinalib import validation as check
 from retinalib.errors import InputError
 from retinalib.geometry.information import bic
+from retinalib.geometry.quadric import SphereGeometricFit, fit_sphere_geometric
 
 #: The conicoid's parameter count (vertex 3, axis direction 2, R, Q) and the sphere's (centre 3, radius).
-CONICOID_PARAMETERS, SPHERE_PARAMETERS = 7, 4
+CONICOID_PARAMETERS = 7
 #: The fit starts from the sphere with Q = 0; where that run does not converge, or its vertex lies off the
 #: points' cap, it starts again from the next Q here (the lowest cost wins): from Q = 0 alone the axis,
 #: which a near-sphere does not determine, can wander off the cap into the valley of near-spheres.
@@ -60,20 +61,6 @@ START_ASPHERICITIES = (0.0, -0.5, 0.5)
 #: Two-sided 95 % normal quantile of the intervals.
 Z95 = 1.959963984540054
 
-
-
-@dataclass(frozen=True)
-class SphereGeometricFit:
-    """The least-squares sphere on geometric distances ``|X - c| - r``: centre, radius, RSS, BIC (p = 4)."""
-
-    center: np.ndarray
-    radius: float
-    rss: float
-    n_points: int
-
-    @property
-    def bic(self) -> float:
-        return bic(self.rss, self.n_points, SPHERE_PARAMETERS)
 
 
 @dataclass(frozen=True)
@@ -254,39 +241,6 @@ def _sampson_jacobian(x, p, a0, e1, e2) -> np.ndarray:
     g_a = 2.0 * (k[:, None] * u + q * (u @ a)[:, None] * d)
     g_p = np.column_stack([g_v, g_a @ da, -2.0 * (u @ a), 2.0 * z * (u @ a)])
     return f_p / g[:, None] - (f / g**2)[:, None] * g_p
-
-
-def fit_sphere_geometric(points) -> SphereGeometricFit:
-    """Fit a sphere by nonlinear least squares on the distances ``|X - c| - r``, started from eq. 17-20.
-
-    >>> rng = np.random.default_rng(0)
-    >>> d = rng.normal(size=(40, 3)); d /= np.linalg.norm(d, axis=1)[:, None]
-    >>> fit = fit_sphere_geometric(np.array([1.0, 2.0, 3.0]) + 5.0 * d)
-    >>> np.round(fit.center, 9).tolist(), round(fit.radius, 9)
-    ([1.0, 2.0, 3.0], 5.0)
-    """
-    from scipy.optimize import least_squares
-
-    from retinalib.geometry.quadric import fit_sphere_reference
-
-    pts = check.finite_array(points, "points", shape=(None, 3))
-    if len(pts) < SPHERE_PARAMETERS + 1:
-        raise InputError(f"points: a sphere needs at least {SPHERE_PARAMETERS + 1} points, got {len(pts)}")
-    start = fit_sphere_reference(pts)
-    shift = pts.mean(axis=0)
-    x = pts - shift
-
-    def residual(p):
-        return np.linalg.norm(x - p[:3], axis=1) - p[3]
-
-    def jacobian(p):
-        diff = x - p[:3]
-        dist = np.linalg.norm(diff, axis=1)
-        return np.column_stack([-diff / dist[:, None], -np.ones(len(x))])
-
-    sol = least_squares(residual, np.append(start.center - shift, start.radius), jac=jacobian, method="lm",
-                        xtol=1e-15, ftol=1e-15, gtol=1e-15, max_nfev=200)
-    return SphereGeometricFit(sol.x[:3] + shift, float(abs(sol.x[3])), float(np.sum(sol.fun**2)), len(pts))
 
 
 def fit_conicoid(points, sphere: SphereGeometricFit | None = None, max_evaluations: int = 150) -> ConicoidFit:

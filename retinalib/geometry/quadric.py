@@ -8,6 +8,7 @@ import numpy as np
 
 from retinalib import validation as check
 from retinalib.errors import InputError
+from retinalib.geometry.information import bic
 
 #: Above this many points only this many evenly spaced reference candidates are tried (eq. 20).
 MAX_REFERENCE_CANDIDATES = 400
@@ -199,3 +200,52 @@ def surface_error(points, center, radius) -> float:
     """
     d = sphere_distances(points, center, radius)
     return float(np.sqrt(np.mean(d**2)) / float(radius))
+
+
+#: Parameters of a sphere (centre, radius), as its BIC counts them.
+SPHERE_PARAMETERS = 4
+
+
+@dataclass(frozen=True)
+class SphereGeometricFit:
+    """The least-squares sphere on geometric distances ``|X - c| - r``: centre, radius, RSS, BIC (p = 4)."""
+
+    center: np.ndarray
+    radius: float
+    rss: float
+    n_points: int
+
+    @property
+    def bic(self) -> float:
+        return bic(self.rss, self.n_points, SPHERE_PARAMETERS)
+
+
+def fit_sphere_geometric(points) -> SphereGeometricFit:
+    """Fit a sphere by nonlinear least squares on the distances ``|X - c| - r``, started from eq. 17-20.
+
+    >>> rng = np.random.default_rng(0)
+    >>> d = rng.normal(size=(40, 3)); d /= np.linalg.norm(d, axis=1)[:, None]
+    >>> fit = fit_sphere_geometric(np.array([1.0, 2.0, 3.0]) + 5.0 * d)
+    >>> np.round(fit.center, 9).tolist(), round(fit.radius, 9)
+    ([1.0, 2.0, 3.0], 5.0)
+    """
+    from scipy.optimize import least_squares
+
+    pts = check.finite_array(points, "points", shape=(None, 3))
+    if len(pts) < SPHERE_PARAMETERS + 1:
+        raise InputError(f"points: a sphere needs at least {SPHERE_PARAMETERS + 1} points, got {len(pts)}")
+    start = fit_sphere_reference(pts)
+    shift = pts.mean(axis=0)
+    x = pts - shift
+
+    def residual(p):
+        return np.linalg.norm(x - p[:3], axis=1) - p[3]
+
+    def jacobian(p):
+        diff = x - p[:3]
+        dist = np.linalg.norm(diff, axis=1)
+        return np.column_stack([-diff / dist[:, None], -np.ones(len(x))])
+
+    sol = least_squares(residual, np.append(start.center - shift, start.radius), jac=jacobian, method="lm",
+                        xtol=1e-15, ftol=1e-15, gtol=1e-15, max_nfev=200)
+    return SphereGeometricFit(sol.x[:3] + shift, float(abs(sol.x[3])), float(np.sum(sol.fun**2)), len(pts))
