@@ -476,14 +476,20 @@ def record_growth(k, result):
     y = ((result.mesh.points - round_seq.translations_mm[0]) @ round_seq.rotations[0])[:, 1]
     edges = mesh_checks.boundary_edges(result.mesh.faces)
     summary = mesh_checks.boundary_summary(result.mesh.faces)
-    growth.append({"frame": k, "turn_deg": k * round_config.step_deg, "triangles": len(result.mesh.faces),
-                   "boundary_edges": summary.boundary_edges, "boundary_loops": summary.boundary_loops,
-                   "open_above_rim": int(np.sum(np.any(y[edges] <= bottom_y_mm - 15.0, axis=1)))})
+    growth.append({"frame": k, "step": "grown", "turn_deg": k * round_config.step_deg,
+                   "triangles": len(result.mesh.faces), "bridged": 0, "boundary_edges": summary.boundary_edges,
+                   "boundary_loops": summary.boundary_loops,
+                   "open_above_rim": int(np.sum(np.any(y[edges] <= bottom_y_mm - 15.0, axis=1))),
+                   "loops_off_rim": sum(bool(np.all(y[loop] <= bottom_y_mm - 15.0))
+                                        for loop in mesh_checks.boundary_cycles(result.mesh.faces))})
 
 
 round_result = fuse_sequence(round_images, round_images, round_rig, StereoOptions.improved(), poses=round_poses,
                              depths=round_depths, check_pairs=False, boundary_fusion=True, progress=record_growth)
 round_mesh = model_mesh(round_result)
+gaps = round_result.gap_closing
+record_growth(round_config.n_frames - 1, round_result)  # the mesh after the gap closing
+growth[-1].update(step="gaps closed", bridged=gaps.bridged_triangles)
 house_triangles = np.array([[f.vertices[0], f.vertices[i], f.vertices[i + 1]] for f in round_seq.faces
                             if f.name != "ground" for i in range(1, len(f.vertices) - 1)])
 house_triangles = house_triangles @ round_seq.rotations[0].T + round_seq.translations_mm[0]
@@ -498,35 +504,61 @@ closing = [{**row, "reference_covered": cover.reference_covered if row is growth
             "overlapping_pairs": n_overlapping if row is growth[-1] else None} for row in growth]
 save_table(closing, NOTEBOOK, "closing_the_model", f"Koch §4.3 on the house turning {round_config.n_frames - 1} x "
            f"{round_config.step_deg:g}° (known poses, exact depth with eq. 6's error for {ROUND_DISPARITY_SIGMA_PX} px): "
-           "per frame the triangles, open boundary edges and loops, and the open edges above the bottom rim; on the "
-           f"last row the share of the true walls and roofs within {COVERAGE_TOLERANCE_MM} mm of the mesh and of the "
-           "mesh within it of them, whether the mesh is manifold and its overlapping triangle pairs")
+           "per frame the triangles, open boundary edges and loops, and the open edges more than 15 mm above the bottom "
+           "rim, and the loops that nowhere come within 15 mm of it; the last row after the narrow gaps are closed (bridged triangles), with the share of the true walls and "
+           f"roofs within {COVERAGE_TOLERANCE_MM} mm of the mesh and of the mesh within it of them, whether the mesh "
+           "is manifold and its overlapping triangle pairs")
 fig, ax = plt.subplots(figsize=(7, 3.5))
-turn = [r["turn_deg"] for r in growth]
-ax.plot(turn, [r["boundary_edges"] for r in growth], "o-", label="open boundary edges")
-ax.plot(turn, [r["open_above_rim"] for r in growth], "s-", label="... of them above the bottom rim")
-ax.plot(turn, [r["boundary_loops"] for r in growth], "^-", label="open boundary loops")
+grown_rows = growth[:-1]
+turn = [r["turn_deg"] for r in grown_rows]
+for key, marker, label in (("boundary_edges", "o", "open boundary edges"),
+                           ("open_above_rim", "s", "... of them above the bottom rim"),
+                           ("boundary_loops", "^", "open boundary loops")):
+    line, = ax.plot(turn, [r[key] for r in grown_rows], marker + "-", label=label)
+    ax.plot([turn[-1] + 12], [growth[-1][key]], marker, color=line.get_color(), markersize=9,
+            markerfacecolor="none")
+ax.annotate("gaps closed", (turn[-1] + 12, growth[-1]["boundary_edges"]), textcoords="offset points",
+            xytext=(-30, 10), fontsize=8)
 ax.set(xlabel="turn of the house (degrees)", ylabel="count", xticks=range(0, 361, 90),
        title="Koch §4.3: the open boundary as the views go round")
 ax.legend()
 save_figure(fig, NOTEBOOK, "closing_the_model", "The model's open boundary (edges, loops, and edges above the never "
-            "seen bottom rim) as the house turns through a full circle (Koch §4.3, known poses)", data=closing)
-print(f"{round_config.n_frames} views: {round_mesh.n_cells} triangles; {cover.reference_covered:.2%} of the walls and "
-      f"roofs within {COVERAGE_TOLERANCE_MM} mm of the mesh, {cover.mesh_on_reference:.2%} of the mesh within it of them; "
-      f"manifold {final.manifold}, {n_overlapping} overlapping pairs, {final.boundary_edges} open edges in "
-      f"{final.boundary_loops} loops ({growth[-1]['open_above_rim']} above the bottom rim)")
+            "seen bottom rim) as the house turns through a full circle (Koch §4.3, known poses); the open markers "
+            "after the last view: once the narrow gaps are closed", data=closing)
+print(f"{round_config.n_frames} views: {growth[-2]['boundary_edges']} open edges in {growth[-2]['boundary_loops']} loops "
+      f"({growth[-2]['open_above_rim']} above the bottom rim) before the gap closing; it bridged "
+      f"{len(gaps.closed_loops)} loops with {gaps.bridged_triangles} triangles (edges up to {gaps.widest_bridge:.0f} mm, "
+      f"{gaps.max_bridge:.0f} mm allowed), trimmed {gaps.trimmed_triangles} triangles off their ragged borders and "
+      f"{gaps.island_triangles} of flaps.")
+print(f"After it: {round_mesh.n_cells} triangles; {cover.reference_covered:.2%} of the walls and roofs within "
+      f"{COVERAGE_TOLERANCE_MM} mm of the mesh, {cover.mesh_on_reference:.2%} of the mesh within it of them; manifold "
+      f"{final.manifold}, {n_overlapping} overlapping pairs, {final.boundary_edges} open edges in {final.boundary_loops} "
+      f"loops ({growth[-1]['open_above_rim']} more than 15 mm above the bottom rim)")
 
 # %% [markdown]
 # **What this shows.** The grown model covers the walls and roofs and never lays one triangle
-# over another, and its open boundary shrinks as the house turns; but it does **not** close. What
-# is left are thin slits along the roof ridge and near two vertical corners: the rig looks down
-# by 12°, so no view sees both sides of the ridge at once, and zipping a slit part-way splits it
-# into several short loops. With the matcher's depth instead of the exact one (measured once
-# while building this, not rerun here) the truth stays covered, but only about 94 % of the mesh
-# lies within the tolerance of it, and the open boundary grows over the turn instead of
-# falling; and tracking the motion at 15° per frame fails after two frames (those frames are
-# flagged and left out). Koch's closed all-round model is therefore reached here neither with the
-# matcher's depth nor at this step size.
+# over another, and its open boundary shrinks as the house turns; but growing alone does not
+# close it. What is left are thin slits along the roof ridge and near two vertical corners (the
+# rig looks down by 12°, so no view sees both sides of the ridge at once), tongues of triangles
+# folded over them, and a few flaps hanging on a single vertex. No further view can fill them:
+# each adds triangles only where it measures the surface between their corners.
+#
+# The last step (`retinalib.dense.sequence.closing.close_gaps`) closes them the way a surgeon
+# closes a wound, from its edges: each open loop is triangulated between its own measured vertices
+# (no vertex is invented), choosing the triangulation that turns least against its neighbours,
+# and only when every new edge is short (six median edges here) and no new triangle crosses,
+# lies over or folds onto the mesh. A loop that fails has its ragged border trimmed by a ring of
+# triangles and is tried again; a loop too wide to bridge is an *opening*, surface no view saw,
+# and stays open: here the bottom rim. The bridged triangles are marked (`face_frame` -1): they
+# are the model's one surface that no view measured, and a user who wants none of it passes
+# `--keep-gaps` to `fuse`.
+#
+# With the matcher's depth instead of the exact one (measured once while building the growing,
+# before the gap closing existed, not rerun here) the truth stayed covered, but only about 94 % of
+# the mesh lay within the tolerance of it and the open boundary grew over the turn; and tracking
+# the motion at 15° per frame fails after two frames (those frames are flagged and left out).
+# Koch's closed all-round model is therefore reached here with known poses and near-exact depth,
+# not yet from the images alone.
 
 # %% [markdown]
 # ## Summary

@@ -228,7 +228,10 @@ def test_default_fusion_has_no_grown_mesh():
     grown = fuse_sequence(images, images, rig, StereoOptions.improved(), poses=poses, depths=depths,
                           check_pairs=False, boundary_fusion=True)
     mesh = model_mesh(grown)
-    assert mesh.n_cells == grown.log[1]["mesh_triangles"] and set(np.unique(mesh.segment)) <= {0, 1}
+    # the log's counts are the frame's growth; the gap closing after the last frame adds and trims its own
+    closing = grown.gap_closing
+    assert mesh.n_cells == grown.log[1]["mesh_triangles"] + closing.bridged_triangles - closing.removed_triangles
+    assert set(np.unique(mesh.segment)) <= {0, 1}
 
 
 def test_fusion_is_held_where_it_would_fold_the_mesh():
@@ -383,3 +386,27 @@ def test_a_frame_with_the_object_out_of_view_is_left_out_quietly():
                                check_pairs=False, boundary_fusion=True)
         assert not result.log[1]["fused_into_model"] and result.log[2]["fused_into_model"]
         assert mesh_checks.boundary_summary(result.mesh.faces).manifold
+
+
+def test_allround_model_is_closed_but_for_the_bottom_it_never_saw(allround):
+    """Koch §4.3's closed model: after the full turn and the gap closing, every open edge lies at the bottom rim.
+
+    Without the closing 26 loops stay open, 113 of their edges more than 15 mm above the bottom (slits along the
+    ridge and at two corners, tongues over them). With it (measured, seed 7 of the depth noise): 12 loops bridged
+    (173 triangles), 333 triangles trimmed off their ragged borders and 19 of flaps; left open the bottom rim (54
+    edges) and two short loops on it, all within 23 mm of the bottom (3 edges more than 15 mm above it).
+    """
+    seq, result, _, _ = allround
+    closing = result.gap_closing
+    mesh = model_mesh(result)
+    obj_y = ((mesh.points - seq.translations_mm[0]) @ seq.rotations[0])[:, 1]
+    edges = mesh_checks.boundary_edges(mesh.faces)
+    bottom = CONFIG.house_size_mm[1] / 2
+    assert np.all(obj_y[edges] > bottom - 2 * RIM_MM)
+    assert np.sum(np.any(obj_y[edges] <= bottom - RIM_MM, axis=1)) <= 5
+    summary = mesh_checks.boundary_summary(mesh.faces)
+    assert summary.manifold and summary.inconsistent_edges == 0
+    assert len(mesh_checks.overlapping_triangles(mesh.points, mesh.faces)) == 0
+    # the bridged triangles are few and lie on the house like the measured ones
+    bridged = np.asarray(result.mesh.face_frame) == -1
+    assert closing.bridged_triangles == bridged.sum() and 0 < bridged.mean() < 0.02

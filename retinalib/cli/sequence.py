@@ -52,7 +52,11 @@ def add_parsers(sub, output_options, positive_int, finite_float) -> None:
                          "frame's new surface is triangulated and zipped onto the mesh, so views all round the object "
                          "close it; model_mesh.ply is then this grown mesh (every frame's triangles, no texture) "
                          "instead of frame 0's wire-frame, with each vertex's sigma and the frame that created it; "
-                         "model.obj stays frame 0's textured wire-frame; model.ply holds the fused vertices (a new one only where a triangle uses it)")
+                         "model.obj stays frame 0's textured wire-frame; model.ply holds the fused vertices (a new one only where a triangle uses it); "
+                         "after the last frame the narrow gaps no view saw into (slits along a ridge or a corner) are "
+                         "bridged between measured vertices, wide openings (surface never seen) stay open")
+    fu.add_argument("--keep-gaps", action="store_true",
+                    help="with --boundary-fusion: leave the narrow gaps open (no triangle that no view measured)")
     fu.add_argument("--depth-range", nargs=2, type=finite_float, default=None, metavar=("NEAR", "FAR"),
                     help="depths the scene spans, in the rig's unit: sets the disparity search (default: found "
                          "from the first pair by a coarse OpenCV SGBM)")
@@ -268,7 +272,8 @@ def run_fuse(args, progress, say, json_text, read_image, write_outputs, check_ou
     with progress.stage(f"stereo, tracking and fusion of {len(frames)} frames "
                         f"(disparities {d_min}..{d_min + d_num})"):
         result = fuse_sequence(lefts, rights, srig, settings, poses=poses, rig_where=f"--calibration {args.calibration}",
-                               remedy="--depth-range", boundary_fusion=args.boundary_fusion)
+                               remedy="--depth-range", boundary_fusion=args.boundary_fusion,
+                               close_gaps=not args.keep_gaps)
         try:
             mesh = reference_mesh(result, lefts[0].shape)
         except RetinalibError as exc:  # frame 0's depth has no surface: say why the pair gave none
@@ -314,13 +319,22 @@ def run_fuse(args, progress, say, json_text, read_image, write_outputs, check_ou
         payload["grown_mesh"] = {"file": "model_mesh.ply", "triangles": int(len(result.mesh.faces)),
                                  "boundary_edges": edges.boundary_edges, "boundary_loops": edges.boundary_loops,
                                  "manifold": edges.manifold}
+        closing = result.gap_closing
+        if closing is not None:
+            payload["grown_mesh"]["gap_closing"] = {
+                "bridged_triangles": closing.bridged_triangles, "closed_loops": list(closing.closed_loops),
+                "open_loops": list(closing.open_loops), "trimmed_triangles": closing.trimmed_triangles,
+                "island_triangles": closing.island_triangles, f"max_bridge_{unit}": closing.max_bridge,
+                "note": "bridged triangles join measured vertices across gaps no view saw into; no view measured them"}
     files = {"model.ply": _model_ply(result), "model_mesh.ply": mesh_file,
              **obj_files(mesh, texture, "model", comments), "poses.json": json_text(payload), "frames.csv": csv}
     write_outputs(args.out, files, earlier=FUSE_OUTPUTS)
     say(args, f"fused {len(frames)} frames into {len(sigma)} vertices (median sigma {payload['median_sigma']:.3g} "
               f"{unit}, poses {payload['source']}); frame 0's wire-frame: {mesh.n_cells} triangles; "
               + (f"grown mesh (model_mesh.ply): {payload['grown_mesh']['triangles']} triangles, "
-                 f"{payload['grown_mesh']['boundary_loops']} open boundary loops; " if args.boundary_fusion else "")
+                 f"{payload['grown_mesh']['boundary_loops']} open boundary loops"
+                 + (f" ({result.gap_closing.bridged_triangles} bridged across gaps no view saw into)"
+                    if result.gap_closing is not None else "") + "; " if args.boundary_fusion else "")
               + f"in frame 0's left camera: {'reliable' if result.reliable else 'UNRELIABLE (see the warnings)'}\n"
               f"wrote {', '.join(str(out / n) for n in FUSE_OUTPUTS)}", payload)
     return verdict_exit(result.reliable, result.warnings, "the fused model is flagged unreliable", "outputs written")

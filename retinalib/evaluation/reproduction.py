@@ -500,20 +500,31 @@ def _closing_claims(tables: Path) -> list[Claim]:
     rows = _load(tables, "06_sequence_fusion", "closing_the_model") or []
     if len(rows) < 2:
         return []
+    grown = [r for r in rows if r.get("step", "grown") == "grown"]
     last = rows[-1]
-    quarter = max(1, (len(rows) - 1) // 4)
-    falls = all(b["boundary_edges"] <= a["boundary_edges"] for a, b in zip(rows[::quarter], rows[quarter::quarter]))
+    quarter = max(1, (len(grown) - 1) // 4)
+    falls = all(b["boundary_edges"] <= a["boundary_edges"] for a, b in zip(grown[::quarter], grown[quarter::quarter]))
+    closed = last.get("step") == "gaps closed"
+    before = grown[-1]
     return [Claim(f"Koch §4.3: surface fusion at open boundaries closes the model after views all round "
-                  f"({len(rows) - 1} x {rows[1]['turn_deg']:g}°, known poses, exact depth with eq. 6's error)",
+                  f"({len(grown) - 1} x {grown[1]['turn_deg']:g}°, known poses, exact depth with eq. 6's error)",
                   "a closed model",
                   f"{last['reference_covered']:.1%} of the true walls and roofs covered, {last['mesh_on_reference']:.1%} "
                   f"of the mesh on them; manifold {last['manifold']}, {last['overlapping_pairs']} overlapping pairs; "
-                  f"{last['boundary_edges']} open edges in {last['boundary_loops']} loops, {last['open_above_rim']} "
-                  "above the never-seen bottom rim",
-                  ordering=bool(falls), accuracy=bool(last["open_above_rim"] == 0),
-                  note="ordering: the open boundary shrinks every quarter turn; accuracy: closed except the bottom "
-                       "rim. Slits stay along the roof ridge, which the down-looking rig never sees from both sides "
-                       "at once; with the matcher's depth, not rerun here, the boundary grows instead")]
+                  + (f"grown: {before['boundary_edges']} open edges in {before['boundary_loops']} loops, "
+                     f"{before.get('loops_off_rim', '?')} away from the never-seen bottom rim; after the gap closing "
+                     f"({last['bridged']} bridged triangles): " if closed else "")
+                  + f"{last['boundary_edges']} open edges in {last['boundary_loops']} loops, "
+                    f"{last.get('loops_off_rim', last['boundary_loops'])} away from the bottom rim",
+                  ordering=bool(falls),
+                  accuracy=bool(last.get("loops_off_rim", last["boundary_loops"]) == 0
+                                and last["overlapping_pairs"] == 0 and last["manifold"]
+                                and last["reference_covered"] >= 0.95),
+                  note="ordering: the open boundary shrinks every quarter turn; accuracy: no open loop away from the "
+                       "bottom rim, manifold, no overlaps, >= 95 % covered. Growing alone leaves slits along the roof "
+                       "ridge, which the down-looking rig never sees from both sides at once; the gap closing bridges "
+                       "them between measured vertices (triangles no view measured, marked). Known poses and "
+                       "near-exact depth only: with the matcher's depth (not rerun here) the boundary grew instead")]
 
 
 def _fall_claims(tables: Path, paper_fall: float) -> list[Claim]:

@@ -56,6 +56,8 @@ within 5.2 mm and is a manifold without overlaps; the open boundary away from th
 bottom falls from 213 edges after a quarter turn to 113 after the full turn, left in short loops
 along the ridge and two vertical corners, which every view sees from one side only or too
 obliquely (the rig looks down by 12 degrees, so the ridge is never seen from both roofs at once).
+:mod:`~retinalib.dense.sequence.closing` bridges those slits after the last view; then every open
+loop left runs along the bottom rim.
 """
 
 from __future__ import annotations

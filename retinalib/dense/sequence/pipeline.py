@@ -84,6 +84,7 @@ class SequenceResult(Verdict):
     systematic_sigma: np.ndarray | None = None  # (n,) the rig's share of each vertex's sigma (eq. 7)
     sigma_scale: float = 1.0  # the factor the matcher's stated sigmas were scaled by (the frames' own scatter)
     mesh: object = None  # with boundary_fusion: the grown GrowingMesh (rectified frame 0; its model is ``model``)
+    gap_closing: object = None  # with boundary_fusion and close_gaps: the GapClosing of its last step
 
     @property
     def frame(self) -> str:
@@ -296,7 +297,7 @@ def _track(prev_image, prev_depth, prev_sigma, image, rig: RectifiedRig, previou
 def fuse_sequence(lefts, rights, rig: RectifiedRig, settings: StereoOptions, poses=None, step_px: int = 2,
                   extend: bool = True, depths=None, progress=None, check_pairs: bool = True,
                   rig_where: str = "the rig", remedy: str | None = None,
-                  boundary_fusion: bool = False) -> SequenceResult:
+                  boundary_fusion: bool = False, close_gaps: bool = True) -> SequenceResult:
     """Fuse a rectified stereo sequence into one model of frame 0's left camera; check every frame.
 
     ``lefts`` / ``rights``: the rectified pairs (``rig`` says how they were rectified).
@@ -316,6 +317,10 @@ def fuse_sequence(lefts, rights, rig: RectifiedRig, settings: StereoOptions, pos
     fuses only the vertices it sees (facing it, not hidden by the mesh; a move that would make
     triangles overlap is held back) and grows the mesh at its open boundaries instead of adding
     loose vertices (``extend`` is then not used). Off by default: the default outputs are as before.
+    With it and ``close_gaps``, the last step bridges the narrow open loops no view saw into
+    (:func:`~retinalib.dense.sequence.closing.close_gaps`: slits along a ridge, at a corner) and
+    leaves the wide openings, the surface never seen; :attr:`SequenceResult.gap_closing` says what
+    it did, and the bridged triangles have ``face_frame`` -1.
     """
     n = len(lefts)
     if n < 1 or len(rights) != n:
@@ -498,6 +503,8 @@ def fuse_sequence(lefts, rights, rig: RectifiedRig, settings: StereoOptions, pos
         result.findings += found
         if progress is not None:
             progress(k, result)
+    if mesh is not None and close_gaps:
+        result.mesh, result.gap_closing = _closed(mesh)
     result.sigma_scale = scale
     check = checks.check_sigma_scale(scale)
     if check is not None:
@@ -530,6 +537,17 @@ def _check_depths(depths, n: int, shape) -> None:
         if negative:  # fusion counted a negative sigma by its square, the mesh's growth as no measurement
             raise InputError(f"frame {k}: {negative} pixels of its sigma are negative (a standard deviation is >= 0; "
                              "NaN where there is no measurement)")
+
+
+def _closed(mesh):
+    """The grown mesh with its narrow gaps bridged (Koch §4.3's closed model), and the
+    :class:`~retinalib.dense.sequence.closing.GapClosing` that says how."""
+    from retinalib.dense.sequence.closing import close_gaps
+
+    closing = close_gaps(mesh.points, mesh.faces)
+    frames = np.concatenate([np.asarray(mesh.face_frame)[closing.kept],
+                             np.full(closing.bridged_triangles, -1, np.asarray(mesh.face_frame).dtype)])
+    return replace(mesh, faces=closing.faces, face_frame=frames), closing
 
 
 def _mesh_row(mesh) -> dict:
