@@ -314,6 +314,14 @@ for focal in FOCAL_CHOICES:
 # interval: the pinhole-plus-distortion model only approximates a camera looking through the eye,
 # and the project's nodal-point renderer cannot show it. The table gives the numbers per eye,
 # field and focal length.
+#
+# No check can tell this bias from the eye's own shape, so the commands *name* it instead:
+# `retinalib.curvature.eye_optics.MEASURED_BIAS_DEG` holds, per field, the lowest and highest
+# per-eye median error of the reliable camera-focal results of this table (a test recomputes it
+# from the table, so a new measurement cannot leave it stale), and every result of images from
+# an eye carries it (`eye_optics` in `result.json`, a warning, and the interval with the optics
+# in the summary line). It is a property of one schematic eye and an ideal camera: a patient's
+# own cornea and lens, and a real camera's design, move it.
 
 # %% [markdown]
 # ## Try it yourself

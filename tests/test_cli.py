@@ -95,7 +95,7 @@ def test_curvature_writes_result_and_points(good_rows, tmp_path, capsys):
     path = _write_csv(tmp_path / "c.csv", good_rows)
     out = tmp_path / "out"
     assert main(["curvature", str(path), "--image-size", "1000", "1000", "--method", "caba",
-                 "--focal-px", "1866.0", "--out", str(out), "--json"]) == 0
+                 "--focal-px", "1866.0", "--optics", "pinhole", "--out", str(out), "--json"]) == 0
     printed = capsys.readouterr().out
     stored = json.loads((out / "result.json").read_text())
     assert printed == (out / "result.json").read_text()

@@ -61,6 +61,11 @@ def _curvature_options(c) -> None:
                    help="weight of the sphere / ellipsoid prior, 0 to 1e6, dimensionless (1: a prior residual "
                         "weighs like one pixel; default 10 for the affine methods, from notebook 02's sweep, "
                         "and 1 for the persp methods)")
+    c.add_argument("--optics", choices=("eye", "pinhole"), default=None,
+                   help="eye (default, or the CSV sidecar's optics): the images came through an eye's cornea and "
+                        "lens, whose bias on the curvature (measured through a ray-traced schematic eye, notebook "
+                        "08) no check can see: the result names it (result.json's eye_optics, a warning); pinhole: "
+                        "images rendered without an eye's optics (synth and synth-fundus's default), nothing to name")
     c.add_argument("--sphere-weight", type=_positive_float, default=0.0,
                    help="affine only: weight of the sphere constraint in the Euclidean upgrade, dimensionless "
                         "(default 0: eq. 16)")
@@ -115,6 +120,10 @@ def _curvature_summary(d: dict, out, names) -> str:
     distortion = "no distortion" if model is None else f"distortion LDU({model})"
     verdict = "reliable" if d.get("reliable") else "UNRELIABLE (see the warnings)"
     curv_text = "undefined" if curv is None else f"{_number_with_sigma(curv, sigma)} deg"
+    optics = d.get("eye_optics")
+    if optics is not None and curv is not None:
+        a, b = optics["largest_chord_interval_with_optics_deg"]
+        curv_text += f" ({a:.3g}-{b:.3g} deg with the eye's optics)"
     return (f"curvature {curv_text} over the largest chord, {radius}; {d['method']}, {distortion}, "
             f"RMS {d['reprojection_rms_px']:.3g} px over {d['n_points']} points in {d['n_views']} images: {verdict}\n"
             f"wrote {', '.join(str(Path(out) / n) for n in names)}")

@@ -100,7 +100,7 @@ def _run_synth_fundus(args) -> int:
                f"views, focal length {focal:.2f} px, F1A-F1B baseline {manifest['baseline_F1A_F1B_mm']:.3g} mm\n"
                f"wrote {', '.join(str(out / n) for n in FUNDUS_FILES)}\n"
                f"next: retinalib curvature-images {views} --focal-px {focal:.2f} "
-               f"--baseline-mm {manifest['baseline_F1A_F1B_mm']:.4g} --out {out / 'result'}\n"
+               f"--baseline-mm {manifest['baseline_F1A_F1B_mm']:.4g} --optics pinhole --out {out / 'result'}\n"
                f"next: retinalib stereo {out / 'F1A.png'} {out / 'F1B.png'} --calibration {out / 'rig_F1.json'} "
                f"--min-disparity {d_lo} --max-disparity {d_hi - d_lo + 1} --out {out / 'F1_disparity.pfm'} "
                f"--ply {out / 'F1.ply'}", manifest)

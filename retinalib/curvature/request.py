@@ -72,10 +72,17 @@ class CurvatureOptions:
     image_size: tuple[int, int] | None = None
     #: Where a metric scale taken from a sidecar came from (its errors name the file, not a flag never given).
     metric_source: str | None = None
+    #: "eye": the images came through an eye's optics, whose bias is named (retinalib.curvature.eye_optics);
+    #: "pinhole": rendered without one (synth-fundus's default), nothing to name; None: the sidecar's, else "eye".
+    optics: str | None = None
 
     def __post_init__(self):
+        from retinalib.curvature.eye_optics import OPTICS_CHOICES
+
         if self.method is not None:
             parse_method(self.method)
+        if self.optics is not None and self.optics not in OPTICS_CHOICES:
+            raise InputError(f"optics: expected one of {', '.join(OPTICS_CHOICES)}, got {self.optics!r}")
         if self.distortion_model not in DISTORTION_CHOICES or isinstance(self.distortion_model, bool):
             raise InputError(f"distortion_model: expected one of {', '.join(map(repr, DISTORTION_CHOICES))}, "
                              f"got {self.distortion_model!r}")
@@ -143,6 +150,8 @@ def curvature_from_csv(correspondences, options: CurvatureOptions | None = None,
             aperture = None if "aperture" not in sidecar else (*sidecar["aperture"], f"{sidecar_path}")
             if aperture is not None:
                 _check_inside_aperture(table.observations_px, aperture)
+            if options.optics is None:
+                options.optics = sidecar.get("optics")
             result = _reconstruct(options, table, size, sidecar_focal_px=sidecar.get("focal_px"), aperture=aperture)
         except RetinalibError as exc:
             if str(correspondences) in str(exc):
@@ -216,7 +225,27 @@ def _metric(options, image_ids):
 
 
 def _reconstruct(options, table, size, sidecar_focal_px=None, aperture=None):
-    """Run the perspective (default) or affine pipeline chosen by ``options.method`` on a correspondence table."""
+    """Run the perspective (default) or affine pipeline chosen by ``options.method`` on a correspondence table; with
+    ``options.optics`` "eye" the result names the bias of the eye's optics (:mod:`retinalib.curvature.eye_optics`)."""
+    result = _reconstruct_pinhole(options, table, size, sidecar_focal_px, aperture)
+    if (options.optics or "eye") != "eye":
+        return result
+    from retinalib.curvature.eye_optics import camera_field_deg, eye_optics_finding, eye_optics_report
+
+    if options.parsed_method.perspective:
+        field = camera_field_deg(result.adjustment.problem.intrinsics.focal_px, size[0])
+        sigma = (result.curvature_info["sigma_deg"] or {}).get("largest_chord")
+    else:  # an affine camera has no focal length: the field given, or the one assumed for the persp methods
+        field = options.field_deg if options.field_deg is not None else (
+            camera_field_deg(options.focal_px, size[0]) if options.focal_px else ASSUMED_FIELD_OF_VIEW_DEG)
+        sigma = None
+    report = eye_optics_report(result.curvature.largest_deg, sigma, field, options.chosen_method)
+    return dataclasses.replace(result, findings=tuple(result.findings) + (eye_optics_finding(report),),
+                               eye_optics=report)
+
+
+def _reconstruct_pinhole(options, table, size, sidecar_focal_px=None, aperture=None):
+    """The perspective (default) or affine pipeline chosen by ``options.method`` on a correspondence table."""
     method = options.chosen_method
     if options.parsed_method.perspective:
         intrinsics, source, assumptions, prior = _intrinsics(options, size, sidecar_focal_px, aperture)

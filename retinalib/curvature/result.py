@@ -25,10 +25,12 @@ class ResultContract:
     ``retinalib_version, method, distortion_model, distortion_source, distortion_k, rho,
     image_size, n_views, n_points, n_observations, length_unit, radius, radius_sigma,
     center, curvature_deg {vertical, horizontal, largest_chord}, curvature_sigma_deg,
-    curvature_interval95_deg, surface_error, reprojection_rms_px, residual_sigma_px,
+    curvature_interval95_deg, eye_optics, surface_error, reprojection_rms_px, residual_sigma_px,
     converged, iterations, status, reliable, warnings, findings, retinal_shape, details``:
     ``findings`` lists the checks behind the warnings as ``{check, critical, message}`` (``check`` a
-    stable id); ``retinal_shape`` the sphere or conicoid of revolution fitted to the points
+    stable id); ``eye_optics`` the bias the eye's optics were measured to give at the camera's field and the
+    interval it implies (:mod:`retinalib.curvature.eye_optics`; null for images rendered without an eye);
+    ``retinal_shape`` the sphere or conicoid of revolution fitted to the points
     (:mod:`retinalib.curvature.shape`; null when they cannot carry one); ``details`` holds
     method-specific diagnostics. Run times are not part of it (``runtime_s`` is an attribute), so the
     same input gives the same file.
@@ -53,6 +55,7 @@ class ResultContract:
         out["curvature_sigma_deg"] = sigma
         out["curvature_interval95_deg"] = None if sigma is None else {
             k: [max(0.0, val - 1.96 * sigma[k]), min(180.0, val + 1.96 * sigma[k])] for k, val in curv.as_dict().items()}
+        out["eye_optics"] = self.eye_optics
         out.update(c)
         out["retinal_shape"] = self.retinal_shape
         out["details"] = details
@@ -94,6 +97,7 @@ class CurvatureResult(ResultContract, Verdict):
     extra: dict = field(default_factory=dict)
     residual_sigma_px: float = float("nan")
     findings: tuple = ()  # the checks (retinalib.findings.Finding): ``reliable`` and ``warnings`` derive from them
+    eye_optics: dict | None = None  # the optics bias named (retinalib.curvature.eye_optics.eye_optics_report)
 
     @property
     def distortion_k(self) -> np.ndarray:
@@ -218,6 +222,7 @@ class PerspectiveCurvatureResult(ResultContract, Verdict):
     focal_estimate: dict | None = None  # the focal length taken from the images (see FocalPrior)
     roles: dict | None = None  # stereo pairs and fields identified from the geometry (curvature.roles)
     findings: tuple = ()  # the checks (retinalib.findings.Finding): ``reliable`` and ``warnings`` derive from them
+    eye_optics: dict | None = None  # the optics bias named (retinalib.curvature.eye_optics.eye_optics_report)
 
     @property
     def points(self) -> np.ndarray:

@@ -106,7 +106,9 @@ def _through_the_eye(tables: Path) -> list[str]:
             "1999, 21-27 mm, 30-50° fields; notebook 08), reconstructed by persp-caba-ldu from exact pixels plus "
             "noise: " + "; ".join(parts) + ". The pinhole-plus-distortion camera model only approximates a fundus "
             "camera looking through the eye, and the project's nodal-point renderer, on which the rows above were "
-            "measured, cannot show it."]
+            "measured, cannot show it. `curvature` and `curvature-images` therefore name the range measured at "
+            "the camera's field in every result of images from an eye (`eye_optics` in result.json, a warning, and "
+            "the interval with the optics in the summary)."]
 
 
 def _model_selection(tables: Path) -> list[str]:

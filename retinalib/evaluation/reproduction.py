@@ -491,7 +491,9 @@ def _through_eye_claims(tables: Path) -> list[Claim]:
                          "interval", accuracy=bool(s["covered"] >= 0.9),
                          note="exact traced pixels plus noise; camera: the fundus camera's calibrated f, paraxial: the "
                               "pinhole inside the eye; the pinhole-plus-LDU model only approximates a camera looking "
-                              "through the eye, and the project's nodal-point renderer cannot show it (notebook 08)"))
+                              "through the eye, and the project's nodal-point renderer cannot show it (notebook 08); "
+                              "the commands name the camera-f range in every result of images from an eye "
+                              "(retinalib.curvature.eye_optics)"))
     return out
 
 

@@ -185,7 +185,8 @@ def read_sidecar(csv_path: str | os.PathLike) -> dict:
     Keys: ``image_size`` [W, H] (required in a sidecar) and, optionally, ``focal_px`` (what
     ``retinalib synth`` writes so that ``curvature`` needs no focal length) and ``aperture``
     ``{"center_px": [x, y], "diameter_px": d}`` (the camera's circular field in the images: without a
-    focal length, the field angle is taken over its diameter). The metric-scale
+    focal length, the field angle is taken over its diameter) and ``optics`` ("eye" or "pinhole": whether the
+    images came through an eye's optics; ``retinalib synth`` writes "pinhole"). The metric-scale
     keys ``baseline_mm``, ``baseline_images`` and ``camera_distance_mm`` are passed on as given:
     the command checks them when it uses them.
     """
@@ -210,6 +211,10 @@ def read_sidecar(csv_path: str | os.PathLike) -> dict:
         out["focal_px"] = float(focal)
     if "aperture" in data:
         out["aperture"] = _sidecar_aperture(data["aperture"], out["image_size"], sidecar)
+    if "optics" in data:
+        if data["optics"] not in ("eye", "pinhole"):
+            raise InputError(f"{sidecar}: optics must be \"eye\" or \"pinhole\", got {data['optics']!r}")
+        out["optics"] = data["optics"]
     out.update({key: data[key] for key in METRIC_SIDECAR_KEYS if key in data})
     return out
 

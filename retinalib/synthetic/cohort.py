@@ -246,7 +246,7 @@ def write_cohort(out_dir, n_eyes: int, seed: int = 0, config: CohortConfig | Non
         folder = out / f"eye_{i:04d}"
         folders.append(folder)
         sidecar = {"image_size": list(eye.image_size), "focal_px": eye.focal_px, "baseline_mm": eye.baseline_mm,
-                   "baseline_images": list(eye.baseline_images)}
+                   "baseline_images": list(eye.baseline_images), "optics": "pinhole"}
         files[folder / "correspondences.csv"] = format_rows(["point_id", "image_id", "x", "y"], eye.rows)
         files[folder / "correspondences.json"] = json.dumps(sidecar, indent=2) + "\n"
         files[folder / "truth.json"] = json.dumps(eye.truth, indent=2) + "\n"

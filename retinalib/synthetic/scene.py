@@ -363,7 +363,8 @@ def save_scene(scene: Scene, directory: str | os.PathLike, in_frame_only: bool =
             for c in scene.cameras
         ],
     }
-    sidecar = {"image_size": list(scene.config.image_size_px), "focal_px": scene.config.focal_px}
+    sidecar = {"image_size": list(scene.config.image_size_px), "focal_px": scene.config.focal_px,
+               "optics": "pinhole"}  # pinhole cameras: no eye's optics to name
     write_outputs(directory, {"correspondences.csv": corr, "correspondences.json": json.dumps(sidecar) + "\n",
                               "truth_points.csv": truth, "manifest.json": json.dumps(manifest, indent=2) + "\n"})
     return Path(directory)

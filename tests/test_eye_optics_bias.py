@@ -1,0 +1,96 @@
+"""The eye's optics named in every curvature of images from an eye (#26, item 4; retinalib.curvature.eye_optics)."""
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from retinalib.cli.main import main
+from retinalib.curvature import eye_optics
+from retinalib.curvature.request import CurvatureOptions, curvature_from_csv
+from retinalib.errors import InputError
+from retinalib.evaluation.through_the_eye import curvature_through_eye
+
+TABLE = eye_optics.__file__.rsplit("/retinalib/", 1)[0] + \
+    "/reports/tables/08_eye_optics_distortion/curvature_through_eye.csv"
+
+
+def test_the_named_ranges_are_the_committed_measurement():
+    """MEASURED_BIAS_DEG is what notebook 08's table gives: regenerating the table with another answer fails here."""
+    with open(TABLE, newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert eye_optics.bias_ranges(rows) == eye_optics.MEASURED_BIAS_DEG
+
+
+def test_ranges_between_and_beyond_the_measured_fields():
+    assert eye_optics.bias_range_deg(30.2)[0] == eye_optics.MEASURED_BIAS_DEG[30.0]
+    (lo, hi), how = eye_optics.bias_range_deg(40.0)
+    a, b = eye_optics.MEASURED_BIAS_DEG[30.0]
+    c, d = eye_optics.MEASURED_BIAS_DEG[45.0]
+    assert (lo, hi) == (min(a, c), max(b, d)) and "30° and 45°" in how
+    assert eye_optics.bias_range_deg(20.0) == (eye_optics.MEASURED_BIAS_DEG[30.0],
+                                               "measured at 30°, the nearest measured field to 20°")
+    assert eye_optics.bias_range_deg(60.0)[0] == eye_optics.MEASURED_BIAS_DEG[50.0]
+    report = eye_optics.eye_optics_report(25.0, 1.0, 30.0, "persp-caba-ldu")
+    lo, hi = eye_optics.MEASURED_BIAS_DEG[30.0]
+    assert report["largest_chord_interval_with_optics_deg"] == pytest.approx([25.0 - hi - 1.96, 25.0 - lo + 1.96])
+
+
+@pytest.mark.parametrize("axial_mm, seed", [(21.0, 5001), (25.0, 5002)])
+def test_the_interval_with_the_optics_covers_a_traced_eye(axial_mm, seed):
+    """Fresh seeds through the traced eye (30° field, 0.5 px, 200 points), not those the ranges were measured on: the
+    interval with the optics holds the truth. Measured: 21 mm, error -6.3 deg with a stated sigma of 1.3 (its own
+    checks flag it); 25 mm, error -7.7 with sigma 4.8 (called reliable). Two draws only: notebook 08's table is the
+    measurement, this checks that the range read off it is not narrower than a new eye needs."""
+    row = curvature_through_eye(axial_mm, 30.0, 0.5, seed, n_points=200)
+    assert row["failed"] is None
+    report = eye_optics.eye_optics_report(row["curvature_deg"], row["sigma_deg"], 30.0, "persp-caba-ldu")
+    a, b = report["largest_chord_interval_with_optics_deg"]
+    assert a <= row["true_curvature_deg"] <= b
+
+
+def _scene_csv(folder, optics=None):
+    """A ``retinalib synth`` set (its sidecar says "pinhole"), its sidecar's optics replaced by ``optics``."""
+    assert main(["synth", "--out", str(folder), "--noise-px", "0.5", "--quiet"]) == 0
+    path = folder / "correspondences.csv"
+    sidecar = json.loads(path.with_suffix(".json").read_text())
+    assert sidecar.pop("optics") == "pinhole"
+    if optics is not None:
+        sidecar["optics"] = optics
+    path.with_suffix(".json").write_text(json.dumps(sidecar))
+    return path
+
+
+def test_images_from_an_eye_carry_the_bias_and_pinhole_ones_do_not(tmp_path, capsys):
+    path = _scene_csv(tmp_path / "e")
+    result, _ = curvature_from_csv(path)
+    assert result.eye_optics is not None and any(f.check == "eye optics" and not f.critical for f in result.findings)
+    assert result.reliable  # named, not flagged: no check can tell the bias from the eye's shape
+    d = result.as_dict()
+    lo, hi = eye_optics.MEASURED_BIAS_DEG[30.0]
+    est = d["curvature_deg"]["largest_chord"]
+    a, b = d["eye_optics"]["largest_chord_interval_with_optics_deg"]
+    assert a < est - hi and b > est - lo
+    plain, _ = curvature_from_csv(path, CurvatureOptions(optics="pinhole"))
+    assert plain.eye_optics is None and not any(f.check == "eye optics" for f in plain.findings)
+    # the sidecar may say it; an option overrides the sidecar
+    pinhole = _scene_csv(tmp_path / "p", optics="pinhole")
+    assert curvature_from_csv(pinhole)[0].eye_optics is None
+    assert curvature_from_csv(pinhole, CurvatureOptions(optics="eye"))[0].eye_optics is not None
+    # the command line: the range in the summary, the warning on stderr, exit 0
+    out = tmp_path / "out"
+    assert main(["curvature", str(path), "--out", str(out)]) == 0
+    captured = capsys.readouterr()
+    assert "with the eye's optics" in captured.out and "eye's own optics bias" in captured.err
+    assert json.loads((out / "result.json").read_text())["eye_optics"]["bias_deg"] == [lo, hi]
+
+
+def test_a_bad_optics_is_refused(tmp_path, capsys):
+    with pytest.raises(InputError, match="optics"):
+        CurvatureOptions(optics="lens")
+    path = _scene_csv(tmp_path / "b", optics="spectacles")
+    assert main(["curvature", str(path), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "optics must be" in err[0] and not (tmp_path / "o").exists()
+    assert np.isfinite(eye_optics.camera_field_deg(1866.0, 1000))
