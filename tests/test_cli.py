@@ -141,7 +141,8 @@ def test_synth_then_curvature_round_trip(tmp_path, capsys):
     manifest = json.loads((d / "manifest.json").read_text())
     assert manifest["seed"] == 7 and manifest["retinalib_version"]
     assert json.loads((d / "correspondences.json").read_text()) == {"image_size": manifest["image_size"],
-                                                                     "focal_px": manifest["focal_px"]}
+                                                                     "focal_px": manifest["focal_px"],
+                                                                     "optics": "pinhole"}
     assert main(["curvature", str(d / "correspondences.csv"), "--method", "aba", "--out", str(tmp_path / "r")]) == 0
 
 

@@ -278,7 +278,7 @@ def test_cli_curvature_images_named_by_role_give_one_answer_in_any_order(rendere
     for k, order in enumerate(([0, 1, 2, 3], [2, 3, 0, 1])):
         out = tmp_path / f"r{k}"
         assert main(["curvature-images", *[paths[i] for i in order], "--focal-px", str(fe.config.focal_px),
-                     "--out", str(out), "--quiet"]) in (0, 3)
+                     "--optics", "pinhole", "--out", str(out), "--quiet"]) in (0, 3)
         results.append(json.loads((out / "result.json").read_text()))
     assert results[0]["curvature_deg"] == results[1]["curvature_deg"]
     copy = tmp_path / "other"

@@ -275,7 +275,7 @@ CHECK_REASONS = {
     "lens": "a lens no camera has", "focal prior": "the focal length contradicts its prior",
     "focal profile": "the focal length undetermined", "focal estimated": "focal length estimated",
     "affine validity": "views not affine", "upgrade conditioning": "depth scale undetermined",
-    "assumption": None,
+    "assumption": None, "eye optics": None,  # informational: every set of images from an eye has it
 }
 
 #: The check ids of a journal written before rows had them (0.1.0 of 2026-12-18 and earlier), recovered
