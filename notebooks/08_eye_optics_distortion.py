@@ -324,6 +324,36 @@ for focal in FOCAL_CHOICES:
 # own cornea and lens, and a real camera's design, move it.
 
 # %% [markdown]
+# ## The fovea-disc angle through the optics (table III)
+#
+# The paper reports the angle between the fovea and the optic disc on its reconstructed spheres,
+# 14.1° ± 2.2°, beside an anatomical 17.8°. Our pinhole renderer cannot test either: it is
+# scaled so that the angle comes out anatomical. The traced eye can. What is known without any
+# reconstruction is the *visual* angle between the two, measured by perimetry: the fovea lies
+# 15.5° ± 1.1° temporal of the disc's centre (Rohrschneider 2004). Tracing both chief rays into
+# each eye (the fovea 5° off the optical axis) gives where they land on the retina and the angle
+# between them at the retina's centre, the quantity of table III.
+
+# %%
+from retinalib.evaluation.through_the_eye import fovea_disc_rows
+
+fovea_rows = fovea_disc_rows(axial_lengths)
+save_table(fovea_rows, NOTEBOOK, "fovea_disc", "The fovea-disc angle at the retina's centre (deg) implied by their "
+           "visual angle (15.5 ± 1.1°, Rohrschneider 2004) traced through the Navarro eye of each axial length (fovea "
+           "5° off the optical axis; low/high: the visual angle's ± 1 SD; on-axis: the fovea on the axis), and the "
+           "distance between them along the retina (mm)")
+for r in fovea_rows:
+    print(f"{r['axial_length_mm']:g} mm eye: {r['fovea_disc_at_retina_centre_deg']:.1f}° at the retina's centre "
+          f"({r['low_deg']:.1f}-{r['high_deg']:.1f}°), {r['fovea_disc_on_retina_mm']:.2f} mm along the retina")
+
+# %% [markdown]
+# **What this shows.** The eye's optics magnify the visual angle: 15.5° outside becomes about 21°
+# at the retina's centre in every eye from 21 to 27 mm, with the disc 4-5 mm from the fovea along
+# the retina (the anatomical distance). Neither the paper's measured 14.1° nor the 17.8° it calls
+# anatomical is what this schematic eye gives; both are nearer the *visual* angle than the retinal
+# one. The reproduction table carries the comparison as a row.
+
+# %% [markdown]
 # ## Try it yourself
 #
 # 1. Lower `NOISE_PX` to 0.05 (a sub-pixel bifurcation detector at its best) and raise `N_POINTS`

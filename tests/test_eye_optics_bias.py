@@ -94,3 +94,22 @@ def test_a_bad_optics_is_refused(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "optics must be" in err[0] and not (tmp_path / "o").exists()
     assert np.isfinite(eye_optics.camera_field_deg(1866.0, 1000))
+
+
+def test_fovea_disc_angle_through_the_traced_eye():
+    """#26 item 6: the fovea-disc angle from the optics, not from the renderer's scaling. The visual angle of 15.5 deg
+    traced through the Navarro eyes puts the disc 3.8-5.1 mm from the fovea along the retina (anatomy: about 4-5 mm,
+    growing with the globe), 20.6-21.6 deg at the retina's centre: above the 17.8 deg the paper calls anatomical and
+    its 14.1 ± 2.2 measured."""
+    from retinalib.evaluation.through_the_eye import fovea_disc_rows
+
+    rows = fovea_disc_rows()
+    by = {r["axial_length_mm"]: r for r in rows}
+    assert 4.0 <= by[23.0]["fovea_disc_on_retina_mm"] <= 5.0 and 4.0 <= by[25.0]["fovea_disc_on_retina_mm"] <= 5.0
+    distances = [r["fovea_disc_on_retina_mm"] for r in rows]
+    assert distances == sorted(distances)  # a longer eye's larger globe spreads the same visual angle further
+    for r in rows:
+        assert r["low_deg"] < r["fovea_disc_at_retina_centre_deg"] < r["high_deg"]
+        # the retinal angle is larger than the visual one (the eye's optics magnify), the fovea's offset barely matters
+        assert r["fovea_disc_at_retina_centre_deg"] > r["visual_angle_deg"] + 3.0
+        assert abs(r["fovea_disc_at_retina_centre_deg"] - r["fovea_on_axis_deg"]) < 0.3

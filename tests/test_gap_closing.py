@@ -120,3 +120,47 @@ def test_bad_bridge_lengths_are_refused():
     for bad in (-1.0, np.nan, np.inf):
         with pytest.raises(ValueError, match="max_bridge"):
             close_gaps(p, f, max_bridge=bad)
+
+
+def _grid(n: int = 4):
+    xs, ys = np.meshgrid(range(n), range(n))
+    points = np.c_[xs.ravel(), ys.ravel(), np.zeros(n * n)].astype(float) * 10.0
+    faces = []
+    for i in range(n - 1):
+        for j in range(n - 1):
+            a = i * n + j
+            faces += [[a, a + 1, a + n + 1], [a, a + n + 1, a + n]]
+    return points, np.array(faces)
+
+
+def test_a_sheet_keeps_its_outline_and_every_measured_triangle():
+    """The rim of an open sheet is an opening, not a slit to trim and bridge (a review found a single triangle and a
+    4 x 4 grid wiped out by the trimming): nothing is removed, the hole inside the sheet is bridged."""
+    one = close_gaps(np.array([[0, 0, 0], [10, 0, 0], [0, 10, 0.0]]), [[0, 1, 2]])
+    assert len(one.faces) == 1 and one.open_loops == (3,) and one.removed_triangles == 0
+    p, f = _grid()
+    sheet = close_gaps(p, f)
+    assert np.array_equal(sheet.faces, f) and sheet.open_loops == (12,) and sheet.bridged_triangles == 0
+    holed = close_gaps(p, np.delete(f, [8, 9], axis=0))  # the middle square out
+    assert holed.closed_loops == (4,) and holed.bridged_triangles == 2 and holed.removed_triangles == 0
+    assert holed.open_loops == (12,) and mesh_checks.boundary_summary(holed.faces).inconsistent_edges == 0
+
+
+def test_collinear_bridges_and_non_finite_points_are_refused():
+    p, f = _grid()
+    # a T-junction: a vertex inserted on the edge 5-6 of one triangle, its neighbour across the edge left unsplit,
+    # opens a crack whose only filling has three collinear corners (no area, no normal)
+    q = np.vstack([p, [[15.0, 10.0, 0.0]]])
+    k = next(i for i, tri in enumerate(f) if {5, 6} <= set(tri.tolist()))
+    tri = f[k].tolist()
+    i5, i6 = tri.index(5), tri.index(6)
+    first, second = (i5, i6) if (i6 - i5) % 3 == 1 else (i6, i5)  # the edge in the triangle's own direction
+    x, y, z = tri[first], tri[second], tri[({0, 1, 2} - {i5, i6}).pop()]
+    t = np.vstack([np.delete(f, k, axis=0), [[x, 16, z], [16, y, z]]])
+    assert 3 in [len(loop) for loop in mesh_checks.boundary_cycles(t)]
+    g = close_gaps(q, t)
+    assert g.bridged_triangles == 0 and 3 in g.open_loops
+    bad = p.copy()
+    bad[3, 0] = np.nan
+    with pytest.raises(ValueError, match="finite"):
+        close_gaps(bad, f)

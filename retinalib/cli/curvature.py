@@ -121,7 +121,7 @@ def _curvature_summary(d: dict, out, names) -> str:
     verdict = "reliable" if d.get("reliable") else "UNRELIABLE (see the warnings)"
     curv_text = "undefined" if curv is None else f"{_number_with_sigma(curv, sigma)} deg"
     optics = d.get("eye_optics")
-    if optics is not None and curv is not None:
+    if optics is not None and optics.get("largest_chord_interval_with_optics_deg") is not None:
         a, b = optics["largest_chord_interval_with_optics_deg"]
         curv_text += f" ({a:.3g}-{b:.3g} deg with the eye's optics)"
     return (f"curvature {curv_text} over the largest chord, {radius}; {d['method']}, {distortion}, "

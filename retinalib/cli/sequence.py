@@ -54,7 +54,9 @@ def add_parsers(sub, output_options, positive_int, finite_float) -> None:
                          "instead of frame 0's wire-frame, with each vertex's sigma and the frame that created it; "
                          "model.obj stays frame 0's textured wire-frame; model.ply holds the fused vertices (a new one only where a triangle uses it); "
                          "after the last frame the narrow gaps no view saw into (slits along a ridge or a corner) are "
-                         "bridged between measured vertices, wide openings (surface never seen) stay open")
+                         "bridged between measured vertices (a ragged border trimmed first where that lets a slit "
+                         "close; poses.json counts the triangles bridged and trimmed), wide openings (surface never "
+                         "seen) stay open")
     fu.add_argument("--keep-gaps", action="store_true",
                     help="with --boundary-fusion: leave the narrow gaps open (no triangle that no view measured)")
     fu.add_argument("--depth-range", nargs=2, type=finite_float, default=None, metavar=("NEAR", "FAR"),

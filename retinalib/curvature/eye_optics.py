@@ -20,13 +20,18 @@ lens and a real camera's design move it.
 
 :data:`MEASURED_BIAS_DEG` holds the measured ranges; tests/test_eye_optics_bias.py recomputes them
 from the table notebook 08 writes (``reports/tables/08_eye_optics_distortion/curvature_through_eye``),
-so they cannot drift from the evidence.
+so they cannot drift from the evidence. Only the request layer names the optics
+(:func:`~retinalib.curvature.request.curvature_from_csv`, :func:`~retinalib.curvature.request.curvature_from_images`
+and the commands built on them); the estimators themselves
+(:func:`~retinalib.curvature.perspective_route.reconstruct_curvature_perspective`,
+:func:`~retinalib.curvature.affine_route.reconstruct_curvature`) model a pinhole and leave ``eye_optics`` null.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from retinalib.errors import argument
 from retinalib.findings import Finding
 
 #: The choices of ``optics``: images through a human eye (the bias is named), or rendered without one.
@@ -64,11 +69,16 @@ def bias_ranges(rows, focal: str = "camera") -> dict:
 def bias_range_deg(field_deg: float) -> tuple[tuple[float, float], str]:
     """The bias range (low, high) in degrees for a camera of ``field_deg``, and how it was read off.
 
-    Between two measured fields the union of their ranges (the bias is not monotone in the field);
-    outside them the nearest measured field's, said so.
+    Between two measured fields the union of their ranges (the bias is not monotone in the field, so
+    this is the cautious reading: just past a measured field the range already takes the next one's
+    extremes); outside them the nearest measured field's, said so.
     """
+    from retinalib.errors import InputError
+
     fields = sorted(MEASURED_BIAS_DEG)
     f = float(field_deg)
+    if not np.isfinite(f) or f <= 0:
+        raise InputError(f"the camera's field must be a positive angle in degrees, not {field_deg}")
     for x in fields:  # a camera within half a degree of a measured field is read off at it
         if abs(f - x) <= 0.5:
             return MEASURED_BIAS_DEG[x], f"measured at {x:g}°"
@@ -92,23 +102,25 @@ def eye_optics_report(largest_deg: float, sigma_deg: float | None, field_deg: fl
     (the estimate less the bias, widened by the stated 95 % interval when there is one)."""
     (lo, hi), how = bias_range_deg(field_deg)
     half = 0.0 if sigma_deg is None or not np.isfinite(sigma_deg) else 1.96 * float(sigma_deg)
+    interval = None if largest_deg is None or not np.isfinite(largest_deg) else \
+        [max(0.0, largest_deg - hi - half), min(180.0, largest_deg - lo + half)]
     return {"model": "ray-traced schematic eye (Escudero-Sanz & Navarro 1999), ideal fundus camera, axial lengths "
                      f"{AXIAL_LENGTHS_MM[0]:g}-{AXIAL_LENGTHS_MM[1]:g} mm (notebook 08)",
             "camera_field_deg": round(float(field_deg), 2), "bias_deg": [lo, hi], "read_off": how,
             "measured_for": MEASURED_METHOD, "method": method,
-            "largest_chord_interval_with_optics_deg": [max(0.0, largest_deg - hi - half),
-                                                       min(180.0, largest_deg - lo + half)]}
+            "largest_chord_interval_with_optics_deg": interval}
 
 
 def eye_optics_finding(report: dict) -> Finding:
     """The non-critical finding that names the optics bias of ``report`` (:func:`eye_optics_report`)."""
     lo, hi = report["bias_deg"]
-    a, b = report["largest_chord_interval_with_optics_deg"]
+    interval = report["largest_chord_interval_with_optics_deg"]
+    where = "" if interval is None else f": with the optics the largest-chord curvature lies in " \
+                                         f"{interval[0]:.1f}-{interval[1]:.1f}° (result.json's eye_optics)"
     other = "" if report["method"] == report["measured_for"] else \
         f" (measured for {report['measured_for']}; {report['method']} was not measured through the optics)"
     return Finding("eye optics", f"the eye's own optics bias this curvature: through a ray-traced schematic eye "
                    f"{report['measured_for']} was off by {lo:+.1f} to {hi:+.1f}° at a {report['camera_field_deg']:.0f}° "
                    f"field ({report['read_off']}; too curved in short eyes, too flat in long ones){other}, beyond its "
-                   f"stated interval, and no check can see it: with the optics the largest-chord curvature lies in "
-                   f"{a:.1f}-{b:.1f}° (result.json's eye_optics). Compare eyes by more than that, or pass "
-                   "--optics pinhole for images rendered without an eye", critical=False)
+                   f"stated interval, and no check can see it{where}. Compare eyes by more than that, or pass "
+                   f"{argument('optics', 'pinhole')} for images rendered without an eye", critical=False)

@@ -328,7 +328,9 @@ def reconstruct_curvature_perspective(observations_px, intrinsics, method: str =
     calibrated distortion ``"auto"`` estimates none). Lengths are in mm only with a
     ``metric`` scale; otherwise in units of the distance between the first two views'
     projection centres. ``reliable`` and ``warnings`` come from :mod:`retinalib.curvature.reliability`
-    (``assumptions``: informational warnings to add, such as an assumed focal length).
+    (``assumptions``: informational warnings to add, such as an assumed focal length). The camera is a
+    pinhole: the bias of an eye's optics is named by the request layer
+    (:mod:`retinalib.curvature.eye_optics`), not here.
     """
     from retinalib.curvature import reliability as rl
     from retinalib.curvature.perspective.adjustment import MAX_LENS_DISTORTION, curvature_with_uncertainty

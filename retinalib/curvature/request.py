@@ -235,9 +235,8 @@ def _reconstruct(options, table, size, sidecar_focal_px=None, aperture=None):
     if options.parsed_method.perspective:
         field = camera_field_deg(result.adjustment.problem.intrinsics.focal_px, size[0])
         sigma = (result.curvature_info["sigma_deg"] or {}).get("largest_chord")
-    else:  # an affine camera has no focal length: the field given, or the one assumed for the persp methods
-        field = options.field_deg if options.field_deg is not None else (
-            camera_field_deg(options.focal_px, size[0]) if options.focal_px else ASSUMED_FIELD_OF_VIEW_DEG)
+    else:  # an affine camera has no focal length: the one given (option or sidecar), else the field assumed
+        field = camera_field_deg(options.focal_px, size[0]) if options.focal_px else ASSUMED_FIELD_OF_VIEW_DEG
         sigma = None
     report = eye_optics_report(result.curvature.largest_deg, sigma, field, options.chosen_method)
     return dataclasses.replace(result, findings=tuple(result.findings) + (eye_optics_finding(report),),

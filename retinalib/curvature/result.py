@@ -29,7 +29,8 @@ class ResultContract:
     converged, iterations, status, reliable, warnings, findings, retinal_shape, details``:
     ``findings`` lists the checks behind the warnings as ``{check, critical, message}`` (``check`` a
     stable id); ``eye_optics`` the bias the eye's optics were measured to give at the camera's field and the
-    interval it implies (:mod:`retinalib.curvature.eye_optics`; null for images rendered without an eye);
+    interval it implies (:mod:`retinalib.curvature.eye_optics`; set by the request layer, ``curvature`` and
+    ``curvature-images``, for images from an eye; null for rendered images and from the estimators called directly);
     ``retinal_shape`` the sphere or conicoid of revolution fitted to the points
     (:mod:`retinalib.curvature.shape`; null when they cannot carry one); ``details`` holds
     method-specific diagnostics. Run times are not part of it (``runtime_s`` is an attribute), so the

@@ -205,6 +205,7 @@ def claims(tables: Path) -> list[Claim]:
     out += _eyes_table2_claims(tables)
     out += _eye_optics_claims(tables)
     out += _through_eye_claims(tables)
+    out += _fovea_disc_claims(tables)
     out += _stereo_claims(tables)
     out += _sequence_claims(tables)
     return out
@@ -495,6 +496,26 @@ def _through_eye_claims(tables: Path) -> list[Claim]:
                               "the commands name the camera-f range in every result of images from an eye "
                               "(retinalib.curvature.eye_optics)"))
     return out
+
+
+def _fovea_disc_claims(tables: Path) -> list[Claim]:
+    """Table III's fovea-disc angle measured through the traced eye, not built into a renderer (notebook 08)."""
+    rows = _load(tables, "08_eye_optics_distortion", "fovea_disc") or []
+    if not rows:
+        return []
+    angles = [r["fovea_disc_at_retina_centre_deg"] for r in rows]
+    lo, hi = min(r["low_deg"] for r in rows), max(r["high_deg"] for r in rows)
+    lengths = [r["axial_length_mm"] for r in rows]
+    mm = [r["fovea_disc_on_retina_mm"] for r in rows]
+    paper_mean, paper_sd = 14.1, 2.2
+    return [Claim(f"(added) table III: fovea-optic disc angle through the traced eye ({rows[0]['visual_angle_deg']:g}° "
+                  f"visual angle, Navarro eyes {min(lengths):g}-{max(lengths):g} mm)", "14.1° ± 2.2° (anatomy 17.8°)",
+                  f"{min(angles):.1f}-{max(angles):.1f}° at the retina's centre ({lo:.1f}-{hi:.1f}° for the visual "
+                  f"angle's ± 1 SD), the disc {min(mm):.1f}-{max(mm):.1f} mm from the fovea along the retina",
+                  accuracy=bool(abs(float(np.mean(angles)) - paper_mean) <= 2.0 * paper_sd),
+                  note="the visual angle between fovea and disc (Rohrschneider 2004) traced along the chief rays: "
+                       "the optics magnify it; accuracy: the paper's mean within 2 of its SDs of ours. Neither the "
+                       "paper's 14.1° nor its anatomical 17.8° is what the traced eye gives")]
 
 
 def _closing_claims(tables: Path) -> list[Claim]:

@@ -89,3 +89,40 @@ def curvature_through_eye(axial_length_mm: float | None, field_deg: float, noise
     return {**row, "curvature_deg": res.curvature.largest_deg, "error_deg": error, "sigma_deg": sigma,
             "z": error / sigma if sigma > 0 else None, "reliable": bool(res.reliable),
             "distortion_model": (res.model_selection or {}).get("selected"), "failed": None}
+
+
+#: The fovea lies this far temporal of the optic disc's centre as a visual angle (Rohrschneider 2004: 15.5 ± 1.1
+#: degrees horizontally, in 104 eyes by scanning-laser perimetry).
+FOVEA_DISC_VISUAL_DEG = (15.5, 1.1)
+#: The fovea's angle from the eye's optical axis (angle alpha, about 5 degrees temporal).
+FOVEA_OFF_AXIS_DEG = 5.0
+
+
+def fovea_disc_rows(axial_lengths_mm=(21.0, 23.0, 25.0, 27.0), visual_deg: tuple[float, float] = FOVEA_DISC_VISUAL_DEG,
+                    fovea_off_axis_deg: float = FOVEA_OFF_AXIS_DEG) -> list[dict]:
+    """The fovea-disc angle at the retina's centre (table III's quantity) implied by the visual angle between them,
+    traced through the Navarro eye of each axial length (#26 item 6): a row per eye.
+
+    The fovea is seen ``fovea_off_axis_deg`` off the optical axis and the disc ``visual_deg[0]`` beyond it (in air,
+    along the horizontal meridian); each is traced to the retina along its chief ray
+    (:func:`~retinalib.synthetic.schematic_fundus.retinal_eccentricity_deg`) and the angle between them is taken at
+    the retina's centre of curvature, with the range for the visual angle's standard deviation ``visual_deg[1]``.
+    Also the fovea on the axis, and the distance between them along the retina (mm).
+    """
+    from retinalib.synthetic.schematic_fundus import retinal_eccentricity_deg
+
+    mean, sd = (float(v) for v in visual_deg)
+    eye0 = SchematicEye.navarro_1999()
+    rows = []
+    for length in axial_lengths_mm:
+        eye = eye0.with_axial_length(float(length))
+        a = fovea_off_axis_deg
+        fovea, disc, low, high, on_axis = retinal_eccentricity_deg(eye, [a, a + mean, a + mean - sd, a + mean + sd,
+                                                                          mean])
+        radius = float(abs(eye.retina_semi_axes_mm[0]))
+        rows.append({"axial_length_mm": float(length), "visual_angle_deg": mean, "retina_radius_mm": radius,
+                     "fovea_disc_at_retina_centre_deg": float(disc - fovea),
+                     "low_deg": float(low - fovea), "high_deg": float(high - fovea),
+                     "fovea_on_axis_deg": float(on_axis),
+                     "fovea_disc_on_retina_mm": float(np.radians(disc - fovea) * radius)})
+    return rows

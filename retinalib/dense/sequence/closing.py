@@ -21,7 +21,12 @@ triangle must pass:
   than :data:`MAX_FOLD_DEG` (a slit across a ridge bends by the ridge's angle, not over itself).
 
 A loop whose triangulation fails a rule is left open, whole: a partial bridge would only split
-it. The bridged triangles are marked (``face_frame`` -1 in the grown mesh): they are the
+it. Its ragged border (grazing slivers, tongues folded over the slit) is then trimmed by a ring of
+measured triangles and the wider, cleaner hole tried again (at most :data:`MAX_TRIM_RINGS` rings,
+each at most :data:`MAX_TRIM_SHARE` of the mesh); the pass that leaves the fewest loops open is
+kept, so a trim stays only where it paid, and the measured triangles it took are counted. The
+outline of a sheet (a loop whose filling would face away from the triangles beside it) is an
+opening, never trimmed. The bridged triangles are marked (``face_frame`` -1 in the grown mesh): they are the
 model's one surface that no view measured.
 """
 
@@ -33,6 +38,7 @@ import numpy as np
 
 from retinalib.dense.sequence.mesh_checks import (
     boundary_cycles,
+    boundary_edges,
     median_edge_length,
     overlapping_triangles,
 )
@@ -45,8 +51,10 @@ MAX_FOLD_DEG = 120.0
 MAX_LOOP_EDGES = 200
 #: Pieces of at most this many triangles hanging on the mesh by a vertex (or loose) are flaps, taken out.
 MAX_ISLAND_FACES = 20
-#: How many rings of measured triangles may be trimmed off a narrow loop that will not close as it is.
+#: How many rings of measured triangles may be trimmed off a narrow loop that will not close as it is ...
 MAX_TRIM_RINGS = 2
+#: ... and the most of the mesh's triangles one ring may take.
+MAX_TRIM_SHARE = 0.1
 
 
 @dataclass(frozen=True)
@@ -54,7 +62,8 @@ class GapClosing:
     """What :func:`close_gaps` did: the mesh's ``faces`` after it (the bridged ones appended), ``bridged`` (m,) which
     of them bridge a gap, the ``closed_loops`` and ``open_loops`` (edges per loop, longest first), the
     ``max_bridge`` length used (the mesh's unit) and the ``widest_bridge`` edge it needed; ``kept`` (m0,): which of
-    the input's triangles are still in ``faces`` (the rest were :func:`edge_islands`), in their order, first."""
+    the input's triangles are still in ``faces``, in their order, first (the rest: ``island_triangles`` of
+    :func:`edge_islands`, and the measured triangles trimmed off the borders of loops that closed only so)."""
 
     faces: np.ndarray
     bridged: np.ndarray
@@ -126,6 +135,9 @@ def _bridge_triangulation(points: np.ndarray, rim_normals: np.ndarray, forbidden
             double_area = np.linalg.norm(cross, axis=1)
             n = cross / np.maximum(double_area, 1e-300)[:, None]
             angle = np.maximum(_angles_deg(n, normal[i, ks]), _angles_deg(n, normal[ks, j]))
+            # a triangle of (nearly) collinear corners has no normal: it counts as folded flat
+            span = np.maximum(np.sum((points[ks] - points[i]) ** 2, axis=1), np.sum((points[j] - points[i]) ** 2))
+            angle = np.where(double_area <= 1e-9 * span, 180.0, angle)
             if gap == m - 1:
                 angle = np.maximum(angle, _angles_deg(n, rim_normals[m - 1]))
             worst = np.maximum(np.maximum(turn[i, ks], turn[ks, j]), angle)
@@ -162,15 +174,12 @@ def simple_loops(loop: np.ndarray) -> list[np.ndarray]:
     return [loop]
 
 
-def edge_islands(faces: np.ndarray, max_faces: int) -> np.ndarray:
-    """Which triangles (m,) belong to pieces of at most ``max_faces`` triangles joined to the rest by no edge
-    (flaps touching it at a vertex, or loose specks)."""
+def _edge_components(faces: np.ndarray) -> np.ndarray:
+    """The label (m,) of each triangle's piece: triangles sharing an edge are in one piece."""
     import scipy.sparse as sp
     from scipy.sparse.csgraph import connected_components
 
     m = len(faces)
-    if not m:
-        return np.zeros(0, bool)
     n = int(faces.max()) + 1
     e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
     key = np.minimum(e[:, 0], e[:, 1]) * n + np.maximum(e[:, 0], e[:, 1])
@@ -178,7 +187,15 @@ def edge_islands(faces: np.ndarray, max_faces: int) -> np.ndarray:
     tri = np.tile(np.arange(m), 3)[order]
     pair = np.nonzero(key[order][1:] == key[order][:-1])[0]
     graph = sp.coo_matrix((np.ones(len(pair)), (tri[pair], tri[pair + 1])), shape=(m, m))
-    label = connected_components(graph, directed=False)[1]
+    return connected_components(graph, directed=False)[1]
+
+
+def edge_islands(faces: np.ndarray, max_faces: int) -> np.ndarray:
+    """Which triangles (m,) belong to pieces of at most ``max_faces`` triangles joined to the rest by no edge
+    (flaps touching it at a vertex, or loose specks)."""
+    if not len(faces):
+        return np.zeros(0, bool)
+    label = _edge_components(faces)
     size = np.bincount(label)
     return (size[label] <= max_faces) & (size[label] < size.max())
 
@@ -193,12 +210,36 @@ def _directed_edge_normals(p: np.ndarray, f: np.ndarray) -> dict:
     return out
 
 
-def _bridge_loops(p: np.ndarray, f: np.ndarray, max_bridge: float, max_fold_deg: float):
+#: A loop whose filling would face away from the triangles beside it and cover this share of their piece's area
+#: is the outline of a sheet, not a hole in it.
+OUTLINE_AREA_SHARE = 0.25
+
+
+def _is_outline(polygon: np.ndarray, rim_normals: np.ndarray, piece_area: float) -> bool:
+    """Whether a loop (``polygon`` (m, 3) in a filling triangle's order) is the outer edge of the sheet beside it
+    rather than a hole in it: the loop's vector area (the normal of a filling of it) points away from most of the
+    triangles beside it, as the rim of a disc does, and spans a good part of the sheet (``piece_area``: the area of
+    the triangles joined by edges to the loop's). A tongue folded over a slit also faces away, but spans little."""
+    c = polygon.mean(axis=0)
+    vector_area = 0.5 * np.sum(np.cross(polygon - c, np.roll(polygon, -1, axis=0) - c), axis=0)
+    return bool(np.median(rim_normals @ vector_area) < 0.0
+                and np.linalg.norm(vector_area) >= OUTLINE_AREA_SHARE * piece_area)
+
+
+def _bridge_loops(p: np.ndarray, f: np.ndarray, max_bridge: float, max_fold_deg: float, outlines: bool = True):
     """One pass of :func:`close_gaps` over the loops of ``f``: (the bridging triangles, the closed loops' edge counts,
-    the openings (loops too wide or long to bridge), the narrow loops that would not close, the widest new edge)."""
+    the openings (loops too wide or long to bridge, and with ``outlines`` the outlines of sheets), the narrow loops
+    that would not close, the widest new edge)."""
     n = len(p)
     known = set(_edge_keys(f, n).tolist()) if len(f) else set()
     beside = _directed_edge_normals(p, f)
+    if len(f):  # each directed edge's piece and the pieces' areas (outlines of sheets are told from holes by them)
+        label = _edge_components(f)
+        areas = 0.5 * np.linalg.norm(np.cross(p[f[:, 1]] - p[f[:, 0]], p[f[:, 2]] - p[f[:, 0]]), axis=1)
+        piece_area = np.bincount(label, weights=areas)
+        piece = {}
+        for a, b in ((0, 1), (1, 2), (2, 0)):
+            piece.update(zip(zip(f[:, a].tolist(), f[:, b].tolist()), label.tolist()))
     current, added, closed, openings, narrow, widest = f, [], [], [], [], 0.0
     loops = [part for loop in (boundary_cycles(f) if len(f) else []) for part in simple_loops(loop)]
     for loop in sorted(loops, key=len):
@@ -216,6 +257,9 @@ def _bridge_loops(p: np.ndarray, f: np.ndarray, max_bridge: float, max_fold_deg:
         keys = np.minimum(rev[:, None], rev[None]) * n + np.maximum(rev[:, None], rev[None])
         # the mesh's triangle beside the polygon's edge rev[i] -> rev[i + 1] runs it the other way
         rim = np.array([beside[(int(b), int(a))] for a, b in zip(rev, np.roll(rev, -1))])
+        if outlines and _is_outline(q, rim, piece_area[piece[(int(rev[1]), int(rev[0]))]]):
+            openings.append(loop)  # the outline of a sheet (its filling would face away from it), not a hole in it
+            continue
         tris, turn_deg = _bridge_triangulation(q, rim, ~short | np.isin(keys, list(known)).reshape(keys.shape))
         if tris is None or turn_deg > max_fold_deg:
             narrow.append(loop)
@@ -249,21 +293,38 @@ def close_gaps(points, faces, max_bridge: float | None = None, max_fold_deg: flo
     """
     p = np.asarray(points, float)
     f = np.asarray(faces, np.int64).reshape(-1, 3)
+    if len(f) and not np.isfinite(p[np.unique(f)]).all():
+        raise ValueError("points: the triangles' vertices must be finite (a NaN or infinite coordinate)")
     if max_bridge is None:
         max_bridge = MAX_BRIDGE_EDGES * median_edge_length(p, f) if len(f) else 0.0
     if not np.isfinite(max_bridge) or max_bridge < 0:
         raise ValueError(f"max_bridge must be a finite length >= 0, not {max_bridge}")
     keep = ~edge_islands(f, max_island_faces)
     islands = int(np.sum(~keep))
+    passes, protected = [], np.zeros(0, np.int64)
     for ring in range(max_rings + 1):
-        added, closed, openings, narrow, widest = _bridge_loops(p, f[keep], max_bridge, max_fold_deg)
+        # outlines are told from holes on the mesh as grown: a trim leaves fragments that would look like sheets
+        added, closed, openings, narrow, widest = _bridge_loops(p, f[keep], max_bridge, max_fold_deg, ring == 0)
+        passes.append((keep.copy(), added, closed, openings, narrow, widest))
+        protected = np.union1d(protected, np.concatenate(openings or [np.zeros(0, np.int64)]))
         if not narrow or ring == max_rings:
             break
         # trim the ragged border of the narrow loops that would not close: the measured triangles on their vertices
-        # (grazing slivers, tongues folded over the slit) go, and the wider, cleaner holes are tried again
-        # and the triangles on an opening's border stay, lest a trimmed slit run into it
+        # (grazing slivers, tongues folded over the slit) go, and the wider, cleaner holes are tried again; the
+        # triangles on an opening's border stay, lest a trimmed slit run into it
         near = np.any(np.isin(f, np.unique(np.concatenate(narrow))), axis=1)
-        keep &= ~(near & ~np.any(np.isin(f, np.unique(np.concatenate(openings or [[]]))), axis=1))
+        trimmed = keep & ~(near & ~np.any(np.isin(f, protected), axis=1))
+        if np.sum(keep & ~trimmed) > MAX_TRIM_SHARE * len(f):
+            break  # no trim takes more than a sliver of what was measured
+        keep = trimmed
+    # a trim is kept only where it paid: the pass that leaves the fewest loops unclosed, then the fewest edges open,
+    # then the fewest measured triangles taken out (the untrimmed pass when trimming did not help)
+    def cost(entry):
+        kept, add, _, opened, failed, _ = entry
+        faces_ = np.concatenate([f[kept], *add])
+        return len(failed) + len(opened), len(boundary_edges(faces_)) if len(faces_) else 0, int(np.sum(~kept))
+
+    keep, added, closed, openings, narrow, widest = min(passes, key=cost)
     left = [len(loop) for loop in openings + narrow]
     out = np.concatenate([f[keep], *added])
     bridged = np.zeros(len(out), bool)

@@ -319,8 +319,9 @@ def fuse_sequence(lefts, rights, rig: RectifiedRig, settings: StereoOptions, pos
     loose vertices (``extend`` is then not used). Off by default: the default outputs are as before.
     With it and ``close_gaps``, the last step bridges the narrow open loops no view saw into
     (:func:`~retinalib.dense.sequence.closing.close_gaps`: slits along a ridge, at a corner) and
-    leaves the wide openings, the surface never seen; :attr:`SequenceResult.gap_closing` says what
-    it did, and the bridged triangles have ``face_frame`` -1.
+    leaves the wide openings, the surface never seen; a loop that closes only once its ragged border
+    is trimmed loses those measured triangles. :attr:`SequenceResult.gap_closing` says what it did
+    (bridged, trimmed and island triangles), and the bridged triangles have ``face_frame`` -1.
     """
     n = len(lefts)
     if n < 1 or len(rights) != n:
