@@ -18,6 +18,20 @@ def rendered():
     return fe, [fe.render(v, np.random.default_rng(v)) for v in range(4)]
 
 
+def test_the_front_end_gives_one_answer_on_any_number_of_threads(rendered, monkeypatch):
+    """The images' own work runs side by side (#28); one thread (as in a batch worker) gives the same points."""
+    from retinalib.curvature.imaging.correspondences import front_end_threads
+
+    _, images = rendered
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")
+    assert front_end_threads(4) == 1
+    one = find_correspondences(images)
+    monkeypatch.setenv("OMP_NUM_THREADS", "4")
+    assert front_end_threads(4) == 4 and front_end_threads(2) == 2
+    several = find_correspondences(images)
+    assert np.array_equal(one.points_px, several.points_px) and np.array_equal(one.peak_ncc, several.peak_ncc)
+
+
 def test_correspondences_against_ground_truth(rendered):
     fe, images = rendered
     corr = find_correspondences(images)

@@ -43,23 +43,45 @@ def _green_u8(image) -> np.ndarray:
     return cv2.createCLAHE(clipLimit=3.0, tileGridSize=(8, 8)).apply(g)
 
 
-def feature_affine(ref_u8, img_u8, mask_ref=None, mask_img=None) -> np.ndarray:
-    """Return the 2 x 3 affine taking image-0 pixels to image-k pixels from SIFT matches + RANSAC."""
-    sift = cv2.SIFT_create(nfeatures=3000)
-    k1, d1 = sift.detectAndCompute(ref_u8, mask_ref)
-    k2, d2 = sift.detectAndCompute(img_u8, mask_img)
-    if d1 is None or d2 is None or len(k1) < 10 or len(k2) < 10:
+def sift_features(image_u8, mask=None):
+    """SIFT key points (k, 2) px and their descriptors (k, 128) of a (CLAHE) green channel inside ``mask``."""
+    keys, desc = cv2.SIFT_create(nfeatures=3000).detectAndCompute(image_u8, mask)
+    points = np.float32([k.pt for k in keys]).reshape(-1, 2)
+    return points, desc
+
+
+def affine_from_features(ref, img) -> np.ndarray:
+    """Return the 2 x 3 affine taking image-0 pixels to image-k pixels from SIFT features (:func:`sift_features`)
+    matched with the ratio test, by RANSAC."""
+    (p1, d1), (p2, d2) = ref, img
+    if d1 is None or d2 is None or len(p1) < 10 or len(p2) < 10:
         raise InputError("too few image features to register the images")
     matches = cv2.BFMatcher(cv2.NORM_L2).knnMatch(d1, d2, k=2)
     good = [m for m, n in (p for p in matches if len(p) == 2) if m.distance < 0.75 * n.distance]
     if len(good) < 10:
         raise InputError(f"only {len(good)} reliable feature matches; cannot register the images")
-    src = np.float32([k1[m.queryIdx].pt for m in good])
-    dst = np.float32([k2[m.trainIdx].pt for m in good])
+    src = p1[[m.queryIdx for m in good]]
+    dst = p2[[m.trainIdx for m in good]]
     affine, inliers = cv2.estimateAffine2D(src, dst, method=cv2.RANSAC, ransacReprojThreshold=3.0)
     if affine is None or inliers.sum() < 6:
         raise InputError("feature-based registration failed (no consistent affine)")
     return affine
+
+
+def feature_affine(ref_u8, img_u8, mask_ref=None, mask_img=None) -> np.ndarray:
+    """Return the 2 x 3 affine taking image-0 pixels to image-k pixels from SIFT matches + RANSAC."""
+    return affine_from_features(sift_features(ref_u8, mask_ref), sift_features(img_u8, mask_img))
+
+
+def front_end_threads(n_images: int) -> int:
+    """Threads for the per-image work (vessels, SIFT; numpy, scipy and OpenCV release the GIL there): the
+    ``OMP_NUM_THREADS`` a caller set (the batch's workers set 1), else the usable cores, at most one per image."""
+    import os
+
+    given = os.environ.get("OMP_NUM_THREADS", "")
+    cores = int(given) if given.isdigit() and int(given) > 0 else (
+        len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1))
+    return max(1, min(cores, n_images))
 
 
 def icp_affine(affine, ref_points, img_points, iterations: int = 15, gate_px=(20.0, 3.0)) -> np.ndarray:
@@ -116,10 +138,18 @@ def find_correspondences(images, min_ncc: float = 0.7, bifurcation_gate_px: floa
     shapes = {np.asarray(im).shape[:2] for im in images}
     if len(shapes) != 1:
         raise InputError(f"images differ in size: {', '.join(f'{n} {np.asarray(im).shape[1::-1]}' for n, im in zip(names, images, strict=True))}")
-    maps: list[VesselMap] = [segment_vessels(im, name=n) for im, n in zip(images, names, strict=True)]
-    greens = [green_channel(im).astype(np.float32) for im in images]
-    u8 = [_green_u8(im) for im in images]
-    ref_bif = bifurcations(maps[0].skeleton)
+    from concurrent.futures import ThreadPoolExecutor
+
+    def per_image(k):
+        vessels = segment_vessels(images[k], name=names[k])
+        return (vessels, green_channel(images[k]).astype(np.float32),
+                sift_features(_green_u8(images[k]), vessels.aperture.astype(np.uint8)), bifurcations(vessels.skeleton))
+
+    # each image's own work once (the reference's SIFT features too), the images side by side on the cores
+    with ThreadPoolExecutor(front_end_threads(len(images))) as pool:
+        maps, greens, features, bifs = (list(x) for x in zip(*pool.map(per_image, range(len(images)))))
+    maps: list[VesselMap]
+    ref_bif = bifs[0]
     if len(ref_bif) < 6:
         raise InputError(f"{names[0]}: only {len(ref_bif)} vessel bifurcations found")
     ref_skel = np.argwhere(maps[0].skeleton)[:, ::-1].astype(float)
@@ -128,12 +158,12 @@ def find_correspondences(images, min_ncc: float = 0.7, bifurcation_gate_px: floa
     affines = []
     keep = np.ones(len(ref_bif), bool)
     for k in range(1, len(images)):
-        a0 = feature_affine(u8[0], u8[k], maps[0].aperture.astype(np.uint8), maps[k].aperture.astype(np.uint8))
+        a0 = affine_from_features(features[0], features[k])
         a = icp_affine(a0, ref_skel, np.argwhere(maps[k].skeleton)[:, ::-1].astype(float))
         affines.append(a)
         predicted = np.concatenate([ref_bif, np.ones((len(ref_bif), 1))], axis=1) @ a.T
         located, peak = locate_by_correlation(greens[0], greens[k], ref_bif, predicted)
-        bif_k = bifurcations(maps[k].skeleton)
+        bif_k = bifs[k]
         near = np.zeros(len(ref_bif), bool)
         if len(bif_k):
             dist, _ = cKDTree(bif_k).query(np.nan_to_num(located, nan=-1e6))
