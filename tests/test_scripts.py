@@ -23,3 +23,20 @@ def test_reports_only_names_the_notebooks_when_nothing_matches(capsys):
     with pytest.raises(SystemExit) as exc:
         main(["--only", "99", "--out", "unused"])
     assert exc.value.code == 2 and "01_synthetic_sphere" in capsys.readouterr().err
+
+
+def test_the_main_job_pairs_only_the_one_core_notebooks():
+    """#25/#28: 03 with 08 and 03b with 04 run side by side; the notebooks that use both cores or time themselves
+    (02's sweep, 05 and 06's stereo, 07's batch) run alone, and every notebook runs once, in its group's order."""
+    from retinalib.apps import reports
+
+    sources = reports.notebook_sources()
+    groups = reports.notebook_groups(sources)
+    stems = [[s.stem[:3] for s in g] for g in groups]
+    assert sorted(s for g in groups for s in g) == sorted(sources)
+    for alone in ("01_", "02_", "05_", "06_", "07_"):
+        assert [alone] in stems
+    assert ["03_", "08_"] in stems and ["03b", "04_"] in stems
+    # with --only one of a pair, it runs alone
+    only = [s for s in sources if s.stem.startswith("04")]
+    assert reports.notebook_groups(only) == [only]

@@ -188,7 +188,9 @@ def write_index(reports: Path = REPORTS, timings: dict | None = None) -> Path:
         lines += ["## benchmark scripts", ""] + [f"- [{p.name}](benchmarks/{p.name})" for p in bench] + [""]
     lines += ["## glossary", ""] + [f"- **{term}**: {text}" for term, text in GLOSSARY.items()] + [""]
     if timings:
-        lines += ["## run times", ""] + [f"- {k}: {v:.1f} s" for k, v in timings.items()] + [""]
+        pairs = " and ".join(f"{a.rstrip('_')} with {b.rstrip('_')}" for a, b in SIDE_BY_SIDE)
+        lines += ["## run times", "", f"Each notebook's own wall time; {pairs} ran side by side, one per core.", ""] \
+            + [f"- {k}: {v:.1f} s" for k, v in timings.items()] + [""]
     path = reports / "index.md"
     from retinalib.io.files import atomic_write_text
 
@@ -199,6 +201,35 @@ def write_index(reports: Path = REPORTS, timings: dict | None = None) -> Path:
 
 #: Where ``--quick`` writes unless told otherwise (ignored by git): never over the committed full run.
 QUICK_REPORTS = ROOT / "reports" / "quick"
+
+
+#: Notebooks that run side by side, one per core, in the main job: each runs on one core (no process pool, no
+#: parallel kernels) and none writes a timing into its tables. The others run alone: 02's sweep and 07's
+#: batch use both cores and time themselves, 05 and 06 run parallel stereo kernels and time them.
+SIDE_BY_SIDE = (("03b", "04"), ("03_", "08"))
+
+
+def notebook_groups(sources: list[Path]) -> list[list[Path]]:
+    """The notebooks in run order, grouped: a pair of :data:`SIDE_BY_SIDE` both to run is one group, at the place
+    of its first member; every other notebook a group of its own."""
+    groups, placed = [], set()
+    for source in sources:
+        if source in placed:
+            continue
+        partner = None
+        for a, b in SIDE_BY_SIDE:
+            for mine, other in ((a, b), (b, a)):
+                if source.stem.startswith(mine):
+                    partner = next((s for s in sources if s.stem.startswith(other) and s not in placed), partner)
+        group = [source] + ([partner] if partner is not None and partner != source else [])
+        placed.update(group)
+        groups.append(group)
+    return groups
+
+
+def _execute_job(job) -> float:
+    """:func:`execute_notebook` of one ``(source, quick, reports, parameters)`` in a worker process."""
+    return execute_notebook(*job)
 
 
 def main(argv=None) -> int:
@@ -223,10 +254,18 @@ def main(argv=None) -> int:
             parser.error(f"--only {' '.join(args.only)}: no notebook matches "
                          f"({', '.join(s.stem for s in notebook_sources())})")
     timings = {}
-    for source in sources:
-        print(f"[reports] {source.name}", flush=True)
-        params = {"OUT_DIR": str(out / "set")} if source.stem.startswith("01") and out != REPORTS else {}
-        timings[source.stem] = execute_notebook(source, args.quick, reports=out, parameters=params)
+    for group in notebook_groups(sources):
+        print(f"[reports] {' + '.join(s.name for s in group)}", flush=True)
+        jobs = [(s, args.quick, out, {"OUT_DIR": str(out / "set")} if s.stem.startswith("01") and out != REPORTS
+                 else {}) for s in group]
+        if len(jobs) == 1:
+            timings[group[0].stem] = execute_notebook(*jobs[0])
+        else:
+            from concurrent.futures import ProcessPoolExecutor
+
+            with ProcessPoolExecutor(len(jobs)) as pool:
+                for source, seconds in zip(group, pool.map(_execute_job, jobs)):
+                    timings[source.stem] = seconds
     if args.only:
         return 0
     from retinalib.evaluation.reproduction import write_reproduction_table
