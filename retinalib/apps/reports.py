@@ -227,8 +227,15 @@ def notebook_groups(sources: list[Path]) -> list[list[Path]]:
     return groups
 
 
+#: The thread counts of a notebook run side by side (its kernel inherits them): one core each, and the same
+#: arithmetic whatever else runs (a BLAS reduction split over threads sums in another order under load).
+SIDE_BY_SIDE_ENVIRONMENT = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
+                            "NUMBA_NUM_THREADS": "1"}
+
+
 def _execute_job(job) -> float:
-    """:func:`execute_notebook` of one ``(source, quick, reports, parameters)`` in a worker process."""
+    """:func:`execute_notebook` of one ``(source, quick, reports, parameters)`` in a worker process, on one thread."""
+    os.environ.update(SIDE_BY_SIDE_ENVIRONMENT)
     return execute_notebook(*job)
 
 
