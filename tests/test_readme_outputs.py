@@ -1,0 +1,96 @@
+"""Every output the README shows is what its command prints today (#27, item 2).
+
+The README's example inputs are made by the ``retinalib synth ... --out runs/...`` commands of its code blocks;
+then every ``$ retinalib ...`` command it shows is run, in the README's order, in one empty folder, and the lines
+it printed are compared with the lines shown under it. Stage lines (``retinalib: ...``, on stderr) are compared
+when the README shows them, with their run time masked; a block whose output is abbreviated (``...``) or whose
+inputs no README command makes is listed in :data:`NOT_RUN` with the reason.
+"""
+
+import re
+import shlex
+import subprocess
+import sys
+from pathlib import Path
+
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+#: Shown commands not run here, and why (each is a gap for #27 to close, not a pass).
+NOT_RUN = {
+    "retinalib stereo left.png right.png": "scikit-image's Motorcycle pair: no README command writes left.png",
+    "retinalib stereo-eval runs/moto/disparity.pfm gt.pfm": "needs the Motorcycle ground truth; output abbreviated",
+}
+_TIME = re.compile(r"done in [0-9.]+ s")
+
+
+def _blocks(text: str) -> list[list[str]]:
+    blocks, current = [], None
+    for line in text.splitlines():
+        if line.startswith("```"):
+            if current is None:
+                current = []
+            else:
+                blocks.append(current)
+                current = None
+        elif current is not None:
+            current.append(line)
+    return blocks
+
+
+def _logical(lines: list[str]) -> list[str]:
+    """Join the lines continued by a trailing backslash."""
+    out, pending = [], ""
+    for line in lines:
+        if line.rstrip().endswith("\\"):
+            pending += line.rstrip()[:-1].rstrip() + " "
+        else:
+            out.append((pending + line.strip()) if pending else line)
+            pending = ""
+    return out
+
+
+def readme_examples():
+    """(setup commands, [(shown command, shown output lines)]) from the README."""
+    setup, shown = [], []
+    for block in _blocks(README.read_text()):
+        lines = _logical(block)
+        if any(line.startswith("$ ") for line in lines):
+            for line in lines:
+                if line.startswith("$ "):
+                    shown.append((line[2:].strip(), []))
+                elif shown:
+                    shown[-1][1].append(line)
+        else:
+            for line in lines:
+                cmd = line.split("#")[0].strip()
+                if cmd.startswith("retinalib synth") and "--out runs/" in cmd:
+                    setup.append(cmd)
+    return setup, shown
+
+
+def _run(cmd: str, cwd: Path) -> tuple[list[str], list[str]]:
+    argv = shlex.split(cmd)
+    assert argv[0] == "retinalib"
+    done = subprocess.run([sys.executable, "-m", "retinalib.cli", *argv[1:]], cwd=cwd, capture_output=True,
+                          text=True, timeout=600)
+    assert done.returncode in (0, 3), f"{cmd}: exit {done.returncode}\n{done.stderr}"
+    return done.stdout.splitlines(), done.stderr.splitlines()
+
+
+def test_every_shown_output_is_what_the_command_prints(tmp_path):
+    setup, shown = readme_examples()
+    assert len(setup) >= 2 and len(shown) >= 5
+    for cmd in setup:
+        _run(cmd, tmp_path)
+    compared = 0
+    for cmd, expected in shown:
+        if any(cmd.startswith(prefix) for prefix in NOT_RUN):
+            continue
+        out, err = _run(cmd, tmp_path)
+        want_stage = [_TIME.sub("done in ? s", line) for line in expected if line.startswith("retinalib: ")]
+        got_stage = [_TIME.sub("done in ? s", line) for line in err if line.startswith("retinalib: ")]
+        assert [line for line in expected if not line.startswith("retinalib: ")] == out, cmd
+        if want_stage:
+            assert want_stage == got_stage, cmd
+        compared += 1
+    assert compared == len(shown) - len(NOT_RUN)
