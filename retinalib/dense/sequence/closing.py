@@ -43,7 +43,8 @@ from retinalib.dense.sequence.mesh_checks import (
     overlapping_triangles,
 )
 
-#: The widest gap bridged by default, in median edges of the mesh: a slit a few triangles wide.
+#: The widest gap bridged by default, in median edges of the mesh: a slit a few triangles wide. Chosen on the
+#: all-round house of notebook 06 (at 4, three loops away from the bottom rim stayed open; at 6 none), not elsewhere.
 MAX_BRIDGE_EDGES = 6.0
 #: The most a bridging triangle may turn against its neighbours (degrees); a box's corner is 90.
 MAX_FOLD_DEG = 120.0
