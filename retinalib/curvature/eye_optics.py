@@ -93,8 +93,11 @@ def bias_range_deg(field_deg: float) -> tuple[tuple[float, float], str]:
 
 
 def camera_field_deg(focal_px: float, width_px: float) -> float:
-    """The field across the image width (degrees) of a pinhole of ``focal_px``."""
-    return float(np.degrees(2.0 * np.arctan(0.5 * float(width_px) / float(focal_px))))
+    """The field across the image width (degrees) of a pinhole of ``focal_px``
+    (:func:`~retinalib.geometry.distortion.field_of_view_deg_of_focal`)."""
+    from retinalib.geometry.distortion import field_of_view_deg_of_focal
+
+    return field_of_view_deg_of_focal(width_px, focal_px)
 
 
 def eye_optics_report(largest_deg: float, sigma_deg: float | None, field_deg: float, method: str) -> dict:

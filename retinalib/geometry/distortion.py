@@ -97,6 +97,16 @@ def focal_px_of_field(length_px: float, field_of_view_deg: float) -> float:
     return float(0.5 * length_px / np.tan(np.radians(field_of_view_deg) / 2.0))
 
 
+def field_of_view_deg_of_focal(length_px: float, focal_px: float) -> float:
+    """Return the field (degrees) that ``length_px`` spans in a pinhole camera of ``focal_px``: the inverse of
+    :func:`focal_px_of_field`.
+
+    >>> round(field_of_view_deg_of_focal(1000.0, focal_px_of_field(1000.0, 30.0)), 9)
+    30.0
+    """
+    return float(np.degrees(2.0 * np.arctan(0.5 * float(length_px) / float(focal_px))))
+
+
 @dataclass(frozen=True)
 class DistortionFrame:
     """Image centre ``center_px`` (x, y) and normalisation ``scale_px`` of the distortion model."""

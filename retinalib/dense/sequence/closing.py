@@ -39,6 +39,7 @@ import numpy as np
 from retinalib.dense.sequence.mesh_checks import (
     boundary_cycles,
     boundary_edges,
+    half_edges,
     median_edge_length,
     overlapping_triangles,
 )
@@ -159,7 +160,7 @@ def _bridge_triangulation(points: np.ndarray, rim_normals: np.ndarray, forbidden
 
 
 def _edge_keys(faces: np.ndarray, n: int) -> np.ndarray:
-    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    e = half_edges(faces)[0]
     return np.unique(np.minimum(e[:, 0], e[:, 1]) * n + np.maximum(e[:, 0], e[:, 1]))
 
 
@@ -182,10 +183,10 @@ def _edge_components(faces: np.ndarray) -> np.ndarray:
 
     m = len(faces)
     n = int(faces.max()) + 1
-    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    e, tri = half_edges(faces)
     key = np.minimum(e[:, 0], e[:, 1]) * n + np.maximum(e[:, 0], e[:, 1])
     order = np.argsort(key, kind="stable")
-    tri = np.tile(np.arange(m), 3)[order]
+    tri = tri[order]
     pair = np.nonzero(key[order][1:] == key[order][:-1])[0]
     graph = sp.coo_matrix((np.ones(len(pair)), (tri[pair], tri[pair + 1])), shape=(m, m))
     return connected_components(graph, directed=False)[1]
@@ -205,10 +206,8 @@ def _directed_edge_normals(p: np.ndarray, f: np.ndarray) -> dict:
     """Each directed edge (a, b) of a triangle to that triangle's unit normal."""
     n = np.cross(p[f[:, 1]] - p[f[:, 0]], p[f[:, 2]] - p[f[:, 0]])
     n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
-    out = {}
-    for a, b in ((0, 1), (1, 2), (2, 0)):
-        out.update(zip(zip(f[:, a].tolist(), f[:, b].tolist()), n))
-    return out
+    edges, tri = half_edges(f)
+    return dict(zip(map(tuple, edges.tolist()), n[tri]))
 
 
 #: A loop whose filling would face away from the triangles beside it and cover this share of their piece's area
@@ -238,9 +237,8 @@ def _bridge_loops(p: np.ndarray, f: np.ndarray, max_bridge: float, max_fold_deg:
         label = _edge_components(f)
         areas = 0.5 * np.linalg.norm(np.cross(p[f[:, 1]] - p[f[:, 0]], p[f[:, 2]] - p[f[:, 0]]), axis=1)
         piece_area = np.bincount(label, weights=areas)
-        piece = {}
-        for a, b in ((0, 1), (1, 2), (2, 0)):
-            piece.update(zip(zip(f[:, a].tolist(), f[:, b].tolist()), label.tolist()))
+        edges, tri = half_edges(f)
+        piece = dict(zip(map(tuple, edges.tolist()), label[tri].tolist()))
     current, added, closed, openings, narrow, widest = f, [], [], [], [], 0.0
     loops = [part for loop in (boundary_cycles(f) if len(f) else []) for part in simple_loops(loop)]
     for loop in sorted(loops, key=len):
