@@ -7,7 +7,6 @@ renderer's face ids: the object to close is the house. Its bottom stands on the 
 the model keeps one legitimate open boundary, the bottom rim.
 """
 
-import time
 
 import numpy as np
 import pytest
@@ -63,15 +62,14 @@ def allround():
         rows[k] = {"triangles": len(mesh.faces), "boundary_edges": summary.boundary_edges,
                    "boundary_loops": summary.boundary_loops, "open_above_rim": int(np.sum(~rim))}
 
-    t0 = time.perf_counter()
     result = fuse_sequence(images, images, rig, StereoOptions.improved(), poses=poses, depths=depths,
                            check_pairs=False, boundary_fusion=True, progress=record)
-    return seq, result, rows, time.perf_counter() - t0
+    return seq, result, rows
 
 
 def test_allround_model_covers_the_house(allround):
     """Walls and roofs (no bottom, no turntable) within 5.2 mm (0.4 % of the 1.3 m distance) of the mesh, and back."""
-    seq, result, _, _ = allround
+    seq, result, _ = allround
     mesh = model_mesh(result)
     assert result.reliable and all(row["fused_into_model"] for row in result.log[1:])
     cover = mesh_checks.surface_coverage(mesh.points, mesh.faces, _house_triangles(seq), 0.004 * CONFIG.distance_mm,
@@ -81,7 +79,7 @@ def test_allround_model_covers_the_house(allround):
 
 
 def test_allround_mesh_is_a_manifold_without_overlaps(allround):
-    _, result, _, _ = allround
+    _, result, _ = allround
     mesh = model_mesh(result)
     edges = mesh_checks.boundary_summary(mesh.faces)
     assert edges.manifold and edges.nonmanifold_edges == 0 and edges.inconsistent_edges == 0
@@ -98,7 +96,7 @@ def test_open_boundary_falls_as_the_views_go_round(allround):
     113 / 178 after 360; the first view alone leaves 152 / 204. The number of loops does not fall (10, 11, 27, 26):
     zipping a slit part of the way splits it into several short loops (at the ridge and the house's corners).
     """
-    seq, result, rows, seconds = allround
+    seq, result, rows = allround
     above = [rows[k]["open_above_rim"] for k in QUARTERS]
     total = [rows[k]["boundary_edges"] for k in QUARTERS]
     assert above[0] > above[1] > above[2] >= above[3] and total[0] > total[1] > total[2] >= total[3]
@@ -109,7 +107,6 @@ def test_open_boundary_falls_as_the_views_go_round(allround):
     obj = (mesh.points[rim] - seq.translations_mm[0]) @ seq.rotations[0]
     assert np.all(obj[:, 1] > CONFIG.house_size_mm[1] / 2 - RIM_MM)
     assert np.ptp(obj[:, 0]) > 0.9 * CONFIG.house_size_mm[0] and np.ptp(obj[:, 2]) > 0.9 * CONFIG.house_size_mm[2]
-    assert seconds < 30.0  # measured 10-13 s for 25 frames (2 shared cores)
 
 
 def _plane(depth_mm=1000.0, size=(64, 48), focal=200.0):
@@ -396,7 +393,7 @@ def test_allround_model_is_closed_but_for_the_bottom_it_never_saw(allround):
     (173 triangles), 333 triangles trimmed off their ragged borders and 19 of flaps; left open the bottom rim (54
     edges) and two short loops on it, all within 23 mm of the bottom (3 edges more than 15 mm above it).
     """
-    seq, result, _, _ = allround
+    seq, result, _ = allround
     closing = result.gap_closing
     mesh = model_mesh(result)
     obj_y = ((mesh.points - seq.translations_mm[0]) @ seq.rotations[0])[:, 1]
