@@ -99,7 +99,7 @@ def ours(seq, images, depths, sigmas, known: bool):
     """The library's own sequence pipeline on the given depth maps (tracking from a sparse start, fusion, checks)."""
     cfg = seq.config
     rig = RectifiedRig(cfg.focal_px, cfg.principal_px, cfg.baseline_mm)
-    poses = [seq.relative_motion(0, k) for k in range(cfg.n_frames)] if known else None
+    poses = [seq.relative_motion(0, k) for k in range(len(images))] if known else None
     result = fuse_sequence(images, images, rig, StereoOptions.improved(), poses=poses,
                            depths=list(zip(depths, sigmas, strict=True)), check_pairs=False)
     frame_s = [row["time_s"] for row in result.log[1:]]
@@ -178,8 +178,8 @@ def run(repeats: int, n_frames: int) -> dict:
                **{name: (lambda known, fn=fn: fn(seq, images, depths, known)) for name, fn in peers.items()}}
     for name, fn in runners.items():
         for known in (False, True):
-            if name == "ours":
-                fn(known)  # warm-up: numba compilation (Open3D has nothing to compile)
+            if name == "ours":  # warm-up: numba compilation on the first two frames (Open3D compiles nothing)
+                ours(seq, images[:2], depths[:2], sigmas[:2], known)
             times, out = [], None
             for _ in range(repeats):
                 out = fn(known)

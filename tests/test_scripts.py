@@ -1,7 +1,10 @@
 """The set-up script a user sources by hand must leave their interactive shell as it was."""
 
+import os
 import subprocess
 from pathlib import Path
+
+import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -16,8 +19,6 @@ def test_sourcing_env_sh_changes_no_shell_options():
 
 
 def test_reports_only_names_the_notebooks_when_nothing_matches(capsys):
-    import pytest
-
     from retinalib.apps.reports import main
 
     with pytest.raises(SystemExit) as exc:
@@ -25,18 +26,39 @@ def test_reports_only_names_the_notebooks_when_nothing_matches(capsys):
     assert exc.value.code == 2 and "01_synthetic_sphere" in capsys.readouterr().err
 
 
-def test_the_main_job_pairs_only_the_one_core_notebooks():
-    """#25/#28: 03 with 08 and 03b with 04 run side by side; the notebooks that use both cores or time themselves
-    (02's sweep, 05 and 06's stereo, 07's batch) run alone, and every notebook runs once, in its group's order."""
+def test_the_main_job_runs_the_one_core_notebooks_two_at_a_time():
+    """#25/#28: the notebooks with two processes of their own (02's sweep, 07's timed batch) run alone, the
+    others two at a time, longest first; every notebook runs once, and every kernel on one thread."""
     from retinalib.apps import reports
 
     sources = reports.notebook_sources()
-    groups = reports.notebook_groups(sources)
-    stems = [[s.stem[:3] for s in g] for g in groups]
-    assert sorted(s for g in groups for s in g) == sorted(sources)
-    for alone in ("01_", "02_", "05_", "06_", "07_"):
-        assert [alone] in stems
-    assert ["03_", "08_"] in stems and ["03b", "04_"] in stems
-    # with --only one of a pair, it runs alone
-    only = [s for s in sources if s.stem.startswith("04")]
-    assert reports.notebook_groups(only) == [only]
+    alone, side_by_side = reports.notebook_schedule(sources)
+    assert sorted(alone + side_by_side) == sorted(sources) and len(alone + side_by_side) == len(sources)
+    assert [s.stem[:2] for s in alone] == ["02", "07"]
+    assert [s.stem[:3] for s in side_by_side][:4] == ["04_", "03b", "06_", "08_"]
+    assert all(reports.NOTEBOOK_ENVIRONMENT[name] == "1" for name in ("OMP_NUM_THREADS", "NUMBA_NUM_THREADS"))
+    # with --only a subset, the same rule on what is left
+    only = [s for s in sources if s.stem.startswith(("01", "04", "07"))]
+    assert reports.notebook_schedule(only) == ([only[2]], [only[1], only[0]])
+
+
+def test_execute_notebook_restores_the_environment(tmp_path, monkeypatch):
+    """The one-thread settings reach the kernel only: after the run (or its failure) the caller's are back,
+    so the benchmarks that follow keep their threads."""
+    import papermill
+
+    from retinalib.apps import reports
+
+    seen = {}
+
+    def fake(*args, **kwargs):
+        seen.update({k: os.environ.get(k) for k in ("OMP_NUM_THREADS", reports.REPORTS_ENV)})
+        raise RuntimeError("kernel died")
+
+    monkeypatch.setattr(papermill, "execute_notebook", fake)
+    monkeypatch.setenv("OMP_NUM_THREADS", "2")
+    monkeypatch.delenv(reports.REPORTS_ENV, raising=False)
+    with pytest.raises(RuntimeError):
+        reports.execute_notebook(reports.notebook_sources()[0], True, tmp_path, environment={"OMP_NUM_THREADS": "1"})
+    assert seen == {"OMP_NUM_THREADS": "1", reports.REPORTS_ENV: str(tmp_path)}
+    assert os.environ["OMP_NUM_THREADS"] == "2" and reports.REPORTS_ENV not in os.environ

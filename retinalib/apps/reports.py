@@ -32,27 +32,32 @@ def notebook_sources(root: Path = ROOT) -> list[Path]:
     return sorted((root / "notebooks").glob("[0-9][0-9]*_*.py"))
 
 
-def execute_notebook(source: Path, quick: bool, reports: Path = REPORTS, parameters: dict | None = None) -> float:
+def execute_notebook(source: Path, quick: bool, reports: Path = REPORTS, parameters: dict | None = None,
+                     environment: dict | None = None) -> float:
     """Execute one jupytext notebook with papermill; return the wall time in seconds.
 
-    ``parameters`` override the notebook's parameters cell (``QUICK`` is always set).
+    ``parameters`` override the notebook's parameters cell (``QUICK`` is always set); ``environment`` holds
+    variables its kernel inherits (restored here afterwards).
     """
     import jupytext
     import papermill
 
     out = reports / "executed" / f"{source.stem}.ipynb"
     out.parent.mkdir(parents=True, exist_ok=True)
-    before = os.environ.get(REPORTS_ENV)
-    os.environ[REPORTS_ENV] = str(reports)  # the kernel inherits it: its figures and tables go to ``reports`` too
+    # the kernel inherits them: its figures and tables go to ``reports`` too
+    settings = {**(environment or {}), REPORTS_ENV: str(reports)}
+    before = {name: os.environ.get(name) for name in settings}
+    os.environ.update(settings)
     t0 = time.perf_counter()
     try:
         papermill.execute_notebook(jupytext.read(source), str(out), parameters={**(parameters or {}), "QUICK": quick},
                                    kernel_name=KERNEL, cwd=str(source.parent), progress_bar=False)
     finally:
-        if before is None:
-            os.environ.pop(REPORTS_ENV, None)
-        else:
-            os.environ[REPORTS_ENV] = before
+        for name, value in before.items():
+            if value is None:
+                os.environ.pop(name, None)
+            else:
+                os.environ[name] = value
     return time.perf_counter() - t0
 
 
@@ -188,8 +193,9 @@ def write_index(reports: Path = REPORTS, timings: dict | None = None) -> Path:
         lines += ["## benchmark scripts", ""] + [f"- [{p.name}](benchmarks/{p.name})" for p in bench] + [""]
     lines += ["## glossary", ""] + [f"- **{term}**: {text}" for term, text in GLOSSARY.items()] + [""]
     if timings:
-        pairs = " and ".join(f"{a.rstrip('_')} with {b.rstrip('_')}" for a, b in SIDE_BY_SIDE)
-        lines += ["## run times", "", f"Each notebook's own wall time; {pairs} ran side by side, one per core.", ""] \
+        lines += ["## run times", "", f"Each notebook's own wall time, on one thread; {' and '.join(RUN_ALONE)} ran "
+                  "alone (each with two processes of its own), the others two at a time, one per core, longest "
+                  "first.", ""] \
             + [f"- {k}: {v:.1f} s" for k, v in timings.items()] + [""]
     path = reports / "index.md"
     from retinalib.io.files import atomic_write_text
@@ -203,40 +209,39 @@ def write_index(reports: Path = REPORTS, timings: dict | None = None) -> Path:
 QUICK_REPORTS = ROOT / "reports" / "quick"
 
 
-#: Notebooks that run side by side, one per core, in the main job: each runs on one core (no process pool, no
-#: parallel kernels) and none writes a timing into its tables. The others run alone: 02's sweep and 07's
-#: batch use both cores and time themselves, 05 and 06 run parallel stereo kernels and time them.
-SIDE_BY_SIDE = (("03b", "04"), ("03_", "08"))
+#: Notebooks that run alone: each starts two processes of its own (02's sweep pool, 07's batch cluster) and
+#: 07 times its batch. Every other notebook runs on one core, two at a time (:func:`notebook_schedule`).
+RUN_ALONE = ("02", "07")
+
+#: The one-core notebooks, longest first (main job of 2026-12-24, one thread each: 04 86 s, 03b 79 s, 06 77 s,
+#: 08 73 s, 05 30 s, 03 12 s, 01 4 s): the two cores take the next as each one finishes, so the long ones
+#: do not meet at the end. A notebook not listed runs after these.
+ONE_CORE_ORDER = ("04", "03b", "06", "08", "05", "03_", "01")
+
+#: The thread counts of every notebook's kernel in the main job: one BLAS and one numba thread. Two
+#: notebooks side by side then each have a core, and a kernel computes the same whatever runs beside it (a
+#: BLAS reduction split over threads sums in another order under load). Measured here: 06 runs in 77 s on
+#: one thread, 115 s on two (its parallel stereo kernels and BLAS oversubscribe two shared cores), with the
+#: same tables; 02 in 131 s against 147 s.
+NOTEBOOK_ENVIRONMENT = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
+                        "NUMBA_NUM_THREADS": "1"}
 
 
-def notebook_groups(sources: list[Path]) -> list[list[Path]]:
-    """The notebooks in run order, grouped: a pair of :data:`SIDE_BY_SIDE` both to run is one group, at the place
-    of its first member; every other notebook a group of its own."""
-    groups, placed = [], set()
-    for source in sources:
-        if source in placed:
-            continue
-        partner = None
-        for a, b in SIDE_BY_SIDE:
-            for mine, other in ((a, b), (b, a)):
-                if source.stem.startswith(mine):
-                    partner = next((s for s in sources if s.stem.startswith(other) and s not in placed), partner)
-        group = [source] + ([partner] if partner is not None and partner != source else [])
-        placed.update(group)
-        groups.append(group)
-    return groups
+def notebook_schedule(sources: list[Path]) -> tuple[list[Path], list[Path]]:
+    """Return ``(alone, side_by_side)``: the :data:`RUN_ALONE` notebooks in run order, then the others in
+    :data:`ONE_CORE_ORDER` (unlisted ones last, in run order), for two cores to share."""
+    alone = [s for s in sources if s.stem.startswith(RUN_ALONE)]
+    rest = [s for s in sources if s not in alone]
+
+    def rank(source: Path) -> int:
+        return next((i for i, p in enumerate(ONE_CORE_ORDER) if source.stem.startswith(p)), len(ONE_CORE_ORDER))
+
+    return alone, sorted(rest, key=rank)
 
 
-#: The thread counts of a notebook run side by side (its kernel inherits them): one core each, and the same
-#: arithmetic whatever else runs (a BLAS reduction split over threads sums in another order under load).
-SIDE_BY_SIDE_ENVIRONMENT = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
-                            "NUMBA_NUM_THREADS": "1"}
-
-
-def _execute_job(job) -> float:
-    """:func:`execute_notebook` of one ``(source, quick, reports, parameters)`` in a worker process, on one thread."""
-    os.environ.update(SIDE_BY_SIDE_ENVIRONMENT)
-    return execute_notebook(*job)
+def _execute_job(job) -> tuple[str, float]:
+    """:func:`execute_notebook` of one ``(source, quick, reports, parameters)`` in a worker process."""
+    return job[0].stem, execute_notebook(*job, environment=NOTEBOOK_ENVIRONMENT)
 
 
 def main(argv=None) -> int:
@@ -261,18 +266,22 @@ def main(argv=None) -> int:
             parser.error(f"--only {' '.join(args.only)}: no notebook matches "
                          f"({', '.join(s.stem for s in notebook_sources())})")
     timings = {}
-    for group in notebook_groups(sources):
-        print(f"[reports] {' + '.join(s.name for s in group)}", flush=True)
-        jobs = [(s, args.quick, out, {"OUT_DIR": str(out / "set")} if s.stem.startswith("01") and out != REPORTS
-                 else {}) for s in group]
-        if len(jobs) == 1:
-            timings[group[0].stem] = execute_notebook(*jobs[0])
-        else:
-            from concurrent.futures import ProcessPoolExecutor
+    alone, side_by_side = notebook_schedule(sources)
+    jobs = {s: (s, args.quick, out, {"OUT_DIR": str(out / "set")} if s.stem.startswith("01") and out != REPORTS
+                else {}) for s in sources}
+    for source in alone:
+        print(f"[reports] {source.name}", flush=True)
+        timings[source.stem] = execute_notebook(*jobs[source], environment=NOTEBOOK_ENVIRONMENT)
+    if side_by_side:
+        from concurrent.futures import ProcessPoolExecutor, as_completed
 
-            with ProcessPoolExecutor(len(jobs)) as pool:
-                for source, seconds in zip(group, pool.map(_execute_job, jobs)):
-                    timings[source.stem] = seconds
+        print(f"[reports] two at a time: {', '.join(s.name for s in side_by_side)}", flush=True)
+        with ProcessPoolExecutor(min(2, len(side_by_side))) as pool:
+            for done in as_completed([pool.submit(_execute_job, jobs[s]) for s in side_by_side]):
+                stem, seconds = done.result()
+                print(f"[reports] {stem} done ({seconds:.0f} s)", flush=True)
+                timings[stem] = seconds
+        timings = {s.stem: timings[s.stem] for s in sources}  # run order in the index
     if args.only:
         return 0
     from retinalib.evaluation.reproduction import write_reproduction_table
