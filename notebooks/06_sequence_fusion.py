@@ -298,8 +298,11 @@ for k in range(1, n_frames):
     track_rows.append({"frame": k + 1, "rotation_error_deg": angle,
                        "translation_error_mm": float(np.linalg.norm(tracked.poses[k].translation - t_true)),
                        "step_sigma_rotation_deg": float(np.degrees(np.sqrt(np.trace(cov[:3, :3])))),
-                       "step_sigma_translation_mm": float(np.sqrt(np.trace(cov[3:, 3:]))),
-                       "tracking_time_s": tracked.log[k]["time_s"]})
+                       "step_sigma_translation_mm": float(np.sqrt(np.trace(cov[3:, 3:])))})
+# the times go with the benchmarks: tables/ stays the same from run to run with the same seeds
+time_rows = [{"frame": k + 1, "tracking_time_s": tracked.log[k]["time_s"]} for k in range(1, n_frames)]
+save_table(time_rows, NOTEBOOK, "tracking_times", "Wall time of each frame's tracking and fusion (s)",
+           section="benchmarks")
 save_table(track_rows, NOTEBOOK, "tracking", "Estimated pose of each frame (chained) against the truth, with the "
            "stated 1-sigma of each frame-to-frame step")
 fig, axes = plt.subplots(1, 2, figsize=(12, 4))
@@ -579,7 +582,7 @@ print(f"- The error falls more slowly than sigma / sqrt(n) because a surface poi
       f"bias, which no number of views averages out. The stated sigma keeps it: after {n_frames} views "
       f"{last_k['within_2_sigma']:.0%} of the vertices (known poses) and {last_t['within_2_sigma']:.0%} (estimated) "
       f"lie within 2 stated sigma of the truth.")
-print(f"- Tracking took {np.mean([r['tracking_time_s'] for r in track_rows]):.2f} s per frame here (tracking and fusion "
+print(f"- Tracking took {np.mean([r['tracking_time_s'] for r in time_rows]):.2f} s per frame here (tracking and fusion "
       "only; the stereo step is timed in notebook 05).")
 
 # %% [markdown]

@@ -271,6 +271,7 @@ def _command(argv, capsys):
     return code, captured.err.strip().splitlines()
 
 
+@pytest.mark.slow
 def test_bad_input_is_a_one_line_error(tmp_path, capsys, cohort):
     (tmp_path / "empty").mkdir()
     code, err = _command(["batch", str(tmp_path / "empty"), "--out", str(tmp_path / "o")], capsys)

@@ -67,6 +67,7 @@ def allround():
     return seq, result, rows
 
 
+@pytest.mark.slow
 def test_allround_model_covers_the_house(allround):
     """Walls and roofs (no bottom, no turntable) within 5.2 mm (0.4 % of the 1.3 m distance) of the mesh, and back."""
     seq, result, _ = allround
@@ -78,6 +79,7 @@ def test_allround_model_covers_the_house(allround):
     assert cover.reference_covered >= 0.95 and cover.mesh_on_reference >= 0.95
 
 
+@pytest.mark.slow
 def test_allround_mesh_is_a_manifold_without_overlaps(allround):
     _, result, _ = allround
     mesh = model_mesh(result)
@@ -89,6 +91,7 @@ def test_allround_mesh_is_a_manifold_without_overlaps(allround):
     assert mesh_checks.folded_edges(mesh.points, mesh.faces) <= 1e-3 * edges.n_edges
 
 
+@pytest.mark.slow
 def test_open_boundary_falls_as_the_views_go_round(allround):
     """Each quarter turn leaves less open boundary; what stays above the never-seen bottom is less than one view's.
 
@@ -385,6 +388,7 @@ def test_a_frame_with_the_object_out_of_view_is_left_out_quietly():
         assert mesh_checks.boundary_summary(result.mesh.faces).manifold
 
 
+@pytest.mark.slow
 def test_allround_model_is_closed_but_for_the_bottom_it_never_saw(allround):
     """Koch §4.3's closed model: after the full turn and the gap closing, every open edge lies at the bottom rim.
 

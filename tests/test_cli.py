@@ -315,6 +315,7 @@ def test_outputs_get_the_umask_mode_and_reruns_are_identical(tmp_path, capsys):
     assert abs(res["curvature_deg"]["largest_chord"] - true_curvature(scene).largest_deg) < 1.0
 
 
+@pytest.mark.slow
 def test_synth_fundus_images_give_the_true_radius_and_a_rectifiable_pair(tmp_path, capsys):
     """The README's quick start on images: rendered eye -> curvature-images (metric) and stereo (rectified)."""
     eye = tmp_path / "eye"
@@ -337,6 +338,7 @@ def test_synth_fundus_images_give_the_true_radius_and_a_rectifiable_pair(tmp_pat
     assert report["n_ply_points"] == found.size and (eye / "F1.ply").read_bytes().startswith(b"ply\n")
 
 
+@pytest.mark.slow
 def test_result_json_is_byte_identical_across_processes(tmp_path):
     """Two separate runs of the same input give the same result.json bytes; the run times live in timings.json."""
     d = tmp_path / "set"

@@ -37,6 +37,8 @@ import cv2
 import numpy as np
 import pytest
 
+pytestmark = pytest.mark.slow  # some 90 command lines run as processes (about 2 min): left out by -m "not slow"
+
 MEMORY_LIMIT_BYTES = 4 << 30
 TIMEOUT_S = 60
 ERROR_PREFIX = "retinalib: error:"

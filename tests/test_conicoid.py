@@ -112,6 +112,7 @@ MISSED = pytest.mark.xfail(strict=True, raises=AssertionError,
 
 @pytest.mark.parametrize("q", [pytest.param(-0.5, marks=MISSED), pytest.param(-0.2, marks=MISSED), 0.0,
                                pytest.param(0.3, marks=MISSED)])
+@pytest.mark.slow
 def test_q_within_its_95_interval_in_90_to_99_percent_of_seeds(q):
     """The issue's acceptance at the level of 3-D points (module docstring for the noise)."""
     coverage, bias, _ = _coverage(q)
@@ -119,12 +120,14 @@ def test_q_within_its_95_interval_in_90_to_99_percent_of_seeds(q):
 
 
 @pytest.mark.parametrize("q", [-0.5, -0.2, 0.0, 0.3])
+@pytest.mark.slow
 def test_q_interval_holds_where_the_fit_is_nearly_linear(q):
     """At 0.002 mm (sigma of Q about 0.05) the linearised interval holds: 91-93 % measured."""
     coverage, bias, _ = _coverage(q, noise=0.002)
     assert 0.90 <= coverage <= 0.99 and abs(bias) < 0.02, f"Q = {q}: coverage {coverage:.2f}, bias {bias:+.3f}"
 
 
+@pytest.mark.slow
 def test_bic_prefers_the_sphere_on_sphere_data():
     _, _, shapes = _coverage(0.0)
     assert np.mean([s == "sphere" for s in shapes]) >= 0.90
@@ -194,6 +197,7 @@ def _pipeline_shapes(q, seeds):
     return out
 
 
+@pytest.mark.slow
 def test_pipeline_bic_keeps_the_sphere_on_a_sphere_retina():
     """Through persp (four ETDRS views, 0.5 px): the sphere in 95 of 100 seeds measured; 40 here."""
     shapes = _pipeline_shapes(0.0, 40)
@@ -203,6 +207,7 @@ def test_pipeline_bic_keeps_the_sphere_on_a_sphere_retina():
 @pytest.mark.xfail(strict=True, raises=AssertionError,
                    reason="through persp Q's interval covers 54-57 % for Q != 0 and 88 % for Q = 0 (100 seeds each): "
                           "the points' errors (0.037 mm RMS) are correlated")
+@pytest.mark.slow
 def test_pipeline_q_within_its_interval():
     """The issue's acceptance through the pipeline, at Q = 0.3 (measured: 54 % of 100 seeds; bias -0.05,
     SD 0.36 against a median sigma of 0.17; the points scatter 0.037 mm RMS about the truth)."""

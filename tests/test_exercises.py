@@ -30,6 +30,8 @@ from retinalib.synthetic.scene import (
     make_scene,
 )
 
+pytestmark = pytest.mark.slow  # the notebooks' exercises, each a study: left out by -m "not slow"
+
 NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
 
 

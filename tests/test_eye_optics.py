@@ -106,6 +106,7 @@ def test_the_eye_adds_pincushion_distortion_against_its_exit_pupil_pinhole(studi
     assert min(f.rms_px for f in studies[8.0].exact.values()) > 0.5
 
 
+@pytest.mark.slow
 def test_a_fitted_centre_lies_behind_the_exit_pupil_and_needs_little_distortion(studies):
     fitted = eye_optics.refit(studies[0.0], "fitted")
     pinhole = fitted.exact["pinhole"]

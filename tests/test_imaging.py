@@ -10,6 +10,8 @@ from retinalib.curvature.imaging.vessels import bifurcations, segment_vessels
 from retinalib.errors import InputError
 from retinalib.synthetic.fundus import make_fundus_eye, six_eyes
 
+pytestmark = pytest.mark.slow  # rendered fundus images through the front end: left out by -m "not slow"
+
 
 @pytest.fixture(scope="module")
 def rendered():

@@ -40,6 +40,8 @@ from independent_eye import (
     write_correspondence_csv,
 )
 
+pytestmark = pytest.mark.slow  # an independent generator's eyes through the whole pipeline: left out by -m "not slow"
+
 REPO = Path(__file__).resolve().parents[1]
 
 N_POINTS = 200

@@ -26,6 +26,8 @@ import pytest
 from retinalib.cli.main import main
 from retinalib.io.mesh import read_ply
 
+pytestmark = pytest.mark.slow  # rendered sequences of an independent generator: left out by -m "not slow"
+
 sys.path.insert(0, str(Path(__file__).parent))
 from independent_sequence import SequenceParams, make_sequence, write_sequence  # noqa: E402
 

@@ -8,6 +8,8 @@ import pytest
 
 from retinalib.apps.reports import notebook_sources
 
+pytestmark = pytest.mark.slow  # every notebook run in QUICK mode in a fresh clone (about 4 min): left out by -m "not slow"
+
 ROOT = Path(__file__).resolve().parent.parent
 
 

@@ -20,6 +20,8 @@ from retinalib.evaluation.studies import sweep, true_curvature
 from retinalib.geometry.distortion import PAPER_DISTORTION_K, distortion_jacobians
 from retinalib.synthetic.scene import SceneConfig, make_scene, observations_to_rows
 
+pytestmark = pytest.mark.slow  # coverage over many noisy scenes: left out by -m "not slow"
+
 # Real eyes differ from the nominal start: radius, and each view's pose.
 ETDRS = SceneConfig(arc_deg=40.0, globe_radius_mm=11.5, pose_jitter_deg=0.5, pose_jitter_mm=0.1,
                     distortion_k=PAPER_DISTORTION_K)

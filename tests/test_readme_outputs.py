@@ -13,6 +13,10 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
+pytestmark = pytest.mark.slow  # every README command run as a process: left out by -m "not slow"
+
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 #: Shown commands not run here, and why (each is a gap for #27 to close, not a pass).

@@ -281,6 +281,7 @@ def test_the_fitted_rig_reproduces_the_traced_pair():
     assert np.abs(left.project(points) - [[299.5, 299.5], [200.0, 350.0]]).max() < 2.0
 
 
+@pytest.mark.slow
 def test_synth_fundus_renders_through_the_navarro_eye(tmp_path, capsys):
     import json
 

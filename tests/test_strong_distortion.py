@@ -24,6 +24,8 @@ from independent_eye import InsufficientOverlap, corner_displacement_fraction, m
 from retinalib.curvature.perspective.adjustment import Intrinsics
 from retinalib.curvature.perspective_route import reconstruct_curvature_perspective
 
+pytestmark = pytest.mark.slow  # many bundle adjustments under strong distortion: left out by -m "not slow"
+
 PAPER_K_HALF_WIDTH = (0.03, -0.08, 0.02, 0.01, -0.02)  # kc1, kc2, kc3 (radial), kc4, kc5 (tangential)
 
 
