@@ -31,5 +31,11 @@ _retinalib_env() {
   # Headless rendering: matplotlib files, pyvista through EGL without a display.
   export MPLBACKEND="${MPLBACKEND:-Agg}"
   export VTK_DEFAULT_OPENGL_WINDOW=vtkEGLRenderWindow PYVISTA_OFF_SCREEN=true PYVISTA_JUPYTER_BACKEND=static
+  # Compile the kernels once per version of their sources (about 1.5 min), so that the first command
+  # starts in seconds; it says so while it runs. A failure is reported and set-up goes on (they then
+  # compile on first use). RETINALIB_NO_WARM=1 skips it.
+  if [[ -z "${RETINALIB_NO_WARM:-}" && ! -f "$NUMBA_CACHE_DIR/.warmed" ]]; then
+    "$venv/bin/python" -m retinalib.cli.warm || true
+  fi
 }
 _retinalib_env

@@ -297,7 +297,8 @@ def main(argv=None) -> int:
                                               ("stereo.py", ["--repeats", "2"], ["--repeats", "5"]),
                                               ("correspondences.py", ["--repeats", "1"], ["--repeats", "3"]),
                                               ("sequence.py", ["--repeats", "1", "--frames", "3"], ["--repeats", "3"]),
-                                              ("batch.py", ["--repeats", "1", "--sets", "20"], ["--repeats", "3"])):
+                                              ("batch.py", ["--repeats", "1", "--sets", "20"], ["--repeats", "3"]),
+                                              ("first_command.py", ["--repeats", "1"], ["--repeats", "3"])):
             t0 = time.perf_counter()
             name = script.replace(".py", ".json")
             cmd = [sys.executable, str(ROOT / "benchmarks" / script), "--out", str(out / "benchmarks" / name)]
