@@ -30,8 +30,8 @@ per set over the serial loop (``cpu_overhead_per_set_s``) and the ratio two idle
 allow (``ratio_bound_on_idle_cores``: twice the serial CPU over all the batch's CPU), with the
 1-minute load average before and after.
 
-A repeat is not started when it would end past ``--budget-s`` (default 70 s: the main job
-gives the benchmark 75 s); the JSON says how many ran (``repeats``) of those asked.
+A repeat is not started when it would end past ``--budget-s`` (default 70 s; the main job runs 120 sets
+within 45 s); the JSON says how many ran (``repeats``) of those asked.
 
 Usage: ``python benchmarks/batch.py [--sets 200] [--repeats 3] [--workers 2] [--budget-s 70]``.
 """

@@ -292,12 +292,15 @@ def main(argv=None) -> int:
             if update_readme_block(ROOT / "README.md", name, render(out / "tables")):
                 print(f"[reports] README.md: the {name} written from the tables")
     if not args.no_benchmarks:
-        # (script, quick arguments, full-run arguments): three repeats give a median in the main job's budget
+        # (script, quick arguments, full-run arguments): three repeats give a median in the main job's budget (10
+        # minutes on 2 cores): the sequence on 6 frames, the batch on 120 sets within 45 s
         for script, quick_args, full_args in (("bundle.py", ["--quick"], ["--repeats", "3"]),
                                               ("stereo.py", ["--repeats", "2"], ["--repeats", "5"]),
                                               ("correspondences.py", ["--repeats", "1"], ["--repeats", "3"]),
-                                              ("sequence.py", ["--repeats", "1", "--frames", "3"], ["--repeats", "3"]),
-                                              ("batch.py", ["--repeats", "1", "--sets", "20"], ["--repeats", "3"]),
+                                              ("sequence.py", ["--repeats", "1", "--frames", "3"],
+                                               ["--repeats", "3", "--frames", "6"]),
+                                              ("batch.py", ["--repeats", "1", "--sets", "20"],
+                                               ["--repeats", "3", "--sets", "120", "--budget-s", "45"]),
                                               ("first_command.py", ["--repeats", "1"], ["--repeats", "3"])):
             t0 = time.perf_counter()
             name = script.replace(".py", ".json")
