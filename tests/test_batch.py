@@ -391,3 +391,19 @@ def test_no_dashboard_serves_no_dashboard_and_leaves_port_8787_alone(client):
     assert not_found.value.code == 404
     with urllib.request.urlopen(f"http://127.0.0.1:{port}/health", timeout=10) as health:
         assert health.status == 200
+
+
+def test_exit_3_names_every_failed_and_unreliable_set_up_to_a_limit():
+    """#27 item 5: batch says which sets made it exit 3 and why, not only how many."""
+    from retinalib.cli.batch import MAX_FAILURES_SHOWN, named_sets
+
+    rows = [{"set_id": f"eye_{i:02d}", "status": "ok", "error": None, "reliable": False,
+             "checks": ["eye size", "assumption"]} for i in range(MAX_FAILURES_SHOWN + 5)]
+    rows.append({"set_id": "eye_bad", "status": "error", "error": "eye_bad/correspondences.csv: line 4: not a number",
+                 "reliable": None, "checks": None})
+    rows.append({"set_id": "eye_fine", "status": "ok", "error": None, "reliable": True, "checks": []})
+    lines = named_sets(rows, "o")
+    assert lines[0] == "set eye_bad failed: eye_bad/correspondences.csv: line 4: not a number"
+    flagged = [line for line in lines if "flagged unreliable" in line]
+    assert len(flagged) == MAX_FAILURES_SHOWN and "eye_00 flagged unreliable: a radius no eye has (" in flagged[0]
+    assert lines[-1].startswith("... and 5 more unreliable sets") and not any("eye_fine" in line for line in lines)

@@ -23,7 +23,7 @@ MAX_FAILURES_SHOWN = 20
 
 EXIT_CODES_HELP = """exit codes:
   0  every set has a reliable result
-  3  the table is written, but some sets failed (each named on stderr) or are flagged unreliable
+  3  the table is written, but some sets failed or are flagged unreliable (each named on stderr, with why)
   2  bad input (an empty SETS_DIR, an --out that is a file, an unreachable scheduler): nothing written
   130  interrupted (Ctrl-C): every finished row is kept and in the table; rerun to resume"""
 
@@ -95,11 +95,35 @@ def run_batch_command(args) -> int:
         sys.stdout.write(f"{summary.n_sets} sets: {summary.n_computed} computed, {summary.n_skipped} already done; "
                          f"{summary.n_failed} failed, {summary.n_unreliable} unreliable; {summary.wall_s:.1f} s\n"
                          f"wrote {args.out}/results.parquet, {args.out}/results.csv\n")
-    failed = [row for row in summary.current_rows() if row["status"] != "ok"]
-    for row in failed[:MAX_FAILURES_SHOWN]:  # errors are shown even with --quiet
-        one_line = " ".join(f"set {row['set_id']} failed: {row['error']}".split())  # a name may hold a newline
-        sys.stderr.write(f"retinalib: {one_line}\n")
-    if len(failed) > MAX_FAILURES_SHOWN:
-        sys.stderr.write(f"retinalib: ... and {len(failed) - MAX_FAILURES_SHOWN} more failed sets (see the error "
-                         f"column of {args.out}/results.csv)\n")
+    for line in named_sets(summary.current_rows(), args.out):  # shown even with --quiet: they explain exit 3
+        sys.stderr.write(f"retinalib: {line}\n")
     return EXIT_UNRELIABLE if summary.n_failed or summary.n_unreliable else 0
+
+
+def named_sets(rows, out) -> list[str]:
+    """One line per failed set (its error) and per set flagged unreliable (the short reasons of its checks,
+    :func:`retinalib.apps.batch.reasons`), at most :data:`MAX_FAILURES_SHOWN` of each, then how many more.
+
+    >>> rows = [{"set_id": "a", "status": "error", "error": "a.csv: line 3:\\nbad", "reliable": None, "checks": None},
+    ...         {"set_id": "b", "status": "ok", "error": None, "reliable": False, "checks": ["residual structure"]},
+    ...         {"set_id": "c", "status": "ok", "error": None, "reliable": True, "checks": []}]
+    >>> for line in named_sets(rows, "out"):
+    ...     print(line)
+    set a failed: a.csv: line 3: bad
+    set b flagged unreliable: structure left in the residuals (its warnings: out/results.csv)
+    """
+    from retinalib.apps.batch import reasons
+
+    failed = [r for r in rows if r["status"] != "ok"]
+    flagged = [r for r in rows if r["status"] == "ok" and r["reliable"] is False]
+    lines = [" ".join(f"set {r['set_id']} failed: {r['error']}".split()) for r in failed[:MAX_FAILURES_SHOWN]]
+    if len(failed) > MAX_FAILURES_SHOWN:
+        lines.append(f"... and {len(failed) - MAX_FAILURES_SHOWN} more failed sets (see the error column of "
+                     f"{out}/results.csv)")
+    for r in flagged[:MAX_FAILURES_SHOWN]:  # a name may hold a newline: one line each
+        why = ", ".join(reasons(r)) or "see its warnings"
+        lines.append(" ".join(f"set {r['set_id']} flagged unreliable: {why} (its warnings: {out}/results.csv)".split()))
+    if len(flagged) > MAX_FAILURES_SHOWN:
+        lines.append(f"... and {len(flagged) - MAX_FAILURES_SHOWN} more unreliable sets (see the reliable and "
+                     f"warnings columns of {out}/results.csv)")
+    return lines
