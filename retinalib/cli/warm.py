@@ -56,7 +56,7 @@ def warm(log=sys.stderr, stamp_folder: Path | None = None) -> float:
     from retinalib.cli.entry import use_user_numba_cache
 
     use_user_numba_cache()  # the folder the commands themselves would use
-    from retinalib.cli.main import main
+    from retinalib.cli.main import main as run_command
 
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="retinalib-warm-") as scratch:
@@ -64,10 +64,10 @@ def warm(log=sys.stderr, stamp_folder: Path | None = None) -> float:
             argv = [part.format(d=scratch) for part in command]
             printed = io.StringIO()
             with contextlib.redirect_stdout(printed), contextlib.redirect_stderr(printed):
-                code = main(argv)
+                code = run_command(argv)
             if code not in (0, 3):
-                raise RuntimeError(f"retinalib {' '.join(command[:1])} exited with {code} while warming the "
-                                   f"kernels: {printed.getvalue().strip().splitlines()[-1:]}")
+                last = (printed.getvalue().strip().splitlines() or ["no output"])[-1]
+                raise RuntimeError(f"retinalib {command[0]} exited with {code} while warming the kernels: {last}")
             log.write(f"[env]   {command[0]}: {time.perf_counter() - t0:.0f} s\n")
             log.flush()
     folder = cache_folder() if stamp_folder is None else Path(stamp_folder)
@@ -79,6 +79,9 @@ def warm(log=sys.stderr, stamp_folder: Path | None = None) -> float:
 
 def main(argv=None) -> int:
     """Warm the cache unless it is warm already (``--force``: again); exit 0, or 1 naming what failed."""
+    from retinalib.cli.entry import use_user_numba_cache
+
+    use_user_numba_cache()  # the folder the commands would use (scripts/env.sh names one)
     args = sys.argv[1:] if argv is None else list(argv)
     if is_warm() and "--force" not in args:
         return 0
