@@ -233,16 +233,20 @@ for row in trend:
 # elongate; the cohort's generator follows that trend (dashed). `result.json` reports the fitted
 # conicoid (`retinal_shape`) only for methods without a sphere prior, since the prior pulls every
 # point onto one sphere; so here each of the first `N_SHAPE_EYES` eyes is reconstructed with
-# `persp`. The intervals are drawn, but they are **too narrow**: through four ETDRS views the
-# error of the relief enters Q and the interval (from the points' scatter) does not know it
-# (`tests/test_conicoid.py` measures 54-57 % coverage for Q ≠ 0); `result.json` says so.
+# `persp`. The intervals drawn are the ones `result.json` states: the hull of the profile-likelihood
+# interval (Q refitted with the rest free, so it follows the valley of near-spheres where the
+# fit's axis is barely determined; lopsided, or open on one side) and the linearised one. They
+# are still **too narrow**: through four ETDRS views the error of the relief enters Q and the
+# interval (from the points' scatter) does not know it (`tests/test_conicoid.py` measures 77-89 %
+# coverage); `result.json` says so.
 
 # %%
 from retinalib.evaluation.studies import asphericity_rows
 
 shape_rows = asphericity_rows(sorted((work / "sets").glob("eye_*"))[: 6 if QUICK else N_SHAPE_EYES])
 save_table(shape_rows, NOTEBOOK, "asphericity", "Conicoid asphericity Q per eye: the truth (Q = a²/c² - 1 of the "
-           "generator's ellipsoid of revolution), persp's estimate and its stated sigma (too narrow: see the text), the "
+           "generator's ellipsoid of revolution), persp's estimate, its linearised sigma and its stated (profile) 95 % "
+           "interval q_low .. q_high (too narrow: see the text), the "
            "model BIC chose, whether the fitted vertex lies on the points' cap, and the error of a refused set")
 estimated = [r for r in shape_rows if r["q"] is not None]
 axial = np.linspace(21.0, 27.0, 50)
@@ -250,9 +254,11 @@ fig, ax = plt.subplots(figsize=(7, 5))
 ax.plot(axial, ((11.9 + 0.3 * (axial - 23.5)) / (axial / 2)) ** 2 - 1, "k--",
         label="generator's trend (a = 11.9 + 0.3 (AL - 23.5) mm, c = AL / 2)")
 ax.plot([r["axial_length_mm"] for r in shape_rows], [r["true_q"] for r in shape_rows], "k.", label="true Q")
+reach = 5.0  # an interval open on one side is drawn this far
 ax.errorbar([r["axial_length_mm"] for r in estimated], [r["q"] for r in estimated],
-            yerr=[1.96 * r["q_sigma"] for r in estimated], fmt="o", color="tab:blue", alpha=0.6, ms=4,
-            label="persp's estimate, stated 95 % interval (too narrow)")
+            yerr=[[min(r["q"] - r["q_low"], reach) for r in estimated],
+                  [min(r["q_high"] - r["q"], reach) for r in estimated]],
+            fmt="o", color="tab:blue", alpha=0.6, ms=4, label="persp's estimate, stated 95 % interval (too narrow)")
 ax.axhline(0.0, color="0.6", lw=0.8)
 ax.set(xlabel="axial length (mm)", ylabel="asphericity Q (> 0 oblate, < 0 prolate)",
        title="Retinal asphericity against axial length")
@@ -261,7 +267,7 @@ save_figure(fig, NOTEBOOK, "asphericity_vs_axial_length", "Conicoid asphericity 
             "cohort's truth and trend, and persp's estimates with their stated 95 % intervals, which cover the truth "
             "far less often than 95 %", data=shape_rows)
 errors = np.array([r["q"] - r["true_q"] for r in estimated])
-covered = np.mean([abs(r["q"] - r["true_q"]) <= 1.96 * r["q_sigma"] for r in estimated]) if estimated else float("nan")
+covered = np.mean([r["q_low"] <= r["true_q"] <= r["q_high"] for r in estimated]) if estimated else float("nan")
 print(f"{len(estimated)} of {len(shape_rows)} eyes give a Q: error {np.mean(errors):+.2f} ± {np.std(errors):.2f} "
       f"(mean ± SD); the stated 95 % interval holds the truth for {covered:.0%}; reported as a conicoid: "
       f"{sum(r['model'] == 'conicoid' for r in estimated)}, undetermined (the conicoid won by BIC with an absurd Q "

@@ -88,30 +88,30 @@ def test_bad_input_is_named():
         points_on_conicoid(1.0, 0.0, [2.0], [0.0])
 
 
-def _coverage(q, seeds=100, noise=NOISE_MM):
+def _coverage(q, seeds=100, noise=NOISE_MM, interval="asphericity_interval95"):
     hits, errors, shapes = [], [], []
     for seed in range(seeds):
         pts, _, _ = _cap(np.random.default_rng([26, seed]), q, noise=noise)
         fit = fit_conicoid(pts)
-        lo, hi = fit.asphericity_interval95
+        lo, hi = getattr(fit, interval)
         hits.append(lo <= q <= hi)
         errors.append(fit.asphericity - q)
         shapes.append(choose_shape(fit))
     return float(np.mean(hits)), float(np.mean(errors)), shapes
 
 
-#: Measured (100 seeds, 0.015 mm, 50-degree cap, 100 points): coverage 0.62 / 0.77 / 0.92 / 0.68 for
-#: Q = -0.5 / -0.2 / 0 / +0.3, bias of Q within +-0.06 but an SD of 0.38-0.46 against a stated sigma
-#: of 0.25-0.31. The misses are fits whose axis tilts 20-85 degrees off the cap (the vertex outside
-#: the points): near a sphere the axis is undetermined, the fit slides along that valley and its
-#: linearised sigma there is small. Kept as a strict xfail, the issue's acceptance not met.
+#: Measured (100 seeds, 0.015 mm, 50-degree cap, 100 points), for Q = -0.5 / -0.2 / 0 / +0.3: the stated
+#: interval (the hull of the profile and linearised ones) covers 0.87 / 0.93 / 0.92 / 0.91; the profile alone
+#: 0.87 / 0.93 / 0.85 / 0.88, the linearised alone 0.62 / 0.77 / 0.92 / 0.68 (bias of Q within +-0.06, SD
+#: 0.38-0.46 against a linearised sigma of 0.25-0.31). The linearised interval misses fits whose axis tilts
+#: 20-85 degrees off the cap (near a sphere the axis is barely determined, the fit slides along that valley,
+#: where its sigma is small); the profile follows the valley, but at and near Q = 0, where the axis is not
+#: identified, the fit's RSS gains from a free axis that the F(1, n - 7) limit does not allow for.
 MISSED = pytest.mark.xfail(strict=True, raises=AssertionError,
-                           reason="Wald interval of Q under-covers at 0.015 mm on a 50-degree cap (axis free): "
-                                  "62-77 % for Q != 0")
+                           reason="the stated interval of Q covers 87 % at Q = -0.5 (0.015 mm, 50-degree cap)")
 
 
-@pytest.mark.parametrize("q", [pytest.param(-0.5, marks=MISSED), pytest.param(-0.2, marks=MISSED), 0.0,
-                               pytest.param(0.3, marks=MISSED)])
+@pytest.mark.parametrize("q", [pytest.param(-0.5, marks=MISSED), -0.2, 0.0, 0.3])
 @pytest.mark.slow
 def test_q_within_its_95_interval_in_90_to_99_percent_of_seeds(q):
     """The issue's acceptance at the level of 3-D points (module docstring for the noise)."""
@@ -119,10 +119,56 @@ def test_q_within_its_95_interval_in_90_to_99_percent_of_seeds(q):
     assert 0.90 <= coverage <= 0.99, f"Q = {q}: coverage {coverage:.2f}, bias {bias:+.3f}"
 
 
+@pytest.mark.slow
+def test_each_part_of_the_hull_fails_where_the_other_holds():
+    """Off the sphere the profile interval covers Q far more often than the linearised one (measured 0.87
+    against 0.62 at Q = -0.5, 0.88 against 0.68 at +0.3); at Q = 0 it is the other way round (0.85 against
+    0.92; at 0.002 mm 0.79 against 0.92)."""
+    for q in (-0.5, 0.3):
+        profile, _, _ = _coverage(q, seeds=60, interval="asphericity_profile_interval95")
+        linear, _, _ = _coverage(q, seeds=60, interval="asphericity_wald_interval95")
+        assert profile >= linear + 0.10 and profile >= 0.80, (q, profile, linear)
+    profile, _, _ = _coverage(0.0, seeds=100, noise=0.002, interval="asphericity_profile_interval95")
+    linear, _, _ = _coverage(0.0, seeds=100, noise=0.002, interval="asphericity_wald_interval95")
+    assert linear >= profile + 0.05, (profile, linear)
+
+
+def test_profile_interval_is_the_likelihood_ratio_limit():
+    """At each end of the stated interval the best conicoid with that Q (vertex, axis, R refitted) raises the
+    RSS by F(0.95; 1, n - 7) s^2 over the fit's, and the ends bracket the estimate."""
+    from scipy.optimize import least_squares
+    from scipy.stats import f as f_dist
+
+    from retinalib.geometry.conicoid import _perpendicular, _sampson
+
+    pts, _, _ = _cap(np.random.default_rng(11), -0.3, n=150, noise=0.005, half_deg=35.0)
+    fit = fit_conicoid(pts)
+    lo, hi = fit.asphericity_profile_interval95
+    assert lo < fit.asphericity < hi and np.isfinite([lo, hi]).all()
+    (a, b), (c, d) = fit.asphericity_wald_interval95, fit.asphericity_interval95
+    assert (c, d) == (min(a, lo), max(b, hi))  # the stated interval is the hull of the two
+    s2 = fit.rss / (len(pts) - 7)
+    e1, e2 = _perpendicular(fit.axis)
+
+    def profile_rss(q):  # an independent refit: full least squares in millimetres, the fit's solution as start
+        def residual(p):
+            a = fit.axis + p[3] * e1 + p[4] * e2
+            return _sampson(pts, p[:3], a / np.linalg.norm(a), p[5], q)
+        p0 = np.concatenate([fit.vertex, [0.0, 0.0, fit.vertex_radius]])
+        return 2.0 * least_squares(residual, p0, method="lm", xtol=1e-12, ftol=1e-12).cost
+
+    limit = f_dist.ppf(0.95, 1, len(pts) - 7)
+    for end in (lo, hi):
+        assert (profile_rss(end) - fit.rss) / s2 == pytest.approx(limit, abs=0.15)
+    wald_lo, wald_hi = fit.asphericity_wald_interval95
+    assert abs((hi - lo) / (wald_hi - wald_lo) - 1.0) < 0.3  # well inside the cap the two agree
+
+
 @pytest.mark.parametrize("q", [-0.5, -0.2, 0.0, 0.3])
 @pytest.mark.slow
 def test_q_interval_holds_where_the_fit_is_nearly_linear(q):
-    """At 0.002 mm (sigma of Q about 0.05) the linearised interval holds: 91-93 % measured."""
+    """At 0.002 mm (sigma of Q about 0.05) the stated interval holds: 92-94 % measured (the profile alone
+    79 % at Q = 0)."""
     coverage, bias, _ = _coverage(q, noise=0.002)
     assert 0.90 <= coverage <= 0.99 and abs(bias) < 0.02, f"Q = {q}: coverage {coverage:.2f}, bias {bias:+.3f}"
 
@@ -150,10 +196,11 @@ def test_result_json_reports_the_shape(tmp_path):
     res = reconstruct_curvature_perspective(obs, intr, "persp", distortion_model=None)
     d = json.loads(json.dumps(res.as_dict()))
     shape = d["retinal_shape"]
-    assert shape["model"] in ("sphere", "conicoid") and shape["sphere_prior"] is False
+    assert shape["model"] in ("sphere", "conicoid", "undetermined") and shape["sphere_prior"] is False
     assert "vertex_radius_mm" not in shape  # no metric scale: R in the reference baseline's unit
     lo, hi = shape["asphericity_q_interval95"]
     assert lo < shape["asphericity_q"] < hi and shape["bic_sphere"] is not None
+    assert shape["asphericity_q_interval95_kind"].startswith("hull of the profile")
     assert isinstance(shape["vertex_in_cap"], bool)
     assert list(d)[-2:] == ["retinal_shape", "details"]
     prior = reconstruct_curvature_perspective(obs, intr, "persp-caba", distortion_model=None).as_dict()
@@ -205,12 +252,13 @@ def test_pipeline_bic_keeps_the_sphere_on_a_sphere_retina():
 
 
 @pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="through persp Q's interval covers 54-57 % for Q != 0 and 88 % for Q = 0 (100 seeds each): "
-                          "the points' errors (0.037 mm RMS) are correlated")
+                   reason="through persp Q's stated interval covers 77-89 % (100 seeds per Q = -0.5, -0.2, 0, +0.3; "
+                          "linearised alone: 53-57 % for Q != 0): the points' errors (0.037 mm RMS) are correlated")
 @pytest.mark.slow
 def test_pipeline_q_within_its_interval():
-    """The issue's acceptance through the pipeline, at Q = 0.3 (measured: 54 % of 100 seeds; bias -0.05,
-    SD 0.36 against a median sigma of 0.17; the points scatter 0.037 mm RMS about the truth)."""
+    """The issue's acceptance through the pipeline, at Q = 0.3 (measured: 78 % of 100 seeds, the linearised
+    interval alone 53 %; the points scatter
+    0.037 mm RMS about the truth)."""
     shapes = _pipeline_shapes(0.3, 40)
     lo_hi = [s["asphericity_q_interval95"] for s in shapes]
     assert 0.90 <= np.mean([lo <= 0.3 <= hi for lo, hi in lo_hi]) <= 0.99

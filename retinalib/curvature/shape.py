@@ -7,7 +7,10 @@ holds (lengths in the result's ``length_unit``; the ``*_mm`` twins only with a m
 ``radius_mm``): ``model`` (``"sphere"``, ``"conicoid"``, or ``"undetermined"`` where the conicoid wins
 by BIC but its vertex lies off the points' cap or its Q outside :data:`PLAUSIBLE_ASPHERICITY`), ``criterion``, ``vertex_radius``,
 ``vertex_radius_sigma``, ``vertex_radius_interval95``, ``asphericity_q`` (dimensionless, so defined
-without a scale too), ``asphericity_q_sigma``, ``asphericity_q_interval95``, ``bic_sphere``,
+without a scale too), ``asphericity_q_sigma`` (linearised), ``asphericity_q_interval95`` (the hull of the profile-likelihood
+and linearised intervals, :attr:`~retinalib.geometry.conicoid.ConicoidFit.asphericity_interval95`; null at an end
+the points leave open),
+``asphericity_q_interval95_kind``, ``bic_sphere``,
 ``bic_conicoid``, ``sphere_radius`` (the geometric sphere's), ``vertex``, ``axis`` (unit, from the
 vertex towards the centre of curvature, in the points' frame), ``vertex_in_cap``
 (:attr:`~retinalib.geometry.conicoid.ConicoidFit.vertex_in_cap`), ``rms_distance``, ``n_points``,
@@ -26,8 +29,11 @@ the shape needs ``persp`` (no prior).
 ``R' = R / s`` and ``Q = 1 / s^2 - 1``: a relief 5 % too deep reads Q = -0.09. The relief is what four
 ETDRS views determine worst (docs/design.md, "the hard part"), so Q carries that error on top of the
 points' scatter, and the points' errors are correlated, which the interval (from the points' residuals
-alone) does not know: through persp at 0.5 px it covers Q in 54-57 % of seeds for Q != 0 (88 % for
-Q = 0; tests/test_conicoid.py). The affine methods, whose upgrade can stretch the relief freely (on a
+alone) does not know: through persp at 0.5 px (100 seeds per Q) the stated interval covers Q in 77 / 84
+/ 89 / 78 % of seeds for Q = -0.5 / -0.2 / 0 / +0.3 (the profile alone 75 / 83 / 72 / 78 %, the linearised
+alone 54 / 57 / 88 / 53 %; tests/test_conicoid.py). Propagating the adjustment's own covariance of the points into Q widens its
+linearised sigma by only 10-30 % (measured), so the misses are not the points' noise as the adjustment
+sees it. The affine methods, whose upgrade can stretch the relief freely (on a
 sphere scene of the distant family, aba reads Q = 0.53), report no shape.
 """
 
@@ -49,9 +55,10 @@ PLAUSIBLE_ASPHERICITY = 1.0
 IMPLAUSIBLE_NOTE = ("undetermined: the fitted Q is outside the range a retina has (|Q| <= {limit:g}); the points do not "
                     "determine the shape beyond the sphere (on the cohort's near-spherical eyes persp gave such Q for a "
                     "third of them)")
-INTERVAL_NOTE = ("the 95 % interval of Q is too narrow: through persp at 0.5 px it covered the true Q in only 54-57 % "
-                 "of simulated retinas with Q != 0 (tests/test_conicoid.py), as the relief's error is not in it; "
-                 "treat Q as indicative, not measured")
+INTERVAL_KIND = "hull of the profile-likelihood and linearised intervals"
+INTERVAL_NOTE = ("the 95 % interval of Q is too narrow: through persp at 0.5 px it covered the true "
+                 "Q in 77-89 % of simulated retinas (Q = -0.5 .. +0.3, tests/test_conicoid.py), as the relief's error "
+                 "is not in it; treat Q as indicative, not measured")
 VERTEX_NOTE = ("the fitted vertex lies outside the points' cap: Q describes the surface where no point is, and "
                "its interval is not to be trusted")
 
@@ -83,6 +90,7 @@ def retinal_shape(points, metric: bool, sphere_prior: bool, perspective: bool = 
         out.update(vertex_radius_mm=fit.vertex_radius, vertex_radius_sigma_mm=fit.vertex_radius_sigma)
     out.update(asphericity_q=fit.asphericity, asphericity_q_sigma=fit.asphericity_sigma,
                asphericity_q_interval95=list(fit.asphericity_interval95),
+               asphericity_q_interval95_kind=INTERVAL_KIND,
                bic_sphere=fit.bic_sphere, bic_conicoid=fit.bic, sphere_radius=fit.sphere.radius,
                vertex=fit.vertex.tolist(), axis=fit.axis.tolist(), rms_distance=fit.rms_distance,
                vertex_in_cap=fit.vertex_in_cap, n_points=fit.n_points, converged=fit.converged, sphere_prior=False,

@@ -253,7 +253,8 @@ def asphericity_rows(set_dirs, method: str = "persp") -> list[dict]:
 
     Per set: axial length, the true conicoid asphericity of its ellipsoid of revolution (equatorial a,
     axial c: ``Q = a^2 / c^2 - 1``, > 0 oblate), and the estimate of ``method`` (default persp: a method
-    with a sphere prior reports no shape). A set the pipeline refuses is a row with its one-line error.
+    with a sphere prior reports no shape): Q, its linearised sigma and its stated (profile) 95 % interval
+    ``q_low`` .. ``q_high`` (an end the points leave open is infinite). A set the pipeline refuses is a row with its one-line error.
     """
     from retinalib.curvature.request import CurvatureOptions, curvature_from_csv
     from retinalib.synthetic.cohort import read_truth
@@ -263,15 +264,16 @@ def asphericity_rows(set_dirs, method: str = "persp") -> list[dict]:
         truth = read_truth(folder)
         a, _, c = truth["semi_axes_mm"]
         row = {"set_id": Path(folder).name, "axial_length_mm": truth["axial_length_mm"], "shape": truth["shape"],
-               "true_q": (a / c) ** 2 - 1.0, "q": None, "q_sigma": None, "model": None, "vertex_in_cap": None,
-               "error": None}
+               "true_q": (a / c) ** 2 - 1.0, "q": None, "q_sigma": None, "q_low": None, "q_high": None, "model": None,
+               "vertex_in_cap": None, "error": None}
         try:
             result, _ = curvature_from_csv(Path(folder) / "correspondences.csv", CurvatureOptions(method=method))
         except RetinalibError as exc:
             row["error"] = str(exc).splitlines()[0]
         else:
             shape = result.retinal_shape or {}
-            row.update(q=shape.get("asphericity_q"), q_sigma=shape.get("asphericity_q_sigma"),
+            low, high = shape.get("asphericity_q_interval95") or (None, None)
+            row.update(q=shape.get("asphericity_q"), q_sigma=shape.get("asphericity_q_sigma"), q_low=low, q_high=high,
                        model=shape.get("model"), vertex_in_cap=shape.get("vertex_in_cap"))
         rows.append(row)
     return rows

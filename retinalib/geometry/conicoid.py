@@ -35,6 +35,13 @@ axis through the sphere's centre and the points' centroid. The covariance of the
 ``Q = 0`` the axis is undetermined (any axis through the centre is the same sphere) and the
 pseudo-inverse leaves that null direction out, which does not touch R and Q (they are estimable).
 
+**The interval of Q** (:attr:`ConicoidFit.asphericity_interval95`) is the hull of the profile-likelihood
+interval (:func:`profile_asphericity_interval`) and ``Q +- 1.96 sigma``: near a sphere the fit can
+slide along a valley of near-spheres (axis tilted, vertex off the cap) where the linearised sigma is
+small, and there the linearised interval covered Q in 62-77 % of the tests' caps for Q != 0 (the
+profile: 87-93 %); at and near Q = 0, where the axis is not identified, the profile under-covers
+instead (79-85 %; linearised 92 %). The hull: 87-94 %.
+
 **Sphere or conicoid.** Both are scored by the BIC of their geometric residuals,
 ``n ln(RSS / n) + p ln n`` (:func:`retinalib.geometry.information.bic`, the one the distortion choice uses; n = number of points),
 with ``p = 4`` for the sphere and ``p = 7`` for the conicoid; :func:`choose_shape` takes the
@@ -43,7 +50,8 @@ conicoid only when its BIC is lower **and** Q's 95 % interval excludes 0.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 
@@ -60,6 +68,10 @@ CONICOID_PARAMETERS = 7
 START_ASPHERICITIES = (0.0, -0.5, 0.5)
 #: Two-sided 95 % normal quantile of the intervals.
 Z95 = 1.959963984540054
+#: The profile interval of Q is searched this far from the estimate; an end not reached there is open (inf).
+PROFILE_Q_REACH = 10.0
+#: ... and its ends are located to this precision in Q.
+PROFILE_Q_TOLERANCE = 0.005
 
 
 
@@ -87,6 +99,7 @@ class ConicoidFit:
     iterations: int
     vertex_angle_deg: float = float("nan")
     cap_half_angle_deg: float = float("nan")
+    points: np.ndarray | None = field(default=None, repr=False, compare=False)  # what was fitted (the profile)
 
     @property
     def vertex_in_cap(self) -> bool:
@@ -114,9 +127,31 @@ class ConicoidFit:
         return (self.vertex_radius - s, self.vertex_radius + s)
 
     @property
-    def asphericity_interval95(self) -> tuple[float, float]:
+    def asphericity_wald_interval95(self) -> tuple[float, float]:
+        """Q +- 1.96 sigma (linearised): too narrow where the fit lies in the valley of near-spheres."""
         s = Z95 * self.asphericity_sigma
         return (self.asphericity - s, self.asphericity + s)
+
+    @cached_property
+    def asphericity_profile_interval95(self) -> tuple[float, float]:
+        """The 95 % profile-likelihood interval of Q (:func:`profile_asphericity_interval`); the linearised
+        one for a fit that does not hold its points."""
+        if self.points is None:
+            return self.asphericity_wald_interval95
+        return profile_asphericity_interval(self)
+
+    @property
+    def asphericity_interval95(self) -> tuple[float, float]:
+        """The stated 95 % interval of Q: the hull of the profile and the linearised intervals.
+
+        Each fails where the other holds: the linearised one in the valley of near-spheres (axis tilted,
+        vertex off the cap: coverage 62-77 % for Q != 0 on the tests' caps), the profile one at and near
+        Q = 0, where the axis is not identified (85 %; 79 % at 0.002 mm, where the linearised one gives
+        92 %). The hull covered 87-93 % at 0.015 mm and 92-94 % at 0.002 mm (100 seeds per Q = -0.5, -0.2,
+        0, +0.3; tests/test_conicoid.py); where the fit is nearly linear the two agree and it is no wider.
+        """
+        (a, b), (c, d) = self.asphericity_wald_interval95, self.asphericity_profile_interval95
+        return (min(a, c), max(b, d))
 
     @property
     def bic(self) -> float:
@@ -149,7 +184,13 @@ class ConicoidFit:
 
 
 def choose_shape(fit: ConicoidFit) -> str:
-    """Return ``"conicoid"`` when it beats the sphere by BIC and Q's 95 % interval excludes 0, else ``"sphere"``.
+    """Return ``"conicoid"`` when it beats the sphere by BIC and Q's stated 95 % interval excludes 0, else ``"sphere"``.
+
+    The stated interval is the hull (:attr:`ConicoidFit.asphericity_interval95`), so its linearised part is
+    what vetoes: where BIC prefers the conicoid the profile interval always excludes 0 (the RSS fell by
+    more than 3 ln n s^2). Through persp at 0.5 px (points with correlated errors) BIC with the profile's
+    veto alone called 12 of 100 spherical retinas conicoids; with the hull's the sphere is kept in 95 of 100
+    (tests/test_conicoid.py).
 
     >>> rng = np.random.default_rng(3)
     >>> r, phi = 5.0 * np.sqrt(rng.random(200)), rng.uniform(0, 2 * np.pi, 200)
@@ -158,8 +199,10 @@ def choose_shape(fit: ConicoidFit) -> str:
     ...                                                             + rng.normal(0, 0.002, (200, 3))))
     ('conicoid', 'sphere')
     """
+    if fit.bic >= fit.bic_sphere:
+        return "sphere"
     lo, hi = fit.asphericity_interval95
-    return "conicoid" if fit.bic < fit.bic_sphere and not lo <= 0.0 <= hi else "sphere"
+    return "sphere" if lo <= 0.0 <= hi else "conicoid"
 
 
 def points_on_conicoid(vertex_radius: float, asphericity: float, radial, azimuth_rad, axis=(0.0, 0.0, 1.0),
@@ -327,4 +370,86 @@ def fit_conicoid(points, sphere: SphereGeometricFit | None = None, max_evaluatio
     vertex = v * scale + shift
     at = vertex_angle(sol.x)
     return ConicoidFit(vertex, a, float(r * scale), float(q), cov_rq, float(np.sqrt(rss / n)), rss, n,
-                       sph, bool(sol.status > 0), int(sol.nfev), at, cap)
+                       sph, bool(sol.status > 0), int(sol.nfev), at, cap, pts)
+
+
+def profile_asphericity_interval(fit: ConicoidFit, level: float = 0.95) -> tuple[float, float]:
+    """Return the profile-likelihood interval of Q: the Q whose best conicoid (vertex, axis and R refitted)
+    raises the RSS by at most ``F(level; 1, n - 7) s^2`` over the fit's, ``s^2 = RSS / (n - 7)``.
+
+    Why not Q +- 1.96 sigma: near a sphere the axis is barely determined, and a fit can slide along that
+    valley (axis tilted, vertex off the points' cap) to where its linearised sigma is small; the profile
+    follows the valley. Each Q is refitted from the previous one's solution and from the cap's own
+    conicoid (vertex where the points' mean direction leaves the sphere, axis back through its centre),
+    the lower RSS kept; the ends are bracketed outwards from the estimate, then found by Brent's method to
+    :data:`PROFILE_Q_TOLERANCE`. An end the RSS does not reach within :data:`PROFILE_Q_REACH` of the
+    estimate is open (``-inf`` / ``inf``): the points do not bound Q on that side. Should a refit find a
+    lower RSS than the fit's, the search is rerun about it (the interval's centre, then, is not the fit's Q).
+    Measured on the tests' caps (100 points, 0.015 mm, 50 degrees, 100 seeds per Q = -0.5, -0.2, 0, +0.3):
+    coverage 87 / 93 / 85 / 88 %, the linearised interval's 62 / 77 / 92 / 68 % (tests/test_conicoid.py).
+    """
+    from scipy.optimize import brentq, least_squares
+    from scipy.stats import f as f_dist
+
+    if fit.points is None:
+        raise InputError("fit: the profile of Q needs the fitted points (a ConicoidFit from fit_conicoid)")
+    pts = fit.points
+    n = len(pts)
+    shift, scale = pts.mean(axis=0), fit.sphere.radius
+    xs = (pts - shift) / scale
+    a0 = fit.axis
+    e1, e2 = _perpendicular(a0)
+    threshold = float(f_dist.ppf(level, 1, max(n - CONICOID_PARAMETERS, 1)))
+    fitted = np.concatenate([(fit.vertex - shift) / scale, [0.0, 0.0, fit.vertex_radius / scale]])
+    starts = [fitted]
+    centre = (fit.sphere.center - shift) / scale
+    rays = xs - centre
+    mean = rays.sum(axis=0)
+    mean /= max(np.linalg.norm(mean), 1e-300)
+    cos = float(-mean @ a0)  # the cap's axis (from its vertex back to the centre) in the chart of the fit's
+    if cos > 0.05:
+        starts.append(np.concatenate([centre + mean * fit.sphere.radius / scale,
+                                      [-(mean @ e1) / cos, -(mean @ e2) / cos, 1.0]]))
+
+    def rss_at(q, warm):
+        def residual(p):
+            a = a0 + p[3] * e1 + p[4] * e2
+            return _sampson(xs, p[:3], a / np.linalg.norm(a), p[5], q)
+
+        def jacobian(p):
+            return _sampson_jacobian(xs, np.append(p, q), a0, e1, e2)[:, :6]
+
+        best = None
+        for start in (warm, *starts[1:]):
+            sol = least_squares(residual, start, jac=jacobian, method="lm", xtol=1e-10, ftol=1e-10, gtol=1e-10,
+                                max_nfev=100)
+            if best is None or sol.cost < best.cost:
+                best = sol
+        return 2.0 * best.cost * scale**2, best.x
+
+    def search(rss_min, q_hat, x_hat):
+        s2 = rss_min / max(n - CONICOID_PARAMETERS, 1)
+        lowest = (rss_min, q_hat, x_hat)
+        ends = []
+        for side in (-1.0, 1.0):
+            step = max(2.0 * fit.asphericity_sigma, 0.05)
+            inner_q, inner_x, end = q_hat, x_hat, side * np.inf
+            while abs(inner_q - q_hat) < PROFILE_Q_REACH:
+                q = q_hat + side * min(abs(inner_q - q_hat) + step, PROFILE_Q_REACH)
+                rss, x = rss_at(q, inner_x)
+                if rss < lowest[0]:
+                    lowest = (rss, q, x)
+                if (rss - rss_min) / s2 >= threshold:
+                    def excess(qq, warm=inner_x):
+                        return (rss_at(qq, warm)[0] - rss_min) / s2 - threshold
+
+                    end = q if excess(inner_q) >= 0.0 else brentq(excess, inner_q, q, xtol=PROFILE_Q_TOLERANCE)
+                    break
+                inner_q, inner_x, step = q, x, 1.6 * step
+            ends.append(float(end))
+        return tuple(ends), lowest
+
+    ends, lowest = search(fit.rss, fit.asphericity, fitted)
+    if lowest[0] < fit.rss * (1.0 - 1e-9):  # the fit was not the least-squares conicoid: measure against the better one
+        ends, _ = search(*lowest)
+    return ends
