@@ -320,8 +320,10 @@ for focal in FOCAL_CHOICES:
 # per-eye median error of the reliable camera-focal results of this table (a test recomputes it
 # from the table, so a new measurement cannot leave it stale), and every result of images from
 # an eye carries it (`eye_optics` in `result.json`, a warning, and the interval with the optics
-# in the summary line). It is a property of one schematic eye and an ideal camera: a patient's
-# own cornea and lens, and a real camera's design, move it.
+# in the summary line). On traced eyes it was not read off (22, 23.9, 24.5 and 26 mm, fresh
+# seeds) that interval held the truth in 96 % of the reliable results, the pinhole interval in
+# 43 % (`tests/test_eye_optics_bias.py`). It is a property of one schematic eye and an ideal
+# camera: a patient's own cornea and lens, and a real camera's design, move it.
 
 # %% [markdown]
 # ## The fovea-disc angle through the optics (table III)

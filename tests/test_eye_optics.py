@@ -136,9 +136,10 @@ def test_bad_inputs_are_refused(eye, samples):
 
 @pytest.mark.xfail(strict=True, reason="measured, told the paraxial focal length: -7.2 deg against a stated sigma of "
                    "0.15 deg, called reliable (notebook 08; with the camera's own focal length -1.4 deg): the pinhole-plus-"
-                   "LDU model does not describe views through the eye's optics (#26, item 4)")
+                   "LDU model does not describe views through the eye's optics, so the estimators' own interval misses; "
+                   "the interval the request layer states with the optics covers (tests/test_eye_optics_bias.py)")
 def test_curvature_through_the_optics_lies_within_its_interval_or_is_flagged():
-    """The acceptance of #26, item 4: a curvature through the traced eye is right within its interval, or flagged."""
+    """The estimator alone (no request layer, so no optics named): right within its pinhole interval, or flagged."""
     from retinalib.evaluation.through_the_eye import curvature_through_eye
 
     row = curvature_through_eye(None, 30.0, 0.0, 0, focal="paraxial")

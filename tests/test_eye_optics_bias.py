@@ -50,6 +50,33 @@ def test_the_interval_with_the_optics_covers_a_traced_eye(axial_mm, seed):
     assert a <= row["true_curvature_deg"] <= b
 
 
+#: Eyes between and beside the measured ones (21, 23, 25, 27 mm), the measured fields, seeds the table did not use.
+UNMEASURED_EYES_MM = (22.0, 23.92, 24.5, 26.0)
+
+
+@pytest.mark.slow
+def test_the_interval_stated_with_the_optics_covers_90_to_99_percent_of_unmeasured_eyes():
+    """The acceptance of #26 item 4 for images from an eye: the interval the result states with the optics (the
+    summary line's, result.json's ``eye_optics``) holds the true curvature in 90-99 % of the reliable results, on
+    traced eyes the named ranges were not read off (4 axial lengths x 30/45/50 degrees x 5 seeds, 0.5 px, 300
+    points). Measured: 47 of 49 (96 %); the pinhole interval alone 43 %; 11 of the 60 runs failed or were flagged."""
+    covered, pinhole, flagged = [], [], 0
+    for axial_mm in UNMEASURED_EYES_MM:
+        for field in (30.0, 45.0, 50.0):
+            for s in range(5):
+                row = curvature_through_eye(axial_mm, field, 0.5, 5000 + 97 * s + int(10 * axial_mm) + int(field))
+                if row["failed"] is not None or not row["reliable"]:
+                    flagged += 1
+                    continue
+                a, b = eye_optics.eye_optics_report(row["curvature_deg"], row["sigma_deg"], field,
+                                                    "persp-caba-ldu")["largest_chord_interval_with_optics_deg"]
+                covered.append(a <= row["true_curvature_deg"] <= b)
+                pinhole.append(abs(row["z"]) < 1.96)
+    assert len(covered) >= 40, flagged
+    assert 0.90 <= np.mean(covered) <= 0.99, (np.mean(covered), len(covered))
+    assert np.mean(pinhole) < 0.7  # why the optics are named: the pinhole interval alone misses most
+
+
 def _scene_csv(folder, optics=None):
     """A ``retinalib synth`` set (its sidecar says "pinhole"), its sidecar's optics replaced by ``optics``."""
     assert main(["synth", "--out", str(folder), "--noise-px", "0.5", "--quiet"]) == 0

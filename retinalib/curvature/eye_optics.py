@@ -16,7 +16,9 @@ for images rendered without one, such as ``synth-fundus``'s default) carries the
 finding ``eye optics`` and ``result.json``'s ``eye_optics``: the bias range measured at the
 camera's field and the interval the truth lies in if the eye is one of the measured ones. This is
 a property of the schematic eye and an ideal camera, not of any one patient: an eye's own cornea,
-lens and a real camera's design move it.
+lens and a real camera's design move it. On traced eyes the ranges were not read off (22, 23.9, 24.5
+and 26 mm; 30, 45 and 50 degrees; 5 seeds each at 0.5 px) the interval with the optics held the truth
+in 47 of the 49 reliable results (96 %), the pinhole interval in 43 % (tests/test_eye_optics_bias.py).
 
 :data:`MEASURED_BIAS_DEG` holds the measured ranges; tests/test_eye_optics_bias.py recomputes them
 from the table notebook 08 writes (``reports/tables/08_eye_optics_distortion/curvature_through_eye``),
