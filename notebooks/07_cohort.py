@@ -235,10 +235,10 @@ for row in trend:
 # point onto one sphere; so here each of the first `N_SHAPE_EYES` eyes is reconstructed with
 # `persp`. The intervals drawn are the ones `result.json` states: the hull of the profile-likelihood
 # interval (Q refitted with the rest free, so it follows the valley of near-spheres where the
-# fit's axis is barely determined; lopsided, or open on one side) and the linearised one. They
-# are still **too narrow**: through four ETDRS views the error of the relief enters Q and the
-# interval (from the points' scatter) does not know it (`tests/test_conicoid.py` measures 77-89 %
-# coverage); `result.json` says so.
+# fit's axis is barely determined; lopsided, or open on one side) and the linearised one, both
+# widened by what the reconstruction's covariance of its points adds. They are still **too
+# narrow**: through four ETDRS views the error of the relief enters Q beyond that covariance
+# (`tests/test_conicoid.py` measures 84-95 % coverage on its scenes); `result.json` says so.
 
 # %%
 from retinalib.evaluation.studies import asphericity_rows

@@ -244,24 +244,78 @@ def _pipeline_shapes(q, seeds):
     return out
 
 
-@pytest.mark.slow
-def test_pipeline_bic_keeps_the_sphere_on_a_sphere_retina():
-    """Through persp (four ETDRS views, 0.5 px): the sphere in 95 of 100 seeds measured; 40 here."""
-    shapes = _pipeline_shapes(0.0, 40)
-    assert np.mean([s["model"] == "sphere" for s in shapes]) >= 0.90
+#: Measured through persp (four ETDRS views, 0.5 px, 100 points, 100 seeds per Q): the stated interval covers
+#: Q in 84 / 95 / 95 / 86 % for Q = -0.5 / -0.2 / 0 / +0.3 (before the adjustment's covariance widened it, 75-89 %;
+#: the linearised interval alone 53-57 % for Q != 0); the sphere is kept in 94-99 % of the retinas of every Q
+#: (four views do not show an asphericity of 0.5).
+PIPELINE_MISSED = pytest.mark.xfail(strict=True, raises=AssertionError,
+                                    reason="through persp the stated interval of Q covers 84 % at Q = -0.5 and 86 % at "
+                                           "+0.3 (100 seeds): the relief's error is larger than the adjustment's "
+                                           "covariance of the points says")
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="through persp Q's stated interval covers 77-89 % (100 seeds per Q = -0.5, -0.2, 0, +0.3; "
-                          "linearised alone: 53-57 % for Q != 0): the points' errors (0.037 mm RMS) are correlated")
+@pytest.mark.parametrize("q", [pytest.param(-0.5, marks=PIPELINE_MISSED), -0.2, 0.0,
+                               pytest.param(0.3, marks=PIPELINE_MISSED)])
 @pytest.mark.slow
-def test_pipeline_q_within_its_interval():
-    """The issue's acceptance through the pipeline, at Q = 0.3 (measured: 78 % of 100 seeds, the linearised
-    interval alone 53 %; the points scatter
-    0.037 mm RMS about the truth)."""
-    shapes = _pipeline_shapes(0.3, 40)
-    lo_hi = [s["asphericity_q_interval95"] for s in shapes]
-    assert 0.90 <= np.mean([lo <= 0.3 <= hi for lo, hi in lo_hi]) <= 0.99
+def test_pipeline_q_within_its_interval_and_the_sphere_kept(q):
+    """The issue's acceptance through the pipeline: Q within its stated interval in 90-99 % of 100 seeds; on a
+    spherical retina the sphere is the reported model in at least 90 % of them."""
+    shapes = _pipeline_shapes(q, 100)
+    if q == 0.0:
+        assert np.mean([s["model"] == "sphere" for s in shapes]) >= 0.90
+    coverage = np.mean([lo <= q <= hi for lo, hi in (s["asphericity_q_interval95"] for s in shapes)])
+    assert 0.90 <= coverage <= 0.99, coverage
+
+
+def test_q_gradient_propagates_independent_noise_to_the_linearised_sigma():
+    """With independent noise of the residuals' variance on every point, dQ/dX gives back the fit's own sigma of Q,
+    and it moves Q as a refit does."""
+    from retinalib.geometry.conicoid import asphericity_point_gradient
+
+    pts, _, _ = _cap(np.random.default_rng(4), 0.3, n=150, noise=0.003, half_deg=35.0)
+    fit = fit_conicoid(pts)
+    grad = asphericity_point_gradient(fit)
+    s2 = fit.rss / (len(pts) - 7)
+    assert np.sqrt(s2 * np.sum(grad**2)) == pytest.approx(fit.asphericity_sigma, rel=0.05)
+    step = 2e-5 * np.random.default_rng(5).normal(size=pts.shape)
+    assert fit_conicoid(pts + step).asphericity - fit.asphericity == pytest.approx(np.sum(grad * step), rel=0.35)
+    wider = fit.inflated(4.0)
+    assert wider.asphericity_sigma == pytest.approx(2.0 * fit.asphericity_sigma)
+    (a, b), (c, d) = fit.asphericity_profile_interval95, wider.asphericity_profile_interval95
+    assert c < a < fit.asphericity < b < d
+    with pytest.raises(InputError, match="factor"):
+        fit.inflated(0.5)
+
+
+def test_the_adjustment_propagates_a_point_function_as_its_full_covariance_does():
+    """PerspectiveResult.variance_of_point_function equals g^T Cov g with Cov from PerspectiveResult.covariance."""
+    from retinalib.curvature.perspective_route import reconstruct_curvature_perspective
+
+    _, obs, intr = _etdrs_conicoid(0.3, 0, n=40)
+    adj = reconstruct_curvature_perspective(obs, intr, "persp", distortion_model=None).adjustment
+    grad = np.zeros_like(adj.points)
+    grad[[3, 17]] = np.random.default_rng(1).normal(size=(2, 3))
+    full = grad[[3, 17]].ravel() @ adj.covariance([3, 17]) @ grad[[3, 17]].ravel()
+    assert adj.variance_of_point_function(grad) == pytest.approx(full, rel=1e-9)
+    with pytest.raises(InputError, match="gradient"):
+        adj.variance_of_point_function(grad[:5])
+
+
+def test_the_reported_shape_is_widened_by_the_reconstructions_covariance():
+    """Through persp the reported Q carries the factor by which the adjustment's covariance of the points widens it."""
+    from retinalib.curvature.perspective_route import reconstruct_curvature_perspective
+    from retinalib.curvature.shape import retinal_shape
+
+    _, obs, intr = _etdrs_conicoid(0.3, 1)
+    result = reconstruct_curvature_perspective(obs, intr, "persp", distortion_model=None)
+    shape = result.retinal_shape
+    assert shape["q_variance_factor"] > 1.0  # measured: a median of 1.35 over 60 such scenes
+    plain = retinal_shape(result.points, False, False)  # the points alone, as if their errors were independent
+    assert plain["q_variance_factor"] == 1.0
+    assert shape["asphericity_q_sigma"] == pytest.approx(plain["asphericity_q_sigma"]
+                                                         * np.sqrt(shape["q_variance_factor"]))
+    (a, b), (c, d) = shape["asphericity_q_interval95"], plain["asphericity_q_interval95"]
+    assert a <= c and b >= d
 
 
 def test_affine_and_prior_methods_report_no_shape():

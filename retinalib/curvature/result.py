@@ -73,8 +73,13 @@ class ResultContract:
             c = self.contract()
             method = parse_method(c["method"])
             self.__dict__["_retinal_shape"] = retinal_shape(self.points, bool(c["metric"]), method.prior,
-                                                            method.perspective)
+                                                            method.perspective, self._point_variance())
         return self.__dict__["_retinal_shape"]
+
+    def _point_variance(self):
+        """The variance of a scalar function of :attr:`points` from its gradient, or None where the route
+        has no covariance of its points (see :func:`retinalib.curvature.shape.retinal_shape`)."""
+        return None
 
 
 @dataclass
@@ -229,6 +234,10 @@ class PerspectiveCurvatureResult(ResultContract, Verdict):
     def points(self) -> np.ndarray:
         """Return the reconstruction (n, 3) in ``length_unit`` (mm with a metric scale)."""
         return self.adjustment.points * self.length_scale
+
+    def _point_variance(self):
+        # a gradient wrt the points in length_unit is length_scale times smaller than wrt the solution's
+        return lambda gradient: self.adjustment.variance_of_point_function(np.asarray(gradient) * self.length_scale)
 
     @property
     def curvature(self) -> Curvature:

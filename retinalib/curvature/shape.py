@@ -14,7 +14,8 @@ the points leave open),
 ``bic_conicoid``, ``sphere_radius`` (the geometric sphere's), ``vertex``, ``axis`` (unit, from the
 vertex towards the centre of curvature, in the points' frame), ``vertex_in_cap``
 (:attr:`~retinalib.geometry.conicoid.ConicoidFit.vertex_in_cap`), ``rms_distance``, ``n_points``,
-``converged``, ``sphere_prior`` (false), ``q_interval_calibrated`` (false: the interval under-covers,
+``converged``, ``sphere_prior`` (false), ``q_variance_factor`` (how much the reconstruction's covariance of its
+points widened Q's uncertainty; see :func:`retinal_shape`), ``q_interval_calibrated`` (false: the interval under-covers,
 see below) and ``note`` (why Q is not to be trusted).
 
 **A sphere prior removes the asphericity.** persp-caba and persp-caba-ldu (and the affine CABA
@@ -28,13 +29,14 @@ the shape needs ``persp`` (no prior).
 **Q is the relief.** Scaling a sphere's depth along the axis by ``s`` gives a conicoid with
 ``R' = R / s`` and ``Q = 1 / s^2 - 1``: a relief 5 % too deep reads Q = -0.09. The relief is what four
 ETDRS views determine worst (docs/design.md, "the hard part"), so Q carries that error on top of the
-points' scatter, and the points' errors are correlated, which the interval (from the points' residuals
-alone) does not know: through persp at 0.5 px (100 seeds per Q) the stated interval covers Q in 77 / 84
-/ 89 / 78 % of seeds for Q = -0.5 / -0.2 / 0 / +0.3 (the profile alone 75 / 83 / 72 / 78 %, the linearised
-alone 54 / 57 / 88 / 53 %; tests/test_conicoid.py). Propagating the adjustment's own covariance of the points into Q widens its
-linearised sigma by only 10-30 % (measured), so the misses are not the points' noise as the adjustment
-sees it. The affine methods, whose upgrade can stretch the relief freely (on a
-sphere scene of the distant family, aba reads Q = 0.53), report no shape.
+points' scatter, and the points' errors are correlated, which their residuals alone do not show. The
+reconstruction's own covariance of the points widens Q's uncertainty by a
+factor of about 1.35 in variance (``q_variance_factor``), and through persp at 0.5 px (100 seeds per Q)
+the stated interval then covers Q in 84 / 95 / 95 / 86 % of seeds for Q = -0.5 / -0.2 / 0 / +0.3 (without
+that factor 77 / 84 / 89 / 78 %; the linearised interval alone 54 / 57 / 88 / 53 %; tests/test_conicoid.py).
+The rest of the misses are relief errors larger than that covariance says. The affine methods, whose
+upgrade can stretch the relief freely (on a sphere scene of the distant family, aba reads Q = 0.53),
+report no shape.
 """
 
 from __future__ import annotations
@@ -57,17 +59,28 @@ IMPLAUSIBLE_NOTE = ("undetermined: the fitted Q is outside the range a retina ha
                     "third of them)")
 INTERVAL_KIND = "hull of the profile-likelihood and linearised intervals"
 INTERVAL_NOTE = ("the 95 % interval of Q is too narrow: through persp at 0.5 px it covered the true "
-                 "Q in 77-89 % of simulated retinas (Q = -0.5 .. +0.3, tests/test_conicoid.py), as the relief's error "
+                 "Q in 84-95 % of simulated retinas (Q = -0.5 .. +0.3, tests/test_conicoid.py), as the relief's error "
                  "is not in it; treat Q as indicative, not measured")
 VERTEX_NOTE = ("the fitted vertex lies outside the points' cap: Q describes the surface where no point is, and "
                "its interval is not to be trusted")
 
 
-def retinal_shape(points, metric: bool, sphere_prior: bool, perspective: bool = True) -> dict | None:
+def retinal_shape(points, metric: bool, sphere_prior: bool, perspective: bool = True,
+                  point_variance=None) -> dict | None:
     """Return the ``retinal_shape`` entry of ``result.json`` for reconstructed ``points`` (n, 3), or None
     when they cannot carry a conicoid (fewer than 8 points, degenerate or not finite). A method with a
-    sphere prior, or an affine one (``perspective`` false), gets ``{"model": null, ..., "note"}``."""
-    from retinalib.geometry.conicoid import choose_shape, fit_conicoid
+    sphere prior, or an affine one (``perspective`` false), gets ``{"model": null, ..., "note"}``.
+
+    ``point_variance``: a function that gives the variance of a scalar function of the points from its
+    gradient (n, 3), from the reconstruction's own covariance of the points
+    (:meth:`~retinalib.curvature.perspective.adjustment.PerspectiveResult.variance_of_point_function`).
+    With it the fit's uncertainty is widened by the ratio of Q's variance so propagated to the one its
+    residuals alone give, when that is above 1 (``q_variance_factor``; :meth:`ConicoidFit.inflated`): the
+    points of a reconstruction share the errors of its cameras, which their residuals do not show.
+    Through persp at 0.5 px (100 seeds per Q) the factor's median is 1.3-1.4, and the stated interval's
+    coverage rises from 77 / 84 / 89 / 78 % to 84 / 95 / 95 / 86 % for Q = -0.5 / -0.2 / 0 / +0.3.
+    """
+    from retinalib.geometry.conicoid import asphericity_point_gradient, choose_shape, fit_conicoid
 
     if sphere_prior or not perspective:
         return {"model": None, "criterion": CRITERION, "sphere_prior": bool(sphere_prior),
@@ -79,6 +92,11 @@ def retinal_shape(points, metric: bool, sphere_prior: bool, perspective: bool = 
         fit = fit_conicoid(pts)
     except (InputError, np.linalg.LinAlgError, ValueError):
         return None
+    factor = 1.0
+    if point_variance is not None and fit.asphericity_sigma > 0:
+        propagated = float(point_variance(asphericity_point_gradient(fit)))
+        factor = max(1.0, propagated / fit.asphericity_sigma**2) if np.isfinite(propagated) else 1.0
+        fit = fit.inflated(factor)
     model = choose_shape(fit)
     plausible = abs(fit.asphericity) <= PLAUSIBLE_ASPHERICITY
     if model == "conicoid" and not (plausible and fit.vertex_in_cap):
@@ -94,7 +112,7 @@ def retinal_shape(points, metric: bool, sphere_prior: bool, perspective: bool = 
                bic_sphere=fit.bic_sphere, bic_conicoid=fit.bic, sphere_radius=fit.sphere.radius,
                vertex=fit.vertex.tolist(), axis=fit.axis.tolist(), rms_distance=fit.rms_distance,
                vertex_in_cap=fit.vertex_in_cap, n_points=fit.n_points, converged=fit.converged, sphere_prior=False,
-               q_interval_calibrated=False,
+               q_variance_factor=factor, q_interval_calibrated=False,
                note=(INTERVAL_NOTE if fit.vertex_in_cap else VERTEX_NOTE) if plausible
                else IMPLAUSIBLE_NOTE.format(limit=PLAUSIBLE_ASPHERICITY))
     return out

@@ -50,7 +50,7 @@ conicoid only when its BIC is lower **and** Q's 95 % interval excludes 0.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import cached_property
 
 import numpy as np
@@ -100,6 +100,16 @@ class ConicoidFit:
     vertex_angle_deg: float = float("nan")
     cap_half_angle_deg: float = float("nan")
     points: np.ndarray | None = field(default=None, repr=False, compare=False)  # what was fitted (the profile)
+    variance_factor: float = 1.0  # the points' noise variance over what their residuals alone give (:meth:`inflated`)
+
+    def inflated(self, factor: float) -> "ConicoidFit":
+        """This fit with its uncertainty widened: the covariance of (R, Q) and the profile's RSS limit scaled by
+        ``factor`` (>= 1: where the points' errors are correlated, their residuals understate the noise; see
+        :func:`retinalib.curvature.shape.retinal_shape`)."""
+        factor = float(factor)
+        if not np.isfinite(factor) or factor < 1.0:
+            raise InputError(f"factor: the variance factor must be a finite number >= 1, got {factor}")
+        return replace(self, covariance_rq=self.covariance_rq * factor, variance_factor=self.variance_factor * factor)
 
     @property
     def vertex_in_cap(self) -> bool:
@@ -138,7 +148,7 @@ class ConicoidFit:
         one for a fit that does not hold its points."""
         if self.points is None:
             return self.asphericity_wald_interval95
-        return profile_asphericity_interval(self)
+        return profile_asphericity_interval(self, variance_factor=self.variance_factor)
 
     @property
     def asphericity_interval95(self) -> tuple[float, float]:
@@ -373,9 +383,11 @@ def fit_conicoid(points, sphere: SphereGeometricFit | None = None, max_evaluatio
                        sph, bool(sol.status > 0), int(sol.nfev), at, cap, pts)
 
 
-def profile_asphericity_interval(fit: ConicoidFit, level: float = 0.95) -> tuple[float, float]:
+def profile_asphericity_interval(fit: ConicoidFit, level: float = 0.95, variance_factor: float = 1.0
+                                 ) -> tuple[float, float]:
     """Return the profile-likelihood interval of Q: the Q whose best conicoid (vertex, axis and R refitted)
-    raises the RSS by at most ``F(level; 1, n - 7) s^2`` over the fit's, ``s^2 = RSS / (n - 7)``.
+    raises the RSS by at most ``F(level; 1, n - 7) k s^2`` over the fit's, ``s^2 = RSS / (n - 7)``, ``k``
+    the ``variance_factor`` (1 for independent errors; :meth:`ConicoidFit.inflated`).
 
     Why not Q +- 1.96 sigma: near a sphere the axis is barely determined, and a fit can slide along that
     valley (axis tilted, vertex off the points' cap) to where its linearised sigma is small; the profile
@@ -399,7 +411,7 @@ def profile_asphericity_interval(fit: ConicoidFit, level: float = 0.95) -> tuple
     xs = (pts - shift) / scale
     a0 = fit.axis
     e1, e2 = _perpendicular(a0)
-    threshold = float(f_dist.ppf(level, 1, max(n - CONICOID_PARAMETERS, 1)))
+    threshold = float(f_dist.ppf(level, 1, max(n - CONICOID_PARAMETERS, 1))) * float(variance_factor)
     fitted = np.concatenate([(fit.vertex - shift) / scale, [0.0, 0.0, fit.vertex_radius / scale]])
     starts = [fitted]
     centre = (fit.sphere.center - shift) / scale
@@ -453,3 +465,33 @@ def profile_asphericity_interval(fit: ConicoidFit, level: float = 0.95) -> tuple
     if lowest[0] < fit.rss * (1.0 - 1e-9):  # the fit was not the least-squares conicoid: measure against the better one
         ends, _ = search(*lowest)
     return ends
+
+
+
+def asphericity_point_gradient(fit: ConicoidFit) -> np.ndarray:
+    """Return dQ/dX (n, 3): how the fitted Q moves with each fitted point (Gauss-Newton, by the implicit
+    function theorem at the solution: ``dtheta/dX_i = -(J^T J)^+ J_i^T dr_i/dX_i``; the terms in the residual
+    times its second derivative are left out, a 10-30 % error at the noise of a reconstruction, checked
+    against refits in tests/test_conicoid.py). With a covariance of the points it gives the variance of Q
+    the points' correlated errors imply (:func:`retinalib.curvature.shape.retinal_shape`)."""
+    if fit.points is None:
+        raise InputError("fit: the gradient of Q needs the fitted points (a ConicoidFit from fit_conicoid)")
+    pts = fit.points
+    shift, scale = pts.mean(axis=0), fit.sphere.radius  # Q is unchanged by a similarity: the frame's own motion drops out
+    xs = (pts - shift) / scale
+    a = fit.axis
+    e1, e2 = _perpendicular(a)
+    v, r, q = (fit.vertex - shift) / scale, fit.vertex_radius / scale, fit.asphericity
+    jac = _sampson_jacobian(xs, np.concatenate([v, [0.0, 0.0, r, q]]), a, e1, e2)
+    d = xs - v
+    z = d @ a
+    f = np.einsum("na,na->n", d, d) + q * z * z - 2.0 * r * z
+    w = d + (q * z - r)[:, None] * a
+    g = 2.0 * np.linalg.norm(w, axis=1)
+    u = 2.0 * w / g[:, None]
+    dr_dx = u - (2.0 * f / g**2)[:, None] * (u + q * (u @ a)[:, None] * a)  # d (F / |grad F|) / d X_i
+    norms = np.linalg.norm(jac, axis=0)
+    norms[norms == 0] = 1.0
+    jn = jac / norms
+    row = (np.linalg.pinv(jn.T @ jn, rcond=1e-12, hermitian=True) @ jn.T)[6] / norms[6]  # dQ / d r_i
+    return -(row[:, None] * dr_dx) / scale

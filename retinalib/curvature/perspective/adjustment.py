@@ -403,6 +403,24 @@ class PerspectiveResult:
         """
         return self.residual_sigma_px ** 2 * self._inverses()[1]
 
+    def variance_of_point_function(self, gradient) -> float:
+        """Return the variance of a scalar function of the points from its gradient (n, 3) wrt every point.
+
+        ``g^T Cov(X) g`` without forming Cov(X) (see :meth:`covariance`):
+        ``sum_a g_a^T V_a^-1 g_a + h^T S^-1 h``, ``h = sum_a W_a V_a^-1 g_a``; the gauge's directions are
+        zero in S^-1, so the function should not change with the gauge (a shape, not a position). Infinite
+        when a point the function depends on is not fixed by its rays.
+        """
+        grad = np.asarray(gradient, float)
+        if grad.shape != self.points.shape:
+            raise InputError(f"gradient: expected shape {self.points.shape} (one 3-vector per point), got {grad.shape}")
+        v_inv, s_inv = self._inverses()
+        if np.any(self.undetermined & (np.abs(grad).sum(axis=1) > 0)):
+            return float("inf")
+        own = np.einsum("ni,nij,nj->", grad, v_inv, grad)
+        h = np.einsum("npi,nij,nj->p", self.normal_equations.coupling.dense(), v_inv, grad)
+        return float(self.residual_sigma_px ** 2 * (own + h @ s_inv @ h))
+
     def covariance(self, point_indices) -> np.ndarray:
         """Return the joint covariance of the given points (3 each) and the sphere (c, R) at the solution.
 
