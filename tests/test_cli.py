@@ -181,8 +181,8 @@ def test_an_earlier_run_is_not_replaced_without_overwrite(tmp_path, capsys):
     assert main(args) == 2 and "result.json" in capsys.readouterr().err
     assert main(args + ["--overwrite"]) == 0
     # the new set replaces the earlier one: no stale output beside it, the user's files kept
-    assert sorted(p.name for p in r.iterdir()) == ["notes.txt", "overlay.png", "points.csv", "result.json",
-                                                   "timings.json"]
+    assert sorted(p.name for p in r.iterdir()) == ["notes.txt", "overlay.png", "points.csv", "preview.png",
+                                                   "result.json", "timings.json"]
     (r / "timing.json").write_text("{}")  # the name of the timings file before it became timings.json
     assert main(args + ["--overwrite"]) == 0 and not (r / "timing.json").exists()
     # results written beside their own input never replace it

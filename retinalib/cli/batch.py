@@ -53,6 +53,10 @@ def add_parsers(sub, commands: dict) -> None:
     b.add_argument("--no-dashboard", action="store_true", help="do not start the LocalCluster's dashboard")
     b.add_argument("--json", action="store_true", help="print a JSON summary on stdout instead of the short one")
     b.add_argument("--quiet", action="store_true", help="no progress bar on stderr")
+    from retinalib.cli.common import _preview_option
+
+    _preview_option(b, "RESULTS_DIR/preview.png (curvature per set, against the truth where a set has truth.json, "
+                       "and the sets computed, flagged and failed)")
     commands.setdefault("batch", run_batch_command)
 
 
@@ -86,18 +90,45 @@ def run_batch_command(args) -> int:
         return EXIT_INTERRUPTED
     finally:
         signal.signal(signal.SIGINT, previous)
+    rows = summary.current_rows()
+    preview = None if args.no_preview else _write_preview(rows, args.sets, args.out)
     d = {"sets": summary.n_sets, "computed": summary.n_computed, "skipped": summary.n_skipped,
          "failed": summary.n_failed, "unreliable": summary.n_unreliable, "wall_s": round(summary.wall_s, 3),
-         "dashboard": summary.dashboard, "out": str(args.out)}
+         "dashboard": summary.dashboard, "out": str(args.out), "preview": None if preview is None else str(preview)}
     if args.json:
         sys.stdout.write(json.dumps(d, indent=2) + "\n")
     else:
         sys.stdout.write(f"{summary.n_sets} sets: {summary.n_computed} computed, {summary.n_skipped} already done; "
                          f"{summary.n_failed} failed, {summary.n_unreliable} unreliable; {summary.wall_s:.1f} s\n"
-                         f"wrote {args.out}/results.parquet, {args.out}/results.csv\n")
-    for line in named_sets(summary.current_rows(), args.out):  # shown even with --quiet: they explain exit 3
+                         f"wrote {args.out}/results.parquet, {args.out}/results.csv"
+                         + ("" if preview is None else f", {preview}") + "\n")
+    for line in named_sets(rows, args.out):  # shown even with --quiet: they explain exit 3
         sys.stderr.write(f"retinalib: {line}\n")
     return EXIT_UNRELIABLE if summary.n_failed or summary.n_unreliable else 0
+
+
+def _write_preview(rows, sets_dir, out):
+    """Write RESULTS_DIR/preview.png (:func:`retinalib.viz.previews.batch_preview`), each row joined with its set's
+    true curvature where the set has a ``truth.json`` (:mod:`retinalib.synthetic.cohort`'s sets); return its path."""
+    import json
+    from pathlib import Path
+
+    from retinalib.io.files import atomic_write_bytes
+    from retinalib.viz.previews import batch_preview
+
+    joined = []
+    for row in rows:
+        truth = Path(sets_dir) / str(row["set_id"]) / "truth.json"
+        try:
+            true_deg = json.loads(truth.read_text(encoding="utf-8")).get("true_curvature_deg") if truth.is_file() else None
+        except (OSError, ValueError, AttributeError):
+            true_deg = None  # a set's own truth file that cannot be read is no reason to fail the batch
+        joined.append({**row, "true_curvature_deg": true_deg})
+    path = Path(out) / "preview.png"
+    computed = sum(r.get("error") is None for r in rows)
+    atomic_write_bytes(path, batch_preview(joined, f"{len(rows)} sets, {computed} computed ({rows[0]['method']})"
+                                           if rows else "no sets"))
+    return path
 
 
 def named_sets(rows, out) -> list[str]:

@@ -141,6 +141,12 @@ def _output_options(p, overwrite: bool = True) -> None:
                        help="replace the results of an earlier run at --out (refused otherwise)")
 
 
+def _preview_option(p, what: str) -> None:
+    """Add --no-preview: the picture of the result (``retinalib.viz.previews``) is written unless it is given."""
+    p.add_argument("--no-preview", action="store_true",
+                   help=f"do not write {what}, the picture of the result (PNG; matplotlib adds ~0.5 s)")
+
+
 #: Progress is reported for a stage still running after this many seconds.
 PROGRESS_DELAY_S = 2.0
 

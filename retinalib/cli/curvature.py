@@ -12,6 +12,7 @@ from retinalib.cli.common import (
     _output_options,
     _plain_float,
     _positive_float,
+    _preview_option,
     _Progress,
     _refuse_inputs_as_outputs,
     _rho,
@@ -66,13 +67,14 @@ def _curvature_options(c) -> None:
                         "lens, whose bias on the curvature (measured through a ray-traced schematic eye, notebook "
                         "08) no check can see: the result names it (result.json's eye_optics, a warning); pinhole: "
                         "images rendered without an eye's optics (synth and synth-fundus's default), nothing to name")
+    _preview_option(c, "preview.png (points and sphere from the front and the side, residuals per image)")
     c.add_argument("--sphere-weight", type=_positive_float, default=0.0,
                    help="affine only: weight of the sphere constraint in the Euclidean upgrade, dimensionless "
                         "(default 0: eq. 16)")
     _output_options(c)
 
 
-CURVATURE_OUTPUTS = ("result.json", "points.csv", "timings.json")
+CURVATURE_OUTPUTS = ("result.json", "points.csv", "timings.json", "preview.png")
 
 
 IMAGE_OUTPUTS = ("correspondences.csv", "overlay.png") + CURVATURE_OUTPUTS
@@ -94,10 +96,28 @@ def _run_curvature(args) -> int:
     result, table = curvature_from_csv(args.correspondences, CurvatureOptions.from_namespace(args), progress)
     text = _result_text(result, {"source": str(args.correspondences), "image_ids": table.image_ids,
                                  "point_ids": table.point_ids})
-    write_outputs(args.out, {"result.json": text, "points.csv": _points_csv(result),
-                             "timings.json": _timing_text(result)}, earlier=EARLIER_CURVATURE_OUTPUTS)
-    _say(args, _curvature_summary(json.loads(text), args.out, CURVATURE_OUTPUTS), text)
+    files = {"result.json": text, "points.csv": _points_csv(result), "timings.json": _timing_text(result),
+             **_preview(args, result, table.image_ids)}
+    write_outputs(args.out, files, earlier=EARLIER_CURVATURE_OUTPUTS)
+    _say(args, _curvature_summary(json.loads(text), args.out, list(files)), text)
     return _finish(result)
+
+
+def _preview(args, result, image_ids) -> dict:
+    """``{"preview.png": bytes}`` (:func:`retinalib.viz.previews.curvature_preview`), or nothing with --no-preview."""
+    if args.no_preview:
+        return {}
+    from retinalib.viz.previews import curvature_preview
+
+    d = result.as_dict()
+    curv = d["curvature_deg"]["largest_chord"]
+    interval = (d.get("curvature_interval95_deg") or {}).get("largest_chord")
+    title = "curvature undefined" if curv is None else f"curvature {curv:.3g} deg over the largest chord" + (
+        "" if not interval or None in interval else f" (95 %: {interval[0]:.3g}-{interval[1]:.3g})")
+    rms = result.image_rms_px()
+    return {"preview.png": curvature_preview(result.points, d["center"], d["radius"], f"{title}; {d['method']}",
+                                             bool(result.reliable), d["length_unit"],
+                                             None if rms is None else dict(zip(image_ids, rms, strict=True)))}
 
 
 def _number_with_sigma(value, sigma, digits: int = 3) -> str:
@@ -157,10 +177,9 @@ def _run_curvature_images(args) -> int:
     text = _result_text(result, {"source_images": dict(zip(ids, names, strict=True)),
                                  "n_correspondences": int(corr.points_px.shape[1])})
     png = overlay_png(images, corr, ids)
-    write_outputs(args.out, {"correspondences.csv": format_rows(["point_id", "image_id", "x", "y"],
-                                                                correspondence_rows(corr, ids)),
-                             "result.json": text, "points.csv": _points_csv(result),
-                             "timings.json": _timing_text(result), "overlay.png": png},
-                  earlier=EARLIER_IMAGE_OUTPUTS)
-    _say(args, _curvature_summary(json.loads(text), args.out, IMAGE_OUTPUTS), text)
+    files = {"correspondences.csv": format_rows(["point_id", "image_id", "x", "y"], correspondence_rows(corr, ids)),
+             "result.json": text, "points.csv": _points_csv(result), "timings.json": _timing_text(result),
+             "overlay.png": png, **_preview(args, result, ids)}
+    write_outputs(args.out, files, earlier=EARLIER_IMAGE_OUTPUTS)
+    _say(args, _curvature_summary(json.loads(text), args.out, list(files)), text)
     return _finish(result)

@@ -33,6 +33,7 @@ from retinalib.cli.common import (
     _plain_non_negative_int,
     _plain_positive_int,
     _positive_float,
+    _preview_option,
     _Progress,
     _say,
     _square_size,
@@ -74,7 +75,7 @@ def build_parser() -> argparse.ArgumentParser:
                          "the names")
     _curvature_options(ci)
     ci.add_argument("--out", required=True,
-                    help="folder for correspondences.csv, overlay.png, result.json, points.csv, timings.json")
+                    help="folder for correspondences.csv, overlay.png, result.json, points.csv, timings.json, preview.png")
 
     st = sub.add_parser("stereo", help="dense disparity of a rectified stereo pair (Koch 1995)")
     st.add_argument("left", help="rectified left image")
@@ -101,6 +102,7 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--sigma-out", default=None,
                     help="also write each disparity's least-squares standard deviation in px, .pfm or .npy "
                          "(inf where none): the matching term of the depth covariance")
+    _preview_option(st, "NAME_preview.png beside --out (the pair as matched, disparity and sigma in colour)")
     _output_options(st)
 
     ca = sub.add_parser("calibrate", help="calibrate one camera from chessboard images (OpenCV)",

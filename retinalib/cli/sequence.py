@@ -18,7 +18,7 @@ from retinalib.findings import present
 
 FRAME_PATTERN = re.compile(r"^(\d+)_(left|right)\.png$")
 FUSE_OUTPUTS = ("model.ply", "model_mesh.ply", "model.obj", "model.mtl", "model_texture.png", "poses.json",
-                "frames.csv")
+                "frames.csv", "preview.png")
 HOUSE_FILES = ("rig.json", "poses_true.json", "manifest.json")
 
 
@@ -42,7 +42,7 @@ def add_parsers(sub, output_options, positive_int, finite_float) -> None:
                          "are in its translation's unit (mm for a rig calibrated with a square size in mm)")
     fu.add_argument("--out", required=True, help="folder for model.ply (all fused vertices), model_mesh.ply and "
                                                  "model.obj/.mtl/_texture.png (frame 0's textured wire-frame), "
-                                                 "poses.json, frames.csv")
+                                                 "poses.json, frames.csv, preview.png")
     fu.add_argument("--poses", default=None,
                     help="known poses (JSON: {\"frames\": [{\"rotation\": 3x3, \"translation\": 3}, ...]}: world -> "
                          "left camera of each frame, X_k = R_k X + t_k, in the rig's unit; any world frame, the model "
@@ -62,6 +62,10 @@ def add_parsers(sub, output_options, positive_int, finite_float) -> None:
     fu.add_argument("--depth-range", nargs=2, type=finite_float, default=None, metavar=("NEAR", "FAR"),
                     help="depths the scene spans, in the rig's unit: sets the disparity search (default: found "
                          "from the first pair by a coarse OpenCV SGBM)")
+    from retinalib.cli.common import _preview_option
+
+    _preview_option(fu, "preview.png (the model seen from frame 0's left camera, per frame the vertices fused, "
+                        "added and gated)")
     output_options(fu)
 
 
@@ -330,6 +334,14 @@ def run_fuse(args, progress, say, json_text, read_image, write_outputs, check_ou
                 "note": "bridged triangles join measured vertices across gaps no view saw into; no view measured them"}
     files = {"model.ply": _model_ply(result), "model_mesh.ply": mesh_file,
              **obj_files(mesh, texture, "model", comments), "poses.json": json_text(payload), "frames.csv": csv}
+    if not args.no_preview:
+        from retinalib.viz.previews import fused_model_preview
+
+        rectified = result.points() @ np.asarray(srig.rectifying_rotation, float).T  # into the rectified left camera
+        files["preview.png"] = fused_model_preview(rectified, result.sigma, srig.focal_px, srig.principal_px,
+                                                   lefts[0].shape[1::-1], result.log,
+                                                   f"{len(frames)} frames fused into {len(sigma)} vertices",
+                                                   result.reliable, unit)
     write_outputs(args.out, files, earlier=FUSE_OUTPUTS)
     say(args, f"fused {len(frames)} frames into {len(sigma)} vertices (median sigma {payload['median_sigma']:.3g} "
               f"{unit}, poses {payload['source']}); frame 0's wire-frame: {mesh.n_cells} triangles; "
@@ -338,5 +350,5 @@ def run_fuse(args, progress, say, json_text, read_image, write_outputs, check_ou
                  + (f" ({result.gap_closing.bridged_triangles} bridged across gaps no view saw into)"
                     if result.gap_closing is not None else "") + "; " if args.boundary_fusion else "")
               + f"in frame 0's left camera: {'reliable' if result.reliable else 'UNRELIABLE (see the warnings)'}\n"
-              f"wrote {', '.join(str(out / n) for n in FUSE_OUTPUTS)}", payload)
+              f"wrote {', '.join(str(out / n) for n in files)}", payload)
     return verdict_exit(result.reliable, result.warnings, "the fused model is flagged unreliable", "outputs written")

@@ -37,10 +37,12 @@ def _run_stereo(args) -> int:
     out = check_output_file(args.out, "--out", (".pfm", ".npy"))
     sigma_out = check_output_file(args.sigma_out, "--sigma-out", (".pfm", ".npy")) if args.sigma_out else None
     ply_out = check_output_file(args.ply, "--ply", (".ply",)) if args.ply else None
-    check_distinct_outputs({"--out": out, "--sigma-out": sigma_out, "--ply": ply_out,
+    preview_out = None if args.no_preview else preview_path(out)
+    check_distinct_outputs({"--out": out, "--sigma-out": sigma_out, "--ply": ply_out, "the preview": preview_out,
                             "LEFT": Path(args.left), "RIGHT": Path(args.right)})
-    _refuse_inputs_as_outputs([p for p in (out, sigma_out, ply_out) if p is not None], [args.calibration])
-    _refuse_existing(args, {"--out": out, "--sigma-out": sigma_out, "--ply": ply_out})
+    _refuse_inputs_as_outputs([p for p in (out, sigma_out, ply_out, preview_out) if p is not None], [args.calibration])
+    _refuse_existing(args, {"--out": out, "--sigma-out": sigma_out, "--ply": ply_out,
+                            "the preview (beside --out; --no-preview: none)": preview_out})
     if args.ply and not args.calibration:
         raise RetinalibError("--ply needs --calibration (focal length and baseline)")
     rig = None
@@ -82,8 +84,17 @@ def _run_stereo(args) -> int:
         n_points = len(pts)
         files[ply_out] = points_ply(pts, colours=colour, comments=["retinalib stereo cloud", f"frame: {pair.frame}",
                                                                    f"length_unit: {pair.length_unit}"])
-    _write_set(files)
     valid = np.isfinite(disp)
+    if preview_out is not None:
+        from retinalib.viz.previews import disparity_preview
+
+        frame = "rectified" if rig is not None else "as given, rectified"
+        finite = sigma_px[np.isfinite(sigma_px)]
+        median = f", median sigma {np.median(finite):.2g} px" if finite.size else ""
+        files[preview_out] = disparity_preview(pair.left, pair.right, disp, sigma_px,
+                                               f"disparity for {valid.mean():.1%} of the left image{median}; "
+                                               f"{args.mode} mode", pair.reliable, frame)
+    _write_set(files)
     finite_sigma = sigma_px[np.isfinite(sigma_px)]
     report = {"out": str(out), "sigma_out": None if sigma_out is None else str(sigma_out),
               "ply": None if ply_out is None else str(ply_out), "n_ply_points": n_points,
@@ -103,6 +114,11 @@ def _run_stereo(args) -> int:
                f"{'reliable' if pair.reliable else 'UNRELIABLE (see the warnings)'}\n"
                f"wrote {written}", report)
     return _verdict_exit(pair.reliable, pair.warnings, "the disparity map is flagged unreliable", "outputs written")
+
+
+def preview_path(out: Path) -> Path:
+    """Where ``stereo`` writes its preview: beside ``--out``, ``NAME_preview.png`` (disparity.pfm: disparity_preview.png)."""
+    return out.with_name(f"{out.stem}_preview.png")
 
 
 def _stereo_options(args):

@@ -81,6 +81,11 @@ class ResultContract:
         has no covariance of its points (see :func:`retinalib.curvature.shape.retinal_shape`)."""
         return None
 
+    def image_rms_px(self) -> list[float] | None:
+        """The reprojection RMS of each image (px), in the images' order; None where the route keeps no
+        per-image residuals (the affine ones)."""
+        return None
+
 
 @dataclass
 class CurvatureResult(ResultContract, Verdict):
@@ -234,6 +239,16 @@ class PerspectiveCurvatureResult(ResultContract, Verdict):
     def points(self) -> np.ndarray:
         """Return the reconstruction (n, 3) in ``length_unit`` (mm with a metric scale)."""
         return self.adjustment.points * self.length_scale
+
+    def image_rms_px(self) -> list[float]:
+        """The reprojection RMS of each image (px) at the solution, over the points it sees."""
+        adj = self.adjustment
+        prob = adj.problem
+        pred, _ = prob.predict(prob.pack(adj.rotations, adj.centers_mm, adj.distortion_k[prob.k_index], adj.sphere),
+                               adj.points)
+        r2 = ((pred - prob.obs) ** 2).sum(axis=2)
+        return [float(np.sqrt(r2[i][prob.visible[i]].mean())) if prob.visible[i].any() else float("nan")
+                for i in range(r2.shape[0])]
 
     def _point_variance(self):
         # a gradient wrt the points in length_unit is length_scale times smaller than wrt the solution's
