@@ -1,4 +1,5 @@
-"""The README's benchmark figures and findings are the committed reports', not typed (issues #15, #25)."""
+"""The README's findings and the benchmark figures of its docs pages are the committed reports', not typed (issues #15,
+#25)."""
 
 import json
 
@@ -8,7 +9,7 @@ from retinalib.apps import reports
 
 
 def _block(name):
-    readme = (reports.ROOT / "README.md").read_text()
+    readme = reports.block_page(name).read_text()
     start, end = reports.readme_markers(name)
     return readme[readme.index(start) + len(start):readme.index(end)].strip()
 
@@ -48,3 +49,10 @@ def test_findings_leave_out_what_has_no_table(tmp_path):
     from retinalib.evaluation.readme_findings import findings_markdown
 
     assert findings_markdown(tmp_path) == ""  # no tables: no finding, not a stale one
+
+
+def test_every_block_has_its_page():
+    for name in (*reports.README_BLOCKS, *reports.README_TABLE_BLOCKS):
+        start, end = reports.readme_markers(name)
+        text = reports.block_page(name).read_text()
+        assert text.count(start) == 1 and text.count(end) == 1, name

@@ -19,6 +19,10 @@ pytestmark = pytest.mark.slow  # every README command run as a process: left out
 
 
 README = Path(__file__).resolve().parents[1] / "README.md"
+#: The docs pages whose shown commands are run too, after the README's (the README makes their inputs).
+DOCS = [README.parent / "docs" / name for name in ("curvature.md", "stereo.md", "cli.md", "formats.md", "library.md",
+                                                    "batch.md", "benchmarks.md", "troubleshooting.md", "methods.md",
+                                                    "notebooks.md")]
 #: Shown commands not run here, and why (each is a gap for #27 to close, not a pass).
 NOT_RUN = {
     "retinalib stereo left.png right.png": "scikit-image's Motorcycle pair: no README command writes left.png",
@@ -54,9 +58,9 @@ def _logical(lines: list[str]) -> list[str]:
 
 
 def readme_examples():
-    """(setup commands, [(shown command, shown output lines)]) from the README."""
+    """(setup commands, [(shown command, shown output lines)]) from the README, then its docs pages."""
     setup, shown = [], []
-    for block in _blocks(README.read_text()):
+    for block in [b for page in (README, *DOCS) for b in _blocks(page.read_text())]:
         lines = _logical(block)
         if any(line.startswith("$ ") for line in lines):
             for line in lines:
@@ -98,3 +102,11 @@ def test_every_shown_output_is_what_the_command_prints(tmp_path):
             assert want_stage == got_stage, cmd
         compared += 1
     assert compared == len(shown) - len(NOT_RUN)
+
+
+def test_every_docs_page_is_linked_from_the_readme_and_checked_here():
+    pages = sorted(p.name for p in (README.parent / "docs").glob("*.md"))
+    assert sorted([p.name for p in DOCS] + ["citing.md", "design.md"]) == pages
+    readme = README.read_text()
+    assert all(f"docs/{name}" in readme for name in pages), "a docs page the README does not lead to"
+    assert readme.count("\n") < 350  # #27: a README that leads, the reference in docs/

@@ -133,6 +133,15 @@ def _findings(tables: Path) -> str:
 README_TABLE_BLOCKS = {"findings": _findings}
 
 
+#: The page each block lives on (the README keeps the findings; the benchmarks' figures are on their docs pages).
+BLOCK_PAGES = {"findings": "README.md", "stereo": "docs/benchmarks.md", "batch": "docs/batch.md"}
+
+
+def block_page(name: str) -> Path:
+    """The file (under :data:`ROOT`) that holds block ``name``."""
+    return ROOT / BLOCK_PAGES[name]
+
+
 def update_readme_block(readme: Path, name: str, text: str) -> bool:
     """Replace the text of block ``name`` (:func:`readme_markers`) in ``readme`` atomically; return whether it changed."""
     from retinalib.io.files import atomic_write_text
@@ -289,8 +298,8 @@ def main(argv=None) -> int:
     print(f"[reports] wrote {write_reproduction_table(out)}")
     if not args.quick and out == REPORTS:  # the README quotes the committed full run only
         for name, render in README_TABLE_BLOCKS.items():
-            if update_readme_block(ROOT / "README.md", name, render(out / "tables")):
-                print(f"[reports] README.md: the {name} written from the tables")
+            if update_readme_block(block_page(name), name, render(out / "tables")):
+                print(f"[reports] {BLOCK_PAGES[name]}: the {name} written from the tables")
     if not args.no_benchmarks:
         # (script, quick arguments, full-run arguments): three repeats give a median in the main job's budget (10
         # minutes on 2 cores): the sequence on 6 frames, the batch on 120 sets within 45 s
@@ -310,8 +319,8 @@ def main(argv=None) -> int:
     if not (args.no_benchmarks or args.quick) and out == REPORTS:  # the README quotes the committed full run only
         for name, render in README_BLOCKS.items():
             result = json.loads((out / "benchmarks" / f"{name}.json").read_text())
-            if update_readme_block(ROOT / "README.md", name, render(result)):
-                print(f"[reports] README.md: the {name} benchmark's figures updated")
+            if update_readme_block(block_page(name), name, render(result)):
+                print(f"[reports] {BLOCK_PAGES[name]}: the {name} benchmark's figures updated")
     print(f"[reports] wrote {write_index(out, timings=timings)}")
     return 0
 

@@ -178,8 +178,8 @@ def _run_curvature_images(args) -> int:
                                  "n_correspondences": int(corr.points_px.shape[1])})
     png = overlay_png(images, corr, ids)
     files = {"correspondences.csv": format_rows(["point_id", "image_id", "x", "y"], correspondence_rows(corr, ids)),
-             "result.json": text, "points.csv": _points_csv(result), "timings.json": _timing_text(result),
-             "overlay.png": png, **_preview(args, result, ids)}
+             "overlay.png": png, "result.json": text, "points.csv": _points_csv(result),
+             "timings.json": _timing_text(result), **_preview(args, result, ids)}
     write_outputs(args.out, files, earlier=EARLIER_IMAGE_OUTPUTS)
     _say(args, _curvature_summary(json.loads(text), args.out, list(files)), text)
     return _finish(result)

@@ -187,7 +187,7 @@ def _dense_stereo(tables: Path) -> list[str]:
         text += (f"; on a rendered fundus stereo pair (the right view sees {f['improved']['visible_in_right_view']:.0%} "
                  f"of the aperture) the improved matcher gives {f['improved']['density']:.0%} of the aperture a "
                  f"disparity, the faithful one {f['faithful']['density']:.0%}")
-    return [text + ". Speed is in the table under [Benchmarks](#benchmarks)."]
+    return [text + ". Speed is in [docs/benchmarks.md](docs/benchmarks.md)."]
 
 
 def findings_markdown(tables: Path) -> str:
