@@ -7,6 +7,7 @@ when the README shows them, with their run time masked; a block whose output is 
 inputs no README command makes is listed in :data:`NOT_RUN` with the reason.
 """
 
+import json
 import re
 import shlex
 import subprocess
@@ -24,10 +25,10 @@ DOCS = [README.parent / "docs" / name for name in ("curvature.md", "stereo.md", 
                                                     "batch.md", "benchmarks.md", "troubleshooting.md", "methods.md",
                                                     "notebooks.md")]
 #: Shown commands not run here, and why (each is a gap for #27 to close, not a pass).
-NOT_RUN = {
-    "retinalib stereo left.png right.png": "scikit-image's Motorcycle pair: no README command writes left.png",
-    "retinalib stereo-eval runs/moto/disparity.pfm gt.pfm": "needs the Motorcycle ground truth; output abbreviated",
-}
+NOT_RUN = {}
+#: Shown outputs abbreviated with ``...``: the numbers shown are compared, at the digits shown, with the JSON printed.
+ABBREVIATED_JSON = ("retinalib stereo-eval ",)
+_PAIR = re.compile(r'"([\w.]+)": (-?[0-9.]+)')
 _TIME = re.compile(r"done in [0-9.]+ s")
 
 
@@ -71,7 +72,7 @@ def readme_examples():
         else:
             for line in lines:
                 cmd = line.split("#")[0].strip()
-                if cmd.startswith("retinalib synth") and "--out runs/" in cmd:
+                if cmd.startswith(("retinalib synth", "retinalib example-")) and "--out runs/" in cmd:
                     setup.append(cmd)
     return setup, shown
 
@@ -85,6 +86,20 @@ def _run(cmd: str, cwd: Path) -> tuple[list[str], list[str]]:
     return done.stdout.splitlines(), done.stderr.splitlines()
 
 
+def _compare_abbreviated(cmd, shown, printed: dict) -> None:
+    """Every ``"key": number`` shown equals the printed value rounded to the digits shown; a line that opens
+    with ``"section": {`` looks its keys up in that section."""
+    checked = 0
+    for line in shown:
+        section = re.match(r'\s*"(\w+)": \{', line)
+        where = printed[section.group(1)] if section else printed
+        for key, number in _PAIR.findall(line):
+            digits = len(number.split(".")[1]) if "." in number else 0
+            assert round(where[key], digits) == pytest.approx(float(number), abs=10 ** -digits / 2), (cmd, key)
+            checked += 1
+    assert checked >= 5, cmd
+
+
 def test_every_shown_output_is_what_the_command_prints(tmp_path):
     setup, shown = readme_examples()
     assert len(setup) >= 2 and len(shown) >= 5
@@ -95,6 +110,10 @@ def test_every_shown_output_is_what_the_command_prints(tmp_path):
         if any(cmd.startswith(prefix) for prefix in NOT_RUN):
             continue
         out, err = _run(cmd, tmp_path)
+        if cmd.startswith(ABBREVIATED_JSON):
+            _compare_abbreviated(cmd, expected, json.loads("\n".join(out)))
+            compared += 1
+            continue
         want_stage = [_TIME.sub("done in ? s", line) for line in expected if line.startswith("retinalib: ")]
         got_stage = [_TIME.sub("done in ? s", line) for line in err if line.startswith("retinalib: ")]
         assert [line for line in expected if not line.startswith("retinalib: ")] == out, cmd

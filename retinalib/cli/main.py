@@ -42,7 +42,7 @@ from retinalib.cli.common import (
 )
 from retinalib.cli.curvature import _curvature_options, _run_curvature, _run_curvature_images
 from retinalib.cli.stereo import _run_calibrate, _run_calibrate_rig, _run_stereo, _run_stereo_eval
-from retinalib.cli.synth import _run_synth, _run_synth_fundus
+from retinalib.cli.synth import _run_example_stereo, _run_synth, _run_synth_fundus
 from retinalib.errors import RetinalibError, naming_flags
 from retinalib.geometry.distortion import PAPER_DISTORTION_K
 from retinalib.io.files import (
@@ -172,6 +172,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help=f"render through the paper's lens distortion k = {list(PAPER_DISTORTION_K)}")
     sf.add_argument("--seed", type=_plain_non_negative_int, default=0, help="random seed of the sensor noise")
     _output_options(sf)
+    ex = sub.add_parser("example-stereo", help="write a real rectified stereo pair with its ground truth (scikit-image's "
+                                               "Middlebury Motorcycle, offline) to try stereo and stereo-eval on")
+    ex.add_argument("--out", required=True, help="folder for left.png, right.png, gt.pfm (disparity, inf where unknown)")
+    _output_options(ex)
     from retinalib.cli import batch as cli_batch
     from retinalib.cli import sequence as cli_sequence
 
@@ -268,7 +272,7 @@ def _run_fuse(args) -> int:
 COMMANDS = {"curvature": _run_curvature, "curvature-images": _run_curvature_images, "stereo": _run_stereo,
             "stereo-eval": _run_stereo_eval, "calibrate": _run_calibrate, "calibrate-rig": _run_calibrate_rig,
             "synth": _run_synth, "synth-fundus": _run_synth_fundus, "synth-house": _run_synth_house,
-            "fuse": _run_fuse}
+            "fuse": _run_fuse, "example-stereo": _run_example_stereo}
 
 
 def run() -> None:

@@ -181,3 +181,31 @@ def _run_synth_fundus_navarro(args, progress) -> int:
                f"--min-disparity {d_lo} --max-disparity {d_hi - d_lo + 1} --out {out / 'F1_disparity.pfm'} "
                f"--ply {out / 'F1.ply'}", manifest)
     return 0
+
+
+MOTORCYCLE_FILES = ("left.png", "right.png", "gt.pfm")
+
+
+def _run_example_stereo(args) -> int:
+    """Write scikit-image's bundled Middlebury Motorcycle pair (offline) and its ground-truth disparity."""
+    import cv2
+    from skimage.data import stereo_motorcycle
+
+    from retinalib.io.disparity import disparity_bytes
+
+    out = check_output_folder(args.out, MOTORCYCLE_FILES, overwrite=args.overwrite)
+    left, right, gt = stereo_motorcycle()
+    png = [cv2.imencode(".png", cv2.cvtColor(np.ascontiguousarray(im), cv2.COLOR_RGB2BGR))[1].tobytes()
+           for im in (left, right)]
+    truth = np.where(np.isfinite(gt), gt, np.inf).astype(np.float32)  # inf where the truth is unknown, as ours
+    write_outputs(out, {"left.png": png[0], "right.png": png[1], "gt.pfm": disparity_bytes(out / "gt.pfm", truth)},
+                  earlier=MOTORCYCLE_FILES)
+    known = truth[np.isfinite(truth)]
+    _say(args, f"Middlebury Motorcycle (scikit-image's bundled copy, rectified): {left.shape[1]} x {left.shape[0]} px, "
+               f"true disparities up to {known.max():.1f} px for {known.size / truth.size:.0%} of the left image\n"
+               f"wrote {', '.join(str(out / n) for n in MOTORCYCLE_FILES)}\n"
+               f"next: retinalib stereo {out / 'left.png'} {out / 'right.png'} --max-disparity 80 "
+               f"--out {out / 'disparity.pfm'}",
+         {"files": [str(out / n) for n in MOTORCYCLE_FILES], "image_size": [left.shape[1], left.shape[0]],
+          "max_true_disparity_px": float(known.max())})
+    return 0
