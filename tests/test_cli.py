@@ -352,3 +352,15 @@ def test_result_json_is_byte_identical_across_processes(tmp_path):
         outputs.append((tmp_path / name / "result.json").read_bytes())
     assert outputs[0] == outputs[1]
     assert b"runtime" not in outputs[0] and json.loads((tmp_path / "a" / "timings.json").read_text())["runtime_s"] > 0
+
+
+def test_example_stereo_writes_motorcycle_with_its_truth_and_keeps_an_earlier_run(tmp_path, capsys):
+    from retinalib.io.disparity import read_disparity
+
+    assert main(["example-stereo", "--out", str(tmp_path / "m"), "--quiet"]) == 0
+    out = capsys.readouterr().out
+    assert "741 x 500 px" in out and f"next: retinalib stereo {tmp_path / 'm' / 'left.png'}" in out
+    gt = read_disparity(tmp_path / "m" / "gt.pfm")
+    assert gt.shape == (500, 741) and np.isinf(gt).any() and 50 < gt[np.isfinite(gt)].max() < 80
+    assert main(["example-stereo", "--out", str(tmp_path / "m")]) == 2  # an earlier run is not replaced
+    assert "--overwrite" in capsys.readouterr().err
