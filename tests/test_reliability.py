@@ -150,7 +150,7 @@ def test_competing_minima_and_summary():
     found = check_competing_minima([best, other], best, 0.5, 1.0)
     assert isinstance(found, Finding) and "ambiguous" in found.message
     assert check_competing_minima([best, {**other, "cost": 150.0}], best, 0.5, 1.0) is None
-    assert summarise([found, None]) == (False, [found.message])
+    assert summarise([found, None]) == (False, [found.text]) and found.text.startswith(found.message)
 
 
 def test_plain_persp_on_noisy_views_is_flagged_because_it_states_no_interval():
@@ -193,3 +193,41 @@ def test_a_surface_bulging_toward_the_cameras_is_flagged():
     convex = reconstruct_curvature_perspective(observations, intrinsics)
     assert concave.reliable
     assert not convex.reliable and any("bulges toward the cameras" in w for w in convex.warnings)
+
+
+#: Checks whose message already says what to try next (the others get theirs from retinalib.findings._remedies).
+SELF_REMEDIED = {"search range", "range ends", "same view twice", "principal point", "prior weight", "affine validity",
+                 "lens", "eye optics", "focal prior", "focal estimated"}
+#: Checks whose message is given by the caller (an assumption stated, a refused pair's own error, the roles named).
+CALLER_WORDED = {"assumption", "pair", "roles"}
+
+
+def test_every_check_says_what_to_try_next():
+    """#27 item 5: each check either words its own remedy or has one in the table; a new check must be classified."""
+    import re
+    from pathlib import Path
+
+    from retinalib.findings import _remedies
+
+    root = Path(__file__).resolve().parents[1] / "retinalib"
+    ids = {m for p in root.rglob("*.py") if p.name != "findings.py"  # the vocabulary's own doctest example
+           for m in re.findall(r'Finding\(\s*"([^"]+)"', p.read_text())}
+    table = set(_remedies())
+    assert ids - table - SELF_REMEDIED - CALLER_WORDED == set(), "a check with no remedy"
+    assert table - ids == set(), "a remedy for no check"
+
+
+def test_a_command_prints_the_remedy_of_its_warning(tmp_path, capsys):
+    from retinalib.cli.main import main
+
+    assert main(["synth", "--out", str(tmp_path / "s"), "--noise-px", "0.5", "--quiet"]) == 0
+    csv = str(tmp_path / "s" / "correspondences.csv")
+    # a focal length 30 % off: the residuals keep a pattern, and the warning says to give the right one
+    code = main(["curvature", csv, "--out", str(tmp_path / "r"), "--focal-px", "1300", "--method", "persp-caba",
+                 "--optics", "pinhole", "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 3 and "What to try:" in err and "--focal-px" in err.split("What to try:")[1]
+    import json
+
+    findings = json.loads((tmp_path / "r" / "result.json").read_text())["findings"]
+    assert any(f["remedy"] and "--focal-px" in f["remedy"] for f in findings)

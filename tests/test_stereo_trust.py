@@ -34,8 +34,8 @@ def motorcycle(tmp_path_factory):
 
 def _stereo(d, left, right, *extra):
     out = d / f"{left}_{right}_{len(extra)}.pfm"
-    if out.exists():
-        out.unlink()
+    for old in (out, out.with_name(f"{out.stem}_preview.png")):  # an earlier test's outputs: not replaced silently
+        old.unlink(missing_ok=True)
     code = main(["stereo", str(d / left), str(d / right), "--out", str(out), "--quiet", "--json", *extra])
     return code, out
 
