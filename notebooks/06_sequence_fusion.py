@@ -295,12 +295,12 @@ for k in range(1, n_frames):
     r_true, t_true = true_poses[k]
     angle = rotation_angle_deg(tracked.poses[k].rotation @ r_true.T)
     cov = tracked.step_covariances[k]
-    track_rows.append({"frame": k + 1, "rotation_error_deg": angle,
+    track_rows.append({"frame": k, "rotation_error_deg": angle,  # frame 0 is the model's, as in fuse's frames.csv
                        "translation_error_mm": float(np.linalg.norm(tracked.poses[k].translation - t_true)),
                        "step_sigma_rotation_deg": float(np.degrees(np.sqrt(np.trace(cov[:3, :3])))),
                        "step_sigma_translation_mm": float(np.sqrt(np.trace(cov[3:, 3:])))})
 # the times go with the benchmarks: tables/ stays the same from run to run with the same seeds
-time_rows = [{"frame": k + 1, "tracking_time_s": tracked.log[k]["time_s"]} for k in range(1, n_frames)]
+time_rows = [{"frame": k, "tracking_time_s": tracked.log[k]["time_s"]} for k in range(1, n_frames)]
 save_table(time_rows, NOTEBOOK, "tracking_times", "Wall time of each frame's tracking and fusion (s)",
            section="benchmarks")
 save_table(track_rows, NOTEBOOK, "tracking", "Estimated pose of each frame (chained) against the truth, with the "
@@ -311,7 +311,7 @@ for ax, key, sigma, unit in ((axes[0], "rotation_error_deg", "step_sigma_rotatio
                              (axes[1], "translation_error_mm", "step_sigma_translation_mm", "mm")):
     ax.plot(frames, [r[key] for r in track_rows], "o-", label="error of the chained pose")
     ax.plot(frames, [r[sigma] for r in track_rows], "s:", label="stated sigma of one step")
-    ax.set(xlabel="frame", ylabel=f"error ({unit})")
+    ax.set(xlabel="frame (0 = the model's frame, as in fuse)", ylabel=f"error ({unit})")
     ax.legend(loc="upper left")
 axes[0].set_title("rotation")
 axes[1].set_title("translation")

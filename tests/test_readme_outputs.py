@@ -125,7 +125,7 @@ def test_every_shown_output_is_what_the_command_prints(tmp_path):
 
 def test_every_docs_page_is_linked_from_the_readme_and_checked_here():
     pages = sorted(p.name for p in (README.parent / "docs").glob("*.md"))
-    assert sorted([p.name for p in DOCS] + ["citing.md", "design.md"]) == pages
+    assert sorted([p.name for p in DOCS] + ["citing.md", "design.md", "notation.md"]) == pages
     readme = README.read_text()
     assert all(f"docs/{name}" in readme for name in pages), "a docs page the README does not lead to"
     assert readme.count("\n") < 350  # #27: a README that leads, the reference in docs/

@@ -100,6 +100,13 @@ def save_image(image: np.ndarray, notebook: str, name: str, caption: str) -> Pat
     return folder / f"{name}.png"
 
 
+#: (marker, line style, marker size, hollow) per curve, in order: curves that coincide (no-BA and ABA on complete
+#: data, two methods that agree) stay visible, a large hollow marker around a smaller one, and apart in black and
+#: white on a projector.
+CURVE_STYLES = (("o", "-", 8, True), ("s", "--", 5, False), ("^", "-.", 6, False), ("D", ":", 4, False),
+                ("v", (0, (5, 1)), 5, True), ("P", (0, (3, 1, 1, 1)), 5, False))
+
+
 def plot_error_curves(ax, rows, key: str = "e1", x: str = "noise_px", x_transform=None, x_label=None,
                       methods=None, y_label=None, band=(16, 84), floor=None, legend=True):
     """Plot the mean of ``key`` over seeds against ``x`` for each method, with a percentile band.
@@ -121,7 +128,7 @@ def plot_error_curves(ax, rows, key: str = "e1", x: str = "noise_px", x_transfor
     """
     methods = methods or list(dict.fromkeys(r["method"] for r in rows))
     clip = (lambda v: np.maximum(v, floor)) if floor is not None else (lambda v: v)
-    for method in methods:
+    for i, method in enumerate(methods):
         sel = [r for r in rows if r["method"] == method]
         xs = sorted({r[x] for r in sel})
         vals = [np.array([r[key] for r in sel if r[x] == xv], float) for xv in xs]
@@ -129,7 +136,9 @@ def plot_error_curves(ax, rows, key: str = "e1", x: str = "noise_px", x_transfor
         lo = np.array([np.nanpercentile(v, band[0]) if np.isfinite(v).any() else np.nan for v in vals])
         hi = np.array([np.nanpercentile(v, band[1]) if np.isfinite(v).any() else np.nan for v in vals])
         xplot = np.array([x_transform(v) for v in xs]) if x_transform else np.array(xs)
-        line, = ax.plot(xplot, clip(mean), marker="o", ms=3, label=method)
+        marker, linestyle, size, hollow = CURVE_STYLES[i % len(CURVE_STYLES)]
+        line, = ax.plot(xplot, clip(mean), marker=marker, ls=linestyle, ms=size, label=method,
+                        **({"mfc": "none", "mew": 1.2} if hollow else {}))
         ax.fill_between(xplot, clip(lo), clip(hi), color=line.get_color(), alpha=0.12)
     if floor is not None:
         ax.set_ylim(bottom=floor / 2.0 if ax.get_yscale() == "log" else floor)
