@@ -191,8 +191,10 @@ for s in selection:
 # polar grid over the image's aperture (found in the image itself) is undistorted with the
 # *estimated* distortion, turned into a ray of the *estimated* camera and intersected with the
 # *estimated* sphere, so the picture shows what the reconstruction believes, not the renderer's
-# truth. The grey lines are circles of latitude and half-meridians of that sphere's posterior
-# half; the yellow dots are the reconstructed bifurcations.
+# truth. The grey lines are the scale: circles of latitude every 15° and half-meridians every
+# 30° of that sphere's posterior half, so a curvature of 30° spans two rings (and the radius in
+# each title turns degrees into millimetres, 1° = R π / 180); the yellow dots are the
+# reconstructed bifurcations.
 
 # %%
 def cap_of(a):
@@ -207,7 +209,8 @@ caps = [cap_of(a) for a in analyses]
 shots = [render_cap(mesh, a.images[0], c, r, axis, a.perspective.points, **view_angles)
          for a, (mesh, c, r, axis) in zip(analyses, caps, strict=True)]
 save_image(shots[0], NOTEBOOK, "fig9_sphere", f"Fig. 9: view F1A of eye {first.name} mapped onto the sphere "
-           "estimated by persp-caba-ldu, with its estimated camera and distortion (yellow: reconstructed bifurcations)")
+           "estimated by persp-caba-ldu, with its estimated camera and distortion (grey: circles of latitude every 15° "
+           "and half-meridians every 30° of that sphere; yellow: reconstructed bifurcations)")
 n_cols = min(3, len(analyses))
 n_rows = -(-len(analyses) // n_cols)
 fig, axes = plt.subplots(n_rows, n_cols, figsize=(5 * n_cols, 4.6 * n_rows), squeeze=False)
@@ -220,7 +223,8 @@ for ax, a, shot in zip(axes.ravel(), analyses, shots):
                  f"(truth {r['true_vertical_deg']:.1f}° / {r['true_horizontal_deg']:.1f}°)\n"
                  f"radius {r['persp_radius_mm']:.1f} mm (truth {r['true_radius_mm']:.1f} mm)", fontsize=11)
 save_figure(fig, NOTEBOOK, "fig9_grid", "Fig. 9 for every rendered eye: view F1A on the sphere estimated by "
-            "persp-caba-ldu; titles give the estimated vertical / horizontal curvature and radius beside the truth")
+            "persp-caba-ldu (grey: latitude every 15°, meridians every 30°); titles give the estimated vertical / "
+            "horizontal curvature and radius beside the truth")
 
 # %% [markdown]
 # **Turn it with the mouse.** In JupyterLab the cell below shows the first eye's cap as an

@@ -124,7 +124,7 @@ print(f"{n_frames} frames of {config.image_size_px[0]} x {config.image_size_px[1
 
 # %%
 fig, axes = plt.subplots(1, 3, figsize=(15, 3.8))
-for ax, (title, img) in zip(axes, (("frame 1, left", lefts[0]), ("frame 1, right", rights[0]),
+for ax, (title, img) in zip(axes, (("frame 0, left", lefts[0]), ("frame 0, right", rights[0]),
                                    (f"frame {n_frames}, left", lefts[-1])), strict=True):
     ax.imshow(img, cmap="gray", vmin=0, vmax=255)
     ax.set_title(title)
@@ -136,9 +136,9 @@ save_figure(fig, NOTEBOOK, "house_frames", "The synthetic house: the first recti
 # ## Depth per frame, then fusion with known and with estimated poses
 #
 # Each pair goes through the improved stereo mode of notebook 05 (disparity with its
-# per-pixel matching sigma), and its depth is fused into the model of frame 1's left camera.
-# The error of the model is measured along the rays of frame 1 against the exact scene, on
-# the vertices frame 1 created (the surface fig. 5 follows).
+# per-pixel matching sigma), and its depth is fused into the model of frame 0's left camera.
+# The error of the model is measured along the rays of frame 0 against the exact scene, on
+# the vertices frame 0 created (the surface fig. 5 follows).
 
 # %%
 depths = [stereo_depth(l, r, rig, settings)[:2] for l, r in zip(lefts, rights, strict=True)]
@@ -176,7 +176,7 @@ save_figure(fig, NOTEBOOK, "fig5_depth_error", "Fig. 5: depth error of the fused
 # surface point's sub-pixel disparity error is mostly a *bias* of the texture around it and of
 # the image interpolation, and the next frame, 4° further on, sees nearly the same texture at
 # nearly the same sub-pixel position, so it makes nearly the same error. Below, each frame's
-# measured depth at frame 1's vertices (with the true poses) is compared with the exact depth:
+# measured depth at frame 0's vertices (with the true poses) is compared with the exact depth:
 # the errors of one vertex correlate strongly between frames, and the correlation decays only
 # slowly with the frames between them. The same stereo step on the exact, noise-free images still
 # makes about half the error. Fusion averages the part that changes between frames and keeps
@@ -203,7 +203,7 @@ x0, z0_exact, _ = measure_points(reference, np.eye(3), np.zeros(3), z_exact, np.
 bias = (z0_exact - seq.ray_depth_mm(0, x0))[seen_by_all]
 fused_of_all = errors.mean(axis=0)
 save_table(correlation_rows, NOTEBOOK, "error_correlation", "Correlation of one vertex's depth error between two "
-           f"frames, by the frames between them ({int(seen_by_all.sum())} vertices of frame 1 seen by every frame)")
+           f"frames, by the frames between them ({int(seen_by_all.sum())} vertices of frame 0 seen by every frame)")
 fig, ax = plt.subplots(figsize=(7, 4))
 ax.plot([r["frames_apart"] for r in correlation_rows], [r["correlation"] for r in correlation_rows], "o-")
 ax.axhline(0.0, color="k", lw=0.8)
@@ -377,20 +377,26 @@ surface_rows = [{"face": seq.faces[f].name, "pixels": int(np.sum(faces0 == f)),
                  "mean_error_measured_mm": float(np.nanmean(np.abs(measured - truth0)[faces0 == f])),
                  "mean_error_filled_mm": float(np.nanmean(np.abs(filled - truth0)[faces0 == f]))}
                 for f in np.unique(faces0[faces0 >= 0]) if np.sum((faces0 == f) & (labels >= 0)) > 0]
-save_table(surface_rows, NOTEBOOK, "surfaces", "Frame 1: each true face's share in its dominant segment, the share of "
+save_table(surface_rows, NOTEBOOK, "surfaces", "Frame 0: each true face's share in its dominant segment, the share of "
            "its pixels with a depth before and after the thin-plate fill, and the mean |depth error| (mm)")
 fig, axes = plt.subplots(1, 4, figsize=(20, 4.2))
 valid = truth0[np.isfinite(truth0)]
+n_segments = int(labels.max()) + 1 if (labels >= 0).any() else 1
+segment_colours = plt.get_cmap("tab10" if n_segments <= 10 else "tab20", n_segments)  # one colour per segment
+segment_range = (-0.5, n_segments - 0.5)
 for ax, (title, img, cmap, lim, unit) in zip(axes, (
         ("measured depth", measured, "magma", (valid.min(), valid.max()), "mm"),
-        ("segments (normal histogram)", np.where(labels >= 0, labels, np.nan), "tab20", None, "segment"),
+        ("segments (normal histogram)", np.where(labels >= 0, labels, np.nan), segment_colours, segment_range,
+         "segment"),
         (f"thin-plate fill (lambda = {SMOOTHNESS:g})", filled, "magma", (valid.min(), valid.max()), "mm"),
         ("|error| after the fill", np.abs(filled - truth0), "viridis", (0.0, 1.0), "mm")), strict=True):
     shown = ax.imshow(img, cmap=cmap, vmin=None if lim is None else lim[0], vmax=None if lim is None else lim[1])
-    fig.colorbar(shown, ax=ax, fraction=0.046, pad=0.02, label=unit)
+    bar = fig.colorbar(shown, ax=ax, fraction=0.046, pad=0.02, label=unit)
+    if unit == "segment":
+        bar.set_ticks(range(n_segments))
     ax.set_title(title)
     ax.axis("off")
-save_figure(fig, NOTEBOOK, "surfaces", "Frame 1 (Koch fig. 3): measured depth, segmentation by the histogram of surface "
+save_figure(fig, NOTEBOOK, "surfaces", "Frame 0 (Koch fig. 3): measured depth, segmentation by the histogram of surface "
             "normals, thin-plate fill per segment, and its error against the exact depth (white: none)")
 for r in surface_rows:
     print(f"{r['face']:11s} in one segment {r['share_in_one_segment']:.1%}, depth {r['measured_share']:.0%} -> "
@@ -400,9 +406,9 @@ for r in surface_rows:
 # %% [markdown]
 # ## The textured wire-frame, seen from where no model was built
 #
-# The fused vertices that frame 1 created keep their neighbours on frame 1's pixel grid; the
+# The fused vertices that frame 0 created keep their neighbours on frame 0's pixel grid; the
 # grid is segmented by its normals and triangulated per segment, with few triangles where a
-# segment is planar, and textured with frame 1's left image
+# segment is planar, and textured with frame 0's left image
 # (`retinalib.dense.sequence.pipeline.reference_mesh`). Rendered from the pose of the last frame, it
 # should look like the last frame's own image, which it never saw: the normalised
 # cross-correlation of the two over the pixels both show measures it.
@@ -417,12 +423,12 @@ both = (novel > 0) & (seq.left[-1] > 0)
 a, b = novel[both] - novel[both].mean(), lefts[-1][both] - lefts[-1][both].mean()
 novel_ncc = float((a * b).sum() / np.sqrt((a * a).sum() * (b * b).sum()))
 fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
-for ax, (title, img) in zip(axes, ((f"frame 1's textured model, from frame {n_frames}'s pose", novel),
-                                   (f"frame {n_frames}'s own left image", lefts[-1])), strict=True):
+for ax, (title, img) in zip(axes, ((f"frame 0's textured model, from frame {n_frames - 1}'s pose", novel),
+                                   (f"frame {n_frames - 1}'s own left image", lefts[-1])), strict=True):
     ax.imshow(img, cmap="gray", vmin=0, vmax=255)
     ax.set_title(title)
     ax.axis("off")
-save_figure(fig, NOTEBOOK, "novel_view", f"The textured wire-frame of frame 1 ({mesh.n_cells} triangles) rendered "
+save_figure(fig, NOTEBOOK, "novel_view", f"The textured wire-frame of frame 0 ({mesh.n_cells} triangles) rendered "
             f"from the last frame's pose beside that frame's image (normalised cross-correlation {novel_ncc:.2f})")
 print(f"wire-frame: {mesh.n_points} vertices, {mesh.n_cells} triangles; novel view against the real frame: "
       f"NCC {novel_ncc:.3f} over {both.mean():.0%} of the image")
@@ -597,7 +603,7 @@ print(f"- Tracking took {np.mean([r['tracking_time_s'] for r in time_rows]):.2f}
 # 2. Set `STEP_DEG = 8.0`. Larger steps leave less overlap between frames and move the image
 #    by tens of pixels, beyond what the coarse-to-fine direct method reaches on its own; the
 #    sparse features (PnP against the previous frame's depth) give it its start. Does the
-#    tracking still converge (`tracking`)? How many of frame 1's vertices are now seen by
+#    tracking still converge (`tracking`)? How many of frame 0's vertices are now seen by
 #    every frame (the count in the `error_correlation` caption), and does the fused error
 #    fall less per view? Why would fewer views of the same vertex change the fall?
 # 3. Set `IMAGE_WIDTH_PX = 320` (faster). At half the focal length eq. 6 alone predicts twice

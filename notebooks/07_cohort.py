@@ -166,12 +166,14 @@ lims = [min(pick(ok, "true_curvature_deg")) - 3, max(pick(ok, "true_curvature_de
 ax1.plot(lims, lims, "k--", lw=1)
 ax1.set(xlabel="true curvature (deg)", ylabel="estimated curvature (deg)", title="estimate against truth")
 if "reliable" in stats:
-    for value, style in ((stats["reliable"]["bias"], "-"), (stats["reliable"]["lower_limit"], ":"),
-                         (stats["reliable"]["upper_limit"], ":")):
-        ax2.axhline(value, color="C0", ls=style, lw=1)
+    for value, style, name in ((stats["reliable"]["bias"], "-", "bias (reliable eyes)"),
+                               (stats["reliable"]["lower_limit"], ":", "95 % limits of agreement"),
+                               (stats["reliable"]["upper_limit"], ":", None)):
+        ax2.axhline(value, color="C0", ls=style, lw=1, label=name)
     ax2.set(xlim=lims, ylim=(stats["reliable"]["lower_limit"] * 3, stats["reliable"]["upper_limit"] * 3))
-ax2.set(xlabel="mean of estimate and truth (deg)", ylabel="estimate - truth (deg)", title="Bland-Altman (reliable: blue lines)")
+ax2.set(xlabel="mean of estimate and truth (deg)", ylabel="estimate - truth (deg)", title="Bland-Altman")
 ax1.legend()
+ax2.legend(fontsize=8)
 save_figure(fig, NOTEBOOK, "agreement", f"{METHOD} on {n_eyes} synthetic eyes: estimate against truth with 95 % "
             "intervals, and Bland-Altman with the reliable eyes' bias and limits (flagged eyes off the scale are cut)",
             data=[{k: r[k] for k in ("set_id", "true_curvature_deg", "curvature_deg", "curvature_sigma_deg", "reliable")}
@@ -216,6 +218,12 @@ for shape, marker in (("sphere", "o"), ("oblate", "s"), ("prolate", "^")):
     sub = [r for r in good if r["shape"] == shape]
     ax.plot(pick(sub, "axial_length_mm"), pick(sub, "curvature_deg"), marker, ms=4, alpha=0.6, label=f"{shape}, estimate")
 ax.plot(al, pick(good, "true_curvature_deg"), "k.", ms=2, label="truth")
+if len(good) >= 3:  # the least-squares lines whose slopes the table gives
+    span = np.array([min(al), max(al)])
+    for key, row, style in (("true_curvature_deg", trend[0], "k--"), ("curvature_deg", trend[1], "C3-")):
+        fit = np.polyfit(al, pick(good, key), 1)
+        ax.plot(span, np.polyval(fit, span), style, lw=1.5,
+                label=f"{row['quantity']}: {row['slope_deg_per_mm']:+.2f} deg/mm")
 ax.set(xlabel="axial length (mm)", ylabel="curvature over the largest chord (deg)")
 ax.legend(fontsize=8)
 save_figure(fig, NOTEBOOK, "curvature_vs_axial_length", "Estimated curvature of the reliable eyes against axial "
