@@ -246,7 +246,7 @@ for row in trend:
 # fit's axis is barely determined; lopsided, or open on one side) and the linearised one, both
 # widened by what the reconstruction's covariance of its points adds. They are still **too
 # narrow**: through four ETDRS views the error of the relief enters Q beyond that covariance
-# (`tests/test_conicoid.py` measures 84-95 % coverage on its scenes); `result.json` says so.
+# (`tests/test_conicoid.py` measures 85-96 % coverage on its scenes); `result.json` says so.
 
 # %%
 from retinalib.evaluation.studies import asphericity_rows
@@ -283,10 +283,12 @@ print(f"{len(estimated)} of {len(shape_rows)} eyes give a Q: error {np.mean(erro
 
 # %% [markdown]
 # **What this shows.** Four ETDRS views do not determine a retina's asphericity: on these
-# near-spherical eyes (true |Q| below 0.1) persp's Q scatters over several units, far beyond
-# its stated interval, because the relief's error and the unmodelled distortion of these eyes
-# enter it. `result.json` therefore calls a conicoid that wins by BIC with an implausible Q, or a
-# vertex off the cap, "undetermined", and marks every Q interval as not calibrated. The trend
+# near-spherical eyes (true |Q| below 0.1) persp's Q scatters over several units, because the
+# relief's error and the unmodelled distortion of these eyes enter it. The stated intervals are
+# wide where the points do not pin the shape down, and still miss the truth for about one eye in
+# five (the printed share; 95 % is what a calibrated interval would give). `result.json` therefore
+# calls a conicoid that wins by BIC with an implausible Q, or a vertex off the cap,
+# "undetermined", and marks every Q interval as not calibrated. The trend
 # Atchison et al. report cannot be read from such estimates; it needs more views, a wider field,
 # or a measurement of the relief (e.g. the axial length) from elsewhere.
 

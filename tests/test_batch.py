@@ -20,6 +20,7 @@ import pytest
 from retinalib.apps import batch
 from retinalib.cli.main import main
 from retinalib.errors import InputError
+from retinalib.findings import Finding
 from retinalib.synthetic.cohort import write_cohort
 
 N_EYES = 6
@@ -105,7 +106,7 @@ def test_command_and_batch_give_the_same_answer(cohort, first_run, tmp_path):
     assert (result["radius_sigma_mm"], result["reprojection_rms_px"]) == (row["radius_sigma"], row["reprojection_rms_px"])
     assert (result["distortion_model"], result["n_points"], result["warnings"]) == \
         (row["distortion_model"], row["n_points"], row["warnings"])
-    assert [f["message"] for f in result["findings"]] == result["warnings"]
+    assert [Finding(**f).text for f in result["findings"]] == result["warnings"]  # each warning: the message and its remedy
     assert [f["check"] for f in result["findings"]] == row["checks"]
 
 

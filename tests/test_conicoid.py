@@ -6,6 +6,7 @@ Points-level noise: 0.015 mm on a 12 mm retina over a 50-degree cap (rho <= 12 s
 much of it a smooth (correlated) deformation rather than independent noise.
 """
 
+import functools
 import json
 
 import numpy as np
@@ -88,11 +89,16 @@ def test_bad_input_is_named():
         points_on_conicoid(1.0, 0.0, [2.0], [0.0])
 
 
+@functools.lru_cache(maxsize=None)
+def _fits(q, seeds, noise):
+    """The fits of the coverage studies, made once per (Q, seeds, noise) and shared by the tests that read them
+    (each fit computes its profile once, on first use)."""
+    return tuple(fit_conicoid(_cap(np.random.default_rng([26, seed]), q, noise=noise)[0]) for seed in range(seeds))
+
+
 def _coverage(q, seeds=100, noise=NOISE_MM, interval="asphericity_interval95"):
     hits, errors, shapes = [], [], []
-    for seed in range(seeds):
-        pts, _, _ = _cap(np.random.default_rng([26, seed]), q, noise=noise)
-        fit = fit_conicoid(pts)
+    for fit in _fits(q, seeds, noise):
         lo, hi = getattr(fit, interval)
         hits.append(lo <= q <= hi)
         errors.append(fit.asphericity - q)
@@ -101,14 +107,14 @@ def _coverage(q, seeds=100, noise=NOISE_MM, interval="asphericity_interval95"):
 
 
 #: Measured (100 seeds, 0.015 mm, 50-degree cap, 100 points), for Q = -0.5 / -0.2 / 0 / +0.3: the stated
-#: interval (the hull of the profile and linearised ones) covers 0.87 / 0.93 / 0.92 / 0.91; the profile alone
-#: 0.87 / 0.93 / 0.85 / 0.88, the linearised alone 0.62 / 0.77 / 0.92 / 0.68 (bias of Q within +-0.06, SD
+#: interval (the hull of the profile and linearised ones) covers 0.88 / 0.93 / 0.93 / 0.92; the profile alone
+#: 0.88 / 0.93 / 0.89 / 0.89, the linearised alone 0.62 / 0.77 / 0.92 / 0.68 (bias of Q within +-0.06, SD
 #: 0.38-0.46 against a linearised sigma of 0.25-0.31). The linearised interval misses fits whose axis tilts
 #: 20-85 degrees off the cap (near a sphere the axis is barely determined, the fit slides along that valley,
 #: where its sigma is small); the profile follows the valley, but at and near Q = 0, where the axis is not
 #: identified, the fit's RSS gains from a free axis that the F(1, n - 7) limit does not allow for.
 MISSED = pytest.mark.xfail(strict=True, raises=AssertionError,
-                           reason="the stated interval of Q covers 87 % at Q = -0.5 (0.015 mm, 50-degree cap)")
+                           reason="the stated interval of Q covers 88 % at Q = -0.5 (0.015 mm, 50-degree cap)")
 
 
 @pytest.mark.parametrize("q", [pytest.param(-0.5, marks=MISSED), -0.2, 0.0, 0.3])
@@ -121,12 +127,12 @@ def test_q_within_its_95_interval_in_90_to_99_percent_of_seeds(q):
 
 @pytest.mark.slow
 def test_each_part_of_the_hull_fails_where_the_other_holds():
-    """Off the sphere the profile interval covers Q far more often than the linearised one (measured 0.87
-    against 0.62 at Q = -0.5, 0.88 against 0.68 at +0.3); at Q = 0 it is the other way round (0.85 against
-    0.92; at 0.002 mm 0.79 against 0.92)."""
+    """Off the sphere the profile interval covers Q far more often than the linearised one (measured 0.88
+    against 0.62 at Q = -0.5, 0.89 against 0.68 at +0.3, 100 seeds); at Q = 0 it is the other way round
+    (0.89 against 0.92; at 0.002 mm 0.82 against 0.92)."""
     for q in (-0.5, 0.3):
-        profile, _, _ = _coverage(q, seeds=60, interval="asphericity_profile_interval95")
-        linear, _, _ = _coverage(q, seeds=60, interval="asphericity_wald_interval95")
+        profile, _, _ = _coverage(q, interval="asphericity_profile_interval95")
+        linear, _, _ = _coverage(q, interval="asphericity_wald_interval95")
         assert profile >= linear + 0.10 and profile >= 0.80, (q, profile, linear)
     profile, _, _ = _coverage(0.0, seeds=100, noise=0.002, interval="asphericity_profile_interval95")
     linear, _, _ = _coverage(0.0, seeds=100, noise=0.002, interval="asphericity_wald_interval95")
@@ -167,8 +173,7 @@ def test_profile_interval_is_the_likelihood_ratio_limit():
 @pytest.mark.parametrize("q", [-0.5, -0.2, 0.0, 0.3])
 @pytest.mark.slow
 def test_q_interval_holds_where_the_fit_is_nearly_linear(q):
-    """At 0.002 mm (sigma of Q about 0.05) the stated interval holds: 92-94 % measured (the profile alone
-    79 % at Q = 0)."""
+    """At 0.002 mm (sigma of Q about 0.05) the stated interval holds: 92-94 % measured."""
     coverage, bias, _ = _coverage(q, noise=0.002)
     assert 0.90 <= coverage <= 0.99 and abs(bias) < 0.02, f"Q = {q}: coverage {coverage:.2f}, bias {bias:+.3f}"
 
@@ -245,11 +250,11 @@ def _pipeline_shapes(q, seeds):
 
 
 #: Measured through persp (four ETDRS views, 0.5 px, 100 points, 100 seeds per Q): the stated interval covers
-#: Q in 84 / 95 / 95 / 86 % for Q = -0.5 / -0.2 / 0 / +0.3 (before the adjustment's covariance widened it, 75-89 %;
-#: the linearised interval alone 53-57 % for Q != 0); the sphere is kept in 94-99 % of the retinas of every Q
+#: Q in 85 / 95 / 96 / 88 % for Q = -0.5 / -0.2 / 0 / +0.3 (without the adjustment's covariance 77 / 83 / 92 / 81 %;
+#: the linearised interval alone 54 / 57 / 88 / 53 %); the sphere is kept in 95-100 % of the retinas of every Q
 #: (four views do not show an asphericity of 0.5).
 PIPELINE_MISSED = pytest.mark.xfail(strict=True, raises=AssertionError,
-                                    reason="through persp the stated interval of Q covers 84 % at Q = -0.5 and 86 % at "
+                                    reason="through persp the stated interval of Q covers 85 % at Q = -0.5 and 88 % at "
                                            "+0.3 (100 seeds): the relief's error is larger than the adjustment's "
                                            "covariance of the points says")
 

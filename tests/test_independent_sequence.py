@@ -24,12 +24,17 @@ import numpy as np
 import pytest
 
 from retinalib.cli.main import main
+from retinalib.findings import Finding
 from retinalib.io.mesh import read_ply
 
 pytestmark = pytest.mark.slow  # rendered sequences of an independent generator: left out by -m "not slow"
 
 sys.path.insert(0, str(Path(__file__).parent))
-from independent_sequence import SequenceParams, make_sequence, write_sequence  # noqa: E402
+from independent_sequence import (  # noqa: E402
+    SequenceParams,
+    make_sequence,
+    write_sequence,
+)
 
 SIZE = (480, 360)
 
@@ -225,4 +230,4 @@ def test_poses_that_do_not_fit_are_flagged(case, slow_mm, tmp_path):
     assert _fuse(seq, folder, out, "--poses", str(tmp_path / "poses.json")) == 3
     report = json.loads((out / "poses.json").read_text())
     assert report["reliable"] is False and report["warnings"]
-    assert [f["message"] for f in report["findings"]] == report["warnings"]
+    assert [Finding(**f).text for f in report["findings"]] == report["warnings"]  # each warning: the message and its remedy

@@ -16,6 +16,7 @@ from retinalib.dense.refine import parabola_subpixel, refine_affine
 from retinalib.dense.sgm import sgm_aggregate
 from retinalib.errors import InputError
 from retinalib.evaluation.metrics import middlebury_metrics
+from retinalib.findings import Finding
 from retinalib.geometry.rig import RigCalibration
 from retinalib.io.disparity import read_disparity, read_pfm, write_pfm
 from retinalib.io.mesh import read_ply
@@ -283,7 +284,7 @@ def test_cli_stereo_textureless_pair_is_written_but_flagged(tmp_path, capsys):
     captured = capsys.readouterr()
     report = json.loads(captured.out)
     assert report["reliable"] is False and any("no valid matches" in w for w in report["warnings"])
-    assert [f["message"] for f in report["findings"]] == report["warnings"]
+    assert [Finding(**f).text for f in report["findings"]] == report["warnings"]  # each warning: the message and its remedy
     assert any(f["critical"] and f["check"] for f in report["findings"])
     assert "no valid matches" in captured.err and np.isinf(read_pfm(out)).all()
 

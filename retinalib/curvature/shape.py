@@ -32,8 +32,8 @@ ETDRS views determine worst (docs/design.md, "the hard part"), so Q carries that
 points' scatter, and the points' errors are correlated, which their residuals alone do not show. The
 reconstruction's own covariance of the points widens Q's uncertainty by a
 factor of about 1.35 in variance (``q_variance_factor``), and through persp at 0.5 px (100 seeds per Q)
-the stated interval then covers Q in 84 / 95 / 95 / 86 % of seeds for Q = -0.5 / -0.2 / 0 / +0.3 (without
-that factor 77 / 84 / 89 / 78 %; the linearised interval alone 54 / 57 / 88 / 53 %; tests/test_conicoid.py).
+the stated interval then covers Q in 85 / 95 / 96 / 88 % of seeds for Q = -0.5 / -0.2 / 0 / +0.3 (without
+that factor 77 / 83 / 92 / 81 %; the linearised interval alone 54 / 57 / 88 / 53 %; tests/test_conicoid.py).
 The rest of the misses are relief errors larger than that covariance says. The affine methods, whose
 upgrade can stretch the relief freely (on a sphere scene of the distant family, aba reads Q = 0.53),
 report no shape.
@@ -59,7 +59,7 @@ IMPLAUSIBLE_NOTE = ("undetermined: the fitted Q is outside the range a retina ha
                     "third of them)")
 INTERVAL_KIND = "hull of the profile-likelihood and linearised intervals"
 INTERVAL_NOTE = ("the 95 % interval of Q is too narrow: through persp at 0.5 px it covered the true "
-                 "Q in 84-95 % of simulated retinas (Q = -0.5 .. +0.3, tests/test_conicoid.py), as the relief's error "
+                 "Q in 85-96 % of simulated retinas (Q = -0.5 .. +0.3, tests/test_conicoid.py), as the relief's error "
                  "is not in it; treat Q as indicative, not measured")
 VERTEX_NOTE = ("the fitted vertex lies outside the points' cap: Q describes the surface where no point is, and "
                "its interval is not to be trusted")
@@ -78,7 +78,7 @@ def retinal_shape(points, metric: bool, sphere_prior: bool, perspective: bool = 
     residuals alone give, when that is above 1 (``q_variance_factor``; :meth:`ConicoidFit.inflated`): the
     points of a reconstruction share the errors of its cameras, which their residuals do not show.
     Through persp at 0.5 px (100 seeds per Q) the factor's median is 1.3-1.4, and the stated interval's
-    coverage rises from 77 / 84 / 89 / 78 % to 84 / 95 / 95 / 86 % for Q = -0.5 / -0.2 / 0 / +0.3.
+    coverage rises from 77 / 83 / 92 / 81 % to 85 / 95 / 96 / 88 % for Q = -0.5 / -0.2 / 0 / +0.3.
     """
     from retinalib.geometry.conicoid import asphericity_point_gradient, choose_shape, fit_conicoid
 

@@ -39,8 +39,9 @@ pseudo-inverse leaves that null direction out, which does not touch R and Q (the
 interval (:func:`profile_asphericity_interval`) and ``Q +- 1.96 sigma``: near a sphere the fit can
 slide along a valley of near-spheres (axis tilted, vertex off the cap) where the linearised sigma is
 small, and there the linearised interval covered Q in 62-77 % of the tests' caps for Q != 0 (the
-profile: 87-93 %); at and near Q = 0, where the axis is not identified, the profile under-covers
-instead (79-85 %; linearised 92 %). The hull: 87-94 %.
+profile: 88-93 %); at and near Q = 0, where the axis is not identified, the profile under-covers
+instead (89 %; 82 % at 0.002 mm, where the linearised one gives 92 %). The hull: 88-94 %. Its
+linearised part is also what keeps a sphere from being called a conicoid (:func:`choose_shape`).
 
 **Sphere or conicoid.** Both are scored by the BIC of their geometric residuals,
 ``n ln(RSS / n) + p ln n`` (:func:`retinalib.geometry.information.bic`, the one the distortion choice uses; n = number of points),
@@ -72,6 +73,11 @@ Z95 = 1.959963984540054
 PROFILE_Q_REACH = 10.0
 #: ... and its ends are located to this precision in Q.
 PROFILE_Q_TOLERANCE = 0.005
+#: Each Q is refitted from the cap's own conicoid and from four with their axis tilted this far from it: in the
+#: valley of near-spheres a refit from one start can stay in the wrong basin.
+PROFILE_START_TILT_DEG = 20.0
+#: Past the first Q above the limit this many more steps are tried, for where the profile dips back below it.
+PROFILE_LOOKAHEAD = 2
 
 
 
@@ -155,10 +161,11 @@ class ConicoidFit:
         """The stated 95 % interval of Q: the hull of the profile and the linearised intervals.
 
         Each fails where the other holds: the linearised one in the valley of near-spheres (axis tilted,
-        vertex off the cap: coverage 62-77 % for Q != 0 on the tests' caps), the profile one at and near
-        Q = 0, where the axis is not identified (85 %; 79 % at 0.002 mm, where the linearised one gives
-        92 %). The hull covered 87-93 % at 0.015 mm and 92-94 % at 0.002 mm (100 seeds per Q = -0.5, -0.2,
-        0, +0.3; tests/test_conicoid.py); where the fit is nearly linear the two agree and it is no wider.
+        vertex off the cap: coverage 62-77 % for Q != 0 on the tests' caps, the profile 88-93 %), the profile
+        one at and near Q = 0, where the axis is not identified (89 %; 82 % at 0.002 mm, where the linearised
+        one gives 92 %). The hull covered 88-93 % at 0.015 mm and 92-94 % at 0.002 mm (100 seeds per Q = -0.5,
+        -0.2, 0, +0.3; tests/test_conicoid.py); where the fit is nearly linear the two agree and it is no
+        wider. Its linearised part also keeps a sphere from being called a conicoid (:func:`choose_shape`).
         """
         (a, b), (c, d) = self.asphericity_wald_interval95, self.asphericity_profile_interval95
         return (min(a, c), max(b, d))
@@ -197,9 +204,10 @@ def choose_shape(fit: ConicoidFit) -> str:
     """Return ``"conicoid"`` when it beats the sphere by BIC and Q's stated 95 % interval excludes 0, else ``"sphere"``.
 
     The stated interval is the hull (:attr:`ConicoidFit.asphericity_interval95`), so its linearised part is
-    what vetoes: where BIC prefers the conicoid the profile interval always excludes 0 (the RSS fell by
-    more than 3 ln n s^2). Through persp at 0.5 px (points with correlated errors) BIC with the profile's
-    veto alone called 12 of 100 spherical retinas conicoids; with the hull's the sphere is kept in 95 of 100
+    what vetoes: where BIC prefers the conicoid the profile interval nearly always excludes 0 (the RSS fell
+    by more than about 3 ln n s^2). Through persp at 0.5 px (points with correlated errors) BIC with the
+    profile's veto alone called 8 of 100 spherical retinas conicoids; with the hull's, once the
+    reconstruction's covariance widens it (:func:`retinalib.curvature.shape.retinal_shape`), none
     (tests/test_conicoid.py).
 
     >>> rng = np.random.default_rng(3)
@@ -391,14 +399,17 @@ def profile_asphericity_interval(fit: ConicoidFit, level: float = 0.95, variance
 
     Why not Q +- 1.96 sigma: near a sphere the axis is barely determined, and a fit can slide along that
     valley (axis tilted, vertex off the points' cap) to where its linearised sigma is small; the profile
-    follows the valley. Each Q is refitted from the previous one's solution and from the cap's own
-    conicoid (vertex where the points' mean direction leaves the sphere, axis back through its centre),
-    the lower RSS kept; the ends are bracketed outwards from the estimate, then found by Brent's method to
-    :data:`PROFILE_Q_TOLERANCE`. An end the RSS does not reach within :data:`PROFILE_Q_REACH` of the
+    follows the valley. Each Q is refitted from the previous one's solution, from the cap's own conicoid
+    (vertex where the points' mean direction leaves the sphere, axis back through its centre) and from four
+    with their axis tilted by :data:`PROFILE_START_TILT_DEG`, the lowest RSS kept (from two starts, a
+    valley fit's profile was seen to stay in the wrong basin and leave the true Q outside); the ends are
+    bracketed outwards from the estimate, looking :data:`PROFILE_LOOKAHEAD` steps past the first Q above the
+    limit for a dip back below it, then found by Brent's method to :data:`PROFILE_Q_TOLERANCE`. An end the RSS does not reach within :data:`PROFILE_Q_REACH` of the
     estimate is open (``-inf`` / ``inf``): the points do not bound Q on that side. Should a refit find a
     lower RSS than the fit's, the search is rerun about it (the interval's centre, then, is not the fit's Q).
     Measured on the tests' caps (100 points, 0.015 mm, 50 degrees, 100 seeds per Q = -0.5, -0.2, 0, +0.3):
-    coverage 87 / 93 / 85 / 88 %, the linearised interval's 62 / 77 / 92 / 68 % (tests/test_conicoid.py).
+    coverage 88 / 93 / 89 / 89 %, the linearised interval's 62 / 77 / 92 / 68 % (tests/test_conicoid.py; with two
+    starts instead of six the profile gave 87 / 93 / 85 / 88 %).
     """
     from scipy.optimize import brentq, least_squares
     from scipy.stats import f as f_dist
@@ -418,12 +429,16 @@ def profile_asphericity_interval(fit: ConicoidFit, level: float = 0.95, variance
     rays = xs - centre
     mean = rays.sum(axis=0)
     mean /= max(np.linalg.norm(mean), 1e-300)
-    cos = float(-mean @ a0)  # the cap's axis (from its vertex back to the centre) in the chart of the fit's
-    if cos > 0.05:
-        starts.append(np.concatenate([centre + mean * fit.sphere.radius / scale,
-                                      [-(mean @ e1) / cos, -(mean @ e2) / cos, 1.0]]))
+    u, w = _perpendicular(mean)
+    tilt = np.tan(np.radians(PROFILE_START_TILT_DEG))
+    for d in (mean, *(mean + tilt * sign * v for v in (u, w) for sign in (-1.0, 1.0))):
+        d = d / np.linalg.norm(d)
+        cos = float(-d @ a0)  # this start's axis (from its vertex back to the centre) in the chart of the fit's
+        if cos > 0.05:
+            starts.append(np.concatenate([centre + d * fit.sphere.radius / scale, [-(d @ e1) / cos, -(d @ e2) / cos,
+                                                                                    1.0]]))
 
-    def rss_at(q, warm):
+    def rss_at(q, warm, every_start=True):
         def residual(p):
             a = a0 + p[3] * e1 + p[4] * e2
             return _sampson(xs, p[:3], a / np.linalg.norm(a), p[5], q)
@@ -432,7 +447,7 @@ def profile_asphericity_interval(fit: ConicoidFit, level: float = 0.95, variance
             return _sampson_jacobian(xs, np.append(p, q), a0, e1, e2)[:, :6]
 
         best = None
-        for start in (warm, *starts[1:]):
+        for start in (warm, *(starts[1:] if every_start else starts[1:2])):
             sol = least_squares(residual, start, jac=jacobian, method="lm", xtol=1e-10, ftol=1e-10, gtol=1e-10,
                                 max_nfev=100)
             if best is None or sol.cost < best.cost:
@@ -446,18 +461,28 @@ def profile_asphericity_interval(fit: ConicoidFit, level: float = 0.95, variance
         for side in (-1.0, 1.0):
             step = max(2.0 * fit.asphericity_sigma, 0.05)
             inner_q, inner_x, end = q_hat, x_hat, side * np.inf
-            while abs(inner_q - q_hat) < PROFILE_Q_REACH:
-                q = q_hat + side * min(abs(inner_q - q_hat) + step, PROFILE_Q_REACH)
-                rss, x = rss_at(q, inner_x)
+            outside = []  # the steps beyond inner_q found above the limit (the profile may dip back below it)
+            while abs(inner_q - q_hat) < PROFILE_Q_REACH and len(outside) <= PROFILE_LOOKAHEAD:
+                last = outside[-1][0] if outside else inner_q
+                q = q_hat + side * min(abs(last - q_hat) + step, PROFILE_Q_REACH)
+                rss, x = rss_at(q, outside[-1][1] if outside else inner_x)
                 if rss < lowest[0]:
                     lowest = (rss, q, x)
                 if (rss - rss_min) / s2 >= threshold:
-                    def excess(qq, warm=inner_x):
-                        return (rss_at(qq, warm)[0] - rss_min) / s2 - threshold
+                    outside.append((q, x))
+                    if abs(q - q_hat) >= PROFILE_Q_REACH:
+                        break
+                else:
+                    inner_q, inner_x, outside = q, x, []
+                step *= 1.6
+            if outside:
+                first_out = outside[0][0]
 
-                    end = q if excess(inner_q) >= 0.0 else brentq(excess, inner_q, q, xtol=PROFILE_Q_TOLERANCE)
-                    break
-                inner_q, inner_x, step = q, x, 1.6 * step
+                def excess(qq, warm=inner_x):
+                    return (rss_at(qq, warm, every_start=False)[0] - rss_min) / s2 - threshold
+
+                end = first_out if excess(inner_q) >= 0.0 else brentq(excess, inner_q, first_out,
+                                                                      xtol=PROFILE_Q_TOLERANCE)
             ends.append(float(end))
         return tuple(ends), lowest
 
