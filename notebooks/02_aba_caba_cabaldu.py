@@ -659,11 +659,13 @@ for family in ("affine_90", "distant_90"):
               f"{{{', '.join(f'{v:g}' for v in RHO_VALUES)}}}; "
               f"its lowest e1 {best['mean_e1_caba']:.4f} is at rho = {best['rho']:g} (chosen on these trials, so "
               "optimistic).")
-print("- The no-BA and ABA curves coincide by construction: for complete data with independent Gaussian noise the "
-      "factorization's SVD is already the maximum-likelihood affine estimate, so ABA runs 0-1 iterations and only "
-      "the prior (CABA) or the distortion update can change the result.")
 print(f"- Bundle adjustment of 4 x {N_POINTS} takes {bundle_s['CABA-LDU(2)'] * 1e3:.0f} ms for CABA-LDU(2) here, "
       f"against the paper's 55 s in Matlab.")
+
+# %% [markdown]
+# The no-BA and ABA curves coincide by construction: for complete data with independent Gaussian
+# noise the factorization's SVD is already the maximum-likelihood affine estimate, so ABA runs 0-1
+# iterations and only the prior (CABA) or the distortion update can change the result.
 
 # %% [markdown]
 # ## Try it yourself

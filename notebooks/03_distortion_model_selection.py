@@ -279,8 +279,10 @@ print(f"- With the paper's k, e2 selects {paper['selected_by_e2']} (paper: LDU(2
       f"BIC selects {paper['selected_by_bic']}.")
 print(f"- Every LDU model beats CABA by e2 in {sum(s['all_ldu_beat_caba_e2'] for s in selection)} of {len(selection)} "
       "sets (paper: in all its sets).")
-print("- e2 never charges for parameters, so a larger model can only tie or win by fitting noise; BIC "
-      "separates 'needs the coefficient' from 'can use it'.")
+
+# %% [markdown]
+# e2 never charges for parameters, so a larger model can only tie or win by fitting noise; BIC
+# separates 'needs the coefficient' from 'can use it'.
 
 # %% [markdown]
 # ## Try it yourself

@@ -319,8 +319,10 @@ best = min(labels, key=lambda m: np.mean([r["curvature_error_deg"] for r in rows
 print(f"- Lowest mean error over all noise levels: {best}.")
 print(f"- persp-caba-ldu's 95 % curvature interval covered the truth in {coverage:.0%} of {n_coverage} trials "
       f"(z: mean {z.mean():.2f}, sd {z.std():.2f}).")
-print("- The affine methods' failure is the model, not the data: the same images give a well-determined depth "
-      "to a calibrated perspective camera.")
+
+# %% [markdown]
+# What the numbers above show: the affine methods' failure is the model, not the data. The same
+# images give a well-determined depth to a calibrated perspective camera.
 
 # %% [markdown]
 # ## Try it yourself

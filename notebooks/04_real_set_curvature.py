@@ -286,8 +286,11 @@ for route in ("affine", "perspective"):
     sel = [s for s in selection if s["method"] == route]
     print(f"- Table II, {route} route: e2 picks the true model on {sum(s['e2_right'] for s in sel)} of {len(sel)} "
           f"eyes, BIC on {sum(s['bic_right'] for s in sel)}.")
-print("- The chords span only the bifurcations common to all four 30° views, which is why the curvature is ~20-25° "
-      "on a sphere whose full extent is much larger: the same reason the paper's real-set values are small.")
+
+# %% [markdown]
+# The chords span only the bifurcations common to all four 30° views, which is why the curvature
+# is ~20-25° on a sphere whose full extent is much larger: the same reason the paper's real-set
+# values are small.
 
 # %% [markdown]
 # ## Try it yourself
