@@ -110,17 +110,17 @@ def run_batch_command(args) -> int:
 def _write_preview(rows, sets_dir, out):
     """Write RESULTS_DIR/preview.png (:func:`retinalib.viz.previews.batch_preview`), each row joined with its set's
     true curvature where the set has a ``truth.json`` (:mod:`retinalib.synthetic.cohort`'s sets); return its path."""
-    import json
     from pathlib import Path
 
     from retinalib.io.files import atomic_write_bytes
+    from retinalib.synthetic.cohort import read_truth
     from retinalib.viz.previews import batch_preview
 
     joined = []
     for row in rows:
-        truth = Path(sets_dir) / str(row["set_id"]) / "truth.json"
+        folder = Path(sets_dir) / str(row["set_id"])
         try:
-            true_deg = json.loads(truth.read_text(encoding="utf-8")).get("true_curvature_deg") if truth.is_file() else None
+            true_deg = read_truth(folder).get("true_curvature_deg") if (folder / "truth.json").is_file() else None
         except (OSError, ValueError, AttributeError):
             true_deg = None  # a set's own truth file that cannot be read is no reason to fail the batch
         joined.append({**row, "true_curvature_deg": true_deg})

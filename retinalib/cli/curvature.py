@@ -96,20 +96,21 @@ def _run_curvature(args) -> int:
     result, table = curvature_from_csv(args.correspondences, CurvatureOptions.from_namespace(args), progress)
     text = _result_text(result, {"source": str(args.correspondences), "image_ids": table.image_ids,
                                  "point_ids": table.point_ids})
+    d = json.loads(text)
     files = {"result.json": text, "points.csv": _points_csv(result), "timings.json": _timing_text(result),
-             **_preview(args, result, table.image_ids)}
+             **_preview(args, result, d, table.image_ids)}
     write_outputs(args.out, files, earlier=EARLIER_CURVATURE_OUTPUTS)
-    _say(args, _curvature_summary(json.loads(text), args.out, list(files)), text)
+    _say(args, _curvature_summary(d, args.out, list(files)), text)
     return _finish(result)
 
 
-def _preview(args, result, image_ids) -> dict:
-    """``{"preview.png": bytes}`` (:func:`retinalib.viz.previews.curvature_preview`), or nothing with --no-preview."""
+def _preview(args, result, d: dict, image_ids) -> dict:
+    """``{"preview.png": bytes}`` (:func:`retinalib.viz.previews.curvature_preview`) of ``result`` and its
+    ``result.json`` ``d``, or nothing with --no-preview."""
     if args.no_preview:
         return {}
     from retinalib.viz.previews import curvature_preview
 
-    d = result.as_dict()
     curv = d["curvature_deg"]["largest_chord"]
     interval = (d.get("curvature_interval95_deg") or {}).get("largest_chord")
     title = "curvature undefined" if curv is None else f"curvature {curv:.3g} deg over the largest chord" + (
@@ -177,9 +178,10 @@ def _run_curvature_images(args) -> int:
     text = _result_text(result, {"source_images": dict(zip(ids, names, strict=True)),
                                  "n_correspondences": int(corr.points_px.shape[1])})
     png = overlay_png(images, corr, ids)
+    d = json.loads(text)
     files = {"correspondences.csv": format_rows(["point_id", "image_id", "x", "y"], correspondence_rows(corr, ids)),
              "overlay.png": png, "result.json": text, "points.csv": _points_csv(result),
-             "timings.json": _timing_text(result), **_preview(args, result, ids)}
+             "timings.json": _timing_text(result), **_preview(args, result, d, ids)}
     write_outputs(args.out, files, earlier=EARLIER_IMAGE_OUTPUTS)
-    _say(args, _curvature_summary(json.loads(text), args.out, list(files)), text)
+    _say(args, _curvature_summary(d, args.out, list(files)), text)
     return _finish(result)

@@ -337,8 +337,8 @@ def run_fuse(args, progress, say, json_text, read_image, write_outputs, check_ou
     if not args.no_preview:
         from retinalib.viz.previews import fused_model_preview
 
-        rectified = result.points() @ np.asarray(srig.rectifying_rotation, float).T  # into the rectified left camera
-        files["preview.png"] = fused_model_preview(rectified, result.sigma, srig.focal_px, srig.principal_px,
+        # the model's vertices are kept in frame 0's rectified left camera, the camera whose image they are drawn in
+        files["preview.png"] = fused_model_preview(result.model.points, result.sigma, srig.focal_px, srig.principal_px,
                                                    lefts[0].shape[1::-1], result.log,
                                                    f"{len(frames)} frames fused into {len(sigma)} vertices",
                                                    result.reliable, unit)

@@ -85,17 +85,16 @@ def _run_stereo(args) -> int:
         files[ply_out] = points_ply(pts, colours=colour, comments=["retinalib stereo cloud", f"frame: {pair.frame}",
                                                                    f"length_unit: {pair.length_unit}"])
     valid = np.isfinite(disp)
+    finite_sigma = sigma_px[np.isfinite(sigma_px)]
     if preview_out is not None:
         from retinalib.viz.previews import disparity_preview
 
         frame = "rectified" if rig is not None else "as given, rectified"
-        finite = sigma_px[np.isfinite(sigma_px)]
-        median = f", median sigma {np.median(finite):.2g} px" if finite.size else ""
+        median = f", median sigma {np.median(finite_sigma):.2g} px" if finite_sigma.size else ""
         files[preview_out] = disparity_preview(pair.left, pair.right, disp, sigma_px,
                                                f"disparity for {valid.mean():.1%} of the left image{median}; "
                                                f"{args.mode} mode", pair.reliable, frame)
     _write_set(files)
-    finite_sigma = sigma_px[np.isfinite(sigma_px)]
     report = {"out": str(out), "sigma_out": None if sigma_out is None else str(sigma_out),
               "ply": None if ply_out is None else str(ply_out), "n_ply_points": n_points,
               "ply_frame": None if ply_out is None else pair.frame,

@@ -401,9 +401,7 @@ def reconstruct_curvature_perspective(observations_px, intrinsics, method: str =
         g_r[adj.problem.n_global - 1] += scale
         radius_sigma = float(np.sqrt(max(g_r @ cov @ g_r, 0.0)))
     # reliability
-    pred, _ = adj.problem.predict(adj.problem.pack(adj.rotations, adj.centers_mm, adj.distortion_k[adj.problem.k_index],
-                                                   adj.sphere), adj.points)
-    structure = rl.residual_structure(obs, pred - adj.problem.obs, adj.problem.visible)
+    structure = rl.residual_structure(obs, adj.predicted_px() - adj.problem.obs, adj.problem.visible)
     sigma_l = None if info["sigma_deg"] is None else info["sigma_deg"]["largest_chord"]
     best_hyp = {**best_hyp}
     findings = [rl.check_convergence(adj.converged, adj.status, adj.iterations),

@@ -242,11 +242,8 @@ class PerspectiveCurvatureResult(ResultContract, Verdict):
 
     def image_rms_px(self) -> list[float]:
         """The reprojection RMS of each image (px) at the solution, over the points it sees."""
-        adj = self.adjustment
-        prob = adj.problem
-        pred, _ = prob.predict(prob.pack(adj.rotations, adj.centers_mm, adj.distortion_k[prob.k_index], adj.sphere),
-                               adj.points)
-        r2 = ((pred - prob.obs) ** 2).sum(axis=2)
+        prob = self.adjustment.problem
+        r2 = ((self.adjustment.predicted_px() - prob.obs) ** 2).sum(axis=2)
         return [float(np.sqrt(r2[i][prob.visible[i]].mean())) if prob.visible[i].any() else float("nan")
                 for i in range(r2.shape[0])]
 

@@ -56,20 +56,26 @@ def curvature_preview(points, center, radius: float, title: str, reliable: bool,
     points' distances to the sphere are histogrammed instead.
     """
     pts = np.asarray(points, float)
-    c = np.asarray(center, float)
-    dist = np.linalg.norm(pts - c, axis=1) - float(radius)
+    # a collapsed reconstruction has no finite sphere (result.json's null): its points are drawn without one
+    sphere = center is not None and radius is not None and bool(np.isfinite(np.r_[np.asarray(center, float),
+                                                                                 float(radius)]).all())
+    c = np.asarray(center, float) if sphere else np.zeros(3)
+    radius = float(radius) if sphere else np.nan
+    dist = np.linalg.norm(pts - c, axis=1) - radius
     fig = _figure()
-    lim = float(np.max(np.abs(dist))) if len(dist) and np.isfinite(dist).any() else 1.0
+    lim = float(np.nanmax(np.abs(dist))) if np.isfinite(dist).any() else 1.0
     t = np.linspace(0.0, 2.0 * np.pi, 361)
     unit = length_unit if len(length_unit) <= 12 else "units"
     for k, (a, b, name) in enumerate(((0, 1, "front (along camera 0's axis)"), (0, 2, "side"))):
         ax = fig.add_subplot(1, 3, k + 1)
-        sc = ax.scatter(pts[:, a], pts[:, b], c=dist, s=9, cmap="coolwarm", vmin=-lim, vmax=lim)
-        ax.plot(c[a] + radius * np.cos(t), c[b] + radius * np.sin(t), "k-", lw=0.8, label="fitted sphere")
+        sc = ax.scatter(pts[:, a], pts[:, b], c=dist if sphere else "tab:blue", s=9, cmap="coolwarm" if sphere else None,
+                        vmin=-lim if sphere else None, vmax=lim if sphere else None)
+        if sphere:
+            ax.plot(c[a] + radius * np.cos(t), c[b] + radius * np.sin(t), "k-", lw=0.8, label="fitted sphere")
         pad = 0.15 * float(np.ptp(pts[:, [a, b]])) if len(pts) else 1.0
         ax.set(xlim=(pts[:, a].min() - pad, pts[:, a].max() + pad), ylim=(pts[:, b].min() - pad, pts[:, b].max() + pad),
                xlabel=f"{'xyz'[a]} ({unit})", ylabel=f"{'xyz'[b]} ({unit})", title=name, aspect="equal")
-        if k == 1:
+        if k == 1 and sphere:
             fig.colorbar(sc, ax=ax, label=f"distance to the sphere ({unit})", shrink=0.85)
             ax.legend(loc="best", fontsize=8)
     ax = fig.add_subplot(1, 3, 3)
@@ -78,9 +84,12 @@ def curvature_preview(points, center, radius: float, title: str, reliable: bool,
         ax.bar(range(len(names)), [image_rms_px[n] for n in names], color="tab:blue")
         ax.set_xticks(range(len(names)), names)
         ax.set(xlabel="image", ylabel="reprojection RMS (px)", title="residuals per image")
-    else:
+    elif sphere:
         ax.hist(dist[np.isfinite(dist)], bins=30, color="tab:blue")
         ax.set(xlabel=f"distance to the sphere ({unit})", ylabel="points", title="residuals (surface)")
+    else:
+        ax.axis("off")
+        ax.text(0.5, 0.5, "no sphere could be fitted", ha="center", va="center", transform=ax.transAxes)
     fig.suptitle(f"{title}: {_verdict(reliable)}", fontsize=11)
     if length_unit != unit:
         fig.text(0.01, 0.01, f"units: {length_unit}", fontsize=7)

@@ -396,6 +396,12 @@ class PerspectiveResult:
             cached = self._inverse_cache = (v_inv, s_inv)
         return cached
 
+    def predicted_px(self) -> np.ndarray:
+        """The observations (v, n, 2) the solution predicts, through its lens, in the problem's pixels."""
+        prob = self.problem
+        g = prob.pack(self.rotations, self.centers_mm, self.distortion_k[prob.k_index], self.sphere)
+        return prob.predict(g, self.points)[0]
+
     def global_covariance(self) -> np.ndarray:
         """Return the covariance of the global parameters (poses, distortion, sphere), zero on the gauge.
 
