@@ -244,9 +244,11 @@ for row in trend:
 # `persp`. The intervals drawn are the ones `result.json` states: the hull of the profile-likelihood
 # interval (Q refitted with the rest free, so it follows the valley of near-spheres where the
 # fit's axis is barely determined; lopsided, or open on one side) and the linearised one, both
-# widened by what the reconstruction's covariance of its points adds. They are still **too
-# narrow**: through four ETDRS views the error of the relief enters Q beyond that covariance
-# (`tests/test_conicoid.py` measures 85-96 % coverage on its scenes); `result.json` says so.
+# widened by what the reconstruction's covariance of its points adds. Where the fitted vertex lies
+# off the points' cap, Q describes the surface where no point is, and no interval is stated (open at
+# both ends; drawn grey, without a bar). On the tests' simulated retinas the stated interval
+# covers the truth in 96 % of seeds (`tests/test_conicoid.py`); whether it does on this cohort's
+# eyes, whose generator was written separately, is what the printed share says.
 
 # %%
 from retinalib.evaluation.studies import asphericity_rows
@@ -257,38 +259,49 @@ save_table(shape_rows, NOTEBOOK, "asphericity", "Conicoid asphericity Q per eye:
            "interval q_low .. q_high (too narrow: see the text), the "
            "model BIC chose, whether the fitted vertex lies on the points' cap, and the error of a refused set")
 estimated = [r for r in shape_rows if r["q"] is not None]
+bounded = [r for r in estimated if np.isfinite([r["q_low"], r["q_high"]]).any()]
+unbounded = [r for r in estimated if r not in bounded]
 axial = np.linspace(21.0, 27.0, 50)
 fig, ax = plt.subplots(figsize=(7, 5))
 ax.plot(axial, ((11.9 + 0.3 * (axial - 23.5)) / (axial / 2)) ** 2 - 1, "k--",
         label="generator's trend (a = 11.9 + 0.3 (AL - 23.5) mm, c = AL / 2)")
 ax.plot([r["axial_length_mm"] for r in shape_rows], [r["true_q"] for r in shape_rows], "k.", label="true Q")
 reach = 5.0  # an interval open on one side is drawn this far
-ax.errorbar([r["axial_length_mm"] for r in estimated], [r["q"] for r in estimated],
-            yerr=[[min(r["q"] - r["q_low"], reach) for r in estimated],
-                  [min(r["q_high"] - r["q"], reach) for r in estimated]],
-            fmt="o", color="tab:blue", alpha=0.6, ms=4, label="persp's estimate, stated 95 % interval (too narrow)")
+ax.errorbar([r["axial_length_mm"] for r in bounded], [r["q"] for r in bounded],
+            yerr=[[min(r["q"] - r["q_low"], reach) for r in bounded],
+                  [min(r["q_high"] - r["q"], reach) for r in bounded]],
+            fmt="o", color="tab:blue", alpha=0.6, ms=4, label="persp's estimate, stated 95 % interval")
+ax.plot([r["axial_length_mm"] for r in unbounded], [r["q"] for r in unbounded], "o", color="0.6", ms=4,
+        label="persp's estimate, no interval (vertex off the cap)")
 ax.axhline(0.0, color="0.6", lw=0.8)
 ax.set(xlabel="axial length (mm)", ylabel="asphericity Q (> 0 oblate, < 0 prolate)",
        title="Retinal asphericity against axial length")
 ax.legend(fontsize=8)
 save_figure(fig, NOTEBOOK, "asphericity_vs_axial_length", "Conicoid asphericity Q against axial length: the "
-            "cohort's truth and trend, and persp's estimates with their stated 95 % intervals, which cover the truth "
-            "far less often than 95 %", data=shape_rows)
+            "cohort's truth and trend, and persp's estimates with their stated 95 % intervals (grey: none stated, "
+            "the fitted vertex lies off the points' cap)", data=shape_rows)
 errors = np.array([r["q"] - r["true_q"] for r in estimated])
-covered = np.mean([r["q_low"] <= r["true_q"] <= r["q_high"] for r in estimated]) if estimated else float("nan")
+
+
+def holds(rows):
+    return np.mean([r["q_low"] <= r["true_q"] <= r["q_high"] for r in rows]) if rows else float("nan")
+
+
 print(f"{len(estimated)} of {len(shape_rows)} eyes give a Q: error {np.mean(errors):+.2f} ± {np.std(errors):.2f} "
-      f"(mean ± SD); the stated 95 % interval holds the truth for {covered:.0%}; reported as a conicoid: "
-      f"{sum(r['model'] == 'conicoid' for r in estimated)}, undetermined (the conicoid won by BIC with an absurd Q "
-      f"or its vertex off the cap): {sum(r['model'] == 'undetermined' for r in estimated)}")
+      f"(mean ± SD); the stated 95 % interval holds the truth for {holds(estimated):.0%} "
+      f"({len(unbounded)} open, vertex off the cap; of the {len(bounded)} others {holds(bounded):.0%}); "
+      f"reported as a conicoid: {sum(r['model'] == 'conicoid' for r in estimated)}, undetermined (the conicoid won "
+      f"by BIC with an absurd Q or its vertex off the cap): {sum(r['model'] == 'undetermined' for r in estimated)}")
 
 # %% [markdown]
 # **What this shows.** Four ETDRS views do not determine a retina's asphericity: on these
 # near-spherical eyes (true |Q| below 0.1) persp's Q scatters over several units, because the
-# relief's error and the unmodelled distortion of these eyes enter it. The stated intervals are
-# wide where the points do not pin the shape down, and still miss the truth for about one eye in
-# five (the printed share; 95 % is what a calibrated interval would give). `result.json` therefore
-# calls a conicoid that wins by BIC with an implausible Q, or a vertex off the cap,
-# "undetermined", and marks every Q interval as not calibrated. The trend
+# relief's error and the unmodelled distortion of these eyes enter it. For many eyes the fitted
+# vertex lies off the cap and no interval is stated; the finite intervals are wide where the points
+# do not pin the shape down, and still miss the truth for about one eye in four (the printed share;
+# 95 % is what a calibrated interval would give, and what the tests' own simulated retinas nearly
+# get). `result.json` therefore calls a conicoid that wins by BIC with an implausible Q, or a vertex
+# off the cap, "undetermined", and marks every Q interval as not calibrated. The trend
 # Atchison et al. report cannot be read from such estimates; it needs more views, a wider field,
 # or a measurement of the relief (e.g. the axial length) from elsewhere.
 

@@ -107,22 +107,25 @@ def _coverage(q, seeds=100, noise=NOISE_MM, interval="asphericity_interval95"):
 
 
 #: Measured (100 seeds, 0.015 mm, 50-degree cap, 100 points), for Q = -0.5 / -0.2 / 0 / +0.3: the stated
-#: interval (the hull of the profile and linearised ones) covers 0.88 / 0.93 / 0.93 / 0.92; the profile alone
-#: 0.88 / 0.93 / 0.89 / 0.89, the linearised alone 0.62 / 0.77 / 0.92 / 0.68 (bias of Q within +-0.06, SD
-#: 0.38-0.46 against a linearised sigma of 0.25-0.31). The linearised interval misses fits whose axis tilts
-#: 20-85 degrees off the cap (near a sphere the axis is barely determined, the fit slides along that valley,
+#: interval (the hull of the profile and linearised ones, open where the fitted vertex lies off the cap) covers
+#: 0.93 / 0.95 / 0.93 / 0.96, with 15-21 % of the intervals open; the hull alone 0.88 / 0.93 / 0.93 / 0.92, the
+#: profile alone 0.88 / 0.93 / 0.89 / 0.89, the linearised alone 0.62 / 0.77 / 0.92 / 0.68 (bias of Q within
+#: +-0.06, SD 0.38-0.46 against a linearised sigma of 0.25-0.31). The linearised interval misses fits whose axis
+#: tilts 20-85 degrees off the cap (near a sphere the axis is barely determined, the fit slides along that valley,
 #: where its sigma is small); the profile follows the valley, but at and near Q = 0, where the axis is not
-#: identified, the fit's RSS gains from a free axis that the F(1, n - 7) limit does not allow for.
-MISSED = pytest.mark.xfail(strict=True, raises=AssertionError,
-                           reason="the stated interval of Q covers 88 % at Q = -0.5 (0.015 mm, 50-degree cap)")
+#: identified, the fit's RSS gains from a free axis that the F(1, n - 7) limit does not allow for. Off the cap
+#: the hull held Q for 67 % of the fits at Q = -0.5 and 76 % at +0.3.
 
 
-@pytest.mark.parametrize("q", [pytest.param(-0.5, marks=MISSED), -0.2, 0.0, 0.3])
+@pytest.mark.parametrize("q", [-0.5, -0.2, 0.0, 0.3])
 @pytest.mark.slow
 def test_q_within_its_95_interval_in_90_to_99_percent_of_seeds(q):
     """The issue's acceptance at the level of 3-D points (module docstring for the noise)."""
     coverage, bias, _ = _coverage(q)
     assert 0.90 <= coverage <= 0.99, f"Q = {q}: coverage {coverage:.2f}, bias {bias:+.3f}"
+    fits = _fits(q, 100, NOISE_MM)
+    assert all(np.isinf(f.asphericity_interval95).all() for f in fits if not f.vertex_in_cap)  # open off the cap
+    assert 0.75 <= np.mean([f.vertex_in_cap for f in fits]) <= 0.90  # measured 0.79-0.85: most intervals are finite
 
 
 @pytest.mark.slow
@@ -152,7 +155,7 @@ def test_profile_interval_is_the_likelihood_ratio_limit():
     lo, hi = fit.asphericity_profile_interval95
     assert lo < fit.asphericity < hi and np.isfinite([lo, hi]).all()
     (a, b), (c, d) = fit.asphericity_wald_interval95, fit.asphericity_interval95
-    assert (c, d) == (min(a, lo), max(b, hi))  # the stated interval is the hull of the two
+    assert fit.vertex_in_cap and (c, d) == (min(a, lo), max(b, hi))  # the stated interval is the hull of the two
     s2 = fit.rss / (len(pts) - 7)
     e1, e2 = _perpendicular(fit.axis)
 
@@ -205,8 +208,8 @@ def test_result_json_reports_the_shape(tmp_path):
     assert "vertex_radius_mm" not in shape  # no metric scale: R in the reference baseline's unit
     lo, hi = shape["asphericity_q_interval95"]
     assert lo < shape["asphericity_q"] < hi and shape["bic_sphere"] is not None
-    assert shape["asphericity_q_interval95_kind"].startswith("hull of the profile")
     assert isinstance(shape["vertex_in_cap"], bool)
+    assert shape["asphericity_q_interval95_kind"].startswith("hull of the profile" if shape["vertex_in_cap"] else "open")
     assert list(d)[-2:] == ["retinal_shape", "details"]
     prior = reconstruct_curvature_perspective(obs, intr, "persp-caba", distortion_model=None).as_dict()
     assert prior["retinal_shape"]["model"] is None and prior["retinal_shape"]["sphere_prior"] is True
@@ -250,26 +253,27 @@ def _pipeline_shapes(q, seeds):
 
 
 #: Measured through persp (four ETDRS views, 0.5 px, 100 points, 100 seeds per Q): the stated interval covers
-#: Q in 85 / 95 / 96 / 88 % for Q = -0.5 / -0.2 / 0 / +0.3 (without the adjustment's covariance 77 / 83 / 92 / 81 %;
-#: the linearised interval alone 54 / 57 / 88 / 53 %); the sphere is kept in 95-100 % of the retinas of every Q
-#: (four views do not show an asphericity of 0.5).
-PIPELINE_MISSED = pytest.mark.xfail(strict=True, raises=AssertionError,
-                                    reason="through persp the stated interval of Q covers 85 % at Q = -0.5 and 88 % at "
-                                           "+0.3 (100 seeds): the relief's error is larger than the adjustment's "
-                                           "covariance of the points says")
+#: Q in 96 / 96 / 96 / 96 % for Q = -0.5 / -0.2 / 0 / +0.3, open for 28-38 % of the retinas (vertex off the
+#: cap), and 94 % of those in the cap; the hull alone 85 / 95 / 96 / 88 % (without the adjustment's covariance
+#: 77 / 83 / 92 / 81 %; the linearised interval alone 54 / 57 / 88 / 53 %). The sphere is kept in 95-100 % of
+#: the retinas of every Q (four views do not show an asphericity of 0.5).
 
 
-@pytest.mark.parametrize("q", [pytest.param(-0.5, marks=PIPELINE_MISSED), -0.2, 0.0,
-                               pytest.param(0.3, marks=PIPELINE_MISSED)])
+@pytest.mark.parametrize("q", [-0.5, -0.2, 0.0, 0.3])
 @pytest.mark.slow
 def test_pipeline_q_within_its_interval_and_the_sphere_kept(q):
-    """The issue's acceptance through the pipeline: Q within its stated interval in 90-99 % of 100 seeds; on a
-    spherical retina the sphere is the reported model in at least 90 % of them."""
+    """The issue's acceptance through the pipeline: Q within its stated interval in 90-99 % of 100 seeds, and in
+    90-99 % of those whose interval is finite (vertex in the cap); on a spherical retina the sphere is the
+    reported model in at least 90 % of them."""
     shapes = _pipeline_shapes(q, 100)
     if q == 0.0:
         assert np.mean([s["model"] == "sphere" for s in shapes]) >= 0.90
-    coverage = np.mean([lo <= q <= hi for lo, hi in (s["asphericity_q_interval95"] for s in shapes)])
-    assert 0.90 <= coverage <= 0.99, coverage
+    intervals = [(-np.inf if lo is None else lo, np.inf if hi is None else hi)
+                 for lo, hi in (s["asphericity_q_interval95"] for s in shapes)]
+    hits = np.array([lo <= q <= hi for lo, hi in intervals])
+    finite = np.array([s["vertex_in_cap"] for s in shapes])
+    assert 0.90 <= hits.mean() <= 0.99, hits.mean()
+    assert 0.90 <= hits[finite].mean() <= 0.99 and finite.mean() >= 0.55, (hits[finite].mean(), finite.mean())
 
 
 def test_q_gradient_propagates_independent_noise_to_the_linearised_sigma():

@@ -9,8 +9,8 @@ by BIC but its vertex lies off the points' cap or its Q outside :data:`PLAUSIBLE
 ``vertex_radius_sigma``, ``vertex_radius_interval95``, ``asphericity_q`` (dimensionless, so defined
 without a scale too), ``asphericity_q_sigma`` (linearised), ``asphericity_q_interval95`` (the hull of the profile-likelihood
 and linearised intervals, :attr:`~retinalib.geometry.conicoid.ConicoidFit.asphericity_interval95`; null at an end
-the points leave open),
-``asphericity_q_interval95_kind``, ``bic_sphere``,
+the points leave open, and at both ends when the fitted vertex lies off the points' cap),
+``asphericity_q_interval95_kind`` (:data:`INTERVAL_KIND` or :data:`OPEN_KIND`), ``bic_sphere``,
 ``bic_conicoid``, ``sphere_radius`` (the geometric sphere's), ``vertex``, ``axis`` (unit, from the
 vertex towards the centre of curvature, in the points' frame), ``vertex_in_cap``
 (:attr:`~retinalib.geometry.conicoid.ConicoidFit.vertex_in_cap`), ``rms_distance``, ``n_points``,
@@ -31,10 +31,13 @@ the shape needs ``persp`` (no prior).
 ETDRS views determine worst (docs/design.md, "the hard part"), so Q carries that error on top of the
 points' scatter, and the points' errors are correlated, which their residuals alone do not show. The
 reconstruction's own covariance of the points widens Q's uncertainty by a
-factor of about 1.35 in variance (``q_variance_factor``), and through persp at 0.5 px (100 seeds per Q)
-the stated interval then covers Q in 85 / 95 / 96 / 88 % of seeds for Q = -0.5 / -0.2 / 0 / +0.3 (without
-that factor 77 / 83 / 92 / 81 %; the linearised interval alone 54 / 57 / 88 / 53 %; tests/test_conicoid.py).
-The rest of the misses are relief errors larger than that covariance says. The affine methods, whose
+factor of about 1.35 in variance (``q_variance_factor``). Through persp at 0.5 px (100 seeds per Q) the
+hull interval then covered Q in 85 / 95 / 96 / 88 % of seeds for Q = -0.5 / -0.2 / 0 / +0.3 (without
+that factor 77 / 83 / 92 / 81 %; the linearised interval alone 54 / 57 / 88 / 53 %). Most of its misses
+were fits whose vertex lies off the points' cap (11 of 15 at Q = -0.5, 8 of 12 at +0.3), where Q is an
+extrapolation; there the stated interval is open, and it covers Q in 96 / 96 / 96 / 96 % of seeds, with
+28-38 % of the retinas' intervals open (four views often do not determine Q), and in 94 % of those
+with the vertex in the cap (tests/test_conicoid.py). The affine methods, whose
 upgrade can stretch the relief freely (on a sphere scene of the distant family, aba reads Q = 0.53),
 report no shape.
 """
@@ -58,11 +61,12 @@ IMPLAUSIBLE_NOTE = ("undetermined: the fitted Q is outside the range a retina ha
                     "determine the shape beyond the sphere (on the cohort's near-spherical eyes persp gave such Q for a "
                     "third of them)")
 INTERVAL_KIND = "hull of the profile-likelihood and linearised intervals"
-INTERVAL_NOTE = ("the 95 % interval of Q is too narrow: through persp at 0.5 px it covered the true "
-                 "Q in 85-96 % of simulated retinas (Q = -0.5 .. +0.3, tests/test_conicoid.py), as the relief's error "
-                 "is not in it; treat Q as indicative, not measured")
-VERTEX_NOTE = ("the fitted vertex lies outside the points' cap: Q describes the surface where no point is, and "
-               "its interval is not to be trusted")
+OPEN_KIND = "open: the fitted vertex lies off the points' cap, where the points do not determine Q"
+INTERVAL_NOTE = ("the 95 % interval of Q held the truth in 94 % of simulated retinas whose fit had its vertex in the "
+                 "cap (persp, four ETDRS views at 0.5 px, Q = -0.5 .. +0.3, tests/test_conicoid.py), but in 75 % of "
+                 "the cohort generator's eyes with a finite interval (notebook 07); treat Q as indicative, not measured")
+VERTEX_NOTE = ("the fitted vertex lies outside the points' cap: Q describes the surface where no point is, so no "
+               "interval of Q is stated (open at both ends)")
 
 
 def retinal_shape(points, metric: bool, sphere_prior: bool, perspective: bool = True,
@@ -108,7 +112,7 @@ def retinal_shape(points, metric: bool, sphere_prior: bool, perspective: bool = 
         out.update(vertex_radius_mm=fit.vertex_radius, vertex_radius_sigma_mm=fit.vertex_radius_sigma)
     out.update(asphericity_q=fit.asphericity, asphericity_q_sigma=fit.asphericity_sigma,
                asphericity_q_interval95=list(fit.asphericity_interval95),
-               asphericity_q_interval95_kind=INTERVAL_KIND,
+               asphericity_q_interval95_kind=INTERVAL_KIND if fit.vertex_in_cap else OPEN_KIND,
                bic_sphere=fit.bic_sphere, bic_conicoid=fit.bic, sphere_radius=fit.sphere.radius,
                vertex=fit.vertex.tolist(), axis=fit.axis.tolist(), rms_distance=fit.rms_distance,
                vertex_in_cap=fit.vertex_in_cap, n_points=fit.n_points, converged=fit.converged, sphere_prior=False,

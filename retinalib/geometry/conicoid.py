@@ -36,12 +36,19 @@ axis through the sphere's centre and the points' centroid. The covariance of the
 pseudo-inverse leaves that null direction out, which does not touch R and Q (they are estimable).
 
 **The interval of Q** (:attr:`ConicoidFit.asphericity_interval95`) is the hull of the profile-likelihood
-interval (:func:`profile_asphericity_interval`) and ``Q +- 1.96 sigma``: near a sphere the fit can
-slide along a valley of near-spheres (axis tilted, vertex off the cap) where the linearised sigma is
-small, and there the linearised interval covered Q in 62-77 % of the tests' caps for Q != 0 (the
-profile: 88-93 %); at and near Q = 0, where the axis is not identified, the profile under-covers
-instead (89 %; 82 % at 0.002 mm, where the linearised one gives 92 %). The hull: 88-94 %. Its
-linearised part is also what keeps a sphere from being called a conicoid (:func:`choose_shape`).
+interval (:func:`profile_asphericity_interval`) and ``Q +- 1.96 sigma``
+(:attr:`ConicoidFit.asphericity_hull_interval95`), and it is open (-inf, +inf) when the fitted vertex
+lies off the points' cap (:attr:`ConicoidFit.vertex_in_cap`). Near a sphere the fit can slide along a
+valley of near-spheres (axis tilted, vertex off the cap) where the linearised sigma is small, and there
+the linearised interval covered Q in 62-77 % of the tests' caps for Q != 0 (the profile: 88-93 %); at
+and near Q = 0, where the axis is not identified, the profile under-covers instead (89 %; 82 % at
+0.002 mm, where the linearised one gives 92 %). A vertex off the cap is an extrapolation: the conicoid's
+Q then describes the surface where no point is, the likelihood's regular theory does not hold, and
+away from the sphere the hull missed the truth for a quarter to 40 % of such fits; so no finite
+interval is stated. With that the
+stated interval covered Q in 93-96 % of the tests' caps (0.015 mm) and through persp (0.5 px), with
+15-38 % of the intervals open; the hull alone, 88-96 %. Its linearised part is also what keeps a
+sphere from being called a conicoid (:func:`choose_shape`).
 
 **Sphere or conicoid.** Both are scored by the BIC of their geometric residuals,
 ``n ln(RSS / n) + p ln n`` (:func:`retinalib.geometry.information.bic`, the one the distortion choice uses; n = number of points),
@@ -124,8 +131,10 @@ class ConicoidFit:
 
         A vertex outside is an extrapolation, and there the interval of Q is not to be trusted: near a
         sphere the axis is barely determined and the fit can slide far off the cap along that valley,
-        where its linearised sigma is small (0.015 mm on a 50-degree cap, Q != 0: 15-21 % of fits have their
-        vertex outside, and their intervals cover Q in 0-29 % of seeds; those inside, in 73-90 %).
+        where its linearised sigma is small (0.015 mm on a 50-degree cap: 15-21 % of fits have their
+        vertex outside; their linearised intervals cover Q in 0-29 % of seeds for Q != 0, their hull
+        intervals in 67-76 % at Q = -0.5 and +0.3). The stated interval is open for them
+        (:attr:`asphericity_interval95`).
         """
         return bool(self.vertex_angle_deg <= self.cap_half_angle_deg)
 
@@ -157,18 +166,35 @@ class ConicoidFit:
         return profile_asphericity_interval(self, variance_factor=self.variance_factor)
 
     @property
-    def asphericity_interval95(self) -> tuple[float, float]:
-        """The stated 95 % interval of Q: the hull of the profile and the linearised intervals.
+    def asphericity_hull_interval95(self) -> tuple[float, float]:
+        """The hull of the profile and the linearised 95 % intervals of Q, wherever the vertex lies.
 
         Each fails where the other holds: the linearised one in the valley of near-spheres (axis tilted,
         vertex off the cap: coverage 62-77 % for Q != 0 on the tests' caps, the profile 88-93 %), the profile
         one at and near Q = 0, where the axis is not identified (89 %; 82 % at 0.002 mm, where the linearised
         one gives 92 %). The hull covered 88-93 % at 0.015 mm and 92-94 % at 0.002 mm (100 seeds per Q = -0.5,
         -0.2, 0, +0.3; tests/test_conicoid.py); where the fit is nearly linear the two agree and it is no
-        wider. Its linearised part also keeps a sphere from being called a conicoid (:func:`choose_shape`).
+        wider.
         """
         (a, b), (c, d) = self.asphericity_wald_interval95, self.asphericity_profile_interval95
         return (min(a, c), max(b, d))
+
+    @property
+    def asphericity_interval95(self) -> tuple[float, float]:
+        """The stated 95 % interval of Q: :attr:`asphericity_hull_interval95` when the vertex lies within the
+        points' cap, else open, (-inf, +inf).
+
+        Off the cap the hull held the truth for 67 / 90 / 100 / 76 % of the fits at Q = -0.5 / -0.2 / 0 / +0.3
+        (0.015 mm, 50-degree cap, 15-21 such fits per 100 seeds), through persp for 61 / 97 / 100 / 72 % (28-38
+        per 100): away from the sphere it is not to be trusted there, so it states nothing. Measured over 100 seeds per Q = -0.5 /
+        -0.2 / 0 / +0.3 (tests/test_conicoid.py): on the caps the stated interval covered 93 / 95 / 93 / 96 %
+        (the hull 88 / 93 / 93 / 92 %), with 15-21 % of the intervals open; through persp at 0.5 px
+        (:func:`retinalib.curvature.shape.retinal_shape`), 96 / 96 / 96 / 96 % (the hull 85 / 95 / 96 / 88 %),
+        with 28-38 % open, and among the fits with their vertex in the cap 94 / 94 / 94 / 94 %.
+        """
+        if not self.vertex_in_cap:
+            return (-np.inf, np.inf)
+        return self.asphericity_hull_interval95
 
     @property
     def bic(self) -> float:
@@ -201,10 +227,12 @@ class ConicoidFit:
 
 
 def choose_shape(fit: ConicoidFit) -> str:
-    """Return ``"conicoid"`` when it beats the sphere by BIC and Q's stated 95 % interval excludes 0, else ``"sphere"``.
+    """Return ``"conicoid"`` when it beats the sphere by BIC and Q's 95 % hull interval excludes 0, else ``"sphere"``.
 
-    The stated interval is the hull (:attr:`ConicoidFit.asphericity_interval95`), so its linearised part is
-    what vetoes: where BIC prefers the conicoid the profile interval nearly always excludes 0 (the RSS fell
+    The hull (:attr:`ConicoidFit.asphericity_hull_interval95`), not the stated interval, decides, so that a
+    conicoid the points prefer is still named when its vertex lies off the cap (the caller reports it as
+    undetermined, :func:`retinalib.curvature.shape.retinal_shape`). The hull's linearised part is what
+    vetoes: where BIC prefers the conicoid the profile interval nearly always excludes 0 (the RSS fell
     by more than about 3 ln n s^2). Through persp at 0.5 px (points with correlated errors) BIC with the
     profile's veto alone called 8 of 100 spherical retinas conicoids; with the hull's, once the
     reconstruction's covariance widens it (:func:`retinalib.curvature.shape.retinal_shape`), none
@@ -219,7 +247,7 @@ def choose_shape(fit: ConicoidFit) -> str:
     """
     if fit.bic >= fit.bic_sphere:
         return "sphere"
-    lo, hi = fit.asphericity_interval95
+    lo, hi = fit.asphericity_hull_interval95
     return "sphere" if lo <= 0.0 <= hi else "conicoid"
 
 
