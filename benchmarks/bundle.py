@@ -16,6 +16,12 @@ distortion), so every solver sees identical image points.
   LDU(2)), default options, started from the true poses rotated by 0.3 degrees and points
   moved by 0.05 mm; the reconstruction is rebuilt before each run, outside the timing.
 
+Under load (#28): each row also times CABA-LDU(2), persp-caba-ldu and pycolmap again while a competing
+process spins on one core (``while True: pass``, started before and killed after), and reports each one's
+slowdown (loaded median over quiet median) and ours over pycolmap's. Our solvers set BLAS to one thread
+themselves (:func:`retinalib.curvature.levenberg_marquardt.one_blas_thread`); at 4 x 3 000 CABA-LDU is also
+timed under load without that limit (its undecorated function), which is what the environment alone gives.
+
 Usage: ``python benchmarks/bundle.py [--repeats 5] [--quick]``.
 """
 
@@ -24,8 +30,10 @@ from __future__ import annotations
 import argparse
 import platform
 import statistics
+import subprocess
 import sys
 import time
+from contextlib import contextmanager
 
 import numpy as np
 
@@ -46,7 +54,32 @@ def scene_for(n_views: int, n_points: int, seed: int = 0):
     return make_scene(config, seed)
 
 
-def time_ours(scene, method: str, repeats: int) -> dict:
+@contextmanager
+def competing_process():
+    """A process that keeps one core busy for the duration of the block."""
+    proc = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    try:
+        time.sleep(0.5)  # let it start spinning
+        yield
+    finally:
+        proc.kill()
+        proc.wait()
+
+
+def time_ours(scene, method: str, repeats: int, blas_limit: bool = True) -> dict:
+    """Time the affine adjustment; ``blas_limit=False`` runs its solver loop without the BLAS limit it sets."""
+    from retinalib.curvature.affine import bundle as affine_bundle
+
+    solver = affine_bundle.levenberg_marquardt
+    if not blas_limit:
+        affine_bundle.levenberg_marquardt = solver.__wrapped__
+    try:
+        return _time_ours(scene, method, repeats)
+    finally:
+        affine_bundle.levenberg_marquardt = solver
+
+
+def _time_ours(scene, method: str, repeats: int) -> dict:
     obs = scene.observations_px
     frame = scene.config.distortion_frame
     rec = factorize(obs)
@@ -138,6 +171,25 @@ def time_pycolmap(scene, repeats: int) -> dict:
             "version": pycolmap.__version__}
 
 
+def under_load(scene, row: dict, repeats: int, with_unlimited: bool) -> dict:
+    """Time CABA-LDU(2), persp-caba-ldu and pycolmap with a competing process; their slowdowns against ``row``."""
+    with competing_process():
+        loaded = {"caba-ldu": time_ours(scene, "caba-ldu", repeats), "persp-caba-ldu": time_perspective(scene, repeats),
+                  "pycolmap": time_pycolmap(scene, repeats)}
+        if with_unlimited:
+            loaded["caba-ldu without the BLAS limit"] = time_ours(scene, "caba-ldu", repeats, blas_limit=False)
+    out = {"competitor": "one process spinning on one core", **loaded}
+    for name in loaded:
+        quiet = row.get("caba-ldu" if name.startswith("caba-ldu") else name, {})
+        if "median_s" in quiet and "median_s" in loaded[name]:
+            out[f"slowdown_{name}"] = loaded[name]["median_s"] / quiet["median_s"]
+    if "slowdown_pycolmap" in out:
+        for name in ("caba-ldu", "persp-caba-ldu", "caba-ldu without the BLAS limit"):
+            if f"slowdown_{name}" in out:
+                out[f"slowdown_{name}_over_pycolmap's"] = out[f"slowdown_{name}"] / out["slowdown_pycolmap"]
+    return out
+
+
 def run(repeats: int, sizes) -> dict:
     rows = []
     for n_views, n_points in sizes:
@@ -150,11 +202,15 @@ def run(repeats: int, sizes) -> dict:
         if "median_s" in row["pycolmap"]:
             row["ratio_caba_ldu_to_pycolmap"] = row["caba-ldu"]["median_s"] / row["pycolmap"]["median_s"]
             row["ratio_persp_caba_ldu_to_pycolmap"] = row["persp-caba-ldu"]["median_s"] / row["pycolmap"]["median_s"]
+        row["under_load"] = under_load(scene, row, repeats, with_unlimited=(n_views, n_points) == (4, 3000))
         rows.append(row)
+        load = row["under_load"]
         print(f"{n_views:3d} x {n_points:6d}: " + ", ".join(
             f"{m} {row[m]['median_s'] * 1e3:8.1f} ms" for m in ("aba", "caba", "caba-ldu", "persp-caba-ldu", "pycolmap")
             if "median_s" in row[m]) + (f"  ratio LDU/pycolmap {row.get('ratio_caba_ldu_to_pycolmap', float('nan')):.2f}"
-                                          f", persp LDU/pycolmap {row.get('ratio_persp_caba_ldu_to_pycolmap', float('nan')):.2f}"),
+                                          f", persp LDU/pycolmap {row.get('ratio_persp_caba_ldu_to_pycolmap', float('nan')):.2f}")
+            + "; under load x" + ", x".join(f"{load[k]:.2f} {k[9:]}" for k in load if k.startswith("slowdown_")
+                                            and not k.endswith("'s")),
             flush=True)
     return {"benchmark": "bundle adjustment", "retinalib_version": __version__, "repeats": repeats,
             "python": sys.version.split()[0], "machine": platform.machine(), "processor": platform.processor(),

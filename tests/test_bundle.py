@@ -161,3 +161,55 @@ def test_the_levenberg_marquardt_rules_are_one_set_for_python_and_compiled_drive
     assert lm.STATUS[lm.stop_status(1e-7, 1.0, 1.0, 1.0, 1e-5, 1e-10)] == "relative cost decrease below ftol"
     assert lm.stop_status(1.0, 1.0, 1e-12, 1.0, 1e-5, 1e-10) == lm.BELOW_XTOL
     assert lm.stop_status(1.0, 1.0, 1.0, 1.0, 1e-5, 1e-10) == lm.GOING_ON
+
+
+def test_the_solver_sets_blas_to_one_thread_and_puts_it_back():
+    """#28: under load a BLAS thread pool made CABA-LDU six times slower; the solver limits BLAS itself, whatever
+    the environment says, and restores the limits after it (nested and threaded blocks included)."""
+    import threading
+
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    from retinalib.curvature import levenberg_marquardt as lm
+
+    def blas_threads():
+        return {lib["filepath"]: lib["num_threads"] for lib in threadpool_info() if lib["user_api"] == "blas"}
+
+    original = blas_threads()
+    with threadpool_limits(limits=2, user_api="blas"):
+        before = blas_threads()
+        assert before and all(n == 2 for n in before.values())
+        seen = []
+
+        class Spy(BundleProblem):  # records the limits the solver loop runs under
+            def cost(self, g, points):
+                seen.append(set(blas_threads().values()))
+                return super().cost(g, points)
+
+        scene_obs = np.random.default_rng(0).normal(0, 50, (4, 20, 2))
+        from retinalib.curvature.affine.factorization import factorize
+        from retinalib.geometry.distortion import DistortionFrame
+
+        rec = factorize(scene_obs)
+        adjust(Spy(scene_obs, DistortionFrame.for_image((100, 100)), "aba"), rec.cameras, rec.points, max_iterations=3)
+        assert seen and all(s == {1} for s in seen)
+        assert blas_threads() == before
+        with lm.one_blas_thread():
+            with lm.one_blas_thread():
+                assert set(blas_threads().values()) == {1}
+            assert set(blas_threads().values()) == {1}  # the inner block leaves the outer one's limit
+        assert blas_threads() == before
+    inside = []  # threads (without an outer limit: threadpoolctl's own limits do not nest across threads)
+
+    def worker():
+        for _ in range(20):
+            with lm.one_blas_thread():
+                inside.append(set(blas_threads().values()))
+
+    threads = [threading.Thread(target=worker) for _ in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(inside) == 40 and all(s == {1} for s in inside)
+    assert lm._OPEN_BLOCKS == 0 and blas_threads() == original

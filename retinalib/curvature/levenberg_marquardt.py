@@ -9,6 +9,11 @@ on problem objects) runs these functions as Python (``.py_func``); the perspecti
 (:func:`retinalib.curvature.perspective._kernels.levenberg_marquardt`) is compiled and calls them
 compiled.
 
+Both drivers run with BLAS on one thread (:func:`one_blas_thread`): their matrices are small (the
+reduced system has under 200 unknowns, the Schur complement's products are O(n v^2) thin GEMMs),
+so a thread pool brings no speed, and on a loaded machine its waiting threads made CABA-LDU six
+times slower (#28). The solver sets this itself, whatever the environment says.
+
 >>> lam, nu = accepted_damping(START_DAMPING, 1.0, 1.0)  # the step did what the model predicted
 >>> round(lam / START_DAMPING, 6), nu
 (0.333333, 2.0)
@@ -17,6 +22,9 @@ compiled.
 """
 
 from __future__ import annotations
+
+import threading
+from contextlib import contextmanager
 
 from numba import njit
 
@@ -62,3 +70,36 @@ def stop_status(decrease, previous_cost, step, size, ftol, xtol):
     if step <= xtol * (size + xtol):
         return BELOW_XTOL
     return GOING_ON
+
+
+@contextmanager
+def one_blas_thread():
+    """Within the block, BLAS (numpy's, scipy's, and the one numba's compiled linear algebra calls) runs on one
+    thread; the previous limits come back when the last open block closes. The OpenBLAS we ship keeps one limit
+    per process, so blocks are counted across threads: the first sets it, nested ones cost nothing.
+
+    >>> import numpy as np
+    >>> with one_blas_thread():
+    ...     float(np.ones((3, 3)) @ np.ones(3) @ np.ones(3))
+    9.0
+    """
+    global _OPEN_BLOCKS, _LIMITS
+    with _LOCK:
+        if _OPEN_BLOCKS == 0:
+            from threadpoolctl import threadpool_limits
+
+            _LIMITS = threadpool_limits(limits=1, user_api="blas")
+        _OPEN_BLOCKS += 1
+    try:
+        yield
+    finally:
+        with _LOCK:
+            _OPEN_BLOCKS -= 1
+            if _OPEN_BLOCKS == 0:
+                _LIMITS.restore_original_limits()
+                _LIMITS = None
+
+
+_LOCK = threading.Lock()
+#: How many :func:`one_blas_thread` blocks are open in this process, and the limits the first one set.
+_OPEN_BLOCKS, _LIMITS = 0, None

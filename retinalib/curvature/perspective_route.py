@@ -7,6 +7,7 @@ import time
 
 import numpy as np
 
+from retinalib.curvature import levenberg_marquardt as lm
 from retinalib.curvature.methods import PERSPECTIVE_METHODS, Method, distortion_candidates, parse_method
 from retinalib.curvature.model_selection import select_by_bic
 from retinalib.curvature.result import MetricScale, PerspectiveCurvatureResult
@@ -311,6 +312,7 @@ def _fit_summary(adj) -> dict:
             "distortion_k": [float(v) for v in adj.distortion_k]}
 
 
+@lm.one_blas_thread()  # the start and the covariances too: small matrices (levenberg_marquardt)
 def reconstruct_curvature_perspective(observations_px, intrinsics, method: str = "persp-caba-ldu",
                                       distortion_model="auto", rho: float = PERSPECTIVE_DEFAULT_RHO, max_iterations: int = 1000,
                                       metric: MetricScale | None = None, view_names=None,

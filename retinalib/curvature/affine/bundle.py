@@ -479,6 +479,7 @@ class SolverResult:
     normal_equations: object = None  # at the solution, undamped: for covariances
 
 
+@lm.one_blas_thread()
 def levenberg_marquardt(problem, g0, points, max_iterations: int = 100, ftol: float = 1e-5, xtol: float = 1e-10,
                         keep_normal_equations: bool = False) -> SolverResult:
     """Minimise ``problem.cost`` by Levenberg-Marquardt with the Schur complement on the points.

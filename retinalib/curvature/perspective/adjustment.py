@@ -326,6 +326,7 @@ class PerspectiveProblem:
         pred, _ = self.predict(g, points)
         return float(np.sqrt(np.mean(np.sum((pred - self.obs) ** 2, axis=-1)[self.visible])))
 
+    @lm.one_blas_thread()
     def solve(self, g0, points, max_iterations: int = 200, ftol: float = 1e-5, xtol: float = 1e-10,
               keep_normal_equations: bool = False):
         """Minimise the cost from ``g0``, ``points`` by the compiled Levenberg-Marquardt loop.
