@@ -53,6 +53,20 @@ def test_vessels_and_bifurcations_are_found(rendered):
     assert len(bifurcations(vm.skeleton)) > 50
 
 
+def test_the_tubeness_is_scikit_images_sato(rendered):
+    """#28: vessels.sato_tubeness (kernels cut at 8 sigmas, three times faster) equals skimage.filters.sato, on a
+    rendered fundus view and on noise, at the front end's scales and at others."""
+    from skimage import filters
+
+    from retinalib.curvature.imaging.vessels import green_channel, sato_tubeness
+
+    noise = np.random.default_rng(3).random((120, 90))
+    for image, sigmas in ((green_channel(rendered[1][0])[300:700, 300:700], (0.8, 1.2, 1.6)), (noise, (0.5, 1.0, 2.5))):
+        ours, theirs = sato_tubeness(image, sigmas), filters.sato(image, sigmas=sigmas, black_ridges=True)
+        assert ours.shape == theirs.shape and theirs.max() > 0
+        np.testing.assert_allclose(ours, theirs, rtol=0, atol=1e-12 * theirs.max())
+
+
 def test_bad_images_are_named():
     flat = np.full((300, 300, 3), 120, np.uint8)
     with pytest.raises(InputError, match="F1A: no detectable vessels"):

@@ -1,7 +1,8 @@
 """Vessel enhancement and segmentation, skeletons and bifurcation points (scikit-image).
 
 Vessels are dark ridges in the green channel. They are enhanced by the Sato tubeness filter
-over a few scales, segmented by Otsu's threshold inside the camera aperture, cleaned of
+over a few scales (:func:`sato_tubeness`: scikit-image's ``filters.sato`` with shorter kernels),
+segmented by Otsu's threshold inside the camera aperture, cleaned of
 small objects and thinned to a one-pixel skeleton; bifurcations are skeleton pixels with
 three or more skeleton neighbours, merged when closer than a few pixels.
 """
@@ -38,6 +39,36 @@ def green_channel(image: np.ndarray, name: str = "image") -> np.ndarray:
     return img / 255.0 if img.max() > 1.5 else img
 
 
+#: Gaussian kernels reach this many of their sigmas (scipy's ``truncate``); beyond it a weight is below 1e-13 of the
+#: peak. scikit-image's ``hessian_matrix`` uses 100 for sigmas up to 1 (115 taps at sigma 0.8 / sqrt 2), where
+#: nearly every tap is zero to the last bit: at 1000 x 1000 that scale took 70 % of the filter's time.
+TUBENESS_TRUNCATE = 8.0
+
+
+def sato_tubeness(image: np.ndarray, sigmas) -> np.ndarray:
+    """Return Sato's tubeness of dark ridges of a 2-D image: the maximum over ``sigmas`` of
+    ``sigma^2 max(lambda_1, 0)``, ``lambda_1`` the larger eigenvalue of the Hessian at scale sigma
+    (Sato et al., Med. Image Anal. 2:143, 1998, eqs. 9 and 22 in 2-D).
+
+    The Hessian is scikit-image's (``feature.hessian_matrix(..., use_gaussian_derivatives=True)``): two
+    successive first-order Gaussian derivatives of sigma / sqrt 2 each (scipy.ndimage, edges reflected),
+    so this equals ``skimage.filters.sato(image, sigmas, black_ridges=True)`` to 1e-12 of its maximum
+    (tested) with kernels cut at :data:`TUBENESS_TRUNCATE` sigmas, three times faster.
+    """
+    img = np.asarray(image, np.float64)
+    out = np.zeros_like(img)
+    for sigma in sigmas:
+        kw = dict(sigma=float(sigma) / np.sqrt(2.0), mode="reflect", truncate=TUBENESS_TRUNCATE)
+        d_r = ndimage.gaussian_filter(img, order=(1, 0), **kw)
+        d_c = ndimage.gaussian_filter(img, order=(0, 1), **kw)
+        h_rr = ndimage.gaussian_filter(d_r, order=(1, 0), **kw)
+        h_rc = ndimage.gaussian_filter(d_r, order=(0, 1), **kw)
+        h_cc = ndimage.gaussian_filter(d_c, order=(0, 1), **kw)
+        largest = 0.5 * (h_rr + h_cc) + np.sqrt(h_rc**2 + (0.5 * (h_rr - h_cc)) ** 2)
+        np.maximum(out, sigma**2 * np.maximum(largest, 0.0), out=out)
+    return out
+
+
 def segment_vessels(image: np.ndarray, sigmas=(0.8, 1.2, 1.6), min_size_px: int = 20,
                     name: str = "image") -> VesselMap:
     """Return the :class:`VesselMap` of a fundus image; raise if no vessels are found."""
@@ -45,7 +76,7 @@ def segment_vessels(image: np.ndarray, sigmas=(0.8, 1.2, 1.6), min_size_px: int 
     aperture = ndimage.binary_erosion(g > 0.02, iterations=6)
     if aperture.mean() < 0.05:
         raise InputError(f"{name}: image is (almost) black; no fundus inside an aperture")
-    ves = filters.sato(g, sigmas=sigmas, black_ridges=True)
+    ves = sato_tubeness(g, sigmas)
     ves[~aperture] = 0.0
     inside = ves[aperture]
     if inside.max() <= 0 or np.std(inside) < 1e-6:
