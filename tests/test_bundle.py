@@ -163,6 +163,35 @@ def test_the_levenberg_marquardt_rules_are_one_set_for_python_and_compiled_drive
     assert lm.stop_status(1.0, 1.0, 1.0, 1.0, 1e-5, 1e-10) == lm.GOING_ON
 
 
+@pytest.mark.xfail(strict=True, raises=AssertionError,
+                   reason="the ftol stop ends CABA-LDU after one zig-zag step of the relief valley (a decrease of "
+                          "7e-6 between steps of 7e-4): on this scene at a cost 7.8 % above its minimum, with half of "
+                          "its relief; on 90-degree caps of 100 points (1 px, the paper's k) 4 of 8 CABA-LDU(2) runs "
+                          "stopped 19-25 % above (CABA and CABA-LDU(5): none). Requiring two small steps in a row "
+                          "fixes these but made notebook 02's full run take over 12 minutes instead of 90 s (not yet "
+                          "understood), so it was not adopted (#28)")
+def test_a_zig_zag_step_in_the_relief_valley_does_not_stop_caba_ldu():
+    """CABA-LDU on the bundle benchmark's 4 x 3 000 scene of seed 2 reaches (within 1e-4) the minimum a tight
+    tolerance reaches, and its relief."""
+    from retinalib.curvature.affine.bundle import levenberg_marquardt
+    from retinalib.curvature.affine.factorization import factorize
+    from retinalib.curvature.affine_route import initial_quadric
+    from retinalib.geometry.distortion import PAPER_DISTORTION_K
+    from retinalib.synthetic.scene import SceneConfig, make_scene
+
+    scene = make_scene(SceneConfig(arc_deg=40.0, n_points=3000, n_fields=2, noise_px=1.0,
+                                   distortion_k=PAPER_DISTORTION_K), 2)
+    rec = factorize(scene.observations_px)
+    q0, g0 = initial_quadric(rec.points)
+    problem = BundleProblem(scene.observations_px, scene.config.distortion_frame, "caba-ldu", 2, 1.0,
+                            quadric_origin=q0.origin, prior_scale=g0)
+    start = problem.pack(rec.cameras, np.zeros(problem.n_k), q0)
+    default = levenberg_marquardt(problem, start, rec.points)
+    tight = levenberg_marquardt(problem, start, rec.points, max_iterations=400, ftol=1e-9)
+    assert default.converged and default.cost_history[-1] <= (1 + 1e-4) * tight.cost_history[-1]
+    assert default.points[:, 2].std() == pytest.approx(tight.points[:, 2].std(), rel=0.01)
+
+
 def test_the_solver_sets_blas_to_one_thread_and_puts_it_back():
     """#28: under load a BLAS thread pool made CABA-LDU six times slower; the solver limits BLAS itself, whatever
     the environment says, and restores the limits after it (nested and threaded blocks included)."""
