@@ -246,7 +246,7 @@ for row in trend:
 # fit's axis is barely determined; lopsided, or open on one side) and the linearised one, both
 # widened by what the reconstruction's covariance of its points adds. Where the fitted vertex lies
 # off the points' cap, Q describes the surface where no point is, and no interval is stated (open at
-# both ends; drawn grey, without a bar). On the tests' simulated retinas the stated interval
+# both ends; drawn grey, without a bar, as are the intervals the points leave open on both sides). On the tests' simulated retinas the stated interval
 # covers the truth in 96 % of seeds (`tests/test_conicoid.py`); whether it does on this cohort's
 # eyes, whose generator was written separately, is what the printed share says.
 
@@ -272,14 +272,14 @@ ax.errorbar([r["axial_length_mm"] for r in bounded], [r["q"] for r in bounded],
                   [min(r["q_high"] - r["q"], reach) for r in bounded]],
             fmt="o", color="tab:blue", alpha=0.6, ms=4, label="persp's estimate, stated 95 % interval")
 ax.plot([r["axial_length_mm"] for r in unbounded], [r["q"] for r in unbounded], "o", color="0.6", ms=4,
-        label="persp's estimate, no interval (vertex off the cap)")
+        label="persp's estimate, no finite end (vertex off the cap, or Q unbounded)")
 ax.axhline(0.0, color="0.6", lw=0.8)
 ax.set(xlabel="axial length (mm)", ylabel="asphericity Q (> 0 oblate, < 0 prolate)",
        title="Retinal asphericity against axial length")
 ax.legend(fontsize=8)
 save_figure(fig, NOTEBOOK, "asphericity_vs_axial_length", "Conicoid asphericity Q against axial length: the "
-            "cohort's truth and trend, and persp's estimates with their stated 95 % intervals (grey: none stated, "
-            "the fitted vertex lies off the points' cap)", data=shape_rows)
+            "cohort's truth and trend, and persp's estimates with their stated 95 % intervals (grey: no finite end, "
+            "the fitted vertex off the points' cap or Q unbounded on both sides)", data=shape_rows)
 errors = np.array([r["q"] - r["true_q"] for r in estimated])
 
 
@@ -289,7 +289,8 @@ def holds(rows):
 
 print(f"{len(estimated)} of {len(shape_rows)} eyes give a Q: error {np.mean(errors):+.2f} ± {np.std(errors):.2f} "
       f"(mean ± SD); the stated 95 % interval holds the truth for {holds(estimated):.0%} "
-      f"({len(unbounded)} open, vertex off the cap; of the {len(bounded)} others {holds(bounded):.0%}); "
+      f"({len(unbounded)} with no finite end: {sum(not r['vertex_in_cap'] for r in unbounded)} with the vertex off "
+      f"the cap, the others unbounded by the points on both sides; of the {len(bounded)} others {holds(bounded):.0%}); "
       f"reported as a conicoid: {sum(r['model'] == 'conicoid' for r in estimated)}, undetermined (the conicoid won "
       f"by BIC with an absurd Q or its vertex off the cap): {sum(r['model'] == 'undetermined' for r in estimated)}")
 
