@@ -4,7 +4,7 @@ An iteration solves the damped normal equations (the points eliminated by the Sc
 tries the step, and keeps it if the cost falls. What every driver shares is here: the start
 of the damping, Nielsen's update of it from the gain ratio (actual / predicted decrease), its
 growth after a rejected step, when it counts as saturated, and the stopping tests with their
-texts. The affine driver (:func:`retinalib.curvature.affine.bundle.levenberg_marquardt`, Python,
+texts (a small decrease must repeat: :data:`FTOL_PATIENCE`). The affine driver (:func:`retinalib.curvature.affine.bundle.levenberg_marquardt`, Python,
 on problem objects) runs these functions as Python (``.py_func``); the perspective driver
 (:func:`retinalib.curvature.perspective._kernels.levenberg_marquardt`) is compiled and calls them
 compiled.
@@ -17,7 +17,8 @@ times slower (#28). The solver sets this itself, whatever the environment says.
 >>> lam, nu = accepted_damping(START_DAMPING, 1.0, 1.0)  # the step did what the model predicted
 >>> round(lam / START_DAMPING, 6), nu
 (0.333333, 2.0)
->>> STATUS[stop_status(1e-7, 1.0, 1.0, 1.0, 1e-5, 1e-10)]
+>>> status, small = stop_status(1e-7, 1.0, 1.0, 1.0, 1e-5, 1e-10, 0)  # one small decrease: not yet
+>>> STATUS[stop_status(1e-7, 1.0, 1.0, 1.0, 1e-5, 1e-10, small)[0]]
 'relative cost decrease below ftol'
 """
 
@@ -60,16 +61,25 @@ def rejected_damping(lam, nu):
     return lam, nu * 2.0, lam > MAX_DAMPING
 
 
+#: How many accepted steps in a row must each lower the cost by at most ``ftol`` of it before the iteration stops.
+#: One such step can be a zig-zag in a long curved valley: CABA-LDU on a 4 x 3 000 scene (benchmarks/bundle.py,
+#: seed 2) stopped after a step of 7e-6 between steps of 7e-4, at a cost 7.8 % above its minimum with half of its
+#: relief; the descent went on after it. Two cost one iteration more at a true minimum.
+FTOL_PATIENCE = 2
+
+
 @njit(cache=True)
-def stop_status(decrease, previous_cost, step, size, ftol, xtol):
-    """After an accepted step: :data:`BELOW_FTOL` when the relative cost decrease is at most ``ftol``,
-    :data:`BELOW_XTOL` when the step is at most ``xtol`` relative to the parameters' size, else
-    :data:`GOING_ON`."""
-    if decrease <= ftol * previous_cost:
-        return BELOW_FTOL
+def stop_status(decrease, previous_cost, step, size, ftol, xtol, small_steps):
+    """After an accepted step: return (status, small_steps). ``small_steps`` counts the accepted steps in a row
+    whose relative cost decrease was at most ``ftol`` (pass the count returned by the previous call, 0 at the
+    start); the status is :data:`BELOW_FTOL` when it reaches :data:`FTOL_PATIENCE`, :data:`BELOW_XTOL` when
+    the step is at most ``xtol`` relative to the parameters' size, else :data:`GOING_ON`."""
+    small_steps = small_steps + 1 if decrease <= ftol * previous_cost else 0
+    if small_steps >= FTOL_PATIENCE:
+        return BELOW_FTOL, small_steps
     if step <= xtol * (size + xtol):
-        return BELOW_XTOL
-    return GOING_ON
+        return BELOW_XTOL, small_steps
+    return GOING_ON, small_steps
 
 
 @contextmanager

@@ -486,8 +486,8 @@ def levenberg_marquardt(problem, g0, points, max_iterations: int = 100, ftol: fl
 
     ``problem`` provides ``cost(g, points)``, ``normal_equations(g, points)`` (whose coupling
     has ``times`` and ``schur``), ``free_index``, ``n_global`` and ``retract(g, dg)`` (the update,
-    additive except for rotations). Stops when the relative cost decrease of an accepted step
-    is below ``ftol``, the step is below ``xtol`` relative to the parameters, or after
+    additive except for rotations). Stops when the relative cost decrease of two accepted steps in a
+    row is below ``ftol`` (:data:`~retinalib.curvature.levenberg_marquardt.FTOL_PATIENCE`), the step is below ``xtol`` relative to the parameters, or after
     ``max_iterations``. ``ftol = 1e-5`` because on perspective data CABA's Gauss-Newton steps
     converge only linearly along the poorly determined ellipsoid (measured: ~4 % less cost
     per step, i.e. the remaining decrease is ~2e-4 of the cost); exact data converge
@@ -507,7 +507,7 @@ def levenberg_marquardt(problem, g0, points, max_iterations: int = 100, ftol: fl
     # the rules as Python (numba's .py_func; the function itself when numba's JIT is disabled)
     accepted, rejected, stop = (getattr(f, "py_func", f) for f in (lm.accepted_damping, lm.rejected_damping,
                                                                    lm.stop_status))
-    status, it = lm.MAX_ITERATIONS, 0
+    status, it, small_steps = lm.MAX_ITERATIONS, 0, 0
     floor = lm.ZERO_COST_PER_VALUE * problem.obs.size
     for it in range(1, max_iterations + 1):
         if cost <= floor:
@@ -531,7 +531,7 @@ def levenberg_marquardt(problem, g0, points, max_iterations: int = 100, ftol: fl
         decrease = cost - new_cost
         g, pts, cost = g_new, pts_new, new_cost
         history.append(cost)
-        status = stop(decrease, history[-2], step, size, ftol, xtol)
+        status, small_steps = stop(decrease, history[-2], step, size, ftol, xtol, small_steps)
         if status != lm.GOING_ON:
             break
     if status == lm.GOING_ON:  # every iteration ran

@@ -264,6 +264,7 @@ def levenberg_marquardt(g0, pts0, k_index, obs, vis, f, cx, cy, prior_w, use_pri
     nh = 1
     lam, nu = lm.START_DAMPING, lm.START_GROWTH
     status, it = lm.MAX_ITERATIONS, 0
+    small_steps = 0
     floor = lm.ZERO_COST_PER_VALUE * (v * n * 2)
     free_idx = np.flatnonzero(free)
     nf = free_idx.shape[0]
@@ -354,7 +355,7 @@ def levenberg_marquardt(g0, pts0, k_index, obs, vis, f, cx, cy, prior_w, use_pri
         rot, cen, k, sph = rot_n, cen_n, k_n, sph_n
         history[nh] = cost
         nh += 1
-        status = lm.stop_status(decrease, history[nh - 2], step, size, ftol, xtol)
+        status, small_steps = lm.stop_status(decrease, history[nh - 2], step, size, ftol, xtol, small_steps)
         if status != lm.GOING_ON:
             break
     if status == lm.GOING_ON:  # every iteration ran
