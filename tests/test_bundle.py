@@ -152,25 +152,25 @@ def test_the_levenberg_marquardt_rules_are_one_set_for_python_and_compiled_drive
                                                                                                        predicted)
         assert compiled[1] == python[1] and compiled[0] == pytest.approx(python[0], rel=4e-16, abs=0)
         assert lm.rejected_damping(lam, nu) == lm.rejected_damping.py_func(lam, nu)
-        args = (10.0 ** rng.uniform(-9, 0), 1.0, 10.0 ** rng.uniform(-12, 0), 1.0, 1e-5, 1e-10, int(rng.integers(0, 3)))
+        args = (10.0 ** rng.uniform(-9, 0), 1.0, 10.0 ** rng.uniform(-12, 0), 1.0, 1e-5, 1e-10)
         assert lm.stop_status(*args) == lm.stop_status.py_func(*args)
+        args = (10.0 ** rng.uniform(-9, 0), 1.0, 1e-5)
+        assert lm.certified_stop(*args) == lm.certified_stop.py_func(*args)
     # an accepted step may leave the damping above the bound: kept, not a saturation; rejections saturate
     lam, nu = lm.accepted_damping(0.9 * lm.MAX_DAMPING, 1e-9, 1.0)  # gain ~0: the damping nearly doubles
     assert lam > lm.MAX_DAMPING and nu == lm.START_GROWTH
     assert lm.rejected_damping(0.6 * lm.MAX_DAMPING, 2.0)[2] and not lm.rejected_damping(1.0, 2.0)[2]
-    # a small decrease stops the iteration only when the step before it was small too (FTOL_PATIENCE = 2)
-    assert lm.stop_status(1e-7, 1.0, 1.0, 1.0, 1e-5, 1e-10, 0) == (lm.GOING_ON, 1)
-    status, small = lm.stop_status(1e-7, 1.0, 1.0, 1.0, 1e-5, 1e-10, 1)
-    assert lm.STATUS[status] == "relative cost decrease below ftol" and small == 2
-    assert lm.stop_status(1e-3, 1.0, 1.0, 1.0, 1e-5, 1e-10, 1) == (lm.GOING_ON, 0)  # a large one resets the count
-    assert lm.stop_status(1.0, 1.0, 1e-12, 1.0, 1e-5, 1e-10, 0) == (lm.BELOW_XTOL, 0)
-    assert lm.stop_status(1.0, 1.0, 1.0, 1.0, 1e-5, 1e-10, 0) == (lm.GOING_ON, 0)
+    assert lm.STATUS[lm.stop_status(1e-7, 1.0, 1.0, 1.0, 1e-5, 1e-10)] == "relative cost decrease below ftol"
+    assert lm.stop_status(1.0, 1.0, 1e-12, 1.0, 1e-5, 1e-10) == lm.BELOW_XTOL
+    assert lm.stop_status(1.0, 1.0, 1.0, 1.0, 1e-5, 1e-10) == lm.GOING_ON
+    # an ftol stop stands only where the Gauss-Newton model sees at most ftol of the cost to go
+    assert lm.certified_stop(1e-6, 1.0, 1e-5) and not lm.certified_stop(1e-4, 1.0, 1e-5)
 
 
 def test_a_zig_zag_step_in_the_relief_valley_does_not_stop_caba_ldu():
     """#28: CABA-LDU on the bundle benchmark's 4 x 3 000 scene of seed 2 stopped after one step of 7e-6 between
-    steps of 7e-4, at a cost 7.8 % above its minimum with half of its relief; with FTOL_PATIENCE it goes on to
-    within 1e-4 of the minimum a tight tolerance reaches."""
+    steps of 7e-4, at a cost 7.8 % above its minimum with half of its relief; with the Gauss-Newton check of an
+    ftol stop (lm.certified_stop) it goes on to within 1e-4 of the minimum a tight tolerance reaches."""
     from retinalib.curvature.affine.bundle import levenberg_marquardt
     from retinalib.curvature.affine.factorization import factorize
     from retinalib.curvature.affine_route import initial_quadric
@@ -190,33 +190,35 @@ def test_a_zig_zag_step_in_the_relief_valley_does_not_stop_caba_ldu():
     assert default.points[:, 2].std() == pytest.approx(tight.points[:, 2].std(), rel=0.01)
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="the ftol stop ends CABA-LDU after one zig-zag step of the relief valley (a decrease of "
-                          "7e-6 between steps of 7e-4): on this scene at a cost 7.8 % above its minimum, with half of "
-                          "its relief; on 90-degree caps of 100 points (1 px, the paper's k) 4 of 8 CABA-LDU(2) runs "
-                          "stopped 19-25 % above (CABA and CABA-LDU(5): none). Requiring two small steps in a row "
-                          "fixes these but made notebook 02's full run take over 12 minutes instead of 90 s (not yet "
-                          "understood), so it was not adopted (#28)")
-def test_a_zig_zag_step_in_the_relief_valley_does_not_stop_caba_ldu():
-    """CABA-LDU on the bundle benchmark's 4 x 3 000 scene of seed 2 reaches (within 1e-4) the minimum a tight
-    tolerance reaches, and its relief."""
+@pytest.mark.parametrize("model", [5, 2])
+def test_a_converged_caba_ldu_is_at_its_minimum_on_distorted_90_degree_caps(model):
+    """#28: with the ftol test alone 2 of 8 CABA-LDU(5) runs on 90-degree caps of 100 points (1 px, the paper's k)
+    stopped 1-10 % above their minimum, reported as converged. Now a run that says it converged is within 1e-4 of
+    the cost a tight tolerance reaches; the others say they did not converge (the valley of the relief needs
+    100-330 iterations there)."""
     from retinalib.curvature.affine.bundle import levenberg_marquardt
     from retinalib.curvature.affine.factorization import factorize
     from retinalib.curvature.affine_route import initial_quadric
     from retinalib.geometry.distortion import PAPER_DISTORTION_K
     from retinalib.synthetic.scene import SceneConfig, make_scene
 
-    scene = make_scene(SceneConfig(arc_deg=40.0, n_points=3000, n_fields=2, noise_px=1.0,
-                                   distortion_k=PAPER_DISTORTION_K), 2)
-    rec = factorize(scene.observations_px)
-    q0, g0 = initial_quadric(rec.points)
-    problem = BundleProblem(scene.observations_px, scene.config.distortion_frame, "caba-ldu", 2, 1.0,
-                            quadric_origin=q0.origin, prior_scale=g0)
-    start = problem.pack(rec.cameras, np.zeros(problem.n_k), q0)
-    default = levenberg_marquardt(problem, start, rec.points)
-    tight = levenberg_marquardt(problem, start, rec.points, max_iterations=400, ftol=1e-9)
-    assert default.converged and default.cost_history[-1] <= (1 + 1e-4) * tight.cost_history[-1]
-    assert default.points[:, 2].std() == pytest.approx(tight.points[:, 2].std(), rel=0.01)
+    n_converged = 0
+    for seed in range(8):
+        scene = make_scene(SceneConfig(arc_deg=90.0, n_points=100, noise_px=1.0, distortion_k=PAPER_DISTORTION_K),
+                           seed)
+        rec = factorize(scene.observations_px)
+        q0, g0 = initial_quadric(rec.points)
+        problem = BundleProblem(scene.observations_px, scene.config.distortion_frame, "caba-ldu", model, 1.0,
+                                quadric_origin=q0.origin, prior_scale=g0)
+        start = problem.pack(rec.cameras, np.zeros(problem.n_k), q0)
+        default = levenberg_marquardt(problem, start, rec.points)
+        if not default.converged:
+            assert default.status == "maximum iterations reached"
+            continue
+        n_converged += 1
+        tight = levenberg_marquardt(problem, start, rec.points, max_iterations=400, ftol=1e-10)
+        assert default.cost_history[-1] <= (1 + 1e-4) * tight.cost_history[-1], seed
+    assert n_converged >= 4
 
 
 def test_the_solver_sets_blas_to_one_thread_and_puts_it_back():

@@ -4,8 +4,10 @@ An iteration solves the damped normal equations (the points eliminated by the Sc
 tries the step, and keeps it if the cost falls. What every driver shares is here: the start
 of the damping, Nielsen's update of it from the gain ratio (actual / predicted decrease), its
 growth after a rejected step, when it counts as saturated, and the stopping tests with their
-texts (a small decrease must repeat: :data:`FTOL_PATIENCE`). The affine driver (:func:`retinalib.curvature.affine.bundle.levenberg_marquardt`, Python,
-on problem objects) runs these functions as Python (``.py_func``); the perspective driver
+texts (a small decrease stops the iteration only where the Gauss-Newton model agrees that little
+is left: :func:`certified_stop`). The affine driver
+(:func:`retinalib.curvature.affine.bundle.levenberg_marquardt`, Python, on problem objects) runs
+these functions as Python (``.py_func``); the perspective driver
 (:func:`retinalib.curvature.perspective._kernels.levenberg_marquardt`) is compiled and calls them
 compiled.
 
@@ -17,9 +19,10 @@ times slower (#28). The solver sets this itself, whatever the environment says.
 >>> lam, nu = accepted_damping(START_DAMPING, 1.0, 1.0)  # the step did what the model predicted
 >>> round(lam / START_DAMPING, 6), nu
 (0.333333, 2.0)
->>> status, small = stop_status(1e-7, 1.0, 1.0, 1.0, 1e-5, 1e-10, 0)  # one small decrease: not yet
->>> STATUS[stop_status(1e-7, 1.0, 1.0, 1.0, 1e-5, 1e-10, small)[0]]
+>>> STATUS[stop_status(1e-7, 1.0, 1.0, 1.0, 1e-5, 1e-10)]
 'relative cost decrease below ftol'
+>>> certified_stop(0.05, 1.0, 1e-5)  # ... but the Gauss-Newton model still sees 5 % of the cost to go
+False
 """
 
 from __future__ import annotations
@@ -61,25 +64,38 @@ def rejected_damping(lam, nu):
     return lam, nu * 2.0, lam > MAX_DAMPING
 
 
-#: How many accepted steps in a row must each lower the cost by at most ``ftol`` of it before the iteration stops.
-#: One such step can be a zig-zag in a long curved valley: CABA-LDU on a 4 x 3 000 scene (benchmarks/bundle.py,
-#: seed 2) stopped after a step of 7e-6 between steps of 7e-4, at a cost 7.8 % above its minimum with half of its
-#: relief; the descent went on after it. Two cost one iteration more at a true minimum.
-FTOL_PATIENCE = 2
+@njit(cache=True)
+def stop_status(decrease, previous_cost, step, size, ftol, xtol):
+    """After an accepted step: :data:`BELOW_FTOL` when the relative cost decrease is at most ``ftol``,
+    :data:`BELOW_XTOL` when the step is at most ``xtol`` relative to the parameters' size, else
+    :data:`GOING_ON`."""
+    if decrease <= ftol * previous_cost:
+        return BELOW_FTOL
+    if step <= xtol * (size + xtol):
+        return BELOW_XTOL
+    return GOING_ON
+
+
+#: The damping of the check in :func:`certified_stop`: Gauss-Newton, kept just off zero so that the reduced
+#: system stays solvable where a parameter is barely determined.
+CERTIFY_DAMPING = MIN_DAMPING
 
 
 @njit(cache=True)
-def stop_status(decrease, previous_cost, step, size, ftol, xtol, small_steps):
-    """After an accepted step: return (status, small_steps). ``small_steps`` counts the accepted steps in a row
-    whose relative cost decrease was at most ``ftol`` (pass the count returned by the previous call, 0 at the
-    start); the status is :data:`BELOW_FTOL` when it reaches :data:`FTOL_PATIENCE`, :data:`BELOW_XTOL` when
-    the step is at most ``xtol`` relative to the parameters' size, else :data:`GOING_ON`."""
-    small_steps = small_steps + 1 if decrease <= ftol * previous_cost else 0
-    if small_steps >= FTOL_PATIENCE:
-        return BELOW_FTOL, small_steps
-    if step <= xtol * (size + xtol):
-        return BELOW_XTOL, small_steps
-    return GOING_ON, small_steps
+def certified_stop(predicted_gn, cost, ftol):
+    """Whether an ftol stop (:data:`BELOW_FTOL`) may stand: the undamped Gauss-Newton step from the new point
+    is predicted to lower the cost by at most ``ftol`` of it.
+
+    A small decrease alone does not mean a minimum. In the long curved valley of CABA-LDU's relief
+    (#28) the damping grows after an overshoot, and the next steps are short and lower the cost by
+    1e-6 of it, between stretches of 1e-2: on 90-degree caps of 100 points (1 px, the paper's k) 2 of
+    8 CABA-LDU(5) runs stopped there 1-10 % above their minimum, and CABA-LDU(2) on the bundle
+    benchmark's 4 x 3 000 scene of seed 2 7.8 % above it with half its relief. The model's
+    prediction for the undamped step measures the distance to a stationary point (zero at one),
+    whatever the damping was. The drivers compute it only when the ftol test fires, and reuse its
+    normal equations in the next iteration when the stop does not stand.
+    """
+    return predicted_gn <= ftol * cost
 
 
 @contextmanager

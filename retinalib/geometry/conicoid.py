@@ -74,6 +74,9 @@ CONICOID_PARAMETERS = 7
 #: points' cap, it starts again from the next Q here (the lowest cost wins): from Q = 0 alone the axis,
 #: which a near-sphere does not determine, can wander off the cap into the valley of near-spheres.
 START_ASPHERICITIES = (0.0, -0.5, 0.5)
+#: A fit with ``1 + Q`` at most this is a paraboloid (:attr:`ConicoidFit.semi_axes`): its semi-axes would be over
+#: 1e8 vertex radii long, and an exact paraboloid fits ``1 + Q`` of a few 1e-16, of either sign, whatever the BLAS.
+PARABOLOID_TOLERANCE = 1e-8
 #: Two-sided 95 % normal quantile of the intervals.
 Z95 = 1.959963984540054
 #: The profile interval of Q is searched this far from the estimate; an end not reached there is open (inf).
@@ -209,8 +212,9 @@ class ConicoidFit:
     @property
     def semi_axes(self) -> tuple[float, float] | None:
         """(axial, equatorial) semi-axes ``R / (1 + Q)``, ``R / sqrt(1 + Q)`` of the ellipsoid of
-        revolution; None when ``Q <= -1`` (a paraboloid or hyperboloid has none)."""
-        if self.asphericity <= -1.0:
+        revolution; None when ``Q <= -1`` (a paraboloid or hyperboloid has none), or ``1 + Q`` is below
+        :data:`PARABOLOID_TOLERANCE` (a paraboloid to rounding: an exact one fits ``1 + Q`` of 1e-16 or so)."""
+        if 1.0 + self.asphericity <= PARABOLOID_TOLERANCE:
             return None
         q1 = 1.0 + self.asphericity
         return (self.vertex_radius / q1, self.vertex_radius / np.sqrt(q1))

@@ -486,12 +486,13 @@ def levenberg_marquardt(problem, g0, points, max_iterations: int = 100, ftol: fl
 
     ``problem`` provides ``cost(g, points)``, ``normal_equations(g, points)`` (whose coupling
     has ``times`` and ``schur``), ``free_index``, ``n_global`` and ``retract(g, dg)`` (the update,
-    additive except for rotations). Stops when the relative cost decrease of two accepted steps in a
-    row is below ``ftol`` (:data:`~retinalib.curvature.levenberg_marquardt.FTOL_PATIENCE`), the step is below ``xtol`` relative to the parameters, or after
-    ``max_iterations``. ``ftol = 1e-5`` because on perspective data CABA's Gauss-Newton steps
-    converge only linearly along the poorly determined ellipsoid (measured: ~4 % less cost
-    per step, i.e. the remaining decrease is ~2e-4 of the cost); exact data converge
-    quadratically.
+    additive except for rotations). Stops when the relative cost decrease of an accepted step
+    is below ``ftol`` and the Gauss-Newton model predicts no more than that to come
+    (:func:`~retinalib.curvature.levenberg_marquardt.certified_stop`), the step is below ``xtol``
+    relative to the parameters, or after ``max_iterations``. ``ftol = 1e-5`` because on
+    perspective data CABA's Gauss-Newton steps converge only linearly along the poorly
+    determined ellipsoid (measured: ~4 % less cost per step, i.e. the remaining decrease is
+    ~2e-4 of the cost); exact data converge quadratically.
     """
     max_iterations = check.positive_int(max_iterations, "max_iterations")
     ftol = check.non_negative_float(ftol, "ftol")
@@ -505,15 +506,17 @@ def levenberg_marquardt(problem, g0, points, max_iterations: int = 100, ftol: fl
     history = [cost]
     lam, nu = lm.START_DAMPING, lm.START_GROWTH
     # the rules as Python (numba's .py_func; the function itself when numba's JIT is disabled)
-    accepted, rejected, stop = (getattr(f, "py_func", f) for f in (lm.accepted_damping, lm.rejected_damping,
-                                                                   lm.stop_status))
-    status, it, small_steps = lm.MAX_ITERATIONS, 0, 0
+    accepted, rejected, stop, certified = (getattr(f, "py_func", f) for f in (
+        lm.accepted_damping, lm.rejected_damping, lm.stop_status, lm.certified_stop))
+    status, it = lm.MAX_ITERATIONS, 0
     floor = lm.ZERO_COST_PER_VALUE * problem.obs.size
+    ne = None  # the normal equations at the current point, once computed
     for it in range(1, max_iterations + 1):
         if cost <= floor:
             status, it = lm.AT_ZERO, it - 1
             break
-        ne = problem.normal_equations(g, pts)
+        if ne is None:
+            ne = problem.normal_equations(g, pts)
         saturated = False
         while not saturated:
             dg, dpts, predicted = _solve_step(problem, ne, lam)
@@ -531,12 +534,17 @@ def levenberg_marquardt(problem, g0, points, max_iterations: int = 100, ftol: fl
         decrease = cost - new_cost
         g, pts, cost = g_new, pts_new, new_cost
         history.append(cost)
-        status, small_steps = stop(decrease, history[-2], step, size, ftol, xtol, small_steps)
+        status = stop(decrease, history[-2], step, size, ftol, xtol)
+        ne = None
+        if status == lm.BELOW_FTOL:  # a minimum, or a short step of a curved valley? (certified_stop)
+            ne = problem.normal_equations(g, pts)
+            if not certified(_solve_step(problem, ne, lm.CERTIFY_DAMPING)[2], cost, ftol):
+                status = lm.GOING_ON
         if status != lm.GOING_ON:
             break
     if status == lm.GOING_ON:  # every iteration ran
         status = lm.MAX_ITERATIONS
-    final_ne = problem.normal_equations(g, pts) if keep_normal_equations else None
+    final_ne = (ne if ne is not None else problem.normal_equations(g, pts)) if keep_normal_equations else None
     return SolverResult(g, pts, history, it, status != lm.MAX_ITERATIONS, lm.STATUS[status],
                         time.perf_counter() - t0, final_ne)
 

@@ -243,20 +243,92 @@ def _solve_scaled(a, b):
 
 
 @njit(cache=True)
+def _damping_scales(u, vb):
+    """Marquardt's damping scales: the diagonals of U and of the point blocks, floored so that a zero
+    diagonal still gets damped."""
+    ng, n = u.shape[0], vb.shape[0]
+    du = np.empty(ng)
+    umax = 1.0
+    for p in range(ng):
+        umax = max(umax, u[p, p])
+    for p in range(ng):
+        du[p] = max(u[p, p], 1e-12 * umax)
+    dv = np.empty((n, 3))
+    vmax = 1.0
+    for j in range(n):
+        for c in range(3):
+            vmax = max(vmax, vb[j, c, c])
+    for j in range(n):
+        for c in range(3):
+            dv[j, c] = max(vb[j, c, c], 1e-12 * vmax)
+    return du, dv
+
+
+@njit(cache=True)
+def _damped_step(u, gc, w, vb, gp, du, dv, lam, free_idx):
+    """Return the damped Gauss-Newton step (dg, dpoints) and the decrease its model predicts: the points
+    eliminated by the Schur complement, the reduced system Jacobi-scaled."""
+    ng, n, nf = u.shape[0], vb.shape[0], free_idx.shape[0]
+    v_inv = np.empty((n, 3, 3))
+    for j in range(n):
+        m = vb[j].copy()
+        for c in range(3):
+            m[c, c] += lam * dv[j, c]
+        v_inv[j] = _inverse_3x3(m)
+    reduced, rhs_w = schur(w, v_inv, gp)
+    sf = np.empty((nf, nf))
+    rf = np.empty(nf)
+    scale = np.empty(nf)
+    for a in range(nf):
+        p = free_idx[a]
+        scale[a] = 1.0 / np.sqrt(max(u[p, p] + lam * du[p] - reduced[p, p], 1e-300))
+    for a in range(nf):
+        p = free_idx[a]
+        rf[a] = scale[a] * (-gc[p] + rhs_w[p])
+        for b in range(nf):
+            q = free_idx[b]
+            val = u[p, q] - reduced[p, q]
+            if p == q:
+                val += lam * du[p]
+            sf[a, b] = val * scale[a] * scale[b]
+    x = _solve_scaled(sf, rf)
+    dg = np.zeros(ng)
+    for a in range(nf):
+        dg[free_idx[a]] = scale[a] * x[a]
+    dpts = np.empty((n, 3))
+    grad_dot = 0.0
+    damp = 0.0
+    for p in range(ng):
+        grad_dot += gc[p] * dg[p]
+        damp += du[p] * dg[p] * dg[p]
+    for j in range(n):
+        bj = gp[j].copy()
+        for p in range(ng):
+            if dg[p] != 0.0:
+                for c in range(3):
+                    bj[c] += w[j, p, c] * dg[p]
+        for c in range(3):
+            dpts[j, c] = -(v_inv[j, c, 0] * bj[0] + v_inv[j, c, 1] * bj[1] + v_inv[j, c, 2] * bj[2])
+            grad_dot += gp[j, c] * dpts[j, c]
+            damp += dv[j, c] * dpts[j, c] * dpts[j, c]
+    return dg, dpts, 0.5 * (-grad_dot + lam * damp)
+
+
+@njit(cache=True)
 def levenberg_marquardt(g0, pts0, k_index, obs, vis, f, cx, cy, prior_w, use_prior, free, max_iterations, ftol,
                         xtol):
     """Minimise the perspective bundle adjustment cost; the same algorithm as the Python solver.
 
     Levenberg-Marquardt with Marquardt's diagonal damping and the rules of
-    :mod:`retinalib.curvature.levenberg_marquardt` (Nielsen's update, saturation, stopping tests),
-    the points eliminated by the Schur complement, Jacobi scaling of the reduced system; rotations
-    are updated multiplicatively. Returns (g, points, cost history, number of costs, iterations,
-    status index into :data:`retinalib.curvature.levenberg_marquardt.STATUS`).
+    :mod:`retinalib.curvature.levenberg_marquardt` (Nielsen's update, saturation, stopping tests, the
+    Gauss-Newton check of an ftol stop), the points eliminated by the Schur complement, Jacobi scaling
+    of the reduced system; rotations are updated multiplicatively. Returns (g, points, cost history,
+    number of costs, iterations, status index into
+    :data:`retinalib.curvature.levenberg_marquardt.STATUS`).
     """
     v, n = vis.shape
     g = g0.copy()
     pts = pts0.copy()
-    ng = g.shape[0]
     rot, cen, k, sph = unpack(g, v, k_index, use_prior)
     cost = residual_sum(rot, cen, pts, k, obs, vis, f, cx, cy, sph, prior_w, use_prior)
     history = np.empty(max_iterations + 1)
@@ -264,74 +336,25 @@ def levenberg_marquardt(g0, pts0, k_index, obs, vis, f, cx, cy, prior_w, use_pri
     nh = 1
     lam, nu = lm.START_DAMPING, lm.START_GROWTH
     status, it = lm.MAX_ITERATIONS, 0
-    small_steps = 0
     floor = lm.ZERO_COST_PER_VALUE * (v * n * 2)
     free_idx = np.flatnonzero(free)
-    nf = free_idx.shape[0]
+    # the normal equations at the current point; fresh: computed there already (at the start, or by
+    # an ftol stop that did not stand)
+    u, gc, w, vb, gp = normal_equations(rot, cen, pts, k, k_index, obs, vis, f, cx, cy, sph, prior_w, use_prior)
+    du, dv = _damping_scales(u, vb)
+    fresh = True
     for it in range(1, max_iterations + 1):
         if cost <= floor:
             status, it = lm.AT_ZERO, it - 1
             break
-        u, gc, w, vb, gp = normal_equations(rot, cen, pts, k, k_index, obs, vis, f, cx, cy, sph, prior_w, use_prior)
-        du = np.empty(ng)
-        umax = 1.0
-        for p in range(ng):
-            umax = max(umax, u[p, p])
-        for p in range(ng):
-            du[p] = max(u[p, p], 1e-12 * umax)
-        dv = np.empty((n, 3))
-        vmax = 1.0
-        for j in range(n):
-            for c in range(3):
-                vmax = max(vmax, vb[j, c, c])
-        for j in range(n):
-            for c in range(3):
-                dv[j, c] = max(vb[j, c, c], 1e-12 * vmax)
+        if not fresh:
+            u, gc, w, vb, gp = normal_equations(rot, cen, pts, k, k_index, obs, vis, f, cx, cy, sph, prior_w,
+                                                use_prior)
+            du, dv = _damping_scales(u, vb)
+        fresh = False
         saturated = False
         while True:
-            v_inv = np.empty((n, 3, 3))
-            for j in range(n):
-                m = vb[j].copy()
-                for c in range(3):
-                    m[c, c] += lam * dv[j, c]
-                v_inv[j] = _inverse_3x3(m)
-            reduced, rhs_w = schur(w, v_inv, gp)
-            sf = np.empty((nf, nf))
-            rf = np.empty(nf)
-            scale = np.empty(nf)
-            for a in range(nf):
-                p = free_idx[a]
-                scale[a] = 1.0 / np.sqrt(max(u[p, p] + lam * du[p] - reduced[p, p], 1e-300))
-            for a in range(nf):
-                p = free_idx[a]
-                rf[a] = scale[a] * (-gc[p] + rhs_w[p])
-                for b in range(nf):
-                    q = free_idx[b]
-                    val = u[p, q] - reduced[p, q]
-                    if p == q:
-                        val += lam * du[p]
-                    sf[a, b] = val * scale[a] * scale[b]
-            x = _solve_scaled(sf, rf)
-            dg = np.zeros(ng)
-            for a in range(nf):
-                dg[free_idx[a]] = scale[a] * x[a]
-            dpts = np.empty((n, 3))
-            grad_dot = 0.0
-            damp = 0.0
-            for p in range(ng):
-                grad_dot += gc[p] * dg[p]
-                damp += du[p] * dg[p] * dg[p]
-            for j in range(n):
-                bj = gp[j].copy()
-                for p in range(ng):
-                    if dg[p] != 0.0:
-                        for c in range(3):
-                            bj[c] += w[j, p, c] * dg[p]
-                for c in range(3):
-                    dpts[j, c] = -(v_inv[j, c, 0] * bj[0] + v_inv[j, c, 1] * bj[1] + v_inv[j, c, 2] * bj[2])
-                    grad_dot += gp[j, c] * dpts[j, c]
-                    damp += dv[j, c] * dpts[j, c] * dpts[j, c]
-            predicted = 0.5 * (-grad_dot + lam * damp)
+            dg, dpts, predicted = _damped_step(u, gc, w, vb, gp, du, dv, lam, free_idx)
             g_new = g + dg
             for i in range(v):
                 r_new = rodrigues(dg[6 * i:6 * i + 3]) @ rodrigues(g[6 * i:6 * i + 3])
@@ -355,7 +378,15 @@ def levenberg_marquardt(g0, pts0, k_index, obs, vis, f, cx, cy, prior_w, use_pri
         rot, cen, k, sph = rot_n, cen_n, k_n, sph_n
         history[nh] = cost
         nh += 1
-        status, small_steps = lm.stop_status(decrease, history[nh - 2], step, size, ftol, xtol, small_steps)
+        status = lm.stop_status(decrease, history[nh - 2], step, size, ftol, xtol)
+        if status == lm.BELOW_FTOL:  # a minimum, or a short step of a curved valley? (lm.certified_stop)
+            u, gc, w, vb, gp = normal_equations(rot, cen, pts, k, k_index, obs, vis, f, cx, cy, sph, prior_w,
+                                                use_prior)
+            du, dv = _damping_scales(u, vb)
+            fresh = True
+            gn_predicted = _damped_step(u, gc, w, vb, gp, du, dv, lm.CERTIFY_DAMPING, free_idx)[2]
+            if not lm.certified_stop(gn_predicted, cost, ftol):
+                status = lm.GOING_ON
         if status != lm.GOING_ON:
             break
     if status == lm.GOING_ON:  # every iteration ran
