@@ -142,6 +142,28 @@ def test_each_part_of_the_hull_fails_where_the_other_holds():
     assert linear >= profile + 0.05, (profile, linear)
 
 
+def test_the_profile_search_ends_where_q_plus_its_reach_rounds_below_the_reach():
+    """#28: the search for an open end compared q - q_hat, recomputed from q, with the reach: for q_hat =
+    8.331537542398147 (cohort eye 25 in notebook 07 on one machine) q_hat + 10 - q_hat is 9.999999999999998 and
+    the search never ended (the main job hung). On a 2-degree cap, where the points do not bound Q, it ends now
+    with an open end."""
+    import dataclasses
+    import threading
+
+    from retinalib.geometry.conicoid import PROFILE_Q_REACH, profile_asphericity_interval
+
+    q_hat = 8.331537542398147
+    assert (q_hat + PROFILE_Q_REACH) - q_hat < PROFILE_Q_REACH
+    pts, _, _ = _cap(np.random.default_rng(3), 0.0, n=20, noise=0.1, half_deg=2.0)
+    fit = dataclasses.replace(fit_conicoid(pts), asphericity=q_hat)
+    ends = []
+    search = threading.Thread(target=lambda: ends.append(profile_asphericity_interval(fit)), daemon=True)
+    search.start()
+    search.join(60.0)  # a daemon thread: a search that hangs fails this test instead of the run
+    assert ends, "the profile search did not end"
+    assert ends[0][1] == np.inf
+
+
 def test_profile_interval_is_the_likelihood_ratio_limit():
     """At each end of the stated interval the best conicoid with that Q (vertex, axis, R refitted) raises the
     RSS by F(0.95; 1, n - 7) s^2 over the fit's, and the ends bracket the estimate."""

@@ -494,18 +494,21 @@ def profile_asphericity_interval(fit: ConicoidFit, level: float = 0.95, variance
             step = max(2.0 * fit.asphericity_sigma, 0.05)
             inner_q, inner_x, end = q_hat, x_hat, side * np.inf
             outside = []  # the steps beyond inner_q found above the limit (the profile may dip back below it)
-            while abs(inner_q - q_hat) < PROFILE_Q_REACH and len(outside) <= PROFILE_LOOKAHEAD:
-                last = outside[-1][0] if outside else inner_q
-                q = q_hat + side * min(abs(last - q_hat) + step, PROFILE_Q_REACH)
+            # the distance from q_hat is kept as a number, not recomputed from q: q_hat + 10 - q_hat can round
+            # below 10, and a search that compared that against the reach never ended (#28)
+            inner_offset = 0.0
+            while len(outside) <= PROFILE_LOOKAHEAD:
+                offset = min((outside[-1][2] if outside else inner_offset) + step, PROFILE_Q_REACH)
+                q = q_hat + side * offset
                 rss, x = rss_at(q, outside[-1][1] if outside else inner_x)
                 if rss < lowest[0]:
                     lowest = (rss, q, x)
                 if (rss - rss_min) / s2 >= threshold:
-                    outside.append((q, x))
-                    if abs(q - q_hat) >= PROFILE_Q_REACH:
-                        break
+                    outside.append((q, x, offset))
                 else:
-                    inner_q, inner_x, outside = q, x, []
+                    inner_q, inner_x, inner_offset, outside = q, x, offset, []
+                if offset >= PROFILE_Q_REACH:  # the reach: above the limit there, or open
+                    break
                 step *= 1.6
             if outside:
                 first_out = outside[0][0]
