@@ -330,9 +330,11 @@ print(f"- persp-caba-ldu's 95 % curvature interval covered the truth in {coverag
 # 1. Set `MAX_DISTORTION_SCALE` to 4.0 (four times the paper's k). The perspective methods
 #    without a distortion model (persp, persp-caba) lose accuracy steeply at the strongest
 #    distortion, because they must explain the bent images with a wrong shape, while
-#    persp-caba-ldu(auto) stays about where it was at no distortion; CABA-LDU(2) also degrades,
-#    since LDU(2) frees only kc1 and the paper's k has tangential terms. Read the summary's
-#    second block of lines (and `error_vs_distortion.png`).
+#    persp-caba-ldu(auto) stays about where it was at no distortion. CABA-LDU(2) stays far
+#    above it at every distortion, from no distortion on: its error is the affine camera's
+#    perspective bias, which its kc1 partly absorbs, and it scatters from under a degree to tens
+#    of degrees between trials, more than the distortion moves it. Read the summary's second
+#    block of lines (and `error_vs_distortion.png`).
 # 2. Set `ARC_DEG` to 20.0 (a smaller patch of retina). δ/Dz drops (first printed lines), so
 #    perspective should matter less: do the affine methods do better at low noise in
 #    `error_vs_noise.png`? The smaller cap also carries less relief. At the highest noise,

@@ -297,7 +297,8 @@ def _nb03b_eye(**override):
 def test_nb03b_exercise1_four_times_the_papers_distortion():
     """03b_affine_vs_perspective, exercise 1: at MAX_DISTORTION_SCALE = 4 persp and persp-caba lose
     accuracy steeply against no distortion, persp-caba-ldu(auto) stays about where it was, CABA-LDU(2)
-    degrades. The sweep's first and last levels only, three trials instead of N_TRIALS = 10."""
+    stays far above it at both. The sweep's first and last levels only, three trials instead of
+    N_TRIALS = 10."""
     p = parameters(NB03B)
     eye = _nb03b_eye()
     methods = [("CABA-LDU(2)", "caba-ldu", 2), ("persp", "persp", None), ("persp-caba", "persp-caba", None),
@@ -311,7 +312,9 @@ def test_nb03b_exercise1_four_times_the_papers_distortion():
         assert err[label][1] > 5 * err[label][0] and err[label][1] > 5.0
     assert 0.5 < err["persp-caba-ldu(auto)"][1] / err["persp-caba-ldu(auto)"][0] < 2.0
     assert err["persp-caba-ldu(auto)"][1] < 2.0
-    assert err["CABA-LDU(2)"][1] > 1.5 * err["CABA-LDU(2)"][0]
+    # CABA-LDU(2): the affine model's perspective bias at every distortion (converged, #28: it no longer grows
+    # with the distortion as the runs that stopped early did)
+    assert all(err["CABA-LDU(2)"][i] > 2.0 * err["persp-caba-ldu(auto)"][i] for i in (0, 1))
 
 
 def test_nb03b_exercise2_smaller_cap_relative_depth():

@@ -76,9 +76,12 @@ def stop_status(decrease, previous_cost, step, size, ftol, xtol):
     return GOING_ON
 
 
-#: The damping of the check in :func:`certified_stop`: Gauss-Newton, kept just off zero so that the reduced
-#: system stays solvable where a parameter is barely determined.
-CERTIFY_DAMPING = MIN_DAMPING
+#: The damping of the check in :func:`certified_stop` (Marquardt's, relative to the diagonal): Gauss-Newton in
+#: every direction the data determine to more than 1e-6 of its diagonal curvature. At zero damping the nearly
+#: singular directions alone, where the gradient is rounding, predicted ~1e-5 of the cost: CABA-LDU on
+#: distorted nodal-point scenes (notebook 02) then ran 400-800 iterations to certify a minimum that 1e-9 to
+#: 1e-3 damping all put at 1e-7 of the cost to go.
+CERTIFY_DAMPING = 1e-6
 
 
 @njit(cache=True)

@@ -539,7 +539,7 @@ def levenberg_marquardt(problem, g0, points, max_iterations: int = 100, ftol: fl
         if status == lm.BELOW_FTOL:  # a minimum, or a short step of a curved valley? (certified_stop)
             ne = problem.normal_equations(g, pts)
             if not certified(_solve_step(problem, ne, lm.CERTIFY_DAMPING)[2], cost, ftol):
-                status = lm.GOING_ON
+                status = stop(np.inf, history[-2], step, size, ftol, xtol)  # the step test still applies
         if status != lm.GOING_ON:
             break
     if status == lm.GOING_ON:  # every iteration ran

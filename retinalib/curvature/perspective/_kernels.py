@@ -386,7 +386,7 @@ def levenberg_marquardt(g0, pts0, k_index, obs, vis, f, cx, cy, prior_w, use_pri
             fresh = True
             gn_predicted = _damped_step(u, gc, w, vb, gp, du, dv, lm.CERTIFY_DAMPING, free_idx)[2]
             if not lm.certified_stop(gn_predicted, cost, ftol):
-                status = lm.GOING_ON
+                status = lm.stop_status(np.inf, history[nh - 2], step, size, ftol, xtol)  # the step test still applies
         if status != lm.GOING_ON:
             break
     if status == lm.GOING_ON:  # every iteration ran
