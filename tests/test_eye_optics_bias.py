@@ -34,7 +34,9 @@ def test_ranges_between_and_beyond_the_measured_fields():
     assert eye_optics.bias_range_deg(60.0)[0] == eye_optics.MEASURED_BIAS_DEG[50.0]
     report = eye_optics.eye_optics_report(25.0, 1.0, 30.0, "persp-caba-ldu")
     lo, hi = eye_optics.MEASURED_BIAS_DEG[30.0]
-    assert report["largest_chord_interval_with_optics_deg"] == pytest.approx([25.0 - hi - 1.96, 25.0 - lo + 1.96])
+    # an angle of the largest chord is at least 0
+    assert report["largest_chord_interval_with_optics_deg"] == pytest.approx([max(0.0, 25.0 - hi - 1.96),
+                                                                              25.0 - lo + 1.96])
 
 
 @pytest.mark.parametrize("axial_mm, seed", [(21.0, 5001), (25.0, 5002)])
