@@ -20,10 +20,9 @@ def _row(rows, **match):
     return next(r for r in rows if all(r[k] == v for k, v in match.items()))
 
 
-def verdict_word(verdict: str) -> str:
-    """How a finding names a paired verdict."""
-    return {"agree": "as the paper says", "disagree": "against the paper",
-            "inconclusive": "within 2 SE: no evidence either way"}[verdict]
+#: How a finding names a paired verdict (:attr:`~retinalib.evaluation.evidence.PairedComparison.verdict`).
+VERDICT_WORDS = {"agree": "as the paper says", "disagree": "against the paper",
+                 "inconclusive": "within 2 SE: no evidence either way"}
 
 
 def _paired(paired, family, distorted, lower, higher):
@@ -49,15 +48,14 @@ def _affine_families(tables: Path) -> list[str]:
         fam = families["distant_90"]
         caba_d = e1[("distant_90", False, "CABA")]
         claims = (("noise only", False, "CABA", "ABA"), ("with the paper's distortion", True, "CABA-LDU(5)", "CABA"))
-        verdicts = [comparison_of(_row(paired, family="distant_90", distorted=d, lower=lo, higher=hi,
-                                       variance_px2="all")).verdict for _, d, lo, hi in claims]
-        held = [name for (name, *_), v in zip(claims, verdicts, strict=True) if v == "agree"]
+        compared = [(name, lo, hi, comparison_of(_row(paired, family="distant_90", distorted=d, lower=lo, higher=hi,
+                                                      variance_px2="all"))) for name, d, lo, hi in claims]
+        held = [name for name, _, _, c in compared if c.verdict == "agree"]
         # the sentence says what the verdicts say: an ordering within 2 SE is no evidence for the paper
         how = ("the paper's orderings hold on paired trials" if len(held) == len(claims) else
                f"the paper's orderings hold on paired trials {held[0]} only" if held else
                "neither of the paper's orderings holds on paired trials")
-        parts = "; ".join(f"{name} {_paired(paired, 'distant_90', d, lo, hi)}, {verdict_word(v)}"
-                          for (name, d, lo, hi), v in zip(claims, verdicts, strict=True))
+        parts = "; ".join(f"{name} {c.text(lo, hi)}, {VERDICT_WORDS[c.verdict]}" for name, lo, hi, c in compared)
         out.append(f"In the paper's own regime (a camera {fam['camera_from_centre_mm']:g} mm from the globe centre, "
                    f"{fam['field_of_view_deg']:g}° field, δ/Dz {fam['delta_over_dz_one_field_min']:.1%}-"
                    f"{fam['delta_over_dz_one_field_max']:.1%} by eq. 7) {how}: {parts}. Yet CABA's curvature is off "
