@@ -164,6 +164,27 @@ def test_the_profile_search_ends_where_q_plus_its_reach_rounds_below_the_reach()
     assert ends[0][1] == np.inf
 
 
+def test_the_sampson_jacobian_is_the_derivative_of_the_distance():
+    """The compiled Jacobian of the fits and the profile (geometry._kernels) against central differences of the
+    compiled distance, at a point off the solution (tilted axis, Q and R away from the surface's)."""
+    from retinalib.geometry.conicoid import _perpendicular, _sampson, _sampson_jacobian
+
+    pts, axis, _ = _cap(np.random.default_rng(5), -0.4, n=60, noise=0.05)
+    a0 = axis
+    e1, e2 = _perpendicular(a0)
+    p = np.array([0.3, -0.2, 0.1, 0.15, -0.1, 10.0, 0.2])
+
+    def distance(pp):
+        a = a0 + pp[3] * e1 + pp[4] * e2
+        return _sampson(pts, pp[:3], a / np.linalg.norm(a), pp[5], pp[6])
+
+    jac = _sampson_jacobian(pts, p, a0, e1, e2)
+    step = 1e-6
+    numeric = np.column_stack([(distance(p + step * e) - distance(p - step * e)) / (2 * step) for e in np.eye(7)])
+    assert jac.shape == (60, 7)
+    np.testing.assert_allclose(jac, numeric, rtol=0, atol=1e-7 * np.abs(numeric).max())
+
+
 def test_profile_interval_is_the_likelihood_ratio_limit():
     """At each end of the stated interval the best conicoid with that Q (vertex, axis, R refitted) raises the
     RSS by F(0.95; 1, n - 7) s^2 over the fit's, and the ends bracket the estimate."""

@@ -105,7 +105,7 @@ def test_a_bug_is_an_internal_error_not_an_input_error(tmp_path, capsys, monkeyp
     def broken(*args, **kwargs):
         raise ValueError("operands could not be broadcast together")
 
-    monkeypatch.setattr("retinalib.curvature.request.reconstruct_curvature_perspective", broken)
+    monkeypatch.setattr("retinalib.curvature.perspective_route.reconstruct_curvature_perspective", broken)
     code = main(["curvature", str(path), "--image-size", "1000", "1000", "--focal-px", "1866", "--out",
                  str(tmp_path / "o")])
     err = capsys.readouterr().err

@@ -20,7 +20,6 @@ from retinalib.cli.common import (
     _verdict_exit,
 )
 from retinalib.curvature.methods import AFFINE_METHODS, PERSPECTIVE_METHODS
-from retinalib.curvature.request import CurvatureOptions, curvature_from_csv, curvature_from_images
 from retinalib.io.files import (
     check_output_folder,
     format_rows,
@@ -93,6 +92,8 @@ def _run_curvature(args) -> int:
     check_output_folder(args.out, CURVATURE_OUTPUTS, overwrite=args.overwrite, earlier=EARLIER_CURVATURE_OUTPUTS)
     _refuse_inputs_as_outputs([Path(args.out) / n for n in EARLIER_CURVATURE_OUTPUTS],
                               [args.correspondences, Path(args.correspondences).with_suffix(".json"), args.calibration])
+    from retinalib.curvature.request import CurvatureOptions, curvature_from_csv  # the solvers: after parsing
+
     result, table = curvature_from_csv(args.correspondences, CurvatureOptions.from_namespace(args), progress)
     text = _result_text(result, {"source": str(args.correspondences), "image_ids": table.image_ids,
                                  "point_ids": table.point_ids})
@@ -169,12 +170,14 @@ def _points_csv(result) -> str:
 
 
 def _run_curvature_images(args) -> int:
-    from retinalib.curvature.imaging.correspondences import correspondence_rows, overlay_png
-
     progress = _Progress(args.quiet)
     check_output_folder(args.out, IMAGE_OUTPUTS, overwrite=args.overwrite, earlier=EARLIER_IMAGE_OUTPUTS)
     _refuse_inputs_as_outputs([Path(args.out) / n for n in EARLIER_IMAGE_OUTPUTS], [*args.images, args.calibration])
+    from retinalib.curvature.request import CurvatureOptions, curvature_from_images
+
     result, corr, images, ids, names = curvature_from_images(args.images, CurvatureOptions.from_namespace(args), progress)
+    from retinalib.curvature.imaging.correspondences import correspondence_rows, overlay_png
+
     text = _result_text(result, {"source_images": dict(zip(ids, names, strict=True)),
                                  "n_correspondences": int(corr.points_px.shape[1])})
     png = overlay_png(images, corr, ids)

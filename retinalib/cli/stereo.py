@@ -29,9 +29,6 @@ from retinalib.io.images import read_image, to_grey
 
 
 def _run_stereo(args) -> int:
-    from retinalib.dense.pair import match_pair
-    from retinalib.io.disparity import disparity_bytes
-
     progress = _Progress(args.quiet)
     options = _stereo_options(args)
     out = check_output_file(args.out, "--out", (".pfm", ".npy"))
@@ -64,6 +61,9 @@ def _run_stereo(args) -> int:
                              f"{rig.image_size[0]} x {rig.image_size[1]}")
     _check_stereo_windows(args, options, left.shape[:2])
     span = f"{args.min_disparity}-{args.min_disparity + args.max_disparity - 1}"
+    from retinalib.dense.pair import match_pair  # the matchers (numba) load once the inputs are read and checked
+    from retinalib.io.disparity import disparity_bytes
+
     with progress.stage(f"matching {left.shape[1]} x {left.shape[0]} px ({args.mode} mode, disparities {span} px)"):
         pair = match_pair(left, right, options, rig, where=f"{args.left} / {args.right}",
                           rig_where=f"--calibration {args.calibration}")

@@ -21,14 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from retinalib.curvature.affine.bundle import DEFAULT_RHO
-from retinalib.curvature.affine_route import reconstruct_curvature
-from retinalib.curvature.focal import reconstruct_curvature_focal_unknown
 from retinalib.curvature.methods import DISTORTION_MODELS, Method, parse_method
-from retinalib.curvature.perspective_route import (
-    PERSPECTIVE_DEFAULT_RHO,
-    reconstruct_curvature_perspective,
-)
 from retinalib.errors import InputError, RetinalibError, argument
 from retinalib.io.correspondences import read_correspondences, read_sidecar, validate_image_size
 from retinalib.io.images import read_image
@@ -245,6 +238,12 @@ def _reconstruct(options, table, size, sidecar_focal_px=None, aperture=None):
 
 def _reconstruct_pinhole(options, table, size, sidecar_focal_px=None, aperture=None):
     """The perspective (default) or affine pipeline chosen by ``options.method`` on a correspondence table."""
+    # the solvers (scipy, numba) load here, after the inputs are read and checked: a bad input is refused at once
+    from retinalib.curvature.affine.bundle import DEFAULT_RHO
+    from retinalib.curvature.affine_route import reconstruct_curvature
+    from retinalib.curvature.focal import reconstruct_curvature_focal_unknown
+    from retinalib.curvature.perspective_route import PERSPECTIVE_DEFAULT_RHO, reconstruct_curvature_perspective
+
     method = options.chosen_method
     if options.parsed_method.perspective:
         intrinsics, source, assumptions, prior = _intrinsics(options, size, sidecar_focal_px, aperture)
@@ -287,7 +286,6 @@ def curvature_from_images(image_paths, options: CurvatureOptions | None = None, 
 
     Returns (result, correspondences, images, image ids, file names); ``options`` is the subcommand's namespace.
     """
-    from retinalib.curvature.imaging.correspondences import find_correspondences
     from retinalib.curvature.roles import named_fields
     from retinalib.io.correspondences import CorrespondenceTable
 
@@ -326,6 +324,8 @@ def curvature_from_images(image_paths, options: CurvatureOptions | None = None, 
         ids = [f"image{k + 1}" for k in range(len(names))]
     validate_options(options, size, ids)
     count = {2: "two", 3: "three", 4: "four", 5: "five", 6: "six", 7: "seven"}[len(names)]
+    from retinalib.curvature.imaging.correspondences import find_correspondences  # the matcher: after the checks
+
     with progress.stage(f"matching vessel bifurcations across the {count} images"):
         try:
             corr = find_correspondences(images, names=names)

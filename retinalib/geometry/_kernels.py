@@ -1,10 +1,12 @@
-"""Compiled camera geometry (numba): the one implementation of the lens distortion and of the rotation exp/log.
+"""Compiled geometry (numba): the one implementation of the lens distortion, of the rotation exp/log and of
+the Sampson distance to a conicoid of revolution with its Jacobian.
 
 Everything that projects or linearises a projection calls these: the numpy-facing functions of
 :mod:`retinalib.geometry.distortion` and :mod:`retinalib.geometry.rotation` loop over them,
 and the compiled bundle-adjustment loops (:mod:`retinalib.curvature.perspective._kernels`)
 call them point by point. The distortion is tested against ``cv2.projectPoints`` and the
-rotations against ``scipy.spatial.transform.Rotation``.
+rotations against ``scipy.spatial.transform.Rotation``; the conicoid's Jacobian against finite
+differences (:mod:`retinalib.geometry.conicoid`'s fits and its profile of Q call them).
 """
 
 from __future__ import annotations
@@ -116,4 +118,61 @@ def log_rotation_many(rs):
     out = np.empty((rs.shape[0], 3))
     for i in range(rs.shape[0]):
         out[i] = log_rotation(rs[i])
+    return out
+
+
+@njit(cache=True)
+def conicoid_sampson(x, v, a, r, q):
+    """Return the Sampson distances ``F / |grad F|`` (n,) of points ``x`` (n, 3) to the conicoid of revolution
+    ``F = |d|^2 + Q z^2 - 2 R z``, ``d = X - V``, ``z = d . a`` (vertex ``v``, unit axis ``a``, R ``r``, Q ``q``)."""
+    out = np.empty(x.shape[0])
+    for i in range(x.shape[0]):
+        d0, d1, d2 = x[i, 0] - v[0], x[i, 1] - v[1], x[i, 2] - v[2]
+        z = d0 * a[0] + d1 * a[1] + d2 * a[2]
+        k = q * z - r
+        f = d0 * d0 + d1 * d1 + d2 * d2 + q * z * z - 2.0 * r * z
+        w0, w1, w2 = d0 + k * a[0], d1 + k * a[1], d2 + k * a[2]
+        out[i] = f / (2.0 * np.sqrt(w0 * w0 + w1 * w1 + w2 * w2))
+    return out
+
+
+@njit(cache=True)
+def conicoid_sampson_jacobian(x, p, a0, e1, e2):
+    """Return d r / d p (n, 7) of :func:`conicoid_sampson` for ``p = (V, alpha, beta, R, Q)``, the axis
+    ``a = (a0 + alpha e1 + beta e2) / |.|`` (the formulas are in :func:`retinalib.geometry.conicoid._sampson_jacobian`)."""
+    raw = a0 + p[3] * e1 + p[4] * e2
+    norm = np.sqrt(raw @ raw)
+    a = raw / norm
+    r, q = p[5], p[6]
+    da = np.empty((3, 2))  # d a / d (alpha, beta) = (I - a a^T) e / |raw|
+    for c, e in enumerate((e1, e2)):
+        ae = a @ e
+        for m in range(3):
+            da[m, c] = (e[m] - a[m] * ae) / norm
+    out = np.empty((x.shape[0], 7))
+    d, w, u = np.empty(3), np.empty(3), np.empty(3)  # per point, reused: no allocation in the loop
+    for i in range(x.shape[0]):
+        for m in range(3):
+            d[m] = x[i, m] - p[m]
+        z = d[0] * a[0] + d[1] * a[1] + d[2] * a[2]
+        k = q * z - r
+        f = d[0] * d[0] + d[1] * d[1] + d[2] * d[2] + q * z * z - 2.0 * r * z
+        for m in range(3):
+            w[m] = d[m] + k * a[m]
+        wn = np.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
+        g = 2.0 * wn
+        for m in range(3):
+            u[m] = w[m] / wn
+        ua = u[0] * a[0] + u[1] * a[1] + u[2] * a[2]
+        h = f / (g * g)
+        for m in range(3):  # the vertex: dF/dV = -2 w, dg/dV = 2 (-u - Q (u.a) a)
+            out[i, m] = -2.0 * w[m] / g - h * 2.0 * (-u[m] - q * ua * a[m])
+        for c in range(2):  # the axis: dF/da = 2 k d, dg/da = 2 (k u + Q (u.a) d)
+            fa, ga = 0.0, 0.0
+            for m in range(3):
+                fa += 2.0 * k * d[m] * da[m, c]
+                ga += 2.0 * (k * u[m] + q * ua * d[m]) * da[m, c]
+            out[i, 3 + c] = fa / g - h * ga
+        out[i, 5] = -2.0 * z / g - h * (-2.0 * ua)
+        out[i, 6] = z * z / g - h * (2.0 * z * ua)
     return out

@@ -295,12 +295,11 @@ def _perpendicular(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _sampson(pts, vertex, axis, r, q) -> np.ndarray:
-    """Sampson distance ``F / |grad F|`` of ``F = |d|^2 + Q z^2 - 2 R z``, ``d = X - V``, ``z = d . a``."""
-    d = pts - vertex
-    z = d @ axis
-    f = np.einsum("na,na->n", d, d) + q * z * z - 2.0 * r * z
-    grad = 2.0 * (d + ((q * z - r))[:, None] * axis)  # d F / d X
-    return f / np.linalg.norm(grad, axis=1)
+    """Sampson distance ``F / |grad F|`` of ``F = |d|^2 + Q z^2 - 2 R z``, ``d = X - V``, ``z = d . a``
+    (compiled: :func:`retinalib.geometry._kernels.conicoid_sampson`)."""
+    from retinalib.geometry import _kernels
+
+    return _kernels.conicoid_sampson(_c(pts), _c(vertex), _c(axis), float(r), float(q))
 
 
 def _sampson_jacobian(x, p, a0, e1, e2) -> np.ndarray:
@@ -309,31 +308,32 @@ def _sampson_jacobian(x, p, a0, e1, e2) -> np.ndarray:
     With ``d = X - V``, ``z = d . a``, ``w = d + (Q z - R) a``: ``dF/dV = -2 w``, ``dF/da = 2 (Q z - R) d``,
     ``dF/dR = -2 z``, ``dF/dQ = z^2``; ``dw/dV = -I - Q a a^T``, ``dw/da = (Q z - R) I + Q a d^T``,
     ``dw/dR = -a``, ``dw/dQ = z a``; ``dg = 2 w^T dw / |w|``; ``dr = dF / g - F dg / g^2``; the axis
-    ``a = (a0 + alpha e1 + beta e2) / |.|``, so ``da/dalpha = (I - a a^T) e1 / |.|``.
+    ``a = (a0 + alpha e1 + beta e2) / |.|``, so ``da/dalpha = (I - a a^T) e1 / |.|``. Compiled
+    (:func:`retinalib.geometry._kernels.conicoid_sampson_jacobian`): the profile of Q evaluates it some
+    thousand times per fit.
     """
-    raw = a0 + p[3] * e1 + p[4] * e2
-    norm = np.linalg.norm(raw)
-    a = raw / norm
-    v, r, q = p[:3], p[5], p[6]
-    d = x - v
-    z = d @ a
-    k = q * z - r
-    f = np.einsum("na,na->n", d, d) + q * z * z - 2.0 * r * z
-    w = d + k[:, None] * a
-    wn = np.linalg.norm(w, axis=1)
-    g = 2.0 * wn
-    u = w / wn[:, None]  # unit w
-    proj = (np.eye(3) - np.outer(a, a)) / norm
-    da = np.stack([proj @ e1, proj @ e2], axis=1)  # (3, 2): d a / d (alpha, beta)
-    # F's derivatives
-    f_v = -2.0 * w
-    f_a = 2.0 * k[:, None] * d
-    f_p = np.column_stack([f_v, f_a @ da, -2.0 * z, z * z])
-    # g's derivatives: 2 u^T dw
-    g_v = 2.0 * (-u - q * (u @ a)[:, None] * a)
-    g_a = 2.0 * (k[:, None] * u + q * (u @ a)[:, None] * d)
-    g_p = np.column_stack([g_v, g_a @ da, -2.0 * (u @ a), 2.0 * z * (u @ a)])
-    return f_p / g[:, None] - (f / g**2)[:, None] * g_p
+    from retinalib.geometry import _kernels
+
+    return _kernels.conicoid_sampson_jacobian(_c(x), _c(p), _c(a0), _c(e1), _c(e2))
+
+
+def _minpack(residual, jacobian, x0, tolerance: float, max_evaluations: int):
+    """Levenberg-Marquardt of MINPACK (``scipy.optimize.leastsq``, the routine ``least_squares(method="lm")``
+    runs, without its per-evaluation wrappers: the same iterates, in half the time on these small problems).
+
+    Returns (x, residuals at x, cost = RSS / 2, evaluations, converged).
+    """
+    from scipy.optimize import leastsq
+
+    x, _, info, _, status = leastsq(residual, x0, Dfun=jacobian, full_output=True, ftol=tolerance, xtol=tolerance,
+                                    gtol=tolerance, maxfev=max_evaluations)
+    fun = info["fvec"]
+    return x, fun, 0.5 * float(fun @ fun), int(info["nfev"]), status in (1, 2, 3, 4)
+
+
+def _c(values) -> np.ndarray:
+    """``values`` as a C-contiguous float64 array (what the compiled kernels take)."""
+    return np.ascontiguousarray(values, dtype=float)
 
 
 def fit_conicoid(points, sphere: SphereGeometricFit | None = None, max_evaluations: int = 150) -> ConicoidFit:
@@ -354,7 +354,6 @@ def fit_conicoid(points, sphere: SphereGeometricFit | None = None, max_evaluatio
     >>> round(fit.vertex_radius, 9), round(fit.asphericity, 9), (np.round(fit.vertex, 9) + 0.0).tolist()
     (12.0, -0.5, [1.0, 0.0, 2.0])
     """
-    from scipy.optimize import least_squares
 
     pts = check.finite_array(points, "points", shape=(None, 3))
     n = len(pts)
@@ -396,19 +395,19 @@ def fit_conicoid(points, sphere: SphereGeometricFit | None = None, max_evaluatio
     sol = None
     for q0 in START_ASPHERICITIES:
         p0 = np.concatenate([v0, [0.0, 0.0, 1.0, q0]])
-        run = least_squares(residual, p0, jac=jacobian, method="lm", xtol=1e-12, ftol=1e-12, gtol=1e-12,
-                            max_nfev=max_evaluations)
-        if sol is None or run.cost < sol.cost * (1.0 - 1e-9):
+        run = _minpack(residual, jacobian, p0, 1e-12, max_evaluations)
+        if sol is None or run[2] < sol[2] * (1.0 - 1e-9):
             sol = run
-        if sol.status > 0 and vertex_angle(sol.x) <= cap:  # converged with the vertex on the cap: done
+        if sol[4] and vertex_angle(sol[0]) <= cap:  # converged with the vertex on the cap: done
             break
-    v, a, r, q = unpack(sol.x)
+    x_fit, fun, _, nfev, converged = sol
+    v, a, r, q = unpack(x_fit)
     if r < 0:  # the same surface seen from its other side: F(-a, -R) = F(a, R)
         a, r = -a, -r
-    rss = float(np.sum(sol.fun**2)) * scale**2
+    rss = float(np.sum(fun**2)) * scale**2
     # the Jacobian in the points' units: residuals and lengths (vertex, R) were in units of ``scale``
     units = np.array([scale, scale, scale, 1.0, 1.0, scale, 1.0])
-    j = sol.jac * scale / units[None, :]
+    j = jacobian(x_fit) * scale / units[None, :]
     dof = max(n - CONICOID_PARAMETERS, 1)
     s2 = rss / dof
     norms = np.linalg.norm(j, axis=0)
@@ -418,9 +417,9 @@ def fit_conicoid(points, sphere: SphereGeometricFit | None = None, max_evaluatio
     cov = s2 * cov_n / np.outer(norms, norms)
     cov_rq = cov[5:7, 5:7].copy()
     vertex = v * scale + shift
-    at = vertex_angle(sol.x)
+    at = vertex_angle(x_fit)
     return ConicoidFit(vertex, a, float(r * scale), float(q), cov_rq, float(np.sqrt(rss / n)), rss, n,
-                       sph, bool(sol.status > 0), int(sol.nfev), at, cap, pts)
+                       sph, converged, nfev, at, cap, pts)
 
 
 def profile_asphericity_interval(fit: ConicoidFit, level: float = 0.95, variance_factor: float = 1.0
@@ -443,7 +442,7 @@ def profile_asphericity_interval(fit: ConicoidFit, level: float = 0.95, variance
     coverage 88 / 93 / 89 / 89 %, the linearised interval's 62 / 77 / 92 / 68 % (tests/test_conicoid.py; with two
     starts instead of six the profile gave 87 / 93 / 85 / 88 %).
     """
-    from scipy.optimize import brentq, least_squares
+    from scipy.optimize import brentq
     from scipy.stats import f as f_dist
 
     if fit.points is None:
@@ -480,11 +479,10 @@ def profile_asphericity_interval(fit: ConicoidFit, level: float = 0.95, variance
 
         best = None
         for start in (warm, *(starts[1:] if every_start else starts[1:2])):
-            sol = least_squares(residual, start, jac=jacobian, method="lm", xtol=1e-10, ftol=1e-10, gtol=1e-10,
-                                max_nfev=100)
-            if best is None or sol.cost < best.cost:
+            sol = _minpack(residual, jacobian, start, 1e-10, 100)
+            if best is None or sol[2] < best[2]:
                 best = sol
-        return 2.0 * best.cost * scale**2, best.x
+        return 2.0 * best[2] * scale**2, best[0]
 
     def search(rss_min, q_hat, x_hat):
         s2 = rss_min / max(n - CONICOID_PARAMETERS, 1)

@@ -27,7 +27,6 @@ import numpy as np
 
 from retinalib import validation as check
 from retinalib.errors import InputError
-from retinalib.geometry import _kernels
 
 #: Indices (0-based into kc1..kc5) that each LDU model of table I leaves free.
 DISTORTION_MODELS: dict[int, tuple[int, ...]] = {
@@ -162,6 +161,8 @@ def distort_normalised(uv: np.ndarray, k: np.ndarray) -> np.ndarray:
     >>> distort_normalised(np.array([0.5, 0.0]), [0.1, 0, 0, 0, 0])
     array([0.5125, 0.    ])
     """
+    from retinalib.geometry import _kernels  # numba loads at the first use (see geometry.rotation)
+
     k = np.require(_full_k(k), requirements=("C", "W"))
     points, lead = _as_points(uv)
     return _kernels.distort_many(points, k).reshape(lead + (2,))
@@ -172,6 +173,8 @@ def distortion_jacobians(uv: np.ndarray, k: np.ndarray, which=(0, 1, 2, 3, 4), w
 
     With ``with_value`` the distorted coordinates come first (one pass for the bundle adjustment).
     """
+    from retinalib.geometry import _kernels
+
     k = np.require(_full_k(k), requirements=("C", "W"))
     points, lead = _as_points(uv)
     value, j_uv, j_k = _kernels.distort_many_jacobians(points, k)

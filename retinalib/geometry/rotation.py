@@ -1,18 +1,20 @@
 """Rotations: exp and log of rotation vectors (rad), one or many, the angle of a rotation, the rotation test.
 
 The formulas are the compiled ones of :mod:`retinalib.geometry._kernels` (which the bundle
-adjustments' inner loops call too), tested against scipy's ``Rotation``.
+adjustments' inner loops call too), tested against scipy's ``Rotation``. They are imported where
+they are called, so that a module that only names rotations (a rig file's reader, the command
+line's checks) starts without numba.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from retinalib.geometry import _kernels
-
 
 def rotation_from_vector(w) -> np.ndarray:
     """Return the rotation matrix exp([w]x) of a rotation vector ``w`` (rad) (Rodrigues' formula)."""
+    from retinalib.geometry import _kernels
+
     return _kernels.rodrigues(np.require(np.asarray(w, float).reshape(3), requirements=("C", "W")))
 
 
@@ -24,6 +26,8 @@ def rotation_vector(rotation) -> np.ndarray:
     >>> round(float(np.linalg.norm(rotation_vector(rotation_from_vector([1e-7, 0.0, 0.0])))) * 1e7, 9)
     1.0
     """
+    from retinalib.geometry import _kernels
+
     return _kernels.log_rotation(np.require(np.asarray(rotation, float).reshape(3, 3), requirements=("C", "W")))
 
 
@@ -33,6 +37,8 @@ def rotation_matrices(rotvecs: np.ndarray) -> np.ndarray:
     >>> bool(np.allclose(rotation_matrices(np.array([[0.0, 0.0, np.pi / 2]]))[0] @ [1, 0, 0], [0, 1, 0]))
     True
     """
+    from retinalib.geometry import _kernels
+
     return _kernels.rodrigues_many(np.require(np.asarray(rotvecs, float).reshape(-1, 3), requirements=("C", "W")))
 
 
@@ -43,6 +49,8 @@ def rotation_vectors(matrices: np.ndarray) -> np.ndarray:
     >>> bool(np.allclose(rotation_vectors(rotation_matrices(rv)), rv))
     True
     """
+    from retinalib.geometry import _kernels
+
     return _kernels.log_rotation_many(np.require(np.asarray(matrices, float).reshape(-1, 3, 3),
                                                  requirements=("C", "W")))
 
