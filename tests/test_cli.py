@@ -200,6 +200,31 @@ def test_console_command_has_no_traceback(tmp_path):
     assert "Traceback" not in proc.stderr and proc.stderr.count("\n") == 1
 
 
+#: What a refused input must not have loaded: the solvers' libraries (about a second to import, #28).
+SOLVER_MODULES = ("numba", "scipy.optimize")
+
+
+@pytest.mark.parametrize("argv", [
+    ["curvature", "{d}/bad.csv", "--image-size", "100", "100", "--out", "{d}/o"],
+    ["curvature-images", "{d}/fake.png", "{d}/fake2.png", "--out", "{d}/o"],
+    ["stereo", "{d}/fake.png", "{d}/fake2.png", "--out", "{d}/d.pfm"],
+    ["calibrate", "{d}/fake.png", "{d}/fake2.png", "{d}/fake3.png", "--out", "{d}/c.json"],
+    ["synth", "--out", "{d}/s", "--arc-deg", "400"],
+], ids=lambda argv: argv[0])
+def test_a_bad_input_is_refused_before_the_solvers_load(argv, tmp_path):
+    """Each command reads and checks its inputs before it imports numba or scipy.optimize, so that a mistake is
+    answered at once (docs/design.md)."""
+    (tmp_path / "bad.csv").write_text("point_id,image_id,x,y\n1,a,nan,3\n")
+    for name in ("fake.png", "fake2.png", "fake3.png"):
+        (tmp_path / name).write_text(f"{name}: a text file, not an image\n")
+    args = [a.format(d=tmp_path) for a in argv]
+    code = ("import sys\nfrom retinalib.cli.main import main\ncode = main(sys.argv[1:])\n"
+            f"print(code, *[m for m in {SOLVER_MODULES!r} if m in sys.modules])")
+    proc = subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, timeout=120)
+    assert proc.stdout.split() == ["2"], (proc.stdout, proc.stderr)
+    assert proc.stderr.startswith("retinalib: error:") and proc.stderr.count("\n") == 1, proc.stderr
+
+
 def test_collapsed_upgrade_is_flagged_not_silent(tmp_path, capsys):
     """Perspective ETDRS views, plain ABA: the depth axis collapses; the result says so and the exit code is 3."""
     scene = make_scene(SceneConfig(arc_deg=40.0), seed=0)
