@@ -57,10 +57,38 @@ def _copy_of_the_repository(target: Path) -> Path:
     return target
 
 
+def _share_compiled_kernels(clone: Path) -> list[Path]:
+    """Give the copy's sources the compiled kernels that numba's cache holds for the working tree's; return the
+    folders made.
+
+    numba keys its cache on each source folder's absolute path (``UserProvidedCacheLocator``), so a copy
+    elsewhere compiled every kernel again, in each notebook's kernel: 100 s of CPU of the test's 250 s, which
+    say nothing about the notebooks. A cached kernel is used only where its source file's size and time stamp
+    (kept by the copy) match; anything not shared is compiled as before.
+    """
+    import os
+    import shutil
+
+    try:
+        from numba.core.caching import UserProvidedCacheLocator
+    except ImportError:  # another numba: compile
+        return []
+    cache = os.environ.get("NUMBA_CACHE_DIR")
+    made = []
+    for source in (ROOT / "retinalib").rglob("*.py") if cache else ():
+        subpath = UserProvidedCacheLocator.get_suitable_cache_subpath
+        ours, theirs = Path(cache) / subpath(str(source)), Path(cache) / subpath(str(clone / source.relative_to(ROOT)))
+        if ours.is_dir() and not theirs.exists():
+            shutil.copytree(ours, theirs)
+            made.append(theirs)
+    return made
+
+
 @pytest.fixture(scope="module")
 def quick_reports(tmp_path_factory):
     """Run the main job in quick mode in a fresh copy of the repository (no ../shared), into a temporary folder."""
     import os
+    import shutil
     import subprocess
     import sys
 
@@ -69,8 +97,13 @@ def quick_reports(tmp_path_factory):
     reports = tmp_path_factory.mktemp("reports")
     env = {**os.environ, "PYTHONPATH": str(clone)}  # the notebooks' kernels import the copy's retinalib
     env.pop("RETINALIB_REPORTS", None)
-    proc = subprocess.run([sys.executable, "-m", "retinalib.apps.reports", "--quick", "--no-benchmarks", "--out",
-                           str(reports)], cwd=clone, env=env, capture_output=True, text=True, timeout=1800)
+    shared = _share_compiled_kernels(clone)
+    try:
+        proc = subprocess.run([sys.executable, "-m", "retinalib.apps.reports", "--quick", "--no-benchmarks", "--out",
+                               str(reports)], cwd=clone, env=env, capture_output=True, text=True, timeout=1800)
+    finally:
+        for folder in shared:  # the copy is gone after the run: so is its cache
+            shutil.rmtree(folder, ignore_errors=True)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     assert (reports / "executed").is_dir()
     return reports

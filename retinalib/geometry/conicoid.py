@@ -60,6 +60,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 from functools import cached_property
+from typing import NamedTuple
 
 import numpy as np
 
@@ -317,18 +318,25 @@ def _sampson_jacobian(x, p, a0, e1, e2) -> np.ndarray:
     return _kernels.conicoid_sampson_jacobian(_c(x), _c(p), _c(a0), _c(e1), _c(e2))
 
 
-def _minpack(residual, jacobian, x0, tolerance: float, max_evaluations: int):
-    """Levenberg-Marquardt of MINPACK (``scipy.optimize.leastsq``, the routine ``least_squares(method="lm")``
-    runs, without its per-evaluation wrappers: the same iterates, in half the time on these small problems).
+class _Solution(NamedTuple):
+    """One MINPACK run (:func:`_minpack`): the parameters, the residuals there, RSS / 2, evaluations, converged."""
 
-    Returns (x, residuals at x, cost = RSS / 2, evaluations, converged).
-    """
+    x: np.ndarray
+    fun: np.ndarray
+    cost: float
+    evaluations: int
+    converged: bool
+
+
+def _minpack(residual, jacobian, x0, tolerance: float, max_evaluations: int) -> _Solution:
+    """Levenberg-Marquardt of MINPACK (``scipy.optimize.leastsq``, the routine ``least_squares(method="lm")``
+    runs, without its per-evaluation wrappers: the same iterates, in half the time on these small problems)."""
     from scipy.optimize import leastsq
 
     x, _, info, _, status = leastsq(residual, x0, Dfun=jacobian, full_output=True, ftol=tolerance, xtol=tolerance,
                                     gtol=tolerance, maxfev=max_evaluations)
     fun = info["fvec"]
-    return x, fun, 0.5 * float(fun @ fun), int(info["nfev"]), status in (1, 2, 3, 4)
+    return _Solution(x, fun, 0.5 * float(fun @ fun), int(info["nfev"]), status in (1, 2, 3, 4))  # 1-4: converged
 
 
 def _c(values) -> np.ndarray:
@@ -354,7 +362,6 @@ def fit_conicoid(points, sphere: SphereGeometricFit | None = None, max_evaluatio
     >>> round(fit.vertex_radius, 9), round(fit.asphericity, 9), (np.round(fit.vertex, 9) + 0.0).tolist()
     (12.0, -0.5, [1.0, 0.0, 2.0])
     """
-
     pts = check.finite_array(points, "points", shape=(None, 3))
     n = len(pts)
     if n < CONICOID_PARAMETERS + 1:
@@ -396,18 +403,17 @@ def fit_conicoid(points, sphere: SphereGeometricFit | None = None, max_evaluatio
     for q0 in START_ASPHERICITIES:
         p0 = np.concatenate([v0, [0.0, 0.0, 1.0, q0]])
         run = _minpack(residual, jacobian, p0, 1e-12, max_evaluations)
-        if sol is None or run[2] < sol[2] * (1.0 - 1e-9):
+        if sol is None or run.cost < sol.cost * (1.0 - 1e-9):
             sol = run
-        if sol[4] and vertex_angle(sol[0]) <= cap:  # converged with the vertex on the cap: done
+        if sol.converged and vertex_angle(sol.x) <= cap:  # converged with the vertex on the cap: done
             break
-    x_fit, fun, _, nfev, converged = sol
-    v, a, r, q = unpack(x_fit)
+    v, a, r, q = unpack(sol.x)
     if r < 0:  # the same surface seen from its other side: F(-a, -R) = F(a, R)
         a, r = -a, -r
-    rss = float(np.sum(fun**2)) * scale**2
+    rss = float(np.sum(sol.fun**2)) * scale**2
     # the Jacobian in the points' units: residuals and lengths (vertex, R) were in units of ``scale``
     units = np.array([scale, scale, scale, 1.0, 1.0, scale, 1.0])
-    j = jacobian(x_fit) * scale / units[None, :]
+    j = jacobian(sol.x) * scale / units[None, :]
     dof = max(n - CONICOID_PARAMETERS, 1)
     s2 = rss / dof
     norms = np.linalg.norm(j, axis=0)
@@ -417,9 +423,9 @@ def fit_conicoid(points, sphere: SphereGeometricFit | None = None, max_evaluatio
     cov = s2 * cov_n / np.outer(norms, norms)
     cov_rq = cov[5:7, 5:7].copy()
     vertex = v * scale + shift
-    at = vertex_angle(x_fit)
+    at = vertex_angle(sol.x)
     return ConicoidFit(vertex, a, float(r * scale), float(q), cov_rq, float(np.sqrt(rss / n)), rss, n,
-                       sph, converged, nfev, at, cap, pts)
+                       sph, sol.converged, sol.evaluations, at, cap, pts)
 
 
 def profile_asphericity_interval(fit: ConicoidFit, level: float = 0.95, variance_factor: float = 1.0
@@ -480,9 +486,9 @@ def profile_asphericity_interval(fit: ConicoidFit, level: float = 0.95, variance
         best = None
         for start in (warm, *(starts[1:] if every_start else starts[1:2])):
             sol = _minpack(residual, jacobian, start, 1e-10, 100)
-            if best is None or sol[2] < best[2]:
+            if best is None or sol.cost < best.cost:
                 best = sol
-        return 2.0 * best[2] * scale**2, best[0]
+        return 2.0 * best.cost * scale**2, best.x
 
     def search(rss_min, q_hat, x_hat):
         s2 = rss_min / max(n - CONICOID_PARAMETERS, 1)
