@@ -206,15 +206,23 @@ SOLVER_MODULES = ("numba", "scipy.optimize")
 
 @pytest.mark.parametrize("argv", [
     ["curvature", "{d}/bad.csv", "--image-size", "100", "100", "--out", "{d}/o"],
+    ["curvature", "{d}/good.csv", "--image-size", "100", "100", "--field-deg", "500", "--out", "{d}/o"],
+    ["curvature", "{d}/good.csv", "--image-size", "100", "100", "--focal-px", "-3", "--out", "{d}/o"],
+    ["curvature", "{d}/good.csv", "--image-size", "100", "100", "--baseline-mm", "5000", "--out", "{d}/o"],
+    ["curvature", "{d}/good.csv", "--image-size", "100", "100", "--sphere-weight", "2", "--out", "{d}/o"],
+    ["curvature", "{d}/good.csv", "--image-size", "100", "100", "--method", "caba", "--baseline-mm", "5", "--out",
+     "{d}/o"],
     ["curvature-images", "{d}/fake.png", "{d}/fake2.png", "--out", "{d}/o"],
     ["stereo", "{d}/fake.png", "{d}/fake2.png", "--out", "{d}/d.pfm"],
     ["calibrate", "{d}/fake.png", "{d}/fake2.png", "{d}/fake3.png", "--out", "{d}/c.json"],
     ["synth", "--out", "{d}/s", "--arc-deg", "400"],
-], ids=lambda argv: argv[0])
+], ids=lambda argv: "-".join(a.lstrip("-") for a in argv if not a.startswith("{") and not a[0].isdigit())[:60])
 def test_a_bad_input_is_refused_before_the_solvers_load(argv, tmp_path):
-    """Each command reads and checks its inputs before it imports numba or scipy.optimize, so that a mistake is
-    answered at once (docs/design.md)."""
+    """Each command reads and checks its inputs and options before it imports numba or scipy.optimize, so that a
+    mistake is answered at once (docs/design.md)."""
     (tmp_path / "bad.csv").write_text("point_id,image_id,x,y\n1,a,nan,3\n")
+    (tmp_path / "good.csv").write_text("point_id,image_id,x,y\n" + "".join(  # 8 points in 3 images, inside 100 x 100
+        f"{p},{im},{10 + 9 * p + i},{15 + 7 * p + 2 * i}\n" for p in range(8) for i, im in enumerate("abc")))
     for name in ("fake.png", "fake2.png", "fake3.png"):
         (tmp_path / name).write_text(f"{name}: a text file, not an image\n")
     args = [a.format(d=tmp_path) for a in argv]

@@ -57,31 +57,40 @@ def _copy_of_the_repository(target: Path) -> Path:
     return target
 
 
-def _share_compiled_kernels(clone: Path) -> list[Path]:
-    """Give the copy's sources the compiled kernels that numba's cache holds for the working tree's; return the
-    folders made.
+def _clone_cache_folders(clone: Path) -> list[tuple[Path, Path]]:
+    """(working tree's, copy's) numba cache folder of each source folder of the package.
 
     numba keys its cache on each source folder's absolute path (``UserProvidedCacheLocator``), so a copy
     elsewhere compiled every kernel again, in each notebook's kernel: 100 s of CPU of the test's 250 s, which
-    say nothing about the notebooks. A cached kernel is used only where its source file's size and time stamp
-    (kept by the copy) match; anything not shared is compiled as before.
+    say nothing about the notebooks. None without numba's locator or a NUMBA_CACHE_DIR.
     """
     import os
-    import shutil
 
     try:
         from numba.core.caching import UserProvidedCacheLocator
-    except ImportError:  # another numba: compile
+    except ImportError:  # another numba: the copy compiles
         return []
     cache = os.environ.get("NUMBA_CACHE_DIR")
-    made = []
-    for source in (ROOT / "retinalib").rglob("*.py") if cache else ():
-        subpath = UserProvidedCacheLocator.get_suitable_cache_subpath
-        ours, theirs = Path(cache) / subpath(str(source)), Path(cache) / subpath(str(clone / source.relative_to(ROOT)))
+    if not cache:
+        return []
+    subpath = UserProvidedCacheLocator.get_suitable_cache_subpath
+    folders = {source.parent for source in (ROOT / "retinalib").rglob("*.py")}
+    return [(Path(cache) / subpath(str(f / "x.py")), Path(cache) / subpath(str(clone / f.relative_to(ROOT) / "x.py")))
+            for f in sorted(folders)]
+
+
+def _share_compiled_kernels(pairs: list[tuple[Path, Path]]) -> None:
+    """Copy the working tree's compiled kernels to the copy's cache folders. numba loads a kernel only where its
+    source file's content matches (it stamps each file by a hash of it), so nothing stale is shared; a folder that
+    cannot be copied whole (the other test worker may be writing it) is left out, and compiled as before."""
+    import shutil
+
+    for ours, theirs in pairs:
         if ours.is_dir() and not theirs.exists():
-            shutil.copytree(ours, theirs)
-            made.append(theirs)
-    return made
+            try:
+                shutil.copytree(ours, theirs)
+            except (shutil.Error, OSError):
+                shutil.rmtree(theirs, ignore_errors=True)
 
 
 @pytest.fixture(scope="module")
@@ -97,13 +106,14 @@ def quick_reports(tmp_path_factory):
     reports = tmp_path_factory.mktemp("reports")
     env = {**os.environ, "PYTHONPATH": str(clone)}  # the notebooks' kernels import the copy's retinalib
     env.pop("RETINALIB_REPORTS", None)
-    shared = _share_compiled_kernels(clone)
+    caches = _clone_cache_folders(clone)
     try:
+        _share_compiled_kernels(caches)
         proc = subprocess.run([sys.executable, "-m", "retinalib.apps.reports", "--quick", "--no-benchmarks", "--out",
                                str(reports)], cwd=clone, env=env, capture_output=True, text=True, timeout=1800)
     finally:
-        for folder in shared:  # the copy is gone after the run: so is its cache
-            shutil.rmtree(folder, ignore_errors=True)
+        for _, theirs in caches:  # the copy is temporary: so are its cache folders, shared or compiled
+            shutil.rmtree(theirs, ignore_errors=True)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     assert (reports / "executed").is_dir()
     return reports

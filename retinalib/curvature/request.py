@@ -178,8 +178,10 @@ def _sidecar_metric(options, sidecar_path: Path, data: dict) -> None:
 def validate_options(options, size, image_ids, sidecar_focal_px=None) -> None:
     """Check the camera, metric and method options against the data before any long work starts."""
     if options.parsed_method.perspective:
-        _intrinsics(options, size, sidecar_focal_px)
+        if options.sphere_weight:
+            raise RetinalibError(f"{argument('sphere_weight')} applies to the affine methods only")
         _metric(options, image_ids)
+        _intrinsics(options, size, sidecar_focal_px)
     elif options.field_deg is not None:
         raise RetinalibError(f"{argument('field_deg')} applies to the persp methods (the affine ones estimate no focal length)")
     elif options.focal_px is not None:
@@ -188,8 +190,6 @@ def validate_options(options, size, image_ids, sidecar_focal_px=None) -> None:
 
 def _metric(options, image_ids):
     """Return the MetricScale of the options ``baseline_mm`` (+ ``baseline_images``) or ``camera_distance_mm``, or None."""
-    from retinalib.curvature.result import MetricScale
-
     source = options.metric_source
     name = (lambda key: f"{source}: {key}") if source else argument  # sidecar keys, or the options
     if options.baseline_mm is not None and options.camera_distance_mm is not None:
@@ -201,9 +201,8 @@ def _metric(options, image_ids):
             raise RetinalibError(f"{flag} must be a length in mm between 0.01 and 1000, got {value!r}")
     if options.baseline_images is not None and options.baseline_mm is None:
         raise RetinalibError(f"{argument('baseline_images')} needs {argument('baseline_mm')}")
-    if options.baseline_mm is not None:
-        if not options.baseline_images:
-            return MetricScale.baseline(options.baseline_mm)  # on the stereo pair the reconstruction identifies
+    views = None
+    if options.baseline_images and options.baseline_mm is not None:
         views, label = [], name("baseline_images")
         for image in options.baseline_images:
             if image not in image_ids:
@@ -211,10 +210,14 @@ def _metric(options, image_ids):
             views.append(image_ids.index(image))
         if views[0] == views[1]:
             raise RetinalibError(f"{label}: give two different images")
-        return MetricScale.baseline(options.baseline_mm, tuple(views))
-    if options.camera_distance_mm is not None:
-        return MetricScale.camera_distance(options.camera_distance_mm, 0)
-    return None
+    if options.baseline_mm is None and options.camera_distance_mm is None:
+        return None
+    from retinalib.curvature.result import MetricScale  # loads the solvers: after the checks
+
+    if options.baseline_mm is not None:  # without images: on the stereo pair the reconstruction identifies
+        return MetricScale.baseline(options.baseline_mm) if views is None else \
+            MetricScale.baseline(options.baseline_mm, tuple(views))
+    return MetricScale.camera_distance(options.camera_distance_mm, 0)
 
 
 def _reconstruct(options, table, size, sidecar_focal_px=None, aperture=None):
@@ -238,17 +241,13 @@ def _reconstruct(options, table, size, sidecar_focal_px=None, aperture=None):
 
 def _reconstruct_pinhole(options, table, size, sidecar_focal_px=None, aperture=None):
     """The perspective (default) or affine pipeline chosen by ``options.method`` on a correspondence table."""
-    # the solvers (scipy, numba) load here, after the inputs are read and checked: a bad input is refused at once
-    from retinalib.curvature.affine.bundle import DEFAULT_RHO
-    from retinalib.curvature.affine_route import reconstruct_curvature
-    from retinalib.curvature.focal import reconstruct_curvature_focal_unknown
-    from retinalib.curvature.perspective_route import PERSPECTIVE_DEFAULT_RHO, reconstruct_curvature_perspective
-
+    # the solvers (scipy, numba) load in each branch after its checks: a bad input is refused at once
     method = options.chosen_method
-    if options.parsed_method.perspective:
+    if options.parsed_method.perspective:  # validate_options refused a sphere weight
         intrinsics, source, assumptions, prior = _intrinsics(options, size, sidecar_focal_px, aperture)
-        if options.sphere_weight:
-            raise RetinalibError(f"{argument('sphere_weight')} applies to the affine methods only")
+        from retinalib.curvature.focal import reconstruct_curvature_focal_unknown
+        from retinalib.curvature.perspective_route import PERSPECTIVE_DEFAULT_RHO, reconstruct_curvature_perspective
+
         model = options.distortion_model if options.distortion_model is not None else "auto"
         route_options = dict(method=method, distortion_model=model,
                              rho=PERSPECTIVE_DEFAULT_RHO if options.rho is None else options.rho,
@@ -271,6 +270,9 @@ def _reconstruct_pinhole(options, table, size, sidecar_focal_px=None, aperture=N
     if options.focal_px is not None:
         _check_focal(options.focal_px, size)
     table.require_complete()
+    from retinalib.curvature.affine.bundle import DEFAULT_RHO
+    from retinalib.curvature.affine_route import reconstruct_curvature
+
     return reconstruct_curvature(table.observations_px, size, method=method,
                                  distortion_model=options.distortion_model or 2,
                                  rho=DEFAULT_RHO if options.rho is None else options.rho,
@@ -380,11 +382,11 @@ def _images_aperture(images, names, options):
 
 
 def _check_focal(focal_px, size, where: str | None = None) -> None:
-    from retinalib.curvature.perspective.adjustment import Intrinsics
-
     where = where or argument("focal_px")
     if not (np.isfinite(focal_px) and focal_px > 0):
         raise RetinalibError(f"{where} must be a positive finite number of pixels, got {focal_px!r}")
+    from retinalib.curvature.perspective.adjustment import Intrinsics  # its own checks of the focal length
+
     try:
         Intrinsics.centred(focal_px, size)
     except InputError as exc:
@@ -398,9 +400,6 @@ def _intrinsics(options, size, sidecar_focal_px=None, aperture=None):
     diameter with the principal point at its centre (``aperture``: (centre (x, y), diameter px,
     where it came from)), else over the image width; the adjustment then estimates f.
     """
-    from retinalib.curvature.focal import FocalPrior
-    from retinalib.curvature.perspective.adjustment import Intrinsics
-
     if options.calibration and options.focal_px is not None:
         raise RetinalibError(f"give either {argument('calibration')} or {argument('focal_px')}, not both")
     field = options.field_deg
@@ -412,13 +411,19 @@ def _intrinsics(options, size, sidecar_focal_px=None, aperture=None):
     if field is not None and not (np.isfinite(field) and MIN_FIELD_DEG <= field <= MAX_FIELD_DEG):
         raise RetinalibError(f"{argument('field_deg')} must be between {MIN_FIELD_DEG:g} and {MAX_FIELD_DEG:g} degrees, got "
                              f"{field:g}")
+    if not options.calibration and options.focal_px is not None:
+        _check_focal(options.focal_px, size)
+    elif not options.calibration and sidecar_focal_px is not None:
+        _check_focal(sidecar_focal_px, size, "the sidecar's focal_px")
+    # the camera model loads the solvers (numba, scipy.optimize): after the checks above
+    from retinalib.curvature.focal import FocalPrior
+    from retinalib.curvature.perspective.adjustment import Intrinsics
+
     if options.calibration:
         return Intrinsics.from_json(options.calibration, size), "calibration", (), None
     if options.focal_px is not None:
-        _check_focal(options.focal_px, size)
         return Intrinsics.centred(options.focal_px, size), "focal_px option", (), None
     if sidecar_focal_px is not None:
-        _check_focal(sidecar_focal_px, size, "the sidecar's focal_px")
         return Intrinsics.centred(sidecar_focal_px, size), "sidecar focal_px", (), None
     field = ASSUMED_FIELD_OF_VIEW_DEG if field is None else field
     if aperture is not None:

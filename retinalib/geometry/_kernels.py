@@ -121,7 +121,7 @@ def log_rotation_many(rs):
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")  # |grad F| = 0 (a point at the centre) gives inf / NaN, as numpy did
 def conicoid_sampson(x, v, a, r, q):
     """Return the Sampson distances ``F / |grad F|`` (n,) of points ``x`` (n, 3) to the conicoid of revolution
     ``F = |d|^2 + Q z^2 - 2 R z``, ``d = X - V``, ``z = d . a`` (vertex ``v``, unit axis ``a``, R ``r``, Q ``q``)."""
@@ -136,7 +136,7 @@ def conicoid_sampson(x, v, a, r, q):
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def conicoid_sampson_jacobian(x, p, a0, e1, e2):
     """Return d r / d p (n, 7) of :func:`conicoid_sampson` for ``p = (V, alpha, beta, R, Q)``, the axis
     ``a = (a0 + alpha e1 + beta e2) / |.|`` (the formulas are in :func:`retinalib.geometry.conicoid._sampson_jacobian`)."""

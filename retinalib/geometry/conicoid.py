@@ -333,8 +333,9 @@ def _minpack(residual, jacobian, x0, tolerance: float, max_evaluations: int) -> 
     runs, without its per-evaluation wrappers: the same iterates, in half the time on these small problems)."""
     from scipy.optimize import leastsq
 
-    x, _, info, _, status = leastsq(residual, x0, Dfun=jacobian, full_output=True, ftol=tolerance, xtol=tolerance,
-                                    gtol=tolerance, maxfev=max_evaluations)
+    with np.errstate(over="ignore"):  # leastsq also inverts R for a covariance we do not use
+        x, _, info, _, status = leastsq(residual, x0, Dfun=jacobian, full_output=True, ftol=tolerance,
+                                        xtol=tolerance, gtol=tolerance, maxfev=max_evaluations)
     fun = info["fvec"]
     return _Solution(x, fun, 0.5 * float(fun @ fun), int(info["nfev"]), status in (1, 2, 3, 4))  # 1-4: converged
 
