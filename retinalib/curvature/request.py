@@ -201,7 +201,7 @@ def _metric(options, image_ids):
             raise RetinalibError(f"{flag} must be a length in mm between 0.01 and 1000, got {value!r}")
     if options.baseline_images is not None and options.baseline_mm is None:
         raise RetinalibError(f"{argument('baseline_images')} needs {argument('baseline_mm')}")
-    views = None
+    views = ()  # none named: the stereo pair the reconstruction identifies
     if options.baseline_images and options.baseline_mm is not None:
         views, label = [], name("baseline_images")
         for image in options.baseline_images:
@@ -214,9 +214,8 @@ def _metric(options, image_ids):
         return None
     from retinalib.curvature.result import MetricScale  # loads the solvers: after the checks
 
-    if options.baseline_mm is not None:  # without images: on the stereo pair the reconstruction identifies
-        return MetricScale.baseline(options.baseline_mm) if views is None else \
-            MetricScale.baseline(options.baseline_mm, tuple(views))
+    if options.baseline_mm is not None:
+        return MetricScale.baseline(options.baseline_mm, views)
     return MetricScale.camera_distance(options.camera_distance_mm, 0)
 
 

@@ -548,13 +548,7 @@ def asphericity_point_gradient(fit: ConicoidFit) -> np.ndarray:
     e1, e2 = _perpendicular(a)
     v, r, q = (fit.vertex - shift) / scale, fit.vertex_radius / scale, fit.asphericity
     jac = _sampson_jacobian(xs, np.concatenate([v, [0.0, 0.0, r, q]]), a, e1, e2)
-    d = xs - v
-    z = d @ a
-    f = np.einsum("na,na->n", d, d) + q * z * z - 2.0 * r * z
-    w = d + (q * z - r)[:, None] * a
-    g = 2.0 * np.linalg.norm(w, axis=1)
-    u = 2.0 * w / g[:, None]
-    dr_dx = u - (2.0 * f / g**2)[:, None] * (u + q * (u @ a)[:, None] * a)  # d (F / |grad F|) / d X_i
+    dr_dx = -jac[:, :3]  # r_i depends on X_i and the vertex only through X_i - V: d r_i / d X_i = -d r_i / d V
     norms = np.linalg.norm(jac, axis=0)
     norms[norms == 0] = 1.0
     jn = jac / norms
