@@ -97,11 +97,13 @@ def test_caba_prior_quadric_starts_from_sphere_fit(affine_scene):
     assert np.allclose(q.a, q.a[0, 0] * np.eye(3))
 
 
-@pytest.mark.parametrize("method,model", [("aba", None), ("caba", None), ("caba-ldu", 2), ("caba-ldu", 5)])
+@pytest.mark.parametrize("method,model", [("aba", None), ("caba", None), ("caba-ldu", 1), ("caba-ldu", 2),
+                                          ("caba-ldu", 3), ("caba-ldu", 4), ("caba-ldu", 5)])
 def test_structured_normal_equations_equal_dense_jtj(method, model, rng):
     problem, g, pts = _random_problem(rng, method, model, n_points=9)
     jac = problem.dense_jacobian(g, pts)
     res = problem.residuals(g, pts)
+    assert problem.cost(g, pts) == pytest.approx(0.5 * res @ res, rel=1e-12)  # the compiled sum, the numpy residuals
     jtj, jtr = jac.T @ jac, jac.T @ res
     ne = problem.normal_equations(g, pts)
     u, gc, w, vblk, gp = ne.u, ne.gc, ne.coupling.dense(), ne.vblk, ne.gp
@@ -118,20 +120,20 @@ def test_structured_normal_equations_equal_dense_jtj(method, model, rng):
     np.testing.assert_allclose(np.concatenate([gc, gp.reshape(-1)]) * d, jtr_s, atol=1e-10 * np.abs(jtr_s).max())
 
 
-def test_factored_schur_complement_equals_dense(rng):
-    from retinalib.curvature.affine.bundle import _schur
-
+@pytest.mark.parametrize("method,model", [("aba", None), ("caba", None), ("caba-ldu", 2), ("caba-ldu", 5)])
+def test_factored_schur_complement_equals_dense(method, model, rng):
     frame = DistortionFrame.for_image((400, 300), 500.0)
     cams = rng.normal(size=(4, 2, 4))
     pts = rng.normal(scale=80.0, size=(11, 3))
     obs = project_affine(cams, pts) + rng.normal(size=(4, 11, 2))
-    problem = BundleProblem(obs, frame, "caba-ldu", 5, rho=1.0, quadric_origin=[0.0, 0.0, 300.0], prior_scale=0.01)
+    problem = BundleProblem(obs, frame, method, model, rho=1.0, quadric_origin=[0.0, 0.0, 300.0], prior_scale=0.01)
     quad = Quadric.from_sphere([0.0, 0.0, 300.0], 300.0)
-    g = problem.pack(cams, np.array([0.03, -0.08, 0.02, 0.01, -0.02]), quad)
+    k_free = np.array([0.03, -0.08, 0.02, 0.01, -0.02])[list(problem.k_index)] if model else None
+    g = problem.pack(cams, k_free, quad)
     ne = problem.normal_equations(g, pts)
     v_inv = np.linalg.inv(ne.vblk)
     w = ne.coupling.dense()
-    s, rhs = _schur(ne.coupling, v_inv, ne.gp)
+    s, rhs = ne.coupling.schur(v_inv, ne.gp)
     np.testing.assert_allclose(s, np.einsum("npa,nab,nqb->pq", w, v_inv, w), rtol=1e-9, atol=1e-9 * np.abs(s).max())
     np.testing.assert_allclose(rhs, np.einsum("npa,nab,nb->p", w, v_inv, ne.gp), rtol=1e-9,
                                atol=1e-9 * np.abs(rhs).max())

@@ -9,7 +9,8 @@ is left: :func:`certified_stop`). The affine driver
 (:func:`retinalib.curvature.affine.bundle.levenberg_marquardt`, Python, on problem objects) runs
 these functions as Python (``.py_func``); the perspective driver
 (:func:`retinalib.curvature.perspective._kernels.levenberg_marquardt`) is compiled and calls them
-compiled.
+compiled. Both call the same compiled damping scales (:func:`damping_scales`) and damped point-block
+inverses (:func:`damped_point_inverses`).
 
 Both drivers run with BLAS on one thread (:func:`one_blas_thread`): their matrices are small (the
 reduced system has under 200 unknowns, the Schur complement's products are O(n v^2) thin GEMMs),
@@ -30,6 +31,7 @@ from __future__ import annotations
 import threading
 from contextlib import contextmanager
 
+import numpy as np
 from numba import njit
 
 #: The damping (lambda) an adjustment starts from, and the factor (nu) it first grows by.
@@ -99,6 +101,46 @@ def certified_stop(predicted_gn, cost, ftol):
     normal equations in the next iteration when the stop does not stand.
     """
     return predicted_gn <= ftol * cost
+
+
+@njit(cache=True)
+def damping_scales(u, vb):
+    """Return Marquardt's damping scales (du, dv): the diagonals of the global block U (P x P) and of the point
+    blocks V_j (n, 3, 3), floored at 1e-12 of the largest (at least 1) so that a zero diagonal still gets damped."""
+    ng, n = u.shape[0], vb.shape[0]
+    du = np.empty(ng)
+    umax = 1.0
+    for p in range(ng):
+        umax = max(umax, u[p, p])
+    for p in range(ng):
+        du[p] = max(u[p, p], 1e-12 * umax)
+    dv = np.empty((n, 3))
+    vmax = 1.0
+    for j in range(n):
+        for c in range(3):
+            vmax = max(vmax, vb[j, c, c])
+    for j in range(n):
+        for c in range(3):
+            dv[j, c] = max(vb[j, c, c], 1e-12 * vmax)
+    return du, dv
+
+
+@njit(cache=True)
+def damped_point_inverses(vb, dv, lam):
+    """Return (V_j + lam diag(dv_j))^-1 for every point block (n, 3, 3), by the adjugate of the symmetric block
+    (cheaper than a batched LAPACK call for 3 x 3)."""
+    n = vb.shape[0]
+    out = np.empty((n, 3, 3))
+    for j in range(n):
+        a, b, c = vb[j, 0, 0] + lam * dv[j, 0], vb[j, 0, 1], vb[j, 0, 2]
+        d, e, f = vb[j, 1, 1] + lam * dv[j, 1], vb[j, 1, 2], vb[j, 2, 2] + lam * dv[j, 2]
+        c00, c01, c02 = d * f - e * e, c * e - b * f, b * e - c * d
+        c11, c12, c22 = a * f - c * c, b * c - a * e, a * d - b * b
+        det = a * c00 + b * c01 + c * c02
+        out[j, 0, 0], out[j, 0, 1], out[j, 0, 2] = c00 / det, c01 / det, c02 / det
+        out[j, 1, 0], out[j, 1, 1], out[j, 1, 2] = c01 / det, c11 / det, c12 / det
+        out[j, 2, 0], out[j, 2, 1], out[j, 2, 2] = c02 / det, c12 / det, c22 / det
+    return out
 
 
 @contextmanager

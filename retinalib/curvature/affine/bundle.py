@@ -29,7 +29,9 @@ one camera and one point, so the point blocks (3 x 3) are eliminated by the Schu
 complement and only the small reduced camera system (8 v + |k| + 9) is factorised: the
 cost per iteration is linear in the number of points. The affine gauge (12 dof) is fixed
 explicitly by holding camera 0 (8 parameters) and the first row and x-translation of
-camera 1 (4 parameters) at their initial values.
+camera 1 (4 parameters) at their initial values. The cost, the normal equations and the Schur
+complement are compiled (:mod:`retinalib.curvature.affine._kernels`, one pass over the observations);
+the loop is :func:`levenberg_marquardt` below.
 """
 
 from __future__ import annotations
@@ -124,7 +126,8 @@ class BundleProblem:
             raise InputError(f"frame must be a DistortionFrame, got {type(frame).__name__}")
         prior_scale = check.positive_float(prior_scale, "prior_scale")
         # the gauge holds camera 0 and half of camera 1; an affine reconstruction needs 4 points
-        self.obs = validate_observations(observations_px, "observations_px", min_views=2, min_points=4)
+        self.obs = np.ascontiguousarray(validate_observations(observations_px, "observations_px", min_views=2,
+                                                              min_points=4), dtype=float)
         self.n_views, self.n_points = self.obs.shape[:2]
         self.frame = frame
         self.method = spec.name
@@ -141,6 +144,8 @@ class BundleProblem:
         free[N_CAMERA:N_CAMERA + 4] = False  # camera 1: first row and t_x
         self.free = free
         self.free_index = np.flatnonzero(free)
+        self._k_index = np.array(self.k_index, dtype=np.int64)  # for the compiled kernels
+        self._center = np.array(frame.center_px, dtype=float)
 
     # ------------------------------------------------------------ packing
     def pack(self, cameras, k_free=None, quadric: Quadric | None = None) -> np.ndarray:
@@ -188,8 +193,13 @@ class BundleProblem:
         return np.concatenate([r, self.prior_weight * f])
 
     def cost(self, g, points) -> float:
-        r = self.residuals(g, points)
-        return 0.5 * float(r @ r)
+        """Return half the sum of squared residuals (:meth:`residuals`), compiled."""
+        from retinalib.curvature.affine import _kernels
+
+        cameras, k, q = self._kernel_args(g)
+        return float(_kernels.cost(cameras, k, q, np.ascontiguousarray(points, dtype=float), self.obs, self._center,
+                                   self.frame.scale_px, self.model is not None, self.origin, self.prior_weight,
+                                   self.use_prior))
 
     def retract(self, g, dg):
         """Return the parameters after the step ``dg`` (all of them are additive here)."""
@@ -257,80 +267,30 @@ class BundleProblem:
         return jac
 
     # ------------------------------------------------------------ normal equations
+    def _kernel_args(self, g):
+        """Return the arguments the compiled kernels (:mod:`retinalib.curvature.affine._kernels`) share."""
+        cameras, k, q = self.unpack(g)
+        return (np.ascontiguousarray(cameras), k, np.zeros(N_QUADRIC) if q is None else np.ascontiguousarray(q))
+
     def normal_equations(self, g, points):
-        """Return (U, gc, W, V, gp): global block, its gradient, coupling (n, P, 3), point blocks, gradients.
+        """Return the :class:`NormalEquations` (U, gc, the coupling W in factored form, the point blocks V, gp).
 
         Uses the structure of the camera Jacobian instead of forming it: for one observation
         ``J_cam = [J_d[:, 0] (x) [X, 1], J_d[:, 1] (x) [X, 1]]`` and ``J_point = J_d A`` with
         ``J_d`` the 2 x 2 distortion Jacobian (identity without distortion), so every block of
-        ``J^T J`` is a weighted sum of outer products of ``[X, 1]`` with ``M = J_d^T J_d``.
+        ``J^T J`` is a weighted sum of outer products of ``[X, 1]`` with ``M = J_d^T J_d``
+        (compiled: :func:`retinalib.curvature.affine._kernels.normal_equations`).
         Equal to ``J^T J`` and ``J^T r`` of :meth:`dense_jacobian` (tested).
         """
-        cameras, k, q = self.unpack(g)
-        v, n, nk = self.n_views, self.n_points, self.n_k
-        nc = N_CAMERA * v
-        a = cameras[:, :, :3]
-        p = project_affine(cameras, points)
-        xh = np.concatenate([points, np.ones((n, 1))], axis=1)  # (n, 4)
-        outer = (xh[:, :, None] * xh[:, None, :]).reshape(n, 16)
-        big_p = self.n_global
-        u = np.zeros((big_p, big_p))
-        gc = np.zeros(big_p)
-        if self.model is None:
-            r = p - self.obs
-            qv = r  # J_d^T r
-            gram = xh.T @ xh
-            for i in range(v):
-                blk = slice(i * N_CAMERA, (i + 1) * N_CAMERA)
-                u[blk, blk][:4, :4] = gram
-                u[blk, blk][4:, 4:] = gram
-            g_mat = np.broadcast_to(a[:, None], (v, n, 2, 3))  # M A with M = I
-            ata = np.einsum("irc,ird->icd", a, a)
-            vblk = np.broadcast_to(ata.sum(axis=0), (n, 3, 3)).copy()
-        else:
-            uv = self.frame.normalise(p)
-            ud, jd, jk = distortion_jacobians(uv, k, self.k_index, with_value=True)
-            r = self.frame.to_pixels(ud) - self.obs
-            jk *= self.frame.scale_px  # (v, n, 2, nk)
-            qv = np.einsum("inrs,inr->ins", jd, r)  # J_d^T r
-            m = np.empty_like(jd)  # J_d^T J_d (v, n, 2, 2), written out: einsum is slow for 2 x 2
-            m[..., 0, 0] = jd[..., 0, 0] ** 2 + jd[..., 1, 0] ** 2
-            m[..., 1, 1] = jd[..., 0, 1] ** 2 + jd[..., 1, 1] ** 2
-            m[..., 0, 1] = m[..., 1, 0] = jd[..., 0, 0] * jd[..., 0, 1] + jd[..., 1, 0] * jd[..., 1, 1]
-            # U_cc[i] = sum_n kron(M_in, [X,1][X,1]^T): one GEMM over points for all cameras
-            ucc = np.matmul(m.reshape(v, n, 4).transpose(0, 2, 1), outer).reshape(v, 2, 2, 4, 4)
-            ucc = ucc.transpose(0, 1, 3, 2, 4).reshape(v, N_CAMERA, N_CAMERA)
-            for i in range(v):
-                u[i * N_CAMERA:(i + 1) * N_CAMERA, i * N_CAMERA:(i + 1) * N_CAMERA] = ucc[i]
-            g_mat = np.matmul(m, a[:, None])  # (v, n, 2, 3) = M A
-            vblk = np.tensordot(a, g_mat, axes=([0, 1], [0, 2])).transpose(1, 0, 2)  # sum_i A_i^T M A_i
-            h = np.einsum("inrs,inrk->insk", jd, jk)  # J_d^T J_k (v, n, 2, nk)
-            uck = np.tensordot(h, xh, axes=([1], [0])).transpose(0, 1, 3, 2).reshape(v, N_CAMERA, nk)
-            for i in range(v):
-                u[i * N_CAMERA:(i + 1) * N_CAMERA, nc:nc + nk] = uck[i]
-                u[nc:nc + nk, i * N_CAMERA:(i + 1) * N_CAMERA] = uck[i].T
-            jk2 = jk.reshape(-1, nk)
-            u[nc:nc + nk, nc:nc + nk] = jk2.T @ jk2
-            gc[nc:nc + nk] = jk2.T @ r.reshape(-1)
-        gc[:nc] = np.matmul(qv.transpose(0, 2, 1), xh).reshape(-1)  # (v, 2, 4) -> row-major [A | t]
-        gp = np.tensordot(qv, a, axes=([0, 2], [0, 1]))
-        gv = np.ascontiguousarray(g_mat.transpose(1, 0, 2, 3)).reshape(n, 2 * v, 3)  # rows (camera, image row)
-        rk = np.tensordot(h, a, axes=([0, 2], [0, 1])) if nk else np.zeros((n, 0, 3))  # distortion x point
-        jq = jx = None
-        if self.use_prior:
-            f, ay, y = self._prior(q, points)
-            wgt = self.prior_weight
-            e = wgt * f
-            jq = wgt * np.stack([y[:, 0] ** 2, y[:, 1] ** 2, y[:, 2] ** 2, 2 * y[:, 0] * y[:, 1],
-                                 2 * y[:, 0] * y[:, 2], 2 * y[:, 1] * y[:, 2], 2 * y[:, 0], 2 * y[:, 1],
-                                 2 * y[:, 2]], axis=1)
-            jx = wgt * 2.0 * (ay + q[6:9])
-            qs = slice(nc + nk, big_p)
-            u[qs, qs] = jq.T @ jq
-            gc[qs] = jq.T @ e
-            vblk += jx[:, :, None] * jx[:, None, :]
-            gp = gp + jx * e[:, None]
-        return NormalEquations(u, gc, Coupling(xh, gv, rk, jq, jx, outer), vblk, gp)
+        from retinalib.curvature.affine import _kernels
+
+        cameras, k, q = self._kernel_args(g)
+        points = np.ascontiguousarray(points, dtype=float)
+        u, gc, gv, rk, jq, jx, vblk, gp = _kernels.normal_equations(
+            cameras, k, self._k_index, q, points, self.obs, self._center, self.frame.scale_px, self.model is not None,
+            self.origin, self.prior_weight, self.use_prior)
+        xh = np.concatenate([points, np.ones((self.n_points, 1))], axis=1)  # (n, 4)
+        return NormalEquations(u, gc, Coupling(xh, gv, rk, jq if self.use_prior else None, jx), vblk, gp)
 
 
 class Coupling:
@@ -355,21 +315,27 @@ class Coupling:
             parts.append(self.jq[:, :, None] * self.jx[:, None, :])
         return np.concatenate(parts, axis=1)
 
+    def _prior_rows(self):
+        if self.jq is None:
+            n = len(self.xh)
+            return np.zeros((n, N_QUADRIC)), np.zeros((n, 3)), False
+        return self.jq, self.jx, True
+
     def schur(self, v_inv, gp):
-        """Return sum_j W_j V_j^-1 W_j^T and sum_j W_j V_j^-1 gp_j; see :func:`_schur`."""
-        return _schur(self, v_inv, gp)
+        """Return sum_j W_j V_j^-1 W_j^T (P x P) and sum_j W_j V_j^-1 gp_j (P), compiled
+        (:func:`retinalib.curvature.affine._kernels.schur`)."""
+        from retinalib.curvature.affine import _kernels
+
+        jq, jx, use_prior = self._prior_rows()
+        return _kernels.schur(self.xh, self.outer, self.gv, self.rk, jq, jx, np.ascontiguousarray(v_inv),
+                              np.ascontiguousarray(gp), use_prior)
 
     def times(self, dg) -> np.ndarray:
         """Return W_j^T dg for every point, (n, 3)."""
-        two_v, nk = self.gv.shape[1], self.rk.shape[1]
-        nc = two_v * 4
-        e = self.xh @ dg[:nc].reshape(two_v, 4).T  # (n, 2v)
-        out = np.matmul(e[:, None, :], self.gv)[:, 0, :]
-        if nk:
-            out += np.tensordot(self.rk, dg[nc:nc + nk], axes=([1], [0]))
-        if self.jq is not None:
-            out += self.jx * (self.jq @ dg[nc + nk:])[:, None]
-        return out
+        from retinalib.curvature.affine import _kernels
+
+        jq, jx, use_prior = self._prior_rows()
+        return _kernels.times(self.xh, self.gv, self.rk, jq, jx, np.ascontiguousarray(dg, dtype=float), use_prior)
 
 
 class NormalEquations:
@@ -377,74 +343,14 @@ class NormalEquations:
 
     def __init__(self, u, gc, coupling: Coupling, vblk, gp):
         self.u, self.gc, self.coupling, self.vblk, self.gp = u, gc, coupling, vblk, gp
-        # Marquardt's damping scales, floored so that a zero diagonal still gets damped
-        diag_u = np.diag(u)
-        self.damp_u = np.maximum(diag_u, 1e-12 * max(diag_u.max(), 1.0))
-        diag_v = np.einsum("naa->na", vblk)
-        self.damp_v = np.maximum(diag_v, 1e-12 * max(diag_v.max(), 1.0))
-
-
-def _inverse_3x3(m: np.ndarray) -> np.ndarray:
-    """Return the inverses of a stack of symmetric 3 x 3 matrices (n, 3, 3) by the adjugate."""
-    a, b, c = m[:, 0, 0], m[:, 0, 1], m[:, 0, 2]
-    d, e, f = m[:, 1, 1], m[:, 1, 2], m[:, 2, 2]
-    c00 = d * f - e * e
-    c01 = c * e - b * f
-    c02 = b * e - c * d
-    c11 = a * f - c * c
-    c12 = b * c - a * e
-    c22 = a * d - b * b
-    det = a * c00 + b * c01 + c * c02
-    inv = np.empty_like(m)
-    inv[:, 0, 0], inv[:, 0, 1], inv[:, 0, 2] = c00, c01, c02
-    inv[:, 1, 0], inv[:, 1, 1], inv[:, 1, 2] = c01, c11, c12
-    inv[:, 2, 0], inv[:, 2, 1], inv[:, 2, 2] = c02, c12, c22
-    return inv / det[:, None, None]
-
-
-def _schur(coupling: Coupling, v_inv: np.ndarray, gp: np.ndarray):
-    """Return sum_j W_j V_j^-1 W_j^T (P x P) and sum_j W_j V_j^-1 gp_j (P) from the factored W."""
-    xh, gv, rk = coupling.xh, coupling.gv, coupling.rk
-    n, two_v, _ = gv.shape
-    nk = rk.shape[1]
-    nc = 4 * two_v
-    nr = nk + (N_QUADRIC if coupling.jq is not None else 0)
-    gb = np.matmul(gv, v_inv)  # (n, 2v, 3): G V^-1
-    t = np.matmul(gb, gv.transpose(0, 2, 1))  # (n, 2v, 2v)
-    cc = (t.reshape(n, -1).T @ coupling.outer).reshape(two_v, two_v, 4, 4).transpose(0, 2, 1, 3).reshape(nc, nc)
-    s = np.empty((nc + nr, nc + nr))
-    s[:nc, :nc] = cc
-    z = np.matmul(gb, gp[:, :, None])[:, :, 0]  # G V^-1 gp, (n, 2v)
-    rhs = np.empty(nc + nr)
-    rhs[:nc] = (z.T @ xh).reshape(-1)
-    if nk:
-        rb = np.matmul(rk, v_inv)  # (n, nk, 3)
-        cr = np.matmul(rb, gv.transpose(0, 2, 1))  # (n, nk, 2v)
-        s[nc:nc + nk, :nc] = np.tensordot(cr, xh, axes=([0], [0])).reshape(nk, nc)
-        s[nc:nc + nk, nc:nc + nk] = np.tensordot(rb, rk, axes=([0, 2], [0, 2]))
-        rhs[nc:nc + nk] = np.tensordot(rb, gp, axes=([0, 2], [0, 1]))
-    if coupling.jq is not None:  # rank-one rows jq jx^T: contract V^-1 with jx once
-        jq, jx = coupling.jq, coupling.jx
-        qs = slice(nc + nk, nc + nk + N_QUADRIC)
-        vjx = np.matmul(v_inv, jx[:, :, None])[:, :, 0]
-        y = np.matmul(gv, vjx[:, :, None])[:, :, 0]  # (n, 2v)
-        s[qs, :nc] = jq.T @ (y[:, :, None] * xh[:, None, :]).reshape(n, nc)
-        s[qs, qs] = (jq * np.einsum("na,na->n", jx, vjx)[:, None]).T @ jq
-        rhs[qs] = jq.T @ np.einsum("na,na->n", vjx, gp)
-        if nk:
-            s[qs, nc:nc + nk] = jq.T @ np.einsum("nka,na->nk", rk, vjx)
-            s[nc:nc + nk, qs] = s[qs, nc:nc + nk].T
-    s[:nc, nc:] = s[nc:, :nc].T
-    return s, rhs
+        self.damp_u, self.damp_v = lm.damping_scales(u, np.ascontiguousarray(vblk))  # Marquardt's
 
 
 def _solve_step(problem: BundleProblem, ne: NormalEquations, lam: float):
     """Return the damped Gauss-Newton step (dg, dpoints, predicted decrease) by the Schur complement."""
     free = problem.free_index
     du, dv = ne.damp_u, ne.damp_v
-    v_d = ne.vblk.copy()
-    v_d[:, [0, 1, 2], [0, 1, 2]] += lam * dv
-    v_inv = _inverse_3x3(v_d)  # adjugate: cheaper than batched LAPACK for 3 x 3 blocks
+    v_inv = lm.damped_point_inverses(ne.vblk, dv, lam)
     reduced, rhs_w = ne.coupling.schur(v_inv, ne.gp)
     s = ne.u + lam * np.diag(du) - reduced
     rhs = -ne.gc + rhs_w

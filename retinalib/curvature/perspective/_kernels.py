@@ -186,20 +186,6 @@ def unpack(g, v, k_index, use_prior):
 
 
 @njit(cache=True)
-def _inverse_3x3(m):
-    a, b, c = m[0, 0], m[0, 1], m[0, 2]
-    d, e, f = m[1, 1], m[1, 2], m[2, 2]
-    c00, c01, c02 = d * f - e * e, c * e - b * f, b * e - c * d
-    c11, c12, c22 = a * f - c * c, b * c - a * e, a * d - b * b
-    det = a * c00 + b * c01 + c * c02
-    out = np.empty((3, 3))
-    out[0, 0], out[0, 1], out[0, 2] = c00 / det, c01 / det, c02 / det
-    out[1, 0], out[1, 1], out[1, 2] = c01 / det, c11 / det, c12 / det
-    out[2, 0], out[2, 1], out[2, 2] = c02 / det, c12 / det, c22 / det
-    return out
-
-
-@njit(cache=True)
 def _solve_scaled(a, b):
     """Solve a x = b (a Jacobi-scaled, damped normal matrix) by Gaussian elimination with partial pivoting.
 
@@ -243,38 +229,11 @@ def _solve_scaled(a, b):
 
 
 @njit(cache=True)
-def _damping_scales(u, vb):
-    """Marquardt's damping scales: the diagonals of U and of the point blocks, floored so that a zero
-    diagonal still gets damped."""
-    ng, n = u.shape[0], vb.shape[0]
-    du = np.empty(ng)
-    umax = 1.0
-    for p in range(ng):
-        umax = max(umax, u[p, p])
-    for p in range(ng):
-        du[p] = max(u[p, p], 1e-12 * umax)
-    dv = np.empty((n, 3))
-    vmax = 1.0
-    for j in range(n):
-        for c in range(3):
-            vmax = max(vmax, vb[j, c, c])
-    for j in range(n):
-        for c in range(3):
-            dv[j, c] = max(vb[j, c, c], 1e-12 * vmax)
-    return du, dv
-
-
-@njit(cache=True)
 def _damped_step(u, gc, w, vb, gp, du, dv, lam, free_idx):
     """Return the damped Gauss-Newton step (dg, dpoints) and the decrease its model predicts: the points
     eliminated by the Schur complement, the reduced system Jacobi-scaled."""
     ng, n, nf = u.shape[0], vb.shape[0], free_idx.shape[0]
-    v_inv = np.empty((n, 3, 3))
-    for j in range(n):
-        m = vb[j].copy()
-        for c in range(3):
-            m[c, c] += lam * dv[j, c]
-        v_inv[j] = _inverse_3x3(m)
+    v_inv = lm.damped_point_inverses(vb, dv, lam)
     reduced, rhs_w = schur(w, v_inv, gp)
     sf = np.empty((nf, nf))
     rf = np.empty(nf)
@@ -341,7 +300,7 @@ def levenberg_marquardt(g0, pts0, k_index, obs, vis, f, cx, cy, prior_w, use_pri
     # the normal equations at the current point; fresh: computed there already (at the start, or by
     # an ftol stop that did not stand)
     u, gc, w, vb, gp = normal_equations(rot, cen, pts, k, k_index, obs, vis, f, cx, cy, sph, prior_w, use_prior)
-    du, dv = _damping_scales(u, vb)
+    du, dv = lm.damping_scales(u, vb)
     fresh = True
     for it in range(1, max_iterations + 1):
         if cost <= floor:
@@ -350,7 +309,7 @@ def levenberg_marquardt(g0, pts0, k_index, obs, vis, f, cx, cy, prior_w, use_pri
         if not fresh:
             u, gc, w, vb, gp = normal_equations(rot, cen, pts, k, k_index, obs, vis, f, cx, cy, sph, prior_w,
                                                 use_prior)
-            du, dv = _damping_scales(u, vb)
+            du, dv = lm.damping_scales(u, vb)
         fresh = False
         saturated = False
         while True:
@@ -382,7 +341,7 @@ def levenberg_marquardt(g0, pts0, k_index, obs, vis, f, cx, cy, prior_w, use_pri
         if status == lm.BELOW_FTOL:  # a minimum, or a short step of a curved valley? (lm.certified_stop)
             u, gc, w, vb, gp = normal_equations(rot, cen, pts, k, k_index, obs, vis, f, cx, cy, sph, prior_w,
                                                 use_prior)
-            du, dv = _damping_scales(u, vb)
+            du, dv = lm.damping_scales(u, vb)
             fresh = True
             gn_predicted = _damped_step(u, gc, w, vb, gp, du, dv, lm.CERTIFY_DAMPING, free_idx)[2]
             if not lm.certified_stop(gn_predicted, cost, ftol):
