@@ -8,7 +8,7 @@ from retinalib.curvature.affine.factorization import factorize, project_affine
 from retinalib.curvature.affine_route import initial_quadric, reconstruct_curvature
 from retinalib.curvature.chords import curvature
 from retinalib.evaluation.metrics import registration_error
-from retinalib.geometry.distortion import DistortionFrame
+from retinalib.geometry.distortion import DistortionFrame, distort_normalised, distortion_jacobians
 from retinalib.synthetic.scene import SceneConfig, make_scene
 
 
@@ -32,6 +32,67 @@ def _numeric_jacobian(problem, g, pts, step=1e-6):
 PAPER_K = np.array([0.03, -0.08, 0.02, 0.01, -0.02])
 
 
+def _linearise(problem, g, points):
+    """The numpy statement of the residual blocks and analytic Jacobians (the reference of the compiled normal
+    equations, ``retinalib.curvature.affine._kernels``).
+
+    Returns ``(r, jc, jk, jp, e, jq, jx)``: reprojection residuals (v, n, 2) with Jacobians wrt the camera
+    (v, n, 2, 8), distortion (v, n, 2, |k|) and point (v, n, 2, 3); prior residuals (n,) with Jacobians wrt Q
+    (n, 9) and the point (n, 3).
+    """
+    cameras, k, q = problem.unpack(g)
+    a = cameras[:, :, :3]
+    p = project_affine(cameras, points)
+    xh = np.concatenate([points, np.ones((problem.n_points, 1))], axis=1)  # (n, 4)
+    v, n = problem.n_views, problem.n_points
+    jc = np.zeros((v, n, 2, 8))
+    if problem.model is None:
+        r = p - problem.obs
+        jc[:, :, 0, :4] = xh
+        jc[:, :, 1, 4:] = xh
+        jp = np.broadcast_to(a[:, None], (v, n, 2, 3))
+        jk = np.zeros((v, n, 2, 0))
+    else:
+        uv = problem.frame.normalise(p)
+        r = problem.frame.to_pixels(distort_normalised(uv, k)) - problem.obs
+        j_uv, j_k = distortion_jacobians(uv, k)  # d/d(uv) is d/d(p) since the scale cancels
+        jc[..., :4] = j_uv[..., :, 0, None] * xh[None, :, None, :]
+        jc[..., 4:] = j_uv[..., :, 1, None] * xh[None, :, None, :]
+        jp = np.einsum("inrs,isc->inrc", j_uv, a)
+        jk = problem.frame.scale_px * j_k[..., problem.k_index]
+    if not problem.use_prior:
+        return r, jc, jk, jp, None, None, None
+    y = points - problem.origin
+    am = np.array([[q[0], q[3], q[4]], [q[3], q[1], q[5]], [q[4], q[5], q[2]]])
+    w = problem.prior_weight
+    e = w * (np.einsum("na,ab,nb->n", y, am, y) + 2.0 * y @ q[6:9] - 1.0)
+    jq = w * np.stack([y[:, 0] ** 2, y[:, 1] ** 2, y[:, 2] ** 2, 2 * y[:, 0] * y[:, 1], 2 * y[:, 0] * y[:, 2],
+                       2 * y[:, 1] * y[:, 2], 2 * y[:, 0], 2 * y[:, 1], 2 * y[:, 2]], axis=1)
+    jx = w * 2.0 * (y @ am + q[6:9])
+    return r, jc, jk, jp, e, jq, jx
+
+
+def _dense_jacobian(problem, g, points) -> np.ndarray:
+    """The full Jacobian (residuals x [global params, points]) from :func:`_linearise`, for small problems."""
+    r, jc, jk, jp, e, jq, jx = _linearise(problem, g, points)
+    v, n = problem.n_views, problem.n_points
+    n_res = v * n * 2 + (n if problem.use_prior else 0)
+    jac = np.zeros((n_res, problem.n_global + 3 * n))
+    nc = 8 * v
+    for i in range(v):
+        for j in range(n):
+            rows = slice((i * n + j) * 2, (i * n + j) * 2 + 2)
+            jac[rows, i * 8:(i + 1) * 8] = jc[i, j]
+            jac[rows, nc:nc + problem.n_k] = jk[i, j]
+            jac[rows, problem.n_global + 3 * j:problem.n_global + 3 * j + 3] = jp[i, j]
+    if problem.use_prior:
+        base = v * n * 2
+        for j in range(n):
+            jac[base + j, nc + problem.n_k:problem.n_global] = jq[j]
+            jac[base + j, problem.n_global + 3 * j:problem.n_global + 3 * j + 3] = jx[j]
+    return jac
+
+
 def _random_problem(rng, method, model, n_points, n_views=3):
     """Return (problem, g, points): random cameras and points, noisy observations, a generic quadric."""
     frame = DistortionFrame.for_image((400, 300), 500.0)
@@ -48,7 +109,7 @@ def _random_problem(rng, method, model, n_points, n_views=3):
                                           ("caba-ldu", 3), ("caba-ldu", 4), ("caba-ldu", 5)])
 def test_analytic_jacobian_matches_finite_differences(method, model, rng):
     problem, g, pts = _random_problem(rng, method, model, n_points=7)
-    analytic = problem.dense_jacobian(g, pts)
+    analytic = _dense_jacobian(problem, g, pts)
     numeric = _numeric_jacobian(problem, g, pts)
     scale = np.abs(numeric).max(axis=0) + 1e-9
     assert np.max(np.abs(analytic - numeric) / scale) < 1e-5
@@ -101,7 +162,7 @@ def test_caba_prior_quadric_starts_from_sphere_fit(affine_scene):
                                           ("caba-ldu", 3), ("caba-ldu", 4), ("caba-ldu", 5)])
 def test_structured_normal_equations_equal_dense_jtj(method, model, rng):
     problem, g, pts = _random_problem(rng, method, model, n_points=9)
-    jac = problem.dense_jacobian(g, pts)
+    jac = _dense_jacobian(problem, g, pts)
     res = problem.residuals(g, pts)
     assert problem.cost(g, pts) == pytest.approx(0.5 * res @ res, rel=1e-12)  # the compiled sum, the numpy residuals
     jtj, jtr = jac.T @ jac, jac.T @ res

@@ -3,8 +3,8 @@ factored Schur complement of ABA / CABA / CABA-LDU (eq. 11, 12, 15), each one pa
 
 The numpy statement of these sums made an iteration a few dozen array operations on (views x points x 2 x 2)
 temporaries; at 4 x 300 their call overhead was the whole iteration and at 4 x 3 000 their memory traffic
-most of it (#28). ``tests/test_bundle.py`` checks the normal equations against the dense Jacobian
-(:meth:`~retinalib.curvature.affine.bundle.BundleProblem.dense_jacobian`) and the Schur complement against
+most of it (#28). ``tests/test_bundle.py`` holds the vectorised numpy statement of the Jacobian, tests it
+against finite differences, and checks these normal equations against it and the Schur complement against
 its dense statement.
 
 Layout (that of :class:`~retinalib.curvature.affine.bundle.BundleProblem`): camera ``i``'s parameters are

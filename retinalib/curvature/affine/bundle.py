@@ -46,7 +46,7 @@ from retinalib.curvature.affine.factorization import project_affine, validate_ob
 from retinalib.curvature import levenberg_marquardt as lm
 from retinalib.curvature.methods import AFFINE_METHODS, METHODS as _ALL_METHODS, parse_method
 from retinalib.errors import InputError
-from retinalib.geometry.distortion import DistortionFrame, distort_normalised, distortion_jacobians, model_indices
+from retinalib.geometry.distortion import DistortionFrame, distort_normalised, model_indices
 
 #: The affine methods with a bundle adjustment (aba, caba, caba-ldu).
 METHODS = tuple(name for name in AFFINE_METHODS if _ALL_METHODS[name].adjusted)
@@ -209,63 +209,6 @@ class BundleProblem:
         pred, _ = self.predict(g, points)
         return float(np.sqrt(np.mean(np.sum((pred - self.obs) ** 2, axis=-1))))
 
-    def linearise(self, g, points):
-        """Return residual blocks and analytic Jacobians.
-
-        Returns ``(r, jc, jk, jp, e, jq, jx)``: reprojection residuals (v, n, 2) with
-        Jacobians wrt the camera (v, n, 2, 8), distortion (v, n, 2, |k|) and point
-        (v, n, 2, 3); prior residuals (n,) with Jacobians wrt Q (n, 9) and the point (n, 3).
-        """
-        cameras, k, q = self.unpack(g)
-        a = cameras[:, :, :3]
-        p = project_affine(cameras, points)
-        xh = np.concatenate([points, np.ones((self.n_points, 1))], axis=1)  # (n, 4)
-        v, n = self.n_views, self.n_points
-        jc = np.zeros((v, n, 2, N_CAMERA))
-        if self.model is None:
-            r = p - self.obs
-            jc[:, :, 0, :4] = xh
-            jc[:, :, 1, 4:] = xh
-            jp = np.broadcast_to(a[:, None], (v, n, 2, 3))
-            jk = np.zeros((v, n, 2, 0))
-        else:
-            uv = self.frame.normalise(p)
-            r = self.frame.to_pixels(distort_normalised(uv, k)) - self.obs
-            j_uv, j_k = distortion_jacobians(uv, k)  # d/d(uv) is d/d(p) since the scale cancels
-            jc[..., :4] = j_uv[..., :, 0, None] * xh[None, :, None, :]
-            jc[..., 4:] = j_uv[..., :, 1, None] * xh[None, :, None, :]
-            jp = np.einsum("inrs,isc->inrc", j_uv, a)
-            jk = self.frame.scale_px * j_k[..., self.k_index]
-        if not self.use_prior:
-            return r, jc, jk, jp, None, None, None
-        f, ay, y = self._prior(q, points)
-        w = self.prior_weight
-        e = w * f
-        jq = w * np.stack([y[:, 0] ** 2, y[:, 1] ** 2, y[:, 2] ** 2, 2 * y[:, 0] * y[:, 1], 2 * y[:, 0] * y[:, 2],
-                           2 * y[:, 1] * y[:, 2], 2 * y[:, 0], 2 * y[:, 1], 2 * y[:, 2]], axis=1)
-        jx = w * 2.0 * (ay + q[6:9])
-        return r, jc, jk, jp, e, jq, jx
-
-    def dense_jacobian(self, g, points) -> np.ndarray:
-        """Return the full Jacobian (residuals x [global params, points]); for tests on small problems."""
-        r, jc, jk, jp, e, jq, jx = self.linearise(g, points)
-        v, n = self.n_views, self.n_points
-        n_res = v * n * 2 + (n if self.use_prior else 0)
-        jac = np.zeros((n_res, self.n_global + 3 * n))
-        nc = N_CAMERA * v
-        for i in range(v):
-            for j in range(n):
-                rows = slice((i * n + j) * 2, (i * n + j) * 2 + 2)
-                jac[rows, i * N_CAMERA:(i + 1) * N_CAMERA] = jc[i, j]
-                jac[rows, nc:nc + self.n_k] = jk[i, j]
-                jac[rows, self.n_global + 3 * j:self.n_global + 3 * j + 3] = jp[i, j]
-        if self.use_prior:
-            base = v * n * 2
-            for j in range(n):
-                jac[base + j, nc + self.n_k:self.n_global] = jq[j]
-                jac[base + j, self.n_global + 3 * j:self.n_global + 3 * j + 3] = jx[j]
-        return jac
-
     # ------------------------------------------------------------ normal equations
     def _kernel_args(self, g):
         """Return the arguments the compiled kernels (:mod:`retinalib.curvature.affine._kernels`) share."""
@@ -280,7 +223,7 @@ class BundleProblem:
         ``J_d`` the 2 x 2 distortion Jacobian (identity without distortion), so every block of
         ``J^T J`` is a weighted sum of outer products of ``[X, 1]`` with ``M = J_d^T J_d``
         (compiled: :func:`retinalib.curvature.affine._kernels.normal_equations`).
-        Equal to ``J^T J`` and ``J^T r`` of :meth:`dense_jacobian` (tested).
+        Equal to ``J^T J`` and ``J^T r`` of the dense Jacobian that ``tests/test_bundle.py`` writes out in numpy.
         """
         from retinalib.curvature.affine import _kernels
 
