@@ -181,12 +181,16 @@ def test_structured_normal_equations_equal_dense_jtj(method, model, rng):
     np.testing.assert_allclose(np.concatenate([gc, gp.reshape(-1)]) * d, jtr_s, atol=1e-10 * np.abs(jtr_s).max())
 
 
+@pytest.mark.parametrize("n_points", [11, 300])  # one block of points, and three with a partial last one
 @pytest.mark.parametrize("method,model", [("aba", None), ("caba", None), ("caba-ldu", 2), ("caba-ldu", 5)])
-def test_factored_schur_complement_equals_dense(method, model, rng):
+def test_factored_schur_complement_equals_dense(method, model, n_points, rng):
+    from retinalib.curvature.affine import _kernels
+
+    assert n_points < _kernels._CHUNK or n_points % _kernels._CHUNK  # the cases the docstring names
     frame = DistortionFrame.for_image((400, 300), 500.0)
     cams = rng.normal(size=(4, 2, 4))
-    pts = rng.normal(scale=80.0, size=(11, 3))
-    obs = project_affine(cams, pts) + rng.normal(size=(4, 11, 2))
+    pts = rng.normal(scale=80.0, size=(n_points, 3))
+    obs = project_affine(cams, pts) + rng.normal(size=(4, n_points, 2))
     problem = BundleProblem(obs, frame, method, model, rho=1.0, quadric_origin=[0.0, 0.0, 300.0], prior_scale=0.01)
     quad = Quadric.from_sphere([0.0, 0.0, 300.0], 300.0)
     k_free = np.array([0.03, -0.08, 0.02, 0.01, -0.02])[list(problem.k_index)] if model else None

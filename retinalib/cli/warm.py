@@ -3,7 +3,7 @@
 ``python -m retinalib.cli.warm`` (``scripts/env.sh`` runs it when the cache folder of the kernels' current
 sources, :func:`retinalib.cli.entry.kernel_sources_digest`, has not been warmed yet) runs the commands a
 newcomer starts with, on small inputs of the same types, in a scratch folder: ``synth`` and ``curvature``
-(the perspective bundle adjustment's kernels), ``synth-house`` and ``fuse`` with and without
+(the perspective bundle adjustment's kernels, then the affine one's with ``--method caba-ldu`` on a second set with complete tracks), ``synth-house`` and ``fuse`` with and without
 ``--boundary-fusion`` (the stereo matcher's, the tracking's, the fusion's and the mesh's). numba compiles per
 argument type, not per size, so the small inputs compile what the full-size ones use. A stamp file in the
 cache folder records that it ran; a failure leaves no stamp, and the kernels then compile on first use as
@@ -28,6 +28,9 @@ COMMANDS = (
     ("synth", "--out", "{d}/s", "--noise-px", "0.5"),
     ("curvature", "{d}/s/correspondences.csv", "--baseline-mm", "2.4", "--baseline-images", "0", "1",
      "--out", "{d}/r", "--quiet"),
+    # every 60-degree view sees the whole 50-degree cap: complete tracks, which the affine methods need
+    ("synth", "--out", "{d}/sa", "--noise-px", "0.5", "--arc-deg", "50", "--field-of-view-deg", "60"),
+    ("curvature", "{d}/sa/correspondences.csv", "--method", "caba-ldu", "--out", "{d}/a", "--quiet"),
     ("synth-house", "--out", "{d}/h", "--frames", "2", "--width-px", "160"),
     ("fuse", "{d}/h", "--calibration", "{d}/h/rig.json", "--out", "{d}/f", "--quiet"),
     ("fuse", "{d}/h", "--calibration", "{d}/h/rig.json", "--boundary-fusion", "--out", "{d}/g", "--quiet"),

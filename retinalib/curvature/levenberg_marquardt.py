@@ -125,10 +125,12 @@ def damping_scales(u, vb):
     return du, dv
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def damped_point_inverses(vb, dv, lam):
     """Return (V_j + lam diag(dv_j))^-1 for every point block (n, 3, 3), by the adjugate of the symmetric block
-    (cheaper than a batched LAPACK call for 3 x 3)."""
+    (cheaper than a batched LAPACK call for 3 x 3). A singular block gives inf / NaN, as numpy's division
+    would, not an exception (error_model numpy): the drivers' damping keeps every block positive definite,
+    so only a direct call can meet one."""
     n = vb.shape[0]
     out = np.empty((n, 3, 3))
     for j in range(n):

@@ -170,7 +170,7 @@ def _upper_pairs(m):
 
 
 @njit(cache=True)
-def schur(xh, outer, gv, rk, jq, jx, v_inv, gp, use_prior):
+def schur(xh, gv, rk, jq, jx, v_inv, gp, use_prior):
     """Return sum_j W_j V_j^-1 W_j^T (P x P) and sum_j W_j V_j^-1 gp_j (P) from the factored W_j.
 
     The camera x camera block, ``sum_j T_j (x) [X, 1][X, 1]^T`` with ``T_j = G_j V_j^-1 G_j^T`` (2v x 2v), is one

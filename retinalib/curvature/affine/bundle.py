@@ -233,7 +233,8 @@ class BundleProblem:
             cameras, k, self._k_index, q, points, self.obs, self._center, self.frame.scale_px, self.model is not None,
             self.origin, self.prior_weight, self.use_prior)
         xh = np.concatenate([points, np.ones((self.n_points, 1))], axis=1)  # (n, 4)
-        return NormalEquations(u, gc, Coupling(xh, gv, rk, jq if self.use_prior else None, jx), vblk, gp)
+        prior_rows = (jq, jx) if self.use_prior else (None, None)
+        return NormalEquations(u, gc, Coupling(xh, gv, rk, *prior_rows), vblk, gp)
 
 
 class Coupling:
@@ -245,9 +246,8 @@ class Coupling:
     Schur complement use GEMMs of size O(n v^2) instead of O(n P^2).
     """
 
-    def __init__(self, xh, gv, rk, jq=None, jx=None, outer=None):
+    def __init__(self, xh, gv, rk, jq=None, jx=None):
         self.xh, self.gv, self.rk, self.jq, self.jx = xh, gv, rk, jq, jx
-        self.outer = (xh[:, :, None] * xh[:, None, :]).reshape(len(xh), 16) if outer is None else outer
 
     def dense(self) -> np.ndarray:
         """Return W as (n, P, 3); for tests."""
@@ -270,7 +270,7 @@ class Coupling:
         from retinalib.curvature.affine import _kernels
 
         jq, jx, use_prior = self._prior_rows()
-        return _kernels.schur(self.xh, self.outer, self.gv, self.rk, jq, jx, np.ascontiguousarray(v_inv),
+        return _kernels.schur(self.xh, self.gv, self.rk, jq, jx, np.ascontiguousarray(v_inv),
                               np.ascontiguousarray(gp), use_prior)
 
     def times(self, dg) -> np.ndarray:
