@@ -79,6 +79,16 @@ def normal_equations(cams, k, k_index, q, pts, obs, center, scale, distorted, or
     h = np.empty((2, nk))
     m = np.empty((2, 2))
     xh = np.empty(4)
+    # the camera block M (x) [X, 1][X, 1]^T is symmetric twice over: sum the 3 entries of M times the 10 of the
+    # outer product per camera, and write the 8 x 8 block once at the end
+    cam_sums = np.zeros((v, 3, 10))
+    outer = np.empty((n, 10))
+    for j in range(n):
+        e = 0
+        for c in range(4):
+            for c2 in range(c, 4):
+                outer[j, e] = (pts[j, c] if c < 3 else 1.0) * (pts[j, c2] if c2 < 3 else 1.0)
+                e += 1
     for i in range(v):
         a = cams[i]
         for j in range(n):
@@ -97,14 +107,16 @@ def normal_equations(cams, k, k_index, q, pts, obs, center, scale, distorted, or
             m[0, 1] = m[1, 0] = jd[0, 0] * jd[0, 1] + jd[1, 0] * jd[1, 1]
             qv0, qv1 = jd[0, 0] * r0 + jd[1, 0] * r1, jd[0, 1] * r0 + jd[1, 1] * r1  # J_d^T r
             base = 8 * i
+            m00, m01, m11 = m[0, 0], m[0, 1], m[1, 1]
+            for e in range(10):
+                o = outer[j, e]
+                cam_sums[i, 0, e] += m00 * o
+                cam_sums[i, 1, e] += m01 * o
+                cam_sums[i, 2, e] += m11 * o
             for s in range(2):
                 qs = qv0 if s == 0 else qv1
                 for c in range(4):
                     gc[base + 4 * s + c] += qs * xh[c]
-                    for s2 in range(2):
-                        msx = m[s, s2] * xh[c]
-                        for c2 in range(4):
-                            u[base + 4 * s + c, base + 4 * s2 + c2] += msx * xh[c2]
                 for col in range(3):  # G = M A, and the point's block and gradient
                     gv[j, 2 * i + s, col] = m[s, 0] * a[0, col] + m[s, 1] * a[1, col]
                     gp[j, col] += a[s, col] * qs
@@ -123,8 +135,18 @@ def normal_equations(cams, k, k_index, q, pts, obs, center, scale, distorted, or
                             u[base + 4 * s + c, nc + t] += h[s, t] * xh[c]
                     for col in range(3):
                         rk[j, t, col] += h[0, t] * a[0, col] + h[1, t] * a[1, col]
-    for i in range(v):  # the camera x distortion blocks were summed above the diagonal
-        for row in range(8 * i, 8 * i + 8):
+    for i in range(v):
+        base = 8 * i
+        e = 0
+        for c in range(4):
+            for c2 in range(c, 4):
+                for s in range(2):
+                    for s2 in range(2):
+                        val = cam_sums[i, s + s2, e]  # M's entry (s, s2): 0 -> m00, 1 -> m01 = m10, 2 -> m11
+                        u[base + 4 * s + c, base + 4 * s2 + c2] = val
+                        u[base + 4 * s2 + c2, base + 4 * s + c] = val
+                e += 1
+        for row in range(base, base + 8):  # the camera x distortion blocks were summed above the diagonal
             for t in range(nk):
                 u[nc + t, row] = u[row, nc + t]
     jq = np.zeros((n, 9))
