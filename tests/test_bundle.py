@@ -324,6 +324,12 @@ def test_the_solver_sets_blas_to_one_thread_and_puts_it_back():
                 assert set(blas_threads().values()) == {1}
             assert set(blas_threads().values()) == {1}  # the inner block leaves the outer one's limit
         assert blas_threads() == before
+    with lm.one_blas_thread():  # the main thread sets and restores the limit outside any threadpoolctl block ...
+        pass
+    assert blas_threads() == original
+    # ... and threads still can: threadpoolctl 3.8 lets one thread at a time set OpenBLAS's limit (the first
+    # that sets it), and before lm._release_openblas_control the main thread kept that control, so the threads'
+    # limits were dropped; and a block closed by another thread than the one that opened it never restored
     inside = []  # threads (without an outer limit: threadpoolctl's own limits do not nest across threads)
 
     def worker():

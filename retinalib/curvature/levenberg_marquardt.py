@@ -161,7 +161,9 @@ def one_blas_thread():
         if _OPEN_BLOCKS == 0:
             from threadpoolctl import threadpool_limits
 
+            _release_openblas_control()
             _LIMITS = threadpool_limits(limits=1, user_api="blas")
+            _release_openblas_control()
         _OPEN_BLOCKS += 1
     try:
         yield
@@ -169,8 +171,23 @@ def one_blas_thread():
         with _LOCK:
             _OPEN_BLOCKS -= 1
             if _OPEN_BLOCKS == 0:
+                _release_openblas_control()
                 _LIMITS.restore_original_limits()
+                _release_openblas_control()
                 _LIMITS = None
+
+
+def _release_openblas_control():
+    """Let the next thread set OpenBLAS's limit. threadpoolctl (3.8) lets only one thread set the process-wide
+    OpenBLAS limit, the first that sets it, until that thread clears it; other threads' settings are silently
+    dropped. The blocks above are counted across threads, so the thread that closes the last one may not be
+    the one that opened the first: without this its restore was dropped and BLAS stayed on one thread for the
+    rest of the process (and a thread's limit was dropped while another thread held the control)."""
+    from threadpoolctl import OpenBLASController
+
+    clear = getattr(OpenBLASController, "clear_controlling_thread", None)  # absent before threadpoolctl 3.8
+    if clear is not None:
+        clear(force=True)
 
 
 _LOCK = threading.Lock()
