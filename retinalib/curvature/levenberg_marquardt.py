@@ -149,7 +149,9 @@ def damped_point_inverses(vb, dv, lam):
 def one_blas_thread():
     """Within the block, BLAS (numpy's, scipy's, and the one numba's compiled linear algebra calls) runs on one
     thread; the previous limits come back when the last open block closes. The OpenBLAS we ship keeps one limit
-    per process, so blocks are counted across threads: the first sets it, nested ones cost nothing.
+    per process, so blocks are counted across threads: the first sets it, nested ones cost nothing; the thread
+    that sets or restores it takes threadpoolctl's control of OpenBLAS for that moment
+    (:func:`_release_openblas_control`), whichever thread it is.
 
     >>> import numpy as np
     >>> with one_blas_thread():
