@@ -3,11 +3,11 @@
 ``python -m retinalib.cli.warm`` (``scripts/env.sh`` runs it when the cache folder of the kernels' current
 sources, :func:`retinalib.cli.entry.kernel_sources_digest`, has not been warmed yet) runs the commands a
 newcomer starts with, on small inputs of the same types, in a scratch folder: ``synth`` and ``curvature``
-(the perspective bundle adjustment's kernels, then the affine one's with ``--method caba-ldu`` on a second set with complete tracks), ``synth-house`` and ``fuse`` with and without
-``--boundary-fusion`` (the stereo matcher's, the tracking's, the fusion's and the mesh's). numba compiles per
-argument type, not per size, so the small inputs compile what the full-size ones use. A stamp file in the
-cache folder records that it ran; a failure leaves no stamp, and the kernels then compile on first use as
-before.
+(the perspective bundle adjustment's kernels; then, on a second set with complete tracks, the affine one's
+with ``--method caba-ldu``), ``synth-house`` and ``fuse`` with and without ``--boundary-fusion`` (the stereo
+matcher's, the tracking's, the fusion's and the mesh's). numba compiles per argument type, not per size, so
+the small inputs compile what the full-size ones use. A stamp file in the cache folder records that it ran; a
+failure leaves no stamp, and the kernels then compile on first use as before.
 """
 
 from __future__ import annotations

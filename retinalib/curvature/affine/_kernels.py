@@ -35,6 +35,19 @@ def _prior_value(q, y0, y1, y2):
 
 
 @njit(cache=True)
+def _upper_pairs(m):
+    """Return the row and column indices (a, b), a <= b, of an m x m matrix's upper triangle."""
+    count = m * (m + 1) // 2
+    rows, cols = np.empty(count, np.int64), np.empty(count, np.int64)
+    p = 0
+    for a in range(m):
+        for b in range(a, m):
+            rows[p], cols[p] = a, b
+            p += 1
+    return rows, cols
+
+
+@njit(cache=True)
 def cost(cams, k, q, pts, obs, center, scale, distorted, origin, prior_w, use_prior):
     """Return 0.5 * (sum of squared reprojection residuals + sum of squared prior residuals), in pixels^2."""
     v, n = obs.shape[0], obs.shape[1]
@@ -82,13 +95,12 @@ def normal_equations(cams, k, k_index, q, pts, obs, center, scale, distorted, or
     # the camera block M (x) [X, 1][X, 1]^T is symmetric twice over: sum the 3 entries of M times the 10 of the
     # outer product per camera, and write the 8 x 8 block once at the end
     cam_sums = np.zeros((v, 3, 10))
+    quad_c, quad_d = _upper_pairs(4)  # the order of the 10, as in :func:`schur`
     outer = np.empty((n, 10))
     for j in range(n):
-        e = 0
-        for c in range(4):
-            for c2 in range(c, 4):
-                outer[j, e] = (pts[j, c] if c < 3 else 1.0) * (pts[j, c2] if c2 < 3 else 1.0)
-                e += 1
+        for e in range(10):
+            c, c2 = quad_c[e], quad_d[e]
+            outer[j, e] = (pts[j, c] if c < 3 else 1.0) * (pts[j, c2] if c2 < 3 else 1.0)
     for i in range(v):
         a = cams[i]
         for j in range(n):
@@ -137,15 +149,13 @@ def normal_equations(cams, k, k_index, q, pts, obs, center, scale, distorted, or
                         rk[j, t, col] += h[0, t] * a[0, col] + h[1, t] * a[1, col]
     for i in range(v):
         base = 8 * i
-        e = 0
-        for c in range(4):
-            for c2 in range(c, 4):
-                for s in range(2):
-                    for s2 in range(2):
-                        val = cam_sums[i, s + s2, e]  # M's entry (s, s2): 0 -> m00, 1 -> m01 = m10, 2 -> m11
-                        u[base + 4 * s + c, base + 4 * s2 + c2] = val
-                        u[base + 4 * s2 + c2, base + 4 * s + c] = val
-                e += 1
+        for e in range(10):
+            c, c2 = quad_c[e], quad_d[e]
+            for s in range(2):
+                for s2 in range(2):
+                    val = cam_sums[i, s + s2, e]  # M's entry (s, s2): 0 -> m00, 1 -> m01 = m10, 2 -> m11
+                    u[base + 4 * s + c, base + 4 * s2 + c2] = val
+                    u[base + 4 * s2 + c2, base + 4 * s + c] = val
         for row in range(base, base + 8):  # the camera x distortion blocks were summed above the diagonal
             for t in range(nk):
                 u[nc + t, row] = u[row, nc + t]
@@ -179,24 +189,12 @@ _CHUNK = 128
 
 
 @njit(cache=True)
-def _upper_pairs(m):
-    """Return the row and column indices (a, b), a <= b, of an m x m matrix's upper triangle."""
-    count = m * (m + 1) // 2
-    rows, cols = np.empty(count, np.int64), np.empty(count, np.int64)
-    p = 0
-    for a in range(m):
-        for b in range(a, m):
-            rows[p], cols[p] = a, b
-            p += 1
-    return rows, cols
-
-
-@njit(cache=True)
 def schur(xh, gv, rk, jq, jx, v_inv, gp, use_prior):
     """Return sum_j W_j V_j^-1 W_j^T (P x P) and sum_j W_j V_j^-1 gp_j (P) from the factored W_j.
 
-    The camera x camera block, ``sum_j T_j (x) [X, 1][X, 1]^T`` with ``T_j = G_j V_j^-1 G_j^T`` (2v x 2v), is one
-    matrix product over the points (BLAS); the distortion and quadric rows are accumulated point by point.
+    The camera x camera block, ``sum_j T_j (x) [X, 1][X, 1]^T`` with ``T_j = G_j V_j^-1 G_j^T`` (2v x 2v), and the
+    quadric x camera rows, ``sum_j jq_j (y_j (x) [X_j, 1])^T`` with ``y_j = G_j V_j^-1 jx_j``, are matrix products
+    over blocks of points (BLAS); the distortion rows and the quadric's own block are accumulated point by point.
     """
     n, two_v = gv.shape[0], gv.shape[1]
     nk = rk.shape[1]

@@ -233,8 +233,7 @@ class BundleProblem:
             cameras, k, self._k_index, q, points, self.obs, self._center, self.frame.scale_px, self.model is not None,
             self.origin, self.prior_weight, self.use_prior)
         xh = np.concatenate([points, np.ones((self.n_points, 1))], axis=1)  # (n, 4)
-        prior_rows = (jq, jx) if self.use_prior else (None, None)
-        return NormalEquations(u, gc, Coupling(xh, gv, rk, *prior_rows), vblk, gp)
+        return NormalEquations(u, gc, Coupling(xh, gv, rk, jq, jx, self.use_prior), vblk, gp)
 
 
 class Coupling:
@@ -246,39 +245,32 @@ class Coupling:
     Schur complement use GEMMs of size O(n v^2) instead of O(n P^2).
     """
 
-    def __init__(self, xh, gv, rk, jq=None, jx=None):
-        self.xh, self.gv, self.rk, self.jq, self.jx = xh, gv, rk, jq, jx
+    def __init__(self, xh, gv, rk, jq, jx, use_prior: bool):
+        self.xh, self.gv, self.rk, self.jq, self.jx, self.use_prior = xh, gv, rk, jq, jx, use_prior
 
     def dense(self) -> np.ndarray:
         """Return W as (n, P, 3); for tests."""
         n, two_v, _ = self.gv.shape
         cam = self.xh[:, None, :, None] * self.gv[:, :, None, :]  # (n, 2v, 4, 3)
         parts = [cam.reshape(n, two_v * 4, 3), self.rk]
-        if self.jq is not None:
+        if self.use_prior:
             parts.append(self.jq[:, :, None] * self.jx[:, None, :])
         return np.concatenate(parts, axis=1)
-
-    def _prior_rows(self):
-        if self.jq is None:
-            n = len(self.xh)
-            return np.zeros((n, N_QUADRIC)), np.zeros((n, 3)), False
-        return self.jq, self.jx, True
 
     def schur(self, v_inv, gp):
         """Return sum_j W_j V_j^-1 W_j^T (P x P) and sum_j W_j V_j^-1 gp_j (P), compiled
         (:func:`retinalib.curvature.affine._kernels.schur`)."""
         from retinalib.curvature.affine import _kernels
 
-        jq, jx, use_prior = self._prior_rows()
-        return _kernels.schur(self.xh, self.gv, self.rk, jq, jx, np.ascontiguousarray(v_inv),
-                              np.ascontiguousarray(gp), use_prior)
+        return _kernels.schur(self.xh, self.gv, self.rk, self.jq, self.jx, np.ascontiguousarray(v_inv),
+                              np.ascontiguousarray(gp), self.use_prior)
 
     def times(self, dg) -> np.ndarray:
         """Return W_j^T dg for every point, (n, 3)."""
         from retinalib.curvature.affine import _kernels
 
-        jq, jx, use_prior = self._prior_rows()
-        return _kernels.times(self.xh, self.gv, self.rk, jq, jx, np.ascontiguousarray(dg, dtype=float), use_prior)
+        return _kernels.times(self.xh, self.gv, self.rk, self.jq, self.jx, np.ascontiguousarray(dg, dtype=float),
+                              self.use_prior)
 
 
 class NormalEquations:
