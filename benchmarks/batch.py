@@ -21,8 +21,10 @@ a change of the machine's load hits both:
 Reported: sets per second of each, their ratio (target >= 1.7 on 2 cores) and the engine's
 overhead per set, ``(workers x batch wall time - sum of the sets' own run times) / sets``
 (target < 50 ms): the worker time the batch spends on anything but computing sets (scheduling,
-transfers, idle workers at the tail, the main process's bookkeeping). Also the round trip of
-no-op tasks on the same cluster, and the end-to-end rate counting the cluster's start.
+transfers, idle workers at the tail, the main process's bookkeeping); and the sets' slowdown in
+the workers, the sum of their run times there over the serial loop's time (above 1 when something
+else took the cores while they ran: the engine's own threads, another process). Also the round
+trip of no-op tasks on the same cluster, and the end-to-end rate counting the cluster's start.
 
 The 2 cores may be shared (a busy machine makes wall-clock ratios noisy), so CPU seconds are
 recorded too (``time.process_time`` here, ``getrusage`` in each worker): the batch's extra CPU
@@ -94,7 +96,8 @@ def _one_pair(client, sets: Path, folders, out: Path, n_workers: int) -> dict:
     n = len(folders)
     return {"serial_s": serial_wall, "batch_s": batch_wall, "serial_cpu_s": serial_cpu,
             "batch_cpu_s": workers_cpu + main_cpu, "batch_main_process_cpu_s": main_cpu,
-            "sum_of_set_runtimes_s": busy, "overhead_per_set_s": (n_workers * batch_wall - busy) / n,
+            "sum_of_set_runtimes_s": busy, "set_slowdown_in_workers": busy / serial_wall,
+            "overhead_per_set_s": (n_workers * batch_wall - busy) / n,
             "cpu_overhead_per_set_s": (workers_cpu + main_cpu - serial_cpu) / n, "failed_sets": summary.n_failed}
 
 
@@ -133,6 +136,9 @@ def run(n_sets: int, repeats: int, n_workers: int, budget_s: float) -> dict:
         "batch": {"median_s": med["batch_s"], "sets_per_s": n_sets / med["batch_s"]},
         "ratio_batch_to_serial": ratio,
         "overhead_per_set_s": overhead,
+        # a set's wall time in a worker over its time in the serial loop: what else took the cores meanwhile
+        # (the engine's own threads, another process), or the two cores slowing each other down
+        "set_slowdown_in_workers": med["set_slowdown_in_workers"],
         # CPU seconds do not depend on what else the machine runs: the batch's extra CPU per set, and the ratio
         # two otherwise idle cores would allow (all its CPU work spread over them)
         "cpu_overhead_per_set_s": med["cpu_overhead_per_set_s"],

@@ -82,6 +82,60 @@ def test_workers_run_one_thread_each(client):
     assert all(n == 1 for n in client.nthreads().values())
 
 
+def test_the_local_cluster_runs_with_the_light_watchdog_and_profiler(client):
+    """The settings that took the cluster's idle CPU from 0.61 to 0.18 s per 5 s reach every worker."""
+    import dask
+
+    got = client.run(lambda: {k: dask.config.get(k) for k in batch.LOCAL_CLUSTER_CONFIG})
+    assert len(got) == 2 and all(v == batch.LOCAL_CLUSTER_CONFIG for v in got.values())
+
+
+@pytest.mark.parametrize("n_sets, n_slots", [(1, 2), (7, 2), (30, 2), (120, 2), (1000, 2), (120, 16), (5, 1)])
+def test_tasks_take_fewer_sets_as_the_batch_ends(n_sets, n_slots):
+    sizes = batch.task_sizes(n_sets, n_slots)
+    assert sum(sizes) == n_sets and all(1 <= s <= batch.MAX_SETS_PER_TASK for s in sizes)
+    assert sizes == sorted(sizes, reverse=True)  # long tasks first, single sets last
+    assert sizes[-min(n_slots, n_sets):] == [1] * min(n_slots, n_sets)  # no slot waits on a long last task
+    if n_sets >= 120 and n_slots == 2:
+        assert len(sizes) <= n_sets / 3  # the scheduler's cost per set cut by 3 or more
+
+
+def test_each_row_of_a_task_reaches_the_client_when_its_set_is_done(cohort, client):
+    """A task of three sets sends each row as an event when that set finishes, before the task ends."""
+    import queue
+
+    events: queue.Queue = queue.Queue()
+    topic = f"test-rows-{time.time_ns()}"
+    client.subscribe_topic(topic, events.put)
+    try:
+        items = [(str(cohort / f"eye_{i:04d}"), "") for i in range(3)]
+        future = client.submit(batch.process_sets, items, None, topic, pure=False)
+        rows = future.result()
+        ended = time.time()
+        got = [events.get(timeout=10) for _ in items]
+    finally:
+        client.unsubscribe_topic(topic)
+    assert [batch._event_row(e) for e in got] == rows
+    assert [r["set_id"] for r in rows] == ["eye_0000", "eye_0001", "eye_0002"]
+    assert "worker" not in rows[0]  # the event's wrapper, not the row, carries the worker's address
+    later = rows[1]["runtime_s"] + rows[2]["runtime_s"]
+    assert got[0][0] < ended - 0.5 * later  # the first row left the worker while the other two sets still ran
+
+
+def test_a_task_lost_on_the_cluster_is_an_error_row_per_set(client, tmp_path):
+    def lost(*_):
+        raise RuntimeError("worker died\nsecond line")
+
+    items = [(batch.SetInputs(f"eye_{i}", tmp_path / f"eye_{i}", "csv", ()), f"sha{i}") for i in range(2)]
+    future = client.submit(lost, pure=False)
+    with pytest.raises(RuntimeError):
+        future.result()
+    rows = batch._task_rows(future, items, "persp-caba")
+    assert [(r["set_id"], r["inputs_sha256"], r["status"]) for r in rows] == [("eye_0", "sha0", "error"),
+                                                                              ("eye_1", "sha1", "error")]
+    assert all("the task failed on the cluster (RuntimeError: worker died)" in r["error"] for r in rows)
+
+
 def test_corrupt_and_incomplete_sets_are_error_rows(first_run):
     out, _ = first_run
     rows = {r["set_id"]: r for r in batch.read_table(out)}

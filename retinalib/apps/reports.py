@@ -114,8 +114,9 @@ def batch_benchmark_markdown(result: dict) -> str:
             f">= {target['ratio_at_least']:g}: {'met' if met['ratio'] else 'not met'}); the engine's overhead "
             f"{1e3 * result['overhead_per_set_s']:.1f} ms of wall time per set (target < "
             f"{1e3 * target['overhead_per_set_below_s']:g} ms: {'met' if met['overhead'] else 'not met'}) and "
-            f"{1e3 * result['cpu_overhead_per_set_s']:.1f} ms of CPU; CPU seconds bound the ratio two idle cores "
-            f"would allow at x{result['ratio_bound_on_idle_cores']:.2f}. The cluster started in "
+            f"{1e3 * result['cpu_overhead_per_set_s']:.1f} ms of CPU, and a set took "
+            f"x{result['set_slowdown_in_workers']:.2f} its serial time in a worker; CPU seconds bound the ratio two "
+            f"idle cores would allow at x{result['ratio_bound_on_idle_cores']:.2f}. The cluster started in "
             f"{result['cluster_start_s']:.1f} s and its workers warmed up in {result['worker_warmup_s']:.1f} s.")
 
 
