@@ -6,7 +6,7 @@ persp-caba-ldu, the default method), written once to a temporary folder.
 
 Threads: this process and every worker run with one numba / BLAS / OpenMP thread
 (``NUMBA_NUM_THREADS`` etc. set to 1 here before numpy is imported, and by
-``retinalib.apps.batch.WORKER_ENVIRONMENT`` in the workers), and each worker has one task thread;
+``retinalib.apps.dask_tasks.WORKER_ENVIRONMENT`` in the workers), and each worker has one task thread;
 2 workers on 2 cores therefore never oversubscribe, and the serial loop is one core's work.
 
 Timed, median of ``--repeats`` runs of each, run alternately (serial, then batch) so that
@@ -54,7 +54,7 @@ import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 from retinalib._version import __version__  # noqa: E402
-from retinalib.apps import batch  # noqa: E402
+from retinalib.apps import batch, dask_tasks  # noqa: E402
 from retinalib.io.files import write_json  # noqa: E402
 from retinalib.synthetic.cohort import write_cohort  # noqa: E402
 
@@ -128,7 +128,7 @@ def run(n_sets: int, repeats: int, n_workers: int, budget_s: float) -> dict:
         "benchmark": f"cohort batch: {n_sets} synthetic sets, serial loop vs {n_workers}-worker Dask LocalCluster",
         "retinalib_version": __version__,
         "sets": n_sets, "repeats": len(pairs), "repeats_asked": repeats, "budget_s": budget_s,
-        "workers": n_workers, "cores": batch.default_workers(), "method": batch.DEFAULT_METHOD,
+        "workers": n_workers, "cores": dask_tasks.default_workers(), "method": batch.DEFAULT_METHOD,
         "cohort": {"seed": SEED, "points_per_set": "40-120 (cohort default)", "failed_sets": pairs[0]["failed_sets"]},
         "threads": "1 numba / BLAS / OpenMP thread in this process and in each worker; 1 task thread per worker",
         "load_average_1min": {"before": load_before[0], "after": os.getloadavg()[0]},

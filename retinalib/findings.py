@@ -31,6 +31,10 @@ def _remedies() -> dict:
                           "the interval",
         "competing minima": f"add views with more parallax, or {camera}: the images do not choose between the starts "
                             "(result.json's details list them)",
+        "lens models": f"give the lens's distortion by a calibration ({a('calibration')}), or add views with more "
+                       "parallax; result.json's model_selection lists each model's curvature",
+        "start screen": "check the matches for a point far off the others (overlay.png), or add views with more "
+                        "parallax",
         "surface side": "check the images' order (the two images of a stereo pair swapped?) and the matches",
         "upgrade conditioning": f"use a persp method ({a('method', 'persp-caba-ldu')}) with {a('focal_px')}",
         "eye size": f"check the length's value and the two images it is measured between ({a('baseline_images')})",

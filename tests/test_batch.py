@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from retinalib.apps import batch
+from retinalib.apps import batch, dask_tasks
 from retinalib.cli.main import main
 from retinalib.errors import InputError
 from retinalib.findings import Finding
@@ -27,12 +27,12 @@ N_EYES = 6
 
 
 #: This process's environment before any cluster started (the worker settings must not leak into it).
-_ENV_BEFORE = {k: os.environ.get(k) for k in batch.WORKER_ENVIRONMENT}
+_ENV_BEFORE = {k: os.environ.get(k) for k in dask_tasks.WORKER_ENVIRONMENT}
 
 
 @pytest.fixture(scope="module")
 def client():
-    with batch.dask_client(n_workers=2, dashboard=False) as c:
+    with dask_tasks.dask_client(n_workers=2, dashboard=False) as c:
         yield c
 
 
@@ -77,8 +77,8 @@ def test_batch_equals_serial_loop_row_for_row(cohort, first_run):
 
 
 def test_workers_run_one_thread_each(client):
-    env = client.run(lambda: {k: os.environ.get(k) for k in batch.WORKER_ENVIRONMENT})
-    assert len(env) == 2 and all(e == batch.WORKER_ENVIRONMENT for e in env.values())
+    env = client.run(lambda: {k: os.environ.get(k) for k in dask_tasks.WORKER_ENVIRONMENT})
+    assert len(env) == 2 and all(e == dask_tasks.WORKER_ENVIRONMENT for e in env.values())
     assert all(n == 1 for n in client.nthreads().values())
 
 
@@ -86,37 +86,40 @@ def test_the_local_cluster_runs_with_the_light_watchdog_and_profiler(client):
     """The settings that took the cluster's idle CPU from 0.61 to 0.18 s per 5 s reach every worker."""
     import dask
 
-    got = client.run(lambda: {k: dask.config.get(k) for k in batch.LOCAL_CLUSTER_CONFIG})
-    assert len(got) == 2 and all(v == batch.LOCAL_CLUSTER_CONFIG for v in got.values())
+    got = client.run(lambda: {k: dask.config.get(k) for k in dask_tasks.LOCAL_CLUSTER_CONFIG})
+    assert len(got) == 2 and all(v == dask_tasks.LOCAL_CLUSTER_CONFIG for v in got.values())
 
 
-@pytest.mark.parametrize("n_sets, n_slots", [(1, 2), (7, 2), (30, 2), (120, 2), (1000, 2), (120, 16), (5, 1)])
-def test_tasks_take_fewer_sets_as_the_batch_ends(n_sets, n_slots):
-    sizes = batch.task_sizes(n_sets, n_slots)
-    assert sum(sizes) == n_sets and all(1 <= s <= batch.MAX_SETS_PER_TASK for s in sizes)
+@pytest.mark.parametrize("n_jobs, n_slots", [(1, 2), (7, 2), (30, 2), (120, 2), (1000, 2), (120, 16), (5, 1)])
+def test_tasks_take_fewer_sets_as_the_batch_ends(n_jobs, n_slots):
+    sizes = dask_tasks.task_sizes(n_jobs, n_slots)
+    assert sum(sizes) == n_jobs and all(1 <= s <= dask_tasks.MAX_JOBS_PER_TASK for s in sizes)
     assert sizes == sorted(sizes, reverse=True)  # long tasks first, single sets last
-    assert sizes[-min(n_slots, n_sets):] == [1] * min(n_slots, n_sets)  # no slot waits on a long last task
-    if n_sets >= 120 and n_slots == 2:
-        assert len(sizes) <= n_sets / 3  # the scheduler's cost per set cut by 3 or more
+    assert sizes[-min(n_slots, n_jobs):] == [1] * min(n_slots, n_jobs)  # no slot waits on a long last task
+    if n_jobs >= 120 and n_slots == 2:
+        assert len(sizes) <= n_jobs / 3  # the scheduler's cost per set cut by 3 or more
 
 
 def test_each_row_of_a_task_reaches_the_client_when_its_set_is_done(cohort, client):
     """A task of three sets sends each row as an event when that set finishes, before the task ends."""
+    import functools
     import queue
 
     events: queue.Queue = queue.Queue()
     topic = f"test-rows-{time.time_ns()}"
     client.subscribe_topic(topic, events.put)
     try:
-        items = [(str(cohort / f"eye_{i:04d}"), "") for i in range(3)]
-        future = client.submit(batch.process_sets, items, None, topic, pure=False)
-        rows = future.result()
+        jobs = [(f"eye_{i:04d}", (str(cohort / f"eye_{i:04d}"), "")) for i in range(3)]
+        future = client.submit(dask_tasks.run_jobs, functools.partial(batch.process_job, None), jobs, topic,
+                               pure=False)
+        done = future.result()
         ended = time.time()
-        got = [events.get(timeout=10) for _ in items]
+        got = [events.get(timeout=10) for _ in jobs]
     finally:
         client.unsubscribe_topic(topic)
-    assert [batch._event_row(e) for e in got] == rows
-    assert [r["set_id"] for r in rows] == ["eye_0000", "eye_0001", "eye_0002"]
+    rows = [row for _, row in done]
+    assert [dask_tasks._event_job(e) for e in got] == done
+    assert [k for k, _ in done] == [r["set_id"] for r in rows] == ["eye_0000", "eye_0001", "eye_0002"]
     assert "worker" not in rows[0]  # the event's wrapper, not the row, carries the worker's address
     later = rows[1]["runtime_s"] + rows[2]["runtime_s"]
     assert got[0][0] < ended - 0.5 * later  # the first row left the worker while the other two sets still ran
@@ -126,11 +129,12 @@ def test_a_task_lost_on_the_cluster_is_an_error_row_per_set(client, tmp_path):
     def lost(*_):
         raise RuntimeError("worker died\nsecond line")
 
-    items = [(batch.SetInputs(f"eye_{i}", tmp_path / f"eye_{i}", "csv", ()), f"sha{i}") for i in range(2)]
+    items = {f"eye_{i}": (batch.SetInputs(f"eye_{i}", tmp_path / f"eye_{i}", "csv", ()), f"sha{i}") for i in range(2)}
     future = client.submit(lost, pure=False)
     with pytest.raises(RuntimeError):
         future.result()
-    rows = batch._task_rows(future, items, "persp-caba")
+    rows = [row for _, row in dask_tasks._task_results(future, [(k, None) for k in items],
+                                                      lambda key, why: batch._lost_row(items[key], "persp-caba", why))]
     assert [(r["set_id"], r["inputs_sha256"], r["status"]) for r in rows] == [("eye_0", "sha0", "error"),
                                                                               ("eye_1", "sha1", "error")]
     assert all("the task failed on the cluster (RuntimeError: worker died)" in r["error"] for r in rows)
@@ -338,7 +342,7 @@ def test_bad_input_is_a_one_line_error(tmp_path, capsys, cohort):
     code, err = _command(["batch", str(cohort), "--out", str(tmp_path / "o"), "--scheduler",
                           f"tcp://127.0.0.1:{_free_port()}"], capsys)
     assert code == 2 and len(err) == 1 and "--scheduler" in err[0] and "cannot connect" in err[0]
-    assert time.perf_counter() - t0 < batch.CONNECT_TIMEOUT_S + 5
+    assert time.perf_counter() - t0 < dask_tasks.CONNECT_TIMEOUT_S + 5
     assert not (tmp_path / "o").exists()
     code, err = _command(["batch", str(cohort), "--out", str(tmp_path / "o"), "--scheduler", "tcp://x:1",
                           "--workers", "2"], capsys)
@@ -426,9 +430,9 @@ def test_hostile_inputs_found_by_the_sweep_are_one_line_errors(tmp_path, capsys,
 def test_the_local_cluster_leaves_this_process_environment_alone(client):
     """Dask's nannies write the worker environment into the process that starts them; it is put back, or this
     process's numba would run on one thread (or refuse to run: 'Cannot set NUMBA_NUM_THREADS ...')."""
-    assert {k: os.environ.get(k) for k in batch.WORKER_ENVIRONMENT} == _ENV_BEFORE
-    env = client.run(lambda: {k: os.environ.get(k) for k in batch.WORKER_ENVIRONMENT})
-    assert all(e == batch.WORKER_ENVIRONMENT for e in env.values())  # the workers still get theirs
+    assert {k: os.environ.get(k) for k in dask_tasks.WORKER_ENVIRONMENT} == _ENV_BEFORE
+    env = client.run(lambda: {k: os.environ.get(k) for k in dask_tasks.WORKER_ENVIRONMENT})
+    assert all(e == dask_tasks.WORKER_ENVIRONMENT for e in env.values())  # the workers still get theirs
 
 
 def test_no_dashboard_serves_no_dashboard_and_leaves_port_8787_alone(client):

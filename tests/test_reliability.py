@@ -153,6 +153,42 @@ def test_competing_minima_and_summary():
     assert summarise([found, None]) == (False, [found.text]) and found.text.startswith(found.message)
 
 
+@pytest.mark.parametrize("axial_mm, field_deg, seed, check", [(27.0, 30.0, 901, "lens models"),
+                                                               (27.0, 30.0, 901, "start screen"),
+                                                               (27.0, 50.0, 13, "lens models")])
+def test_a_traced_long_eye_whose_lens_models_or_starts_disagree_is_not_called_reliable(axial_mm, field_deg, seed,
+                                                                                        check):
+    """Notebook 08's 27 mm traced eye, seed 901: 102 deg against a true 42 deg (z = 7.4), and a 50-degree one: 11 deg
+    against 60, both once called reliable. In the first, distortion model 2 and no distortion fit within 1.1 % of
+    each other's RMS and differ by 37 deg, and only 2 of the 5 starts could be tried; in the second, no distortion
+    and model 5 differ by 17 deg within 0.3 % of RMS."""
+    from retinalib.evaluation.through_the_eye import curvature_through_eye
+
+    row = curvature_through_eye(axial_mm, field_deg, 0.5, seed, focal="camera")
+    assert abs(row["error_deg"]) > 3 * row["sigma_deg"]  # the answer is wrong beyond its interval ...
+    assert row["reliable"] is False and check in row["checks"].split("; ")  # ... and now says so
+
+
+def test_the_lens_model_and_start_checks_leave_ordinary_eyes_alone(tmp_path):
+    """No false flag on 30 eyes of the independent cohort generator and on the scene generator's distorted views
+    (measured before adoption: 0 of 241 right results of traced eyes, cohort eyes and scenes; the largest score of
+    a right one 1.4 sigma against the threshold of 3)."""
+    from retinalib.apps.batch import process_set
+    from retinalib.synthetic.cohort import write_cohort
+
+    flagged = []
+    for folder in write_cohort(tmp_path, 30, seed=5):
+        row = process_set(folder)
+        flagged += [(folder.name, c) for c in row["checks"] or () if c in ("lens models", "start screen")]
+    for seed in range(3):
+        scene = make_scene(SceneConfig(arc_deg=40.0, n_points=150, noise_px=0.5,
+                                       distortion_k=(-0.2, 0.05, 0.0, 0.0, 0.0)), seed)
+        res = reconstruct_curvature_perspective(_inside(scene), Intrinsics.centred(scene.config.focal_px,
+                                                                                   scene.config.image_size_px))
+        flagged += [(f"scene {seed}", f.check) for f in res.findings if f.check in ("lens models", "start screen")]
+    assert flagged == []
+
+
 def test_plain_persp_on_noisy_views_is_flagged_because_it_states_no_interval():
     """persp (no prior) can be 2-3x off at 2 px on a 20-degree cap; without an interval it must not look trusted."""
     scene = make_scene(SceneConfig(arc_deg=20.0, n_points=100, noise_px=2.0), 0)

@@ -27,6 +27,7 @@ bytes), method and retinalib version; failed sets are retried only with ``retry_
 from __future__ import annotations
 
 import contextlib
+import functools
 import hashlib
 import json
 import math
@@ -38,6 +39,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from retinalib._version import __version__
+from retinalib.apps.dask_tasks import dask_client, run_tasks
 from retinalib.errors import InputError, argument, naming_flags, naming_flags_now
 
 CSV_NAME = "correspondences.csv"
@@ -49,10 +51,6 @@ JOURNAL = "rows.jsonl"
 TABLE_PARQUET = "results.parquet"
 TABLE_CSV = "results.csv"
 DEFAULT_METHOD = "persp-caba-ldu"
-#: The most sets one Dask task computes (see :func:`task_sizes`).
-MAX_SETS_PER_TASK = 8
-#: Seconds to wait for a ``--scheduler`` before saying it cannot be reached.
-CONNECT_TIMEOUT_S = 5.0
 
 #: The results table: (column, pyarrow type name, meaning). Curvatures are the largest chord's (eq. 23).
 COLUMNS = (
@@ -254,45 +252,11 @@ def _process_set(set_dir, method, sha256) -> dict:
     return result_row(inputs.set_id, sha256, method, result, time.perf_counter() - t0)
 
 
-def process_sets(items, method: str | None = None, topic: str | None = None) -> list[dict]:
-    """Return the rows of several sets, one after another: one task's work (``items``: (folder, inputs' hash) pairs).
-
-    With ``topic``, in a Dask worker, each row is also sent to the client as a worker event
-    (``log_event``) the moment its set is done, so the client journals it then, not when the
-    whole task ends. The returned rows are the record: an event lost or repeated changes nothing
-    (the client keeps the first row of each set). Runs each set as :func:`process_set` with ``flags=False``.
-    """
-    worker = _this_worker() if topic else None
-    rows = []
-    for folder, sha256 in items:
-        rows.append(process_set(folder, method, sha256, False))
-        if worker is not None:
-            worker.log_event(topic, {"row": rows[-1]})  # wrapped: log_event adds a "worker" key to a dict it gets
-    return rows
-
-
-def _this_worker():
-    from distributed import get_worker
-
-    try:
-        return get_worker()
-    except ValueError:  # not in a worker (called directly): nobody to tell
-        return None
-
-
-def task_sizes(n_sets: int, n_slots: int, largest: int = MAX_SETS_PER_TASK) -> list[int]:
-    """Sets per task, in submission order: a quarter of each slot's share of the sets still left
-    (guided self-scheduling), at most ``largest`` and at least 1.
-
-    Dask runs tasks in submission order, so the first tasks are long (a task costs the scheduler,
-    the worker and the client about 6 ms of CPU: one set per task spent 5 % of a 2-core machine on
-    it) and the last are single sets, so that no worker waits long for another's last task.
-    """
-    sizes, left = [], int(n_sets)
-    while left > 0:
-        sizes.append(max(1, min(largest, left // (4 * max(n_slots, 1)))))
-        left -= sizes[-1]
-    return sizes
+def process_job(method: str | None, job: tuple[str, str]) -> dict:
+    """A set as a job of :func:`retinalib.apps.dask_tasks.run_tasks`: ``job`` is (folder, inputs' hash); the row
+    of :func:`process_set` with ``flags=False``."""
+    folder, sha256 = job
+    return process_set(folder, method, sha256, False)
 
 
 def _input_bytes(inputs: SetInputs) -> int:
@@ -324,7 +288,8 @@ CHECK_REASONS = {
     "eye size": "a radius no eye has", "same view twice": "the same view twice",
     "radius sigma": "radius undetermined", "prior weight": "prior outweighs the data",
     "principal point": "image size or principal point wrong", "roles": "images in other roles than named",
-    "lens": "a lens no camera has", "focal prior": "the focal length contradicts its prior",
+    "lens": "a lens no camera has", "lens models": "lens models disagree on the curvature",
+    "start screen": "relief alternatives not tried", "focal prior": "the focal length contradicts its prior",
     "focal profile": "the focal length undetermined", "focal estimated": "focal length estimated",
     "affine validity": "views not affine", "upgrade conditioning": "depth scale undetermined",
     "assumption": None, "eye optics": None,  # informational: every set of images from an eye has it
@@ -540,75 +505,6 @@ class BatchSummary:
         return [r for r in self.rows if (r["set_id"], r["method"]) in self.current]
 
 
-#: Environment of each LocalCluster worker process, set before it starts: one worker thread per
-#: process and one numba / BLAS thread per worker, so that N workers on N cores do not oversubscribe.
-WORKER_ENVIRONMENT = {"NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
-                      "MKL_NUM_THREADS": "1"}
-
-#: Dask settings of the LocalCluster's scheduler (in this process), nannies and workers: the event loops'
-#: 20 ms watchdog tick and the workers' 10 ms statistical profiler took 0.61 CPU seconds per 5 s at rest
-#: (a 2-worker cluster: 6 % of 2 cores, busy or not); at 1 s and 100 ms, 0.18 s. The dashboard's
-#: profile keeps a sample every 100 ms.
-LOCAL_CLUSTER_CONFIG = {"distributed.admin.tick.interval": "1s", "distributed.worker.profile.interval": "100ms"}
-
-
-def default_workers() -> int:
-    """One worker per usable core."""
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-
-
-@contextlib.contextmanager
-def dask_client(scheduler: str | None = None, n_workers: int | None = None, dashboard: bool = True):
-    """Yield a ``distributed.Client``: on the running ``scheduler`` address, or on a new LocalCluster.
-
-    The LocalCluster has ``n_workers`` (default one per core) worker processes of one thread each
-    (:data:`WORKER_ENVIRONMENT`); its dashboard takes a free port. An unreachable scheduler is an
-    :class:`~retinalib.errors.InputError` after :data:`CONNECT_TIMEOUT_S`.
-    """
-    import logging
-
-    import dask
-    from distributed import Client, LocalCluster
-
-    if scheduler is not None:
-        from distributed.comm import parse_address
-
-        try:
-            protocol, location = parse_address(scheduler)
-        except (ValueError, TypeError) as exc:
-            raise InputError(f"{argument('scheduler')} {scheduler!r}: not an address ({exc}); e.g. tcp://host:8786") from None
-        if protocol not in ("tcp", "tls", "ws", "wss") or not location or ":" not in location:
-            raise InputError(f"{argument('scheduler')} {scheduler!r}: not a scheduler address; e.g. tcp://host:8786")
-        try:
-            client = Client(scheduler, timeout=f"{CONNECT_TIMEOUT_S}s", set_as_default=False)
-        except (OSError, ValueError, TypeError) as exc:
-            raise InputError(f"{argument('scheduler')} {scheduler}: cannot connect ({str(exc).splitlines()[0][:160]})") from None
-        with client:
-            yield client
-        return
-    environ = {f"distributed.nanny.pre-spawn-environ.{k}": v for k, v in WORKER_ENVIRONMENT.items()}
-    # the nannies set these in this process's own environment before spawning (os.environ.update): put
-    # ours back, or this process's numba would later launch, or re-read, one thread only (and fail)
-    saved = {k: os.environ.get(k) for k in WORKER_ENVIRONMENT}
-    try:
-        with dask.config.set({**environ, **LOCAL_CLUSTER_CONFIG}):
-            # without a dashboard: distributed still starts the scheduler's HTTP server (health routes) on
-            # dashboard_address, and None means its default :8787 (dask/distributed#8136, #7207); a free
-            # local port with the dashboard switched off opens no dashboard and never 8787
-            cluster = LocalCluster(n_workers=n_workers or default_workers(), threads_per_worker=1, processes=True,
-                                   dashboard_address=":0" if dashboard else "127.0.0.1:0",
-                                   scheduler_kwargs=None if dashboard else {"dashboard": False},
-                                   silence_logs=logging.ERROR)
-    finally:
-        for key, value in saved.items():
-            if value is None:
-                os.environ.pop(key, None)
-            else:
-                os.environ[key] = value
-    with cluster, Client(cluster, set_as_default=False) as client:
-        yield client
-
-
 class Progress:
     """The progress bar on stderr: sets done / failed / unreliable and the rate (nothing when quiet)."""
 
@@ -694,7 +590,13 @@ def run_batch(sets_dir, out_dir, method: str | None = None, scheduler: str | Non
                 link = getattr(client, "dashboard_link", None) if dashboard else None
                 if link and on_dashboard:
                     on_dashboard(link)
-                run_tasks(client, remote, method, lambda row: _commit(row, done, journal, progress))
+                # the longest sets first (by their input files' size: points and views), so the last tasks are short
+                remote.sort(key=lambda item: -_input_bytes(item[0]))  # stable: equal sizes keep the set order
+                lost = {s.set_id: (s, h) for s, h in remote}
+                run_tasks(client, [(s.set_id, (str(s.folder), h)) for s, h in remote],
+                          functools.partial(process_job, method),
+                          lambda _, row: _commit(row, done, journal, progress),
+                          lambda key, why: _lost_row(lost[key], method, why))
         except KeyboardInterrupt:
             interrupted = True
         finally:
@@ -710,65 +612,10 @@ def run_batch(sets_dir, out_dir, method: str | None = None, scheduler: str | Non
                         rows=rows, dashboard=link, current=frozenset(current))
 
 
-def run_tasks(client, todo: list[tuple[SetInputs, str]], method: str, commit) -> None:
-    """Compute the (set, inputs' hash) pairs ``todo`` on ``client``; call ``commit(row)`` once per set, as it finishes.
-
-    The sets go longest first (by their input files' size) into tasks of :func:`task_sizes` sets.
-    Each row reaches this process as a worker event when its set is done (:func:`process_sets`);
-    a finished task's result then supplies any row whose event has not come, and a task that
-    failed on the cluster (its worker lost, say) is an error row for each of its sets not yet
-    committed. Rows are committed from the calling thread only.
-    """
-    import queue
-    import uuid
-
-    todo = sorted(todo, key=lambda item: -_input_bytes(item[0]))  # stable: equal sizes keep the set order
-    slots = max(1, sum(client.nthreads().values()))
-    topic = f"retinalib-rows-{uuid.uuid4().hex}"
-    inbox: queue.Queue = queue.Queue()  # ("row", row) from the events, ("done", future) from the futures
-    client.subscribe_topic(topic, lambda event: inbox.put(("row", _event_row(event))))
-    try:
-        tasks, start = {}, 0
-        for size in task_sizes(len(todo), slots):
-            items = todo[start:start + size]
-            start += size
-            future = client.submit(process_sets, [(str(s.folder), h) for s, h in items], method, topic, pure=False,
-                                   key=f"retinalib-sets-{items[0][0].set_id}-{size}-{time.time_ns()}")
-            tasks[future] = items
-            future.add_done_callback(lambda f: inbox.put(("done", f)))
-        waiting = {s.set_id for s, _ in todo}
-        open_tasks = len(tasks)
-        while open_tasks:
-            try:
-                kind, value = inbox.get(timeout=0.5)  # a timeout, so that Ctrl-C is seen at once
-            except queue.Empty:
-                continue
-            if kind == "done":
-                open_tasks -= 1
-            for row in [value] if kind == "row" else _task_rows(value, tasks[value], method):
-                if isinstance(row, dict) and row.get("set_id") in waiting:
-                    waiting.discard(row["set_id"])
-                    commit(row)
-    finally:
-        with contextlib.suppress(Exception):  # the client may be closing (Ctrl-C): nothing left to unsubscribe
-            client.unsubscribe_topic(topic)
-
-
-def _event_row(event) -> dict | None:
-    """The row a worker event of :func:`process_sets` carries, with its lists as lists (the transport makes tuples)."""
-    message = event[1] if isinstance(event, (tuple, list)) and len(event) == 2 else None
-    row = message.get("row") if isinstance(message, dict) else None
-    return {k: list(v) if isinstance(v, tuple) else v for k, v in row.items()} if isinstance(row, dict) else None
-
-
-def _task_rows(future, items, method: str) -> list[dict]:
-    """The rows a finished task returned, or an error row per set if the task itself failed (e.g. its worker died)."""
-    try:
-        return future.result()
-    except Exception as exc:  # noqa: BLE001 - never a crash of the batch
-        why = f"({exc.__class__.__name__}: {str(exc).splitlines()[0] if str(exc) else ''})"
-        return [error_row(inputs.set_id, sha256, method, f"{inputs.folder}: the task failed on the cluster {why}")
-                for inputs, sha256 in items]
+def _lost_row(item, method: str, why: str) -> dict:
+    """The error row of a set whose task failed on the cluster (e.g. its worker died)."""
+    inputs, sha256 = item
+    return error_row(inputs.set_id, sha256, method, f"{inputs.folder}: the task failed on the cluster ({why})")
 
 
 def _commit(row: dict, done: dict, journal: Journal, progress: Progress) -> None:

@@ -302,14 +302,18 @@ def lens_shift(adj) -> float:
 
 
 def _fit_summary(adj) -> dict:
-    """e2 (eq. 22) against the fit's own sphere, reprojection RMS and k of one candidate model (table II)."""
+    """e2 (eq. 22) against the fit's own sphere, reprojection RMS, k and largest-chord curvature (eq. 23) of one
+    candidate model (table II; the curvature for the lens-model check)."""
+    from retinalib.curvature.chords import curvature
+
     if adj.sphere is None:
         fit = fit_sphere_reference(adj.points)
         center, radius = fit.center, fit.radius
     else:
         center, radius = adj.sphere[:3], float(adj.sphere[3])
+    curv = curvature(adj.points, center, radius, horizontal_hint=adj.rotations[0][0])
     return {"e2": float(surface_error(adj.points, center, radius)), "reprojection_rms_px": adj.reprojection_rms_px,
-            "distortion_k": [float(v) for v in adj.distortion_k]}
+            "distortion_k": [float(v) for v in adj.distortion_k], "curvature_deg": float(curv.largest_deg)}
 
 
 @lm.one_blas_thread()  # the start and the covariances too: small matrices (levenberg_marquardt)
@@ -411,6 +415,10 @@ def reconstruct_curvature_perspective(observations_px, intrinsics, method: str =
                 rl.check_curvature_range(info["curvature"].largest_deg),
                 rl.check_interval(info["curvature"].largest_deg, sigma_l, adj.residual_sigma_px),
                 rl.check_competing_minima(hypotheses, best_hyp, best_hyp.get("sigma_deg"), adj.residual_sigma_px),
+                rl.check_start_screen(start_info["hypotheses"], 1 + len(RELIEF_FACTORS)),
+                None if selection is None else rl.check_lens_models(
+                    selection["per_model"], "none" if adj.distortion_model is None else str(adj.distortion_model),
+                    sigma_l),
                 rl.check_surface_side(adj.points, info["center"], adj.rotations[0], adj.centers_mm[0]),
                 rl.check_radius_sigma(scale * info["radius"], radius_sigma),
                 rl.check_duplicate_views(adj.rotations, adj.centers_mm, names),

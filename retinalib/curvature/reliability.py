@@ -21,6 +21,13 @@ interval width                 the 95 % interval is wider than the estimate itse
 competing minima               another start reaches a cost within the chi-square     yes
                                noise of the best with a curvature more than 2 sigma
                                (and 0.5 degrees) away
+lens models (persp, auto)      another plausible distortion model fits within 2 % of  yes
+                               the best reprojection RMS with a curvature more than
+                               3 sigma (and 0.5 degrees) away: radial distortion
+                               trades against the relief, the images do not decide
+start screen (persp)           fewer than 3 of the starts (the data's and its relief  yes
+                               alternatives) could be tried: the bas-relief choice
+                               was not made by the data
 upgrade conditioning (affine)  the Euclidean upgrade is flat or its camera            yes
                                constraints leave the depth scale undetermined
 surface side (persp)           the fitted centre lies beyond the surface as seen      yes
@@ -77,6 +84,15 @@ DUPLICATE_VIEW_BASELINE = 1e-3
 DUPLICATE_VIEW_DEG = 0.05
 #: The sphere prior's weight above which it overrides the data (rho = 1 weighs a prior residual like one pixel).
 MAX_PRIOR_RHO = 100.0
+#: Distortion models fit "about as well" as the best when their reprojection RMS is within this fraction of it ...
+LENS_MODEL_RMS_WINDOW = 0.02
+#: ... and disagree when their curvatures lie more than this many of the selected one's sigma apart (and 0.5 deg).
+#: Set on 2026-12-25 from 419 traced-eye, cohort and scene reconstructions, after the 27 mm traced eye of notebook
+#: 08 (seed 901) came out 102 deg against 42 deg and reliable: the largest score of a right result (|z| < 2) was
+#: 1.4 sigma, of the two wrong ones it flags 4.5 and 10.6; a 1 % window misses seed 901 (1.07 %).
+LENS_MODEL_SIGMAS = 3.0
+#: The start screen must have tried at least this many starts (of the data's and its four relief alternatives).
+MIN_STARTS_TRIED = 3
 
 
 def check_convergence(converged: bool, status: str, iterations: int):
@@ -190,6 +206,70 @@ def check_competing_minima(hypotheses: list[dict], best: dict, sigma_deg, residu
                            f"two starts fit the data almost equally well but give {best['curvature_deg']:.2f} and "
                            f"{h['curvature_deg']:.2f} deg ({h['name']}): the curvature is ambiguous")
     return None
+
+
+def check_lens_models(per_model: dict, selected: str, sigma_deg) -> Finding | None:
+    """Flag another distortion model that fits about as well as the selected one but gives another curvature.
+
+    ``per_model``: ``{model: {"reprojection_rms_px", "curvature_deg", "plausible"}}`` of the automatic
+    choice (``model_selection["per_model"]``), ``selected`` its key, ``sigma_deg`` the selected result's
+    largest-chord sigma. A small radial term can trade against the depth relief: in a 27 mm traced eye
+    kc = -0.005 lowered the RMS by 1.1 % and moved the curvature by 37 deg (4.5 sigma). BIC then picks
+    one side by a margin the images do not support.
+
+    >>> fits = {"none": {"reprojection_rms_px": 0.650, "curvature_deg": 65.5, "plausible": True},
+    ...         "2": {"reprojection_rms_px": 0.644, "curvature_deg": 102.1, "plausible": True}}
+    >>> check_lens_models(fits, "2", 8.07).check
+    'lens models'
+    >>> check_lens_models({**fits, "none": {**fits["none"], "reprojection_rms_px": 0.70}}, "2", 8.07) is None
+    True
+    """
+    if sigma_deg is None or not np.isfinite(sigma_deg) or selected not in per_model:
+        return None
+    plausible = {m: f for m, f in per_model.items() if f.get("plausible", True)
+                 and np.isfinite(f.get("curvature_deg", np.nan)) and np.isfinite(f["reprojection_rms_px"])}
+    if selected not in plausible:
+        return None
+    best = min(f["reprojection_rms_px"] for f in plausible.values())
+    mine = plausible[selected]["curvature_deg"]
+    far = max(LENS_MODEL_SIGMAS * sigma_deg, 0.5)
+    rivals = [(abs(f["curvature_deg"] - mine), m, f) for m, f in plausible.items() if m != selected
+              and f["reprojection_rms_px"] <= (1.0 + LENS_MODEL_RMS_WINDOW) * best
+              and abs(f["curvature_deg"] - mine) > far]
+    if not rivals:
+        return None
+    _, model, fit = max(rivals, key=lambda r: r[0])
+
+    def name(m):
+        return "no distortion" if m == "none" else f"distortion model {m}"
+
+    return Finding("lens models", f"{name(selected)} (chosen) and {name(model)} fit the images almost equally well "
+                                  f"(reprojection RMS {plausible[selected]['reprojection_rms_px']:.3f} and "
+                                  f"{fit['reprojection_rms_px']:.3f} px) but give {mine:.1f} and "
+                                  f"{fit['curvature_deg']:.1f} deg: the lens distortion trades against the retina's "
+                                  "relief, and the images do not decide between them")
+
+
+def check_start_screen(hypotheses: list[dict], n_starts: int) -> Finding | None:
+    """Flag a start screen that could try fewer than :data:`MIN_STARTS_TRIED` of its ``n_starts`` starts.
+
+    The relief alternatives (a flatter, a deeper and the mirrored retina) guard against the
+    bas-relief ambiguity; one that would put points behind the camera, or whose cameras cannot be
+    placed, is dropped. When most are dropped (a point triangulated far too deep skews every
+    alternative), the choice of relief was not made by the data.
+
+    >>> check_start_screen([{"name": "data"}, {"name": "relief x0.5"}], 5).check
+    'start screen'
+    >>> check_start_screen([{"name": "data"}, {"name": "relief x0.5"}, {"name": "relief x2"}], 5) is None
+    True
+    """
+    tried = [h for h in hypotheses if np.isfinite(h.get("screen_cost", 0.0))]
+    if len(tried) >= min(MIN_STARTS_TRIED, n_starts):
+        return None
+    return Finding("start screen", f"only {len(tried)} of the {n_starts} starts could be tried "
+                                   f"({', '.join(h['name'] for h in tried) or 'none'}): the relief alternatives "
+                                   "that guard against a flatter or deeper retina put points behind the cameras, so "
+                                   "the choice of relief was not made by the data")
 
 
 def check_surface_side(points, center, rotation, camera_center):

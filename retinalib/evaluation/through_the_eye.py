@@ -61,7 +61,7 @@ def curvature_through_eye(axial_length_mm: float | None, field_deg: float, noise
     """One reconstruction of a traced Navarro eye (``axial_length_mm`` None: the model's own 23.9 mm): a row.
 
     ``focal``: ``"camera"`` (the fundus camera's calibrated focal length) or ``"paraxial"`` (the paraxial
-    pinhole's inside the eye); see the module docstring.
+    pinhole's inside the eye); see the module docstring. ``checks``: the critical checks that failed, "; "-separated.
     """
     from retinalib import validation as check
     from retinalib.geometry.distortion import focal_px_of_field
@@ -83,11 +83,12 @@ def curvature_through_eye(axial_length_mm: float | None, field_deg: float, noise
                                                 method, "auto")
     except RetinalibError as exc:
         return {**row, "curvature_deg": None, "error_deg": None, "sigma_deg": None, "z": None, "reliable": False,
-                "distortion_model": None, "failed": str(exc).splitlines()[0]}
+                "checks": "", "distortion_model": None, "failed": str(exc).splitlines()[0]}
     sigma = float(res.curvature_info["sigma_deg"]["largest_chord"])
     error = res.curvature.largest_deg - truth.largest_deg
     return {**row, "curvature_deg": res.curvature.largest_deg, "error_deg": error, "sigma_deg": sigma,
             "z": error / sigma if sigma > 0 else None, "reliable": bool(res.reliable),
+            "checks": "; ".join(sorted({f.check for f in res.findings if f.critical})),  # why not reliable
             "distortion_model": (res.model_selection or {}).get("selected"), "failed": None}
 
 
