@@ -109,7 +109,7 @@ def run(n_sets: int, repeats: int, n_workers: int, budget_s: float) -> dict:
         folders = [s.folder for s in batch.discover_sets(sets)]
         batch.process_set(folders[0])  # numba's cached kernels loaded in this process
         t0 = time.perf_counter()
-        with batch.dask_client(n_workers=n_workers, dashboard=False) as client:
+        with dask_tasks.dask_client(n_workers=n_workers, dashboard=False) as client:
             start_s = time.perf_counter() - t0
             t0 = time.perf_counter()
             client.run(_warm, str(folders[0]))  # the same warm-up in every worker

@@ -26,7 +26,7 @@
 # The eyes come from `retinalib.synthetic.cohort`, a generator written from the data contract
 # and the physical geometry, independently of the scenes the estimators were developed on
 # (its docstring gives the distributions and their sources). They run through
-# `retinalib.apps.batch`, the engine behind `retinalib batch`: one Dask task per set on a
+# `retinalib.apps.batch`, the engine behind `retinalib batch`: Dask tasks of a few sets each on a
 # LocalCluster of worker processes, one row per set in a Parquet / CSV table.
 #
 # **Figures:** `agreement.png`, `curvature_vs_axial_length.png`.
@@ -115,7 +115,8 @@ print(f"{n_eyes} eyes written to {work / 'sets'} (seed {SEED})")
 # ## The batch
 #
 # `run_batch` starts a LocalCluster of `WORKERS` worker processes (one thread each, one numba
-# thread each), sends one task per set, journals each row as it completes and writes
+# thread each), sends the sets in tasks of up to 8 (the largest first, single sets last: a task
+# costs the scheduler a few milliseconds), journals each row as its set completes and writes
 # `results.parquet` and `results.csv`. The same call with `scheduler="tcp://..."` runs on a
 # cluster; `retinalib batch SETS_DIR --out RESULTS_DIR` is the command.
 

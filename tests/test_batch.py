@@ -125,19 +125,67 @@ def test_each_row_of_a_task_reaches_the_client_when_its_set_is_done(cohort, clie
     assert got[0][0] < ended - 0.5 * later  # the first row left the worker while the other two sets still ran
 
 
-def test_a_task_lost_on_the_cluster_is_an_error_row_per_set(client, tmp_path):
-    def lost(*_):
-        raise RuntimeError("worker died\nsecond line")
+def _run(client, jobs, function):
+    """``run_tasks`` of ``jobs``: {key: result}, each key's commit time, and every key committed (in order)."""
+    got, when, order = {}, {}, []
 
-    items = {f"eye_{i}": (batch.SetInputs(f"eye_{i}", tmp_path / f"eye_{i}", "csv", ()), f"sha{i}") for i in range(2)}
-    future = client.submit(lost, pure=False)
-    with pytest.raises(RuntimeError):
-        future.result()
-    rows = [row for _, row in dask_tasks._task_results(future, [(k, None) for k in items],
-                                                      lambda key, why: batch._lost_row(items[key], "persp-caba", why))]
-    assert [(r["set_id"], r["inputs_sha256"], r["status"]) for r in rows] == [("eye_0", "sha0", "error"),
-                                                                              ("eye_1", "sha1", "error")]
-    assert all("the task failed on the cluster (RuntimeError: worker died)" in r["error"] for r in rows)
+    def commit(key, result):
+        got[key], when[key] = result, time.time()
+        order.append(key)
+
+    dask_tasks.run_tasks(client, jobs, function, commit, lambda key, why: {"failed": why})
+    return got, when, order
+
+
+def test_each_job_is_committed_once_when_it_ends_not_when_its_task_does(client):
+    def nap(key):
+        time.sleep(0.1)
+        return {"key": key, "end": time.time()}
+
+    jobs = [(f"j{i:02d}", f"j{i:02d}") for i in range(20)]
+    assert dask_tasks.task_sizes(20, 2)[0] == 2  # j00 and j01 share the first task
+    got, when, order = _run(client, jobs, nap)
+    assert sorted(order) == [k for k, _ in jobs] and all(got[k]["key"] == k for k, _ in jobs)
+    assert when["j00"] < got["j01"]["end"]  # j00's row arrived while its task mate still ran
+
+
+def test_a_result_the_events_cannot_carry_comes_with_its_task(client):
+    got, _, order = _run(client, [("a", 1), ("b", 2)], lambda x: {"x": x, "not json": {x}})
+    assert sorted(order) == ["a", "b"] and got["a"] == {"x": 1, "not json": {1}}
+
+
+def test_a_failing_job_costs_no_other_job_its_result(client):
+    def job(i):
+        if i == 3:
+            raise ValueError("bad set")
+        return {"i": i}
+
+    got, _, order = _run(client, [(f"j{i:02d}", i) for i in range(20)], job)
+    assert sorted(order) == [f"j{i:02d}" for i in range(20)]  # each once
+    assert got["j03"] == {"failed": "ValueError: bad set"}  # j02 shared its task and kept its result
+    assert all(got[f"j{i:02d}"] == {"i": i} for i in range(20) if i != 3)
+    row = batch._lost_row((batch.SetInputs("eye_3", Path("/sets/eye_3"), "csv", ()), "sha3"), "persp-caba",
+                          got["j03"]["failed"])
+    assert row["status"] == "error" and row["inputs_sha256"] == "sha3"
+    assert row["error"] == "/sets/eye_3: the task failed on the cluster (ValueError: bad set)"
+
+
+@pytest.mark.slow
+def test_a_job_that_kills_its_worker_once_is_run_again(tmp_path):
+    """The worker dies (os._exit) in the middle of a task of two jobs; the cluster restarts it and reruns the task."""
+    marker = tmp_path / "died"
+
+    def job(i):
+        if i == 1 and not marker.exists():
+            marker.write_text("x")
+            os._exit(1)
+        return {"i": i}
+
+    with dask_tasks.dask_client(n_workers=2, dashboard=False) as own:
+        got, _, order = _run(own, [(f"j{i:02d}", i) for i in range(20)], job)
+    assert marker.exists() and sorted(order) == [f"j{i:02d}" for i in range(20)]
+    assert {k: os.environ.get(k) for k in dask_tasks.WORKER_ENVIRONMENT} == _ENV_BEFORE  # the restart's put back
+    assert all(got[f"j{i:02d}"] == {"i": i} for i in range(20))
 
 
 def test_corrupt_and_incomplete_sets_are_error_rows(first_run):

@@ -561,8 +561,9 @@ def run_batch(sets_dir, out_dir, method: str | None = None, scheduler: str | Non
               dashboard: bool = True, on_dashboard=None, client=None) -> BatchSummary:
     """Compute every set of ``sets_dir`` that has no current row in ``out_dir``; write the table.
 
-    Sets run as Dask tasks (``client``, else :func:`dask_client` with ``scheduler`` / ``n_workers``;
-    no cluster is started when nothing needs work). Rows are journalled as they complete, and
+    Sets run in Dask tasks of several sets, the largest first (:func:`retinalib.apps.dask_tasks.run_tasks`; on
+    ``client``, else :func:`dask_client` with ``scheduler`` / ``n_workers``; no cluster is started when nothing
+    needs work). Each row is journalled as its set completes, and
     ``results.parquet`` / ``results.csv`` are written at the end, also after an interrupt
     (``KeyboardInterrupt`` is re-raised once the table is written). ``on_dashboard(link)`` is called
     with the dashboard address when there is one.

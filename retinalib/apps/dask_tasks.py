@@ -82,13 +82,20 @@ def dask_client(scheduler: str | None = None, n_workers: int | None = None, dash
                                    scheduler_kwargs=None if dashboard else {"dashboard": False},
                                    silence_logs=logging.ERROR)
     finally:
-        for key, value in saved.items():
-            if value is None:
-                os.environ.pop(key, None)
-            else:
-                os.environ[key] = value
-    with cluster, Client(cluster, set_as_default=False) as client:
-        yield client
+        _restore_environment(saved)
+    try:
+        with cluster, Client(cluster, set_as_default=False) as client:
+            yield client
+    finally:  # a worker the nannies restarted (after a crash) wrote its environment here again
+        _restore_environment(saved)
+
+
+def _restore_environment(saved: dict) -> None:
+    for key, value in saved.items():
+        if value is None:
+            os.environ.pop(key, None)
+        else:
+            os.environ[key] = value
 
 
 def task_sizes(n_jobs: int, n_slots: int, largest: int = MAX_JOBS_PER_TASK) -> list[int]:
@@ -108,16 +115,23 @@ def task_sizes(n_jobs: int, n_slots: int, largest: int = MAX_JOBS_PER_TASK) -> l
 def run_jobs(function, jobs, topic: str | None = None) -> list:
     """One task's work: ``[(key, function(arg)) for key, arg in jobs]``, one job after another.
 
-    With ``topic``, in a Dask worker, each job's ``(key, result)`` is also sent to the client as a
-    worker event (``log_event``) the moment the job is done. The returned list is the record: an
-    event lost or repeated changes nothing (:func:`run_tasks` keeps the first result of each key).
+    With ``topic``, in a Dask worker, each job's key and result are also sent to the client as a
+    worker event (``log_event``) the moment the job is done, as JSON text (msgpack, the events'
+    transport, turns lists into tuples and refuses strings that are not UTF-8, such as a path's raw
+    bytes). The returned list is the record: an event lost, unsendable or repeated changes nothing
+    (:func:`run_tasks` keeps the first result of each key). Keys are strings.
     """
+    import json
+
     worker = _this_worker() if topic else None
     done = []
     for key, arg in jobs:
         done.append((key, function(arg)))
         if worker is not None:
-            worker.log_event(topic, {"key": key, "result": done[-1][1]})  # wrapped: log_event adds "worker" to a dict
+            try:
+                worker.log_event(topic, {"job": json.dumps({"key": key, "result": done[-1][1]}, sort_keys=True)})
+            except Exception:  # noqa: BLE001 - a result JSON cannot hold still comes back with the task
+                pass
     return done
 
 
@@ -136,8 +150,11 @@ def run_tasks(client, jobs: list, function, commit, failed) -> None:
     Jobs are submitted in the order given (put the longest first) in tasks of :func:`task_sizes`
     jobs for the cluster's threads. Each result is committed when its event arrives
     (:func:`run_jobs`); a finished task's own result then supplies any job whose event has not
-    come, and for the jobs of a task that failed on the cluster (its worker lost, say) the result
-    is ``failed(key, why)``. ``commit`` is called from the calling thread only.
+    come. A task of several jobs that fails on the cluster (a job raised, or killed its worker) runs
+    its uncommitted jobs again, each in a task of its own, so one bad job costs no other its
+    result; for a single job that fails the result is ``failed(key, why)``. ``commit`` is called
+    from the calling thread only. On Ctrl-C the results already received are committed and the
+    tasks still running are cancelled.
     """
     import queue
     import uuid
@@ -146,46 +163,67 @@ def run_tasks(client, jobs: list, function, commit, failed) -> None:
     topic = f"retinalib-jobs-{uuid.uuid4().hex}"
     inbox: queue.Queue = queue.Queue()  # ("job", (key, result)) from the events, ("done", future) from the futures
     client.subscribe_topic(topic, lambda event: inbox.put(("job", _event_job(event))))
+    tasks: dict = {}
+    waiting = {key for key, _ in jobs}
+
+    def submit(part):
+        future = client.submit(run_jobs, function, part, topic, pure=False,
+                               key=f"retinalib-jobs-{part[0][0]}-{len(part)}-{time.time_ns()}")
+        tasks[future] = part
+        future.add_done_callback(lambda f: inbox.put(("done", f)))
+
+    def take(key, result):
+        if key in waiting:
+            waiting.discard(key)
+            commit(key, result)
+
     try:
-        tasks, start = {}, 0
+        start = 0
         for size in task_sizes(len(jobs), slots):
-            part = jobs[start:start + size]
+            submit(jobs[start:start + size])
             start += size
-            future = client.submit(run_jobs, function, part, topic, pure=False,
-                                   key=f"retinalib-jobs-{part[0][0]}-{size}-{time.time_ns()}")
-            tasks[future] = part
-            future.add_done_callback(lambda f: inbox.put(("done", f)))
-        waiting = {key for key, _ in jobs}
-        open_tasks = len(tasks)
-        while open_tasks:
+        while tasks:
             try:
                 kind, value = inbox.get(timeout=0.5)  # a timeout, so that Ctrl-C is seen at once
             except queue.Empty:
                 continue
-            if kind == "done":
-                open_tasks -= 1
-            for key, result in [value] if kind == "job" else _task_results(value, tasks[value], failed):
-                if key in waiting:
-                    waiting.discard(key)
-                    commit(key, result)
+            if kind == "job":
+                take(*value)
+                continue
+            part = tasks.pop(value)
+            try:
+                results = value.result()
+            except Exception as exc:  # noqa: BLE001 - never a crash of the caller's loop
+                left = [job for job in part if job[0] in waiting]
+                if len(part) > 1:
+                    for job in left:
+                        submit([job])
+                    continue
+                why = f"{exc.__class__.__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
+                results = [(key, failed(key, why)) for key, _ in left]
+            for key, result in results:
+                take(key, result)
+    except BaseException as exc:
+        if isinstance(exc, KeyboardInterrupt):  # what reached this process is kept
+            while not inbox.empty():
+                kind, value = inbox.get_nowait()
+                if kind == "job":
+                    take(*value)
+        with contextlib.suppress(Exception):
+            client.cancel(list(tasks))
+        raise
     finally:
         with contextlib.suppress(Exception):  # the client may be closing (Ctrl-C): nothing left to unsubscribe
             client.unsubscribe_topic(topic)
 
 
 def _event_job(event) -> tuple:
-    """The ``(key, result)`` a worker event of :func:`run_jobs` carries, the result's tuples as lists (the event's
-    transport makes lists tuples); ``(None, None)`` for anything else."""
+    """The ``(key, result)`` a worker event of :func:`run_jobs` carries; ``(None, None)`` for anything else."""
+    import json
+
     message = event[1] if isinstance(event, (tuple, list)) and len(event) == 2 else None
-    if not isinstance(message, dict) or not isinstance(message.get("result"), dict):
-        return None, None
-    return message.get("key"), {k: list(v) if isinstance(v, tuple) else v for k, v in message["result"].items()}
-
-
-def _task_results(future, jobs, failed) -> list:
-    """The ``(key, result)`` pairs a finished task returned, or ``failed(key, why)`` for each job if it failed."""
     try:
-        return future.result()
-    except Exception as exc:  # noqa: BLE001 - never a crash of the caller's loop
-        why = f"{exc.__class__.__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
-        return [(key, failed(key, why)) for key, _ in jobs]
+        job = json.loads(message["job"])
+        return job["key"], job["result"]
+    except (TypeError, KeyError, ValueError):
+        return None, None

@@ -15,7 +15,7 @@ from retinalib.curvature.tracks import validate_tracks
 from retinalib.errors import InputError, argument
 from retinalib.findings import Finding, present
 from retinalib.geometry.distortion import model_indices
-from retinalib.geometry.quadric import fit_sphere_reference, surface_error
+from retinalib.geometry.quadric import surface_error
 
 # ---------------------------------------------------------------- model selection
 
@@ -304,14 +304,9 @@ def lens_shift(adj) -> float:
 def _fit_summary(adj) -> dict:
     """e2 (eq. 22) against the fit's own sphere, reprojection RMS, k and largest-chord curvature (eq. 23) of one
     candidate model (table II; the curvature for the lens-model check)."""
-    from retinalib.curvature.chords import curvature
+    from retinalib.curvature.perspective.adjustment import sphere_and_curvature
 
-    if adj.sphere is None:
-        fit = fit_sphere_reference(adj.points)
-        center, radius = fit.center, fit.radius
-    else:
-        center, radius = adj.sphere[:3], float(adj.sphere[3])
-    curv = curvature(adj.points, center, radius, horizontal_hint=adj.rotations[0][0])
+    center, radius, curv = sphere_and_curvature(adj)
     return {"e2": float(surface_error(adj.points, center, radius)), "reprojection_rms_px": adj.reprojection_rms_px,
             "distortion_k": [float(v) for v in adj.distortion_k], "curvature_deg": float(curv.largest_deg)}
 

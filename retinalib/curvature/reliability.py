@@ -21,9 +21,9 @@ interval width                 the 95 % interval is wider than the estimate itse
 competing minima               another start reaches a cost within the chi-square     yes
                                noise of the best with a curvature more than 2 sigma
                                (and 0.5 degrees) away
-lens models (persp, auto)      another plausible distortion model fits within 2 % of  yes
-                               the best reprojection RMS with a curvature more than
-                               3 sigma (and 0.5 degrees) away: radial distortion
+lens models (persp, auto)      another plausible distortion model's reprojection RMS  yes
+                               is within 2 % of the chosen one's, its curvature more
+                               than 3 sigma (and 0.5 degrees) away: radial distortion
                                trades against the relief, the images do not decide
 start screen (persp)           fewer than 3 of the starts (the data's and its relief  yes
                                alternatives) could be tried: the bas-relief choice
@@ -84,12 +84,13 @@ DUPLICATE_VIEW_BASELINE = 1e-3
 DUPLICATE_VIEW_DEG = 0.05
 #: The sphere prior's weight above which it overrides the data (rho = 1 weighs a prior residual like one pixel).
 MAX_PRIOR_RHO = 100.0
-#: Distortion models fit "about as well" as the best when their reprojection RMS is within this fraction of it ...
+#: Two distortion models fit "about as well" when their reprojection RMS differ by at most this fraction ...
 LENS_MODEL_RMS_WINDOW = 0.02
 #: ... and disagree when their curvatures lie more than this many of the selected one's sigma apart (and 0.5 deg).
 #: Set on 2026-12-25 from 419 traced-eye, cohort and scene reconstructions, after the 27 mm traced eye of notebook
 #: 08 (seed 901) came out 102 deg against 42 deg and reliable: the largest score of a right result (|z| < 2) was
-#: 1.4 sigma, of the two wrong ones it flags 4.5 and 10.6; a 1 % window misses seed 901 (1.07 %).
+#: 1.4 sigma, of the two wrong ones it flags 4.5 and 10.6 (seed 901: LDU(3), 0.92 % above the chosen LDU(2)'s RMS,
+#: gives 65.5 deg against 102.1; no distortion, 1.07 % above, the same).
 LENS_MODEL_SIGMAS = 3.0
 #: The start screen must have tried at least this many starts (of the data's and its four relief alternatives).
 MIN_STARTS_TRIED = 3
@@ -230,18 +231,17 @@ def check_lens_models(per_model: dict, selected: str, sigma_deg) -> Finding | No
                  and np.isfinite(f.get("curvature_deg", np.nan)) and np.isfinite(f["reprojection_rms_px"])}
     if selected not in plausible:
         return None
-    best = min(f["reprojection_rms_px"] for f in plausible.values())
-    mine = plausible[selected]["curvature_deg"]
+    rms, mine = plausible[selected]["reprojection_rms_px"], plausible[selected]["curvature_deg"]
     far = max(LENS_MODEL_SIGMAS * sigma_deg, 0.5)
     rivals = [(abs(f["curvature_deg"] - mine), m, f) for m, f in plausible.items() if m != selected
-              and f["reprojection_rms_px"] <= (1.0 + LENS_MODEL_RMS_WINDOW) * best
+              and abs(f["reprojection_rms_px"] - rms) <= LENS_MODEL_RMS_WINDOW * min(f["reprojection_rms_px"], rms)
               and abs(f["curvature_deg"] - mine) > far]
     if not rivals:
         return None
     _, model, fit = max(rivals, key=lambda r: r[0])
 
     def name(m):
-        return "no distortion" if m == "none" else f"distortion model {m}"
+        return "no distortion" if m == "none" else f"distortion LDU({m})"
 
     return Finding("lens models", f"{name(selected)} (chosen) and {name(model)} fit the images almost equally well "
                                   f"(reprojection RMS {plausible[selected]['reprojection_rms_px']:.3f} and "
@@ -268,8 +268,8 @@ def check_start_screen(hypotheses: list[dict], n_starts: int) -> Finding | None:
         return None
     return Finding("start screen", f"only {len(tried)} of the {n_starts} starts could be tried "
                                    f"({', '.join(h['name'] for h in tried) or 'none'}): the relief alternatives "
-                                   "that guard against a flatter or deeper retina put points behind the cameras, so "
-                                   "the choice of relief was not made by the data")
+                                   "that guard against a flatter or deeper retina put points behind a camera or could "
+                                   "not place the cameras, so the choice of relief was not made by the data")
 
 
 def check_surface_side(points, center, rotation, camera_center):

@@ -535,6 +535,21 @@ def _chord_gradient(xa, xb, radius):
     return theta, grad
 
 
+def sphere_and_curvature(result: PerspectiveResult, horizontal_hint=None):
+    """Return (centre, radius, curvature of eq. 23) of a solution: its own sphere for persp-caba(-ldu), one fitted to
+    its points for plain persp; the horizontal direction is the first camera's x axis unless ``horizontal_hint``."""
+    from retinalib.curvature.chords import curvature
+    from retinalib.geometry.quadric import fit_sphere_reference
+
+    hint = result.rotations[0][0] if horizontal_hint is None else horizontal_hint
+    if result.sphere is None:
+        fit = fit_sphere_reference(result.points)
+        center, radius = fit.center, fit.radius
+    else:
+        center, radius = result.sphere[:3], float(result.sphere[3])
+    return center, radius, curvature(result.points, center, radius, horizontal_hint=hint)
+
+
 def curvature_with_uncertainty(result: PerspectiveResult, horizontal_hint=None) -> dict:
     """Return the curvature of eq. 23 with standard deviations propagated from the solution's covariance.
 
@@ -542,17 +557,8 @@ def curvature_with_uncertainty(result: PerspectiveResult, horizontal_hint=None) 
     is known; for plain persp a sphere is fitted to the points and no uncertainty is given
     (it would need the full covariance of every point).
     """
-    from retinalib.curvature.chords import curvature
-    from retinalib.geometry.quadric import fit_sphere_reference
-
     pts = result.points
-    hint = result.rotations[0][0] if horizontal_hint is None else horizontal_hint
-    if result.sphere is None:
-        fit = fit_sphere_reference(pts)
-        center, radius = fit.center, fit.radius
-    else:
-        center, radius = result.sphere[:3], float(result.sphere[3])
-    curv = curvature(pts, center, radius, horizontal_hint=hint)
+    center, radius, curv = sphere_and_curvature(result, horizontal_hint)
     out = {"curvature": curv, "radius": radius, "center": center, "sigma_deg": None, "radius_sigma": None,
            "chords": {}}
     top, bottom, left, right = curv.extreme_indices
