@@ -244,7 +244,7 @@ def check_lens_models(per_model: dict, selected: str, sigma_deg) -> Finding | No
         return "no distortion" if m == "none" else f"distortion LDU({m})"
 
     return Finding("lens models", f"{name(selected)} (chosen) and {name(model)} fit the images almost equally well "
-                                  f"(reprojection RMS {plausible[selected]['reprojection_rms_px']:.3f} and "
+                                  f"(reprojection RMS {rms:.3f} and "
                                   f"{fit['reprojection_rms_px']:.3f} px) but give {mine:.1f} and "
                                   f"{fit['curvature_deg']:.1f} deg: the lens distortion trades against the retina's "
                                   "relief, and the images do not decide between them")
