@@ -4,12 +4,12 @@ import numpy as np
 import pytest
 
 from retinalib.dense.refine import (
-    _cholesky_solve5,
     _cubic_table,
     _exact_sums_inside,
     _first_step_filters,
     _forward_sums,
     _window_samples,
+    _solve5,
     parabola_subpixel,
     refine_affine,
 )
@@ -112,13 +112,15 @@ def test_flat_second_step_sums_match_the_row_kernel(hk):
         assert ref[14] < 0.9 * w_sum
 
 
-def test_cholesky_solve_and_the_inverse_entry():
+def test_solve5_and_the_inverse_entry():
+    """The unrolled Cholesky solve equals numpy's; a rank-deficient matrix gives [a^-1]_00 = 0."""
     rng = np.random.default_rng(6)
     j = rng.normal(size=(40, 5)) * [30.0, 100.0, 100.0, 20.0, 1.0]
     a, b = j.T @ j, rng.normal(size=5)
-    lw, x = np.empty((5, 5)), np.empty(5)
-    inv00 = _cholesky_solve5(a, b, lw, x)
+    upper = a[np.triu_indices(5)]
+    *x, inv00 = _solve5(*upper, *b)
     np.testing.assert_allclose(x, np.linalg.solve(a, b), rtol=1e-9)
     assert inv00 == pytest.approx(np.linalg.inv(a)[0, 0], rel=1e-9)
     j[:, 4] = j[:, 3] * 0.5  # rank 4: not positive definite
-    assert _cholesky_solve5(j.T @ j, b, lw, x) == 0.0
+    assert _solve5(*(j.T @ j)[np.triu_indices(5)], *b)[5] == 0.0
+    assert _solve5(*np.zeros(15), *b)[5] == 0.0  # a zero matrix (a flat window)

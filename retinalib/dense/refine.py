@@ -28,44 +28,50 @@ from retinalib.errors import InputError
 
 
 @njit(cache=True, inline="always")
-def _cholesky_solve5(a, b, lw, x):  # pragma: no cover - compiled
-    """Solve the symmetric positive definite 5 x 5 system a x = b (Cholesky) into ``x``; return [a^-1]_00.
+def _solve5(a00, a01, a02, a03, a04, a11, a12, a13, a14, a22, a23, a24, a33, a34, a44,
+            b0, b1, b2, b3, b4):  # pragma: no cover - compiled
+    """Solve the symmetric positive definite 5 x 5 system a x = b (Cholesky, unrolled); return (x, [a^-1]_00).
 
-    ``lw`` and ``x`` are the caller's work arrays (no allocation per pixel). Returns 0 where
-    ``a`` is not numerically positive definite (a pivot below 1e-10 of its diagonal entry);
-    [a^-1]_00 = |l^-1 e_0|^2 for a = l l' (the matching sigma's least-squares factor).
+    ``a`` comes as its 15 upper entries, row by row. Scalars only, no branch: a loop of these
+    over many pixels runs their dependency chains (square roots, reciprocals) side by side.
+    [a^-1]_00 = |l^-1 e_0|^2 for a = l l' (the matching sigma's least-squares factor); it is 0
+    where ``a`` is not numerically positive definite (a pivot below 1e-10 of its diagonal entry).
     """
-    n = 5
-    for i in range(n):
-        for j in range(i + 1):
-            s = a[i, j]
-            for k in range(j):
-                s -= lw[i, k] * lw[j, k]
-            if i == j:
-                if not s > 1e-10 * a[i, i]:
-                    return 0.0
-                lw[i, i] = np.sqrt(s)
-            else:
-                lw[i, j] = s / lw[j, j]
-    for i in range(n):  # forward: l z = b
-        s = b[i]
-        for k in range(i):
-            s -= lw[i, k] * x[k]
-        x[i] = s / lw[i, i]
-    for i in range(n - 1, -1, -1):  # back: l' x = z
-        s = x[i]
-        for k in range(i + 1, n):
-            s -= lw[k, i] * x[k]
-        x[i] = s / lw[i, i]
-    z0 = 1.0 / lw[0, 0]  # l z = e_0, z_1.. kept in the unused upper triangle lw[0, 1:]
-    inv00 = z0 * z0
-    for i in range(1, n):
-        s = -lw[i, 0] * z0
-        for k in range(1, i):
-            s -= lw[i, k] * lw[0, k]
-        lw[0, i] = s / lw[i, i]
-        inv00 += lw[0, i] * lw[0, i]
-    return inv00
+    tiny = 1e-10
+    ok = a00 > tiny * a00
+    i0 = 1.0 / np.sqrt(a00 if ok else 1.0)
+    l10, l20, l30, l40 = a01 * i0, a02 * i0, a03 * i0, a04 * i0
+    s = a11 - l10 * l10
+    ok = ok and s > tiny * a11
+    i1 = 1.0 / np.sqrt(s if ok else 1.0)
+    l21, l31, l41 = (a12 - l20 * l10) * i1, (a13 - l30 * l10) * i1, (a14 - l40 * l10) * i1
+    s = a22 - l20 * l20 - l21 * l21
+    ok = ok and s > tiny * a22
+    i2 = 1.0 / np.sqrt(s if ok else 1.0)
+    l32, l42 = (a23 - l30 * l20 - l31 * l21) * i2, (a24 - l40 * l20 - l41 * l21) * i2
+    s = a33 - l30 * l30 - l31 * l31 - l32 * l32
+    ok = ok and s > tiny * a33
+    i3 = 1.0 / np.sqrt(s if ok else 1.0)
+    l43 = (a34 - l40 * l30 - l41 * l31 - l42 * l32) * i3
+    s = a44 - l40 * l40 - l41 * l41 - l42 * l42 - l43 * l43
+    ok = ok and s > tiny * a44
+    i4 = 1.0 / np.sqrt(s if ok else 1.0)
+    z0 = b0 * i0  # forward: l z = b
+    z1 = (b1 - l10 * z0) * i1
+    z2 = (b2 - l20 * z0 - l21 * z1) * i2
+    z3 = (b3 - l30 * z0 - l31 * z1 - l32 * z2) * i3
+    z4 = (b4 - l40 * z0 - l41 * z1 - l42 * z2 - l43 * z3) * i4
+    x4 = z4 * i4  # back: l' x = z
+    x3 = (z3 - l43 * x4) * i3
+    x2 = (z2 - l32 * x3 - l42 * x4) * i2
+    x1 = (z1 - l21 * x2 - l31 * x3 - l41 * x4) * i1
+    x0 = (z0 - l10 * x1 - l20 * x2 - l30 * x3 - l40 * x4) * i0
+    e1 = -l10 * i0 * i1  # l e = e_0, then [a^-1]_00 = |e|^2
+    e2 = -(l20 * i0 + l21 * e1) * i2
+    e3 = -(l30 * i0 + l31 * e1 + l32 * e2) * i3
+    e4 = -(l40 * i0 + l41 * e1 + l42 * e2 + l43 * e3) * i4
+    inv00 = i0 * i0 + e1 * e1 + e2 * e2 + e3 * e3 + e4 * e4
+    return x0, x1, x2, x3, x4, (inv00 if ok else 0.0)
 
 
 @njit(cache=True, inline="always")
@@ -325,18 +331,6 @@ def _matching_sigma(var_e, a, xi, lsq_factor, eiv_factor, eiv):  # pragma: no co
     return np.sqrt(var_n * (1.0 + a2) * lsq_factor + eiv * var_n * var_n * eiv_factor)
 
 
-@njit(cache=True, inline="always")
-def _normal(acc, jtj, jtr):  # pragma: no cover - compiled
-    k = 0
-    for p in range(5):
-        for q in range(p, 5):
-            jtj[p, q] = acc[k]
-            jtj[q, p] = acc[k]
-            k += 1
-    for p in range(5):
-        jtr[p] = -acc[15 + p]
-
-
 @njit(cache=True)
 def _window_samples(weights, width):  # pragma: no cover - compiled
     """The window's samples as flat lists for :func:`_exact_sums_inside` and :func:`_first_sums`.
@@ -367,6 +361,12 @@ def _window_samples(weights, width):  # pragma: no cover - compiled
 
 @njit(cache=True, parallel=True, fastmath=_FASTMATH, error_model="numpy")
 def _refine(left, right, disp0, weights, lx, pre, iterations, huber_k, max_shift, eiv):  # pragma: no cover - compiled
+    """Gauss-Newton steps for every pixel with a finite start, a row at a time, one step of the whole row at a time.
+
+    Per step, first the normal equations of the row's pixels still iterating (one column of
+    ``acc`` each), then their solutions in one loop: the 5 x 5 solves are chains of square
+    roots and reciprocals, which the CPU overlaps across pixels but not within one.
+    """
     h, w = left.shape
     radius = weights.shape[0] // 2
     out = np.full((h, w), np.nan, np.float64)
@@ -382,76 +382,91 @@ def _refine(left, right, disp0, weights, lx, pre, iterations, huber_k, max_shift
     for strip in prange(n_strips):
         y_lo = radius + strip * (h - 2 * radius) // n_strips
         y_hi = radius + (strip + 1) * (h - 2 * radius) // n_strips
-        jtj = np.empty((5, 5))
-        rhs = np.empty(5)
-        acc = np.empty(23, np.float64)
+        acc = np.empty((23, w), np.float64)  # the row's normal equations, one column per pixel (see _forward_sums)
         acc32 = np.empty(23, np.float32)
-        work = np.empty((5, 5))
-        step = np.empty(5)
+        acc64 = np.empty(23, np.float64)
+        xs = np.empty(w, np.int64)  # the row's pixels with a start, and their state:
+        d, sx, sy, ga, gb = np.empty(w), np.empty(w), np.empty(w), np.empty(w), np.empty(w)
+        m = np.empty(w)  # the offset column's centre in this step
+        scale = np.empty(w)  # Huber scale: weighted RMS residual of the previous step (first one unweighted)
+        inv00 = np.empty(w)
+        state = np.empty(w, np.int8)  # 0 iterating, 1 converged, 2 failed (keeps its start)
         for y in range(y_lo, y_hi):
+            n = 0
             for x in range(radius, w - radius):
-                d0 = disp0[y, x]
-                if not np.isfinite(d0):
-                    continue
-                d, sx, sy, ga, gb = d0, 0.0, 0.0, 1.0, 0.0
-                good = True
-                sigma = 0.0  # Huber scale: weighted RMS residual of the previous iteration (first one unweighted)
-                sq = w_total = w2_total = 0.0
-                inv00 = 0.0
-                for it in range(iterations):
-                    xi0 = x - d0
+                if np.isfinite(disp0[y, x]):
+                    xs[n] = x
+                    d[n], sx[n], sy[n], ga[n], gb[n] = disp0[y, x], 0.0, 0.0, 1.0, 0.0
+                    scale[n] = 0.0
+                    state[n] = 0
+                    n += 1
+            for it in range(iterations):
+                for j in range(n):
+                    if state[j] != 0:
+                        continue
+                    x = xs[j]
+                    xi0 = x - disp0[y, x]
                     if it == 0 and xi0 - radius >= 1.0 and xi0 + radius <= w - 2.001:
-                        m = np.float64(pre[15, y, x])  # the left window's weighted mean
+                        m[j] = pre[15, y, x]  # the left window's weighted mean
                         for k in range(15):
-                            acc[k] = pre[k, y, x]
+                            acc[k, j] = pre[k, y, x]
                         i0 = int(xi0)
-                        _first_sums(rflat, lflat, lxflat, y * w + i0 - 1, y * w + x, xi0 - i0, m, uo, vo, wo, loff,
-                                    acc32)
+                        _first_sums(rflat, lflat, lxflat, y * w + i0 - 1, y * w + x, xi0 - i0, m[j], uo, vo, wo,
+                                    loff, acc32)
                         for k in range(15, 21):
-                            acc[k] = acc32[k]
-                        acc[21] = w_sum
-                        acc[22] = w2_sum
+                            acc[k, j] = acc32[k]
+                        acc[21, j] = w_sum
+                        acc[22, j] = w2_sum
                     else:
-                        m = np.float64(left[y, x])
-                        hk = huber_k * sigma if sigma > 0.0 else np.inf
-                        c = x - d
-                        reach = radius * (abs(1.0 - sx) + abs(sy))
+                        m[j] = left[y, x]
+                        hk = huber_k * scale[j] if scale[j] > 0.0 else np.inf
+                        c = x - d[j]
+                        reach = radius * (abs(1.0 - sx[j]) + abs(sy[j]))
                         if c - reach >= 1.0 and c + reach <= w - 2.001:
                             i_ref = np.floor(c)
                             _exact_sums_inside(lflat, tflat, y * w + x, y * w + np.int64(i_ref), np.float32(c - i_ref),
-                                               np.float32(sx), np.float32(sy), np.float32(ga), np.float32(gb),
-                                               np.float32(m), np.float32(hk), uo, vo, wo, roff, loff, acc32)
+                                               np.float32(sx[j]), np.float32(sy[j]), np.float32(ga[j]),
+                                               np.float32(gb[j]), np.float32(m[j]), np.float32(hk), uo, vo, wo, roff,
+                                               loff, acc32)
                             for k in range(21):
-                                acc[k] = acc32[k]
-                            acc[21] = w_sum
-                            acc[22] = w2_sum
+                                acc[k, j] = acc32[k]
+                            acc[21, j] = w_sum
+                            acc[22, j] = w2_sum
                         else:
-                            _forward_sums(left, tab, y, x, d, sx, sy, np.float32(ga), np.float32(gb), np.float32(m),
-                                          np.float32(hk), weights, acc)
-                    _normal(acc, jtj, rhs)
-                    sq, w_total, w2_total = acc[20], acc[21], acc[22]
-                    sigma = np.sqrt(sq / w_total) if w_total > 0.0 else 0.0
-                    inv00 = _cholesky_solve5(jtj, rhs, work, step)
-                    if not inv00 > 0.0:
-                        good = False
-                        break
-                    d += step[0]
-                    sx += step[1]
-                    sy += step[2]
-                    ga += step[3]
-                    gb += step[4] - m * step[3]  # the offset column was centred on m
-                    if abs(d - d0) > max_shift or ga <= 0.1:
-                        good = False
-                        break
-                    if abs(step[0]) < 1e-4:
-                        break
-                if good:
-                    out[y, x] = d
-                    ok[y, x] = True
-                    n_eff = w_total * w_total / w2_total
-                    if n_eff > 6.0:
-                        sigma_out[y, x] = _matching_sigma(sq / w_total * n_eff / (n_eff - 5.0), ga, x - d,
-                                                          w2_total / w_total * inv00, w2_total / jtj[0, 0] ** 2, eiv)
+                            _forward_sums(left, tab, y, x, d[j], sx[j], sy[j], np.float32(ga[j]), np.float32(gb[j]),
+                                          np.float32(m[j]), np.float32(hk), weights, acc64)
+                            for k in range(23):
+                                acc[k, j] = acc64[k]
+                for j in range(n):
+                    if state[j] != 0:
+                        continue
+                    s0, s1, s2, s3, s4, i00 = _solve5(
+                        acc[0, j], acc[1, j], acc[2, j], acc[3, j], acc[4, j], acc[5, j], acc[6, j], acc[7, j],
+                        acc[8, j], acc[9, j], acc[10, j], acc[11, j], acc[12, j], acc[13, j], acc[14, j],
+                        -acc[15, j], -acc[16, j], -acc[17, j], -acc[18, j], -acc[19, j])
+                    w_total = acc[21, j]
+                    scale[j] = np.sqrt(acc[20, j] / w_total) if w_total > 0.0 else 0.0
+                    inv00[j] = i00
+                    d[j] += s0
+                    sx[j] += s1
+                    sy[j] += s2
+                    ga[j] += s3
+                    gb[j] += s4 - m[j] * s3  # the offset column was centred on m
+                    if not i00 > 0.0 or abs(d[j] - disp0[y, xs[j]]) > max_shift or ga[j] <= 0.1:
+                        state[j] = 2
+                    elif abs(s0) < 1e-4:
+                        state[j] = 1
+            for j in range(n):
+                if state[j] == 2:
+                    continue
+                x = xs[j]
+                out[y, x] = d[j]
+                ok[y, x] = True
+                w_total, w2_total = acc[21, j], acc[22, j]
+                n_eff = w_total * w_total / w2_total
+                if n_eff > 6.0:  # the last step's residual variance and normal matrix
+                    sigma_out[y, x] = _matching_sigma(acc[20, j] / w_total * n_eff / (n_eff - 5.0), ga[j], x - d[j],
+                                                      w2_total / w_total * inv00[j], w2_total / acc[0, j] ** 2, eiv)
     return out, ok, sigma_out
 
 
