@@ -7,7 +7,10 @@ from retinalib.dense.refine import (
     _cubic_table,
     _exact_sums_inside,
     _first_step_filters,
+    _first_sums,
+    _float32_pair,
     _forward_sums,
+    _pair_words,
     _window_samples,
     _solve5,
     parabola_subpixel,
@@ -102,7 +105,7 @@ def test_flat_second_step_sums_match_the_row_kernel(hk):
     uo, vo, wo, roff, loff, w_sum, w2_sum = _window_samples(weights, w)
     acc = np.empty(23, np.float32)
     i_ref = np.floor(x - d)
-    _exact_sums_inside(left.reshape(-1), tab.reshape(-1), y * w + x, y * w + int(i_ref), np.float32(x - d - i_ref),
+    _exact_sums_inside(left.reshape(-1), tab.reshape(-1).view(np.uint64), y * w + x, y * w + int(i_ref), np.float32(x - d - i_ref),
                        np.float32(sx), np.float32(sy), np.float32(ga), np.float32(gb), m, np.float32(hk),
                        uo, vo, wo, roff, loff, acc)
     scale = np.abs(ref[:21]).max()
@@ -124,3 +127,52 @@ def test_solve5_and_the_inverse_entry():
     j[:, 4] = j[:, 3] * 0.5  # rank 4: not positive definite
     assert _solve5(*(j.T @ j)[np.triu_indices(5)], *b)[5] == 0.0
     assert _solve5(*np.zeros(15), *b)[5] == 0.0  # a zero matrix (a flat window)
+
+
+def test_packed_pairs_come_back_in_order():
+    """Two float32 per uint64 word (the refinement's gathers): the pair comes back as (first, second)."""
+    from numba import njit
+
+    @njit
+    def unpack(words):
+        out = np.empty((words.size, 2), np.float32)
+        for i in range(words.size):
+            out[i, 0], out[i, 1] = _float32_pair(words[i])
+        return out
+
+    a = np.array([1.5, -2.0, 3.25e-8, np.inf], np.float32)
+    b = np.array([7.0, -0.0, 1e30], np.float32)
+    out = unpack(_pair_words(a, b))
+    np.testing.assert_array_equal(out[:, 0], a)
+    np.testing.assert_array_equal(out[:, 1], np.array([7.0, -0.0, 1e30, 0.0], np.float32))
+    assert np.signbit(out[1, 1])
+
+
+def test_first_step_residual_sums_are_the_window_sums():
+    """J'We of the first step (left-image Jacobian, right image at one fractional shift) against numpy's sums."""
+    rng = np.random.default_rng(5)
+    h, w = 24, 40
+    left = rng.uniform(0, 255, (h, w)).astype(np.float32)
+    right = rng.uniform(0, 255, (h, w)).astype(np.float32)
+    weights = np.exp(-0.5 * ((np.arange(7) - 3) / 1.7) ** 2)
+    lx, pre = _first_step_filters(left, weights)
+    uo, vo, wo, roff, loff, _, _ = _window_samples(weights.astype(np.float32), w)
+    y, x, d = 11, 25, 9.3
+    xi0 = x - d
+    i0 = int(xi0)
+    t = xi0 - i0
+    m = float(pre[15, y, x])
+    acc = np.zeros(23, np.float32)
+    _first_sums(_pair_words(right, right.reshape(-1)[1:]), _pair_words(left, lx), y * w + i0 - 1, y * w + x, t, m,
+                uo, vo, wo, loff, acc)
+    c = np.array([-t ** 3 + 2 * t ** 2 - t, 3 * t ** 3 - 5 * t ** 2 + 2, -3 * t ** 3 + 4 * t ** 2 + t, t ** 3 - t ** 2]) / 2
+    u, v = np.meshgrid(np.arange(-3, 4), np.arange(-3, 4))
+    rows, cols = y + v, i0 + u
+    r_val = sum(c[j] * right[rows, cols - 1 + j].astype(float) for j in range(4))
+    lw = left[rows, x + u].astype(float)
+    e = r_val - lw
+    wt = np.outer(weights, weights)
+    g = lx[rows, x + u].astype(float)
+    jac = np.stack([-g, -g * u, -g * v, lw - m, np.ones_like(lw)])
+    want = np.concatenate([(jac * wt * e).sum(axis=(1, 2)), [(wt * e * e).sum()]])
+    np.testing.assert_allclose(acc[15:21], want, rtol=1e-4, atol=1e-3 * np.abs(want).max())

@@ -19,9 +19,13 @@ parabola fit of its matching cost instead (reported in the returned mask).
 
 from __future__ import annotations
 
+import sys
+
 import cv2
 import numpy as np
-from numba import njit, prange
+from llvmlite import ir
+from numba import njit, prange, types
+from numba.extending import intrinsic
 
 from retinalib import validation as check
 from retinalib.errors import InputError
@@ -96,6 +100,37 @@ def _cubic_weights(t):  # pragma: no cover - compiled
     t3 = t2 * t
     return (0.5 * (-t3 + 2.0 * t2 - t), 0.5 * (3.0 * t3 - 5.0 * t2 + 2.0), 0.5 * (-3.0 * t3 + 4.0 * t2 + t),
             0.5 * (t3 - t2))
+
+
+@intrinsic
+def _float32_pair(typingctx, bits):
+    """The two float32 packed in a uint64 word of a :func:`_pair_words` array: (first, second).
+
+    The inner loops read their samples at scattered places (a gather per vector of samples, their
+    largest cost); one 64-bit word carries two neighbouring values, so half as many gathers.
+    Little-endian: the first float32 of the pair is the word's low half.
+    """
+    if bits != types.uint64:
+        return None
+
+    def codegen(context, builder, signature, args):
+        word = args[0]
+        low = builder.trunc(word, ir.IntType(32))
+        high = builder.trunc(builder.lshr(word, ir.Constant(ir.IntType(64), 32)), ir.IntType(32))
+        return context.make_tuple(builder, signature.return_type,
+                                  (builder.bitcast(low, ir.FloatType()), builder.bitcast(high, ir.FloatType())))
+
+    return types.UniTuple(types.float32, 2)(bits), codegen
+
+
+def _pair_words(first: np.ndarray, second: np.ndarray) -> np.ndarray:
+    """uint64 words packing (first[i], second[i]) as float32 for :func:`_float32_pair` (``second`` may be shorter: 0 past it)."""
+    if sys.byteorder != "little":  # pragma: no cover - numba's targets are little-endian
+        raise RuntimeError("the refinement's packed samples assume a little-endian machine")
+    pairs = np.zeros((first.size, 2), np.float32)
+    pairs[:, 0] = first.reshape(-1)
+    pairs[:second.size, 1] = second.reshape(-1)
+    return pairs.view(np.uint64).reshape(-1)
 
 
 #: Coefficient of the noise-in-the-Jacobian term of the matching sigma (fitted; see :func:`refine_affine`).
@@ -204,12 +239,13 @@ def _forward_sums(left, tab, y, x, d, sx, sy, ga, gb, m, hk, weights, acc):  # p
 
 
 @njit(cache=True, inline="always")
-def _exact_sums_inside(lflat, tflat, lbase, tbase, frac, sx, sy, ga, gb, m, hk, uo, vo, wo, roff, loff, acc):  # pragma: no cover - compiled
+def _exact_sums_inside(lflat, twords, lbase, tbase, frac, sx, sy, ga, gb, m, hk, uo, vo, wo, roff, loff, acc):  # pragma: no cover - compiled
     """:func:`_forward_sums` for a window whose every sample lies inside the image, in one flat loop.
 
     The window's samples are listed by :func:`_window_samples`: one loop over them, no branch,
-    no row structure, so the compiler vectorises it (gathers from the cubic table): faster than the
-    row loops of :func:`_forward_sums`, which handle the windows that reach the border.
+    no row structure, so the compiler vectorises it (gathers from the cubic table, ``twords``: its
+    coefficients as uint64 words, two per word): faster than the row loops of :func:`_forward_sums`,
+    which handle the windows that reach the border.
     The sample sits at x - d + u (1 - s_x) - s_y v = ``tbase`` (an integer, as a flat index)
     + ``frac`` + u (1 - s_x) - s_y v; the Huber weight is min(1, hk / |e|) (1 for hk = inf).
     Fills ``acc`` as :func:`_forward_sums` does, except the window sums acc[21], acc[22] (the
@@ -227,8 +263,9 @@ def _exact_sums_inside(lflat, tflat, lbase, tbase, frac, sx, sy, ga, gb, m, hk, 
         xr = frac - sy * v + u * osx
         j = np.floor(xr)
         t = xr - j
-        q = np.uint64(4 * (tbase + roff[k] + np.int64(j)))
-        c0, c1, c2, c3 = tflat[q], tflat[q + np.uint64(1)], tflat[q + np.uint64(2)], tflat[q + np.uint64(3)]
+        q = np.uint64(2 * (tbase + roff[k] + np.int64(j)))
+        c0, c1 = _float32_pair(twords[q])
+        c2, c3 = _float32_pair(twords[q + np.uint64(1)])
         r_val = c0 + t * (c1 + t * (c2 + t * c3))
         slope = c1 + t * (np.float32(2.0) * c2 + np.float32(3.0) * t * c3)
         e = ga * r_val + gb - lflat[np.uint64(lbase + loff[k])]
@@ -283,15 +320,16 @@ def _exact_sums_inside(lflat, tflat, lbase, tbase, frac, sx, sy, ga, gb, m, hk, 
 
 
 @njit(cache=True, inline="always")
-def _first_sums(rflat, lflat, lxflat, rbase, lbase, t, m, uo, vo, wo, loff, acc):  # pragma: no cover - compiled
+def _first_sums(rwords, lwords, rbase, lbase, t, m, uo, vo, wo, loff, acc):  # pragma: no cover - compiled
     """J'We of the first step from (d, 0, 0, 1, 0) with the left image's gradient in the Jacobian.
 
     At the start the right window at x - d resembles the left one, so dR/dx ~ dL/dx and R ~ L:
     J'WJ is then a set of separable filters of the left image (computed once for all pixels),
     and only J'We needs the right image, sampled at one fractional shift ``t`` for the whole
-    window (s_x = s_y = 0): four cubic weights per pixel, not per sample. The right sample
-    for offset (u, v) starts at flat index ``rbase + loff``, the left one is at ``lbase + loff``
-    (one flat loop over the window's samples, as in :func:`_exact_sums_inside`).
+    window (s_x = s_y = 0): four cubic weights per pixel, not per sample. The right samples
+    for offset (u, v) start at flat index ``rbase + loff``, the left one is at ``lbase + loff``
+    (one flat loop over the window's samples, as in :func:`_exact_sums_inside`); ``rwords``
+    packs each right pixel with its right neighbour, ``lwords`` each left pixel with its dL/dx.
     """
     c0, c1, c2, c3 = _cubic_weights(t)
     k0, k1, k2, k3 = np.float32(c0), np.float32(c1), np.float32(c2), np.float32(c3)
@@ -300,12 +338,13 @@ def _first_sums(rflat, lflat, lxflat, rbase, lbase, t, m, uo, vo, wo, loff, acc)
     s_ge = s_geu = s_gev = s_le = s_e = s_ee = zero
     for k in range(uo.shape[0]):
         q = np.uint64(rbase + loff[k])
-        p = np.uint64(lbase + loff[k])
-        r_val = k0 * rflat[q] + k1 * rflat[q + np.uint64(1)] + k2 * rflat[q + np.uint64(2)] + k3 * rflat[q + np.uint64(3)]
-        lv = lflat[p]
+        r0, r1 = _float32_pair(rwords[q])
+        r2, r3 = _float32_pair(rwords[q + np.uint64(2)])
+        r_val = k0 * r0 + k1 * r1 + k2 * r2 + k3 * r3
+        lv, gv = _float32_pair(lwords[np.uint64(lbase + loff[k])])
         e = r_val - lv
         we = wo[k] * e
-        wge = we * lxflat[p]
+        wge = we * gv
         s_ge += wge
         s_geu += wge * uo[k]
         s_gev += wge * vo[k]
@@ -360,8 +399,10 @@ def _window_samples(weights, width):  # pragma: no cover - compiled
 
 
 @njit(cache=True, parallel=True, fastmath=_FASTMATH, error_model="numpy")
-def _refine(left, right, disp0, weights, lx, pre, iterations, huber_k, max_shift, eiv):  # pragma: no cover - compiled
+def _refine(left, right, rwords, lwords, disp0, weights, pre, iterations, huber_k, max_shift, eiv):  # pragma: no cover - compiled
     """Gauss-Newton steps for every pixel with a finite start, a row at a time, one step of the whole row at a time.
+
+    ``rwords`` and ``lwords`` are the first step's packed samples (see :func:`_first_sums`).
 
     Per step, first the normal equations of the row's pixels still iterating (one column of
     ``acc`` each), then their solutions in one loop: the 5 x 5 solves are chains of square
@@ -373,10 +414,8 @@ def _refine(left, right, disp0, weights, lx, pre, iterations, huber_k, max_shift
     sigma_out = np.full((h, w), np.nan, np.float64)
     ok = np.zeros((h, w), np.bool_)
     tab = _cubic_table(right)
-    tflat = tab.reshape(-1)
+    twords = tab.reshape(-1).view(np.uint64)
     lflat = left.reshape(-1)
-    rflat = right.reshape(-1)
-    lxflat = lx.reshape(-1)
     n_strips = min(h - 2 * radius, 64)
     uo, vo, wo, roff, loff, w_sum, w2_sum = _window_samples(weights, w)
     for strip in prange(n_strips):
@@ -411,8 +450,8 @@ def _refine(left, right, disp0, weights, lx, pre, iterations, huber_k, max_shift
                         for k in range(15):
                             acc[k, j] = pre[k, y, x]
                         i0 = int(xi0)
-                        _first_sums(rflat, lflat, lxflat, y * w + i0 - 1, y * w + x, xi0 - i0, m[j], uo, vo, wo,
-                                    loff, acc32)
+                        _first_sums(rwords, lwords, y * w + i0 - 1, y * w + x, xi0 - i0, m[j], uo, vo, wo, loff,
+                                    acc32)
                         for k in range(15, 21):
                             acc[k, j] = acc32[k]
                         acc[21, j] = w_sum
@@ -424,7 +463,7 @@ def _refine(left, right, disp0, weights, lx, pre, iterations, huber_k, max_shift
                         reach = radius * (abs(1.0 - sx[j]) + abs(sy[j]))
                         if c - reach >= 1.0 and c + reach <= w - 2.001:
                             i_ref = np.floor(c)
-                            _exact_sums_inside(lflat, tflat, y * w + x, y * w + np.int64(i_ref), np.float32(c - i_ref),
+                            _exact_sums_inside(lflat, twords, y * w + x, y * w + np.int64(i_ref), np.float32(c - i_ref),
                                                np.float32(sx[j]), np.float32(sy[j]), np.float32(ga[j]),
                                                np.float32(gb[j]), np.float32(m[j]), np.float32(hk), uo, vo, wo, roff,
                                                loff, acc32)
@@ -629,8 +668,10 @@ def refine_affine(left, right, disparity, window: int = 9, iterations: int = 2, 
     weights = np.ones(window) if weight_sigma_px is None else np.exp(-0.5 * (offsets / weight_sigma_px) ** 2)
     start = np.ascontiguousarray(disparity, np.float64)
     left32 = np.ascontiguousarray(left, np.float32)
+    right32 = np.ascontiguousarray(right, np.float32)
     lx, pre = _first_step_filters(left32, weights)
-    refined, ok, sigma = _refine(left32, np.ascontiguousarray(right, np.float32), start, weights.astype(np.float32),
-                                 lx, pre, int(iterations), float(huber_k), float(max_shift_px), _EIV)
+    rwords, lwords = _pair_words(right32, right32.reshape(-1)[1:]), _pair_words(left32, lx)
+    refined, ok, sigma = _refine(left32, right32, rwords, lwords, start, weights.astype(np.float32), pre,
+                                 int(iterations), float(huber_k), float(max_shift_px), _EIV)
     out = np.where(ok, refined, start)
     return (out, ok, sigma) if return_sigma else (out, ok)
