@@ -288,6 +288,22 @@ def test_a_converged_caba_ldu_is_at_its_minimum_on_distorted_90_degree_caps(mode
     assert n_converged >= 4
 
 
+def test_the_blas_libraries_are_found_again_only_after_an_import():
+    """Finding the loaded BLAS costs about 1 ms, as much as a small adjustment: it is cached until a module is imported."""
+    import importlib
+    import sys
+
+    from retinalib.curvature import levenberg_marquardt as lm
+
+    first = lm._blas_controller()
+    assert lm._blas_controller() is first
+    name = next(m for m in ("colorsys", "graphlib", "netrc", "wave") if m not in sys.modules)
+    importlib.import_module(name)
+    again = lm._blas_controller()
+    assert again is not first and lm._blas_controller() is again
+    assert {lib["filepath"] for lib in again.info()} == {lib["filepath"] for lib in first.info()}
+
+
 def test_the_solver_sets_blas_to_one_thread_and_puts_it_back():
     """#28: under load a BLAS thread pool made CABA-LDU six times slower; the solver limits BLAS itself, whatever
     the environment says, and restores the limits after it (nested and threaded blocks included)."""

@@ -28,6 +28,7 @@ False
 
 from __future__ import annotations
 
+import sys
 import threading
 from contextlib import contextmanager
 
@@ -161,10 +162,8 @@ def one_blas_thread():
     global _OPEN_BLOCKS, _LIMITS
     with _LOCK:
         if _OPEN_BLOCKS == 0:
-            from threadpoolctl import threadpool_limits
-
             _release_openblas_control()
-            _LIMITS = threadpool_limits(limits=1, user_api="blas")
+            _LIMITS = _blas_controller().limit(limits=1, user_api="blas")
             _release_openblas_control()
         _OPEN_BLOCKS += 1
     try:
@@ -177,6 +176,21 @@ def one_blas_thread():
                 _LIMITS.restore_original_limits()
                 _release_openblas_control()
                 _LIMITS = None
+
+
+def _blas_controller():
+    """threadpoolctl's view of the loaded BLAS libraries, found again only after a module was imported.
+
+    Finding them reads the process's loaded libraries (about 1 ms, as long as a small adjustment);
+    a BLAS comes with the import of a compiled module, so the count of imported modules tells when
+    to look again. (A BLAS loaded by ctypes alone would go unlimited until the next import.)
+    """
+    global _CONTROLLER, _CONTROLLER_MODULES
+    if _CONTROLLER is None or _CONTROLLER_MODULES != len(sys.modules):
+        from threadpoolctl import ThreadpoolController
+
+        _CONTROLLER, _CONTROLLER_MODULES = ThreadpoolController(), len(sys.modules)
+    return _CONTROLLER
 
 
 def _release_openblas_control():
@@ -195,3 +209,5 @@ def _release_openblas_control():
 _LOCK = threading.Lock()
 #: How many :func:`one_blas_thread` blocks are open in this process, and the limits the first one set.
 _OPEN_BLOCKS, _LIMITS = 0, None
+#: The cached :func:`_blas_controller` and the number of imported modules it was made at.
+_CONTROLLER, _CONTROLLER_MODULES = None, -1
