@@ -42,6 +42,37 @@ def test_the_main_job_runs_the_one_core_notebooks_two_at_a_time():
     assert reports.notebook_schedule(only) == ([only[2]], [only[1], only[0]])
 
 
+def test_a_kernel_that_dies_while_it_starts_is_started_again(tmp_path, monkeypatch):
+    """Kernels started together can pick the same port and die before replying: started again, up to three times;
+    any other failure, or a third failed start, is the error it was."""
+    import papermill
+
+    from retinalib.apps import reports
+
+    calls = []
+
+    def flaky(failures, message):
+        def fake(*args, **kwargs):
+            calls.append(1)
+            if len(calls) <= failures:
+                raise RuntimeError(message)
+        return fake
+
+    source = reports.notebook_sources()[0]
+    monkeypatch.setattr(papermill, "execute_notebook", flaky(2, "Kernel died before replying to kernel_info"))
+    assert reports.execute_notebook(source, True, tmp_path) >= 0.0 and len(calls) == 3
+    calls.clear()
+    monkeypatch.setattr(papermill, "execute_notebook", flaky(3, "Kernel didn't respond in 60 seconds"))
+    with pytest.raises(RuntimeError, match="respond"):
+        reports.execute_notebook(source, True, tmp_path)
+    assert len(calls) == 3
+    calls.clear()
+    monkeypatch.setattr(papermill, "execute_notebook", flaky(1, "a cell failed"))
+    with pytest.raises(RuntimeError, match="a cell failed"):
+        reports.execute_notebook(source, True, tmp_path)
+    assert len(calls) == 1
+
+
 def test_execute_notebook_restores_the_environment(tmp_path, monkeypatch):
     """The one-thread settings reach the kernel only: after the run (or its failure) the caller's are back,
     so the benchmarks that follow keep their threads."""

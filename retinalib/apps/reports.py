@@ -32,6 +32,18 @@ def notebook_sources(root: Path = ROOT) -> list[Path]:
     return sorted((root / "notebooks").glob("[0-9][0-9]*_*.py"))
 
 
+#: How often a notebook's kernel is started before its failure to start is an error. Kernels started at the
+#: same moment can pick the same free port (jupyter_client finds one, releases it, the kernel binds it): the
+#: loser dies before it replies (seen once in a test run with two notebooks per core).
+KERNEL_START_ATTEMPTS = 3
+
+
+def _kernel_failed_to_start(exc: BaseException) -> bool:
+    """Whether ``exc`` is jupyter_client's report that a kernel died or never answered while it started."""
+    text = str(exc)
+    return text.startswith("Kernel died before replying to kernel_info") or text.startswith("Kernel didn't respond")
+
+
 def execute_notebook(source: Path, quick: bool, reports: Path = REPORTS, parameters: dict | None = None,
                      environment: dict | None = None) -> float:
     """Execute one jupytext notebook with papermill; return the wall time in seconds.
@@ -50,8 +62,16 @@ def execute_notebook(source: Path, quick: bool, reports: Path = REPORTS, paramet
     os.environ.update(settings)
     t0 = time.perf_counter()
     try:
-        papermill.execute_notebook(jupytext.read(source), str(out), parameters={**(parameters or {}), "QUICK": quick},
-                                   kernel_name=KERNEL, cwd=str(source.parent), progress_bar=False)
+        for attempt in range(KERNEL_START_ATTEMPTS):
+            try:
+                papermill.execute_notebook(jupytext.read(source), str(out),
+                                           parameters={**(parameters or {}), "QUICK": quick}, kernel_name=KERNEL,
+                                           cwd=str(source.parent), progress_bar=False)
+                break
+            except RuntimeError as exc:  # no cell has run yet: start it again
+                if not _kernel_failed_to_start(exc) or attempt + 1 == KERNEL_START_ATTEMPTS:
+                    raise
+                print(f"[reports] {source.name}: its kernel did not start ({exc}); starting it again", flush=True)
     finally:
         for name, value in before.items():
             if value is None:
