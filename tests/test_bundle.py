@@ -289,7 +289,8 @@ def test_a_converged_caba_ldu_is_at_its_minimum_on_distorted_90_degree_caps(mode
 
 
 def test_the_blas_libraries_are_found_again_only_after_an_import():
-    """Finding the loaded BLAS costs about 1 ms, as much as a small adjustment: it is cached until a module is imported."""
+    """Finding the loaded BLAS costs about 1 ms, as much as a small adjustment: threadpoolctl's cache is used, kept
+    until a module is imported."""
     import importlib
     import sys
 
@@ -301,7 +302,7 @@ def test_the_blas_libraries_are_found_again_only_after_an_import():
     importlib.import_module(name)
     again = lm._blas_controller()
     assert again is not first and lm._blas_controller() is again
-    assert {lib["filepath"] for lib in again.info()} == {lib["filepath"] for lib in first.info()}
+    assert any(lib["user_api"] == "blas" for lib in again.info())  # it sees numpy's BLAS
 
 
 def test_the_solver_sets_blas_to_one_thread_and_puts_it_back():

@@ -176,3 +176,24 @@ def test_first_step_residual_sums_are_the_window_sums():
     jac = np.stack([-g, -g * u, -g * v, lw - m, np.ones_like(lw)])
     want = np.concatenate([(jac * wt * e).sum(axis=(1, 2)), [(wt * e * e).sum()]])
     np.testing.assert_allclose(acc[15:21], want, rtol=1e-4, atol=1e-3 * np.abs(want).max())
+
+
+def test_each_pixel_refines_as_if_alone_in_its_row():
+    """The kernel steps a whole row at a time (normal equations, then every solve): a pixel's result, mask and
+    sigma must not depend on its neighbours, whether they converge, fail or keep iterating beside it."""
+    left, right, gt = slanted_plane_pair(np.random.default_rng(8), shape=(40, 90), noise=2.0)
+    rng = np.random.default_rng(9)
+    start = np.round(gt) + rng.uniform(-0.45, 0.45, gt.shape)
+    start[rng.uniform(size=gt.shape) < 0.15] += 3.0  # starts the refinement abandons (beyond its shift limit)
+    start[rng.uniform(size=gt.shape) < 0.1] = np.nan  # and pixels with no start
+    full = refine_affine(left, right, start, 9, 4, weight_sigma_px=2.25, return_sigma=True)
+    picks = [(y, x) for y in (5, 12, 20, 33) for x in (5, 11, 30, 47, 60, 80)]
+    kinds = set()
+    for y, x in picks:
+        alone = np.full_like(start, np.nan)
+        alone[y, x] = start[y, x]
+        one = refine_affine(left, right, alone, 9, 4, weight_sigma_px=2.25, return_sigma=True)
+        assert one[1][y, x] == full[1][y, x]
+        np.testing.assert_array_equal([one[0][y, x], one[2][y, x]], [full[0][y, x], full[2][y, x]])
+        kinds.add("refined" if full[1][y, x] else "kept" if np.isfinite(start[y, x]) else "none")
+    assert {"refined", "kept"} <= kinds  # both outcomes were among the picks

@@ -60,9 +60,9 @@ def execute_notebook(source: Path, quick: bool, reports: Path = REPORTS, paramet
     settings = {**(environment or {}), REPORTS_ENV: str(reports)}
     before = {name: os.environ.get(name) for name in settings}
     os.environ.update(settings)
-    t0 = time.perf_counter()
     try:
         for attempt in range(KERNEL_START_ATTEMPTS):
+            t0 = time.perf_counter()  # a failed start is not the notebook's time
             try:
                 papermill.execute_notebook(jupytext.read(source), str(out),
                                            parameters={**(parameters or {}), "QUICK": quick}, kernel_name=KERNEL,

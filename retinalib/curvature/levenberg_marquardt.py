@@ -28,7 +28,6 @@ False
 
 from __future__ import annotations
 
-import sys
 import threading
 from contextlib import contextmanager
 
@@ -182,15 +181,13 @@ def _blas_controller():
     """threadpoolctl's view of the loaded BLAS libraries, found again only after a module was imported.
 
     Finding them reads the process's loaded libraries (about 1 ms, as long as a small adjustment);
-    a BLAS comes with the import of a compiled module, so the count of imported modules tells when
-    to look again. (A BLAS loaded by ctypes alone would go unlimited until the next import.)
+    threadpoolctl (3.8) caches its view until the count of imported modules changes (a BLAS comes
+    with a compiled module's import; one loaded by ctypes alone goes unlimited until the next import).
     """
-    global _CONTROLLER, _CONTROLLER_MODULES
-    if _CONTROLLER is None or _CONTROLLER_MODULES != len(sys.modules):
-        from threadpoolctl import ThreadpoolController
+    import threadpoolctl
 
-        _CONTROLLER, _CONTROLLER_MODULES = ThreadpoolController(), len(sys.modules)
-    return _CONTROLLER
+    cached = getattr(threadpoolctl, "get_cached_controller", None)  # absent before threadpoolctl 3.8
+    return cached() if cached is not None else threadpoolctl.ThreadpoolController()
 
 
 def _release_openblas_control():
@@ -209,5 +206,3 @@ def _release_openblas_control():
 _LOCK = threading.Lock()
 #: How many :func:`one_blas_thread` blocks are open in this process, and the limits the first one set.
 _OPEN_BLOCKS, _LIMITS = 0, None
-#: The cached :func:`_blas_controller` and the number of imported modules it was made at.
-_CONTROLLER, _CONTROLLER_MODULES = None, -1

@@ -36,8 +36,9 @@ def _solve5(a00, a01, a02, a03, a04, a11, a12, a13, a14, a22, a23, a24, a33, a34
             b0, b1, b2, b3, b4):  # pragma: no cover - compiled
     """Solve the symmetric positive definite 5 x 5 system a x = b (Cholesky, unrolled); return (x, [a^-1]_00).
 
-    ``a`` comes as its 15 upper entries, row by row. Scalars only, no branch: a loop of these
-    over many pixels runs their dependency chains (square roots, reciprocals) side by side.
+    ``a`` comes as its 15 upper entries, row by row. Scalars only, every pivot computed whatever
+    the previous ones were (a failed one is replaced by 1 and flagged): a loop of these over many
+    pixels runs their dependency chains (square roots, reciprocals) side by side.
     [a^-1]_00 = |l^-1 e_0|^2 for a = l l' (the matching sigma's least-squares factor); it is 0
     where ``a`` is not numerically positive definite (a pivot below 1e-10 of its diagonal entry).
     """
