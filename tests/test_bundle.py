@@ -206,6 +206,87 @@ def test_factored_schur_complement_equals_dense(method, model, n_points, rng):
     np.testing.assert_allclose(ne.coupling.times(dg), np.einsum("npa,p->na", w, dg), rtol=1e-9, atol=1e-9)
 
 
+@pytest.mark.parametrize("method,model", [("aba", None), ("caba", None), ("caba-ldu", 2), ("caba-ldu", 5)])
+def test_geodesic_gradient_is_jt_times_the_second_directional_derivative(method, model, rng):
+    """#28: the geodesic acceleration's right-hand side J^T r'' (compiled, one pass over the observations) against
+    numpy: r'' by the same finite difference of the residuals along v, J from the numpy statement."""
+    from retinalib.curvature import levenberg_marquardt as lm
+
+    problem, g, pts = _random_problem(rng, method, model, n_points=9)
+    dg = rng.normal(scale=1e-3, size=problem.n_global) * np.maximum(np.abs(g), 1e-6)
+    dpts = rng.normal(scale=0.5, size=pts.shape)
+    h = lm.GEODESIC_H
+    jac = _dense_jacobian(problem, g, pts)
+    v = np.concatenate([dg, dpts.reshape(-1)])
+    r0, rh = problem.residuals(g, pts), problem.residuals(g + h * dg, pts + h * dpts)
+    rpp = (2.0 / h) * ((rh - r0) / h - jac @ v)
+    expected = jac.T @ rpp
+    gc, gp = problem.geodesic_gradient(g, pts, dg, dpts)
+    scale = np.abs(expected).max()
+    assert scale > 0
+    np.testing.assert_allclose(gc, expected[:problem.n_global], atol=1e-7 * scale)
+    np.testing.assert_allclose(gp.reshape(-1), expected[problem.n_global:], atol=1e-7 * scale)
+    if model is None:  # the reprojection is bilinear in (A, X): r'' = 2 dA dX exactly, whatever h
+        cams, dcams = problem.unpack(g)[0], problem.unpack(dg)[0]
+        bilinear = 2.0 * np.einsum("irc,nc->inr", dcams[:, :, :3], dpts).reshape(-1)
+        n_rep = bilinear.size
+        np.testing.assert_allclose(rpp[:n_rep], bilinear, atol=1e-6 * np.abs(bilinear).max())
+        assert cams.shape == dcams.shape
+
+
+@pytest.mark.parametrize("method,model", [("caba", None), ("caba-ldu", 2)])
+def test_the_damped_system_solves_another_right_hand_side(method, model, rng):
+    """The acceleration reuses the step's damped system for J^T r'': the same solution as the dense damped normal
+    equations (gauge parameters held), and the coupling's transpose product equals the dense W."""
+    from retinalib.curvature import levenberg_marquardt as lm
+    from retinalib.curvature.affine.bundle import _solve_damped, _solve_step
+
+    problem, g, pts = _random_problem(rng, method, model, n_points=12)
+    ne = problem.normal_equations(g, pts)
+    y = rng.normal(size=pts.shape)
+    np.testing.assert_allclose(ne.coupling.times_transpose(y), np.einsum("npa,na->p", ne.coupling.dense(), y),
+                               rtol=1e-10, atol=1e-10 * np.abs(ne.coupling.dense()).max())
+    lam = 1e-2
+    *_, system = _solve_step(problem, ne, lam)
+    gc, gp = rng.normal(size=problem.n_global), rng.normal(size=pts.shape)
+    dg, dpts = _solve_damped(problem, ne, system, gc, gp)
+    jac = _dense_jacobian(problem, g, pts)
+    jtj = jac.T @ jac
+    damp = np.concatenate([ne.damp_u, ne.damp_v.reshape(-1)])
+    keep = np.concatenate([problem.free, np.ones(pts.size, bool)])
+    a = (jtj + lam * np.diag(damp))[np.ix_(keep, keep)]
+    expected = np.linalg.solve(a, -np.concatenate([gc, gp.reshape(-1)])[keep])
+    got = np.concatenate([dg, dpts.reshape(-1)])[keep]
+    np.testing.assert_allclose(got, expected, rtol=1e-6, atol=1e-9 * np.abs(expected).max())
+    assert np.all(dg[~problem.free] == 0.0) and lm.GEODESIC_ALPHA < 1
+
+
+def test_the_geodesic_acceleration_halves_caba_ldu_iterations_on_90_degree_caps():
+    """#28: on distorted 90-degree caps of 100 points (1 px, the paper's k) CABA-LDU(2) crept along the relief's
+    valley: 472 iterations for 6 seeds, 2 stopped at 100 unconverged. With the geodesic acceleration it takes at
+    most half as many, every run converges, and no final cost is above the unaccelerated one (by 1e-4)."""
+    from retinalib.curvature.affine.bundle import levenberg_marquardt
+    from retinalib.geometry.distortion import PAPER_DISTORTION_K
+
+    plain_its, fast_its = 0, 0
+    for seed in range(6):
+        scene = make_scene(SceneConfig(arc_deg=90.0, n_points=100, n_fields=2, noise_px=1.0,
+                                       distortion_k=PAPER_DISTORTION_K), seed)
+        rec = factorize(scene.observations_px)
+        q0, g0 = initial_quadric(rec.points)
+        problem = BundleProblem(scene.observations_px, scene.config.distortion_frame, "caba-ldu", 2, 1.0,
+                                quadric_origin=q0.origin, prior_scale=g0)
+        start = problem.pack(rec.cameras, np.zeros(problem.n_k), q0)
+        plain = levenberg_marquardt(problem, start, rec.points, accelerate=False)
+        fast = levenberg_marquardt(problem, start, rec.points)
+        assert fast.converged, seed
+        assert fast.cost_history[-1] <= (1 + 1e-4) * plain.cost_history[-1], seed
+        assert np.all(np.diff(fast.cost_history) < 0)  # every accepted step lowers the cost
+        plain_its += plain.iterations
+        fast_its += fast.iterations
+    assert fast_its <= 0.5 * plain_its, (fast_its, plain_its)
+
+
 def test_the_levenberg_marquardt_rules_are_one_set_for_python_and_compiled_drivers():
     """#24: the affine driver runs the rules as Python, the perspective kernel compiled: same values."""
     from retinalib.curvature import levenberg_marquardt as lm

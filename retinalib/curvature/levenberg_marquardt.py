@@ -50,13 +50,35 @@ AT_ZERO, SATURATED, BELOW_FTOL, BELOW_XTOL, MAX_ITERATIONS = range(5)
 GOING_ON = -1
 
 
+#: Nielsen's update lowers the damping by at most this factor per accepted step ...
+DECREASE_FLOOR = 1.0 / 3.0
+#: ... and by at most this one where the step has the geodesic acceleration (the affine driver). Measured on
+#: the 24 scenes of ``benchmarks/caba_ldu_iterations.py`` with the acceleration: 1290 iterations at 1/3,
+#: 1055 at 1/10, 898 at 1/100, final costs within 6e-6 of the unaccelerated ones or lower. Without the
+#: acceleration 1/100 stopped one run 7 % above the cost 1/3 reached.
+ACCELERATED_DECREASE_FLOOR = 0.01
+#: Geodesic acceleration (Transtrum and Sethna 2012): the finite step ``h`` of the residuals' second
+#: directional derivative, and the largest ratio 2 |a| / |v| of the acceleration to the velocity (the LM step)
+#: that is taken; a larger one is treated as a rejected step (the damping grows). Their paper's values.
+GEODESIC_H, GEODESIC_ALPHA = 0.1, 0.75
+
+
 @njit(cache=True)
-def accepted_damping(lam, decrease, predicted):
-    """Return (lambda, nu) after an accepted step: Nielsen's update from the gain ratio, nu reset."""
+def accepted_damping(lam, decrease, predicted, floor=DECREASE_FLOOR):
+    """Return (lambda, nu) after an accepted step: Nielsen's update from the gain ratio (lambda lowered by at
+    most ``floor``), nu reset."""
     # from a gain of 0.94 on the factor is 1/3: the cap changes no value and keeps Python's ** from
     # overflowing when rounding leaves the predicted decrease at zero
     gain = min(decrease / max(predicted, 1e-300), 2.0)
-    return max(lam * max(1.0 / 3.0, 1.0 - (2.0 * gain - 1.0) ** 3), MIN_DAMPING), START_GROWTH
+    return max(lam * max(floor, 1.0 - (2.0 * gain - 1.0) ** 3), MIN_DAMPING), START_GROWTH
+
+
+@njit(cache=True)
+def geodesic_accepted(acceleration_norm, velocity_norm):
+    """Whether the geodesic acceleration ``a`` of a step ``v`` is small enough to take the step ``v + a / 2``:
+    ``2 |a| <= GEODESIC_ALPHA |v|`` (beyond it the second-order term says the step leaves the region where
+    the residuals' curvature is known)."""
+    return 2.0 * acceleration_norm <= GEODESIC_ALPHA * velocity_norm
 
 
 @njit(cache=True)

@@ -321,3 +321,130 @@ def times(xh, gv, rk, jq, jx, dg, use_prior):
             for c in range(3):
                 out[j, c] += jx[j, c] * e
     return out
+
+
+@njit(cache=True)
+def point_blocks_times(blocks, y):
+    """Return blocks[j] @ y[j] for every point: (n, 3, 3) times (n, 3)."""
+    n = y.shape[0]
+    out = np.empty((n, 3))
+    for j in range(n):
+        for c in range(3):
+            out[j, c] = blocks[j, c, 0] * y[j, 0] + blocks[j, c, 1] * y[j, 1] + blocks[j, c, 2] * y[j, 2]
+    return out
+
+
+@njit(cache=True)
+def times_transpose(xh, gv, rk, jq, jx, y, use_prior):
+    """Return sum_j W_j y_j (P) for point vectors ``y`` (n, 3): the transpose of :func:`times`."""
+    n, two_v = gv.shape[0], gv.shape[1]
+    nk = rk.shape[1]
+    nc = 4 * two_v
+    out = np.zeros(nc + nk + (9 if use_prior else 0))
+    for j in range(n):
+        for a in range(two_v):
+            e = gv[j, a, 0] * y[j, 0] + gv[j, a, 1] * y[j, 1] + gv[j, a, 2] * y[j, 2]
+            for c in range(4):
+                out[4 * a + c] += e * xh[j, c]
+        for t in range(nk):
+            out[nc + t] += rk[j, t, 0] * y[j, 0] + rk[j, t, 1] * y[j, 1] + rk[j, t, 2] * y[j, 2]
+        if use_prior:
+            e = jx[j, 0] * y[j, 0] + jx[j, 1] * y[j, 1] + jx[j, 2] * y[j, 2]
+            for a1 in range(9):
+                out[nc + nk + a1] += jq[j, a1] * e
+    return out
+
+
+@njit(cache=True)
+def geodesic_gradient(cams, k, k_index, q, pts, obs, center, scale, distorted, origin, prior_w, use_prior, d_cams,
+                      d_k, d_q, d_pts, h):
+    """Return J^T r'' as (gc, gp), the global and point parts, for the step ``v`` = (``d_cams``, the free
+    distortion steps ``d_k``, ``d_q``, ``d_pts``): the right-hand side of the geodesic acceleration.
+
+    ``r''`` is the second directional derivative of the residuals along ``v``, by the finite difference of
+    Transtrum and Sethna (2012): ``r'' = (2 / h) ((r(x + h v) - r(x)) / h - J v)``. J and r are those of
+    :func:`normal_equations` (one pass over the observations, the same layout). Without distortion the
+    reprojection part is exact: ``2 dA dX``, the bilinear term of ``A X + t``.
+    """
+    v, n = obs.shape[0], obs.shape[1]
+    nk = k_index.shape[0]
+    nc = 8 * v
+    ng = nc + nk + (9 if use_prior else 0)
+    gc = np.zeros(ng)
+    gp = np.zeros((n, 3))
+    jd = np.empty((2, 2))
+    jkf = np.empty((2, 5))
+    kh = k.copy()
+    dk_full = np.zeros(5)
+    for t in range(nk):
+        dk_full[k_index[t]] = d_k[t]
+        kh[k_index[t]] += h * d_k[t]
+    for i in range(v):
+        a, da = cams[i], d_cams[i]
+        for j in range(n):
+            x, dx = pts[j], d_pts[j]
+            p0, p1 = _project(a, x)
+            # J v of the projection: dA X + dt + A dX; its second order along v is dA dX
+            dp0 = (da[0, 0] * x[0] + da[0, 1] * x[1] + da[0, 2] * x[2] + da[0, 3]
+                   + a[0, 0] * dx[0] + a[0, 1] * dx[1] + a[0, 2] * dx[2])
+            dp1 = (da[1, 0] * x[0] + da[1, 1] * x[1] + da[1, 2] * x[2] + da[1, 3]
+                   + a[1, 0] * dx[0] + a[1, 1] * dx[1] + a[1, 2] * dx[2])
+            q0 = da[0, 0] * dx[0] + da[0, 1] * dx[1] + da[0, 2] * dx[2]
+            q1 = da[1, 0] * dx[0] + da[1, 1] * dx[1] + da[1, 2] * dx[2]
+            ph0, ph1 = p0 + h * dp0 + h * h * q0, p1 + h * dp1 + h * h * q1  # exactly (A + h dA)(X + h dX) + t + h dt
+            if distorted:
+                xd, yd = distort_point((p0 - center[0]) / scale, (p1 - center[1]) / scale, k, jd, jkf)
+                xh_, yh_ = distort_value((ph0 - center[0]) / scale, (ph1 - center[1]) / scale, kh)
+                jv0 = jd[0, 0] * dp0 + jd[0, 1] * dp1
+                jv1 = jd[1, 0] * dp0 + jd[1, 1] * dp1
+                for t in range(nk):
+                    jv0 += scale * jkf[0, k_index[t]] * d_k[t]
+                    jv1 += scale * jkf[1, k_index[t]] * d_k[t]
+                d0, d1 = (xh_ - xd) * scale, (yh_ - yd) * scale  # r(x + h v) - r(x)
+            else:
+                jd[0, 0], jd[0, 1], jd[1, 0], jd[1, 1] = 1.0, 0.0, 0.0, 1.0
+                jv0, jv1 = dp0, dp1
+                d0, d1 = ph0 - p0, ph1 - p1
+            s0 = (2.0 / h) * (d0 / h - jv0)
+            s1 = (2.0 / h) * (d1 / h - jv1)
+            qv0, qv1 = jd[0, 0] * s0 + jd[1, 0] * s1, jd[0, 1] * s0 + jd[1, 1] * s1  # J_d^T r''
+            base = 8 * i
+            for c in range(3):
+                gc[base + c] += qv0 * x[c]
+                gc[base + 4 + c] += qv1 * x[c]
+                gp[j, c] += a[0, c] * qv0 + a[1, c] * qv1
+            gc[base + 3] += qv0
+            gc[base + 7] += qv1
+            if distorted:
+                for t in range(nk):
+                    gc[nc + t] += scale * (jkf[0, k_index[t]] * s0 + jkf[1, k_index[t]] * s1)
+    if use_prior:
+        qs0 = nc + nk
+        qh = q + h * d_q
+        for j in range(n):
+            y0, y1, y2 = pts[j, 0] - origin[0], pts[j, 1] - origin[1], pts[j, 2] - origin[2]
+            dy0, dy1, dy2 = d_pts[j, 0], d_pts[j, 1], d_pts[j, 2]
+            f0 = _prior_value(q, y0, y1, y2)
+            fh = _prior_value(qh, y0 + h * dy0, y1 + h * dy1, y2 + h * dy2)
+            jq0, jq1, jq2 = y0 * y0, y1 * y1, y2 * y2
+            jq3, jq4, jq5 = 2 * y0 * y1, 2 * y0 * y2, 2 * y1 * y2
+            jx0 = 2 * (q[0] * y0 + q[3] * y1 + q[4] * y2 + q[6])
+            jx1 = 2 * (q[3] * y0 + q[1] * y1 + q[5] * y2 + q[7])
+            jx2 = 2 * (q[4] * y0 + q[5] * y1 + q[2] * y2 + q[8])
+            jv = (jq0 * d_q[0] + jq1 * d_q[1] + jq2 * d_q[2] + jq3 * d_q[3] + jq4 * d_q[4] + jq5 * d_q[5]
+                  + 2 * (y0 * d_q[6] + y1 * d_q[7] + y2 * d_q[8]) + jx0 * dy0 + jx1 * dy1 + jx2 * dy2)
+            s = prior_w * (2.0 / h) * ((fh - f0) / h - jv)
+            w = prior_w * s
+            gc[qs0 + 0] += w * jq0
+            gc[qs0 + 1] += w * jq1
+            gc[qs0 + 2] += w * jq2
+            gc[qs0 + 3] += w * jq3
+            gc[qs0 + 4] += w * jq4
+            gc[qs0 + 5] += w * jq5
+            gc[qs0 + 6] += w * 2 * y0
+            gc[qs0 + 7] += w * 2 * y1
+            gc[qs0 + 8] += w * 2 * y2
+            gp[j, 0] += w * jx0
+            gp[j, 1] += w * jx1
+            gp[j, 2] += w * jx2
+    return gc, gp

@@ -235,6 +235,21 @@ class BundleProblem:
         xh = np.concatenate([points, np.ones((self.n_points, 1))], axis=1)  # (n, 4)
         return NormalEquations(u, gc, Coupling(xh, gv, rk, jq, jx, self.use_prior), vblk, gp)
 
+    def geodesic_gradient(self, g, points, dg, dpoints):
+        """Return J^T r'' (global part, point part (n, 3)) for the step (``dg``, ``dpoints``): what the geodesic
+        acceleration of :func:`levenberg_marquardt` solves for (compiled:
+        :func:`retinalib.curvature.affine._kernels.geodesic_gradient`, finite step ``lm.GEODESIC_H``)."""
+        from retinalib.curvature.affine import _kernels
+
+        cameras, k, q = self._kernel_args(g)
+        d_cams, _, d_q = self._kernel_args(dg)
+        nc = N_CAMERA * self.n_views
+        return _kernels.geodesic_gradient(
+            cameras, k, self._k_index, q, np.ascontiguousarray(points, dtype=float), self.obs, self._center,
+            self.frame.scale_px, self.model is not None, self.origin, self.prior_weight, self.use_prior, d_cams,
+            np.ascontiguousarray(dg[nc:nc + self.n_k]), d_q, np.ascontiguousarray(dpoints, dtype=float),
+            lm.GEODESIC_H)
+
 
 class Coupling:
     """The global-parameter x point blocks W_j (P x 3) of J^T J, kept in factored form.
@@ -265,6 +280,13 @@ class Coupling:
         return _kernels.schur(self.xh, self.gv, self.rk, self.jq, self.jx, np.ascontiguousarray(v_inv),
                               np.ascontiguousarray(gp), self.use_prior)
 
+    def times_transpose(self, y) -> np.ndarray:
+        """Return sum_j W_j y_j (P) for point vectors ``y`` (n, 3): the transpose of :meth:`times`."""
+        from retinalib.curvature.affine import _kernels
+
+        return _kernels.times_transpose(self.xh, self.gv, self.rk, self.jq, self.jx,
+                                        np.ascontiguousarray(y, dtype=float), self.use_prior)
+
     def times(self, dg) -> np.ndarray:
         """Return W_j^T dg for every point, (n, 3)."""
         from retinalib.curvature.affine import _kernels
@@ -282,28 +304,45 @@ class NormalEquations:
 
 
 def _solve_step(problem: BundleProblem, ne: NormalEquations, lam: float):
-    """Return the damped Gauss-Newton step (dg, dpoints, predicted decrease) by the Schur complement."""
+    """Return the damped Gauss-Newton step (dg, dpoints, predicted decrease, the damped system) by the Schur
+    complement; the system solves other right-hand sides (:func:`_solve_damped`)."""
+    system = _damped_system(problem, ne, lam)
+    dg, dpts = _solve_damped(problem, ne, system, ne.gc, ne.gp, system[3])
+    # decrease of the Gauss-Newton model: -(g.d) - 1/2 d^T J^T J d = 1/2 (-(g.d) + lam d^T D d)
+    grad_dot = ne.gc @ dg + np.sum(ne.gp * dpts)
+    damp = lam * (ne.damp_u @ (dg * dg) + np.sum(ne.damp_v * dpts * dpts))
+    return dg, dpts, 0.5 * (-grad_dot + damp), system
+
+
+def _damped_system(problem: BundleProblem, ne: NormalEquations, lam: float):
+    """Return (V^-1, the reduced camera system on the free parameters, Jacobi-scaled, its scale, and
+    sum_j W_j V_j^-1 gp_j of the normal equations' gradient) at damping ``lam``."""
     free = problem.free_index
-    du, dv = ne.damp_u, ne.damp_v
-    v_inv = lm.damped_point_inverses(ne.vblk, dv, lam)
-    reduced, rhs_w = ne.coupling.schur(v_inv, ne.gp)
-    s = ne.u + lam * np.diag(du) - reduced
-    rhs = -ne.gc + rhs_w
-    dg = np.zeros(problem.n_global)
+    v_inv = lm.damped_point_inverses(ne.vblk, ne.damp_v, lam)
+    reduced, coupled = ne.coupling.schur(v_inv, ne.gp)
+    s = ne.u + lam * np.diag(ne.damp_u) - reduced
     sf = s[np.ix_(free, free)]
     # Jacobi scaling: parameters differ by orders of magnitude (pixels, unit-free A, 1/R^2 in Q).
     scale = 1.0 / np.sqrt(np.maximum(np.diag(sf), 1e-300))
-    sf_scaled = sf * scale[:, None] * scale[None, :]
+    return v_inv, sf * scale[:, None] * scale[None, :], scale, coupled
+
+
+def _solve_damped(problem: BundleProblem, ne: NormalEquations, system, gc, gp, coupled=None):
+    """Return (dg, dpoints) = -(J^T J + lam D)^-1 (gc, gp) with the damped ``system`` of :func:`_damped_system`;
+    ``coupled`` is sum_j W_j V_j^-1 gp_j when known (the Schur complement computes it for the gradient)."""
+    from retinalib.curvature.affine import _kernels
+
+    v_inv, sf_scaled, scale, _ = system
+    free = problem.free_index
+    if coupled is None:
+        coupled = ne.coupling.times_transpose(_kernels.point_blocks_times(v_inv, gp))
+    rhs = -gc + coupled
+    dg = np.zeros(problem.n_global)
     try:  # LU on the small (< 200) reduced system; numpy's has the least call overhead
         dg[free] = scale * np.linalg.solve(sf_scaled, scale * rhs[free])
     except np.linalg.LinAlgError:
         dg[free] = scale * np.linalg.lstsq(sf_scaled, scale * rhs[free], rcond=None)[0]
-    b = ne.gp + ne.coupling.times(dg)
-    dpts = -np.matmul(v_inv, b[:, :, None])[:, :, 0]
-    # decrease of the Gauss-Newton model: -(g.d) - 1/2 d^T J^T J d = 1/2 (-(g.d) + lam d^T D d)
-    grad_dot = ne.gc @ dg + np.sum(ne.gp * dpts)
-    damp = lam * (du @ (dg * dg) + np.sum(dv * dpts * dpts))
-    return dg, dpts, 0.5 * (-grad_dot + damp)
+    return dg, -_kernels.point_blocks_times(v_inv, gp + ne.coupling.times(dg))
 
 
 @dataclass
@@ -322,7 +361,7 @@ class SolverResult:
 
 @lm.one_blas_thread()
 def levenberg_marquardt(problem, g0, points, max_iterations: int = 100, ftol: float = 1e-5, xtol: float = 1e-10,
-                        keep_normal_equations: bool = False) -> SolverResult:
+                        keep_normal_equations: bool = False, accelerate: bool | None = None) -> SolverResult:
     """Minimise ``problem.cost`` by Levenberg-Marquardt with the Schur complement on the points.
 
     ``problem`` provides ``cost(g, points)``, ``normal_equations(g, points)`` (whose coupling
@@ -334,6 +373,17 @@ def levenberg_marquardt(problem, g0, points, max_iterations: int = 100, ftol: fl
     perspective data CABA's Gauss-Newton steps converge only linearly along the poorly
     determined ellipsoid (measured: ~4 % less cost per step, i.e. the remaining decrease is
     ~2e-4 of the cost); exact data converge quadratically.
+
+    With ``accelerate`` (the default where the problem has ``geodesic_gradient``: :class:`BundleProblem`,
+    whose parameters are all additive) each trial step ``v`` gets the geodesic acceleration of Transtrum and
+    Sethna (2012): ``a = -(J^T J + lam D)^-1 J^T r''`` with ``r''`` the residuals' second derivative along
+    ``v``, solved with the same damped system, and the step tried is ``v + a / 2`` when
+    :func:`~retinalib.curvature.levenberg_marquardt.geodesic_accepted` (else the damping grows, as for a
+    rejected step); the damping may then fall by up to
+    :data:`~retinalib.curvature.levenberg_marquardt.ACCELERATED_DECREASE_FLOOR` per accepted step. In the
+    curved valley of CABA-LDU's relief the plain steps creep along the valley's floor (#28): on the 24
+    scenes of ``benchmarks/caba_ldu_iterations.py`` the accelerated driver takes about half the iterations
+    at the same or a lower final cost (``reports/benchmarks/caba_ldu_iterations.json``).
     """
     max_iterations = check.positive_int(max_iterations, "max_iterations")
     ftol = check.non_negative_float(ftol, "ftol")
@@ -343,28 +393,35 @@ def levenberg_marquardt(problem, g0, points, max_iterations: int = 100, ftol: fl
     pts = check.finite_array(points, "points", shape=(None, 3)).copy()
     if hasattr(problem, "n_points") and len(pts) != problem.n_points:
         raise InputError(f"points: {len(pts)} points for {problem.n_points} observed ones")
+    if accelerate is None:
+        accelerate = hasattr(problem, "geodesic_gradient")
     cost = problem.cost(g, pts)
     history = [cost]
     lam, nu = lm.START_DAMPING, lm.START_GROWTH
     # the rules as Python (numba's .py_func; the function itself when numba's JIT is disabled)
-    accepted, rejected, stop, certified = (getattr(f, "py_func", f) for f in (
-        lm.accepted_damping, lm.rejected_damping, lm.stop_status, lm.certified_stop))
+    accepted, rejected, stop, certified, geodesic_ok = (getattr(f, "py_func", f) for f in (
+        lm.accepted_damping, lm.rejected_damping, lm.stop_status, lm.certified_stop, lm.geodesic_accepted))
+    floor = lm.ACCELERATED_DECREASE_FLOOR if accelerate else lm.DECREASE_FLOOR
     status, it = lm.MAX_ITERATIONS, 0
-    floor = lm.ZERO_COST_PER_VALUE * problem.obs.size
+    zero_cost = lm.ZERO_COST_PER_VALUE * problem.obs.size
     ne = None  # the normal equations at the current point, once computed
     for it in range(1, max_iterations + 1):
-        if cost <= floor:
+        if cost <= zero_cost:
             status, it = lm.AT_ZERO, it - 1
             break
         if ne is None:
             ne = problem.normal_equations(g, pts)
         saturated = False
         while not saturated:
-            dg, dpts, predicted = _solve_step(problem, ne, lam)
+            dg, dpts, predicted, system = _solve_step(problem, ne, lam)
+            if accelerate:
+                a_g, a_pts = _solve_damped(problem, ne, system, *problem.geodesic_gradient(g, pts, dg, dpts))
+                if geodesic_ok(np.sqrt(a_g @ a_g + np.sum(a_pts * a_pts)), np.sqrt(dg @ dg + np.sum(dpts * dpts))):
+                    dg, dpts = dg + 0.5 * a_g, dpts + 0.5 * a_pts  # else the plain step is tried
             g_new, pts_new = problem.retract(g, dg), pts + dpts
             new_cost = problem.cost(g_new, pts_new)
             if np.isfinite(new_cost) and new_cost < cost:
-                lam, nu = accepted(lam, cost - new_cost, predicted)
+                lam, nu = accepted(lam, cost - new_cost, predicted, floor)
                 break
             lam, nu, saturated = rejected(lam, nu)
         if saturated:
