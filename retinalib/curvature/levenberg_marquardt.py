@@ -53,13 +53,14 @@ GOING_ON = -1
 #: Nielsen's update lowers the damping by at most this factor per accepted step ...
 DECREASE_FLOOR = 1.0 / 3.0
 #: ... and by at most this one where the step has the geodesic acceleration (the affine driver). Measured on
-#: the 24 scenes of ``benchmarks/caba_ldu_iterations.py`` with the acceleration: 1290 iterations at 1/3,
-#: 1055 at 1/10, 898 at 1/100, final costs within 6e-6 of the unaccelerated ones or lower. Without the
-#: acceleration 1/100 stopped one run 7 % above the cost 1/3 reached.
+#: the 24 scenes of ``benchmarks/caba_ldu_iterations.py`` (1806 iterations without the acceleration): with it
+#: 1271 at 1/3, 1102 at 1/10, 1003 at 1/100, every final cost within 6e-6 of the unaccelerated one or lower.
+#: Without the acceleration 1/100 gave 1529 and stopped one run 7 % above the cost 1/3 reached.
 ACCELERATED_DECREASE_FLOOR = 0.01
 #: Geodesic acceleration (Transtrum and Sethna 2012): the finite step ``h`` of the residuals' second
 #: directional derivative, and the largest ratio 2 |a| / |v| of the acceleration to the velocity (the LM step)
-#: that is taken; a larger one is treated as a rejected step (the damping grows). Their paper's values.
+#: that is taken (their paper's values); beyond it the plain step is tried. (Counting a large ratio as a
+#: rejected step, as the paper does, cost a Schur complement each time: 56 more at 4 x 30 000.)
 GEODESIC_H, GEODESIC_ALPHA = 0.1, 0.75
 
 
@@ -76,8 +77,8 @@ def accepted_damping(lam, decrease, predicted, floor=DECREASE_FLOOR):
 @njit(cache=True)
 def geodesic_accepted(acceleration_norm, velocity_norm):
     """Whether the geodesic acceleration ``a`` of a step ``v`` is small enough to take the step ``v + a / 2``:
-    ``2 |a| <= GEODESIC_ALPHA |v|`` (beyond it the second-order term says the step leaves the region where
-    the residuals' curvature is known)."""
+    ``2 |a| <= GEODESIC_ALPHA |v|`` (beyond it the second-order term is too large for its finite-difference
+    estimate and the truncated expansion to be trusted)."""
     return 2.0 * acceleration_norm <= GEODESIC_ALPHA * velocity_norm
 
 
