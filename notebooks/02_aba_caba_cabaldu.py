@@ -691,8 +691,8 @@ print(f"- Bundle adjustment of 4 x {N_POINTS} takes {bundle_s['CABA-LDU(2)'] * 1
 #    narrower camera that still sees the whole cap). The family table shows δ/Dz falling from
 #    4.2 % to about 1 % and `conditioning.csv` σ4/σ3 falling to about a third: the images are
 #    more affine, and without distortion CABA's e1 about halves. With the paper's distortion it
-#    rises instead (about 0.04 to 0.07 at σ = 1 px, the mean over `N_TRIALS` scenes):
-#    normalised by half the image width the same k bends a 4° view far more in angle, and the
+#    does not fall but rises a little (about 0.040 to 0.045 at σ = 1 px, the mean over `N_TRIALS`
+#    scenes): normalised by half the image width the same k bends a 4° view far more in angle, and the
 #    upgrade's conditioning σ5/σ1 drops about five-fold. Now look at the ρ sweep: does its best
 #    weight stay at `DEFAULT_RHO`, which was chosen on an earlier 100 mm geometry? ρ weighs
 #    the prior's residual (about a distance in image-0 pixels) against the reprojection error:

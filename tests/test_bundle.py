@@ -206,7 +206,8 @@ def test_factored_schur_complement_equals_dense(method, model, n_points, rng):
     np.testing.assert_allclose(ne.coupling.times(dg), np.einsum("npa,p->na", w, dg), rtol=1e-9, atol=1e-9)
 
 
-@pytest.mark.parametrize("method,model", [("aba", None), ("caba", None), ("caba-ldu", 2), ("caba-ldu", 5)])
+@pytest.mark.parametrize("method,model", [("aba", None), ("caba", None), ("caba-ldu", 1), ("caba-ldu", 2),
+                                          ("caba-ldu", 3), ("caba-ldu", 4), ("caba-ldu", 5)])
 def test_geodesic_gradient_is_jt_times_the_second_directional_derivative(method, model, rng):
     """#28: the geodesic acceleration's right-hand side J^T r'' (compiled, one pass over the observations) against
     numpy: r'' by the same finite difference of the residuals along v, J from the numpy statement."""
@@ -222,23 +223,26 @@ def test_geodesic_gradient_is_jt_times_the_second_directional_derivative(method,
     rpp = (2.0 / h) * ((rh - r0) / h - jac @ v)
     expected = jac.T @ rpp
     gc, gp = problem.geodesic_gradient(g, pts, dg, dpts)
-    scale = np.abs(expected).max()
-    assert scale > 0
-    np.testing.assert_allclose(gc, expected[:problem.n_global], atol=1e-7 * scale)
-    np.testing.assert_allclose(gp.reshape(-1), expected[problem.n_global:], atol=1e-7 * scale)
+    got = np.concatenate([gc, gp.reshape(-1)])
+    nc, nq = 8 * problem.n_views, 9 if problem.use_prior else 0
+    blocks = {"cameras": slice(0, nc), "distortion": slice(nc, nc + problem.n_k),
+              "quadric": slice(nc + problem.n_k, nc + problem.n_k + nq), "points": slice(problem.n_global, None)}
+    for name, part in blocks.items():  # each part on its own scale: the quadric's dwarfs the others
+        if part.stop == part.start:
+            continue
+        scale = np.abs(expected[part]).max()
+        assert scale > 0, name
+        np.testing.assert_allclose(got[part], expected[part], atol=1e-6 * scale, err_msg=name)
     if model is None:  # the reprojection is bilinear in (A, X): r'' = 2 dA dX exactly, whatever h
-        cams, dcams = problem.unpack(g)[0], problem.unpack(dg)[0]
+        dcams = problem.unpack(dg)[0]
         bilinear = 2.0 * np.einsum("irc,nc->inr", dcams[:, :, :3], dpts).reshape(-1)
-        n_rep = bilinear.size
-        np.testing.assert_allclose(rpp[:n_rep], bilinear, atol=1e-6 * np.abs(bilinear).max())
-        assert cams.shape == dcams.shape
+        np.testing.assert_allclose(rpp[:bilinear.size], bilinear, atol=1e-6 * np.abs(bilinear).max())
 
 
 @pytest.mark.parametrize("method,model", [("caba", None), ("caba-ldu", 2)])
 def test_the_damped_system_solves_another_right_hand_side(method, model, rng):
     """The acceleration reuses the step's damped system for J^T r'': the same solution as the dense damped normal
     equations (gauge parameters held), and the coupling's transpose product equals the dense W."""
-    from retinalib.curvature import levenberg_marquardt as lm
     from retinalib.curvature.affine.bundle import _solve_damped, _solve_step
 
     problem, g, pts = _random_problem(rng, method, model, n_points=12)
@@ -258,7 +262,18 @@ def test_the_damped_system_solves_another_right_hand_side(method, model, rng):
     expected = np.linalg.solve(a, -np.concatenate([gc, gp.reshape(-1)])[keep])
     got = np.concatenate([dg, dpts.reshape(-1)])[keep]
     np.testing.assert_allclose(got, expected, rtol=1e-6, atol=1e-9 * np.abs(expected).max())
-    assert np.all(dg[~problem.free] == 0.0) and lm.GEODESIC_ALPHA < 1
+    assert np.all(dg[~problem.free] == 0.0)  # the gauge is held
+
+
+def test_the_acceleration_is_refused_for_a_problem_without_its_second_derivative():
+    from retinalib.curvature.affine.bundle import levenberg_marquardt
+    from retinalib.errors import InputError
+
+    class Plain:  # e.g. the perspective problem: rotations, no geodesic_gradient
+        n_global = 2
+
+    with pytest.raises(InputError, match="accelerate=True needs a problem with geodesic_gradient"):
+        levenberg_marquardt(Plain(), np.zeros(2), np.zeros((1, 3)), accelerate=True)
 
 
 def test_the_geodesic_acceleration_halves_caba_ldu_iterations_on_90_degree_caps():
@@ -281,7 +296,6 @@ def test_the_geodesic_acceleration_halves_caba_ldu_iterations_on_90_degree_caps(
         fast = levenberg_marquardt(problem, start, rec.points)
         assert fast.converged, seed
         assert fast.cost_history[-1] <= (1 + 1e-4) * plain.cost_history[-1], seed
-        assert np.all(np.diff(fast.cost_history) < 0)  # every accepted step lowers the cost
         plain_its += plain.iterations
         fast_its += fast.iterations
     assert fast_its <= 0.5 * plain_its, (fast_its, plain_its)

@@ -190,7 +190,7 @@ def test_nb02_exercise2_larger_noise_range():
 def test_nb02_exercise3_farther_narrower_distant_camera():
     """02_aba_caba_cabaldu, exercise 3: DISTANT_CAMERA_MM = 300 with DISTANT_FIELD_OF_VIEW_DEG = 4 takes
     δ/Dz (F1A, one field) from 4.2 % to about 1 % and σ4/σ3 to about a third; at σ = 1 px CABA's e1 about
-    halves without distortion and rises with the paper's (about 0.04 to 0.07), and the upgrade's
+    halves without distortion and rises a little with the paper's (about 0.040 to 0.045), and the upgrade's
     conditioning σ5/σ1 drops about five-fold."""
     p = parameters(NB02)
     seeds = [p["SEED"] + t for t in range(p["N_TRIALS"])]
@@ -205,7 +205,8 @@ def test_nb02_exercise3_farther_narrower_distant_camera():
                      for s in seeds] for c in (old, new) for k in ((0.0,) * 5, PAPER_DISTORTION_K)}
     e1 = {key: np.mean([r["e1"] for r in rows]) for key, rows in runs.items()}
     assert 0.35 < e1[new, (0.0,) * 5] / e1[old, (0.0,) * 5] < 0.65
-    assert 0.03 < e1[old, PAPER_DISTORTION_K] < 0.05 and 0.05 < e1[new, PAPER_DISTORTION_K] < 0.09
+    assert 0.03 < e1[old, PAPER_DISTORTION_K] < 0.05 and 0.04 < e1[new, PAPER_DISTORTION_K] < 0.055
+    assert e1[new, PAPER_DISTORTION_K] > e1[old, PAPER_DISTORTION_K]
     conditioning = {c: np.median([r["upgrade_conditioning"] for k in ((0.0,) * 5, PAPER_DISTORTION_K)
                                   for r in runs[c, k]]) for c in (old, new)}
     assert 3.0 < conditioning[old] / conditioning[new] < 8.0

@@ -52,10 +52,11 @@ GOING_ON = -1
 
 #: Nielsen's update lowers the damping by at most this factor per accepted step ...
 DECREASE_FLOOR = 1.0 / 3.0
-#: ... and by at most this one where the step has the geodesic acceleration (the affine driver). Measured on
-#: the 24 scenes of ``benchmarks/caba_ldu_iterations.py`` (1806 iterations without the acceleration): with it
-#: 1271 at 1/3, 1102 at 1/10, 1003 at 1/100, every final cost within 6e-6 of the unaccelerated one or lower.
-#: Without the acceleration 1/100 gave 1529 and stopped one run 7 % above the cost 1/3 reached.
+#: ... and by at most this one after an accelerated step (the affine driver's geodesic acceleration). Measured
+#: on the 24 scenes of ``benchmarks/caba_ldu_iterations.py`` (1806 iterations without the acceleration): with
+#: it 1271 at 1/3, 1059 at 1/10, 970 at 1/100, every final cost within 1e-5 of the unaccelerated one or lower;
+#: 910 at 1/1000, one run 2.7e-4 above. Without the acceleration 1/100 gave 1529 and stopped one run 7 %
+#: above the cost 1/3 reached.
 ACCELERATED_DECREASE_FLOOR = 0.01
 #: Geodesic acceleration (Transtrum and Sethna 2012): the finite step ``h`` of the residuals' second
 #: directional derivative, and the largest ratio 2 |a| / |v| of the acceleration to the velocity (the LM step)

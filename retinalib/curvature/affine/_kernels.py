@@ -375,9 +375,7 @@ def geodesic_gradient(cams, k, k_index, q, pts, obs, center, scale, distorted, o
     jd = np.empty((2, 2))
     jkf = np.empty((2, 5))
     kh = k.copy()
-    dk_full = np.zeros(5)
     for t in range(nk):
-        dk_full[k_index[t]] = d_k[t]
         kh[k_index[t]] += h * d_k[t]
     for i in range(v):
         a, da = cams[i], d_cams[i]

@@ -365,7 +365,7 @@ def levenberg_marquardt(problem, g0, points, max_iterations: int = 100, ftol: fl
     """Minimise ``problem.cost`` by Levenberg-Marquardt with the Schur complement on the points.
 
     ``problem`` provides ``cost(g, points)``, ``normal_equations(g, points)`` (whose coupling
-    has ``times`` and ``schur``), ``free_index``, ``n_global`` and ``retract(g, dg)`` (the update,
+    has ``times``, ``times_transpose`` and ``schur``), ``free_index``, ``n_global`` and ``retract(g, dg)`` (the update,
     additive except for rotations). Stops when the relative cost decrease of an accepted step
     is below ``ftol`` and the Gauss-Newton model predicts no more than that to come
     (:func:`~retinalib.curvature.levenberg_marquardt.certified_stop`), the step is below ``xtol``
@@ -383,7 +383,8 @@ def levenberg_marquardt(problem, g0, points, max_iterations: int = 100, ftol: fl
     :data:`~retinalib.curvature.levenberg_marquardt.ACCELERATED_DECREASE_FLOOR` per accepted step. In the
     curved valley of CABA-LDU's relief the plain steps creep along the valley's floor (#28): on the 24
     scenes of ``benchmarks/caba_ldu_iterations.py`` the accelerated driver takes 0.56 of the iterations
-    (median 34.5 against 77.5) at the same or a lower final cost, and 21 runs converge instead of 16
+    (median 34.5 against 77.5), no final cost is above the plain steps' by more than 1e-5 (relative), and
+    21 runs converge instead of 16
     (``reports/benchmarks/caba_ldu_iterations.json``). The compiled perspective driver has no acceleration:
     its problem's rotations are not additive, and it has no ``geodesic_gradient``.
     """
@@ -397,13 +398,15 @@ def levenberg_marquardt(problem, g0, points, max_iterations: int = 100, ftol: fl
         raise InputError(f"points: {len(pts)} points for {problem.n_points} observed ones")
     if accelerate is None:
         accelerate = hasattr(problem, "geodesic_gradient")
+    elif accelerate and not hasattr(problem, "geodesic_gradient"):
+        raise InputError(f"accelerate=True needs a problem with geodesic_gradient (a BundleProblem), got "
+                         f"{type(problem).__name__}")
     cost = problem.cost(g, pts)
     history = [cost]
     lam, nu = lm.START_DAMPING, lm.START_GROWTH
     # the rules as Python (numba's .py_func; the function itself when numba's JIT is disabled)
     accepted, rejected, stop, certified, geodesic_ok = (getattr(f, "py_func", f) for f in (
         lm.accepted_damping, lm.rejected_damping, lm.stop_status, lm.certified_stop, lm.geodesic_accepted))
-    floor = lm.ACCELERATED_DECREASE_FLOOR if accelerate else lm.DECREASE_FLOOR
     status, it = lm.MAX_ITERATIONS, 0
     zero_cost = lm.ZERO_COST_PER_VALUE * problem.obs.size
     ne = None  # the normal equations at the current point, once computed
@@ -416,13 +419,16 @@ def levenberg_marquardt(problem, g0, points, max_iterations: int = 100, ftol: fl
         saturated = False
         while not saturated:
             dg, dpts, predicted, system = _solve_step(problem, ne, lam)
+            floor = lm.DECREASE_FLOOR
             if accelerate:
                 a_g, a_pts = _solve_damped(problem, ne, system, *problem.geodesic_gradient(g, pts, dg, dpts))
                 if geodesic_ok(np.sqrt(a_g @ a_g + np.sum(a_pts * a_pts)), np.sqrt(dg @ dg + np.sum(dpts * dpts))):
                     dg, dpts = dg + 0.5 * a_g, dpts + 0.5 * a_pts  # else the plain step is tried
+                    floor = lm.ACCELERATED_DECREASE_FLOOR
             g_new, pts_new = problem.retract(g, dg), pts + dpts
             new_cost = problem.cost(g_new, pts_new)
             if np.isfinite(new_cost) and new_cost < cost:
+                # the gain is measured against v's predicted decrease (the model's for v + a / 2 would need J a)
                 lam, nu = accepted(lam, cost - new_cost, predicted, floor)
                 break
             lam, nu, saturated = rejected(lam, nu)
