@@ -107,6 +107,21 @@ def test_fig7_claims_use_the_paired_table_when_there_is_one(tmp_path):
     assert against.ordering == "disagree" and "above CABA beyond 2 SE at noise variance 7.5 px²" in against.note
 
 
+def test_fig7_claims_do_not_read_an_order_into_two_exact_recoveries(tmp_path):
+    """Noise-free affine runs recover the shape to ~1e-14: CABA 2e-14 above ABA there, beyond its 2 SE of 8e-15, is
+    rounding and is not noted as an ordering against the claim; a real one at 7.5 px² still is."""
+    summary = [_summary_row("f", d, m, e1) for d in (False, True)
+               for m, e1 in (("ABA", 0.0467), ("CABA", 0.0457), ("CABA-LDU(5)", 0.03))]
+    _write_tables(tmp_path, summary)
+    paired = [{"family": "f", "distorted": False, "lower": "CABA", "higher": "ABA", "variance_px2": v, "n": n,
+               "mean_difference": md, "standard_error": se, "n_lower": 2, "verdict": verdict}
+              for v, n, md, se, verdict in (("all", 20, -0.001, 0.0002, "agree"), (0.0, 10, 2.3e-14, 4e-15, "disagree"),
+                                            (7.5, 10, 0.004, 0.001, "disagree"))]
+    (tmp_path / "tables" / "02_aba_caba_cabaldu" / "e1_paired.json").write_text(json.dumps(paired))
+    note = {c.claim: c for c in claims(tmp_path / "tables")}["fig. 7: e1 of CABA <= ABA (f, noise only)"].note
+    assert "beyond 2 SE at noise variance 7.5 px²" in note and "0 px" not in note and ", 7.5" not in note
+
+
 def test_koch_fig5_is_judged_by_the_fall_not_by_the_one_view_level(tmp_path):
     """#25: 0.33 mm from one view already 'met' the 0.6 mm of nine; the claim is the fall (x5.8)."""
     folder = tmp_path / "tables" / "06_sequence_fusion"

@@ -70,6 +70,9 @@ def _collapse_note(summary, family, distorted, methods) -> str:
 
 #: e1 (eq. 21) below which a reconstruction has a usable shape: the accuracy part of the fig. 7 claims.
 USABLE_E1 = 0.1
+#: A mean e1 difference below this is rounding, not an ordering: noise-free runs recover the shape to
+#: ~1e-14, and which of two exact recoveries is 1e-14 lower says nothing about the methods.
+E1_RESOLUTION = 1e-9
 
 
 @dataclass(frozen=True)
@@ -241,7 +244,8 @@ def _fig7_claims(tables: Path) -> list[Claim]:
                     out.append(ordering_claim(claim, paper, e1, lower, higher, usable_below=USABLE_E1,
                                               note="; ".join(filter(None, [*notes, "pooled means, no paired trials"]))))
                     continue
-                against = [r["variance_px2"] for r in rows if r["variance_px2"] != "all" and r["verdict"] == "disagree"]
+                against = [r["variance_px2"] for r in rows if r["variance_px2"] != "all" and r["verdict"] == "disagree"
+                           and abs(r["mean_difference"]) >= E1_RESOLUTION]
                 if against:
                     notes = [*notes, f"{lower} above {higher} beyond 2 SE at noise variance "
                                      f"{', '.join(f'{v:g}' for v in against)} px²"]
