@@ -378,14 +378,12 @@ def levenberg_marquardt(problem, g0, points, max_iterations: int = 100, ftol: fl
     whose parameters are all additive) each trial step ``v`` gets the geodesic acceleration of Transtrum and
     Sethna (2012): ``a = -(J^T J + lam D)^-1 J^T r''`` with ``r''`` the residuals' second derivative along
     ``v``, solved with the same damped system, and the step tried is ``v + a / 2`` when
-    :func:`~retinalib.curvature.levenberg_marquardt.geodesic_accepted` (else ``v``); the damping may then fall
-    by up to
-    :data:`~retinalib.curvature.levenberg_marquardt.ACCELERATED_DECREASE_FLOOR` per accepted step. In the
-    curved valley of CABA-LDU's relief the plain steps creep along the valley's floor (#28): on the 24
-    scenes of ``benchmarks/caba_ldu_iterations.py`` the accelerated driver takes 0.56 of the iterations
-    (median 34.5 against 77.5), no final cost is above the plain steps' by more than 1e-5 (relative), and
-    21 runs converge instead of 16
-    (``reports/benchmarks/caba_ldu_iterations.json``). The compiled perspective driver has no acceleration:
+    :func:`~retinalib.curvature.levenberg_marquardt.geodesic_accepted` (else ``v``); after an accelerated
+    step the damping may fall by up to :data:`~retinalib.curvature.levenberg_marquardt.ACCELERATED_DECREASE_FLOOR`.
+    In the curved valley of CABA-LDU's relief the plain steps creep along the valley's floor (#28): on the
+    24 scenes of ``benchmarks/caba_ldu_iterations.py`` the accelerated driver takes 0.54 of the iterations
+    (median 32 against 77.5), no final cost is above the plain steps' by more than 1e-5 (relative), and 21
+    runs converge instead of 16 (``reports/benchmarks/caba_ldu_iterations.json``). The compiled perspective driver has no acceleration:
     its problem's rotations are not additive, and it has no ``geodesic_gradient``.
     """
     max_iterations = check.positive_int(max_iterations, "max_iterations")
