@@ -159,6 +159,80 @@ def test_compiled_normal_equations_equal_the_reference(method, model):
     assert prob.cost(g, pts) == pytest.approx(0.5 * r @ r, rel=1e-12)
 
 
+def test_perspective_geodesic_gradient_is_jt_times_the_second_derivative_along_the_retraction():
+    """#28: the compiled perspective J^T r'' against finite differences of the residuals along the driver's retraction
+    (rotations R <- exp(t d omega) R), each block on its own scale, with the sphere prior and LDU(2)."""
+    from retinalib.curvature import levenberg_marquardt as lm
+    from retinalib.curvature.perspective import _kernels as kernels
+
+    scene = make_scene(SceneConfig(arc_deg=40.0, n_points=30, noise_px=1.0, distortion_k=PAPER_DISTORTION_K), 5)
+    rot = np.stack([c.rotation for c in scene.cameras])
+    cen = np.stack([c.center_mm for c in scene.cameras])
+    prob = PerspectiveProblem(scene.observations_px, _intrinsics(scene.config), "persp-caba-ldu", 2, depth=17.0,
+                              gauge=(0, 1, 0))
+    rng = np.random.default_rng(4)
+    g = prob.pack(rot, cen, np.array([0.01]), np.array([0.1, -0.2, 0.3, 12.0]))
+    pts = scene.points_mm + rng.normal(0, 0.1, scene.points_mm.shape)
+    dg = rng.normal(0, 1e-3, g.shape)
+    dpts = rng.normal(0, 0.05, pts.shape)
+    h, eps = lm.GEODESIC_H, 1e-6
+    r = prob.residuals
+
+    def along(t):
+        return r(prob.retract(g, t * dg), pts + t * dpts)
+
+    rpp = (2.0 / h) * ((along(h) - along(0.0)) / h - (along(eps) - along(-eps)) / (2 * eps))
+    cols = []
+    for p in range(len(g)):
+        d = np.zeros(len(g))
+        d[p] = eps
+        cols.append((r(prob.retract(g, d), pts) - r(prob.retract(g, -d), pts)) / (2 * eps))
+    for p in range(pts.size):
+        d = np.zeros(pts.size)
+        d[p] = eps
+        cols.append((r(g, pts + d.reshape(pts.shape)) - r(g, pts - d.reshape(pts.shape))) / (2 * eps))
+    expected = np.array(cols) @ rpp
+    rotations, centers, k, sphere = prob.unpack(g)
+    cx, cy = prob.frame.center_px
+    gc, gp = kernels.geodesic_gradient(rotations, centers, pts, k, np.asarray(prob.k_index, np.int64), prob.obs,
+                                       prob.visible, prob.frame.scale_px, cx, cy, np.asarray(sphere, float),
+                                       prob.prior_weight, prob.use_prior, dg, dpts, h)
+    got = np.concatenate([gc, gp.reshape(-1)])
+    nc = 6 * prob.n_views
+    for name, part in {"poses": slice(0, nc), "distortion": slice(nc, nc + prob.n_k),
+                       "sphere": slice(nc + prob.n_k, len(g)), "points": slice(len(g), None)}.items():
+        scale = np.abs(expected[part]).max()
+        assert scale > 0, name
+        np.testing.assert_allclose(got[part], expected[part], atol=1e-4 * scale, err_msg=name)
+
+
+def test_the_geodesic_acceleration_shortens_the_start_screens():
+    """#28: persp-caba-ldu's five starts (the data's and four relief hypotheses) on the bundle benchmark's 4 x 300
+    scene take 237 plain iterations on the 120 selection points, the relief x4 and x-1 starts 71 and 106. The
+    accelerated driver takes at most half as many in all and reaches each start's minimum (cost within 1e-5)."""
+    from retinalib.curvature import perspective_route as route
+    from retinalib.curvature.perspective.adjustment import mean_depth, prepare
+    from retinalib.curvature.perspective.initialization import data_driven_start, relief_hypotheses
+
+    scene = make_scene(SceneConfig(arc_deg=40.0, n_points=300, n_fields=2, noise_px=1.0,
+                                   distortion_k=PAPER_DISTORTION_K), 0)
+    obs, intr = scene.observations_px, _intrinsics(scene.config)
+    visible = np.isfinite(obs).all(axis=2)
+    uv = intr.frame.normalise(np.where(visible[..., None], obs, 0.0))
+    sub = route._subset(visible, route.MAX_SELECTION_POINTS)
+    names = [f"v{i}" for i in range(len(obs))]
+    start = data_driven_start(uv[:, sub], visible[:, sub], intr.focal_px, names)
+    depth = mean_depth(start, visible[:, sub])
+    plain_its = fast_its = 0
+    for cand in [start] + relief_hypotheses(start, uv[:, sub], visible[:, sub], route.RELIEF_FACTORS, names):
+        prob, g0, pts0 = prepare(obs[:, sub], intr, cand, "persp-caba-ldu", 2, 1.0, depth=depth)
+        plain, fast = prob.solve(g0, pts0, 200, accelerate=False), prob.solve(g0, pts0, 200)
+        assert plain.converged and fast.converged, cand.name
+        assert fast.cost_history[-1] == pytest.approx(plain.cost_history[-1], rel=1e-5), cand.name
+        plain_its, fast_its = plain_its + plain.iterations, fast_its + fast.iterations
+    assert fast_its <= 0.5 * plain_its, (fast_its, plain_its)
+
+
 def test_compiled_solver_reaches_the_python_solver_solution():
     from retinalib.curvature.affine.bundle import levenberg_marquardt
 
@@ -170,10 +244,14 @@ def test_compiled_solver_reaches_the_python_solver_solution():
     g0 = prob.pack(rot, cen, None, np.array([0.0, 0.0, 0.0, 12.0]))
     pts0 = scene.points_mm + np.random.default_rng(3).normal(0, 0.1, scene.points_mm.shape)
     slow = levenberg_marquardt(prob, g0, pts0, max_iterations=200, ftol=1e-12)
-    fast = prob.solve(g0, pts0, 200, ftol=1e-12)
+    fast = prob.solve(g0, pts0, 200, ftol=1e-12, accelerate=False)
     assert fast.cost_history[-1] == pytest.approx(slow.cost_history[-1], rel=1e-9)
     np.testing.assert_allclose(fast.points, slow.points, atol=1e-6)
     assert fast.converged and fast.status == slow.status
+    accelerated = prob.solve(g0, pts0, 200, ftol=1e-12)  # the geodesic acceleration: the same minimum
+    assert accelerated.cost_history[-1] == pytest.approx(slow.cost_history[-1], rel=1e-9)
+    np.testing.assert_allclose(accelerated.points, slow.points, atol=1e-5)
+    assert accelerated.converged
 
 
 def test_calibration_json_variants_and_errors(tmp_path):

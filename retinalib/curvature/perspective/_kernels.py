@@ -46,6 +46,37 @@ def residual_sum(rot, cen, pts, k, obs, vis, f, cx, cy, sphere, prior_w, use_pri
     return 0.5 * total
 
 
+@njit(cache=True, inline="always")
+def _observation(r, c, x, k, k_index, f, cx, cy, o0, o1, jd, jkf, a, jx, jcam, jk):
+    """Return the reprojection residual (res0, res1) of one observation and fill its Jacobian: ``jcam`` (2 x 6:
+    rotation increment, centre), ``jk`` (2 x |k|: the free distortion coefficients), ``jx`` (2 x 3: the point)."""
+    nk = k_index.shape[0]
+    q0, q1, q2 = _to_camera(r, c, x)
+    iz = 1.0 / q2
+    u, v = q0 * iz, q1 * iz
+    xd, yd = distort_point(u, v, k, jd, jkf)
+    res0 = f * xd + cx - o0
+    res1 = f * yd + cy - o1
+    # a = f jd d(uv)/d(pc), d(uv)/d(pc) = [[iz, 0, -u iz], [0, iz, -v iz]]
+    for s in range(2):
+        a[s, 0] = f * jd[s, 0] * iz
+        a[s, 1] = f * jd[s, 1] * iz
+        a[s, 2] = -f * (jd[s, 0] * u + jd[s, 1] * v) * iz
+    for s in range(2):
+        for col in range(3):
+            jx[s, col] = a[s, 0] * r[0, col] + a[s, 1] * r[1, col] + a[s, 2] * r[2, col]
+        # -a [pc]_x: columns d/d(omega)
+        jcam[s, 0] = -(a[s, 1] * q2 - a[s, 2] * q1)
+        jcam[s, 1] = -(a[s, 2] * q0 - a[s, 0] * q2)
+        jcam[s, 2] = -(a[s, 0] * q1 - a[s, 1] * q0)
+        jcam[s, 3] = -jx[s, 0]
+        jcam[s, 4] = -jx[s, 1]
+        jcam[s, 5] = -jx[s, 2]
+        for t in range(nk):
+            jk[s, t] = f * jkf[s, k_index[t]]
+    return res0, res1
+
+
 @njit(cache=True)
 def normal_equations(rot, cen, pts, k, k_index, obs, vis, f, cx, cy, sphere, prior_w, use_prior):
     """Return (U, gc, W, V, gp) of J^T J and J^T r: global (6 v + |k| + 4 sphere), coupling, point blocks.
@@ -75,29 +106,8 @@ def normal_equations(rot, cen, pts, k, k_index, obs, vis, f, cx, cy, sphere, pri
         for j in range(n):
             if not vis[i, j]:
                 continue
-            q0, q1, q2 = _to_camera(r, cen[i], pts[j])
-            iz = 1.0 / q2
-            x, y = q0 * iz, q1 * iz
-            xd, yd = distort_point(x, y, k, jd, jkf)
-            res0 = f * xd + cx - obs[i, j, 0]
-            res1 = f * yd + cy - obs[i, j, 1]
-            # a = f jd d(uv)/d(pc), d(uv)/d(pc) = [[iz, 0, -x iz], [0, iz, -y iz]]
-            for s in range(2):
-                a[s, 0] = f * jd[s, 0] * iz
-                a[s, 1] = f * jd[s, 1] * iz
-                a[s, 2] = -f * (jd[s, 0] * x + jd[s, 1] * y) * iz
-            for s in range(2):
-                for c in range(3):
-                    jx[s, c] = a[s, 0] * r[0, c] + a[s, 1] * r[1, c] + a[s, 2] * r[2, c]
-                # -a [pc]_x: columns d/d(omega)
-                jcam[s, 0] = -(a[s, 1] * q2 - a[s, 2] * q1)
-                jcam[s, 1] = -(a[s, 2] * q0 - a[s, 0] * q2)
-                jcam[s, 2] = -(a[s, 0] * q1 - a[s, 1] * q0)
-                jcam[s, 3] = -jx[s, 0]
-                jcam[s, 4] = -jx[s, 1]
-                jcam[s, 5] = -jx[s, 2]
-                for t in range(nk):
-                    jk[s, t] = f * jkf[s, k_index[t]]
+            res0, res1 = _observation(r, cen[i], pts[j], k, k_index, f, cx, cy, obs[i, j, 0], obs[i, j, 1], jd, jkf, a,
+                                      jx, jcam, jk)
             for p in range(6):
                 gc[o + p] += jcam[0, p] * res0 + jcam[1, p] * res1
                 for q in range(p, 6):
@@ -138,6 +148,87 @@ def normal_equations(rot, cen, pts, k, k_index, obs, vis, f, cx, cy, sphere, pri
         for q in range(p + 1, ng):
             u[q, p] = u[p, q]
     return u, gc, w, vb, gp
+
+
+@njit(cache=True)
+def geodesic_gradient(rot, cen, pts, k, k_index, obs, vis, f, cx, cy, sphere, prior_w, use_prior, dg, dpts, h):
+    """Return J^T r'' as (gc, gp) for the step (``dg``, ``dpts``): the right-hand side of the geodesic acceleration.
+
+    ``r'' = (2 / h) ((r(x + h v) - r(x)) / h - J v)`` (Transtrum and Sethna 2012), with ``x + h v`` the
+    driver's retraction (R <- exp(h d omega) R, the rest additive) and J those of :func:`normal_equations`
+    (the same per-observation Jacobian, :func:`_observation`).
+    """
+    v, n = vis.shape
+    nk = k_index.shape[0]
+    nc = 6 * v
+    ng = nc + nk + (4 if use_prior else 0)
+    gc = np.zeros(ng)
+    gp = np.zeros((n, 3))
+    jd = np.empty((2, 2))
+    jkf = np.empty((2, 5))
+    a = np.empty((2, 3))
+    jx = np.empty((2, 3))
+    jcam = np.empty((2, 6))
+    jk = np.empty((2, nk))
+    kh = k.copy()
+    for t in range(nk):
+        kh[k_index[t]] += h * dg[nc + t]
+    xh = np.empty(3)
+    ch = np.empty(3)
+    for i in range(v):
+        r = rot[i]
+        o = 6 * i
+        rh = rodrigues(h * dg[o:o + 3]) @ r
+        for c in range(3):
+            ch[c] = cen[i, c] + h * dg[o + 3 + c]
+        for j in range(n):
+            if not vis[i, j]:
+                continue
+            res0, res1 = _observation(r, cen[i], pts[j], k, k_index, f, cx, cy, obs[i, j, 0], obs[i, j, 1], jd, jkf, a,
+                                      jx, jcam, jk)
+            jv0, jv1 = 0.0, 0.0
+            for q in range(6):
+                jv0 += jcam[0, q] * dg[o + q]
+                jv1 += jcam[1, q] * dg[o + q]
+            for t in range(nk):
+                jv0 += jk[0, t] * dg[nc + t]
+                jv1 += jk[1, t] * dg[nc + t]
+            for c in range(3):
+                jv0 += jx[0, c] * dpts[j, c]
+                jv1 += jx[1, c] * dpts[j, c]
+                xh[c] = pts[j, c] + h * dpts[j, c]
+            q0, q1, q2 = _to_camera(rh, ch, xh)
+            xd, yd = distort_value(q0 / q2, q1 / q2, kh)
+            s0 = (2.0 / h) * ((f * xd + cx - obs[i, j, 0] - res0) / h - jv0)
+            s1 = (2.0 / h) * ((f * yd + cy - obs[i, j, 1] - res1) / h - jv1)
+            for q in range(6):
+                gc[o + q] += jcam[0, q] * s0 + jcam[1, q] * s1
+            for t in range(nk):
+                gc[nc + t] += jk[0, t] * s0 + jk[1, t] * s1
+            for c in range(3):
+                gp[j, c] += jx[0, c] * s0 + jx[1, c] * s1
+    if use_prior:
+        base = nc + nk
+        ds = dg[base:base + 4]
+        for j in range(n):
+            e0, e1, e2 = pts[j, 0] - sphere[0], pts[j, 1] - sphere[1], pts[j, 2] - sphere[2]
+            d = np.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+            un0, un1, un2 = e0 / d, e1 / d, e2 / d
+            h0 = pts[j, 0] + h * dpts[j, 0] - sphere[0] - h * ds[0]
+            h1 = pts[j, 1] + h * dpts[j, 1] - sphere[1] - h * ds[1]
+            h2 = pts[j, 2] + h * dpts[j, 2] - sphere[2] - h * ds[2]
+            step = np.sqrt(h0 * h0 + h1 * h1 + h2 * h2) - d - h * ds[3]  # (d - R) at x + h v minus at x
+            # d (d - R) along v: un . (dX - dc) - dR
+            jv = un0 * (dpts[j, 0] - ds[0]) + un1 * (dpts[j, 1] - ds[1]) + un2 * (dpts[j, 2] - ds[2]) - ds[3]
+            e = prior_w * prior_w * (2.0 / h) * (step / h - jv)  # prior_w times the prior residual's r''
+            gc[base + 0] -= e * un0
+            gc[base + 1] -= e * un1
+            gc[base + 2] -= e * un2
+            gc[base + 3] -= e
+            gp[j, 0] += e * un0
+            gp[j, 1] += e * un1
+            gp[j, 2] += e * un2
+    return gc, gp
 
 
 @njit(cache=True)
@@ -230,36 +321,67 @@ def _solve_scaled(a, b):
 
 @njit(cache=True)
 def _damped_step(u, gc, w, vb, gp, du, dv, lam, free_idx):
-    """Return the damped Gauss-Newton step (dg, dpoints) and the decrease its model predicts: the points
-    eliminated by the Schur complement, the reduced system Jacobi-scaled."""
+    """Return the damped Gauss-Newton step (dg, dpoints), the decrease its model predicts, and the damped system
+    (:func:`_damped_solve` solves it for another right-hand side): the points eliminated by the Schur
+    complement, the reduced system Jacobi-scaled."""
     ng, n, nf = u.shape[0], vb.shape[0], free_idx.shape[0]
     v_inv = lm.damped_point_inverses(vb, dv, lam)
     reduced, rhs_w = schur(w, v_inv, gp)
     sf = np.empty((nf, nf))
-    rf = np.empty(nf)
     scale = np.empty(nf)
     for a in range(nf):
         p = free_idx[a]
         scale[a] = 1.0 / np.sqrt(max(u[p, p] + lam * du[p] - reduced[p, p], 1e-300))
     for a in range(nf):
         p = free_idx[a]
-        rf[a] = scale[a] * (-gc[p] + rhs_w[p])
         for b in range(nf):
             q = free_idx[b]
             val = u[p, q] - reduced[p, q]
             if p == q:
                 val += lam * du[p]
             sf[a, b] = val * scale[a] * scale[b]
-    x = _solve_scaled(sf, rf)
-    dg = np.zeros(ng)
-    for a in range(nf):
-        dg[free_idx[a]] = scale[a] * x[a]
-    dpts = np.empty((n, 3))
+    dg, dpts = _damped_solve(sf, scale, v_inv, w, gc, gp, rhs_w, free_idx)
     grad_dot = 0.0
     damp = 0.0
     for p in range(ng):
         grad_dot += gc[p] * dg[p]
         damp += du[p] * dg[p] * dg[p]
+    for j in range(n):
+        for c in range(3):
+            grad_dot += gp[j, c] * dpts[j, c]
+            damp += dv[j, c] * dpts[j, c] * dpts[j, c]
+    return dg, dpts, 0.5 * (-grad_dot + lam * damp), sf, scale, v_inv
+
+
+@njit(cache=True)
+def _coupled(w, v_inv, gp):
+    """Return sum_j W_j V_j^-1 gp_j (P)."""
+    n, ng, _ = w.shape
+    out = np.zeros(ng)
+    for j in range(n):
+        vi = v_inv[j]
+        y0 = vi[0, 0] * gp[j, 0] + vi[0, 1] * gp[j, 1] + vi[0, 2] * gp[j, 2]
+        y1 = vi[1, 0] * gp[j, 0] + vi[1, 1] * gp[j, 1] + vi[1, 2] * gp[j, 2]
+        y2 = vi[2, 0] * gp[j, 0] + vi[2, 1] * gp[j, 1] + vi[2, 2] * gp[j, 2]
+        for p in range(ng):
+            out[p] += w[j, p, 0] * y0 + w[j, p, 1] * y1 + w[j, p, 2] * y2
+    return out
+
+
+@njit(cache=True)
+def _damped_solve(sf, scale, v_inv, w, gc, gp, rhs_w, free_idx):
+    """Return (dg, dpoints) = -(J^T J + lam D)^-1 (gc, gp) with the damped system of :func:`_damped_step`;
+    ``rhs_w`` is sum_j W_j V_j^-1 gp_j (:func:`_coupled`)."""
+    ng, n, nf = gc.shape[0], gp.shape[0], free_idx.shape[0]
+    rf = np.empty(nf)
+    for a in range(nf):
+        p = free_idx[a]
+        rf[a] = scale[a] * (-gc[p] + rhs_w[p])
+    x = _solve_scaled(sf, rf)
+    dg = np.zeros(ng)
+    for a in range(nf):
+        dg[free_idx[a]] = scale[a] * x[a]
+    dpts = np.empty((n, 3))
     for j in range(n):
         bj = gp[j].copy()
         for p in range(ng):
@@ -268,14 +390,12 @@ def _damped_step(u, gc, w, vb, gp, du, dv, lam, free_idx):
                     bj[c] += w[j, p, c] * dg[p]
         for c in range(3):
             dpts[j, c] = -(v_inv[j, c, 0] * bj[0] + v_inv[j, c, 1] * bj[1] + v_inv[j, c, 2] * bj[2])
-            grad_dot += gp[j, c] * dpts[j, c]
-            damp += dv[j, c] * dpts[j, c] * dpts[j, c]
-    return dg, dpts, 0.5 * (-grad_dot + lam * damp)
+    return dg, dpts
 
 
 @njit(cache=True)
 def levenberg_marquardt(g0, pts0, k_index, obs, vis, f, cx, cy, prior_w, use_prior, free, max_iterations, ftol,
-                        xtol):
+                        xtol, accelerate):
     """Minimise the perspective bundle adjustment cost; the same algorithm as the Python solver.
 
     Levenberg-Marquardt with Marquardt's diagonal damping and the rules of
@@ -313,7 +433,17 @@ def levenberg_marquardt(g0, pts0, k_index, obs, vis, f, cx, cy, prior_w, use_pri
         fresh = False
         saturated = False
         while True:
-            dg, dpts, predicted = _damped_step(u, gc, w, vb, gp, du, dv, lam, free_idx)
+            dg, dpts, predicted, sf, scale, v_inv = _damped_step(u, gc, w, vb, gp, du, dv, lam, free_idx)
+            floor_factor = lm.DECREASE_FLOOR
+            if accelerate:  # the geodesic acceleration, as in the affine driver
+                ga, gpa = geodesic_gradient(rot, cen, pts, k, k_index, obs, vis, f, cx, cy, sph, prior_w, use_prior,
+                                            dg, dpts, lm.GEODESIC_H)
+                ag, apts = _damped_solve(sf, scale, v_inv, w, ga, gpa, _coupled(w, v_inv, gpa), free_idx)
+                if lm.geodesic_accepted(np.sqrt(np.sum(ag * ag) + np.sum(apts * apts)),
+                                        np.sqrt(np.sum(dg * dg) + np.sum(dpts * dpts))):
+                    dg = dg + 0.5 * ag
+                    dpts = dpts + 0.5 * apts
+                    floor_factor = lm.PERSPECTIVE_ACCELERATED_DECREASE_FLOOR
             g_new = g + dg
             for i in range(v):
                 r_new = rodrigues(dg[6 * i:6 * i + 3]) @ rodrigues(g[6 * i:6 * i + 3])
@@ -322,7 +452,7 @@ def levenberg_marquardt(g0, pts0, k_index, obs, vis, f, cx, cy, prior_w, use_pri
             rot_n, cen_n, k_n, sph_n = unpack(g_new, v, k_index, use_prior)
             new_cost = residual_sum(rot_n, cen_n, pts_new, k_n, obs, vis, f, cx, cy, sph_n, prior_w, use_prior)
             if np.isfinite(new_cost) and new_cost < cost:
-                lam, nu = lm.accepted_damping(lam, cost - new_cost, predicted)
+                lam, nu = lm.accepted_damping(lam, cost - new_cost, predicted, floor_factor)
                 break
             lam, nu, saturated = lm.rejected_damping(lam, nu)
             if saturated:

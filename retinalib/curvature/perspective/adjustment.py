@@ -328,12 +328,15 @@ class PerspectiveProblem:
 
     @lm.one_blas_thread()
     def solve(self, g0, points, max_iterations: int = 200, ftol: float = 1e-5, xtol: float = 1e-10,
-              keep_normal_equations: bool = False):
+              keep_normal_equations: bool = False, accelerate: bool = True):
         """Minimise the cost from ``g0``, ``points`` by the compiled Levenberg-Marquardt loop.
 
         The same algorithm, damping and stopping rules as
-        :func:`retinalib.curvature.affine.bundle.levenberg_marquardt` (tested to give the same solution),
-        without Python in the loop. Returns a :class:`~retinalib.curvature.affine.bundle.SolverResult`.
+        :func:`retinalib.curvature.affine.bundle.levenberg_marquardt`, without Python in the loop, and
+        with its geodesic acceleration (``accelerate``; the rotations' retraction is the curve along which
+        r'' is taken: :func:`retinalib.curvature.perspective._kernels.geodesic_gradient`). With
+        ``accelerate=False`` it gives the Python driver's solution with the plain steps (tested). Returns a
+        :class:`~retinalib.curvature.affine.bundle.SolverResult`.
         """
         import time
 
@@ -344,7 +347,7 @@ class PerspectiveProblem:
         g, pts, history, _, iterations, status = kernels.levenberg_marquardt(
             np.asarray(g0, float).copy(), np.ascontiguousarray(points, float), np.asarray(self.k_index, np.int64),
             self.obs, self.visible, self.frame.scale_px, cx, cy, self.prior_weight, self.use_prior, self.free,
-            int(max_iterations), float(ftol), float(xtol))
+            int(max_iterations), float(ftol), float(xtol), bool(accelerate))
         ne = self.normal_equations(g, pts) if keep_normal_equations else None
         return SolverResult(g, pts, history.tolist(), int(iterations), status != lm.MAX_ITERATIONS, lm.STATUS[status],
                             time.perf_counter() - t0, ne)
