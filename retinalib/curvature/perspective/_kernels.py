@@ -401,7 +401,11 @@ def levenberg_marquardt(g0, pts0, k_index, obs, vis, f, cx, cy, prior_w, use_pri
     Levenberg-Marquardt with Marquardt's diagonal damping and the rules of
     :mod:`retinalib.curvature.levenberg_marquardt` (Nielsen's update, saturation, stopping tests, the
     Gauss-Newton check of an ftol stop), the points eliminated by the Schur complement, Jacobi scaling
-    of the reduced system; rotations are updated multiplicatively. Returns (g, points, cost history,
+    of the reduced system; rotations are updated multiplicatively. With ``accelerate`` each trial step gets
+    the geodesic acceleration (:func:`geodesic_gradient`, solved with the step's damped system; the step
+    ``v + a / 2`` when :func:`~retinalib.curvature.levenberg_marquardt.geodesic_accepted`, else ``v``, and
+    the damping then falls by up to
+    :data:`~retinalib.curvature.levenberg_marquardt.PERSPECTIVE_ACCELERATED_DECREASE_FLOOR`). Returns (g, points, cost history,
     number of costs, iterations, status index into
     :data:`retinalib.curvature.levenberg_marquardt.STATUS`).
     """
