@@ -34,6 +34,13 @@ def _prior_value(q, y0, y1, y2):
             + 2.0 * (q[3] * y0 * y1 + q[4] * y0 * y2 + q[5] * y1 * y2 + q[6] * y0 + q[7] * y1 + q[8] * y2) - 1.0)
 
 
+@njit(cache=True, inline="always")
+def _prior_half_slope(q, y0, y1, y2):
+    """Return A y + b: half the gradient of f (eq. 12) at y = X - o."""
+    return (q[0] * y0 + q[3] * y1 + q[4] * y2 + q[6], q[3] * y0 + q[1] * y1 + q[5] * y2 + q[7],
+            q[4] * y0 + q[5] * y1 + q[2] * y2 + q[8])
+
+
 @njit(cache=True)
 def _upper_pairs(m):
     """Return the row and column indices (a, b), a <= b, of an m x m matrix's upper triangle."""
@@ -170,9 +177,8 @@ def normal_equations(cams, k, k_index, q, pts, obs, center, scale, distorted, or
             jq[j, 3], jq[j, 4], jq[j, 5] = 2 * prior_w * y0 * y1, 2 * prior_w * y0 * y2, 2 * prior_w * y1 * y2
             jq[j, 6], jq[j, 7], jq[j, 8] = 2 * prior_w * y0, 2 * prior_w * y1, 2 * prior_w * y2
             # d f / d X = 2 (A y + b)
-            jx[j, 0] = 2 * prior_w * (q[0] * y0 + q[3] * y1 + q[4] * y2 + q[6])
-            jx[j, 1] = 2 * prior_w * (q[3] * y0 + q[1] * y1 + q[5] * y2 + q[7])
-            jx[j, 2] = 2 * prior_w * (q[4] * y0 + q[5] * y1 + q[2] * y2 + q[8])
+            s0, s1, s2 = _prior_half_slope(q, y0, y1, y2)
+            jx[j, 0], jx[j, 1], jx[j, 2] = 2 * prior_w * s0, 2 * prior_w * s1, 2 * prior_w * s2
             for a1 in range(9):
                 gc[qs0 + a1] += jq[j, a1] * e
                 for a2 in range(9):
@@ -426,9 +432,8 @@ def geodesic_gradient(cams, k, k_index, q, pts, obs, center, scale, distorted, o
             fh = _prior_value(qh, y0 + h * dy0, y1 + h * dy1, y2 + h * dy2)
             jq0, jq1, jq2 = y0 * y0, y1 * y1, y2 * y2
             jq3, jq4, jq5 = 2 * y0 * y1, 2 * y0 * y2, 2 * y1 * y2
-            jx0 = 2 * (q[0] * y0 + q[3] * y1 + q[4] * y2 + q[6])
-            jx1 = 2 * (q[3] * y0 + q[1] * y1 + q[5] * y2 + q[7])
-            jx2 = 2 * (q[4] * y0 + q[5] * y1 + q[2] * y2 + q[8])
+            s0, s1, s2 = _prior_half_slope(q, y0, y1, y2)
+            jx0, jx1, jx2 = 2 * s0, 2 * s1, 2 * s2
             jv = (jq0 * d_q[0] + jq1 * d_q[1] + jq2 * d_q[2] + jq3 * d_q[3] + jq4 * d_q[4] + jq5 * d_q[5]
                   + 2 * (y0 * d_q[6] + y1 * d_q[7] + y2 * d_q[8]) + jx0 * dy0 + jx1 * dy1 + jx2 * dy2)
             s = prior_w * (2.0 / h) * ((fh - f0) / h - jv)

@@ -47,6 +47,13 @@ def residual_sum(rot, cen, pts, k, obs, vis, f, cx, cy, sphere, prior_w, use_pri
 
 
 @njit(cache=True, inline="always")
+def _observation_buffers(nk):
+    """Return the work arrays :func:`_observation` fills: jd (2 x 2), jkf (2 x 5), a, jx (2 x 3), jcam (2 x 6), jk (2 x nk)."""
+    return (np.empty((2, 2)), np.empty((2, 5)), np.empty((2, 3)), np.empty((2, 3)), np.empty((2, 6)),
+            np.empty((2, nk)))
+
+
+@njit(cache=True, inline="always")
 def _observation(r, c, x, k, k_index, f, cx, cy, o0, o1, jd, jkf, a, jx, jcam, jk):
     """Return the reprojection residual (res0, res1) of one observation and fill its Jacobian: ``jcam`` (2 x 6:
     rotation increment, centre), ``jk`` (2 x |k|: the free distortion coefficients), ``jx`` (2 x 3: the point)."""
@@ -94,12 +101,7 @@ def normal_equations(rot, cen, pts, k, k_index, obs, vis, f, cx, cy, sphere, pri
     w = np.zeros((n, ng, 3))
     vb = np.zeros((n, 3, 3))
     gp = np.zeros((n, 3))
-    jd = np.empty((2, 2))
-    jkf = np.empty((2, 5))
-    a = np.empty((2, 3))
-    jx = np.empty((2, 3))
-    jcam = np.empty((2, 6))
-    jk = np.empty((2, nk))
+    jd, jkf, a, jx, jcam, jk = _observation_buffers(nk)
     for i in range(v):
         r = rot[i]
         o = 6 * i
@@ -164,12 +166,7 @@ def geodesic_gradient(rot, cen, pts, k, k_index, obs, vis, f, cx, cy, sphere, pr
     ng = nc + nk + (4 if use_prior else 0)
     gc = np.zeros(ng)
     gp = np.zeros((n, 3))
-    jd = np.empty((2, 2))
-    jkf = np.empty((2, 5))
-    a = np.empty((2, 3))
-    jx = np.empty((2, 3))
-    jcam = np.empty((2, 6))
-    jk = np.empty((2, nk))
+    jd, jkf, a, jx, jcam, jk = _observation_buffers(nk)
     kh = k.copy()
     for t in range(nk):
         kh[k_index[t]] += h * dg[nc + t]
