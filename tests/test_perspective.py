@@ -209,8 +209,8 @@ def test_perspective_geodesic_gradient_is_jt_times_the_second_derivative_along_t
 def test_the_geodesic_acceleration_shortens_the_start_screens():
     """#28: persp-caba-ldu's five starts (the data's and four relief hypotheses) on the bundle benchmark's 4 x 300
     scene take 237 plain iterations on the 120 selection points, the relief x4 and x-1 starts 71 and 106. The
-    accelerated driver takes at most half as many in all and reaches each start's minimum (cost within 1e-5).
-    (The route keeps the plain steps: see PerspectiveProblem.solve.)"""
+    accelerated driver (the default) takes at most half as many in all and reaches each start's minimum (cost
+    within 1e-5)."""
     from retinalib.curvature import perspective_route as route
     from retinalib.curvature.perspective.adjustment import mean_depth, prepare
     from retinalib.curvature.perspective.initialization import data_driven_start, relief_hypotheses
@@ -227,7 +227,7 @@ def test_the_geodesic_acceleration_shortens_the_start_screens():
     plain_its = fast_its = 0
     for cand in [start] + relief_hypotheses(start, uv[:, sub], visible[:, sub], route.RELIEF_FACTORS, names):
         prob, g0, pts0 = prepare(obs[:, sub], intr, cand, "persp-caba-ldu", 2, 1.0, depth=depth)
-        plain, fast = prob.solve(g0, pts0, 200), prob.solve(g0, pts0, 200, accelerate=True)
+        plain, fast = prob.solve(g0, pts0, 200, accelerate=False), prob.solve(g0, pts0, 200)
         assert plain.converged and fast.converged, cand.name
         assert fast.cost_history[-1] == pytest.approx(plain.cost_history[-1], rel=1e-5), cand.name
         plain_its, fast_its = plain_its + plain.iterations, fast_its + fast.iterations
@@ -245,11 +245,11 @@ def test_compiled_solver_reaches_the_python_solver_solution():
     g0 = prob.pack(rot, cen, None, np.array([0.0, 0.0, 0.0, 12.0]))
     pts0 = scene.points_mm + np.random.default_rng(3).normal(0, 0.1, scene.points_mm.shape)
     slow = levenberg_marquardt(prob, g0, pts0, max_iterations=200, ftol=1e-12)
-    fast = prob.solve(g0, pts0, 200, ftol=1e-12)
+    fast = prob.solve(g0, pts0, 200, ftol=1e-12, accelerate=False)  # the same algorithm compiled
     assert fast.cost_history[-1] == pytest.approx(slow.cost_history[-1], rel=1e-9)
     np.testing.assert_allclose(fast.points, slow.points, atol=1e-6)
     assert fast.converged and fast.status == slow.status
-    accelerated = prob.solve(g0, pts0, 200, ftol=1e-12, accelerate=True)  # the same minimum
+    accelerated = prob.solve(g0, pts0, 200, ftol=1e-12)  # accelerated (the default): the same minimum
     assert accelerated.cost_history[-1] == pytest.approx(slow.cost_history[-1], rel=1e-9)
     np.testing.assert_allclose(accelerated.points, slow.points, atol=1e-5)
     assert accelerated.converged

@@ -153,20 +153,33 @@ def test_competing_minima_and_summary():
     assert summarise([found, None]) == (False, [found.text]) and found.text.startswith(found.message)
 
 
-@pytest.mark.parametrize("axial_mm, field_deg, seed, check", [(27.0, 30.0, 901, "lens models"),
-                                                               (27.0, 30.0, 901, "start screen"),
-                                                               (27.0, 50.0, 13, "lens models")])
-def test_a_traced_long_eye_whose_lens_models_or_starts_disagree_is_not_called_reliable(axial_mm, field_deg, seed,
-                                                                                        check):
-    """Notebook 08's 27 mm traced eye, seed 901: 102 deg against a true 42 deg (z = 7.4), and a 50-degree one: 11 deg
-    against 60, both once called reliable. In the first, distortion model 2 and no distortion fit within 1.1 % of
-    each other's RMS and differ by 37 deg, and only 2 of the 5 starts could be tried; in the second, no distortion
-    and model 5 differ by 17 deg within 0.3 % of RMS."""
+def test_a_traced_long_eye_whose_starts_disagree_is_not_called_reliable():
+    """Notebook 08's 27 mm traced eye at 30 degrees, seed 901: far too curved (once 102 deg against a true 42,
+    z = 7.4, called reliable), and only 2 of the 5 starts could be tried. (With the plain steps its fits also stopped
+    where no distortion and LDU(2) fit within 1.1 % of each other's RMS and differed by 37 deg, a second flag;
+    converged, those two agree (#28).)"""
     from retinalib.evaluation.through_the_eye import curvature_through_eye
 
-    row = curvature_through_eye(axial_mm, field_deg, 0.5, seed, focal="camera")
+    row = curvature_through_eye(27.0, 30.0, 0.5, 901, focal="camera")
     assert abs(row["error_deg"]) > 3 * row["sigma_deg"]  # the answer is wrong beyond its interval ...
-    assert row["reliable"] is False and check in row["checks"].split("; ")  # ... and now says so
+    assert row["reliable"] is False and "start screen" in row["checks"].split("; ")  # ... and says so
+
+
+def test_a_traced_long_eye_no_check_can_see_is_covered_by_the_interval_with_the_optics():
+    """Notebook 08's 27 mm eye traced at 50 degrees, seed 13: 11 deg against a true 60, with a stated sigma of
+    1.6 deg. No check of the route sees it: run to their minima, every lens model and start agrees on about 11 deg.
+    (With the plain steps the fits stopped by ftol 0.04-0.9 in cost short of their minima, no distortion and LDU(5)
+    then seemed to differ by 17 deg, and the lens-model check flagged the eye by that accident; run to ftol 1e-10
+    the plain steps reach the minima the accelerated ones reach (#28).) What the project states for images from an
+    eye is the interval with the eye's optics (retinalib.curvature.eye_optics): it must hold the truth."""
+    from retinalib.curvature import eye_optics
+    from retinalib.evaluation.through_the_eye import curvature_through_eye
+
+    row = curvature_through_eye(27.0, 50.0, 0.5, 13, focal="camera")
+    assert abs(row["error_deg"]) > 3 * row["sigma_deg"]  # the estimator's own interval misses ...
+    a, b = eye_optics.eye_optics_report(row["curvature_deg"], row["sigma_deg"], 50.0,
+                                        "persp-caba-ldu")["largest_chord_interval_with_optics_deg"]
+    assert a <= row["true_curvature_deg"] <= b  # ... the one stated with the optics holds the truth
 
 
 def test_the_lens_model_and_start_checks_leave_ordinary_eyes_alone(tmp_path):

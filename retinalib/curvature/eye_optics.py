@@ -44,7 +44,7 @@ AXIAL_LENGTHS_MM = (21.0, 27.0)
 #: (estimate - truth, degrees of the largest chord) over the traced eyes of 21, 23, 25 and 27 mm,
 #: persp-caba-ldu told the camera's focal length, 0.5 px noise, the results called reliable only
 #: (notebook 08's ``curvature_through_eye``, focal "camera"; see :func:`bias_ranges`).
-MEASURED_BIAS_DEG = {30.0: (-13.2, 3.9), 45.0: (-8.3, 5.8), 50.0: (-34.9, 5.4)}
+MEASURED_BIAS_DEG = {30.0: (-4.5, 3.9), 45.0: (-8.4, 5.8), 50.0: (-54.2, 5.4)}
 #: The reconstruction the ranges were measured for.
 MEASURED_METHOD = "persp-caba-ldu"
 
