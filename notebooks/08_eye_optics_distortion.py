@@ -308,7 +308,8 @@ for focal in FOCAL_CHOICES:
 # **What this shows.** Neither focal length gives the curvature within its interval. Told the
 # camera's own (a calibrated fundus camera), the bias follows the eye's length, i.e. its refraction
 # (the scaled eyes keep the model's optics): too curved by 2-8° in the 21 mm eye, within about ±5°
-# at 23 mm, too flat by 4-15° at 25 mm and worse, mostly flagged, at 27 mm. Told the paraxial
+# at 23 mm, too flat by 4-15° at 25 mm and worse, mostly flagged, at 27 mm (one 27 mm eye at 50°,
+# 54° too flat with a stated sigma of 1.2°, is called reliable: no check sees it). Told the paraxial
 # pinhole's (the field on the retina), it is too flat everywhere, by several degrees to more than
 # ten. In both cases most results are called reliable and many of those lie outside their
 # interval: the pinhole-plus-distortion model only approximates a camera looking through the eye,
@@ -321,8 +322,8 @@ for focal in FOCAL_CHOICES:
 # from the table, so a new measurement cannot leave it stale), and every result of images from
 # an eye carries it (`eye_optics` in `result.json`, a warning, and the interval with the optics
 # in the summary line). On traced eyes it was not read off (22, 23.9, 24.5 and 26 mm, fresh
-# seeds) that interval held the truth in 96 % of the reliable results, the pinhole interval in
-# 43 % (`tests/test_eye_optics_bias.py`). It is a property of one schematic eye and an ideal
+# seeds) that interval held the truth in 92 % of the reliable results, the pinhole interval in
+# 47 % (`tests/test_eye_optics_bias.py`). It is a property of one schematic eye and an ideal
 # camera: a patient's own cornea and lens, and a real camera's design, move it.
 
 # %% [markdown]

@@ -42,8 +42,8 @@ def test_ranges_between_and_beyond_the_measured_fields():
 @pytest.mark.parametrize("axial_mm, seed", [(21.0, 5001), (25.0, 5002)])
 def test_the_interval_with_the_optics_covers_a_traced_eye(axial_mm, seed):
     """Fresh seeds through the traced eye (30° field, 0.5 px, 200 points), not those the ranges were measured on: the
-    interval with the optics holds the truth. Measured: 21 mm, error -6.3 deg with a stated sigma of 1.3 (its own
-    checks flag it); 25 mm, error -7.7 with sigma 4.8 (called reliable). Two draws only: notebook 08's table is the
+    interval with the optics holds the truth. Measured: 21 mm, error +5.1 deg with a stated sigma of 2.2 (its own
+    checks flag it); 25 mm, error -8.5 with sigma 4.8 (called reliable). Two draws only: notebook 08's table is the
     measurement, this checks that the range read off it is not narrower than a new eye needs."""
     row = curvature_through_eye(axial_mm, 30.0, 0.5, seed, n_points=200)
     assert row["failed"] is None
@@ -61,7 +61,7 @@ def test_the_interval_stated_with_the_optics_covers_90_to_99_percent_of_unmeasur
     """The acceptance of #26 item 4 for images from an eye: the interval the result states with the optics (the
     summary line's, result.json's ``eye_optics``) holds the true curvature in 90-99 % of the reliable results, on
     traced eyes the named ranges were not read off (4 axial lengths x 30/45/50 degrees x 5 seeds, 0.5 px, 300
-    points). Measured: 47 of 49 (96 %); the pinhole interval alone 43 %; 11 of the 60 runs failed or were flagged."""
+    points). Measured: 45 of 49 (92 %); the pinhole interval alone 47 %; 11 of the 60 runs failed or were flagged."""
     covered, pinhole, flagged = [], [], 0
     for axial_mm in UNMEASURED_EYES_MM:
         for field in (30.0, 45.0, 50.0):

@@ -18,7 +18,7 @@ camera's field and the interval the truth lies in if the eye is one of the measu
 a property of the schematic eye and an ideal camera, not of any one patient: an eye's own cornea,
 lens and a real camera's design move it. On traced eyes the ranges were not read off (22, 23.9, 24.5
 and 26 mm; 30, 45 and 50 degrees; 5 seeds each at 0.5 px) the interval with the optics held the truth
-in 47 of the 49 reliable results (96 %), the pinhole interval in 43 % (tests/test_eye_optics_bias.py).
+in 45 of the 49 reliable results (92 %), the pinhole interval in 47 % (tests/test_eye_optics_bias.py).
 
 :data:`MEASURED_BIAS_DEG` holds the measured ranges; tests/test_eye_optics_bias.py recomputes them
 from the table notebook 08 writes (``reports/tables/08_eye_optics_distortion/curvature_through_eye``),
@@ -43,7 +43,8 @@ AXIAL_LENGTHS_MM = (21.0, 27.0)
 #: Per camera field (degrees across the image width): the lowest and highest median curvature error
 #: (estimate - truth, degrees of the largest chord) over the traced eyes of 21, 23, 25 and 27 mm,
 #: persp-caba-ldu told the camera's focal length, 0.5 px noise, the results called reliable only
-#: (notebook 08's ``curvature_through_eye``, focal "camera"; see :func:`bias_ranges`).
+#: (notebook 08's ``curvature_through_eye``, focal "camera"; see :func:`bias_ranges`). One reliable 27 mm eye
+#: sets the 50-degree floor (-54.2); the 30-degree one is narrow because its 27 mm eyes are all flagged.
 MEASURED_BIAS_DEG = {30.0: (-4.5, 3.9), 45.0: (-8.4, 5.8), 50.0: (-54.2, 5.4)}
 #: The reconstruction the ranges were measured for.
 MEASURED_METHOD = "persp-caba-ldu"
