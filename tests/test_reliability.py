@@ -153,6 +153,41 @@ def test_competing_minima_and_summary():
     assert summarise([found, None]) == (False, [found.text]) and found.text.startswith(found.message)
 
 
+def test_the_start_is_the_lowest_plausible_one_among_those_that_fit_as_well():
+    """A start whose curvature the range check calls degenerate (above 170 deg) loses to one that fits within the
+    chi-square noise of it with a plausible curvature; it wins when the other fits clearly worse, or is lowest."""
+    from types import SimpleNamespace
+
+    from retinalib.curvature.perspective_route import _lowest_plausible
+
+    fits = {0: SimpleNamespace(residual_sigma_px=0.5), 1: SimpleNamespace(residual_sigma_px=0.5)}
+    inverted, right = {"cost": 29.38, "curvature_deg": 176.8}, {"cost": 29.69, "curvature_deg": 56.5}
+    assert _lowest_plausible(fits, [inverted, right]) == 1  # 0.31 / 0.25 < 2: as well
+    assert _lowest_plausible(fits, [inverted, {**right, "cost": 29.38 + 0.6}]) == 0  # 0.6 / 0.25 > 2: worse
+    assert _lowest_plausible(fits, [{**right, "cost": 29.0}, right]) == 0
+    assert _lowest_plausible(fits, [right, inverted]) == 0
+
+
+def test_an_eye_whose_deep_relief_start_fits_as_well_inverted_gets_the_plausible_answer_flagged(tmp_path):
+    """Notebook 07's cohort (seed 2026), eye 117, truth 55.7 deg: its relief x4 start, run to its minimum, fits
+    176.8 deg at a cost 0.30 px^2 below the data start's 56.5 deg, within the chi-square noise. The route once
+    answered 176.7 deg (#28: the accelerated driver, which reaches that minimum; the plain steps had stopped the
+    x4 start at 264.5, RMS 1.4 px). It answers the plausible one and flags the competing minima."""
+    from retinalib.apps.batch import process_set
+    from retinalib.io.files import format_rows
+    from retinalib.synthetic.cohort import CohortConfig, make_eye
+
+    eye = make_eye(117, 2026, CohortConfig(sphere_share=0.4, noise_px_range=(0.2, 1.0)))
+    (tmp_path / "correspondences.csv").write_text(format_rows(["point_id", "image_id", "x", "y"], eye.rows))
+    (tmp_path / "correspondences.json").write_text(json.dumps(
+        {"image_size": list(eye.image_size), "focal_px": eye.focal_px, "baseline_mm": eye.baseline_mm,
+         "baseline_images": list(eye.baseline_images), "optics": "pinhole"}))
+    row = process_set(tmp_path)
+    truth = eye.truth["true_curvature_deg"]
+    assert abs(row["curvature_deg"] - truth) < 3 * row["curvature_sigma_deg"], (row["curvature_deg"], truth)
+    assert row["reliable"] is False and "competing minima" in row["checks"]
+
+
 def test_a_traced_long_eye_whose_starts_disagree_is_not_called_reliable():
     """Notebook 08's 27 mm traced eye at 30 degrees, seed 901: far too curved (once 102 deg against a true 42,
     z = 7.4, called reliable), and only 2 of the 5 starts could be tried. (With the plain steps its fits also stopped

@@ -87,12 +87,33 @@ def _place_points(obs, visible, uv, fit) -> np.ndarray:
     return best
 
 
+def _lowest_plausible(fits: dict, report: list[dict]) -> int:
+    """Return the index of the start the full fit continues from: the lowest cost, unless its curvature is out of
+    :data:`~retinalib.curvature.reliability.CURVATURE_RANGE_DEG` (a collapsed or inverted reconstruction) and
+    another start fits about as well (:func:`~retinalib.curvature.reliability.fits_about_as_well`) with a curvature
+    inside it: then the lowest such one. The data do not decide between the two, and the competing-minima check
+    flags the result either way; the route does not answer with a shape its own range check calls degenerate
+    when an equally good one is not (#28: in notebook 07's cohort a deep relief start, run to its minimum,
+    fitted an eye of 55.7 deg as 176.7 deg at a cost 0.3 px^2 below the right one's).
+    """
+    from retinalib.curvature import reliability as rl
+
+    lowest = min(fits, key=lambda i: report[i]["cost"])
+    if rl.check_curvature_range(report[lowest]["curvature_deg"]) is None:
+        return lowest
+    sigma_px = fits[lowest].residual_sigma_px
+    equals = [i for i in fits if rl.check_curvature_range(report[i]["curvature_deg"]) is None
+              and rl.fits_about_as_well(report[i]["cost"], report[lowest]["cost"], sigma_px)]
+    return min(equals, key=lambda i: report[i]["cost"]) if equals else lowest
+
+
 def _select_start(obs, intrinsics, method: Method, rho, max_iterations, names, select_model=None):
     """Return (start geometry for the full fit, start report, hypotheses, the selected one, its distortion).
 
     Every start (the data's and its relief alternatives) is adjusted on up to
     ``MAX_SELECTION_POINTS`` points for ``SCREEN_ITERATIONS`` iterations; the
-    ``FINALISTS`` lowest continue to convergence and the lowest cost wins.
+    ``FINALISTS`` lowest continue to convergence and the lowest cost wins (among the plausible ones:
+    :func:`_lowest_plausible`).
     """
     from retinalib.curvature.perspective.adjustment import curvature_with_uncertainty, mean_depth, prepare, result_of
     from retinalib.curvature.perspective.initialization import StartGeometry, data_driven_start, relief_hypotheses
@@ -149,7 +170,7 @@ def _select_start(obs, intrinsics, method: Method, rho, max_iterations, names, s
                           "converged": bool(fit.converged)})
     for r in report:
         r.setdefault("cost", float("nan"))
-    best = min(fits, key=lambda i: report[i]["cost"])
+    best = _lowest_plausible(fits, report)
     fit = fits[best]
     # the full fit continues from the selected solution: its points, and the others placed through its
     # lens (rays of the distorted positions miss by tens of px under strong distortion)

@@ -192,15 +192,20 @@ def check_interval(largest_deg: float, sigma_deg, residual_sigma_px: float = 0.0
     return None
 
 
+def fits_about_as_well(cost: float, best_cost: float, residual_sigma_px: float) -> bool:
+    """Whether a fit of cost ``cost`` (0.5 x the sum of squared residuals, px^2) is within the chi-square noise of
+    the best one: ``(cost - best_cost) / sigma^2 < 2``, sigma the residual standard deviation (px)."""
+    return (cost - best_cost) / max(residual_sigma_px, 1e-12) ** 2 < 2.0
+
+
 def check_competing_minima(hypotheses: list[dict], best: dict, sigma_deg, residual_sigma_px: float):
     """Flag another start that fits about as well as the best one but gives another curvature."""
     if sigma_deg is None or not np.isfinite(sigma_deg):
         return None
-    noise = max(residual_sigma_px, 1e-12) ** 2
     for h in hypotheses:
         if h["name"] == best["name"] or not np.isfinite(h.get("cost", np.nan)):
             continue
-        close = (h["cost"] - best["cost"]) / noise < 2.0  # chi-square: 0.5 RSS in units of sigma^2
+        close = fits_about_as_well(h["cost"], best["cost"], residual_sigma_px)
         far = abs(h["curvature_deg"] - best["curvature_deg"]) > max(2.0 * sigma_deg, 0.5)
         if close and far:
             return Finding("competing minima",

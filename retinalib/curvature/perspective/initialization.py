@@ -22,7 +22,7 @@ alone fixes the relief poorly. :func:`relief_hypotheses` therefore derives alter
 starts that keep the reference view's image exactly (points slid along its rays, depth
 relief about the mean depth scaled by a factor; -1 is the mirror, Necker reversal) and
 re-registers the other views on them; the bundle adjustment runs from each and the
-lowest cost wins (:mod:`retinalib.curvature.pipeline`).
+lowest plausible cost wins (:mod:`retinalib.curvature.perspective_route`).
 """
 
 from __future__ import annotations
