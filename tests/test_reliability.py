@@ -154,18 +154,26 @@ def test_competing_minima_and_summary():
 
 
 def test_the_start_is_the_lowest_plausible_one_among_those_that_fit_as_well():
-    """A start whose curvature the range check calls degenerate (above 170 deg) loses to one that fits within the
-    chi-square noise of it with a plausible curvature; it wins when the other fits clearly worse, or is lowest."""
+    """A start whose curvature the range check calls degenerate (above 170 deg) loses to the lowest of those that fit
+    within the chi-square noise of it with a plausible curvature; it is kept when every other fits clearly worse.
+    The competing-minima check then flags the result, with or without an interval."""
     from types import SimpleNamespace
 
     from retinalib.curvature.perspective_route import _lowest_plausible
 
-    fits = {0: SimpleNamespace(residual_sigma_px=0.5), 1: SimpleNamespace(residual_sigma_px=0.5)}
-    inverted, right = {"cost": 29.38, "curvature_deg": 176.8}, {"cost": 29.69, "curvature_deg": 56.5}
-    assert _lowest_plausible(fits, [inverted, right]) == 1  # 0.31 / 0.25 < 2: as well
-    assert _lowest_plausible(fits, [inverted, {**right, "cost": 29.38 + 0.6}]) == 0  # 0.6 / 0.25 > 2: worse
-    assert _lowest_plausible(fits, [{**right, "cost": 29.0}, right]) == 0
-    assert _lowest_plausible(fits, [right, inverted]) == 0
+    fits = {k: SimpleNamespace(residual_sigma_px=0.5) for k in (0, 2, 3)}  # keys index the report, with gaps
+    inverted, right = {"name": "x4", "cost": 29.38, "curvature_deg": 176.8}, {"name": "data", "cost": 29.69,
+                                                                              "curvature_deg": 56.5}
+    other = {"name": "x2", "cost": 29.60, "curvature_deg": 57.0}
+    assert _lowest_plausible(fits, [inverted, None, right, other]) == 3  # both fit as well: the lower one
+    assert _lowest_plausible(fits, [inverted, None, {**right, "cost": 29.98}, {**other, "cost": 30.0}]) == 0  # worse
+    assert _lowest_plausible(fits, [{**right, "cost": 29.0}, None, right, inverted]) == 0  # the lowest is plausible
+    assert _lowest_plausible(fits, [{**inverted, "cost": np.nan}, None, right, inverted]) == 2  # no NaN cost wins
+    assert _lowest_plausible(fits, [{**inverted, "curvature_deg": np.nan}, None, right, other]) == 3
+    for sigma in (0.8, None):
+        found = check_competing_minima([inverted, right], right, sigma, 0.5)
+        assert isinstance(found, Finding) and "176.80" in found.message, sigma
+    assert check_competing_minima([right, {**inverted, "cost": 30.0}], right, None, 0.5) is None  # no interval
 
 
 def test_an_eye_whose_deep_relief_start_fits_as_well_inverted_gets_the_plausible_answer_flagged(tmp_path):
@@ -201,8 +209,9 @@ def test_a_traced_long_eye_whose_starts_disagree_is_not_called_reliable():
 
 
 def test_a_traced_long_eye_no_check_can_see_is_covered_by_the_interval_with_the_optics():
-    """Notebook 08's 27 mm eye traced at 50 degrees, seed 13: 11 deg against a true 60, with a stated sigma of
-    1.6 deg. No check of the route sees it: run to their minima, every lens model and start agrees on about 11 deg.
+    """A 27 mm eye traced at 50 degrees as in notebook 08 (seed 13, not one of its table's): 11 deg against a true
+    60, with a stated sigma of 1.6 deg. No check of the route sees it: run to their minima, every lens model and
+    start agrees on about 11 deg.
     (With the plain steps the fits stopped by ftol 0.04-0.9 in cost short of their minima, no distortion and LDU(5)
     then seemed to differ by 17 deg, and the lens-model check flagged the eye by that accident; run to ftol 1e-10
     the plain steps reach the minima the accelerated ones reach (#28).) What the project states for images from an

@@ -10,8 +10,8 @@ distortion, shuffled views). Two kinds of distortion, both radial + tangential:
 
 Measured when written (4 views, focal length known, ``--distortion-model auto``): noise-free, 20 of
 20 drawn geometries within 0.01 deg; the paper's k, 11 of 12 within 0.01 deg and one flagged
-(-0.59 deg); 1 px noise, 24 seeds: mean |error| 1.16 deg, 95 % interval covering 23 of 24 (1.211 deg
-and 23 of 24 with the fits run to their minima, #28: above #23's 1.2 deg).
+(-0.59 deg); 1 px noise, 24 seeds: mean |error| 1.16 deg, 95 % interval covering 23 of 24. Later, before
+#28, 1.196 deg; with the fits run to their minima (#28) 1.211 deg and 23 of 24, above #23's 1.2 deg.
 Before the fix (full fit from raw triangulations) 3 of 20 noise-free geometries ended 88-131 deg
 off and 1 px noise gave 180 deg.
 """
@@ -99,10 +99,12 @@ def test_one_px_noise_under_strong_distortion_coverage_and_flags(one_px_runs):
     covered = np.mean(errors <= 1.96 * sigmas)
     assert 0.90 <= covered <= 0.99, (covered, errors / sigmas)
     assert not any(e > 1.96 * s and not f for e, s, f in zip(errors, sigmas, flagged) if e > 3.0)
+    assert np.mean(errors) <= 1.25, errors  # no worse than measured (1.211, below) by more than 0.04 deg
 
 
-@pytest.mark.xfail(strict=True, reason="#23's acceptance (mean |error| <= 1.2 deg at 1 px) is missed at the fits' "
-                   "minima: 1.211 deg, with the geodesic acceleration and with the plain steps run to ftol 1e-10 alike "
+@pytest.mark.xfail(strict=True, raises=AssertionError,
+                   reason="#23's acceptance (mean |error| <= 1.2 deg at 1 px) is missed at the fits' minima: "
+                   "1.211 deg, with the geodesic acceleration and with the plain steps run to ftol 1e-10 alike "
                    "(#28). The plain steps' 1.196 deg came from two fits stopped short (seeds 3 and 23: +0.77 and "
                    "+1.15 deg, at their minima +0.88 and +1.42)")
 def test_one_px_noise_under_strong_distortion_mean_error(one_px_runs):

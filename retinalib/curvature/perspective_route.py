@@ -90,21 +90,28 @@ def _place_points(obs, visible, uv, fit) -> np.ndarray:
 def _lowest_plausible(fits: dict, report: list[dict]) -> int:
     """Return the index of the start the full fit continues from: the lowest cost, unless its curvature is out of
     :data:`~retinalib.curvature.reliability.CURVATURE_RANGE_DEG` (a collapsed or inverted reconstruction) and
-    another start fits about as well (:func:`~retinalib.curvature.reliability.fits_about_as_well`) with a curvature
-    inside it: then the lowest such one. The data do not decide between the two, and the competing-minima check
-    flags the result either way; the route does not answer with a shape its own range check calls degenerate
-    when an equally good one is not (#28: in notebook 07's cohort a deep relief start, run to its minimum,
-    fitted an eye of 55.7 deg as 176.7 deg at a cost 0.3 px^2 below the right one's).
+    another start fits about as well (:func:`~retinalib.curvature.reliability.fits_about_as_well`, with the lowest
+    start's residual sigma on these selection points) with a curvature inside it: then the lowest such one.
+
+    The data do not decide between the two, and
+    :func:`~retinalib.curvature.reliability.check_competing_minima` flags a result whose start was not the lowest;
+    the route does not answer with a shape its own range check calls degenerate when an equally good one is not
+    (#28: in notebook 07's cohort a deep relief start, run to its minimum, fitted an eye of 55.7 deg as 176.8 deg at
+    a cost 0.3 px^2 below the right answer's). A start with a non-finite cost is never chosen over a finite one.
     """
     from retinalib.curvature import reliability as rl
 
-    lowest = min(fits, key=lambda i: report[i]["cost"])
+    def cost(i):
+        c = report[i]["cost"]
+        return (0, c) if np.isfinite(c) else (1, 0.0)
+
+    lowest = min(fits, key=cost)
     if rl.check_curvature_range(report[lowest]["curvature_deg"]) is None:
         return lowest
     sigma_px = fits[lowest].residual_sigma_px
     equals = [i for i in fits if rl.check_curvature_range(report[i]["curvature_deg"]) is None
               and rl.fits_about_as_well(report[i]["cost"], report[lowest]["cost"], sigma_px)]
-    return min(equals, key=lambda i: report[i]["cost"]) if equals else lowest
+    return min(equals, key=cost) if equals else lowest
 
 
 def _select_start(obs, intrinsics, method: Method, rho, max_iterations, names, select_model=None):

@@ -20,7 +20,8 @@ interval width                 the 95 % interval is wider than the estimate itse
                                stated (plain persp) and the residuals exceed 0.05 px
 competing minima               another start reaches a cost within the chi-square     yes
                                noise of the best with a curvature more than 2 sigma
-                               (and 0.5 degrees) away
+                               (and 0.5 degrees) away, or a lower cost than the chosen
+                               start that was passed over as degenerate (persp)
 lens models (persp, auto)      another plausible distortion model's reprojection RMS  yes
                                is within 2 % of the chosen one's, its curvature more
                                than 3 sigma (and 0.5 degrees) away: radial distortion
@@ -199,14 +200,21 @@ def fits_about_as_well(cost: float, best_cost: float, residual_sigma_px: float) 
 
 
 def check_competing_minima(hypotheses: list[dict], best: dict, sigma_deg, residual_sigma_px: float):
-    """Flag another start that fits about as well as the best one but gives another curvature."""
-    if sigma_deg is None or not np.isfinite(sigma_deg):
-        return None
+    """Flag another start that fits about as well as the best one but gives another curvature.
+
+    A start that fits better than the chosen one, passed over because its shape is degenerate
+    (:func:`~retinalib.curvature.perspective_route._lowest_plausible`), always counts as such a start when its
+    curvature is 0.5 degrees or more away, also where no interval can be stated.
+    """
+    no_sigma = sigma_deg is None or not np.isfinite(sigma_deg)
     for h in hypotheses:
         if h["name"] == best["name"] or not np.isfinite(h.get("cost", np.nan)):
             continue
-        close = fits_about_as_well(h["cost"], best["cost"], residual_sigma_px)
-        far = abs(h["curvature_deg"] - best["curvature_deg"]) > max(2.0 * sigma_deg, 0.5)
+        passed_over = h["cost"] < best["cost"]
+        if no_sigma and not passed_over:
+            continue
+        close = passed_over or fits_about_as_well(h["cost"], best["cost"], residual_sigma_px)
+        far = abs(h["curvature_deg"] - best["curvature_deg"]) > (0.5 if no_sigma else max(2.0 * sigma_deg, 0.5))
         if close and far:
             return Finding("competing minima",
                            f"two starts fit the data almost equally well but give {best['curvature_deg']:.2f} and "

@@ -337,10 +337,11 @@ class PerspectiveProblem:
         ``accelerate`` (the default) each step has the affine driver's geodesic acceleration, r'' taken
         along the rotations' retraction (:func:`retinalib.curvature.perspective._kernels.geodesic_gradient`).
         The plain steps creep along the curved valleys of eyes seen through their optics and stop by ftol
-        (a relative decrease below 1e-5 per step) short of the minimum: on notebook 08's 27 mm eye traced
-        at 50 degrees (seed 13) the fits of the automatic model choice stopped 0.04-0.9 in cost above it
-        (#28: the same fits run to ftol 1e-10 reach the minima the accelerated ones reach, in 88-107
-        iterations instead of 21-29). Returns a :class:`~retinalib.curvature.affine.bundle.SolverResult`.
+        (a relative decrease below 1e-5 per step) short of the minimum: on a 27 mm eye traced at 50 degrees
+        as in notebook 08 (seed 13, not one of its table's) the fits of the automatic model choice stopped
+        0.04-0.9 in cost above it (#28: the same fits run to ftol 1e-10 reach the minima the accelerated ones
+        reach, in 88-107 iterations instead of 21-29).
+        Returns a :class:`~retinalib.curvature.affine.bundle.SolverResult`.
         """
         import time
 
