@@ -59,8 +59,8 @@ DECREASE_FLOOR = 1.0 / 3.0
 #: above the cost 1/3 reached.
 ACCELERATED_DECREASE_FLOOR = 0.01
 #: The compiled perspective driver's floor after an accelerated step (``PerspectiveProblem.solve``). On the start
-#: screens of the bundle benchmark's 4 x 300 scene (seeds 0-2, five starts each; 874 iterations with the plain steps, 151-190 ms):
-#: 289 iterations and 102 ms at 1/3, 255 and 96 ms at 1/10, 261 and 142 ms at 1/100 (its steps were then
+#: screens of the bundle benchmark's 4 x 300 scene (seeds 0-2, five starts each; 874 iterations with the plain steps,
+#: 151-190 ms): 289 iterations and 102 ms at 1/3, 255 and 96 ms at 1/10, 261 and 142 ms at 1/100 (its steps were then
 #: rejected two times in three, and each rejection costs a Schur complement).
 PERSPECTIVE_ACCELERATED_DECREASE_FLOOR = 0.1
 #: Geodesic acceleration (Transtrum and Sethna 2012): the finite step ``h`` of the residuals' second
