@@ -384,9 +384,10 @@ def levenberg_marquardt(problem, g0, points, max_iterations: int = 100, ftol: fl
     24 scenes of ``benchmarks/caba_ldu_iterations.py`` the accelerated driver takes 0.54 of the iterations
     (median 32 against 77.5), no final cost is above the plain steps' by more than 1e-5 (relative), and 21
     runs converge instead of 16 (``reports/benchmarks/caba_ldu_iterations.json``). The compiled perspective
-    driver (:meth:`retinalib.curvature.perspective.adjustment.PerspectiveProblem.solve`) can take the same
-    acceleration along its rotations' retraction, but the route keeps its plain steps (see there); its
-    problem has no ``geodesic_gradient`` for this driver, which runs it with the plain steps.
+    driver (:meth:`retinalib.curvature.perspective.adjustment.PerspectiveProblem.solve`) takes the same
+    acceleration along its rotations' retraction by default; the perspective problem has no
+    ``geodesic_gradient`` for this driver, which runs it with the plain steps (the compiled driver's
+    tested reference).
     """
     max_iterations = check.positive_int(max_iterations, "max_iterations")
     ftol = check.non_negative_float(ftol, "ftol")

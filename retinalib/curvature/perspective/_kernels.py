@@ -48,7 +48,8 @@ def residual_sum(rot, cen, pts, k, obs, vis, f, cx, cy, sphere, prior_w, use_pri
 
 @njit(cache=True, inline="always")
 def _observation_buffers(nk):
-    """Return the work arrays :func:`_observation` fills: jd (2 x 2), jkf (2 x 5), a, jx (2 x 3), jcam (2 x 6), jk (2 x nk)."""
+    """Return the work arrays :func:`_observation` fills: jd (2 x 2), jkf (2 x 5), a, jx (2 x 3), jcam (2 x 6),
+    jk (2 x nk)."""
     return (np.empty((2, 2)), np.empty((2, 5)), np.empty((2, 3)), np.empty((2, 3)), np.empty((2, 6)),
             np.empty((2, nk)))
 
@@ -402,8 +403,8 @@ def levenberg_marquardt(g0, pts0, k_index, obs, vis, f, cx, cy, prior_w, use_pri
     the geodesic acceleration (:func:`geodesic_gradient`, solved with the step's damped system; the step
     ``v + a / 2`` when :func:`~retinalib.curvature.levenberg_marquardt.geodesic_accepted`, else ``v``, and
     the damping then falls by up to
-    :data:`~retinalib.curvature.levenberg_marquardt.PERSPECTIVE_ACCELERATED_DECREASE_FLOOR`). Returns (g, points, cost history,
-    number of costs, iterations, status index into
+    :data:`~retinalib.curvature.levenberg_marquardt.PERSPECTIVE_ACCELERATED_DECREASE_FLOOR`). Returns (g,
+    points, cost history, number of costs, iterations, status index into
     :data:`retinalib.curvature.levenberg_marquardt.STATUS`).
     """
     v, n = vis.shape
